@@ -1,0 +1,27 @@
+# Two entry points (README): `make demo` and `make test`. Both create .venv on first use.
+PYTHON ?= python3
+VENV ?= .venv
+# CPU build from local disk by default; GPU users: make setup TORCH_SPEC="torch==2.13.0 --index-url ..."
+TORCH_SPEC ?= torch==2.13.0
+PY := $(VENV)/bin/python
+export MUJOCO_GL ?= egl
+
+.PHONY: setup demo test clean-demo
+
+$(VENV)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet $(TORCH_SPEC)
+	$(PY) -m pip install --quiet -e ".[dev]"
+	touch $@
+
+setup: $(VENV)/.installed
+
+# Main job on small embedded defaults: generate -> train -> replay (a video at the end).
+demo: setup
+	$(PY) -m arm_idp.gen --bins 18 --train 400 --val 100 --test 100 --seed 0 --out data/demo.h5 --force
+	$(PY) -m arm_idp.train --data data/demo.h5 --bins 18 --planner id-vin --epochs 3 --out runs/demo --force
+	$(PY) -m arm_idp.replay --data data/demo.h5 --split test --index 0 --bins 18 --run runs/demo --out videos/demo.mp4
+
+test: setup
+	$(PY) -m pytest -q

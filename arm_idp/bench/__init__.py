@@ -1,0 +1,1 @@
+"""Benchmarks: `python -m arm_idp.bench {gen,planners,replay}` print a table (JSON with --json)."""

@@ -1,0 +1,30 @@
+"""Benchmark commands; each prints a table and writes JSON with --json.
+
+    python -m arm_idp.bench gen                  # seconds per scene per stage, scenes/s
+    python -m arm_idp.bench planners --json b.json
+    python -m arm_idp.bench replay               # rendering frames/s
+"""
+from __future__ import annotations
+
+import importlib
+import sys
+
+# Each subcommand lives in its own module (arm_idp/bench/<name>.py) exposing main(argv) -> int.
+_COMMANDS = ("gen", "planners", "replay")
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(__doc__)
+        return 0 if argv else 2
+    command, rest = argv[0], argv[1:]
+    if command not in _COMMANDS:
+        print(f"bench: unknown command {command!r}; choose from {list(_COMMANDS)}", file=sys.stderr)
+        return 2
+    module = importlib.import_module(f"arm_idp.bench.{command}")
+    return module.main(rest)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
