@@ -1,0 +1,287 @@
+"""Policy and mapper metrics on the C-space torus (SPEC §4, §8): %success, %optimal, IoU.
+
+Everything is vectorised over the batch and over the cells: the greedy policy is a map
+T: cell -> next cell on the true C-space (a move into an occupied cell leaves the state
+unchanged, the goal is absorbing), and T^m is built by repeated squaring, so the cost is
+O(log n²) gathers instead of n² steps per start cell. Because every move changes one index by
+one, no cell reaches the goal in fewer than `dist` steps; "reached in exactly `dist` steps" is
+therefore "T^dist(c) = goal", and "reaches at all within n² steps" is "T^(2^L)(c) = goal" for
+any 2^L ≥ n² (a deterministic walk on n² states that has not reached the goal by then never does).
+
+Action order is SPEC §4's: 0 = N (θ1 index −1), 1 = W (θ2 −1), 2 = S (θ1 +1), 3 = E (θ2 +1).
+"""
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+# SPEC §4 action order; the expert (arm_idp.expert.ACTION_DELTAS) holds the same table and
+# tests/test_metrics.py checks that the two agree.
+ACTION_DELTAS: tuple[tuple[int, int], ...] = ((-1, 0), (0, -1), (1, 0), (0, 1))
+N_ACTIONS = len(ACTION_DELTAS)
+ROLLOUT_STATUSES = ("reached", "blocked", "loop", "max_steps")
+_PROB_THRESHOLD = 0.5  # mapper probability above which a cell counts as occupied
+
+
+def _as_tensor(x: Any, dtype: torch.dtype | None = None, device: torch.device | None = None) -> Tensor:
+    if isinstance(x, Tensor):
+        t = x.detach()
+    else:
+        t = torch.as_tensor(np.asarray(x))
+    if device is not None:
+        t = t.to(device)
+    return t.to(dtype) if dtype is not None else t
+
+
+def _squeeze_channel(t: Tensor, name: str) -> Tensor:
+    """(B, 1, n, n) -> (B, n, n); (B, n, n) unchanged; anything else is an error."""
+    if t.dim() == 4 and t.shape[1] == 1:
+        t = t[:, 0]
+    if t.dim() != 3 or t.shape[1] != t.shape[2]:
+        raise ValueError(f"{name} must have shape (B, n, n) or (B, 1, n, n), got {tuple(t.shape)}")
+    return t
+
+
+def neighbour_table(n: int, device: torch.device | None = None) -> Tensor:
+    """Returns (4, n*n) int64: flat index of the cell each action leads to on the n x n torus."""
+    i, j = torch.meshgrid(torch.arange(n, device=device), torch.arange(n, device=device),
+                          indexing="ij")
+    rows = [((i + di) % n) * n + (j + dj) % n for di, dj in ACTION_DELTAS]
+    return torch.stack(rows).reshape(N_ACTIONS, n * n)
+
+
+def torus_bfs(occupancy: Any, goal: Any) -> Tensor:
+    """Breadth-first distances to the goal over free cells of the torus, batched.
+
+    One frontier expansion per BFS layer, vectorised over batch and cells.
+
+    Args:
+        occupancy: (B, n, n) (or (B, 1, n, n)), 1/True = occupied; torch or numpy.
+        goal: (B, 2) int cell indices (i, j).
+
+    Returns:
+        (B, n, n) int64: steps to the goal, −1 for occupied or unreachable cells (an occupied
+        goal gives all −1).
+    """
+    occ = _squeeze_channel(_as_tensor(occupancy), "occupancy") > _PROB_THRESHOLD
+    b, n, _ = occ.shape
+    g = _as_tensor(goal, torch.int64, occ.device)
+    free = ~occ.reshape(b, n * n)
+    flat_goal = g[:, 0] * n + g[:, 1]  # (B,)
+    dist = torch.full((b, n * n), -1, dtype=torch.int64, device=occ.device)
+    frontier = torch.zeros_like(free)
+    frontier[torch.arange(b), flat_goal] = True
+    frontier &= free
+    dist[frontier] = 0
+    # moving from x by action a reaches nbr[a, x]; the BFS expands backwards along the same
+    # edges, and the torus grid is symmetric (N from x+S is x), so gathering is enough.
+    nbr = neighbour_table(n, occ.device)
+    step = 0
+    while bool(frontier.any()):
+        step += 1
+        reached = torch.zeros_like(frontier)
+        for a in range(N_ACTIONS):  # four actions, not a loop over cells
+            reached |= frontier[:, nbr[a]]
+        frontier = reached & free & (dist < 0)
+        dist[frontier] = step
+    return dist.reshape(b, n, n)
+
+
+def _transition(actions: Tensor, occ: Tensor, flat_goal: Tensor) -> Tensor:
+    """Greedy-policy map T (B, n*n) on the true C-space; blocked moves stay, the goal absorbs."""
+    b, n, _ = actions.shape
+    nbr = neighbour_table(n, actions.device)  # (4, N)
+    a = actions.reshape(b, n * n)
+    here = torch.arange(n * n, device=actions.device).expand(b, -1)
+    nxt = nbr[a, here]  # (B, N): where each cell's action leads
+    blocked = occ.reshape(b, n * n).gather(1, nxt)
+    nxt = torch.where(blocked, here, nxt)
+    nxt[torch.arange(b), flat_goal] = flat_goal
+    return nxt
+
+
+def _check_actions(actions: Tensor) -> Tensor:
+    if actions.dtype.is_floating_point or actions.dtype == torch.bool:
+        raise ValueError(f"actions must be integers in 0..{N_ACTIONS - 1}, got dtype {actions.dtype}")
+    actions = actions.to(torch.int64)
+    if actions.numel() and (int(actions.min()) < 0 or int(actions.max()) >= N_ACTIONS):
+        raise ValueError(f"actions must be integers in 0..{N_ACTIONS - 1}, "
+                         f"got range {int(actions.min())}..{int(actions.max())}")
+    return actions
+
+
+def policy_metrics(actions: Any, occupancy: Any, goal: Any, start: Any | None = None,
+                   dist: Any | None = None) -> dict[str, Tensor]:
+    """All policy metrics of SPEC §4 for a batch of greedy policies, as torch tensors.
+
+    Args:
+        actions: (B, n, n) int, the argmax action at every cell (0..3, SPEC §4 order).
+        occupancy: (B, n, n) or (B, 1, n, n), the TRUE C-space, 1 = occupied.
+        goal: (B, 2) int cell indices.
+        start: optional (B, 2) int stored start cells (single-episode metrics).
+        dist: optional (B, n, n) int BFS distances (−1 unreachable); computed when absent.
+
+    Returns:
+        dict of (B,) float32 tensors: "success", "optimal" (fractions over free cells reachable
+        from the goal, goal excluded; 1.0 when there are none) and, with `start`,
+        "episode_success", "episode_optimal" (0/1).
+    """
+    a = _check_actions(_squeeze_channel(_as_tensor(actions), "actions"))
+    occ = _squeeze_channel(_as_tensor(occupancy, device=a.device), "occupancy") > _PROB_THRESHOLD
+    if occ.shape != a.shape:
+        raise ValueError(f"actions {tuple(a.shape)} and occupancy {tuple(occ.shape)} differ")
+    b, n, _ = a.shape
+    g = _as_tensor(goal, torch.int64, a.device).reshape(b, 2)
+    flat_goal = g[:, 0] * n + g[:, 1]
+    d = torus_bfs(occ, g) if dist is None else _as_tensor(dist, torch.int64, a.device)
+    d = d.reshape(b, n * n)
+    jump = _transition(a, occ, flat_goal)  # T^(2^k), k = 0 first
+    here = torch.arange(n * n, device=a.device).expand(b, -1)
+    pos_at_dist = here.clone()  # T^dist(c), built bit by bit
+    remaining = d.clamp(min=0)
+    n_bits = max(1, int(n * n - 1).bit_length())  # 2^n_bits >= n² > max dist
+    for _ in range(n_bits):
+        take = (remaining & 1).bool()
+        pos_at_dist = torch.where(take, jump.gather(1, pos_at_dist), pos_at_dist)
+        remaining = remaining >> 1
+        jump = jump.gather(1, jump)  # T^(2^(k+1))
+    # jump is now T^(2^n_bits), at least n² steps
+    goal_col = flat_goal[:, None]
+    mask = d > 0
+    count = mask.sum(1)
+    reached = (jump == goal_col) & mask
+    optimal = (pos_at_dist == goal_col) & mask
+    denom = count.clamp(min=1).to(torch.float32)
+    empty = count == 0
+    out = {
+        "success": torch.where(empty, 1.0, reached.sum(1) / denom).float(),
+        "optimal": torch.where(empty, 1.0, optimal.sum(1) / denom).float(),
+    }
+    if start is not None:
+        s = _as_tensor(start, torch.int64, a.device).reshape(b, 2)
+        flat_start = (s[:, 0] * n + s[:, 1])[:, None]
+        out["episode_success"] = (jump.gather(1, flat_start) == goal_col)[:, 0].float()
+        out["episode_optimal"] = (pos_at_dist.gather(1, flat_start) == goal_col)[:, 0].float()
+    return out
+
+
+def success_optimal(actions: Any, occupancy: Any, goal: Any) -> tuple[Any, Any]:
+    """Per-sample %success and %optimal of greedy policies (SPEC §4), as fractions in [0, 1].
+
+    Over every free cell reachable from the goal (goal excluded), follow the argmax action on the
+    true C-space for at most n² steps; a move into an occupied cell leaves the state unchanged.
+    success = share that reach the goal; optimal = share that reach it in exactly `dist` steps.
+
+    Args:
+        actions: (B, n, n) int in 0..3 (SPEC §4 order N, W, S, E); torch or numpy.
+        occupancy: (B, n, n) (or (B, 1, n, n)) true C-space, 1 = occupied.
+        goal: (B, 2) int cell indices (i, j).
+
+    Returns:
+        (success (B,), optimal (B,)) float32: numpy arrays when `actions` is numpy, else tensors
+        on its device. A sample with no reachable start cell scores 1.0 (vacuous).
+    """
+    m = policy_metrics(actions, occupancy, goal)
+    if isinstance(actions, Tensor):
+        return m["success"], m["optimal"]
+    return m["success"].numpy(), m["optimal"].numpy()
+
+
+def rollout(actions: Any, occupancy: Any, start: Any, goal: Any,
+            max_steps: int | None = None) -> tuple[list[tuple[int, int]], str]:
+    """Follows one greedy policy from `start` on the true C-space (one episode).
+
+    Args:
+        actions: (n, n) int in 0..3, SPEC §4 order.
+        occupancy: (n, n) true C-space, 1 = occupied.
+        start, goal: (i, j) cells; start must be free.
+        max_steps: step limit (default n²).
+
+    Returns:
+        (path, status): path is the list of visited cells (i, j), start first, each step one move;
+        status is "reached" (path ends at the goal), "blocked" (the policy moves into an occupied
+        cell, so it stays there forever; path ends at the blocked cell), "loop" (the next cell was
+        already visited; path ends before the repeat) or "max_steps".
+    """
+    a = np.asarray(actions.detach().cpu() if isinstance(actions, Tensor) else actions)
+    occ = np.asarray(occupancy.detach().cpu() if isinstance(occupancy, Tensor) else occupancy)
+    occ = occ > _PROB_THRESHOLD
+    n = a.shape[0]
+    if a.shape != (n, n) or occ.shape != (n, n):
+        raise ValueError(f"actions and occupancy must be (n, n), got {a.shape} and {occ.shape}")
+    cell = (int(start[0]), int(start[1]))
+    target = (int(goal[0]), int(goal[1]))
+    if not (0 <= cell[0] < n and 0 <= cell[1] < n and 0 <= target[0] < n and 0 <= target[1] < n):
+        raise ValueError(f"start {cell} and goal {target} must lie in the {n}x{n} grid")
+    if occ[cell]:
+        raise ValueError(f"start {cell} is an occupied cell")
+    limit = n * n if max_steps is None else int(max_steps)
+    path, seen = [cell], {cell}
+    for _ in range(limit):
+        if cell == target:
+            return path, "reached"
+        action = int(a[cell])
+        if not 0 <= action < N_ACTIONS:
+            raise ValueError(f"action {action} at {cell} is not in 0..{N_ACTIONS - 1}")
+        di, dj = ACTION_DELTAS[action]
+        nxt = ((cell[0] + di) % n, (cell[1] + dj) % n)
+        if occ[nxt]:
+            return path, "blocked"
+        if nxt in seen:
+            return path, "loop"
+        path.append(nxt)
+        seen.add(nxt)
+        cell = nxt
+    return path, ("reached" if cell == target else "max_steps")
+
+
+def mapper_metrics(logits: Any, occupancy: Any) -> dict[str, Tensor]:
+    """C-space accuracy and occupied-cell IoU of a mapper's prediction (threshold p = 0.5).
+
+    Args:
+        logits: (B, 1, n, n) or (B, n, n) float mapper logits.
+        occupancy: same shape, the true C-space, 1 = occupied.
+
+    Returns:
+        dict of (B,) float32: "accuracy" (share of cells labelled right) and "iou" (|pred ∩ true| /
+        |pred ∪ true| over occupied cells; 1.0 when both are empty).
+    """
+    z = _squeeze_channel(_as_tensor(logits, torch.float32), "logits")
+    occ = _squeeze_channel(_as_tensor(occupancy, device=z.device), "occupancy") > _PROB_THRESHOLD
+    pred = z > 0  # sigmoid(z) > 0.5
+    acc = (pred == occ).float().mean((1, 2))
+    inter = (pred & occ).sum((1, 2)).float()
+    union = (pred | occ).sum((1, 2)).float()
+    iou = torch.where(union > 0, inter / union.clamp(min=1), 1.0)
+    return {"accuracy": acc, "iou": iou}
+
+
+def action_set_loss(logits: Tensor, opt_actions: Tensor, dist: Tensor) -> Tensor:
+    """Planner loss of SPEC §4: −log of the softmax mass on the optimal-action set.
+
+    Averaged over free cells reachable from the goal (goal excluded), over the whole batch.
+
+    Args:
+        logits: (B, 4, n, n) float action logits (SPEC §4 order).
+        opt_actions: (B, n, n) int bitmask, bit a set iff action a is optimal.
+        dist: (B, n, n) int BFS distance, −1 occupied/unreachable, 0 at the goal.
+
+    Returns:
+        scalar tensor (0 with a gradient path when the batch has no supervised cell).
+    """
+    bits = torch.tensor([1 << a for a in range(N_ACTIONS)], device=logits.device)
+    is_opt = (opt_actions.long()[:, None] & bits[None, :, None, None]) > 0  # (B, 4, n, n)
+    has_opt = is_opt.any(1)  # (B, n, n)
+    # cells without an optimal action are not supervised; keep every action there so the
+    # logsumexp stays finite (an all −inf row gives NaN gradients even when masked out later)
+    keep = is_opt | ~has_opt[:, None]
+    logp = torch.log_softmax(logits, dim=1)
+    masked = logp.masked_fill(~keep, float("-inf"))
+    nll = -torch.logsumexp(masked, dim=1)  # (B, n, n)
+    mask = (dist > 0) & has_opt
+    if not bool(mask.any()):
+        return logits.sum() * 0.0
+    return nll[mask].mean()
