@@ -18,9 +18,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
-# SPEC §4 action order; the expert (arm_idp.expert.ACTION_DELTAS) holds the same table and
-# tests/test_metrics.py checks that the two agree.
-ACTION_DELTAS: tuple[tuple[int, int], ...] = ((-1, 0), (0, -1), (1, 0), (0, 1))
+from arm_idp.expert import ACTION_DELTAS as _EXPERT_DELTAS
+
+# SPEC §4 action order; the table's one home is the expert (numpy only, below us in the layers)
+ACTION_DELTAS: tuple[tuple[int, int], ...] = tuple((int(di), int(dj)) for di, dj in _EXPERT_DELTAS)
 N_ACTIONS = len(ACTION_DELTAS)
 ROLLOUT_STATUSES = ("reached", "blocked", "loop", "max_steps")
 _PROB_THRESHOLD = 0.5  # mapper probability above which a cell counts as occupied

@@ -1,7 +1,5 @@
 """Metrics against hand-made policies and a brute-force per-cell rollout (SPEC §4)."""
 import collections
-import importlib.util
-
 import numpy as np
 import pytest
 import torch
@@ -71,10 +69,9 @@ def _expert_policy(occ, goal):
 
 
 def test_action_table_matches_expert():
-    if importlib.util.find_spec("arm_idp.expert") is None:
-        pytest.skip("arm_idp.expert not there yet")
     from arm_idp import expert
     np.testing.assert_array_equal(np.asarray(ACTION_DELTAS), expert.ACTION_DELTAS)
+    assert ACTION_DELTAS == ((-1, 0), (0, -1), (1, 0), (0, 1))  # SPEC §4: N, W, S, E
 
 
 def test_torus_bfs_matches_reference_and_wraps():
