@@ -1,0 +1,270 @@
+"""Scenes: the arm asset plus seeded random star-polygon obstacles, exported as one MJCF string."""
+from __future__ import annotations
+
+import functools
+import math
+import re
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+import trimesh
+
+from arm_idp.config import REPO_ROOT
+
+ARM_XML = REPO_ROOT / "assets" / "arm.xml"
+# Geom groups, one meaning each (assets/README.md). The renderer hides ARM_GROUP for the mask;
+# tests/test_assets.py checks the compiled model's geom_group against these.
+ARM_GROUP = 1
+OBSTACLE_GROUP = 2
+
+_FLOAT_FMT = "{:.9g}"  # 9 significant digits round-trip float32 exactly
+
+
+@dataclass(frozen=True)
+class ArmConfig:
+    """Arm geometry of SPEC §2. The one home of these numbers in Python; arm.xml must agree."""
+
+    link_lengths: tuple[float, float] = field(default=(0.42, 0.42), metadata={"help": "L1, L2 (m)"})
+    link_radius: float = field(default=0.01, metadata={"help": "capsule radius of both links (m)"})
+
+
+ARM = ArmConfig()
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    """Obstacle distribution of SPEC §2. Every number a scene depends on lives here."""
+
+    shape: str = field(default="star", metadata={"help": "obstacle shape family (SHAPES)"})
+    max_obstacles: int = field(default=5, metadata={"help": "obstacle count is uniform in 0..max"})
+    n_slots: int = field(default=5, metadata={"help": "angular slots around the base"})
+    slot_gap_increments: tuple[float, float] = field(
+        default=(3.0, 5.0), metadata={"help": "U(a,b) increments normalised into the slot gaps"})
+    slot_radii: tuple[float, float] = field(
+        default=(0.5, 1.0), metadata={"help": "slot radii span this range (m)"})
+    slot_radius_increments: tuple[float, float] = field(
+        default=(3.0, 5.0), metadata={"help": "U(a,b) increments, cumulated and normalised into radii"})
+    n_vertices: tuple[int, int] = field(
+        default=(4, 7), metadata={"help": "star-polygon vertex count range (inclusive)"})
+    vertex_radius_fraction: tuple[float, float] = field(
+        default=(0.3, 1.0), metadata={"help": "vertex radius is U(a,b) * (slot radius - clear radius)"})
+    clear_radius: float = field(default=0.35, metadata={"help": "free disc around the base (m)"})
+    max_vertex_gap: float = field(
+        default=0.75 * math.pi,
+        metadata={"help": "largest angular gap between consecutive vertices (rad); redrawn "
+                          "above it so the slot centre is inside the star's kernel"})
+    half_height: float = field(default=0.05, metadata={"help": "obstacle prisms span z in +-this (m)"})
+
+    def __post_init__(self) -> None:
+        if self.shape not in SHAPES:
+            raise ValueError(f"unknown shape {self.shape!r}; choose from {sorted(SHAPES)}")
+        if not 0 <= self.max_obstacles <= self.n_slots:
+            raise ValueError(f"max_obstacles must be in 0..n_slots={self.n_slots}, got {self.max_obstacles}")
+        if not 3 <= self.n_vertices[0] <= self.n_vertices[1]:
+            raise ValueError(f"n_vertices must be an increasing range >= 3, got {self.n_vertices}")
+        if self.slot_radii[0] <= self.clear_radius or self.slot_radii[1] < self.slot_radii[0]:
+            raise ValueError(f"slot_radii {self.slot_radii} must exceed clear_radius {self.clear_radius}")
+        if not 0 < self.vertex_radius_fraction[0] <= self.vertex_radius_fraction[1] <= 1:
+            raise ValueError(f"vertex_radius_fraction must lie in (0, 1], got {self.vertex_radius_fraction}")
+        if not 2 * math.pi / self.n_vertices[0] < self.max_vertex_gap < math.pi:
+            raise ValueError(f"max_vertex_gap must be in (2pi/min vertices, pi), got {self.max_vertex_gap}")
+        if self.half_height <= ARM.link_radius:
+            raise ValueError(f"half_height must exceed the link radius {ARM.link_radius}")
+
+
+@dataclass
+class Scene:
+    """One world: obstacle polygons in the plane (the arm is always ARM / assets/arm.xml).
+
+    Attributes:
+        obstacles: list of (k, 2) float64 arrays, polygon vertices in metres, counter-clockwise,
+            star-shaped (each polygon's kernel has interior). Values are float32-representable, so
+            `padded()` / `from_padded()` round-trip exactly.
+        config: the distribution the scene was drawn from.
+    """
+
+    obstacles: list[np.ndarray]
+    config: SceneConfig = field(default_factory=SceneConfig)
+
+    def convex_pieces(self) -> list[list[np.ndarray]]:
+        """Returns per obstacle a list of (3, 2) float64 triangles whose union is the polygon.
+
+        Star polygons are non-convex and MuJoCo collides a mesh by its hull, so each polygon is
+        split into a triangle fan (SPEC §2) from a point that depends on the vertices only (the
+        centroid of the polygon's kernel), so a scene rebuilt from stored vertices gets the same
+        pieces, bit for bit.
+        """
+        return [_fan(poly) for poly in self.obstacles]
+
+    def prism_meshes(self) -> list[list[trimesh.Trimesh]]:
+        """Returns per obstacle the convex triangular prisms (6 vertices, 8 faces) of its pieces."""
+        h = self.config.half_height
+        return [[_prism(tri, h) for tri in pieces] for pieces in self.convex_pieces()]
+
+    def to_mjcf(self) -> str:
+        """Returns one self-contained MJCF string: arm.xml plus bodies obstacle{i}.
+
+        Geoms obstacle{i}_part{j} use inline meshes of the same name (no files, no <include>),
+        so the string loads with plain `mujoco.MjModel.from_xml_string`.
+        """
+        assets, bodies = [], []
+        for i, prisms in enumerate(self.prism_meshes()):
+            geoms = []
+            for j, mesh in enumerate(prisms):
+                name = f"obstacle{i}_part{j}"
+                verts = " ".join(_FLOAT_FMT.format(v) for v in mesh.vertices.ravel())
+                faces = " ".join(str(int(f)) for f in mesh.faces.ravel())
+                assets.append(f'    <mesh name="{name}" vertex="{verts}" face="{faces}"/>')
+                geoms.append(f'      <geom name="{name}" mesh="{name}"/>')
+            bodies.append(f'    <body name="obstacle{i}" childclass="obstacle">\n'
+                          + "\n".join(geoms) + "\n    </body>")
+        xml = _arm_xml()
+        if assets:
+            xml = xml.replace("  <worldbody>", "  <asset>\n" + "\n".join(assets) + "\n  </asset>\n\n"
+                              "  <worldbody>", 1)
+        if bodies:
+            xml = xml.replace("  </worldbody>", "\n".join(bodies) + "\n  </worldbody>", 1)
+        return xml
+
+    def padded(self, max_obstacles: int = 5, max_vertices: int = 7) -> tuple[np.ndarray, int]:
+        """Returns ((max_obstacles, max_vertices, 2) float32 NaN-padded vertices, n_obstacles)."""
+        if len(self.obstacles) > max_obstacles:
+            raise ValueError(f"scene has {len(self.obstacles)} obstacles > max_obstacles={max_obstacles}")
+        out = np.full((max_obstacles, max_vertices, 2), np.nan, dtype=np.float32)
+        for i, poly in enumerate(self.obstacles):
+            if len(poly) > max_vertices:
+                raise ValueError(f"obstacle {i} has {len(poly)} vertices > max_vertices={max_vertices}")
+            out[i, :len(poly)] = poly
+        return out, len(self.obstacles)
+
+    @classmethod
+    def from_padded(cls, obstacles: np.ndarray, n_obstacles: int,
+                    config: SceneConfig | None = None) -> "Scene":
+        """Inverse of `padded`: obstacles (m, v, 2) NaN-padded, the first n_obstacles used."""
+        obstacles = np.asarray(obstacles)
+        polys = []
+        for i in range(int(n_obstacles)):
+            rows = obstacles[i][~np.isnan(obstacles[i]).any(axis=1)]
+            polys.append(rows.astype(np.float64))
+        return cls(polys, config if config is not None else SceneConfig())
+
+
+def sample_scene(seed_or_rng: int | np.random.Generator, config: SceneConfig | None = None) -> Scene:
+    """Draws one scene of SPEC §2's distribution.
+
+    Args:
+        seed_or_rng: an int seed or a numpy Generator (advanced in place).
+        config: the distribution; default SceneConfig().
+
+    Returns:
+        Scene with 0..max_obstacles obstacles, each leaving the disc of radius clear_radius free.
+    """
+    cfg = config if config is not None else SceneConfig()
+    rng = np.random.default_rng(seed_or_rng)
+    count = int(rng.integers(0, cfg.max_obstacles + 1))
+    # slots: random global phase, gaps from normalised U(a,b) increments (SPEC §2)
+    phase = rng.uniform(0.0, 2 * math.pi)
+    inc = rng.uniform(*cfg.slot_gap_increments, size=cfg.n_slots)
+    angles = phase + 2 * math.pi * np.concatenate([[0.0], np.cumsum(inc)[:-1]]) / inc.sum()
+    # radii: normalised cumulative increments spanning [r_min, r_max], shuffled against the angles
+    rinc = rng.uniform(*cfg.slot_radius_increments, size=cfg.n_slots - 1)
+    frac = np.concatenate([[0.0], np.cumsum(rinc)]) / rinc.sum()
+    radii = cfg.slot_radii[0] + (cfg.slot_radii[1] - cfg.slot_radii[0]) * frac
+    radii = rng.permutation(radii)
+    sampler = SHAPES[cfg.shape]
+    polys = []
+    for k in range(count):
+        centre = radii[k] * np.array([math.cos(angles[k]), math.sin(angles[k])])
+        poly = sampler(rng, centre, radii[k] - cfg.clear_radius, cfg)
+        polys.append(poly.astype(np.float32).astype(np.float64))
+    return Scene(polys, cfg)
+
+
+def _sample_star(rng: np.random.Generator, centre: np.ndarray, size: float,
+                 cfg: SceneConfig) -> np.ndarray:
+    """Star polygon around `centre`: sorted random vertex angles, radii U(a,b)*size. (k, 2)."""
+    k = int(rng.integers(cfg.n_vertices[0], cfg.n_vertices[1] + 1))
+    while True:  # redraw until the centre is strictly inside the kernel (every gap < max gap)
+        theta = np.sort(rng.uniform(0.0, 2 * math.pi, size=k))
+        gaps = np.diff(np.concatenate([theta, [theta[0] + 2 * math.pi]]))
+        if gaps.max() < cfg.max_vertex_gap:
+            break
+    r = rng.uniform(*cfg.vertex_radius_fraction, size=k) * size
+    return centre + r[:, None] * np.stack([np.cos(theta), np.sin(theta)], axis=1)
+
+
+# Shape registry: name -> sampler(rng, slot centre (2,), size s (m), config) -> (k, 2) CCW polygon
+# whose kernel has interior (so the fan decomposition is exact). New shapes go here only.
+SHAPES: dict[str, Callable[..., np.ndarray]] = {"star": _sample_star}
+
+
+def forward_kinematics(q: np.ndarray, arm: ArmConfig = ARM) -> tuple[np.ndarray, np.ndarray]:
+    """Returns (elbow (..., 2), tip (..., 2)) in metres for joint angles q (..., 2) in radians."""
+    q = np.asarray(q, dtype=np.float64)
+    a1, a12 = q[..., 0], q[..., 0] + q[..., 1]
+    l1, l2 = arm.link_lengths
+    elbow = np.stack([l1 * np.cos(a1), l1 * np.sin(a1)], axis=-1)
+    tip = elbow + np.stack([l2 * np.cos(a12), l2 * np.sin(a12)], axis=-1)
+    return elbow, tip
+
+
+@functools.lru_cache(maxsize=1)
+def _arm_xml() -> str:
+    return ARM_XML.read_text()
+
+
+def arm_xml_config() -> ArmConfig:
+    """Reads link lengths and radius from assets/arm.xml's text (cross-checked by tests)."""
+    xml = _arm_xml()
+    fromto = re.findall(r'<geom name="link\d" fromto="([^"]+)"', xml)
+    lengths = tuple(float(np.linalg.norm(np.array(s.split(), float).reshape(2, 3)[1]
+                                         - np.array(s.split(), float).reshape(2, 3)[0]))
+                    for s in fromto)
+    radius = float(re.search(r'class="arm">.*?<geom type="capsule" size="([^"]+)"', xml, re.S).group(1))
+    return ArmConfig(link_lengths=lengths, link_radius=radius)
+
+
+def _kernel(poly: np.ndarray) -> np.ndarray:
+    """Kernel of a CCW polygon (m, 2): the intersection of the left half-planes of its edges."""
+    lo, hi = poly.min(axis=0), poly.max(axis=0)
+    region = [np.array(p) for p in ((lo[0], lo[1]), (hi[0], lo[1]), (hi[0], hi[1]), (lo[0], hi[1]))]
+    for a, b in zip(poly, np.roll(poly, -1, axis=0)):
+        d = b - a
+        side = [d[0] * (p[1] - a[1]) - d[1] * (p[0] - a[0]) for p in region]  # > 0: left of a->b
+        clipped = []
+        for k in range(len(region)):
+            p, q, sp, sq = region[k], region[(k + 1) % len(region)], side[k], side[(k + 1) % len(region)]
+            if sp >= 0:
+                clipped.append(p)
+            if (sp >= 0) != (sq >= 0):
+                clipped.append(p + (q - p) * (sp / (sp - sq)))
+        region = clipped
+        if not region:
+            raise ValueError("polygon is not star-shaped (empty kernel)")
+    return np.array(region)
+
+
+def _area_centroid(poly: np.ndarray) -> np.ndarray:
+    x, y = poly[:, 0], poly[:, 1]
+    x1, y1 = np.roll(x, -1), np.roll(y, -1)
+    cross = x * y1 - x1 * y
+    area = cross.sum() / 2
+    if abs(area) < 1e-15:
+        return poly.mean(axis=0)
+    return np.array([((x + x1) * cross).sum(), ((y + y1) * cross).sum()]) / (6 * area)
+
+
+def _fan(poly: np.ndarray) -> list[np.ndarray]:
+    """Triangle fan (list of (3, 2)) from the kernel centroid of a star-shaped CCW polygon."""
+    c = _area_centroid(_kernel(poly))
+    return [np.stack([c, poly[k], poly[(k + 1) % len(poly)]]) for k in range(len(poly))]
+
+
+def _prism(tri: np.ndarray, half_height: float) -> trimesh.Trimesh:
+    """Convex triangular prism (6 vertices, 8 outward faces) over a CCW triangle (3, 2)."""
+    z = np.full((3, 1), half_height)
+    vertices = np.vstack([np.hstack([tri, -z]), np.hstack([tri, z])])
+    faces = np.array([[0, 2, 1], [3, 4, 5],                     # bottom (-z), top (+z)
+                      [0, 1, 4], [0, 4, 3], [1, 2, 5], [1, 5, 4], [2, 0, 3], [2, 3, 5]])
+    return trimesh.Trimesh(vertices=vertices, faces=faces, process=False)
