@@ -1,0 +1,366 @@
+"""Build the dataset: scenes -> swept C-space, workspace image, expert labels -> HDF5 (SPEC §6).
+
+    python -m arm_idp.gen                                   # 10000/2000/2000 scenes, bins 18 36
+    python -m arm_idp.gen --bins 36 --train 200 --val 50 --test 50 --out data/small.h5
+    python -m arm_idp.gen --shard 0/4 --out /tmp/s0.h5      # shard 0 of 4 (0 <= K < N) ...
+    python -m arm_idp.gen merge data/arm2dof.h5 /tmp/s0.h5 /tmp/s1.h5 /tmp/s2.h5 /tmp/s3.h5
+
+Determinism: sample `index` of split `s` draws everything (scene, then goal and start at each
+resolution in ascending order) from its own stream np.random.default_rng(SeedSequence([seed,
+SPLIT_IDS[s], index])), so the arrays do not depend on --workers, on sharding, or on the other
+splits' sizes. A scene with no usable (start, goal) pair at some resolution (every free cell
+isolated, or none free) is redrawn from the same stream.
+
+Duplicates (SPEC §6): an all-free C-space draws its goal from its split's share of a fixed cell
+partition (`goal_partition`: flat index i·n + j mod 5 in {0, 1, 2} train, 3 val, 4 test), so the
+(occupancy, goal) pairs of all-free grids never coincide across splits; on an open torus every
+goal is the same problem up to translation, so nothing is lost. Any other coincidence is caught by
+the finalising pass of arm_idp.dataset (`relabel_duplicates`), which gives the val/test sample a
+goal train never uses with that grid.
+
+Workers are 'spawn' processes (no inherited GL or fcl state); each keeps its own renderer and fcl
+caches, and the parent writes results in index order.
+"""
+from __future__ import annotations
+
+import argparse
+import multiprocessing
+import os
+import shlex
+import sys
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterator, Sequence
+
+import numpy as np
+
+from arm_idp import config as config_lib
+from arm_idp import cspace, expert, render
+from arm_idp.scene import ARM, Scene, SceneConfig, sample_scene
+
+# arm_idp.dataset (h5py, torch) is imported inside the functions that write: spawned workers
+# import this module and should not pay torch's import time.
+
+_SPLITS = ("train", "val", "test")  # == arm_idp.dataset.SPLITS (test_gen checks)
+_SPLIT_IDS = {name: i for i, name in enumerate(_SPLITS)}
+_DEFAULT_BINS = (18, 36)
+_DEFAULT_SIZES = {"train": 10000, "val": 2000, "test": 2000}
+_DEFAULT_OUT = "data/arm2dof.h5"
+_PARTITION_MODULUS = 5
+_PARTITION = {"train": (0, 1, 2), "val": (3,), "test": (4,)}
+_MAX_SCENE_DRAWS = 1000  # redraws of a scene without a usable (start, goal) before giving up
+_POOL_CHUNK = 4  # tasks per worker message
+_HIST_BAR = 40  # characters of the widest histogram bar in the summary
+
+
+@dataclass(frozen=True)
+class GenConfig:
+    """Everything the arrays of a dataset depend on (sizes and sharding aside)."""
+
+    bins: tuple[int, ...] = field(default=_DEFAULT_BINS, metadata={"help": "C-space resolutions"})
+    seed: int = field(default=0, metadata={"help": "dataset seed"})
+    label: str = field(default="swept", metadata={"help": f"C-space label mode {cspace.LABELS}"})
+    image_size: int = field(default=render.DEFAULT_SIZE, metadata={"help": "workspace image side"})
+    scene: SceneConfig = field(default_factory=SceneConfig, metadata={"help": "obstacle distribution"})
+
+    def __post_init__(self) -> None:
+        if self.label not in cspace.LABELS:
+            raise ValueError(f"unknown label {self.label!r}; choose from {list(cspace.LABELS)}")
+        for n in self.bins:
+            if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < cspace.MIN_BINS:
+                raise ValueError(f"bins must be integers >= {cspace.MIN_BINS}, got {n!r}")
+
+    @property
+    def obstacles_shape(self) -> tuple[int, int]:
+        """(max obstacles, max vertices) of the padded polygon array: (5, 7) for SPEC §2."""
+        return self.scene.max_obstacles, self.scene.n_vertices[1]
+
+
+def goal_partition(n: int, split: str) -> np.ndarray:
+    """Returns (n, n) bool: the goal cells an all-free n x n C-space may use in `split`."""
+    if split not in _PARTITION:
+        raise ValueError(f"unknown split {split!r}; choose from {list(_SPLITS)}")
+    k = np.arange(n * n).reshape(n, n) % _PARTITION_MODULUS
+    return np.isin(k, _PARTITION[split])
+
+
+def scene_rng(seed: int, split: str, index: int) -> np.random.Generator:
+    """The stream of sample `index` of `split`: everything that sample draws comes from it."""
+    return np.random.default_rng(np.random.SeedSequence([seed, _SPLIT_IDS[split], index]))
+
+
+def draw_sample(cfg: GenConfig, split: str, index: int) -> tuple[Scene, dict[int, np.ndarray], dict]:
+    """Draws the scene, its C-space grids and the expert labels of one sample (no image).
+
+    Returns:
+        scene; grids {n: (n, n) uint8}; labels {n: (start (2,), goal (2,), dist (n, n) int16,
+        opt_actions (n, n) uint8)}.
+    """
+    rng = scene_rng(cfg.seed, split, index)
+    for _ in range(_MAX_SCENE_DRAWS):
+        scene = sample_scene(rng, cfg.scene)
+        grids = cspace.sweep_grids(scene, cfg.bins, label=cfg.label)
+        try:
+            labels = {}
+            for n in sorted(cfg.bins):
+                mask = None if grids[n].any() else goal_partition(n, split)
+                labels[n] = expert.sample_task(grids[n], rng, goal_mask=mask)
+        except expert.NoStartGoalError:
+            continue  # redraw the scene from the same stream
+        return scene, grids, labels
+    raise RuntimeError(f"{split}[{index}]: no scene with a usable start/goal in {_MAX_SCENE_DRAWS} draws")
+
+
+def make_record(cfg: GenConfig, split: str, index: int, renderer: render.WorkspaceRenderer) -> dict[str, Any]:
+    """Returns one sample as a dict keyed like the HDF5 split group (see arm_idp.dataset)."""
+    scene, grids, labels = draw_sample(cfg, split, index)
+    mjcf = scene.to_mjcf()
+    obstacles, count = scene.padded(*cfg.obstacles_shape)
+    record: dict[str, Any] = {"workspace": renderer.render(scene), "mjcf": mjcf,
+                              "obstacles": obstacles, "n_obstacles": count}
+    for n in cfg.bins:
+        start, goal, dist, opt = labels[n]
+        record.update({f"{n}/occupancy": grids[n], f"{n}/goal": goal, f"{n}/start": start,
+                       f"{n}/dist": dist, f"{n}/opt_actions": opt})
+    return record
+
+
+# --- worker processes -------------------------------------------------------------------------
+
+_WORKER: dict[str, Any] = {}
+
+
+def _init_worker(cfg: GenConfig) -> None:
+    _WORKER["cfg"] = cfg
+    _WORKER["renderer"] = render.WorkspaceRenderer(cfg.image_size)
+
+
+def _work(task: tuple[str, int]) -> tuple[str, int, dict[str, Any], str]:
+    split, index = task
+    renderer = _WORKER["renderer"]
+    return split, index, make_record(_WORKER["cfg"], split, index, renderer), renderer.method
+
+
+def _results(cfg: GenConfig, tasks: list[tuple[str, int]], workers: int) -> Iterator[tuple]:
+    """Yields (split, index, record, render method) in task order."""
+    if workers <= 1:
+        _init_worker(cfg)
+        try:
+            yield from map(_work, tasks)
+        finally:
+            _WORKER.pop("renderer").close()
+        return
+    ctx = multiprocessing.get_context("spawn")
+    with ctx.Pool(workers, initializer=_init_worker, initargs=(cfg,)) as pool:
+        yield from pool.imap(_work, tasks, chunksize=_POOL_CHUNK)
+
+
+@dataclass
+class GenStats:
+    """What the closing summary reports."""
+
+    counts: dict[str, int]
+    occupancy: dict[int, list[float]]
+    n_obstacles: Counter
+    render_methods: set[str]
+    seconds: float
+    first_result_seconds: float
+
+    @property
+    def scenes(self) -> int:
+        return sum(self.counts.values())
+
+
+def generate(cfg: GenConfig, sizes: dict[str, int], out: str | os.PathLike, *, workers: int = 1,
+             shard: tuple[int, int] | None = None, force: bool = False, command_line: str = "",
+             progress: bool = True) -> GenStats:
+    """Generates a dataset (or shard `shard` = (K, N)) into `out`; returns the summary statistics."""
+    from tqdm import tqdm
+
+    from arm_idp import dataset
+
+    t0 = time.perf_counter()
+    ranges = {}
+    for split in _SPLITS:
+        lo, hi = dataset.shard_range(sizes[split], *shard) if shard else (0, sizes[split])
+        ranges[split] = (lo, hi, sizes[split])
+    tasks = [(split, i) for split in _SPLITS for i in range(*ranges[split][:2])]
+    attrs = {"seed": cfg.seed, "label": cfg.label, "scene_config": config_lib.to_json(cfg.scene),
+             "arm_config": config_lib.to_json(ARM), "command_line": command_line,
+             "duplicate_policy": "all-free goal partition (mod 5) + train-duplicate relabel"}
+    stats = GenStats({s: 0 for s in _SPLITS}, {n: [] for n in cfg.bins}, Counter(), set(), 0.0, 0.0)
+    shard_name = f"{shard[0]}/{shard[1]}" if shard else None
+    with dataset.DatasetWriter(out, bins=cfg.bins, ranges=ranges, attrs=attrs, image_size=cfg.image_size,
+                               obstacles_shape=cfg.obstacles_shape, shard=shard_name, force=force) as writer, \
+            tqdm(total=len(tasks), unit="scene", disable=not progress, mininterval=0.5,
+                 file=sys.stderr) as bar:
+        for split, _, record, method in _results(cfg, tasks, workers):
+            if not stats.render_methods:
+                stats.first_result_seconds = time.perf_counter() - t0
+            writer.write(split, record)
+            stats.counts[split] += 1
+            stats.render_methods.add(method)
+            stats.n_obstacles[int(record["n_obstacles"])] += 1
+            for n in cfg.bins:
+                stats.occupancy[n].append(float(record[f"{n}/occupancy"].mean()))
+            bar.update()
+        writer.set_attrs(render_method=",".join(sorted(stats.render_methods)) or "none")
+    stats.seconds = time.perf_counter() - t0
+    return stats
+
+
+def format_summary(stats: GenStats, out: str | os.PathLike, cfg: GenConfig) -> str:
+    """Returns the closing summary: scenes, occupancy per bins, obstacle-count histogram, speed."""
+    lines = [f"wrote {out}: " + ", ".join(f"{s} {c}" for s, c in stats.counts.items())
+             + f" ({stats.scenes} scenes, label {cfg.label}, seed {cfg.seed}, "
+             f"render {','.join(sorted(stats.render_methods)) or 'none'})"]
+    for n in cfg.bins:
+        occ = np.array(stats.occupancy[n]) if stats.occupancy[n] else np.zeros(1)
+        lines.append(f"  occupancy {n:>3} bins: mean {occ.mean():.3f}  std {occ.std():.3f}  "
+                     f"min {occ.min():.3f}  max {occ.max():.3f}  all-free {np.mean(occ == 0):.3f}")
+    lines.append("  obstacles per scene:")
+    peak = max(stats.n_obstacles.values(), default=1)
+    for k in range(cfg.scene.max_obstacles + 1):
+        c = stats.n_obstacles.get(k, 0)
+        lines.append(f"    {k}: {c:>6}  {'#' * round(_HIST_BAR * c / peak)}")
+    rate = stats.scenes / stats.seconds if stats.seconds > 0 else float("nan")
+    lines.append(f"  {stats.seconds:.1f} s, {rate:.1f} scenes/s "
+                 f"(first result after {stats.first_result_seconds:.1f} s)")
+    return "\n".join(lines)
+
+
+# --- command line -----------------------------------------------------------------------------
+
+def _bins_type(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        n = None
+    if n is None or n < cspace.MIN_BINS:
+        raise argparse.ArgumentTypeError(f"bins must be an integer >= {cspace.MIN_BINS}, got {text!r}")
+    return n
+
+
+def _size_type(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        n = -1
+    if n < 0:
+        raise argparse.ArgumentTypeError(f"sizes must be integers >= 0, got {text!r}")
+    return n
+
+
+def _workers_type(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"workers must be an integer >= 1, got {text!r}")
+    return n
+
+
+def _shard_type(text: str) -> tuple[int, int]:
+    try:
+        k, n = (int(x) for x in text.split("/"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"shard must be K/N with integers 0 <= K < N, got {text!r}") from None
+    if not 0 <= k < n:
+        raise argparse.ArgumentTypeError(f"shard must be K/N with 0 <= K < N, got {text!r}")
+    return k, n
+
+
+def _default_workers() -> int:
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def _check_out(parser: argparse.ArgumentParser, out: Path, force: bool) -> None:
+    """Fails with one line unless `out` can be written (parent creatable and writable)."""
+    if out.is_dir():
+        parser.error(f"output {out} is a directory")
+    if out.exists() and not force:
+        parser.error(f"output {out} exists; pass --force to overwrite it")
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        parser.error(f"cannot create output folder {out.parent}: {err.strerror}")
+    if not os.access(out.parent, os.W_OK | os.X_OK):
+        parser.error(f"output folder {out.parent} is not writable")
+
+
+def _gen_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m arm_idp.gen", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--bins", type=_bins_type, nargs="+", default=list(_DEFAULT_BINS),
+                        help=f"C-space resolutions, each >= {cspace.MIN_BINS} (default: 18 36)")
+    for split in _SPLITS:
+        parser.add_argument(f"--{split}", type=_size_type, default=_DEFAULT_SIZES[split],
+                            help=f"{split} scenes (default: {_DEFAULT_SIZES[split]})")
+    parser.add_argument("--seed", type=int, default=0, help="dataset seed (default: 0)")
+    parser.add_argument("--label", choices=cspace.LABELS, default="swept",
+                        help="C-space labels: swept (sound, SPEC §3) or center (default: swept)")
+    parser.add_argument("--out", type=Path, default=Path(_DEFAULT_OUT), help=f"output (default: {_DEFAULT_OUT})")
+    parser.add_argument("--workers", type=_workers_type, default=None,
+                        help=f"worker processes (default: all cores, here {_default_workers()})")
+    parser.add_argument("--force", action="store_true", help="overwrite an existing output file")
+    parser.add_argument("--shard", type=_shard_type, default=None,
+                        help="write shard K of N (0 <= K < N) of the same seeded dataset")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    group = parser.add_argument_group("scene distribution (SceneConfig)")
+    config_lib.add_dataclass_args(group, SceneConfig)
+    return parser
+
+
+def _merge_main(argv: list[str], command_line: str) -> int:
+    from arm_idp import dataset
+
+    parser = argparse.ArgumentParser(prog="python -m arm_idp.gen merge",
+                                     description="Join shards into the file a single run writes.")
+    parser.add_argument("out", type=Path, help="merged output file")
+    parser.add_argument("shards", type=Path, nargs="+", help="shard files (any order)")
+    parser.add_argument("--force", action="store_true", help="overwrite an existing output file")
+    args = parser.parse_args(argv)
+    _check_out(parser, args.out, args.force)
+    t0 = time.perf_counter()
+    try:
+        dataset.merge(args.out, args.shards, force=args.force, command_line=command_line)
+    except dataset.DatasetError as err:
+        parser.error(str(err))
+    except KeyboardInterrupt:
+        print("interrupted: no file written", file=sys.stderr)
+        return 130
+    print(f"merged {len(args.shards)} shards into {args.out} in {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    command_line = shlex.join(["python", "-m", "arm_idp.gen", *argv])
+    if argv[:1] == ["merge"]:
+        return _merge_main(argv[1:], command_line)
+    parser = _gen_parser()
+    args = parser.parse_args(argv)
+    try:
+        scene_cfg = config_lib.dataclass_from_args(SceneConfig, args)
+        cfg = GenConfig(bins=tuple(sorted(set(args.bins))), seed=args.seed, label=args.label,
+                        scene=scene_cfg)
+    except (TypeError, ValueError) as err:
+        parser.error(str(err))
+    _check_out(parser, args.out, args.force)
+    sizes = {s: getattr(args, s) for s in _SPLITS}
+    workers = args.workers or _default_workers()
+    try:
+        stats = generate(cfg, sizes, args.out, workers=workers, shard=args.shard, force=args.force,
+                         command_line=command_line, progress=not args.no_progress)
+    except KeyboardInterrupt:
+        print("interrupted: no file written", file=sys.stderr)
+        return 130
+    print(format_summary(stats, args.out, cfg))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
