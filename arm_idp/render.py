@@ -44,11 +44,15 @@ def raster_workspace(scene: Scene, size: int = DEFAULT_SIZE) -> np.ndarray:
 
 
 class WorkspaceRenderer:
-    """Renders obstacle masks with MuJoCo's segmentation pass, one GL context per instance.
+    """Renders obstacle masks with MuJoCo's segmentation pass; one GL context per instance.
 
-    The arm is hidden by geom group (ARM_GROUP), shadows, reflections and skybox are off. If no GL
-    context can be made, `render` falls back to `raster_workspace` (warning once) and `method`
-    says so; the dataset records `method`.
+    The arm is hidden by geom group (ARM_GROUP); shadows, reflections and skybox are off. Making an
+    MjrContext costs ~40 ms (shaders, mesh upload), so `render(scene)` keeps one template model
+    (arm.xml plus the largest obstacle set the scene config allows) whose mesh vertices are
+    overwritten with the scene's prisms and re-uploaded with mjr_uploadMesh; unused pieces move to
+    a hidden geom group. `render_model` renders any compiled model directly (slow path, used to
+    check stored MJCF strings). If no GL context can be made, `render` falls back to
+    `raster_workspace` (warning once) and `method` says so; the dataset records `method`.
     """
 
     def __init__(self, size: int = DEFAULT_SIZE):
@@ -56,59 +60,97 @@ class WorkspaceRenderer:
             raise ValueError(f"size must be >= 1, got {size}")
         self.size = size
         self._gl = None
+        self._template: _Target | None = None
+        self._template_key: tuple[int, int] | None = None
         self.method = METHODS[0]
+        self._opt = mujoco.MjvOption()
+        self._opt.geomgroup[:] = 0
+        self._opt.geomgroup[OBSTACLE_GROUP] = 1
+        self._opt.sitegroup[:] = 0
+        self._viewport = mujoco.MjrRect(0, 0, size, size)
+        self._rgb = np.zeros((size, size, 3), dtype=np.uint8)
         try:
             self._gl = mujoco.GLContext(size, size)
             self._gl.make_current()
+            _Target(mujoco.MjModel.from_xml_string(Scene([]).to_mjcf()), size).free()  # probe
         except Exception as err:  # any GL failure (no EGL, no display) means: use the raster
             self._gl = None
             self.method = METHODS[1]
             warnings.warn(f"no GL context for MuJoCo rendering ({err}); workspace images fall "
                           "back to the analytic raster", RuntimeWarning, stacklevel=2)
-        self._opt = mujoco.MjvOption()
-        self._opt.geomgroup[:] = 0
-        self._opt.geomgroup[OBSTACLE_GROUP] = 1
-        self._opt.geomgroup[ARM_GROUP] = 0
-        self._opt.sitegroup[:] = 0
-        self._viewport = mujoco.MjrRect(0, 0, size, size)
-        self._rgb = np.zeros((size, size, 3), dtype=np.uint8)
 
     def render(self, scene: Scene) -> np.ndarray:
         """Returns the (size, size) uint8 obstacle mask of `scene` (1 = obstacle), SPEC §5 layout."""
         if self._gl is None:
             return raster_workspace(scene, self.size)
-        model = mujoco.MjModel.from_xml_string(scene.to_mjcf())
-        return self.render_model(model)
+        pieces = scene.convex_pieces()
+        key = (scene.config.max_obstacles, scene.config.n_vertices[1])  # fan: 1 piece per vertex
+        if len(pieces) > key[0] or any(len(p) > key[1] for p in pieces):
+            return self.render_model(mujoco.MjModel.from_xml_string(scene.to_mjcf()))
+        target = self._get_template(key)
+        model = target.model
+        for i in range(key[0]):
+            for j in range(key[1]):
+                geom = model.geom(f"obstacle{i}_part{j}")
+                used = i < len(pieces) and j < len(pieces[i])
+                model.geom_group[geom.id] = OBSTACLE_GROUP if used else _HIDDEN_GROUP
+                if used:
+                    mesh_id = model.geom_dataid[geom.id]
+                    adr = model.mesh_vertadr[mesh_id]
+                    model.mesh_vert[adr:adr + _PRISM_VERTICES] = _prism_vertices(
+                        pieces[i][j], scene.config.half_height)
+                    mujoco.mjr_uploadMesh(model, target.con, mesh_id)
+        return self._render(target)
 
     def render_model(self, model: mujoco.MjModel) -> np.ndarray:
-        """Mask of the OBSTACLE_GROUP geoms of a compiled scene model, (size, size) uint8."""
+        """Mask of the OBSTACLE_GROUP geoms of any compiled scene model, (size, size) uint8."""
         if self._gl is None:
             raise RuntimeError("no GL context; use raster_workspace")
         self._gl.make_current()
-        model.vis.global_.offwidth = max(model.vis.global_.offwidth, self.size)
-        model.vis.global_.offheight = max(model.vis.global_.offheight, self.size)
-        data = mujoco.MjData(model)
-        mujoco.mj_kinematics(model, data)
-        mujoco.mj_camlight(model, data)  # camera poses are not part of mj_kinematics
-        con = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_50)
-        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, con)
-        con.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR
-        scn = mujoco.MjvScene(model, maxgeom=1000)
-        for flag, value in ((mujoco.mjtRndFlag.mjRND_SEGMENT, 1), (mujoco.mjtRndFlag.mjRND_IDCOLOR, 1),
-                            (mujoco.mjtRndFlag.mjRND_SHADOW, 0), (mujoco.mjtRndFlag.mjRND_REFLECTION, 0),
-                            (mujoco.mjtRndFlag.mjRND_SKYBOX, 0)):
-            scn.flags[flag] = value
-        cam = mujoco.MjvCamera()
-        cam.type = mujoco.mjtCamera.mjCAMERA_FIXED
-        cam.fixedcamid = model.camera(_CAMERA).id
-        mujoco.mjv_updateScene(model, data, self._opt, None, cam, mujoco.mjtCatBit.mjCAT_ALL, scn)
-        mujoco.mjr_render(self._viewport, scn, con)
-        mujoco.mjr_readPixels(self._rgb, None, self._viewport, con)
-        con.free()
+        target = _Target(model, self.size)
+        try:
+            return self._render(target)
+        finally:
+            target.free()
+
+    def close(self) -> None:
+        if self._template is not None:
+            self._template.free()
+            self._template = None
+        if self._gl is not None:
+            self._gl.free()
+            self._gl = None
+
+    def _get_template(self, key: tuple[int, int]) -> "_Target":
+        if self._template_key != key:
+            if self._template is not None:
+                self._template.free()
+            self._gl.make_current()
+            placeholder = np.stack([np.cos(a) for a in (np.linspace(0, 2 * np.pi, key[1] + 1)[:-1],)]
+                                   + [np.sin(np.linspace(0, 2 * np.pi, key[1] + 1)[:-1])], axis=1)
+            model = mujoco.MjModel.from_xml_string(Scene([0.1 * placeholder] * key[0]).to_mjcf())
+            # the compiler recentres each mesh and puts the offset in the geom pose; the template
+            # takes world-frame vertices instead, so the pose becomes the identity
+            obstacle = model.geom_group == OBSTACLE_GROUP
+            model.geom_pos[obstacle] = 0.0
+            model.geom_quat[obstacle] = (1.0, 0.0, 0.0, 0.0)
+            self._template, self._template_key = _Target(model, self.size), key
+        return self._template
+
+    def _render(self, target: "_Target") -> np.ndarray:
+        self._gl.make_current()
+        model, scn = target.model, target.scn
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, target.con)
+        mujoco.mj_kinematics(model, target.data)
+        mujoco.mj_camlight(model, target.data)  # camera poses are not part of mj_kinematics
+        mujoco.mjv_updateScene(model, target.data, self._opt, None, target.cam,
+                               mujoco.mjtCatBit.mjCAT_ALL, scn)
+        mujoco.mjr_render(self._viewport, scn, target.con)
+        mujoco.mjr_readPixels(self._rgb, None, self._viewport, target.con)
         # segmentation colours encode (segid + 1) of the scene geom; 0 is background
         seg = (self._rgb[..., 0].astype(np.int32) + (self._rgb[..., 1].astype(np.int32) << 8)
                + (self._rgb[..., 2].astype(np.int32) << 16))
-        is_obstacle = np.zeros(scn.ngeom + 2, dtype=bool)  # index 0: background
+        is_obstacle = np.zeros(scn.ngeom + 2, dtype=bool)  # index 0: background; last: invalid
         for k in range(scn.ngeom):
             g = scn.geoms[k]
             if g.segid >= 0 and g.objtype == mujoco.mjtObj.mjOBJ_GEOM:
@@ -116,7 +158,36 @@ class WorkspaceRenderer:
         seg = np.minimum(seg, scn.ngeom + 1)
         return np.flipud(is_obstacle[seg]).astype(np.uint8)  # GL rows run bottom-up
 
-    def close(self) -> None:
-        if self._gl is not None:
-            self._gl.free()
-            self._gl = None
+
+_HIDDEN_GROUP = 5  # template pieces a scene does not use (never in a stored MJCF)
+_PRISM_VERTICES = 6
+_MAX_SCENE_GEOMS = 1000
+
+
+def _prism_vertices(tri: np.ndarray, half_height: float) -> np.ndarray:
+    """(6, 3) vertices in the order of scene._prism (bottom triangle, then top)."""
+    z = np.full((3, 1), half_height)
+    return np.vstack([np.hstack([tri, -z]), np.hstack([tri, z])])
+
+
+class _Target:
+    """A compiled model with its MjData, MjrContext (offscreen), MjvScene and the top camera."""
+
+    def __init__(self, model: mujoco.MjModel, size: int):
+        model.vis.global_.offwidth = max(model.vis.global_.offwidth, size)
+        model.vis.global_.offheight = max(model.vis.global_.offheight, size)
+        self.model = model
+        self.data = mujoco.MjData(model)
+        self.con = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_50)
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self.con)
+        self.scn = mujoco.MjvScene(model, maxgeom=_MAX_SCENE_GEOMS)
+        for flag, value in ((mujoco.mjtRndFlag.mjRND_SEGMENT, 1), (mujoco.mjtRndFlag.mjRND_IDCOLOR, 1),
+                            (mujoco.mjtRndFlag.mjRND_SHADOW, 0), (mujoco.mjtRndFlag.mjRND_REFLECTION, 0),
+                            (mujoco.mjtRndFlag.mjRND_SKYBOX, 0)):
+            self.scn.flags[flag] = value
+        self.cam = mujoco.MjvCamera()
+        self.cam.type = mujoco.mjtCamera.mjCAMERA_FIXED
+        self.cam.fixedcamid = model.camera(_CAMERA).id
+
+    def free(self) -> None:
+        self.con.free()
