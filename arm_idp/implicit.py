@@ -1,0 +1,159 @@
+"""Implicit layer: no-grad fixed-point solve, one tracked step at z*, IFT backward by VJPs.
+
+    z_star, fwd = solve(f, z0)                  # under no_grad: no graph, memory constant in K_fwd
+    z_in = z_star.detach().requires_grad_()
+    z_out = f(z_in)                             # the one tracked step (graph to θ and x)
+    z = _IFTGrad.apply(z_out, z_in, ...)        # identity forward; backward below
+
+Backward (Bai et al. 2019, DEQ; SPEC §7): given g = ∂ℓ/∂z, solve the linear fixed point
+w = (∂f/∂z)ᵀ w + g at z* with `get_solver(solver_bwd)` (at most K_bwd iterations), each iteration one
+vector–Jacobian product through the tracked step, then hand w to that step, so autograd delivers
+wᵀ ∂f/∂θ and wᵀ ∂f/∂x. `backward="one-step"` skips the solve (w = g, the Jacobian-free
+"phantom" gradient of Fung et al. 2022).
+
+Backward statistics: `implicit_solve` returns a `BackwardStats` whose (B,) tensors `iterations` and
+`residual` are preallocated (-1 and NaN) and overwritten in place when autograd runs the backward,
+so a caller reads them after `loss.backward()` from the same tensor objects it got at forward time.
+"""
+from __future__ import annotations
+
+import inspect
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import torch
+from torch import Tensor
+
+from arm_idp.solvers import SolverInfo, get_solver
+
+BACKWARD_MODES = ("ift", "one-step")
+
+
+@dataclass
+class BackwardStats:
+    """Per-sample statistics of the backward solve, filled in place by autograd's backward.
+
+    Attributes:
+        iterations: (B,) int64; -1 until backward ran (0 for backward="one-step").
+        residual: (B,) float; NaN until backward ran (and for "one-step", which solves nothing).
+    """
+
+    iterations: Tensor
+    residual: Tensor
+
+    @classmethod
+    def empty(cls, z: Tensor) -> "BackwardStats":
+        batch = z.shape[0]
+        return cls(torch.full((batch,), -1, dtype=torch.int64, device=z.device),
+                   torch.full((batch,), float("nan"), dtype=z.dtype, device=z.device))
+
+
+@dataclass
+class ImplicitResult:
+    """What `implicit_solve` returns.
+
+    Attributes:
+        z: (B, ...) f(z*): the differentiable solution.
+        fwd: SolverInfo of the forward solve.
+        bwd: BackwardStats, filled in place when backward runs.
+        z_in: the detached leaf z* the tracked step started from (None without a graph).
+        z_out: f(z_in) before the IFT hook (None without a graph), for `jacobian_penalty`.
+    """
+
+    z: Tensor
+    fwd: SolverInfo
+    bwd: BackwardStats
+    z_in: Tensor | None = None
+    z_out: Tensor | None = None
+
+
+def solver_call(name: str, f: Callable[[Tensor], Tensor], z0: Tensor, *, max_iter: int,
+                tol: float, **options: Any) -> tuple[Tensor, SolverInfo]:
+    """Calls solver `name`, passing only the `options` its signature takes (e.g. m, lam)."""
+    solver = get_solver(name)
+    accepted = inspect.signature(solver).parameters
+    return solver(f, z0, max_iter=max_iter, tol=tol,
+                  **{key: value for key, value in options.items() if key in accepted})
+
+
+class _IFTGrad(torch.autograd.Function):
+    """Identity on z_out = f(z_in); its backward solves w = (∂f/∂z)ᵀ w + g and returns w."""
+
+    @staticmethod
+    def forward(ctx, z_out: Tensor, z_in: Tensor, solve_bwd: Callable, stats: BackwardStats):
+        ctx.save_for_backward(z_out, z_in)
+        ctx.solve_bwd, ctx.stats = solve_bwd, stats
+        return z_out.clone()
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        z_out, z_in = ctx.saved_tensors
+
+        def vjp_step(w: Tensor) -> Tensor:  # w ↦ (∂f/∂z)ᵀ w + g, one VJP through the tracked step
+            with torch.enable_grad():
+                (jtw,) = torch.autograd.grad(z_out, z_in, w, retain_graph=True)
+            return jtw + grad
+
+        w, info = ctx.solve_bwd(vjp_step, torch.zeros_like(grad))
+        ctx.stats.iterations.copy_(info.iterations)
+        ctx.stats.residual.copy_(info.residual)
+        return w, None, None, None
+
+
+def implicit_solve(f: Callable[[Tensor], Tensor], z0: Tensor, *, solver_fwd: str, solver_bwd: str,
+                   max_iter: int, max_iter_bwd: int, tol: float, tol_bwd: float,
+                   backward: str = "ift", **options: Any) -> ImplicitResult:
+    """Solves z* = f(z*) without a graph and makes z* differentiable by the IFT.
+
+    Args:
+        f: the weight-tied step (B, ...) -> (B, ...); may close over tensors that require grad.
+        z0: (B, ...) initial state.
+        solver_fwd, solver_bwd: names in `arm_idp.solvers.SOLVERS`.
+        max_iter, max_iter_bwd: K_fwd and K_bwd.
+        tol, tol_bwd: per-sample relative residual tolerances of the two solves.
+        backward: "ift" (solve the linear fixed point) or "one-step" (w = g).
+        **options: solver options (damping, check_every, m, lam); each solver gets those it takes.
+
+    Returns:
+        ImplicitResult; `z` is (B, ...) f(z*), differentiable w.r.t. whatever f closes over
+        when grad is enabled.
+    """
+    if backward not in BACKWARD_MODES:
+        raise ValueError(f"unknown backward mode {backward!r}; choose from {list(BACKWARD_MODES)}")
+    with torch.no_grad():
+        z_star, fwd = solver_call(solver_fwd, f, z0, max_iter=max_iter, tol=tol, **options)
+    bwd = BackwardStats.empty(z_star)
+    if not torch.is_grad_enabled():
+        return ImplicitResult(z_star, fwd, bwd)
+    z_in = z_star.detach().requires_grad_()
+    z_out = f(z_in)
+    if not z_out.requires_grad:  # nothing upstream needs a gradient
+        return ImplicitResult(z_out, fwd, bwd)
+    if backward == "one-step":
+        bwd.iterations.zero_()
+        return ImplicitResult(z_out, fwd, bwd, z_in, z_out)
+
+    def solve_bwd(step: Callable[[Tensor], Tensor], w0: Tensor) -> tuple[Tensor, SolverInfo]:
+        return solver_call(solver_bwd, step, w0, max_iter=max_iter_bwd, tol=tol_bwd, **options)
+
+    return ImplicitResult(_IFTGrad.apply(z_out, z_in, solve_bwd, bwd), fwd, bwd, z_in, z_out)
+
+
+def jacobian_penalty(z_out: Tensor, z_in: Tensor, *, samples: int = 1) -> Tensor:
+    """Hutchinson estimate of ||∂f/∂z||_F² / dim per sample (Bai et al. 2021), differentiable.
+
+    Args:
+        z_out: (B, ...) f(z_in) with its graph (the tracked step).
+        z_in: (B, ...) the leaf the step started from.
+        samples: Gaussian probe vectors averaged.
+
+    Returns:
+        (B,) estimate; add `weight * penalty.mean()` to the loss.
+    """
+    batch = z_out.shape[0]
+    total = z_out.new_zeros(batch)
+    for _ in range(samples):
+        eps = torch.randn_like(z_out)
+        (vjp,) = torch.autograd.grad(z_out, z_in, eps, create_graph=True, retain_graph=True)
+        total = total + vjp.reshape(batch, -1).pow(2).mean(dim=1)
+    return total / samples

@@ -1,0 +1,85 @@
+"""Differentiable planners on the C-space torus: VIN, SymVIN, ConvGPPN, each as ADP and IDP.
+
+    planner = build_planner("id-vin", 18, k=50, solver_bwd="anderson")
+    logits, info = planner(occupancy, goal_map)     # (B,1,n,n) each -> (B,4,n,n) logits N,W,S,E
+    loss.backward()                                 # info["bwd_iters"], info["bwd_residual"] now set
+    clone = build_planner(planner.name, planner.bins, **planner.config)
+
+`vin`, `symvin`, `convgppn` unroll their step k times (ADP); the `id-` names solve the same step's
+fixed point with at most k forward iterations and differentiate it implicitly (IDP, SPEC §7). See
+`arm_idp.planners.common.Planner` for the `info` dict.
+"""
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, fields
+from typing import Any
+
+from arm_idp.planners.common import Family, IterConfig, Planner
+from arm_idp.planners.convgppn import ConvGPPNConfig, ConvGPPNFamily
+from arm_idp.planners.symvin import SymVINConfig, SymVINFamily
+from arm_idp.planners.vin import VINConfig, VINFamily
+
+_IMPLICIT_PREFIX = "id-"
+
+
+@dataclass(frozen=True)
+class PlannerSpec:
+    """A registry entry: the family's config class and module, and the differentiation form."""
+
+    config_cls: type[IterConfig]
+    family_cls: type[Family]
+    implicit: bool
+
+
+_FAMILIES = {"vin": (VINConfig, VINFamily), "symvin": (SymVINConfig, SymVINFamily),
+             "convgppn": (ConvGPPNConfig, ConvGPPNFamily)}
+
+PLANNERS: dict[str, PlannerSpec] = {}
+for _family, (_cfg_cls, _fam_cls) in _FAMILIES.items():
+    PLANNERS[_family] = PlannerSpec(_cfg_cls, _fam_cls, implicit=False)
+    PLANNERS[_IMPLICIT_PREFIX + _family] = PlannerSpec(_cfg_cls, _fam_cls, implicit=True)
+
+
+def config_keys(name: str) -> list[str]:
+    """Returns the config keys planner `name` accepts."""
+    return [f.name for f in fields(_spec(name).config_cls)]
+
+
+def _spec(name: str) -> PlannerSpec:
+    if name not in PLANNERS:
+        raise ValueError(f"unknown planner {name!r}; choose from {sorted(PLANNERS)}")
+    return PLANNERS[name]
+
+
+def build_planner(name: str, bins: int, base: Mapping[str, Any] | None = None,
+                  **config: Any) -> Planner:
+    """Builds planner `name` for n = bins maps.
+
+    Args:
+        name: one of `sorted(PLANNERS)`.
+        bins: grid size n (recorded as `planner.bins`; the planners are fully convolutional).
+        base: optional saved config (e.g. a checkpoint's `planner.config`); the keyword arguments
+            override its keys (explicit arguments beat config).
+        **config: config keys of the family (`config_keys(name)`), e.g. k, k_bwd, solver_fwd,
+            solver_bwd, tol, hidden, l_q / l_h, kernel.
+
+    Returns:
+        The planner module (`name`, `bins`, `config` attributes).
+
+    Raises:
+        ValueError: unknown name, unknown config key (both list the valid ones) or bad value.
+    """
+    spec = _spec(name)
+    if not isinstance(bins, int) or bins < 2:
+        raise ValueError(f"bins must be an integer >= 2, got {bins!r}")
+    merged = {**(base or {}), **config}
+    valid = config_keys(name)
+    unknown = sorted(set(merged) - set(valid))
+    if unknown:
+        raise ValueError(f"unknown config key(s) {unknown} for planner {name!r}; choose from {valid}")
+    cfg = spec.config_cls(**merged)
+    return Planner(name, bins, spec.family_cls(cfg), cfg, implicit=spec.implicit)
+
+
+__all__ = ["PLANNERS", "Planner", "PlannerSpec", "build_planner", "config_keys"]

@@ -1,0 +1,190 @@
+"""What the three planner families share: circular convolution, the iteration config, the ADP/IDP
+wrapper `Planner` that runs a family's weight-tied step either unrolled or as an implicit layer."""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from arm_idp.implicit import BACKWARD_MODES, implicit_solve, jacobian_penalty
+from arm_idp.solvers import SOLVERS
+
+N_ACTIONS = 4  # SPEC §4: 0 = N (θ1 −1), 1 = W (θ2 −1), 2 = S (θ1 +1), 3 = E (θ2 +1)
+ACTION_DELTAS = ((-1, 0), (0, -1), (1, 0), (0, 1))  # (dθ1 index, dθ2 index), one per action
+_EPS = 1e-12  # guards a relative change of an all-zero state
+
+
+def circular_conv2d(x: Tensor, weight: Tensor, bias: Tensor | None = None) -> Tensor:
+    """2D cross-correlation on the torus: circular padding, odd square kernel, 'same' size.
+
+    Args:
+        x: (B, C_in, n, n).
+        weight: (C_out, C_in, k, k), k odd.
+        bias: (C_out,) or None.
+
+    Returns:
+        (B, C_out, n, n).
+    """
+    pad = weight.shape[-1] // 2
+    if pad:
+        x = F.pad(x, (pad, pad, pad, pad), mode="circular")
+    return F.conv2d(x, weight, bias)
+
+
+class CircularConv2d(nn.Conv2d):
+    """nn.Conv2d with circular padding and 'same' output size (odd kernel)."""
+
+    def __init__(self, in_channels: int, out_channels: int, kernel: int, bias: bool = True):
+        if kernel % 2 != 1:
+            raise ValueError(f"kernel must be odd, got {kernel}")
+        super().__init__(in_channels, out_channels, kernel, padding=kernel // 2,
+                         padding_mode="circular", bias=bias)
+
+
+def l1_contract(weight: Tensor, gamma: float) -> Tensor:
+    """Scales each output filter to L1 norm <= gamma: γ W / max(1, ||W_a||_1).
+
+    With the max over output channels that follows (VIN's v = max_a Q_a), the step is then a
+    γ-contraction in the sup norm, whatever the learned weights (see vin.py).
+
+    Args:
+        weight: (C_out, ...) filter bank.
+        gamma: discount in (0, 1).
+
+    Returns:
+        weight's shape, each output filter's absolute sum <= gamma.
+    """
+    norm = weight.abs().flatten(1).sum(dim=1).clamp_min(1.0)  # (C_out,)
+    return gamma * weight / norm.view(-1, *([1] * (weight.dim() - 1)))
+
+
+@dataclass(frozen=True)
+class IterConfig:
+    """Iteration options every family shares (ADP uses k only; IDP all of them)."""
+
+    k: int = field(default=50, metadata={"help": "K_layer (ADP) or K_fwd (IDP): steps / max forward iterations"})
+    k_bwd: int = field(default=15, metadata={"help": "K_bwd: max backward solver iterations (IDP)"})
+    solver_fwd: str = field(default="fixed-point", metadata={"help": f"forward solver {sorted(SOLVERS)}"})
+    solver_bwd: str = field(default="anderson", metadata={"help": f"backward solver {sorted(SOLVERS)}"})
+    tol: float = field(default=1e-3, metadata={"help": "forward relative residual tolerance (IDP)"})
+    tol_bwd: float = field(default=1e-4, metadata={"help": "backward relative residual tolerance (IDP)"})
+    damping: float = field(default=1.0, metadata={"help": "solver damping β in (0, 1]"})
+    anderson_m: int = field(default=5, metadata={"help": "Anderson history length m"})
+    anderson_lam: float = field(default=1e-4, metadata={"help": "Anderson ridge λ (relative)"})
+    check_every: int = field(default=5, metadata={"help": "solver host convergence check period (0: never)"})
+    backward: str = field(default="ift", metadata={"help": f"IDP gradient {list(BACKWARD_MODES)}"})
+    jac_samples: int = field(default=0, metadata={"help": "Hutchinson probes for info['jac_penalty'] (0: off)"})
+
+    def __post_init__(self) -> None:
+        if self.k < 1:
+            raise ValueError(f"k must be >= 1, got {self.k}")
+        if self.k_bwd < 0:
+            raise ValueError(f"k_bwd must be >= 0, got {self.k_bwd}")
+        for key in ("solver_fwd", "solver_bwd"):
+            if getattr(self, key) not in SOLVERS:
+                raise ValueError(f"unknown {key} {getattr(self, key)!r}; choose from {sorted(SOLVERS)}")
+        if self.backward not in BACKWARD_MODES:
+            raise ValueError(f"unknown backward {self.backward!r}; choose from {list(BACKWARD_MODES)}")
+        if getattr(self, "kernel", 1) % 2 != 1:
+            raise ValueError(f"kernel must be odd, got {getattr(self, 'kernel')}")
+
+
+class Family(nn.Module):
+    """Interface of a planner family: encode the map once, iterate a weight-tied step, read out.
+
+    Subclasses define `encode(occupancy, goal) -> x` (whatever the step needs, computed once),
+    `init_state(x) -> z0`, `step(z, x) -> z` and `head(z, x) -> (logits (B,4,n,n), values
+    (B,1,n,n))`.
+    """
+
+    def encode(self, occupancy: Tensor, goal: Tensor) -> Any:
+        raise NotImplementedError
+
+    def init_state(self, x: Any) -> Tensor:
+        raise NotImplementedError
+
+    def step(self, z: Tensor, x: Any) -> Tensor:
+        raise NotImplementedError
+
+    def head(self, z: Tensor, x: Any) -> tuple[Tensor, Tensor]:
+        raise NotImplementedError
+
+
+class Planner(nn.Module):
+    """A family's step run as ADP (unrolled k times, full autograd) or IDP (implicit layer).
+
+    Both forms iterate the very same `family.step` from the same `family.init_state`, share all
+    parameters (a state_dict moves between `vin` and `id-vin`), and read out with the same head.
+
+    Call: `logits, info = planner(occupancy, goal_map)`:
+        occupancy: (B, 1, n, n) float in [0, 1], 1 = occupied, axis 2 = θ1.
+        goal_map: (B, 1, n, n) one-hot goal.
+        logits: (B, 4, n, n), actions N, W, S, E (SPEC §4).
+        info: "fwd_iters" (B,) int64, "fwd_residual" (B,), "bwd_iters" (B,) int64,
+            "bwd_residual" (B,), "values" (B, 1, n, n) detached, and "jac_penalty" (B,) when
+            config jac_samples > 0 and a graph is built. For IDP the bwd tensors hold -1 / NaN
+            until `loss.backward()` runs and are then overwritten in place: read the same
+            info["bwd_iters"] object after backward. For ADP fwd_iters = k, fwd_residual is the
+            last step's relative change, bwd_iters = k (exact backprop through k steps) and
+            bwd_residual = 0.
+    """
+
+    def __init__(self, name: str, bins: int, family: Family, config: Any, implicit: bool):
+        super().__init__()
+        self.name, self.bins, self.implicit = name, bins, implicit
+        self.family = family
+        self._cfg = config
+
+    @property
+    def config(self) -> dict[str, Any]:
+        """JSON-able config: build_planner(self.name, self.bins, **self.config) rebuilds it."""
+        return dataclasses.asdict(self._cfg)
+
+    def _solver_options(self) -> dict[str, Any]:
+        cfg = self._cfg
+        return {"damping": cfg.damping, "check_every": cfg.check_every, "m": cfg.anderson_m,
+                "lam": cfg.anderson_lam}
+
+    def forward(self, occupancy: Tensor, goal: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
+        _check_maps(occupancy, goal)
+        cfg = self._cfg
+        x = self.family.encode(occupancy, goal)
+        z0 = self.family.init_state(x)
+        info: dict[str, Tensor] = {}
+        if self.implicit:
+            res = implicit_solve(lambda z: self.family.step(z, x), z0, solver_fwd=cfg.solver_fwd,
+                                 solver_bwd=cfg.solver_bwd, max_iter=cfg.k, max_iter_bwd=cfg.k_bwd,
+                                 tol=cfg.tol, tol_bwd=cfg.tol_bwd, backward=cfg.backward,
+                                 **self._solver_options())
+            z = res.z
+            info.update(fwd_iters=res.fwd.iterations, fwd_residual=res.fwd.residual,
+                        bwd_iters=res.bwd.iterations, bwd_residual=res.bwd.residual)
+            if cfg.jac_samples > 0 and res.z_in is not None:
+                info["jac_penalty"] = jacobian_penalty(res.z_out, res.z_in, samples=cfg.jac_samples)
+        else:
+            z, z_prev = z0, z0
+            for _ in range(cfg.k):
+                z_prev, z = z, self.family.step(z, x)
+            batch = z.shape[0]
+            with torch.no_grad():
+                change = (z - z_prev).reshape(batch, -1).norm(dim=1)
+                residual = change / (z.reshape(batch, -1).norm(dim=1) + _EPS)
+            k = torch.full((batch,), cfg.k, dtype=torch.int64, device=z.device)
+            info.update(fwd_iters=k, fwd_residual=residual, bwd_iters=k.clone(),
+                        bwd_residual=torch.zeros_like(residual))
+        logits, values = self.family.head(z, x)
+        info["values"] = values.detach()
+        return logits, info
+
+
+def _check_maps(occupancy: Tensor, goal: Tensor) -> None:
+    """Square maps, one channel (any n: the planners are fully convolutional on the torus)."""
+    shape = tuple(occupancy.shape)
+    if occupancy.dim() != 4 or shape[1] != 1 or shape[2] != shape[3]:
+        raise ValueError(f"occupancy must be (B, 1, n, n), got {shape}")
+    if tuple(goal.shape) != tuple(occupancy.shape):
+        raise ValueError(f"goal_map must match occupancy {tuple(occupancy.shape)}, got {tuple(goal.shape)}")
