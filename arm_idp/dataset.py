@@ -159,7 +159,7 @@ class DatasetWriter:
             count = stop - start
             for name, (shape, dtype) in self._layout.items():
                 itemsize = int(np.prod(shape, dtype=np.int64)) * np.dtype(dtype).itemsize
-                chunk = _chunk_len(itemsize, count)
+                chunk = 1 if name == "workspace" else _chunk_len(itemsize, count)
                 kw = {} if name == "mjcf" else {"compression": _COMPRESSION,
                                                 "compression_opts": _COMPRESSION_LEVEL}
                 # maxshape=None along N lets a chunk exceed an empty (0-sample) split

@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterator, Sequence
 
+import mujoco
 import numpy as np
 
 from arm_idp import config as config_lib
@@ -118,7 +119,11 @@ def make_record(cfg: GenConfig, split: str, index: int, renderer: render.Workspa
     scene, grids, labels = draw_sample(cfg, split, index)
     mjcf = scene.to_mjcf()
     obstacles, count = scene.padded(*cfg.obstacles_shape)
-    record: dict[str, Any] = {"workspace": renderer.render(scene), "mjcf": mjcf,
+    if renderer.method == render.METHODS[0]:  # reuse this MJCF rather than render() building it again
+        image = renderer.render_model(mujoco.MjModel.from_xml_string(mjcf))
+    else:
+        image = renderer.render(scene)
+    record: dict[str, Any] = {"workspace": image, "mjcf": mjcf,
                               "obstacles": obstacles, "n_obstacles": count}
     for n in cfg.bins:
         start, goal, dist, opt = labels[n]
@@ -233,6 +238,13 @@ def format_summary(stats: GenStats, out: str | os.PathLike, cfg: GenConfig) -> s
 
 # --- command line -----------------------------------------------------------------------------
 
+class _Parser(argparse.ArgumentParser):
+    """argparse that reports bad input in exactly one line (no usage block), exit status 2."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
 def _bins_type(text: str) -> int:
     try:
         n = int(text)
@@ -292,7 +304,7 @@ def _check_out(parser: argparse.ArgumentParser, out: Path, force: bool) -> None:
 
 
 def _gen_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m arm_idp.gen", description=__doc__,
+    parser = _Parser(prog="python -m arm_idp.gen", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--bins", type=_bins_type, nargs="+", default=list(_DEFAULT_BINS),
                         help=f"C-space resolutions, each >= {cspace.MIN_BINS} (default: 18 36)")
@@ -317,7 +329,7 @@ def _gen_parser() -> argparse.ArgumentParser:
 def _merge_main(argv: list[str], command_line: str) -> int:
     from arm_idp import dataset
 
-    parser = argparse.ArgumentParser(prog="python -m arm_idp.gen merge",
+    parser = _Parser(prog="python -m arm_idp.gen merge",
                                      description="Join shards into the file a single run writes.")
     parser.add_argument("out", type=Path, help="merged output file")
     parser.add_argument("shards", type=Path, nargs="+", help="shard files (any order)")

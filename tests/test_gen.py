@@ -1,0 +1,205 @@
+"""python -m arm_idp.gen in-process on tiny sizes: product, determinism, shards, safety, bad input."""
+import json
+import os
+import re
+
+import h5py
+import mujoco
+import numpy as np
+import pytest
+
+from arm_idp import cspace, dataset, expert, gen
+from arm_idp.dataset import ArmDataset
+
+_TINY = ["--train", "6", "--val", "3", "--test", "3", "--bins", "4", "8", "--seed", "3", "--no-progress"]
+
+
+def _arrays(path):
+    out = {}
+    with h5py.File(path) as f:
+        f.visititems(lambda k, v: out.__setitem__(k, v[()]) if isinstance(v, h5py.Dataset) else None)
+    return out
+
+
+def _assert_same_arrays(a, b):
+    assert a.keys() == b.keys()
+    for k in a:
+        if a[k].dtype.kind == "f":
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+        else:
+            assert np.array_equal(a[k], b[k]), k
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    """One tiny dataset written with 1 worker, shared by the read-only tests."""
+    path = tmp_path_factory.mktemp("gen") / "tiny.h5"
+    assert gen.main([*_TINY, "--workers", "1", "--out", str(path)]) == 0
+    return path
+
+
+def test_splits_constant_matches_dataset():
+    assert gen._SPLITS == dataset.SPLITS
+
+
+def test_product_layout_labels_and_attrs(tiny, capsys):
+    with h5py.File(tiny) as f:
+        assert list(f.attrs["bins"]) == [4, 8] and f.attrs["seed"] == 3 and f.attrs["label"] == "swept"
+        assert f.attrs["image_size"] == 96 and "gen" in f.attrs["command_line"]
+        assert f.attrs["render_method"] in ("mujoco-segmentation", "analytic-raster")
+        assert json.loads(f.attrs["scene_config"])["max_obstacles"] == 5
+        for key in ("package_version", "git_commit", "created", "format_version"):
+            assert key in f.attrs
+        for s, size in (("train", 6), ("val", 3), ("test", 3)):
+            g = f[s]
+            assert g["workspace"].shape == (size, 96, 96) and g["obstacles"].shape == (size, 5, 7, 2)
+            for i in range(size):
+                for n in (4, 8):
+                    occ, goal = g[f"{n}/occupancy"][i], g[f"{n}/goal"][i]
+                    dist, opt = expert.bfs(occ, goal)
+                    np.testing.assert_array_equal(g[f"{n}/dist"][i], dist)
+                    np.testing.assert_array_equal(g[f"{n}/opt_actions"][i], opt)
+                    assert dist[tuple(g[f"{n}/start"][i])] > 0
+                # the 4-bin swept grid is the any-pool of the 8-bin one (SPEC §3)
+                np.testing.assert_array_equal(g["4/occupancy"][i], cspace.pool_any(g["8/occupancy"][i], 4))
+                model = mujoco.MjModel.from_xml_string(g["mjcf"].asstr()[i])
+                n_obs = int(g["n_obstacles"][i])
+                assert sum(model.body(b).name.startswith("obstacle") for b in range(model.nbody)) == n_obs
+                scene, mjcf = dataset.read_scene(tiny, s, i)
+                assert len(scene.obstacles) == n_obs and mjcf == scene.to_mjcf()
+                assert (g["workspace"][i] > 0).any() == (n_obs > 0)
+
+
+def test_arm_dataset_returns_what_was_written(tiny):
+    arrays = _arrays(tiny)
+    for n in (4, 8):
+        ds = ArmDataset(tiny, "val", n)
+        for i in range(len(ds)):
+            item = ds[i]
+            np.testing.assert_array_equal(item["occupancy"][0].numpy(), arrays[f"val/{n}/occupancy"][i])
+            np.testing.assert_array_equal(item["dist"].numpy(), arrays[f"val/{n}/dist"][i])
+            np.testing.assert_array_equal(item["workspace"][0].numpy(), arrays["val/workspace"][i])
+
+
+def test_no_val_test_pair_occurs_in_train(tmp_path):
+    # 4 bins: coarse grids repeat often (all-free ones too), so the policy is exercised.
+    path = tmp_path / "dup.h5"
+    assert gen.main(["--train", "16", "--val", "8", "--test", "8", "--bins", "4", "--seed", "1",
+                     "--workers", "1", "--no-progress", "--out", str(path)]) == 0
+    with h5py.File(path) as f:
+        train = {(f["train/4/occupancy"][i].tobytes(), tuple(f["train/4/goal"][i])) for i in range(16)}
+        occ_train = {f["train/4/occupancy"][i].tobytes() for i in range(16)}
+        shared = 0
+        for s in ("val", "test"):
+            for i in range(8):
+                occ, goal = f[f"{s}/4/occupancy"][i], f[f"{s}/4/goal"][i]
+                assert (occ.tobytes(), tuple(goal)) not in train
+                shared += occ.tobytes() in occ_train
+                if not occ.any():  # all-free: goal in this split's share of the partition
+                    assert gen.goal_partition(4, s)[tuple(goal)]
+        assert shared > 0  # the test met grids that do repeat across splits
+
+
+def test_same_seed_identical_and_workers_independent(tiny, tmp_path):
+    again = tmp_path / "again.h5"
+    assert gen.main([*_TINY, "--workers", "2", "--out", str(again)]) == 0
+    _assert_same_arrays(_arrays(tiny), _arrays(again))
+    other = tmp_path / "other.h5"
+    assert gen.main([*_TINY[:-3], "--seed", "4", "--no-progress", "--workers", "1", "--out", str(other)]) == 0
+    assert not np.array_equal(_arrays(other)["train/8/occupancy"], _arrays(tiny)["train/8/occupancy"])
+
+
+def test_shards_merge_to_the_single_run(tiny, tmp_path, capsys):
+    shards = [tmp_path / f"s{k}.h5" for k in range(2)]
+    for k, p in enumerate(shards):
+        assert gen.main([*_TINY, "--workers", "1", "--shard", f"{k}/2", "--out", str(p)]) == 0
+    merged = tmp_path / "merged.h5"
+    assert gen.main(["merge", str(merged), str(shards[1]), str(shards[0])]) == 0
+    _assert_same_arrays(_arrays(tiny), _arrays(merged))
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exc:
+        gen.main(["merge", str(tmp_path / "m.h5"), str(shards[0])])
+    assert exc.value.code == 2
+    assert re.fullmatch(r".*error: missing shard\(s\) 1/2\n", capsys.readouterr().err)
+    assert not (tmp_path / "m.h5").exists()
+
+
+def test_interrupt_leaves_no_file(tmp_path, monkeypatch, capsys):
+    calls = []
+    real = gen.make_record
+
+    def interrupted(*args):
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real(*args)
+
+    monkeypatch.setattr(gen, "make_record", interrupted)
+    out = tmp_path / "out"
+    assert gen.main([*_TINY, "--workers", "1", "--out", str(out / "x.h5")]) == 130
+    assert "interrupted" in capsys.readouterr().err
+    assert os.listdir(out) == []  # no final file and no temporary file
+
+
+def test_existing_output_needs_force(tiny, tmp_path, capsys):
+    path = tmp_path / "d.h5"
+    path.write_bytes(b"keep me")
+    with pytest.raises(SystemExit) as exc:
+        gen.main([*_TINY, "--workers", "1", "--out", str(path)])
+    assert exc.value.code == 2 and path.read_bytes() == b"keep me"
+    assert re.fullmatch(r"python -m arm_idp.gen: error: output .* exists; pass --force.*\n", capsys.readouterr().err)
+    assert gen.main([*_TINY, "--workers", "1", "--out", str(path), "--force"]) == 0
+    _assert_same_arrays(_arrays(tiny), _arrays(path))
+
+
+_BAD_GEN = [
+    (["--bins", "3"], r"bins must be an integer >= 4, got '3'"),
+    (["--bins", "x"], r"bins must be an integer >= 4, got 'x'"),
+    (["--bins", "4.5"], r"bins must be an integer >= 4"),
+    (["--train", "-1"], r"sizes must be integers >= 0, got '-1'"),
+    (["--test", "lots"], r"sizes must be integers >= 0"),
+    (["--shard", "2/2"], r"shard must be K/N with 0 <= K < N, got '2/2'"),
+    (["--shard=-1/2"], r"shard must be K/N"),
+    (["--shard", "one"], r"shard must be K/N"),
+    (["--workers", "0"], r"workers must be an integer >= 1"),
+    (["--label", "fuzzy"], r"invalid choice: 'fuzzy'"),
+    (["--max-obstacles", "9"], r"max_obstacles must be in 0..n_slots=5"),
+]
+
+
+@pytest.mark.parametrize("extra, message", _BAD_GEN)
+def test_bad_input_one_line_exit_2(extra, message, tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        gen.main([*_TINY, "--out", str(tmp_path / "x.h5"), *extra])
+    err = capsys.readouterr().err
+    assert exc.value.code == 2
+    assert re.fullmatch(rf"python -m arm_idp.gen: error: .*{message}.*\n", err), err
+    assert not (tmp_path / "x.h5").exists()
+
+
+def test_unwritable_output(tmp_path, capsys):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    with pytest.raises(SystemExit) as exc:
+        gen.main([*_TINY, "--out", str(blocker / "x.h5")])
+    assert exc.value.code == 2
+    assert re.fullmatch(r"python -m arm_idp.gen: error: cannot create output folder .*\n", capsys.readouterr().err)
+
+
+def test_merge_bad_files(tiny, tmp_path, capsys):
+    text = tmp_path / "text.h5"
+    text.write_text("hello")
+    truncated = tmp_path / "trunc.h5"
+    truncated.write_bytes(tiny.read_bytes()[:4096])
+    foreign = tmp_path / "foreign.h5"
+    with h5py.File(foreign, "w") as f:
+        f["x"] = 1
+    cases = [(tmp_path / "missing.h5", "no such file"), (text, "not a readable HDF5"),
+             (truncated, "not a readable HDF5"), (foreign, "not an arm_idp dataset"),
+             (tiny, "is a complete dataset, not a shard")]
+    for path, message in cases:
+        with pytest.raises(SystemExit) as exc:
+            gen.main(["merge", str(tmp_path / "out.h5"), str(path)])
+        err = capsys.readouterr().err
+        assert exc.value.code == 2 and re.fullmatch(rf"python -m arm_idp.gen merge: error: .*{message}.*\n", err), err
+        assert not (tmp_path / "out.h5").exists()
