@@ -1,0 +1,118 @@
+"""Implicit layer: IFT gradient = unrolled gradient = finite differences; stats; memory; penalty."""
+import pytest
+import torch
+
+from arm_idp.implicit import implicit_solve, jacobian_penalty
+from arm_idp.solvers import SOLVERS
+
+_DIM = 8
+_TIGHT = {"max_iter": 400, "max_iter_bwd": 400, "tol": 1e-13, "tol_bwd": 1e-13, "check_every": 1,
+          "lam": 1e-10}
+
+
+def _problem(seed: int = 0):
+    gen = torch.Generator().manual_seed(seed)
+    a = torch.randn(_DIM, _DIM, generator=gen, dtype=torch.float64)
+    a = (0.6 * a / torch.linalg.matrix_norm(a, ord=2)).requires_grad_()
+    x = torch.randn(2, _DIM, generator=gen, dtype=torch.float64, requires_grad=True)
+    c = torch.randn(2, _DIM, generator=gen, dtype=torch.float64)
+    return a, x, c
+
+
+def _f(a, x):
+    return lambda z: torch.tanh(z @ a.T + x)
+
+
+def _implicit_loss(a, x, c, solver_fwd="fixed-point", solver_bwd="anderson", **kw):
+    res = implicit_solve(_f(a, x), torch.zeros_like(x), solver_fwd=solver_fwd,
+                         solver_bwd=solver_bwd, **{**_TIGHT, **kw})
+    return (res.z * c).sum(), res
+
+
+@pytest.mark.parametrize("solver_bwd", sorted(SOLVERS))
+def test_ift_gradient_matches_unrolled_and_finite_differences(solver_bwd):
+    a, x, c = _problem()
+    loss, res = _implicit_loss(a, x, c, solver_bwd=solver_bwd)
+    g_a, g_x = torch.autograd.grad(loss, (a, x))
+    z = torch.zeros_like(x)
+    for _ in range(200):
+        z = _f(a, x)(z)
+    u_a, u_x = torch.autograd.grad((z * c).sum(), (a, x))
+    torch.testing.assert_close(g_a, u_a, atol=1e-9, rtol=0)
+    torch.testing.assert_close(g_x, u_x, atol=1e-9, rtol=0)
+    # central finite difference along a random direction of x
+    d = torch.randn_like(x)
+    step = 1e-6
+    with torch.no_grad():
+        lp, _ = _implicit_loss(a, x + step * d, c)
+        lm, _ = _implicit_loss(a, x - step * d, c)
+    assert abs(((lp - lm) / (2 * step)).item() - (g_x * d).sum().item()) < 1e-6
+
+
+def test_backward_stats_filled_in_place():
+    a, x, c = _problem(1)
+    loss, res = _implicit_loss(a, x, c, max_iter_bwd=50, tol_bwd=1e-10)
+    iters, resid = res.bwd.iterations, res.bwd.residual
+    assert (iters == -1).all() and torch.isnan(resid).all()
+    loss.backward()
+    assert iters is res.bwd.iterations
+    assert (iters > 0).all() and (iters <= 50).all()
+    assert (resid < 1e-10).all()
+    assert (res.fwd.iterations > 0).all() and (res.fwd.residual < 1e-12).all()
+
+
+def test_one_step_gradient_is_jacobian_free():
+    """backward="one-step" gives the gradient through the last step only: w = g."""
+    a, x, c = _problem(2)
+    loss, res = _implicit_loss(a, x, c, backward="one-step")
+    (g_x,) = torch.autograd.grad(loss, x)
+    z_star = res.z.detach()
+    zs = z_star.clone().requires_grad_(False)
+    x2 = x.detach().requires_grad_()
+    (expected,) = torch.autograd.grad((_f(a.detach(), x2)(zs) * c).sum(), x2)
+    torch.testing.assert_close(g_x, expected)
+    assert (res.bwd.iterations == 0).all()
+
+
+def test_no_graph_under_no_grad():
+    a, x, c = _problem(3)
+    with torch.no_grad():
+        _, res = _implicit_loss(a, x, c)
+    assert not res.z.requires_grad and res.z_in is None
+
+
+def test_saved_bytes_do_not_grow_with_forward_iterations():
+    a, x, c = _problem(4)
+
+    def saved_bytes(max_iter):
+        total = []
+
+        def pack(t):
+            total.append(t.numel() * t.element_size())
+            return t
+
+        with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+            _implicit_loss(a, x, c, max_iter=max_iter, tol=0.0)
+        return sum(total)
+
+    assert saved_bytes(5) == saved_bytes(60) > 0
+
+
+def test_jacobian_penalty_estimates_frobenius_norm():
+    a, x, c = _problem(5)
+    res = implicit_solve(_f(a, x), torch.zeros_like(x), solver_fwd="fixed-point",
+                         solver_bwd="anderson", **_TIGHT)
+    torch.manual_seed(0)
+    est = jacobian_penalty(res.z_out, res.z_in, samples=4000)
+    # exact: J = diag(1 - tanh²) A per sample; ||J||_F² / dim
+    s = 1 - res.z.detach() ** 2                                  # (2, dim)
+    exact = ((s[:, :, None] * a.detach()[None]) ** 2).sum(dim=(1, 2)) / _DIM
+    torch.testing.assert_close(est.detach(), exact, rtol=0.1, atol=0)
+    (grad,) = torch.autograd.grad(est.sum(), a)                  # differentiable w.r.t. θ
+    assert grad.abs().sum() > 0
+
+
+def test_unknown_backward_mode():
+    a, x, c = _problem()
+    with pytest.raises(ValueError, match=r"choose from \['ift', 'one-step'\]"):
+        _implicit_loss(a, x, c, backward="phantom")

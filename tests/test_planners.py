@@ -1,0 +1,265 @@
+"""Planners: factory, interface, IFT = unrolled gradients, convergence, D4 and torus symmetry,
+saved-tensor memory in K."""
+import json
+
+import pytest
+import torch
+
+from arm_idp.planners import PLANNERS, build_planner, config_keys
+from arm_idp.planners.symvin import ORDER, action_permutation, group_tables, transform
+
+_FAMILIES = ("vin", "symvin", "convgppn")
+_TINY = {"vin": {"hidden": 6, "l_q": 5}, "symvin": {"hidden": 2, "l_q": 2},
+         "convgppn": {"hidden": 6, "l_h": 5}}
+
+
+def _family(name: str) -> str:
+    return name.removeprefix("id-")
+
+
+def _tiny(name: str, **extra):
+    return {**_TINY[_family(name)], **extra}
+
+
+def _maps(batch: int, n: int, seed: int = 0, dtype=torch.float32):
+    gen = torch.Generator().manual_seed(seed)
+    occupancy = (torch.rand(batch, 1, n, n, generator=gen) < 0.3).to(dtype)
+    goal = torch.zeros(batch, 1, n, n, dtype=dtype)
+    cells = torch.randint(n * n, (batch,), generator=gen)
+    goal.view(batch, -1)[torch.arange(batch), cells] = 1.0
+    occupancy.view(batch, -1)[torch.arange(batch), cells] = 0.0
+    return occupancy, goal
+
+
+# ---------------------------------------------------------------- factory and interface
+
+def test_registry_names():
+    assert sorted(PLANNERS) == ["convgppn", "id-convgppn", "id-symvin", "id-vin", "symvin", "vin"]
+
+
+def test_unknown_name_lists_valid_names():
+    with pytest.raises(ValueError, match=r"unknown planner 'gppn'; choose from \['convgppn', "):
+        build_planner("gppn", 8)
+
+
+def test_unknown_config_key_lists_valid_keys():
+    with pytest.raises(ValueError, match=r"unknown config key\(s\) \['l_h'\] for planner 'vin'; choose from \[.*'l_q'"):
+        build_planner("vin", 8, l_h=3)
+
+
+@pytest.mark.parametrize("bad", [{"solver_fwd": "newton"}, {"kernel": 4}, {"k": 0},
+                                 {"backward": "phantom"}])
+def test_bad_config_values(bad):
+    with pytest.raises(ValueError):
+        build_planner("id-vin", 8, **bad)
+
+
+def test_required_config_keys_exist():
+    for name in PLANNERS:
+        keys = set(config_keys(name))
+        assert {"k", "k_bwd", "solver_fwd", "solver_bwd", "tol", "hidden", "kernel"} <= keys
+        assert keys & {"l_q", "l_h"}
+
+
+@pytest.mark.parametrize("name", sorted(PLANNERS))
+def test_config_round_trip_rebuilds_same_planner(name):
+    planner = build_planner(name, 6, **_tiny(name, k=7))
+    config = json.loads(json.dumps(planner.config))
+    clone = build_planner(planner.name, planner.bins, **config)
+    assert clone.config == planner.config and clone.name == name and clone.bins == 6
+    clone.load_state_dict(planner.state_dict())  # same architecture: keys and shapes
+    occupancy, goal = _maps(2, 6)
+    with torch.no_grad():
+        torch.testing.assert_close(clone(occupancy, goal)[0], planner(occupancy, goal)[0])
+
+
+def test_explicit_arguments_override_base_config():
+    base = build_planner("id-vin", 6, **_tiny("vin", k=7)).config
+    planner = build_planner("id-vin", 6, base=base, k=11)
+    assert planner.config["k"] == 11 and planner.config["l_q"] == _TINY["vin"]["l_q"]
+
+
+@pytest.mark.parametrize("name", sorted(PLANNERS))
+def test_output_shapes_and_info(name):
+    n, batch = 6, 2
+    planner = build_planner(name, n, **_tiny(name, k=6))
+    occupancy, goal = _maps(batch, n)
+    logits, info = planner(occupancy, goal)
+    assert logits.shape == (batch, 4, n, n) and logits.dtype == torch.float32
+    assert info["fwd_iters"].shape == (batch,) and info["fwd_iters"].dtype == torch.int64
+    assert info["fwd_residual"].shape == (batch,)
+    assert info["values"].shape == (batch, 1, n, n) and not info["values"].requires_grad
+    bwd_iters, bwd_residual = info["bwd_iters"], info["bwd_residual"]
+    logits.logsumexp(1).sum().backward()
+    assert bwd_iters is info["bwd_iters"]  # read after backward from the same tensors
+    if name.startswith("id-"):
+        assert ((bwd_iters >= 1) & (bwd_iters <= planner.config["k_bwd"])).all()
+        assert torch.isfinite(bwd_residual).all()
+        assert (info["fwd_iters"] <= 6).all()
+    else:
+        assert (info["fwd_iters"] == 6).all() and (bwd_iters == 6).all()
+    assert all(p.grad is not None for p in planner.parameters())
+
+
+def test_jacobian_penalty_in_info():
+    planner = build_planner("id-vin", 6, **_tiny("vin", jac_samples=2))
+    _, info = planner(*_maps(2, 6))
+    assert info["jac_penalty"].shape == (2,) and info["jac_penalty"].requires_grad
+
+
+def test_bad_input_shape():
+    planner = build_planner("vin", 6, **_tiny("vin"))
+    with pytest.raises(ValueError, match=r"occupancy must be \(B, 1, n, n\)"):
+        planner(torch.zeros(2, 6, 6), torch.zeros(2, 6, 6))
+
+
+# ---------------------------------------------------------------- gradients
+
+def _cosine(a: torch.Tensor, b: torch.Tensor) -> float:
+    return torch.nn.functional.cosine_similarity(a.flatten(), b.flatten(), dim=0).item()
+
+
+@pytest.mark.parametrize("family", _FAMILIES)
+def test_implicit_gradient_matches_unrolled(family):
+    """At a tightly converged fixed point of a contractive step, IFT gradients equal the unrolled
+    ones (cosine >= 0.999) for every parameter and for the input occupancy (float64)."""
+    n = 6
+    extra = {"recurrent_gain": 0.3} if family == "convgppn" else {}
+    adp = build_planner(family, n, **_tiny(family, k=150, **extra)).double()
+    idp = build_planner("id-" + family, n, **_tiny(family, k=400, k_bwd=400, tol=1e-12,
+                                                   tol_bwd=1e-12, anderson_lam=1e-10,
+                                                   check_every=1, **extra)).double()
+    idp.load_state_dict(adp.state_dict())
+    occupancy, goal = _maps(2, n, seed=1, dtype=torch.float64)
+    target = torch.randn(2, 4, n, n, dtype=torch.float64, generator=torch.Generator().manual_seed(2))
+    grads = []
+    for planner in (adp, idp):
+        occ = occupancy.clone().requires_grad_()
+        logits, info = planner(occ, goal)
+        loss = (logits.log_softmax(1) * target.softmax(1)).sum()
+        params = list(planner.parameters())
+        grads.append(torch.autograd.grad(loss, params + [occ]))
+    assert (info["fwd_residual"] < 1e-12).all()
+    names = [name for name, _ in adp.named_parameters()] + ["occupancy"]
+    for name, g_adp, g_idp in zip(names, *grads):
+        assert g_adp.abs().sum() > 0, name
+        assert _cosine(g_adp, g_idp) >= 0.999, name
+
+
+# ---------------------------------------------------------------- convergence at init
+
+@pytest.mark.parametrize("n", [18, 36])
+@pytest.mark.parametrize("name", [name for name in sorted(PLANNERS) if name.startswith("id-")])
+def test_forward_converges_at_init(name, n):
+    torch.manual_seed(n)
+    planner = build_planner(name, n)  # default config
+    with torch.no_grad():
+        _, info = planner(*_maps(2, n, seed=n))
+    cfg = planner.config
+    assert (info["fwd_residual"] < cfg["tol"]).all()
+    assert (info["fwd_iters"] <= cfg["k"]).all()
+
+
+@pytest.mark.parametrize("family", _FAMILIES)
+def test_anderson_forward_agrees_with_fixed_point(family):
+    n = 6
+    sols = []
+    for solver in ("fixed-point", "anderson"):
+        torch.manual_seed(0)
+        planner = build_planner("id-" + family, n, **_tiny(family, k=300, tol=1e-10,
+                                                           solver_fwd=solver, anderson_lam=1e-10,
+                                                           check_every=1)).double()
+        with torch.no_grad():
+            logits, info = planner(*_maps(2, n, dtype=torch.float64))
+        assert (info["fwd_residual"] < 1e-10).all()
+        sols.append(logits)
+    torch.testing.assert_close(sols[0], sols[1], atol=1e-7, rtol=1e-7)
+
+
+# ---------------------------------------------------------------- symmetry
+
+def test_group_tables_form_d4():
+    compose, inverse = group_tables()
+    sigma = action_permutation()
+    assert sorted(set(compose[g][h] for g in range(ORDER) for h in range(ORDER))) == list(range(ORDER))
+    for g in range(ORDER):
+        assert compose[g][inverse[g]] == 0 and compose[inverse[g]][g] == 0
+        for h in range(ORDER):
+            # the action permutation is a homomorphism: σ_{gh} = σ_g σ_h
+            assert sigma[compose[g][h]] == tuple(sigma[g][sigma[h][a]] for a in range(4))
+    assert sigma[1] != sigma[0] and sorted(sigma[1]) == [0, 1, 2, 3]
+
+
+@pytest.mark.parametrize("name", ["symvin", "id-symvin"])
+def test_symvin_d4_equivariance(name):
+    """T_g maps -> logits T_g with actions permuted by σ_g, for all 8 elements (float32)."""
+    n = 8
+    torch.manual_seed(0)
+    planner = build_planner(name, n, **_tiny(name, k=20, tol=0.0))
+    occupancy, goal = _maps(2, n, seed=3)
+    sigma = action_permutation()
+    with torch.no_grad():
+        logits, info = planner(occupancy, goal)
+        scale = logits.abs().max()
+        assert scale > 1e-2
+        for g in range(ORDER):
+            logits_g, info_g = planner(transform(occupancy, g), transform(goal, g))
+            expected = torch.empty_like(logits)
+            for a in range(4):
+                expected[:, sigma[g][a]] = transform(logits[:, a], g)
+            assert (logits_g - expected).abs().max() <= 1e-4, f"element {g}"
+            torch.testing.assert_close(info_g["values"], transform(info["values"], g), atol=1e-4, rtol=0)
+
+
+def test_plain_vin_is_not_d4_equivariant():
+    """The equivariance test can fail: a plain VIN breaks it."""
+    torch.manual_seed(0)
+    planner = build_planner("vin", 8, **_tiny("vin", k=10))
+    occupancy, goal = _maps(2, 8, seed=3)
+    sigma = action_permutation()
+    with torch.no_grad():
+        logits, _ = planner(occupancy, goal)
+        logits_g, _ = planner(transform(occupancy, 1), transform(goal, 1))
+    expected = torch.stack([transform(logits[:, sigma[1].index(a)], 1) for a in range(4)], 1)
+    assert (logits_g - expected).abs().max() > 1e-3
+
+
+@pytest.mark.parametrize("name", sorted(PLANNERS))
+@pytest.mark.parametrize("shift", [(1, 0), (2, 5)])
+def test_torus_roll_equivariance(name, shift):
+    n = 7
+    torch.manual_seed(0)
+    planner = build_planner(name, n, **_tiny(name, k=12, tol=0.0))
+    occupancy, goal = _maps(2, n, seed=4)
+    roll = lambda t: torch.roll(t, shifts=shift, dims=(-2, -1))  # noqa: E731
+    with torch.no_grad():
+        logits, _ = planner(occupancy, goal)
+        logits_r, _ = planner(roll(occupancy), roll(goal))
+    torch.testing.assert_close(logits_r, roll(logits), atol=1e-5, rtol=1e-5)
+
+
+# ---------------------------------------------------------------- memory
+
+def _saved_bytes(planner, occupancy, goal) -> int:
+    total = []
+
+    def pack(t):
+        total.append(t.numel() * t.element_size())
+        return t
+
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+        logits, _ = planner(occupancy, goal)
+    logits.sum().backward()
+    return sum(total)
+
+
+@pytest.mark.parametrize("family", _FAMILIES)
+def test_saved_bytes_linear_in_k_for_adp_constant_for_idp(family):
+    n = 6
+    occupancy, goal = _maps(2, n)
+    adp = [_saved_bytes(build_planner(family, n, **_tiny(family, k=k)), occupancy, goal)
+           for k in (4, 8, 12)]
+    assert adp[2] - adp[1] == adp[1] - adp[0] > 0
+    idp = [_saved_bytes(build_planner("id-" + family, n, **_tiny(family, k=k, tol=0.0)),
+                        occupancy, goal) for k in (4, 40)]
+    assert idp[0] == idp[1] < adp[0]
