@@ -589,9 +589,11 @@ _START, _GOAL, _CURRENT, _BLOCKED = (60, 170, 80), (215, 60, 60), (250, 200, 40)
 _GRID, _DOT = (200, 200, 200), (20, 20, 20)
 _ARM_RGBA, _CONTACT_RGBA = (0.95, 0.6, 0.15, 1.0), (0.9, 0.1, 0.1, 1.0)
 _GHOST_RGBA, _TRACE_RGBA = (0.2, 0.8, 0.3, 0.45), (0.2, 0.55, 1.0, 1.0)
+_FLOOR_RGBA, _FLOOR_HALF = (0.94, 0.94, 0.91, 1.0), (1.0, 1.0, 0.001)  # visual backdrop, z = -depth
+_HEADLIGHT = {"ambient": 0.45, "diffuse": 0.6}  # brighter than MuJoCo's 0.1 / 0.4 for flat top views
 _MAX_TRACE = 200      # segments drawn; longer traces are subsampled to keep frames fast
 _DOT_FRACTION = 60    # dot radius = size / this
-_TEXT_XY, _TEXT_RGB = (6, 4), (255, 255, 255)
+_TEXT_XY, _TEXT_RGB = (6, 4), (20, 20, 20)
 
 
 def draw_cspace(occupancy: np.ndarray, cells: np.ndarray, size: int, *, goal: tuple[int, int],
@@ -629,23 +631,33 @@ def draw_cspace(occupancy: np.ndarray, cells: np.ndarray, size: int, *, goal: tu
     return panel
 
 
+def _add_geom(scene: mujoco.MjvScene, kind: int, rgba: tuple[float, ...], size=np.zeros(3),
+              pos=np.zeros(3)) -> mujoco.MjvGeom | None:
+    """Appends a visual-only geom to the scene (nothing physical); None when the scene is full."""
+    if scene.ngeom >= scene.maxgeom:
+        return None
+    geom = scene.geoms[scene.ngeom]
+    mujoco.mjv_initGeom(geom, kind, np.asarray(size, float), np.asarray(pos, float),
+                        np.eye(3).ravel(), np.asarray(rgba, np.float32))
+    scene.ngeom += 1
+    return geom
+
+
 def _add_segment(scene: mujoco.MjvScene, a: np.ndarray, b: np.ndarray, width: float,
                  rgba: tuple[float, ...]) -> None:
-    if scene.ngeom >= scene.maxgeom:
-        return
-    geom = scene.geoms[scene.ngeom]
-    mujoco.mjv_initGeom(geom, mujoco.mjtGeom.mjGEOM_CAPSULE, np.zeros(3), np.zeros(3), np.zeros(9),
-                        np.asarray(rgba, np.float32))
-    mujoco.mjv_connector(geom, mujoco.mjtGeom.mjGEOM_CAPSULE, width, np.asarray(a, float),
-                         np.asarray(b, float))
-    scene.ngeom += 1
+    geom = _add_geom(scene, mujoco.mjtGeom.mjGEOM_CAPSULE, rgba)
+    if geom is not None:
+        mujoco.mjv_connector(geom, mujoco.mjtGeom.mjGEOM_CAPSULE, width, np.asarray(a, float),
+                             np.asarray(b, float))
 
 
 class FrameRenderer:
     """Renders an execution from camera `top` beside its C-space panel; one Renderer reused.
 
     Frames are (size, 2·size, 3) uint8: the MuJoCo view (arm orange, red while in contact, goal pose
-    as a green ghost, end-effector trace in blue) on the left, the C-space panel on the right.
+    as a green ghost under the arm, end-effector trace in blue above the obstacles, on a light visual
+    backdrop) on the left, the C-space panel (`draw_cspace`) on the right. The model's headlight and
+    arm colours are changed at run time (this copy of the model only).
     """
 
     def __init__(self, model: mujoco.MjModel, config: RenderConfig = RenderConfig()):
@@ -660,6 +672,8 @@ class FrameRenderer:
         self.data = mujoco.MjData(model)
         self.arm = [model.geom(name).id for name in _ARM_GEOMS]
         self.qpos, _, _ = _addresses(model)
+        model.vis.headlight.ambient[:] = _HEADLIGHT["ambient"]
+        model.vis.headlight.diffuse[:] = _HEADLIGHT["diffuse"]
 
     def close(self) -> None:
         self.renderer.close()
@@ -676,8 +690,8 @@ class FrameRenderer:
                caption: str = "") -> Iterator[np.ndarray]:
         """Yields len(execution.q) + hold_frames frames of shape (size, 2·size, 3) uint8."""
         cfg, bins = self.config, occupancy.shape[0]
-        ghost = self._pose(execution.goal_q)
         up = np.array([0.0, 0.0, cfg.trace_height])
+        ghost = [p - 0.5 * up for p in self._pose(execution.goal_q)]  # below the arm, no z-fighting
         cells = plan.executed_cells(True)
         frame = None
         for k, q in enumerate(execution.q):
@@ -689,8 +703,9 @@ class FrameRenderer:
             for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION):
                 scene.flags[flag] = cfg.shadows
             scene.flags[mujoco.mjtRndFlag.mjRND_SKYBOX] = False
-            _add_segment(scene, ghost[0] + up, ghost[1] + up, cfg.trace_width, _GHOST_RGBA)
-            _add_segment(scene, ghost[1] + up, ghost[2] + up, cfg.trace_width, _GHOST_RGBA)
+            _add_geom(scene, mujoco.mjtGeom.mjGEOM_BOX, _FLOOR_RGBA, _FLOOR_HALF, -2 * up)
+            _add_segment(scene, ghost[0], ghost[1], cfg.trace_width, _GHOST_RGBA)
+            _add_segment(scene, ghost[1], ghost[2], cfg.trace_width, _GHOST_RGBA)
             stride = max(1, k // _MAX_TRACE)
             trace = execution.tip[: k + 1 : stride]
             trace = np.concatenate([trace, execution.tip[k : k + 1]]) if k % stride else trace
@@ -700,7 +715,8 @@ class FrameRenderer:
             current = np.floor(np.mod(q, _TWO_PI) / (_TWO_PI / bins)).astype(int)
             panel = draw_cspace(occupancy, cells, cfg.size, goal=plan.goal,
                                 blocked=plan.blocked_cell, current=current, q=q)
-            text = f"{caption}  {k + 1}/{len(execution.q)}  contacts {int(execution.contacts[: k + 1].sum())}"
+            hits = int((execution.contacts[: k + 1] > 0).sum())
+            text = f"{caption}  {k + 1}/{len(execution.q)}  samples in contact {hits}"
             frame = _caption(np.concatenate([view, panel], axis=1), text.strip())
             yield frame
         for _ in range(cfg.hold_frames):
