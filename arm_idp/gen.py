@@ -34,7 +34,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterator, Sequence
 
-import mujoco
 import numpy as np
 
 from arm_idp import config as config_lib
@@ -119,11 +118,7 @@ def make_record(cfg: GenConfig, split: str, index: int, renderer: render.Workspa
     scene, grids, labels = draw_sample(cfg, split, index)
     mjcf = scene.to_mjcf()
     obstacles, count = scene.padded(*cfg.obstacles_shape)
-    if renderer.method == render.METHODS[0]:  # reuse this MJCF rather than render() building it again
-        image = renderer.render_model(mujoco.MjModel.from_xml_string(mjcf))
-    else:
-        image = renderer.render(scene)
-    record: dict[str, Any] = {"workspace": image, "mjcf": mjcf,
+    record: dict[str, Any] = {"workspace": renderer.render(scene), "mjcf": mjcf,
                               "obstacles": obstacles, "n_obstacles": count}
     for n in cfg.bins:
         start, goal, dist, opt = labels[n]

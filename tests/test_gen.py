@@ -84,7 +84,7 @@ def test_arm_dataset_returns_what_was_written(tiny):
 def test_no_val_test_pair_occurs_in_train(tmp_path):
     # 4 bins: coarse grids repeat often (all-free ones too), so the policy is exercised.
     path = tmp_path / "dup.h5"
-    assert gen.main(["--train", "16", "--val", "8", "--test", "8", "--bins", "4", "--seed", "1",
+    assert gen.main(["--train", "16", "--val", "8", "--test", "8", "--bins", "4", "--seed", "0",
                      "--workers", "1", "--no-progress", "--out", str(path)]) == 0
     with h5py.File(path) as f:
         train = {(f["train/4/occupancy"][i].tobytes(), tuple(f["train/4/goal"][i])) for i in range(16)}
@@ -98,6 +98,8 @@ def test_no_val_test_pair_occurs_in_train(tmp_path):
                 if not occ.any():  # all-free: goal in this split's share of the partition
                     assert gen.goal_partition(4, s)[tuple(goal)]
         assert shared > 0  # the test met grids that do repeat across splits
+        relabelled = json.loads(f.attrs["relabelled"])["4"]
+        assert relabelled["val"] + relabelled["test"] > 0  # ... and the relabel safety net fired
 
 
 def test_same_seed_identical_and_workers_independent(tiny, tmp_path):

@@ -1,0 +1,143 @@
+"""Dataset generator benchmark: seconds per scene per stage, and end-to-end scenes/s.
+
+    python -m arm_idp.bench gen                      # 30 scenes per stage, 200 end to end (< 1 min)
+    python -m arm_idp.bench gen --scenes 100 --e2e-scenes 1000 --json /tmp/bench_gen.json
+
+Stages (per scene, single process): sample+MJCF (sample_scene + to_mjcf), sweep (fcl, per label and
+resolution, plus the generator's 18-from-36 sweep_grids path), render (MuJoCo segmentation on the
+compiled scene, and the analytic raster), BFS (start/goal + expert labels), write (HDF5 writer,
+finalise included). End to end: arm_idp.gen.generate with 1 worker and with all cores, and the
+full default dataset's time projected from the all-core rate.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import tempfile
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from arm_idp import cspace, dataset, expert, gen, render
+from arm_idp.scene import sample_scene
+
+_BINS = (18, 36)
+_DEFAULT_SCENES = 30
+_DEFAULT_E2E_SCENES = 200
+_SEED = 12345
+_DEFAULT_TOTAL = sum(gen._DEFAULT_SIZES.values())  # 14000 scenes of the default dataset
+
+
+def _timed(fn: Callable[[], Any]) -> tuple[Any, float]:
+    t0 = time.perf_counter()
+    out = fn()
+    return out, time.perf_counter() - t0
+
+
+def stage_times(scenes: int) -> list[dict[str, Any]]:
+    """Returns rows {stage, bins, label, ms_per_scene} averaged over `scenes` scenes."""
+    totals: dict[tuple[str, str, str], float] = {}
+
+    def add(key: tuple[str, str, str], seconds: float) -> None:
+        totals[key] = totals.get(key, 0.0) + seconds
+
+    renderer = render.WorkspaceRenderer(render.DEFAULT_SIZE)
+    cfg = gen.GenConfig(bins=_BINS)
+    records = []
+    try:
+        renderer.render(sample_scene(gen.scene_rng(_SEED, "val", 0), cfg.scene))  # warm-up: template
+        for i in range(scenes):
+            rng = gen.scene_rng(_SEED, "train", i)
+            (scene, mjcf), t = _timed(lambda: (lambda s: (s, s.to_mjcf()))(sample_scene(rng, cfg.scene)))
+            add(("sample+MJCF", "-", "-"), t)
+            for label in cspace.LABELS:
+                for n in _BINS:
+                    _, t = _timed(lambda: cspace.sweep(scene, n, label))
+                    add(("sweep", str(n), label), t)
+                grids, t = _timed(lambda: cspace.sweep_grids(scene, _BINS, label))
+                add(("sweep_grids", "18+36", label), t)
+            image, t = _timed(lambda: renderer.render(scene))
+            add(("render", "-", renderer.method), t)
+            _, t = _timed(lambda: render.raster_workspace(scene, render.DEFAULT_SIZE))
+            add(("render", "-", "analytic-raster (check)"), t)
+            grids = cspace.sweep_grids(scene, _BINS, "swept")
+            record = {"workspace": image, "mjcf": mjcf,
+                      "obstacles": scene.padded(*cfg.obstacles_shape)[0], "n_obstacles": len(scene.obstacles)}
+            for n in _BINS:
+                labels, t = _timed(lambda: expert.sample_task(grids[n], rng))
+                add(("BFS+start/goal", str(n), "swept"), t)
+                start, goal, dist, opt = labels
+                record.update({f"{n}/occupancy": grids[n], f"{n}/goal": goal, f"{n}/start": start,
+                               f"{n}/dist": dist, f"{n}/opt_actions": opt})
+            records.append(record)
+    finally:
+        renderer.close()
+    with tempfile.TemporaryDirectory() as tmp:
+        def write() -> None:
+            ranges = {"train": (0, scenes, scenes), "val": (0, 0, 0), "test": (0, 0, 0)}
+            with dataset.DatasetWriter(Path(tmp) / "bench.h5", bins=_BINS, ranges=ranges,
+                                       attrs={"seed": _SEED}, image_size=render.DEFAULT_SIZE) as w:
+                for rec in records:
+                    w.write("train", rec)
+        _, t = _timed(write)
+        add(("write (HDF5)", "18+36", "-"), t)
+    return [{"stage": k[0], "bins": k[1], "label": k[2], "ms_per_scene": 1e3 * v / scenes}
+            for k, v in totals.items()]
+
+
+def end_to_end(scenes: int, workers: int) -> dict[str, Any]:
+    """Runs the generator (swept, bins 18 36, images) on `scenes` train scenes; returns its timing."""
+    sizes = {"train": scenes, "val": 0, "test": 0}
+    with tempfile.TemporaryDirectory() as tmp:
+        stats = gen.generate(gen.GenConfig(bins=_BINS, seed=_SEED), sizes, Path(tmp) / "e2e.h5",
+                             workers=workers, progress=False)
+    steady = stats.seconds - stats.first_result_seconds
+    return {"workers": workers, "scenes": scenes, "seconds": stats.seconds,
+            "scenes_per_s": scenes / stats.seconds, "startup_s": stats.first_result_seconds,
+            "steady_scenes_per_s": (scenes - 1) / steady if steady > 0 else float("nan")}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m arm_idp.bench gen", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--scenes", type=int, default=_DEFAULT_SCENES,
+                        help=f"scenes per measurement (default: {_DEFAULT_SCENES})")
+    parser.add_argument("--e2e-scenes", type=int, default=_DEFAULT_E2E_SCENES,
+                        help=f"train scenes per end-to-end run (default: {_DEFAULT_E2E_SCENES})")
+    parser.add_argument("--workers", type=int, default=None, help="the 'all' worker count (default: all cores)")
+    parser.add_argument("--json", type=Path, default=None, help="also write the results here")
+    args = parser.parse_args(argv)
+    if args.scenes < 1 or args.e2e_scenes < 2:
+        parser.error(f"need --scenes >= 1 and --e2e-scenes >= 2, got {args.scenes}, {args.e2e_scenes}")
+    workers = args.workers or gen._default_workers()
+    if workers < 1:
+        parser.error(f"--workers must be >= 1, got {workers}")
+    stages = stage_times(args.scenes)
+    runs = [end_to_end(args.e2e_scenes, 1)]
+    if workers > 1:
+        runs.append(end_to_end(args.e2e_scenes, workers))
+    best = max(runs, key=lambda r: r["steady_scenes_per_s"])
+    projected = _DEFAULT_TOTAL / best["steady_scenes_per_s"] + best["startup_s"]
+    print(f"arm_idp gen benchmark: stages over {args.scenes} scenes, {os.cpu_count()} CPUs ({platform.processor() or platform.machine()})")
+    print(f"{'stage':<16} {'bins':>6} {'label':<20} {'ms/scene':>9}")
+    for row in stages:
+        print(f"{row['stage']:<16} {row['bins']:>6} {row['label']:<20} {row['ms_per_scene']:>9.2f}")
+    print(f"\n{'workers':>7} {'scenes':>7} {'seconds':>8} {'scenes/s':>9} {'startup s':>10} {'steady/s':>9}")
+    for r in runs:
+        print(f"{r['workers']:>7} {r['scenes']:>7} {r['seconds']:>8.2f} {r['scenes_per_s']:>9.2f} "
+              f"{r['startup_s']:>10.2f} {r['steady_scenes_per_s']:>9.2f}")
+    print(f"\nprojected full default dataset ({_DEFAULT_TOTAL} scenes, {best['workers']} workers): "
+          f"{projected:.0f} s = {projected / 60:.1f} min")
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps({"scenes": args.scenes, "cpus": os.cpu_count(), "stages": stages,
+                                         "end_to_end": runs, "projected_default_s": projected}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
