@@ -27,6 +27,7 @@ import argparse
 import multiprocessing
 import os
 import shlex
+import signal
 import sys
 import time
 from collections import Counter
@@ -132,7 +133,9 @@ def make_record(cfg: GenConfig, split: str, index: int, renderer: render.Workspa
 _WORKER: dict[str, Any] = {}
 
 
-def _init_worker(cfg: GenConfig) -> None:
+def _init_worker(cfg: GenConfig, pool_worker: bool = False) -> None:
+    if pool_worker:  # Ctrl-C is the parent's to handle: it terminates the pool and deletes the file
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
     _WORKER["cfg"] = cfg
     _WORKER["renderer"] = render.WorkspaceRenderer(cfg.image_size)
 
@@ -153,7 +156,7 @@ def _results(cfg: GenConfig, tasks: list[tuple[str, int]], workers: int) -> Iter
             _WORKER.pop("renderer").close()
         return
     ctx = multiprocessing.get_context("spawn")
-    with ctx.Pool(workers, initializer=_init_worker, initargs=(cfg,)) as pool:
+    with ctx.Pool(workers, initializer=_init_worker, initargs=(cfg, True)) as pool:
         yield from pool.imap(_work, tasks, chunksize=_POOL_CHUNK)
 
 

@@ -2,6 +2,8 @@
 import json
 import os
 import re
+import signal
+import threading
 
 import h5py
 import mujoco
@@ -141,6 +143,20 @@ def test_interrupt_leaves_no_file(tmp_path, monkeypatch, capsys):
     assert gen.main([*_TINY, "--workers", "1", "--out", str(out / "x.h5")]) == 130
     assert "interrupted" in capsys.readouterr().err
     assert os.listdir(out) == []  # no final file and no temporary file
+
+
+def test_ctrl_c_during_a_pool_run_leaves_no_file(tmp_path, capsys):
+    # a real SIGINT to this process while 2 spawned workers are busy (what Ctrl-C does)
+    out = tmp_path / "out"
+    timer = threading.Timer(2.5, os.kill, (os.getpid(), signal.SIGINT))
+    timer.start()
+    try:
+        code = gen.main(["--train", "2000", "--val", "0", "--test", "0", "--bins", "4", "8", "--no-progress",
+                         "--workers", "2", "--out", str(out / "x.h5")])
+    finally:
+        timer.cancel()
+    assert code == 130 and "interrupted" in capsys.readouterr().err
+    assert os.listdir(out) == []
 
 
 def test_existing_output_needs_force(tiny, tmp_path, capsys):
