@@ -4,16 +4,23 @@ Soundness of label="swept". For a closed cell (or sub-cell) of half-width h arou
 configuration, every point of link 1 stays within L1*h of its place at the centre, and every point of
 link 2 within (L1 + 2*L2)*h (both angles move; |e(a) - e(b)| <= |a - b|). So a capsule inflated by
 that residual, placed at the centre, contains the link at every configuration of the cell: if it
-touches nothing, the whole cell is free. An exact (uninflated) hit at a centre is a real collision.
-The search refines cells whose inflated check hits (bisection for link 1, which depends on θ1 only;
-a quadtree for link 2), and a cell still undecided at the finest depth is marked occupied.
+touches nothing, the whole cell is free. An exact (uninflated) hit at a cell centre is a real
+collision. Cells whose inflated check hits are refined (bisection over θ1 for link 1, which depends on
+θ1 only; a quadtree over (θ1, θ2) for link 2, only in rows link 1 leaves free), and a cell still
+undecided at the finest depth is marked occupied. SweepConfig sets the finest inflation, hence the
+depth and the tightness (measured in tests/test_cspace.py).
 
-The obstacles are one fcl BVHModel of all prism surface triangles, so each query is one call. A
-surface mesh misses a capsule lying wholly inside a prism; that cannot turn a colliding cell free:
-link 1 (even inflated) always contains the base, which is outside every obstacle (SPEC §2 keeps the
-disc of radius clear_radius free), so if it meets an obstacle it crosses its surface; and if link 2
-at some configuration lies wholly inside an obstacle, so does the elbow, hence link 1 collides at
-that configuration and the link-1 pass has already marked the cell occupied.
+The obstacles are one fcl BVHModel of the side walls of all prisms, so each query is one call. Walls
+suffice: a capsule with its axis in z = 0 meets a vertical prism iff its cross-section in z = 0 meets
+the polygon, which then either crosses the polygon's boundary (a wall) or lies wholly inside it. The
+second case cannot turn a colliding cell free: link 1 (even inflated) always contains the base, which
+is outside every obstacle (SPEC §2 keeps a disc around the base free); and if link 2 at some
+configuration lies wholly inside an obstacle, so does the elbow, so link 1 collides at that
+configuration and the link-1 pass has already marked the cell occupied. A bounding-disc test in numpy
+skips cells whose inflated links are far from every obstacle.
+
+Link transforms at every (sub-)cell centre are built once per process and cached (_Poses); the
+sub-cell centres at depth d are exactly the cell centres of the n*2^d grid.
 """
 from __future__ import annotations
 
@@ -73,7 +80,7 @@ def sweep(scene: Scene, bins: int, label: str = "swept",
         return np.zeros((bins, bins), dtype=np.uint8)
     if label == "center":
         return _sweep_center(obstacles, bins, ARM)
-    return _sweep_swept(obstacles, bins, ARM, cfg)
+    return _sweep_swept(obstacles, _bounding_circles(scene), bins, ARM, cfg)
 
 
 def sweep_grids(scene: Scene, bins: Sequence[int], label: str = "swept",
@@ -114,18 +121,51 @@ def _check_bins(n: int) -> int:
 # --- fcl objects ------------------------------------------------------------------------------
 
 def _obstacle_object(scene: Scene) -> fcl.CollisionObject | None:
-    """All prism triangles of the scene as one BVHModel (None when there are no obstacles)."""
-    meshes = [m for prisms in scene.prism_meshes() for m in prisms]
-    if not meshes:
+    """The side walls of every obstacle prism as one BVHModel (None when there are no obstacles).
+
+    Walls suffice (module docstring): a capsule lying in z = 0 that meets a vertical prism meets it
+    in the plane z = 0, and either crosses the polygon's boundary (a wall) or lies inside it.
+    """
+    if not scene.obstacles:
         return None
-    vertices = np.vstack([m.vertices for m in meshes])
-    offsets = np.cumsum([0] + [len(m.vertices) for m in meshes[:-1]])
-    faces = np.vstack([m.faces + o for m, o in zip(meshes, offsets)])
+    h = scene.config.half_height
+    vertices, faces, offset = [], [], 0
+    for poly in scene.obstacles:
+        k = len(poly)
+        vertices.append(np.vstack([np.hstack([poly, np.full((k, 1), -h)]),
+                                   np.hstack([poly, np.full((k, 1), h)])]))
+        e = np.arange(k)
+        f = (e + 1) % k
+        faces.append(offset + np.concatenate([np.stack([e, f, k + f], 1), np.stack([e, k + f, k + e], 1)]))
+        offset += 2 * k
+    vertices, faces = np.vstack(vertices), np.vstack(faces)
     bvh = fcl.BVHModel()
     bvh.beginModel(len(vertices), len(faces))
     bvh.addSubModel(vertices, faces)
     bvh.endModel()
     return fcl.CollisionObject(bvh, fcl.Transform())
+
+
+def _bounding_circles(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
+    """Per obstacle a disc containing it: centres (m, 2), radii (m,) in metres (broad phase)."""
+    centres = np.array([(p.min(0) + p.max(0)) / 2 for p in scene.obstacles])
+    radii = np.array([np.linalg.norm(p - c, axis=1).max() for p, c in zip(scene.obstacles, centres)])
+    return centres, radii
+
+
+def _segment_point_distance(a: np.ndarray, b: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Distances (...,) from points p (2,) to segments a->b (..., 2)."""
+    ab, ap = b - a, p - a
+    t = np.clip((ab * ap).sum(-1) / (ab * ab).sum(-1), 0.0, 1.0)
+    return np.linalg.norm(ap - t[..., None] * ab, axis=-1)
+
+
+def _may_hit(a: np.ndarray, b: np.ndarray, radius: float, circles: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """Broad phase: False where the capsule a->b (..., 2) of `radius` misses every bounding disc."""
+    out = np.zeros(a.shape[:-1], dtype=bool)
+    for c, r in zip(*circles):
+        out |= _segment_point_distance(a, b, c) <= r + radius
+    return out
 
 
 def _link_transform(angle: float, base: tuple[float, float], length: float) -> fcl.Transform:
@@ -137,33 +177,34 @@ def _link_transform(angle: float, base: tuple[float, float], length: float) -> f
 
 
 class _Poses:
-    """Link transforms at the cell centres of an m-bin grid, created lazily, kept per process.
-
-    They are the same for every scene, and an fcl.Transform costs microseconds to build.
+    """Link transforms at the sub-cell centres of an m1 x m2 grid (θ1 x θ2), built lazily and
+    kept per process: they are the same for every scene, and an fcl.Transform costs microseconds.
     """
 
-    _cache: dict[tuple[int, ArmConfig], "_Poses"] = {}
+    _cache: dict[tuple[int, int, ArmConfig], "_Poses"] = {}
 
-    def __init__(self, m: int, arm: ArmConfig):
-        self.m, self.arm = m, arm
-        self.centres = (np.arange(m) + 0.5) * (2 * math.pi / m)
-        self.link1 = [_link_transform(a, (0.0, 0.0), arm.link_lengths[0]) for a in self.centres]
-        self._link2: dict[tuple[int, int], fcl.Transform] = {}
+    def __init__(self, m1: int, m2: int, arm: ArmConfig):
+        self.arm = arm
+        self.t1 = (np.arange(m1) + 0.5) * (2 * math.pi / m1)
+        self.t2 = (np.arange(m2) + 0.5) * (2 * math.pi / m2)
+        self.link1 = [_link_transform(a, (0.0, 0.0), arm.link_lengths[0]) for a in self.t1]
+        self._link2: list[list[fcl.Transform | None]] = [[None] * m2 for _ in range(m1)]
 
     @classmethod
-    def get(cls, m: int, arm: ArmConfig) -> "_Poses":
-        key = (m, arm)
-        if key not in cls._cache:
-            cls._cache[key] = cls(m, arm)
-        return cls._cache[key]
+    def get(cls, m1: int, m2: int, arm: ArmConfig) -> "_Poses":
+        key = (m1, m2, arm)
+        poses = cls._cache.get(key)
+        if poses is None:
+            poses = cls._cache[key] = cls(m1, m2, arm)
+        return poses
 
     def link2(self, a: int, b: int) -> fcl.Transform:
-        tf = self._link2.get((a, b))
+        row = self._link2[a]
+        tf = row[b]
         if tf is None:
             l1, l2 = self.arm.link_lengths
-            t1 = self.centres[a]
-            tf = _link_transform(t1 + self.centres[b], (l1 * math.cos(t1), l1 * math.sin(t1)), l2)
-            self._link2[(a, b)] = tf
+            t1 = self.t1[a]
+            tf = row[b] = _link_transform(t1 + self.t2[b], (l1 * math.cos(t1), l1 * math.sin(t1)), l2)
         return tf
 
 
@@ -188,7 +229,7 @@ def _hits(capsule: fcl.CollisionObject, tf: fcl.Transform, obstacles: fcl.Collis
 # --- labels -----------------------------------------------------------------------------------
 
 def _sweep_center(obstacles: fcl.CollisionObject, n: int, arm: ArmConfig) -> np.ndarray:
-    poses = _Poses.get(n, arm)
+    poses = _Poses.get(n, n, arm)
     l1, l2 = arm.link_lengths
     cap1, cap2 = _capsule(arm.link_radius, l1), _capsule(arm.link_radius, l2)
     occ = np.zeros((n, n), dtype=np.uint8)
@@ -201,50 +242,75 @@ def _sweep_center(obstacles: fcl.CollisionObject, n: int, arm: ArmConfig) -> np.
     return occ
 
 
-def _depth(reach: float, half_width: float, target: float) -> int:
-    """Smallest d with reach * half_width / 2^d <= target."""
-    return max(0, math.ceil(math.log2(reach * half_width / target)))
-
-
-def _sweep_swept(obstacles: fcl.CollisionObject, n: int, arm: ArmConfig,
-                 cfg: SweepConfig) -> np.ndarray:
+def _sweep_swept(obstacles: fcl.CollisionObject, circles: tuple[np.ndarray, np.ndarray], n: int,
+                 arm: ArmConfig, cfg: SweepConfig) -> np.ndarray:
     l1, l2 = arm.link_lengths
     r = arm.link_radius
     h0 = math.pi / n  # half-width of a cell
-    reach1, reach2 = l1, l1 + 2 * l2
-    depth1 = _depth(reach1, h0, cfg.link1_inflation)
-    depth2 = _depth(reach2, h0, cfg.link2_inflation)
+    depth1 = _depth(l1 * h0, cfg.link1_inflation)
+    depth2 = _depth((l1 + 2 * l2) * h0, cfg.link2_inflation)
     exact1, exact2 = _capsule(r, l1), _capsule(r, l2)
-    infl1 = [_capsule(r + reach1 * h0 / 2 ** d, l1) for d in range(depth1 + 1)]
-    infl2 = [_capsule(r + reach2 * h0 / 2 ** d, l2) for d in range(depth2 + 1)]
-    poses1 = [_Poses.get(n * 2 ** d, arm) for d in range(depth1 + 1)]
-    poses2 = [_Poses.get(n * 2 ** d, arm) for d in range(depth2 + 1)]
+    infl1 = [_capsule(r + l1 * h0 / 2 ** d, l1) for d in range(depth1 + 1)]
+    infl2 = [_capsule(r + (l1 + 2 * l2) * h0 / 2 ** d, l2) for d in range(depth2 + 1)]
+    poses1 = [_Poses.get(n * 2 ** d, n, arm).link1 for d in range(depth1 + 1)]
+    poses2 = [_Poses.get(n * 2 ** d, n * 2 ** d, arm) for d in range(depth2 + 1)]
 
+    # broad phase, vectorised over the top level: cells whose inflated links miss every disc
+    centres = cell_centers(n)
+    elbow = l1 * np.stack([np.cos(centres), np.sin(centres)], 1)  # (n, 2)
+    row_may = _may_hit(np.zeros_like(elbow), elbow, r + l1 * h0, circles)  # (n,)
+    phi = centres[:, None] + centres[None, :]  # (n, n) absolute angle of link 2
+    tip = elbow[:, None, :] + l2 * np.stack([np.cos(phi), np.sin(phi)], -1)  # (n, n, 2)
+    cell_may = _may_hit(np.broadcast_to(elbow[:, None, :], tip.shape), tip,
+                        r + (l1 + 2 * l2) * h0, circles)  # (n, n)
+
+    collide, result, request = fcl.collide, fcl.CollisionResult, _REQUEST
     occ = np.zeros((n, n), dtype=np.uint8)
     for i in range(n):
         # link 1: 1-D bisection over θ1 (the row's link-1 contact decides the whole row)
-        stack = [(0, i)]
+        stack = [(0, i)] if row_may[i] else []
         while stack:
             d, a = stack.pop()
-            tf = poses1[d].link1[a]
-            if not _hits(infl1[d], tf, obstacles):
+            tf = poses1[d][a]
+            cap = infl1[d]
+            cap.setTransform(tf)
+            if not collide(cap, obstacles, request, result()):
                 continue
-            if d == depth1 or _hits(exact1, tf, obstacles):
+            exact1.setTransform(tf)
+            if d == depth1 or collide(exact1, obstacles, request, result()):
                 occ[i] = 1
                 break
-            stack.extend((d + 1, 2 * a + k) for k in (0, 1))
+            stack.append((d + 1, 2 * a))
+            stack.append((d + 1, 2 * a + 1))
         if occ[i, 0]:
             continue
-        # link 2: quadtree over (θ1, θ2) per cell
-        for j in range(n):
-            stack = [(0, i, j)]
+        # link 2: quadtree over (θ1, θ2) per cell. An exact check only at the cell centre (deeper
+        # exact checks cost more queries than they save, measured); below, inflated checks alone
+        for j in np.flatnonzero(cell_may[i]).tolist():
+            tf = poses2[0].link2(i, j)
+            cap = infl2[0]
+            cap.setTransform(tf)
+            if not collide(cap, obstacles, request, result()):
+                continue
+            exact2.setTransform(tf)
+            if depth2 == 0 or collide(exact2, obstacles, request, result()):
+                occ[i, j] = 1
+                continue
+            stack = [(1, 2 * i + p, 2 * j + q) for p in (0, 1) for q in (0, 1)]
             while stack:
                 d, a, b = stack.pop()
-                tf = poses2[d].link2(a, b)
-                if not _hits(infl2[d], tf, obstacles):
+                cap = infl2[d]
+                cap.setTransform(poses2[d].link2(a, b))
+                if not collide(cap, obstacles, request, result()):
                     continue
-                if d == depth2 or _hits(exact2, tf, obstacles):
+                if d == depth2:
                     occ[i, j] = 1
                     break
-                stack.extend((d + 1, 2 * a + p, 2 * b + q) for p in (0, 1) for q in (0, 1))
+                a, b, d = 2 * a, 2 * b, d + 1
+                stack.extend(((d, a, b), (d, a + 1, b), (d, a, b + 1), (d, a + 1, b + 1)))
     return occ
+
+
+def _depth(reach: float, target: float) -> int:
+    """Smallest d >= 0 with reach / 2^d <= target."""
+    return max(0, math.ceil(math.log2(reach / target)))
