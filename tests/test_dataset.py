@@ -117,9 +117,12 @@ def test_dataset_is_lazy_and_picklable(tmp_path):
     clone = pickle.loads(pickle.dumps(ds))  # as a spawned DataLoader worker receives it
     assert clone._file is None
     np.testing.assert_array_equal(clone[0]["dist"], first["dist"])
-    loader = torch.utils.data.DataLoader(ds, batch_size=2)
-    batch = next(iter(loader))
-    assert batch["occupancy"].shape == (2, 1, 8, 8)
+    # the parent holds an open handle; forked workers must open their own (pid check)
+    loader = torch.utils.data.DataLoader(ds, batch_size=2, num_workers=2)
+    batches = list(loader)
+    assert batches[0]["occupancy"].shape == (2, 1, 8, 8)
+    np.testing.assert_array_equal(torch.cat([b["dist"] for b in batches]).numpy(),
+                                  np.stack([ds[i]["dist"].numpy() for i in range(len(ds))]))
 
 
 def test_exception_leaves_no_file(tmp_path):
