@@ -45,7 +45,7 @@ class MotionConfig:
     substeps: int = field(default=10, metadata={"help": "interpolated samples per cell step"})
     goal_tol: float = field(default=0.05, metadata={
         "help": "rad; reached = every joint within this of the goal cell centre at the end"})
-    clearance_max: float = field(default=0.1, metadata={
+    clearance_max: float = field(default=0.25, metadata={
         "help": "m; clearance is measured up to this distance (arm geom margin = gap)"})
     attempt_blocked: bool = field(default=True, metadata={
         "help": "execute a policy's final move into an occupied cell, so the video shows it"})
