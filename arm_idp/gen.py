@@ -199,7 +199,7 @@ def generate(cfg: GenConfig, sizes: dict[str, int], out: str | os.PathLike, *, w
                                obstacles_shape=cfg.obstacles_shape, shard=shard_name, force=force) as writer, \
             tqdm(total=len(tasks), unit="scene", disable=not progress, mininterval=0.5,
                  file=sys.stderr) as bar:
-        for split, _, record, method in _results(cfg, tasks, workers):
+        for split, _, record, method in _results(cfg, tasks, min(workers, max(len(tasks), 1))):
             if not stats.render_methods:
                 stats.first_result_seconds = time.perf_counter() - t0
             writer.write(split, record)
@@ -220,7 +220,9 @@ def format_summary(stats: GenStats, out: str | os.PathLike, cfg: GenConfig) -> s
              + f" ({stats.scenes} scenes, label {cfg.label}, seed {cfg.seed}, "
              f"render {','.join(sorted(stats.render_methods)) or 'none'})"]
     for n in cfg.bins:
-        occ = np.array(stats.occupancy[n]) if stats.occupancy[n] else np.zeros(1)
+        if not stats.occupancy[n]:
+            continue
+        occ = np.array(stats.occupancy[n])
         lines.append(f"  occupancy {n:>3} bins: mean {occ.mean():.3f}  std {occ.std():.3f}  "
                      f"min {occ.min():.3f}  max {occ.max():.3f}  all-free {np.mean(occ == 0):.3f}")
     lines.append("  obstacles per scene:")
