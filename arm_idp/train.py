@@ -208,7 +208,7 @@ def _resolve(parser: argparse.ArgumentParser, args: argparse.Namespace) -> tuple
             ArmDataset(cfg.data, split, cfg.bins, with_image=True if cfg.mapper else None)
     except DatasetError as e:
         msg = str(e)
-        if cfg.mapper and "no workspace images" in msg:
+        if cfg.mapper and "workspace" in msg:
             msg += f" (--mapper {cfg.mapper} needs them)"
         parser.error(msg)
     try:
