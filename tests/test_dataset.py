@@ -182,8 +182,7 @@ def test_reader_errors(tmp_path):
         del f["val/8/dist"]
     with pytest.raises(DatasetError, match="missing dataset val/8/dist"):
         ArmDataset(broken, "train", 4)
-    for err in (DatasetError,):
-        assert issubclass(err, ValueError)
+    assert issubclass(DatasetError, ValueError)
 
 
 def test_read_scene_errors(tmp_path):

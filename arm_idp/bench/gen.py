@@ -20,7 +20,6 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
-import numpy as np
 
 from arm_idp import cspace, dataset, expert, gen, render
 from arm_idp.scene import sample_scene
