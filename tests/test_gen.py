@@ -221,3 +221,18 @@ def test_merge_bad_files(tiny, tmp_path, capsys):
         err = capsys.readouterr().err
         assert exc.value.code == 2 and re.fullmatch(rf"python -m arm_idp.gen merge: error: .*{message}.*\n", err), err
         assert not (tmp_path / "out.h5").exists()
+
+
+def test_bench_gen_table_and_json(tmp_path, capsys):
+    from arm_idp.bench import gen as bench_gen
+
+    out = tmp_path / "b.json"
+    assert bench_gen.main(["--scenes", "1", "--e2e-scenes", "2", "--workers", "1", "--json", str(out)]) == 0
+    result = json.loads(out.read_text())
+    stages = {(r["stage"], r["bins"], r["label"]) for r in result["stages"]}
+    for key in [("sweep", "18", "swept"), ("sweep", "36", "center"), ("BFS+start/goal", "36", "swept"),
+                ("sample+MJCF", "-", "-"), ("write (HDF5)", "18+36", "-")]:
+        assert key in stages
+    assert all(r["ms_per_scene"] > 0 for r in result["stages"])
+    assert result["end_to_end"][0]["workers"] == 1 and result["end_to_end"][0]["scenes_per_s"] > 0
+    assert "projected full default dataset" in capsys.readouterr().out
