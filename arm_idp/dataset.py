@@ -385,47 +385,52 @@ class ArmDataset(Dataset):
         self.with_image = has_image if with_image is None else bool(with_image)
         self._file: h5py.File | None = None
         self._pid: int | None = None
+        self._ds: dict[str, h5py.Dataset] = {}
 
     def __len__(self) -> int:
         return self._len
 
     def __getstate__(self) -> dict[str, Any]:
         state = dict(self.__dict__)
-        state["_file"], state["_pid"] = None, None
+        state["_file"], state["_pid"], state["_ds"] = None, None, {}
         return state
 
-    def _group(self) -> h5py.Group:
+    def _datasets(self) -> dict[str, h5py.Dataset]:
+        """The h5py datasets of this split/resolution, opened once per process (h5py handles do
+        not survive fork or pickle; looking datasets up by name costs more than reading a sample)."""
         if self._file is None or self._pid != os.getpid():
             self._file, self._pid = h5py.File(self.path, "r"), os.getpid()
-        return self._file[self.split]
+            group = self._file[self.split]
+            self._ds = {key: group[f"{self.bins}/{key}"] for key in GRID_KEYS}
+            if self.with_image:
+                self._ds["workspace"] = group["workspace"]
+        return self._ds
 
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
         if not -self._len <= index < self._len:
             raise IndexError(f"index {index} out of range for {self._len} samples")
         index = int(index) % self._len
-        g, n = self._group(), self.bins
-        grid = g[str(n)]
-        occupancy = grid["occupancy"][index]
-        goal = grid["goal"][index].astype(np.int64)
+        ds, n = self._datasets(), self.bins
+        goal = ds["goal"][index].astype(np.int64)
         goal_map = np.zeros((1, n, n), np.float32)
         goal_map[0, goal[0], goal[1]] = 1.0
         item = {
-            "occupancy": torch.from_numpy(occupancy.astype(np.float32)[None]),
+            "occupancy": torch.from_numpy(ds["occupancy"][index].astype(np.float32)[None]),
             "goal_map": torch.from_numpy(goal_map),
             "goal": torch.from_numpy(goal),
-            "start": torch.from_numpy(grid["start"][index].astype(np.int64)),
-            "dist": torch.from_numpy(grid["dist"][index].astype(np.int64)),
-            "opt_actions": torch.from_numpy(grid["opt_actions"][index].astype(np.int64)),
+            "start": torch.from_numpy(ds["start"][index].astype(np.int64)),
+            "dist": torch.from_numpy(ds["dist"][index].astype(np.int64)),
+            "opt_actions": torch.from_numpy(ds["opt_actions"][index].astype(np.int64)),
             "index": torch.tensor(index, dtype=torch.int64),
         }
         if self.with_image:
-            item["workspace"] = torch.from_numpy(g["workspace"][index].astype(np.float32)[None])
+            item["workspace"] = torch.from_numpy(ds["workspace"][index].astype(np.float32)[None])
         return item
 
     def close(self) -> None:
         if self._file is not None:
             self._file.close()
-            self._file = None
+            self._file, self._ds = None, {}
 
 
 def read_scene(path: str | os.PathLike, split: str, index: int):
