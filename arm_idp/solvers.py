@@ -179,7 +179,8 @@ def anderson(f: Callable[[Tensor], Tensor], z0: Tensor, *, max_iter: int, tol: f
         ggt = g @ g.transpose(1, 2)                                         # (B, n, n)
         scale = ggt.diagonal(dim1=1, dim2=2).amax(dim=1)[:, None, None] + _EPS
         gram[:, 1:n + 1, 1:n + 1] = ggt + lam * scale * eye[:n, :n]
-        alpha = torch.linalg.solve(gram[:, :n + 1, :n + 1], rhs[:, :n + 1])[:, 1:, 0]  # (B, n)
+        # solve_ex: no error check, hence no host sync on CUDA (the ridge keeps it regular)
+        alpha = torch.linalg.solve_ex(gram[:, :n + 1, :n + 1], rhs[:, :n + 1])[0][:, 1:, 0]  # (B, n)
         mix_f = (alpha[:, None] @ f_hist[:, :n])[:, 0]                       # (B, d)
         if damping == 1.0:
             z = mix_f

@@ -263,3 +263,31 @@ def test_saved_bytes_linear_in_k_for_adp_constant_for_idp(family):
     idp = [_saved_bytes(build_planner("id-" + family, n, **_tiny(family, k=k, tol=0.0)),
                         occupancy, goal) for k in (4, 40)]
     assert idp[0] == idp[1] < adp[0]
+
+
+# ---------------------------------------------------------------- benchmark CLI
+
+def test_bench_planners_cli(tmp_path, capsys):
+    from arm_idp.bench.planners import main
+
+    out = tmp_path / "bench.json"
+    assert main(["--families", "vin", "--bins", "6", "--ks", "3", "80", "--repeats", "1",
+                 "--warmup", "0", "--batch-size", "2", "--device", "cpu", "--json", str(out)]) == 0
+    report = json.loads(out.read_text())
+    rows = {(r["planner"], r["k"]): r for r in report["rows"]}
+    assert set(rows) == {("vin", 3), ("id-vin", 3), ("vin", 80), ("id-vin", 80)}
+    assert rows[("vin", 80)]["saved_mb"] > rows[("vin", 3)]["saved_mb"]        # ADP grows with K
+    assert rows[("id-vin", 80)]["saved_mb"] == rows[("id-vin", 3)]["saved_mb"]  # IDP does not
+    assert rows[("vin", 80)]["fwd_iters"] == 80 and rows[("id-vin", 80)]["fwd_iters"] <= 80
+    assert all(r["peak_mb"] > 0 and r["forward_ms"] > 0 for r in rows.values())
+    assert {c["check"] for c in report["targets"]} >= {"IDP/ADP step time at K=80"}
+    assert "IDP/ADP peak memory at K=80" in capsys.readouterr().out
+
+
+def test_bench_planners_bad_family(capsys):
+    from arm_idp.bench.planners import main
+
+    with pytest.raises(SystemExit) as err:
+        main(["--families", "spt"])
+    assert err.value.code == 2
+    assert "unknown families ['spt']" in capsys.readouterr().err

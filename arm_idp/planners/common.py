@@ -89,8 +89,17 @@ class IterConfig:
                 raise ValueError(f"unknown {key} {getattr(self, key)!r}; choose from {sorted(SOLVERS)}")
         if self.backward not in BACKWARD_MODES:
             raise ValueError(f"unknown backward {self.backward!r}; choose from {list(BACKWARD_MODES)}")
-        if getattr(self, "kernel", 1) % 2 != 1:
-            raise ValueError(f"kernel must be odd, got {getattr(self, 'kernel')}")
+        if self.jac_samples < 0:
+            raise ValueError(f"jac_samples must be >= 0, got {self.jac_samples}")
+
+
+def check_width(cfg: Any, *names: str) -> None:
+    """Raises ValueError unless cfg.kernel is odd and every named width is >= 1."""
+    if cfg.kernel < 1 or cfg.kernel % 2 != 1:
+        raise ValueError(f"kernel must be odd and >= 1, got {cfg.kernel}")
+    for name in names:
+        if getattr(cfg, name) < 1:
+            raise ValueError(f"{name} must be >= 1, got {getattr(cfg, name)}")
 
 
 class Family(nn.Module):

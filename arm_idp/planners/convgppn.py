@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor, nn
 
-from arm_idp.planners.common import N_ACTIONS, CircularConv2d, Family, IterConfig
+from arm_idp.planners.common import N_ACTIONS, CircularConv2d, Family, IterConfig, check_width
 from arm_idp.planners.vin import cat_maps
 
 _MAP_CHANNELS = 2  # [occupancy, goal]
@@ -43,6 +43,7 @@ class ConvGPPNConfig(IterConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        check_width(self, "hidden", "l_h")
         if self.recurrent_gain <= 0.0:
             raise ValueError(f"recurrent_gain must be > 0, got {self.recurrent_gain}")
 

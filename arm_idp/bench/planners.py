@@ -1,0 +1,254 @@
+"""Planner benchmark: ADP vs IDP training-step time, peak memory, solver iterations (issue 3).
+
+    python -m arm_idp.bench planners                                    # 3 families, n 18 36, K 30 50 80
+    python -m arm_idp.bench planners --families vin --bins 18 --ks 30 80 --repeats 2
+    python -m arm_idp.bench planners --device cuda --json /tmp/planners.json
+    python -m arm_idp.bench planners --tol 0                             # IDP always runs K_fwd steps
+
+For each family, n and K, the ADP planner (K_layer = K) and the IDP planner (K_fwd = K) take one
+training step on random maps (occupancy Bernoulli(0.3), one goal, random action labels, cross
+entropy): forward ms and backward ms (median over --repeats after an untimed step that measures
+memory and --warmup more; CUDA is synchronised around each), and the forward / backward solver iterations and residuals (mean iterations, max
+residual over the batch).
+
+Memory, in the untimed warm-up step:
+  peak_MB   CPU: the peak of the running sum of the CPU allocator's allocation/free events recorded
+            by torch.profiler(profile_memory=True) over the step (forward + backward), i.e. the
+            most bytes the step held at once beyond what was live before it (params, inputs).
+            CUDA: torch.cuda.max_memory_allocated() during the step minus the bytes allocated
+            before it.
+  saved_MB  bytes autograd kept for backward (torch.autograd.graph.saved_tensors_hooks, distinct
+            storages, parameters excluded): the part of memory that grows with K for ADP.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+
+from arm_idp.config import add_dataclass_args, dataclass_from_args, git_commit, resolve_device, to_dict
+from arm_idp.planners import build_planner
+
+_FAMILIES = ("vin", "symvin", "convgppn")
+_OCCUPIED = 0.3          # Bernoulli probability of an occupied cell in the random maps
+_MB = 1e6
+_TARGET_K = 80           # issue 3 targets are stated at K = 80 ...
+_BASE_K = 30             # ... and IDP backward at K_fwd = 80 against K_fwd = 30
+_TARGET_TIME = 0.5       # IDP step <= 0.5x ADP step
+_TARGET_MEMORY = 0.25    # IDP peak <= 0.25x ADP peak
+_TARGET_BACKWARD = 1.15  # IDP backward(K=80) <= 1.15x backward(K=30), time and memory
+
+
+@dataclass(frozen=True)
+class BenchConfig:
+    """What to benchmark."""
+
+    device: str = field(default="auto", metadata={"help": "auto | cpu | cuda"})
+    batch_size: int = field(default=32, metadata={"help": "maps per step"})
+    families: tuple[str, ...] = field(default=_FAMILIES, metadata={"help": "planner families"})
+    bins: tuple[int, ...] = field(default=(18, 36), metadata={"help": "grid sizes n"})
+    ks: tuple[int, ...] = field(default=(30, 50, 80), metadata={"help": "K (K_layer for ADP, K_fwd for IDP)"})
+    repeats: int = field(default=3, metadata={"help": "timed steps per configuration (median)"})
+    tol: float | None = field(default=None, metadata={"help": "IDP forward tolerance (default: planner's)"})
+    seed: int = field(default=0, metadata={"help": "seed of weights and maps"})
+    warmup: int = field(default=1, metadata={"help": "untimed steps after the memory step"})
+    threads: int = field(default=0, metadata={"help": "torch intra-op threads (0: torch's default)"})
+
+
+def _parse_args(argv: list[str] | None) -> tuple[BenchConfig, str | None]:
+    parser = argparse.ArgumentParser(prog="python -m arm_idp.bench planners",
+                                     description=__doc__.splitlines()[0])
+    add_dataclass_args(parser, BenchConfig)
+    parser.add_argument("--json", default=None, metavar="PATH", help="write the rows as JSON")
+    args = parser.parse_args(argv)
+    try:
+        cfg = dataclass_from_args(BenchConfig, args)
+    except (TypeError, ValueError) as err:
+        parser.error(str(err))
+    unknown = sorted(set(cfg.families) - set(_FAMILIES))
+    if unknown:
+        parser.error(f"unknown families {unknown}; choose from {list(_FAMILIES)}")
+    if cfg.threads < 0 or cfg.warmup < 0:
+        parser.error(f"threads and warmup must be >= 0, got {cfg.threads}, {cfg.warmup}")
+    if cfg.batch_size < 1 or cfg.repeats < 1:
+        parser.error(f"batch-size and repeats must be >= 1, got {cfg.batch_size}, {cfg.repeats}")
+    if any(n < 4 for n in cfg.bins) or any(k < 1 for k in cfg.ks):
+        parser.error(f"bins must be >= 4 and ks >= 1, got {list(cfg.bins)}, {list(cfg.ks)}")
+    try:
+        resolve_device(cfg.device)
+    except ValueError as err:
+        parser.error(str(err))
+    return cfg, args.json
+
+
+def _maps(batch: int, n: int, gen: torch.Generator, device: torch.device):
+    occupancy = (torch.rand(batch, 1, n, n, generator=gen) < _OCCUPIED).float()
+    goal = torch.zeros(batch, 1, n, n)
+    cells = torch.randint(n * n, (batch,), generator=gen)
+    goal.view(batch, -1)[torch.arange(batch), cells] = 1.0
+    occupancy.view(batch, -1)[torch.arange(batch), cells] = 0.0
+    labels = torch.randint(4, (batch, n, n), generator=gen)
+    return occupancy.to(device), goal.to(device), labels.to(device)
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def _step(planner, occupancy, goal, labels, device) -> tuple[float, float, dict[str, torch.Tensor]]:
+    """One training step; returns (forward s, backward s, info)."""
+    planner.zero_grad(set_to_none=True)
+    _sync(device)
+    t0 = time.perf_counter()
+    logits, info = planner(occupancy, goal)
+    loss = F.cross_entropy(logits, labels)
+    _sync(device)
+    t1 = time.perf_counter()
+    loss.backward()
+    _sync(device)
+    return t1 - t0, time.perf_counter() - t1, info
+
+
+def _memory_step(planner, occupancy, goal, labels, device) -> tuple[int, int]:
+    """One untimed step (it doubles as the warm-up); returns (peak bytes, saved bytes).
+
+    Peak: bytes allocated beyond those live before the step (see the module docstring). Saved:
+    distinct non-parameter storages that autograd saves for backward.
+    """
+    params = {p.untyped_storage().data_ptr() for p in planner.parameters()}
+    storages: dict[int, int] = {}
+
+    def pack(t: torch.Tensor) -> torch.Tensor:
+        storage = t.untyped_storage()
+        if storage.data_ptr() not in params:
+            storages[storage.data_ptr()] = storage.nbytes()
+        return t
+
+    hooks = torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t)
+    if device.type == "cuda":
+        _sync(device)
+        before = torch.cuda.memory_allocated(device)
+        torch.cuda.reset_peak_memory_stats(device)
+        with hooks:
+            _step(planner, occupancy, goal, labels, device)
+        return torch.cuda.max_memory_allocated(device) - before, sum(storages.values())
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU], profile_memory=True) as prof, hooks:
+        _step(planner, occupancy, goal, labels, device)
+    events = sorted((e.start_ns(), e.nbytes()) for e in prof.profiler.kineto_results.events()
+                    if e.name() == "[memory]")
+    live = peak = 0
+    for _, nbytes in events:
+        live += nbytes
+        peak = max(peak, live)
+    return peak, sum(storages.values())
+
+
+def _measure(cfg: BenchConfig, name: str, n: int, k: int, device: torch.device) -> dict[str, Any]:
+    torch.manual_seed(cfg.seed)
+    overrides: dict[str, Any] = {"k": k}
+    if cfg.tol is not None and name.startswith("id-"):
+        overrides["tol"] = cfg.tol
+    planner = build_planner(name, n, **overrides).to(device)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    occupancy, goal, labels = _maps(cfg.batch_size, n, gen, device)
+    peak, saved = _memory_step(planner, occupancy, goal, labels, device)  # also the warm-up
+    for _ in range(cfg.warmup):
+        _step(planner, occupancy, goal, labels, device)
+    forward, backward = [], []
+    for _ in range(cfg.repeats):
+        t_fwd, t_bwd, info = _step(planner, occupancy, goal, labels, device)
+        forward.append(t_fwd)
+        backward.append(t_bwd)
+    fwd_ms, bwd_ms = 1e3 * statistics.median(forward), 1e3 * statistics.median(backward)
+    return {
+        "family": name.removeprefix("id-"), "planner": name, "mode": "IDP" if name.startswith("id-") else "ADP",
+        "n": n, "k": k, "batch_size": cfg.batch_size, "forward_ms": fwd_ms, "backward_ms": bwd_ms,
+        "step_ms": fwd_ms + bwd_ms,
+        "peak_mb": peak / _MB, "saved_mb": saved / _MB,
+        "fwd_iters": info["fwd_iters"].float().mean().item(),
+        "fwd_residual": info["fwd_residual"].max().item(),
+        "bwd_iters": info["bwd_iters"].float().mean().item(),
+        "bwd_residual": info["bwd_residual"].max().item(),
+        "config": planner.config,
+    }
+
+
+_COLUMNS = (("family", "{:<9}"), ("n", "{:>3}"), ("k", "{:>3}"), ("mode", "{:<4}"),
+            ("forward_ms", "{:>10.1f}"), ("backward_ms", "{:>11.1f}"), ("step_ms", "{:>9.1f}"),
+            ("peak_mb", "{:>9.1f}"), ("saved_mb", "{:>9.1f}"), ("fwd_iters", "{:>9.1f}"),
+            ("fwd_residual", "{:>12.2e}"), ("bwd_iters", "{:>9.1f}"), ("bwd_residual", "{:>12.2e}"))
+
+
+def _print_table(rows: list[dict[str, Any]]) -> None:
+    header = " ".join(f"{name:>{len(fmt.format(rows[0][name]))}}" if rows else name
+                      for name, fmt in _COLUMNS)
+    print(header)
+    for row in rows:
+        print(" ".join(fmt.format(row[name]) for name, fmt in _COLUMNS))
+
+
+def _targets(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Issue 3 targets per (family, n) where the needed rows exist."""
+    index = {(r["family"], r["n"], r["k"], r["mode"]): r for r in rows}
+    checks = []
+    for family, n in sorted({(r["family"], r["n"]) for r in rows}):
+        adp, idp = index.get((family, n, _TARGET_K, "ADP")), index.get((family, n, _TARGET_K, "IDP"))
+        base = index.get((family, n, _BASE_K, "IDP"))
+        if adp and idp:
+            checks.append({"family": family, "n": n, "check": f"IDP/ADP step time at K={_TARGET_K}",
+                           "ratio": idp["step_ms"] / adp["step_ms"], "target": _TARGET_TIME})
+            checks.append({"family": family, "n": n, "check": f"IDP/ADP peak memory at K={_TARGET_K}",
+                           "ratio": idp["peak_mb"] / adp["peak_mb"], "target": _TARGET_MEMORY})
+        if idp and base:
+            checks.append({"family": family, "n": n,
+                           "check": f"IDP backward time K_fwd={_TARGET_K}/{_BASE_K}",
+                           "ratio": idp["backward_ms"] / base["backward_ms"], "target": _TARGET_BACKWARD})
+            checks.append({"family": family, "n": n,
+                           "check": f"IDP peak memory K_fwd={_TARGET_K}/{_BASE_K}",
+                           "ratio": idp["peak_mb"] / base["peak_mb"], "target": _TARGET_BACKWARD})
+    for c in checks:
+        c["met"] = c["ratio"] <= c["target"]
+    return checks
+
+
+def main(argv: list[str] | None = None) -> int:
+    cfg, json_path = _parse_args(argv)
+    device = resolve_device(cfg.device)
+    if cfg.threads > 0:
+        torch.set_num_threads(cfg.threads)
+    rows = []
+    for family in cfg.families:
+        for n in cfg.bins:
+            for k in cfg.ks:
+                for name in (family, "id-" + family):
+                    row = _measure(cfg, name, n, k, device)
+                    rows.append(row)
+                    print(f"# {name} n={n} k={k}: {row['step_ms']:.0f} ms, {row['peak_mb']:.1f} MB",
+                          file=sys.stderr, flush=True)
+    print(f"device {device}, batch {cfg.batch_size}, threads {torch.get_num_threads()}, "
+          f"torch {torch.__version__}")
+    _print_table(rows)
+    checks = _targets(rows)
+    for c in checks:
+        print(f"{c['family']:<9} n={c['n']:<3} {c['check']:<38} {c['ratio']:6.3f} "
+              f"(target <= {c['target']}) {'met' if c['met'] else 'NOT met'}")
+    if json_path:
+        with open(json_path, "w") as fh:
+            json.dump({"config": to_dict(cfg), "device": str(device), "git_commit": git_commit(),
+                       "torch": torch.__version__, "threads": torch.get_num_threads(),
+                       "rows": rows, "targets": checks}, fh, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
