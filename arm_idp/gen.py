@@ -24,6 +24,7 @@ caches, and the parent writes results in index order.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import multiprocessing
 import os
 import shlex
@@ -238,6 +239,23 @@ def format_summary(stats: GenStats, out: str | os.PathLike, cfg: GenConfig) -> s
 
 # --- command line -----------------------------------------------------------------------------
 
+@contextlib.contextmanager
+def _sigterm_as_interrupt() -> Iterator[None]:
+    """Treats SIGTERM (timeout, schedulers, kill) like Ctrl-C, so it also leaves no partial file."""
+    def handler(signum, frame):
+        raise KeyboardInterrupt
+
+    try:
+        previous = signal.signal(signal.SIGTERM, handler)
+    except ValueError:  # not the main thread: leave signals alone
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 class _Parser(argparse.ArgumentParser):
     """argparse that reports bad input in exactly one line (no usage block), exit status 2."""
 
@@ -338,7 +356,8 @@ def _merge_main(argv: list[str], command_line: str) -> int:
     _check_out(parser, args.out, args.force)
     t0 = time.perf_counter()
     try:
-        dataset.merge(args.out, args.shards, force=args.force, command_line=command_line)
+        with _sigterm_as_interrupt():
+            dataset.merge(args.out, args.shards, force=args.force, command_line=command_line)
     except dataset.DatasetError as err:
         parser.error(str(err))
     except KeyboardInterrupt:
@@ -365,8 +384,9 @@ def main(argv: list[str] | None = None) -> int:
     sizes = {s: getattr(args, s) for s in _SPLITS}
     workers = args.workers or _default_workers()
     try:
-        stats = generate(cfg, sizes, args.out, workers=workers, shard=args.shard, force=args.force,
-                         command_line=command_line, progress=not args.no_progress)
+        with _sigterm_as_interrupt():
+            stats = generate(cfg, sizes, args.out, workers=workers, shard=args.shard, force=args.force,
+                             command_line=command_line, progress=not args.no_progress)
     except KeyboardInterrupt:
         print("interrupted: no file written", file=sys.stderr)
         return 130

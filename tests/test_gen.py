@@ -145,10 +145,12 @@ def test_interrupt_leaves_no_file(tmp_path, monkeypatch, capsys):
     assert os.listdir(out) == []  # no final file and no temporary file
 
 
-def test_ctrl_c_during_a_pool_run_leaves_no_file(tmp_path, capsys):
-    # a real SIGINT to this process while 2 spawned workers are busy (what Ctrl-C does)
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_signal_during_a_pool_run_leaves_no_file(signum, tmp_path, capsys):
+    # a real signal to this process while 2 spawned workers are busy: SIGINT is what Ctrl-C
+    # sends, SIGTERM what timeout and batch schedulers send
     out = tmp_path / "out"
-    timer = threading.Timer(2.5, os.kill, (os.getpid(), signal.SIGINT))
+    timer = threading.Timer(2.5, os.kill, (os.getpid(), signum))
     timer.start()
     try:
         code = gen.main(["--train", "2000", "--val", "0", "--test", "0", "--bins", "4", "8", "--no-progress",
