@@ -1,0 +1,172 @@
+"""Scene sampler (SPEC §2), convex decomposition, MJCF export, padding round-trip."""
+from __future__ import annotations
+
+import math
+
+import mujoco
+import numpy as np
+import pytest
+
+from arm_idp import scene as scene_mod
+from arm_idp.config import from_dict, to_dict
+from arm_idp.scene import (ARM, SHAPES, Scene, SceneConfig, forward_kinematics, sample_scene)
+
+_SEEDS = range(300)
+
+
+@pytest.fixture(scope="module")
+def scenes() -> list[Scene]:
+    return [sample_scene(seed) for seed in _SEEDS]
+
+
+def _area(poly: np.ndarray) -> float:
+    x, y = poly[:, 0], poly[:, 1]
+    return 0.5 * float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
+
+
+def _origin_distance(poly: np.ndarray) -> float:
+    """Distance from the base (origin) to the closed polygon's edges (the polygon excludes it)."""
+    a, b = poly, np.roll(poly, -1, axis=0)
+    ab = b - a
+    t = np.clip(np.sum(-a * ab, 1) / np.sum(ab * ab, 1), 0, 1)
+    return float(np.linalg.norm(a + t[:, None] * ab, axis=1).min())
+
+
+def test_same_seed_same_scene_and_rng_equivalence():
+    for seed in (0, 1, 17):
+        a, b = sample_scene(seed), sample_scene(np.random.default_rng(seed))
+        assert len(a.obstacles) == len(b.obstacles)
+        for p, q in zip(a.obstacles, b.obstacles):
+            np.testing.assert_array_equal(p, q)
+        assert a.to_mjcf() == b.to_mjcf()
+    assert sample_scene(3).to_mjcf() != sample_scene(4).to_mjcf()
+
+
+def test_rng_is_advanced_in_place():
+    rng = np.random.default_rng(0)
+    first, second = sample_scene(rng), sample_scene(rng)
+    assert first.to_mjcf() != second.to_mjcf() or not first.obstacles
+
+
+def test_count_is_uniform_over_0_to_5(scenes):
+    counts = np.bincount([len(s.obstacles) for s in scenes], minlength=7)
+    assert counts[6] == 0
+    expected = len(scenes) / 6
+    assert np.all(np.abs(counts[:6] - expected) < 0.4 * expected), counts
+
+
+def test_vertex_counts_and_clear_disc(scenes):
+    cfg = SceneConfig()
+    seen = set()
+    for s in scenes:
+        for poly in s.obstacles:
+            seen.add(len(poly))
+            assert cfg.n_vertices[0] <= len(poly) <= cfg.n_vertices[1]
+            assert np.linalg.norm(poly, axis=1).min() >= cfg.clear_radius - 1e-6
+            assert _origin_distance(poly) >= cfg.clear_radius - 1e-6
+    assert seen == set(range(cfg.n_vertices[0], cfg.n_vertices[1] + 1))
+
+
+def test_slots_are_spread_in_angle_and_radius(scenes):
+    cfg = SceneConfig()
+    for s in scenes:
+        if len(s.obstacles) < 2:
+            continue
+        centres = np.array([p.mean(0) for p in s.obstacles])
+        angles = np.sort(np.arctan2(centres[:, 1], centres[:, 0]))
+        # vertex mean is near the slot centre; slot gaps are >= 2*pi*3/23 (~47 deg)
+        gaps = np.diff(np.concatenate([angles, [angles[0] + 2 * math.pi]]))
+        assert gaps.min() > 0.2
+        far = max(np.linalg.norm(p, axis=1).max() for p in s.obstacles)
+        assert far <= cfg.slot_radii[1] + (cfg.slot_radii[1] - cfg.clear_radius) + 1e-6
+
+
+def test_fan_pieces_tile_each_polygon(scenes):
+    for s in scenes[:80]:
+        for poly, pieces in zip(s.obstacles, s.convex_pieces()):
+            assert _area(poly) > 0  # counter-clockwise
+            areas = [_area(t) for t in pieces]
+            assert min(areas) > 0, "a fan triangle is inverted: fan centre outside the kernel"
+            assert sum(areas) == pytest.approx(_area(poly), rel=1e-9)
+            assert len(pieces) == len(poly)
+
+
+def test_to_mjcf_is_self_contained_and_matches_pieces(scenes):
+    for s in scenes[:40]:
+        xml = s.to_mjcf()
+        assert "<include" not in xml and "file=" not in xml
+        model = mujoco.MjModel.from_xml_string(xml)  # plain mujoco, no package code
+        data = mujoco.MjData(model)
+        mujoco.mj_kinematics(model, data)
+        pieces = s.convex_pieces()
+        assert model.nbody == 3 + len(pieces)
+        for i, tris in enumerate(pieces):
+            assert model.body(f"obstacle{i}").id > 0
+            for j, tri in enumerate(tris):
+                g = model.geom(f"obstacle{i}_part{j}")
+                mesh = g.dataid[0]
+                verts = model.mesh_vert[model.mesh_vertadr[mesh]:][:model.mesh_vertnum[mesh]]
+                world = verts @ data.geom_xmat[g.id].reshape(3, 3).T + data.geom_xpos[g.id]
+                np.testing.assert_allclose(world[:3, :2], tri, atol=1e-6)
+                np.testing.assert_allclose(world[:, 2], [-0.05] * 3 + [0.05] * 3, atol=1e-6)
+
+
+def test_padded_round_trip_is_exact(scenes):
+    for s in scenes[:60]:
+        padded, n = s.padded()
+        assert padded.shape == (5, 7, 2) and padded.dtype == np.float32
+        assert np.isnan(padded[n:]).all()
+        back = Scene.from_padded(padded, n)
+        assert back.to_mjcf() == s.to_mjcf()
+
+
+def test_padded_rejects_overflow():
+    poly = np.array([[0.5, 0.0], [0.6, 0.0], [0.6, 0.1], [0.5, 0.1]])
+    with pytest.raises(ValueError, match="max_obstacles"):
+        Scene([poly] * 6).padded()
+
+
+def test_config_validation_and_json_round_trip():
+    with pytest.raises(ValueError, match="star"):
+        SceneConfig(shape="blob")
+    with pytest.raises(ValueError, match="max_obstacles"):
+        SceneConfig(max_obstacles=6)
+    with pytest.raises(ValueError, match="slot_radii"):
+        SceneConfig(slot_radii=(0.3, 1.0))
+    cfg = SceneConfig(max_obstacles=3)
+    assert from_dict(SceneConfig, to_dict(cfg)) == cfg
+    with pytest.raises(TypeError):
+        from_dict(SceneConfig, {**to_dict(cfg), "bogus": 1})
+
+
+def test_config_numbers_drive_the_sampler():
+    cfg = SceneConfig(max_obstacles=2, n_vertices=(4, 4), clear_radius=0.45)
+    scenes = [sample_scene(seed, cfg) for seed in range(60)]
+    assert max(len(s.obstacles) for s in scenes) == 2
+    for s in scenes:
+        assert all(len(p) == 4 for p in s.obstacles)
+        assert all(np.linalg.norm(p, axis=1).min() >= 0.45 - 1e-6 for p in s.obstacles)
+
+
+def test_new_shape_plugs_in_through_the_registry(monkeypatch):
+    def square(rng, centre, size, cfg):
+        half = 0.5 * size * rng.uniform(0.5, 1.0)
+        return centre + half * np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) / math.sqrt(2)
+
+    monkeypatch.setitem(SHAPES, "square", square)
+    s = sample_scene(5, SceneConfig(shape="square"))
+    assert s.obstacles and all(len(p) == 4 for p in s.obstacles)
+    mujoco.MjModel.from_xml_string(s.to_mjcf())
+
+
+def test_forward_kinematics_matches_mujoco():
+    model = mujoco.MjModel.from_xml_path(str(scene_mod.ARM_XML))
+    data = mujoco.MjData(model)
+    q = np.random.default_rng(1).uniform(-4, 4, (20, 2))
+    elbow, tip = forward_kinematics(q)
+    for k in range(len(q)):
+        data.qpos[:] = q[k]
+        mujoco.mj_kinematics(model, data)
+        np.testing.assert_allclose(data.xpos[model.body("link2").id][:2], elbow[k], atol=1e-12)
+        np.testing.assert_allclose(data.site("tip").xpos[:2], tip[k], atol=1e-12)
+    assert np.linalg.norm(tip, axis=1).max() <= sum(ARM.link_lengths) + 1e-12
