@@ -1,0 +1,147 @@
+"""Workspace image (SPEC §5): pixel convention, MuJoCo segmentation vs analytic raster, fallback."""
+from __future__ import annotations
+
+import warnings
+
+import mujoco
+import numpy as np
+import pytest
+
+from arm_idp import render as render_mod
+from arm_idp.render import METHODS, WorkspaceRenderer, pixel_centers, raster_workspace
+from arm_idp.scene import ARM_GROUP, OBSTACLE_GROUP, Scene, sample_scene
+
+_IOU_MIN = 0.99
+
+
+def _gl_available() -> bool:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        renderer = WorkspaceRenderer(8)
+    ok = renderer.method == METHODS[0]
+    renderer.close()
+    return ok
+
+
+GL = _gl_available()
+needs_gl = pytest.mark.skipif(not GL, reason="no OpenGL context (EGL/OSMesa) on this machine")
+
+
+@pytest.fixture(scope="module")
+def renderer():
+    r = WorkspaceRenderer(96)
+    yield r
+    r.close()
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> float:
+    union = np.logical_or(a, b).sum()
+    return 1.0 if union == 0 else float(np.logical_and(a, b).sum() / union)
+
+
+def _box(x0, x1, y0, y1) -> np.ndarray:
+    return np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]], dtype=np.float64)
+
+
+def _expected_box_mask(size, x0, x1, y0, y1) -> np.ndarray:
+    xs, ys = pixel_centers(size)
+    cols = (xs >= x0) & (xs <= x1)
+    rows = (ys >= y0) & (ys <= y1)
+    return (rows[:, None] & cols[None, :]).astype(np.uint8)
+
+
+def test_pixel_centres_follow_the_spec():
+    xs, ys = pixel_centers(96)
+    assert xs[0] == pytest.approx(-1 + 1 / 96) and xs[-1] == pytest.approx(1 - 1 / 96)
+    assert ys[0] == pytest.approx(1 - 1 / 96) and ys[-1] == pytest.approx(-1 + 1 / 96)  # row 0 = +y
+
+
+def test_raster_orientation_row0_is_plus_y_col0_is_minus_x():
+    # a box in the top-left quadrant (x < 0, y > 0) lands in the top-left of the image
+    box = (-0.9, -0.61, 0.52, 0.83)  # edges off the pixel-centre lattice
+    mask = raster_workspace(Scene([_box(*box)]), 96)
+    np.testing.assert_array_equal(mask, _expected_box_mask(96, *box))
+    rows, cols = np.nonzero(mask)
+    assert rows.max() < 48 and cols.max() < 48
+    assert mask.dtype == np.uint8 and mask.shape == (96, 96)
+
+
+def test_raster_of_a_star_covers_its_area():
+    def tri_area(t):
+        (x0, y0), (x1, y1), (x2, y2) = t
+        return 0.5 * abs((x1 - x0) * (y2 - y0) - (x2 - x0) * (y1 - y0))
+
+    checked = 0
+    for seed in range(20):
+        scene = sample_scene(seed)
+        if not scene.obstacles or any(np.abs(p).max() > 1 for p in scene.obstacles):
+            continue  # part of the scene is outside the image
+        area = sum(tri_area(t) for p in scene.convex_pieces() for t in p)
+        mask = raster_workspace(scene, 192)
+        assert mask.sum() * (2 / 192) ** 2 == pytest.approx(area, rel=0.05)
+        checked += 1
+    assert checked >= 2
+
+
+def test_raster_size_parameter():
+    assert raster_workspace(sample_scene(1), 8).shape == (8, 8)
+
+
+@needs_gl
+def test_mujoco_image_is_pixel_aligned(renderer):
+    box = (0.213, 0.577, -0.41, -0.052)
+    scene = Scene([_box(*box)])
+    np.testing.assert_array_equal(renderer.render(scene), _expected_box_mask(96, *box))
+    model = mujoco.MjModel.from_xml_string(scene.to_mjcf())
+    np.testing.assert_array_equal(renderer.render_model(model), _expected_box_mask(96, *box))
+
+
+@needs_gl
+def test_mujoco_segmentation_matches_raster(renderer):
+    ious = []
+    for seed in range(40):
+        scene = sample_scene(seed)
+        image = renderer.render(scene)
+        assert image.dtype == np.uint8 and image.shape == (96, 96) and set(np.unique(image)) <= {0, 1}
+        ious.append(_iou(image, raster_workspace(scene, 96)))
+    assert min(ious) >= _IOU_MIN, f"min IoU {min(ious):.4f}"
+
+
+@needs_gl
+def test_template_render_equals_stored_mjcf_render(renderer):
+    """The fast path (template with re-uploaded meshes) draws what the stored MJCF string draws."""
+    for seed in range(8):
+        scene = sample_scene(seed)
+        model = mujoco.MjModel.from_xml_string(scene.to_mjcf())
+        direct = renderer.render_model(model)
+        assert np.sum(renderer.render(scene) != direct) <= 2
+    # the template must forget the previous scene's pieces
+    assert not renderer.render(Scene([])).any()
+
+
+@needs_gl
+def test_arm_is_hidden_and_obstacles_shown(renderer):
+    assert renderer._opt.geomgroup[ARM_GROUP] == 0 and renderer._opt.geomgroup[OBSTACLE_GROUP] == 1
+    # the home pose puts link 1 and link 2 along +x, inside the image: still an empty mask
+    assert not renderer.render_model(mujoco.MjModel.from_xml_string(Scene([]).to_mjcf())).any()
+    assert renderer.method == "mujoco-segmentation"
+
+
+def test_falls_back_to_raster_without_gl(monkeypatch):
+    def no_gl(*args, **kwargs):
+        raise RuntimeError("no display")
+
+    monkeypatch.setattr(render_mod.mujoco, "GLContext", no_gl)
+    with pytest.warns(RuntimeWarning, match="analytic raster"):
+        renderer = WorkspaceRenderer(32)
+    assert renderer.method == "analytic-raster"
+    scene = sample_scene(4)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # warned once, at construction, not per image
+        image = renderer.render(scene)
+    np.testing.assert_array_equal(image, raster_workspace(scene, 32))
+
+
+def test_bad_size():
+    with pytest.raises(ValueError, match="size"):
+        WorkspaceRenderer(0)
