@@ -5,15 +5,15 @@ so every step moves one joint by ±Δ (the 0/2π seam is crossed the short way),
 interpolation that is executed on the scene's stored MJCF, either kinematically (set `qpos`, run
 kinematics and collision) or dynamically (drive the position actuators with `mj_step`).
 
-Contacts and clearance come from MuJoCo's own collision pipeline: the arm geoms get a contact gap
-(and, on MuJoCo 3, an equal margin) of `MotionConfig.clearance_max`, so every arm-obstacle pair closer
-than that is reported in `data.contact` with its signed distance but excluded from the constraint
-solver (the dynamics are unchanged). A contact is a pair with distance < 0; the clearance is the smallest distance seen,
-capped at `clearance_max`. `tests/test_motion.py` cross-checks it against `mj_geomDistance`.
+Contacts are MuJoCo's own: the arm-obstacle pairs in `data.contact` (what the simulator pushes
+against), checked at every sample (kinematic) or every physics step (dynamic). Clearance is the
+smallest `mj_geomDistance` between an arm geom (link1, link2) and an obstacle geom
+(obstacle{i}_part{j}) at each recorded sample, capped at `MotionConfig.clearance_max`; negative
+while penetrating. (Contact distances with a geom gap would be cheaper but are up to ~1 mm off in
+the margin region; `tests/test_motion.py` checks the clearance against the exact planar distance.)
 """
 from __future__ import annotations
 
-import functools
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,12 +30,9 @@ _OBSTACLE_PREFIX = "obstacle"
 _TIP_SITE = "tip"
 _CAMERA = "top"
 _VIDEO_SUFFIXES = (".mp4", ".gif")
+_X264_PRESET = "veryfast"  # ~2x the encode speed of the default "medium" for flat synthetic frames
 _MS_PER_S = 1000.0
 _TWO_PI = 2.0 * np.pi
-_GAP_PROBE_XML = """<mujoco><worldbody>
-  <body name="a"><freejoint/><geom name="a" size="0.1" margin="0" gap="0.1"/></body>
-  <geom name="b" pos="0.25 0 0" size="0.1"/>
-</worldbody></mujoco>"""
 
 
 @dataclass(frozen=True)
@@ -46,7 +43,7 @@ class MotionConfig:
     goal_tol: float = field(default=0.05, metadata={
         "help": "rad; reached = every joint within this of the goal cell centre at the end"})
     clearance_max: float = field(default=0.25, metadata={
-        "help": "m; clearance is measured up to this distance (arm geom margin = gap)"})
+        "help": "m; clearance is measured up to this distance (mj_geomDistance distmax)"})
     attempt_blocked: bool = field(default=True, metadata={
         "help": "execute a policy's final move into an occupied cell, so the video shows it"})
     step_time: float = field(default=0.25, metadata={
@@ -79,7 +76,7 @@ class RenderConfig:
     hold_frames: int = field(default=15, metadata={"help": "copies of the last frame at the end"})
     trace_height: float = field(default=0.06, metadata={
         "help": "m; z of the end-effector trace, above the obstacle prisms"})
-    trace_width: float = field(default=0.006, metadata={"help": "m; trace radius"})
+    trace_width: float = field(default=0.005, metadata={"help": "m; trace line width"})
 
     def __post_init__(self) -> None:
         if self.size < 16 or self.size % 2:
@@ -242,16 +239,10 @@ def plan_path(actions: np.ndarray, occupancy: np.ndarray, start: np.ndarray,
 def load_model(mjcf: str, config: MotionConfig = MotionConfig()) -> mujoco.MjModel:
     """Compiles a scene MJCF and prepares it for execution (run-time changes, in this copy only).
 
-    Sets the arm geoms' margin = gap = clearance_max (distances reported, no extra constraint
-    forces), drops actuator control limits (references are unwrapped angles beyond [0, 2π)), and
-    applies config.kp / config.kv to the position actuators when given.
+    Drops actuator control limits (references are unwrapped angles beyond [0, 2π)) and applies
+    config.kp / config.kv to the position actuators when given.
     """
     model = mujoco.MjModel.from_xml_string(mjcf)
-    arm = [model.geom(name).id for name in _ARM_GEOMS]
-    if _gap_extends_margin():  # MuJoCo 4: detection at margin + gap, forces only within margin
-        model.geom_margin[arm], model.geom_gap[arm] = 0.0, config.clearance_max
-    else:  # MuJoCo 3: detection at margin, forces only within margin - gap
-        model.geom_margin[arm], model.geom_gap[arm] = config.clearance_max, config.clearance_max
     for name in _JOINTS:
         act = model.actuator(name).id
         model.actuator_ctrllimited[act] = 0
@@ -263,19 +254,6 @@ def load_model(mjcf: str, config: MotionConfig = MotionConfig()) -> mujoco.MjMod
     return model
 
 
-@functools.lru_cache(maxsize=None)
-def _gap_extends_margin() -> bool:
-    """Whether this MuJoCo reports contacts out to margin + gap (4.x) rather than margin (3.x).
-
-    Probed once on two spheres 0.05 m apart with margin 0 and gap 0.1: the 4.x meaning reports the
-    pair as an inactive contact, the 3.x meaning reports nothing.
-    """
-    model = mujoco.MjModel.from_xml_string(_GAP_PROBE_XML)
-    data = mujoco.MjData(model)
-    mujoco.mj_forward(model, data)
-    return data.ncon == 1 and data.nefc == 0
-
-
 def actuator_gains(model: mujoco.MjModel) -> dict[str, float]:
     """Returns kp, kv of actuator joint1 and the damping of joint joint1 as the model has them."""
     act = model.actuator(_JOINTS[0]).id
@@ -284,27 +262,32 @@ def actuator_gains(model: mujoco.MjModel) -> dict[str, float]:
 
 
 class _Probe:
-    """Reads arm-obstacle contacts and clearance out of data.contact, vectorised."""
+    """Arm-obstacle contacts (from data.contact, vectorised) and clearance (mj_geomDistance)."""
 
     def __init__(self, model: mujoco.MjModel, clearance_max: float):
+        self.model, self.clearance_max = model, clearance_max
+        self.arm = [model.geom(name).id for name in _ARM_GEOMS]
+        self.obstacles = [g for g in range(model.ngeom)
+                          if model.geom(g).name.startswith(_OBSTACLE_PREFIX)]
         self.is_arm = np.zeros(model.ngeom, dtype=bool)
         self.is_obstacle = np.zeros(model.ngeom, dtype=bool)
-        self.is_arm[[model.geom(name).id for name in _ARM_GEOMS]] = True
-        names = [model.geom(g).name for g in range(model.ngeom)]
-        self.is_obstacle[[g for g, n in enumerate(names) if n.startswith(_OBSTACLE_PREFIX)]] = True
-        self.clearance_max = clearance_max
+        self.is_arm[self.arm] = True
+        self.is_obstacle[self.obstacles] = True
 
-    def __call__(self, data: mujoco.MjData) -> tuple[int, float]:
-        """Returns (pairs with distance < 0, smallest distance capped at clearance_max)."""
+    def contacts(self, data: mujoco.MjData) -> int:
+        """Arm-obstacle contact pairs with distance < 0 in data.contact (after collision)."""
         if data.ncon == 0:
-            return 0, self.clearance_max
+            return 0
         geom = data.contact.geom  # (ncon, 2)
         pair = (self.is_arm[geom[:, 0]] & self.is_obstacle[geom[:, 1]]) | (
             self.is_arm[geom[:, 1]] & self.is_obstacle[geom[:, 0]])
-        dist = data.contact.dist[pair]
-        if dist.size == 0:
-            return 0, self.clearance_max
-        return int((dist < 0).sum()), float(min(dist.min(), self.clearance_max))
+        return int((data.contact.dist[pair] < 0).sum())
+
+    def clearance(self, data: mujoco.MjData) -> float:
+        """Smallest arm-obstacle signed distance (m), capped at clearance_max (after kinematics)."""
+        return min([self.clearance_max] + [
+            mujoco.mj_geomDistance(self.model, data, a, b, self.clearance_max, None)
+            for a in self.arm for b in self.obstacles])
 
 
 def _addresses(model: mujoco.MjModel) -> tuple[list[int], list[int], list[int]]:
@@ -319,7 +302,7 @@ def execute_kinematic(model: mujoco.MjModel, q_path: np.ndarray, goal_q: np.ndar
     """Sets qpos to every sample of q_path and runs kinematics + collision (mj_fwdPosition).
 
     Args:
-        model: from `load_model` (margin and gap set).
+        model: from `load_model`.
         q_path: (T, 2) float64 rad dense joint path.
         goal_q: (2,) float64 rad goal centre in q_path's unwrapped frame.
     """
@@ -330,7 +313,7 @@ def execute_kinematic(model: mujoco.MjModel, q_path: np.ndarray, goal_q: np.ndar
     for k, q in enumerate(q_path):
         data.qpos[qpos] = q
         mujoco.mj_fwdPosition(model, data)
-        contacts[k], clearance[k] = probe(data)
+        contacts[k], clearance[k] = probe.contacts(data), probe.clearance(data)
         tip[k] = data.site_xpos[site]
     return Execution("kinematic", np.array(q_path, float), np.array(q_path, float), tip, contacts,
                      clearance, int((contacts > 0).sum()), np.asarray(goal_q, float), config.goal_tol,
@@ -401,17 +384,18 @@ def execute_dynamic(model: mujoco.MjModel, waypoints: np.ndarray, goal_q: np.nda
     q, contacts, tip = np.zeros((n, 2)), np.zeros(n, int), np.zeros((n, 3))
     clearance = np.full(n, config.clearance_max)
     q[0], tip[0] = data.qpos[qpos], data.site_xpos[site]
-    contacts[0], clearance[0] = probe(data)
+    contacts[0], clearance[0] = probe.contacts(data), probe.clearance(data)
     contact_steps = int(contacts[0] > 0)
     for k in range(1, len(q_ref)):
         data.ctrl[act] = ctrl[k]
         mujoco.mj_step(model, data)  # data.contact now describes the state this step started at
-        c, d = probe(data)
+        c = probe.contacts(data)
         contact_steps += c > 0
         r = (k + inner - 1) // inner  # the sample this physics step ends in
-        contacts[r], clearance[r] = max(contacts[r], c), min(clearance[r], d)
+        contacts[r] = max(contacts[r], c)
         if k % inner == 0:
-            q[r], tip[r] = data.qpos[qpos], data.site_xpos[site]
+            mujoco.mj_kinematics(model, data)  # geom poses of the new state, for the distances
+            q[r], tip[r], clearance[r] = data.qpos[qpos], data.site_xpos[site], probe.clearance(data)
     return Execution("dynamic", q, q_ref[::inner], tip, contacts, clearance, int(contact_steps),
                      np.asarray(goal_q, float), config.goal_tol, actuator_gains(model))
 
@@ -591,6 +575,7 @@ _ARM_RGBA, _CONTACT_RGBA = (0.95, 0.6, 0.15, 1.0), (0.9, 0.1, 0.1, 1.0)
 _GHOST_RGBA, _TRACE_RGBA = (0.2, 0.8, 0.3, 0.45), (0.2, 0.55, 1.0, 1.0)
 _FLOOR_RGBA, _FLOOR_HALF = (0.94, 0.94, 0.91, 1.0), (1.0, 1.0, 0.001)  # visual backdrop, z = -depth
 _HEADLIGHT = {"ambient": 0.45, "diffuse": 0.6}  # brighter than MuJoCo's 0.1 / 0.4 for flat top views
+_VIEW_METRES = 2.0  # camera `top` shows [-1, 1]² (SPEC §5): metres across the view
 _MAX_TRACE = 200      # segments drawn; longer traces are subsampled to keep frames fast
 _DOT_FRACTION = 60    # dot radius = size / this
 _TEXT_XY, _TEXT_RGB = (6, 4), (20, 20, 20)
@@ -615,7 +600,6 @@ def draw_cspace(occupancy: np.ndarray, cells: np.ndarray, size: int, *, goal: tu
     grid[cells[:, 0], cells[:, 1]] = _PATH
     marks = [(tuple(cells[0]), _START), (goal, _GOAL)]
     marks += [(blocked, _BLOCKED)] if blocked is not None else []
-    marks += [(tuple(current), _CURRENT)] if current is not None else []
     for cell, colour in marks:
         grid[cell[0] % n, cell[1] % n] = colour
     index = np.arange(size) * n // size  # (size,) cell of each pixel row / column
@@ -623,12 +607,32 @@ def draw_cspace(occupancy: np.ndarray, cells: np.ndarray, size: int, *, goal: tu
     edge = np.diff(index, prepend=-1) > 0  # first pixel of each cell
     panel[edge, :] = _GRID
     panel[:, edge] = _GRID
+    if current is not None:
+        _paint_cell(panel, current, n)
     if q is not None:
-        r, c = (np.mod(q, _TWO_PI) / _TWO_PI * size)
-        radius = max(1.0, size / _DOT_FRACTION)
-        yy, xx = np.ogrid[:size, :size]
-        panel[(yy - r) ** 2 + (xx - c) ** 2 <= radius ** 2] = _DOT
+        _paint_dot(panel, q)
     return panel
+
+
+def _paint_cell(panel: np.ndarray, cell: np.ndarray, n: int, colour=_CURRENT) -> None:
+    """Fills one cell of a panel in place, leaving its grid lines."""
+    index = np.arange(panel.shape[0]) * n // panel.shape[0]
+    inner = np.diff(index, prepend=-1) == 0
+    rows = np.flatnonzero((index == cell[0] % n) & inner)
+    cols = np.flatnonzero((index == cell[1] % n) & inner)
+    panel[rows[:, None], cols[None, :]] = colour
+
+
+def _paint_dot(panel: np.ndarray, q: np.ndarray) -> None:
+    """Draws configuration q (mod 2π; row = θ1, column = θ2) as a dot, in place."""
+    size = panel.shape[0]
+    r, c = np.mod(q, _TWO_PI) / _TWO_PI * size
+    radius = max(1.0, size / _DOT_FRACTION)
+    rows = np.arange(max(0, int(r - radius)), min(size, int(r + radius) + 2))
+    cols = np.arange(max(0, int(c - radius)), min(size, int(c + radius) + 2))
+    disc = (rows[:, None] - r) ** 2 + (cols[None, :] - c) ** 2 <= radius ** 2
+    block = panel[rows[:, None], cols[None, :]]
+    panel[rows[:, None], cols[None, :]] = np.where(disc[..., None], _DOT, block)
 
 
 def _add_geom(scene: mujoco.MjvScene, kind: int, rgba: tuple[float, ...], size=np.zeros(3),
@@ -644,11 +648,11 @@ def _add_geom(scene: mujoco.MjvScene, kind: int, rgba: tuple[float, ...], size=n
 
 
 def _add_segment(scene: mujoco.MjvScene, a: np.ndarray, b: np.ndarray, width: float,
-                 rgba: tuple[float, ...]) -> None:
-    geom = _add_geom(scene, mujoco.mjtGeom.mjGEOM_CAPSULE, rgba)
+                 rgba: tuple[float, ...], kind: int = mujoco.mjtGeom.mjGEOM_CAPSULE) -> None:
+    """A connector from a to b: a capsule of radius `width` m, or a line of `width` px."""
+    geom = _add_geom(scene, kind, rgba)
     if geom is not None:
-        mujoco.mjv_connector(geom, mujoco.mjtGeom.mjGEOM_CAPSULE, width, np.asarray(a, float),
-                             np.asarray(b, float))
+        mujoco.mjv_connector(geom, kind, width, np.asarray(a, float), np.asarray(b, float))
 
 
 class FrameRenderer:
@@ -692,7 +696,9 @@ class FrameRenderer:
         cfg, bins = self.config, occupancy.shape[0]
         up = np.array([0.0, 0.0, cfg.trace_height])
         ghost = [p - 0.5 * up for p in self._pose(execution.goal_q)]  # below the arm, no z-fighting
+        trace_px = max(1.0, cfg.trace_width * cfg.size / _VIEW_METRES)
         cells = plan.executed_cells(True)
+        base = draw_cspace(occupancy, cells, cfg.size, goal=plan.goal, blocked=plan.blocked_cell)
         frame = None
         for k, q in enumerate(execution.q):
             self.model.geom_rgba[self.arm] = _CONTACT_RGBA if execution.contacts[k] else _ARM_RGBA
@@ -709,12 +715,13 @@ class FrameRenderer:
             stride = max(1, k // _MAX_TRACE)
             trace = execution.tip[: k + 1 : stride]
             trace = np.concatenate([trace, execution.tip[k : k + 1]]) if k % stride else trace
-            for a, b in zip(trace[:-1], trace[1:]):
-                _add_segment(scene, a + up, b + up, cfg.trace_width, _TRACE_RGBA)
+            for a, b in zip(trace[:-1], trace[1:]):  # lines: ~10x cheaper than capsules on llvmpipe
+                _add_segment(scene, a + up, b + up, trace_px, _TRACE_RGBA, mujoco.mjtGeom.mjGEOM_LINE)
             view = self.renderer.render()
             current = np.floor(np.mod(q, _TWO_PI) / (_TWO_PI / bins)).astype(int)
-            panel = draw_cspace(occupancy, cells, cfg.size, goal=plan.goal,
-                                blocked=plan.blocked_cell, current=current, q=q)
+            panel = base.copy()  # = draw_cspace(..., current=current, q=q), without redrawing
+            _paint_cell(panel, current, bins)
+            _paint_dot(panel, q)
             hits = int((execution.contacts[: k + 1] > 0).sum())
             text = f"{caption}  {k + 1}/{len(execution.q)}  samples in contact {hits}"
             frame = _caption(np.concatenate([view, panel], axis=1), text.strip())
@@ -750,7 +757,8 @@ def write_video(path: str | Path, frames: Iterable[np.ndarray], fps: int) -> int
     path.parent.mkdir(parents=True, exist_ok=True)
     if suffix == ".mp4":  # macro_block_size=1 keeps the exact size (even sizes suit yuv420p)
         writer = imageio.get_writer(path, fps=fps, codec="libx264", macro_block_size=1,
-                                    pixelformat="yuv420p", ffmpeg_log_level="error")
+                                    pixelformat="yuv420p", ffmpeg_log_level="error",
+                                    output_params=["-preset", _X264_PRESET])
     else:
         writer = imageio.get_writer(path, mode="I", duration=_MS_PER_S / fps, loop=0)
     count = 0

@@ -158,45 +158,65 @@ def _straight_cells(n, i0, i1, j):
     return np.array([(i % n, j) for i in range(i0, i1 + 1)])
 
 
-def test_kinematic_counts_contacts_and_clearance_matches_geom_distance():
+def _planar_clearance(q: np.ndarray, triangle=_TRIANGLE, radius: float = 0.01) -> float:
+    """Exact distance (m) between the arm's capsules and a prism through z = 0 whose section is a
+    triangle, for configurations where no link crosses the triangle (independent of MuJoCo)."""
+    elbow = 0.42 * np.array([np.cos(q[0]), np.sin(q[0])])
+    tip = elbow + 0.42 * np.array([np.cos(q[0] + q[1]), np.sin(q[0] + q[1])])
+    tri = np.asarray(triangle)
+
+    def point_segment(p, a, b):
+        t = np.clip(np.dot(p - a, b - a) / np.dot(b - a, b - a), 0.0, 1.0)
+        return np.linalg.norm(p - a - t * (b - a))
+
+    return min(point_segment(p, c, e) for p, (c, e) in _pairs(elbow, tip, tri)) - radius
+
+
+def _pairs(elbow, tip, tri):
+    """(point, segment) pairs whose distances bound two planar segments' distance to a triangle."""
+    for a, b in ((np.zeros(2), elbow), (elbow, tip)):
+        for k in range(3):
+            edge = (tri[k], tri[k - 1])
+            yield a, edge
+            yield b, edge
+            yield tri[k], (a, b)
+
+
+def test_kinematic_counts_contacts_and_clearance_is_exact():
     n = 36
+    cap = motion.MotionConfig().clearance_max
     model = motion.load_model(_tiny_mjcf())
     # θ2 = 0 (straight arm): sweeping θ1 from 5° to 85° passes through the triangle at ~35°-45°
     wp = motion.unwrap_path(_straight_cells(n, 0, 8, 0), n)
     run = motion.execute_kinematic(model, motion.interpolate(wp, 8), wp[-1])
     assert run.contact_steps > 0 and not run.success and run.reached
     assert run.summary()["max_penetration"] > 0
+    assert np.all((run.contacts > 0) == (run.clearance < 0))
     # the reverse side of the arm's circle is clear
     wp_far = motion.unwrap_path(_straight_cells(n, 18, 26, 0), n)
     far = motion.execute_kinematic(model, motion.interpolate(wp_far, 8), wp_far[-1])
     assert far.success and far.contact_steps == 0
-    # clearance equals mj_geomDistance (capped at clearance_max)
-    data, cap = mujoco.MjData(model), motion.MotionConfig().clearance_max
-    arm = [model.geom("link1").id, model.geom("link2").id]
-    obstacle = model.geom("obstacle0_part0").id
-    for k, q in enumerate(run.q):
-        data.qpos[:] = q
-        mujoco.mj_fwdPosition(model, data)
-        d = min(mujoco.mj_geomDistance(model, data, a, obstacle, cap, None) for a in arm)
-        assert run.clearance[k] == pytest.approx(min(d, cap), abs=1e-5)
+    # bent arm passing near the triangle: clearance equals the exact planar distance (capped)
+    for j in (3, 33):
+        wp = motion.unwrap_path(_straight_cells(n, 0, 12, j), n)
+        near = motion.execute_kinematic(model, motion.interpolate(wp, 4), wp[-1])
+        checked = 0
+        for q, c in zip(near.q, near.clearance):
+            if c > 0:
+                assert c == pytest.approx(min(_planar_clearance(q), cap), abs=1e-4)
+                checked += c < cap
+        assert checked >= 5
 
 
-def test_clearance_gap_adds_no_contact_force():
-    """Gap contacts are reported but inactive: a motion near (not into) the obstacle tracks as in
-    free space."""
+def test_dynamic_records_clearance_of_the_current_state():
     n = 36
-    cells = _straight_cells(n, 20, 24, 0)
+    cells = _straight_cells(n, 6, 12, 3)  # bent arm moving away from the triangle
     wp = motion.unwrap_path(cells, n)
-    free = motion.execute_dynamic(motion.load_model(_tiny_mjcf([(5, 5), (5.1, 5), (5, 5.1)])), wp, wp[-1])
-    # obstacle 5 cm beyond the tip of the arm along θ1 ≈ 205°-245°
-    a = np.deg2rad(225)
-    tip = 0.84 + 0.01 + 0.05
-    near_tri = [(tip * np.cos(a - 0.1), tip * np.sin(a - 0.1)), (1.0 * np.cos(a), 1.0 * np.sin(a)),
-                (tip * np.cos(a + 0.1), tip * np.sin(a + 0.1))]
-    near = motion.execute_dynamic(motion.load_model(_tiny_mjcf(near_tri)), wp, wp[-1])
-    assert near.clearance.min() < motion.MotionConfig().clearance_max  # the gap saw it
-    assert near.contact_steps == 0
-    np.testing.assert_allclose(near.q, free.q, atol=1e-9)
+    run = motion.execute_dynamic(motion.load_model(_tiny_mjcf()), wp, wp[-1])
+    assert run.contact_steps == 0 and run.success
+    cap = motion.MotionConfig().clearance_max
+    for q, c in zip(run.q[::7], run.clearance[::7]):
+        assert c == pytest.approx(min(_planar_clearance(q), cap), abs=1e-4)
 
 
 def test_gains_set_at_run_time():
