@@ -72,7 +72,7 @@ def test_raster_of_a_star_covers_its_area():
         return 0.5 * abs((x1 - x0) * (y2 - y0) - (x2 - x0) * (y1 - y0))
 
     checked = 0
-    for seed in range(20):
+    for seed in range(60):
         scene = sample_scene(seed)
         if not scene.obstacles or any(np.abs(p).max() > 1 for p in scene.obstacles):
             continue  # part of the scene is outside the image
