@@ -188,7 +188,7 @@ class _Poses:
         self.t1 = (np.arange(m1) + 0.5) * (2 * math.pi / m1)
         self.t2 = (np.arange(m2) + 0.5) * (2 * math.pi / m2)
         self.link1 = [_link_transform(a, (0.0, 0.0), arm.link_lengths[0]) for a in self.t1]
-        self._link2: list[list[fcl.Transform | None]] = [[None] * m2 for _ in range(m1)]
+        self.link2_table: list[list[fcl.Transform | None]] = [[None] * m2 for _ in range(m1)]
 
     @classmethod
     def get(cls, m1: int, m2: int, arm: ArmConfig) -> "_Poses":
@@ -199,7 +199,7 @@ class _Poses:
         return poses
 
     def link2(self, a: int, b: int) -> fcl.Transform:
-        row = self._link2[a]
+        row = self.link2_table[a]
         tf = row[b]
         if tf is None:
             l1, l2 = self.arm.link_lengths
@@ -254,6 +254,7 @@ def _sweep_swept(obstacles: fcl.CollisionObject, circles: tuple[np.ndarray, np.n
     infl2 = [_capsule(r + (l1 + 2 * l2) * h0 / 2 ** d, l2) for d in range(depth2 + 1)]
     poses1 = [_Poses.get(n * 2 ** d, n, arm).link1 for d in range(depth1 + 1)]
     poses2 = [_Poses.get(n * 2 ** d, n * 2 ** d, arm) for d in range(depth2 + 1)]
+    tables = [p.link2_table for p in poses2]  # [a][b] -> Transform or None (not built yet)
 
     # broad phase, vectorised over the top level: cells whose inflated links miss every disc
     centres = cell_centers(n)
@@ -299,8 +300,11 @@ def _sweep_swept(obstacles: fcl.CollisionObject, circles: tuple[np.ndarray, np.n
             stack = [(1, 2 * i + p, 2 * j + q) for p in (0, 1) for q in (0, 1)]
             while stack:
                 d, a, b = stack.pop()
+                tf = tables[d][a][b]
+                if tf is None:
+                    tf = poses2[d].link2(a, b)
                 cap = infl2[d]
-                cap.setTransform(poses2[d].link2(a, b))
+                cap.setTransform(tf)
                 if not collide(cap, obstacles, request, result()):
                     continue
                 if d == depth2:
