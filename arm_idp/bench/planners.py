@@ -7,8 +7,11 @@
 
 For each family, n and K, the ADP planner (K_layer = K) and the IDP planner (K_fwd = K) take one
 training step on random maps (occupancy Bernoulli(0.3), one goal, random action labels, cross
-entropy): forward ms and backward ms (median over --repeats after an untimed step that measures
-memory and --warmup more; CUDA is synchronised around each), and the forward / backward solver iterations and residuals (mean iterations, max
+entropy): forward and backward time (median over --repeats after an untimed step that measures
+memory and --warmup more), both as wall-clock ms (`*_ms`; CUDA is synchronised around each) and as
+this process's CPU time (`*_cpu_ms`, time.process_time: all its threads). On a shared CPU the wall
+clock mostly measures the other processes; with --threads 1 the CPU time is the work done, and the
+issue-3 target ratios use it on CPU (wall-clock time on CUDA), and the forward / backward solver iterations and residuals (mean iterations, max
 residual over the batch).
 
 Memory, in the untimed warm-up step:
@@ -37,6 +40,7 @@ from arm_idp.config import add_dataclass_args, dataclass_from_args, git_commit, 
 from arm_idp.planners import build_planner
 
 _FAMILIES = ("vin", "symvin", "convgppn")
+_MODES = {"ADP": "", "IDP": "id-"}  # mode -> planner name prefix
 _OCCUPIED = 0.3          # Bernoulli probability of an occupied cell in the random maps
 _MB = 1e6
 _TARGET_K = 80           # issue 3 targets are stated at K = 80 ...
@@ -55,6 +59,7 @@ class BenchConfig:
     families: tuple[str, ...] = field(default=_FAMILIES, metadata={"help": "planner families"})
     bins: tuple[int, ...] = field(default=(18, 36), metadata={"help": "grid sizes n"})
     ks: tuple[int, ...] = field(default=(30, 50, 80), metadata={"help": "K (K_layer for ADP, K_fwd for IDP)"})
+    modes: tuple[str, ...] = field(default=("ADP", "IDP"), metadata={"help": "ADP and/or IDP"})
     repeats: int = field(default=3, metadata={"help": "timed steps per configuration (median)"})
     tol: float | None = field(default=None, metadata={"help": "IDP forward tolerance (default: planner's)"})
     seed: int = field(default=0, metadata={"help": "seed of weights and maps"})
@@ -75,6 +80,8 @@ def _parse_args(argv: list[str] | None) -> tuple[BenchConfig, str | None]:
     unknown = sorted(set(cfg.families) - set(_FAMILIES))
     if unknown:
         parser.error(f"unknown families {unknown}; choose from {list(_FAMILIES)}")
+    if not cfg.modes or set(cfg.modes) - set(_MODES):
+        parser.error(f"modes must be among {list(_MODES)}, got {list(cfg.modes)}")
     if cfg.threads < 0 or cfg.warmup < 0:
         parser.error(f"threads and warmup must be >= 0, got {cfg.threads}, {cfg.warmup}")
     if cfg.batch_size < 1 or cfg.repeats < 1:
@@ -103,18 +110,19 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def _step(planner, occupancy, goal, labels, device) -> tuple[float, float, dict[str, torch.Tensor]]:
-    """One training step; returns (forward s, backward s, info)."""
+def _step(planner, occupancy, goal, labels, device) -> tuple[tuple[float, ...], dict[str, torch.Tensor]]:
+    """One training step; returns ((forward, backward wall s, forward, backward CPU s), info)."""
     planner.zero_grad(set_to_none=True)
     _sync(device)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     logits, info = planner(occupancy, goal)
     loss = F.cross_entropy(logits, labels)
     _sync(device)
-    t1 = time.perf_counter()
+    t1, c1 = time.perf_counter(), time.process_time()
     loss.backward()
     _sync(device)
-    return t1 - t0, time.perf_counter() - t1, info
+    t2, c2 = time.perf_counter(), time.process_time()
+    return (t1 - t0, t2 - t1, c1 - c0, c2 - c1), info
 
 
 def _memory_step(planner, occupancy, goal, labels, device) -> tuple[int, int]:
@@ -164,16 +172,16 @@ def _measure(cfg: BenchConfig, name: str, n: int, k: int, device: torch.device) 
     peak, saved = _memory_step(planner, occupancy, goal, labels, device)  # also the warm-up
     for _ in range(cfg.warmup):
         _step(planner, occupancy, goal, labels, device)
-    forward, backward = [], []
+    times = []
     for _ in range(cfg.repeats):
-        t_fwd, t_bwd, info = _step(planner, occupancy, goal, labels, device)
-        forward.append(t_fwd)
-        backward.append(t_bwd)
-    fwd_ms, bwd_ms = 1e3 * statistics.median(forward), 1e3 * statistics.median(backward)
+        seconds, info = _step(planner, occupancy, goal, labels, device)
+        times.append(seconds)
+    fwd_ms, bwd_ms, fwd_cpu, bwd_cpu = (1e3 * statistics.median(t) for t in zip(*times))
     return {
         "family": name.removeprefix("id-"), "planner": name, "mode": "IDP" if name.startswith("id-") else "ADP",
         "n": n, "k": k, "batch_size": cfg.batch_size, "forward_ms": fwd_ms, "backward_ms": bwd_ms,
-        "step_ms": fwd_ms + bwd_ms,
+        "step_ms": fwd_ms + bwd_ms, "forward_cpu_ms": fwd_cpu, "backward_cpu_ms": bwd_cpu,
+        "step_cpu_ms": fwd_cpu + bwd_cpu,
         "peak_mb": peak / _MB, "saved_mb": saved / _MB,
         "fwd_iters": info["fwd_iters"].float().mean().item(),
         "fwd_residual": info["fwd_residual"].max().item(),
@@ -185,6 +193,8 @@ def _measure(cfg: BenchConfig, name: str, n: int, k: int, device: torch.device) 
 
 _COLUMNS = (("family", "{:<9}"), ("n", "{:>3}"), ("k", "{:>3}"), ("mode", "{:<4}"),
             ("forward_ms", "{:>10.1f}"), ("backward_ms", "{:>11.1f}"), ("step_ms", "{:>9.1f}"),
+            ("forward_cpu_ms", "{:>14.1f}"), ("backward_cpu_ms", "{:>15.1f}"),
+            ("step_cpu_ms", "{:>11.1f}"),
             ("peak_mb", "{:>9.1f}"), ("saved_mb", "{:>9.1f}"), ("fwd_iters", "{:>9.1f}"),
             ("fwd_residual", "{:>12.2e}"), ("bwd_iters", "{:>9.1f}"), ("bwd_residual", "{:>12.2e}"))
 
@@ -197,8 +207,9 @@ def _print_table(rows: list[dict[str, Any]]) -> None:
         print(" ".join(fmt.format(row[name]) for name, fmt in _COLUMNS))
 
 
-def _targets(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Issue 3 targets per (family, n) where the needed rows exist."""
+def _targets(rows: list[dict[str, Any]], clock: str) -> list[dict[str, Any]]:
+    """Issue 3 targets per (family, n) where the needed rows exist; times from `clock` columns."""
+    step, bwd = ("step_cpu_ms", "backward_cpu_ms") if clock == "cpu" else ("step_ms", "backward_ms")
     index = {(r["family"], r["n"], r["k"], r["mode"]): r for r in rows}
     checks = []
     for family, n in sorted({(r["family"], r["n"]) for r in rows}):
@@ -206,13 +217,13 @@ def _targets(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
         base = index.get((family, n, _BASE_K, "IDP"))
         if adp and idp:
             checks.append({"family": family, "n": n, "check": f"IDP/ADP step time at K={_TARGET_K}",
-                           "ratio": idp["step_ms"] / adp["step_ms"], "target": _TARGET_TIME})
+                           "ratio": idp[step] / adp[step], "target": _TARGET_TIME})
             checks.append({"family": family, "n": n, "check": f"IDP/ADP peak memory at K={_TARGET_K}",
                            "ratio": idp["peak_mb"] / adp["peak_mb"], "target": _TARGET_MEMORY})
         if idp and base:
             checks.append({"family": family, "n": n,
                            "check": f"IDP backward time K_fwd={_TARGET_K}/{_BASE_K}",
-                           "ratio": idp["backward_ms"] / base["backward_ms"], "target": _TARGET_BACKWARD})
+                           "ratio": idp[bwd] / base[bwd], "target": _TARGET_BACKWARD})
             checks.append({"family": family, "n": n,
                            "check": f"IDP peak memory K_fwd={_TARGET_K}/{_BASE_K}",
                            "ratio": idp["peak_mb"] / base["peak_mb"], "target": _TARGET_BACKWARD})
@@ -230,7 +241,7 @@ def main(argv: list[str] | None = None) -> int:
     for family in cfg.families:
         for n in cfg.bins:
             for k in cfg.ks:
-                for name in (family, "id-" + family):
+                for name in (_MODES[mode] + family for mode in cfg.modes):
                     row = _measure(cfg, name, n, k, device)
                     rows.append(row)
                     print(f"# {name} n={n} k={k}: {row['step_ms']:.0f} ms, {row['peak_mb']:.1f} MB",
@@ -238,7 +249,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"device {device}, batch {cfg.batch_size}, threads {torch.get_num_threads()}, "
           f"torch {torch.__version__}")
     _print_table(rows)
-    checks = _targets(rows)
+    clock = "wall" if device.type == "cuda" else "cpu"
+    print(f"targets from {clock} times")
+    checks = _targets(rows, clock)
     for c in checks:
         print(f"{c['family']:<9} n={c['n']:<3} {c['check']:<38} {c['ratio']:6.3f} "
               f"(target <= {c['target']}) {'met' if c['met'] else 'NOT met'}")

@@ -82,8 +82,8 @@ class IterConfig:
     def __post_init__(self) -> None:
         if self.k < 1:
             raise ValueError(f"k must be >= 1, got {self.k}")
-        if self.k_bwd < 0:
-            raise ValueError(f"k_bwd must be >= 0, got {self.k_bwd}")
+        if self.k_bwd < 1:
+            raise ValueError(f"k_bwd must be >= 1, got {self.k_bwd} (backward='one-step' skips the solve)")
         for key in ("solver_fwd", "solver_bwd"):
             if getattr(self, key) not in SOLVERS:
                 raise ValueError(f"unknown {key} {getattr(self, key)!r}; choose from {sorted(SOLVERS)}")
