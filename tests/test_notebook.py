@@ -1,0 +1,31 @@
+"""notebooks/walkthrough.ipynb runs end to end (nbclient), with its small built-in settings."""
+import importlib.util
+
+import pytest
+
+from arm_idp.config import REPO_ROOT
+
+_NOTEBOOK = REPO_ROOT / "notebooks" / "walkthrough.ipynb"
+_TIMEOUT = 600  # s per cell; the whole notebook takes about a minute on 2 cores
+_MISSING = [m for m in ("nbclient", "nbformat", "ipykernel") if importlib.util.find_spec(m) is None]
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(bool(_MISSING), reason=f"notebook execution needs {_MISSING}")
+def test_walkthrough_notebook_executes(tmp_path):
+    import nbformat
+    from nbclient import NotebookClient
+
+    nb = nbformat.read(_NOTEBOOK, as_version=4)
+    NotebookClient(nb, timeout=_TIMEOUT, kernel_name="python3",
+                   resources={"metadata": {"path": str(tmp_path)}}).execute()
+    outputs = [o for cell in nb.cells if cell.cell_type == "code" for o in cell.get("outputs", [])]
+    assert not [o for o in outputs if o.output_type == "error"]
+    text = "".join(o.get("text", "") for o in outputs if o.output_type == "stream")
+    data = [o.get("data", {}) for o in outputs if o.output_type in ("display_data", "execute_result")]
+    assert any("image/png" in d for d in data)                  # the scene / C-space / image figure
+    assert any("<video" in d.get("text/html", "") for d in data)  # the embedded MP4
+    assert any("image/gif" in d for d in data)                  # the embedded GIF
+    assert "'success': True" in text                             # the expert's report
+    assert text.count("executed success") == 4
+    assert "expert       kinematic: executed success 1.000" in text
