@@ -66,6 +66,7 @@ class WorkspaceRenderer:
         self._opt = mujoco.MjvOption()
         self._opt.geomgroup[:] = 0
         self._opt.geomgroup[OBSTACLE_GROUP] = 1
+        self._opt.geomgroup[ARM_GROUP] = 0  # the mask shows obstacles only (SPEC §5)
         self._opt.sitegroup[:] = 0
         self._viewport = mujoco.MjrRect(0, 0, size, size)
         self._rgb = np.zeros((size, size, 3), dtype=np.uint8)
