@@ -136,7 +136,8 @@ def _obstacle_object(scene: Scene) -> fcl.CollisionObject | None:
                                    np.hstack([poly, np.full((k, 1), h)])]))
         e = np.arange(k)
         f = (e + 1) % k
-        faces.append(offset + np.concatenate([np.stack([e, f, k + f], 1), np.stack([e, k + f, k + e], 1)]))
+        walls = np.concatenate([np.stack([e, f, k + f], 1), np.stack([e, k + f, k + e], 1)])
+        faces.append(offset + walls)
         offset += 2 * k
     vertices, faces = np.vstack(vertices), np.vstack(faces)
     bvh = fcl.BVHModel()
@@ -149,7 +150,8 @@ def _obstacle_object(scene: Scene) -> fcl.CollisionObject | None:
 def _bounding_circles(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
     """Per obstacle a disc containing it: centres (m, 2), radii (m,) in metres (broad phase)."""
     centres = np.array([(p.min(0) + p.max(0)) / 2 for p in scene.obstacles])
-    radii = np.array([np.linalg.norm(p - c, axis=1).max() for p, c in zip(scene.obstacles, centres)])
+    radii = np.array([np.linalg.norm(p - c, axis=1).max()
+                      for p, c in zip(scene.obstacles, centres)])
     return centres, radii
 
 
@@ -160,7 +162,8 @@ def _segment_point_distance(a: np.ndarray, b: np.ndarray, p: np.ndarray) -> np.n
     return np.linalg.norm(ap - t[..., None] * ab, axis=-1)
 
 
-def _may_hit(a: np.ndarray, b: np.ndarray, radius: float, circles: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+def _may_hit(a: np.ndarray, b: np.ndarray, radius: float,
+             circles: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
     """Broad phase: False where the capsule a->b (..., 2) of `radius` misses every bounding disc."""
     out = np.zeros(a.shape[:-1], dtype=bool)
     for c, r in zip(*circles):
@@ -204,7 +207,8 @@ class _Poses:
         if tf is None:
             l1, l2 = self.arm.link_lengths
             t1 = self.t1[a]
-            tf = row[b] = _link_transform(t1 + self.t2[b], (l1 * math.cos(t1), l1 * math.sin(t1)), l2)
+            elbow = (l1 * math.cos(t1), l1 * math.sin(t1))
+            tf = row[b] = _link_transform(t1 + self.t2[b], elbow, l2)
         return tf
 
 

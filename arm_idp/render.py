@@ -127,9 +127,9 @@ class WorkspaceRenderer:
             if self._template is not None:
                 self._template.free()
             self._gl.make_current()
-            placeholder = np.stack([np.cos(a) for a in (np.linspace(0, 2 * np.pi, key[1] + 1)[:-1],)]
-                                   + [np.sin(np.linspace(0, 2 * np.pi, key[1] + 1)[:-1])], axis=1)
-            model = mujoco.MjModel.from_xml_string(Scene([0.1 * placeholder] * key[0]).to_mjcf())
+            angles = np.linspace(0, 2 * np.pi, key[1], endpoint=False)
+            placeholder = _PLACEHOLDER_RADIUS * np.stack([np.cos(angles), np.sin(angles)], axis=1)
+            model = mujoco.MjModel.from_xml_string(Scene([placeholder] * key[0]).to_mjcf())
             # the compiler recentres each mesh and puts the offset in the geom pose; the template
             # takes world-frame vertices instead, so the pose becomes the identity
             obstacle = model.geom_group == OBSTACLE_GROUP
@@ -161,6 +161,7 @@ class WorkspaceRenderer:
 
 
 _HIDDEN_GROUP = 5  # template pieces a scene does not use (never in a stored MJCF)
+_PLACEHOLDER_RADIUS = 0.1  # m, template polygons before a scene's vertices overwrite them
 _PRISM_VERTICES = 6
 _MAX_SCENE_GEOMS = 1000
 
@@ -182,9 +183,10 @@ class _Target:
         self.con = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_50)
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self.con)
         self.scn = mujoco.MjvScene(model, maxgeom=_MAX_SCENE_GEOMS)
-        for flag, value in ((mujoco.mjtRndFlag.mjRND_SEGMENT, 1), (mujoco.mjtRndFlag.mjRND_IDCOLOR, 1),
-                            (mujoco.mjtRndFlag.mjRND_SHADOW, 0), (mujoco.mjtRndFlag.mjRND_REFLECTION, 0),
-                            (mujoco.mjtRndFlag.mjRND_SKYBOX, 0)):
+        flags = mujoco.mjtRndFlag
+        for flag, value in ((flags.mjRND_SEGMENT, 1), (flags.mjRND_IDCOLOR, 1),
+                            (flags.mjRND_SHADOW, 0), (flags.mjRND_REFLECTION, 0),
+                            (flags.mjRND_SKYBOX, 0)):
             self.scn.flags[flag] = value
         self.cam = mujoco.MjvCamera()
         self.cam.type = mujoco.mjtCamera.mjCAMERA_FIXED

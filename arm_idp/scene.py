@@ -44,31 +44,38 @@ class SceneConfig:
     slot_radii: tuple[float, float] = field(
         default=(0.5, 1.0), metadata={"help": "slot radii span this range (m)"})
     slot_radius_increments: tuple[float, float] = field(
-        default=(3.0, 5.0), metadata={"help": "U(a,b) increments, cumulated and normalised into radii"})
+        default=(3.0, 5.0),
+        metadata={"help": "U(a,b) increments, cumulated and normalised into radii"})
     n_vertices: tuple[int, int] = field(
         default=(4, 7), metadata={"help": "star-polygon vertex count range (inclusive)"})
     vertex_radius_fraction: tuple[float, float] = field(
-        default=(0.3, 1.0), metadata={"help": "vertex radius is U(a,b) * (slot radius - clear radius)"})
+        default=(0.3, 1.0),
+        metadata={"help": "vertex radius is U(a,b) * (slot radius - clear radius)"})
     clear_radius: float = field(default=0.35, metadata={"help": "free disc around the base (m)"})
     max_vertex_gap: float = field(
         default=0.75 * math.pi,
         metadata={"help": "largest angular gap between consecutive vertices (rad); redrawn "
                           "above it so the slot centre is inside the star's kernel"})
-    half_height: float = field(default=0.05, metadata={"help": "obstacle prisms span z in +-this (m)"})
+    half_height: float = field(default=0.05,
+                               metadata={"help": "obstacle prisms span z in +-this (m)"})
 
     def __post_init__(self) -> None:
         if self.shape not in SHAPES:
             raise ValueError(f"unknown shape {self.shape!r}; choose from {sorted(SHAPES)}")
         if not 0 <= self.max_obstacles <= self.n_slots:
-            raise ValueError(f"max_obstacles must be in 0..n_slots={self.n_slots}, got {self.max_obstacles}")
+            raise ValueError(f"max_obstacles must be in 0..n_slots={self.n_slots}, "
+                             f"got {self.max_obstacles}")
         if not 3 <= self.n_vertices[0] <= self.n_vertices[1]:
             raise ValueError(f"n_vertices must be an increasing range >= 3, got {self.n_vertices}")
         if self.slot_radii[0] <= self.clear_radius or self.slot_radii[1] < self.slot_radii[0]:
-            raise ValueError(f"slot_radii {self.slot_radii} must exceed clear_radius {self.clear_radius}")
+            raise ValueError(f"slot_radii {self.slot_radii} must be increasing and exceed "
+                             f"clear_radius {self.clear_radius}")
         if not 0 < self.vertex_radius_fraction[0] <= self.vertex_radius_fraction[1] <= 1:
-            raise ValueError(f"vertex_radius_fraction must lie in (0, 1], got {self.vertex_radius_fraction}")
+            raise ValueError("vertex_radius_fraction must be an increasing range in (0, 1], "
+                             f"got {self.vertex_radius_fraction}")
         if not 2 * math.pi / self.n_vertices[0] < self.max_vertex_gap < math.pi:
-            raise ValueError(f"max_vertex_gap must be in (2pi/min vertices, pi), got {self.max_vertex_gap}")
+            raise ValueError("max_vertex_gap must be in (2pi / min vertices, pi), "
+                             f"got {self.max_vertex_gap}")
         if self.half_height <= ARM.link_radius:
             raise ValueError(f"half_height must exceed the link radius {ARM.link_radius}")
 
@@ -121,8 +128,8 @@ class Scene:
                           + "\n".join(geoms) + "\n    </body>")
         xml = _arm_xml()
         if assets:
-            xml = xml.replace("  <worldbody>", "  <asset>\n" + "\n".join(assets) + "\n  </asset>\n\n"
-                              "  <worldbody>", 1)
+            asset = "  <asset>\n" + "\n".join(assets) + "\n  </asset>\n\n"
+            xml = xml.replace("  <worldbody>", asset + "  <worldbody>", 1)
         if bodies:
             xml = xml.replace("  </worldbody>", "\n".join(bodies) + "\n  </worldbody>", 1)
         return xml
@@ -130,11 +137,13 @@ class Scene:
     def padded(self, max_obstacles: int = 5, max_vertices: int = 7) -> tuple[np.ndarray, int]:
         """Returns ((max_obstacles, max_vertices, 2) float32 NaN-padded vertices, n_obstacles)."""
         if len(self.obstacles) > max_obstacles:
-            raise ValueError(f"scene has {len(self.obstacles)} obstacles > max_obstacles={max_obstacles}")
+            raise ValueError(f"scene has {len(self.obstacles)} obstacles > "
+                             f"max_obstacles={max_obstacles}")
         out = np.full((max_obstacles, max_vertices, 2), np.nan, dtype=np.float32)
         for i, poly in enumerate(self.obstacles):
             if len(poly) > max_vertices:
-                raise ValueError(f"obstacle {i} has {len(poly)} vertices > max_vertices={max_vertices}")
+                raise ValueError(f"obstacle {i} has {len(poly)} vertices > "
+                                 f"max_vertices={max_vertices}")
             out[i, :len(poly)] = poly
         return out, len(self.obstacles)
 
@@ -150,7 +159,8 @@ class Scene:
         return cls(polys, config if config is not None else SceneConfig())
 
 
-def sample_scene(seed_or_rng: int | np.random.Generator, config: SceneConfig | None = None) -> Scene:
+def sample_scene(seed_or_rng: int | np.random.Generator,
+                 config: SceneConfig | None = None) -> Scene:
     """Draws one scene of SPEC §2's distribution.
 
     Args:
@@ -218,10 +228,10 @@ def arm_xml_config() -> ArmConfig:
     """Reads link lengths and radius from assets/arm.xml's text (cross-checked by tests)."""
     xml = _arm_xml()
     fromto = re.findall(r'<geom name="link\d" fromto="([^"]+)"', xml)
-    lengths = tuple(float(np.linalg.norm(np.array(s.split(), float).reshape(2, 3)[1]
-                                         - np.array(s.split(), float).reshape(2, 3)[0]))
-                    for s in fromto)
-    radius = float(re.search(r'class="arm">.*?<geom type="capsule" size="([^"]+)"', xml, re.S).group(1))
+    ends = [np.array(text.split(), dtype=float).reshape(2, 3) for text in fromto]
+    lengths = tuple(float(np.linalg.norm(e[1] - e[0])) for e in ends)
+    radius = re.search(r'class="arm">.*?<geom type="capsule" size="([^"]+)"', xml, re.S).group(1)
+    radius = float(radius)
     return ArmConfig(link_lengths=lengths, link_radius=radius)
 
 
@@ -234,7 +244,8 @@ def _kernel(poly: np.ndarray) -> np.ndarray:
         side = [d[0] * (p[1] - a[1]) - d[1] * (p[0] - a[0]) for p in region]  # > 0: left of a->b
         clipped = []
         for k in range(len(region)):
-            p, q, sp, sq = region[k], region[(k + 1) % len(region)], side[k], side[(k + 1) % len(region)]
+            nxt = (k + 1) % len(region)
+            p, q, sp, sq = region[k], region[nxt], side[k], side[nxt]
             if sp >= 0:
                 clipped.append(p)
             if (sp >= 0) != (sq >= 0):
