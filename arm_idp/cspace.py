@@ -64,8 +64,11 @@ def sweep(scene: Scene, bins: int, label: str = "swept",
     Args:
         scene: the obstacles (the arm is scene.ARM).
         bins: n >= 4; cell (i, j) covers θ1 in [iΔ, (i+1)Δ], θ2 in [jΔ, (j+1)Δ], Δ = 2π/n.
-        label: "swept" (occupied iff some configuration of the closed cell collides; sound, SPEC §3)
-            or "center" (the paper's: occupied iff the cell-centre configuration collides).
+        label: "swept" (SPEC §3: a cell in which any configuration of the closed cell collides is
+            always occupied, i.e. free cells are sound; a free cell is marked occupied only when
+            the check cannot rule a contact out at the finest inflation of `config`, measured
+            tightness >= 0.9 at 36 bins) or "center" (the paper's: occupied iff the cell-centre
+            configuration collides).
         config: refinement depth of "swept" (default SweepConfig()).
 
     Returns:
@@ -88,8 +91,14 @@ def sweep_grids(scene: Scene, bins: Sequence[int], label: str = "swept",
     """Occupancy at several resolutions: {n: (n, n) uint8}.
 
     For "swept", a resolution that divides a finer requested one is the any-pool of the finer grid
-    (an 18-bin cell is exactly four 36-bin cells, SPEC §3): sound, and tighter than a direct
-    coarse sweep. "center" grids are always swept directly (coarse centres are not fine centres).
+    (an 18-bin cell is exactly four 36-bin cells, SPEC §3): sound, and one sweep instead of two.
+    With the default SweepConfig both resolutions refine to the same finest sub-cells (288 per
+    axis) and a coarser failed check implies a failed finer one, so the pool equals a direct
+    18-bin sweep (tests/test_cspace.py checks it); the pool is what is stored. "center" grids are
+    always swept directly (coarse centres are not fine centres).
+
+    Returns:
+        {n: (n, n) uint8 occupancy} for every n in `bins`, in the order given.
     """
     wanted = sorted({int(_check_bins(n)) for n in bins}, reverse=True)
     grids: dict[int, np.ndarray] = {}
