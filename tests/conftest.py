@@ -20,7 +20,7 @@ def tiny_scene() -> Scene:
     return Scene([square], SceneConfig())
 
 
-@pytest.fixture
+@pytest.fixture(scope="module")
 def busy_scenes() -> list[Scene]:
     """Sampled scenes with 4-5 obstacles (the hard cases for sweeps and renders)."""
     scenes, seed = [], 0

@@ -48,24 +48,13 @@ def _mujoco_contacts(scene: Scene, q: np.ndarray, stop_at_first: bool = False) -
 
 
 @pytest.fixture(scope="module")
-def grids(busy_scenes_module):
-    return [sweep_grids(s, (18, 36)) for s in busy_scenes_module]
+def grids(busy_scenes):
+    return [sweep_grids(s, (18, 36)) for s in busy_scenes]
 
 
-@pytest.fixture(scope="module")
-def busy_scenes_module():
-    scenes, seed = [], 0
-    while len(scenes) < 4:
-        s = sample_scene(seed)
-        if len(s.obstacles) >= 4:
-            scenes.append(s)
-        seed += 1
-    return scenes
-
-
-def test_swept_free_cells_are_collision_free_in_mujoco(busy_scenes_module, grids):
+def test_swept_free_cells_are_collision_free_in_mujoco(busy_scenes, grids):
     total = 0
-    for scene, g in zip(busy_scenes_module, grids):
+    for scene, g in zip(busy_scenes, grids):
         for n in (36, 18):
             free = np.argwhere(g[n] == 0)
             q = cell_samples(n, free, _SOUNDNESS_PER_SIDE).reshape(-1, 2)
@@ -75,19 +64,19 @@ def test_swept_free_cells_are_collision_free_in_mujoco(busy_scenes_module, grids
     assert total >= _SOUNDNESS_MIN_SAMPLES, total
 
 
-def test_the_soundness_check_can_fail(busy_scenes_module):
+def test_the_soundness_check_can_fail(busy_scenes):
     """Centre labels are unsound (SPEC §3): the same MuJoCo probe finds contacts in their free cells."""
-    scene = busy_scenes_module[0]
+    scene = busy_scenes[0]
     free = np.argwhere(sweep(scene, 36, label="center") == 0)
     q = cell_samples(36, free, _SOUNDNESS_PER_SIDE).reshape(-1, 2)
     assert _mujoco_contacts(scene, q, stop_at_first=True).any()
 
 
-def test_tightness_at_36_bins(busy_scenes_module, grids):
+def test_tightness_at_36_bins(busy_scenes, grids):
     """Share of occupied cells in which a 9x9 lattice finds a MuJoCo contact. The lattice point of
     least numpy clearance is tried first (a fast route to a contact); MuJoCo decides."""
     found = total = 0
-    for scene, g in zip(busy_scenes_module, grids):
+    for scene, g in zip(busy_scenes, grids):
         occupied = np.argwhere(g[36] == 1)
         q = cell_samples(36, occupied, _TIGHTNESS_PER_SIDE)  # (C, 81, 2)
         order = np.argsort(arm_clearance(scene, q.reshape(-1, 2)).reshape(q.shape[:2]), axis=1)
@@ -180,10 +169,10 @@ def test_empty_scene_is_free():
         assert not sweep(Scene([]), 6, label).any()
 
 
-def test_18_from_36_pool_is_sound_and_equals_a_direct_sweep(busy_scenes_module, grids):
+def test_18_from_36_pool_is_sound_and_equals_a_direct_sweep(busy_scenes, grids):
     """sweep_grids stores the 2x2 any-pool of 36 as 18. Both resolutions refine to the same finest
     grid (288 bins per axis), so a direct 18-bin sweep decides the same finest sub-cells: equal."""
-    for scene, g in zip(busy_scenes_module, grids):
+    for scene, g in zip(busy_scenes, grids):
         np.testing.assert_array_equal(g[18], pool_any(g[36], 18))
         np.testing.assert_array_equal(g[18], sweep(scene, 18))
         free = np.argwhere(g[18] == 0)
