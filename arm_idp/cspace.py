@@ -137,6 +137,9 @@ def _obstacle_object(scene: Scene) -> fcl.CollisionObject | None:
     """
     if not scene.obstacles:
         return None
+    for i, poly in enumerate(scene.obstacles):
+        if _contains_origin(poly):  # the walls-only argument needs the base outside obstacles
+            raise ValueError(f"obstacle {i} covers the arm base; scenes must keep the base free")
     h = scene.config.half_height
     vertices, faces, offset = [], [], 0
     for poly in scene.obstacles:
@@ -154,6 +157,19 @@ def _obstacle_object(scene: Scene) -> fcl.CollisionObject | None:
     bvh.addSubModel(vertices, faces)
     bvh.endModel()
     return fcl.CollisionObject(bvh, fcl.Transform())
+
+
+def _contains_origin(poly: np.ndarray) -> bool:
+    """Whether the closed polygon (k, 2) contains the origin (winding by crossing parity)."""
+    x, y = poly[:, 0], poly[:, 1]
+    x1, y1 = np.roll(x, -1), np.roll(y, -1)
+    in_box = (np.minimum(x, x1) <= 0) & (np.maximum(x, x1) >= 0)
+    in_box &= (np.minimum(y, y1) <= 0) & (np.maximum(y, y1) >= 0)
+    on_edge = np.any(in_box & (x * y1 - x1 * y == 0))
+    crosses = (y > 0) != (y1 > 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x_at = x + (0 - y) * (x1 - x) / (y1 - y)
+    return bool(on_edge or np.count_nonzero(crosses & (x_at > 0)) % 2)
 
 
 def _bounding_circles(scene: Scene) -> tuple[np.ndarray, np.ndarray]:

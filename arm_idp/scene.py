@@ -76,6 +76,8 @@ class SceneConfig:
         if not 2 * math.pi / self.n_vertices[0] < self.max_vertex_gap < math.pi:
             raise ValueError("max_vertex_gap must be in (2pi / min vertices, pi), "
                              f"got {self.max_vertex_gap}")
+        if self.clear_radius <= 0:
+            raise ValueError(f"clear_radius must be > 0 (the base stays free), got {self.clear_radius}")
         if self.half_height <= ARM.link_radius:
             raise ValueError(f"half_height must exceed the link radius {ARM.link_radius}")
 

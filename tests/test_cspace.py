@@ -164,6 +164,14 @@ def test_axes_and_cells_on_a_known_obstacle(tiny_scene):
     np.testing.assert_array_equal(cell_centers(4), np.array([0.5, 1.5, 2.5, 3.5]) * math.pi / 2)
 
 
+def test_obstacle_over_the_base_is_rejected():
+    square = np.array([[-0.1, -0.1], [0.1, -0.1], [0.1, 0.1], [-0.1, 0.1]])
+    for poly in (square, square + [0.1, 0.0]):  # base inside; base on an edge
+        with pytest.raises(ValueError, match="covers the arm base"):
+            sweep(Scene([poly]), 8)
+    assert sweep(Scene([square + [0.5, 0.0]]), 8).any()
+
+
 def test_empty_scene_is_free():
     for label in LABELS:
         assert not sweep(Scene([]), 6, label).any()

@@ -131,6 +131,8 @@ def test_config_validation_and_json_round_trip():
         SceneConfig(shape="blob")
     with pytest.raises(ValueError, match="max_obstacles"):
         SceneConfig(max_obstacles=6)
+    with pytest.raises(ValueError, match="clear_radius"):
+        SceneConfig(clear_radius=0.0)
     with pytest.raises(ValueError, match="slot_radii"):
         SceneConfig(slot_radii=(0.3, 1.0))
     cfg = SceneConfig(max_obstacles=3)
