@@ -49,7 +49,7 @@ from arm_idp import runs
 OPTIMIZERS = ("rmsprop", "adam")
 DEVICES = ("auto", "cpu", "cuda")
 STAGES = ("mapper", "planner", "joint")
-_RESUME_OVERRIDES = ("epochs", "joint_epochs", "workers", "device", "eval_batch_size")
+_RESUME_OVERRIDES = ("epochs", "joint_epochs", "workers", "device", "eval_batch_size", "val_every")
 _PLANNER_FLAGS = ("k", "k_bwd", "solver_fwd", "solver_bwd", "tol", "hidden", "l_q", "l_h", "kernel")
 _RUNS_DIR = "runs"
 _STAMP = "%Y%m%d-%H%M%S"
@@ -86,6 +86,8 @@ class TrainConfig:
         "help": "run directory (default runs/{planner}-n{bins}-s{seed}-{YYYYmmdd-HHMMSS})"})
     train_limit: int | None = field(default=None, metadata={"help": "use only the first N train samples"})
     val_limit: int | None = field(default=None, metadata={"help": "use only the first N val samples"})
+    val_every: int = field(default=1, metadata={
+        "help": "validate (and update best.pt) every N epochs and after the last"})
     mapper: str | None = field(default=None, metadata={"help": f"workspace task with this mapper {sorted(MAPPERS)}"})
     mapper_opt: tuple[str, ...] = field(default=(), metadata={
         "help": "mapper config as KEY=VALUE (arm_idp.mapper.MapperConfig)"})
@@ -106,7 +108,7 @@ class TrainConfig:
             raise ValueError(f"unknown optimizer {self.optimizer!r}; choose from {list(OPTIMIZERS)}")
         if self.mapper is not None and self.mapper not in MAPPERS:
             raise ValueError(f"unknown mapper {self.mapper!r}; choose from {sorted(MAPPERS)}")
-        for name in ("epochs", "batch_size", "eval_batch_size", "bins", "figure_scenes"):
+        for name in ("epochs", "batch_size", "eval_batch_size", "bins", "figure_scenes", "val_every"):
             if getattr(self, name) < (4 if name == "bins" else 0 if name == "figure_scenes" else 1):
                 raise ValueError(f"--{name.replace('_', '-')} is out of range: {getattr(self, name)}")
         for name in ("workers", "mapper_epochs", "planner_epochs", "joint_epochs"):
@@ -235,6 +237,8 @@ def _resolve(parser: argparse.ArgumentParser, args: argparse.Namespace) -> tuple
             parser.error(f"bad planner config: {e}")
     stamp = datetime.datetime.now().strftime(_STAMP)
     out = Path(cfg.out) if cfg.out else Path(_RUNS_DIR) / f"{cfg.planner}-n{cfg.bins}-s{cfg.seed}-{stamp}"
+    if out.exists() and not out.is_dir():
+        parser.error(f"--out {out} exists and is not a directory")
     if out.exists() and not args.resume and not args.force and any(out.iterdir()):
         parser.error(f"--out {out} exists; pass --force to overwrite or --resume to continue")
     return dataclasses.replace(cfg, out=str(out)), out, "resume" if args.resume else (
@@ -298,6 +302,7 @@ def main(argv: list[str] | None = None) -> int:
         except ValueError as e:
             parser.error(str(e))
         cfg, out, mode = _resolve(parser, args)
+        _barrier(d)  # every rank has validated before rank 0 creates the run directory
         if d.world > 1:  # one name for all ranks (the default name holds a time stamp)
             box = [str(out)]
             dist.broadcast_object_list(box, src=0)
@@ -422,14 +427,16 @@ def train(cfg: TrainConfig, out: Path, mode: str, d: _Dist, argv: list[str]) -> 
         row.update({f"train/{k}": runs.finite_or_none(v) for k, v in stats.items()})
         rng = _rng_state()  # state at the end of the epoch, before evaluation touches anything
         if d.main:
-            t1 = time.perf_counter()
-            val = runs.evaluate_loader(planner, mapper, val_loader, device, oracle=mapper is not None)
-            row["val/seconds"] = time.perf_counter() - t1
-            row.update({f"val/{k}": runs.finite_or_none(v) for k, v in val.items()})
             if not runs.all_finite(planner, mapper):
                 raise TrainingError(f"non-finite weights after epoch {epoch + 1} (step {step}); "
                                     "no checkpoint written")
-            improved = val["success"] > best_val
+            improved = False
+            if (epoch + 1) % cfg.val_every == 0 or epoch + 1 == total:
+                t1 = time.perf_counter()
+                val = runs.evaluate_loader(planner, mapper, val_loader, device, oracle=mapper is not None)
+                row["val/seconds"] = time.perf_counter() - t1
+                row.update({f"val/{k}": runs.finite_or_none(v) for k, v in val.items()})
+                improved = val["success"] > best_val
             if improved:
                 best_val, best_epoch = val["success"], epoch + 1
             row["best/val_success"], row["best/epoch"] = best_val, best_epoch
