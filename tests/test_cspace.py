@@ -9,7 +9,7 @@ import pytest
 from conftest import arm_clearance, cell_samples
 
 from arm_idp.cspace import LABELS, SweepConfig, cell_centers, pool_any, sweep, sweep_grids
-from arm_idp.scene import ARM, Scene, sample_scene
+from arm_idp.scene import ARM, SHAPES, Scene, SceneConfig, sample_scene
 
 _SOUNDNESS_PER_SIDE = 6  # 6x6 lattice per free cell, edges and corners included
 _SOUNDNESS_MIN_SAMPLES = 100_000
@@ -162,6 +162,20 @@ def test_axes_and_cells_on_a_known_obstacle(tiny_scene):
     occ = sweep(tiny_scene, n)
     assert occ[n // 4].sum() < occ[0].sum()
     np.testing.assert_array_equal(cell_centers(4), np.array([0.5, 1.5, 2.5, 3.5]) * math.pi / 2)
+
+
+def test_a_new_shape_needs_no_sweep_change(monkeypatch):
+    """SceneConfig.shape picks a sampler from scene.SHAPES; the sweep only sees polygons."""
+    def square(rng, centre, size, cfg):
+        half = 0.5 * size * rng.uniform(0.5, 1.0)
+        return centre + half * np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) / math.sqrt(2)
+
+    monkeypatch.setitem(SHAPES, "square", square)
+    scene = sample_scene(5, SceneConfig(shape="square"))
+    occ = sweep(scene, 12)
+    assert occ.any()
+    q = cell_samples(12, np.argwhere(occ == 0), 12).reshape(-1, 2)
+    assert arm_clearance(scene, q).min() > 0
 
 
 def test_obstacle_over_the_base_is_rejected():
