@@ -6,7 +6,7 @@ import warnings
 import mujoco
 import numpy as np
 
-from arm_idp.scene import ARM_GROUP, OBSTACLE_GROUP, Scene
+from arm_idp.scene import ARM_GROUP, OBSTACLE_GROUP, Scene, SceneConfig, prism_vertices
 
 WORKSPACE_HALF_WIDTH = 1.0  # the image covers [-1, 1]^2 m (SPEC §5)
 DEFAULT_SIZE = 96
@@ -73,9 +73,10 @@ class WorkspaceRenderer:
         try:
             self._gl = mujoco.GLContext(size, size)
             self._gl.make_current()
-            _Target(mujoco.MjModel.from_xml_string(Scene([]).to_mjcf()), size).free()  # probe
+            default = SceneConfig()  # build the usual template now: it also probes the GL stack
+            self._get_template((default.max_obstacles, default.n_vertices[1]))
         except Exception as err:  # any GL failure (no EGL, no display) means: use the raster
-            self._gl = None
+            self._gl, self._template, self._template_key = None, None, None
             self.method = METHODS[1]
             warnings.warn(f"no GL context for MuJoCo rendering ({err}); workspace images fall "
                           "back to the analytic raster", RuntimeWarning, stacklevel=2)
@@ -98,7 +99,7 @@ class WorkspaceRenderer:
                 if used:
                     mesh_id = model.geom_dataid[geom.id]
                     adr = model.mesh_vertadr[mesh_id]
-                    model.mesh_vert[adr:adr + _PRISM_VERTICES] = _prism_vertices(
+                    model.mesh_vert[adr:adr + _PRISM_VERTICES] = prism_vertices(
                         pieces[i][j], scene.config.half_height)
                     mujoco.mjr_uploadMesh(model, target.con, mesh_id)
         return self._render(target)
@@ -164,12 +165,6 @@ _HIDDEN_GROUP = 5  # template pieces a scene does not use (never in a stored MJC
 _PLACEHOLDER_RADIUS = 0.1  # m, template polygons before a scene's vertices overwrite them
 _PRISM_VERTICES = 6
 _MAX_SCENE_GEOMS = 1000
-
-
-def _prism_vertices(tri: np.ndarray, half_height: float) -> np.ndarray:
-    """(6, 3) vertices in the order of scene._prism (bottom triangle, then top)."""
-    z = np.full((3, 1), half_height)
-    return np.vstack([np.hstack([tri, -z]), np.hstack([tri, z])])
 
 
 class _Target:

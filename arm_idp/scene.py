@@ -274,10 +274,15 @@ def _fan(poly: np.ndarray) -> list[np.ndarray]:
     return [np.stack([c, poly[k], poly[(k + 1) % len(poly)]]) for k in range(len(poly))]
 
 
+def prism_vertices(tri: np.ndarray, half_height: float) -> np.ndarray:
+    """(6, 3) vertices of the vertical prism over a triangle (3, 2): bottom (z = -h) then top."""
+    z = np.full((3, 1), half_height)
+    return np.vstack([np.hstack([tri, -z]), np.hstack([tri, z])])
+
+
 def _prism(tri: np.ndarray, half_height: float) -> trimesh.Trimesh:
     """Convex triangular prism (6 vertices, 8 outward faces) over a CCW triangle (3, 2)."""
-    z = np.full((3, 1), half_height)
-    vertices = np.vstack([np.hstack([tri, -z]), np.hstack([tri, z])])
+    vertices = prism_vertices(tri, half_height)
     faces = np.array([[0, 2, 1], [3, 4, 5],                     # bottom (-z), top (+z)
                       [0, 1, 4], [0, 4, 3], [1, 2, 5], [1, 5, 4], [2, 0, 3], [2, 3, 5]])
     return trimesh.Trimesh(vertices=vertices, faces=faces, process=False)
