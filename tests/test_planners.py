@@ -141,9 +141,27 @@ def test_implicit_gradient_matches_unrolled(family):
         grads.append(torch.autograd.grad(loss, params + [occ]))
     assert (info["fwd_residual"] < 1e-12).all()
     names = [name for name, _ in adp.named_parameters()] + ["occupancy"]
+    scale = max(g.abs().max().item() for g in grads[0])
     for name, g_adp, g_idp in zip(names, *grads):
-        assert g_adp.abs().sum() > 0, name
+        # SymVIN's loss is invariant to some biases (uniform logit shifts): both must be zero
+        if g_adp.abs().max() < 1e-10 * scale and name.endswith("bias"):
+            assert g_idp.abs().max() < 1e-10 * scale, name
+            continue
         assert _cosine(g_adp, g_idp) >= 0.999, name
+
+
+@pytest.mark.parametrize("family", _FAMILIES)
+def test_explicit_and_implicit_iterate_the_same_recurrence(family):
+    """Unrolled far enough, ADP reaches IDP's fixed point: same logits and values."""
+    n = 6
+    adp = build_planner(family, n, **_tiny(family, k=200)).double()
+    idp = build_planner("id-" + family, n, **_tiny(family, k=400, tol=1e-12, check_every=1)).double()
+    idp.load_state_dict(adp.state_dict())
+    maps = _maps(2, n, seed=5, dtype=torch.float64)
+    with torch.no_grad():
+        (la, ia), (li, ii) = adp(*maps), idp(*maps)
+    torch.testing.assert_close(la, li, atol=1e-8, rtol=1e-8)
+    torch.testing.assert_close(ia["values"], ii["values"], atol=1e-8, rtol=1e-8)
 
 
 # ---------------------------------------------------------------- convergence at init

@@ -7,8 +7,8 @@
 
 For each family, n and K, the ADP planner (K_layer = K) and the IDP planner (K_fwd = K) take one
 training step on random maps (occupancy Bernoulli(0.3), one goal, random action labels, cross
-entropy): forward and backward time (median over --repeats after an untimed step that measures
-memory and --warmup more), both as wall-clock ms (`*_ms`; CUDA is synchronised around each) and as
+entropy): forward and backward time (the best of --repeats, as timeit does: on a shared machine
+interference only adds time; after an untimed step that measures memory and --warmup more), both as wall-clock ms (`*_ms`; CUDA is synchronised around each) and as
 this process's CPU time (`*_cpu_ms`, time.process_time: all its threads). On a shared CPU the wall
 clock mostly measures the other processes; with --threads 1 the CPU time is the work done, and the
 issue-3 target ratios use it on CPU (wall-clock time on CUDA), and the forward / backward solver iterations and residuals (mean iterations, max
@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
 import sys
 import time
 from dataclasses import dataclass, field
@@ -60,7 +59,7 @@ class BenchConfig:
     bins: tuple[int, ...] = field(default=(18, 36), metadata={"help": "grid sizes n"})
     ks: tuple[int, ...] = field(default=(30, 50, 80), metadata={"help": "K (K_layer for ADP, K_fwd for IDP)"})
     modes: tuple[str, ...] = field(default=("ADP", "IDP"), metadata={"help": "ADP and/or IDP"})
-    repeats: int = field(default=3, metadata={"help": "timed steps per configuration (median)"})
+    repeats: int = field(default=3, metadata={"help": "timed steps per configuration (best of)"})
     tol: float | None = field(default=None, metadata={"help": "IDP forward tolerance (default: planner's)"})
     seed: int = field(default=0, metadata={"help": "seed of weights and maps"})
     warmup: int = field(default=1, metadata={"help": "untimed steps after the memory step"})
@@ -176,7 +175,7 @@ def _measure(cfg: BenchConfig, name: str, n: int, k: int, device: torch.device) 
     for _ in range(cfg.repeats):
         seconds, info = _step(planner, occupancy, goal, labels, device)
         times.append(seconds)
-    fwd_ms, bwd_ms, fwd_cpu, bwd_cpu = (1e3 * statistics.median(t) for t in zip(*times))
+    fwd_ms, bwd_ms, fwd_cpu, bwd_cpu = (1e3 * min(t) for t in zip(*times))
     return {
         "family": name.removeprefix("id-"), "planner": name, "mode": "IDP" if name.startswith("id-") else "ADP",
         "n": n, "k": k, "batch_size": cfg.batch_size, "forward_ms": fwd_ms, "backward_ms": bwd_ms,
