@@ -141,14 +141,16 @@ def _init_worker(cfg: GenConfig, pool_worker: bool = False) -> None:
     _WORKER["renderer"] = render.WorkspaceRenderer(cfg.image_size)
 
 
-def _work(task: tuple[str, int]) -> tuple[str, int, dict[str, Any], str]:
+def _work(task: tuple[str, int]) -> tuple[str, int, dict[str, Any], str, float]:
     split, index = task
     renderer = _WORKER["renderer"]
-    return split, index, make_record(_WORKER["cfg"], split, index, renderer), renderer.method
+    cpu = time.process_time()
+    record = make_record(_WORKER["cfg"], split, index, renderer)
+    return split, index, record, renderer.method, time.process_time() - cpu
 
 
 def _results(cfg: GenConfig, tasks: list[tuple[str, int]], workers: int) -> Iterator[tuple]:
-    """Yields (split, index, record, render method) in task order."""
+    """Yields (split, index, record, render method, worker CPU seconds) in task order."""
     if workers <= 1:
         _init_worker(cfg)
         try:
@@ -171,6 +173,8 @@ class GenStats:
     render_methods: set[str]
     seconds: float
     first_result_seconds: float
+    worker_cpu_seconds: float = 0.0  # CPU time inside make_record, summed over workers
+    parent_cpu_seconds: float = 0.0  # CPU time of the writing process (pool start excluded)
 
     @property
     def scenes(self) -> int:
@@ -200,9 +204,14 @@ def generate(cfg: GenConfig, sizes: dict[str, int], out: str | os.PathLike, *, w
                                obstacles_shape=cfg.obstacles_shape, shard=shard_name, force=force) as writer, \
             tqdm(total=len(tasks), unit="scene", disable=not progress, mininterval=0.5,
                  file=sys.stderr) as bar:
-        for split, _, record, method in _results(cfg, tasks, min(workers, max(len(tasks), 1))):
+        workers = min(workers, max(len(tasks), 1))
+        parent_cpu = time.process_time()
+        for split, _, record, method, cpu in _results(cfg, tasks, workers):
             if not stats.render_methods:
                 stats.first_result_seconds = time.perf_counter() - t0
+                if workers > 1:  # leave the pool's start-up out of the writer's CPU time
+                    parent_cpu = time.process_time()
+            stats.worker_cpu_seconds += cpu
             writer.write(split, record)
             stats.counts[split] += 1
             stats.render_methods.add(method)
@@ -211,6 +220,9 @@ def generate(cfg: GenConfig, sizes: dict[str, int], out: str | os.PathLike, *, w
                 stats.occupancy[n].append(float(record[f"{n}/occupancy"].mean()))
             bar.update()
         writer.set_attrs(render_method=",".join(sorted(stats.render_methods)) or "none")
+    stats.parent_cpu_seconds = time.process_time() - parent_cpu
+    if workers <= 1:  # one process: its CPU time includes the scenes
+        stats.parent_cpu_seconds = max(0.0, stats.parent_cpu_seconds - stats.worker_cpu_seconds)
     stats.seconds = time.perf_counter() - t0
     return stats
 
@@ -234,6 +246,9 @@ def format_summary(stats: GenStats, out: str | os.PathLike, cfg: GenConfig) -> s
     rate = stats.scenes / stats.seconds if stats.seconds > 0 else float("nan")
     lines.append(f"  {stats.seconds:.1f} s, {rate:.1f} scenes/s "
                  f"(first result after {stats.first_result_seconds:.1f} s)")
+    if stats.scenes:
+        lines.append(f"  CPU per scene: {1e3 * stats.worker_cpu_seconds / stats.scenes:.1f} ms in workers, "
+                     f"{1e3 * stats.parent_cpu_seconds / stats.scenes:.1f} ms writing")
     return "\n".join(lines)
 
 

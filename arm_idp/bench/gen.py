@@ -97,7 +97,9 @@ def end_to_end(scenes: int, workers: int) -> dict[str, Any]:
     steady = stats.seconds - stats.first_result_seconds
     return {"workers": workers, "scenes": scenes, "seconds": stats.seconds,
             "scenes_per_s": scenes / stats.seconds, "startup_s": stats.first_result_seconds,
-            "steady_scenes_per_s": (scenes - 1) / steady if steady > 0 else float("nan")}
+            "steady_scenes_per_s": (scenes - 1) / steady if steady > 0 else float("nan"),
+            "worker_cpu_ms_per_scene": 1e3 * stats.worker_cpu_seconds / scenes,
+            "parent_cpu_ms_per_scene": 1e3 * stats.parent_cpu_seconds / scenes}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -121,20 +123,29 @@ def main(argv: list[str] | None = None) -> int:
         runs.append(end_to_end(args.e2e_scenes, workers))
     best = max(runs, key=lambda r: r["steady_scenes_per_s"])
     projected = _DEFAULT_TOTAL / best["steady_scenes_per_s"] + best["startup_s"]
+    # On a shared machine wall time measures the neighbours too; CPU time spread over the cores
+    # is what an idle machine would take (perfect overlap of workers and writer assumed).
+    last = runs[-1]
+    cpu_s = _DEFAULT_TOTAL * (last["worker_cpu_ms_per_scene"] + last["parent_cpu_ms_per_scene"]) / 1e3
+    projected_idle = cpu_s / last["workers"] + last["startup_s"]
     print(f"arm_idp gen benchmark: stages over {args.scenes} scenes, {os.cpu_count()} CPUs ({platform.processor() or platform.machine()})")
     print(f"{'stage':<16} {'bins':>6} {'label':<20} {'ms/scene':>9}")
     for row in stages:
         print(f"{row['stage']:<16} {row['bins']:>6} {row['label']:<20} {row['ms_per_scene']:>9.2f}")
-    print(f"\n{'workers':>7} {'scenes':>7} {'seconds':>8} {'scenes/s':>9} {'startup s':>10} {'steady/s':>9}")
+    print(f"\n{'workers':>7} {'scenes':>7} {'seconds':>8} {'scenes/s':>9} {'startup s':>10} {'steady/s':>9} "
+          f"{'cpu ms/scene (workers+writer)':>30}")
     for r in runs:
         print(f"{r['workers']:>7} {r['scenes']:>7} {r['seconds']:>8.2f} {r['scenes_per_s']:>9.2f} "
-              f"{r['startup_s']:>10.2f} {r['steady_scenes_per_s']:>9.2f}")
-    print(f"\nprojected full default dataset ({_DEFAULT_TOTAL} scenes, {best['workers']} workers): "
-          f"{projected:.0f} s = {projected / 60:.1f} min")
+              f"{r['startup_s']:>10.2f} {r['steady_scenes_per_s']:>9.2f} "
+              f"{r['worker_cpu_ms_per_scene']:>20.1f} + {r['parent_cpu_ms_per_scene']:.1f}")
+    print(f"\nprojected full default dataset ({_DEFAULT_TOTAL} scenes): {projected:.0f} s = "
+          f"{projected / 60:.1f} min at the measured rate ({best['workers']} workers); "
+          f"{projected_idle:.0f} s = {projected_idle / 60:.1f} min from CPU time on {last['workers']} idle cores")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps({"scenes": args.scenes, "cpus": os.cpu_count(), "stages": stages,
-                                         "end_to_end": runs, "projected_default_s": projected}, indent=2))
+                                         "end_to_end": runs, "projected_default_s": projected,
+                                         "projected_default_idle_s": projected_idle}, indent=2))
     return 0
 
 
