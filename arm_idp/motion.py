@@ -56,6 +56,10 @@ class MotionConfig:
         "help": "position gain (N m / rad) set at run time; None keeps the MJCF's"})
     kv: float | None = field(default=None, metadata={
         "help": "velocity gain (N m s / rad) set at run time; None keeps the MJCF's"})
+    force_limit: float | None = field(default=3.0, metadata={
+        "help": "N m; actuator force range ±this, set at run time (None keeps the MJCF's). Free "
+                "expert motions need < 2; the limit keeps a blocked arm from being driven deep "
+                "into a thin obstacle prism, where contact normals flip and the simulation kicks"})
 
     def __post_init__(self) -> None:
         if self.substeps < 1:
@@ -98,7 +102,8 @@ class Execution:
     contact_steps: int         # samples (kinematic) or physics steps (dynamic) with a contact
     goal_q: np.ndarray         # (2,) float64 rad, goal cell centre in the unwrapped frame
     goal_tol: float
-    gains: dict[str, float]
+    gains: dict[str, float | None]
+    sim_warnings: int = 0      # MuJoCo warnings raised (dynamic; e.g. unstable accelerations)
 
     @property
     def final_error(self) -> float:
@@ -130,7 +135,7 @@ class Execution:
             "max_penetration": penetration, "min_clearance": float(self.clearance.min()),
             "final_error": self.final_error, "tracking_error_max": float(track.max()),
             "tracking_error_rms": float(np.sqrt(np.mean(track ** 2))), "samples": len(self.q),
-            "gains": self.gains,
+            "gains": self.gains, "sim_warnings": self.sim_warnings,
         }
 
 
@@ -240,7 +245,7 @@ def load_model(mjcf: str, config: MotionConfig = MotionConfig()) -> mujoco.MjMod
     """Compiles a scene MJCF and prepares it for execution (run-time changes, in this copy only).
 
     Drops actuator control limits (references are unwrapped angles beyond [0, 2π)) and applies
-    config.kp / config.kv to the position actuators when given.
+    config.kp / config.kv / config.force_limit to the position actuators when given.
     """
     model = mujoco.MjModel.from_xml_string(mjcf)
     for name in _JOINTS:
@@ -251,13 +256,18 @@ def load_model(mjcf: str, config: MotionConfig = MotionConfig()) -> mujoco.MjMod
             model.actuator_biasprm[act, 1] = -config.kp
         if config.kv is not None:
             model.actuator_biasprm[act, 2] = -config.kv
+        if config.force_limit is not None:
+            model.actuator_forcelimited[act] = 1
+            model.actuator_forcerange[act] = (-config.force_limit, config.force_limit)
     return model
 
 
 def actuator_gains(model: mujoco.MjModel) -> dict[str, float]:
-    """Returns kp, kv of actuator joint1 and the damping of joint joint1 as the model has them."""
+    """Returns kp, kv, force limit (None = unlimited) of actuator joint1 and joint1's damping."""
     act = model.actuator(_JOINTS[0]).id
+    limited = bool(model.actuator_forcelimited[act])
     return {"kp": float(model.actuator_gainprm[act, 0]), "kv": float(-model.actuator_biasprm[act, 2]),
+            "force_limit": float(model.actuator_forcerange[act, 1]) if limited else None,
             "joint_damping": float(model.dof_damping[model.joint(_JOINTS[0]).dofadr[0]])}
 
 
@@ -396,8 +406,9 @@ def execute_dynamic(model: mujoco.MjModel, waypoints: np.ndarray, goal_q: np.nda
         if k % inner == 0:
             mujoco.mj_kinematics(model, data)  # geom poses of the new state, for the distances
             q[r], tip[r], clearance[r] = data.qpos[qpos], data.site_xpos[site], probe.clearance(data)
+    warnings = int(sum(w.number for w in data.warning))
     return Execution("dynamic", q, q_ref[::inner], tip, contacts, clearance, int(contact_steps),
-                     np.asarray(goal_q, float), config.goal_tol, actuator_gains(model))
+                     np.asarray(goal_q, float), config.goal_tol, actuator_gains(model), warnings)
 
 
 def _inverse_dynamics(model: mujoco.MjModel, q: np.ndarray, dq: np.ndarray,

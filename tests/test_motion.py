@@ -223,7 +223,10 @@ def test_gains_set_at_run_time():
     model = motion.load_model(_tiny_mjcf(), motion.MotionConfig(kp=80.0, kv=4.0))
     assert motion.actuator_gains(model)["kp"] == 80.0 and motion.actuator_gains(model)["kv"] == 4.0
     default = motion.actuator_gains(motion.load_model(_tiny_mjcf()))
-    assert default["kp"] == 20.0 and default["kv"] == 1.0
+    assert default["kp"] == 20.0 and default["kv"] == 1.0  # the MJCF's
+    assert default["force_limit"] == motion.MotionConfig().force_limit
+    unlimited = motion.load_model(_tiny_mjcf(), motion.MotionConfig(force_limit=None))
+    assert motion.actuator_gains(unlimited)["force_limit"] is None
 
 
 def test_expert_paths_on_swept_labels_execute_without_contacts():
@@ -281,6 +284,8 @@ def test_policy_walking_into_an_obstacle_reports_the_collision():
     assert rep["contacts"] > 0 and not rep["success"] and rep["status"] == "blocked"
     dyn, _ = motion.execute_plan(mjcf, plan, bins, dynamic=True)
     assert dyn.contact_steps > 0 and not dyn.success
+    # blocked by the obstacle, not kicked through it: no instability, no jumps between samples
+    assert dyn.sim_warnings == 0 and np.abs(np.diff(dyn.q, axis=0)).max() < 0.3
 
 
 # --------------------------------------------------------------------------- video
