@@ -162,12 +162,14 @@ def test_nonfinite_loss_stops_with_epoch_and_step(data, tmp_path, monkeypatch, c
 
     monkeypatch.setattr(train, "action_set_loss", poisoned)
     out = tmp_path / "nan"
-    assert _train(data, out, "--epochs", "3") == 1
+    assert _train(data, out, "--epochs", "3", "--val-every", "2") == 1
     err = capsys.readouterr().err
     assert re.search(r"non-finite loss at epoch 2 step 10", err)
-    assert len(runs.read_metrics(out)) == 1
+    rows = runs.read_metrics(out)
+    assert len(rows) == 1 and "val/success" not in rows[0]  # --val-every 2: no validation yet
     ck = torch.load(out / "last.pt", weights_only=False)
     assert ck["epoch"] == 1 and runs.all_finite(runs.build_planner_from(ck))
+    assert not (out / "best.pt").exists()  # best.pt only ever follows a validation
 
 
 def test_diverging_solve_stops(data, tmp_path, capsys):
