@@ -233,6 +233,9 @@ def no_image_data(data, tmp_path_factory):
     ("exists", r"exists; pass --force to overwrite or --resume to continue"),
     ("resume", r"--resume: .* holds no last.pt"),
     ("width", r"unknown config key\(s\) \['l_h'\]"),
+    ("init", r"--init-planner: checkpoint .*best.pt does not exist"),
+    pytest.param("device", r"CUDA is not available", marks=pytest.mark.skipif(
+        torch.cuda.is_available(), reason="needs a machine without CUDA")),
 ])
 def test_bad_input_one_line_error(case, pattern, data, no_image_data, tmp_path, capsys):
     out = tmp_path / "run"
@@ -255,6 +258,10 @@ def test_bad_input_one_line_error(case, pattern, data, no_image_data, tmp_path, 
         argv += ["--resume"]
     elif case == "width":
         argv += ["--planner", "id-vin", "--l-h", "4"]
+    elif case == "init":
+        argv += [*_MAPPER, "--init-planner", str(tmp_path / "norun"), "--mapper-epochs", "1"]
+    elif case == "device":
+        argv += ["--device", "cuda"]
     with pytest.raises(SystemExit) as exc:
         train.main(argv)
     assert exc.value.code == 2
@@ -263,3 +270,14 @@ def test_bad_input_one_line_error(case, pattern, data, no_image_data, tmp_path, 
     assert re.search(pattern, last), last
     assert last.startswith("python -m arm_idp.train: error:") and "Traceback" not in err
     assert not (out / "last.pt").exists()
+
+
+def test_evaluate_bad_input(tmp_path, capsys):
+    for argv, pattern in ((["--run", str(tmp_path / "nope")], r"run directory .* does not exist"),
+                          ([], r"--run RUN_DIR is required"),
+                          (["--run", str(tmp_path), "--split", "dev"], r"unknown split 'dev'")):
+        with pytest.raises(SystemExit) as exc:
+            evaluate.main(argv)
+        assert exc.value.code == 2
+        last = capsys.readouterr().err.strip().splitlines()[-1]
+        assert re.search(pattern, last) and last.startswith("python -m arm_idp.evaluate: error:"), last
