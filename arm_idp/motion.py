@@ -511,7 +511,8 @@ def evaluate_executed(data_path: str | Path, split: str, bins: int, count: int |
         dict: n, executed_success, plan_success (reached the goal cell in C-space), reached,
         collided (share with any arm-obstacle contact), mean_path_ratio (path / optimal length over
         plans that reached), tracking_error_max / _mean (rad), min_clearance (m, over executions
-        without contact), mode, policy, and up to 20 failures as {index, status, contacts}.
+        without contact), unstable (share with MuJoCo warnings), mode, policy, and up to 20
+        failures as {index, status, contacts}.
     """
     import torch  # local: only dataset evaluation needs torch
 
@@ -565,6 +566,7 @@ def summarize(reports: list[dict[str, Any]], **extra: Any) -> dict[str, Any]:
                 reached=share("reached"), collided=float(np.mean([r["contacts"] > 0 for r in reports])),
                 mean_path_ratio=float(np.mean(ratios)) if ratios else None,
                 tracking_error_max=float(np.max(track)), tracking_error_mean=float(np.mean(track)),
+                unstable=float(np.mean([r.get("sim_warnings", 0) > 0 for r in reports])),
                 min_clearance=float(np.min(clear)) if clear else None, n_failures=len(failures),
                 failures=failures[:_MAX_LISTED], **extra)
 

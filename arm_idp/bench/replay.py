@@ -183,8 +183,10 @@ def main(argv: list[str] | None = None) -> int:
                     rows += [(f"{label} {n} bins {mode}: executed success", 100 * s["executed_success"],
                               f"% of {s['n']}"),
                              (f"{label} {n} bins {mode}: collided", 100 * s["collided"], "%")]
-                rows.append((f"{label} {n} bins dynamic: max tracking error",
-                             res["dynamic"]["tracking_error_max"], "rad"))
+                rows += [(f"{label} {n} bins dynamic: max tracking error",
+                          res["dynamic"]["tracking_error_max"], "rad"),
+                         (f"{label} {n} bins dynamic: MuJoCo warnings", 100 * res["dynamic"]["unstable"],
+                          "% of runs")]
     width = max(len(r[0]) for r in rows)
     print(f"{'measure':<{width}}  {'value':>10}  unit")
     for name, value, unit in rows:
