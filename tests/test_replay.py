@@ -142,6 +142,9 @@ def test_no_gl_names_what_to_install(tiny, tmp_path):
                PYOPENGL_PLATFORM="", LD_LIBRARY_PATH=str(tmp_path))
     if _osmesa_present():
         pytest.skip("libOSMesa is installed: the osmesa fallback would succeed")
+    probe = subprocess.run([sys.executable, "-c", replay._GL_PROBE], env=env, capture_output=True)
+    if probe.returncode == 0:
+        pytest.skip("EGL still works without a vendor file here (not glvnd): cannot fake its absence")
     cmd = [sys.executable, "-m", "arm_idp.replay", "--data", str(tiny), "--expert", "--out",
            str(tmp_path / "v.mp4")]
     done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=120)
