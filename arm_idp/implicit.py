@@ -8,8 +8,8 @@
 Backward (Bai et al. 2019, DEQ; SPEC §7): given g = ∂ℓ/∂z, solve the linear fixed point
 w = (∂f/∂z)ᵀ w + g at z* with `get_solver(solver_bwd)` (at most K_bwd iterations), each iteration one
 vector–Jacobian product through the tracked step, then hand w to that step, so autograd delivers
-wᵀ ∂f/∂θ and wᵀ ∂f/∂x. `backward="one-step"` skips the solve (w = g, the Jacobian-free
-"phantom" gradient of Fung et al. 2022).
+wᵀ ∂f/∂θ and wᵀ ∂f/∂x. `backward="one-step"` skips the solve (w = g: Jacobian-free
+backpropagation, Fung et al. 2022, the one-step case of Geng et al. 2021's phantom gradient).
 
 Backward statistics: `implicit_solve` returns a `BackwardStats` whose (B,) tensors `iterations` and
 `residual` are preallocated (-1 and NaN) and overwritten in place when autograd runs the backward,
