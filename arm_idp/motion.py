@@ -169,7 +169,8 @@ def interpolate(waypoints: np.ndarray, substeps: int, profile: str = "linear") -
 
     Args:
         waypoints: (T, 2) float64 rad.
-        substeps: samples per segment; the result has (T-1)·substeps + 1 rows and hits every waypoint.
+        substeps: samples per segment; the result has (T-1)·substeps + 1 rows and hits every
+            waypoint.
         profile: "linear" (even spacing) or "min-jerk" (10s³−15s⁴+6s⁵: zero velocity and
             acceleration at every waypoint, used as the dynamic reference).
     Returns:
@@ -192,7 +193,8 @@ def expert_actions(opt_actions: np.ndarray) -> np.ndarray:
     Returns:
         (..., n, n) int64 action indices in 0..3.
     """
-    bits = (np.asarray(opt_actions, dtype=np.int64)[..., None] >> np.arange(4)) & 1  # (..., n, n, 4)
+    shifts = np.arange(len(expert.ACTIONS))
+    bits = (np.asarray(opt_actions, dtype=np.int64)[..., None] >> shifts) & 1  # (..., n, n, 4)
     return np.where(bits.any(-1), bits.argmax(-1), 0)
 
 
@@ -266,7 +268,8 @@ def actuator_gains(model: mujoco.MjModel) -> dict[str, float]:
     """Returns kp, kv, force limit (None = unlimited) of actuator joint1 and joint1's damping."""
     act = model.actuator(_JOINTS[0]).id
     limited = bool(model.actuator_forcelimited[act])
-    return {"kp": float(model.actuator_gainprm[act, 0]), "kv": float(-model.actuator_biasprm[act, 2]),
+    return {"kp": float(model.actuator_gainprm[act, 0]),
+            "kv": float(-model.actuator_biasprm[act, 2]),
             "force_limit": float(model.actuator_forcerange[act, 1]) if limited else None,
             "joint_damping": float(model.dof_damping[model.joint(_JOINTS[0]).dofadr[0]])}
 
@@ -319,15 +322,16 @@ def execute_kinematic(model: mujoco.MjModel, q_path: np.ndarray, goal_q: np.ndar
     data = mujoco.MjData(model)
     qpos, _, _ = _addresses(model)
     probe, site = _Probe(model, config.clearance_max), model.site(_TIP_SITE).id
-    contacts, clearance, tip = np.zeros(len(q_path), int), np.zeros(len(q_path)), np.zeros((len(q_path), 3))
+    n = len(q_path)
+    contacts, clearance, tip = np.zeros(n, int), np.zeros(n), np.zeros((n, 3))
     for k, q in enumerate(q_path):
         data.qpos[qpos] = q
         mujoco.mj_fwdPosition(model, data)
         contacts[k], clearance[k] = probe.contacts(data), probe.clearance(data)
         tip[k] = data.site_xpos[site]
     return Execution("kinematic", np.array(q_path, float), np.array(q_path, float), tip, contacts,
-                     clearance, int((contacts > 0).sum()), np.asarray(goal_q, float), config.goal_tol,
-                     actuator_gains(model))
+                     clearance, int((contacts > 0).sum()), np.asarray(goal_q, float),
+                     config.goal_tol, actuator_gains(model))
 
 
 def min_jerk_reference(waypoints: np.ndarray, samples: int) -> tuple[np.ndarray, ...]:
@@ -386,7 +390,8 @@ def execute_dynamic(model: mujoco.MjModel, waypoints: np.ndarray, goal_q: np.nda
     ctrl = q_ref.copy()
     if config.feedforward:
         gains = actuator_gains(model)
-        ctrl += (gains["kv"] * dq_ref + _inverse_dynamics(model, q_ref, dq_ref, ddq_ref)) / gains["kp"]
+        tau_ff = _inverse_dynamics(model, q_ref, dq_ref, ddq_ref)  # (T, 2) N m
+        ctrl += (gains["kv"] * dq_ref + tau_ff) / gains["kp"]
     data.qpos[qpos], data.ctrl[act] = q_ref[0], ctrl[0]
     data.qvel[dof] = 0.0
     mujoco.mj_forward(model, data)
@@ -438,7 +443,8 @@ def execute_plan(mjcf: str, plan: Plan, bins: int, dynamic: bool = False,
     goal_q = _goal_in_frame(waypoints[-1], plan.goal, bins)
     if dynamic:
         return execute_dynamic(model, waypoints, goal_q, config), waypoints
-    return execute_kinematic(model, interpolate(waypoints, config.substeps), goal_q, config), waypoints
+    dense = interpolate(waypoints, config.substeps)
+    return execute_kinematic(model, dense, goal_q, config), waypoints
 
 
 def _goal_in_frame(q_end: np.ndarray, goal: tuple[int, int], bins: int) -> np.ndarray:
@@ -563,7 +569,8 @@ def summarize(reports: list[dict[str, Any]], **extra: Any) -> dict[str, Any]:
     failures = [{"index": r.get("index"), "status": r["status"], "contacts": r["contacts"]}
                 for r in reports if not r["success"]]
     return dict(n=n, executed_success=share("success"), plan_success=share("plan_reached_goal"),
-                reached=share("reached"), collided=float(np.mean([r["contacts"] > 0 for r in reports])),
+                reached=share("reached"),
+                collided=float(np.mean([r["contacts"] > 0 for r in reports])),
                 mean_path_ratio=float(np.mean(ratios)) if ratios else None,
                 tracking_error_max=float(np.max(track)), tracking_error_mean=float(np.mean(track)),
                 unstable=float(np.mean([r.get("sim_warnings", 0) > 0 for r in reports])),
@@ -700,8 +707,9 @@ class FrameRenderer:
         self.data.qpos[self.qpos] = q
         mujoco.mj_kinematics(self.model, self.data)
         link2 = self.model.body(_ARM_GEOMS[1]).id
+        tip = self.data.site_xpos[self.model.site(_TIP_SITE).id]
         return (self.data.xpos[self.model.body(_ARM_GEOMS[0]).id].copy(),
-                self.data.xpos[link2].copy(), self.data.site_xpos[self.model.site(_TIP_SITE).id].copy())
+                self.data.xpos[link2].copy(), tip.copy())
 
     def frames(self, execution: Execution, plan: Plan, occupancy: np.ndarray,
                caption: str = "") -> Iterator[np.ndarray]:
@@ -729,7 +737,8 @@ class FrameRenderer:
             trace = execution.tip[: k + 1 : stride]
             trace = np.concatenate([trace, execution.tip[k : k + 1]]) if k % stride else trace
             for a, b in zip(trace[:-1], trace[1:]):  # lines: ~10x cheaper than capsules on llvmpipe
-                _add_segment(scene, a + up, b + up, trace_px, _TRACE_RGBA, mujoco.mjtGeom.mjGEOM_LINE)
+                _add_segment(scene, a + up, b + up, trace_px, _TRACE_RGBA,
+                             mujoco.mjtGeom.mjGEOM_LINE)
             view = self.renderer.render()
             current = np.floor(np.mod(q, _TWO_PI) / (_TWO_PI / bins)).astype(int)
             panel = base.copy()  # = draw_cspace(..., current=current, q=q), without redrawing

@@ -1,8 +1,10 @@
 """Plan on a stored scene, execute the plan in MuJoCo, render a headless video and a JSON report.
 
-    python -m arm_idp.replay --data data/arm2dof.h5 --split test --index 7 --bins 18 --expert --out replay.mp4
-    python -m arm_idp.replay --data data/arm2dof.h5 --index 7 --bins 18 --run runs/NAME --dynamic --out r.gif
-    python -m arm_idp.replay --data data/arm2dof.h5 --bins 18 --expert --count 200 --dynamic --json ex.json
+    python -m arm_idp.replay --data data/arm2dof.h5 --split test --index 7 --bins 18 --expert \\
+        --out replay.mp4
+    python -m arm_idp.replay --data data/arm2dof.h5 --index 7 --bins 18 --run runs/NAME --dynamic \\
+        --out replay.gif --size 240
+    python -m arm_idp.replay --data data/arm2dof.h5 --bins 18 --expert --count 200 --dynamic
 
 The plan is a greedy rollout (metrics.rollout) of the trained run's policy (through its mapper when it
 has one) or of the BFS expert (first optimal action). The report (written beside the video, same name
@@ -61,11 +63,13 @@ def _parse_args(argv: list[str] | None) -> tuple[argparse.ArgumentParser, argpar
                         help="drive the position actuators with mj_step (default: kinematic)")
     parser.add_argument("--out", default="videos/replay.mp4",
                         help="video path, .mp4 or .gif; the report goes beside it as .json")
-    parser.add_argument("--size", type=int, default=480, help="MuJoCo frame size in px, even (default: 480)")
+    parser.add_argument("--size", type=int, default=480,
+                        help="MuJoCo frame size in px, even (default: 480)")
     parser.add_argument("--fps", type=int, default=30, help="video frames per second (default: 30)")
     parser.add_argument("--shadows", action="store_true", help="render shadows (slower)")
     parser.add_argument("--seed", type=int, default=0, help="torch / numpy seed (default: 0)")
-    parser.add_argument("--device", default="auto", help="auto | cpu | cuda for the run (default: auto)")
+    parser.add_argument("--device", default="auto",
+                        help="auto | cpu | cuda for the run (default: auto)")
     parser.add_argument("--count", type=int, default=None,
                         help="evaluate this many scenes from --index on, no video")
     parser.add_argument("--json", default=None, help="with --count: write the summary here")

@@ -1,6 +1,6 @@
 """Replay benchmark: rendering frames/s, execution speed, and executed success of expert paths.
 
-    python -m arm_idp.bench replay                                  # 480x480 frames/s, ms per execution
+    python -m arm_idp.bench replay                          # 480x480 frames/s, ms per execution
     python -m arm_idp.bench replay --size 240 --frames 60 --json /tmp/b.json
     python -m arm_idp.bench replay --executed 2000 --bins 18 36 --label swept center
 
@@ -113,7 +113,7 @@ def bench_render(size: int, frames: int, shadows: bool, config: motion.MotionCon
 
 
 def bench_execution(config: motion.MotionConfig, bins: int) -> dict[str, float]:
-    """Mean ms per expert execution (kinematic, dynamic) and per model compile, over sampled scenes."""
+    """Mean ms per expert execution (kinematic, dynamic) and per model compile (sampled scenes)."""
     rng = np.random.default_rng(_SCENE_SEED)
     problems = []
     while len(problems) < _TIMING_SCENES:
@@ -180,13 +180,13 @@ def main(argv: list[str] | None = None) -> int:
                 results["executed"][f"{label}-{n}"] = res
                 for mode in ("kinematic", "dynamic"):
                     s = res[mode]
-                    rows += [(f"{label} {n} bins {mode}: executed success", 100 * s["executed_success"],
-                              f"% of {s['n']}"),
+                    rows += [(f"{label} {n} bins {mode}: executed success",
+                              100 * s["executed_success"], f"% of {s['n']}"),
                              (f"{label} {n} bins {mode}: collided", 100 * s["collided"], "%")]
                 rows += [(f"{label} {n} bins dynamic: max tracking error",
                           res["dynamic"]["tracking_error_max"], "rad"),
-                         (f"{label} {n} bins dynamic: MuJoCo warnings", 100 * res["dynamic"]["unstable"],
-                          "% of runs")]
+                         (f"{label} {n} bins dynamic: MuJoCo warnings",
+                          100 * res["dynamic"]["unstable"], "% of runs")]
     width = max(len(r[0]) for r in rows)
     print(f"{'measure':<{width}}  {'value':>10}  unit")
     for name, value, unit in rows:
