@@ -98,9 +98,10 @@ def test_load_run_predict_and_evaluate(cspace_run, data, capsys, tmp_path):
 
 
 def test_resume_equals_uninterrupted(cspace_run, data, tmp_path):
+    """1 epoch (2 loader workers) + resume to 3 (no workers) == 3 uninterrupted epochs, bit for bit."""
     out = tmp_path / "resumed"
-    assert _train(data, out, "--epochs", "1") == 0
-    assert _train(data, out, "--epochs", "3", "--resume") == 0
+    assert _train(data, out, "--epochs", "1", "--workers", "2") == 0
+    assert _train(data, out, "--epochs", "3", "--resume", "--workers", "0") == 0
     a = torch.load(cspace_run / "last.pt", weights_only=False)
     b = torch.load(out / "last.pt", weights_only=False)
     assert a["epoch"] == b["epoch"] == 3 and a["step"] == b["step"]
@@ -109,7 +110,8 @@ def test_resume_equals_uninterrupted(cspace_run, data, tmp_path):
     ra, rb = runs.read_metrics(cspace_run), runs.read_metrics(out)
     strip = lambda r: {k: v for k, v in r.items() if "seconds" not in k}  # noqa: E731
     assert [strip(r) for r in ra] == [strip(r) for r in rb]
-    assert json.loads((out / "config.json").read_text())["resumed_at_epochs"] == [1]
+    doc = json.loads((out / "config.json").read_text())
+    assert doc["resumed_at_epochs"] == [1] and doc["train"]["workers"] == 0
 
 
 def test_workspace_task_three_stages(data, tmp_path):
