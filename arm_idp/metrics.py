@@ -204,7 +204,8 @@ def rollout(actions: Any, occupancy: Any, start: Any, goal: Any,
     Returns:
         (path, status): path is the list of visited cells (i, j), start first, each step one move;
         status is "reached" (path ends at the goal), "blocked" (the policy moves into an occupied
-        cell, so it stays there forever; path ends at the blocked cell), "loop" (the next cell was
+        cell, so the state never changes again; path ends at the cell where it is stuck, the
+        occupied cell is not in it), "loop" (the next cell was
         already visited; path ends before the repeat) or "max_steps".
     """
     a = np.asarray(actions.detach().cpu() if isinstance(actions, Tensor) else actions)
