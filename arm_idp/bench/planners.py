@@ -1,18 +1,19 @@
 """Planner benchmark: ADP vs IDP training-step time, peak memory, solver iterations (issue 3).
 
-    python -m arm_idp.bench planners                                    # 3 families, n 18 36, K 30 50 80
+    python -m arm_idp.bench planners                          # 3 families, n 18 36, K 30 50 80
     python -m arm_idp.bench planners --families vin --bins 18 --ks 30 80 --repeats 2
     python -m arm_idp.bench planners --device cuda --json /tmp/planners.json
-    python -m arm_idp.bench planners --tol 0                             # IDP always runs K_fwd steps
+    python -m arm_idp.bench planners --modes IDP --tol 0      # IDP always runs K_fwd steps
 
 For each family, n and K, the ADP planner (K_layer = K) and the IDP planner (K_fwd = K) take one
 training step on random maps (occupancy Bernoulli(0.3), one goal, random action labels, cross
-entropy): forward and backward time (the best of --repeats, as timeit does: on a shared machine
-interference only adds time; after an untimed step that measures memory and --warmup more), both as wall-clock ms (`*_ms`; CUDA is synchronised around each) and as
-this process's CPU time (`*_cpu_ms`, time.process_time: all its threads). On a shared CPU the wall
-clock mostly measures the other processes; with --threads 1 the CPU time is the work done, and the
-issue-3 target ratios use it on CPU (wall-clock time on CUDA), and the forward / backward solver iterations and residuals (mean iterations, max
-residual over the batch).
+entropy). Reported: the forward / backward solver iterations (mean over the batch) and residuals
+(max over the batch), and forward and backward time, the best of --repeats (as timeit does: on a
+shared machine interference only adds time), after an untimed step that measures memory and
+--warmup more. Times come as wall-clock ms (`*_ms`; CUDA is synchronised around each) and as this
+process's CPU time (`*_cpu_ms`, time.process_time over all its threads). On a shared CPU the wall
+clock also measures the other processes; with --threads 1 the CPU time is the work done, and the
+issue-3 target ratios use it on CPU (wall-clock time on CUDA).
 
 Memory, in the untimed warm-up step:
   peak_MB   CPU: the peak of the running sum of the CPU allocator's allocation/free events recorded
