@@ -128,7 +128,7 @@ def test_workspace_task_three_stages(data, tmp_path):
     assert rows[2]["train/planner_loss"] < rows[1]["train/planner_loss"]
     for key in ("val/mapper_iou", "val/mapper_accuracy", "val/oracle_success"):
         assert rows[-1][key] is not None
-    assert max(r["val/success"] for r in rows) > _random_policy_success(data)
+    assert max(r["val/success"] for r in rows) > _random_policy_success(data) + 0.1
     run = runs.load_run(out, "cpu")
     assert run.mapper is not None
     sample = ArmDataset(data, "test", BINS)[0]
