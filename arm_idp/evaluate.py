@@ -8,6 +8,7 @@ Metrics are always measured on the true C-space; a run with a mapper plans from 
 also reports `oracle_*`, the planner on the true C-space). The result is printed and written as
 JSON (default RUN/eval-{split}-{checkpoint}-k{K}.json).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -30,15 +31,23 @@ class EvalConfig:
 
     run: str | None = field(default=None, metadata={"help": "run directory (required)"})
     split: str = field(default="test", metadata={"help": f"one of {list(SPLITS)}"})
-    k: int | None = field(default=None, metadata={"help": "test-time K (forward iterations); None: trained K"})
+    k: int | None = field(
+        default=None, metadata={"help": "test-time K (forward iterations); None: trained K"}
+    )
     checkpoint: str = field(default="best", metadata={"help": "best or last"})
     data: str | None = field(default=None, metadata={"help": "dataset file (default: the run's)"})
     device: str = field(default="auto", metadata={"help": "auto, cpu, cuda"})
     batch_size: int = field(default=64, metadata={"help": "evaluation batch size"})
-    limit: int | None = field(default=None, metadata={"help": "only the first N samples of the split"})
-    executed: int = field(default=0, metadata={
-        "help": "also execute the first N plans in MuJoCo (arm_idp.motion; 0: off)"})
-    dynamic: bool = field(default=False, metadata={"help": "executed success with mj_step dynamics"})
+    limit: int | None = field(
+        default=None, metadata={"help": "only the first N samples of the split"}
+    )
+    executed: int = field(
+        default=0,
+        metadata={"help": "also execute the first N plans in MuJoCo (arm_idp.motion; 0: off)"},
+    )
+    dynamic: bool = field(
+        default=False, metadata={"help": "executed success with mj_step dynamics"}
+    )
     json: str | None = field(default=None, metadata={"help": "output JSON path"})
 
 
@@ -47,8 +56,11 @@ def _field_help(name: str) -> str:
 
 
 def _parse(argv: list[str] | None) -> tuple[argparse.ArgumentParser, EvalConfig]:
-    parser = argparse.ArgumentParser(prog="python -m arm_idp.evaluate", description=__doc__.split("\n")[0],
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="python -m arm_idp.evaluate",
+        description=__doc__.split("\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     add_dataclass_args(parser, EvalConfig, skip=("dynamic",))
     parser.add_argument("--dynamic", action="store_true", help=_field_help("dynamic"))
     args = parser.parse_args(argv)
@@ -67,8 +79,9 @@ def _parse(argv: list[str] | None) -> tuple[argparse.ArgumentParser, EvalConfig]
     return parser, cfg
 
 
-def executed_success(run: Any, data: str, split: str, count: int, dynamic: bool,
-                     device: str) -> dict[str, Any] | None:
+def executed_success(
+    run: Any, data: str, split: str, count: int, dynamic: bool, device: str
+) -> dict[str, Any] | None:
     """Hook for MuJoCo executed success (SPEC §4): arm_idp.motion.evaluate_executed when present."""
     if importlib.util.find_spec("arm_idp.motion") is None:
         return None
@@ -76,8 +89,9 @@ def executed_success(run: Any, data: str, split: str, count: int, dynamic: bool,
 
     if not hasattr(motion, "evaluate_executed"):
         return None
-    return motion.evaluate_executed(data, split, run.bins, count=count, run=run, dynamic=dynamic,
-                                    device=device)
+    return motion.evaluate_executed(
+        data, split, run.bins, count=count, run=run, dynamic=dynamic, device=device
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -97,20 +111,29 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(str(e))
     data = cfg.data or run.config["data"]
     try:
-        ds = ArmDataset(data, cfg.split, run.bins, with_image=True if run.mapper is not None else False)
+        ds = ArmDataset(data, cfg.split, run.bins, with_image=run.mapper is not None)
     except DatasetError as e:
         parser.error(str(e))
     subset = ds if cfg.limit is None else Subset(ds, range(min(cfg.limit, len(ds))))
     loader = DataLoader(subset, batch_size=cfg.batch_size)
     t0 = time.perf_counter()
-    metrics = runs.evaluate_loader(run.planner, run.mapper, loader, device, oracle=run.mapper is not None)
+    metrics = runs.evaluate_loader(
+        run.planner, run.mapper, loader, device, oracle=run.mapper is not None
+    )
     seconds = time.perf_counter() - t0
     k = run.planner.config.get("k")
     doc: dict[str, Any] = {
-        "run": str(run.path), "checkpoint": cfg.checkpoint, "epoch": run.checkpoint["epoch"],
-        "planner": run.planner.name, "bins": run.bins, "k": k,
-        "trained_k": run.checkpoint["planner_config"].get("k"), "data": str(data), "split": cfg.split,
-        "samples": len(subset), "seconds": seconds,
+        "run": str(run.path),
+        "checkpoint": cfg.checkpoint,
+        "epoch": run.checkpoint["epoch"],
+        "planner": run.planner.name,
+        "bins": run.bins,
+        "k": k,
+        "trained_k": run.checkpoint["planner_config"].get("k"),
+        "data": str(data),
+        "split": cfg.split,
+        "samples": len(subset),
+        "seconds": seconds,
         **{key: runs.finite_or_none(v) for key, v in metrics.items()},
     }
     if cfg.executed:
@@ -118,12 +141,16 @@ def main(argv: list[str] | None = None) -> int:
         doc["executed"] = ex if ex is not None else "arm_idp.motion.evaluate_executed not available"
     out = Path(cfg.json) if cfg.json else run.path / f"eval-{cfg.split}-{cfg.checkpoint}-k{k}.json"
     runs.atomic_write_text(json.dumps(doc, indent=2) + "\n", out)
-    line = (f"{run.planner.name} n{run.bins} K={k} {cfg.split} ({len(subset)} scenes): "
-            f"success {doc['success']:.2%} optimal {doc['optimal']:.2%} "
-            f"episode {doc['episode_success']:.2%}")
+    line = (
+        f"{run.planner.name} n{run.bins} K={k} {cfg.split} ({len(subset)} scenes): "
+        f"success {doc['success']:.2%} optimal {doc['optimal']:.2%} "
+        f"episode {doc['episode_success']:.2%}"
+    )
     if doc.get("mapper_iou") is not None:
-        line += (f" | mapper acc {doc['mapper_accuracy']:.2%} iou {doc['mapper_iou']:.3f} "
-                 f"| true C-space success {doc['oracle_success']:.2%}")
+        line += (
+            f" | mapper acc {doc['mapper_accuracy']:.2%} iou {doc['mapper_iou']:.3f} "
+            f"| true C-space success {doc['oracle_success']:.2%}"
+        )
     if isinstance(doc.get("executed"), dict):
         line += f" | executed {doc['executed'].get('executed_success', float('nan')):.2%}"
     print(line)

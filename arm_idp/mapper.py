@@ -9,6 +9,7 @@ connected layers to a coarse g x g C-space feature grid, which is resized to n x
 residual blocks with circular padding (the C-space is a torus), with the cell angles (sin, cos of
 θ1 and θ2 at the cell centres) as extra input channels, then a circular last conv to one logit.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -31,7 +32,9 @@ class MapperConfig:
     """Architecture of the mapper; every number lives here."""
 
     width: int = field(default=16, metadata={"help": "channels of the first encoder level"})
-    levels: int = field(default=4, metadata={"help": "encoder levels (channels double, size halves)"})
+    levels: int = field(
+        default=4, metadata={"help": "encoder levels (channels double, size halves)"}
+    )
     blocks: int = field(default=1, metadata={"help": "residual blocks per encoder level"})
     hidden: int = field(default=256, metadata={"help": "width of the fully connected stage"})
     grid: int = field(default=9, metadata={"help": "side of the coarse C-space grid (capped at n)"})
@@ -54,17 +57,22 @@ def _norm(c: int) -> nn.GroupNorm:
 
 
 class ResBlock(nn.Module):
-    """Two 3x3 convs with GroupNorm and an identity (or 1x1) shortcut; optional stride and padding mode."""
+    """Two 3x3 convs with GroupNorm and an identity (or 1x1) shortcut; stride, padding mode."""
 
     def __init__(self, c_in: int, c_out: int, stride: int = 1, padding_mode: str = "zeros"):
         super().__init__()
         pad = _KERNEL // 2
-        self.conv1 = nn.Conv2d(c_in, c_out, _KERNEL, stride, pad, bias=False, padding_mode=padding_mode)
+        self.conv1 = nn.Conv2d(
+            c_in, c_out, _KERNEL, stride, pad, bias=False, padding_mode=padding_mode
+        )
         self.norm1 = _norm(c_out)
         self.conv2 = nn.Conv2d(c_out, c_out, _KERNEL, 1, pad, bias=False, padding_mode=padding_mode)
         self.norm2 = _norm(c_out)
-        self.skip = (nn.Identity() if c_in == c_out and stride == 1
-                     else nn.Conv2d(c_in, c_out, 1, stride, bias=False))
+        self.skip = (
+            nn.Identity()
+            if c_in == c_out and stride == 1
+            else nn.Conv2d(c_in, c_out, 1, stride, bias=False)
+        )
 
     def forward(self, x: Tensor) -> Tensor:
         h = F.relu(self.norm1(self.conv1(x)))
@@ -89,12 +97,13 @@ class UNetMapper(nn.Module):
         self.bins, self.cfg = bins, cfg
         self.config = dataclasses.asdict(cfg)
         w = cfg.width
-        self.stem = nn.Sequential(nn.Conv2d(1, w, _KERNEL, _STEM_STRIDE, 0, bias=False), _norm(w),
-                                  nn.ReLU())  # (B, w, 32, 32)
+        self.stem = nn.Sequential(
+            nn.Conv2d(1, w, _KERNEL, _STEM_STRIDE, 0, bias=False), _norm(w), nn.ReLU()
+        )  # (B, w, 32, 32)
         layers: list[nn.Module] = []
         c, side = w, IMAGE_SIZE // _STEM_STRIDE
         for level in range(cfg.levels):
-            c_out = w * 2 ** level
+            c_out = w * 2**level
             stride = 1 if level == 0 else 2
             layers.append(ResBlock(c, c_out, stride))
             layers += [ResBlock(c_out, c_out) for _ in range(cfg.blocks - 1)]
@@ -103,12 +112,18 @@ class UNetMapper(nn.Module):
         self.encoder = nn.Sequential(*layers)  # (B, c, side, side)
         self.grid = min(cfg.grid, bins)
         self.fc = nn.Sequential(
-            nn.Flatten(), nn.Linear(c * side * side, cfg.hidden), nn.ReLU(), nn.Dropout(cfg.dropout),
-            nn.Linear(cfg.hidden, cfg.dec_channels * self.grid * self.grid), nn.ReLU())
+            nn.Flatten(),
+            nn.Linear(c * side * side, cfg.hidden),
+            nn.ReLU(),
+            nn.Dropout(cfg.dropout),
+            nn.Linear(cfg.hidden, cfg.dec_channels * self.grid * self.grid),
+            nn.ReLU(),
+        )
         c_dec = cfg.dec_channels
         self.lift = nn.Conv2d(c_dec + _ANGLE_CHANNELS, c_dec, 1)
-        self.decoder = nn.Sequential(*[ResBlock(c_dec, c_dec, padding_mode="circular")
-                                       for _ in range(cfg.dec_blocks)])
+        self.decoder = nn.Sequential(
+            *[ResBlock(c_dec, c_dec, padding_mode="circular") for _ in range(cfg.dec_blocks)]
+        )
         self.head = nn.Conv2d(c_dec, 1, _KERNEL, 1, _KERNEL // 2, padding_mode="circular")
         self.register_buffer("angles", _angle_channels(bins), persistent=False)
 
@@ -120,7 +135,7 @@ class UNetMapper(nn.Module):
         n = self.bins
         tiled = g.repeat(1, 1, 3, 3)  # (B, c_dec, 3g, 3g)
         up = F.interpolate(tiled, size=(3 * n, 3 * n), mode="bilinear", align_corners=False)
-        up = up[:, :, n:2 * n, n:2 * n]  # (B, c_dec, n, n)
+        up = up[:, :, n : 2 * n, n : 2 * n]  # (B, c_dec, n, n)
         z = torch.cat([up, self.angles.expand(b, -1, -1, -1)], 1)
         z = self.decoder(self.lift(z))
         return self.head(z)  # (B, 1, n, n)

@@ -10,6 +10,7 @@ any 2^L ≥ n² (a deterministic walk on n² states that has not reached the goa
 
 Action order is SPEC §4's: 0 = N (θ1 index −1), 1 = W (θ2 −1), 2 = S (θ1 +1), 3 = E (θ2 +1).
 """
+
 from __future__ import annotations
 
 from typing import Any
@@ -27,7 +28,9 @@ ROLLOUT_STATUSES = ("reached", "blocked", "loop", "max_steps")
 _PROB_THRESHOLD = 0.5  # mapper probability above which a cell counts as occupied
 
 
-def _as_tensor(x: Any, dtype: torch.dtype | None = None, device: torch.device | None = None) -> Tensor:
+def _as_tensor(
+    x: Any, dtype: torch.dtype | None = None, device: torch.device | None = None
+) -> Tensor:
     if isinstance(x, Tensor):
         t = x.detach()
     else:
@@ -48,8 +51,9 @@ def _squeeze_channel(t: Tensor, name: str) -> Tensor:
 
 def neighbour_table(n: int, device: torch.device | None = None) -> Tensor:
     """Returns (4, n*n) int64: flat index of the cell each action leads to on the n x n torus."""
-    i, j = torch.meshgrid(torch.arange(n, device=device), torch.arange(n, device=device),
-                          indexing="ij")
+    i, j = torch.meshgrid(
+        torch.arange(n, device=device), torch.arange(n, device=device), indexing="ij"
+    )
     rows = [((i + di) % n) * n + (j + dj) % n for di, dj in ACTION_DELTAS]
     return torch.stack(rows).reshape(N_ACTIONS, n * n)
 
@@ -106,16 +110,21 @@ def _transition(actions: Tensor, occ: Tensor, flat_goal: Tensor) -> Tensor:
 
 def _check_actions(actions: Tensor) -> Tensor:
     if actions.dtype.is_floating_point or actions.dtype == torch.bool:
-        raise ValueError(f"actions must be integers in 0..{N_ACTIONS - 1}, got dtype {actions.dtype}")
+        raise ValueError(
+            f"actions must be integers in 0..{N_ACTIONS - 1}, got dtype {actions.dtype}"
+        )
     actions = actions.to(torch.int64)
     if actions.numel() and (int(actions.min()) < 0 or int(actions.max()) >= N_ACTIONS):
-        raise ValueError(f"actions must be integers in 0..{N_ACTIONS - 1}, "
-                         f"got range {int(actions.min())}..{int(actions.max())}")
+        raise ValueError(
+            f"actions must be integers in 0..{N_ACTIONS - 1}, "
+            f"got range {int(actions.min())}..{int(actions.max())}"
+        )
     return actions
 
 
-def policy_metrics(actions: Any, occupancy: Any, goal: Any, start: Any | None = None,
-                   dist: Any | None = None) -> dict[str, Tensor]:
+def policy_metrics(
+    actions: Any, occupancy: Any, goal: Any, start: Any | None = None, dist: Any | None = None
+) -> dict[str, Tensor]:
     """All policy metrics of SPEC §4 for a batch of greedy policies, as torch tensors.
 
     Args:
@@ -191,8 +200,9 @@ def success_optimal(actions: Any, occupancy: Any, goal: Any) -> tuple[Any, Any]:
     return m["success"].numpy(), m["optimal"].numpy()
 
 
-def rollout(actions: Any, occupancy: Any, start: Any, goal: Any,
-            max_steps: int | None = None) -> tuple[list[tuple[int, int]], str]:
+def rollout(
+    actions: Any, occupancy: Any, start: Any, goal: Any, max_steps: int | None = None
+) -> tuple[list[tuple[int, int]], str]:
     """Follows one greedy policy from `start` on the true C-space (one episode).
 
     Args:

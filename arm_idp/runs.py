@@ -15,15 +15,17 @@ Imported by `train`, `evaluate` and `replay`; it is not a CLI. A checkpoint is a
 A run directory holds config.json, argv.txt, metrics.jsonl, best.pt, last.pt, test.json,
 curves.png and scenes.png (see arm_idp.train).
 """
+
 from __future__ import annotations
 
 import json
 import math
 import os
 import tempfile
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 import numpy as np
 import torch
@@ -96,9 +98,18 @@ def _unwrap(m: nn.Module | None) -> nn.Module | None:
     return getattr(m, "module", m)
 
 
-def make_checkpoint(planner: nn.Module, mapper: nn.Module | None, optimizer: torch.optim.Optimizer,
-                    *, epoch: int, step: int, best_val: float, best_epoch: int,
-                    config: dict[str, Any], rng: dict[str, Any]) -> dict[str, Any]:
+def make_checkpoint(
+    planner: nn.Module,
+    mapper: nn.Module | None,
+    optimizer: torch.optim.Optimizer,
+    *,
+    epoch: int,
+    step: int,
+    best_val: float,
+    best_epoch: int,
+    config: dict[str, Any],
+    rng: dict[str, Any],
+) -> dict[str, Any]:
     """Builds the flat checkpoint dict described in the module docstring."""
     planner, mapper = _unwrap(planner), _unwrap(mapper)
     return {
@@ -182,8 +193,12 @@ class Run:
         return int(self.planner.bins)
 
 
-def load_run(run_dir: str | os.PathLike, device: torch.device | str = "cpu", which: str = "best",
-             k: int | None = None) -> Run:
+def load_run(
+    run_dir: str | os.PathLike,
+    device: torch.device | str = "cpu",
+    which: str = "best",
+    k: int | None = None,
+) -> Run:
     """Reloads a run directory's `best.pt` or `last.pt`.
 
     Args:
@@ -212,11 +227,14 @@ def load_run(run_dir: str | os.PathLike, device: torch.device | str = "cpu", whi
 def _batched(batch: dict[str, Tensor], device: torch.device) -> dict[str, Tensor]:
     """Moves a batch to `device`; a single sample (occupancy (1, n, n)) gains a batch axis."""
     single = batch["occupancy"].dim() == 3
-    return {k: (v[None] if single else v).to(device) for k, v in batch.items()
-            if isinstance(v, Tensor)}
+    return {
+        k: (v[None] if single else v).to(device) for k, v in batch.items() if isinstance(v, Tensor)
+    }
 
 
-def planner_input(mapper: nn.Module | None, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor | None]:
+def planner_input(
+    mapper: nn.Module | None, batch: dict[str, Tensor]
+) -> tuple[Tensor, Tensor | None]:
     """The occupancy the planner sees: the true C-space, or sigmoid(mapper(image)) (SPEC §8).
 
     Returns:
@@ -248,8 +266,13 @@ def predict(run: Run, batch: dict[str, Tensor], use_mapper: bool = True) -> dict
     mapper = run.mapper if use_mapper else None
     occ_in, m_logits = planner_input(mapper, b)
     logits, info = run.planner(occ_in, b["goal_map"])
-    return {"actions": logits.argmax(1), "logits": logits, "occupancy_in": occ_in,
-            "mapper_logits": m_logits, "info": info}
+    return {
+        "actions": logits.argmax(1),
+        "logits": logits,
+        "occupancy_in": occ_in,
+        "mapper_logits": m_logits,
+        "info": info,
+    }
 
 
 def predict_actions(run: Run, batch: dict[str, Tensor]) -> Tensor:
@@ -265,9 +288,15 @@ def _mean_info(info: dict[str, Any], key: str) -> float | None:
 
 
 @torch.no_grad()
-def evaluate_loader(planner: nn.Module, mapper: nn.Module | None, loader: Iterable[dict[str, Tensor]],
-                    device: torch.device, *, oracle: bool = True,
-                    progress: Any | None = None) -> dict[str, float]:
+def evaluate_loader(
+    planner: nn.Module,
+    mapper: nn.Module | None,
+    loader: Iterable[dict[str, Tensor]],
+    device: torch.device,
+    *,
+    oracle: bool = True,
+    progress: Any | None = None,
+) -> dict[str, float]:
     """Mean metrics over a loader; always measured on the TRUE C-space (SPEC §8).
 
     Returns:
@@ -293,7 +322,9 @@ def evaluate_loader(planner: nn.Module, mapper: nn.Module | None, loader: Iterab
         bsz = b["occupancy"].shape[0]
         occ_in, m_logits = planner_input(mapper, b)
         logits, info = planner(occ_in, b["goal_map"])
-        pm = policy_metrics(logits.argmax(1), b["occupancy"], b["goal"], start=b["start"], dist=b["dist"])
+        pm = policy_metrics(
+            logits.argmax(1), b["occupancy"], b["goal"], start=b["start"], dist=b["dist"]
+        )
         for key, v in pm.items():
             add(key, v, bsz)
         add("loss", action_set_loss(logits, b["opt_actions"], b["dist"]), bsz)
@@ -344,6 +375,7 @@ _PANEL_SIZE = 2.6  # inches
 def plot_curves(rows: list[dict[str, Any]], path: str | os.PathLike) -> None:
     """Learning curves from metrics.jsonl rows: losses, val %success / %optimal, solver stats."""
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -355,13 +387,24 @@ def plot_curves(rows: list[dict[str, Any]], path: str | os.PathLike) -> None:
     def series(key: str) -> list[float]:
         return [np.nan if r.get(key) is None else r[key] for r in rows]
 
-    for key in ("train/loss", "train/planner_loss", "train/mapper_bce", "val/loss", "val/mapper_bce"):
+    for key in (
+        "train/loss",
+        "train/planner_loss",
+        "train/mapper_bce",
+        "val/loss",
+        "val/mapper_bce",
+    ):
         if any(r.get(key) is not None for r in rows):
             ax[0, 0].plot(ep, series(key), marker=".", label=key)
     ax[0, 0].set_title("loss")
     ax[0, 0].set_yscale("log")
-    for key in ("val/success", "val/optimal", "val/episode_success", "val/oracle_success",
-                "val/mapper_iou"):
+    for key in (
+        "val/success",
+        "val/optimal",
+        "val/episode_success",
+        "val/oracle_success",
+        "val/mapper_iou",
+    ):
         if any(r.get(key) is not None for r in rows):
             ax[0, 1].plot(ep, series(key), marker=".", label=key)
     ax[0, 1].set_title("validation")
@@ -423,6 +466,7 @@ def plot_scenes(run: Run, dataset: Any, indices: Iterable[int], path: str | os.P
         path: the PNG to write.
     """
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -432,8 +476,9 @@ def plot_scenes(run: Run, dataset: Any, indices: Iterable[int], path: str | os.P
     if not indices:
         return
     cols = 4
-    fig, axes = plt.subplots(len(indices), cols, figsize=(cols * _PANEL_SIZE, len(indices) * _PANEL_SIZE),
-                             squeeze=False)
+    fig, axes = plt.subplots(
+        len(indices), cols, figsize=(cols * _PANEL_SIZE, len(indices) * _PANEL_SIZE), squeeze=False
+    )
     deltas = np.asarray(ACTION_DELTAS, dtype=float)
     for row, idx in zip(axes, indices):
         sample = dataset[idx]
@@ -444,7 +489,9 @@ def plot_scenes(run: Run, dataset: Any, indices: Iterable[int], path: str | os.P
         actions = pred["actions"][0].cpu().numpy()
         cells, status = rollout(actions, occ, start, goal)
         values = pred["info"].get("values")
-        vmap = (values[0, 0] if values is not None else pred["logits"][0].max(0).values).cpu().numpy()
+        vmap = (
+            (values[0, 0] if values is not None else pred["logits"][0].max(0).values).cpu().numpy()
+        )
         ax = row[0]
         if "workspace" in sample:
             ax.imshow(sample["workspace"][0].numpy(), cmap="Greys", extent=(-1, 1, -1, 1))
@@ -458,18 +505,31 @@ def plot_scenes(run: Run, dataset: Any, indices: Iterable[int], path: str | os.P
         _draw_path(ax, cells, n, color="tab:red", lw=1.5)
         ax.plot(start[1], start[0], "o", color="tab:blue")
         ax.plot(goal[1], goal[0], "*", color="tab:green", ms=10)
-        ax.set_title(f"true C-space, path: {status} ({len(cells) - 1} steps, "
-                     f"opt {int(sample['dist'][start[0], start[1]])})", fontsize=8)
+        ax.set_title(
+            f"true C-space, path: {status} ({len(cells) - 1} steps, "
+            f"opt {int(sample['dist'][start[0], start[1]])})",
+            fontsize=8,
+        )
         ax = row[2]
         ax.imshow(pred["occupancy_in"][0, 0].cpu().numpy(), cmap="Greys", vmin=0, vmax=1)
-        ax.set_title("mapper probability" if run.mapper is not None else "planner input (true)",
-                     fontsize=8)
+        ax.set_title(
+            "mapper probability" if run.mapper is not None else "planner input (true)", fontsize=8
+        )
         ax = row[3]
         ax.imshow(np.ma.masked_where(occ > 0.5, vmap), cmap="viridis")
         free_i, free_j = np.nonzero(occ < 0.5)
         d = deltas[actions[free_i, free_j]]
-        ax.quiver(free_j, free_i, d[:, 1] * _ARROW_LEN, d[:, 0] * _ARROW_LEN, angles="xy",
-                  scale_units="xy", scale=1, width=0.006, color="white")
+        ax.quiver(
+            free_j,
+            free_i,
+            d[:, 1] * _ARROW_LEN,
+            d[:, 0] * _ARROW_LEN,
+            angles="xy",
+            scale_units="xy",
+            scale=1,
+            width=0.006,
+            color="white",
+        )
         _draw_path(ax, cells, n, color="tab:red", lw=1.5)
         ax.plot(goal[1], goal[0], "*", color="tab:green", ms=10)
         ax.set_title("value map, policy, path", fontsize=8)

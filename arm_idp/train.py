@@ -17,6 +17,7 @@ C-space), `planner` (planner on true C-spaces; skipped by default with --init-pl
 `joint` (planner fed sigmoid(mapper(image)); loss = planner loss + λ·BCE). Evaluation always scores
 on the true C-space, with the planner fed what it would see at test time (the image's mapping).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -40,11 +41,16 @@ import torch.nn.functional as F
 from torch import nn
 from torch.utils.data import DataLoader, DistributedSampler, Subset
 
-from arm_idp import __version__
-from arm_idp.config import REPO_ROOT, add_dataclass_args, dataclass_from_args, git_commit, resolve_device
+from arm_idp import __version__, runs
+from arm_idp.config import (
+    REPO_ROOT,
+    add_dataclass_args,
+    dataclass_from_args,
+    git_commit,
+    resolve_device,
+)
 from arm_idp.mapper import MAPPERS, build_mapper
 from arm_idp.metrics import action_set_loss
-from arm_idp import runs
 
 OPTIMIZERS = ("rmsprop", "adam")
 DEVICES = ("auto", "cpu", "cuda")
@@ -60,57 +66,106 @@ class TrainConfig:
     """Every flag of `python -m arm_idp.train` (SPEC §7 defaults: RMSprop 1e-3, batch 32)."""
 
     data: str = field(default="data/arm2dof.h5", metadata={"help": "dataset file (arm_idp.gen)"})
-    bins: int = field(default=18, metadata={"help": "C-space resolution n (one of the file's bins)"})
-    planner: str = field(default="id-convgppn", metadata={"help": "planner name (arm_idp.planners.PLANNERS)"})
-    k: int | None = field(default=None, metadata={"help": "K_layer (ADP) / K_fwd (IDP); None: planner default"})
+    bins: int = field(
+        default=18, metadata={"help": "C-space resolution n (one of the file's bins)"}
+    )
+    planner: str = field(
+        default="id-convgppn", metadata={"help": "planner name (arm_idp.planners.PLANNERS)"}
+    )
+    k: int | None = field(
+        default=None, metadata={"help": "K_layer (ADP) / K_fwd (IDP); None: planner default"}
+    )
     k_bwd: int | None = field(default=None, metadata={"help": "K_bwd backward iterations (IDP)"})
     solver_fwd: str | None = field(default=None, metadata={"help": "forward solver (IDP)"})
     solver_bwd: str | None = field(default=None, metadata={"help": "backward solver (IDP)"})
-    tol: float | None = field(default=None, metadata={"help": "forward relative residual tolerance (IDP)"})
+    tol: float | None = field(
+        default=None, metadata={"help": "forward relative residual tolerance (IDP)"}
+    )
     hidden: int | None = field(default=None, metadata={"help": "planner map-encoder channels"})
     l_q: int | None = field(default=None, metadata={"help": "planner Q channels (vin, symvin)"})
     l_h: int | None = field(default=None, metadata={"help": "planner ConvGRU channels (convgppn)"})
     kernel: int | None = field(default=None, metadata={"help": "planner kernel size (odd)"})
-    planner_opt: tuple[str, ...] = field(default=(), metadata={
-        "help": "more planner config as KEY=VALUE (JSON values), e.g. hidden=32 l_q=20"})
+    planner_opt: tuple[str, ...] = field(
+        default=(),
+        metadata={"help": "more planner config as KEY=VALUE (JSON values), e.g. hidden=32 l_q=20"},
+    )
     epochs: int = field(default=60, metadata={"help": "total epochs (all stages)"})
     batch_size: int = field(default=32, metadata={"help": "batch size (per process under DDP)"})
-    eval_batch_size: int = field(default=64, metadata={"help": "batch size for validation and test"})
+    eval_batch_size: int = field(
+        default=64, metadata={"help": "batch size for validation and test"}
+    )
     lr: float = field(default=1e-3, metadata={"help": "learning rate (constant)"})
     optimizer: str = field(default="rmsprop", metadata={"help": f"one of {list(OPTIMIZERS)}"})
-    clip: float | None = field(default=None, metadata={"help": "clip the gradient norm to this (None: off)"})
+    clip: float | None = field(
+        default=None, metadata={"help": "clip the gradient norm to this (None: off)"}
+    )
     seed: int = field(default=0, metadata={"help": "seed of initialisation and sampling"})
     device: str = field(default="auto", metadata={"help": f"one of {list(DEVICES)} (or cuda:K)"})
     workers: int = field(default=0, metadata={"help": "DataLoader worker processes"})
-    out: str | None = field(default=None, metadata={
-        "help": "run directory (default runs/{planner}-n{bins}-s{seed}-{YYYYmmdd-HHMMSS})"})
-    train_limit: int | None = field(default=None, metadata={"help": "use only the first N train samples"})
-    val_limit: int | None = field(default=None, metadata={"help": "use only the first N val samples"})
-    val_every: int = field(default=1, metadata={
-        "help": "validate (and update best.pt) every N epochs and after the last"})
-    mapper: str | None = field(default=None, metadata={"help": f"workspace task with this mapper {sorted(MAPPERS)}"})
-    mapper_opt: tuple[str, ...] = field(default=(), metadata={
-        "help": "mapper config as KEY=VALUE (arm_idp.mapper.MapperConfig)"})
+    out: str | None = field(
+        default=None,
+        metadata={
+            "help": "run directory (default runs/{planner}-n{bins}-s{seed}-{YYYYmmdd-HHMMSS})"
+        },
+    )
+    train_limit: int | None = field(
+        default=None, metadata={"help": "use only the first N train samples"}
+    )
+    val_limit: int | None = field(
+        default=None, metadata={"help": "use only the first N val samples"}
+    )
+    val_every: int = field(
+        default=1,
+        metadata={"help": "validate (and update best.pt) every N epochs and after the last"},
+    )
+    mapper: str | None = field(
+        default=None, metadata={"help": f"workspace task with this mapper {sorted(MAPPERS)}"}
+    )
+    mapper_opt: tuple[str, ...] = field(
+        default=(), metadata={"help": "mapper config as KEY=VALUE (arm_idp.mapper.MapperConfig)"}
+    )
     mapper_epochs: int = field(default=15, metadata={"help": "stage 1: mapper pre-training epochs"})
-    planner_epochs: int | None = field(default=None, metadata={
-        "help": "stage 2: planner pre-training epochs (default 15, or 0 with --init-planner)"})
-    joint_epochs: int | None = field(default=None, metadata={
-        "help": "stage 3: joint epochs (default: the rest of --epochs)"})
-    mapper_lambda: float = field(default=1.0, metadata={"help": "λ of the mapper BCE in the joint loss"})
-    init_planner: str | None = field(default=None, metadata={
-        "help": "start the planner from this run directory's best.pt (its architecture)"})
-    diverge_residual: float = field(default=10.0, metadata={
-        "help": "stop when a forward relative residual exceeds this (or is not finite)"})
+    planner_epochs: int | None = field(
+        default=None,
+        metadata={
+            "help": "stage 2: planner pre-training epochs (default 15, or 0 with --init-planner)"
+        },
+    )
+    joint_epochs: int | None = field(
+        default=None, metadata={"help": "stage 3: joint epochs (default: the rest of --epochs)"}
+    )
+    mapper_lambda: float = field(
+        default=1.0, metadata={"help": "λ of the mapper BCE in the joint loss"}
+    )
+    init_planner: str | None = field(
+        default=None,
+        metadata={"help": "start the planner from this run directory's best.pt (its architecture)"},
+    )
+    diverge_residual: float = field(
+        default=10.0,
+        metadata={"help": "stop when a forward relative residual exceeds this (or is not finite)"},
+    )
     figure_scenes: int = field(default=4, metadata={"help": "test scenes in scenes.png"})
 
     def __post_init__(self) -> None:
         if self.optimizer not in OPTIMIZERS:
-            raise ValueError(f"unknown optimizer {self.optimizer!r}; choose from {list(OPTIMIZERS)}")
+            raise ValueError(
+                f"unknown optimizer {self.optimizer!r}; choose from {list(OPTIMIZERS)}"
+            )
         if self.mapper is not None and self.mapper not in MAPPERS:
             raise ValueError(f"unknown mapper {self.mapper!r}; choose from {sorted(MAPPERS)}")
-        for name in ("epochs", "batch_size", "eval_batch_size", "bins", "figure_scenes", "val_every"):
+        for name in (
+            "epochs",
+            "batch_size",
+            "eval_batch_size",
+            "bins",
+            "figure_scenes",
+            "val_every",
+        ):
             if getattr(self, name) < (4 if name == "bins" else 0 if name == "figure_scenes" else 1):
-                raise ValueError(f"--{name.replace('_', '-')} is out of range: {getattr(self, name)}")
+                raise ValueError(
+                    f"--{name.replace('_', '-')} is out of range: {getattr(self, name)}"
+                )
         for name in ("workers", "mapper_epochs", "planner_epochs", "joint_epochs"):
             value = getattr(self, name)
             if value is not None and value < 0:
@@ -119,16 +174,24 @@ class TrainConfig:
             raise ValueError("--lr and --clip must be > 0")
         if self.mapper is not None and self.stage_epochs()[2] < 0:
             m, p, _ = self.stage_epochs()
-            raise ValueError(f"--epochs {self.epochs} is less than --mapper-epochs {m} + "
-                             f"--planner-epochs {p}")
+            raise ValueError(
+                f"--epochs {self.epochs} is less than --mapper-epochs {m} + --planner-epochs {p}"
+            )
 
     def stage_epochs(self) -> tuple[int, int, int]:
         """(mapper, planner, joint) epochs; a C-space run is all `planner`."""
         if self.mapper is None:
             return 0, self.epochs, 0
-        p = self.planner_epochs if self.planner_epochs is not None else (
-            0 if self.init_planner else 15)
-        j = self.joint_epochs if self.joint_epochs is not None else self.epochs - self.mapper_epochs - p
+        p = (
+            self.planner_epochs
+            if self.planner_epochs is not None
+            else (0 if self.init_planner else 15)
+        )
+        j = (
+            self.joint_epochs
+            if self.joint_epochs is not None
+            else self.epochs - self.mapper_epochs - p
+        )
         return self.mapper_epochs, p, j
 
     @property
@@ -160,11 +223,18 @@ def _parse_opts(items: tuple[str, ...], flag: str) -> dict[str, Any]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m arm_idp.train", description=__doc__.split("\n")[0],
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="python -m arm_idp.train",
+        description=__doc__.split("\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     add_dataclass_args(parser, TrainConfig)
-    parser.add_argument("--resume", action="store_true", help="continue the run in --out from last.pt")
-    parser.add_argument("--force", action="store_true", help="overwrite an existing --out directory")
+    parser.add_argument(
+        "--resume", action="store_true", help="continue the run in --out from last.pt"
+    )
+    parser.add_argument(
+        "--force", action="store_true", help="overwrite an existing --out directory"
+    )
     return parser
 
 
@@ -177,7 +247,9 @@ def planner_kwargs(cfg: TrainConfig) -> dict[str, Any]:
     return kw
 
 
-def _resolve(parser: argparse.ArgumentParser, args: argparse.Namespace) -> tuple[TrainConfig, Path, str]:
+def _resolve(
+    parser: argparse.ArgumentParser, args: argparse.Namespace
+) -> tuple[TrainConfig, Path, str]:
     """Validates every input before anything is written; bad input -> parser.error (one line)."""
     from arm_idp.dataset import ArmDataset, DatasetError
     from arm_idp.planners import PLANNERS
@@ -193,7 +265,9 @@ def _resolve(parser: argparse.ArgumentParser, args: argparse.Namespace) -> tuple
         if not (Path(cfg.out) / "last.pt").is_file() or not saved_path.is_file():
             parser.error(f"--resume: {cfg.out} holds no last.pt / config.json to resume from")
         saved = json.loads(saved_path.read_text())["train"]
-        given = {k: getattr(cfg, k) for k in _RESUME_OVERRIDES if getattr(args, k, None) is not None}
+        given = {
+            k: getattr(cfg, k) for k in _RESUME_OVERRIDES if getattr(args, k, None) is not None
+        }
         given["out"] = cfg.out
         try:
             cfg = dataclasses.replace(runs_config_from(saved), **given)
@@ -226,28 +300,39 @@ def _resolve(parser: argparse.ArgumentParser, args: argparse.Namespace) -> tuple
         except runs.RunError as e:
             parser.error(f"--init-planner: {e}")
         if ck["planner_bins"] != cfg.bins:
-            parser.error(f"--init-planner: {cfg.init_planner} was trained at {ck['planner_bins']} bins, "
-                         f"not {cfg.bins}")
+            parser.error(
+                f"--init-planner: {cfg.init_planner} was trained at {ck['planner_bins']} bins, "
+                f"not {cfg.bins}"
+            )
         cfg = dataclasses.replace(cfg, planner=ck["planner_name"])
     else:
         try:
             from arm_idp.planners import build_planner
+
             build_planner(cfg.planner, cfg.bins, **planner_kwargs(cfg))
         except (TypeError, ValueError) as e:
             parser.error(f"bad planner config: {e}")
     stamp = datetime.datetime.now().strftime(_STAMP)
-    out = Path(cfg.out) if cfg.out else Path(_RUNS_DIR) / f"{cfg.planner}-n{cfg.bins}-s{cfg.seed}-{stamp}"
+    out = (
+        Path(cfg.out)
+        if cfg.out
+        else Path(_RUNS_DIR) / f"{cfg.planner}-n{cfg.bins}-s{cfg.seed}-{stamp}"
+    )
     if out.exists() and not out.is_dir():
         parser.error(f"--out {out} exists and is not a directory")
     if out.exists() and not args.resume and not args.force and any(out.iterdir()):
         parser.error(f"--out {out} exists; pass --force to overwrite or --resume to continue")
-    return dataclasses.replace(cfg, out=str(out)), out, "resume" if args.resume else (
-        "force" if args.force else "new")
+    return (
+        dataclasses.replace(cfg, out=str(out)),
+        out,
+        "resume" if args.resume else ("force" if args.force else "new"),
+    )
 
 
 def runs_config_from(d: dict[str, Any]) -> TrainConfig:
     """TrainConfig from a saved config.json "train" dict (lists back to tuples)."""
     from arm_idp.config import from_dict
+
     return from_dict(TrainConfig, d)
 
 
@@ -256,7 +341,7 @@ def runs_config_from(d: dict[str, Any]) -> TrainConfig:
 class _Dist:
     rank: int = 0
     world: int = 1
-    device: torch.device = torch.device("cpu")
+    device: torch.device = field(default_factory=lambda: torch.device("cpu"))
 
     @property
     def main(self) -> bool:
@@ -327,8 +412,12 @@ def _seed_all(seed: int) -> None:
 
 
 def _rng_state() -> dict[str, Any]:
-    return {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate(),
-            "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None}
+    return {
+        "torch": torch.get_rng_state(),
+        "numpy": np.random.get_state(),
+        "python": random.getstate(),
+        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
+    }
 
 
 def _set_rng_state(state: dict[str, Any]) -> None:
@@ -341,8 +430,16 @@ def _set_rng_state(state: dict[str, Any]) -> None:
 
 def _prepare_out(out: Path, mode: str) -> None:
     if mode == "force" and out.exists():
-        for name in ("config.json", "argv.txt", "metrics.jsonl", "best.pt", "last.pt", "test.json",
-                     "curves.png", "scenes.png"):
+        for name in (
+            "config.json",
+            "argv.txt",
+            "metrics.jsonl",
+            "best.pt",
+            "last.pt",
+            "test.json",
+            "curves.png",
+            "scenes.png",
+        ):
             (out / name).unlink(missing_ok=True)
     out.mkdir(parents=True, exist_ok=True)
 
@@ -363,12 +460,20 @@ def train(cfg: TrainConfig, out: Path, mode: str, d: _Dist, argv: list[str]) -> 
     with_image = cfg.mapper is not None
     train_ds = ArmDataset(cfg.data, "train", cfg.bins, with_image=with_image or False)
     val_ds = ArmDataset(cfg.data, "val", cfg.bins, with_image=with_image or False)
-    test_ds = ArmDataset(cfg.data, "test", cfg.bins, with_image=with_image or False)
-    train_set = train_ds if cfg.train_limit is None else Subset(train_ds, range(min(cfg.train_limit, len(train_ds))))
-    val_set = val_ds if cfg.val_limit is None else Subset(val_ds, range(min(cfg.val_limit, len(val_ds))))
-    sampler = DistributedSampler(train_set, num_replicas=d.world, rank=d.rank, shuffle=True,
-                                 seed=cfg.seed)  # epoch seed = (seed, epoch) through set_epoch
-    loader = DataLoader(train_set, batch_size=cfg.batch_size, sampler=sampler, num_workers=cfg.workers)
+    train_set = (
+        train_ds
+        if cfg.train_limit is None
+        else Subset(train_ds, range(min(cfg.train_limit, len(train_ds))))
+    )
+    val_set = (
+        val_ds if cfg.val_limit is None else Subset(val_ds, range(min(cfg.val_limit, len(val_ds))))
+    )
+    sampler = DistributedSampler(
+        train_set, num_replicas=d.world, rank=d.rank, shuffle=True, seed=cfg.seed
+    )  # epoch seed = (seed, epoch) through set_epoch
+    loader = DataLoader(
+        train_set, batch_size=cfg.batch_size, sampler=sampler, num_workers=cfg.workers
+    )
     val_loader = DataLoader(val_set, batch_size=cfg.eval_batch_size, num_workers=cfg.workers)
 
     # -- model / optimizer ----------------------------------------------------------------------
@@ -377,8 +482,11 @@ def train(cfg: TrainConfig, out: Path, mode: str, d: _Dist, argv: list[str]) -> 
         planner = runs.build_planner_from(init, **planner_kwargs(cfg))
     else:
         planner = build_planner(cfg.planner, cfg.bins, **planner_kwargs(cfg))
-    mapper = build_mapper(cfg.bins, cfg.mapper, **_parse_opts(cfg.mapper_opt, "--mapper-opt")) \
-        if cfg.mapper else None
+    mapper = (
+        build_mapper(cfg.bins, cfg.mapper, **_parse_opts(cfg.mapper_opt, "--mapper-opt"))
+        if cfg.mapper
+        else None
+    )
     planner.to(device)
     if mapper is not None:
         mapper.to(device)
@@ -395,16 +503,28 @@ def train(cfg: TrainConfig, out: Path, mode: str, d: _Dist, argv: list[str]) -> 
         if mapper is not None:
             mapper.load_state_dict(ck["mapper"])
         optimizer.load_state_dict(ck["optimizer"])
-        start_epoch, step, best_val, best_epoch = ck["epoch"], ck["step"], ck["best_val"], ck["best_epoch"]
+        start_epoch, step, best_val, best_epoch = (
+            ck["epoch"],
+            ck["step"],
+            ck["best_val"],
+            ck["best_epoch"],
+        )
         _set_rng_state(ck["rng"])
         config_doc["resumed_at_epochs"] = json.loads((out / runs.CONFIG_FILE).read_text()).get(
-            "resumed_at_epochs", []) + [start_epoch]
+            "resumed_at_epochs", []
+        ) + [start_epoch]
         if d.main:  # lines past the checkpoint (a crash between the two writes) are dropped
             kept = [r for r in runs.read_metrics(out) if r["epoch"] <= start_epoch]
-            runs.atomic_write_text("".join(json.dumps(r) + "\n" for r in kept), out / runs.METRICS_FILE)
+            runs.atomic_write_text(
+                "".join(json.dumps(r) + "\n" for r in kept), out / runs.METRICS_FILE
+            )
     if d.main:
-        runs.atomic_write_text(json.dumps(config_doc, indent=2, sort_keys=True) + "\n", out / runs.CONFIG_FILE)
-        runs.atomic_write_text(shlex.join(["python", "-m", "arm_idp.train", *argv]) + "\n", out / "argv.txt")
+        runs.atomic_write_text(
+            json.dumps(config_doc, indent=2, sort_keys=True) + "\n", out / runs.CONFIG_FILE
+        )
+        runs.atomic_write_text(
+            shlex.join(["python", "-m", "arm_idp.train", *argv]) + "\n", out / "argv.txt"
+        )
 
     ddp_planner, ddp_mapper = planner, mapper
     if d.world > 1:
@@ -419,30 +539,48 @@ def train(cfg: TrainConfig, out: Path, mode: str, d: _Dist, argv: list[str]) -> 
         stage = cfg.stage(epoch)
         sampler.set_epoch(epoch)
         t0 = time.perf_counter()
-        stats, step = _train_epoch(cfg, stage, epoch, step, ddp_planner, ddp_mapper, loader, optimizer,
-                                   d, total)
+        stats, step = _train_epoch(
+            cfg, stage, epoch, step, ddp_planner, ddp_mapper, loader, optimizer, d, total
+        )
         train_seconds = time.perf_counter() - t0
-        row: dict[str, Any] = {"epoch": epoch + 1, "stage": stage, "step": step,
-                               "lr": optimizer.param_groups[0]["lr"], "train/seconds": train_seconds}
+        row: dict[str, Any] = {
+            "epoch": epoch + 1,
+            "stage": stage,
+            "step": step,
+            "lr": optimizer.param_groups[0]["lr"],
+            "train/seconds": train_seconds,
+        }
         row.update({f"train/{k}": runs.finite_or_none(v) for k, v in stats.items()})
         rng = _rng_state()  # state at the end of the epoch, before evaluation touches anything
         if d.main:
             if not runs.all_finite(planner, mapper):
-                raise TrainingError(f"non-finite weights after epoch {epoch + 1} (step {step}); "
-                                    "no checkpoint written")
+                raise TrainingError(
+                    f"non-finite weights after epoch {epoch + 1} (step {step}); "
+                    "no checkpoint written"
+                )
             improved = False
             if (epoch + 1) % cfg.val_every == 0 or epoch + 1 == total:
                 t1 = time.perf_counter()
-                val = runs.evaluate_loader(planner, mapper, val_loader, device, oracle=mapper is not None)
+                val = runs.evaluate_loader(
+                    planner, mapper, val_loader, device, oracle=mapper is not None
+                )
                 row["val/seconds"] = time.perf_counter() - t1
                 row.update({f"val/{k}": runs.finite_or_none(v) for k, v in val.items()})
                 improved = val["success"] > best_val
             if improved:
                 best_val, best_epoch = val["success"], epoch + 1
             row["best/val_success"], row["best/epoch"] = best_val, best_epoch
-            ck = runs.make_checkpoint(planner, mapper, optimizer, epoch=epoch + 1, step=step,
-                                      best_val=best_val, best_epoch=best_epoch,
-                                      config=config_doc["train"], rng=rng)
+            ck = runs.make_checkpoint(
+                planner,
+                mapper,
+                optimizer,
+                epoch=epoch + 1,
+                step=step,
+                best_val=best_val,
+                best_epoch=best_epoch,
+                config=config_doc["train"],
+                rng=rng,
+            )
             with open(out / runs.METRICS_FILE, "a") as f:
                 f.write(json.dumps(row) + "\n")
             if improved:
@@ -458,16 +596,30 @@ def train(cfg: TrainConfig, out: Path, mode: str, d: _Dist, argv: list[str]) -> 
     _barrier(d)
 
 
-def _config_doc(cfg: TrainConfig, planner: nn.Module, mapper: nn.Module | None,
-                attrs: dict[str, Any], d: _Dist, argv: list[str]) -> dict[str, Any]:
+def _config_doc(
+    cfg: TrainConfig,
+    planner: nn.Module,
+    mapper: nn.Module | None,
+    attrs: dict[str, Any],
+    d: _Dist,
+    argv: list[str],
+) -> dict[str, Any]:
     return {
         "train": json.loads(json.dumps(dataclasses.asdict(cfg))),
         "stage_epochs": dict(zip(STAGES, cfg.stage_epochs())),
-        "planner": {"name": planner.name, "bins": planner.bins, "config": dict(planner.config),
-                    "parameters": sum(p.numel() for p in planner.parameters())},
-        "mapper": None if mapper is None else {
-            "name": mapper.name, "config": dict(mapper.config),
-            "parameters": sum(p.numel() for p in mapper.parameters())},
+        "planner": {
+            "name": planner.name,
+            "bins": planner.bins,
+            "config": dict(planner.config),
+            "parameters": sum(p.numel() for p in planner.parameters()),
+        },
+        "mapper": None
+        if mapper is None
+        else {
+            "name": mapper.name,
+            "config": dict(mapper.config),
+            "parameters": sum(p.numel() for p in mapper.parameters()),
+        },
         "data_attrs": json.loads(json.dumps(attrs, default=str)),
         "git_commit": git_commit(),
         "package_version": __version__,
@@ -479,9 +631,18 @@ def _config_doc(cfg: TrainConfig, planner: nn.Module, mapper: nn.Module | None,
     }
 
 
-def _train_epoch(cfg: TrainConfig, stage: str, epoch: int, step: int, planner: nn.Module,
-                 mapper: nn.Module | None, loader: DataLoader, optimizer: torch.optim.Optimizer,
-                 d: _Dist, total: int) -> tuple[dict[str, float], int]:
+def _train_epoch(
+    cfg: TrainConfig,
+    stage: str,
+    epoch: int,
+    step: int,
+    planner: nn.Module,
+    mapper: nn.Module | None,
+    loader: DataLoader,
+    optimizer: torch.optim.Optimizer,
+    d: _Dist,
+    total: int,
+) -> tuple[dict[str, float], int]:
     from tqdm import tqdm
 
     device = d.device
@@ -490,8 +651,13 @@ def _train_epoch(cfg: TrainConfig, stage: str, epoch: int, step: int, planner: n
         mapper.train()
     sums: dict[str, float] = {}
     n_steps = 0
-    bar = tqdm(loader, desc=f"epoch {epoch + 1}/{total} [{stage}]", leave=False, disable=not d.main,
-               dynamic_ncols=True)
+    bar = tqdm(
+        loader,
+        desc=f"epoch {epoch + 1}/{total} [{stage}]",
+        leave=False,
+        disable=not d.main,
+        dynamic_ncols=True,
+    )
     for batch in bar:
         b = {k: v.to(device) for k, v in batch.items()}
         step += 1
@@ -506,7 +672,9 @@ def _train_epoch(cfg: TrainConfig, stage: str, epoch: int, step: int, planner: n
             else:
                 if stage == "joint":
                     m_logits = mapper(b["workspace"])
-                    parts["mapper_bce"] = F.binary_cross_entropy_with_logits(m_logits, b["occupancy"])
+                    parts["mapper_bce"] = F.binary_cross_entropy_with_logits(
+                        m_logits, b["occupancy"]
+                    )
                     occ_in = torch.sigmoid(m_logits)
                 else:
                     occ_in = b["occupancy"]
@@ -514,27 +682,39 @@ def _train_epoch(cfg: TrainConfig, stage: str, epoch: int, step: int, planner: n
                 parts["planner_loss"] = action_set_loss(logits, b["opt_actions"], b["dist"])
                 loss = parts["planner_loss"] + cfg.mapper_lambda * parts.get("mapper_bce", 0.0)
         except (RuntimeError, ValueError, FloatingPointError) as e:
-            raise TrainingError(f"forward failed at {where}: {type(e).__name__}: "
-                                f"{str(e).splitlines()[0] if str(e) else ''}") from e
+            raise TrainingError(
+                f"forward failed at {where}: {type(e).__name__}: "
+                f"{str(e).splitlines()[0] if str(e) else ''}"
+            ) from e
         residual = info.get("fwd_residual")
         res_max = float(residual.detach().max()) if residual is not None else 0.0
-        bad_loss, bad_res = _all_reduce([float(not math.isfinite(float(loss.detach()))),
-                                         float(not math.isfinite(res_max) or res_max > cfg.diverge_residual)],
-                                        d, dist.ReduceOp.MAX if d.world > 1 else None)
+        bad_loss, bad_res = _all_reduce(
+            [
+                float(not math.isfinite(float(loss.detach()))),
+                float(not math.isfinite(res_max) or res_max > cfg.diverge_residual),
+            ],
+            d,
+            dist.ReduceOp.MAX if d.world > 1 else None,
+        )
         if bad_loss:
-            raise TrainingError(f"non-finite loss at {where} (stage {stage}); stopped, last good "
-                                "checkpoint kept")
+            raise TrainingError(
+                f"non-finite loss at {where} (stage {stage}); stopped, last good checkpoint kept"
+            )
         if bad_res:
-            raise TrainingError(f"forward solve diverged at {where}: max relative residual {res_max:.3g} "
-                                f"> {cfg.diverge_residual} (lower --lr, set --clip, or raise "
-                                "--diverge-residual)")
+            raise TrainingError(
+                f"forward solve diverged at {where}: max relative residual {res_max:.3g} "
+                f"> {cfg.diverge_residual} (lower --lr, set --clip, or raise "
+                "--diverge-residual)"
+            )
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         params = [p for g in optimizer.param_groups for p in g["params"] if p.grad is not None]
         norm = float(torch.nn.utils.clip_grad_norm_(params, cfg.clip if cfg.clip else float("inf")))
         if not math.isfinite(norm):
-            raise TrainingError(f"non-finite gradient at {where} (stage {stage}); stopped, last good "
-                                "checkpoint kept")
+            raise TrainingError(
+                f"non-finite gradient at {where} (stage {stage}); stopped, last good "
+                "checkpoint kept"
+            )
         optimizer.step()
         n_steps += 1
         vals = {"loss": float(loss.detach()), "grad_norm": norm}
@@ -559,8 +739,10 @@ def _summary(row: dict[str, Any], total: int) -> str:
         v = row.get(key)
         return "-" if v is None else fmt.format(v)
 
-    text = (f"epoch {row['epoch']}/{total} [{row['stage']}] loss {f('train/loss')} "
-            f"val success {f('val/success', '{:.2%}')} optimal {f('val/optimal', '{:.2%}')}")
+    text = (
+        f"epoch {row['epoch']}/{total} [{row['stage']}] loss {f('train/loss')} "
+        f"val success {f('val/success', '{:.2%}')} optimal {f('val/optimal', '{:.2%}')}"
+    )
     if row.get("val/mapper_iou") is not None:
         text += f" iou {f('val/mapper_iou', '{:.3f}')}"
     if row.get("train/fwd_iters") is not None:
@@ -577,17 +759,30 @@ def _finish(cfg: TrainConfig, out: Path, device: torch.device) -> None:
     test_ds = ArmDataset(cfg.data, "test", cfg.bins, with_image=cfg.mapper is not None or None)
     loader = DataLoader(test_ds, batch_size=cfg.eval_batch_size, num_workers=cfg.workers)
     t0 = time.perf_counter()
-    metrics = runs.evaluate_loader(run.planner, run.mapper, loader, device, oracle=run.mapper is not None)
-    doc = {"split": "test", "checkpoint": "best.pt", "epoch": run.checkpoint["epoch"],
-           "val_success": run.checkpoint["best_val"], "samples": len(test_ds),
-           "seconds": time.perf_counter() - t0, "k": run.planner.config.get("k"),
-           **{k: runs.finite_or_none(v) for k, v in metrics.items()}}
+    metrics = runs.evaluate_loader(
+        run.planner, run.mapper, loader, device, oracle=run.mapper is not None
+    )
+    doc = {
+        "split": "test",
+        "checkpoint": "best.pt",
+        "epoch": run.checkpoint["epoch"],
+        "val_success": run.checkpoint["best_val"],
+        "samples": len(test_ds),
+        "seconds": time.perf_counter() - t0,
+        "k": run.planner.config.get("k"),
+        **{k: runs.finite_or_none(v) for k, v in metrics.items()},
+    }
     runs.atomic_write_text(json.dumps(doc, indent=2) + "\n", out / "test.json")
-    print(f"test ({len(test_ds)} scenes, best epoch {doc['epoch']}): success {doc['success']:.2%} "
-          f"optimal {doc['optimal']:.2%} episode {doc['episode_success']:.2%}", flush=True)
+    print(
+        f"test ({len(test_ds)} scenes, best epoch {doc['epoch']}): success {doc['success']:.2%} "
+        f"optimal {doc['optimal']:.2%} episode {doc['episode_success']:.2%}",
+        flush=True,
+    )
     runs.plot_curves(runs.read_metrics(out), out / "curves.png")
     if cfg.figure_scenes:
-        runs.plot_scenes(run, test_ds, range(min(cfg.figure_scenes, len(test_ds))), out / "scenes.png")
+        runs.plot_scenes(
+            run, test_ds, range(min(cfg.figure_scenes, len(test_ds))), out / "scenes.png"
+        )
 
 
 if __name__ == "__main__":

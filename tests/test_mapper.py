@@ -1,4 +1,5 @@
 """Mapper: shapes for 18 and 36 bins, config round trip, the BCE falls on a tiny batch."""
+
 import pytest
 import torch
 import torch.nn.functional as F

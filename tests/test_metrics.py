@@ -1,12 +1,21 @@
 """Metrics against hand-made policies and a brute-force per-cell rollout (SPEC §4)."""
+
 import collections
+
 import numpy as np
 import pytest
 import torch
 
 from arm_idp import metrics
-from arm_idp.metrics import (ACTION_DELTAS, action_set_loss, mapper_metrics, policy_metrics, rollout,
-                             success_optimal, torus_bfs)
+from arm_idp.metrics import (
+    ACTION_DELTAS,
+    action_set_loss,
+    mapper_metrics,
+    policy_metrics,
+    rollout,
+    success_optimal,
+    torus_bfs,
+)
 
 N, W, S, E = range(4)
 
@@ -70,6 +79,7 @@ def _expert_policy(occ, goal):
 
 def test_action_table_matches_expert():
     from arm_idp import expert
+
     np.testing.assert_array_equal(np.asarray(ACTION_DELTAS), expert.ACTION_DELTAS)
     assert ACTION_DELTAS == ((-1, 0), (0, -1), (1, 0), (0, 1))  # SPEC §4: N, W, S, E
 
@@ -112,7 +122,9 @@ def test_wraparound_policy_uses_the_seam():
     assert o[0] == pytest.approx(n_opt / (n - 1))
     acts_e = np.full((1, n, n), E)  # E from column n-1 wraps to 0 = goal
     s, o = success_optimal(acts_e, occ, np.array([[0, 0]]))
-    assert s[0] == 1.0 and o[0] == pytest.approx(sum(1 for j in range(1, n) if n - j <= j) / (n - 1))
+    assert s[0] == 1.0 and o[0] == pytest.approx(
+        sum(1 for j in range(1, n) if n - j <= j) / (n - 1)
+    )
 
 
 def test_cycle_and_blocked_moves_fail():
@@ -180,7 +192,9 @@ def test_episode_and_rollout_agree_with_vectorised():
             continue
         path, status = rollout(acts[k], occ[k], starts[k], goal[k])
         assert m["episode_success"][k] == (status == "reached")
-        assert m["episode_optimal"][k] == (status == "reached" and len(path) - 1 == d[k][tuple(starts[k])])
+        assert m["episode_optimal"][k] == (
+            status == "reached" and len(path) - 1 == d[k][tuple(starts[k])]
+        )
         for p, q in zip(path, path[1:]):  # one torus move per step
             di, dj = abs(p[0] - q[0]), abs(p[1] - q[1])
             assert min(di, n - di) + min(dj, n - dj) == 1
@@ -249,6 +263,7 @@ def test_action_set_loss_uses_the_whole_optimal_set():
 def test_loop_metrics_are_vectorised():
     """No Python loop over cells: a 36x36 batch of 64 finishes fast."""
     import time
+
     rng = np.random.default_rng(0)
     occ = torch.as_tensor(rng.random((64, 36, 36)) < 0.2)
     goal = torch.as_tensor(rng.integers(0, 36, (64, 2)))

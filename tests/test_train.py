@@ -3,6 +3,7 @@
 Runs: a C-space run (3 epochs), its resumed twin, a three-stage workspace run, an
 --init-planner run, a 2-process DDP run (gloo), the failure stops and every bad input.
 """
+
 import json
 import os
 import re
@@ -23,23 +24,56 @@ BINS = 8
 _SIZES = ("--train", "64", "--val", "16", "--test", "16")
 _PLANNER = ["--planner", "id-vin", "--k", "8", "--hidden", "4", "--l-q", "4"]
 _FAST = ["--batch-size", "8", "--lr", "1e-2", "--seed", "0", "--figure-scenes", "1"]
-_MAPPER = ["--mapper", "unet", "--mapper-opt", "width=4", "levels=3", "hidden=32", "grid=4",
-           "dec_channels=8", "dec_blocks=1"]
-RUN_FILES = ("config.json", "argv.txt", "metrics.jsonl", "best.pt", "last.pt", "test.json",
-             "curves.png", "scenes.png")
+_MAPPER = [
+    "--mapper",
+    "unet",
+    "--mapper-opt",
+    "width=4",
+    "levels=3",
+    "hidden=32",
+    "grid=4",
+    "dec_channels=8",
+    "dec_blocks=1",
+]
+RUN_FILES = (
+    "config.json",
+    "argv.txt",
+    "metrics.jsonl",
+    "best.pt",
+    "last.pt",
+    "test.json",
+    "curves.png",
+    "scenes.png",
+)
 
 
 @pytest.fixture(scope="session")
 def data(tmp_path_factory):
     path = tmp_path_factory.mktemp("data") / "tiny.h5"
-    assert gen.main(["--bins", str(BINS), *_SIZES, "--seed", "0", "--out", str(path), "--workers", "1",
-                     "--no-progress"]) == 0
+    assert (
+        gen.main(
+            [
+                "--bins",
+                str(BINS),
+                *_SIZES,
+                "--seed",
+                "0",
+                "--out",
+                str(path),
+                "--workers",
+                "1",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     return path
 
 
 def _train(data, out, *extra):
-    return train.main(["--data", str(data), "--bins", str(BINS), *_PLANNER, *_FAST, "--out", str(out),
-                       *extra])
+    return train.main(
+        ["--data", str(data), "--bins", str(BINS), *_PLANNER, *_FAST, "--out", str(out), *extra]
+    )
 
 
 @pytest.fixture(scope="module")
@@ -62,8 +96,18 @@ def test_cspace_run_learns_and_is_complete(cspace_run, data):
         assert (cspace_run / name).is_file(), name
     rows = runs.read_metrics(cspace_run)
     assert [r["epoch"] for r in rows] == [1, 2, 3] and {r["stage"] for r in rows} == {"planner"}
-    for key in ("train/loss", "val/success", "val/optimal", "train/fwd_iters", "train/fwd_residual",
-                "train/bwd_iters", "train/bwd_residual", "train/seconds", "lr", "val/episode_success"):
+    for key in (
+        "train/loss",
+        "val/success",
+        "val/optimal",
+        "train/fwd_iters",
+        "train/fwd_residual",
+        "train/bwd_iters",
+        "train/bwd_residual",
+        "train/seconds",
+        "lr",
+        "val/episode_success",
+    ):
         assert rows[-1][key] is not None, key
     assert rows[-1]["train/loss"] < rows[0]["train/loss"]
     assert rows[-1]["train/bwd_iters"] > 0  # read after backward, not the −1 placeholder
@@ -108,7 +152,10 @@ def test_resume_equals_uninterrupted(cspace_run, data, tmp_path):
     for key, tensor in a["planner"].items():
         torch.testing.assert_close(b["planner"][key], tensor, rtol=0, atol=0)
     ra, rb = runs.read_metrics(cspace_run), runs.read_metrics(out)
-    strip = lambda r: {k: v for k, v in r.items() if "seconds" not in k}  # noqa: E731
+
+    def strip(r):
+        return {k: v for k, v in r.items() if "seconds" not in k}
+
     assert [strip(r) for r in ra] == [strip(r) for r in rb]
     doc = json.loads((out / "config.json").read_text())
     assert doc["resumed_at_epochs"] == [1] and doc["train"]["workers"] == 0
@@ -116,8 +163,12 @@ def test_resume_equals_uninterrupted(cspace_run, data, tmp_path):
 
 def test_workspace_task_three_stages(data, tmp_path):
     out = tmp_path / "ws"
-    assert _train(data, out, *_MAPPER, "--mapper-epochs", "1", "--planner-epochs", "1",
-                  "--epochs", "3") == 0
+    assert (
+        _train(
+            data, out, *_MAPPER, "--mapper-epochs", "1", "--planner-epochs", "1", "--epochs", "3"
+        )
+        == 0
+    )
     for name in RUN_FILES:
         assert (out / name).is_file(), name
     rows = runs.read_metrics(out)
@@ -141,16 +192,37 @@ def test_workspace_task_three_stages(data, tmp_path):
 def test_init_planner_starts_from_a_cspace_run(cspace_run, data, tmp_path):
     out = tmp_path / "init"
     # only the mapper stage: the planner must stay exactly the C-space run's best planner
-    assert train.main(["--data", str(data), "--bins", str(BINS), "--init-planner", str(cspace_run),
-                       *_MAPPER, *_FAST, "--mapper-epochs", "1", "--epochs", "1",
-                       "--out", str(out)]) == 0
+    assert (
+        train.main(
+            [
+                "--data",
+                str(data),
+                "--bins",
+                str(BINS),
+                "--init-planner",
+                str(cspace_run),
+                *_MAPPER,
+                *_FAST,
+                "--mapper-epochs",
+                "1",
+                "--epochs",
+                "1",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     src = torch.load(cspace_run / "best.pt", weights_only=False)["planner"]
     got = torch.load(out / "last.pt", weights_only=False)
     assert got["planner_name"] == "id-vin"
     for key, tensor in src.items():
         torch.testing.assert_close(got["planner"][key], tensor, rtol=0, atol=0)
     assert json.loads((out / "config.json").read_text())["stage_epochs"] == {
-        "mapper": 1, "planner": 0, "joint": 0}
+        "mapper": 1,
+        "planner": 0,
+        "joint": 0,
+    }
 
 
 def test_nonfinite_loss_stops_with_epoch_and_step(data, tmp_path, monkeypatch, capsys):
@@ -183,8 +255,9 @@ def test_diverging_solve_stops(data, tmp_path, capsys):
 
 def test_save_refuses_nan_weights(tmp_path):
     with pytest.raises(runs.RunError, match="not finite"):
-        runs.save_checkpoint({"planner": {"w": torch.tensor([1.0, float("nan")])}, "mapper": None},
-                             tmp_path / "x.pt")
+        runs.save_checkpoint(
+            {"planner": {"w": torch.tensor([1.0, float("nan")])}, "mapper": None}, tmp_path / "x.pt"
+        )
     assert list(tmp_path.iterdir()) == []  # no partial or temporary file left
 
 
@@ -195,16 +268,33 @@ def _free_port():
 
 
 def _ddp_worker(rank, world, port, argv, codes):
-    os.environ.update(WORLD_SIZE=str(world), RANK=str(rank), LOCAL_RANK=str(rank),
-                      MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
+    os.environ.update(
+        WORLD_SIZE=str(world),
+        RANK=str(rank),
+        LOCAL_RANK=str(rank),
+        MASTER_ADDR="127.0.0.1",
+        MASTER_PORT=str(port),
+    )
     torch.set_num_threads(1)
     codes[rank] = train.main(argv)
 
 
 def test_ddp_two_cpu_processes(data, tmp_path):
     out = tmp_path / "ddp"
-    argv = ["--data", str(data), "--bins", str(BINS), *_PLANNER, *_FAST, "--epochs", "1",
-            "--device", "cpu", "--out", str(out)]
+    argv = [
+        "--data",
+        str(data),
+        "--bins",
+        str(BINS),
+        *_PLANNER,
+        *_FAST,
+        "--epochs",
+        "1",
+        "--device",
+        "cpu",
+        "--out",
+        str(out),
+    ]
     codes = mp.Manager().dict()
     mp.spawn(_ddp_worker, args=(2, _free_port(), argv, codes), nprocs=2, join=True)
     assert dict(codes) == {0: 0, 1: 0}
@@ -226,19 +316,27 @@ def no_image_data(data, tmp_path_factory):
     return path
 
 
-@pytest.mark.parametrize("case, pattern", [
-    ("missing", r"no such file"),
-    ("bins", r"no 18-bin grids; available bins \[8\]"),
-    ("planner", r"unknown planner 'id-nope'; choose from \["),
-    ("optimizer", r"unknown optimizer 'sgd'; choose from \['rmsprop', 'adam'\]"),
-    ("noimage", r"workspace"),
-    ("exists", r"exists; pass --force to overwrite or --resume to continue"),
-    ("resume", r"--resume: .* holds no last.pt"),
-    ("width", r"unknown config key\(s\) \['l_h'\]"),
-    ("init", r"--init-planner: checkpoint .*best.pt does not exist"),
-    pytest.param("device", r"CUDA is not available", marks=pytest.mark.skipif(
-        torch.cuda.is_available(), reason="needs a machine without CUDA")),
-])
+@pytest.mark.parametrize(
+    "case, pattern",
+    [
+        ("missing", r"no such file"),
+        ("bins", r"no 18-bin grids; available bins \[8\]"),
+        ("planner", r"unknown planner 'id-nope'; choose from \["),
+        ("optimizer", r"unknown optimizer 'sgd'; choose from \['rmsprop', 'adam'\]"),
+        ("noimage", r"workspace"),
+        ("exists", r"exists; pass --force to overwrite or --resume to continue"),
+        ("resume", r"--resume: .* holds no last.pt"),
+        ("width", r"unknown config key\(s\) \['l_h'\]"),
+        ("init", r"--init-planner: checkpoint .*best.pt does not exist"),
+        pytest.param(
+            "device",
+            r"CUDA is not available",
+            marks=pytest.mark.skipif(
+                torch.cuda.is_available(), reason="needs a machine without CUDA"
+            ),
+        ),
+    ],
+)
 def test_bad_input_one_line_error(case, pattern, data, no_image_data, tmp_path, capsys):
     out = tmp_path / "run"
     argv = ["--data", str(data), "--bins", str(BINS), "--out", str(out), "--epochs", "1"]
@@ -275,11 +373,15 @@ def test_bad_input_one_line_error(case, pattern, data, no_image_data, tmp_path, 
 
 
 def test_evaluate_bad_input(tmp_path, capsys):
-    for argv, pattern in ((["--run", str(tmp_path / "nope")], r"run directory .* does not exist"),
-                          ([], r"--run RUN_DIR is required"),
-                          (["--run", str(tmp_path), "--split", "dev"], r"unknown split 'dev'")):
+    for argv, pattern in (
+        (["--run", str(tmp_path / "nope")], r"run directory .* does not exist"),
+        ([], r"--run RUN_DIR is required"),
+        (["--run", str(tmp_path), "--split", "dev"], r"unknown split 'dev'"),
+    ):
         with pytest.raises(SystemExit) as exc:
             evaluate.main(argv)
         assert exc.value.code == 2
         last = capsys.readouterr().err.strip().splitlines()[-1]
-        assert re.search(pattern, last) and last.startswith("python -m arm_idp.evaluate: error:"), last
+        assert re.search(pattern, last) and last.startswith("python -m arm_idp.evaluate: error:"), (
+            last
+        )
