@@ -595,6 +595,12 @@ _ARM_RGBA, _CONTACT_RGBA = (0.95, 0.6, 0.15, 1.0), (0.9, 0.1, 0.1, 1.0)
 _GHOST_RGBA, _TRACE_RGBA = (0.2, 0.8, 0.3, 0.45), (0.2, 0.55, 1.0, 1.0)
 _FLOOR_RGBA, _FLOOR_HALF = (0.94, 0.94, 0.91, 1.0), (1.0, 1.0, 0.001)  # visual backdrop, z = -depth
 _HEADLIGHT = {"ambient": 0.45, "diffuse": 0.6}  # brighter than MuJoCo's 0.1 / 0.4 for flat top views
+_HEADLIGHT_WITH_SHADOWS = {"ambient": 0.35, "diffuse": 0.25}  # dimmer: leaves room for shadows
+# With shadows on, a spot light from the upper left casts them onto the backdrop (the stored
+# models have no light of their own and the headlight casts none).
+_SHADOW_LIGHT = {"pos": (-1.2, 1.2, 2.0), "dir": (0.45, -0.45, -0.77), "diffuse": 0.6,
+                 "cutoff": 45.0, "exponent": 10.0, "range": 10.0, "attenuation": (1.0, 0.0, 0.0),
+                 "bulbradius": 0.02, "softness": 0.2}  # MuJoCo's <light> defaults, spot type
 _VIEW_METRES = 2.0  # camera `top` shows [-1, 1]² (SPEC §5): metres across the view
 _MAX_TRACE = 200      # segments drawn; longer traces are subsampled to keep frames fast
 _DOT_FRACTION = 60    # dot radius = size / this
@@ -696,8 +702,9 @@ class FrameRenderer:
         self.data = mujoco.MjData(model)
         self.arm = [model.geom(name).id for name in _ARM_GEOMS]
         self.qpos, _, _ = _addresses(model)
-        model.vis.headlight.ambient[:] = _HEADLIGHT["ambient"]
-        model.vis.headlight.diffuse[:] = _HEADLIGHT["diffuse"]
+        headlight = _HEADLIGHT_WITH_SHADOWS if config.shadows else _HEADLIGHT
+        model.vis.headlight.ambient[:] = headlight["ambient"]
+        model.vis.headlight.diffuse[:] = headlight["diffuse"]
 
     def close(self) -> None:
         self.renderer.close()
@@ -730,6 +737,8 @@ class FrameRenderer:
             for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION):
                 scene.flags[flag] = cfg.shadows
             scene.flags[mujoco.mjtRndFlag.mjRND_SKYBOX] = False
+            if cfg.shadows:
+                _add_shadow_light(scene)
             _add_geom(scene, mujoco.mjtGeom.mjGEOM_BOX, _FLOOR_RGBA, _FLOOR_HALF, -2 * up)
             _add_segment(scene, ghost[0], ghost[1], cfg.trace_width, _GHOST_RGBA)
             _add_segment(scene, ghost[1], ghost[2], cfg.trace_width, _GHOST_RGBA)
@@ -750,6 +759,22 @@ class FrameRenderer:
             yield frame
         for _ in range(cfg.hold_frames):
             yield frame
+
+
+def _add_shadow_light(scene: mujoco.MjvScene) -> None:
+    """Appends a shadow-casting spot light to the scene (visual only)."""
+    if scene.nlight >= len(scene.lights):
+        return
+    light = scene.lights[scene.nlight]
+    light.type = mujoco.mjtLightType.mjLIGHT_SPOT
+    light.castshadow, light.headlight, light.texid = 1, 0, -1
+    for key in ("pos", "dir", "attenuation"):
+        getattr(light, key)[:] = _SHADOW_LIGHT[key]
+    light.diffuse[:] = _SHADOW_LIGHT["diffuse"]
+    light.ambient[:], light.specular[:] = 0.0, 0.0
+    for key in ("cutoff", "exponent", "range", "bulbradius", "softness"):
+        setattr(light, key, _SHADOW_LIGHT[key])
+    scene.nlight += 1
 
 
 def _caption(frame: np.ndarray, text: str) -> np.ndarray:

@@ -332,3 +332,19 @@ def test_frames_show_contact_trace_and_panel():
 def test_unknown_video_extension_lists_valid_ones(tmp_path):
     with pytest.raises(ValueError, match=r"\.mp4.*\.gif"):
         motion.write_video(tmp_path / "v.avi", [], 10)
+
+
+@needs_gl
+def test_shadows_option_casts_shadows():
+    n, size = 36, 96
+    cells = _straight_cells(n, 2, 3, 3)
+    plan = motion.Plan(cells, "reached", True, None, tuple(cells[-1]))
+    run, _ = motion.execute_plan(_tiny_mjcf(), plan, n, config=motion.MotionConfig(substeps=1))
+    dark = []
+    for shadows in (False, True):
+        renderer = motion.FrameRenderer(motion.load_model(_tiny_mjcf()),
+                                        motion.RenderConfig(size=size, hold_frames=0, shadows=shadows))
+        view = list(renderer.frames(run, plan, np.zeros((n, n), np.uint8)))[-1][:, :size]
+        renderer.close()
+        dark.append(int((view.max(axis=2) < 200).sum()))
+    assert dark[1] > dark[0] + size  # the obstacle's and the arm's shadows on the backdrop
