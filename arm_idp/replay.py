@@ -140,8 +140,8 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.manual_seed(args.seed)
     np.random.seed(args.seed)
-    motion_cfg = cfg_lib.dataclass_from_args(motion.MotionConfig, args)
     try:
+        motion_cfg = cfg_lib.dataclass_from_args(motion.MotionConfig, args)
         data = dataset.ArmDataset(args.data, args.split, args.bins)
         if args.index >= len(data):
             parser.error(f"--index {args.index} out of range for {args.split} ({len(data)} scenes)")

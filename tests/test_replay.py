@@ -126,6 +126,7 @@ def test_evaluate_executed_with_run_and_bad_policy(tiny, run_dir):
     (["--data", "{tiny}", "--bins", "20", "--expert"], r"no 20-bin grids"),
     (["--data", "{tiny}", "--run", "{missing}"], r"--run .*: no such run directory"),
     (["--data", "{tiny}", "--split", "dev", "--expert"], r"invalid choice: 'dev'"),
+    (["--data", "{tiny}", "--expert", "--substeps", "0"], r"substeps must be >= 1, got 0"),
 ])
 def test_bad_input_exits_2_with_one_line(tiny, tmp_path, capsys, argv, message):
     argv = [a.format(tiny=tiny, missing=tmp_path / "nope") for a in argv]
