@@ -535,16 +535,20 @@ def evaluate_executed(data_path: str | Path, split: str, bins: int, count: int |
     elif actions_fn is None:
         actions_fn, policy = (lambda batch: expert_actions(_numpy(batch["opt_actions"]))), "expert"
     reports = []
-    for lo in _progress(range(first, stop, batch_size), progress):
-        samples = [data[i] for i in range(lo, min(stop, lo + batch_size))]
-        batch = {k: torch.stack([s[k] for s in samples]) for k in samples[0]}
-        with torch.no_grad():
-            actions = _numpy(actions_fn(batch))
-        for b, sample in enumerate(samples):
-            index = int(sample["index"])
-            _, mjcf = dataset.read_scene(data_path, split, index)
-            _, _, rep, _ = replay_sample(mjcf, sample, actions[b], bins, dynamic, config)
-            reports.append(dict(rep, index=index))
+    # One validated handle for the stored MJCF strings (SPEC §6 `mjcf`): dataset.read_scene opens
+    # and checks the file per call (~25 ms), longer than a kinematic execution.
+    with dataset.open_checked(data_path) as f:
+        stored = f[split]["mjcf"].asstr()
+        for lo in _progress(range(first, stop, batch_size), progress):
+            hi = min(stop, lo + batch_size)
+            samples = [data[i] for i in range(lo, hi)]
+            mjcfs = stored[lo:hi]
+            batch = {k: torch.stack([s[k] for s in samples]) for k in samples[0]}
+            with torch.no_grad():
+                actions = _numpy(actions_fn(batch))
+            for b, sample in enumerate(samples):
+                _, _, rep, _ = replay_sample(mjcfs[b], sample, actions[b], bins, dynamic, config)
+                reports.append(dict(rep, index=int(sample["index"])))
     return summarize(reports, mode="dynamic" if dynamic else "kinematic", policy=policy)
 
 
