@@ -16,14 +16,20 @@ data per chunk) and gzip-compressed, so a reader decompresses one sample's neigh
 The file is written to a hidden temporary file in the target folder and renamed over the final
 name only when complete; any exception (KeyboardInterrupt included) deletes the temporary file.
 
-Duplicate policy (SPEC §6, "training C-spaces must not duplicate validation or test ones"): the
+Duplicate policy (SPEC §6, "training C-spaces must not duplicate validation or test ones"). The
 generator draws the goals of all-free C-spaces from a per-split partition of the cells (see
-arm_idp.gen), and `relabel_duplicates` is the safety net for everything else. It runs when a
-complete file is finalised (a single run and a merge run the same code, so they agree): every
-val/test sample whose (occupancy, goal) pair at some resolution n also occurs in train gets a new
-goal and start, drawn from its own stream SeedSequence([seed, split id, index, _RELABEL_STREAM, n])
-among the usable goals train never pairs with that occupancy, and is relabelled (BFS again). The
-counts go into the `relabelled` file attribute.
+arm_idp.gen): all-free grids are common (about 1/6 of scenes) and cannot be avoided without
+dropping zero-obstacle scenes from val/test. Everything else is settled when a complete file is
+finalised (a single run and a merge run the same code on the same arrays, so they agree):
+
+1. `redraw_duplicates`: a val/test sample whose non-empty occupancy at some resolution occurs in
+   train (at 18 bins about 0.5 % of them do) is replaced by a fresh scene from the caller's
+   `redraw(split, index, attempt)` (the generator draws it from SeedSequence([seed, split id,
+   index, 2, attempt])) until none of its non-empty grids is a train grid. Counts: `redrawn`.
+2. `relabel_duplicates`: any val/test (occupancy, goal) pair still in train (all-free grids with
+   no partition, or files finalised without a `redraw`) gets a new goal and start, drawn from
+   SeedSequence([seed, split id, index, _RELABEL_STREAM, n]) among the usable goals train never
+   pairs with that occupancy, and is relabelled (BFS again). Counts: `relabelled`.
 """
 from __future__ import annotations
 
@@ -32,7 +38,7 @@ import os
 import tempfile
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any, Callable, Iterable, Sequence
 
 import h5py
 import numpy as np
@@ -55,9 +61,14 @@ _WRITE_BLOCK = 64  # samples buffered per h5py write call
 _READ_BLOCK = 1024  # samples per read in the relabel pass
 _FILE_MODE = 0o666
 _RELABEL_STREAM = 1  # fourth SeedSequence word of the relabel pass
+_MAX_REDRAWS = 1000  # attempts to draw a val/test scene whose grids are not train grids
 # Header attributes that must agree across the shards of one dataset.
 _COMPATIBLE = ("format_version", "package_version", "seed", "bins", "label", "image_size",
                "scene_config", "sizes", "obstacles_shape", "render_method")
+
+
+# redraw(split, index, attempt) -> a fresh record for that sample (attempt = 1, 2, ...)
+Redraw = Callable[[str, int, int], dict[str, Any]]
 
 
 class DatasetError(ValueError):
@@ -109,12 +120,15 @@ class DatasetWriter:
         obstacles_shape: (max obstacles, max vertices) of the padded polygons.
         shard: "K/N" for a shard file, None for a complete file.
         force: overwrite an existing `path`.
+        redraw: replaces val/test samples whose grids occur in train (complete files only).
     """
 
     def __init__(self, path: str | os.PathLike, *, bins: Sequence[int], ranges: dict[str, tuple[int, int, int]],
                  attrs: dict[str, Any], image_size: int, obstacles_shape: Sequence[int] = (5, 7),
-                 shard: str | None = None, force: bool = False):
+                 shard: str | None = None, force: bool = False, redraw: Redraw | None = None):
         self.path = Path(path)
+        self._redraw = redraw
+        self.duplicates: dict[str, Any] = {}  # after a clean exit: redrawn / relabelled counts
         if self.path.exists() and not force:
             raise FileExistsError(f"{self.path} exists; pass --force to overwrite it")
         self.bins = tuple(int(n) for n in bins)
@@ -206,8 +220,11 @@ class DatasetWriter:
                 if self._pos[split] != stop - start:
                     raise RuntimeError(f"{split}: wrote {self._pos[split]} of {stop - start} samples")
             if self.shard is None:
-                counts = relabel_duplicates(self._file, int(self._attrs["seed"]), self.bins)
-                self._file.attrs["relabelled"] = json.dumps(counts)
+                if self._redraw is not None:
+                    self.duplicates["redrawn"] = redraw_duplicates(self._file, self._layout, self._redraw)
+                    self._file.attrs["redrawn"] = json.dumps(self.duplicates["redrawn"])
+                self.duplicates["relabelled"] = relabel_duplicates(self._file, int(self._attrs["seed"]), self.bins)
+                self._file.attrs["relabelled"] = json.dumps(self.duplicates["relabelled"])
             self._file.close()
             self._file = None
             os.replace(self._tmp, self.path)
@@ -235,6 +252,57 @@ def _umask() -> int:
 
 def _key(occupancy: np.ndarray, goal: np.ndarray) -> tuple[bytes, tuple[int, int]]:
     return np.packbits(occupancy).tobytes(), (int(goal[0]), int(goal[1]))
+
+
+def _train_grids(f: h5py.File, bins: Iterable[int]) -> dict[int, set[bytes]]:
+    """Returns {n: packed bytes of every non-empty train grid at n bins}."""
+    out: dict[int, set[bytes]] = {}
+    for n in bins:
+        ds, keys = f[f"train/{n}/occupancy"], set()
+        for lo in range(0, ds.shape[0], _READ_BLOCK):
+            keys.update(np.packbits(o).tobytes() for o in ds[lo:lo + _READ_BLOCK] if o.any())
+        out[n] = keys
+    return out
+
+
+def redraw_duplicates(f: h5py.File, layout: dict[str, Any], redraw: Redraw) -> dict[str, int]:
+    """Replaces every val/test sample with a non-empty grid that is also a train grid (policy 1).
+
+    Args:
+        f: an open, complete file (writable).
+        layout: {name: (shape, dtype)} of a split group.
+        redraw: (split, index, attempt) -> record; attempts 1, 2, ... until no grid clashes.
+
+    Returns:
+        {split: number of samples replaced}.
+    """
+    bins = [int(n) for n in f.attrs["bins"]]
+    train = _train_grids(f, bins)
+
+    def clashes(grids: dict[int, np.ndarray]) -> bool:
+        return any(g.any() and np.packbits(g).tobytes() in train[n] for n, g in grids.items())
+
+    counts = {}
+    for split in SPLITS[1:]:
+        group, done = f[split], 0
+        size = group["n_obstacles"].shape[0]
+        for lo in range(0, size, _READ_BLOCK):
+            block = {n: group[f"{n}/occupancy"][lo:lo + _READ_BLOCK] for n in bins}
+            for k in range(len(block[bins[0]])):
+                if not clashes({n: block[n][k] for n in bins}):
+                    continue
+                index = int(group.attrs["start_index"]) + lo + k
+                for attempt in range(1, _MAX_REDRAWS + 1):
+                    record = redraw(split, index, attempt)
+                    if not clashes({n: np.asarray(record[f"{n}/occupancy"]) for n in bins}):
+                        break
+                else:
+                    raise RuntimeError(f"{split}[{index}]: every redraw repeats a train C-space")
+                for name in layout:
+                    group[name][lo + k] = record[name]
+                done += 1
+        counts[split] = done
+    return counts
 
 
 def relabel_duplicates(f: h5py.File, seed: int, bins: Iterable[int]) -> dict[str, dict[str, int]]:
@@ -457,8 +525,10 @@ def read_scene(path: str | os.PathLike, split: str, index: int):
 
 
 def merge(out: str | os.PathLike, shards: Sequence[str | os.PathLike], *, force: bool = False,
-          command_line: str = "") -> Path:
+          command_line: str = "", redraw: Redraw | None = None) -> Path:
     """Joins shard files into the file a single run with the same settings writes (identical arrays).
+
+    `redraw` must be what the single run used (arm_idp.gen passes its scene generator).
 
     Raises:
         DatasetError: a shard missing, truncated, foreign, incomplete, duplicated, out of range,
@@ -500,7 +570,7 @@ def merge(out: str | os.PathLike, shards: Sequence[str | os.PathLike], *, force:
         first = headers[0]
         keep = {k: v for k, v in first.items() if k not in
                 ("format", "format_version", "package_version", "bins", "image_size", "obstacles_shape",
-                 "sizes", "shard", "created", "relabelled")}
+                 "sizes", "shard", "created", "relabelled", "redrawn")}
         keep["git_commit"] = ",".join(sorted({h["git_commit"] for h in headers}))
         keep["command_line"] = command_line or first.get("command_line", "")
         keep["merged_from"] = json.dumps([str(shards[i]) for i in order])
@@ -508,7 +578,8 @@ def merge(out: str | os.PathLike, shards: Sequence[str | os.PathLike], *, force:
         layout = _layout(bins, int(first["image_size"]), tuple(first["obstacles_shape"]))
         ranges = {s: (0, sizes[s], sizes[s]) for s in SPLITS}
         with DatasetWriter(out, bins=bins, ranges=ranges, attrs=keep, image_size=int(first["image_size"]),
-                           obstacles_shape=tuple(first["obstacles_shape"]), force=force) as w:
+                           obstacles_shape=tuple(first["obstacles_shape"]), force=force,
+                           redraw=redraw) as w:
             for split in SPLITS:
                 dst = w._file[split]
                 pos = 0

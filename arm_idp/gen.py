@@ -14,9 +14,10 @@ isolated, or none free) is redrawn from the same stream.
 Duplicates (SPEC §6): an all-free C-space draws its goal from its split's share of a fixed cell
 partition (`goal_partition`: flat index i·n + j mod 5 in {0, 1, 2} train, 3 val, 4 test), so the
 (occupancy, goal) pairs of all-free grids never coincide across splits; on an open torus every
-goal is the same problem up to translation, so nothing is lost. Any other coincidence is caught by
-the finalising pass of arm_idp.dataset (`relabel_duplicates`), which gives the val/test sample a
-goal train never uses with that grid.
+goal is the same problem up to translation, so nothing is lost. A val/test sample whose non-empty
+grid at some resolution is also a train grid is replaced when the file is finalised (single run
+and merge alike) by a scene from the stream SeedSequence([seed, split id, index, _REDRAW_STREAM,
+attempt]), attempt = 1, 2, ... (`SceneRedraw`, used by arm_idp.dataset.redraw_duplicates).
 
 Workers are 'spawn' processes (no inherited GL or fcl state); each keeps its own renderer and fcl
 caches, and the parent writes results in index order.
@@ -25,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import json
 import multiprocessing
 import os
 import shlex
@@ -52,6 +54,7 @@ _DEFAULT_SIZES = {"train": 10000, "val": 2000, "test": 2000}
 _DEFAULT_OUT = "data/arm2dof.h5"
 _PARTITION_MODULUS = 5
 _PARTITION = {"train": (0, 1, 2), "val": (3,), "test": (4,)}
+_REDRAW_STREAM = 2  # fourth SeedSequence word of val/test scenes redrawn for repeating train
 _MAX_SCENE_DRAWS = 1000  # redraws of a scene without a usable (start, goal) before giving up
 _POOL_CHUNK = 4  # tasks per worker message
 _HIST_BAR = 40  # characters of the widest histogram bar in the summary
@@ -93,14 +96,17 @@ def scene_rng(seed: int, split: str, index: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence([seed, _SPLIT_IDS[split], index]))
 
 
-def draw_sample(cfg: GenConfig, split: str, index: int) -> tuple[Scene, dict[int, np.ndarray], dict]:
+def draw_sample(cfg: GenConfig, split: str, index: int, rng: np.random.Generator | None = None
+                ) -> tuple[Scene, dict[int, np.ndarray], dict]:
     """Draws the scene, its C-space grids and the expert labels of one sample (no image).
+
+    `rng` defaults to the sample's own stream `scene_rng(cfg.seed, split, index)`.
 
     Returns:
         scene; grids {n: (n, n) uint8}; labels {n: (start (2,), goal (2,), dist (n, n) int16,
         opt_actions (n, n) uint8)}.
     """
-    rng = scene_rng(cfg.seed, split, index)
+    rng = scene_rng(cfg.seed, split, index) if rng is None else rng
     for _ in range(_MAX_SCENE_DRAWS):
         scene = sample_scene(rng, cfg.scene)
         grids = cspace.sweep_grids(scene, cfg.bins, label=cfg.label)
@@ -115,9 +121,10 @@ def draw_sample(cfg: GenConfig, split: str, index: int) -> tuple[Scene, dict[int
     raise RuntimeError(f"{split}[{index}]: no scene with a usable start/goal in {_MAX_SCENE_DRAWS} draws")
 
 
-def make_record(cfg: GenConfig, split: str, index: int, renderer: render.WorkspaceRenderer) -> dict[str, Any]:
+def make_record(cfg: GenConfig, split: str, index: int, renderer: render.WorkspaceRenderer,
+                rng: np.random.Generator | None = None) -> dict[str, Any]:
     """Returns one sample as a dict keyed like the HDF5 split group (see arm_idp.dataset)."""
-    scene, grids, labels = draw_sample(cfg, split, index)
+    scene, grids, labels = draw_sample(cfg, split, index, rng)
     mjcf = scene.to_mjcf()
     obstacles, count = scene.padded(*cfg.obstacles_shape)
     record: dict[str, Any] = {"workspace": renderer.render(scene), "mjcf": mjcf,
@@ -127,6 +134,30 @@ def make_record(cfg: GenConfig, split: str, index: int, renderer: render.Workspa
         record.update({f"{n}/occupancy": grids[n], f"{n}/goal": goal, f"{n}/start": start,
                        f"{n}/dist": dist, f"{n}/opt_actions": opt})
     return record
+
+
+class SceneRedraw:
+    """redraw(split, index, attempt) -> a fresh record from the sample's redraw stream.
+
+    Used in the writing process when a val/test grid repeats a train grid; the renderer is made
+    on first use only (the redraw is rare: about 0.5 % of val/test samples at 18 bins).
+    """
+
+    def __init__(self, cfg: GenConfig):
+        self.cfg = cfg
+        self._renderer: render.WorkspaceRenderer | None = None
+
+    def __call__(self, split: str, index: int, attempt: int) -> dict[str, Any]:
+        if self._renderer is None:
+            self._renderer = render.WorkspaceRenderer(self.cfg.image_size)
+        rng = np.random.default_rng(np.random.SeedSequence(
+            [self.cfg.seed, _SPLIT_IDS[split], index, _REDRAW_STREAM, attempt]))
+        return make_record(self.cfg, split, index, self._renderer, rng)
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
 
 
 # --- worker processes -------------------------------------------------------------------------
@@ -175,6 +206,7 @@ class GenStats:
     first_result_seconds: float
     worker_cpu_seconds: float = 0.0  # CPU time inside make_record, summed over workers
     parent_cpu_seconds: float = 0.0  # CPU time of the writing process (pool start excluded)
+    duplicates: dict[str, Any] = field(default_factory=dict)  # val/test samples redrawn/relabelled
 
     @property
     def scenes(self) -> int:
@@ -200,8 +232,11 @@ def generate(cfg: GenConfig, sizes: dict[str, int], out: str | os.PathLike, *, w
              "duplicate_policy": "all-free goal partition (mod 5) + train-duplicate relabel"}
     stats = GenStats({s: 0 for s in _SPLITS}, {n: [] for n in cfg.bins}, Counter(), set(), 0.0, 0.0)
     shard_name = f"{shard[0]}/{shard[1]}" if shard else None
-    with dataset.DatasetWriter(out, bins=cfg.bins, ranges=ranges, attrs=attrs, image_size=cfg.image_size,
-                               obstacles_shape=cfg.obstacles_shape, shard=shard_name, force=force) as writer, \
+    redraw = SceneRedraw(cfg)
+    with contextlib.closing(redraw), \
+            dataset.DatasetWriter(out, bins=cfg.bins, ranges=ranges, attrs=attrs, image_size=cfg.image_size,
+                                  obstacles_shape=cfg.obstacles_shape, shard=shard_name, force=force,
+                                  redraw=redraw) as writer, \
             tqdm(total=len(tasks), unit="scene", disable=not progress, mininterval=0.5,
                  file=sys.stderr) as bar:
         workers = min(workers, max(len(tasks), 1))
@@ -220,6 +255,7 @@ def generate(cfg: GenConfig, sizes: dict[str, int], out: str | os.PathLike, *, w
                 stats.occupancy[n].append(float(record[f"{n}/occupancy"].mean()))
             bar.update()
         writer.set_attrs(render_method=",".join(sorted(stats.render_methods)) or "none")
+    stats.duplicates = writer.duplicates
     stats.parent_cpu_seconds = time.process_time() - parent_cpu
     if workers <= 1:  # one process: its CPU time includes the scenes
         stats.parent_cpu_seconds = max(0.0, stats.parent_cpu_seconds - stats.worker_cpu_seconds)
@@ -243,6 +279,9 @@ def format_summary(stats: GenStats, out: str | os.PathLike, cfg: GenConfig) -> s
     for k in range(cfg.scene.max_obstacles + 1):
         c = stats.n_obstacles.get(k, 0)
         lines.append(f"    {k}: {c:>6}  {'#' * round(_HIST_BAR * c / peak)}")
+    if stats.duplicates:
+        lines.append(f"  val/test samples repeating a train C-space, redrawn: {stats.duplicates.get('redrawn')}; "
+                     f"goal relabelled: {stats.duplicates.get('relabelled')} (the stats above are before this)")
     rate = stats.scenes / stats.seconds if stats.seconds > 0 else float("nan")
     lines.append(f"  {stats.seconds:.1f} s, {rate:.1f} scenes/s "
                  f"(first result after {stats.first_result_seconds:.1f} s)")
@@ -371,8 +410,14 @@ def _merge_main(argv: list[str], command_line: str) -> int:
     _check_out(parser, args.out, args.force)
     t0 = time.perf_counter()
     try:
-        with _sigterm_as_interrupt():
-            dataset.merge(args.out, args.shards, force=args.force, command_line=command_line)
+        with dataset.open_checked(args.shards[0], allow_shard=True) as f:
+            attrs = dataset.file_attrs(f)
+        cfg = GenConfig(bins=tuple(int(n) for n in attrs["bins"]), seed=int(attrs["seed"]),
+                        label=attrs["label"], image_size=int(attrs["image_size"]),
+                        scene=config_lib.from_dict(SceneConfig, json.loads(attrs["scene_config"])))
+        with _sigterm_as_interrupt(), contextlib.closing(SceneRedraw(cfg)) as redraw:
+            dataset.merge(args.out, args.shards, force=args.force, command_line=command_line,
+                          redraw=redraw)
     except dataset.DatasetError as err:
         parser.error(str(err))
     except KeyboardInterrupt:

@@ -253,3 +253,39 @@ def test_merge_equals_single_write(tmp_path):
     with pytest.raises(FileExistsError):
         dataset.merge(merged, shards)
     assert not (tmp_path / "m2.h5").exists()
+
+
+def test_redraw_replaces_val_test_grids_that_repeat_train(tmp_path):
+    wall = lambda n: np.eye(n, dtype=np.uint8)  # noqa: E731  one non-empty grid shared by all splits
+    records = {s: [_record(s, i, occ_override=wall if i == 0 else None) for i in range(_SIZES[s])]
+               for s in SPLITS}
+    calls = []
+
+    def redraw(split, index, attempt):
+        calls.append((split, index, attempt))
+        # the first attempt repeats train again; the second is new
+        return _record(split, index, seed=100 + attempt, occ_override=wall if attempt == 1 else None)
+
+    path = tmp_path / "d.h5"
+    with DatasetWriter(path, bins=_BINS, ranges={s: (0, _SIZES[s], _SIZES[s]) for s in SPLITS},
+                       attrs={"seed": 0}, image_size=_IMAGE, redraw=redraw) as w:
+        for s in SPLITS:
+            for rec in records[s]:
+                w.write(s, rec)
+    assert calls == [("val", 0, 1), ("val", 0, 2), ("test", 0, 1), ("test", 0, 2)]
+    with h5py.File(path) as f:
+        assert json.loads(f.attrs["redrawn"]) == {"val": 1, "test": 1}
+        expected = _record("val", 0, seed=102)
+        np.testing.assert_array_equal(f["val/8/occupancy"][0], expected["8/occupancy"])
+        np.testing.assert_array_equal(f["val/workspace"][0], expected["workspace"])
+        assert f["val/mjcf"].asstr()[0] == expected["mjcf"]
+        np.testing.assert_array_equal(f["train/8/occupancy"][0], wall(8))  # train untouched
+
+    with pytest.raises(RuntimeError, match="every redraw repeats a train C-space"):
+        with DatasetWriter(tmp_path / "e.h5", bins=_BINS, ranges={s: (0, _SIZES[s], _SIZES[s]) for s in SPLITS},
+                           attrs={"seed": 0}, image_size=_IMAGE,
+                           redraw=lambda s, i, a: _record(s, i, occ_override=wall)) as w:
+            for s in SPLITS:
+                for rec in records[s]:
+                    w.write(s, rec)
+    assert not (tmp_path / "e.h5").exists()

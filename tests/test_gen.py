@@ -83,25 +83,37 @@ def test_arm_dataset_returns_what_was_written(tiny):
             np.testing.assert_array_equal(item["workspace"][0].numpy(), arrays["val/workspace"][i])
 
 
-def test_no_val_test_pair_occurs_in_train(tmp_path):
-    # 4 bins: coarse grids repeat often (all-free ones too), so the policy is exercised.
-    path = tmp_path / "dup.h5"
-    assert gen.main(["--train", "16", "--val", "8", "--test", "8", "--bins", "4", "--seed", "0",
-                     "--workers", "1", "--no-progress", "--out", str(path)]) == 0
+# 4 bins: coarse grids repeat often (all-free ones too), so both duplicate policies are exercised.
+_DUP = ["--train", "16", "--val", "8", "--test", "8", "--bins", "4", "--seed", "0", "--no-progress"]
+
+
+@pytest.fixture(scope="module")
+def dup4(tmp_path_factory):
+    path = tmp_path_factory.mktemp("dup") / "dup.h5"
+    assert gen.main([*_DUP, "--workers", "1", "--out", str(path)]) == 0
+    return path
+
+
+def test_no_val_test_cspace_or_pair_occurs_in_train(dup4):
+    path = dup4
     with h5py.File(path) as f:
         train = {(f["train/4/occupancy"][i].tobytes(), tuple(f["train/4/goal"][i])) for i in range(16)}
         occ_train = {f["train/4/occupancy"][i].tobytes() for i in range(16)}
-        shared = 0
         for s in ("val", "test"):
             for i in range(8):
                 occ, goal = f[f"{s}/4/occupancy"][i], f[f"{s}/4/goal"][i]
                 assert (occ.tobytes(), tuple(goal)) not in train
-                shared += occ.tobytes() in occ_train
-                if not occ.any():  # all-free: goal in this split's share of the partition
+                if occ.any():
+                    assert occ.tobytes() not in occ_train  # no shared non-empty C-space
+                else:  # all-free: goal in this split's share of the partition
                     assert gen.goal_partition(4, s)[tuple(goal)]
-        assert shared > 0  # the test met grids that do repeat across splits
-        relabelled = json.loads(f.attrs["relabelled"])["4"]
-        assert relabelled["val"] + relabelled["test"] > 0  # ... and the relabel safety net fired
+                dist, opt = expert.bfs(occ, goal)  # a redrawn sample is consistent
+                np.testing.assert_array_equal(f[f"{s}/4/dist"][i], dist)
+                scene, mjcf = dataset.read_scene(path, s, i)
+                assert mjcf == scene.to_mjcf() and int(f[f"{s}/n_obstacles"][i]) == len(scene.obstacles)
+                np.testing.assert_array_equal(cspace.sweep(scene, 4), occ)  # grid belongs to the scene
+        redrawn = json.loads(f.attrs["redrawn"])
+        assert redrawn["val"] + redrawn["test"] > 0  # the redraw actually happened here
 
 
 def test_same_seed_identical_and_workers_independent(tiny, tmp_path):
@@ -113,13 +125,15 @@ def test_same_seed_identical_and_workers_independent(tiny, tmp_path):
     assert not np.array_equal(_arrays(other)["train/8/occupancy"], _arrays(tiny)["train/8/occupancy"])
 
 
-def test_shards_merge_to_the_single_run(tiny, tmp_path, capsys):
+def test_shards_merge_to_the_single_run(dup4, tmp_path, capsys):
     shards = [tmp_path / f"s{k}.h5" for k in range(2)]
     for k, p in enumerate(shards):
-        assert gen.main([*_TINY, "--workers", "1", "--shard", f"{k}/2", "--out", str(p)]) == 0
+        assert gen.main([*_DUP, "--workers", "1", "--shard", f"{k}/2", "--out", str(p)]) == 0
     merged = tmp_path / "merged.h5"
     assert gen.main(["merge", str(merged), str(shards[1]), str(shards[0])]) == 0
-    _assert_same_arrays(_arrays(tiny), _arrays(merged))
+    _assert_same_arrays(_arrays(dup4), _arrays(merged))  # redraws included (merge redraws too)
+    with h5py.File(merged) as f:
+        assert sum(json.loads(f.attrs["redrawn"]).values()) > 0
     capsys.readouterr()
     with pytest.raises(SystemExit) as exc:
         gen.main(["merge", str(tmp_path / "m.h5"), str(shards[0])])
