@@ -146,10 +146,10 @@ def test_cspace_panel_rows_are_theta1():
     panel = motion.draw_cspace(occ, np.array([[3, 0], [3, 1]]), size, goal=(3, 1))
     cell = size // n
     assert panel.shape == (size, size, 3) and panel.dtype == np.uint8
-    np.testing.assert_array_equal(panel[int(1.5 * cell), int(4.5 * cell)], motion._OCCUPIED)
-    np.testing.assert_array_equal(panel[int(4.5 * cell), int(1.5 * cell)], motion._FREE)
-    np.testing.assert_array_equal(panel[int(3.5 * cell), int(0.5 * cell)], motion._START)
-    np.testing.assert_array_equal(panel[int(3.5 * cell), int(1.5 * cell)], motion._GOAL)
+    np.testing.assert_array_equal(panel[int(1.5 * cell), int(4.5 * cell)], motion.video._OCCUPIED)
+    np.testing.assert_array_equal(panel[int(4.5 * cell), int(1.5 * cell)], motion.video._FREE)
+    np.testing.assert_array_equal(panel[int(3.5 * cell), int(0.5 * cell)], motion.video._START)
+    np.testing.assert_array_equal(panel[int(3.5 * cell), int(1.5 * cell)], motion.video._GOAL)
 
 
 # --------------------------------------------------------------------------- MuJoCo execution

@@ -96,7 +96,7 @@ def bench_render(size: int, frames: int, shadows: bool, config: motion.MotionCon
     for qk in q:
         renderer.data.qpos[renderer.qpos] = qk
         mujoco.mj_forward(model, renderer.data)
-        renderer.renderer.update_scene(renderer.data, motion._CAMERA)
+        renderer.renderer.update_scene(renderer.data, motion.video._CAMERA)
         renderer.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = shadows
         renderer.renderer.render()
     view = frames / (time.perf_counter() - t)

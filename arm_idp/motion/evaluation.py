@@ -1,0 +1,140 @@
+"""Executed success: per-scene reports, their summary, and policy evaluation on a dataset split."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Callable, Iterable
+
+import mujoco
+import numpy as np
+
+from arm_idp.motion.execution import Execution, MotionConfig, execute_plan, load_model
+from arm_idp.motion.path import Plan, expert_actions, plan_path
+
+
+def report(plan: Plan, execution: Execution, bins: int, optimal_length: int | None = None,
+           **extra: Any) -> dict[str, Any]:
+    """JSON-ready report of a plan and its execution. Success needs both the plan and the motion."""
+    out = {"status": plan.status, "plan_reached_goal": plan.reached_goal, "bins": bins,
+           "start": plan.cells[0].tolist(), "goal": list(plan.goal),
+           "path_length": len(plan.cells) - 1, "optimal_length": optimal_length,
+           "blocked_cell": list(plan.blocked_cell) if plan.blocked_cell else None,
+           "path": plan.cells.tolist()}
+    out.update(execution.summary())
+    out["reached"] = bool(out["reached"] and plan.reached_goal)
+    out["success"] = bool(out["success"] and plan.reached_goal)
+    out.update(extra)
+    return out
+
+
+def replay_sample(mjcf: str, sample: dict[str, Any], actions: np.ndarray, bins: int,
+                  dynamic: bool = False, config: MotionConfig = MotionConfig(),
+                  ) -> tuple[Plan, Execution, dict[str, Any], mujoco.MjModel]:
+    """Plans with a policy on one dataset sample and executes the plan on its scene.
+
+    Args:
+        mjcf: the scene's stored MJCF.
+        sample: an `ArmDataset` item (tensors or arrays): occupancy (1, n, n), start (2,), goal (2,),
+            dist (n, n).
+        actions: (n, n) int policy (0..3 per cell).
+    Returns:
+        (plan, execution, report dict, the prepared model).
+    """
+    occupancy = _numpy(sample["occupancy"]).reshape(bins, bins).round().astype(np.uint8)
+    start, goal = _numpy(sample["start"]).astype(int), _numpy(sample["goal"]).astype(int)
+    plan = plan_path(_numpy(actions).reshape(bins, bins), occupancy, start, goal)
+    model = load_model(mjcf, config)
+    execution, _ = execute_plan(mjcf, plan, bins, dynamic, config, model)
+    optimal = int(_numpy(sample["dist"])[tuple(start)])
+    return plan, execution, report(plan, execution, bins, optimal), model
+
+
+def _numpy(x: Any) -> np.ndarray:
+    return x.detach().cpu().numpy() if hasattr(x, "detach") else np.asarray(x)
+
+
+ActionsFn = Callable[[dict[str, Any]], Any]
+_MAX_LISTED = 20  # failures listed by index in evaluate_executed's result
+
+
+def evaluate_executed(data_path: str | Path, split: str, bins: int, count: int | None = None,
+                      actions_fn: ActionsFn | None = None, run: Any = None, dynamic: bool = False,
+                      config: MotionConfig = MotionConfig(), *, first: int = 0, batch_size: int = 32,
+                      device: str = "cpu", progress: bool = False) -> dict[str, Any]:
+    """Executed success (SPEC §4) of a policy on the first `count` scenes of a split.
+
+    The policy is actions_fn, else the trained run (a run directory or a `runs.load_run` result,
+    planning through `runs.predict_actions`, i.e. through the mapper when the run has one), else the
+    BFS expert (lowest optimal action bit of opt_actions).
+
+    Args:
+        data_path, split, bins: the HDF5 dataset (SPEC §6), its split and grid size.
+        count: scenes to evaluate (None = all from `first` on).
+        actions_fn: batch (dict of stacked `ArmDataset` tensors, B first) -> (B, n, n) int actions.
+        dynamic: execute with mj_step and the position actuators instead of kinematically.
+    Returns:
+        dict: n, executed_success, plan_success (reached the goal cell in C-space), reached,
+        collided (share with any arm-obstacle contact), mean_path_ratio (path / optimal length over
+        plans that reached), tracking_error_max / _mean (rad), min_clearance (m, over executions
+        without contact), unstable (share with MuJoCo warnings), mode, policy, and up to 20
+        failures as {index, status, contacts}.
+    """
+    import torch  # local: only dataset evaluation needs torch
+
+    from arm_idp import dataset
+
+    data = dataset.ArmDataset(data_path, split, bins)
+    stop = len(data) if count is None else min(len(data), first + count)
+    policy = "custom"
+    if actions_fn is None and run is not None:
+        from arm_idp import runs  # local: trained runs pull in the planners
+
+        run = runs.load_run(run, device) if isinstance(run, (str, Path)) else run
+        actions_fn, policy = (lambda batch: runs.predict_actions(run, batch)), "run"
+    elif actions_fn is None:
+        actions_fn, policy = (lambda batch: expert_actions(_numpy(batch["opt_actions"]))), "expert"
+    reports = []
+    # One validated handle for the stored MJCF strings (SPEC §6 `mjcf`): dataset.read_scene opens
+    # and checks the file per call (~25 ms), longer than a kinematic execution.
+    with dataset.open_checked(data_path) as f:
+        stored = f[split]["mjcf"].asstr()
+        for lo in _progress(range(first, stop, batch_size), progress):
+            hi = min(stop, lo + batch_size)
+            samples = [data[i] for i in range(lo, hi)]
+            mjcfs = stored[lo:hi]
+            batch = {k: torch.stack([s[k] for s in samples]) for k in samples[0]}
+            with torch.no_grad():
+                actions = _numpy(actions_fn(batch))
+            for b, sample in enumerate(samples):
+                _, _, rep, _ = replay_sample(mjcfs[b], sample, actions[b], bins, dynamic, config)
+                reports.append(dict(rep, index=int(sample["index"])))
+    return summarize(reports, mode="dynamic" if dynamic else "kinematic", policy=policy)
+
+
+def _progress(iterable: Iterable, enabled: bool) -> Iterable:
+    if not enabled:
+        return iterable
+    from tqdm import tqdm
+
+    return tqdm(iterable, unit="batch")
+
+
+def summarize(reports: list[dict[str, Any]], **extra: Any) -> dict[str, Any]:
+    """Aggregates per-scene reports (from `report`) into rates and extremes."""
+    n = len(reports)
+    if n == 0:
+        return dict(n=0, **extra)
+    share = lambda key: float(np.mean([bool(r[key]) for r in reports]))  # noqa: E731
+    ratios = [r["path_length"] / r["optimal_length"] for r in reports
+              if r["plan_reached_goal"] and r["optimal_length"]]
+    clear = [r["min_clearance"] for r in reports if r["contacts"] == 0]
+    track = [r["tracking_error_max"] for r in reports]
+    failures = [{"index": r.get("index"), "status": r["status"], "contacts": r["contacts"]}
+                for r in reports if not r["success"]]
+    return dict(n=n, executed_success=share("success"), plan_success=share("plan_reached_goal"),
+                reached=share("reached"),
+                collided=float(np.mean([r["contacts"] > 0 for r in reports])),
+                mean_path_ratio=float(np.mean(ratios)) if ratios else None,
+                tracking_error_max=float(np.max(track)), tracking_error_mean=float(np.mean(track)),
+                unstable=float(np.mean([r.get("sim_warnings", 0) > 0 for r in reports])),
+                min_clearance=float(np.min(clear)) if clear else None, n_failures=len(failures),
+                failures=failures[:_MAX_LISTED], **extra)

@@ -1,0 +1,131 @@
+"""C-space cell paths -> joint motion: unwrapped waypoints, dense samples, policy rollout."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from arm_idp import expert
+
+_TWO_PI = 2.0 * np.pi
+
+
+def unwrap_path(path: np.ndarray, bins: int) -> np.ndarray:
+    """Joint waypoints at cell centres, each step ±Δ on one joint (the seam crossed the short way).
+
+    Args:
+        path: (T, 2) int cell indices (i, j); consecutive cells are torus neighbours or equal.
+        bins: n, cells per joint; Δ = 2π/n.
+    Returns:
+        (T, 2) float64 rad; row 0 is the start cell centre ((i+½)Δ, (j+½)Δ) in [0, 2π), later rows
+        may leave [0, 2π) so that the motion is continuous.
+    Raises:
+        ValueError: a step that is not a single ±1 move of one joint (mod n).
+    """
+    path = np.asarray(path, dtype=np.int64).reshape(-1, 2)
+    delta = _TWO_PI / bins
+    steps = (np.diff(path, axis=0) + bins // 2) % bins - bins // 2  # (T-1, 2) in [-n/2, n/2)
+    bad = np.flatnonzero(np.abs(steps).sum(axis=1) > 1)
+    if bad.size:
+        raise ValueError(f"path step {bad[0]} {path[bad[0]].tolist()} -> {path[bad[0] + 1].tolist()}"
+                         f" is not a move to a neighbouring cell on the {bins}-bin torus")
+    start = (path[0] % bins + 0.5) * delta
+    return start + delta * np.concatenate([np.zeros((1, 2)), np.cumsum(steps, axis=0)])
+
+
+def interpolate(waypoints: np.ndarray, substeps: int, profile: str = "linear") -> np.ndarray:
+    """Dense joint samples between waypoints.
+
+    Args:
+        waypoints: (T, 2) float64 rad.
+        substeps: samples per segment; the result has (T-1)·substeps + 1 rows and hits every
+            waypoint.
+        profile: "linear" (even spacing) or "min-jerk" (10s³−15s⁴+6s⁵: zero velocity and
+            acceleration at every waypoint, used as the dynamic reference).
+    Returns:
+        ((T-1)·substeps + 1, 2) float64 rad.
+    """
+    shapes = {"linear": lambda s: s, "min-jerk": lambda s: s ** 3 * (10 - 15 * s + 6 * s ** 2)}
+    if profile not in shapes:
+        raise ValueError(f"unknown profile {profile!r}; choose from {sorted(shapes)}")
+    waypoints = np.asarray(waypoints, dtype=np.float64)
+    s = shapes[profile](np.arange(substeps) / substeps)[None, :, None]  # (1, S, 1)
+    segments = waypoints[:-1, None] + s * np.diff(waypoints, axis=0)[:, None]  # (T-1, S, 2)
+    return np.concatenate([segments.reshape(-1, 2), waypoints[-1:]])
+
+
+def min_jerk_reference(waypoints: np.ndarray, samples: int) -> tuple[np.ndarray, ...]:
+    """Min-jerk reference between waypoints, each segment lasting one unit of time.
+
+    Args:
+        waypoints: (T, 2) float64 rad.
+        samples: samples per segment.
+    Returns:
+        (q, dq, ddq), each ((T-1)·samples + 1, 2) float64: rad, rad per segment time, rad per
+        segment time²; divide by step_time and step_time² for SI units.
+    """
+    u = np.arange(samples) / samples  # (S,)
+    diff = np.diff(waypoints, axis=0)[:, None]  # (T-1, 1, 2)
+    shape = [u ** 3 * (10 - 15 * u + 6 * u ** 2), 30 * u ** 2 * (1 - u) ** 2,
+             60 * u * (1 - u) * (1 - 2 * u)]
+    q = waypoints[:-1, None] + shape[0][None, :, None] * diff  # (T-1, S, 2)
+    out = [np.concatenate([q.reshape(-1, 2), waypoints[-1:]])]
+    for s in shape[1:]:
+        out.append(np.concatenate([(s[None, :, None] * diff).reshape(-1, 2), np.zeros((1, 2))]))
+    return tuple(out)
+
+
+def expert_actions(opt_actions: np.ndarray) -> np.ndarray:
+    """Greedy expert policy: the lowest optimal action bit of every cell (0 where none).
+
+    Args:
+        opt_actions: (..., n, n) uint8 bitmask of optimal actions (SPEC §4).
+    Returns:
+        (..., n, n) int64 action indices in 0..3.
+    """
+    shifts = np.arange(len(expert.ACTIONS))
+    bits = (np.asarray(opt_actions, dtype=np.int64)[..., None] >> shifts) & 1  # (..., n, n, 4)
+    return np.where(bits.any(-1), bits.argmax(-1), 0)
+
+
+@dataclass
+class Plan:
+    """A rolled-out policy: the visited cells and what happened."""
+
+    cells: np.ndarray               # (T, 2) int64 visited cells, start first
+    status: str                     # metrics.rollout's status string
+    reached_goal: bool              # the last visited cell is the goal
+    blocked_cell: tuple[int, int] | None   # occupied cell the final action tried to enter
+    goal: tuple[int, int]
+
+    def executed_cells(self, attempt_blocked: bool) -> np.ndarray:
+        """(T or T+1, 2) cells to execute: the path, plus the blocked move when asked for."""
+        if attempt_blocked and self.blocked_cell is not None:
+            return np.concatenate([self.cells, np.asarray([self.blocked_cell])])
+        return self.cells
+
+
+def plan_path(actions: np.ndarray, occupancy: np.ndarray, start: np.ndarray,
+              goal: np.ndarray) -> Plan:
+    """Greedy rollout of a policy (metrics.rollout) from start, with the blocked move, if any.
+
+    Args:
+        actions: (n, n) int action per cell, 0..3 = N, W, S, E (SPEC §4).
+        occupancy: (n, n) uint8, 1 = occupied, axis 0 = θ1.
+        start, goal: (2,) int cell indices.
+    """
+    from arm_idp import metrics  # local: metrics pulls in torch, which kinematics alone never needs
+
+    actions = np.asarray(actions, dtype=np.int64)
+    occupancy = np.asarray(occupancy, dtype=np.uint8)
+    start, goal = np.asarray(start, dtype=np.int64), np.asarray(goal, dtype=np.int64)
+    cells, status = metrics.rollout(actions, occupancy, start, goal)
+    cells = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
+    last = cells[-1]
+    reached = bool(np.array_equal(last, goal))
+    blocked = None
+    if not reached:
+        target = (last + expert.ACTION_DELTAS[actions[tuple(last)]]) % occupancy.shape[0]
+        if occupancy[tuple(target)]:
+            blocked = (int(target[0]), int(target[1]))
+    return Plan(cells, str(status), reached, blocked, (int(goal[0]), int(goal[1])))
