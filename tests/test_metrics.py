@@ -261,14 +261,26 @@ def test_action_set_loss_uses_the_whole_optimal_set():
 
 
 def test_loop_metrics_are_vectorised():
-    """No Python loop over cells: a 36x36 batch of 64 finishes fast."""
-    import time
+    """No Python loop over cells: the number of torch ops is far below one per (sample, cell).
+
+    Counted with a TorchDispatchMode (deterministic, unlike a wall-clock bound): the BFS costs a
+    few ops per layer and the rollout a few per doubling step, whatever B·n² is.
+    """
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    class _CountOps(TorchDispatchMode):
+        calls = 0
+
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            _CountOps.calls += 1
+            return func(*args, **(kwargs or {}))
 
     rng = np.random.default_rng(0)
-    occ = torch.as_tensor(rng.random((64, 36, 36)) < 0.2)
-    goal = torch.as_tensor(rng.integers(0, 36, (64, 2)))
-    acts = torch.as_tensor(rng.integers(0, 4, (64, 36, 36)))
-    t0 = time.perf_counter()
-    success_optimal(acts, occ, goal)
-    assert time.perf_counter() - t0 < 5.0
+    b, n = 64, 36
+    occ = torch.as_tensor(rng.random((b, n, n)) < 0.2)
+    goal = torch.as_tensor(rng.integers(0, n, (b, 2)))
+    acts = torch.as_tensor(rng.integers(0, 4, (b, n, n)))
+    with _CountOps():
+        success_optimal(acts, occ, goal)
+    assert 0 < _CountOps.calls < b * n * n // 20
     assert metrics.N_ACTIONS == 4
