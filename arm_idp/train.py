@@ -25,23 +25,18 @@ import dataclasses
 import datetime
 import json
 import math
-import os
-import random
 import shlex
 import sys
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 import torch.distributed as dist
-import torch.nn.functional as F
 from torch import nn
 from torch.utils.data import DataLoader, DistributedSampler, Subset
 
-from arm_idp import __version__, runs
+from arm_idp import __version__, figures, runs
 from arm_idp.config import (
     REPO_ROOT,
     add_dataclass_args,
@@ -49,179 +44,30 @@ from arm_idp.config import (
     git_commit,
     resolve_device,
 )
-from arm_idp.mapper import MAPPERS, build_mapper
-from arm_idp.metrics import action_set_loss
+from arm_idp.mapper import build_mapper
+from arm_idp.training import (
+    STAGES,
+    Dist,
+    TrainConfig,
+    TrainingError,
+    barrier,
+    epoch_summary,
+    init_distributed,
+    parse_opts,
+    planner_kwargs,
+    rng_state,
+    runs_config_from,
+    seed_all,
+    set_rng_state,
+    train_epoch,
+)
 
-OPTIMIZERS = ("rmsprop", "adam")
-DEVICES = ("auto", "cpu", "cuda")
-STAGES = ("mapper", "planner", "joint")
 _RESUME_OVERRIDES = ("epochs", "joint_epochs", "workers", "device", "eval_batch_size", "val_every")
-_PLANNER_FLAGS = ("k", "k_bwd", "solver_fwd", "solver_bwd", "tol", "hidden", "l_q", "l_h", "kernel")
 _RUNS_DIR = "runs"
 _STAMP = "%Y%m%d-%H%M%S"
 
 
-@dataclass(frozen=True)
-class TrainConfig:
-    """Every flag of `python -m arm_idp.train` (SPEC §7 defaults: RMSprop 1e-3, batch 32)."""
-
-    data: str = field(default="data/arm2dof.h5", metadata={"help": "dataset file (arm_idp.gen)"})
-    bins: int = field(
-        default=18, metadata={"help": "C-space resolution n (one of the file's bins)"}
-    )
-    planner: str = field(
-        default="id-convgppn", metadata={"help": "planner name (arm_idp.planners.PLANNERS)"}
-    )
-    k: int | None = field(
-        default=None, metadata={"help": "K_layer (ADP) / K_fwd (IDP); None: planner default"}
-    )
-    k_bwd: int | None = field(default=None, metadata={"help": "K_bwd backward iterations (IDP)"})
-    solver_fwd: str | None = field(default=None, metadata={"help": "forward solver (IDP)"})
-    solver_bwd: str | None = field(default=None, metadata={"help": "backward solver (IDP)"})
-    tol: float | None = field(
-        default=None, metadata={"help": "forward relative residual tolerance (IDP)"}
-    )
-    hidden: int | None = field(default=None, metadata={"help": "planner map-encoder channels"})
-    l_q: int | None = field(default=None, metadata={"help": "planner Q channels (vin, symvin)"})
-    l_h: int | None = field(default=None, metadata={"help": "planner ConvGRU channels (convgppn)"})
-    kernel: int | None = field(default=None, metadata={"help": "planner kernel size (odd)"})
-    planner_opt: tuple[str, ...] = field(
-        default=(),
-        metadata={"help": "more planner config as KEY=VALUE (JSON values), e.g. hidden=32 l_q=20"},
-    )
-    epochs: int = field(default=60, metadata={"help": "total epochs (all stages)"})
-    batch_size: int = field(default=32, metadata={"help": "batch size (per process under DDP)"})
-    eval_batch_size: int = field(
-        default=64, metadata={"help": "batch size for validation and test"}
-    )
-    lr: float = field(default=1e-3, metadata={"help": "learning rate (constant)"})
-    optimizer: str = field(default="rmsprop", metadata={"help": f"one of {list(OPTIMIZERS)}"})
-    clip: float | None = field(
-        default=None, metadata={"help": "clip the gradient norm to this (None: off)"}
-    )
-    seed: int = field(default=0, metadata={"help": "seed of initialisation and sampling"})
-    device: str = field(default="auto", metadata={"help": f"one of {list(DEVICES)} (or cuda:K)"})
-    workers: int = field(default=0, metadata={"help": "DataLoader worker processes"})
-    out: str | None = field(
-        default=None,
-        metadata={
-            "help": "run directory (default runs/{planner}-n{bins}-s{seed}-{YYYYmmdd-HHMMSS})"
-        },
-    )
-    train_limit: int | None = field(
-        default=None, metadata={"help": "use only the first N train samples"}
-    )
-    val_limit: int | None = field(
-        default=None, metadata={"help": "use only the first N val samples"}
-    )
-    val_every: int = field(
-        default=1,
-        metadata={"help": "validate (and update best.pt) every N epochs and after the last"},
-    )
-    mapper: str | None = field(
-        default=None, metadata={"help": f"workspace task with this mapper {sorted(MAPPERS)}"}
-    )
-    mapper_opt: tuple[str, ...] = field(
-        default=(), metadata={"help": "mapper config as KEY=VALUE (arm_idp.mapper.MapperConfig)"}
-    )
-    mapper_epochs: int = field(default=15, metadata={"help": "stage 1: mapper pre-training epochs"})
-    planner_epochs: int | None = field(
-        default=None,
-        metadata={
-            "help": "stage 2: planner pre-training epochs (default 15, or 0 with --init-planner)"
-        },
-    )
-    joint_epochs: int | None = field(
-        default=None, metadata={"help": "stage 3: joint epochs (default: the rest of --epochs)"}
-    )
-    mapper_lambda: float = field(
-        default=1.0, metadata={"help": "λ of the mapper BCE in the joint loss"}
-    )
-    init_planner: str | None = field(
-        default=None,
-        metadata={"help": "start the planner from this run directory's best.pt (its architecture)"},
-    )
-    diverge_residual: float = field(
-        default=10.0,
-        metadata={"help": "stop when a forward relative residual exceeds this (or is not finite)"},
-    )
-    figure_scenes: int = field(default=4, metadata={"help": "test scenes in scenes.png"})
-
-    def __post_init__(self) -> None:
-        if self.optimizer not in OPTIMIZERS:
-            raise ValueError(
-                f"unknown optimizer {self.optimizer!r}; choose from {list(OPTIMIZERS)}"
-            )
-        if self.mapper is not None and self.mapper not in MAPPERS:
-            raise ValueError(f"unknown mapper {self.mapper!r}; choose from {sorted(MAPPERS)}")
-        for name in (
-            "epochs",
-            "batch_size",
-            "eval_batch_size",
-            "bins",
-            "figure_scenes",
-            "val_every",
-        ):
-            if getattr(self, name) < (4 if name == "bins" else 0 if name == "figure_scenes" else 1):
-                raise ValueError(
-                    f"--{name.replace('_', '-')} is out of range: {getattr(self, name)}"
-                )
-        for name in ("workers", "mapper_epochs", "planner_epochs", "joint_epochs"):
-            value = getattr(self, name)
-            if value is not None and value < 0:
-                raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {value}")
-        if self.lr <= 0 or (self.clip is not None and self.clip <= 0):
-            raise ValueError("--lr and --clip must be > 0")
-        if self.mapper is not None and self.stage_epochs()[2] < 0:
-            m, p, _ = self.stage_epochs()
-            raise ValueError(
-                f"--epochs {self.epochs} is less than --mapper-epochs {m} + --planner-epochs {p}"
-            )
-
-    def stage_epochs(self) -> tuple[int, int, int]:
-        """(mapper, planner, joint) epochs; a C-space run is all `planner`."""
-        if self.mapper is None:
-            return 0, self.epochs, 0
-        p = (
-            self.planner_epochs
-            if self.planner_epochs is not None
-            else (0 if self.init_planner else 15)
-        )
-        j = (
-            self.joint_epochs
-            if self.joint_epochs is not None
-            else self.epochs - self.mapper_epochs - p
-        )
-        return self.mapper_epochs, p, j
-
-    @property
-    def total_epochs(self) -> int:
-        return sum(self.stage_epochs())
-
-    def stage(self, epoch: int) -> str:
-        """Stage of 0-based `epoch`."""
-        m, p, _ = self.stage_epochs()
-        return STAGES[0] if epoch < m else STAGES[1] if epoch < m + p else STAGES[2]
-
-
-class TrainingError(RuntimeError):
-    """The run cannot go on (non-finite loss, diverging solve); the message names epoch and step."""
-
-
 # ---------------------------------------------------------------------------------------- config
-def _parse_opts(items: tuple[str, ...], flag: str) -> dict[str, Any]:
-    out = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            raise ValueError(f"{flag} expects KEY=VALUE, got {item!r}")
-        try:
-            out[key.replace("-", "_")] = json.loads(value)
-        except json.JSONDecodeError:
-            out[key.replace("-", "_")] = value
-    return out
-
-
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m arm_idp.train",
@@ -236,15 +82,6 @@ def build_parser() -> argparse.ArgumentParser:
         "--force", action="store_true", help="overwrite an existing --out directory"
     )
     return parser
-
-
-def planner_kwargs(cfg: TrainConfig) -> dict[str, Any]:
-    """Planner config from the flags: --planner-opt, then the named flags (which win)."""
-    kw = _parse_opts(cfg.planner_opt, "--planner-opt")
-    for key in _PLANNER_FLAGS:
-        if getattr(cfg, key) is not None:
-            kw[key] = getattr(cfg, key)
-    return kw
 
 
 def _resolve(
@@ -288,8 +125,8 @@ def _resolve(
             msg += f" (--mapper {cfg.mapper} needs them)"
         parser.error(msg)
     try:
-        _parse_opts(cfg.planner_opt, "--planner-opt")
-        mapper_kw = _parse_opts(cfg.mapper_opt, "--mapper-opt")
+        parse_opts(cfg.planner_opt, "--planner-opt")
+        mapper_kw = parse_opts(cfg.mapper_opt, "--mapper-opt")
         if cfg.mapper:
             build_mapper(cfg.bins, cfg.mapper, **mapper_kw)
     except (TypeError, ValueError) as e:
@@ -329,65 +166,17 @@ def _resolve(
     )
 
 
-def runs_config_from(d: dict[str, Any]) -> TrainConfig:
-    """TrainConfig from a saved config.json "train" dict (lists back to tuples)."""
-    from arm_idp.config import from_dict
-
-    return from_dict(TrainConfig, d)
-
-
-# ----------------------------------------------------------------------------------- distributed
-@dataclass
-class _Dist:
-    rank: int = 0
-    world: int = 1
-    device: torch.device = field(default_factory=lambda: torch.device("cpu"))
-
-    @property
-    def main(self) -> bool:
-        return self.rank == 0
-
-
-def _init_distributed(device_name: str) -> _Dist:
-    """torchrun sets WORLD_SIZE/RANK/LOCAL_RANK; gloo on CPU, nccl on CUDA."""
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    device = resolve_device(device_name)
-    if world <= 1:
-        return _Dist(0, 1, device)
-    rank = int(os.environ["RANK"])
-    if device.type == "cuda":
-        local = int(os.environ.get("LOCAL_RANK", "0"))
-        device = torch.device("cuda", local)
-        torch.cuda.set_device(device)
-    if not dist.is_initialized():
-        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
-    return _Dist(rank, world, device)
-
-
-def _all_reduce(values: list[float], d: _Dist, op: Any = None) -> list[float]:
-    if d.world == 1:
-        return values
-    t = torch.tensor(values, dtype=torch.float64, device=d.device)
-    dist.all_reduce(t, op=op or dist.ReduceOp.SUM)
-    return t.tolist()
-
-
-def _barrier(d: _Dist) -> None:
-    if d.world > 1:
-        dist.barrier()
-
-
 # ------------------------------------------------------------------------------------------ main
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
         try:
-            d = _init_distributed(args.device or TrainConfig.device)
+            d = init_distributed(args.device or TrainConfig.device)
         except ValueError as e:
             parser.error(str(e))
         cfg, out, mode = _resolve(parser, args)
-        _barrier(d)  # every rank has validated before rank 0 creates the run directory
+        barrier(d)  # every rank has validated before rank 0 creates the run directory
         if d.world > 1:  # one name for all ranks (the default name holds a time stamp)
             box = [str(out)]
             dist.broadcast_object_list(box, src=0)
@@ -403,29 +192,6 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         if dist.is_available() and dist.is_initialized():
             dist.destroy_process_group()
-
-
-def _seed_all(seed: int) -> None:
-    random.seed(seed)
-    np.random.seed(seed % 2**32)
-    torch.manual_seed(seed)
-
-
-def _rng_state() -> dict[str, Any]:
-    return {
-        "torch": torch.get_rng_state(),
-        "numpy": np.random.get_state(),
-        "python": random.getstate(),
-        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
-    }
-
-
-def _set_rng_state(state: dict[str, Any]) -> None:
-    torch.set_rng_state(state["torch"].cpu())
-    np.random.set_state(state["numpy"])
-    random.setstate(state["python"])
-    if state.get("cuda") is not None and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
 
 
 def _prepare_out(out: Path, mode: str) -> None:
@@ -444,17 +210,17 @@ def _prepare_out(out: Path, mode: str) -> None:
     out.mkdir(parents=True, exist_ok=True)
 
 
-def train(cfg: TrainConfig, out: Path, mode: str, d: _Dist, argv: list[str]) -> None:
+def train(cfg: TrainConfig, out: Path, mode: str, d: Dist, argv: list[str]) -> None:
     """The training loop (section order of nanoGPT's train.py, inside a function)."""
     from arm_idp.dataset import ArmDataset
     from arm_idp.planners import build_planner
 
     # -- seeds / device -------------------------------------------------------------------------
-    _seed_all(cfg.seed)
+    seed_all(cfg.seed)
     device = d.device
     if d.main:
         _prepare_out(out, mode)
-    _barrier(d)
+    barrier(d)
 
     # -- data -----------------------------------------------------------------------------------
     with_image = cfg.mapper is not None
@@ -483,7 +249,7 @@ def train(cfg: TrainConfig, out: Path, mode: str, d: _Dist, argv: list[str]) -> 
     else:
         planner = build_planner(cfg.planner, cfg.bins, **planner_kwargs(cfg))
     mapper = (
-        build_mapper(cfg.bins, cfg.mapper, **_parse_opts(cfg.mapper_opt, "--mapper-opt"))
+        build_mapper(cfg.bins, cfg.mapper, **parse_opts(cfg.mapper_opt, "--mapper-opt"))
         if cfg.mapper
         else None
     )
@@ -509,7 +275,7 @@ def train(cfg: TrainConfig, out: Path, mode: str, d: _Dist, argv: list[str]) -> 
             ck["best_val"],
             ck["best_epoch"],
         )
-        _set_rng_state(ck["rng"])
+        set_rng_state(ck["rng"])
         config_doc["resumed_at_epochs"] = json.loads((out / runs.CONFIG_FILE).read_text()).get(
             "resumed_at_epochs", []
         ) + [start_epoch]
@@ -539,7 +305,7 @@ def train(cfg: TrainConfig, out: Path, mode: str, d: _Dist, argv: list[str]) -> 
         stage = cfg.stage(epoch)
         sampler.set_epoch(epoch)
         t0 = time.perf_counter()
-        stats, step = _train_epoch(
+        stats, step = train_epoch(
             cfg, stage, epoch, step, ddp_planner, ddp_mapper, loader, optimizer, d, total
         )
         train_seconds = time.perf_counter() - t0
@@ -551,7 +317,7 @@ def train(cfg: TrainConfig, out: Path, mode: str, d: _Dist, argv: list[str]) -> 
             "train/seconds": train_seconds,
         }
         row.update({f"train/{k}": runs.finite_or_none(v) for k, v in stats.items()})
-        rng = _rng_state()  # state at the end of the epoch, before evaluation touches anything
+        rng = rng_state()  # state at the end of the epoch, before evaluation touches anything
         if d.main:
             if not runs.all_finite(planner, mapper):
                 raise TrainingError(
@@ -586,14 +352,14 @@ def train(cfg: TrainConfig, out: Path, mode: str, d: _Dist, argv: list[str]) -> 
             if improved:
                 runs.save_checkpoint(ck, out / "best.pt")
             runs.save_checkpoint(ck, out / "last.pt")
-            print(_summary(row, total), flush=True)
-        _barrier(d)
-        _set_rng_state(rng)
+            print(epoch_summary(row, total), flush=True)
+        barrier(d)
+        set_rng_state(rng)
 
     # -- final: test metrics of the best checkpoint, figures ---------------------------------
     if d.main:
         _finish(cfg, out, device)
-    _barrier(d)
+    barrier(d)
 
 
 def _config_doc(
@@ -601,7 +367,7 @@ def _config_doc(
     planner: nn.Module,
     mapper: nn.Module | None,
     attrs: dict[str, Any],
-    d: _Dist,
+    d: Dist,
     argv: list[str],
 ) -> dict[str, Any]:
     return {
@@ -631,127 +397,6 @@ def _config_doc(
     }
 
 
-def _train_epoch(
-    cfg: TrainConfig,
-    stage: str,
-    epoch: int,
-    step: int,
-    planner: nn.Module,
-    mapper: nn.Module | None,
-    loader: DataLoader,
-    optimizer: torch.optim.Optimizer,
-    d: _Dist,
-    total: int,
-) -> tuple[dict[str, float], int]:
-    from tqdm import tqdm
-
-    device = d.device
-    planner.train()
-    if mapper is not None:
-        mapper.train()
-    sums: dict[str, float] = {}
-    n_steps = 0
-    bar = tqdm(
-        loader,
-        desc=f"epoch {epoch + 1}/{total} [{stage}]",
-        leave=False,
-        disable=not d.main,
-        dynamic_ncols=True,
-    )
-    for batch in bar:
-        b = {k: v.to(device) for k, v in batch.items()}
-        step += 1
-        where = f"epoch {epoch + 1} step {step}"
-        parts: dict[str, torch.Tensor] = {}
-        info: dict[str, Any] = {}
-        try:
-            if stage == "mapper":
-                m_logits = mapper(b["workspace"])
-                parts["mapper_bce"] = F.binary_cross_entropy_with_logits(m_logits, b["occupancy"])
-                loss = parts["mapper_bce"]
-            else:
-                if stage == "joint":
-                    m_logits = mapper(b["workspace"])
-                    parts["mapper_bce"] = F.binary_cross_entropy_with_logits(
-                        m_logits, b["occupancy"]
-                    )
-                    occ_in = torch.sigmoid(m_logits)
-                else:
-                    occ_in = b["occupancy"]
-                logits, info = planner(occ_in, b["goal_map"])
-                parts["planner_loss"] = action_set_loss(logits, b["opt_actions"], b["dist"])
-                loss = parts["planner_loss"] + cfg.mapper_lambda * parts.get("mapper_bce", 0.0)
-        except (RuntimeError, ValueError, FloatingPointError) as e:
-            raise TrainingError(
-                f"forward failed at {where}: {type(e).__name__}: "
-                f"{str(e).splitlines()[0] if str(e) else ''}"
-            ) from e
-        residual = info.get("fwd_residual")
-        res_max = float(residual.detach().max()) if residual is not None else 0.0
-        bad_loss, bad_res = _all_reduce(
-            [
-                float(not math.isfinite(float(loss.detach()))),
-                float(not math.isfinite(res_max) or res_max > cfg.diverge_residual),
-            ],
-            d,
-            dist.ReduceOp.MAX if d.world > 1 else None,
-        )
-        if bad_loss:
-            raise TrainingError(
-                f"non-finite loss at {where} (stage {stage}); stopped, last good checkpoint kept"
-            )
-        if bad_res:
-            raise TrainingError(
-                f"forward solve diverged at {where}: max relative residual {res_max:.3g} "
-                f"> {cfg.diverge_residual} (lower --lr, set --clip, or raise "
-                "--diverge-residual)"
-            )
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        params = [p for g in optimizer.param_groups for p in g["params"] if p.grad is not None]
-        norm = float(torch.nn.utils.clip_grad_norm_(params, cfg.clip if cfg.clip else float("inf")))
-        if not math.isfinite(norm):
-            raise TrainingError(
-                f"non-finite gradient at {where} (stage {stage}); stopped, last good "
-                "checkpoint kept"
-            )
-        optimizer.step()
-        n_steps += 1
-        vals = {"loss": float(loss.detach()), "grad_norm": norm}
-        vals.update({k: float(v.detach()) for k, v in parts.items()})
-        for key in ("fwd_iters", "fwd_residual", "bwd_iters", "bwd_residual"):
-            if key in info:
-                vals[key] = float(info[key].detach().float().mean())
-        for k, v in vals.items():
-            sums[k] = sums.get(k, 0.0) + v
-        bar.set_postfix(loss=f"{vals['loss']:.4f}")
-    bar.close()
-    keys = sorted(sums)
-    reduced = _all_reduce([sums[k] for k in keys] + [float(n_steps)], d)
-    count = max(reduced[-1], 1.0)
-    stats = {k: v / count for k, v in zip(keys, reduced[:-1])}
-    stats["steps"] = float(n_steps)
-    return stats, step
-
-
-def _summary(row: dict[str, Any], total: int) -> str:
-    def f(key: str, fmt: str = "{:.4f}") -> str:
-        v = row.get(key)
-        return "-" if v is None else fmt.format(v)
-
-    text = (
-        f"epoch {row['epoch']}/{total} [{row['stage']}] loss {f('train/loss')} "
-        f"val success {f('val/success', '{:.2%}')} optimal {f('val/optimal', '{:.2%}')}"
-    )
-    if row.get("val/mapper_iou") is not None:
-        text += f" iou {f('val/mapper_iou', '{:.3f}')}"
-    if row.get("train/fwd_iters") is not None:
-        text += f" fwd {f('train/fwd_iters', '{:.1f}')} it res {f('train/fwd_residual', '{:.1e}')}"
-    if row.get("train/bwd_iters") is not None:
-        text += f" bwd {f('train/bwd_iters', '{:.1f}')} it"
-    return text + f" | {row['train/seconds']:.1f}s"
-
-
 def _finish(cfg: TrainConfig, out: Path, device: torch.device) -> None:
     from arm_idp.dataset import ArmDataset
 
@@ -778,9 +423,9 @@ def _finish(cfg: TrainConfig, out: Path, device: torch.device) -> None:
         f"optimal {doc['optimal']:.2%} episode {doc['episode_success']:.2%}",
         flush=True,
     )
-    runs.plot_curves(runs.read_metrics(out), out / "curves.png")
+    figures.plot_curves(runs.read_metrics(out), out / "curves.png")
     if cfg.figure_scenes:
-        runs.plot_scenes(
+        figures.plot_scenes(
             run, test_ds, range(min(cfg.figure_scenes, len(test_ds))), out / "scenes.png"
         )
 

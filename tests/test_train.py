@@ -16,7 +16,7 @@ import pytest
 import torch
 import torch.multiprocessing as mp
 
-from arm_idp import evaluate, gen, runs, train
+from arm_idp import evaluate, gen, runs, train, training
 from arm_idp.dataset import ArmDataset
 from arm_idp.metrics import success_optimal
 
@@ -227,14 +227,14 @@ def test_init_planner_starts_from_a_cspace_run(cspace_run, data, tmp_path):
 
 def test_nonfinite_loss_stops_with_epoch_and_step(data, tmp_path, monkeypatch, capsys):
     calls = {"n": 0}
-    real = train.action_set_loss
+    real = training.action_set_loss
 
     def poisoned(*args):
         calls["n"] += 1
         loss = real(*args)
         return loss * float("nan") if calls["n"] == 10 else loss  # 8 steps per epoch: epoch 2
 
-    monkeypatch.setattr(train, "action_set_loss", poisoned)
+    monkeypatch.setattr(training, "action_set_loss", poisoned)
     out = tmp_path / "nan"
     assert _train(data, out, "--epochs", "3", "--val-every", "2") == 1
     err = capsys.readouterr().err

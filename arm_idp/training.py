@@ -1,0 +1,407 @@
+"""Training machinery behind `python -m arm_idp.train`: its config, the process group, one epoch.
+
+`TrainConfig` holds every flag of the CLI. `train_epoch` runs the stage's loss (SPEC §7, §8: mapper
+BCE, planner action-set loss, or both in the joint stage), stops with `TrainingError` on a
+non-finite loss or gradient or a diverging forward solve, clips, steps and averages the per-step
+statistics over all ranks. Under torchrun, `init_distributed` joins the process group (gloo on
+CPU, nccl on CUDA); `rng_state` is what the checkpoint carries so that a resumed run draws exactly
+what the uninterrupted one would have.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import random
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+import torch.distributed as dist
+import torch.nn.functional as F
+from torch import nn
+from torch.utils.data import DataLoader
+
+from arm_idp.config import resolve_device
+from arm_idp.mapper import MAPPERS
+from arm_idp.metrics import action_set_loss
+
+OPTIMIZERS = ("rmsprop", "adam")
+DEVICES = ("auto", "cpu", "cuda")
+STAGES = ("mapper", "planner", "joint")
+_PLANNER_FLAGS = ("k", "k_bwd", "solver_fwd", "solver_bwd", "tol", "hidden", "l_q", "l_h", "kernel")
+
+
+# ---------------------------------------------------------------------------------------- config
+@dataclass(frozen=True)
+class TrainConfig:
+    """Every flag of `python -m arm_idp.train` (SPEC §7 defaults: RMSprop 1e-3, batch 32)."""
+
+    data: str = field(default="data/arm2dof.h5", metadata={"help": "dataset file (arm_idp.gen)"})
+    bins: int = field(
+        default=18, metadata={"help": "C-space resolution n (one of the file's bins)"}
+    )
+    planner: str = field(
+        default="id-convgppn", metadata={"help": "planner name (arm_idp.planners.PLANNERS)"}
+    )
+    k: int | None = field(
+        default=None, metadata={"help": "K_layer (ADP) / K_fwd (IDP); None: planner default"}
+    )
+    k_bwd: int | None = field(default=None, metadata={"help": "K_bwd backward iterations (IDP)"})
+    solver_fwd: str | None = field(default=None, metadata={"help": "forward solver (IDP)"})
+    solver_bwd: str | None = field(default=None, metadata={"help": "backward solver (IDP)"})
+    tol: float | None = field(
+        default=None, metadata={"help": "forward relative residual tolerance (IDP)"}
+    )
+    hidden: int | None = field(default=None, metadata={"help": "planner map-encoder channels"})
+    l_q: int | None = field(default=None, metadata={"help": "planner Q channels (vin, symvin)"})
+    l_h: int | None = field(default=None, metadata={"help": "planner ConvGRU channels (convgppn)"})
+    kernel: int | None = field(default=None, metadata={"help": "planner kernel size (odd)"})
+    planner_opt: tuple[str, ...] = field(
+        default=(),
+        metadata={"help": "more planner config as KEY=VALUE (JSON values), e.g. hidden=32 l_q=20"},
+    )
+    epochs: int = field(default=60, metadata={"help": "total epochs (all stages)"})
+    batch_size: int = field(default=32, metadata={"help": "batch size (per process under DDP)"})
+    eval_batch_size: int = field(
+        default=64, metadata={"help": "batch size for validation and test"}
+    )
+    lr: float = field(default=1e-3, metadata={"help": "learning rate (constant)"})
+    optimizer: str = field(default="rmsprop", metadata={"help": f"one of {list(OPTIMIZERS)}"})
+    clip: float | None = field(
+        default=None, metadata={"help": "clip the gradient norm to this (None: off)"}
+    )
+    seed: int = field(default=0, metadata={"help": "seed of initialisation and sampling"})
+    device: str = field(default="auto", metadata={"help": f"one of {list(DEVICES)} (or cuda:K)"})
+    workers: int = field(default=0, metadata={"help": "DataLoader worker processes"})
+    out: str | None = field(
+        default=None,
+        metadata={
+            "help": "run directory (default runs/{planner}-n{bins}-s{seed}-{YYYYmmdd-HHMMSS})"
+        },
+    )
+    train_limit: int | None = field(
+        default=None, metadata={"help": "use only the first N train samples"}
+    )
+    val_limit: int | None = field(
+        default=None, metadata={"help": "use only the first N val samples"}
+    )
+    val_every: int = field(
+        default=1,
+        metadata={"help": "validate (and update best.pt) every N epochs and after the last"},
+    )
+    mapper: str | None = field(
+        default=None, metadata={"help": f"workspace task with this mapper {sorted(MAPPERS)}"}
+    )
+    mapper_opt: tuple[str, ...] = field(
+        default=(), metadata={"help": "mapper config as KEY=VALUE (arm_idp.mapper.MapperConfig)"}
+    )
+    mapper_epochs: int = field(default=15, metadata={"help": "stage 1: mapper pre-training epochs"})
+    planner_epochs: int | None = field(
+        default=None,
+        metadata={
+            "help": "stage 2: planner pre-training epochs (default 15, or 0 with --init-planner)"
+        },
+    )
+    joint_epochs: int | None = field(
+        default=None, metadata={"help": "stage 3: joint epochs (default: the rest of --epochs)"}
+    )
+    mapper_lambda: float = field(
+        default=1.0, metadata={"help": "λ of the mapper BCE in the joint loss"}
+    )
+    init_planner: str | None = field(
+        default=None,
+        metadata={"help": "start the planner from this run directory's best.pt (its architecture)"},
+    )
+    diverge_residual: float = field(
+        default=10.0,
+        metadata={"help": "stop when a forward relative residual exceeds this (or is not finite)"},
+    )
+    figure_scenes: int = field(default=4, metadata={"help": "test scenes in scenes.png"})
+
+    def __post_init__(self) -> None:
+        if self.optimizer not in OPTIMIZERS:
+            raise ValueError(
+                f"unknown optimizer {self.optimizer!r}; choose from {list(OPTIMIZERS)}"
+            )
+        if self.mapper is not None and self.mapper not in MAPPERS:
+            raise ValueError(f"unknown mapper {self.mapper!r}; choose from {sorted(MAPPERS)}")
+        for name in (
+            "epochs",
+            "batch_size",
+            "eval_batch_size",
+            "bins",
+            "figure_scenes",
+            "val_every",
+        ):
+            if getattr(self, name) < (4 if name == "bins" else 0 if name == "figure_scenes" else 1):
+                raise ValueError(
+                    f"--{name.replace('_', '-')} is out of range: {getattr(self, name)}"
+                )
+        for name in ("workers", "mapper_epochs", "planner_epochs", "joint_epochs"):
+            value = getattr(self, name)
+            if value is not None and value < 0:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {value}")
+        if self.lr <= 0 or (self.clip is not None and self.clip <= 0):
+            raise ValueError("--lr and --clip must be > 0")
+        if self.mapper is not None and self.stage_epochs()[2] < 0:
+            m, p, _ = self.stage_epochs()
+            raise ValueError(
+                f"--epochs {self.epochs} is less than --mapper-epochs {m} + --planner-epochs {p}"
+            )
+
+    def stage_epochs(self) -> tuple[int, int, int]:
+        """(mapper, planner, joint) epochs; a C-space run is all `planner`."""
+        if self.mapper is None:
+            return 0, self.epochs, 0
+        p = (
+            self.planner_epochs
+            if self.planner_epochs is not None
+            else (0 if self.init_planner else 15)
+        )
+        j = (
+            self.joint_epochs
+            if self.joint_epochs is not None
+            else self.epochs - self.mapper_epochs - p
+        )
+        return self.mapper_epochs, p, j
+
+    @property
+    def total_epochs(self) -> int:
+        return sum(self.stage_epochs())
+
+    def stage(self, epoch: int) -> str:
+        """Stage of 0-based `epoch`."""
+        m, p, _ = self.stage_epochs()
+        return STAGES[0] if epoch < m else STAGES[1] if epoch < m + p else STAGES[2]
+
+
+def parse_opts(items: tuple[str, ...], flag: str) -> dict[str, Any]:
+    """KEY=VALUE items (`flag` names them in errors) -> dict; JSON values, else the string."""
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"{flag} expects KEY=VALUE, got {item!r}")
+        try:
+            out[key.replace("-", "_")] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key.replace("-", "_")] = value
+    return out
+
+
+def planner_kwargs(cfg: TrainConfig) -> dict[str, Any]:
+    """Planner config from the flags: --planner-opt, then the named flags (which win)."""
+    kw = parse_opts(cfg.planner_opt, "--planner-opt")
+    for key in _PLANNER_FLAGS:
+        if getattr(cfg, key) is not None:
+            kw[key] = getattr(cfg, key)
+    return kw
+
+
+def runs_config_from(d: dict[str, Any]) -> TrainConfig:
+    """TrainConfig from a saved config.json "train" dict (lists back to tuples)."""
+    from arm_idp.config import from_dict
+
+    return from_dict(TrainConfig, d)
+
+
+# ----------------------------------------------------------------------------------- distributed
+@dataclass
+class Dist:
+    """This process under torchrun: rank, world size, device (rank 0 writes the run)."""
+
+    rank: int = 0
+    world: int = 1
+    device: torch.device = field(default_factory=lambda: torch.device("cpu"))
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def init_distributed(device_name: str) -> Dist:
+    """torchrun sets WORLD_SIZE/RANK/LOCAL_RANK; gloo on CPU, nccl on CUDA."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    device = resolve_device(device_name)
+    if world <= 1:
+        return Dist(0, 1, device)
+    rank = int(os.environ["RANK"])
+    if device.type == "cuda":
+        local = int(os.environ.get("LOCAL_RANK", "0"))
+        device = torch.device("cuda", local)
+        torch.cuda.set_device(device)
+    if not dist.is_initialized():
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    return Dist(rank, world, device)
+
+
+def all_reduce(values: list[float], d: Dist, op: Any = None) -> list[float]:
+    """Sums (or reduces with `op`) floats over every rank; with one process, the values as given."""
+    if d.world == 1:
+        return values
+    t = torch.tensor(values, dtype=torch.float64, device=d.device)
+    dist.all_reduce(t, op=op or dist.ReduceOp.SUM)
+    return t.tolist()
+
+
+def barrier(d: Dist) -> None:
+    """Waits for every rank (nothing to wait for with one process)."""
+    if d.world > 1:
+        dist.barrier()
+
+
+def seed_all(seed: int) -> None:
+    """Seeds python, numpy and torch."""
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def rng_state() -> dict[str, Any]:
+    """Every generator state (torch, numpy, python, cuda or None), as the checkpoint holds it."""
+    return {
+        "torch": torch.get_rng_state(),
+        "numpy": np.random.get_state(),
+        "python": random.getstate(),
+        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
+    }
+
+
+def set_rng_state(state: dict[str, Any]) -> None:
+    """Restores a `rng_state()` dict."""
+    torch.set_rng_state(state["torch"].cpu())
+    np.random.set_state(state["numpy"])
+    random.setstate(state["python"])
+    if state.get("cuda") is not None and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+# ----------------------------------------------------------------------------------------- epoch
+class TrainingError(RuntimeError):
+    """The run cannot go on (non-finite loss, diverging solve); the message names epoch and step."""
+
+
+def train_epoch(
+    cfg: TrainConfig,
+    stage: str,
+    epoch: int,
+    step: int,
+    planner: nn.Module,
+    mapper: nn.Module | None,
+    loader: DataLoader,
+    optimizer: torch.optim.Optimizer,
+    d: Dist,
+    total: int,
+) -> tuple[dict[str, float], int]:
+    """One epoch of `stage`: (per-step means over every rank, the step count after it)."""
+    from tqdm import tqdm
+
+    device = d.device
+    planner.train()
+    if mapper is not None:
+        mapper.train()
+    sums: dict[str, float] = {}
+    n_steps = 0
+    bar = tqdm(
+        loader,
+        desc=f"epoch {epoch + 1}/{total} [{stage}]",
+        leave=False,
+        disable=not d.main,
+        dynamic_ncols=True,
+    )
+    for batch in bar:
+        b = {k: v.to(device) for k, v in batch.items()}
+        step += 1
+        where = f"epoch {epoch + 1} step {step}"
+        parts: dict[str, torch.Tensor] = {}
+        info: dict[str, Any] = {}
+        try:
+            if stage == "mapper":
+                m_logits = mapper(b["workspace"])
+                parts["mapper_bce"] = F.binary_cross_entropy_with_logits(m_logits, b["occupancy"])
+                loss = parts["mapper_bce"]
+            else:
+                if stage == "joint":
+                    m_logits = mapper(b["workspace"])
+                    parts["mapper_bce"] = F.binary_cross_entropy_with_logits(
+                        m_logits, b["occupancy"]
+                    )
+                    occ_in = torch.sigmoid(m_logits)
+                else:
+                    occ_in = b["occupancy"]
+                logits, info = planner(occ_in, b["goal_map"])
+                parts["planner_loss"] = action_set_loss(logits, b["opt_actions"], b["dist"])
+                loss = parts["planner_loss"] + cfg.mapper_lambda * parts.get("mapper_bce", 0.0)
+        except (RuntimeError, ValueError, FloatingPointError) as e:
+            raise TrainingError(
+                f"forward failed at {where}: {type(e).__name__}: "
+                f"{str(e).splitlines()[0] if str(e) else ''}"
+            ) from e
+        residual = info.get("fwd_residual")
+        res_max = float(residual.detach().max()) if residual is not None else 0.0
+        bad_loss, bad_res = all_reduce(
+            [
+                float(not math.isfinite(float(loss.detach()))),
+                float(not math.isfinite(res_max) or res_max > cfg.diverge_residual),
+            ],
+            d,
+            dist.ReduceOp.MAX if d.world > 1 else None,
+        )
+        if bad_loss:
+            raise TrainingError(
+                f"non-finite loss at {where} (stage {stage}); stopped, last good checkpoint kept"
+            )
+        if bad_res:
+            raise TrainingError(
+                f"forward solve diverged at {where}: max relative residual {res_max:.3g} "
+                f"> {cfg.diverge_residual} (lower --lr, set --clip, or raise "
+                "--diverge-residual)"
+            )
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        params = [p for g in optimizer.param_groups for p in g["params"] if p.grad is not None]
+        norm = float(torch.nn.utils.clip_grad_norm_(params, cfg.clip if cfg.clip else float("inf")))
+        if not math.isfinite(norm):
+            raise TrainingError(
+                f"non-finite gradient at {where} (stage {stage}); stopped, last good "
+                "checkpoint kept"
+            )
+        optimizer.step()
+        n_steps += 1
+        vals = {"loss": float(loss.detach()), "grad_norm": norm}
+        vals.update({k: float(v.detach()) for k, v in parts.items()})
+        for key in ("fwd_iters", "fwd_residual", "bwd_iters", "bwd_residual"):
+            if key in info:
+                vals[key] = float(info[key].detach().float().mean())
+        for k, v in vals.items():
+            sums[k] = sums.get(k, 0.0) + v
+        bar.set_postfix(loss=f"{vals['loss']:.4f}")
+    bar.close()
+    keys = sorted(sums)
+    reduced = all_reduce([sums[k] for k in keys] + [float(n_steps)], d)
+    count = max(reduced[-1], 1.0)
+    stats = {k: v / count for k, v in zip(keys, reduced[:-1])}
+    stats["steps"] = float(n_steps)
+    return stats, step
+
+
+def epoch_summary(row: dict[str, Any], total: int) -> str:
+    """The one-line progress print of a metrics.jsonl row."""
+    def f(key: str, fmt: str = "{:.4f}") -> str:
+        v = row.get(key)
+        return "-" if v is None else fmt.format(v)
+
+    text = (
+        f"epoch {row['epoch']}/{total} [{row['stage']}] loss {f('train/loss')} "
+        f"val success {f('val/success', '{:.2%}')} optimal {f('val/optimal', '{:.2%}')}"
+    )
+    if row.get("val/mapper_iou") is not None:
+        text += f" iou {f('val/mapper_iou', '{:.3f}')}"
+    if row.get("train/fwd_iters") is not None:
+        text += f" fwd {f('train/fwd_iters', '{:.1f}')} it res {f('train/fwd_residual', '{:.1e}')}"
+    if row.get("train/bwd_iters") is not None:
+        text += f" bwd {f('train/bwd_iters', '{:.1f}')} it"
+    return text + f" | {row['train/seconds']:.1f}s"
