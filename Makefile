@@ -19,8 +19,8 @@ setup: $(VENV)/.installed
 
 # Main job on small embedded defaults: generate -> train -> replay (a video at the end).
 demo: setup
-	$(PY) -m arm_idp.gen --bins 18 --train 400 --val 100 --test 100 --seed 0 --out data/demo.h5 --force
-	$(PY) -m arm_idp.train --data data/demo.h5 --bins 18 --planner id-vin --epochs 3 --out runs/demo --force
+	$(PY) -m arm_idp.gen --bins 18 --train 1600 --val 200 --test 200 --seed 0 --out data/demo.h5 --force
+	$(PY) -m arm_idp.train --data data/demo.h5 --bins 18 --planner id-convgppn --k 30 --hidden 32 --l-h 16 --epochs 5 --out runs/demo --force
 	$(PY) -m arm_idp.replay --data data/demo.h5 --split test --index 0 --bins 18 --run runs/demo --out videos/demo.mp4
 
 test: setup
