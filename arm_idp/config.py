@@ -120,3 +120,10 @@ def resolve_device(name: str) -> "Any":
     if name != "cpu" and not name.startswith("cuda"):
         raise ValueError(f"unknown device {name!r}; choose from ['auto', 'cpu', 'cuda']")
     return torch.device(name)
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """argparse that reports bad input in exactly one line (no usage block), exit status 2."""
+
+    def error(self, message: str):  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message}\n")

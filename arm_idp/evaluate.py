@@ -20,7 +20,12 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-from arm_idp.config import add_dataclass_args, dataclass_from_args, resolve_device
+from arm_idp.config import (
+    OneLineParser,
+    add_dataclass_args,
+    dataclass_from_args,
+    resolve_device,
+)
 
 SPLITS = ("train", "val", "test")
 
@@ -56,7 +61,7 @@ def _field_help(name: str) -> str:
 
 
 def _parse(argv: list[str] | None) -> tuple[argparse.ArgumentParser, EvalConfig]:
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(
         prog="python -m arm_idp.evaluate",
         description=__doc__.split("\n")[0],
         formatter_class=argparse.RawDescriptionHelpFormatter,

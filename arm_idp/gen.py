@@ -310,13 +310,6 @@ def _sigterm_as_interrupt() -> Iterator[None]:
         signal.signal(signal.SIGTERM, previous)
 
 
-class _Parser(argparse.ArgumentParser):
-    """argparse that reports bad input in exactly one line (no usage block), exit status 2."""
-
-    def error(self, message: str):
-        self.exit(2, f"{self.prog}: error: {message}\n")
-
-
 def _bins_type(text: str) -> int:
     try:
         n = int(text)
@@ -376,7 +369,7 @@ def _check_out(parser: argparse.ArgumentParser, out: Path, force: bool) -> None:
 
 
 def _gen_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="python -m arm_idp.gen", description=__doc__,
+    parser = config_lib.OneLineParser(prog="python -m arm_idp.gen", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--bins", type=_bins_type, nargs="+", default=list(_DEFAULT_BINS),
                         help=f"C-space resolutions, each >= {cspace.MIN_BINS} (default: 18 36)")
@@ -401,7 +394,7 @@ def _gen_parser() -> argparse.ArgumentParser:
 def _merge_main(argv: list[str], command_line: str) -> int:
     from arm_idp import dataset
 
-    parser = _Parser(prog="python -m arm_idp.gen merge",
+    parser = config_lib.OneLineParser(prog="python -m arm_idp.gen merge",
                                      description="Join shards into the file a single run writes.")
     parser.add_argument("out", type=Path, help="merged output file")
     parser.add_argument("shards", type=Path, nargs="+", help="shard files (any order)")

@@ -40,17 +40,10 @@ _GL_INSTALL = ("no headless OpenGL for MuJoCo (tried MUJOCO_GL={tried}): install
                "libgl1-mesa-dri for egl, or libosmesa6 for osmesa")
 
 
-class _Parser(argparse.ArgumentParser):
-    """argparse that reports bad input in exactly one line (no usage block), exit status 2."""
-
-    def error(self, message: str):
-        self.exit(2, f"{self.prog}: error: {message}\n")
-
-
 def _parse_args(argv: list[str] | None) -> tuple[argparse.ArgumentParser, argparse.Namespace]:
     from arm_idp.motion import MotionConfig  # imports mujoco: call after select_gl_backend
 
-    parser = _Parser(prog="python -m arm_idp.replay", description=__doc__,
+    parser = cfg_lib.OneLineParser(prog="python -m arm_idp.replay", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--data", required=True, help="HDF5 dataset (SPEC §6)")
     parser.add_argument("--split", default="test", choices=_SPLITS, help="split (default: test)")

@@ -39,6 +39,7 @@ from torch.utils.data import DataLoader, DistributedSampler, Subset
 from arm_idp import __version__, figures, runs
 from arm_idp.config import (
     REPO_ROOT,
+    OneLineParser,
     add_dataclass_args,
     dataclass_from_args,
     git_commit,
@@ -69,7 +70,7 @@ _STAMP = "%Y%m%d-%H%M%S"
 
 # ---------------------------------------------------------------------------------------- config
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(
         prog="python -m arm_idp.train",
         description=__doc__.split("\n")[0],
         formatter_class=argparse.RawDescriptionHelpFormatter,
