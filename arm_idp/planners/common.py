@@ -93,6 +93,18 @@ class IterConfig:
             raise ValueError(f"jac_samples must be >= 0, got {self.jac_samples}")
 
 
+
+@dataclass(frozen=True)
+class DiscountedConfig(IterConfig):
+    """Iteration options plus the discount that makes the value step a contraction (VIN, SymVIN)."""
+
+    discount: float = field(default=0.9, metadata={"help": "γ: each value filter's L1 norm is <= γ"})
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not 0.0 < self.discount < 1.0:
+            raise ValueError(f"discount must be in (0, 1), got {self.discount}")
+
 def check_width(cfg: Any, *names: str) -> None:
     """Raises ValueError unless cfg.kernel is odd and every named width is >= 1."""
     if cfg.kernel < 1 or cfg.kernel % 2 != 1:

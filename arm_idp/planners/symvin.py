@@ -29,7 +29,7 @@ from functools import lru_cache
 import torch
 from torch import Tensor, nn
 
-from arm_idp.planners.common import (ACTION_DELTAS, N_ACTIONS, Family, IterConfig, check_width,
+from arm_idp.planners.common import (ACTION_DELTAS, N_ACTIONS, DiscountedConfig, Family, check_width,
                                      circular_conv2d, l1_contract)
 from arm_idp.planners.vin import cat_maps
 
@@ -142,7 +142,7 @@ def _coset_pooling() -> Tensor:
 
 
 @dataclass(frozen=True)
-class SymVINConfig(IterConfig):
+class SymVINConfig(DiscountedConfig):
     """SymVIN widths, counted in regular fields (8 channels each). The paper used 150 trivial
     encoder channels and 100 regular Q fields (800 channels); the defaults here are smaller
     (16 regular encoder fields = 128 channels, 8 regular Q fields = 64 channels) to keep it
@@ -151,13 +151,10 @@ class SymVINConfig(IterConfig):
     hidden: int = field(default=16, metadata={"help": "map encoder regular fields (x8 channels)"})
     l_q: int = field(default=8, metadata={"help": "Q regular fields (x8 channels)"})
     kernel: int = field(default=3, metadata={"help": "kernel size of the encoder and Q convs (odd)"})
-    discount: float = field(default=0.9, metadata={"help": "γ: each value filter's L1 norm is <= γ"})
 
     def __post_init__(self) -> None:
         super().__post_init__()
         check_width(self, "hidden", "l_q")
-        if not 0.0 < self.discount < 1.0:
-            raise ValueError(f"discount must be in (0, 1), got {self.discount}")
 
 
 class SymVINFamily(Family):

@@ -23,14 +23,14 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor, nn
 
-from arm_idp.planners.common import (N_ACTIONS, CircularConv2d, Family, IterConfig, check_width,
+from arm_idp.planners.common import (N_ACTIONS, CircularConv2d, DiscountedConfig, Family, check_width,
                                      circular_conv2d, l1_contract)
 
 _MAP_CHANNELS = 2  # [occupancy, goal]
 
 
 @dataclass(frozen=True)
-class VINConfig(IterConfig):
+class VINConfig(DiscountedConfig):
     """VIN widths. hidden 150 and kernel 3 are the paper's; l_q is 32, not its 100 (Tamar et al.
     used 10 on grid worlds): each step streams a (B, l_q, n, n) Q through add, max and its
     backward, which dominates a CPU step, and 4 actions need few latent ones."""
@@ -38,13 +38,10 @@ class VINConfig(IterConfig):
     hidden: int = field(default=150, metadata={"help": "map encoder channels"})
     l_q: int = field(default=32, metadata={"help": "Q channels (latent actions)"})
     kernel: int = field(default=3, metadata={"help": "kernel size of the encoder and Q convs (odd)"})
-    discount: float = field(default=0.9, metadata={"help": "γ: each value filter's L1 norm is <= γ"})
 
     def __post_init__(self) -> None:
         super().__post_init__()
         check_width(self, "hidden", "l_q")
-        if not 0.0 < self.discount < 1.0:
-            raise ValueError(f"discount must be in (0, 1), got {self.discount}")
 
 
 class VINFamily(Family):
