@@ -213,8 +213,8 @@ class _Poses:
 
     def __init__(self, m1: int, m2: int, arm: ArmConfig):
         self.arm = arm
-        self.t1 = (np.arange(m1) + 0.5) * (2 * math.pi / m1)
-        self.t2 = (np.arange(m2) + 0.5) * (2 * math.pi / m2)
+        self.t1 = cell_centers(m1)
+        self.t2 = cell_centers(m2)
         self.link1 = [_link_transform(a, (0.0, 0.0), arm.link_lengths[0]) for a in self.t1]
         self.link2_table: list[list[fcl.Transform | None]] = [[None] * m2 for _ in range(m1)]
 

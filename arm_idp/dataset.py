@@ -12,7 +12,7 @@ Layout, per split group `train` / `val` / `test` (N samples each):
     <n>/opt_actions (N, n, n) uint8       bitmask of optimal actions (SPEC §4)
 
 Every dataset is chunked in small blocks along N (one image per chunk; about _CHUNK_BYTES of grid
-data per chunk) and gzip-compressed, so a reader decompresses one sample's neighbourhood only.
+data per chunk) and gzip-compressed (all but the variable-length `mjcf` strings), so a reader decompresses one sample's neighbourhood only.
 The file is written to a hidden temporary file in the target folder and renamed over the final
 name only when complete; any exception (KeyboardInterrupt included) deletes the temporary file.
 

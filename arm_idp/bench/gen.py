@@ -4,8 +4,8 @@
     python -m arm_idp.bench gen --scenes 100 --e2e-scenes 1000 --json /tmp/bench_gen.json
 
 Stages (per scene, single process): sample+MJCF (sample_scene + to_mjcf), sweep (fcl, per label and
-resolution, plus the generator's 18-from-36 sweep_grids path), render (MuJoCo segmentation on the
-compiled scene, and the analytic raster), BFS (start/goal + expert labels), write (HDF5 writer,
+resolution, plus the generator's 18-from-36 sweep_grids path), render (MuJoCo segmentation through the
+renderer's reused template model, and the analytic raster), BFS (start/goal + expert labels), write (HDF5 writer,
 finalise included). End to end: arm_idp.gen.generate with 1 worker and with all cores, and the
 full default dataset's time projected from the all-core rate.
 """
@@ -59,11 +59,13 @@ def stage_times(scenes: int) -> list[dict[str, Any]]:
                     add(("sweep", str(n), label), t)
                 grids, t = _timed(lambda: cspace.sweep_grids(scene, _BINS, label))
                 add(("sweep_grids", "18+36", label), t)
+                if label == "swept":
+                    swept = grids  # the generator's labels, reused below
             image, t = _timed(lambda: renderer.render(scene))
             add(("render", "-", renderer.method), t)
             _, t = _timed(lambda: render.raster_workspace(scene, render.DEFAULT_SIZE))
             add(("render", "-", "analytic-raster (check)"), t)
-            grids = cspace.sweep_grids(scene, _BINS, "swept")
+            grids = swept
             record = {"workspace": image, "mjcf": mjcf,
                       "obstacles": scene.padded(*cfg.obstacles_shape)[0], "n_obstacles": len(scene.obstacles)}
             for n in _BINS:

@@ -185,6 +185,7 @@ class FrameRenderer:
         cells = plan.executed_cells(True)
         base = draw_cspace(occupancy, cells, cfg.size, goal=plan.goal, blocked=plan.blocked_cell)
         frame = None
+        hits = np.cumsum(execution.contacts > 0)  # samples in contact up to each frame
         for k, q in enumerate(execution.q):
             self.model.geom_rgba[self.arm] = _CONTACT_RGBA if execution.contacts[k] else _ARM_RGBA
             self.data.qpos[self.qpos] = q
@@ -210,8 +211,7 @@ class FrameRenderer:
             panel = base.copy()  # = draw_cspace(..., current=current, q=q), without redrawing
             _paint_cell(panel, current, bins)
             _paint_dot(panel, q)
-            hits = int((execution.contacts[: k + 1] > 0).sum())
-            text = f"{caption}  {k + 1}/{len(execution.q)}  samples in contact {hits}"
+            text = f"{caption}  {k + 1}/{len(execution.q)}  samples in contact {int(hits[k])}"
             frame = _caption(np.concatenate([view, panel], axis=1), text.strip())
             yield frame
         for _ in range(cfg.hold_frames):
