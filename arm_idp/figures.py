@@ -75,7 +75,7 @@ def plot_curves(rows: list[dict[str, Any]], path: str | os.PathLike) -> None:
     plt.close(fig)
 
 
-def _draw_path(ax: Any, path: list[tuple[int, int]], n: int, **kw: Any) -> None:
+def _draw_path(ax: Any, path: list[tuple[int, int]], **kw: Any) -> None:
     """Path on an imshow'd C-space (x = θ2 index j, y = θ1 index i), broken at the torus seam."""
     xs, ys = [], []
     for k, (i, j) in enumerate(path):
@@ -147,7 +147,7 @@ def plot_scenes(run: Run, dataset: Any, indices: Iterable[int], path: str | os.P
         ax.set_title(f"scene {idx}: workspace", fontsize=8)
         ax = row[1]
         ax.imshow(occ, cmap="Greys", vmin=0, vmax=1)
-        _draw_path(ax, cells, n, color="tab:red", lw=1.5)
+        _draw_path(ax, cells, color="tab:red", lw=1.5)
         ax.plot(start[1], start[0], "o", color="tab:blue")
         ax.plot(goal[1], goal[0], "*", color="tab:green", ms=10)
         ax.set_title(
@@ -175,7 +175,7 @@ def plot_scenes(run: Run, dataset: Any, indices: Iterable[int], path: str | os.P
             width=0.006,
             color="white",
         )
-        _draw_path(ax, cells, n, color="tab:red", lw=1.5)
+        _draw_path(ax, cells, color="tab:red", lw=1.5)
         ax.plot(goal[1], goal[0], "*", color="tab:green", ms=10)
         ax.set_title("value map, policy, path", fontsize=8)
         for a in row[1:]:

@@ -77,7 +77,8 @@ class IterConfig:
     anderson_lam: float = field(default=1e-4, metadata={"help": "Anderson ridge λ (relative)"})
     check_every: int = field(default=5, metadata={"help": "solver host convergence check period (0: never)"})
     backward: str = field(default="ift", metadata={"help": f"IDP gradient {list(BACKWARD_MODES)}"})
-    jac_samples: int = field(default=0, metadata={"help": "Hutchinson probes for info['jac_penalty'] (0: off)"})
+    jac_samples: int = field(default=0, metadata={
+        "help": "Hutchinson probes for info['jac_penalty'] (0: off); the trainer does not add it"})
 
     def __post_init__(self) -> None:
         if self.k < 1:

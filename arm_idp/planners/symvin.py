@@ -76,15 +76,6 @@ def action_permutation() -> tuple[tuple[int, ...], ...]:
     return tuple(perm)
 
 
-def act_regular(features: Tensor, g: int) -> Tensor:
-    """Applies g to regular fields (B, 8·c, n, n): new channel (c, h) = T_g old (c, g⁻¹h)."""
-    compose, inverse = group_tables()
-    batch, channels = features.shape[:2]
-    fields = features.reshape(batch, channels // ORDER, ORDER, *features.shape[2:])
-    index = [compose[inverse[g]][h] for h in range(ORDER)]
-    return transform(fields[:, :, index], g).reshape(features.shape)
-
-
 class LiftConv(nn.Module):
     """Trivial -> regular group conv: c_in scalar channels to c_out regular fields (8·c_out)."""
 
