@@ -31,10 +31,10 @@ from typing import Sequence
 import fcl
 import numpy as np
 
+from arm_idp.expert import MIN_BINS
 from arm_idp.scene import ARM, ArmConfig, Scene
 
 LABELS = ("swept", "center")
-MIN_BINS = 4
 
 
 @dataclass(frozen=True)

@@ -16,6 +16,7 @@ import numpy as np
 ACTIONS = ("N", "W", "S", "E")
 ACTION_DELTAS = np.array([(-1, 0), (0, -1), (1, 0), (0, 1)], dtype=np.int64)
 
+MIN_BINS = 4  # smallest grid any stage accepts (one home: gen, cspace, planners, replay)
 UNREACHABLE = -1  # dist value of occupied and unreachable cells (SPEC §4)
 _OCCUPIED_MARK = -2  # internal: occupied cells, so one "== UNREACHABLE" test finds unvisited free cells
 

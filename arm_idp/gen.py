@@ -8,16 +8,14 @@
 Determinism: sample `index` of split `s` draws everything (scene, then goal and start at each
 resolution in ascending order) from its own stream np.random.default_rng(SeedSequence([seed,
 SPLIT_IDS[s], index])), so the arrays do not depend on --workers, on sharding, or on the other
-splits' sizes. A scene with no usable (start, goal) pair at some resolution (every free cell
-isolated, or none free) is redrawn from the same stream.
+splits' sizes. A scene is redrawn from the same stream when its C-space is all free at some
+resolution (every all-free C-space is one problem up to translation, SPEC §6; the reference kept
+at most one), or has no usable (start, goal) pair (every free cell isolated).
 
-Duplicates (SPEC §6): an all-free C-space draws its goal from its split's share of a fixed cell
-partition (`goal_partition`: flat index i·n + j mod 5 in {0, 1, 2} train, 3 val, 4 test), so the
-(occupancy, goal) pairs of all-free grids never coincide across splits; on an open torus every
-goal is the same problem up to translation, so nothing is lost. A val/test sample whose non-empty
-grid at some resolution is also a train grid is replaced when the file is finalised (single run
-and merge alike) by a scene from the stream SeedSequence([seed, split id, index, _REDRAW_STREAM,
-attempt]), attempt = 1, 2, ... (`SceneRedraw`, used by arm_idp.dataset.redraw_duplicates).
+Duplicates (SPEC §6): a val/test sample whose C-space at some resolution is a torus translation of
+a train one or of an earlier val/test one is replaced when the file is finalised (single run and
+merge alike) by a scene from the stream SeedSequence([seed, split id, index, _REDRAW_STREAM,
+attempt]), attempt = 1, 2, ... (`SceneRedraw`, used by arm_idp.datafile.duplicates).
 
 Workers are 'spawn' processes (no inherited GL or fcl state); each keeps its own renderer and fcl
 caches, and the parent writes results in index order.
@@ -42,20 +40,14 @@ import numpy as np
 
 from arm_idp import config as config_lib
 from arm_idp import cspace, expert, render
+from arm_idp.datafile.format import SPLIT_IDS, SPLITS
 from arm_idp.scene import ARM, Scene, SceneConfig, sample_scene
 
-# arm_idp.dataset (h5py, torch) is imported inside the functions that write: spawned workers
-# import this module and should not pay torch's import time.
-
-_SPLITS = ("train", "val", "test")  # == arm_idp.dataset.SPLITS (test_gen checks)
-_SPLIT_IDS = {name: i for i, name in enumerate(_SPLITS)}
 _DEFAULT_BINS = (18, 36)
 _DEFAULT_SIZES = {"train": 10000, "val": 2000, "test": 2000}
 _DEFAULT_OUT = "data/arm2dof.h5"
-_PARTITION_MODULUS = 5
-_PARTITION = {"train": (0, 1, 2), "val": (3,), "test": (4,)}
 _REDRAW_STREAM = 2  # fourth SeedSequence word of val/test scenes redrawn for repeating train
-_MAX_SCENE_DRAWS = 1000  # redraws of a scene without a usable (start, goal) before giving up
+_MAX_SCENE_DRAWS = 1000  # redraws of an all-free or unusable scene before giving up
 _POOL_CHUNK = 4  # tasks per worker message
 _HIST_BAR = 40  # characters of the widest histogram bar in the summary
 
@@ -74,8 +66,10 @@ class GenConfig:
         if self.label not in cspace.LABELS:
             raise ValueError(f"unknown label {self.label!r}; choose from {list(cspace.LABELS)}")
         for n in self.bins:
-            if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < cspace.MIN_BINS:
-                raise ValueError(f"bins must be integers >= {cspace.MIN_BINS}, got {n!r}")
+            if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < expert.MIN_BINS:
+                raise ValueError(f"bins must be integers >= {expert.MIN_BINS}, got {n!r}")
+        if self.scene.max_obstacles < 1:
+            raise ValueError("max_obstacles must be >= 1: all-free C-spaces are not stored")
 
     @property
     def obstacles_shape(self) -> tuple[int, int]:
@@ -83,17 +77,9 @@ class GenConfig:
         return self.scene.max_obstacles, self.scene.n_vertices[1]
 
 
-def goal_partition(n: int, split: str) -> np.ndarray:
-    """Returns (n, n) bool: the goal cells an all-free n x n C-space may use in `split`."""
-    if split not in _PARTITION:
-        raise ValueError(f"unknown split {split!r}; choose from {list(_SPLITS)}")
-    k = np.arange(n * n).reshape(n, n) % _PARTITION_MODULUS
-    return np.isin(k, _PARTITION[split])
-
-
 def scene_rng(seed: int, split: str, index: int) -> np.random.Generator:
     """The stream of sample `index` of `split`: everything that sample draws comes from it."""
-    return np.random.default_rng(np.random.SeedSequence([seed, _SPLIT_IDS[split], index]))
+    return np.random.default_rng(np.random.SeedSequence([seed, SPLIT_IDS[split], index]))
 
 
 def draw_sample(cfg: GenConfig, split: str, index: int, rng: np.random.Generator | None = None
@@ -110,20 +96,20 @@ def draw_sample(cfg: GenConfig, split: str, index: int, rng: np.random.Generator
     for _ in range(_MAX_SCENE_DRAWS):
         scene = sample_scene(rng, cfg.scene)
         grids = cspace.sweep_grids(scene, cfg.bins, label=cfg.label)
+        if not all(g.any() for g in grids.values()):
+            continue  # all free: redraw from the same stream
         try:
-            labels = {}
-            for n in sorted(cfg.bins):
-                mask = None if grids[n].any() else goal_partition(n, split)
-                labels[n] = expert.sample_task(grids[n], rng, goal_mask=mask)
+            labels = {n: expert.sample_task(grids[n], rng) for n in sorted(cfg.bins)}
         except expert.NoStartGoalError:
-            continue  # redraw the scene from the same stream
+            continue
         return scene, grids, labels
-    raise RuntimeError(f"{split}[{index}]: no scene with a usable start/goal in {_MAX_SCENE_DRAWS} draws")
+    raise RuntimeError(f"{split}[{index}]: no scene with an obstacle in reach and a usable "
+                       f"start/goal in {_MAX_SCENE_DRAWS} draws")
 
 
 def make_record(cfg: GenConfig, split: str, index: int, renderer: render.WorkspaceRenderer,
                 rng: np.random.Generator | None = None) -> dict[str, Any]:
-    """Returns one sample as a dict keyed like the HDF5 split group (see arm_idp.dataset)."""
+    """Returns one sample as a dict keyed like the HDF5 split group (see arm_idp.datafile.format)."""
     scene, grids, labels = draw_sample(cfg, split, index, rng)
     mjcf = scene.to_mjcf()
     obstacles, count = scene.padded(*cfg.obstacles_shape)
@@ -139,8 +125,8 @@ def make_record(cfg: GenConfig, split: str, index: int, renderer: render.Workspa
 class SceneRedraw:
     """redraw(split, index, attempt) -> a fresh record from the sample's redraw stream.
 
-    Used in the writing process when a val/test grid repeats a train grid; the renderer is made
-    on first use only (the redraw is rare: about 0.5 % of val/test samples at 18 bins).
+    Used in the writing process when a val/test C-space repeats an earlier one up to translation;
+    the renderer is made on first use only (the redraw is rare: about 1 % of val/test samples).
     """
 
     def __init__(self, cfg: GenConfig):
@@ -151,7 +137,7 @@ class SceneRedraw:
         if self._renderer is None:
             self._renderer = render.WorkspaceRenderer(self.cfg.image_size)
         rng = np.random.default_rng(np.random.SeedSequence(
-            [self.cfg.seed, _SPLIT_IDS[split], index, _REDRAW_STREAM, attempt]))
+            [self.cfg.seed, SPLIT_IDS[split], index, _REDRAW_STREAM, attempt]))
         return make_record(self.cfg, split, index, self._renderer, rng)
 
     def close(self) -> None:
@@ -206,7 +192,7 @@ class GenStats:
     first_result_seconds: float
     worker_cpu_seconds: float = 0.0  # CPU time inside make_record, summed over workers
     parent_cpu_seconds: float = 0.0  # CPU time of the writing process (pool start excluded)
-    duplicates: dict[str, Any] = field(default_factory=dict)  # val/test samples redrawn/relabelled
+    redrawn: dict[str, int] = field(default_factory=dict)  # samples redrawn for repeating a C-space
 
     @property
     def scenes(self) -> int:
@@ -219,22 +205,24 @@ def generate(cfg: GenConfig, sizes: dict[str, int], out: str | os.PathLike, *, w
     """Generates a dataset (or shard `shard` = (K, N)) into `out`; returns the summary statistics."""
     from tqdm import tqdm
 
-    from arm_idp import dataset
+    from arm_idp.datafile.format import shard_range
+    from arm_idp.datafile.writer import DatasetWriter
 
     t0 = time.perf_counter()
     ranges = {}
-    for split in _SPLITS:
-        lo, hi = dataset.shard_range(sizes[split], *shard) if shard else (0, sizes[split])
+    for split in SPLITS:
+        lo, hi = shard_range(sizes[split], *shard) if shard else (0, sizes[split])
         ranges[split] = (lo, hi, sizes[split])
-    tasks = [(split, i) for split in _SPLITS for i in range(*ranges[split][:2])]
+    tasks = [(split, i) for split in SPLITS for i in range(*ranges[split][:2])]
     attrs = {"seed": cfg.seed, "label": cfg.label, "scene_config": config_lib.to_json(cfg.scene),
              "arm_config": config_lib.to_json(ARM), "command_line": command_line,
-             "duplicate_policy": "all-free goal partition (mod 5) + train-duplicate relabel"}
-    stats = GenStats({s: 0 for s in _SPLITS}, {n: [] for n in cfg.bins}, Counter(), set(), 0.0, 0.0)
+             "duplicate_policy": "no all-free C-space; val/test C-spaces unique up to torus "
+                                 "translation (redrawn)"}
+    stats = GenStats({s: 0 for s in SPLITS}, {n: [] for n in cfg.bins}, Counter(), set(), 0.0, 0.0)
     shard_name = f"{shard[0]}/{shard[1]}" if shard else None
     redraw = SceneRedraw(cfg)
     with contextlib.closing(redraw), \
-            dataset.DatasetWriter(out, bins=cfg.bins, ranges=ranges, attrs=attrs, image_size=cfg.image_size,
+            DatasetWriter(out, bins=cfg.bins, ranges=ranges, attrs=attrs, image_size=cfg.image_size,
                                   obstacles_shape=cfg.obstacles_shape, shard=shard_name, force=force,
                                   redraw=redraw) as writer, \
             tqdm(total=len(tasks), unit="scene", disable=not progress, mininterval=0.5,
@@ -255,7 +243,7 @@ def generate(cfg: GenConfig, sizes: dict[str, int], out: str | os.PathLike, *, w
                 stats.occupancy[n].append(float(record[f"{n}/occupancy"].mean()))
             bar.update()
         writer.set_attrs(render_method=",".join(sorted(stats.render_methods)) or "none")
-    stats.duplicates = writer.duplicates
+    stats.redrawn = writer.redrawn
     stats.parent_cpu_seconds = time.process_time() - parent_cpu
     if workers <= 1:  # one process: its CPU time includes the scenes
         stats.parent_cpu_seconds = max(0.0, stats.parent_cpu_seconds - stats.worker_cpu_seconds)
@@ -279,9 +267,10 @@ def format_summary(stats: GenStats, out: str | os.PathLike, cfg: GenConfig) -> s
     for k in range(cfg.scene.max_obstacles + 1):
         c = stats.n_obstacles.get(k, 0)
         lines.append(f"    {k}: {c:>6}  {'#' * round(_HIST_BAR * c / peak)}")
-    if stats.duplicates:
-        lines.append(f"  val/test samples repeating a train C-space, redrawn: {stats.duplicates.get('redrawn')}; "
-                     f"goal relabelled: {stats.duplicates.get('relabelled')} (the stats above are before this)")
+    if stats.redrawn:
+        lines.append("  redrawn for repeating an earlier C-space up to translation: "
+                     + ", ".join(f"{s} {c}" for s, c in stats.redrawn.items())
+                     + " (the figures above are before the redraw)")
     rate = stats.scenes / stats.seconds if stats.seconds > 0 else float("nan")
     lines.append(f"  {stats.seconds:.1f} s, {rate:.1f} scenes/s "
                  f"(first result after {stats.first_result_seconds:.1f} s)")
@@ -315,8 +304,8 @@ def _bins_type(text: str) -> int:
         n = int(text)
     except ValueError:
         n = None
-    if n is None or n < cspace.MIN_BINS:
-        raise argparse.ArgumentTypeError(f"bins must be an integer >= {cspace.MIN_BINS}, got {text!r}")
+    if n is None or n < expert.MIN_BINS:
+        raise argparse.ArgumentTypeError(f"bins must be an integer >= {expert.MIN_BINS}, got {text!r}")
     return n
 
 
@@ -372,8 +361,8 @@ def _gen_parser() -> argparse.ArgumentParser:
     parser = config_lib.OneLineParser(prog="python -m arm_idp.gen", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--bins", type=_bins_type, nargs="+", default=list(_DEFAULT_BINS),
-                        help=f"C-space resolutions, each >= {cspace.MIN_BINS} (default: 18 36)")
-    for split in _SPLITS:
+                        help=f"C-space resolutions, each >= {expert.MIN_BINS} (default: 18 36)")
+    for split in SPLITS:
         parser.add_argument(f"--{split}", type=_size_type, default=_DEFAULT_SIZES[split],
                             help=f"{split} scenes (default: {_DEFAULT_SIZES[split]})")
     parser.add_argument("--seed", type=int, default=0, help="dataset seed (default: 0)")
@@ -392,7 +381,8 @@ def _gen_parser() -> argparse.ArgumentParser:
 
 
 def _merge_main(argv: list[str], command_line: str) -> int:
-    from arm_idp import dataset
+    from arm_idp.datafile.format import DatasetError, file_attrs, open_checked
+    from arm_idp.datafile.merge import merge
 
     parser = config_lib.OneLineParser(prog="python -m arm_idp.gen merge",
                                      description="Join shards into the file a single run writes.")
@@ -403,15 +393,15 @@ def _merge_main(argv: list[str], command_line: str) -> int:
     _check_out(parser, args.out, args.force)
     t0 = time.perf_counter()
     try:
-        with dataset.open_checked(args.shards[0], allow_shard=True) as f:
-            attrs = dataset.file_attrs(f)
+        with open_checked(args.shards[0], allow_shard=True) as f:
+            attrs = file_attrs(f)
         cfg = GenConfig(bins=tuple(int(n) for n in attrs["bins"]), seed=int(attrs["seed"]),
                         label=attrs["label"], image_size=int(attrs["image_size"]),
                         scene=config_lib.from_dict(SceneConfig, json.loads(attrs["scene_config"])))
         with _sigterm_as_interrupt(), contextlib.closing(SceneRedraw(cfg)) as redraw:
-            dataset.merge(args.out, args.shards, force=args.force, command_line=command_line,
+            merge(args.out, args.shards, force=args.force, command_line=command_line,
                           redraw=redraw)
-    except dataset.DatasetError as err:
+    except DatasetError as err:
         parser.error(str(err))
     except KeyboardInterrupt:
         print("interrupted: no file written", file=sys.stderr)
@@ -434,7 +424,7 @@ def main(argv: list[str] | None = None) -> int:
     except (TypeError, ValueError) as err:
         parser.error(str(err))
     _check_out(parser, args.out, args.force)
-    sizes = {s: getattr(args, s) for s in _SPLITS}
+    sizes = {s: getattr(args, s) for s in SPLITS}
     workers = args.workers or _default_workers()
     try:
         with _sigterm_as_interrupt():

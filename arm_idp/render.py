@@ -6,7 +6,7 @@ import warnings
 import mujoco
 import numpy as np
 
-from arm_idp.scene import ARM_GROUP, OBSTACLE_GROUP, Scene, SceneConfig, prism_vertices
+from arm_idp.scene import ARM_GROUP, OBSTACLE_GROUP, Scene, SceneConfig, mjcf, prism_vertices
 
 WORKSPACE_HALF_WIDTH = 1.0  # the image covers [-1, 1]^2 m (SPEC §5)
 DEFAULT_SIZE = 96
@@ -73,8 +73,8 @@ class WorkspaceRenderer:
         try:
             self._gl = mujoco.GLContext(size, size)
             self._gl.make_current()
-            default = SceneConfig()  # build the usual template now: it also probes the GL stack
-            self._get_template((default.max_obstacles, default.n_vertices[1]))
+            # build the usual template now: it also probes the GL stack
+            self._get_template((SceneConfig().max_obstacles, _TEMPLATE_PIECES))
         except Exception as err:  # any GL failure (no EGL, no display) means: use the raster
             self._gl, self._template, self._template_key = None, None, None
             self.method = METHODS[1]
@@ -86,9 +86,9 @@ class WorkspaceRenderer:
         if self._gl is None:
             return raster_workspace(scene, self.size)
         pieces = scene.convex_pieces()
-        key = (scene.config.max_obstacles, scene.config.n_vertices[1])  # fan: 1 piece per vertex
-        if len(pieces) > key[0] or any(len(p) > key[1] for p in pieces):
-            return self.render_model(mujoco.MjModel.from_xml_string(scene.to_mjcf()))
+        key = self._template_key or (0, 0)
+        if len(pieces) > key[0] or any(len(p) > key[1] for p in pieces):  # grow the template
+            key = (max(key[0], len(pieces)), max([key[1], *(len(p) for p in pieces)]))
         target = self._get_template(key)
         model = target.model
         for i in range(key[0]):
@@ -128,14 +128,18 @@ class WorkspaceRenderer:
             if self._template is not None:
                 self._template.free()
             self._gl.make_current()
-            angles = np.linspace(0, 2 * np.pi, key[1], endpoint=False)
-            placeholder = _PLACEHOLDER_RADIUS * np.stack([np.cos(angles), np.sin(angles)], axis=1)
-            model = mujoco.MjModel.from_xml_string(Scene([placeholder] * key[0]).to_mjcf())
+            placeholder = [_PLACEHOLDER_TRIANGLE] * key[1]
+            model = mujoco.MjModel.from_xml_string(mjcf([placeholder] * key[0],
+                                                        SceneConfig().half_height))
             # the compiler recentres each mesh and puts the offset in the geom pose; the template
             # takes world-frame vertices instead, so the pose becomes the identity
             obstacle = model.geom_group == OBSTACLE_GROUP
             model.geom_pos[obstacle] = 0.0
             model.geom_quat[obstacle] = (1.0, 0.0, 0.0, 0.0)
+            # the renderer also applies each mesh's own frame: the placeholder keeps it the identity
+            if not (np.allclose(model.mesh_pos, 0.0, atol=1e-12)
+                    and np.allclose(model.mesh_quat, (1.0, 0.0, 0.0, 0.0))):
+                raise RuntimeError("template meshes compiled with a non-identity frame")
             self._template, self._template_key = _Target(model, self.size), key
         return self._template
 
@@ -162,7 +166,11 @@ class WorkspaceRenderer:
 
 
 _HIDDEN_GROUP = 5  # template pieces a scene does not use (never in a stored MJCF)
-_PLACEHOLDER_RADIUS = 0.1  # m, template polygons before a scene's vertices overwrite them
+# Template pieces until a scene overwrites them: an equilateral triangle centred at the origin, so
+# the compiled mesh frame (centroid, principal axes) is the identity and world-frame vertices can be
+# written straight into mesh_vert.
+_PLACEHOLDER_TRIANGLE = 0.05 * np.array([[0.0, 1.0], [-0.75 ** 0.5, -0.5], [0.75 ** 0.5, -0.5]])
+_TEMPLATE_PIECES = 12  # triangles per obstacle the first template holds (SceneConfig(): <= 10)
 _PRISM_VERTICES = 6
 _MAX_SCENE_GEOMS = 1000
 

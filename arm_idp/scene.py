@@ -52,10 +52,6 @@ class SceneConfig:
         default=(0.3, 1.0),
         metadata={"help": "vertex radius is U(a,b) * (slot radius - clear radius)"})
     clear_radius: float = field(default=0.35, metadata={"help": "free disc around the base (m)"})
-    max_vertex_gap: float = field(
-        default=0.75 * math.pi,
-        metadata={"help": "largest angular gap between consecutive vertices (rad); redrawn "
-                          "above it so the slot centre is inside the star's kernel"})
     half_height: float = field(default=0.05,
                                metadata={"help": "obstacle prisms span z in +-this (m)"})
 
@@ -73,9 +69,6 @@ class SceneConfig:
         if not 0 < self.vertex_radius_fraction[0] <= self.vertex_radius_fraction[1] <= 1:
             raise ValueError("vertex_radius_fraction must be an increasing range in (0, 1], "
                              f"got {self.vertex_radius_fraction}")
-        if not 2 * math.pi / self.n_vertices[0] < self.max_vertex_gap < math.pi:
-            raise ValueError("max_vertex_gap must be in (2pi / min vertices, pi), "
-                             f"got {self.max_vertex_gap}")
         if self.clear_radius <= 0:
             raise ValueError(f"clear_radius must be > 0 (the base stays free), got {self.clear_radius}")
         if self.half_height <= ARM.link_radius:
@@ -87,9 +80,9 @@ class Scene:
     """One world: obstacle polygons in the plane (the arm is always ARM / assets/arm.xml).
 
     Attributes:
-        obstacles: list of (k, 2) float64 arrays, polygon vertices in metres, counter-clockwise,
-            star-shaped (each polygon's kernel has interior). Values are float32-representable, so
-            `padded()` / `from_padded()` round-trip exactly.
+        obstacles: list of (k, 2) float64 arrays, the vertex loops in metres (counter-clockwise
+            around the slot centre; the loop may cross itself, see `convex_pieces`). Values are
+            float32-representable, so `padded()` / `from_padded()` round-trip exactly.
         config: the distribution the scene was drawn from.
     """
 
@@ -97,44 +90,20 @@ class Scene:
     config: SceneConfig = field(default_factory=SceneConfig)
 
     def convex_pieces(self) -> list[list[np.ndarray]]:
-        """Returns per obstacle a list of (3, 2) float64 triangles whose union is the polygon.
+        """Returns per obstacle a list of (3, 2) float64 CCW triangles whose union is the obstacle.
 
-        Star polygons are non-convex and MuJoCo collides a mesh by its hull, so each polygon is
-        split into a triangle fan (SPEC §2) from a point that depends on the vertices only (the
-        centroid of the polygon's kernel), so a scene rebuilt from stored vertices gets the same
-        pieces, bit for bit.
+        An obstacle is the region its vertex loop winds around (nonzero winding number), as in
+        the reference's renderer and point-in-polygon test. Sorted vertex angles with a gap over
+        π give a loop that does not contain its slot centre and may cross itself, so no fan is
+        exact; a slab (trapezoidal) decomposition is, for any loop. MuJoCo collides a mesh by its
+        hull, so each triangle is its own prism (SPEC §2). The pieces depend on the vertices only,
+        so a scene rebuilt from stored vertices gets the same pieces, bit for bit.
         """
-        return [_fan(poly) for poly in self.obstacles]
-
-    def prism_meshes(self) -> list[list[trimesh.Trimesh]]:
-        """Returns per obstacle the convex triangular prisms (6 vertices, 8 faces) of its pieces."""
-        h = self.config.half_height
-        return [[_prism(tri, h) for tri in pieces] for pieces in self.convex_pieces()]
+        return [_slab_pieces(poly) for poly in self.obstacles]
 
     def to_mjcf(self) -> str:
-        """Returns one self-contained MJCF string: arm.xml plus bodies obstacle{i}.
-
-        Geoms obstacle{i}_part{j} use inline meshes of the same name (no files, no <include>),
-        so the string loads with plain `mujoco.MjModel.from_xml_string`.
-        """
-        assets, bodies = [], []
-        for i, prisms in enumerate(self.prism_meshes()):
-            geoms = []
-            for j, mesh in enumerate(prisms):
-                name = f"obstacle{i}_part{j}"
-                verts = " ".join(_FLOAT_FMT.format(v) for v in mesh.vertices.ravel())
-                faces = " ".join(str(int(f)) for f in mesh.faces.ravel())
-                assets.append(f'    <mesh name="{name}" vertex="{verts}" face="{faces}"/>')
-                geoms.append(f'      <geom name="{name}" mesh="{name}"/>')
-            bodies.append(f'    <body name="obstacle{i}" childclass="obstacle">\n'
-                          + "\n".join(geoms) + "\n    </body>")
-        xml = _arm_xml()
-        if assets:
-            asset = "  <asset>\n" + "\n".join(assets) + "\n  </asset>\n\n"
-            xml = xml.replace("  <worldbody>", asset + "  <worldbody>", 1)
-        if bodies:
-            xml = xml.replace("  </worldbody>", "\n".join(bodies) + "\n  </worldbody>", 1)
-        return xml
+        """Returns one self-contained MJCF string: arm.xml plus bodies obstacle{i} (see mjcf)."""
+        return mjcf(self.convex_pieces(), self.config.half_height)
 
     def padded(self, max_obstacles: int = 5, max_vertices: int = 7) -> tuple[np.ndarray, int]:
         """Returns ((max_obstacles, max_vertices, 2) float32 NaN-padded vertices, n_obstacles)."""
@@ -159,6 +128,37 @@ class Scene:
             rows = obstacles[i][~np.isnan(obstacles[i]).any(axis=1)]
             polys.append(rows.astype(np.float64))
         return cls(polys, config if config is not None else SceneConfig())
+
+
+def mjcf(pieces: list[list[np.ndarray]], half_height: float) -> str:
+    """One self-contained MJCF string: arm.xml plus per obstacle a body of triangle prisms.
+
+    Args:
+        pieces: per obstacle its CCW triangles (3, 2) (`Scene.convex_pieces`).
+        half_height: the prisms span z in ±this (m).
+
+    Geoms obstacle{i}_part{j} use inline meshes of the same name (no files, no <include>), so the
+    string loads with plain `mujoco.MjModel.from_xml_string`.
+    """
+    assets, bodies = [], []
+    for i, triangles in enumerate(pieces):
+        geoms = []
+        for j, tri in enumerate(triangles):
+            mesh = _prism(tri, half_height)
+            name = f"obstacle{i}_part{j}"
+            verts = " ".join(_FLOAT_FMT.format(v) for v in mesh.vertices.ravel())
+            faces = " ".join(str(int(f)) for f in mesh.faces.ravel())
+            assets.append(f'    <mesh name="{name}" vertex="{verts}" face="{faces}"/>')
+            geoms.append(f'      <geom name="{name}" mesh="{name}"/>')
+        bodies.append(f'    <body name="obstacle{i}" childclass="obstacle">\n'
+                      + "\n".join(geoms) + "\n    </body>")
+    xml = _arm_xml()
+    if assets:
+        asset = "  <asset>\n" + "\n".join(assets) + "\n  </asset>\n\n"
+        xml = xml.replace("  <worldbody>", asset + "  <worldbody>", 1)
+    if bodies:
+        xml = xml.replace("  </worldbody>", "\n".join(bodies) + "\n  </worldbody>", 1)
+    return xml
 
 
 def sample_scene(seed_or_rng: int | np.random.Generator,
@@ -186,7 +186,7 @@ def sample_scene(seed_or_rng: int | np.random.Generator,
     radii = rng.permutation(radii)
     sampler = SHAPES[cfg.shape]
     polys = []
-    for k in range(count):
+    for k in rng.permutation(cfg.n_slots)[:count]:  # the used slots: a random subset, as the reference
         centre = radii[k] * np.array([math.cos(angles[k]), math.sin(angles[k])])
         poly = sampler(rng, centre, radii[k] - cfg.clear_radius, cfg)
         polys.append(poly.astype(np.float32).astype(np.float64))
@@ -195,19 +195,17 @@ def sample_scene(seed_or_rng: int | np.random.Generator,
 
 def _sample_star(rng: np.random.Generator, centre: np.ndarray, size: float,
                  cfg: SceneConfig) -> np.ndarray:
-    """Star polygon around `centre`: sorted random vertex angles, radii U(a,b)*size. (k, 2)."""
+    """The reference's obstacle: k vertices at sorted U[0, 2π) angles around `centre`, radii
+    U(a,b)*size. (k, 2), counter-clockwise around the centre; nothing is redrawn."""
     k = int(rng.integers(cfg.n_vertices[0], cfg.n_vertices[1] + 1))
-    while True:  # redraw until the centre is strictly inside the kernel (every gap < max gap)
-        theta = np.sort(rng.uniform(0.0, 2 * math.pi, size=k))
-        gaps = np.diff(np.concatenate([theta, [theta[0] + 2 * math.pi]]))
-        if gaps.max() < cfg.max_vertex_gap:
-            break
+    theta = np.sort(rng.uniform(0.0, 2 * math.pi, size=k))
     r = rng.uniform(*cfg.vertex_radius_fraction, size=k) * size
     return centre + r[:, None] * np.stack([np.cos(theta), np.sin(theta)], axis=1)
 
 
-# Shape registry: name -> sampler(rng, slot centre (2,), size s (m), config) -> (k, 2) CCW polygon
-# whose kernel has interior (so the fan decomposition is exact). New shapes go here only.
+# Shape registry: name -> sampler(rng, slot centre (2,), size s (m), config) -> (k, 2) vertex loop
+# inside the disc of radius s around the centre (any loop: `convex_pieces` decomposes it).
+# New shapes go here only.
 SHAPES: dict[str, Callable[..., np.ndarray]] = {"star": _sample_star}
 
 
@@ -237,41 +235,82 @@ def arm_xml_config() -> ArmConfig:
     return ArmConfig(link_lengths=lengths, link_radius=radius)
 
 
-def _kernel(poly: np.ndarray) -> np.ndarray:
-    """Kernel of a CCW polygon (m, 2): the intersection of the left half-planes of its edges."""
-    lo, hi = poly.min(axis=0), poly.max(axis=0)
-    region = [np.array(p) for p in ((lo[0], lo[1]), (hi[0], lo[1]), (hi[0], hi[1]), (lo[0], hi[1]))]
-    for a, b in zip(poly, np.roll(poly, -1, axis=0)):
-        d = b - a
-        side = [d[0] * (p[1] - a[1]) - d[1] * (p[0] - a[0]) for p in region]  # > 0: left of a->b
-        clipped = []
-        for k in range(len(region)):
-            nxt = (k + 1) % len(region)
-            p, q, sp, sq = region[k], region[nxt], side[k], side[nxt]
-            if sp >= 0:
-                clipped.append(p)
-            if (sp >= 0) != (sq >= 0):
-                clipped.append(p + (q - p) * (sp / (sp - sq)))
-        region = clipped
-        if not region:
-            raise ValueError("polygon is not star-shaped (empty kernel)")
-    return np.array(region)
+_SLAB_EPS = 1e-12  # m: slabs narrower than this hold no area worth a piece
+_MIN_PIECE_AREA = 1e-10  # m²: smaller triangles are slivers (MuJoCo meshes need volume)
 
 
-def _area_centroid(poly: np.ndarray) -> np.ndarray:
-    x, y = poly[:, 0], poly[:, 1]
-    x1, y1 = np.roll(x, -1), np.roll(y, -1)
-    cross = x * y1 - x1 * y
-    area = cross.sum() / 2
-    if abs(area) < 1e-15:
-        return poly.mean(axis=0)
-    return np.array([((x + x1) * cross).sum(), ((y + y1) * cross).sum()]) / (6 * area)
+def _slab_pieces(poly: np.ndarray) -> list[np.ndarray]:
+    """CCW triangles (list of (3, 2)) covering the nonzero-winding region of a vertex loop (k, 2).
+
+    Vertical lines through every vertex and every crossing of two edges cut the plane into slabs
+    in which no two edges cross; inside a slab, the region between two consecutive edges has one
+    winding number, and a run of nonzero bands between a lower and an upper edge is a convex
+    trapezoid. A run with the same two edges in the next slab continues the same trapezoid (fewer
+    pieces). Each trapezoid is split into two triangles (degenerate ones dropped).
+    """
+    a, b = poly, np.roll(poly, -1, axis=0)
+    k = len(poly)
+    xs = [*poly[:, 0]]
+    for e in range(k):
+        for f in range(e + 2, k - (e == 0)):  # non-adjacent pairs only
+            x = _crossing_x(a[e], b[e], a[f], b[f])
+            if x is not None:
+                xs.append(x)
+    xs = np.unique(xs)
+    slope = np.divide(b[:, 1] - a[:, 1], b[:, 0] - a[:, 0], out=np.zeros(k), where=a[:, 0] != b[:, 0])
+    lo, hi = np.minimum(a[:, 0], b[:, 0]), np.maximum(a[:, 0], b[:, 0])
+
+    def y_at(edge: int, x: float) -> float:
+        return a[edge, 1] + (x - a[edge, 0]) * slope[edge]
+
+    trapezoids, open_runs = [], {}  # (lower edge, upper edge) -> x where the trapezoid starts
+    x_prev = xs[0]
+    for x0, x1 in zip(xs[:-1], xs[1:]):
+        if x1 - x0 < _SLAB_EPS:
+            continue
+        xm = 0.5 * (x0 + x1)
+        edges = [e for e in range(k) if lo[e] <= x0 + _SLAB_EPS and hi[e] >= x1 - _SLAB_EPS
+                 and a[e, 0] != b[e, 0]]
+        edges.sort(key=lambda e: y_at(e, xm))
+        runs, winding, lower = set(), 0, None
+        for e in edges:
+            winding += 1 if b[e, 0] > a[e, 0] else -1
+            if winding != 0 and lower is None:
+                lower = e
+            elif winding == 0 and lower is not None:
+                runs.add((lower, e))
+                lower = None
+        for run in [r for r in open_runs if r not in runs]:
+            trapezoids.append((run, open_runs.pop(run), x_prev))
+        for run in runs:
+            open_runs.setdefault(run, x0)
+        x_prev = x1
+    trapezoids += [(run, start, x_prev) for run, start in open_runs.items()]
+    pieces = []
+    for (low, up), x0, x1 in sorted(trapezoids, key=lambda t: (t[1], y_at(t[0][0], t[1]))):
+        bl, br = np.array([x0, y_at(low, x0)]), np.array([x1, y_at(low, x1)])
+        tr, tl = np.array([x1, y_at(up, x1)]), np.array([x0, y_at(up, x0)])
+        for tri in (np.stack([bl, br, tr]), np.stack([bl, tr, tl])):
+            if _twice_area(tri) > 2 * _MIN_PIECE_AREA:
+                pieces.append(tri)
+    return pieces
 
 
-def _fan(poly: np.ndarray) -> list[np.ndarray]:
-    """Triangle fan (list of (3, 2)) from the kernel centroid of a star-shaped CCW polygon."""
-    c = _area_centroid(_kernel(poly))
-    return [np.stack([c, poly[k], poly[(k + 1) % len(poly)]]) for k in range(len(poly))]
+def _crossing_x(p: np.ndarray, q: np.ndarray, r: np.ndarray, s: np.ndarray) -> float | None:
+    """x of the proper crossing of segments p-q and r-s, or None when they do not cross."""
+    d1, d2 = q - p, s - r
+    denom = d1[0] * d2[1] - d1[1] * d2[0]
+    if denom == 0:
+        return None
+    w = r - p
+    t = (w[0] * d2[1] - w[1] * d2[0]) / denom
+    u = (w[0] * d1[1] - w[1] * d1[0]) / denom
+    return float(p[0] + t * d1[0]) if 0 < t < 1 and 0 < u < 1 else None
+
+
+def _twice_area(tri: np.ndarray) -> float:
+    (ax, ay), (bx, by), (cx, cy) = tri
+    return float((bx - ax) * (cy - ay) - (by - ay) * (cx - ax))
 
 
 def prism_vertices(tri: np.ndarray, half_height: float) -> np.ndarray:
@@ -280,9 +319,12 @@ def prism_vertices(tri: np.ndarray, half_height: float) -> np.ndarray:
     return np.vstack([np.hstack([tri, -z]), np.hstack([tri, z])])
 
 
+# The 8 outward faces of `prism_vertices`' layout: bottom (-z), top (+z), then the three walls.
+_PRISM_FACES = np.array([[0, 2, 1], [3, 4, 5],
+                         [0, 1, 4], [0, 4, 3], [1, 2, 5], [1, 5, 4], [2, 0, 3], [2, 3, 5]])
+
+
 def _prism(tri: np.ndarray, half_height: float) -> trimesh.Trimesh:
     """Convex triangular prism (6 vertices, 8 outward faces) over a CCW triangle (3, 2)."""
-    vertices = prism_vertices(tri, half_height)
-    faces = np.array([[0, 2, 1], [3, 4, 5],                     # bottom (-z), top (+z)
-                      [0, 1, 4], [0, 4, 3], [1, 2, 5], [1, 5, 4], [2, 0, 3], [2, 3, 5]])
-    return trimesh.Trimesh(vertices=vertices, faces=faces, process=False)
+    return trimesh.Trimesh(vertices=prism_vertices(tri, half_height), faces=_PRISM_FACES,
+                           process=False)

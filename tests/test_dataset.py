@@ -9,7 +9,11 @@ import pytest
 import torch
 
 from arm_idp import dataset, expert
-from arm_idp.dataset import SPLITS, ArmDataset, DatasetError, DatasetWriter
+from arm_idp.datafile.duplicates import translation_key
+from arm_idp.datafile.format import FORMAT, FORMAT_VERSION, shard_range
+from arm_idp.datafile.merge import merge
+from arm_idp.datafile.writer import DatasetWriter
+from arm_idp.dataset import SPLITS, ArmDataset, DatasetError
 
 _BINS = (4, 8)
 _SIZES = {"train": 5, "val": 3, "test": 2}
@@ -62,7 +66,7 @@ def test_layout_dtypes_chunks_and_attrs(tmp_path):
     path = tmp_path / "d.h5"
     _write(path)
     with h5py.File(path) as f:
-        assert f.attrs["format"] == dataset.FORMAT and f.attrs["format_version"] == dataset.FORMAT_VERSION
+        assert f.attrs["format"] == FORMAT and f.attrs["format_version"] == FORMAT_VERSION
         for key in ("package_version", "git_commit", "seed", "bins", "label", "image_size", "scene_config",
                     "created", "command_line", "render_method"):
             assert key in f.attrs, key
@@ -182,6 +186,15 @@ def test_reader_errors(tmp_path):
         del f["val/8/dist"]
     with pytest.raises(DatasetError, match="missing dataset val/8/dist"):
         ArmDataset(broken, "train", 4)
+    old = tmp_path / "old.h5"
+    old.write_bytes(path.read_bytes())
+    with h5py.File(old, "a") as f:
+        f.attrs["format_version"] = 1
+    with pytest.raises(DatasetError) as err:
+        ArmDataset(old, "train", 4)
+    assert str(err.value) == (f"{old}: dataset format version 1, this arm_idp reads version "
+                              f"{FORMAT_VERSION}; regenerate it with python -m arm_idp.gen")
+    assert FORMAT_VERSION == 2
     assert issubclass(DatasetError, ValueError)
 
 
@@ -194,37 +207,81 @@ def test_read_scene_errors(tmp_path):
         dataset.read_scene(tmp_path / "nope.h5", "val", 0)
 
 
-def _all_free(n):
-    return np.zeros((n, n), np.uint8)
+def test_translation_key_names_the_roll_class():
+    """Brute force: two grids share a key iff one is a torus roll of the other (both axes)."""
+    rng = np.random.default_rng(0)
+    for n in (4, 5, 8):
+        grids = [(rng.random((n, n)) < p).astype(np.uint8) for p in (0.1, 0.3, 0.6) for _ in range(30)]
+        grids += [np.roll(grids[k], (int(rng.integers(n)), int(rng.integers(n))), axis=(0, 1))
+                  for k in range(0, len(grids), 3)]
+        grids += [grids[1].T.copy(), grids[2][::-1].copy(), np.zeros((n, n), np.uint8),
+                  np.ones((n, n), np.uint8), np.eye(n, dtype=np.uint8)]
+        keys = [translation_key(g) for g in grids]
+        for a, ka in zip(grids, keys):
+            rolls = {np.roll(a, (i, j), axis=(0, 1)).tobytes() for i in range(n) for j in range(n)}
+            for b, kb in zip(grids, keys):
+                assert (ka == kb) == (b.tobytes() in rolls)
 
 
-def test_relabel_removes_train_duplicates(tmp_path):
-    # Every split all-free with goals drawn freely: val/test (occupancy, goal) pairs repeat train.
-    records = {s: [_record(s, i, occ_override=_all_free) for i in range(_SIZES[s])] for s in SPLITS}
-    for s in ("val", "test"):  # force at least one exact duplicate per split
-        for n in _BINS:
-            for key in ("goal", "start", "dist", "opt_actions"):
-                records[s][0][f"{n}/{key}"] = records["train"][0][f"{n}/{key}"]
+def _rolled(grid_fn, shift):
+    return lambda n: np.roll(grid_fn(n), shift, axis=(0, 1))
+
+
+def test_redraw_replaces_translated_copies(tmp_path):
+    """val[0] is a roll of train[0], test[1] a roll of val[1] (along θ2), train holds two all-free
+    grids: each later copy is redrawn, until an attempt clashes with nothing."""
+    corner = lambda n: np.pad(np.ones((2, 1), np.uint8), ((0, n - 2), (0, n - 1)))  # noqa: E731
+    bar = lambda n: np.pad(np.ones((1, 3), np.uint8), ((0, n - 1), (0, n - 3)))  # noqa: E731
+    free = lambda n: np.zeros((n, n), np.uint8)  # noqa: E731
+    override = {("train", 0): corner, ("val", 0): _rolled(corner, (1, 2)), ("val", 1): bar,
+                ("test", 1): _rolled(bar, (0, 3)), ("train", 2): free, ("train", 3): free}
+    records = {s: [_record(s, i, occ_override=override.get((s, i))) for i in range(_SIZES[s])]
+               for s in SPLITS}
+    calls = []
+
+    def redraw(split, index, attempt):
+        calls.append((split, index, attempt))
+        # the first attempt repeats the train corner again (rolled); the second is new
+        return _record(split, index, seed=100 + attempt,
+                       occ_override=_rolled(corner, (3, 1)) if attempt == 1 else None)
+
     path = tmp_path / "d.h5"
-    _write(path, records)
+    ranges = {s: (0, _SIZES[s], _SIZES[s]) for s in SPLITS}
+    with DatasetWriter(path, bins=_BINS, ranges=ranges, attrs={"seed": 0}, image_size=_IMAGE,
+                       redraw=redraw) as w:
+        for s in SPLITS:
+            for rec in records[s]:
+                w.write(s, rec)
+    # train may repeat a training problem (the rolled corner is taken at once); val/test may not
+    assert calls == [("train", 3, 1), ("val", 0, 1), ("val", 0, 2), ("test", 1, 1), ("test", 1, 2)]
     with h5py.File(path) as f:
-        counts = json.loads(f.attrs["relabelled"])
-        for n in _BINS:
-            train = {(f[f"train/{n}/occupancy"][i].tobytes(), tuple(f[f"train/{n}/goal"][i]))
-                     for i in range(_SIZES["train"])}
-            for s in ("val", "test"):
-                assert counts[str(n)][s] >= 1
-                for i in range(_SIZES[s]):
-                    occ, goal = f[f"{s}/{n}/occupancy"][i], f[f"{s}/{n}/goal"][i]
-                    assert (occ.tobytes(), tuple(goal)) not in train
-                    dist, opt = expert.bfs(occ, goal)  # relabelled consistently
-                    np.testing.assert_array_equal(f[f"{s}/{n}/dist"][i], dist)
-                    np.testing.assert_array_equal(f[f"{s}/{n}/opt_actions"][i], opt)
-                    assert dist[tuple(f[f"{s}/{n}/start"][i])] > 0
+        assert json.loads(f.attrs["redrawn"]) == {"train": 1, "val": 1, "test": 1}
+        expected = _record("val", 0, seed=102)
+        np.testing.assert_array_equal(f["val/8/occupancy"][0], expected["8/occupancy"])
+        np.testing.assert_array_equal(f["val/workspace"][0], expected["workspace"])
+        assert f["val/mjcf"].asstr()[0] == expected["mjcf"]
+        np.testing.assert_array_equal(f["train/8/occupancy"][0], corner(8))  # the first stays
+        np.testing.assert_array_equal(f["train/8/occupancy"][2], free(8))
+        np.testing.assert_array_equal(f["val/4/occupancy"][1], bar(4))
+        for n in _BINS:  # what the policy promises, checked from the file alone
+            keys = {s: [translation_key(o) for o in f[f"{s}/{n}/occupancy"][()]] for s in SPLITS}
+            held_out = keys["val"] + keys["test"]
+            assert len(set(held_out)) == len(held_out) and not set(held_out) & set(keys["train"])
+            assert sum(not o.any() for s in SPLITS for o in f[f"{s}/{n}/occupancy"][()]) == 1
+
+    for bad_redraw, message in ((lambda s, i, a: _record(s, i, occ_override=corner), "redraws all"),
+                                (None, "has no redraw")):
+        with pytest.raises(DatasetError, match=message):
+            with DatasetWriter(tmp_path / "e.h5", bins=_BINS, ranges=ranges, attrs={"seed": 0},
+                               image_size=_IMAGE, redraw=bad_redraw) as w:
+                for s in SPLITS:
+                    for rec in records[s]:
+                        w.write(s, rec)
+        assert not (tmp_path / "e.h5").exists()
 
 
 def _shard_ranges(k, total):
-    return {s: (*dataset.shard_range(_SIZES[s], k, total), _SIZES[s]) for s in SPLITS}
+    return {s: (*shard_range(_SIZES[s], k, total), _SIZES[s]) for s in SPLITS}
 
 
 def test_merge_equals_single_write(tmp_path):
@@ -238,54 +295,18 @@ def test_merge_equals_single_write(tmp_path):
     with pytest.raises(DatasetError, match="is shard 0/3"):
         ArmDataset(shards[0], "train", 4)
     merged = tmp_path / "merged.h5"
-    dataset.merge(merged, shards[::-1])  # any order
+    merge(merged, shards[::-1])  # any order
     _assert_same_arrays(_arrays(full), _arrays(merged))
     with pytest.raises(DatasetError, match=r"missing shard\(s\) 1/3"):
-        dataset.merge(tmp_path / "m2.h5", [shards[0], shards[2]])
+        merge(tmp_path / "m2.h5", [shards[0], shards[2]])
     with pytest.raises(DatasetError, match="given twice"):
-        dataset.merge(tmp_path / "m2.h5", [shards[0], shards[0], shards[1], shards[2]])
+        merge(tmp_path / "m2.h5", [shards[0], shards[0], shards[1], shards[2]])
     other = tmp_path / "other.h5"
     _write(other, shard="1/3", ranges=_shard_ranges(1, 3), seed=7)
     with pytest.raises(DatasetError, match="'seed'"):
-        dataset.merge(tmp_path / "m2.h5", [shards[0], other, shards[2]])
+        merge(tmp_path / "m2.h5", [shards[0], other, shards[2]])
     with pytest.raises(DatasetError, match="not a shard"):
-        dataset.merge(tmp_path / "m2.h5", [full])
+        merge(tmp_path / "m2.h5", [full])
     with pytest.raises(FileExistsError):
-        dataset.merge(merged, shards)
+        merge(merged, shards)
     assert not (tmp_path / "m2.h5").exists()
-
-
-def test_redraw_replaces_val_test_grids_that_repeat_train(tmp_path):
-    wall = lambda n: np.eye(n, dtype=np.uint8)  # noqa: E731  one non-empty grid shared by all splits
-    records = {s: [_record(s, i, occ_override=wall if i == 0 else None) for i in range(_SIZES[s])]
-               for s in SPLITS}
-    calls = []
-
-    def redraw(split, index, attempt):
-        calls.append((split, index, attempt))
-        # the first attempt repeats train again; the second is new
-        return _record(split, index, seed=100 + attempt, occ_override=wall if attempt == 1 else None)
-
-    path = tmp_path / "d.h5"
-    with DatasetWriter(path, bins=_BINS, ranges={s: (0, _SIZES[s], _SIZES[s]) for s in SPLITS},
-                       attrs={"seed": 0}, image_size=_IMAGE, redraw=redraw) as w:
-        for s in SPLITS:
-            for rec in records[s]:
-                w.write(s, rec)
-    assert calls == [("val", 0, 1), ("val", 0, 2), ("test", 0, 1), ("test", 0, 2)]
-    with h5py.File(path) as f:
-        assert json.loads(f.attrs["redrawn"]) == {"val": 1, "test": 1}
-        expected = _record("val", 0, seed=102)
-        np.testing.assert_array_equal(f["val/8/occupancy"][0], expected["8/occupancy"])
-        np.testing.assert_array_equal(f["val/workspace"][0], expected["workspace"])
-        assert f["val/mjcf"].asstr()[0] == expected["mjcf"]
-        np.testing.assert_array_equal(f["train/8/occupancy"][0], wall(8))  # train untouched
-
-    with pytest.raises(RuntimeError, match="every redraw repeats a train C-space"):
-        with DatasetWriter(tmp_path / "e.h5", bins=_BINS, ranges={s: (0, _SIZES[s], _SIZES[s]) for s in SPLITS},
-                           attrs={"seed": 0}, image_size=_IMAGE,
-                           redraw=lambda s, i, a: _record(s, i, occ_override=wall)) as w:
-            for s in SPLITS:
-                for rec in records[s]:
-                    w.write(s, rec)
-    assert not (tmp_path / "e.h5").exists()

@@ -40,10 +40,6 @@ def tiny(tmp_path_factory):
     return path
 
 
-def test_splits_constant_matches_dataset():
-    assert gen._SPLITS == dataset.SPLITS
-
-
 def test_product_layout_labels_and_attrs(tiny, capsys):
     with h5py.File(tiny) as f:
         assert list(f.attrs["bins"]) == [4, 8] and f.attrs["seed"] == 3 and f.attrs["label"] == "swept"
@@ -83,7 +79,7 @@ def test_arm_dataset_returns_what_was_written(tiny):
             np.testing.assert_array_equal(item["workspace"][0].numpy(), arrays["val/workspace"][i])
 
 
-# 4 bins: coarse grids repeat often (all-free ones too), so both duplicate policies are exercised.
+# 4 bins: coarse grids repeat often, up to translation too, so the redraw is exercised.
 _DUP = ["--train", "16", "--val", "8", "--test", "8", "--bins", "4", "--seed", "0", "--no-progress"]
 
 
@@ -94,19 +90,22 @@ def dup4(tmp_path_factory):
     return path
 
 
-def test_no_val_test_cspace_or_pair_occurs_in_train(dup4):
+def test_no_val_test_cspace_is_a_translated_copy(dup4):
+    """No all-free C-space; no val/test C-space is a torus roll of a train or another val/test one
+    (brute force over every roll); redrawn samples are consistent with their scene."""
     path = dup4
     with h5py.File(path) as f:
-        train = {(f["train/4/occupancy"][i].tobytes(), tuple(f["train/4/goal"][i])) for i in range(16)}
-        occ_train = {f["train/4/occupancy"][i].tobytes() for i in range(16)}
+        rolls = lambda o: {np.roll(o, (i, j), axis=(0, 1)).tobytes()  # noqa: E731
+                           for i in range(4) for j in range(4)}
+        seen = set()
+        for o in f["train/4/occupancy"][()]:
+            assert o.any()
+            seen |= rolls(o)
         for s in ("val", "test"):
             for i in range(8):
                 occ, goal = f[f"{s}/4/occupancy"][i], f[f"{s}/4/goal"][i]
-                assert (occ.tobytes(), tuple(goal)) not in train
-                if occ.any():
-                    assert occ.tobytes() not in occ_train  # no shared non-empty C-space
-                else:  # all-free: goal in this split's share of the partition
-                    assert gen.goal_partition(4, s)[tuple(goal)]
+                assert occ.any() and occ.tobytes() not in seen
+                seen |= rolls(occ)
                 dist, opt = expert.bfs(occ, goal)  # a redrawn sample is consistent
                 np.testing.assert_array_equal(f[f"{s}/4/dist"][i], dist)
                 scene, mjcf = dataset.read_scene(path, s, i)
@@ -198,6 +197,7 @@ _BAD_GEN = [
     (["--workers", "0"], r"workers must be an integer >= 1"),
     (["--label", "fuzzy"], r"invalid choice: 'fuzzy'"),
     (["--max-obstacles", "9"], r"max_obstacles must be in 0..n_slots=5"),
+    (["--max-obstacles", "0"], r"max_obstacles must be >= 1: all-free C-spaces are not stored"),
 ]
 
 

@@ -81,14 +81,73 @@ def test_slots_are_spread_in_angle_and_radius(scenes):
         assert far <= cfg.slot_radii[1] + (cfg.slot_radii[1] - cfg.clear_radius) + 1e-6
 
 
-def test_fan_pieces_tile_each_polygon(scenes):
-    for s in scenes[:80]:
-        for poly, pieces in zip(s.obstacles, s.convex_pieces()):
-            assert _area(poly) > 0  # counter-clockwise
-            areas = [_area(t) for t in pieces]
-            assert min(areas) > 0, "a fan triangle is inverted: fan centre outside the kernel"
-            assert sum(areas) == pytest.approx(_area(poly), rel=1e-9)
-            assert len(pieces) == len(poly)
+def _winding(poly: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Winding number of the closed loop `poly` around each of `points` (m, 2), brute force."""
+    a, b = poly, np.roll(poly, -1, axis=0)
+    w = np.zeros(len(points), dtype=int)
+    for p, q in zip(a, b):
+        left = (q[0] - p[0]) * (points[:, 1] - p[1]) - (q[1] - p[1]) * (points[:, 0] - p[0])
+        w += ((p[1] <= points[:, 1]) & (q[1] > points[:, 1]) & (left > 0)).astype(int)
+        w -= ((p[1] > points[:, 1]) & (q[1] <= points[:, 1]) & (left < 0)).astype(int)
+    return w
+
+
+def _in_triangles(triangles: list[np.ndarray], points: np.ndarray) -> np.ndarray:
+    inside = np.zeros(len(points), dtype=bool)
+    for t in triangles:
+        ok = np.ones(len(points), dtype=bool)
+        for k in range(3):
+            p, q = t[k], t[(k + 1) % 3]
+            ok &= (q[0] - p[0]) * (points[:, 1] - p[1]) - (q[1] - p[1]) * (points[:, 0] - p[0]) >= 0
+        inside |= ok
+    return inside
+
+
+_BOWTIE = np.array([[0.5, 0.0], [0.7, 0.2], [0.7, 0.0], [0.5, 0.2]])  # crosses itself at (0.6, 0.1)
+# sorted angles around (0.6, 0) with a gap over pi: the loop leaves its own centre outside
+_GAP = np.array([0.6, 0.0]) + np.array([[0.2 * math.cos(t), 0.2 * math.sin(t)] for t in
+                                        (0.1, 0.9, 1.4, 2.9)]) * np.array([[1.0], [0.3], [1.0], [0.9]])
+
+
+@pytest.mark.parametrize("loop", ["sampled", "bowtie", "gap"])
+def test_pieces_are_the_nonzero_winding_region(scenes, loop):
+    """The triangles cover exactly the points the loop winds around, without overlapping."""
+    polys = {"sampled": [p for s in scenes[:60] for p in s.obstacles], "bowtie": [_BOWTIE],
+             "gap": [_GAP]}[loop]
+    rng = np.random.default_rng(0)
+    for poly in polys:
+        pieces = scene_mod._slab_pieces(poly)
+        assert all(_area(t) > 0 for t in pieces)  # counter-clockwise, not degenerate
+        lo, hi = poly.min(0) - 0.01, poly.max(0) + 0.01
+        points = rng.uniform(lo, hi, (20000, 2))
+        expected = _winding(poly, points) != 0
+        np.testing.assert_array_equal(_in_triangles(pieces, points), expected)
+        area = sum(_area(t) for t in pieces)  # no overlap: the areas add up to the region's
+        assert area == pytest.approx(expected.mean() * np.prod(hi - lo), rel=0.05)
+        if loop == "sampled" and len(pieces) and abs(_area(poly)) > 0:
+            simple = all(scene_mod._crossing_x(poly[e], poly[(e + 1) % len(poly)], poly[f],
+                                               poly[(f + 1) % len(poly)]) is None
+                         for e in range(len(poly)) for f in range(e + 2, len(poly)))
+            if simple:  # a simple loop's region is its polygon: exact area
+                assert area == pytest.approx(abs(_area(poly)), rel=1e-9)
+
+
+def test_vertex_angles_are_not_redrawn(scenes):
+    """The reference's shapes: sorted uniform angles, so a gap over pi (a loop that leaves its slot
+    centre outside) is as frequent as for k free points on a circle, k / 2^(k-1), ~28 % here."""
+    cfg = SceneConfig()
+    wide, total, expected = 0, 0, 0.0
+    for seed in range(1500):
+        rng = np.random.default_rng(seed)
+        centre = np.array([0.8, 0.0])
+        poly = SHAPES["star"](rng, centre, 0.3, cfg)
+        angles = np.mod(np.arctan2(*(poly - centre).T[::-1]), 2 * math.pi)
+        gaps = np.diff(np.concatenate([angles, [angles[0] + 2 * math.pi]]))
+        assert np.all(gaps > 0)  # counter-clockwise around the centre
+        wide += gaps.max() > math.pi
+        total += 1
+        expected += len(poly) / 2 ** (len(poly) - 1)
+    assert abs(wide - expected) < 4 * math.sqrt(expected), (wide, expected)
 
 
 def test_to_mjcf_is_self_contained_and_matches_pieces(scenes):

@@ -5,8 +5,10 @@
 
 Stages (per scene, single process): sample+MJCF (sample_scene + to_mjcf), sweep (fcl, per label and
 resolution, plus the generator's 18-from-36 sweep_grids path), render (MuJoCo segmentation through the
-renderer's reused template model, and the analytic raster), BFS (start/goal + expert labels), write (HDF5 writer,
-finalise included). End to end: arm_idp.gen.generate with 1 worker and with all cores, and the
+renderer's reused template model, and the analytic raster), BFS (start/goal + expert labels),
+duplicate keys (the torus-translation key of both grids, computed once per sample when a file is
+finalised), write (HDF5 writer, finalise included; scenes the generator would redraw for an
+all-free C-space are timed but not written). End to end: arm_idp.gen.generate with 1 worker and with all cores, and the
 full default dataset's time projected from the all-core rate.
 """
 from __future__ import annotations
@@ -21,7 +23,9 @@ from pathlib import Path
 from typing import Any, Callable
 
 
-from arm_idp import cspace, dataset, expert, gen, render
+from arm_idp import cspace, expert, gen, render
+from arm_idp.datafile.duplicates import translation_key
+from arm_idp.datafile.writer import DatasetWriter
 from arm_idp.scene import sample_scene
 
 _BINS = (18, 36)
@@ -66,6 +70,8 @@ def stage_times(scenes: int) -> list[dict[str, Any]]:
             _, t = _timed(lambda: render.raster_workspace(scene, render.DEFAULT_SIZE))
             add(("render", "-", "analytic-raster (check)"), t)
             grids = swept
+            _, t = _timed(lambda: [translation_key(grids[n]) for n in _BINS])
+            add(("duplicate keys", "18+36", "swept"), t)
             record = {"workspace": image, "mjcf": mjcf,
                       "obstacles": scene.padded(*cfg.obstacles_shape)[0], "n_obstacles": len(scene.obstacles)}
             for n in _BINS:
@@ -74,14 +80,16 @@ def stage_times(scenes: int) -> list[dict[str, Any]]:
                 start, goal, dist, opt = labels
                 record.update({f"{n}/occupancy": grids[n], f"{n}/goal": goal, f"{n}/start": start,
                                f"{n}/dist": dist, f"{n}/opt_actions": opt})
-            records.append(record)
+            if all(g.any() for g in grids.values()):
+                records.append(record)
     finally:
         renderer.close()
     with tempfile.TemporaryDirectory() as tmp:
         def write() -> None:
-            ranges = {"train": (0, scenes, scenes), "val": (0, 0, 0), "test": (0, 0, 0)}
-            with dataset.DatasetWriter(Path(tmp) / "bench.h5", bins=_BINS, ranges=ranges,
-                                       attrs={"seed": _SEED}, image_size=render.DEFAULT_SIZE) as w:
+            count = len(records)
+            ranges = {"train": (0, count, count), "val": (0, 0, 0), "test": (0, 0, 0)}
+            with DatasetWriter(Path(tmp) / "bench.h5", bins=_BINS, ranges=ranges,
+                               attrs={"seed": _SEED}, image_size=render.DEFAULT_SIZE) as w:
                 for rec in records:
                     w.write("train", rec)
         _, t = _timed(write)

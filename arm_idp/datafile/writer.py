@@ -1,0 +1,200 @@
+"""Atomic writer of the dataset file (layout in arm_idp.datafile.format).
+
+Every dataset is chunked in small blocks along N (one image per chunk; about _CHUNK_BYTES of grid
+data per chunk) and gzip-compressed (all but the variable-length `mjcf` strings), so a reader
+decompresses one sample's neighbourhood only. The file is written to a hidden temporary file in
+the target folder and renamed over the final name only when complete; any exception
+(KeyboardInterrupt included) deletes the temporary file.
+"""
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Sequence
+
+import h5py
+import numpy as np
+
+from arm_idp import __version__
+from arm_idp.config import git_commit
+from arm_idp.datafile.duplicates import Redraw, redraw_duplicates
+from arm_idp.datafile.format import FORMAT, FORMAT_VERSION, SPLITS, layout
+
+_COMPRESSION = "gzip"
+_COMPRESSION_LEVEL = 4
+_CHUNK_BYTES = 16 * 1024  # grid chunks hold about this much raw data (one image per chunk)
+_WRITE_BLOCK = 64  # samples buffered per h5py write call
+_FILE_MODE = 0o666
+
+
+def _chunk_len(sample_bytes: int, n: int) -> int:
+    return max(1, min(max(n, 1), _CHUNK_BYTES // max(sample_bytes, 1)))
+
+
+class DatasetWriter:
+    """Writes one dataset file (or one shard) atomically; use as a context manager.
+
+        with DatasetWriter(path, bins=(18, 36), ranges={...}, attrs={...}) as w:
+            for split, record in ...:        # records in index order within each split
+                w.write(split, record)
+
+    A record is a dict keyed like the split group (`workspace`, `mjcf`, `obstacles`, `n_obstacles`,
+    `<n>/occupancy`, ...). On a clean exit a complete file goes through the duplicate policy
+    (arm_idp.datafile.duplicates) and the temporary file is renamed to `path`; on any exception it
+    is deleted.
+
+    Args:
+        path: final file name.
+        bins: resolutions stored.
+        ranges: {split: (start, stop, size)}: the indices this file holds and the split's full size.
+        attrs: provenance attributes (seed, label, scene_config, command_line, render_method, ...).
+        image_size: S of the workspace images.
+        obstacles_shape: (max obstacles, max vertices) of the padded polygons.
+        shard: "K/N" for a shard file, None for a complete file.
+        force: overwrite an existing `path`.
+        redraw: replaces samples the duplicate policy rejects (complete files only; None: a
+            rejected sample is an error).
+    """
+
+    def __init__(self, path: str | os.PathLike, *, bins: Sequence[int], ranges: dict[str, tuple[int, int, int]],
+                 attrs: dict[str, Any], image_size: int, obstacles_shape: Sequence[int] = (5, 7),
+                 shard: str | None = None, force: bool = False, redraw: Redraw | None = None):
+        self.path = Path(path)
+        self._redraw = redraw
+        self.redrawn: dict[str, int] = {}  # after a clean exit: samples redrawn per split
+        if self.path.exists() and not force:
+            raise FileExistsError(f"{self.path} exists; pass --force to overwrite it")
+        self.bins = tuple(int(n) for n in bins)
+        self.ranges = {s: tuple(int(v) for v in ranges[s]) for s in SPLITS}
+        self.shard = shard
+        self._attrs = dict(attrs)
+        self._layout = layout(self.bins, image_size, obstacles_shape)
+        self._image_size, self._obstacles_shape = image_size, tuple(obstacles_shape)
+        self._buffers: dict[str, list[dict]] = {s: [] for s in SPLITS}
+        self._pos = {s: 0 for s in SPLITS}
+        self._file: h5py.File | None = None
+        self._tmp: str | None = None
+
+    def __enter__(self) -> "DatasetWriter":
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd, self._tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp", dir=self.path.parent)
+        os.close(fd)
+        os.chmod(self._tmp, _FILE_MODE & ~_umask())  # mkstemp makes 0600; give the usual mode
+        try:
+            self._file = h5py.File(self._tmp, "w")
+            self._create()
+        except BaseException:
+            self._abort()
+            raise
+        return self
+
+    def _create(self) -> None:
+        f = self._file
+        sizes = {s: self.ranges[s][2] for s in SPLITS}
+        header = {"format": FORMAT, "format_version": FORMAT_VERSION, "package_version": __version__,
+                  "git_commit": git_commit(), "bins": np.array(self.bins, np.int64),
+                  "image_size": self._image_size, "obstacles_shape": np.array(self._obstacles_shape),
+                  "sizes": json.dumps(sizes), "shard": self.shard or "",
+                  "created": datetime.now(timezone.utc).isoformat(timespec="seconds")}
+        header.update(self._attrs)
+        for key, value in header.items():
+            f.attrs[key] = value
+        for split in SPLITS:
+            start, stop, size = self.ranges[split]
+            group = f.create_group(split)
+            group.attrs["start_index"], group.attrs["size"] = start, size
+            count = stop - start
+            for name, (shape, dtype) in self._layout.items():
+                itemsize = int(np.prod(shape, dtype=np.int64)) * np.dtype(dtype).itemsize
+                chunk = 1 if name == "workspace" else _chunk_len(itemsize, count)
+                kw = {} if name == "mjcf" else {"compression": _COMPRESSION,
+                                                "compression_opts": _COMPRESSION_LEVEL}
+                # maxshape=None along N lets a chunk exceed an empty (0-sample) split
+                group.create_dataset(name, shape=(count, *shape), maxshape=(None, *shape), dtype=dtype,
+                                     chunks=(chunk, *shape), **kw)
+
+    def write(self, split: str, record: dict[str, Any]) -> None:
+        """Appends one sample to `split` (samples arrive in index order)."""
+        buf = self._buffers[split]
+        buf.append(record)
+        if len(buf) >= _WRITE_BLOCK:
+            self._flush(split)
+
+    def set_attrs(self, **attrs: Any) -> None:
+        """Sets file attributes known only after writing (e.g. the render method)."""
+        self._attrs.update(attrs)
+        for key, value in attrs.items():
+            self._file.attrs[key] = value
+
+    def write_block(self, split: str, arrays: dict[str, np.ndarray]) -> None:
+        """Appends consecutive samples given as arrays keyed like the split group (all names)."""
+        self._flush(split)
+        group, pos = self._file[split], self._pos[split]
+        count = len(arrays["n_obstacles"])
+        if pos + count > group["n_obstacles"].shape[0]:
+            raise RuntimeError(f"more samples than declared for {split}")
+        for name in self._layout:
+            group[name][pos:pos + count] = arrays[name]
+        self._pos[split] = pos + count
+
+    def _flush(self, split: str) -> None:
+        buf = self._buffers[split]
+        if not buf:
+            return
+        group, pos = self._file[split], self._pos[split]
+        if pos + len(buf) > group["n_obstacles"].shape[0]:
+            raise RuntimeError(f"more samples than declared for {split}")
+        for name, (_, dtype) in self._layout.items():
+            if name == "mjcf":
+                data = np.array([r[name] for r in buf], dtype=object)
+            else:
+                data = np.stack([np.asarray(r[name], dtype=dtype) for r in buf])
+            group[name][pos:pos + len(buf)] = data
+        self._pos[split] = pos + len(buf)
+        buf.clear()
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is not None:
+            self._abort()
+            return
+        try:
+            for split in SPLITS:
+                self._flush(split)
+                start, stop, _ = self.ranges[split]
+                if self._pos[split] != stop - start:
+                    raise RuntimeError(f"{split}: wrote {self._pos[split]} of {stop - start} samples")
+            if self.shard is None:
+                self.redrawn = redraw_duplicates(self._file, self._redraw)
+                self._file.attrs["redrawn"] = json.dumps(self.redrawn)
+            self._file.close()
+            self._file = None
+            os.replace(self._tmp, self.path)
+            self._tmp = None
+        except BaseException:
+            self._abort()
+            raise
+
+    def _abort(self) -> None:
+        if self._file is not None:
+            try:
+                self._file.close()
+            finally:
+                self._file = None
+        if self._tmp is not None and os.path.exists(self._tmp):
+            os.unlink(self._tmp)
+        self._tmp = None
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
