@@ -191,12 +191,19 @@ def test_empty_scene_is_free():
         assert not sweep(Scene([]), 6, label).any()
 
 
+def test_pool_any_by_hand():
+    fine = np.zeros((8, 8), np.uint8)
+    fine[5, 7] = fine[0, 0] = 1  # fine cells (5, 7) and (0, 0) lie in coarse (2, 3) and (0, 0)
+    expected = np.zeros((4, 4), np.uint8)
+    expected[2, 3] = expected[0, 0] = 1
+    np.testing.assert_array_equal(pool_any(fine, 4), expected)
+
+
 def test_18_from_36_pool_is_sound_and_equals_a_direct_sweep(busy_scenes, grids):
     """sweep_grids stores the 2x2 any-pool of 36 as 18. Both resolutions refine to the same finest
     grid (288 bins per axis), so a direct 18-bin sweep decides the same finest sub-cells: equal."""
     for scene, g in zip(busy_scenes, grids):
-        np.testing.assert_array_equal(g[18], pool_any(g[36], 18))
-        np.testing.assert_array_equal(g[18], sweep(scene, 18))
+        np.testing.assert_array_equal(g[18], sweep(scene, 18))  # independent of the pool
         free = np.argwhere(g[18] == 0)
         q = cell_samples(18, free, 10).reshape(-1, 2)
         assert arm_clearance(scene, q).min() > 0

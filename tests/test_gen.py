@@ -58,8 +58,10 @@ def test_product_layout_labels_and_attrs(tiny, capsys):
                     np.testing.assert_array_equal(g[f"{n}/dist"][i], dist)
                     np.testing.assert_array_equal(g[f"{n}/opt_actions"][i], opt)
                     assert dist[tuple(g[f"{n}/start"][i])] > 0
-                # the 4-bin swept grid is the any-pool of the 8-bin one (SPEC §3)
-                np.testing.assert_array_equal(g["4/occupancy"][i], cspace.pool_any(g["8/occupancy"][i], 4))
+                # each stored grid is the scene's own direct sweep (the 4-bin one comes from a pool)
+                scene, _ = dataset.read_scene(tiny, s, i)
+                for n in (4, 8):
+                    np.testing.assert_array_equal(g[f"{n}/occupancy"][i], cspace.sweep(scene, n))
                 model = mujoco.MjModel.from_xml_string(g["mjcf"].asstr()[i])
                 n_obs = int(g["n_obstacles"][i])
                 assert sum(model.body(b).name.startswith("obstacle") for b in range(model.nbody)) == n_obs

@@ -121,9 +121,22 @@ def test_template_render_equals_stored_mjcf_render(renderer):
 
 @needs_gl
 def test_arm_is_hidden_and_obstacles_shown(renderer):
-    assert renderer._opt.geomgroup[ARM_GROUP] == 0 and renderer._opt.geomgroup[OBSTACLE_GROUP] == 1
-    # the home pose puts link 1 and link 2 along +x, inside the image: still an empty mask
-    assert not renderer.render_model(mujoco.MjModel.from_xml_string(Scene([]).to_mjcf())).any()
+    """The home pose puts both links along +x, inside the image. Drawn as an obstacle (its geoms
+    moved to OBSTACLE_GROUP) the arm covers the pixels of that segment; in its own group the mask
+    stays empty, and with an obstacle present the obstacle, and only it, shows."""
+    xml = Scene([]).to_mjcf()
+    arm_group = f'contype="1" conaffinity="0" group="{ARM_GROUP}"'
+    assert arm_group in xml
+    as_obstacle = xml.replace(arm_group, f'contype="1" conaffinity="0" group="{OBSTACLE_GROUP}"')
+    drawn = renderer.render_model(mujoco.MjModel.from_xml_string(as_obstacle))
+    xs, ys = pixel_centers(96)
+    on_arm = (np.abs(ys)[:, None] < 0.01) & (xs[None, :] > 0.02) & (xs[None, :] < 0.82)
+    assert drawn[on_arm].all() and drawn.sum() <= 3 * on_arm.sum()
+    assert not renderer.render_model(mujoco.MjModel.from_xml_string(xml)).any()
+    square = np.array([[0.5, 0.3], [0.7, 0.3], [0.7, 0.5], [0.5, 0.5]])
+    scene = Scene([square])
+    mask = renderer.render_model(mujoco.MjModel.from_xml_string(scene.to_mjcf()))
+    assert not mask[on_arm].any() and _iou(mask, raster_workspace(scene, 96)) > 0.95
     assert renderer.method == "mujoco-segmentation"
 
 
