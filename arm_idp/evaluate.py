@@ -12,7 +12,6 @@ JSON (default RUN/eval-{split}-{checkpoint}-k{K}.json).
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import sys
 import time
@@ -26,8 +25,7 @@ from arm_idp.config import (
     dataclass_from_args,
     resolve_device,
 )
-
-SPLITS = ("train", "val", "test")
+from arm_idp.dataset import SPLITS
 
 
 @dataclass(frozen=True)
@@ -86,14 +84,10 @@ def _parse(argv: list[str] | None) -> tuple[argparse.ArgumentParser, EvalConfig]
 
 def executed_success(
     run: Any, data: str, split: str, count: int, dynamic: bool, device: str
-) -> dict[str, Any] | None:
-    """Hook for MuJoCo executed success (SPEC §4): arm_idp.motion.evaluate_executed when present."""
-    if importlib.util.find_spec("arm_idp.motion") is None:
-        return None
-    from arm_idp import motion
+) -> dict[str, Any]:
+    """MuJoCo executed success (SPEC §4) of the run's first `count` plans on `split`."""
+    from arm_idp import motion  # local: mujoco is only needed with --executed
 
-    if not hasattr(motion, "evaluate_executed"):
-        return None
     return motion.evaluate_executed(
         data, split, run.bins, count=count, run=run, dynamic=dynamic, device=device
     )
@@ -119,6 +113,11 @@ def main(argv: list[str] | None = None) -> int:
         ds = ArmDataset(data, cfg.split, run.bins, with_image=run.mapper is not None)
     except DatasetError as e:
         parser.error(str(e))
+    if run.mapper is not None and run.mapper.cfg.image_size != ds.attrs["image_size"]:
+        parser.error(
+            f"the run's mapper takes {run.mapper.cfg.image_size}-pixel images, {data} holds "
+            f"{ds.attrs['image_size']}-pixel ones"
+        )
     subset = ds if cfg.limit is None else Subset(ds, range(min(cfg.limit, len(ds))))
     loader = DataLoader(subset, batch_size=cfg.batch_size)
     t0 = time.perf_counter()
@@ -142,8 +141,9 @@ def main(argv: list[str] | None = None) -> int:
         **{key: runs.finite_or_none(v) for key, v in metrics.items()},
     }
     if cfg.executed:
-        ex = executed_success(run, data, cfg.split, cfg.executed, cfg.dynamic, str(device))
-        doc["executed"] = ex if ex is not None else "arm_idp.motion.evaluate_executed not available"
+        doc["executed"] = executed_success(
+            run, data, cfg.split, cfg.executed, cfg.dynamic, str(device)
+        )
     out = Path(cfg.json) if cfg.json else run.path / f"eval-{cfg.split}-{cfg.checkpoint}-k{k}.json"
     runs.atomic_write_text(json.dumps(doc, indent=2) + "\n", out)
     line = (
@@ -156,7 +156,7 @@ def main(argv: list[str] | None = None) -> int:
             f" | mapper acc {doc['mapper_accuracy']:.2%} iou {doc['mapper_iou']:.3f} "
             f"| true C-space success {doc['oracle_success']:.2%}"
         )
-    if isinstance(doc.get("executed"), dict):
+    if "executed" in doc:
         line += f" | executed {doc['executed'].get('executed_success', float('nan')):.2%}"
     print(line)
     print(f"wrote {out}", file=sys.stderr)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 import os
 from collections.abc import Iterable
 from typing import Any
@@ -10,7 +9,10 @@ from typing import Any
 import numpy as np
 from torch import Tensor
 
+from arm_idp.cspace import cell_centers
+from arm_idp.policy import ACTION_DELTAS, rollout
 from arm_idp.runs import Run, predict
+from arm_idp.scene import forward_kinematics
 
 _FIG_DPI = 110
 _ARROW_LEN = 0.4  # cells
@@ -87,17 +89,10 @@ def _draw_path(ax: Any, path: list[tuple[int, int]], **kw: Any) -> None:
     ax.plot(xs, ys, **kw)
 
 
-def _arm_points(cell: Tensor | tuple[int, int], n: int) -> np.ndarray | None:
-    """(3, 2) base, elbow, tip at a cell's centre configuration; None without arm_idp.scene."""
-    try:
-        from arm_idp.scene import ArmConfig
-    except ImportError:
-        return None
-    l1, l2 = ArmConfig().link_lengths
-    delta = 2 * math.pi / n
-    t1, t2 = (int(cell[0]) + 0.5) * delta, (int(cell[1]) + 0.5) * delta
-    elbow = np.array([l1 * math.cos(t1), l1 * math.sin(t1)])
-    tip = elbow + np.array([l2 * math.cos(t1 + t2), l2 * math.sin(t1 + t2)])
+def _arm_points(cell: Tensor | tuple[int, int], n: int) -> np.ndarray:
+    """(3, 2) base, elbow, tip (m) at a cell's centre configuration (SPEC §3)."""
+    q = cell_centers(n)[[int(cell[0]), int(cell[1])]]  # (2,) rad
+    elbow, tip = forward_kinematics(q)
     return np.stack([np.zeros(2), elbow, tip])
 
 
@@ -114,8 +109,6 @@ def plot_scenes(run: Run, dataset: Any, indices: Iterable[int], path: str | os.P
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from arm_idp.metrics import ACTION_DELTAS, rollout
 
     indices = list(indices)
     if not indices:
@@ -142,8 +135,7 @@ def plot_scenes(run: Run, dataset: Any, indices: Iterable[int], path: str | os.P
             ax.imshow(sample["workspace"][0].numpy(), cmap="Greys", extent=(-1, 1, -1, 1))
             for cell, colour in ((start, "tab:blue"), (goal, "tab:green")):
                 pts = _arm_points(cell, n)
-                if pts is not None:
-                    ax.plot(pts[:, 0], pts[:, 1], "-o", color=colour, lw=2, ms=3)
+                ax.plot(pts[:, 0], pts[:, 1], "-o", color=colour, lw=2, ms=3)
         ax.set_title(f"scene {idx}: workspace", fontsize=8)
         ax = row[1]
         ax.imshow(occ, cmap="Greys", vmin=0, vmax=1)

@@ -18,15 +18,31 @@ so a caller reads them after `loss.backward()` from the same tensor objects it g
 from __future__ import annotations
 
 import inspect
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, Callable
 
 import torch
 from torch import Tensor
 
-from arm_idp.solvers import SolverInfo, get_solver
+from arm_idp.solvers import SOLVERS, SolverInfo, get_solver
 
 BACKWARD_MODES = ("ift", "one-step")
+_SOLVE_ARGS = ("f", "z0", "max_iter", "tol")  # every solver's own arguments, not options
+
+
+def solver_options() -> list[str]:
+    """Returns the option names some registered solver takes (damping, check_every, m, lam)."""
+    names = {key for solver in SOLVERS.values() for key in inspect.signature(solver).parameters}
+    return sorted(names - set(_SOLVE_ARGS))
+
+
+def check_options(options: Mapping[str, Any]) -> None:
+    """Raises ValueError, listing the valid names, for a key no registered solver takes."""
+    valid = solver_options()
+    unknown = sorted(set(options) - set(valid))
+    if unknown:
+        raise ValueError(f"unknown solver option(s) {unknown}; choose from {valid}")
 
 
 @dataclass
@@ -36,16 +52,20 @@ class BackwardStats:
     Attributes:
         iterations: (B,) int64; -1 until backward ran (0 for backward="one-step").
         residual: (B,) float; NaN until backward ran (and for "one-step", which solves nothing).
+        converged: (B,) bool; False until backward ran, then whether the residual fell below
+            tol_bwd (True for "one-step": it has no tolerance to miss).
     """
 
     iterations: Tensor
     residual: Tensor
+    converged: Tensor
 
     @classmethod
     def empty(cls, z: Tensor) -> "BackwardStats":
         batch = z.shape[0]
         return cls(torch.full((batch,), -1, dtype=torch.int64, device=z.device),
-                   torch.full((batch,), float("nan"), dtype=z.dtype, device=z.device))
+                   torch.full((batch,), float("nan"), dtype=z.dtype, device=z.device),
+                   torch.zeros((batch,), dtype=torch.bool, device=z.device))
 
 
 @dataclass
@@ -69,8 +89,14 @@ class ImplicitResult:
 
 def solver_call(name: str, f: Callable[[Tensor], Tensor], z0: Tensor, *, max_iter: int,
                 tol: float, **options: Any) -> tuple[Tensor, SolverInfo]:
-    """Calls solver `name`, passing only the `options` its signature takes (e.g. m, lam)."""
+    """Calls solver `name` with `options`.
+
+    One option set serves either solver, so an option of another registered solver that this one
+    does not take (Anderson's m, lam for fixed-point) is left out; a key no solver takes (a typo
+    such as `dampnig`) is a ValueError that lists the valid names.
+    """
     solver = get_solver(name)
+    check_options(options)
     accepted = inspect.signature(solver).parameters
     return solver(f, z0, max_iter=max_iter, tol=tol,
                   **{key: value for key, value in options.items() if key in accepted})
@@ -97,12 +123,14 @@ class _IFTGrad(torch.autograd.Function):
         w, info = ctx.solve_bwd(vjp_step, torch.zeros_like(grad))
         ctx.stats.iterations.copy_(info.iterations)
         ctx.stats.residual.copy_(info.residual)
+        ctx.stats.converged.copy_(info.converged)
         return w, None, None, None
 
 
 def implicit_solve(f: Callable[[Tensor], Tensor], z0: Tensor, *, solver_fwd: str, solver_bwd: str,
                    max_iter: int, max_iter_bwd: int, tol: float, tol_bwd: float,
-                   backward: str = "ift", **options: Any) -> ImplicitResult:
+                   backward: str = "ift", options: Mapping[str, Any] | None = None,
+                   options_bwd: Mapping[str, Any] | None = None) -> ImplicitResult:
     """Solves z* = f(z*) without a graph and makes z* differentiable by the IFT.
 
     Args:
@@ -112,7 +140,8 @@ def implicit_solve(f: Callable[[Tensor], Tensor], z0: Tensor, *, solver_fwd: str
         max_iter, max_iter_bwd: K_fwd and K_bwd.
         tol, tol_bwd: per-sample relative residual tolerances of the two solves.
         backward: "ift" (solve the linear fixed point) or "one-step" (w = g).
-        **options: solver options (damping, check_every, m, lam); each solver gets those it takes.
+        options, options_bwd: solver options of the forward and of the backward solve (each its
+            own, as torchdeq's f_/b_ options; keys from `solver_options()`, see `solver_call`).
 
     Returns:
         ImplicitResult; `z` is (B, ...) f(z*), differentiable w.r.t. whatever f closes over
@@ -120,6 +149,9 @@ def implicit_solve(f: Callable[[Tensor], Tensor], z0: Tensor, *, solver_fwd: str
     """
     if backward not in BACKWARD_MODES:
         raise ValueError(f"unknown backward mode {backward!r}; choose from {list(BACKWARD_MODES)}")
+    options, options_bwd = dict(options or {}), dict(options_bwd or {})
+    check_options(options)  # both option sets fail here, before any solve
+    check_options(options_bwd)
     with torch.no_grad():
         z_star, fwd = solver_call(solver_fwd, f, z0, max_iter=max_iter, tol=tol, **options)
     bwd = BackwardStats.empty(z_star)
@@ -131,10 +163,12 @@ def implicit_solve(f: Callable[[Tensor], Tensor], z0: Tensor, *, solver_fwd: str
         return ImplicitResult(z_out, fwd, bwd)
     if backward == "one-step":
         bwd.iterations.zero_()
+        bwd.converged.fill_(True)
         return ImplicitResult(z_out, fwd, bwd, z_in, z_out)
 
     def solve_bwd(step: Callable[[Tensor], Tensor], w0: Tensor) -> tuple[Tensor, SolverInfo]:
-        return solver_call(solver_bwd, step, w0, max_iter=max_iter_bwd, tol=tol_bwd, **options)
+        return solver_call(solver_bwd, step, w0, max_iter=max_iter_bwd, tol=tol_bwd,
+                           **options_bwd)
 
     return ImplicitResult(_IFTGrad.apply(z_out, z_in, solve_bwd, bwd), fwd, bwd, z_in, z_out)
 

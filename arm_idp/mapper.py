@@ -1,4 +1,4 @@
-"""Residual U-Net mapper: 1x96x96 workspace image -> n x n C-space logits (SPEC §8).
+"""Residual U-Net mapper: 1xSxS workspace image -> n x n C-space logits (SPEC §8).
 
 The reference mapper is a U-Net whose skips align image pixels with C-space cells. A C-space cell
 (θ1, θ2) is occupied when the arm *anywhere along its two links* meets an obstacle, a non-local
@@ -20,7 +20,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-IMAGE_SIZE = 96
+IMAGE_SIZE = 96  # default S; a mapper is built for its dataset's `image_size` attribute
 _STEM_STRIDE = 3  # 96 -> 32 (the reference's stem)
 _KERNEL = 3
 _MAX_GROUPS = 8  # GroupNorm groups (batch-size independent, so DDP shards and eval agree)
@@ -41,15 +41,20 @@ class MapperConfig:
     dec_channels: int = field(default=32, metadata={"help": "channels of the C-space decoder"})
     dec_blocks: int = field(default=2, metadata={"help": "circular residual blocks at n x n"})
     dropout: float = field(default=0.0, metadata={"help": "dropout in the fully connected stage"})
+    image_size: int = field(
+        default=IMAGE_SIZE, metadata={"help": "side S of the input image (train: the file's)"}
+    )
 
     def __post_init__(self) -> None:
-        for name in ("width", "levels", "hidden", "grid", "dec_channels"):
+        for name in ("width", "levels", "hidden", "grid", "dec_channels", "image_size"):
             if getattr(self, name) < 1:
                 raise ValueError(f"mapper {name} must be >= 1, got {getattr(self, name)}")
         if self.blocks < 0 or self.dec_blocks < 0:
             raise ValueError("mapper blocks and dec_blocks must be >= 0")
-        if IMAGE_SIZE // _STEM_STRIDE < 2 ** (self.levels - 1):
-            raise ValueError(f"mapper levels={self.levels} shrinks the image below 1 pixel")
+        if self.image_size // _STEM_STRIDE < 2 ** (self.levels - 1):
+            raise ValueError(
+                f"mapper levels={self.levels} shrinks a {self.image_size}-pixel image below 1 pixel"
+            )
 
 
 def _norm(c: int) -> nn.GroupNorm:
@@ -88,7 +93,7 @@ def _angle_channels(n: int) -> Tensor:
 
 
 class UNetMapper(nn.Module):
-    """(B, 1, 96, 96) float image (1 = obstacle) -> (B, 1, n, n) C-space logits."""
+    """(B, 1, S, S) float image (1 = obstacle, S = cfg.image_size) -> (B, 1, n, n) logits."""
 
     name = "unet"
 
@@ -101,7 +106,7 @@ class UNetMapper(nn.Module):
             nn.Conv2d(1, w, _KERNEL, _STEM_STRIDE, 0, bias=False), _norm(w), nn.ReLU()
         )  # (B, w, 32, 32)
         layers: list[nn.Module] = []
-        c, side = w, IMAGE_SIZE // _STEM_STRIDE
+        c, side = w, cfg.image_size // _STEM_STRIDE
         for level in range(cfg.levels):
             c_out = w * 2**level
             stride = 1 if level == 0 else 2
@@ -128,6 +133,11 @@ class UNetMapper(nn.Module):
         self.register_buffer("angles", _angle_channels(bins), persistent=False)
 
     def forward(self, image: Tensor) -> Tensor:
+        size = self.cfg.image_size
+        if image.dim() != 4 or tuple(image.shape[1:]) != (1, size, size):
+            raise ValueError(
+                f"mapper expects (B, 1, {size}, {size}) images, got {tuple(image.shape)}"
+            )
         b = image.shape[0]
         h = self.encoder(self.stem(image))  # (B, c, 4, 4)
         g = self.fc(h).view(b, self.cfg.dec_channels, self.grid, self.grid)  # (B, c_dec, g, g)
@@ -154,7 +164,7 @@ def build_mapper(bins: int, name: str = "unet", **config) -> nn.Module:
 
     Returns:
         nn.Module with `.name`, `.bins`, `.config` (JSON-able; build_mapper(m.bins, m.name,
-        **m.config) rebuilds it): (B, 1, 96, 96) float -> (B, 1, n, n) logits.
+        **m.config) rebuilds it): (B, 1, S, S) float -> (B, 1, n, n) logits, S = image_size.
     """
     if name not in MAPPERS:
         raise ValueError(f"unknown mapper {name!r}; choose from {sorted(MAPPERS)}")

@@ -19,13 +19,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from arm_idp.expert import ACTION_DELTAS as _EXPERT_DELTAS
+from arm_idp import expert
+from arm_idp.policy import N_ACTIONS, OCCUPIED_THRESHOLD
 
-# SPEC §4 action order; the table's one home is the expert (numpy only, below us in the layers)
-ACTION_DELTAS: tuple[tuple[int, int], ...] = tuple((int(di), int(dj)) for di, dj in _EXPERT_DELTAS)
-N_ACTIONS = len(ACTION_DELTAS)
-ROLLOUT_STATUSES = ("reached", "blocked", "loop", "max_steps")
-_PROB_THRESHOLD = 0.5  # mapper probability above which a cell counts as occupied
 
 
 def _as_tensor(
@@ -50,49 +46,29 @@ def _squeeze_channel(t: Tensor, name: str) -> Tensor:
 
 
 def neighbour_table(n: int, device: torch.device | None = None) -> Tensor:
-    """Returns (4, n*n) int64: flat index of the cell each action leads to on the n x n torus."""
-    i, j = torch.meshgrid(
-        torch.arange(n, device=device), torch.arange(n, device=device), indexing="ij"
-    )
-    rows = [((i + di) % n) * n + (j + dj) % n for di, dj in ACTION_DELTAS]
-    return torch.stack(rows).reshape(N_ACTIONS, n * n)
+    """Returns (4, n*n) int64 `expert.neighbour_table(n)` (the one home) as a tensor on `device`."""
+    return torch.tensor(expert.neighbour_table(n), dtype=torch.int64, device=device)
 
 
 def torus_bfs(occupancy: Any, goal: Any) -> Tensor:
-    """Breadth-first distances to the goal over free cells of the torus, batched.
-
-    One frontier expansion per BFS layer, vectorised over batch and cells.
+    """`expert.distances` (the one BFS) over a batch, as a tensor.
 
     Args:
         occupancy: (B, n, n) (or (B, 1, n, n)), 1/True = occupied; torch or numpy.
         goal: (B, 2) int cell indices (i, j).
 
     Returns:
-        (B, n, n) int64: steps to the goal, −1 for occupied or unreachable cells (an occupied
-        goal gives all −1).
+        (B, n, n) int64 on the occupancy's device: steps to the goal, −1 for occupied or
+        unreachable cells (an occupied goal gives all −1).
     """
-    occ = _squeeze_channel(_as_tensor(occupancy), "occupancy") > _PROB_THRESHOLD
-    b, n, _ = occ.shape
-    g = _as_tensor(goal, torch.int64, occ.device)
-    free = ~occ.reshape(b, n * n)
-    flat_goal = g[:, 0] * n + g[:, 1]  # (B,)
-    dist = torch.full((b, n * n), -1, dtype=torch.int64, device=occ.device)
-    frontier = torch.zeros_like(free)
-    frontier[torch.arange(b), flat_goal] = True
-    frontier &= free
-    dist[frontier] = 0
-    # moving from x by action a reaches nbr[a, x]; the BFS expands backwards along the same
-    # edges, and the torus grid is symmetric (N from x+S is x), so gathering is enough.
-    nbr = neighbour_table(n, occ.device)
-    step = 0
-    while bool(frontier.any()):
-        step += 1
-        reached = torch.zeros_like(frontier)
-        for a in range(N_ACTIONS):  # four actions, not a loop over cells
-            reached |= frontier[:, nbr[a]]
-        frontier = reached & free & (dist < 0)
-        dist[frontier] = step
-    return dist.reshape(b, n, n)
+    occ = _squeeze_channel(_as_tensor(occupancy), "occupancy") > OCCUPIED_THRESHOLD
+    g = _as_tensor(goal, torch.int64).reshape(-1, 2).cpu().numpy()
+    occ_np = occ.cpu().numpy()
+    dist = np.full(occ_np.shape, expert.UNREACHABLE, dtype=np.int64)
+    for k, (grid, cell) in enumerate(zip(occ_np, g)):
+        if not grid[tuple(cell)]:
+            dist[k] = expert.distances(grid, cell)
+    return torch.from_numpy(dist).to(occ.device)
 
 
 def _transition(actions: Tensor, occ: Tensor, flat_goal: Tensor) -> Tensor:
@@ -140,7 +116,7 @@ def policy_metrics(
         "episode_success", "episode_optimal" (0/1).
     """
     a = _check_actions(_squeeze_channel(_as_tensor(actions), "actions"))
-    occ = _squeeze_channel(_as_tensor(occupancy, device=a.device), "occupancy") > _PROB_THRESHOLD
+    occ = _squeeze_channel(_as_tensor(occupancy, device=a.device), "occupancy") > OCCUPIED_THRESHOLD
     if occ.shape != a.shape:
         raise ValueError(f"actions {tuple(a.shape)} and occupancy {tuple(occ.shape)} differ")
     b, n, _ = a.shape
@@ -200,56 +176,6 @@ def success_optimal(actions: Any, occupancy: Any, goal: Any) -> tuple[Any, Any]:
     return m["success"].numpy(), m["optimal"].numpy()
 
 
-def rollout(
-    actions: Any, occupancy: Any, start: Any, goal: Any, max_steps: int | None = None
-) -> tuple[list[tuple[int, int]], str]:
-    """Follows one greedy policy from `start` on the true C-space (one episode).
-
-    Args:
-        actions: (n, n) int in 0..3, SPEC §4 order.
-        occupancy: (n, n) true C-space, 1 = occupied.
-        start, goal: (i, j) cells; start must be free.
-        max_steps: step limit (default n²).
-
-    Returns:
-        (path, status): path is the list of visited cells (i, j), start first, each step one move;
-        status is "reached" (path ends at the goal), "blocked" (the policy moves into an occupied
-        cell, so the state never changes again; path ends at the cell where it is stuck, the
-        occupied cell is not in it), "loop" (the next cell was
-        already visited; path ends before the repeat) or "max_steps".
-    """
-    a = np.asarray(actions.detach().cpu() if isinstance(actions, Tensor) else actions)
-    occ = np.asarray(occupancy.detach().cpu() if isinstance(occupancy, Tensor) else occupancy)
-    occ = occ > _PROB_THRESHOLD
-    n = a.shape[0]
-    if a.shape != (n, n) or occ.shape != (n, n):
-        raise ValueError(f"actions and occupancy must be (n, n), got {a.shape} and {occ.shape}")
-    cell = (int(start[0]), int(start[1]))
-    target = (int(goal[0]), int(goal[1]))
-    if not (0 <= cell[0] < n and 0 <= cell[1] < n and 0 <= target[0] < n and 0 <= target[1] < n):
-        raise ValueError(f"start {cell} and goal {target} must lie in the {n}x{n} grid")
-    if occ[cell]:
-        raise ValueError(f"start {cell} is an occupied cell")
-    limit = n * n if max_steps is None else int(max_steps)
-    path, seen = [cell], {cell}
-    for _ in range(limit):
-        if cell == target:
-            return path, "reached"
-        action = int(a[cell])
-        if not 0 <= action < N_ACTIONS:
-            raise ValueError(f"action {action} at {cell} is not in 0..{N_ACTIONS - 1}")
-        di, dj = ACTION_DELTAS[action]
-        nxt = ((cell[0] + di) % n, (cell[1] + dj) % n)
-        if occ[nxt]:
-            return path, "blocked"
-        if nxt in seen:
-            return path, "loop"
-        path.append(nxt)
-        seen.add(nxt)
-        cell = nxt
-    return path, ("reached" if cell == target else "max_steps")
-
-
 def mapper_metrics(logits: Any, occupancy: Any) -> dict[str, Tensor]:
     """C-space accuracy and occupied-cell IoU of a mapper's prediction (threshold p = 0.5).
 
@@ -262,7 +188,7 @@ def mapper_metrics(logits: Any, occupancy: Any) -> dict[str, Tensor]:
         |pred ∪ true| over occupied cells; 1.0 when both are empty).
     """
     z = _squeeze_channel(_as_tensor(logits, torch.float32), "logits")
-    occ = _squeeze_channel(_as_tensor(occupancy, device=z.device), "occupancy") > _PROB_THRESHOLD
+    occ = _squeeze_channel(_as_tensor(occupancy, device=z.device), "occupancy") > OCCUPIED_THRESHOLD
     pred = z > 0  # sigmoid(z) > 0.5
     acc = (pred == occ).float().mean((1, 2))
     inter = (pred & occ).sum((1, 2)).float()

@@ -6,7 +6,7 @@
         --out replay.gif --size 240
     python -m arm_idp.replay --data data/arm2dof.h5 --bins 18 --expert --count 200 --dynamic
 
-The plan is a greedy rollout (metrics.rollout) of the trained run's policy (through its mapper when it
+The plan is a greedy rollout (policy.rollout) of the trained run's policy (through its mapper when it
 has one) or of the BFS expert (first optimal action). The report (written beside the video, same name
 with .json) says whether the arm reached the goal cell's configuration, how many samples (kinematic)
 or physics steps (dynamic) had an arm-obstacle contact, the minimum clearance, the path length
@@ -29,8 +29,8 @@ from pathlib import Path
 from typing import Any
 
 from arm_idp import config as cfg_lib
+from arm_idp.expert import MIN_BINS
 
-_SPLITS = ("train", "val", "test")
 _VIDEO_SUFFIXES = (".mp4", ".gif")
 _OSMESA = "osmesa"
 _GL_BACKENDS = ("egl", _OSMESA)
@@ -41,12 +41,13 @@ _GL_INSTALL = ("no headless OpenGL for MuJoCo (tried MUJOCO_GL={tried}): install
 
 
 def _parse_args(argv: list[str] | None) -> tuple[argparse.ArgumentParser, argparse.Namespace]:
+    from arm_idp.dataset import SPLITS
     from arm_idp.motion import MotionConfig  # imports mujoco: call after select_gl_backend
 
     parser = cfg_lib.OneLineParser(prog="python -m arm_idp.replay", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--data", required=True, help="HDF5 dataset (SPEC §6)")
-    parser.add_argument("--split", default="test", choices=_SPLITS, help="split (default: test)")
+    parser.add_argument("--split", default="test", choices=SPLITS, help="split (default: test)")
     parser.add_argument("--index", type=int, default=0, help="scene index in the split (default: 0)")
     parser.add_argument("--bins", type=int, default=18, help="C-space resolution (default: 18)")
     who = parser.add_mutually_exclusive_group(required=True)
@@ -69,8 +70,8 @@ def _parse_args(argv: list[str] | None) -> tuple[argparse.ArgumentParser, argpar
     parser.add_argument("--no-progress", action="store_true", help="no progress bar with --count")
     cfg_lib.add_dataclass_args(parser, MotionConfig)
     args = parser.parse_args(argv)
-    if args.bins < 4:
-        parser.error(f"--bins must be an integer >= 4, got {args.bins}")
+    if args.bins < MIN_BINS:
+        parser.error(f"--bins must be an integer >= {MIN_BINS}, got {args.bins}")
     if args.count is not None and args.count < 1:
         parser.error(f"--count must be >= 1, got {args.count}")
     if args.index < 0:

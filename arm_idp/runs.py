@@ -236,6 +236,8 @@ def planner_input(
 ) -> tuple[Tensor, Tensor | None]:
     """The occupancy the planner sees: the true C-space, or sigmoid(mapper(image)) (SPEC §8).
 
+    The one definition: the trainer's joint stage, evaluation and prediction all call it.
+
     Returns:
         (occupancy (B, 1, n, n) float, mapper logits (B, 1, n, n) or None).
     """

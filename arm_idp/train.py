@@ -46,14 +46,16 @@ from arm_idp.config import (
     resolve_device,
 )
 from arm_idp.mapper import build_mapper
-from arm_idp.training import (
+from arm_idp.trainer import (
     STAGES,
     Dist,
     TrainConfig,
     TrainingError,
     barrier,
+    check_planner,
     epoch_summary,
     init_distributed,
+    mapper_kwargs,
     parse_opts,
     planner_kwargs,
     rng_state,
@@ -61,6 +63,7 @@ from arm_idp.training import (
     seed_all,
     set_rng_state,
     train_epoch,
+    unconverged_warning,
 )
 
 _RESUME_OVERRIDES = ("epochs", "joint_epochs", "workers", "device", "eval_batch_size", "val_every")
@@ -89,8 +92,8 @@ def _resolve(
     parser: argparse.ArgumentParser, args: argparse.Namespace
 ) -> tuple[TrainConfig, Path, str]:
     """Validates every input before anything is written; bad input -> parser.error (one line)."""
-    from arm_idp.dataset import ArmDataset, DatasetError
-    from arm_idp.planners import PLANNERS
+    from arm_idp.dataset import SPLITS, ArmDataset, DatasetError
+    from arm_idp.planners import PLANNERS, build_planner
 
     try:
         cfg = dataclass_from_args(TrainConfig, args)
@@ -118,8 +121,8 @@ def _resolve(
     except ValueError as e:
         parser.error(str(e))
     try:
-        for split in ("train", "val", "test"):
-            ArmDataset(cfg.data, split, cfg.bins, with_image=True if cfg.mapper else None)
+        for split in SPLITS:
+            ds = ArmDataset(cfg.data, split, cfg.bins, with_image=True if cfg.mapper else None)
     except DatasetError as e:
         msg = str(e)
         if cfg.mapper and "workspace" in msg:
@@ -127,9 +130,8 @@ def _resolve(
         parser.error(msg)
     try:
         parse_opts(cfg.planner_opt, "--planner-opt")
-        mapper_kw = parse_opts(cfg.mapper_opt, "--mapper-opt")
-        if cfg.mapper:
-            build_mapper(cfg.bins, cfg.mapper, **mapper_kw)
+        if cfg.mapper:  # built for the file's image size, which a mapper cannot change
+            build_mapper(cfg.bins, cfg.mapper, **mapper_kwargs(cfg, ds.attrs["image_size"]))
     except (TypeError, ValueError) as e:
         parser.error(f"bad --mapper-opt / --planner-opt: {e}")
     if cfg.init_planner is not None:
@@ -143,13 +145,14 @@ def _resolve(
                 f"not {cfg.bins}"
             )
         cfg = dataclasses.replace(cfg, planner=ck["planner_name"])
-    else:
-        try:
-            from arm_idp.planners import build_planner
-
-            build_planner(cfg.planner, cfg.bins, **planner_kwargs(cfg))
-        except (TypeError, ValueError) as e:
-            parser.error(f"bad planner config: {e}")
+    try:  # every planner value is checked at build time, before any file is written
+        if cfg.init_planner is not None:
+            planner = runs.build_planner_from(ck, **planner_kwargs(cfg))
+        else:
+            planner = build_planner(cfg.planner, cfg.bins, **planner_kwargs(cfg))
+        check_planner(cfg, planner)
+    except (TypeError, ValueError) as e:
+        parser.error(f"bad planner config: {e}")
     stamp = datetime.datetime.now().strftime(_STAMP)
     out = (
         Path(cfg.out)
@@ -250,7 +253,7 @@ def train(cfg: TrainConfig, out: Path, mode: str, d: Dist, argv: list[str]) -> N
     else:
         planner = build_planner(cfg.planner, cfg.bins, **planner_kwargs(cfg))
     mapper = (
-        build_mapper(cfg.bins, cfg.mapper, **parse_opts(cfg.mapper_opt, "--mapper-opt"))
+        build_mapper(cfg.bins, cfg.mapper, **mapper_kwargs(cfg, train_ds.attrs["image_size"]))
         if cfg.mapper
         else None
     )
@@ -265,7 +268,9 @@ def train(cfg: TrainConfig, out: Path, mode: str, d: Dist, argv: list[str]) -> N
     # -- resume ---------------------------------------------------------------------------------
     start_epoch, step, best_val, best_epoch = 0, 0, -math.inf, 0
     if mode == "resume":
-        ck = runs.read_checkpoint(out / "last.pt", device)
+        # read on the CPU: load_state_dict copies onto each module's (and the optimizer's
+        # parameters') device, and the RNG states must stay CPU ByteTensors
+        ck = runs.read_checkpoint(out / "last.pt")
         planner.load_state_dict(ck["planner"])
         if mapper is not None:
             mapper.load_state_dict(ck["mapper"])
@@ -310,6 +315,9 @@ def train(cfg: TrainConfig, out: Path, mode: str, d: Dist, argv: list[str]) -> N
             cfg, stage, epoch, step, ddp_planner, ddp_mapper, loader, optimizer, d, total
         )
         train_seconds = time.perf_counter() - t0
+        warning = unconverged_warning(stats, cfg, epoch)
+        if warning and d.main:
+            print(warning, file=sys.stderr, flush=True)
         row: dict[str, Any] = {
             "epoch": epoch + 1,
             "stage": stage,

@@ -249,8 +249,25 @@ def test_bench_gen_table_and_json(tmp_path, capsys):
     result = json.loads(out.read_text())
     stages = {(r["stage"], r["bins"], r["label"]) for r in result["stages"]}
     for key in [("sweep", "18", "swept"), ("sweep", "36", "center"), ("BFS+start/goal", "36", "swept"),
-                ("sample+MJCF", "-", "-"), ("write (HDF5)", "18+36", "-")]:
+                ("sample+MJCF", "-", "-"), ("write (HDF5)", "18+36", "-"),
+                ("duplicate keys", "18+36", "swept")]:
         assert key in stages
     assert all(r["ms_per_scene"] > 0 for r in result["stages"])
     assert result["end_to_end"][0]["workers"] == 1 and result["end_to_end"][0]["scenes_per_s"] > 0
     assert "projected full default dataset" in capsys.readouterr().out
+
+
+def test_bench_labels_on_a_stored_file(tiny, tmp_path, capsys):
+    """The label check reads the file's own scenes: no MuJoCo contact in a swept-free cell, some
+    in centre-free cells (the probe can fail), and the stored images are the raster's."""
+    from arm_idp.bench import labels as bench_labels
+
+    out = tmp_path / "labels.json"
+    assert bench_labels.main(["--data", str(tiny), "--split", "train", "--scenes", "6",
+                              "--images", "6", "--per-side", "3", "--no-progress",
+                              "--json", str(out)]) == 0
+    r = json.loads(out.read_text())
+    assert r["scenes"] == 6 and r["free_samples"] > 0 and r["free_contacts"] == 0
+    assert r["center_free_contacts"] > 0
+    assert r["image_iou_pooled"] > 0.97 and 0 < r["occupied_touched"] <= r["occupied_cells"]
+    assert "MuJoCo contacts in free cells" in capsys.readouterr().out

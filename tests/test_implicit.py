@@ -2,12 +2,14 @@
 import pytest
 import torch
 
-from arm_idp.implicit import implicit_solve, jacobian_penalty
+from arm_idp import implicit
+from arm_idp.implicit import implicit_solve, jacobian_penalty, solver_call, solver_options
 from arm_idp.solvers import SOLVERS
 
 _DIM = 8
-_TIGHT = {"max_iter": 400, "max_iter_bwd": 400, "tol": 1e-13, "tol_bwd": 1e-13, "check_every": 1,
-          "lam": 1e-10}
+_OPTIONS = {"check_every": 1, "lam": 1e-10}
+_TIGHT = {"max_iter": 400, "max_iter_bwd": 400, "tol": 1e-13, "tol_bwd": 1e-13,
+          "options": _OPTIONS, "options_bwd": _OPTIONS}
 
 
 def _problem(seed: int = 0):
@@ -116,3 +118,38 @@ def test_unknown_backward_mode():
     a, x, c = _problem()
     with pytest.raises(ValueError, match=r"choose from \['ift', 'one-step'\]"):
         _implicit_loss(a, x, c, backward="phantom")
+
+
+@pytest.mark.parametrize("name", sorted(SOLVERS))
+def test_solver_call_rejects_unknown_options(name):
+    """A typo is an error that lists the valid names; another solver's option is not."""
+    z0 = torch.zeros(2, 3)
+    with pytest.raises(ValueError, match=r"unknown solver option\(s\) \['dampnig'\]; choose from "
+                                         r"\['check_every', 'damping', 'lam', 'm'\]"):
+        solver_call(name, lambda z: 0.5 * z + 1, z0, max_iter=5, tol=1e-6, dampnig=0.5)
+    z, _ = solver_call(name, lambda z: 0.5 * z + 1, z0, max_iter=100, tol=1e-10, m=3, lam=1e-8,
+                       damping=0.5, check_every=1)
+    torch.testing.assert_close(z, torch.full_like(z0, 2.0))
+    assert solver_options() == ["check_every", "damping", "lam", "m"]
+    a, x, c = _problem()
+    for key in ("options", "options_bwd"):
+        with pytest.raises(ValueError, match="dampnig"):
+            _implicit_loss(a, x, c, **{key: {"dampnig": 0.5}})
+
+
+def test_forward_and_backward_get_their_own_options(monkeypatch):
+    """Each solve receives its own option set (torchdeq's f_/b_ split), not a shared one."""
+    seen = []
+    real = implicit.solver_call
+
+    def spy(name, f, z0, **kw):
+        seen.append({k: v for k, v in kw.items() if k not in ("max_iter", "tol")})
+        return real(name, f, z0, **kw)
+
+    monkeypatch.setattr(implicit, "solver_call", spy)
+    a, x, c = _problem(6)
+    loss, res = _implicit_loss(a, x, c, options={"damping": 0.7, "check_every": 1},
+                               options_bwd={"damping": 0.9, "check_every": 2, "m": 3})
+    loss.backward()
+    assert seen == [{"damping": 0.7, "check_every": 1}, {"damping": 0.9, "check_every": 2, "m": 3}]
+    assert res.bwd.converged.all() and res.fwd.converged.all()

@@ -1,5 +1,12 @@
-"""Layers only import downward (STYLE §2): torch-free stages and mujoco-free planners."""
+"""Layers only import downward (STYLE §2): torch-free stages and mujoco-free planners.
+
+Importing a module is not enough to see its layer: an import inside a function body runs only
+when that function is called (motion/path.py once reached torch that way). So the subprocess also
+executes every import statement found anywhere in the module's source (and, for a package, in its
+submodules' sources), function bodies included, before it looks for the banned module.
+"""
 import importlib.util
+import os
 import subprocess
 import sys
 
@@ -7,11 +14,45 @@ import pytest
 
 _BANNED = [
     ("arm_idp.scene", "torch"), ("arm_idp.cspace", "torch"), ("arm_idp.expert", "torch"),
-    ("arm_idp.render", "torch"),
+    ("arm_idp.render", "torch"), ("arm_idp.policy", "torch"),
     ("arm_idp.solvers", "mujoco"), ("arm_idp.solvers", "h5py"), ("arm_idp.implicit", "mujoco"),
     ("arm_idp.planners", "mujoco"), ("arm_idp.planners", "fcl"), ("arm_idp.planners", "h5py"),
     ("arm_idp.metrics", "mujoco"), ("arm_idp.mapper", "mujoco"), ("arm_idp.motion", "torch"),
 ]
+
+# Submodules whose function-level imports go up a layer on purpose, and why.
+_LAZY_UP = {
+    # executed success over a dataset split reads the torch-backed ArmDataset and, for a trained
+    # policy, arm_idp.runs; replaying one plan (path, execution, video) stays torch-free
+    "arm_idp.motion.evaluation": "evaluate_executed",
+}
+
+# Runs in the subprocess: import the module, then every module any of its sources imports.
+_PROBE = '''
+import ast, importlib, pkgutil, sys
+module, banned, skip = sys.argv[1], sys.argv[2], set(sys.argv[3:])
+mod = importlib.import_module(module)
+names = [module]
+if hasattr(mod, "__path__"):
+    names += [m.name for m in pkgutil.walk_packages(mod.__path__, module + ".")]
+for name in names:
+    if name in skip:
+        continue
+    spec = importlib.util.find_spec(name)
+    tree = ast.parse(open(spec.origin, encoding="utf-8").read())
+    for node in ast.walk(tree):
+        targets = []
+        if isinstance(node, ast.Import):
+            targets = [alias.name for alias in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            targets = [node.module] + [f"{node.module}.{alias.name}" for alias in node.names]
+        for target in targets:
+            try:
+                importlib.import_module(target)
+            except ImportError:  # `from x import name` of a non-module name
+                pass
+sys.exit(banned in sys.modules)
+'''
 
 
 @pytest.mark.parametrize("module, banned", _BANNED)
@@ -20,3 +61,17 @@ def test_module_does_not_import(module, banned):
         pytest.fail(f"{module} does not exist")
     code = f"import sys, {module}; sys.exit({banned!r} in sys.modules)"
     assert subprocess.run([sys.executable, "-c", code]).returncode == 0, f"{module} imports {banned}"
+    probe = subprocess.run([sys.executable, "-c", _PROBE, module, banned, *_LAZY_UP])
+    assert probe.returncode == 0, f"a function-level import in {module} reaches {banned}"
+
+
+def test_probe_sees_a_lazy_import(tmp_path):
+    """A module that imports its banned module only inside a function passes the plain import
+    check and fails the probe (the hole the probe closes)."""
+    (tmp_path / "banned_mod.py").write_text("")
+    (tmp_path / "lazy_mod.py").write_text("def f():\n    import banned_mod\n")
+    env = {**os.environ, "PYTHONPATH": str(tmp_path)}
+    plain = "import sys, lazy_mod; sys.exit('banned_mod' in sys.modules)"
+    assert subprocess.run([sys.executable, "-c", plain], env=env).returncode == 0
+    probe = subprocess.run([sys.executable, "-c", _PROBE, "lazy_mod", "banned_mod"], env=env)
+    assert probe.returncode == 1

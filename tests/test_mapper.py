@@ -53,3 +53,20 @@ def test_bce_falls_on_tiny_batch():
         losses.append(loss.item())
     # well below the best constant prediction's BCE (entropy of p = 0.3, about 0.61)
     assert losses[-1] < 0.5 * losses[0] and losses[-1] < 0.35
+
+
+def test_mapper_takes_the_image_size_it_was_built_for():
+    m = build_mapper(8, **_TINY, image_size=64)
+    assert m(torch.rand(2, 1, 64, 64)).shape == (2, 1, 8, 8) and m.config["image_size"] == 64
+    message = r"mapper expects \(B, 1, 64, 64\) images, got \(2, 1, 96, 96\)"
+    with pytest.raises(ValueError, match=message):
+        m(torch.rand(2, 1, 96, 96))
+    with pytest.raises(ValueError, match="shrinks a 12-pixel image"):
+        build_mapper(8, **{**_TINY, "levels": 4}, image_size=12)
+
+
+def test_default_image_size_is_the_renderers():
+    """The mapper cannot import render (mujoco, a layer up), so this test keeps the two equal."""
+    from arm_idp import render
+
+    assert build_mapper(8).config["image_size"] == render.DEFAULT_SIZE

@@ -6,16 +6,15 @@ import numpy as np
 import pytest
 import torch
 
-from arm_idp import metrics
+from arm_idp import expert, metrics
 from arm_idp.metrics import (
-    ACTION_DELTAS,
     action_set_loss,
     mapper_metrics,
     policy_metrics,
-    rollout,
     success_optimal,
     torus_bfs,
 )
+from arm_idp.policy import ACTION_DELTAS, rollout
 
 N, W, S, E = range(4)
 
@@ -78,10 +77,20 @@ def _expert_policy(occ, goal):
 
 
 def test_action_table_matches_expert():
-    from arm_idp import expert
-
     np.testing.assert_array_equal(np.asarray(ACTION_DELTAS), expert.ACTION_DELTAS)
     assert ACTION_DELTAS == ((-1, 0), (0, -1), (1, 0), (0, 1))  # SPEC §4: N, W, S, E
+
+
+def test_neighbours_and_bfs_are_the_experts(monkeypatch):
+    """metrics holds no BFS or neighbour table of its own: it batches expert's."""
+    np.testing.assert_array_equal(metrics.neighbour_table(5).numpy(), expert.neighbour_table(5))
+    calls = []
+    real = expert.distances
+    monkeypatch.setattr(expert, "distances", lambda occ, goal: calls.append(1) or real(occ, goal))
+    occ = np.zeros((3, 5, 5), np.uint8)
+    occ[1, 0, 0] = 1  # an occupied goal: all −1, expert not asked
+    d = torus_bfs(occ, np.zeros((3, 2), int))
+    assert len(calls) == 2 and (d[1] == -1).all() and d.dtype == torch.int64
 
 
 def test_torus_bfs_matches_reference_and_wraps():

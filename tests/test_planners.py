@@ -47,11 +47,47 @@ def test_unknown_config_key_lists_valid_keys():
         build_planner("vin", 8, l_h=3)
 
 
-@pytest.mark.parametrize("bad", [{"solver_fwd": "newton"}, {"kernel": 4}, {"k": 0},
-                                 {"backward": "phantom"}])
-def test_bad_config_values(bad):
-    with pytest.raises(ValueError):
-        build_planner("id-vin", 8, **bad)
+@pytest.mark.parametrize("bad, message", [
+    ({"solver_fwd": "newton"}, "solver_fwd"), ({"kernel": 4}, "kernel"), ({"k": 0}, "k must"),
+    ({"backward": "phantom"}, "backward"),
+    ({"damping": 2.0}, r"damping must be a number in \(0.0, 1.0\], got 2.0"),
+    ({"damping_bwd": 0.0}, "damping_bwd"), ({"anderson_m": 0}, "anderson_m must be an integer"),
+    ({"anderson_m_bwd": 2.5}, "anderson_m_bwd"), ({"anderson_lam": -1e-4}, "anderson_lam"),
+    ({"tol": -1.0}, "tol must"), ({"tol_bwd": float("nan")}, "tol_bwd"),
+    ({"check_every": -1}, "check_every must"), ({"check_every_bwd": "5"}, "check_every_bwd"),
+    ({"jac_samples": -1}, "jac_samples"),
+])
+@pytest.mark.parametrize("family", _FAMILIES)
+def test_bad_config_values(family, bad, message):
+    """Every bad value fails at build time, before any forward."""
+    with pytest.raises(ValueError, match=message):
+        build_planner("id-" + family, 8, **_tiny(family, **bad))
+
+
+def test_forward_and_backward_solver_options_are_separate():
+    cfg = build_planner("id-vin", 8, damping=0.5, anderson_m_bwd=3, check_every_bwd=1).config
+    assert (cfg["damping"], cfg["damping_bwd"]) == (0.5, 1.0)  # defaults: the former shared ones
+    assert (cfg["anderson_m"], cfg["anderson_m_bwd"]) == (5, 3)
+    assert (cfg["check_every"], cfg["check_every_bwd"]) == (5, 1)
+    assert cfg["anderson_lam"] == cfg["anderson_lam_bwd"] == 1e-4
+
+
+def test_minimum_grid_is_the_experts():
+    from arm_idp.expert import MIN_BINS
+
+    build_planner("vin", MIN_BINS, **_tiny("vin"))
+    message = rf"bins must be an integer >= {MIN_BINS}, got {MIN_BINS - 1}"
+    with pytest.raises(ValueError, match=message):
+        build_planner("vin", MIN_BINS - 1, **_tiny("vin"))
+
+
+def test_action_table_is_the_experts():
+    """The planners read the action table from the expert, they hold no copy."""
+    from arm_idp.expert import ACTION_DELTAS, ACTIONS
+    from arm_idp.planners import common
+
+    assert common.N_ACTIONS == len(ACTIONS) == len(ACTION_DELTAS)
+    assert not hasattr(common, "ACTION_DELTAS")  # one home: arm_idp.expert
 
 
 def test_required_config_keys_exist():
@@ -128,7 +164,8 @@ def test_implicit_gradient_matches_unrolled(family):
     adp = build_planner(family, n, **_tiny(family, k=150, **extra)).double()
     idp = build_planner("id-" + family, n, **_tiny(family, k=400, k_bwd=400, tol=1e-12,
                                                    tol_bwd=1e-12, anderson_lam=1e-10,
-                                                   check_every=1, **extra)).double()
+                                                   anderson_lam_bwd=1e-10, check_every=1,
+                                                   check_every_bwd=1, **extra)).double()
     idp.load_state_dict(adp.state_dict())
     occupancy, goal = _maps(2, n, seed=1, dtype=torch.float64)
     target = torch.randn(2, 4, n, n, dtype=torch.float64, generator=torch.Generator().manual_seed(2))

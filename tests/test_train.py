@@ -6,6 +6,7 @@ Runs: a C-space run (3 epochs), its resumed twin, a three-stage workspace run, a
 
 import json
 import os
+import random
 import re
 import shutil
 import socket
@@ -16,7 +17,7 @@ import pytest
 import torch
 import torch.multiprocessing as mp
 
-from arm_idp import evaluate, gen, runs, train, training
+from arm_idp import evaluate, gen, runs, train, trainer
 from arm_idp.dataset import ArmDataset
 from arm_idp.metrics import success_optimal
 
@@ -182,11 +183,175 @@ def test_workspace_task_three_stages(data, tmp_path):
     assert max(r["val/success"] for r in rows) > _random_policy_success(data) + 0.1
     run = runs.load_run(out, "cpu")
     assert run.mapper is not None
-    sample = ArmDataset(data, "test", BINS)[0]
+    sample = ArmDataset(data, "test", BINS, with_image=True)[0]
     pred = runs.predict(run, sample)
-    # the planner saw the mapper's probabilities, not the true C-space
-    assert not torch.equal(pred["occupancy_in"][0], sample["occupancy"])
-    assert 0 <= float(pred["occupancy_in"].min()) and float(pred["occupancy_in"].max()) <= 1
+    # at test time the planner plans from sigmoid(mapper(image)) (the training loop: below)
+    with torch.no_grad():
+        logits = run.mapper(sample["workspace"][None])
+    torch.testing.assert_close(pred["occupancy_in"], torch.sigmoid(logits))
+
+
+def _tiny_modules(planner="id-vin", **planner_cfg):
+    from arm_idp.mapper import build_mapper
+    from arm_idp.planners import build_planner
+
+    torch.manual_seed(0)
+    cfg = dict(k=8, hidden=4, **({"l_h": 4} if "gppn" in planner else {"l_q": 4}))
+    mapper_cfg = trainer.parse_opts(tuple(_MAPPER[3:]), "--mapper-opt")
+    return build_planner(planner, BINS, **{**cfg, **planner_cfg}), build_mapper(BINS, **mapper_cfg)
+
+
+def _loader(data, n=8, batch=4, image=False):
+    ds = torch.utils.data.Subset(ArmDataset(data, "train", BINS, with_image=image), range(n))
+    return torch.utils.data.DataLoader(ds, batch_size=batch)
+
+
+def _epoch(cfg, stage, planner, mapper, loader, lr=1e-2):
+    params = list(planner.parameters()) + (list(mapper.parameters()) if mapper else [])
+    opt = torch.optim.SGD(params, lr=lr)
+    return trainer.train_epoch(cfg, stage, 0, 0, planner, mapper, loader, opt, trainer.Dist(), 1)
+
+
+def test_joint_step_feeds_the_planner_sigmoid_of_the_mappers_logits(data):
+    """Hooks on the real modules during joint training steps: the planner's input is exactly
+    sigmoid(mapper logits) of the same batch (not the true C-space, not the raw logits)."""
+    planner, mapper = _tiny_modules()
+    seen = {"mapper": [], "planner": [], "occupancy": []}
+    mapper.register_forward_hook(lambda m, args, out: seen["mapper"].append(out.detach()))
+    planner.register_forward_pre_hook(lambda m, args: seen["planner"].append(args[0].detach()))
+    cfg = trainer.TrainConfig(data=str(data), bins=BINS, mapper="unet")
+    loader = _loader(data, image=True)
+    for batch in loader:
+        seen["occupancy"].append(batch["occupancy"])
+    stats, step = _epoch(cfg, "joint", planner, mapper, loader)
+    assert step == 2 and len(seen["planner"]) == len(seen["mapper"]) == 2
+    for logits, occ_in, occ in zip(seen["mapper"], seen["planner"], seen["occupancy"]):
+        torch.testing.assert_close(occ_in, torch.sigmoid(logits), rtol=0, atol=0)
+        assert not torch.equal(occ_in, occ)
+    assert stats["mapper_bce"] > 0 and stats["planner_loss"] > 0
+
+
+def _oscillating(planner):
+    """Makes an ID-ConvGPPN's step expansive: gates open (z, u ≈ 1) and candidate
+    c = tanh(0.1 − 5 h), so h' ≈ tanh(0.1 − 5 h) whose fixed point is unstable (slope ≈ −5):
+    the iteration settles into a ±0.99 two-cycle, as a step that lost its contraction does."""
+    fam, l_h = planner.family, planner.family.cfg.l_h
+    with torch.no_grad():
+        fam.gates_x.weight.zero_()
+        fam.gates_x.bias[: 2 * l_h] = 10.0  # update and reset gates open
+        fam.gates_x.bias[2 * l_h :] = 0.1   # candidate input
+        fam.gates_h.weight.zero_()
+        fam.cand_h.weight.zero_()
+        centre = fam.cfg.kernel // 2
+        fam.cand_h.weight[range(l_h), range(l_h), centre, centre] = -5.0
+    return planner
+
+
+def test_diverging_solve_stops_at_the_default_threshold(data):
+    cfg = trainer.TrainConfig(data=str(data), bins=BINS)  # default --diverge-residual / -share
+    planner, _ = _tiny_modules("id-convgppn", k=30)
+    stats, _ = _epoch(cfg, "planner", planner, None, _loader(data))  # healthy: no stop
+    assert stats["fwd_residual"] < cfg.diverge_residual
+    with pytest.raises(trainer.TrainingError,
+                       match=r"forward solve diverged at epoch 1 step 1: 100% of the batch"):
+        _epoch(cfg, "planner", _oscillating(planner), None, _loader(data))
+    # the same oscillation unrolled is no divergence: an ADP planner needs no fixed point
+    adp, _ = _tiny_modules("convgppn", k=30)
+    adp.load_state_dict(planner.state_dict())
+    _epoch(cfg, "planner", adp, None, _loader(data))
+
+
+def test_diverging_solve_stops_the_run(data, tmp_path, capsys, monkeypatch):
+    from arm_idp import planners
+
+    real = planners.build_planner
+    monkeypatch.setattr(planners, "build_planner", lambda *a, **k: _oscillating(real(*a, **k)))
+    out = tmp_path / "div"
+    argv = ["--data", str(data), "--bins", str(BINS), "--planner", "id-convgppn", "--k", "20",
+            "--hidden", "4", "--l-h", "4", *_FAST, "--out", str(out), "--epochs", "1"]
+    assert train.main(argv) == 1
+    assert re.search(r"forward solve diverged at epoch 1 step 1", capsys.readouterr().err)
+    assert not (out / "last.pt").exists() and not (out / "best.pt").exists()
+
+
+def test_unconverged_share_is_counted_and_warned(data, tmp_path, capsys):
+    extra = ["--epochs", "2", "--val-limit", "4", "--figure-scenes", "0"]
+    out = tmp_path / "tight"
+    assert _train(data, out, "--tol", "1e-12", *extra) == 0  # K = 8 cannot reach 1e-12
+    rows = runs.read_metrics(out)
+    assert [r["train/fwd_unconverged"] for r in rows] == [1.0, 1.0]
+    assert all(r["train/unconverged"] == 1.0 for r in rows)
+    assert all(0.0 <= r["train/bwd_unconverged"] <= 1.0 for r in rows)
+    captured = capsys.readouterr()
+    assert len(re.findall(r"warning: epoch \d: 100.0% of samples missed", captured.err)) == 2
+    assert re.search(r"epoch 2/2 \[planner\] .* unconv 100.0%", captured.out)
+    out = tmp_path / "loose"
+    assert _train(data, out, "--tol", "1.5", "--planner-opt", "tol_bwd=1.5", *extra) == 0
+    rows = runs.read_metrics(out)
+    assert all(r["train/unconverged"] == 0.0 for r in rows)
+    assert "warning" not in capsys.readouterr().err
+
+
+def test_jac_weight_adds_the_penalty_to_loss_and_gradient(data):
+    """--jac-weight adds weight * Hutchinson ||J||_F² / dim at z* to the loss, and so changes the
+    step (paper appendix: Jacobian regularisation)."""
+    results = []
+    for weight in (0.0, 10.0):
+        planner, _ = _tiny_modules("id-vin", jac_samples=1)
+        cfg = trainer.TrainConfig(data=str(data), bins=BINS, jac_weight=weight)
+        torch.manual_seed(1)
+        stats, _ = _epoch(cfg, "planner", planner, None, _loader(data, n=4), lr=1.0)
+        results.append((stats, [p.detach().clone() for p in planner.parameters()]))
+    (plain, w_plain), (reg, w_reg) = results
+    assert "jac_penalty" not in plain and reg["jac_penalty"] > 0
+    assert reg["loss"] == pytest.approx(reg["planner_loss"] + 10.0 * reg["jac_penalty"])
+    assert plain["loss"] == pytest.approx(plain["planner_loss"])
+    assert any(not torch.equal(a, b) for a, b in zip(w_plain, w_reg))
+    # the CLI asks the planner for a probe when --jac-weight is on
+    kw = trainer.planner_kwargs(trainer.TrainConfig(jac_weight=0.1))
+    assert kw["jac_samples"] == 1
+
+
+def test_resume_hands_cuda_rng_states_back_on_the_cpu(monkeypatch):
+    """A checkpoint read with map_location="cuda" holds GPU tensors;
+    torch.cuda.set_rng_state_all needs CPU ByteTensors (checked without a GPU)."""
+
+    class GpuState:  # what torch.load(map_location="cuda") makes of a saved state
+        def __init__(self, state):
+            self.state = state
+
+        def cpu(self):
+            return self.state
+
+    handed = []
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "set_rng_state_all", lambda states: handed.extend(states))
+    saved = torch.get_rng_state()
+    state = {"torch": saved, "numpy": np.random.get_state(), "python": random.getstate(),
+             "cuda": [GpuState(torch.zeros(16, dtype=torch.uint8))] * 2}
+    trainer.set_rng_state(state)
+    assert len(handed) == 2
+    assert all(isinstance(t, torch.Tensor) and t.device.type == "cpu" and t.dtype == torch.uint8
+               for t in handed)
+
+
+def test_mapper_is_built_for_the_files_image_size(tmp_path, capsys):
+    path = tmp_path / "img64.h5"
+    gen.generate(gen.GenConfig(bins=(BINS,), seed=0, image_size=64),
+                 {"train": 8, "val": 4, "test": 4}, path, workers=1, progress=False)
+    out = tmp_path / "ws64"
+    argv = ["--data", str(path), "--bins", str(BINS), *_PLANNER, *_FAST, *_MAPPER,
+            "--mapper-epochs", "1", "--planner-epochs", "0", "--epochs", "1"]
+    assert train.main([*argv, "--out", str(out)]) == 0
+    doc = json.loads((out / "config.json").read_text())
+    assert doc["mapper"]["config"]["image_size"] == 64 and doc["data_attrs"]["image_size"] == 64
+    bad = tmp_path / "bad"
+    with pytest.raises(SystemExit) as exc:
+        train.main([*argv, "--mapper-opt", "image_size=96", "--out", str(bad)])
+    assert exc.value.code == 2
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert re.search(r"image_size=96 differs from the dataset's image size 64", last), last
+    assert not bad.exists()
 
 
 def test_init_planner_starts_from_a_cspace_run(cspace_run, data, tmp_path):
@@ -227,14 +392,14 @@ def test_init_planner_starts_from_a_cspace_run(cspace_run, data, tmp_path):
 
 def test_nonfinite_loss_stops_with_epoch_and_step(data, tmp_path, monkeypatch, capsys):
     calls = {"n": 0}
-    real = training.action_set_loss
+    real = trainer.action_set_loss
 
     def poisoned(*args):
         calls["n"] += 1
         loss = real(*args)
         return loss * float("nan") if calls["n"] == 10 else loss  # 8 steps per epoch: epoch 2
 
-    monkeypatch.setattr(training, "action_set_loss", poisoned)
+    monkeypatch.setattr(trainer, "action_set_loss", poisoned)
     out = tmp_path / "nan"
     assert _train(data, out, "--epochs", "3", "--val-every", "2") == 1
     err = capsys.readouterr().err
@@ -244,13 +409,6 @@ def test_nonfinite_loss_stops_with_epoch_and_step(data, tmp_path, monkeypatch, c
     ck = torch.load(out / "last.pt", weights_only=False)
     assert ck["epoch"] == 1 and runs.all_finite(runs.build_planner_from(ck))
     assert not (out / "best.pt").exists()  # best.pt only ever follows a validation
-
-
-def test_diverging_solve_stops(data, tmp_path, capsys):
-    out = tmp_path / "div"
-    assert _train(data, out, "--epochs", "1", "--diverge-residual", "1e-12") == 1
-    assert re.search(r"forward solve diverged at epoch 1 step 1", capsys.readouterr().err)
-    assert not (out / "last.pt").exists() and not (out / "best.pt").exists()
 
 
 def test_save_refuses_nan_weights(tmp_path):
@@ -328,6 +486,9 @@ def no_image_data(data, tmp_path_factory):
         ("resume", r"--resume: .* holds no last.pt"),
         ("width", r"unknown config key\(s\) \['l_h'\]"),
         ("init", r"--init-planner: checkpoint .*best.pt does not exist"),
+        ("damping", r"bad planner config: damping must be a number in \(0.0, 1.0\], got 2.0"),
+        ("damping_init", r"bad planner config: damping_bwd must be a number in \(0.0, 1.0\]"),
+        ("jac", r"--jac-weight needs an implicit \(id-\) planner"),
         pytest.param(
             "device",
             r"CUDA is not available",
@@ -337,7 +498,8 @@ def no_image_data(data, tmp_path_factory):
         ),
     ],
 )
-def test_bad_input_one_line_error(case, pattern, data, no_image_data, tmp_path, capsys):
+def test_bad_input_one_line_error(case, pattern, data, no_image_data, tmp_path, capsys, request):
+    cspace_run = request.getfixturevalue("cspace_run") if case == "damping_init" else None
     out = tmp_path / "run"
     argv = ["--data", str(data), "--bins", str(BINS), "--out", str(out), "--epochs", "1"]
     if case == "missing":
@@ -362,6 +524,13 @@ def test_bad_input_one_line_error(case, pattern, data, no_image_data, tmp_path, 
         argv += [*_MAPPER, "--init-planner", str(tmp_path / "norun"), "--mapper-epochs", "1"]
     elif case == "device":
         argv += ["--device", "cuda"]
+    elif case == "damping":  # a bad solver option, caught at build time
+        argv += [*_PLANNER, "--planner-opt", "damping=2.0"]
+    elif case == "damping_init":  # the same check on the --init-planner path
+        argv += [*_MAPPER, "--init-planner", str(cspace_run), "--mapper-epochs", "1",
+                 "--planner-opt", "damping_bwd=0"]
+    elif case == "jac":
+        argv += ["--planner", "vin", "--jac-weight", "0.1"]
     with pytest.raises(SystemExit) as exc:
         train.main(argv)
     assert exc.value.code == 2
@@ -370,6 +539,7 @@ def test_bad_input_one_line_error(case, pattern, data, no_image_data, tmp_path, 
     assert re.search(pattern, last), last
     assert last.startswith("python -m arm_idp.train: error:") and "Traceback" not in err
     assert not (out / "last.pt").exists()
+    assert case == "exists" or not out.exists()  # one-line errors come before any run directory
 
 
 def test_evaluate_bad_input(tmp_path, capsys):

@@ -3,6 +3,7 @@
     python -m arm_idp.bench gen                  # seconds per scene per stage, scenes/s
     python -m arm_idp.bench planners --json b.json
     python -m arm_idp.bench replay               # rendering frames/s
+    python -m arm_idp.bench labels               # stored labels and images against MuJoCo
 """
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ import importlib
 import sys
 
 # Each subcommand lives in its own module (arm_idp/bench/<name>.py) exposing main(argv) -> int.
-_COMMANDS = ("gen", "planners", "replay")
+_COMMANDS = ("gen", "planners", "replay", "labels")
 
 
 def main(argv: list[str] | None = None) -> int:

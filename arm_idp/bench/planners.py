@@ -37,6 +37,7 @@ import torch
 import torch.nn.functional as F
 
 from arm_idp.config import add_dataclass_args, dataclass_from_args, git_commit, resolve_device, to_dict
+from arm_idp.expert import MIN_BINS
 from arm_idp.planners import build_planner
 
 _FAMILIES = ("vin", "symvin", "convgppn")
@@ -86,8 +87,9 @@ def _parse_args(argv: list[str] | None) -> tuple[BenchConfig, str | None]:
         parser.error(f"threads and warmup must be >= 0, got {cfg.threads}, {cfg.warmup}")
     if cfg.batch_size < 1 or cfg.repeats < 1:
         parser.error(f"batch-size and repeats must be >= 1, got {cfg.batch_size}, {cfg.repeats}")
-    if any(n < 4 for n in cfg.bins) or any(k < 1 for k in cfg.ks):
-        parser.error(f"bins must be >= 4 and ks >= 1, got {list(cfg.bins)}, {list(cfg.ks)}")
+    if any(n < MIN_BINS for n in cfg.bins) or any(k < 1 for k in cfg.ks):
+        parser.error(
+            f"bins must be >= {MIN_BINS} and ks >= 1, got {list(cfg.bins)}, {list(cfg.ks)}")
     try:
         resolve_device(cfg.device)
     except ValueError as err:

@@ -6,6 +6,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from arm_idp import expert
+from arm_idp.policy import rollout
 
 _TWO_PI = 2.0 * np.pi
 
@@ -93,7 +94,7 @@ class Plan:
     """A rolled-out policy: the visited cells and what happened."""
 
     cells: np.ndarray               # (T, 2) int64 visited cells, start first
-    status: str                     # metrics.rollout's status string
+    status: str                     # arm_idp.policy.rollout's status string
     reached_goal: bool              # the last visited cell is the goal
     blocked_cell: tuple[int, int] | None   # occupied cell the final action tried to enter
     goal: tuple[int, int]
@@ -107,19 +108,17 @@ class Plan:
 
 def plan_path(actions: np.ndarray, occupancy: np.ndarray, start: np.ndarray,
               goal: np.ndarray) -> Plan:
-    """Greedy rollout of a policy (metrics.rollout) from start, with the blocked move, if any.
+    """Greedy rollout of a policy (`policy.rollout`) from start, with the blocked move, if any.
 
     Args:
         actions: (n, n) int action per cell, 0..3 = N, W, S, E (SPEC §4).
         occupancy: (n, n) uint8, 1 = occupied, axis 0 = θ1.
         start, goal: (2,) int cell indices.
     """
-    from arm_idp import metrics  # local: metrics pulls in torch, which kinematics alone never needs
-
     actions = np.asarray(actions, dtype=np.int64)
     occupancy = np.asarray(occupancy, dtype=np.uint8)
     start, goal = np.asarray(start, dtype=np.int64), np.asarray(goal, dtype=np.int64)
-    cells, status = metrics.rollout(actions, occupancy, start, goal)
+    cells, status = rollout(actions, occupancy, start, goal)
     cells = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
     last = cells[-1]
     reached = bool(np.array_equal(last, goal))

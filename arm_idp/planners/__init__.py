@@ -15,6 +15,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, fields
 from typing import Any
 
+from arm_idp.expert import MIN_BINS
 from arm_idp.planners.common import Family, IterConfig, Planner
 from arm_idp.planners.convgppn import ConvGPPNConfig, ConvGPPNFamily
 from arm_idp.planners.symvin import SymVINConfig, SymVINFamily
@@ -71,8 +72,8 @@ def build_planner(name: str, bins: int, base: Mapping[str, Any] | None = None,
         ValueError: unknown name, unknown config key (both list the valid ones) or bad value.
     """
     spec = _spec(name)
-    if not isinstance(bins, int) or bins < 2:
-        raise ValueError(f"bins must be an integer >= 2, got {bins!r}")
+    if not isinstance(bins, int) or isinstance(bins, bool) or bins < MIN_BINS:
+        raise ValueError(f"bins must be an integer >= {MIN_BINS}, got {bins!r}")
     merged = {**(base or {}), **config}
     valid = config_keys(name)
     unknown = sorted(set(merged) - set(valid))

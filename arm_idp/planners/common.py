@@ -1,8 +1,10 @@
-"""What the three planner families share: circular convolution, the iteration config, the ADP/IDP
-wrapper `Planner` that runs a family's weight-tied step either unrolled or as an implicit layer."""
+"""What the three planner families share: circular convolution, the map input, the iteration
+config, the value-iteration step of VIN and SymVIN, and the ADP/IDP wrapper `Planner` that runs a
+family's weight-tied step either unrolled or as an implicit layer."""
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -10,12 +12,18 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from arm_idp.expert import ACTIONS
 from arm_idp.implicit import BACKWARD_MODES, implicit_solve, jacobian_penalty
 from arm_idp.solvers import SOLVERS
 
-N_ACTIONS = 4  # SPEC §4: 0 = N (θ1 −1), 1 = W (θ2 −1), 2 = S (θ1 +1), 3 = E (θ2 +1)
-ACTION_DELTAS = ((-1, 0), (0, -1), (1, 0), (0, 1))  # (dθ1 index, dθ2 index), one per action
+N_ACTIONS = len(ACTIONS)  # SPEC §4: N, W, S, E; the action table's one home is arm_idp.expert
+MAP_CHANNELS = 2  # the planner input [occupancy, goal]
 _EPS = 1e-12  # guards a relative change of an all-zero state
+
+
+def cat_maps(occupancy: Tensor, goal: Tensor) -> Tensor:
+    """(B, MAP_CHANNELS = 2, n, n) = [occupancy, goal] in the occupancy's dtype."""
+    return torch.cat([occupancy, goal.to(occupancy.dtype)], dim=1)
 
 
 def circular_conv2d(x: Tensor, weight: Tensor, bias: Tensor | None = None) -> Tensor:
@@ -62,9 +70,28 @@ def l1_contract(weight: Tensor, gamma: float) -> Tensor:
     return gamma * weight / norm.view(-1, *([1] * (weight.dim() - 1)))
 
 
+def _check_number(cfg: Any, name: str, low: float, high: float = math.inf, *,
+                  integer: bool = False, open_low: bool = False) -> None:
+    """Raises ValueError unless cfg.<name> is a finite number >= low (> low) and <= high."""
+    value = getattr(cfg, name)
+    kinds = (int,) if integer else (int, float)
+    ok = isinstance(value, kinds) and not isinstance(value, bool) and math.isfinite(value)
+    ok = ok and (value > low if open_low else value >= low) and value <= high
+    if not ok:
+        kind = "an integer" if integer else "a number"
+        span = (f"{'>' if open_low else '>='} {low}" if high == math.inf
+                else f"in {'(' if open_low else '['}{low}, {high}]")
+        raise ValueError(f"{name} must be {kind} {span}, got {value!r}")
+
+
 @dataclass(frozen=True)
 class IterConfig:
-    """Iteration options every family shares (ADP uses k only; IDP all of them)."""
+    """Iteration options every family shares (ADP uses k only; IDP all of them).
+
+    The forward and the backward solve each have their own solver options (torchdeq's f_/b_
+    split): `damping`, `check_every`, `anderson_m`, `anderson_lam` for the forward solve and the
+    same names with `_bwd` for the backward one, as `k`/`k_bwd` and `tol`/`tol_bwd` already were.
+    """
 
     k: int = field(default=50, metadata={"help": "K_layer (ADP) or K_fwd (IDP): steps / max forward iterations"})
     k_bwd: int = field(default=15, metadata={"help": "K_bwd: max backward solver iterations (IDP)"})
@@ -72,27 +99,43 @@ class IterConfig:
     solver_bwd: str = field(default="anderson", metadata={"help": f"backward solver {sorted(SOLVERS)}"})
     tol: float = field(default=1e-3, metadata={"help": "forward relative residual tolerance (IDP)"})
     tol_bwd: float = field(default=1e-4, metadata={"help": "backward relative residual tolerance (IDP)"})
-    damping: float = field(default=1.0, metadata={"help": "solver damping β in (0, 1]"})
-    anderson_m: int = field(default=5, metadata={"help": "Anderson history length m"})
-    anderson_lam: float = field(default=1e-4, metadata={"help": "Anderson ridge λ (relative)"})
-    check_every: int = field(default=5, metadata={"help": "solver host convergence check period (0: never)"})
+    damping: float = field(default=1.0, metadata={"help": "forward damping β in (0, 1]"})
+    damping_bwd: float = field(default=1.0, metadata={"help": "backward damping β in (0, 1]"})
+    anderson_m: int = field(default=5, metadata={"help": "forward Anderson history m"})
+    anderson_m_bwd: int = field(default=5, metadata={"help": "backward Anderson history m"})
+    anderson_lam: float = field(default=1e-4, metadata={"help": "forward Anderson ridge λ (relative)"})
+    anderson_lam_bwd: float = field(default=1e-4, metadata={"help": "backward Anderson ridge λ"})
+    check_every: int = field(default=5, metadata={"help": "forward host check period (0: never)"})
+    check_every_bwd: int = field(default=5, metadata={"help": "backward host check period (0: never)"})
     backward: str = field(default="ift", metadata={"help": f"IDP gradient {list(BACKWARD_MODES)}"})
     jac_samples: int = field(default=0, metadata={
-        "help": "Hutchinson probes for info['jac_penalty'] (0: off); the trainer does not add it"})
+        "help": "Hutchinson probes for info['jac_penalty'] at z* (IDP; 0: off; --jac-weight)"})
 
     def __post_init__(self) -> None:
-        if self.k < 1:
-            raise ValueError(f"k must be >= 1, got {self.k}")
-        if self.k_bwd < 1:
+        # every value is checked here, at build time: a bad one must not wait for the first
+        # forward (after `train` has created its run directory)
+        _check_number(self, "k", 1, integer=True)
+        if not isinstance(self.k_bwd, int) or isinstance(self.k_bwd, bool) or self.k_bwd < 1:
             raise ValueError(f"k_bwd must be >= 1, got {self.k_bwd} (backward='one-step' skips the solve)")
         for key in ("solver_fwd", "solver_bwd"):
             if getattr(self, key) not in SOLVERS:
                 raise ValueError(f"unknown {key} {getattr(self, key)!r}; choose from {sorted(SOLVERS)}")
         if self.backward not in BACKWARD_MODES:
             raise ValueError(f"unknown backward {self.backward!r}; choose from {list(BACKWARD_MODES)}")
-        if self.jac_samples < 0:
-            raise ValueError(f"jac_samples must be >= 0, got {self.jac_samples}")
+        for suffix in ("", "_bwd"):
+            _check_number(self, "tol" + suffix, 0.0)
+            _check_number(self, "damping" + suffix, 0.0, 1.0, open_low=True)
+            _check_number(self, "anderson_m" + suffix, 1, integer=True)
+            _check_number(self, "anderson_lam" + suffix, 0.0)
+            _check_number(self, "check_every" + suffix, 0, integer=True)
+        _check_number(self, "jac_samples", 0, integer=True)
 
+    def solver_options(self, suffix: str) -> dict[str, Any]:
+        """Solver options of the forward (suffix "") or backward ("_bwd") solve."""
+        return {"damping": getattr(self, "damping" + suffix),
+                "check_every": getattr(self, "check_every" + suffix),
+                "m": getattr(self, "anderson_m" + suffix),
+                "lam": getattr(self, "anderson_lam" + suffix)}
 
 
 @dataclass(frozen=True)
@@ -105,6 +148,7 @@ class DiscountedConfig(IterConfig):
         super().__post_init__()
         if not 0.0 < self.discount < 1.0:
             raise ValueError(f"discount must be in (0, 1), got {self.discount}")
+
 
 def check_width(cfg: Any, *names: str) -> None:
     """Raises ValueError unless cfg.kernel is odd and every named width is >= 1."""
@@ -136,6 +180,25 @@ class Family(nn.Module):
         raise NotImplementedError
 
 
+class ValueIterationFamily(Family):
+    """The value-iteration step VIN and SymVIN share; z is the value map v (B, 1, n, n).
+
+    `encode` must return {"q_r": (B, C_q, n, n) reward term, "w_v": (C_q, 1, k, k) value filters
+    (already L1-contracted)}; Q(v) = q_r + W_v ⋆ v and the step is v' = max over Q's channels.
+    """
+
+    def init_state(self, x: dict[str, Tensor]) -> Tensor:
+        q_r = x["q_r"]
+        return q_r.new_zeros(q_r.shape[0], 1, *q_r.shape[2:])          # (B, 1, n, n)
+
+    def q(self, v: Tensor, x: dict[str, Tensor]) -> Tensor:
+        return x["q_r"] + circular_conv2d(v, x["w_v"])                 # (B, C_q, n, n)
+
+    def step(self, v: Tensor, x: dict[str, Tensor]) -> Tensor:
+        # max (not amax): its backward keeps only the argmax indices, not Q
+        return self.q(v, x).max(dim=1, keepdim=True).values            # (B, 1, n, n)
+
+
 class Planner(nn.Module):
     """A family's step run as ADP (unrolled k times, full autograd) or IDP (implicit layer).
 
@@ -148,11 +211,13 @@ class Planner(nn.Module):
         logits: (B, 4, n, n), actions N, W, S, E (SPEC §4).
         info: "fwd_iters" (B,) int64, "fwd_residual" (B,), "bwd_iters" (B,) int64,
             "bwd_residual" (B,), "values" (B, 1, n, n) detached, and "jac_penalty" (B,) when
-            config jac_samples > 0 and a graph is built. For IDP the bwd tensors hold -1 / NaN
-            until `loss.backward()` runs and are then overwritten in place: read the same
-            info["bwd_iters"] object after backward. For ADP fwd_iters = k, fwd_residual is the
-            last step's relative change, bwd_iters = k (exact backprop through k steps) and
-            bwd_residual = 0.
+            config jac_samples > 0 and a graph is built. IDP adds "fwd_converged" and
+            "bwd_converged" (B,) bool: the solve's residual fell below tol / tol_bwd. For IDP the
+            bwd tensors hold -1 / NaN / False until `loss.backward()` runs and are then
+            overwritten in place: read the same info["bwd_iters"] object after backward. For ADP
+            fwd_iters = k, fwd_residual is the last step's relative change, bwd_iters = k (exact
+            backprop through k steps) and bwd_residual = 0; ADP has no tolerance, hence no
+            *_converged.
     """
 
     def __init__(self, name: str, bins: int, family: Family, config: Any, implicit: bool):
@@ -166,11 +231,6 @@ class Planner(nn.Module):
         """JSON-able config: build_planner(self.name, self.bins, **self.config) rebuilds it."""
         return dataclasses.asdict(self._cfg)
 
-    def _solver_options(self) -> dict[str, Any]:
-        cfg = self._cfg
-        return {"damping": cfg.damping, "check_every": cfg.check_every, "m": cfg.anderson_m,
-                "lam": cfg.anderson_lam}
-
     def forward(self, occupancy: Tensor, goal: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
         _check_maps(occupancy, goal)
         cfg = self._cfg
@@ -181,10 +241,12 @@ class Planner(nn.Module):
             res = implicit_solve(lambda z: self.family.step(z, x), z0, solver_fwd=cfg.solver_fwd,
                                  solver_bwd=cfg.solver_bwd, max_iter=cfg.k, max_iter_bwd=cfg.k_bwd,
                                  tol=cfg.tol, tol_bwd=cfg.tol_bwd, backward=cfg.backward,
-                                 **self._solver_options())
+                                 options=cfg.solver_options(""),
+                                 options_bwd=cfg.solver_options("_bwd"))
             z = res.z
             info.update(fwd_iters=res.fwd.iterations, fwd_residual=res.fwd.residual,
-                        bwd_iters=res.bwd.iterations, bwd_residual=res.bwd.residual)
+                        fwd_converged=res.fwd.converged, bwd_iters=res.bwd.iterations,
+                        bwd_residual=res.bwd.residual, bwd_converged=res.bwd.converged)
             if cfg.jac_samples > 0 and res.z_in is not None:
                 info["jac_penalty"] = jacobian_penalty(res.z_out, res.z_in, samples=cfg.jac_samples)
         else:

@@ -24,10 +24,9 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor, nn
 
-from arm_idp.planners.common import N_ACTIONS, CircularConv2d, Family, IterConfig, check_width
-from arm_idp.planners.vin import cat_maps
+from arm_idp.planners.common import (MAP_CHANNELS, N_ACTIONS, CircularConv2d, Family, IterConfig,
+                                     cat_maps, check_width)
 
-_MAP_CHANNELS = 2  # [occupancy, goal]
 _GATES = 3         # update, reset, candidate
 
 
@@ -54,7 +53,7 @@ class ConvGPPNFamily(Family):
     def __init__(self, cfg: ConvGPPNConfig):
         super().__init__()
         self.cfg = cfg
-        self.encoder = CircularConv2d(_MAP_CHANNELS, cfg.hidden, cfg.kernel)
+        self.encoder = CircularConv2d(MAP_CHANNELS, cfg.hidden, cfg.kernel)
         self.reward = nn.Conv2d(cfg.hidden, 1, 1)
         self.gates_x = CircularConv2d(cfg.hidden + 1, _GATES * cfg.l_h, cfg.kernel)
         self.gates_h = CircularConv2d(cfg.l_h, 2 * cfg.l_h, cfg.kernel, bias=False)  # z, u

@@ -29,13 +29,13 @@ from functools import lru_cache
 import torch
 from torch import Tensor, nn
 
-from arm_idp.planners.common import (ACTION_DELTAS, N_ACTIONS, DiscountedConfig, Family, check_width,
-                                     circular_conv2d, l1_contract)
-from arm_idp.planners.vin import cat_maps
+from arm_idp.expert import ACTION_DELTAS
+from arm_idp.planners.common import (MAP_CHANNELS, N_ACTIONS, DiscountedConfig,
+                                     ValueIterationFamily, cat_maps, check_width, circular_conv2d,
+                                     l1_contract)
 
 ORDER = 8  # |D4|
 _ROTATIONS = 4
-_MAP_CHANNELS = 2  # [occupancy, goal]
 _REFERENCE_ACTION = 0  # N: the policy head pools over the cosets of its stabiliser
 
 
@@ -64,14 +64,15 @@ def group_tables() -> tuple[tuple[tuple[int, ...], ...], tuple[int, ...]]:
 @lru_cache(maxsize=None)
 def action_permutation() -> tuple[tuple[int, ...], ...]:
     """σ[g][a]: the action whose displacement is action a's, transformed by g."""
+    deltas = [tuple(d) for d in ACTION_DELTAS.tolist()]  # (dθ1, dθ2) per action, SPEC §4
     perm = []
     for g in range(ORDER):
         row = []
-        for di, dj in ACTION_DELTAS:
+        for di, dj in deltas:
             probe = torch.zeros(3, 3)
             probe[1 + di, 1 + dj] = 1.0
             i, j = divmod(int(transform(probe, g).argmax()), 3)
-            row.append(ACTION_DELTAS.index((i - 1, j - 1)))
+            row.append(deltas.index((i - 1, j - 1)))
         perm.append(tuple(row))
     return tuple(perm)
 
@@ -148,13 +149,13 @@ class SymVINConfig(DiscountedConfig):
         check_width(self, "hidden", "l_q")
 
 
-class SymVINFamily(Family):
+class SymVINFamily(ValueIterationFamily):
     """SymVIN's encoder, step and head; z is the (trivial) value map v (B, 1, n, n)."""
 
     def __init__(self, cfg: SymVINConfig):
         super().__init__()
         self.cfg = cfg
-        self.encoder = LiftConv(_MAP_CHANNELS, cfg.hidden, cfg.kernel)
+        self.encoder = LiftConv(MAP_CHANNELS, cfg.hidden, cfg.kernel)
         self.reward = GroupConv(cfg.hidden, 1, 1)
         self.q_reward = GroupConv(1, cfg.l_q, cfg.kernel)
         self.q_value = LiftConv(1, cfg.l_q, cfg.kernel, bias=False)
@@ -166,16 +167,6 @@ class SymVINFamily(Family):
         r = self.reward(h)                                             # (B, 8, n, n)
         w_v, _ = self.q_value.expanded(l1_contract(self.q_value.weight, self.cfg.discount))
         return {"q_r": self.q_reward(r), "w_v": w_v}                   # (B, 8·l_q, n, n), (8·l_q, 1, k, k)
-
-    def init_state(self, x: dict[str, Tensor]) -> Tensor:
-        q_r = x["q_r"]
-        return q_r.new_zeros(q_r.shape[0], 1, *q_r.shape[2:])          # (B, 1, n, n)
-
-    def q(self, v: Tensor, x: dict[str, Tensor]) -> Tensor:
-        return x["q_r"] + circular_conv2d(v, x["w_v"])                 # (B, 8·l_q, n, n)
-
-    def step(self, v: Tensor, x: dict[str, Tensor]) -> Tensor:
-        return self.q(v, x).max(dim=1, keepdim=True).values            # (B, 1, n, n)
 
     def head(self, v: Tensor, x: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
         p = self.policy(self.q(v, x))                                  # (B, 8, n, n)

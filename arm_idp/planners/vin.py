@@ -23,10 +23,8 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor, nn
 
-from arm_idp.planners.common import (N_ACTIONS, CircularConv2d, DiscountedConfig, Family, check_width,
-                                     circular_conv2d, l1_contract)
-
-_MAP_CHANNELS = 2  # [occupancy, goal]
+from arm_idp.planners.common import (MAP_CHANNELS, N_ACTIONS, CircularConv2d, DiscountedConfig,
+                                     ValueIterationFamily, cat_maps, check_width, l1_contract)
 
 
 @dataclass(frozen=True)
@@ -44,13 +42,13 @@ class VINConfig(DiscountedConfig):
         check_width(self, "hidden", "l_q")
 
 
-class VINFamily(Family):
+class VINFamily(ValueIterationFamily):
     """VIN's encoder, step and head; z is the value map v (B, 1, n, n)."""
 
     def __init__(self, cfg: VINConfig):
         super().__init__()
         self.cfg = cfg
-        self.encoder = CircularConv2d(_MAP_CHANNELS, cfg.hidden, cfg.kernel)
+        self.encoder = CircularConv2d(MAP_CHANNELS, cfg.hidden, cfg.kernel)
         self.reward = nn.Conv2d(cfg.hidden, 1, 1)
         self.q_reward = CircularConv2d(1, cfg.l_q, cfg.kernel)
         self.q_value = nn.Parameter(nn.init.kaiming_uniform_(
@@ -63,21 +61,6 @@ class VINFamily(Family):
         return {"q_r": self.q_reward(r),                               # (B, l_q, n, n)
                 "w_v": l1_contract(self.q_value, self.cfg.discount)}   # (l_q, 1, k, k)
 
-    def init_state(self, x: dict[str, Tensor]) -> Tensor:
-        q_r = x["q_r"]
-        return q_r.new_zeros(q_r.shape[0], 1, *q_r.shape[2:])          # (B, 1, n, n)
-
-    def q(self, v: Tensor, x: dict[str, Tensor]) -> Tensor:
-        return x["q_r"] + circular_conv2d(v, x["w_v"])                 # (B, l_q, n, n)
-
-    def step(self, v: Tensor, x: dict[str, Tensor]) -> Tensor:
-        # max (not amax): its backward keeps only the argmax indices, not Q
-        return self.q(v, x).max(dim=1, keepdim=True).values            # (B, 1, n, n)
-
     def head(self, v: Tensor, x: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
         return self.policy(self.q(v, x)), v                            # (B, 4, n, n), (B, 1, n, n)
 
-
-def cat_maps(occupancy: Tensor, goal: Tensor) -> Tensor:
-    """(B, 2, n, n) = [occupancy, goal] in the occupancy's dtype."""
-    return torch.cat([occupancy, goal.to(occupancy.dtype)], dim=1)

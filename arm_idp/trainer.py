@@ -1,8 +1,9 @@
-"""Training machinery behind `python -m arm_idp.train`: its config, the process group, one epoch.
+"""The trainer behind `python -m arm_idp.train`: its config, the process group, one epoch.
 
 `TrainConfig` holds every flag of the CLI. `train_epoch` runs the stage's loss (SPEC §7, §8: mapper
-BCE, planner action-set loss, or both in the joint stage), stops with `TrainingError` on a
-non-finite loss or gradient or a diverging forward solve, clips, steps and averages the per-step
+BCE, planner action-set loss, or both in the joint stage; plus the optional Jacobian penalty),
+stops with `TrainingError` on a non-finite loss or gradient or a diverging forward solve, clips,
+steps, counts the samples whose implicit solves missed their tolerance and averages the per-step
 statistics over all ranks. Under torchrun, `init_distributed` joins the process group (gloo on
 CPU, nccl on CUDA); `rng_state` is what the checkpoint carries so that a resumed run draws exactly
 what the uninterrupted one would have.
@@ -25,13 +26,16 @@ from torch import nn
 from torch.utils.data import DataLoader
 
 from arm_idp.config import resolve_device
+from arm_idp.expert import MIN_BINS
 from arm_idp.mapper import MAPPERS
 from arm_idp.metrics import action_set_loss
+from arm_idp.runs import planner_input
 
 OPTIMIZERS = ("rmsprop", "adam")
 DEVICES = ("auto", "cpu", "cuda")
 STAGES = ("mapper", "planner", "joint")
 _PLANNER_FLAGS = ("k", "k_bwd", "solver_fwd", "solver_bwd", "tol", "hidden", "l_q", "l_h", "kernel")
+_UNCONVERGED_KEYS = ("unconverged", "fwd_unconverged", "bwd_unconverged")
 
 
 # ---------------------------------------------------------------------------------------- config
@@ -115,9 +119,30 @@ class TrainConfig:
         default=None,
         metadata={"help": "start the planner from this run directory's best.pt (its architecture)"},
     )
-    diverge_residual: float = field(
-        default=10.0,
-        metadata={"help": "stop when a forward relative residual exceeds this (or is not finite)"},
+    diverge_residual: float | None = field(
+        default=0.5,
+        metadata={
+            "help": "IDP: a forward solve ending with relative residual above this did not settle "
+            "(None: never stop on it; non-finite residuals always stop)"
+        },
+    )
+    diverge_share: float = field(
+        default=0.5,
+        metadata={"help": "stop when more than this share of a batch did not settle (IDP)"},
+    )
+    unconverged_warn: float = field(
+        default=0.1,
+        metadata={
+            "help": "warn (once per epoch) when more than this share of samples missed the "
+            "forward or backward tolerance (IDP)"
+        },
+    )
+    jac_weight: float = field(
+        default=0.0,
+        metadata={
+            "help": "weight of the Jacobian penalty ||df/dz||_F^2 / dim at z* (Hutchinson; IDP; "
+            "0: off; probes: --planner-opt jac_samples=N, default 1)"
+        },
     )
     figure_scenes: int = field(default=4, metadata={"help": "test scenes in scenes.png"})
 
@@ -136,7 +161,8 @@ class TrainConfig:
             "figure_scenes",
             "val_every",
         ):
-            if getattr(self, name) < (4 if name == "bins" else 0 if name == "figure_scenes" else 1):
+            low = MIN_BINS if name == "bins" else 0 if name == "figure_scenes" else 1
+            if getattr(self, name) < low:
                 raise ValueError(
                     f"--{name.replace('_', '-')} is out of range: {getattr(self, name)}"
                 )
@@ -146,6 +172,15 @@ class TrainConfig:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {value}")
         if self.lr <= 0 or (self.clip is not None and self.clip <= 0):
             raise ValueError("--lr and --clip must be > 0")
+        if self.diverge_residual is not None and not self.diverge_residual > 0:
+            raise ValueError(f"--diverge-residual must be > 0, got {self.diverge_residual}")
+        for name in ("diverge_share", "unconverged_warn"):
+            if not 0.0 <= getattr(self, name) < 1.0:
+                raise ValueError(
+                    f"--{name.replace('_', '-')} must be in [0, 1), got {getattr(self, name)}"
+                )
+        if not self.jac_weight >= 0:
+            raise ValueError(f"--jac-weight must be >= 0, got {self.jac_weight}")
         if self.mapper is not None and self.stage_epochs()[2] < 0:
             m, p, _ = self.stage_epochs()
             raise ValueError(
@@ -193,12 +228,42 @@ def parse_opts(items: tuple[str, ...], flag: str) -> dict[str, Any]:
 
 
 def planner_kwargs(cfg: TrainConfig) -> dict[str, Any]:
-    """Planner config from the flags: --planner-opt, then the named flags (which win)."""
+    """Planner config from the flags: --planner-opt, then the named flags (which win).
+
+    --jac-weight needs a Hutchinson probe: jac_samples defaults to 1 then (an explicit
+    --planner-opt jac_samples=N wins).
+    """
     kw = parse_opts(cfg.planner_opt, "--planner-opt")
     for key in _PLANNER_FLAGS:
         if getattr(cfg, key) is not None:
             kw[key] = getattr(cfg, key)
+    if cfg.jac_weight > 0:
+        kw.setdefault("jac_samples", 1)
     return kw
+
+
+def check_planner(cfg: TrainConfig, planner: nn.Module) -> None:
+    """Raises ValueError when the flags ask the planner for what it cannot give."""
+    if cfg.jac_weight > 0 and not (planner.implicit and planner.config["jac_samples"] > 0):
+        raise ValueError(
+            f"--jac-weight needs an implicit (id-) planner with jac_samples >= 1, got "
+            f"{planner.name} with jac_samples={planner.config['jac_samples']}"
+        )
+
+
+def mapper_kwargs(cfg: TrainConfig, image_size: int) -> dict[str, Any]:
+    """Mapper config from --mapper-opt, built for the dataset's `image_size` (S of S x S).
+
+    Raises:
+        ValueError: --mapper-opt image_size differs from the file's (the first forward would fail).
+    """
+    kw = parse_opts(cfg.mapper_opt, "--mapper-opt")
+    if kw.get("image_size", image_size) != image_size:
+        raise ValueError(
+            f"--mapper-opt image_size={kw['image_size']} differs from the dataset's image size "
+            f"{image_size}"
+        )
+    return {**kw, "image_size": int(image_size)}
 
 
 def runs_config_from(d: dict[str, Any]) -> TrainConfig:
@@ -271,12 +336,17 @@ def rng_state() -> dict[str, Any]:
 
 
 def set_rng_state(state: dict[str, Any]) -> None:
-    """Restores a `rng_state()` dict."""
+    """Restores a `rng_state()` dict.
+
+    Generator states are CPU ByteTensors whatever device a checkpoint was mapped to
+    (`torch.load(map_location="cuda")` moves them to the GPU, and both `set_rng_state` calls
+    reject that), so each is moved back to the host first.
+    """
     torch.set_rng_state(state["torch"].cpu())
     np.random.set_state(state["numpy"])
     random.setstate(state["python"])
     if state.get("cuda") is not None and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
+        torch.cuda.set_rng_state_all([s.cpu() for s in state["cuda"]])
 
 
 # ----------------------------------------------------------------------------------------- epoch
@@ -304,6 +374,7 @@ def train_epoch(
     if mapper is not None:
         mapper.train()
     sums: dict[str, float] = {}
+    counts: dict[str, float] = {}  # unconverged samples (summed, not averaged per step)
     n_steps = 0
     bar = tqdm(
         loader,
@@ -324,29 +395,25 @@ def train_epoch(
                 parts["mapper_bce"] = F.binary_cross_entropy_with_logits(m_logits, b["occupancy"])
                 loss = parts["mapper_bce"]
             else:
-                if stage == "joint":
-                    m_logits = mapper(b["workspace"])
+                # what the planner sees: the one function evaluation and prediction use too
+                occ_in, m_logits = planner_input(mapper if stage == "joint" else None, b)
+                if m_logits is not None:
                     parts["mapper_bce"] = F.binary_cross_entropy_with_logits(
                         m_logits, b["occupancy"]
                     )
-                    occ_in = torch.sigmoid(m_logits)
-                else:
-                    occ_in = b["occupancy"]
                 logits, info = planner(occ_in, b["goal_map"])
                 parts["planner_loss"] = action_set_loss(logits, b["opt_actions"], b["dist"])
                 loss = parts["planner_loss"] + cfg.mapper_lambda * parts.get("mapper_bce", 0.0)
+                if cfg.jac_weight > 0:
+                    parts["jac_penalty"] = info["jac_penalty"].mean()
+                    loss = loss + cfg.jac_weight * parts["jac_penalty"]
         except (RuntimeError, ValueError, FloatingPointError) as e:
             raise TrainingError(
                 f"forward failed at {where}: {type(e).__name__}: "
                 f"{str(e).splitlines()[0] if str(e) else ''}"
             ) from e
-        residual = info.get("fwd_residual")
-        res_max = float(residual.detach().max()) if residual is not None else 0.0
-        bad_loss, bad_res = all_reduce(
-            [
-                float(not math.isfinite(float(loss.detach()))),
-                float(not math.isfinite(res_max) or res_max > cfg.diverge_residual),
-            ],
+        bad_loss, bad_res, unsettled = all_reduce(
+            [float(not math.isfinite(float(loss.detach()))), *_divergence(cfg, info)],
             d,
             dist.ReduceOp.MAX if d.world > 1 else None,
         )
@@ -356,9 +423,9 @@ def train_epoch(
             )
         if bad_res:
             raise TrainingError(
-                f"forward solve diverged at {where}: max relative residual {res_max:.3g} "
-                f"> {cfg.diverge_residual} (lower --lr, set --clip, or raise "
-                "--diverge-residual)"
+                f"forward solve diverged at {where}: {unsettled:.0%} of the batch ended with "
+                f"relative residual > {cfg.diverge_residual} (more than --diverge-share "
+                f"{cfg.diverge_share}; lower --lr, set --clip, or raise --diverge-residual)"
             )
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -378,14 +445,79 @@ def train_epoch(
                 vals[key] = float(info[key].detach().float().mean())
         for k, v in vals.items():
             sums[k] = sums.get(k, 0.0) + v
+        for k, v in _unconverged_counts(info).items():  # read after backward filled bwd_*
+            counts[k] = counts.get(k, 0.0) + v
         bar.set_postfix(loss=f"{vals['loss']:.4f}")
     bar.close()
-    keys = sorted(sums)
-    reduced = all_reduce([sums[k] for k in keys] + [float(n_steps)], d)
-    count = max(reduced[-1], 1.0)
-    stats = {k: v / count for k, v in zip(keys, reduced[:-1])}
+    keys, count_keys = sorted(sums), sorted(counts)
+    reduced = all_reduce(
+        [sums[k] for k in keys] + [counts[k] for k in count_keys] + [float(n_steps)], d
+    )
+    steps = max(reduced[-1], 1.0)
+    stats = {k: v / steps for k, v in zip(keys, reduced[: len(keys)])}
+    total_counts = dict(zip(count_keys, reduced[len(keys) : -1]))
+    if total_counts.get("samples"):  # shares over every sample of the epoch, all ranks
+        stats.update({k: total_counts[k] / total_counts["samples"] for k in _UNCONVERGED_KEYS})
     stats["steps"] = float(n_steps)
     return stats, step
+
+
+def _divergence(cfg: TrainConfig, info: dict[str, Any]) -> tuple[float, float]:
+    """(1.0 if the forward solve diverged else 0.0, share of the batch that did not settle).
+
+    Why this definition: the relative residual ||f(z) - z|| / ||f(z)|| of a bounded iterate is
+    below 2, so a threshold like the former 10 never fires. What does happen when an implicit
+    planner's training goes wrong is that its learned step stops being a contraction; the
+    iteration then oscillates or wanders instead of settling, and after K_fwd iterations its last
+    step still moves the state by a large fraction of its own size (ConvGPPN's GRU state lives in
+    [-1, 1], so it cannot blow up, only fail to settle; a state growing geometrically by ρ per
+    step ends near (ρ - 1) / ρ). A slow but healthy solve ends small (trained ID-ConvGPPN: ~0.07
+    at K = 30, counted by `_unconverged_counts` instead). So a sample has not settled when its
+    final residual exceeds `diverge_residual` (0.5: the last step moved the state by half its
+    norm), and the solve diverged when more than `diverge_share` of the batch has not settled.
+    Only implicit planners are checked: an unrolled planner needs no fixed point. A non-finite
+    residual of any planner is divergence too (the solvers raise on one first).
+    """
+    residual = info.get("fwd_residual")
+    if residual is None:
+        return 0.0, 0.0
+    residual = residual.detach()
+    if not bool(torch.isfinite(residual).all()):
+        return 1.0, 1.0
+    if "fwd_converged" not in info or cfg.diverge_residual is None:  # ADP, or the stop is off
+        return 0.0, 0.0
+    share = float((residual > cfg.diverge_residual).float().mean())
+    return float(share > cfg.diverge_share), share
+
+
+def _unconverged_counts(info: dict[str, Any]) -> dict[str, float]:
+    """Samples of an implicit step whose forward or backward solve missed its tolerance.
+
+    The implicit gradient is exact only at a fixed point, so a sample that stopped at K_fwd (or
+    K_bwd) above its tolerance was trained with a gradient taken away from one. Empty for ADP.
+    """
+    if "fwd_converged" not in info:
+        return {}
+    fwd, bwd = info["fwd_converged"].detach(), info["bwd_converged"].detach()
+    return {
+        "samples": float(fwd.numel()),
+        "fwd_unconverged": float((~fwd).sum()),
+        "bwd_unconverged": float((~bwd).sum()),
+        "unconverged": float((~(fwd & bwd)).sum()),
+    }
+
+
+def unconverged_warning(stats: dict[str, float], cfg: TrainConfig, epoch: int) -> str | None:
+    """The epoch's one warning when too many samples missed a tolerance, else None."""
+    share = stats.get("unconverged")
+    if share is None or share <= cfg.unconverged_warn:
+        return None
+    return (
+        f"warning: epoch {epoch + 1}: {share:.1%} of samples missed a solver tolerance "
+        f"(forward {stats['fwd_unconverged']:.1%}, backward {stats['bwd_unconverged']:.1%}), "
+        f"above --unconverged-warn {cfg.unconverged_warn:.0%}: their implicit gradient is taken "
+        "away from a fixed point (raise --k / k_bwd, or loosen tol / tol_bwd)"
+    )
 
 
 def epoch_summary(row: dict[str, Any], total: int) -> str:
@@ -404,4 +536,6 @@ def epoch_summary(row: dict[str, Any], total: int) -> str:
         text += f" fwd {f('train/fwd_iters', '{:.1f}')} it res {f('train/fwd_residual', '{:.1e}')}"
     if row.get("train/bwd_iters") is not None:
         text += f" bwd {f('train/bwd_iters', '{:.1f}')} it"
+    if row.get("train/unconverged") is not None:
+        text += f" unconv {f('train/unconverged', '{:.1%}')}"
     return text + f" | {row['train/seconds']:.1f}s"
