@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import subprocess
 import types
 import typing
@@ -107,6 +108,23 @@ def git_commit() -> str:
     except (OSError, subprocess.SubprocessError):
         return "unknown"
     return (commit + ("+dirty" if dirty.strip() else "")) if commit else "unknown"
+
+
+def default_threads() -> int:
+    """Intra-op threads per process by default: half the usable cores (at least 1), so two runs
+    side by side do not fight over the cores (on 2 shared cores two threads each made a training
+    step 3.5x-36x slower)."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return max(1, (cores or 1) // 2)
+
+
+def set_threads(threads: int) -> None:
+    """Sets torch's intra-op thread count (imports torch: call it from learning-side CLIs only)."""
+    import torch
+
+    if threads < 1:
+        raise ValueError(f"threads must be >= 1, got {threads}")
+    torch.set_num_threads(threads)
 
 
 def resolve_device(name: str) -> "Any":
