@@ -15,7 +15,7 @@ from torch.utils.data import Dataset
 # The reader's vocabulary, importable from here too: split names, the error of a bad file.
 from arm_idp.datafile.format import GRID_KEYS, SPLITS, DatasetError, file_attrs, open_checked
 
-__all__ = ["ArmDataset", "read_scene", "SPLITS", "DatasetError", "open_checked", "file_attrs"]
+__all__ = ["ArmDataset", "choose_bins", "read_scene", "SPLITS", "DatasetError", "open_checked", "file_attrs"]
 
 
 class ArmDataset(Dataset):
@@ -98,6 +98,26 @@ class ArmDataset(Dataset):
         if self._file is not None:
             self._file.close()
             self._file, self._ds = None, {}
+
+
+def choose_bins(path: str | os.PathLike, bins: int | None) -> tuple[int, str]:
+    """The resolution a CLI reads from a dataset file: `bins` when given (it must be stored), else
+    the file's only one, or with several the smallest (the paper's main task is 18x18).
+
+    Returns:
+        (n, note): note says how n was chosen, for the CLI to print ("" when `bins` was given).
+
+    Raises:
+        DatasetError: a bad file, or `bins` not stored in it.
+    """
+    with open_checked(path) as f:
+        available = sorted(int(n) for n in f.attrs["bins"])
+    if bins is not None:
+        if int(bins) not in available:
+            raise DatasetError(f"{path}: no {bins}-bin grids; available bins {available}")
+        return int(bins), ""
+    how = "its only resolution" if len(available) == 1 else f"the smallest of {available}"
+    return available[0], f"using {available[0]} bins from {path} ({how}; --bins picks another)"
 
 
 def read_scene(path: str | os.PathLike, split: str, index: int):

@@ -310,3 +310,15 @@ def test_merge_equals_single_write(tmp_path):
     with pytest.raises(FileExistsError):
         merge(merged, shards)
     assert not (tmp_path / "m2.h5").exists()
+
+
+def test_choose_bins_takes_the_files_resolution(tmp_path):
+    path = tmp_path / "d.h5"
+    _write(path)
+    assert dataset.choose_bins(path, 8) == (8, "")
+    n, note = dataset.choose_bins(path, None)
+    assert n == 4 and "the smallest of [4, 8]" in note and str(path) in note
+    with pytest.raises(DatasetError, match=r"no 18-bin grids; available bins \[4, 8\]"):
+        dataset.choose_bins(path, 18)
+    with pytest.raises(DatasetError, match="no such file"):
+        dataset.choose_bins(tmp_path / "missing.h5", None)
