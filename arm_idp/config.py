@@ -2,12 +2,14 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import os
 import subprocess
 import types
 import typing
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -52,8 +54,11 @@ def _flag(name: str) -> str:
 def add_dataclass_args(parser: argparse.ArgumentParser, cls: type, *, skip: tuple[str, ...] = ()) -> None:
     """Adds one kebab-case flag per field of `cls` (scalars and fixed-length tuples).
 
-    Defaults and `field(metadata={"help": ...})` show in --help; every flag defaults to
-    None so `dataclass_from_args` keeps the dataclass default when a flag is not given.
+    `field(metadata={"help": ...})` shows in --help, followed by "(default: X)" unless the help
+    already says what the default is, or the default is None or empty (the help then says what an
+    unset flag means: "(default: None)" tells a user nothing). `metadata={"required": True}` makes
+    the flag required (so usage shows it without brackets). Every flag defaults to None so
+    `dataclass_from_args` keeps the dataclass default when a flag is not given.
     """
     hints = typing.get_type_hints(cls)
     for f in dataclasses.fields(cls):
@@ -61,9 +66,84 @@ def add_dataclass_args(parser: argparse.ArgumentParser, cls: type, *, skip: tupl
             continue
         hint = hints[f.name]
         default = f.default if f.default is not dataclasses.MISSING else None
-        help_text = f"{f.metadata.get('help', '')} (default: {default})"
+        help_text = f.metadata.get("help", "")
+        if "default" not in help_text and default not in (None, ()):
+            shown = " ".join(map(str, default)) if isinstance(default, tuple) else default
+            help_text = f"{help_text} (default: {shown})".strip()
         kind, nargs = _argparse_type(hint)
-        parser.add_argument(_flag(f.name), type=kind, nargs=nargs, default=None, help=help_text)
+        parser.add_argument(_flag(f.name), type=kind, nargs=nargs, default=None, help=help_text,
+                            required=bool(f.metadata.get("required", False)))
+
+
+def check_field_types(cls: type, values: dict[str, Any], flag: str) -> None:
+    """Raises ValueError naming the key and the type it wants when a value has the wrong type.
+
+    For KEY=VALUE options (`--planner-opt`, `--mapper-opt`), whose values arrive as JSON or plain
+    strings: without this check `hidden=abc` fails later inside a comparison with
+    "'<' not supported between instances of 'str' and 'int'". Keys that are not fields of `cls`
+    are left to the constructor (which lists the valid ones). An int is a valid float.
+    """
+    hints = typing.get_type_hints(cls)
+    for key, value in values.items():
+        if key not in hints:
+            continue
+        wanted = _value_types(hints[key])
+        ok = any(_is_instance(value, t) for t in wanted)
+        if not ok:
+            names = " or ".join(_TYPE_NAMES.get(t, getattr(t, "__name__", str(t))) for t in wanted)
+            raise ValueError(f"{flag}: {key} wants {names}, got {value!r}")
+
+
+_TYPE_NAMES = {int: "an integer", float: "a number", str: "a string", bool: "true or false",
+               type(None): "null", tuple: "a list"}
+
+
+def _value_types(hint: Any) -> list[Any]:
+    origin = typing.get_origin(hint)
+    if origin in (typing.Union, types.UnionType):
+        return [t for a in typing.get_args(hint) for t in _value_types(a)]
+    if origin is tuple or hint is tuple:
+        return [tuple]
+    return [hint]
+
+
+def _is_instance(value: Any, kind: Any) -> bool:
+    if kind is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if kind is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if kind is tuple:
+        return isinstance(value, (list, tuple))
+    return isinstance(value, kind) if isinstance(kind, type) else True
+
+
+def check_writable_dir(path: str | os.PathLike) -> None:
+    """Raises OSError (with a one-line message) unless files can be created in `path`.
+
+    `path` need not exist yet: its nearest existing ancestor must then be a writable directory.
+    A real test file is created, not `os.access`, which says yes to root on a read-only mount.
+    Call it before the work, so a run does not fail on its first write after minutes.
+    """
+    import tempfile
+
+    target = Path(path).absolute()
+    probe = target
+    while not probe.exists() and probe != probe.parent:
+        probe = probe.parent
+    if not probe.is_dir():
+        raise OSError(f"{target}: {probe} is not a directory")
+    try:
+        with tempfile.TemporaryFile(dir=probe):
+            pass
+    except OSError as e:
+        raise OSError(f"cannot write in {probe}: {e.strerror or e}") from None
+
+
+def os_error_line(e: OSError) -> str:
+    """One line for a failed write or read: the strerror and the file, without errno noise."""
+    if e.strerror:
+        return f"{e.filename}: {e.strerror}" if e.filename is not None else e.strerror
+    return str(e).splitlines()[0] if str(e) else type(e).__name__
 
 
 def _argparse_type(hint: Any) -> tuple[Any, Any]:
@@ -145,3 +225,42 @@ class OneLineParser(argparse.ArgumentParser):
 
     def error(self, message: str):  # type: ignore[override]
         self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+class Interrupted(KeyboardInterrupt):
+    """Ctrl-C or SIGTERM as an exception; `signum` says which (exit status 128 + signum)."""
+
+    def __init__(self, signum: int = 2):
+        super().__init__(signum)
+        self.signum = signum
+
+    @property
+    def name(self) -> str:
+        import signal
+
+        return signal.Signals(self.signum).name
+
+
+@contextlib.contextmanager
+def signals_as_interrupt() -> Iterator[None]:
+    """Turns SIGTERM (timeouts, schedulers, kill) into `Interrupted(SIGTERM)` and Ctrl-C into
+    `Interrupted(SIGINT)`, so that `finally` blocks run and the CLI can say where it stopped.
+
+    `Interrupted` is a KeyboardInterrupt, so code that handles Ctrl-C handles SIGTERM too. Outside
+    the main thread signals cannot be set: they are then left alone.
+    """
+    import signal
+
+    def handler(signum, frame):
+        raise Interrupted(signum)
+
+    try:
+        previous = {s: signal.signal(s, handler) for s in (signal.SIGTERM, signal.SIGINT)}
+    except ValueError:  # not the main thread
+        yield
+        return
+    try:
+        yield
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)

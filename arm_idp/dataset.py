@@ -13,7 +13,8 @@ import torch
 from torch.utils.data import Dataset
 
 # The reader's vocabulary, importable from here too: split names, the error of a bad file.
-from arm_idp.datafile.format import GRID_KEYS, SPLITS, DatasetError, file_attrs, open_checked
+from arm_idp.datafile.format import (GRID_KEYS, SPLITS, DatasetError, error_line, file_attrs,
+                                     open_checked, read_item)
 
 __all__ = ["ArmDataset", "choose_bins", "read_scene", "SPLITS", "DatasetError", "open_checked", "file_attrs"]
 
@@ -66,7 +67,10 @@ class ArmDataset(Dataset):
         """The h5py datasets of this split/resolution, opened once per process (h5py handles do
         not survive fork or pickle; looking datasets up by name costs more than reading a sample)."""
         if self._file is None or self._pid != os.getpid():
-            self._file, self._pid = h5py.File(self.path, "r"), os.getpid()
+            try:  # checked at construction, but it may have been replaced or removed since
+                self._file, self._pid = h5py.File(self.path, "r"), os.getpid()
+            except OSError as err:
+                raise DatasetError(f"{self.path}: cannot open: {error_line(err)}") from None
             group = self._file[self.split]
             self._ds = {key: group[f"{self.bins}/{key}"] for key in GRID_KEYS}
             if self.with_image:
@@ -78,20 +82,22 @@ class ArmDataset(Dataset):
             raise IndexError(f"index {index} out of range for {self._len} samples")
         index = int(index) % self._len
         ds, n = self._datasets(), self.bins
-        goal = ds["goal"][index].astype(np.int64)
+        raw = {key: read_item(self.path, self.split, key if key == "workspace" else f"{n}/{key}",
+                              d, index) for key, d in ds.items()}
+        goal = raw["goal"].astype(np.int64)
         goal_map = np.zeros((1, n, n), np.float32)
         goal_map[0, goal[0], goal[1]] = 1.0
         item = {
-            "occupancy": torch.from_numpy(ds["occupancy"][index].astype(np.float32)[None]),
+            "occupancy": torch.from_numpy(raw["occupancy"].astype(np.float32)[None]),
             "goal_map": torch.from_numpy(goal_map),
             "goal": torch.from_numpy(goal),
-            "start": torch.from_numpy(ds["start"][index].astype(np.int64)),
-            "dist": torch.from_numpy(ds["dist"][index].astype(np.int64)),
-            "opt_actions": torch.from_numpy(ds["opt_actions"][index].astype(np.int64)),
+            "start": torch.from_numpy(raw["start"].astype(np.int64)),
+            "dist": torch.from_numpy(raw["dist"].astype(np.int64)),
+            "opt_actions": torch.from_numpy(raw["opt_actions"].astype(np.int64)),
             "index": torch.tensor(index, dtype=torch.int64),
         }
         if self.with_image:
-            item["workspace"] = torch.from_numpy(ds["workspace"][index].astype(np.float32)[None])
+            item["workspace"] = torch.from_numpy(raw["workspace"].astype(np.float32)[None])
         return item
 
     def close(self) -> None:
@@ -125,6 +131,9 @@ def read_scene(path: str | os.PathLike, split: str, index: int):
 
     The Scene is rebuilt from the stored polygons and the file's scene config; the MJCF string is
     exactly what was stored (loadable by plain mujoco).
+
+    Raises:
+        DatasetError: a bad file, split or index, or a damaged chunk (naming split and index).
     """
     from arm_idp.config import from_dict
     from arm_idp.scene import Scene, SceneConfig  # local: training loaders need no mujoco/trimesh
@@ -137,7 +146,7 @@ def read_scene(path: str | os.PathLike, split: str, index: int):
         if not 0 <= index < size:
             raise DatasetError(f"{path}: index {index} out of range for {split} ({size} samples)")
         config = from_dict(SceneConfig, json.loads(f.attrs["scene_config"]))
-        obstacles = group["obstacles"][index]
-        n_obstacles = int(group["n_obstacles"][index])
-        mjcf = group["mjcf"].asstr()[index]
+        obstacles = read_item(path, split, "obstacles", group["obstacles"], index)
+        n_obstacles = int(read_item(path, split, "n_obstacles", group["n_obstacles"], index))
+        mjcf = read_item(path, split, "mjcf", group["mjcf"].asstr(), index)
     return Scene.from_padded(obstacles, n_obstacles, config=config), mjcf

@@ -5,8 +5,11 @@
     python -m arm_idp.evaluate --run runs/NAME --executed 200            # + MuJoCo executed success
 
 Metrics are always measured on the true C-space; a run with a mapper plans from the image (and
-also reports `oracle_*`, the planner on the true C-space). The result is printed and written as
-JSON (default RUN/eval-{split}-{checkpoint}-k{K}.json).
+also reports `oracle_*`, the planner on the true C-space). The grid size is the run's. The result
+is printed (in %) and written as JSON (fractions), by default to
+RUN/eval-{split}-{checkpoint}-k{K}[-data-{stem}][-limit{N}][-executed{N}[-dynamic]].json, so that
+evaluations on other data, fewer scenes or with execution do not replace each other; an existing
+file is only replaced with --force.
 """
 
 from __future__ import annotations
@@ -22,36 +25,58 @@ from typing import Any
 from arm_idp.config import (
     OneLineParser,
     add_dataclass_args,
+    check_writable_dir,
     dataclass_from_args,
+    default_threads,
+    os_error_line,
     resolve_device,
+    set_threads,
 )
-from arm_idp.dataset import SPLITS
+from arm_idp.dataset import SPLITS, DatasetError
 
 
 @dataclass(frozen=True)
 class EvalConfig:
     """Flags of `python -m arm_idp.evaluate`."""
 
-    run: str | None = field(default=None, metadata={"help": "run directory (required)"})
+    run: str | None = field(
+        default=None, metadata={"help": "run directory (arm_idp.train --out)", "required": True}
+    )
     split: str = field(default="test", metadata={"help": f"one of {list(SPLITS)}"})
     k: int | None = field(
-        default=None, metadata={"help": "test-time K (forward iterations); None: trained K"}
+        default=None,
+        metadata={"help": "test-time K, forward iterations (default: the trained K)"},
     )
     checkpoint: str = field(default="best", metadata={"help": "best or last"})
     data: str | None = field(default=None, metadata={"help": "dataset file (default: the run's)"})
     device: str = field(default="auto", metadata={"help": "auto, cpu, cuda"})
     batch_size: int = field(default=64, metadata={"help": "evaluation batch size"})
     limit: int | None = field(
-        default=None, metadata={"help": "only the first N samples of the split"}
+        default=None, metadata={"help": "only the first N samples of the split (default: all)"}
     )
     executed: int = field(
         default=0,
-        metadata={"help": "also execute the first N plans in MuJoCo (arm_idp.motion; 0: off)"},
+        metadata={"help": "also execute the first N plans in MuJoCo (0: off)"},
     )
     dynamic: bool = field(
         default=False, metadata={"help": "executed success with mj_step dynamics"}
     )
-    json: str | None = field(default=None, metadata={"help": "output JSON path"})
+    json: str | None = field(
+        default=None,
+        metadata={"help": "output JSON path (default: RUN/eval-...json, named by the flags)"},
+    )
+    force: bool = field(default=False, metadata={"help": "replace an existing output JSON"})
+    no_progress: bool = field(default=False, metadata={"help": "no progress bar"})
+    threads: int | None = field(
+        default=None,
+        metadata={
+            "help": "torch intra-op threads of this process (default: half the usable cores, "
+            f"at least 1; here {default_threads()})"
+        },
+    )
+
+
+_SWITCHES = ("dynamic", "force", "no_progress")
 
 
 def _field_help(name: str) -> str:
@@ -64,42 +89,65 @@ def _parse(argv: list[str] | None) -> tuple[argparse.ArgumentParser, EvalConfig]
         description=__doc__.split("\n")[0],
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    add_dataclass_args(parser, EvalConfig, skip=("dynamic",))
-    parser.add_argument("--dynamic", action="store_true", help=_field_help("dynamic"))
+    add_dataclass_args(parser, EvalConfig, skip=_SWITCHES)
+    for name in _SWITCHES:  # on/off flags without a value
+        parser.add_argument("--" + name.replace("_", "-"), action="store_true",
+                            help=_field_help(name))
     args = parser.parse_args(argv)
     try:
         cfg = dataclass_from_args(EvalConfig, args)
     except (TypeError, ValueError) as e:
         parser.error(str(e))
-    if cfg.run is None:
-        parser.error("--run RUN_DIR is required")
     if cfg.split not in SPLITS:
         parser.error(f"unknown split {cfg.split!r}; choose from {list(SPLITS)}")
     if cfg.k is not None and cfg.k < 1:
         parser.error(f"--k must be >= 1, got {cfg.k}")
     if cfg.batch_size < 1 or (cfg.limit is not None and cfg.limit < 1) or cfg.executed < 0:
         parser.error("--batch-size and --limit must be >= 1, --executed >= 0")
+    if cfg.threads is not None and cfg.threads < 1:
+        parser.error(f"--threads must be >= 1, got {cfg.threads}")
+    if cfg.dynamic and not cfg.executed:
+        parser.error("--dynamic needs --executed N (it chooses how the plans are executed)")
     return parser, cfg
 
 
+def default_output(run_path: Path, cfg: Any, k: int | None, data: str, run_data: str) -> Path:
+    """RUN/eval-{split}-{checkpoint}-k{K}[-data-{stem}][-limit{N}][-executed{N}[-dynamic]].json.
+
+    Every flag that changes the result is in the name, so one evaluation never silently takes
+    another's file (the data file by its stem, when it is not the run's own).
+    """
+    name = f"eval-{cfg.split}-{cfg.checkpoint}-k{k}"
+    if Path(data).resolve() != Path(run_data).resolve():
+        name += f"-data-{Path(data).stem}"
+    if cfg.limit is not None:
+        name += f"-limit{cfg.limit}"
+    if cfg.executed:
+        name += f"-executed{cfg.executed}" + ("-dynamic" if cfg.dynamic else "")
+    return run_path / f"{name}.json"
+
+
 def executed_success(
-    run: Any, data: str, split: str, count: int, dynamic: bool, device: str
+    run: Any, data: str, split: str, count: int, dynamic: bool, device: str, progress: bool = False
 ) -> dict[str, Any]:
     """MuJoCo executed success (SPEC §4) of the run's first `count` plans on `split`."""
     from arm_idp import motion  # local: mujoco is only needed with --executed
 
     return motion.evaluate_executed(
-        data, split, run.bins, count=count, run=run, dynamic=dynamic, device=device
+        data, split, run.bins, count=count, run=run, dynamic=dynamic, device=device,
+        progress=progress,
     )
 
 
 def main(argv: list[str] | None = None) -> int:
     parser, cfg = _parse(argv)
     from torch.utils.data import DataLoader, Subset
+    from tqdm import tqdm
 
     from arm_idp import runs
-    from arm_idp.dataset import ArmDataset, DatasetError
+    from arm_idp.dataset import ArmDataset
 
+    set_threads(cfg.threads or default_threads())
     try:
         device = resolve_device(cfg.device)
     except ValueError as e:
@@ -112,40 +160,37 @@ def main(argv: list[str] | None = None) -> int:
     try:
         ds = ArmDataset(data, cfg.split, run.bins, with_image=run.mapper is not None)
     except DatasetError as e:
-        parser.error(str(e))
+        parser.error(f"{e} (the run plans on {run.bins}-bin grids)" if "bin" in str(e) else str(e))
+    if len(ds) == 0:
+        parser.error(f"{data}: the {cfg.split} split is empty")
     if run.mapper is not None and run.mapper.cfg.image_size != ds.attrs["image_size"]:
         parser.error(
             f"the run's mapper takes {run.mapper.cfg.image_size}-pixel images, {data} holds "
             f"{ds.attrs['image_size']}-pixel ones"
         )
+    k = run.planner.config.get("k")
+    out = Path(cfg.json) if cfg.json else default_output(
+        run.path, cfg, k, data, run.config["data"]
+    )
+    if out.exists() and not cfg.force:  # checked before the work, not after it
+        parser.error(f"{out} exists; pass --force to replace it or --json PATH to write elsewhere")
+    if out.is_dir():
+        parser.error(f"--json {out} is a directory")
+    try:
+        check_writable_dir(out.parent)
+    except OSError as e:
+        parser.error(f"cannot write {out}: {e}")
     subset = ds if cfg.limit is None else Subset(ds, range(min(cfg.limit, len(ds))))
     loader = DataLoader(subset, batch_size=cfg.batch_size)
-    t0 = time.perf_counter()
-    metrics = runs.evaluate_loader(
-        run.planner, run.mapper, loader, device, oracle=run.mapper is not None
-    )
-    seconds = time.perf_counter() - t0
-    k = run.planner.config.get("k")
-    doc: dict[str, Any] = {
-        "run": str(run.path),
-        "checkpoint": cfg.checkpoint,
-        "epoch": run.checkpoint["epoch"],
-        "planner": run.planner.name,
-        "bins": run.bins,
-        "k": k,
-        "trained_k": run.checkpoint["planner_config"].get("k"),
-        "data": str(data),
-        "split": cfg.split,
-        "samples": len(subset),
-        "seconds": seconds,
-        **{key: runs.finite_or_none(v) for key, v in metrics.items()},
-    }
-    if cfg.executed:
-        doc["executed"] = executed_success(
-            run, data, cfg.split, cfg.executed, cfg.dynamic, str(device)
-        )
-    out = Path(cfg.json) if cfg.json else run.path / f"eval-{cfg.split}-{cfg.checkpoint}-k{k}.json"
-    runs.atomic_write_text(json.dumps(doc, indent=2) + "\n", out)
+    try:
+        doc = _evaluate(cfg, run, data, subset, loader, device, k, tqdm)
+        runs.atomic_write_text(json.dumps(doc, indent=2) + "\n", out)
+    except DatasetError as e:  # a corrupt chunk met mid-way: the message names file, split, index
+        print(f"error: {e}; nothing written", file=sys.stderr)
+        return 1
+    except OSError as e:  # a full disk: atomic_write_text leaves nothing under the final name
+        print(f"error: {os_error_line(e)}; nothing written", file=sys.stderr)
+        return 1
     line = (
         f"{run.planner.name} n{run.bins} K={k} {cfg.split} ({len(subset)} scenes): "
         f"success {doc['success']:.2%} optimal {doc['optimal']:.2%} "
@@ -161,6 +206,44 @@ def main(argv: list[str] | None = None) -> int:
     print(line)
     print(f"wrote {out}", file=sys.stderr)
     return 0
+
+
+def _evaluate(
+    cfg: Any, run: Any, data: str, subset: Any, loader: Any, device: Any, k: int | None, tqdm: Any
+) -> dict[str, Any]:
+    """The metrics document: loader metrics, then (with --executed) MuJoCo execution."""
+    from arm_idp import runs
+
+    t0 = time.perf_counter()
+    with tqdm(
+        total=len(loader), desc=f"evaluate {cfg.split}", unit="batch", leave=False,
+        disable=cfg.no_progress, dynamic_ncols=True,
+    ) as bar:
+        metrics = runs.evaluate_loader(
+            run.planner, run.mapper, loader, device, oracle=run.mapper is not None, progress=bar
+        )
+    doc: dict[str, Any] = {
+        "run": str(run.path),
+        "checkpoint": cfg.checkpoint,
+        "epoch": run.checkpoint["epoch"],
+        "planner": run.planner.name,
+        "bins": run.bins,
+        "k": k,
+        "trained_k": run.checkpoint["planner_config"].get("k"),
+        "data": str(data),
+        "split": cfg.split,
+        "limit": cfg.limit,
+        "samples": len(subset),
+        "seconds": time.perf_counter() - t0,
+        **{key: runs.finite_or_none(v) for key, v in metrics.items()},
+    }
+    if cfg.executed:
+        doc["executed"] = executed_success(
+            run, data, cfg.split, cfg.executed, cfg.dynamic, str(device),
+            progress=not cfg.no_progress,
+        )
+        doc["executed_dynamic"] = cfg.dynamic
+    return doc
 
 
 if __name__ == "__main__":

@@ -10,6 +10,7 @@ import numpy as np
 from torch import Tensor
 
 from arm_idp.cspace import cell_centers
+from arm_idp import palette
 from arm_idp.policy import ACTION_DELTAS, rollout
 from arm_idp.runs import Run, predict
 from arm_idp.scene import forward_kinematics
@@ -19,62 +20,91 @@ _ARROW_LEN = 0.4  # cells
 _PANEL_SIZE = 2.6  # inches
 
 
+# (key, panel, line style): a twin (train/loss equals train/planner_loss in the planner stage)
+# keeps a style of its own, so neither hides the other: train/loss is a wide pale band under it.
+_CURVES = (
+    ("train/loss", 0, "-"), ("train/planner_loss", 0, "--s"), ("train/mapper_bce", 0, ":^"),
+    ("val/loss", 0, "-.D"), ("val/mapper_bce", 0, ":v"),
+    ("val/success", 1, "-o"), ("val/optimal", 1, "--s"), ("val/episode_success", 1, ":^"),
+    ("val/oracle_success", 1, "-.D"), ("val/mapper_iou", 1, ":v"),
+    ("train/fwd_iters", 2, "-o"), ("train/bwd_iters", 2, "--s"), ("val/fwd_iters", 2, ":^"),
+    ("train/fwd_residual", 3, "-o"), ("train/bwd_residual", 3, "--s"), ("val/fwd_residual", 3, ":^"),
+)
+_PERCENT_PANEL = 1  # fractions in metrics.jsonl, % for people
+_PANELS = (("loss", "loss (log)"), ("validation", "% of cells / scenes"),
+           ("solver iterations", "iterations"), ("relative residual", "residual (log)"))
+
+
 def plot_curves(rows: list[dict[str, Any]], path: str | os.PathLike) -> None:
-    """Learning curves from metrics.jsonl rows: losses, val %success / %optimal, solver stats."""
+    """Writes `curves_figure(rows)` to path (nothing without rows)."""
+    import matplotlib.pyplot as plt
+
+    if rows:
+        fig = curves_figure(rows)
+        fig.savefig(path, dpi=_FIG_DPI)
+        plt.close(fig)
+
+
+def curves_figure(rows: list[dict[str, Any]]) -> Any:
+    """Learning curves from metrics.jsonl rows: losses, val %success / %optimal, solver stats.
+
+    Epochs are integer ticks; each training stage (mapper / planner / joint) is named above its
+    span, with a dotted line where it changes; validation shares are drawn in %.
+
+    Returns:
+        The matplotlib Figure (2 x 2 axes).
+    """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
 
-    if not rows:
-        return
     ep = [r["epoch"] for r in rows]
-    fig, ax = plt.subplots(2, 2, figsize=(10, 7))
-
-    def series(key: str) -> list[float]:
-        return [np.nan if r.get(key) is None else r[key] for r in rows]
-
-    for key in (
-        "train/loss",
-        "train/planner_loss",
-        "train/mapper_bce",
-        "val/loss",
-        "val/mapper_bce",
-    ):
+    fig, axes = plt.subplots(2, 2, figsize=(10, 7))
+    ax = axes.ravel()
+    for key, panel, style in _CURVES:
         if any(r.get(key) is not None for r in rows):
-            ax[0, 0].plot(ep, series(key), marker=".", label=key)
-    ax[0, 0].set_title("loss")
-    ax[0, 0].set_yscale("log")
-    for key in (
-        "val/success",
-        "val/optimal",
-        "val/episode_success",
-        "val/oracle_success",
-        "val/mapper_iou",
-    ):
-        if any(r.get(key) is not None for r in rows):
-            ax[0, 1].plot(ep, series(key), marker=".", label=key)
-    ax[0, 1].set_title("validation")
-    ax[0, 1].set_ylim(0, 1.02)
-    for key in ("train/fwd_iters", "train/bwd_iters", "val/fwd_iters"):
-        if any(r.get(key) is not None for r in rows):
-            ax[1, 0].plot(ep, series(key), marker=".", label=key)
-    ax[1, 0].set_title("solver iterations")
-    for key in ("train/fwd_residual", "train/bwd_residual", "val/fwd_residual"):
-        if any(r.get(key) is not None for r in rows):
-            ax[1, 1].plot(ep, series(key), marker=".", label=key)
-    ax[1, 1].set_title("relative residual")
-    ax[1, 1].set_yscale("log")
-    changes = [r["epoch"] - 0.5 for r, prev in zip(rows[1:], rows) if r["stage"] != prev["stage"]]
-    for a in ax.flat:
-        for x in changes:
-            a.axvline(x, color="grey", ls=":", lw=1)
+            scale = 100.0 if panel == _PERCENT_PANEL else 1.0
+            values = [np.nan if r.get(key) is None else scale * r[key] for r in rows]
+            wide = style == "-"
+            ax[panel].plot(ep, values, style, ms=4, lw=5 if wide else 1.3, label=key,
+                           alpha=0.4 if wide else 0.9, zorder=1 if wide else 2)
+    for a, (title, ylabel) in zip(ax, _PANELS):
+        a.set_title(title, pad=14)
+        a.set_ylabel(ylabel)
+    ax[0].set_yscale("log")
+    ax[3].set_yscale("log")
+    ax[_PERCENT_PANEL].set_ylim(0, 102)
+    spans = _stage_spans(rows)
+    for a in ax:
+        for lo, hi, stage in spans:
+            if lo > spans[0][0]:
+                a.axvline(lo - 0.5, color="grey", ls=":", lw=1)
+            a.text((lo + hi) / 2, 1.0, stage, transform=a.get_xaxis_transform(), ha="center",
+                   va="bottom", fontsize=8, color="dimgrey")
         a.set_xlabel("epoch")
+        a.xaxis.set_major_locator(MaxNLocator(integer=True))
+        a.set_xlim(min(ep) - 0.5, max(ep) + 0.5)
         if a.get_legend_handles_labels()[0]:
             a.legend(fontsize=7)
+        else:  # e.g. the solver panels of an explicit (unrolled) planner
+            a.text(0.5, 0.5, "not recorded for this run", transform=a.transAxes, ha="center",
+                   color="grey")
     fig.tight_layout()
-    fig.savefig(path, dpi=_FIG_DPI)
-    plt.close(fig)
+    return fig
+
+
+def _stage_spans(rows: list[dict[str, Any]]) -> list[tuple[int, int, str]]:
+    """(first epoch, last epoch, stage) of each run of equal `stage` values."""
+    spans: list[tuple[int, int, str]] = []
+    for r in rows:
+        stage = str(r.get("stage", ""))
+        if spans and spans[-1][2] == stage:
+            spans[-1] = (spans[-1][0], r["epoch"], stage)
+        else:
+            spans.append((r["epoch"], r["epoch"], stage))
+    return spans
 
 
 def _draw_path(ax: Any, path: list[tuple[int, int]], **kw: Any) -> None:
@@ -96,8 +126,22 @@ def _arm_points(cell: Tensor | tuple[int, int], n: int) -> np.ndarray:
     return np.stack([np.zeros(2), elbow, tip])
 
 
+def _role(colour: tuple[int, int, int]) -> tuple[float, float, float, float]:
+    return palette.rgba(colour)
+
+
+# Policy cells coloured by action (N, W, S, E; SPEC §4): light hues none of the roles use.
+_ACTION_COLOURS = ((0.99, 0.87, 0.45), (0.96, 0.71, 0.84), (0.62, 0.85, 0.90), (0.80, 0.74, 0.60))
+_ACTION_NAMES = ("N (θ1 −)", "W (θ2 −)", "S (θ1 +)", "E (θ2 +)")
+_MAX_ARROW_BINS = 18  # above this an arrow per cell is a dot: the colours alone tell the action
+
+
 def plot_scenes(run: Run, dataset: Any, indices: Iterable[int], path: str | os.PathLike) -> None:
-    """Figure of a few scenes: workspace, true C-space + path, planner input, value map + policy.
+    """Figure of a few scenes: workspace, true C-space + path, planner input, value map, policy.
+
+    Colours are `motion.palette`'s (start blue, goal green, path orange, obstacle dark grey), as
+    in the replay video; the policy panel colours each free cell by its greedy action (with
+    arrows up to 18 bins) and the value and probability panels have colour bars.
 
     Args:
         run: from load_run.
@@ -109,14 +153,17 @@ def plot_scenes(run: Run, dataset: Any, indices: Iterable[int], path: str | os.P
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.colors import ListedColormap
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
 
     indices = list(indices)
     if not indices:
         return
-    cols = 4
-    fig, axes = plt.subplots(
-        len(indices), cols, figsize=(cols * _PANEL_SIZE, len(indices) * _PANEL_SIZE), squeeze=False
-    )
+    cols = 5
+    fig, axes = plt.subplots(len(indices), cols, squeeze=False,
+                             figsize=(cols * _PANEL_SIZE * 1.1, len(indices) * _PANEL_SIZE + 0.7))
+    occupancy_cmap = ListedColormap([_role(palette.FREE), _role(palette.OBSTACLE)])
     deltas = np.asarray(ACTION_DELTAS, dtype=float)
     for row, idx in zip(axes, indices):
         sample = dataset[idx]
@@ -132,49 +179,63 @@ def plot_scenes(run: Run, dataset: Any, indices: Iterable[int], path: str | os.P
         )
         ax = row[0]
         if "workspace" in sample:
-            ax.imshow(sample["workspace"][0].numpy(), cmap="Greys", extent=(-1, 1, -1, 1))
-            for cell, colour in ((start, "tab:blue"), (goal, "tab:green")):
+            ax.imshow(sample["workspace"][0].numpy(), cmap=occupancy_cmap, vmin=0, vmax=1,
+                      extent=(-1, 1, -1, 1))
+            for cell, colour in ((start, palette.START), (goal, palette.GOAL)):
                 pts = _arm_points(cell, n)
-                ax.plot(pts[:, 0], pts[:, 1], "-o", color=colour, lw=2, ms=3)
+                ax.plot(pts[:, 0], pts[:, 1], "-o", color=_role(colour), lw=2, ms=3)
+            ax.set_xlabel("x (m)", fontsize=7)
+            ax.set_ylabel("y (m)", fontsize=7)
         ax.set_title(f"scene {idx}: workspace", fontsize=8)
         ax = row[1]
-        ax.imshow(occ, cmap="Greys", vmin=0, vmax=1)
-        _draw_path(ax, cells, color="tab:red", lw=1.5)
-        ax.plot(start[1], start[0], "o", color="tab:blue")
-        ax.plot(goal[1], goal[0], "*", color="tab:green", ms=10)
-        ax.set_title(
-            f"true C-space, path: {status} ({len(cells) - 1} steps, "
-            f"opt {int(sample['dist'][start[0], start[1]])})",
-            fontsize=8,
-        )
+        ax.imshow(occ, cmap=occupancy_cmap, vmin=0, vmax=1)
+        _draw_path(ax, cells, color=_role(palette.PATH), lw=1.8)
+        _draw_ends(ax, start, goal)
+        ax.set_title(f"true C-space, path: {status} ({len(cells) - 1} steps, "
+                     f"opt {int(sample['dist'][start[0], start[1]])})", fontsize=8)
         ax = row[2]
-        ax.imshow(pred["occupancy_in"][0, 0].cpu().numpy(), cmap="Greys", vmin=0, vmax=1)
-        ax.set_title(
-            "mapper probability" if run.mapper is not None else "planner input (true)", fontsize=8
-        )
+        image = ax.imshow(pred["occupancy_in"][0, 0].cpu().numpy(), cmap="Greys", vmin=0, vmax=1)
+        fig.colorbar(image, ax=ax, fraction=0.046, pad=0.03, label="P(occupied)")
+        ax.set_title("mapper probability" if run.mapper is not None else "planner input (true)",
+                     fontsize=8)
         ax = row[3]
-        ax.imshow(np.ma.masked_where(occ > 0.5, vmap), cmap="viridis")
-        free_i, free_j = np.nonzero(occ < 0.5)
-        d = deltas[actions[free_i, free_j]]
-        ax.quiver(
-            free_j,
-            free_i,
-            d[:, 1] * _ARROW_LEN,
-            d[:, 0] * _ARROW_LEN,
-            angles="xy",
-            scale_units="xy",
-            scale=1,
-            width=0.006,
-            color="white",
-        )
-        _draw_path(ax, cells, color="tab:red", lw=1.5)
-        ax.plot(goal[1], goal[0], "*", color="tab:green", ms=10)
-        ax.set_title("value map, policy, path", fontsize=8)
+        image = ax.imshow(np.ma.masked_where(occ > 0.5, vmap), cmap="viridis")
+        fig.colorbar(image, ax=ax, fraction=0.046, pad=0.03, label="value")
+        _draw_path(ax, cells, color=_role(palette.PATH), lw=1.8)
+        _draw_ends(ax, start, goal)
+        ax.set_title("value map, path", fontsize=8)
+        ax = row[4]
+        policy = np.ones((n, n, 4))
+        policy[occ > 0.5] = _role(palette.OBSTACLE)
+        free = occ < 0.5
+        policy[free, :3] = np.asarray(_ACTION_COLOURS)[actions[free]]
+        ax.imshow(policy)
+        if n <= _MAX_ARROW_BINS:
+            free_i, free_j = np.nonzero(free)
+            d = deltas[actions[free_i, free_j]]
+            ax.quiver(free_j, free_i, d[:, 1] * _ARROW_LEN, d[:, 0] * _ARROW_LEN, angles="xy",
+                      scale_units="xy", scale=1, width=0.006, color="0.25")
+        _draw_path(ax, cells, color=_role(palette.PATH), lw=1.8)
+        _draw_ends(ax, start, goal)
+        ax.set_title("policy (greedy action per cell), path", fontsize=8)
         for a in row[1:]:
             a.set_xlabel("θ2 bin", fontsize=7)
             a.set_ylabel("θ1 bin", fontsize=7)
             a.tick_params(labelsize=6)
         row[0].tick_params(labelsize=6)
-    fig.tight_layout()
+    roles = [Line2D([], [], color=_role(palette.START), marker="o", ls="-", label="start"),
+             Line2D([], [], color=_role(palette.GOAL), marker="*", ms=10, ls="-", label="goal"),
+             Line2D([], [], color=_role(palette.PATH), lw=2, label="path"),
+             Patch(color=_role(palette.OBSTACLE), label="obstacle")]
+    roles += [Patch(color=c, label=f"action {name}") for c, name in
+              zip(_ACTION_COLOURS, _ACTION_NAMES)]
+    fig.legend(handles=roles, loc="upper center", ncol=len(roles), fontsize=7, frameon=False)
+    fig.tight_layout(rect=(0, 0, 1, 1 - 0.5 / fig.get_figheight()))
     fig.savefig(path, dpi=_FIG_DPI)
     plt.close(fig)
+
+
+def _draw_ends(ax: Any, start: list[int], goal: list[int]) -> None:
+    """Start and goal cells on a C-space panel (x = θ2 index, y = θ1 index)."""
+    ax.plot(start[1], start[0], "o", color=_role(palette.START), mec="white", ms=7)
+    ax.plot(goal[1], goal[0], "*", color=_role(palette.GOAL), mec="white", ms=12)

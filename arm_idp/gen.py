@@ -1,4 +1,4 @@
-"""Build the dataset: scenes -> swept C-space, workspace image, expert labels -> HDF5 (SPEC §6).
+"""Build the dataset: scenes -> swept C-space, workspace image, expert labels -> one HDF5 file.
 
     python -m arm_idp.gen                                   # 10000/2000/2000 scenes, bins 18 36
     python -m arm_idp.gen --bins 36 --train 200 --val 50 --test 50 --out data/small.h5
@@ -9,16 +9,22 @@ Determinism: sample `index` of split `s` draws everything (scene, then goal and 
 resolution in ascending order) from its own stream np.random.default_rng(SeedSequence([seed,
 SPLIT_IDS[s], index])), so the arrays do not depend on --workers, on sharding, or on the other
 splits' sizes. A scene is redrawn from the same stream when its C-space is all free at some
-resolution (every all-free C-space is one problem up to translation, SPEC §6; the reference kept
-at most one), or has no usable (start, goal) pair (every free cell isolated).
+resolution (every all-free C-space is one problem up to translation; the reference kept at most
+one), or has no usable (start, goal) pair (every free cell isolated).
 
-Duplicates (SPEC §6): a val/test sample whose C-space at some resolution is a torus translation of
+Duplicates: a val/test sample whose C-space at some resolution is a torus translation of
 a train one or of an earlier val/test one is replaced when the file is finalised (single run and
 merge alike) by a scene from the stream SeedSequence([seed, split id, index, _REDRAW_STREAM,
 attempt]), attempt = 1, 2, ... (`SceneRedraw`, used by arm_idp.datafile.duplicates).
 
 Workers are 'spawn' processes (no inherited GL or fcl state); each keeps its own renderer and fcl
 caches, and the parent writes results in index order.
+
+Safety: nothing appears under --out until the file is complete; an existing file is replaced only
+with --force (and only once the new one is complete); a second gen to the same --out while one runs
+fails at once. Exit status: 0 done, 2 bad input or an output that cannot be written, 1 a write that
+failed during the run (e.g. a full disk: nothing is left behind), 128 + the signal's number when
+interrupted (130 Ctrl-C, 143 SIGTERM: no file is left behind either).
 """
 from __future__ import annotations
 
@@ -31,6 +37,7 @@ import shlex
 import signal
 import sys
 import time
+import warnings
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -40,7 +47,7 @@ import numpy as np
 
 from arm_idp import config as config_lib
 from arm_idp import cspace, expert, render
-from arm_idp.datafile.format import SPLIT_IDS, SPLITS
+from arm_idp.datafile.format import SPLIT_IDS, SPLITS, DatasetError, error_line
 from arm_idp.scene import ARM, Scene, SceneConfig, sample_scene
 
 _DEFAULT_BINS = (18, 36)
@@ -50,6 +57,9 @@ _REDRAW_STREAM = 2  # fourth SeedSequence word of val/test scenes redrawn for re
 _MAX_SCENE_DRAWS = 1000  # redraws of an all-free or unusable scene before giving up
 _POOL_CHUNK = 4  # tasks per worker message
 _HIST_BAR = 40  # characters of the widest histogram bar in the summary
+# The seed goes into SeedSequence (any integer >= 0) and into an int64 file attribute.
+_SEED_MAX = 2 ** 63 - 1
+_NAME_MAX = 255  # bytes in a file name on Linux and macOS file systems
 
 
 @dataclass(frozen=True)
@@ -68,6 +78,9 @@ class GenConfig:
         for n in self.bins:
             if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < expert.MIN_BINS:
                 raise ValueError(f"bins must be integers >= {expert.MIN_BINS}, got {n!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) \
+                or not 0 <= self.seed <= _SEED_MAX:
+            raise ValueError(f"seed must be an integer in 0..2**63-1, got {self.seed!r}")
         if self.scene.max_obstacles < 1:
             raise ValueError("max_obstacles must be >= 1: all-free C-spaces are not stored")
 
@@ -133,12 +146,16 @@ class SceneRedraw:
         self.cfg = cfg
         self._renderer: render.WorkspaceRenderer | None = None
 
-    def __call__(self, split: str, index: int, attempt: int) -> dict[str, Any]:
+    @property
+    def renderer(self) -> render.WorkspaceRenderer:
         if self._renderer is None:
-            self._renderer = render.WorkspaceRenderer(self.cfg.image_size)
+            self._renderer = _new_renderer(self.cfg)
+        return self._renderer
+
+    def __call__(self, split: str, index: int, attempt: int) -> dict[str, Any]:
         rng = np.random.default_rng(np.random.SeedSequence(
             [self.cfg.seed, SPLIT_IDS[split], index, _REDRAW_STREAM, attempt]))
-        return make_record(self.cfg, split, index, self._renderer, rng)
+        return make_record(self.cfg, split, index, self.renderer, rng)
 
     def close(self) -> None:
         if self._renderer is not None:
@@ -151,11 +168,18 @@ class SceneRedraw:
 _WORKER: dict[str, Any] = {}
 
 
+def _new_renderer(cfg: GenConfig) -> render.WorkspaceRenderer:
+    # one call site: Python shows a warning once per site, so a process warns of a GL fallback once
+    return render.WorkspaceRenderer(cfg.image_size)
+
+
 def _init_worker(cfg: GenConfig, pool_worker: bool = False) -> None:
     if pool_worker:  # Ctrl-C is the parent's to handle: it terminates the pool and deletes the file
         signal.signal(signal.SIGINT, signal.SIG_IGN)
+        # the parent has made a renderer first and said it once, not once per worker
+        warnings.filterwarnings("ignore", message=render.FALLBACK_WARNING, category=RuntimeWarning)
     _WORKER["cfg"] = cfg
-    _WORKER["renderer"] = render.WorkspaceRenderer(cfg.image_size)
+    _WORKER["renderer"] = _new_renderer(cfg)
 
 
 def _work(task: tuple[str, int]) -> tuple[str, int, dict[str, Any], str, float]:
@@ -228,6 +252,8 @@ def generate(cfg: GenConfig, sizes: dict[str, int], out: str | os.PathLike, *, w
             tqdm(total=len(tasks), unit="scene", disable=not progress, mininterval=0.5,
                  file=sys.stderr) as bar:
         workers = min(workers, max(len(tasks), 1))
+        if workers > 1:
+            _ = redraw.renderer  # probe GL here, so a fallback is said once, not once per worker
         parent_cpu = time.process_time()
         for split, _, record, method, cpu in _results(cfg, tasks, workers):
             if not stats.render_methods:
@@ -282,23 +308,6 @@ def format_summary(stats: GenStats, out: str | os.PathLike, cfg: GenConfig) -> s
 
 # --- command line -----------------------------------------------------------------------------
 
-@contextlib.contextmanager
-def _sigterm_as_interrupt() -> Iterator[None]:
-    """Treats SIGTERM (timeout, schedulers, kill) like Ctrl-C, so it also leaves no partial file."""
-    def handler(signum, frame):
-        raise KeyboardInterrupt
-
-    try:
-        previous = signal.signal(signal.SIGTERM, handler)
-    except ValueError:  # not the main thread: leave signals alone
-        yield
-        return
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-
-
 def _bins_type(text: str) -> int:
     try:
         n = int(text)
@@ -316,6 +325,16 @@ def _size_type(text: str) -> int:
         n = -1
     if n < 0:
         raise argparse.ArgumentTypeError(f"sizes must be integers >= 0, got {text!r}")
+    return n
+
+
+def _seed_type(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        n = -1
+    if not 0 <= n <= _SEED_MAX:
+        raise argparse.ArgumentTypeError(f"seed must be an integer in 0..2**63-1, got {text!r}")
     return n
 
 
@@ -343,8 +362,21 @@ def _default_workers() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
+def _out_type(text: str) -> Path:
+    if not text.strip():
+        raise argparse.ArgumentTypeError("the output file name is empty")
+    if text.endswith(os.sep):  # Path("d/") is "d": a file named d would be written
+        raise argparse.ArgumentTypeError(f"{text!r} names a folder; give a file name, e.g. "
+                                         f"{os.path.join(text, 'arm2dof.h5')}")
+    return Path(text)
+
+
 def _check_out(parser: argparse.ArgumentParser, out: Path, force: bool) -> None:
     """Fails with one line unless `out` can be written (parent creatable and writable)."""
+    # the writer adds ".", ".<pid>.<random>.tmp" and ".lock" to the name (at most 32 bytes)
+    if len(os.fsencode(out.name)) > _NAME_MAX - 32:
+        parser.error(f"output file name too long ({len(os.fsencode(out.name))} bytes; at most "
+                     f"{_NAME_MAX - 32})")
     if out.is_dir():
         parser.error(f"output {out} is a directory")
     if out.exists() and not force:
@@ -353,8 +385,24 @@ def _check_out(parser: argparse.ArgumentParser, out: Path, force: bool) -> None:
         out.parent.mkdir(parents=True, exist_ok=True)
     except OSError as err:
         parser.error(f"cannot create output folder {out.parent}: {err.strerror}")
-    if not os.access(out.parent, os.W_OK | os.X_OK):
-        parser.error(f"output folder {out.parent} is not writable")
+    try:  # a real probe file: os.access says yes to root on a read-only mount
+        config_lib.check_writable_dir(out.parent)
+    except OSError as err:
+        parser.error(f"--out {out}: {err}")
+
+
+def _interrupted(err: KeyboardInterrupt) -> int:
+    """Says that nothing was written; returns 128 + the signal number (130 Ctrl-C, 143 SIGTERM)."""
+    signum = getattr(err, "signum", signal.SIGINT)  # config.Interrupted carries it
+    print(f"interrupted ({signal.Signals(signum).name}): no file written", file=sys.stderr)
+    return 128 + signum
+
+
+def _write_failed(prog: str, out: Path, err: OSError) -> int:
+    """Reports a write that failed during the run (full disk, I/O error) in one line; returns 1."""
+    print(f"{prog}: error: writing {out} failed: {error_line(err)}; no file written",
+          file=sys.stderr)
+    return 1
 
 
 def _gen_parser() -> argparse.ArgumentParser:
@@ -365,13 +413,17 @@ def _gen_parser() -> argparse.ArgumentParser:
     for split in SPLITS:
         parser.add_argument(f"--{split}", type=_size_type, default=_DEFAULT_SIZES[split],
                             help=f"{split} scenes (default: {_DEFAULT_SIZES[split]})")
-    parser.add_argument("--seed", type=int, default=0, help="dataset seed (default: 0)")
+    parser.add_argument("--seed", type=_seed_type, default=0,
+                        help="dataset seed, an integer in 0..2**63-1 (default: 0)")
     parser.add_argument("--label", choices=cspace.LABELS, default="swept",
-                        help="C-space labels: swept (sound, SPEC §3) or center (default: swept)")
-    parser.add_argument("--out", type=Path, default=Path(_DEFAULT_OUT), help=f"output (default: {_DEFAULT_OUT})")
+                        help="C-space labels: swept (a cell is occupied if any configuration in "
+                             "it collides) or center (only its centre is checked) (default: swept)")
+    parser.add_argument("--out", type=_out_type, default=Path(_DEFAULT_OUT),
+                        help=f"output file (default: {_DEFAULT_OUT})")
     parser.add_argument("--workers", type=_workers_type, default=None,
                         help=f"worker processes (default: all cores, here {_default_workers()})")
-    parser.add_argument("--force", action="store_true", help="overwrite an existing output file")
+    parser.add_argument("--force", action="store_true",
+                        help="replace an existing output file (kept until the new one is complete)")
     parser.add_argument("--shard", type=_shard_type, default=None,
                         help="write shard K of N (0 <= K < N) of the same seeded dataset")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -381,12 +433,12 @@ def _gen_parser() -> argparse.ArgumentParser:
 
 
 def _merge_main(argv: list[str], command_line: str) -> int:
-    from arm_idp.datafile.format import DatasetError, file_attrs, open_checked
+    from arm_idp.datafile.format import file_attrs, open_checked
     from arm_idp.datafile.merge import merge
 
     parser = config_lib.OneLineParser(prog="python -m arm_idp.gen merge",
                                      description="Join shards into the file a single run writes.")
-    parser.add_argument("out", type=Path, help="merged output file")
+    parser.add_argument("out", type=_out_type, help="merged output file")
     parser.add_argument("shards", type=Path, nargs="+", help="shard files (any order)")
     parser.add_argument("--force", action="store_true", help="overwrite an existing output file")
     args = parser.parse_args(argv)
@@ -398,14 +450,15 @@ def _merge_main(argv: list[str], command_line: str) -> int:
         cfg = GenConfig(bins=tuple(int(n) for n in attrs["bins"]), seed=int(attrs["seed"]),
                         label=attrs["label"], image_size=int(attrs["image_size"]),
                         scene=config_lib.from_dict(SceneConfig, json.loads(attrs["scene_config"])))
-        with _sigterm_as_interrupt(), contextlib.closing(SceneRedraw(cfg)) as redraw:
+        with config_lib.signals_as_interrupt(), contextlib.closing(SceneRedraw(cfg)) as redraw:
             merge(args.out, args.shards, force=args.force, command_line=command_line,
                           redraw=redraw)
-    except DatasetError as err:
+    except (DatasetError, FileExistsError) as err:
         parser.error(str(err))
-    except KeyboardInterrupt:
-        print("interrupted: no file written", file=sys.stderr)
-        return 130
+    except OSError as err:
+        return _write_failed(parser.prog, args.out, err)
+    except KeyboardInterrupt as err:
+        return _interrupted(err)
     print(f"merged {len(args.shards)} shards into {args.out} in {time.perf_counter() - t0:.1f} s")
     return 0
 
@@ -417,22 +470,30 @@ def main(argv: list[str] | None = None) -> int:
         return _merge_main(argv[1:], command_line)
     parser = _gen_parser()
     args = parser.parse_args(argv)
+    repeated = sorted(n for n, c in Counter(args.bins).items() if c > 1)
+    if repeated:  # "18 18" is more likely a typo for "18 36" than a wish for one resolution
+        parser.error(f"--bins lists {', '.join(map(str, repeated))} more than once")
+    sizes = {s: getattr(args, s) for s in SPLITS}
+    if not any(sizes.values()):
+        parser.error("nothing to generate: --train, --val and --test are all 0")
     try:
         scene_cfg = config_lib.dataclass_from_args(SceneConfig, args)
-        cfg = GenConfig(bins=tuple(sorted(set(args.bins))), seed=args.seed, label=args.label,
+        cfg = GenConfig(bins=tuple(sorted(args.bins)), seed=args.seed, label=args.label,
                         scene=scene_cfg)
     except (TypeError, ValueError) as err:
         parser.error(str(err))
     _check_out(parser, args.out, args.force)
-    sizes = {s: getattr(args, s) for s in SPLITS}
     workers = args.workers or _default_workers()
     try:
-        with _sigterm_as_interrupt():
+        with config_lib.signals_as_interrupt():
             stats = generate(cfg, sizes, args.out, workers=workers, shard=args.shard, force=args.force,
                              command_line=command_line, progress=not args.no_progress)
-    except KeyboardInterrupt:
-        print("interrupted: no file written", file=sys.stderr)
-        return 130
+    except (DatasetError, FileExistsError) as err:  # another gen on --out; or it finished first
+        parser.error(str(err))
+    except OSError as err:
+        return _write_failed(parser.prog, args.out, err)
+    except KeyboardInterrupt as err:
+        return _interrupted(err)
     print(format_summary(stats, args.out, cfg))
     return 0
 

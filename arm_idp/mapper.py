@@ -20,6 +20,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from arm_idp.config import check_field_types
+
 IMAGE_SIZE = 96  # default S; a mapper is built for its dataset's `image_size` attribute
 _STEM_STRIDE = 3  # 96 -> 32 (the reference's stem)
 _KERNEL = 3
@@ -160,7 +162,8 @@ def build_mapper(bins: int, name: str = "unet", **config) -> nn.Module:
     Args:
         bins: n, the C-space side (>= 4).
         name: registry key (see MAPPERS).
-        **config: MapperConfig fields; an unknown key raises TypeError.
+        **config: MapperConfig fields; an unknown key raises TypeError, a value of the wrong
+            type ValueError (naming the key and the type).
 
     Returns:
         nn.Module with `.name`, `.bins`, `.config` (JSON-able; build_mapper(m.bins, m.name,
@@ -170,4 +173,5 @@ def build_mapper(bins: int, name: str = "unet", **config) -> nn.Module:
         raise ValueError(f"unknown mapper {name!r}; choose from {sorted(MAPPERS)}")
     if int(bins) != bins or bins < 4:
         raise ValueError(f"bins must be an integer >= 4, got {bins}")
+    check_field_types(MapperConfig, config, f"mapper {name!r}")
     return MAPPERS[name](int(bins), MapperConfig(**config))

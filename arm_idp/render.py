@@ -1,6 +1,9 @@
 """Workspace image: MuJoCo segmentation render of the obstacles, analytic raster as check/fallback."""
 from __future__ import annotations
 
+import contextlib
+import gc
+import sys
 import warnings
 
 import mujoco
@@ -12,6 +15,7 @@ WORKSPACE_HALF_WIDTH = 1.0  # the image covers [-1, 1]^2 m (SPEC §5)
 DEFAULT_SIZE = 96
 METHODS = ("mujoco-segmentation", "analytic-raster")
 _CAMERA = "top"
+FALLBACK_WARNING = "no GL context for MuJoCo rendering"  # how the raster fallback's warning starts
 
 
 def pixel_centers(size: int = DEFAULT_SIZE) -> tuple[np.ndarray, np.ndarray]:
@@ -70,16 +74,23 @@ class WorkspaceRenderer:
         self._opt.sitegroup[:] = 0
         self._viewport = mujoco.MjrRect(0, 0, size, size)
         self._rgb = np.zeros((size, size, 3), dtype=np.uint8)
+        reason = _quietly(self._open_gl)
+        if reason is not None:  # any GL failure (no EGL, no display) means: use the raster
+            self.method = METHODS[1]
+            warnings.warn(f"{FALLBACK_WARNING} ({reason}); workspace images fall back to the "
+                          "analytic raster", RuntimeWarning, stacklevel=2)
+
+    def _open_gl(self) -> None:
         try:
-            self._gl = mujoco.GLContext(size, size)
+            self._gl = mujoco.GLContext(self.size, self.size)
             self._gl.make_current()
             # build the usual template now: it also probes the GL stack
             self._get_template((SceneConfig().max_obstacles, _TEMPLATE_PIECES))
-        except Exception as err:  # any GL failure (no EGL, no display) means: use the raster
+        except BaseException:
+            with contextlib.suppress(Exception):  # free what was made; the first error is the news
+                self.close()
             self._gl, self._template, self._template_key = None, None, None
-            self.method = METHODS[1]
-            warnings.warn(f"no GL context for MuJoCo rendering ({err}); workspace images fall "
-                          "back to the analytic raster", RuntimeWarning, stacklevel=2)
+            raise
 
     def render(self, scene: Scene) -> np.ndarray:
         """Returns the (size, size) uint8 obstacle mask of `scene` (1 = obstacle), SPEC §5 layout."""
@@ -163,6 +174,35 @@ class WorkspaceRenderer:
                 is_obstacle[g.segid + 1] = model.geom_group[g.objid] == OBSTACLE_GROUP
         seg = np.minimum(seg, scn.ngeom + 1)
         return np.flipud(is_obstacle[seg]).astype(np.uint8)  # GL rows run bottom-up
+
+
+def _quietly(open_gl) -> str | None:
+    """Runs open_gl(); returns None, or the first line of the Exception it raised.
+
+    mujoco's osmesa and egl GLContext raise in __init__ before they set their attributes, so the
+    half-made object's __del__ then prints "Exception ignored in: GLContext.__del__" and an
+    AttributeError traceback when it is collected; that noise is dropped here (only that one),
+    and the object is collected before the hook is put back.
+    """
+    previous = sys.unraisablehook
+
+    def hook(unraisable) -> None:
+        if not (isinstance(unraisable.exc_value, AttributeError)
+                and getattr(unraisable.object, "__qualname__", "") == "GLContext.__del__"):
+            previous(unraisable)
+
+    sys.unraisablehook = hook
+    try:
+        try:
+            open_gl()
+        except Exception as err:
+            reason = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        else:
+            return None
+        gc.collect()  # the failed context lived in err's traceback: collect it under the hook
+        return reason
+    finally:
+        sys.unraisablehook = previous
 
 
 _HIDDEN_GROUP = 5  # template pieces a scene does not use (never in a stored MJCF)

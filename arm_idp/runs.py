@@ -18,6 +18,7 @@ curves.png and scenes.png (see arm_idp.train; the figures come from arm_idp.figu
 
 from __future__ import annotations
 
+import errno
 import json
 import math
 import os
@@ -58,12 +59,32 @@ def atomic_torch_save(obj: Any, path: str | os.PathLike) -> None:
     os.close(fd)
     try:
         os.chmod(tmp, _umask_mode())
-        torch.save(obj, tmp)
+        try:
+            torch.save(obj, tmp)
+        except RuntimeError as e:  # torch reports a failed write as "file write failed"
+            raise _write_error(path, e) from None
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def _write_error(path: Path, e: RuntimeError) -> OSError:
+    """The OSError behind torch's RuntimeError of a failed save: ENOSPC when the disk is full.
+
+    torch.save's C++ writer loses the errno (its message reads "[enforce fail at
+    inline_container.cc:...] ... file write failed"), so a full disk is recognised by its free
+    space.
+    """
+    try:
+        st = os.statvfs(path.parent)
+        full = st.f_bavail * st.f_frsize < (1 << 20)
+    except OSError:
+        full = False
+    if full:
+        return OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
+    return OSError(errno.EIO, f"write failed ({str(e).splitlines()[0][:120]})", str(path))
 
 
 def atomic_write_text(text: str, path: str | os.PathLike) -> None:
@@ -352,6 +373,17 @@ def evaluate_loader(
     if count == 0:
         raise RunError("evaluation loader is empty")
     return {k: v / count for k, v in sums.items()}
+
+
+def append_metrics(run_dir: str | os.PathLike, row: dict[str, Any]) -> None:
+    """Appends one row to metrics.jsonl atomically (the file is rewritten through a temporary).
+
+    A plain append that fails on a full disk leaves half a JSON line, which every later reader
+    (and --resume) trips over; the file holds one short line per epoch, so a rewrite is cheap.
+    """
+    path = Path(run_dir) / METRICS_FILE
+    old = path.read_text() if path.is_file() else ""
+    atomic_write_text(old + json.dumps(row) + "\n", path)
 
 
 def read_metrics(run_dir: str | os.PathLike) -> list[dict[str, Any]]:

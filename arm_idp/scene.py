@@ -36,7 +36,7 @@ ARM = ArmConfig()
 class SceneConfig:
     """Obstacle distribution of SPEC §2. Every number a scene depends on lives here."""
 
-    shape: str = field(default="star", metadata={"help": "obstacle shape family (SHAPES)"})
+    shape: str = field(default="star", metadata={"help": "obstacle shape family"})
     max_obstacles: int = field(default=5, metadata={"help": "obstacle count is uniform in 0..max"})
     n_slots: int = field(default=5, metadata={"help": "angular slots around the base"})
     slot_gap_increments: tuple[float, float] = field(

@@ -1,6 +1,6 @@
-"""Train a planner on true C-spaces, or a mapper + planner on workspace images (SPEC §7, §8).
+"""Train a planner on true C-spaces, or a mapper + planner on workspace images.
 
-    python -m arm_idp.train --data data/arm2dof.h5 --bins 18 --planner id-convgppn
+    python -m arm_idp.train --data data/arm2dof.h5 --planner id-convgppn     # bins: the file's
     python -m arm_idp.train --data data/arm2dof.h5 --bins 18 --planner id-vin --k 30 --epochs 10 --out runs/vin
     python -m arm_idp.train --data data/arm2dof.h5 --bins 18 --planner id-convgppn --mapper unet \\
         --mapper-epochs 15 --planner-epochs 15 --epochs 60          # or --init-planner runs/vin
@@ -10,7 +10,12 @@ A run directory (default runs/{planner}-n{bins}-s{seed}-{YYYYmmdd-HHMMSS}) recei
 argv.txt, metrics.jsonl (one line per epoch), last.pt and best.pt (by validation %success),
 test.json (test metrics of best.pt), curves.png and scenes.png. `--out DIR --resume` continues
 from DIR/last.pt and reproduces the uninterrupted run with the same seed exactly: the sampler is
-seeded from (seed, epoch) and every RNG state travels in the checkpoint.
+seeded from (seed, epoch) and every RNG state travels in the checkpoint. A resume takes the run's
+config; only --epochs, --joint-epochs, --workers, --device, --eval-batch-size, --val-every,
+--figure-scenes, --threads and --no-progress may differ (any other flag that differs is refused).
+Ctrl-C or SIGTERM stops with one line saying where, and the command that resumes (exit 130 / 143).
+`--force` over an existing run writes the new run aside and replaces the old one only once the
+new one has its first checkpoint, so a run killed early loses neither.
 
 Workspace task (--mapper unet), three stages over the epochs: `mapper` (BCE against the true
 C-space), `planner` (planner on true C-spaces; skipped by default with --init-planner RUN), then
@@ -25,7 +30,9 @@ import dataclasses
 import datetime
 import json
 import math
+import os
 import shlex
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -39,13 +46,21 @@ from torch.utils.data import DataLoader, DistributedSampler, Subset
 from arm_idp import __version__, figures, runs
 from arm_idp.config import (
     REPO_ROOT,
+    Interrupted,
     OneLineParser,
     add_dataclass_args,
+    check_field_types,
+    check_writable_dir,
     dataclass_from_args,
+    default_threads,
     git_commit,
+    os_error_line,
     resolve_device,
+    set_threads,
+    signals_as_interrupt,
 )
-from arm_idp.mapper import build_mapper
+from arm_idp.dataset import DatasetError
+from arm_idp.mapper import MapperConfig, build_mapper
 from arm_idp.trainer import (
     STAGES,
     Dist,
@@ -66,15 +81,26 @@ from arm_idp.trainer import (
     unconverged_warning,
 )
 
-_RESUME_OVERRIDES = ("epochs", "joint_epochs", "workers", "device", "eval_batch_size", "val_every")
+# flags that may differ on --resume: how long, where and how fast, not what is trained
+_RESUME_MAY_CHANGE = (
+    "epochs",
+    "joint_epochs",
+    "workers",
+    "device",
+    "eval_batch_size",
+    "val_every",
+    "figure_scenes",
+    "threads",
+)
 _RUNS_DIR = "runs"
 _STAMP = "%Y%m%d-%H%M%S"
+_PROG = "python -m arm_idp.train"
 
 
 # ---------------------------------------------------------------------------------------- config
 def build_parser() -> argparse.ArgumentParser:
     parser = OneLineParser(
-        prog="python -m arm_idp.train",
+        prog=_PROG,
         description=__doc__.split("\n")[0],
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -83,37 +109,91 @@ def build_parser() -> argparse.ArgumentParser:
         "--resume", action="store_true", help="continue the run in --out from last.pt"
     )
     parser.add_argument(
-        "--force", action="store_true", help="overwrite an existing --out directory"
+        "--force",
+        action="store_true",
+        help="replace an existing --out run (kept until the new run's first checkpoint)",
     )
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     return parser
+
+
+def _flag_value(key: str, value: Any) -> str:
+    return " ".join(map(str, value)) if isinstance(value, tuple) else str(value)
+
+
+def _same(key: str, old: Any, new: Any) -> bool:
+    if key in ("data", "init_planner") and old is not None and new is not None:
+        return Path(old).resolve() == Path(new).resolve()  # one file, however it is spelled
+    return old == new
+
+
+def _resume_config(
+    parser: argparse.ArgumentParser, args: argparse.Namespace, cfg: TrainConfig
+) -> TrainConfig:
+    """The saved config, with the flags that may change on resume; refuses any other change."""
+    if cfg.out is None:
+        parser.error("--resume needs --out RUN_DIR")
+    saved_path = Path(cfg.out) / runs.CONFIG_FILE
+    if not (Path(cfg.out) / "last.pt").is_file() or not saved_path.is_file():
+        parser.error(f"--resume: {cfg.out} holds no last.pt / config.json to resume from")
+    try:
+        saved = runs_config_from(json.loads(saved_path.read_text())["train"])
+    except (OSError, KeyError, TypeError, ValueError) as e:
+        parser.error(f"--resume: cannot read {saved_path}: {e}")
+    differ = [
+        f"{flag(f.name)} {_flag_value(f.name, getattr(saved, f.name))} -> "
+        f"{_flag_value(f.name, getattr(cfg, f.name))}"
+        for f in dataclasses.fields(TrainConfig)
+        if f.name not in (*_RESUME_MAY_CHANGE, "out")
+        and getattr(args, f.name, None) is not None
+        and not _same(f.name, getattr(saved, f.name), getattr(cfg, f.name))
+    ]
+    if differ:
+        parser.error(
+            f"--resume: {', '.join(differ)} differ from the run in {cfg.out}; a resume may only "
+            f"change {', '.join(flag(k) for k in _RESUME_MAY_CHANGE)} and --no-progress "
+            "(start a new run with another --out to train something else)"
+        )
+    given = {k: getattr(cfg, k) for k in _RESUME_MAY_CHANGE if getattr(args, k, None) is not None}
+    given.setdefault("threads", None)  # a thread count belongs to the machine, not to the run
+    try:
+        return dataclasses.replace(saved, **given, out=cfg.out)
+    except (TypeError, ValueError) as e:
+        parser.error(f"--resume: {e}")
+
+
+def flag(name: str) -> str:
+    """The command-line flag of a TrainConfig field."""
+    return "--" + name.replace("_", "-")
 
 
 def _resolve(
     parser: argparse.ArgumentParser, args: argparse.Namespace
-) -> tuple[TrainConfig, Path, str]:
-    """Validates every input before anything is written; bad input -> parser.error (one line)."""
-    from arm_idp.dataset import SPLITS, ArmDataset, DatasetError
+) -> tuple[TrainConfig, Path, str, list[str]]:
+    """Validates every input before anything is written; bad input -> parser.error (one line).
+
+    Returns:
+        (config, run directory, mode, notes to print): mode is "new", "force", "resume" or
+        "finished" (a resume of a run that has done every asked epoch: nothing to do).
+    """
+    from arm_idp.dataset import SPLITS, ArmDataset, choose_bins
     from arm_idp.planners import PLANNERS, build_planner
 
     try:
         cfg = dataclass_from_args(TrainConfig, args)
     except (TypeError, ValueError) as e:
         parser.error(str(e))
+    notes = []
     if args.resume:
-        if cfg.out is None:
-            parser.error("--resume needs --out RUN_DIR")
-        saved_path = Path(cfg.out) / runs.CONFIG_FILE
-        if not (Path(cfg.out) / "last.pt").is_file() or not saved_path.is_file():
-            parser.error(f"--resume: {cfg.out} holds no last.pt / config.json to resume from")
-        saved = json.loads(saved_path.read_text())["train"]
-        given = {
-            k: getattr(cfg, k) for k in _RESUME_OVERRIDES if getattr(args, k, None) is not None
-        }
-        given["out"] = cfg.out
+        cfg = _resume_config(parser, args, cfg)
+    elif args.bins is None:  # the file's resolution, said aloud (the card's gen --bins 36 case)
         try:
-            cfg = dataclasses.replace(runs_config_from(saved), **given)
-        except (TypeError, ValueError) as e:
-            parser.error(f"--resume: {e}")
+            bins, note = choose_bins(cfg.data, None)
+        except DatasetError as e:
+            parser.error(str(e))
+        cfg = dataclasses.replace(cfg, bins=bins)
+        notes.append(note)
+    cfg = dataclasses.replace(cfg, threads=cfg.threads or default_threads())
     if cfg.planner not in PLANNERS and cfg.init_planner is None:
         parser.error(f"unknown planner {cfg.planner!r}; choose from {sorted(PLANNERS)}")
     try:
@@ -123,17 +203,27 @@ def _resolve(
     try:
         for split in SPLITS:
             ds = ArmDataset(cfg.data, split, cfg.bins, with_image=True if cfg.mapper else None)
+            if len(ds) == 0:  # an empty split trains, validates or tests nothing
+                parser.error(
+                    f"{cfg.data}: the {split} split is empty; training needs train, val and "
+                    "test scenes"
+                )
     except DatasetError as e:
         msg = str(e)
         if cfg.mapper and "workspace" in msg:
             msg += f" (--mapper {cfg.mapper} needs them)"
         parser.error(msg)
-    try:
-        parse_opts(cfg.planner_opt, "--planner-opt")
+    try:  # say which key wants which type, naming the flag (not a failed comparison later)
+        opts = parse_opts(cfg.planner_opt, "--planner-opt")
+        if cfg.planner in PLANNERS:
+            check_field_types(PLANNERS[cfg.planner].config_cls, opts, "--planner-opt")
         if cfg.mapper:  # built for the file's image size, which a mapper cannot change
+            check_field_types(
+                MapperConfig, parse_opts(cfg.mapper_opt, "--mapper-opt"), "--mapper-opt"
+            )
             build_mapper(cfg.bins, cfg.mapper, **mapper_kwargs(cfg, ds.attrs["image_size"]))
     except (TypeError, ValueError) as e:
-        parser.error(f"bad --mapper-opt / --planner-opt: {e}")
+        parser.error(str(e) if str(e).startswith("--") else f"bad --mapper-opt: {e}")
     if cfg.init_planner is not None:
         try:
             ck = runs.read_checkpoint(Path(cfg.init_planner) / "best.pt")
@@ -163,69 +253,219 @@ def _resolve(
         parser.error(f"--out {out} exists and is not a directory")
     if out.exists() and not args.resume and not args.force and any(out.iterdir()):
         parser.error(f"--out {out} exists; pass --force to overwrite or --resume to continue")
-    return (
-        dataclasses.replace(cfg, out=str(out)),
-        out,
-        "resume" if args.resume else ("force" if args.force else "new"),
-    )
+    try:  # a read-only or foreign directory fails now, not at the first checkpoint
+        check_writable_dir(out)
+        if args.force and out.exists():  # the new run is staged beside it
+            check_writable_dir(out.parent)
+    except OSError as e:
+        parser.error(f"--out {out}: {e}")
+    mode = "resume" if args.resume else ("force" if args.force else "new")
+    if args.resume:
+        try:
+            done = runs.read_checkpoint(out / "last.pt")["epoch"]
+        except runs.RunError as e:
+            parser.error(f"--resume: {e}")
+        if done >= cfg.total_epochs and (out / "test.json").is_file():
+            notes.append(
+                f"{out} is finished: {done} of {cfg.total_epochs} epochs done and tested; "
+                f"nothing rewritten (--epochs N with N > {done} extends it)"
+            )
+            mode = "finished"
+    return dataclasses.replace(cfg, out=str(out)), out, mode, notes
 
 
 # ------------------------------------------------------------------------------------------ main
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    argv = list(argv) if argv is not None else sys.argv[1:]
     try:
         try:
             d = init_distributed(args.device or TrainConfig.device)
         except ValueError as e:
             parser.error(str(e))
-        cfg, out, mode = _resolve(parser, args)
+        cfg, out, mode, notes = _resolve(parser, args)
+        if mode == "finished":
+            if d.main:
+                print(notes[-1], flush=True)
+            return 0
+        set_threads(cfg.threads)
         barrier(d)  # every rank has validated before rank 0 creates the run directory
         if d.world > 1:  # one name for all ranks (the default name holds a time stamp)
             box = [str(out)]
             dist.broadcast_object_list(box, src=0)
             out = Path(box[0])
             cfg = dataclasses.replace(cfg, out=str(out))
+        if d.main:
+            print(
+                f"run {out} ({'resumed' if mode == 'resume' else 'new'}): {cfg.planner}"
+                f"{' + ' + cfg.mapper + ' mapper' if cfg.mapper else ''}, {cfg.bins} bins, "
+                f"{cfg.total_epochs} epoch{'s' * (cfg.total_epochs != 1)}, device {d.device}, "
+                f"threads {cfg.threads}",
+                flush=True,
+            )
+            for note in notes:
+                print(note, flush=True)
+        where = {"epoch": 0, "step": 0, "saved": 0}
         try:
-            train(cfg, out, mode, d, list(argv) if argv is not None else sys.argv[1:])
+            with signals_as_interrupt():
+                train(cfg, out, mode, d, argv, progress=not args.no_progress, where=where)
+        except Interrupted as e:
+            if d.main:
+                print(_interrupt_line(e, out, mode, where), file=sys.stderr, flush=True)
+            return 128 + e.signum
         except (TrainingError, runs.RunError) as e:
             if d.main:
                 print(f"error: {e}", file=sys.stderr)
             return 1
+        except OSError as e:  # a full disk, a directory gone read-only mid-run
+            if d.main:
+                print(f"error: {os_error_line(e)}; {_kept(out, mode, where)}", file=sys.stderr)
+            return 1
+        except DatasetError as e:  # a corrupt chunk read mid-run (DatasetError names the place)
+            if d.main:
+                print(f"error: {_one_line(e)}; {_kept(out, mode, where)}", file=sys.stderr)
+            return 1
+        if d.main:
+            print(f"run directory: {out}", flush=True)
         return 0
     finally:
         if dist.is_available() and dist.is_initialized():
             dist.destroy_process_group()
 
 
-def _prepare_out(out: Path, mode: str) -> None:
-    if mode == "force" and out.exists():
-        for name in (
-            "config.json",
-            "argv.txt",
-            "metrics.jsonl",
-            "best.pt",
-            "last.pt",
-            "test.json",
-            "curves.png",
-            "scenes.png",
-        ):
-            (out / name).unlink(missing_ok=True)
+def _one_line(e: BaseException) -> str:
+    """The message of `e` on one line; an error re-raised from a DataLoader worker carries the
+    worker's traceback in its message, whose last line is the original "Type: message"."""
+    text = str(e).strip()
+    if "Traceback" in text:
+        last = text.splitlines()[-1]
+        text = last.split(": ", 1)[1] if ": " in last else last
+    return text.splitlines()[0] if text else type(e).__name__
+
+
+def _kept(out: Path, mode: str, where: dict[str, int]) -> str:
+    """What is left of the run after a stop, and the command that continues it."""
+    if where["saved"]:
+        resume = shlex.join(["python", "-m", "arm_idp.train", "--out", str(out), "--resume"])
+        return f"last.pt holds epoch {where['saved']}; resume with: {resume}"
+    if mode == "force":
+        return f"no checkpoint yet: nothing kept, and the previous run in {out} is untouched"
+    return "no checkpoint yet: nothing kept (run the same command again)"
+
+
+def _interrupt_line(e: Interrupted, out: Path, mode: str, where: dict[str, int]) -> str:
+    at = f"epoch {where['epoch']} step {where['step']}" if where["epoch"] else "before training"
+    return f"interrupted by {e.name} at {at}; {_kept(out, mode, where)}"
+
+
+# ------------------------------------------------------------------------------- run directory
+def _staging_dir(out: Path, tag: str) -> Path:
+    return out.parent / f".{out.name}.{tag}-{os.getpid()}"
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's live process
+        return True
+    return True
+
+
+def _remove_dead_staging(out: Path) -> None:
+    """Removes staged new runs of `out` whose process died (SIGKILL leaves them), never a live
+    process's."""
+    for path in out.parent.glob(f".{out.name}.new-*"):
+        pid = path.name.rsplit("-", 1)[-1]
+        if pid.isdigit() and not _pid_alive(int(pid)):
+            shutil.rmtree(path, ignore_errors=True)
+
+
+def _prepare_out(out: Path, mode: str) -> tuple[Path, bool, bool]:
+    """(directory this run writes to, staged beside `out`, a fresh directory of this run's).
+
+    A new run over an existing one (--force) writes into a hidden sibling until its first
+    checkpoint (`_commit_staged`), so a run killed in its first seconds loses neither run. A
+    run stopped before its first checkpoint removes what it wrote (staged or fresh): nothing of
+    it could be resumed, and the same command then works again.
+    """
+    if mode == "force" and out.exists() and any(out.iterdir()):
+        out = out.resolve()  # "--out ." cannot be renamed, its resolved path can
+        _remove_dead_staging(out)
+        staged = _staging_dir(out, "new")
+        shutil.rmtree(staged, ignore_errors=True)
+        staged.mkdir(parents=True)
+        return staged, True, True
+    fresh = mode != "resume" and not (out.exists() and any(out.iterdir()))
     out.mkdir(parents=True, exist_ok=True)
+    return out, False, fresh
 
 
-def train(cfg: TrainConfig, out: Path, mode: str, d: Dist, argv: list[str]) -> None:
-    """The training loop (section order of nanoGPT's train.py, inside a function)."""
+def _commit_staged(staged: Path, out: Path) -> None:
+    """Puts the staged new run in place of the old one: old aside, new in, old removed."""
+    out = out.resolve()
+    aside = _staging_dir(out, "old")
+    os.rename(out, aside)
+    os.rename(staged, out)
+    shutil.rmtree(aside)
+
+
+def _atomic_figure(plot: Any, path: Path, *args: Any) -> None:
+    """Draws a figure to a temporary name and renames it (a full disk leaves no half PNG)."""
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
+    try:
+        plot(*args, tmp)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def train(
+    cfg: TrainConfig,
+    out: Path,
+    mode: str,
+    d: Dist,
+    argv: list[str],
+    *,
+    progress: bool = True,
+    where: dict[str, int] | None = None,
+) -> None:
+    """The training loop (section order of nanoGPT's train.py, inside a function).
+
+    `where` ({"epoch", "step", "saved"}) is kept current: the step in progress and the epoch
+    last.pt holds, for the line an interrupt prints.
+    """
+    where = where if where is not None else {"epoch": 0, "step": 0, "saved": 0}
+    # -- seeds / device -------------------------------------------------------------------------
+    seed_all(cfg.seed)
+    run_dir, staged, fresh = out, False, False
+    if d.main:
+        run_dir, staged, fresh = _prepare_out(out, mode)
+    barrier(d)
+    try:
+        _train(cfg, out, run_dir, staged, mode, d, argv, progress, where)
+    finally:
+        if d.main and fresh and not where["saved"]:  # stopped before its first checkpoint
+            shutil.rmtree(run_dir, ignore_errors=True)
+
+
+def _train(
+    cfg: TrainConfig,
+    out: Path,
+    run_dir: Path,
+    staged: bool,
+    mode: str,
+    d: Dist,
+    argv: list[str],
+    progress: bool,
+    where: dict[str, int],
+) -> None:
     from arm_idp.dataset import ArmDataset
     from arm_idp.planners import build_planner
 
-    # -- seeds / device -------------------------------------------------------------------------
-    seed_all(cfg.seed)
     device = d.device
-    if d.main:
-        _prepare_out(out, mode)
-    barrier(d)
-
     # -- data -----------------------------------------------------------------------------------
     with_image = cfg.mapper is not None
     train_ds = ArmDataset(cfg.data, "train", cfg.bins, with_image=with_image or False)
@@ -282,9 +522,12 @@ def train(cfg: TrainConfig, out: Path, mode: str, d: Dist, argv: list[str]) -> N
             ck["best_epoch"],
         )
         set_rng_state(ck["rng"])
-        config_doc["resumed_at_epochs"] = json.loads((out / runs.CONFIG_FILE).read_text()).get(
-            "resumed_at_epochs", []
-        ) + [start_epoch]
+        old_doc = json.loads((out / runs.CONFIG_FILE).read_text())
+        config_doc["resumed_at_epochs"] = old_doc.get("resumed_at_epochs", []) + [start_epoch]
+        # the command that made the run stays its argv; each resume's is added to the list
+        config_doc["argv"] = old_doc.get("argv", config_doc["argv"])
+        config_doc["resume_argvs"] = old_doc.get("resume_argvs", []) + [list(argv)]
+        where["saved"] = start_epoch
         if d.main:  # lines past the checkpoint (a crash between the two writes) are dropped
             kept = [r for r in runs.read_metrics(out) if r["epoch"] <= start_epoch]
             runs.atomic_write_text(
@@ -292,11 +535,11 @@ def train(cfg: TrainConfig, out: Path, mode: str, d: Dist, argv: list[str]) -> N
             )
     if d.main:
         runs.atomic_write_text(
-            json.dumps(config_doc, indent=2, sort_keys=True) + "\n", out / runs.CONFIG_FILE
+            json.dumps(config_doc, indent=2, sort_keys=True) + "\n", run_dir / runs.CONFIG_FILE
         )
-        runs.atomic_write_text(
-            shlex.join(["python", "-m", "arm_idp.train", *argv]) + "\n", out / "argv.txt"
-        )
+        command = shlex.join(["python", "-m", "arm_idp.train", *argv]) + "\n"
+        old = (run_dir / "argv.txt").read_text() if mode == "resume" else ""
+        runs.atomic_write_text(old + command, run_dir / "argv.txt")  # append-only on resume
 
     ddp_planner, ddp_mapper = planner, mapper
     if d.world > 1:
@@ -312,7 +555,8 @@ def train(cfg: TrainConfig, out: Path, mode: str, d: Dist, argv: list[str]) -> N
         sampler.set_epoch(epoch)
         t0 = time.perf_counter()
         stats, step = train_epoch(
-            cfg, stage, epoch, step, ddp_planner, ddp_mapper, loader, optimizer, d, total
+            cfg, stage, epoch, step, ddp_planner, ddp_mapper, loader, optimizer, d, total,
+            progress=progress, where=where,
         )
         train_seconds = time.perf_counter() - t0
         warning = unconverged_warning(stats, cfg, epoch)
@@ -356,11 +600,14 @@ def train(cfg: TrainConfig, out: Path, mode: str, d: Dist, argv: list[str]) -> N
                 config=config_doc["train"],
                 rng=rng,
             )
-            with open(out / runs.METRICS_FILE, "a") as f:
-                f.write(json.dumps(row) + "\n")
+            runs.append_metrics(run_dir, row)
             if improved:
-                runs.save_checkpoint(ck, out / "best.pt")
-            runs.save_checkpoint(ck, out / "last.pt")
+                runs.save_checkpoint(ck, run_dir / "best.pt")
+            runs.save_checkpoint(ck, run_dir / "last.pt")
+            if staged and not where["saved"]:  # the new run has a checkpoint: replace the old
+                _commit_staged(run_dir, out)
+                run_dir = out
+            where["saved"] = epoch + 1
             print(epoch_summary(row, total), flush=True)
         barrier(d)
         set_rng_state(rng)
@@ -432,11 +679,10 @@ def _finish(cfg: TrainConfig, out: Path, device: torch.device) -> None:
         f"optimal {doc['optimal']:.2%} episode {doc['episode_success']:.2%}",
         flush=True,
     )
-    figures.plot_curves(runs.read_metrics(out), out / "curves.png")
+    _atomic_figure(figures.plot_curves, out / "curves.png", runs.read_metrics(out))
     if cfg.figure_scenes:
-        figures.plot_scenes(
-            run, test_ds, range(min(cfg.figure_scenes, len(test_ds))), out / "scenes.png"
-        )
+        scenes = range(min(cfg.figure_scenes, len(test_ds)))
+        _atomic_figure(figures.plot_scenes, out / "scenes.png", run, test_ds, scenes)
 
 
 if __name__ == "__main__":

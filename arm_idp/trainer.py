@@ -25,11 +25,13 @@ import torch.nn.functional as F
 from torch import nn
 from torch.utils.data import DataLoader
 
-from arm_idp.config import resolve_device
+from arm_idp.config import default_threads, resolve_device
 from arm_idp.expert import MIN_BINS
 from arm_idp.mapper import MAPPERS
 from arm_idp.metrics import action_set_loss
+from arm_idp.planners import PLANNERS, IterConfig
 from arm_idp.runs import planner_input
+from arm_idp.solvers import SOLVERS
 
 OPTIMIZERS = ("rmsprop", "adam")
 DEVICES = ("auto", "cpu", "cuda")
@@ -44,25 +46,60 @@ class TrainConfig:
     """Every flag of `python -m arm_idp.train` (SPEC §7 defaults: RMSprop 1e-3, batch 32)."""
 
     data: str = field(default="data/arm2dof.h5", metadata={"help": "dataset file (arm_idp.gen)"})
+    # the CLI reads --bins from the file when it is not given (dataset.choose_bins); 18 is the
+    # default of a TrainConfig built in code
     bins: int = field(
-        default=18, metadata={"help": "C-space resolution n (one of the file's bins)"}
+        default=18,
+        metadata={
+            "help": "C-space resolution n, one of the file's (default: the file's only one, or "
+            "the smallest of several)"
+        },
     )
     planner: str = field(
-        default="id-convgppn", metadata={"help": "planner name (arm_idp.planners.PLANNERS)"}
+        default="id-convgppn", metadata={"help": f"planner, one of {sorted(PLANNERS)}"}
     )
     k: int | None = field(
-        default=None, metadata={"help": "K_layer (ADP) / K_fwd (IDP); None: planner default"}
+        default=None,
+        metadata={
+            "help": "unrolled steps (vin, symvin, convgppn) or most forward iterations (id-) "
+            f"(default: {IterConfig.k})"
+        },
     )
-    k_bwd: int | None = field(default=None, metadata={"help": "K_bwd backward iterations (IDP)"})
-    solver_fwd: str | None = field(default=None, metadata={"help": "forward solver (IDP)"})
-    solver_bwd: str | None = field(default=None, metadata={"help": "backward solver (IDP)"})
+    k_bwd: int | None = field(
+        default=None,
+        metadata={
+            "help": f"most backward iterations, id- planners (default: {IterConfig.k_bwd})"
+        },
+    )
+    solver_fwd: str | None = field(
+        default=None,
+        metadata={"help": f"forward solver of id- planners, one of {sorted(SOLVERS)} "
+                          f"(default: {IterConfig.solver_fwd})"},
+    )
+    solver_bwd: str | None = field(
+        default=None,
+        metadata={"help": f"backward solver of id- planners, one of {sorted(SOLVERS)} "
+                          f"(default: {IterConfig.solver_bwd})"},
+    )
     tol: float | None = field(
-        default=None, metadata={"help": "forward relative residual tolerance (IDP)"}
+        default=None,
+        metadata={
+            "help": "forward relative residual tolerance, id- planners "
+            f"(default: {IterConfig.tol})"
+        },
     )
-    hidden: int | None = field(default=None, metadata={"help": "planner map-encoder channels"})
-    l_q: int | None = field(default=None, metadata={"help": "planner Q channels (vin, symvin)"})
-    l_h: int | None = field(default=None, metadata={"help": "planner ConvGRU channels (convgppn)"})
-    kernel: int | None = field(default=None, metadata={"help": "planner kernel size (odd)"})
+    hidden: int | None = field(
+        default=None, metadata={"help": "planner map-encoder channels (default: the planner's)"}
+    )
+    l_q: int | None = field(
+        default=None, metadata={"help": "Q channels of vin, symvin (default: the planner's)"}
+    )
+    l_h: int | None = field(
+        default=None, metadata={"help": "ConvGRU channels of convgppn (default: the planner's)"}
+    )
+    kernel: int | None = field(
+        default=None, metadata={"help": "planner kernel size, odd (default: the planner's)"}
+    )
     planner_opt: tuple[str, ...] = field(
         default=(),
         metadata={"help": "more planner config as KEY=VALUE (JSON values), e.g. hidden=32 l_q=20"},
@@ -75,11 +112,18 @@ class TrainConfig:
     lr: float = field(default=1e-3, metadata={"help": "learning rate (constant)"})
     optimizer: str = field(default="rmsprop", metadata={"help": f"one of {list(OPTIMIZERS)}"})
     clip: float | None = field(
-        default=None, metadata={"help": "clip the gradient norm to this (None: off)"}
+        default=None, metadata={"help": "clip the gradient norm to this (default: no clipping)"}
     )
     seed: int = field(default=0, metadata={"help": "seed of initialisation and sampling"})
     device: str = field(default="auto", metadata={"help": f"one of {list(DEVICES)} (or cuda:K)"})
     workers: int = field(default=0, metadata={"help": "DataLoader worker processes"})
+    threads: int | None = field(
+        default=None,
+        metadata={
+            "help": "torch intra-op threads of this process (default: half the usable cores, "
+            f"at least 1; here {default_threads()}), so that two runs can share the machine"
+        },
+    )
     out: str | None = field(
         default=None,
         metadata={
@@ -87,10 +131,10 @@ class TrainConfig:
         },
     )
     train_limit: int | None = field(
-        default=None, metadata={"help": "use only the first N train samples"}
+        default=None, metadata={"help": "use only the first N train samples (default: all)"}
     )
     val_limit: int | None = field(
-        default=None, metadata={"help": "use only the first N val samples"}
+        default=None, metadata={"help": "use only the first N val samples (default: all)"}
     )
     val_every: int = field(
         default=1,
@@ -122,26 +166,26 @@ class TrainConfig:
     diverge_residual: float | None = field(
         default=0.5,
         metadata={
-            "help": "IDP: a forward solve ending with relative residual above this did not settle "
-            "(None: never stop on it; non-finite residuals always stop)"
+            "help": "id- planners: a forward solve ending with relative residual above this did "
+            "not settle (non-finite residuals always stop the run)"
         },
     )
     diverge_share: float = field(
         default=0.5,
-        metadata={"help": "stop when more than this share of a batch did not settle (IDP)"},
+        metadata={"help": "stop when more than this share of a batch did not settle (id-)"},
     )
     unconverged_warn: float = field(
         default=0.1,
         metadata={
             "help": "warn (once per epoch) when more than this share of samples missed the "
-            "forward or backward tolerance (IDP)"
+            "forward or backward tolerance (id- planners)"
         },
     )
     jac_weight: float = field(
         default=0.0,
         metadata={
-            "help": "weight of the Jacobian penalty ||df/dz||_F^2 / dim at z* (Hutchinson; IDP; "
-            "0: off; probes: --planner-opt jac_samples=N, default 1)"
+            "help": "weight of the Jacobian penalty ||df/dz||_F^2 / dim at z* (Hutchinson; id- "
+            "planners; 0: off; probes: --planner-opt jac_samples=N, default 1)"
         },
     )
     figure_scenes: int = field(default=4, metadata={"help": "test scenes in scenes.png"})
@@ -166,6 +210,10 @@ class TrainConfig:
                 raise ValueError(
                     f"--{name.replace('_', '-')} is out of range: {getattr(self, name)}"
                 )
+        for name in ("train_limit", "val_limit", "threads"):  # 0 samples would train nothing
+            value = getattr(self, name)
+            if value is not None and value < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
         for name in ("workers", "mapper_epochs", "planner_epochs", "joint_epochs"):
             value = getattr(self, name)
             if value is not None and value < 0:
@@ -365,8 +413,14 @@ def train_epoch(
     optimizer: torch.optim.Optimizer,
     d: Dist,
     total: int,
+    progress: bool = True,
+    where: dict[str, int] | None = None,
 ) -> tuple[dict[str, float], int]:
-    """One epoch of `stage`: (per-step means over every rank, the step count after it)."""
+    """One epoch of `stage`: (per-step means over every rank, the step count after it).
+
+    `progress` shows a bar on rank 0; `where`, when given, is kept at {"epoch", "step"} of the
+    step in progress (1-based epoch), so that an interrupt can say where it stopped.
+    """
     from tqdm import tqdm
 
     device = d.device
@@ -380,13 +434,15 @@ def train_epoch(
         loader,
         desc=f"epoch {epoch + 1}/{total} [{stage}]",
         leave=False,
-        disable=not d.main,
+        disable=not (d.main and progress),
         dynamic_ncols=True,
     )
     for batch in bar:
         b = {k: v.to(device) for k, v in batch.items()}
         step += 1
-        where = f"epoch {epoch + 1} step {step}"
+        if where is not None:
+            where.update(epoch=epoch + 1, step=step)
+        at = f"epoch {epoch + 1} step {step}"
         parts: dict[str, torch.Tensor] = {}
         info: dict[str, Any] = {}
         try:
@@ -409,7 +465,7 @@ def train_epoch(
                     loss = loss + cfg.jac_weight * parts["jac_penalty"]
         except (RuntimeError, ValueError, FloatingPointError) as e:
             raise TrainingError(
-                f"forward failed at {where}: {type(e).__name__}: "
+                f"forward failed at {at}: {type(e).__name__}: "
                 f"{str(e).splitlines()[0] if str(e) else ''}"
             ) from e
         bad_loss, bad_res, unsettled = all_reduce(
@@ -419,11 +475,11 @@ def train_epoch(
         )
         if bad_loss:
             raise TrainingError(
-                f"non-finite loss at {where} (stage {stage}); stopped, last good checkpoint kept"
+                f"non-finite loss at {at} (stage {stage}); stopped, last good checkpoint kept"
             )
         if bad_res:
             raise TrainingError(
-                f"forward solve diverged at {where}: {unsettled:.0%} of the batch ended with "
+                f"forward solve diverged at {at}: {unsettled:.0%} of the batch ended with "
                 f"relative residual > {cfg.diverge_residual} (more than --diverge-share "
                 f"{cfg.diverge_share}; lower --lr, set --clip, or raise --diverge-residual)"
             )
@@ -433,7 +489,7 @@ def train_epoch(
         norm = float(torch.nn.utils.clip_grad_norm_(params, cfg.clip if cfg.clip else float("inf")))
         if not math.isfinite(norm):
             raise TrainingError(
-                f"non-finite gradient at {where} (stage {stage}); stopped, last good "
+                f"non-finite gradient at {at} (stage {stage}); stopped, last good "
                 "checkpoint kept"
             )
         optimizer.step()

@@ -2,6 +2,10 @@
 import json
 import os
 import pickle
+import re
+import shutil
+import subprocess
+import sys
 
 import h5py
 import numpy as np
@@ -12,7 +16,7 @@ from arm_idp import dataset, expert
 from arm_idp.datafile.duplicates import translation_key
 from arm_idp.datafile.format import FORMAT, FORMAT_VERSION, shard_range
 from arm_idp.datafile.merge import merge
-from arm_idp.datafile.writer import DatasetWriter
+from arm_idp.datafile.writer import DatasetWriter, OutputBusyError
 from arm_idp.dataset import SPLITS, ArmDataset, DatasetError
 
 _BINS = (4, 8)
@@ -322,3 +326,98 @@ def test_choose_bins_takes_the_files_resolution(tmp_path):
         dataset.choose_bins(path, 18)
     with pytest.raises(DatasetError, match="no such file"):
         dataset.choose_bins(tmp_path / "missing.h5", None)
+
+
+def _one_line(err: Exception) -> str:
+    text = str(err)
+    assert "\n" not in text, text
+    return text
+
+
+def test_a_second_writer_of_the_same_file_is_refused(tmp_path):
+    path = tmp_path / "d.h5"
+    ranges = {s: (0, 1, 1) for s in SPLITS}
+    with pytest.raises(RuntimeError, match="first writer gives up"):
+        with DatasetWriter(path, bins=_BINS, ranges=ranges, attrs={}, image_size=_IMAGE):
+            for force in (False, True):  # --force replaces a finished file, not one being written
+                with pytest.raises(OutputBusyError) as err:
+                    with DatasetWriter(path, bins=_BINS, ranges=ranges, attrs={}, image_size=_IMAGE,
+                                       force=force):
+                        pass
+                assert _one_line(err.value) == (f"{path} is being written by another process (pid "
+                                                f"{os.getpid()}); wait for it to finish or choose another output")
+            raise RuntimeError("first writer gives up")
+    assert os.listdir(tmp_path) == []  # no file, temporary file or lock left by either
+    _write(path)  # the lock was released
+    assert sorted(os.listdir(tmp_path)) == ["d.h5"]
+
+
+def _dead_pid() -> int:
+    proc = subprocess.Popen([sys.executable, "-c", "pass"])
+    proc.wait()
+    return proc.pid
+
+
+def test_writer_removes_dead_writers_temporaries_only(tmp_path):
+    """Temporary files of the same target whose owner pid is dead go; a live owner's stay, as do
+    pid-less ones (older arm_idp) and other targets'."""
+    dead, live = _dead_pid(), os.getpid()
+    names = {"dead": f".d.h5.{dead}.abc123.tmp", "live": f".d.h5.{live}.def456.tmp",
+             "no_pid": ".d.h5.x1y2z3.tmp", "other_target": f".e.h5.{dead}.abc123.tmp"}
+    for name in names.values():
+        (tmp_path / name).write_bytes(b"partial")
+    _write(tmp_path / "d.h5")
+    left = set(os.listdir(tmp_path))
+    assert left == {"d.h5", names["live"], names["no_pid"], names["other_target"]}
+
+
+def scribble_attribute_heap(src, dst):
+    """Copies src to dst with its global heap (the string values of the attributes) overwritten."""
+    data = bytearray(open(src, "rb").read())
+    heap = data.index(b"GCOL")  # the global heap collection's signature
+    data[heap:heap + 16] = b"\xa5" * 16
+    with open(dst, "wb") as fh:
+        fh.write(bytes(data))
+    return dst
+
+
+def test_corrupt_attribute_heap_is_one_line_naming_the_file(tmp_path):
+    path = tmp_path / "d.h5"
+    _write(path)
+    bad = scribble_attribute_heap(path, tmp_path / "bad.h5")
+    for read in (lambda: ArmDataset(bad, "train", 4), lambda: dataset.read_scene(bad, "val", 0),
+                 lambda: dataset.choose_bins(bad, None)):
+        with pytest.raises(DatasetError) as err:
+            read()
+        assert re.fullmatch(rf"{re.escape(str(bad))}: corrupt HDF5 file \(its attributes cannot be "
+                            r"read\): .+", _one_line(err.value))
+
+
+def scribble_chunk(src, dst, name: str, index: int):
+    """Copies src to dst and overwrites the middle of the chunk of dataset `name` holding sample
+    `index` (found through h5py's low-level chunk index)."""
+    shutil.copy(src, dst)
+    with h5py.File(dst) as f:
+        ds = f[name]
+        info = ds.id.get_chunk_info_by_coord((index,) + (0,) * (ds.ndim - 1))
+    with open(dst, "r+b") as fh:
+        fh.seek(info.byte_offset + info.size // 4)
+        fh.write(b"\xa5" * max(4, info.size // 2))
+    return dst
+
+
+@pytest.mark.parametrize("name, read", [
+    ("val/8/dist", lambda p: ArmDataset(p, "val", 8)[1]),
+    ("val/workspace", lambda p: ArmDataset(p, "val", 4)[1]),
+    ("val/obstacles", lambda p: dataset.read_scene(p, "val", 1)),
+    ("val/mjcf", lambda p: dataset.read_scene(p, "val", 1)),
+])
+def test_corrupt_chunk_names_file_split_and_index(name, read, tmp_path):
+    path = tmp_path / "d.h5"
+    _write(path)
+    bad = scribble_chunk(path, tmp_path / "bad.h5", name, 1)
+    ArmDataset(bad, "val", 8)  # the header is intact: the damage shows on reading that sample
+    with pytest.raises(DatasetError) as err:
+        read(bad)
+    assert re.fullmatch(rf"{re.escape(str(bad))}: cannot read {name} at index 1 \(corrupt file\?\): .+",
+                        _one_line(err.value))

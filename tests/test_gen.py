@@ -1,9 +1,14 @@
 """python -m arm_idp.gen in-process on tiny sizes: product, determinism, shards, safety, bad input."""
+import errno
 import json
 import os
 import re
 import signal
+import subprocess
+import sys
 import threading
+import time
+from pathlib import Path
 
 import h5py
 import mujoco
@@ -12,6 +17,7 @@ import pytest
 
 from arm_idp import cspace, dataset, expert, gen
 from arm_idp.dataset import ArmDataset
+from test_dataset import scribble_attribute_heap, scribble_chunk  # corrupt-file fixtures
 
 _TINY = ["--train", "6", "--val", "3", "--test", "3", "--bins", "4", "8", "--seed", "3", "--no-progress"]
 
@@ -172,7 +178,9 @@ def test_signal_during_a_pool_run_leaves_no_file(signum, tmp_path, capsys):
                          "--workers", "2", "--out", str(out / "x.h5")])
     finally:
         timer.cancel()
-    assert code == 130 and "interrupted" in capsys.readouterr().err
+    assert code == 128 + signum  # 130 for Ctrl-C, 143 for SIGTERM, as shells report them
+    assert re.fullmatch(rf"interrupted \({signal.Signals(signum).name}\): no file written\n",
+                        capsys.readouterr().err)
     assert os.listdir(out) == []
 
 
@@ -200,17 +208,27 @@ _BAD_GEN = [
     (["--label", "fuzzy"], r"invalid choice: 'fuzzy'"),
     (["--max-obstacles", "9"], r"max_obstacles must be in 0..n_slots=5"),
     (["--max-obstacles", "0"], r"max_obstacles must be >= 1: all-free C-spaces are not stored"),
+    # SeedSequence takes any integer >= 0, the file's int64 attribute 0..2**63-1
+    (["--seed", "-1"], r"seed must be an integer in 0..2\*\*63-1, got '-1'"),
+    (["--seed", "99999999999999999999999"], r"seed must be an integer in 0..2\*\*63-1"),
+    (["--seed", str(2 ** 63)], r"seed must be an integer in 0..2\*\*63-1"),
+    (["--seed", "1e3"], r"seed must be an integer"),
+    (["--bins", "8", "8"], r"--bins lists 8 more than once"),
+    (["--train", "0", "--val", "0", "--test", "0"], r"nothing to generate: --train, --val and --test are all 0"),
+    (["--out", ""], r"the output file name is empty"),
+    (["--out", "{tmp}/sub/"], r"names a folder; give a file name, e.g. .*/sub/arm2dof.h5"),
+    (["--out", "{tmp}/" + "x" * 300 + ".h5"], r"output file name too long \(303 bytes; at most 223\)"),
 ]
 
 
 @pytest.mark.parametrize("extra, message", _BAD_GEN)
 def test_bad_input_one_line_exit_2(extra, message, tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
-        gen.main([*_TINY, "--out", str(tmp_path / "x.h5"), *extra])
+        gen.main([*_TINY, "--out", str(tmp_path / "x.h5"), *(e.format(tmp=tmp_path) for e in extra)])
     err = capsys.readouterr().err
     assert exc.value.code == 2
     assert re.fullmatch(rf"python -m arm_idp.gen: error: .*{message}.*\n", err), err
-    assert not (tmp_path / "x.h5").exists()
+    assert os.listdir(tmp_path) == []
 
 
 def test_unwritable_output(tmp_path, capsys):
@@ -220,6 +238,139 @@ def test_unwritable_output(tmp_path, capsys):
         gen.main([*_TINY, "--out", str(blocker / "x.h5")])
     assert exc.value.code == 2
     assert re.fullmatch(r"python -m arm_idp.gen: error: cannot create output folder .*\n", capsys.readouterr().err)
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="needs Linux /proc")
+def test_output_in_proc_one_line(capsys):
+    # /proc exists and passes os.access for root, but no file can be made there
+    with pytest.raises(SystemExit) as exc:
+        gen.main([*_TINY, "--workers", "1", "--out", "/proc/x.h5"])
+    assert exc.value.code == 2
+    assert re.fullmatch(r"python -m arm_idp.gen: error: --out /proc/x.h5: cannot write in /proc: .*\n",
+                        capsys.readouterr().err)
+
+
+def test_read_only_output_fails_before_the_work(tmp_path, monkeypatch, capsys):
+    # a read-only mount, as root sees it: os.access says yes, creating a file says EROFS
+    import tempfile
+
+    def read_only(*args, **kwargs):
+        raise OSError(errno.EROFS, os.strerror(errno.EROFS))
+
+    monkeypatch.setattr(tempfile, "TemporaryFile", read_only)
+    monkeypatch.setattr(gen, "generate", lambda *a, **k: pytest.fail("the work started"))
+    with pytest.raises(SystemExit) as exc:
+        gen.main([*_TINY, "--workers", "1", "--out", str(tmp_path / "x.h5")])
+    assert exc.value.code == 2
+    assert re.fullmatch(rf"python -m arm_idp.gen: error: --out .*x.h5: cannot write in {tmp_path}: "
+                        r"Read-only file system\n", capsys.readouterr().err)
+    assert os.listdir(tmp_path) == []
+
+
+@pytest.mark.parametrize("close_fails_too", [False, True])
+def test_full_disk_mid_write_one_line_no_file(close_fails_too, tmp_path, monkeypatch, capsys):
+    """ENOSPC as h5py raises it (errno set, the HDF5 stack as text) on the 3rd dataset write; the
+    file's close may fail the same way. One line, status 1, nothing left: no file, temp or lock."""
+    real_setitem, calls = h5py.Dataset.__setitem__, []
+
+    def full(self, key, value):
+        calls.append(1)
+        if len(calls) == 3:
+            raise OSError(errno.ENOSPC, "Can't synchronously write data (file write failed: time = "
+                                        "..., errno = 28, error message = 'No space left on device')")
+        return real_setitem(self, key, value)
+
+    monkeypatch.setattr(h5py.Dataset, "__setitem__", full)
+    if close_fails_too:
+        def close(self):
+            raise OSError(errno.ENOSPC, "Can't close file")
+        monkeypatch.setattr(h5py.File, "close", close)
+    out = tmp_path / "out"
+    assert gen.main([*_TINY, "--workers", "1", "--out", str(out / "x.h5")]) == 1
+    assert re.fullmatch(r"python -m arm_idp.gen: error: writing .*x.h5 failed: No space left on device; "
+                        r"no file written\n", capsys.readouterr().err)
+    assert os.listdir(out) == []
+
+
+def _spawn_gen(out: Path) -> subprocess.Popen:
+    """A real gen of many scenes writing `out`, in its own process."""
+    return subprocess.Popen([sys.executable, "-m", "arm_idp.gen", "--train", "100000", "--val", "0",
+                             "--test", "0", "--bins", "4", "--workers", "1", "--no-progress",
+                             "--out", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+
+
+def _wait_for(predicate, proc: subprocess.Popen, seconds: float = 120.0) -> None:
+    deadline = time.monotonic() + seconds
+    while not predicate():
+        assert proc.poll() is None, proc.stderr.read().decode()
+        assert time.monotonic() < deadline, "the other gen did not start writing"
+        time.sleep(0.1)
+
+
+def test_second_gen_on_the_same_output_fails_and_a_killed_ones_temp_is_removed(tmp_path, capsys):
+    """Two gen to one --out: the second fails at once with one line while the first runs. SIGKILL
+    of the first leaves its temporary file; the next gen removes it (its owner is dead)."""
+    out = tmp_path / "x.h5"
+    first = _spawn_gen(out)
+    try:
+        temps = lambda: [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]  # noqa: E731
+        _wait_for(temps, first)
+        assert temps()[0].name.startswith(f".x.h5.{first.pid}.")  # the owner's pid in the name
+        with pytest.raises(SystemExit) as exc:
+            gen.main([*_TINY, "--workers", "1", "--out", str(out)])
+        assert exc.value.code == 2
+        assert re.fullmatch(rf"python -m arm_idp.gen: error: {out} is being written by another process "
+                            rf"\(pid {first.pid}\); wait for it to finish or choose another output\n",
+                            capsys.readouterr().err)
+        assert first.poll() is None and len(temps()) == 1  # the first one is untouched
+    finally:
+        first.kill()
+        first.wait()
+        first.stderr.close()
+    assert len(temps()) == 1 and not out.exists()  # what SIGKILL leaves
+    assert gen.main([*_TINY, "--workers", "1", "--out", str(out)]) == 0
+    assert os.listdir(tmp_path) == ["x.h5"]  # the dead one's temporary file and the lock are gone
+
+
+@pytest.mark.parametrize("value", ["nonsense", ""])
+def test_bad_mujoco_gl_falls_back_to_egl_with_one_line(value, tmp_path):
+    """An unknown MUJOCO_GL stops `import mujoco` itself; arm_idp falls back to EGL and says so
+    in one line (an empty one means unset: no word)."""
+    out = tmp_path / "x.h5"
+    env = {**os.environ, "MUJOCO_GL": value}
+    proc = subprocess.run([sys.executable, "-m", "arm_idp.gen", *_TINY[:6], "--bins", "4",
+                           "--workers", "1", "--no-progress", "--out", str(out)],
+                          env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    lines = [line for line in proc.stderr.splitlines() if "no GL context" not in line
+             and "WorkspaceRenderer" not in line]  # the raster fallback's warning, where no EGL
+    if value:
+        assert len(lines) == 1 and re.fullmatch(
+            r".*RuntimeWarning: MUJOCO_GL='nonsense' is not a valid value \(use egl, osmesa or glfw\); "
+            r"using egl", lines[0]), proc.stderr
+    else:
+        assert lines == [], proc.stderr
+    assert "Traceback" not in proc.stderr and out.exists()
+
+
+def _help(argv: list[str], capsys) -> str:
+    from arm_idp.bench import __main__ as bench
+
+    main = bench.main if argv[0] == "bench" else gen.main
+    with pytest.raises(SystemExit) as exc:
+        main([*argv[1:], "--help"])
+    assert exc.value.code == 0
+    return " ".join(capsys.readouterr().out.split())  # argparse wraps lines: compare as one
+
+
+@pytest.mark.parametrize("argv", [["gen"], ["gen", "merge"], ["bench", "gen"], ["bench", "labels"]])
+def test_help_cites_nothing_a_user_lacks_and_says_defaults_once(argv, capsys):
+    text = _help(argv, capsys)
+    assert "usage:" in text
+    for bad in ("SPEC", "§", "(default: None)"):
+        assert bad not in text
+    assert not re.search(r"issue \d", text)
+    assert not re.search(r"\(default[^()]*\)\s*\(default", text)
 
 
 def test_merge_bad_files(tiny, tmp_path, capsys):
@@ -271,3 +422,64 @@ def test_bench_labels_on_a_stored_file(tiny, tmp_path, capsys):
     assert r["center_free_contacts"] > 0
     assert r["image_iou_pooled"] > 0.97 and 0 < r["occupied_touched"] <= r["occupied_cells"]
     assert "MuJoCo contacts in free cells" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("command", ["gen", "labels"])
+def test_bench_unwritable_json_fails_before_the_work(command, tiny, tmp_path, monkeypatch, capsys):
+    from arm_idp.bench import gen as bench_gen
+    from arm_idp.bench import labels as bench_labels
+
+    monkeypatch.setattr(bench_gen, "stage_times", lambda *a: pytest.fail("the work started"))
+    monkeypatch.setattr(bench_labels, "check", lambda *a: pytest.fail("the work started"))
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    argv = {"gen": ["--scenes", "1", "--e2e-scenes", "2"], "labels": ["--data", str(tiny)]}[command]
+    module = {"gen": bench_gen, "labels": bench_labels}[command]
+    for target, message in ((blocker / "r.json", "is not a directory"),
+                            (tmp_path, "is a directory")):
+        with pytest.raises(SystemExit) as exc:
+            module.main([*argv, "--json", str(target)])
+        assert exc.value.code == 2
+        assert re.fullmatch(rf"python -m arm_idp.bench {command}: error: --json .*{message}.*\n",
+                            capsys.readouterr().err)
+    assert sorted(os.listdir(tmp_path)) == ["a_file"] and blocker.read_text() == ""
+
+
+def test_corrupt_attribute_heap_one_line_in_every_reader(tiny, tmp_path, capsys):
+    bad = scribble_attribute_heap(tiny, tmp_path / "bad.h5")
+    from arm_idp.bench import labels as bench_labels
+
+    with pytest.raises(SystemExit) as exc:
+        bench_labels.main(["--data", str(bad), "--no-progress"])
+    assert exc.value.code == 2
+    assert re.fullmatch(rf"python -m arm_idp.bench labels: error: {bad}: corrupt HDF5 file \(its "
+                        r"attributes cannot be read\): .*\n", capsys.readouterr().err)
+    with pytest.raises(SystemExit) as exc:
+        gen.main(["merge", str(tmp_path / "m.h5"), str(bad)])
+    assert exc.value.code == 2
+    assert re.fullmatch(rf"python -m arm_idp.gen merge: error: {bad}: corrupt HDF5 file .*\n",
+                        capsys.readouterr().err)
+    assert sorted(os.listdir(tmp_path)) == ["bad.h5"]
+
+
+@pytest.mark.parametrize("name, extra", [("val/workspace", ["--scenes", "0", "--images", "3"]),
+                                         ("val/8/occupancy", ["--scenes", "3", "--images", "0"]),
+                                         ("val/mjcf", ["--scenes", "3", "--images", "0"])])
+def test_bench_labels_corrupt_chunk_one_line(name, extra, tiny, tmp_path, capsys):
+    from arm_idp.bench import labels as bench_labels
+
+    bad = scribble_chunk(tiny, tmp_path / "bad.h5", name, 1)
+    with pytest.raises(SystemExit) as exc:
+        bench_labels.main(["--data", str(bad), "--split", "val", *extra, "--no-progress",
+                           "--json", str(tmp_path / "r.json")])
+    assert exc.value.code == 2
+    assert re.fullmatch(rf"python -m arm_idp.bench labels: error: {bad}: cannot read {name} at "
+                        r"(index|indices) \d.* \(corrupt file\?\): .+\n", capsys.readouterr().err)
+    assert sorted(os.listdir(tmp_path)) == ["bad.h5"]  # no report of a run that failed
+
+
+@pytest.mark.parametrize("seed", [-1, 2 ** 63, 1.5, True])
+def test_gen_config_rejects_seeds_the_file_cannot_hold(seed):
+    # the library path too: a negative seed used to fail in the workers, a huge one in HDF5
+    with pytest.raises(ValueError, match=r"seed must be an integer in 0..2\*\*63-1"):
+        gen.GenConfig(seed=seed)

@@ -18,6 +18,7 @@ _BANNED = [
     ("arm_idp.solvers", "mujoco"), ("arm_idp.solvers", "h5py"), ("arm_idp.implicit", "mujoco"),
     ("arm_idp.planners", "mujoco"), ("arm_idp.planners", "fcl"), ("arm_idp.planners", "h5py"),
     ("arm_idp.metrics", "mujoco"), ("arm_idp.mapper", "mujoco"), ("arm_idp.motion", "torch"),
+    ("arm_idp.figures", "mujoco"), ("arm_idp.palette", "numpy"),
 ]
 
 # Submodules whose function-level imports go up a layer on purpose, and why.

@@ -36,6 +36,14 @@ def test_bad_config():
     assert sorted(MAPPERS) == ["unet"]
 
 
+@pytest.mark.parametrize("key, value", [("width", "x"), ("dropout", "0.1"), ("levels", 2.0)])
+def test_wrong_type_names_the_key_and_the_type(key, value):
+    """A string from `--mapper-opt width=x` once failed deep inside as a str/int comparison."""
+    wants = "a number" if key == "dropout" else "an integer"
+    with pytest.raises(ValueError, match=rf"^mapper 'unet': {key} wants {wants}, got "):
+        build_mapper(18, **{key: value})
+
+
 def test_bce_falls_on_tiny_batch():
     torch.manual_seed(0)
     bins = 18

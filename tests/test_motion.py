@@ -152,6 +152,35 @@ def test_cspace_panel_rows_are_theta1():
     np.testing.assert_array_equal(panel[int(3.5 * cell), int(1.5 * cell)], motion.video._GOAL)
 
 
+def test_one_colour_per_role_in_panel_view_and_figures():
+    """Start, goal, path, obstacle, contact: the panel, the MuJoCo view and the figures agree."""
+    from arm_idp import figures
+    from arm_idp import palette
+
+    video = motion.video
+    assert video._START == palette.START and video._GOAL == palette.GOAL
+    assert video._OCCUPIED == palette.OBSTACLE and video._BLOCKED == palette.COLLISION
+    assert video._PATH == palette.tint(palette.PATH)
+    assert video._START_GHOST_RGBA[:3] == palette.rgba(palette.START)[:3]  # the start pose ghost
+    assert video._GOAL_GHOST_RGBA[:3] == palette.rgba(palette.GOAL)[:3]    # the goal pose ghost
+    assert video._TRACE_RGBA == palette.rgba(palette.PATH)
+    assert video._CONTACT_RGBA == palette.rgba(palette.COLLISION)
+    assert figures._role(palette.START) == palette.rgba(palette.START)
+    assert len({c for _, c in palette.LEGEND}) == len(palette.LEGEND)  # distinct colours
+
+
+@pytest.mark.parametrize("field, value", [
+    ("kp", -5.0), ("kv", 0.0), ("force_limit", -1.0), ("goal_tol", float("nan")),
+    ("step_time", float("inf")), ("substeps", 0), ("clearance_max", 0.0), ("settle_time", -0.1)])
+def test_motion_config_numbers_must_be_positive(field, value):
+    with pytest.raises(ValueError, match=rf"{field} must be a finite number"):
+        motion.MotionConfig(**{field: value})
+
+
+def test_motion_config_accepts_zero_settle_and_default_gains():
+    assert motion.MotionConfig(settle_time=0.0, kp=None, force_limit=None).settle_time == 0.0
+
+
 # --------------------------------------------------------------------------- MuJoCo execution
 
 def _straight_cells(n, i0, i1, j):
@@ -304,9 +333,38 @@ def test_video_reads_back_with_expected_frames_and_size(tmp_path, suffix):
     written = motion.render_video(model, run, plan, occ, path, cfg)
     assert written == len(run.q) + cfg.hold_frames == 6 * 3 + 1 + 4
     frames = iio.imread(path)
-    assert frames.shape[1:] == (size, 2 * size, 3)
-    # GIF (Pillow) merges the identical hold frames into the last one; MP4 keeps every frame
-    assert len(frames) == (written if suffix == ".mp4" else len(run.q))
+    assert frames.shape[1:] == (size + cfg.strip, 2 * size, 3) and cfg.strip % 2 == 0
+    assert len(frames) == written  # the GIF keeps every frame too (the strip counts frames)
+    assert [p.name for p in tmp_path.iterdir()] == [path.name]  # no temporary left
+    if suffix == ".gif":
+        from PIL import Image, ImageSequence
+
+        delays = [f.info["duration"] for f in ImageSequence.Iterator(Image.open(path))]
+        assert len(delays) == written and all(d % 10 == 0 for d in delays)  # whole 1/100 s
+        assert abs(sum(delays) / written - 1000 / cfg.fps) < 1000 / cfg.fps / written + 1e-9
+
+
+@pytest.mark.parametrize("fps", [10, 24, 25, 30, 50])
+def test_gif_durations_average_to_the_asked_fps(fps):
+    delays = motion.gif_durations(300, fps)
+    assert len(delays) == 300 and all(d % 10 == 0 and d >= 20 for d in delays)
+    assert np.all(np.abs(np.cumsum(delays) - 1000 * np.arange(1, 301) / fps) <= 5 + 1e-9)
+
+
+def test_gif_over_50_fps_is_refused(tmp_path):
+    with pytest.raises(ValueError, match="at most 50 fps"):
+        motion.write_video(tmp_path / "v.gif", [], 60)
+
+
+def test_failed_write_leaves_nothing_under_either_name(tmp_path):
+    def frames():
+        yield np.zeros((16, 16, 3), np.uint8)
+        raise KeyboardInterrupt
+
+    for suffix in (".gif", ".mp4"):
+        with pytest.raises(KeyboardInterrupt):
+            motion.write_video(tmp_path / f"v{suffix}", frames(), 10)
+    assert list(tmp_path.iterdir()) == []
 
 
 @needs_gl
@@ -319,13 +377,16 @@ def test_frames_show_contact_trace_and_panel():
     renderer = motion.FrameRenderer(model, motion.RenderConfig(size=size, hold_frames=0))
     frames = list(renderer.frames(run, plan, np.zeros((n, n), np.uint8)))
     renderer.close()
-    red = [((f[:, :size, 0] > 150) & (f[:, :size, 1] < 60) & (f[:, :size, 2] < 60)).sum() for f in frames]
+    view = [f[:size, :size] for f in frames]  # the MuJoCo view (the legend strip has a red swatch)
+    red = [((v[..., 0] > 150) & (v[..., 1] < 60) & (v[..., 2] < 60)).sum() for v in view]
     hit = np.flatnonzero(run.contacts > 0)
     assert run.contacts[0] == 0 and hit.size  # contact starts mid-way through
     assert red[0] == 0 and min(red[k] for k in hit) > 0  # the arm turns red while in contact
-    blue = lambda f: ((f[:, :size, 2] > 200) & (f[:, :size, 0] < 100)).sum()  # noqa: E731
-    assert blue(frames[-1]) > blue(frames[1])  # the end-effector trace grows
-    np.testing.assert_array_equal(frames[0][:, size:], motion.draw_cspace(
+    orange = lambda f: ((f[:size, :size, 0] > 220) & (np.abs(f[:size, :size, 1].astype(int) - 127)  # noqa: E731
+                                                   < 30) & (f[:size, :size, 2] < 60)).sum()
+    assert orange(frames[-1]) > orange(frames[1])  # the end-effector trace (path colour) grows
+    assert frames[0].shape == (size + motion.RenderConfig(size=size).strip, 2 * size, 3)
+    np.testing.assert_array_equal(frames[0][:size, size:], motion.draw_cspace(
         np.zeros((n, n), np.uint8), cells, size, goal=plan.goal, current=cells[0], q=run.q[0]))
 
 
@@ -344,7 +405,7 @@ def test_shadows_option_casts_shadows():
     for shadows in (False, True):
         renderer = motion.FrameRenderer(motion.load_model(_tiny_mjcf()),
                                         motion.RenderConfig(size=size, hold_frames=0, shadows=shadows))
-        view = list(renderer.frames(run, plan, np.zeros((n, n), np.uint8)))[-1][:, :size]
+        view = list(renderer.frames(run, plan, np.zeros((n, n), np.uint8)))[-1][:size, :size]
         renderer.close()
         dark.append(int((view.max(axis=2) < 200).sum()))
     assert dark[1] > dark[0] + size  # the obstacle's and the arm's shadows on the backdrop

@@ -1,6 +1,7 @@
 """Planners: factory, interface, IFT = unrolled gradients, convergence, D4 and torus symmetry,
 saved-tensor memory in K."""
 import json
+import re
 
 import pytest
 import torch
@@ -45,6 +46,18 @@ def test_unknown_name_lists_valid_names():
 def test_unknown_config_key_lists_valid_keys():
     with pytest.raises(ValueError, match=r"unknown config key\(s\) \['l_h'\] for planner 'vin'; choose from \[.*'l_q'"):
         build_planner("vin", 8, l_h=3)
+
+
+@pytest.mark.parametrize("key, value, wants", [
+    ("hidden", "abc", "an integer"), ("k", 2.5, "an integer"), ("tol", "small", "a number"),
+    ("solver_fwd", 3, "a string"), ("k", True, "an integer"),
+])
+@pytest.mark.parametrize("family", _FAMILIES)
+def test_wrong_type_names_the_key_and_the_type(family, key, value, wants):
+    """`--planner-opt hidden=abc` once failed as "'<' not supported between 'str' and 'int'"."""
+    with pytest.raises(ValueError, match=rf"^planner 'id-{family}': {key} wants {wants}, "
+                                         rf"got {re.escape(repr(value))}$"):
+        build_planner("id-" + family, 8, **_tiny(family, **{key: value}))
 
 
 @pytest.mark.parametrize("bad, message", [

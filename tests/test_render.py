@@ -1,6 +1,10 @@
 """Workspace image (SPEC §5): pixel convention, MuJoCo segmentation vs analytic raster, fallback."""
 from __future__ import annotations
 
+import gc
+import os
+import subprocess
+import sys
 import warnings
 
 import mujoco
@@ -153,6 +157,68 @@ def test_falls_back_to_raster_without_gl(monkeypatch):
         warnings.simplefilter("error")  # warned once, at construction, not per image
         image = renderer.render(scene)
     np.testing.assert_array_equal(image, raster_workspace(scene, 32))
+
+
+class GLContext:
+    """Like mujoco's osmesa/egl GLContext when the library is missing: __init__ raises before it
+    sets its attributes, so __del__ raises AttributeError (printed as "Exception ignored in")."""
+
+    def __init__(self, width, height):
+        raise RuntimeError("Attempt to call an undefined function OSMesaCreateContextExt")
+
+    def free(self):
+        if self._context:
+            pass
+
+    def __del__(self):
+        self.free()
+
+
+def test_gl_fallback_prints_the_warning_only(monkeypatch):
+    ignored = []  # what Python would print as "Exception ignored in: ... GLContext.__del__"
+    monkeypatch.setattr(sys, "unraisablehook", ignored.append)
+    monkeypatch.setattr(render_mod.mujoco, "GLContext", GLContext)
+    with pytest.warns(RuntimeWarning, match=r"no GL context .*OSMesaCreateContextExt.*analytic raster"):
+        renderer = WorkspaceRenderer(16)
+    gc.collect()
+    assert renderer.method == "analytic-raster" and ignored == []
+    assert sys.unraisablehook == ignored.append  # the renderer put the hook back
+
+
+def test_gl_fallback_keeps_other_unraisable_errors(monkeypatch):
+    """Only the half-made context's AttributeError is dropped; any other one still shows."""
+    seen = []
+    monkeypatch.setattr(sys, "unraisablehook", seen.append)
+
+    class Other:
+        def __del__(self):
+            raise ValueError("not the GL context's")
+
+    def no_gl(*args):
+        Other()
+        raise RuntimeError("no display")
+
+    monkeypatch.setattr(render_mod.mujoco, "GLContext", no_gl)
+    with pytest.warns(RuntimeWarning):
+        WorkspaceRenderer(16)
+    assert [type(u.exc_value) for u in seen] == [ValueError]
+
+
+def _osmesa_works() -> bool:
+    probe = "import mujoco, sys; mujoco.GLContext(8, 8).free()"
+    return subprocess.run([sys.executable, "-c", probe], env={**os.environ, "MUJOCO_GL": "osmesa"},
+                          capture_output=True).returncode == 0
+
+
+@pytest.mark.skipif(_osmesa_works(), reason="libosmesa is installed: osmesa does not fail here")
+def test_real_osmesa_failure_prints_the_warning_only(tmp_path):
+    code = ("import arm_idp.render as r; x = r.WorkspaceRenderer(8); assert x.method == 'analytic-raster'")
+    proc = subprocess.run([sys.executable, "-c", code], env={**os.environ, "MUJOCO_GL": "osmesa"},
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert "Traceback" not in proc.stderr and "Exception ignored" not in proc.stderr, proc.stderr
+    first, *rest = proc.stderr.splitlines()
+    assert "RuntimeWarning: no GL context for MuJoCo rendering" in first and len(rest) <= 1  # + source
 
 
 def test_bad_size():

@@ -1,9 +1,16 @@
 """python -m arm_idp.replay: plan, execute, video + JSON report; --count; bad input; headless GL."""
+import errno
 import json
 import os
 import re
+import shutil
+import signal
 import subprocess
 import sys
+import time
+from pathlib import Path
+
+import h5py
 
 import arm_idp  # noqa: F401  first: it defaults MUJOCO_GL to egl before mujoco is imported
 import imageio.v3 as iio
@@ -16,6 +23,7 @@ from arm_idp.config import REPO_ROOT
 _BINS = 18
 _TEST = 6
 _SIZE = 64
+_STRIP = motion.RenderConfig(size=_SIZE).strip
 
 
 @pytest.fixture(scope="module")
@@ -60,7 +68,7 @@ def test_expert_replay_writes_video_and_report(tiny, tmp_path, capsys):
     assert rep["success"] and rep["reached"] and rep["contacts"] == 0 and rep["status"] == "reached"
     assert rep["path_length"] == rep["optimal_length"] == len(rep["path"]) - 1
     frames = iio.imread(out)
-    assert frames.shape == (rep["path_length"] * 4 + 1 + 15, _SIZE, 2 * _SIZE, 3)
+    assert frames.shape == (rep["path_length"] * 4 + 1 + 15, _SIZE + _STRIP, 2 * _SIZE, 3)
     assert rep["frames"] == len(frames)
     assert "success True" in capsys.readouterr().out
 
@@ -74,7 +82,7 @@ def test_dynamic_replay_to_gif(tiny, tmp_path):
     rep = json.loads(out.with_suffix(".json").read_text())
     assert rep["mode"] == "dynamic" and rep["reached"] and rep["success"]
     assert rep["final_error"] < rep["motion"]["goal_tol"] and rep["gains"]["kp"] > 0
-    assert iio.imread(out).shape[1:] == (_SIZE, 2 * _SIZE, 3)
+    assert iio.imread(out).shape[1:] == (_SIZE + _STRIP, 2 * _SIZE, 3)
 
 
 @needs_gl
@@ -95,13 +103,17 @@ def test_untrained_run_gives_a_failure_report_and_video(tiny, run_dir, tmp_path)
 
 def test_count_mode_prints_executed_success(tiny, tmp_path, capsys):
     summary_path = tmp_path / "s.json"
-    argv = ["--data", str(tiny), "--bins", "18", "--expert", "--count", "50", "--no-progress",
+    argv = ["--data", str(tiny), "--bins", "18", "--expert", "--count", str(_TEST), "--no-progress",
             "--json", str(summary_path)]
     assert replay.main(argv) == 0
-    assert re.search(rf"executed success 1\.0000 over {_TEST} test scenes \(kinematic",
-                     capsys.readouterr().out)
+    out = capsys.readouterr().out
+    # people read %, the JSON keeps fractions
+    assert re.search(rf"executed success 100\.0 % over {_TEST} test scenes \(kinematic; plan "
+                     r"success 100\.0 %, collided 0\.0 %", out), out
+    assert "using 18 bins from" not in out  # --bins was given
     summary = json.loads(summary_path.read_text())
     assert summary["n"] == _TEST and summary["collided"] == 0.0 and summary["mean_path_ratio"] == 1.0
+    assert summary["executed_success"] == 1.0
 
 
 def test_evaluate_executed_with_run_and_bad_policy(tiny, run_dir):
@@ -126,15 +138,27 @@ def test_evaluate_executed_with_run_and_bad_policy(tiny, run_dir):
     (["--data", "{tiny}", "--bins", "20", "--expert"], r"no 20-bin grids"),
     (["--data", "{tiny}", "--run", "{missing}"], r"--run .*: no such run directory"),
     (["--data", "{tiny}", "--split", "dev", "--expert"], r"invalid choice: 'dev'"),
-    (["--data", "{tiny}", "--expert", "--substeps", "0"], r"substeps must be >= 1, got 0"),
+    (["--data", "{tiny}", "--expert", "--substeps", "0"], r"substeps must be a finite number > 0, got 0"),
+    (["--data", "{tiny}", "--expert", "--dynamic", "--kp", "-5"], r"kp must be a finite number > 0, got -5"),
+    (["--data", "{tiny}", "--expert", "--kv", "0"], r"kv must be a finite number > 0, got 0"),
+    (["--data", "{tiny}", "--expert", "--force-limit", "nan"], r"force_limit must be a finite number"),
+    (["--data", "{tiny}", "--expert", "--count", "100"], r"--count 100 from --index 0: test has 6 scenes"),
+    (["--data", "{tiny}", "--expert", "--count", "3", "--index", "4"], r"test has 2 scenes from there"),
+    (["--data", "{tiny}", "--expert", "--json", "{out}.json"], r"--json needs --count"),
+    (["--data", "{tiny}", "--expert", "--count", "2", "--out", "{out}.mp4"], r"drop --out"),
+    (["--data", "{tiny}", "--expert", "--threads", "0"], r"--threads must be >= 1, got 0"),
+    (["--data", "{tiny}", "--expert", "--out", "{out}.gif", "--fps", "60"], r"a GIF plays at most 50"),
+    (["--data", "{tiny}", "--expert", "--out", "/sys/replay.mp4"], r"cannot write in /sys"),
+    (["--data", "{tiny}", "--expert", "--count", "2", "--json", "/sys/s.json"], r"cannot write in /sys"),
 ])
 def test_bad_input_exits_2_with_one_line(tiny, tmp_path, capsys, argv, message):
-    argv = [a.format(tiny=tiny, missing=tmp_path / "nope") for a in argv]
+    argv = [a.format(tiny=tiny, missing=tmp_path / "nope", out=tmp_path / "o") for a in argv]
     with pytest.raises(SystemExit) as exc:
         replay.main(argv)
     assert exc.value.code == 2
     err = capsys.readouterr().err
     assert re.fullmatch(rf"python -m arm_idp\.replay: error: .*{message}.*\n", err), err
+    assert sorted(p.name for p in tmp_path.iterdir()) == []  # refused before anything was written
 
 
 def test_no_gl_names_what_to_install(tiny, tmp_path):
@@ -162,3 +186,213 @@ def _osmesa_present() -> bool:
     import ctypes.util
 
     return ctypes.util.find_library("OSMesa") is not None
+
+
+def _one_error_line(err: str, status_prefix: str = r"(python -m arm_idp\.)?replay: ") -> None:
+    assert re.fullmatch(rf"{status_prefix}.+\n", err) and "Traceback" not in err, err
+
+
+def _ffmpeg_children() -> list[int]:
+    """Child processes of this one that run ffmpeg (zombies included: those were not reaped)."""
+    pids = []
+    for task in Path(f"/proc/{os.getpid()}/task").iterdir():
+        pids += [int(p) for p in (task / "children").read_text().split()]
+    return [p for p in pids if b"ffmpeg" in Path(f"/proc/{p}/cmdline").read_bytes()]
+
+
+@needs_gl
+def test_existing_output_is_refused_without_force(tiny, tmp_path, capsys):
+    out = tmp_path / "r.mp4"
+    out.write_bytes(b"keep me")
+    argv = ["--data", str(tiny), "--bins", "18", "--expert", "--size", str(_SIZE), "--substeps",
+            "1", "--out", str(out)]
+    with pytest.raises(SystemExit) as exc:
+        replay.main(argv)
+    assert exc.value.code == 2
+    assert re.fullmatch(r".*error: output .*r\.mp4 exists; pass --force to overwrite it\n",
+                        capsys.readouterr().err)
+    assert out.read_bytes() == b"keep me" and not out.with_suffix(".json").exists()
+    out.unlink()
+    out.with_suffix(".json").write_text("old report")  # the report beside it counts too
+    with pytest.raises(SystemExit):
+        replay.main(argv)
+    assert "r.json exists" in capsys.readouterr().err and not out.exists()
+    assert replay.main(argv + ["--force"]) == 0
+    assert json.loads(out.with_suffix(".json").read_text())["frames"] == len(iio.imread(out))
+
+
+def test_existing_json_is_refused_without_force(tiny, tmp_path, capsys):
+    summary = tmp_path / "s.json"
+    summary.write_text("old")
+    argv = ["--data", str(tiny), "--bins", "18", "--expert", "--count", "2", "--no-progress",
+            "--json", str(summary)]
+    with pytest.raises(SystemExit) as exc:
+        replay.main(argv)
+    assert exc.value.code == 2 and "pass --force" in capsys.readouterr().err
+    assert summary.read_text() == "old"
+    assert replay.main(argv + ["--force"]) == 0 and json.loads(summary.read_text())["n"] == 2
+
+
+class _FullDisk:
+    """An MP4 writer on a full disk: some bytes reach the file, then ENOSPC."""
+
+    def __init__(self, path, fps):
+        self.path = path
+
+    def append_data(self, frame):
+        Path(self.path).write_bytes(b"\0" * 100)
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(self.path))
+
+    def close(self):
+        pass
+
+
+@needs_gl
+def test_full_disk_during_the_video_leaves_nothing(tiny, tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(motion.video, "_open_writer", _FullDisk)
+    out = tmp_path / "r.mp4"
+    argv = ["--data", str(tiny), "--bins", "18", "--expert", "--size", str(_SIZE), "--substeps",
+            "1", "--out", str(out)]
+    assert replay.main(argv) == 1
+    err = capsys.readouterr().err
+    _one_error_line(err)
+    assert "No space left on device" in err
+    assert list(tmp_path.iterdir()) == []  # no final name, no temporary left
+
+
+def test_full_disk_on_the_summary_leaves_no_empty_json(tiny, tmp_path, capsys, monkeypatch):
+    summary = tmp_path / "s.json"
+
+    def full(self, *args, **kwargs):
+        Path.write_bytes(self, b"")  # the file is created, then the disk is full
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(self))
+
+    monkeypatch.setattr(Path, "write_text", full)
+    argv = ["--data", str(tiny), "--bins", "18", "--expert", "--count", "2", "--no-progress",
+            "--json", str(summary)]
+    assert replay.main(argv) == 1
+    err = capsys.readouterr().err
+    _one_error_line(err)
+    assert "No space left on device" in err and list(tmp_path.iterdir()) == []
+
+
+@needs_gl
+def test_interrupt_leaves_no_file_and_no_ffmpeg(tiny, tmp_path, capsys, monkeypatch):
+    frames = motion.FrameRenderer.frames
+
+    def interrupted(self, *args, **kwargs):
+        for k, frame in enumerate(frames(self, *args, **kwargs)):
+            if k == 3:
+                assert _ffmpeg_children(), "ffmpeg should be running by now"
+                raise KeyboardInterrupt
+            yield frame
+
+    monkeypatch.setattr(motion.FrameRenderer, "frames", interrupted)
+    out = tmp_path / "r.mp4"
+    argv = ["--data", str(tiny), "--bins", "18", "--expert", "--size", str(_SIZE), "--out", str(out)]
+    assert replay.main(argv) == 130
+    _one_error_line(capsys.readouterr().err)
+    assert list(tmp_path.iterdir()) == [] and _ffmpeg_children() == []
+
+
+@needs_gl
+def test_sigterm_leaves_no_file_and_no_ffmpeg(tiny, tmp_path):
+    out = tmp_path / "v" / "r.mp4"
+    cmd = [sys.executable, "-m", "arm_idp.replay", "--data", str(tiny), "--bins", "18", "--expert",
+           "--size", "128", "--substeps", "400", "--out", str(out)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while not any(p.stat().st_size for p in out.parent.glob(".*.mp4")) if out.parent.exists() \
+            else True:  # wait until ffmpeg writes the temporary video
+        assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
+        time.sleep(0.1)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 128 + signal.SIGTERM, err
+    _one_error_line(err)
+    assert list(out.parent.iterdir()) == []
+    ffmpeg = [p for p in Path("/proc").glob("[0-9]*")
+              if str(tmp_path).encode() in _cmdline(p) and b"ffmpeg" in _cmdline(p)]
+    assert ffmpeg == []
+
+
+def _cmdline(proc: Path) -> bytes:
+    try:
+        return (proc / "cmdline").read_bytes()
+    except OSError:
+        return b""
+
+
+def test_corrupt_mjcf_chunk_names_file_split_and_index(tiny, tmp_path, capsys):
+    bad = tmp_path / "bad.h5"
+    shutil.copy(tiny, bad)
+    with h5py.File(bad, "r") as f:
+        info = f["test"]["mjcf"].id.get_chunk_info(0)  # compressed or not, scribbling ruins it
+    with open(bad, "r+b") as fh:  # scribble over the first chunk of test/mjcf
+        fh.seek(info.byte_offset)
+        fh.write(b"\xff" * info.size)
+    argv = ["--data", str(bad), "--bins", "18", "--expert", "--count", "2", "--no-progress"]
+    with pytest.raises(SystemExit) as exc:
+        replay.main(argv)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    _one_error_line(err)
+    assert re.search(r"bad\.h5: cannot read test scene 0: ", err), err
+
+
+def test_bins_taken_from_the_file_or_the_run_and_said(tiny, run_dir, capsys):
+    assert replay.main(["--data", str(tiny), "--expert", "--count", "1", "--no-progress"]) == 0
+    assert "using 18 bins from" in capsys.readouterr().out
+    assert replay.main(["--data", str(tiny), "--run", str(run_dir), "--count", "1",
+                        "--no-progress", "--device", "cpu"]) == 0
+    assert "using the run's 18 bins" in capsys.readouterr().out
+
+
+def test_progress_bar_counts_scenes(tiny, capsys):
+    motion.evaluate_executed(tiny, "test", _BINS, progress=True, batch_size=4)
+    err = capsys.readouterr().err
+    assert f"{_TEST}/{_TEST}" in err and "scene" in err and "batch" not in err
+
+
+def test_clearance_at_the_cap_is_a_bound():
+    report = {"policy": "expert", "status": "reached", "reached": True, "success": True,
+              "contacts": 0, "mode": "kinematic", "min_clearance": 0.25, "path_length": 3,
+              "optimal_length": 3, "tracking_error_max": 0.0}
+    assert "min clearance ≥ 0.25 m" in replay._one_line(report, 0.25)
+    assert "min clearance 0.1000 m" in replay._one_line(dict(report, min_clearance=0.1), 0.25)
+    assert "reached the goal without contact" in replay._one_line(report, 0.25)
+
+
+@pytest.mark.parametrize("module", ["arm_idp.replay", "arm_idp.bench replay"])
+def test_help_cites_no_spec_or_issue(module):
+    done = subprocess.run([sys.executable, "-m", *module.split(), "--help"], capture_output=True,
+                          text=True, timeout=120)
+    assert done.returncode == 0 and "--" in done.stdout
+    assert not re.search(r"SPEC|§|issue", done.stdout), done.stdout
+
+
+def test_bench_replay_refuses_bad_gains_and_unwritable_json_before_work(capsys):
+    from arm_idp.bench import replay as bench_replay
+
+    for argv, message in ((["--kp", "-5"], r"kp must be a finite number > 0"),
+                          (["--json", "/sys/b.json"], r"cannot write in /sys")):
+        t = time.perf_counter()
+        with pytest.raises(SystemExit) as exc:
+            bench_replay.main(argv)
+        assert exc.value.code == 2 and time.perf_counter() - t < 5  # no benchmark ran first
+        err = capsys.readouterr().err
+        assert re.fullmatch(rf"python -m arm_idp\.bench replay: error: .*{message}.*\n", err), err
+
+
+def test_threads_flag_sets_torch_threads_and_is_recorded(tiny, tmp_path):
+    import torch
+
+    before = torch.get_num_threads()
+    summary = tmp_path / "s.json"
+    try:
+        assert replay.main(["--data", str(tiny), "--bins", "18", "--expert", "--count", "1",
+                            "--no-progress", "--threads", "1", "--json", str(summary)]) == 0
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)
+    assert json.loads(summary.read_text())["threads"] == 1

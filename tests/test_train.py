@@ -4,12 +4,18 @@ Runs: a C-space run (3 epochs), its resumed twin, a three-stage workspace run, a
 --init-planner run, a 2-process DDP run (gloo), the failure stops and every bad input.
 """
 
+import errno
 import json
 import os
 import random
 import re
+import shlex
 import shutil
+import signal
 import socket
+import tempfile
+import types
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -18,7 +24,7 @@ import torch
 import torch.multiprocessing as mp
 
 from arm_idp import evaluate, gen, runs, train, trainer
-from arm_idp.dataset import ArmDataset
+from arm_idp.dataset import ArmDataset, DatasetError
 from arm_idp.metrics import success_optimal
 
 BINS = 8
@@ -137,7 +143,7 @@ def test_load_run_predict_and_evaluate(cspace_run, data, capsys, tmp_path):
     assert doc["k"] == 12 and doc["trained_k"] == 8 and doc["samples"] == 16
     assert re.search(r"K=12 test \(16 scenes\): success", capsys.readouterr().out)
     # the trained K reproduces test.json exactly
-    assert evaluate.main(["--run", str(cspace_run), "--json", str(out)]) == 0
+    assert evaluate.main(["--run", str(cspace_run), "--json", str(out), "--force"]) == 0
     test = json.loads((cspace_run / "test.json").read_text())
     assert json.loads(out.read_text())["success"] == pytest.approx(test["success"])
 
@@ -160,6 +166,9 @@ def test_resume_equals_uninterrupted(cspace_run, data, tmp_path):
     assert [strip(r) for r in ra] == [strip(r) for r in rb]
     doc = json.loads((out / "config.json").read_text())
     assert doc["resumed_at_epochs"] == [1] and doc["train"]["workers"] == 0
+    lines = (out / "argv.txt").read_text().splitlines()  # append-only: both commands, in order
+    assert len(lines) == 2 and "--workers 2" in lines[0] and "--resume" in lines[1]
+    assert "--resume" not in doc["argv"] and "--resume" in doc["resume_argvs"][0]
 
 
 def test_workspace_task_three_stages(data, tmp_path):
@@ -489,6 +498,12 @@ def no_image_data(data, tmp_path_factory):
         ("damping", r"bad planner config: damping must be a number in \(0.0, 1.0\], got 2.0"),
         ("damping_init", r"bad planner config: damping_bwd must be a number in \(0.0, 1.0\]"),
         ("jac", r"--jac-weight needs an implicit \(id-\) planner"),
+        ("opt_type", r"error: --planner-opt: hidden wants an integer, got 'abc'$"),
+        ("mapper_opt_type", r"error: --mapper-opt: width wants an integer, got 'x'$"),
+        ("train_limit0", r"--train-limit must be >= 1, got 0"),
+        ("val_limit0", r"--val-limit must be >= 1, got 0"),
+        ("threads0", r"--threads must be >= 1, got 0"),
+        ("readonly", r"--out .*: cannot write in .*"),
         pytest.param(
             "device",
             r"CUDA is not available",
@@ -531,6 +546,20 @@ def test_bad_input_one_line_error(case, pattern, data, no_image_data, tmp_path, 
                  "--planner-opt", "damping_bwd=0"]
     elif case == "jac":
         argv += ["--planner", "vin", "--jac-weight", "0.1"]
+    elif case == "opt_type":
+        argv += ["--planner", "id-vin", "--planner-opt", "hidden=abc"]
+    elif case == "mapper_opt_type":
+        argv += ["--mapper", "unet", "--mapper-opt", "width=x", "--mapper-epochs", "0",
+                 "--planner-epochs", "0"]
+    elif case == "train_limit0":
+        argv += ["--train-limit", "0"]
+    elif case == "val_limit0":
+        argv += ["--val-limit", "0"]
+    elif case == "threads0":
+        argv += ["--threads", "0"]
+    elif case == "readonly":
+        out = request.getfixturevalue("readonly_dir") / "run"
+        argv[5] = str(out)
     with pytest.raises(SystemExit) as exc:
         train.main(argv)
     assert exc.value.code == 2
@@ -545,8 +574,11 @@ def test_bad_input_one_line_error(case, pattern, data, no_image_data, tmp_path, 
 def test_evaluate_bad_input(tmp_path, capsys):
     for argv, pattern in (
         (["--run", str(tmp_path / "nope")], r"run directory .* does not exist"),
-        ([], r"--run RUN_DIR is required"),
+        ([], r"the following arguments are required: --run"),
         (["--run", str(tmp_path), "--split", "dev"], r"unknown split 'dev'"),
+        (["--run", str(tmp_path), "--dynamic"], r"--dynamic needs --executed N"),
+        (["--run", str(tmp_path), "--threads", "0"], r"--threads must be >= 1, got 0"),
+        (["--run", str(tmp_path), "--planner-opt", "x"], r"unrecognized arguments: --planner-opt"),
     ):
         with pytest.raises(SystemExit) as exc:
             evaluate.main(argv)
@@ -555,3 +587,295 @@ def test_evaluate_bad_input(tmp_path, capsys):
         assert re.search(pattern, last) and last.startswith("python -m arm_idp.evaluate: error:"), (
             last
         )
+
+
+# ------------------------------------------------------------- faults, overwrites, resume, prints
+@pytest.fixture
+def readonly_dir(tmp_path):
+    """A directory nobody can create files in: chmod 555, or for root (whom chmod does not stop)
+    /sys, which refuses new files."""
+    if os.geteuid() != 0:
+        path = tmp_path / "ro"
+        path.mkdir()
+        path.chmod(0o555)
+        yield path
+        path.chmod(0o755)
+        return
+    probe = "/sys"
+    try:
+        with tempfile.TemporaryFile(dir=probe):
+            pytest.skip("no read-only directory: running as root and /sys accepts files")
+    except OSError:
+        yield Path(probe)
+
+
+def _one_error_line(err, pattern):
+    """stderr holds exactly one line (besides training's solver warnings), matching `pattern`,
+    and no traceback."""
+    lines = [ln for ln in err.strip().splitlines() if ln.strip() and not ln.startswith("warning:")]
+    assert len(lines) == 1 and "Traceback" not in err, err
+    assert re.search(pattern, lines[0]), lines[0]
+    return lines[0]
+
+
+def _no_temporaries(directory):
+    return [p.name for p in Path(directory).rglob("*") if p.name.endswith(".tmp")
+            or ".tmp." in p.name or ".new-" in p.name or ".old-" in p.name]
+
+
+def test_full_disk_stops_train_with_one_line_and_no_half_file(data, tmp_path, monkeypatch, capsys):
+    real = runs.torch.save
+
+    def full_at_epoch_2(obj, path, *a, **k):
+        if obj["epoch"] == 2:
+            Path(path).write_bytes(b"half")  # what a full disk leaves in the temporary
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return real(obj, path, *a, **k)
+
+    monkeypatch.setattr(runs.torch, "save", full_at_epoch_2)
+    out = tmp_path / "full"
+    assert _train(data, out, "--epochs", "3", "--no-progress") == 1
+    line = _one_error_line(
+        capsys.readouterr().err,
+        r"^error: No space left on device; last.pt holds epoch 1; resume with: "
+        r"python -m arm_idp.train --out .* --resume$",
+    )
+    assert str(out) in line
+    assert torch.load(out / "last.pt", weights_only=False)["epoch"] == 1  # the good one is kept
+    assert _no_temporaries(out) == [] and not (out / "test.json").exists()
+    runs.read_metrics(out)  # every line is whole JSON
+
+
+def test_full_disk_before_any_checkpoint_leaves_no_run(data, tmp_path, monkeypatch, capsys):
+    def full(*a, **k):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(runs.torch, "save", full)
+    out = tmp_path / "full0"
+    assert _train(data, out, "--epochs", "1", "--no-progress") == 1
+    _one_error_line(capsys.readouterr().err, r"No space left on device; no checkpoint yet")
+    assert not out.exists()  # nothing half-written under a final name, and the command reruns
+
+
+def test_torch_save_failure_on_a_full_disk_is_enospc(tmp_path, monkeypatch):
+    def failing(obj, path, *a, **k):
+        Path(path).write_bytes(b"x")
+        raise RuntimeError("[enforce fail at inline_container.cc:672] . file write failed")
+
+    monkeypatch.setattr(runs.torch, "save", failing)
+    monkeypatch.setattr(runs.os, "statvfs", lambda p: types.SimpleNamespace(f_bavail=0,
+                                                                            f_frsize=4096))
+    with pytest.raises(OSError) as exc:
+        runs.atomic_torch_save({"a": 1}, tmp_path / "x.pt")
+    assert exc.value.errno == errno.ENOSPC and exc.value.filename == str(tmp_path / "x.pt")
+    assert list(tmp_path.iterdir()) == []
+
+
+def _corrupt_at(monkeypatch, split, index):
+    real = ArmDataset.__getitem__
+
+    def getitem(self, i):
+        if self.split == split and int(i) == index:
+            raise DatasetError(f"{self.path}: {split} index {index}: corrupt chunk in 8/dist")
+        return real(self, i)
+
+    monkeypatch.setattr(ArmDataset, "__getitem__", getitem)
+
+
+@pytest.mark.parametrize("workers", ["0", "2"])
+def test_corrupt_sample_stops_train_with_one_line(data, tmp_path, monkeypatch, capsys, workers):
+    _corrupt_at(monkeypatch, "train", 5)
+    out = tmp_path / "corrupt"
+    assert _train(data, out, "--epochs", "1", "--no-progress", "--workers", workers) == 1
+    _one_error_line(capsys.readouterr().err,
+                    r"^error: .*tiny.h5: train index 5: corrupt chunk in 8/dist; no checkpoint yet")
+    assert not out.exists()
+
+
+def test_corrupt_sample_stops_evaluate_with_one_line(cspace_run, monkeypatch, capsys, tmp_path):
+    _corrupt_at(monkeypatch, "test", 3)
+    out = tmp_path / "e.json"
+    assert evaluate.main(["--run", str(cspace_run), "--json", str(out), "--no-progress"]) == 1
+    _one_error_line(capsys.readouterr().err, r"^error: .*test index 3: corrupt chunk.*; nothing "
+                                             r"written$")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_evaluate_full_disk_and_read_only_json(cspace_run, tmp_path, monkeypatch, capsys,
+                                               readonly_dir):
+    with pytest.raises(SystemExit) as exc:  # read-only: refused before the work
+        evaluate.main(["--run", str(cspace_run), "--json", str(readonly_dir / "e.json")])
+    assert exc.value.code == 2
+    _one_error_line(capsys.readouterr().err, r"^python -m arm_idp.evaluate: error: cannot write "
+                                             r".*e.json: cannot write in ")
+    real_fdopen = os.fdopen
+
+    class Full:
+        def __init__(self, f):
+            self.f = f
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            self.f.close()
+
+        def write(self, text):
+            self.f.write(text[: len(text) // 2])
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(runs.os, "fdopen", lambda fd, *a, **k: Full(real_fdopen(fd, *a, **k)))
+    out = tmp_path / "full.json"
+    assert evaluate.main(["--run", str(cspace_run), "--json", str(out), "--no-progress"]) == 1
+    _one_error_line(capsys.readouterr().err, r"^error: No space left on device; nothing written$")
+    assert list(tmp_path.iterdir()) == []  # no half JSON under the final name, no temporary
+
+
+def test_evaluate_names_each_input_and_overwrites_only_with_force(cspace_run, data, tmp_path,
+                                                                  capsys):
+    run = tmp_path / "run"
+    shutil.copytree(cspace_run, run)
+    other = tmp_path / "other.h5"
+    shutil.copy(data, other)
+    base = ["--run", str(run), "--no-progress"]
+    assert evaluate.main(base) == 0
+    assert evaluate.main([*base, "--limit", "4"]) == 0
+    assert evaluate.main([*base, "--data", str(other)]) == 0
+    names = sorted(p.name for p in run.glob("eval-*.json"))
+    assert names == ["eval-test-best-k8-data-other.json", "eval-test-best-k8-limit4.json",
+                     "eval-test-best-k8.json"]
+    assert json.loads((run / "eval-test-best-k8-limit4.json").read_text())["samples"] == 4
+    before = (run / "eval-test-best-k8.json").read_text()
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exc:
+        evaluate.main(base)
+    assert exc.value.code == 2
+    _one_error_line(capsys.readouterr().err, r"eval-test-best-k8.json exists; pass --force")
+    assert (run / "eval-test-best-k8.json").read_text() == before
+    assert evaluate.main([*base, "--force"]) == 0
+
+
+def test_force_keeps_the_old_run_until_the_new_one_has_a_checkpoint(cspace_run, data, tmp_path,
+                                                                     monkeypatch, capsys):
+    out = tmp_path / "old"
+    shutil.copytree(cspace_run, out)
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+
+    def killed(*args):
+        os.kill(os.getpid(), signal.SIGTERM)  # in the new run's first step
+
+    monkeypatch.setattr(trainer, "action_set_loss", killed)
+    assert _train(data, out, "--epochs", "2", "--force", "--no-progress") == 143
+    _one_error_line(capsys.readouterr().err, r"^interrupted by SIGTERM at epoch 1 step 1; no "
+                                             r"checkpoint yet: nothing kept, and the previous run")
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    assert _no_temporaries(tmp_path) == []
+    monkeypatch.undo()
+    assert _train(data, out, "--epochs", "1", "--force", "--no-progress") == 0
+    assert [r["epoch"] for r in runs.read_metrics(out)] == [1]  # the new run replaced the old
+    assert not (out / "eval.json").exists() and _no_temporaries(tmp_path) == []
+
+
+def test_sigterm_says_where_and_the_resume_command_reproduces(cspace_run, data, tmp_path,
+                                                              monkeypatch, capsys):
+    calls = {"n": 0}
+    real = trainer.action_set_loss
+
+    def term_at_step_10(*args):
+        calls["n"] += 1
+        if calls["n"] == 10:  # 8 steps per epoch: epoch 2, after epoch 1's checkpoint
+            os.kill(os.getpid(), signal.SIGTERM)
+        return real(*args)
+
+    monkeypatch.setattr(trainer, "action_set_loss", term_at_step_10)
+    out = tmp_path / "term"
+    assert _train(data, out, "--epochs", "3", "--no-progress") == 143
+    line = _one_error_line(capsys.readouterr().err, r"^interrupted by SIGTERM at epoch 2 step 10; "
+                           r"last.pt holds epoch 1; resume with: (python -m arm_idp.train .*)$")
+    command = shlex.split(re.search(r"resume with: (.*)$", line).group(1))
+    assert command[:3] == ["python", "-m", "arm_idp.train"]
+    assert train.main(command[3:] + ["--no-progress"]) == 0
+    a, b = runs.read_metrics(cspace_run), runs.read_metrics(out)
+    assert [{k: v for k, v in r.items() if "seconds" not in k} for r in a] == [
+        {k: v for k, v in r.items() if "seconds" not in k} for r in b]
+
+
+def test_resume_refuses_changed_flags_and_says_a_finished_run_is_done(cspace_run, data, tmp_path,
+                                                                      capsys):
+    out = tmp_path / "done"
+    shutil.copytree(cspace_run, out)
+    stamps = {p.name: (p.stat().st_mtime_ns, p.read_bytes()) for p in out.iterdir()}
+    for extra, pattern in (
+        (["--lr", "0.5", "--batch-size", "4", "--bins", "8"],
+         r"--resume: --batch-size 8 -> 4, --lr 0.01 -> 0.5 differ from the run in"),
+        (["--planner", "vin", "--data", str(tmp_path / "x.h5")],
+         r"--resume: --data .*tiny.h5 -> .*x.h5, --planner id-vin -> vin differ"),
+    ):
+        with pytest.raises(SystemExit) as exc:
+            train.main(["--out", str(out), "--resume", *extra])
+        assert exc.value.code == 2
+        _one_error_line(capsys.readouterr().err, pattern)
+    assert train.main(["--out", str(out), "--resume", "--epochs", "3", "--workers", "0",
+                       "--threads", "1", "--no-progress"]) == 0
+    assert re.search(r"is finished: 3 of 3 epochs done and tested; nothing rewritten",
+                     capsys.readouterr().out)
+    assert {p.name: (p.stat().st_mtime_ns, p.read_bytes()) for p in out.iterdir()} == stamps
+
+
+def test_empty_split_is_refused(data, tmp_path, monkeypatch, capsys):
+    real = ArmDataset.__len__
+    monkeypatch.setattr(ArmDataset, "__len__",
+                        lambda self: 0 if self.split == "val" else real(self))
+    out = tmp_path / "empty"
+    with pytest.raises(SystemExit) as exc:
+        _train(data, out, "--epochs", "1")
+    assert exc.value.code == 2
+    _one_error_line(capsys.readouterr().err, r"the val split is empty")
+    assert not out.exists()
+
+
+def test_bins_from_the_file_threads_and_run_directory_are_printed(data, tmp_path, capsys):
+    out = tmp_path / "nobins"
+    argv = ["--data", str(data), *_PLANNER, *_FAST, "--out", str(out), "--epochs", "1",
+            "--threads", "1", "--no-progress"]
+    assert train.main(argv) == 0  # no --bins: the file's only resolution, said aloud
+    assert torch.get_num_threads() == 1
+    captured = capsys.readouterr()
+    lines = captured.out.splitlines()
+    assert re.match(rf"run {re.escape(str(out))} \(new\): id-vin, {BINS} bins, 1 epoch, "
+                    r"device \w+, threads 1$", lines[0])
+    assert f"using {BINS} bins from {data} (its only resolution" in lines[1]
+    assert lines[-1] == f"run directory: {out}"
+    assert re.search(r"success \d+\.\d\d% optimal", captured.out)  # people read %
+    assert "epoch 1/1 [planner]" not in captured.err  # --no-progress: no bar
+    doc = json.loads((out / "config.json").read_text())
+    assert doc["train"]["bins"] == BINS and doc["train"]["threads"] == 1
+    assert 0 <= json.loads((out / "test.json").read_text())["success"] <= 1  # JSON: fractions
+
+
+def test_default_threads_is_recorded(cspace_run):
+    from arm_idp.config import default_threads
+
+    assert json.loads((cspace_run / "config.json").read_text())["train"]["threads"] == (
+        default_threads())
+
+
+def test_evaluate_threads_and_progress(cspace_run, tmp_path, capsys):
+    out = tmp_path / "e.json"
+    assert evaluate.main(["--run", str(cspace_run), "--json", str(out), "--threads", "1"]) == 0
+    assert torch.get_num_threads() == 1
+    assert re.search(r"evaluate test: .*\d+/\d+", capsys.readouterr().err)  # a progress bar
+
+
+@pytest.mark.parametrize("module", [train, evaluate])
+def test_help_lists_choices_and_says_no_internal_references(module, capsys):
+    with pytest.raises(SystemExit):
+        (module.build_parser().parse_args if module is train else module._parse)(["--help"])
+    text = capsys.readouterr().out
+    assert "(default: None)" not in text and "SPEC" not in text and "issue" not in text
+    for block in re.split(r"\n  (?=-)", text):  # one option's help: one default at most
+        assert block.count("(default") <= 1, block
+    if module is train:
+        assert "'id-convgppn'" in text and "--no-progress" in text and "--threads" in text
+    else:
+        assert re.search(r"usage: .* --run RUN ", text) and "[--run" not in text

@@ -4,6 +4,7 @@
     python -m arm_idp.bench planners --json b.json
     python -m arm_idp.bench replay               # rendering frames/s
     python -m arm_idp.bench labels               # stored labels and images against MuJoCo
+    python -m arm_idp.bench train                # two trainings side by side vs one alone
 """
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ import importlib
 import sys
 
 # Each subcommand lives in its own module (arm_idp/bench/<name>.py) exposing main(argv) -> int.
-_COMMANDS = ("gen", "planners", "replay", "labels")
+_COMMANDS = ("gen", "planners", "replay", "labels", "train")
 
 
 def main(argv: list[str] | None = None) -> int:

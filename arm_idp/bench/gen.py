@@ -17,12 +17,13 @@ import argparse
 import json
 import os
 import platform
+import sys
 import tempfile
 import time
 from pathlib import Path
 from typing import Any, Callable
 
-
+from arm_idp import config as config_lib
 from arm_idp import cspace, expert, gen, render
 from arm_idp.datafile.duplicates import translation_key
 from arm_idp.datafile.writer import DatasetWriter
@@ -113,20 +114,21 @@ def end_to_end(scenes: int, workers: int) -> dict[str, Any]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m arm_idp.bench gen", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = config_lib.OneLineParser(prog="python -m arm_idp.bench gen", description=__doc__,
+                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--scenes", type=int, default=_DEFAULT_SCENES,
                         help=f"scenes per measurement (default: {_DEFAULT_SCENES})")
     parser.add_argument("--e2e-scenes", type=int, default=_DEFAULT_E2E_SCENES,
                         help=f"train scenes per end-to-end run (default: {_DEFAULT_E2E_SCENES})")
-    parser.add_argument("--workers", type=int, default=None, help="the 'all' worker count (default: all cores)")
+    parser.add_argument("--workers", type=gen._workers_type, default=None,
+                        help="the 'all' worker count "
+                             f"(default: all cores, here {gen._default_workers()})")
     parser.add_argument("--json", type=Path, default=None, help="also write the results here")
     args = parser.parse_args(argv)
     if args.scenes < 1 or args.e2e_scenes < 2:
         parser.error(f"need --scenes >= 1 and --e2e-scenes >= 2, got {args.scenes}, {args.e2e_scenes}")
+    check_json(parser, args.json)
     workers = args.workers or gen._default_workers()
-    if workers < 1:
-        parser.error(f"--workers must be >= 1, got {workers}")
     stages = stage_times(args.scenes)
     runs = [end_to_end(args.e2e_scenes, 1)]
     if workers > 1:
@@ -152,10 +154,35 @@ def main(argv: list[str] | None = None) -> int:
           f"{projected / 60:.1f} min at the measured rate ({best['workers']} workers); "
           f"{projected_idle:.0f} s = {projected_idle / 60:.1f} min from CPU time on {last['workers']} idle cores")
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"scenes": args.scenes, "cpus": os.cpu_count(), "stages": stages,
-                                         "end_to_end": runs, "projected_default_s": projected,
-                                         "projected_default_idle_s": projected_idle}, indent=2))
+        return write_json(parser, args.json, {
+            "scenes": args.scenes, "cpus": os.cpu_count(), "stages": stages, "end_to_end": runs,
+            "projected_default_s": projected, "projected_default_idle_s": projected_idle})
+    return 0
+
+
+def check_json(parser: argparse.ArgumentParser, path: Path | None) -> None:
+    """Fails with one line, before the work, unless `path` (a --json) can be written."""
+    if path is None:
+        return
+    if path.is_dir():
+        parser.error(f"--json {path} is a directory")
+    try:
+        config_lib.check_writable_dir(path.parent)
+    except OSError as err:
+        parser.error(f"--json {path}: {err}")
+
+
+def write_json(parser: argparse.ArgumentParser, path: Path, result: dict[str, Any]) -> int:
+    """Writes `result` to `path` whole or not at all; a failed write is one line and status 1."""
+    from arm_idp.datafile.format import error_line
+    from arm_idp.runs import atomic_write_text  # local: it imports torch
+
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(json.dumps(result, indent=2), path)
+    except OSError as err:
+        print(f"{parser.prog}: error: writing {path} failed: {error_line(err)}", file=sys.stderr)
+        return 1
     return 0
 
 

@@ -1,4 +1,4 @@
-"""Label check against MuJoCo itself, on the scenes a dataset file stores (SPEC §3, §5).
+"""Label check against MuJoCo itself, on the scenes a dataset file stores.
 
     python -m arm_idp.bench labels --data data/arm2dof.h5            # 30 test scenes, 200 images
     python -m arm_idp.bench labels --data d.h5 --split val --scenes 100 --json /tmp/labels.json
@@ -17,15 +17,16 @@ and, over `--images` scenes, the stored MuJoCo image against the analytic raster
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import mujoco
 import numpy as np
 from tqdm import tqdm
 
+from arm_idp import config as config_lib
 from arm_idp import cspace, render
-from arm_idp.datafile.format import SPLITS, DatasetError, open_checked
+from arm_idp.bench.gen import check_json, write_json
+from arm_idp.datafile.format import SPLITS, DatasetError, open_checked, read_item
 from arm_idp.dataset import read_scene
 
 _TIGHTNESS_PER_SIDE = 9
@@ -63,8 +64,11 @@ def check(path: Path, split: str, scenes: int, images: int, per_side: int, progr
         bins = sorted(int(n) for n in f.attrs["bins"])
         label = f.attrs["label"]
         size = f[split]["n_obstacles"].shape[0]
-        grids = {n: f[f"{split}/{n}/occupancy"][:max(scenes, 0)] for n in bins}
-        stored_images = f[f"{split}/workspace"][:images]
+        # read_item: a damaged chunk is one line naming the split and the samples
+        grids = {n: read_item(path, split, f"{n}/occupancy", f[f"{split}/{n}/occupancy"],
+                              slice(0, min(scenes, size))) for n in bins}
+        stored_images = read_item(path, split, "workspace", f[f"{split}/workspace"],
+                                  slice(0, min(images, size)))
     scenes, images = min(scenes, size), min(images, size)
     out = {"data": str(path), "split": split, "label": label, "scenes": scenes, "bins": bins,
            "per_side": per_side, "free_samples": 0, "free_contacts": 0, "center_free_samples": 0,
@@ -103,11 +107,12 @@ def check(path: Path, split: str, scenes: int, images: int, per_side: int, progr
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m arm_idp.bench labels", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = config_lib.OneLineParser(prog="python -m arm_idp.bench labels", description=__doc__,
+                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--data", type=Path, default=Path("data/arm2dof.h5"),
                         help="dataset file (default: data/arm2dof.h5)")
-    parser.add_argument("--split", choices=SPLITS, default="test", help="(default: test)")
+    parser.add_argument("--split", choices=SPLITS, default="test",
+                        help="split read (default: test)")
     parser.add_argument("--scenes", type=int, default=30, help="scenes probed (default: 30)")
     parser.add_argument("--images", type=int, default=200, help="images compared (default: 200)")
     parser.add_argument("--per-side", type=int, default=6,
@@ -117,6 +122,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.scenes < 0 or args.images < 0 or args.per_side < 2:
         parser.error("need --scenes >= 0, --images >= 0 and --per-side >= 2")
+    check_json(parser, args.json)
     try:
         r = check(args.data, args.split, args.scenes, args.images, args.per_side,
                   not args.no_progress)
@@ -136,7 +142,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{'image vs raster IoU (min, pooled; max px off)':<44} {r['images']:>16,} "
           f"{r['image_iou_min']:.3f} {r['image_iou_pooled']:.4f} {r['image_pixels_differing_max']}")
     if args.json:
-        args.json.write_text(json.dumps(r, indent=2))
+        return write_json(parser, args.json, r)
     return 0
 
 

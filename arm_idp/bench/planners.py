@@ -1,4 +1,4 @@
-"""Planner benchmark: ADP vs IDP training-step time, peak memory, solver iterations (issue 3).
+"""Planner benchmark: ADP vs IDP training-step time, peak memory, solver iterations.
 
     python -m arm_idp.bench planners                          # 3 families, n 18 36, K 30 50 80
     python -m arm_idp.bench planners --families vin --bins 18 --ks 30 80 --repeats 2
@@ -13,7 +13,10 @@ shared machine interference only adds time), after an untimed step that measures
 --warmup more. Times come as wall-clock ms (`*_ms`; CUDA is synchronised around each) and as this
 process's CPU time (`*_cpu_ms`, time.process_time over all its threads). On a shared CPU the wall
 clock also measures the other processes; with --threads 1 the CPU time is the work done, and the
-issue-3 target ratios use it on CPU (wall-clock time on CUDA).
+target ratios use it on CPU (wall-clock time on CUDA). The targets the implicit planners are held
+to: at K = 80 an IDP step takes at most half the ADP step's time and a quarter of its peak memory,
+and IDP's backward pass at K_fwd = 80 costs at most 1.15x its cost at K_fwd = 30 (time and memory:
+the implicit backward does not grow with the forward iterations).
 
 Memory, in the untimed warm-up step:
   peak_MB   CPU: the peak of the running sum of the CPU allocator's allocation/free events recorded
@@ -27,16 +30,21 @@ Memory, in the untimed warm-up step:
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import os
 import sys
+import tempfile
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
 import torch
 import torch.nn.functional as F
 
-from arm_idp.config import add_dataclass_args, dataclass_from_args, git_commit, resolve_device, to_dict
+from arm_idp.config import (OneLineParser, add_dataclass_args, check_writable_dir,
+                            dataclass_from_args, git_commit, os_error_line, resolve_device, to_dict)
 from arm_idp.expert import MIN_BINS
 from arm_idp.planners import build_planner
 
@@ -44,7 +52,7 @@ _FAMILIES = ("vin", "symvin", "convgppn")
 _MODES = {"ADP": "", "IDP": "id-"}  # mode -> planner name prefix
 _OCCUPIED = 0.3          # Bernoulli probability of an occupied cell in the random maps
 _MB = 1e6
-_TARGET_K = 80           # issue 3 targets are stated at K = 80 ...
+_TARGET_K = 80           # the targets are stated at K = 80 ...
 _BASE_K = 30             # ... and IDP backward at K_fwd = 80 against K_fwd = 30
 _TARGET_TIME = 0.5       # IDP step <= 0.5x ADP step
 _TARGET_MEMORY = 0.25    # IDP peak <= 0.25x ADP peak
@@ -69,8 +77,9 @@ class BenchConfig:
 
 
 def _parse_args(argv: list[str] | None) -> tuple[BenchConfig, str | None]:
-    parser = argparse.ArgumentParser(prog="python -m arm_idp.bench planners",
-                                     description=__doc__.splitlines()[0])
+    parser = OneLineParser(prog="python -m arm_idp.bench planners",
+                           description=__doc__.splitlines()[0],
+                           formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
     add_dataclass_args(parser, BenchConfig)
     parser.add_argument("--json", default=None, metavar="PATH", help="write the rows as JSON")
     args = parser.parse_args(argv)
@@ -94,6 +103,11 @@ def _parse_args(argv: list[str] | None) -> tuple[BenchConfig, str | None]:
         resolve_device(cfg.device)
     except ValueError as err:
         parser.error(str(err))
+    if args.json:  # a read-only place fails now, not after the whole benchmark
+        try:
+            check_writable_dir(os.path.dirname(os.path.abspath(args.json)))
+        except OSError as err:
+            parser.error(f"--json {args.json}: {err}")
     return cfg, args.json
 
 
@@ -152,7 +166,8 @@ def _memory_step(planner, occupancy, goal, labels, device) -> tuple[int, int]:
         return torch.cuda.max_memory_allocated(device) - before, sum(storages.values())
     from torch.profiler import ProfilerActivity, profile
 
-    with profile(activities=[ProfilerActivity.CPU], profile_memory=True) as prof, hooks:
+    with _without_profiler_chatter(), profile(activities=[ProfilerActivity.CPU],
+                                               profile_memory=True) as prof, hooks:
         _step(planner, occupancy, goal, labels, device)
     events = sorted((e.start_ns(), e.nbytes()) for e in prof.profiler.kineto_results.events()
                     if e.name() == "[memory]")
@@ -161,6 +176,34 @@ def _memory_step(planner, occupancy, goal, labels, device) -> tuple[int, int]:
         live += nbytes
         peak = max(peak, live)
     return peak, sum(storages.values())
+
+
+_PROFILER_CHATTER = ("USDT:", "STAGE:")  # kineto's own log lines, written by C++ to fd 2
+
+
+@contextlib.contextmanager
+def _without_profiler_chatter() -> Iterator[None]:
+    """Drops the profiler's "USDT: ... profiler_start/stop" lines from stderr, keeps the rest.
+
+    Kineto writes them from C++ straight to file descriptor 2 (no log level hides them), so fd 2
+    is pointed at a temporary file for the profiled step and what is not chatter is copied back.
+    """
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile(mode="w+b") as tmp:
+        os.dup2(tmp.fileno(), 2)
+        try:
+            yield
+        finally:
+            sys.stderr.flush()
+            os.dup2(saved, 2)
+            os.close(saved)
+            tmp.seek(0)
+            kept = [line for line in tmp.read().decode(errors="replace").splitlines(True)
+                    if not line.startswith(_PROFILER_CHATTER)]
+            if kept:
+                sys.stderr.write("".join(kept))
+                sys.stderr.flush()
 
 
 def _measure(cfg: BenchConfig, name: str, n: int, k: int, device: torch.device) -> dict[str, Any]:
@@ -252,16 +295,25 @@ def main(argv: list[str] | None = None) -> int:
           f"torch {torch.__version__}")
     _print_table(rows)
     clock = "wall" if device.type == "cuda" else "cpu"
-    print(f"targets from {clock} times")
+    print("targets (IDP against ADP, and IDP backward at K_fwd 80 against 30), times from the "
+          + ("wall clock (CUDA)" if clock == "wall" else
+             "process CPU time, the work done, which other processes on a shared CPU do not "
+             "inflate"))
     checks = _targets(rows, clock)
     for c in checks:
         print(f"{c['family']:<9} n={c['n']:<3} {c['check']:<38} {c['ratio']:6.3f} "
               f"(target <= {c['target']}) {'met' if c['met'] else 'NOT met'}")
     if json_path:
-        with open(json_path, "w") as fh:
-            json.dump({"config": to_dict(cfg), "device": str(device), "git_commit": git_commit(),
-                       "torch": torch.__version__, "threads": torch.get_num_threads(),
-                       "rows": rows, "targets": checks}, fh, indent=2)
+        from arm_idp.runs import atomic_write_text  # local: a full disk leaves no half file
+
+        doc = {"config": to_dict(cfg), "device": str(device), "git_commit": git_commit(),
+               "torch": torch.__version__, "threads": torch.get_num_threads(),
+               "rows": rows, "targets": checks}
+        try:
+            atomic_write_text(json.dumps(doc, indent=2), json_path)
+        except OSError as err:
+            print(f"error: {os_error_line(err)}; the table above is all there is", file=sys.stderr)
+            return 1
     return 0
 
 

@@ -9,12 +9,13 @@ the full video frame (view + C-space panel + caption), and full frames encoded t
 speed is the wall time of one expert plan executed kinematically and dynamically. `--executed N`
 samples N scenes per (label, bins) directly (scene.sample_scene, cspace.sweep, expert.bfs; no HDF5),
 executes the expert's path both ways and reports executed success and how often the arm touched an
-obstacle (SPEC §4): the numbers of issue 5's targets.
+obstacle: expert paths should execute with zero contacts.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -25,6 +26,7 @@ import numpy as np
 
 from arm_idp import config as cfg_lib
 from arm_idp import cspace, expert, motion, scene
+from arm_idp.replay import check_output
 
 _SCENE_SEED = 0          # first seed tried for the rendering scene (the first with >= 3 obstacles)
 _MIN_OBSTACLES = 3
@@ -32,8 +34,8 @@ _TIMING_SCENES = 20      # scenes averaged for the execution speed
 
 
 def _parse_args(argv: list[str] | None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog="python -m arm_idp.bench replay", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = cfg_lib.OneLineParser(prog="python -m arm_idp.bench replay", description=__doc__,
+                                   formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--size", type=int, default=480, help="frame size in px (default: 480)")
     parser.add_argument("--frames", type=int, default=120, help="frames timed (default: 120)")
     parser.add_argument("--shadows", action="store_true", help="time with shadows on")
@@ -43,13 +45,19 @@ def _parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--label", nargs="+", default=["swept"], choices=cspace.LABELS,
                         help="C-space labels for --executed (default: swept)")
     parser.add_argument("--seed", type=int, default=0, help="first scene seed for --executed")
-    parser.add_argument("--json", default=None, help="write the results here")
+    parser.add_argument("--json", default=None, help="write the results here (overwritten)")
     cfg_lib.add_dataclass_args(parser, motion.MotionConfig)
     args = parser.parse_args(argv)
     if args.size < 16 or args.size % 2:
         parser.error(f"--size must be an even integer >= 16, got {args.size}")
     if args.frames < 1 or args.executed < 0:
         parser.error("--frames must be >= 1 and --executed >= 0")
+    try:
+        args.motion = cfg_lib.dataclass_from_args(motion.MotionConfig, args)
+    except ValueError as err:
+        parser.error(str(err))
+    if args.json:  # before the work: the measurements take minutes
+        check_output(parser, args.json, force=True)
     return args
 
 
@@ -160,7 +168,7 @@ def bench_executed(count: int, bins: int, label: str, seed: int,
 
 def main(argv: list[str] | None = None) -> int:
     args = _parse_args(argv)
-    config = cfg_lib.dataclass_from_args(motion.MotionConfig, args)
+    config = args.motion
     results: dict[str, Any] = {"size": args.size, "frames": args.frames, "shadows": args.shadows,
                                "motion": cfg_lib.to_dict(config), "commit": cfg_lib.git_commit()}
     results["render"] = bench_render(args.size, args.frames, args.shadows, config, args.bins[0])
@@ -192,6 +200,10 @@ def main(argv: list[str] | None = None) -> int:
     for name, value, unit in rows:
         print(f"{name:<{width}}  {value:>10.4g}  {unit}")
     if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(results, indent=2) + "\n")
+        try:
+            with motion.replace_when_done(args.json) as tmp:  # a full disk leaves no empty file
+                tmp.write_text(json.dumps(results, indent=2) + "\n")
+        except OSError as err:
+            print(f"bench replay: error: {cfg_lib.os_error_line(err)}", file=sys.stderr)
+            return 1
     return 0

@@ -66,8 +66,8 @@ def open_checked(path: str | os.PathLike, *, allow_shard: bool = False) -> h5py.
 
     Raises:
         DatasetError: missing, not HDF5 / truncated, foreign (no or wrong format attribute), of
-            another format version, a shard (unless allow_shard), or a split group missing a
-            dataset or of the wrong length.
+            another format version, a shard (unless allow_shard), a split group missing a
+            dataset or of the wrong length, or a header h5py cannot read (corrupt internals).
     """
     path = Path(path)
     if not path.is_file():
@@ -76,13 +76,39 @@ def open_checked(path: str | os.PathLike, *, allow_shard: bool = False) -> h5py.
         f = h5py.File(path, "r")
     except OSError as err:
         raise DatasetError(f"{path}: not a readable HDF5 file (truncated or foreign): "
-                           f"{str(err).splitlines()[0]}") from None
+                           f"{error_line(err)}") from None
     try:
         _check(f, path, allow_shard)
+    except (OSError, RuntimeError, UnicodeError) as err:  # h5py's errors from a damaged header
+        f.close()
+        raise DatasetError(f"{path}: corrupt HDF5 file (its attributes cannot be read): "
+                           f"{error_line(err)}") from None
     except BaseException:
         f.close()
         raise
     return f
+
+
+def read_item(path: str | os.PathLike, split: str, name: str, ds: Any,
+              index: int | slice) -> Any:
+    """Returns ds[index]; a damaged chunk (h5py's OSError) becomes a DatasetError naming the file,
+    the split, the dataset and the index, so a long read does not end in an HDF5 traceback."""
+    try:
+        return ds[index]
+    except (OSError, RuntimeError) as err:
+        where = (f"indices {index.start}..{index.stop - 1}" if isinstance(index, slice)
+                 else f"index {index}")
+        raise DatasetError(f"{path}: cannot read {split}/{name} at {where} (corrupt file?): "
+                           f"{error_line(err)}") from None
+
+
+def error_line(err: BaseException) -> str:
+    """One line for an error h5py raised: the errno's text when it has one (h5py's own message is
+    the HDF5 error stack, with timestamps and buffer addresses), else its message's first line."""
+    if isinstance(err, OSError) and err.errno:
+        return os.strerror(err.errno)
+    text = str(err).strip()
+    return text.splitlines()[0] if text else type(err).__name__
 
 
 def _check(f: h5py.File, path: Path, allow_shard: bool) -> None:

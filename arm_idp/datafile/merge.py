@@ -8,7 +8,7 @@ from typing import Sequence
 
 from arm_idp.datafile.duplicates import Redraw
 from arm_idp.datafile.format import (SPLITS, DatasetError, file_attrs, file_layout, open_checked,
-                                     shard_range)
+                                     read_item, shard_range)
 from arm_idp.datafile.writer import DatasetWriter
 
 _READ_BLOCK = 1024  # samples copied at a time
@@ -80,7 +80,8 @@ def merge(out: str | os.PathLike, shards: Sequence[str | os.PathLike], *, force:
                     count = src["n_obstacles"].shape[0]
                     for lo in range(0, count, _READ_BLOCK):
                         hi = min(count, lo + _READ_BLOCK)
-                        w.write_block(split, {name: src[name][lo:hi] for name in src_names})
+                        w.write_block(split, {name: read_item(shards[i], split, name, src[name],
+                                                              slice(lo, hi)) for name in src_names})
         return Path(out)
     finally:
         for f in files:

@@ -5,11 +5,20 @@ data per chunk) and gzip-compressed (all but the variable-length `mjcf` strings)
 decompresses one sample's neighbourhood only. The file is written to a hidden temporary file in
 the target folder and renamed over the final name only when complete; any exception
 (KeyboardInterrupt included) deletes the temporary file.
+
+One writer per target at a time: a writer holds an exclusive lock (flock on `.NAME.lock` beside the
+target; the kernel drops it when its process dies, even by SIGKILL), so a second writer of the same
+file fails at once with OutputBusyError instead of silently replacing the first one's file. The
+temporary file is `.NAME.<pid>.<random>.tmp`: a SIGKILL leaves it behind, and the next writer of the
+same target removes the temporary files whose owner pid is no longer alive (never a live one's).
 """
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
 import os
+import re
 import tempfile
 from datetime import datetime, timezone
 from pathlib import Path
@@ -21,13 +30,17 @@ import numpy as np
 from arm_idp import __version__
 from arm_idp.config import git_commit
 from arm_idp.datafile.duplicates import Redraw, redraw_duplicates
-from arm_idp.datafile.format import FORMAT, FORMAT_VERSION, SPLITS, layout
+from arm_idp.datafile.format import FORMAT, FORMAT_VERSION, SPLITS, DatasetError, layout
 
 _COMPRESSION = "gzip"
 _COMPRESSION_LEVEL = 4
 _CHUNK_BYTES = 16 * 1024  # grid chunks hold about this much raw data (one image per chunk)
 _WRITE_BLOCK = 64  # samples buffered per h5py write call
 _FILE_MODE = 0o666
+
+
+class OutputBusyError(DatasetError):
+    """Another live process is writing the same target file (one-line message)."""
 
 
 def _chunk_len(sample_bytes: int, n: int) -> int:
@@ -57,6 +70,11 @@ class DatasetWriter:
         force: overwrite an existing `path`.
         redraw: replaces samples the duplicate policy rejects (complete files only; None: a
             rejected sample is an error).
+
+    Raises (on entering):
+        FileExistsError: `path` exists and not force (checked again under the lock).
+        OutputBusyError: another live process writes `path` now.
+        OSError: the folder cannot take the temporary file.
     """
 
     def __init__(self, path: str | os.PathLike, *, bins: Sequence[int], ranges: dict[str, tuple[int, int, int]],
@@ -75,15 +93,23 @@ class DatasetWriter:
         self._image_size, self._obstacles_shape = image_size, tuple(obstacles_shape)
         self._buffers: dict[str, list[dict]] = {s: [] for s in SPLITS}
         self._pos = {s: 0 for s in SPLITS}
+        self._force = force
         self._file: h5py.File | None = None
         self._tmp: str | None = None
+        self._lock: int | None = None  # fd of the held lock file
 
     def __enter__(self) -> "DatasetWriter":
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd, self._tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp", dir=self.path.parent)
-        os.close(fd)
-        os.chmod(self._tmp, _FILE_MODE & ~_umask())  # mkstemp makes 0600; give the usual mode
+        self._lock = _lock(self.path)
         try:
+            # re-checked under the lock: a writer that held it may have finished meanwhile
+            if self.path.exists() and not self._force:
+                raise FileExistsError(f"{self.path} exists; pass --force to overwrite it")
+            _remove_stale_temporaries(self.path)
+            fd, self._tmp = tempfile.mkstemp(prefix=f".{self.path.name}.{os.getpid()}.",
+                                             suffix=".tmp", dir=self.path.parent)
+            os.close(fd)
+            os.chmod(self._tmp, _FILE_MODE & ~_umask())  # mkstemp makes 0600; give the usual mode
             self._file = h5py.File(self._tmp, "w")
             self._create()
         except BaseException:
@@ -173,25 +199,91 @@ class DatasetWriter:
             self._file = None
             os.replace(self._tmp, self.path)
             self._tmp = None
+            self._release()
         except BaseException:
             self._abort()
             raise
 
     def _abort(self) -> None:
+        """Deletes the temporary file and releases the lock; never raises over the first error."""
         if self._file is not None:
-            try:
+            with contextlib.suppress(Exception):  # e.g. a full disk fails the close's flush too
                 self._file.close()
-            finally:
-                self._file = None
-        if self._tmp is not None and os.path.exists(self._tmp):
-            os.unlink(self._tmp)
-        self._tmp = None
+            self._file = None
+        if self._tmp is not None:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(self._tmp)
+            self._tmp = None
+        self._release()
+
+    def _release(self) -> None:
+        if self._lock is not None:
+            _unlock(self.path, self._lock)
+            self._lock = None
 
 
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
+def _lock_path(path: Path) -> Path:
+    return path.parent / f".{path.name}.lock"
+
+
+def _lock(path: Path) -> int:
+    """Takes the exclusive lock of target `path`; returns its fd. Raises OutputBusyError."""
+    lock = _lock_path(path)
+    while True:
+        fd = os.open(lock, os.O_RDWR | os.O_CREAT, _FILE_MODE & ~_umask())
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            owner = os.read(fd, 32).decode(errors="replace").strip() or "?"
+            os.close(fd)
+            raise OutputBusyError(f"{path} is being written by another process (pid {owner}); "
+                                  "wait for it to finish or choose another output") from None
+        except BaseException:
+            os.close(fd)
+            raise
+        try:  # the holder unlinks the lock file on release: retry unless we locked the live one
+            if os.path.samestat(os.fstat(fd), os.stat(lock)):
+                break
+        except FileNotFoundError:
+            pass
+        os.close(fd)
+    os.ftruncate(fd, 0)
+    os.write(fd, str(os.getpid()).encode())
+    return fd
+
+
+def _unlock(path: Path, fd: int) -> None:
+    with contextlib.suppress(FileNotFoundError):
+        os.unlink(_lock_path(path))  # unlinked before the unlock, so no one locks a stale inode
+    os.close(fd)
+
+
+def _remove_stale_temporaries(path: Path) -> list[Path]:
+    """Removes `.NAME.<pid>.<random>.tmp` files of target `path` whose owner is dead; returns them.
+
+    Called with the lock held. Temporary files without a pid (older arm_idp) are left alone.
+    """
+    pattern = re.compile(rf"\.{re.escape(path.name)}\.(\d+)\.[^.]+\.tmp")
+    removed = []
+    for entry in path.parent.iterdir():
+        match = pattern.fullmatch(entry.name)
+        if match and not _pid_alive(int(match.group(1))):
+            with contextlib.suppress(FileNotFoundError):
+                entry.unlink()
+                removed.append(entry)
+    return removed
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # alive, another user's
+        return True
+    except OverflowError:
+        return False
+    return True
 
 
 def _umask() -> int:

@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Callable, Iterable
+from typing import Any, Callable
 
 import mujoco
 import numpy as np
@@ -68,7 +68,7 @@ def evaluate_executed(data_path: str | Path, split: str, bins: int, count: int |
 
     Args:
         data_path, split, bins: the HDF5 dataset (SPEC §6), its split and grid size.
-        count: scenes to evaluate (None = all from `first` on).
+        count: scenes to evaluate (None = all from `first` on; clamped to the split).
         actions_fn: batch (dict of stacked `ArmDataset` tensors, B first) -> (B, n, n) int actions.
         dynamic: execute with mj_step and the position actuators instead of kinematically.
     Returns:
@@ -77,12 +77,16 @@ def evaluate_executed(data_path: str | Path, split: str, bins: int, count: int |
         plans that reached), tracking_error_max / _mean (rad), min_clearance (m, over executions
         without contact), unstable (share with MuJoCo warnings), mode, policy, and up to 20
         failures as {index, status, contacts}.
+
+    Raises:
+        DatasetError: a bad file, or a scene whose stored data cannot be read (names the index).
     """
     import torch  # local: only dataset evaluation needs torch
 
     from arm_idp import dataset
 
     data = dataset.ArmDataset(data_path, split, bins)
+    # clamped to the split here (evaluate --executed N means "up to N"); replay --count refuses
     stop = len(data) if count is None else min(len(data), first + count)
     policy = "custom"
     if actions_fn is None and run is not None:
@@ -93,29 +97,53 @@ def evaluate_executed(data_path: str | Path, split: str, bins: int, count: int |
     elif actions_fn is None:
         actions_fn, policy = (lambda batch: expert_actions(_numpy(batch["opt_actions"]))), "expert"
     reports = []
-    # One validated handle for the stored MJCF strings (SPEC §6 `mjcf`): dataset.read_scene opens
-    # and checks the file per call (~25 ms), longer than a kinematic execution.
-    with dataset.open_checked(data_path) as f:
+    # One validated handle for the stored MJCF strings (the file's `mjcf`): dataset.read_scene
+    # opens and checks the file per call (~25 ms), longer than a kinematic execution.
+    with dataset.open_checked(data_path) as f, _progress(stop - first, progress) as bar:
         stored = f[split]["mjcf"].asstr()
-        for lo in _progress(range(first, stop, batch_size), progress):
-            hi = min(stop, lo + batch_size)
-            samples = [data[i] for i in range(lo, hi)]
-            mjcfs = stored[lo:hi]
-            batch = {k: torch.stack([s[k] for s in samples]) for k in samples[0]}
+        for lo in range(first, stop, batch_size):
+            indices = range(lo, min(stop, lo + batch_size))
+            scenes = [_read(data, stored, i, data_path, split) for i in indices]
+            batch = {k: torch.stack([s[k] for s, _ in scenes]) for k in scenes[0][0]}
             with torch.no_grad():
                 actions = _numpy(actions_fn(batch))
-            for b, sample in enumerate(samples):
-                _, _, rep, _ = replay_sample(mjcfs[b], sample, actions[b], bins, dynamic, config)
+            for b, (sample, mjcf) in enumerate(scenes):
+                _, _, rep, _ = replay_sample(mjcf, sample, actions[b], bins, dynamic, config)
                 reports.append(dict(rep, index=int(sample["index"])))
+                bar.update(1)
     return summarize(reports, mode="dynamic" if dynamic else "kinematic", policy=policy)
 
 
-def _progress(iterable: Iterable, enabled: bool) -> Iterable:
+def _read(data: Any, stored: Any, index: int, path: str | Path, split: str) -> tuple[Any, str]:
+    """(ArmDataset item, MJCF) of one scene; a corrupt HDF5 chunk becomes a DatasetError naming
+    the file, the split and the index (h5py raises a bare OSError such as "inflate() failed")."""
+    from arm_idp import dataset
+
+    try:
+        return data[index], stored[index]
+    except OSError as err:
+        raise dataset.DatasetError(f"{path}: cannot read {split} scene {index}: "
+                                   f"{str(err).splitlines()[0]}") from err
+
+
+class _NoBar:
+    def __enter__(self) -> "_NoBar":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        return None
+
+    def update(self, n: int) -> None:
+        return None
+
+
+def _progress(total: int, enabled: bool) -> Any:
+    """A tqdm bar counting scenes (a no-op stand-in when disabled)."""
     if not enabled:
-        return iterable
+        return _NoBar()
     from tqdm import tqdm
 
-    return tqdm(iterable, unit="batch")
+    return tqdm(total=total, unit="scene")
 
 
 def summarize(reports: list[dict[str, Any]], **extra: Any) -> dict[str, Any]:

@@ -9,7 +9,8 @@ the margin region; `tests/test_motion.py` checks the clearance against the exact
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import math
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import mujoco
@@ -50,12 +51,21 @@ class MotionConfig:
                 "into a thin obstacle prism, where contact normals flip and the simulation kicks"})
 
     def __post_init__(self) -> None:
-        if self.substeps < 1:
-            raise ValueError(f"substeps must be >= 1, got {self.substeps}")
-        if self.goal_tol <= 0 or self.clearance_max <= 0:
-            raise ValueError("goal_tol and clearance_max must be > 0")
-        if self.step_time <= 0 or self.settle_time < 0:
-            raise ValueError("step_time must be > 0 and settle_time >= 0")
+        # Every number must be finite and positive (a negative kp drives the arm away from its
+        # target: it diverged by 7 rad); settle_time alone may be 0 (no hold after the path).
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, bool) or value is None:
+                continue
+            low_ok = value >= 0 if f.name in _MAY_BE_ZERO else value > 0
+            if not (math.isfinite(value) and low_ok):
+                bound = ">= 0" if f.name in _MAY_BE_ZERO else "> 0"
+                raise ValueError(f"{f.name} must be a finite number {bound}, got {value}")
+        if self.substeps != int(self.substeps):
+            raise ValueError(f"substeps must be an integer >= 1, got {self.substeps}")
+
+
+_MAY_BE_ZERO = ("settle_time",)
 
 
 @dataclass

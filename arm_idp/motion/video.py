@@ -1,21 +1,26 @@
 """Video of an execution: MuJoCo frames from camera `top` beside a C-space panel, MP4 / GIF."""
 from __future__ import annotations
 
+import contextlib
+import functools
 import os
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Iterator
+from typing import Any, Iterable, Iterator
 
 import mujoco
 import numpy as np
 
-from arm_idp.motion.execution import _ARM_GEOMS, _TIP_SITE, Execution, _addresses
+from arm_idp import palette
+from arm_idp.motion.execution import _ARM_GEOMS, _OBSTACLE_PREFIX, _TIP_SITE, Execution, _addresses
 from arm_idp.motion.path import _TWO_PI, Plan
 
 _CAMERA = "top"
-_VIDEO_SUFFIXES = (".mp4", ".gif")
+VIDEO_SUFFIXES = (".mp4", ".gif")
 _X264_PRESET = "veryfast"  # ~2x the encode speed of the default "medium" for flat synthetic frames
-_MS_PER_S = 1000.0
+_GIF_TICKS_PER_S = 100  # GIF frame delays are whole 1/100 s
+GIF_MAX_FPS = 50       # viewers play delays under 2/100 s as 10/100 s
 
 
 @dataclass(frozen=True)
@@ -36,6 +41,11 @@ class RenderConfig:
         if self.fps < 1 or self.hold_frames < 0:
             raise ValueError("fps must be >= 1 and hold_frames >= 0")
 
+    @property
+    def strip(self) -> int:
+        """Height (px, even) of the caption strip under the views: two lines of text."""
+        return 2 * _line_height(self.size)
+
 
 class GLUnavailableError(RuntimeError):
     """No OpenGL context could be made for MuJoCo's renderer."""
@@ -44,12 +54,15 @@ class GLUnavailableError(RuntimeError):
 GL_HINT = ("no headless OpenGL context for MuJoCo (MUJOCO_GL={backend!r}): install libegl1 and "
            "libgl1-mesa-dri for MUJOCO_GL=egl, or libosmesa6 for MUJOCO_GL=osmesa")
 
-# Panel colours (RGB uint8): free, occupied, path, start, goal, current cell, blocked, grid, dot.
-_FREE, _OCCUPIED, _PATH = (236, 236, 236), (70, 70, 78), (120, 170, 235)
-_START, _GOAL, _CURRENT, _BLOCKED = (60, 170, 80), (215, 60, 60), (250, 200, 40), (245, 130, 20)
-_GRID, _DOT = (200, 200, 200), (20, 20, 20)
-_ARM_RGBA, _CONTACT_RGBA = (0.95, 0.6, 0.15, 1.0), (0.9, 0.1, 0.1, 1.0)
-_GHOST_RGBA, _TRACE_RGBA = (0.2, 0.8, 0.3, 0.45), (0.2, 0.55, 1.0, 1.0)
+# Panel colours (RGB uint8), one per role (motion.palette): the same in the MuJoCo view.
+_FREE, _OCCUPIED, _PATH = palette.FREE, palette.OBSTACLE, palette.tint(palette.PATH)
+_START, _GOAL, _CURRENT, _BLOCKED = palette.START, palette.GOAL, palette.tint(palette.ARM), \
+    palette.COLLISION
+_GRID, _DOT = (200, 200, 200), palette.ARM
+_ARM_RGBA, _CONTACT_RGBA = palette.rgba(palette.ARM), palette.rgba(palette.COLLISION)
+_OBSTACLE_RGBA = palette.rgba(palette.OBSTACLE)
+_START_GHOST_RGBA, _GOAL_GHOST_RGBA = palette.rgba(palette.START, 0.5), palette.rgba(palette.GOAL, 0.5)
+_TRACE_RGBA = palette.rgba(palette.PATH)
 _FLOOR_RGBA, _FLOOR_HALF = (0.94, 0.94, 0.91, 1.0), (1.0, 1.0, 0.001)  # visual backdrop, z = -depth
 _HEADLIGHT = {"ambient": 0.45, "diffuse": 0.6}  # brighter than MuJoCo's 0.1 / 0.4 for flat top views
 _HEADLIGHT_WITH_SHADOWS = {"ambient": 0.35, "diffuse": 0.25}  # dimmer: leaves room for shadows
@@ -61,7 +74,10 @@ _SHADOW_LIGHT = {"pos": (-1.2, 1.2, 2.0), "dir": (0.45, -0.45, -0.77), "diffuse"
 _VIEW_METRES = 2.0  # camera `top` shows [-1, 1]² (SPEC §5): metres across the view
 _MAX_TRACE = 200      # segments drawn; longer traces are subsampled to keep frames fast
 _DOT_FRACTION = 60    # dot radius = size / this
-_TEXT_XY, _TEXT_RGB = (6, 4), (20, 20, 20)
+_STRIP_RGB, _TEXT_RGB = (255, 255, 255), (20, 20, 20)
+_LINE_FRACTION = 16   # caption line height = size / this (30 px at 480)
+_MIN_LINE, _MIN_FONT = 10, 7  # px
+_FONT_FILE = "fonts/ttf/DejaVuSans.ttf"  # matplotlib's bundled font: has θ (PIL's default lacks it)
 
 
 def draw_cspace(occupancy: np.ndarray, cells: np.ndarray, size: int, *, goal: tuple[int, int],
@@ -141,10 +157,12 @@ def _add_segment(scene: mujoco.MjvScene, a: np.ndarray, b: np.ndarray, width: fl
 class FrameRenderer:
     """Renders an execution from camera `top` beside its C-space panel; one Renderer reused.
 
-    Frames are (size, 2·size, 3) uint8: the MuJoCo view (arm orange, red while in contact, goal pose
-    as a green ghost under the arm, end-effector trace in blue above the obstacles, on a light visual
-    backdrop) on the left, the C-space panel (`draw_cspace`) on the right. The model's headlight and
-    arm colours are changed at run time (this copy of the model only).
+    Frames are (size + strip, 2·size, 3) uint8: the MuJoCo view (arm purple, red while in
+    contact, start and goal poses as blue and green ghosts under the arm, end-effector trace in
+    orange above the obstacles, on a light visual backdrop) on the left, the C-space panel
+    (`draw_cspace`) on the right, and under both a white strip with the caption, a frame counter
+    and a legend (`RenderConfig.strip` px). Colours are `motion.palette`'s. The model's headlight,
+    arm and obstacle colours are changed at run time (this copy of the model only).
     """
 
     def __init__(self, model: mujoco.MjModel, config: RenderConfig = RenderConfig()):
@@ -158,6 +176,8 @@ class FrameRenderer:
             raise GLUnavailableError(GL_HINT.format(backend=backend) + f" ({err})") from err
         self.data = mujoco.MjData(model)
         self.arm = [model.geom(name).id for name in _ARM_GEOMS]
+        obstacles = [g for g in range(model.ngeom) if model.geom(g).name.startswith(_OBSTACLE_PREFIX)]
+        model.geom_rgba[obstacles] = _OBSTACLE_RGBA
         self.qpos, _, _ = _addresses(model)
         headlight = _HEADLIGHT_WITH_SHADOWS if config.shadows else _HEADLIGHT
         model.vis.headlight.ambient[:] = headlight["ambient"]
@@ -177,10 +197,17 @@ class FrameRenderer:
 
     def frames(self, execution: Execution, plan: Plan, occupancy: np.ndarray,
                caption: str = "") -> Iterator[np.ndarray]:
-        """Yields len(execution.q) + hold_frames frames of shape (size, 2·size, 3) uint8."""
+        """Yields len(execution.q) + hold_frames frames of shape (size + strip, 2·size, 3) uint8.
+
+        Every frame differs from the one before (the strip counts frames), so a GIF keeps them all.
+        """
         cfg, bins = self.config, occupancy.shape[0]
         up = np.array([0.0, 0.0, cfg.trace_height])
-        ghost = [p - 0.5 * up for p in self._pose(execution.goal_q)]  # below the arm, no z-fighting
+        ghosts = [([p - 0.5 * up for p in self._pose(q)], rgba)  # below the arm, no z-fighting
+                  for q, rgba in ((execution.q[0], _START_GHOST_RGBA),
+                                  (execution.goal_q, _GOAL_GHOST_RGBA))]
+        total = len(execution.q) + cfg.hold_frames
+        legend = _legend_strip(2 * cfg.size, _line_height(cfg.size))
         trace_px = max(1.0, cfg.trace_width * cfg.size / _VIEW_METRES)
         cells = plan.executed_cells(True)
         base = draw_cspace(occupancy, cells, cfg.size, goal=plan.goal, blocked=plan.blocked_cell)
@@ -198,8 +225,9 @@ class FrameRenderer:
             if cfg.shadows:
                 _add_shadow_light(scene)
             _add_geom(scene, mujoco.mjtGeom.mjGEOM_BOX, _FLOOR_RGBA, _FLOOR_HALF, -2 * up)
-            _add_segment(scene, ghost[0], ghost[1], cfg.trace_width, _GHOST_RGBA)
-            _add_segment(scene, ghost[1], ghost[2], cfg.trace_width, _GHOST_RGBA)
+            for ghost, rgba in ghosts:  # as thick as the arm's capsules
+                _add_segment(scene, ghost[0], ghost[1], self.model.geom_size[self.arm[0], 0], rgba)
+                _add_segment(scene, ghost[1], ghost[2], self.model.geom_size[self.arm[0], 0], rgba)
             stride = max(1, k // _MAX_TRACE)
             trace = execution.tip[: k + 1 : stride]
             trace = np.concatenate([trace, execution.tip[k : k + 1]]) if k % stride else trace
@@ -211,11 +239,13 @@ class FrameRenderer:
             panel = base.copy()  # = draw_cspace(..., current=current, q=q), without redrawing
             _paint_cell(panel, current, bins)
             _paint_dot(panel, q)
-            text = f"{caption}  {k + 1}/{len(execution.q)}  samples in contact {int(hits[k])}"
-            frame = _caption(np.concatenate([view, panel], axis=1), text.strip())
-            yield frame
-        for _ in range(cfg.hold_frames):
-            yield frame
+            touched = f"arm touched an obstacle in {int(hits[k])} of {k + 1} samples so far"
+            text = f"{caption}   ·   frame {k + 1} of {total}   ·   {touched}".lstrip(" ·")
+            yield _with_strip(np.concatenate([view, panel], axis=1), text, legend)
+        for h in range(cfg.hold_frames):  # the last view, held; the counter keeps frames distinct
+            k = len(execution.q) + h
+            text = f"{caption}   ·   frame {k + 1} of {total}   ·   final pose held".lstrip(" ·")
+            yield _with_strip(np.concatenate([view, panel], axis=1), text, legend)
 
 
 def _add_shadow_light(scene: mujoco.MjvScene) -> None:
@@ -234,43 +264,147 @@ def _add_shadow_light(scene: mujoco.MjvScene) -> None:
     scene.nlight += 1
 
 
-def _caption(frame: np.ndarray, text: str) -> np.ndarray:
-    """Writes one line of text at the top left (PIL's default bitmap font)."""
+def _line_height(size: int) -> int:
+    return max(_MIN_LINE, size // _LINE_FRACTION)
+
+
+@functools.lru_cache(maxsize=None)
+def _font(px: int) -> Any:
+    """A TrueType font of height ~px: matplotlib's DejaVu Sans (has θ), else PIL's default."""
+    from PIL import ImageFont  # local: only video frames need it
+
+    try:
+        import matplotlib
+
+        return ImageFont.truetype(os.path.join(matplotlib.get_data_path(), _FONT_FILE), px)
+    except (ImportError, OSError):
+        return ImageFont.load_default(size=px)
+
+
+def _fit_font(text: str, width: int, line: int) -> Any:
+    """The largest font up to 70 % of the line height that fits `text` into `width` px."""
+    px = int(0.7 * line)
+    while px > _MIN_FONT and _font(px).getlength(text) > width:
+        px -= 1
+    return _font(px)
+
+
+def _legend_strip(width: int, line: int) -> np.ndarray:
+    """(line, width, 3) uint8 legend: a swatch and a word per role, then the panel's axes."""
     from PIL import Image, ImageDraw  # local: only video frames need it
 
-    image = Image.fromarray(frame)
-    ImageDraw.Draw(image).text(_TEXT_XY, text, fill=_TEXT_RGB)
+    axes = "C-space panel: θ1 down the rows, θ2 across"
+    px = int(0.7 * line)
+    while True:  # the largest font whose swatches, words and axes note fit the width
+        font, swatch = _font(px), max(4, int(0.9 * px))
+        words = [int(font.getlength(label)) for label, _ in palette.LEGEND]
+        used = sum(words) + len(words) * 2 * swatch + swatch + int(font.getlength(axes))
+        if used <= width - line // 2 or px <= _MIN_FONT:
+            break
+        px -= 1
+    image = Image.new("RGB", (width, line), _STRIP_RGB)
+    draw = ImageDraw.Draw(image)
+    x, y = line // 4, line // 2
+    for (label, colour), w in zip(palette.LEGEND, words):
+        draw.rectangle([x, y - swatch // 2, x + swatch - 1, y + swatch // 2], fill=colour)
+        draw.text((x + swatch + swatch // 3, y), label, fill=_TEXT_RGB, font=font, anchor="lm")
+        x += 2 * swatch + w
+    draw.text((max(x + swatch, width // 2), y), axes, fill=_TEXT_RGB, font=font, anchor="lm")
     return np.asarray(image)
+
+
+def _with_strip(views: np.ndarray, text: str, legend: np.ndarray) -> np.ndarray:
+    """The views above a white strip: one line of caption, then the legend (never over a scene)."""
+    from PIL import Image, ImageDraw  # local: only video frames need it
+
+    line, width = legend.shape[0], views.shape[1]
+    image = Image.new("RGB", (width, line), _STRIP_RGB)
+    font = _fit_font(text, width - line // 2, line)
+    ImageDraw.Draw(image).text((line // 4, line // 2), text, fill=_TEXT_RGB, font=font, anchor="lm")
+    return np.concatenate([views, np.asarray(image), legend], axis=0)
+
+
+@contextlib.contextmanager
+def replace_when_done(path: str | Path) -> Iterator[Path]:
+    """Yields a temporary name beside `path` (same suffix) that becomes `path` only on success.
+
+    A kill, an interrupt or a full disk leaves nothing under the final name; the temporary file is
+    removed on every exit path but SIGKILL (its name starts with "." and holds the pid).
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.{os.getpid()}.", suffix=path.suffix,
+                               dir=path.parent)
+    os.close(fd)
+    try:
+        yield Path(tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def gif_durations(count: int, fps: int) -> list[int]:
+    """Per-frame GIF delays (ms, whole 1/100 s) whose running sum stays within 5 ms of k/fps.
+
+    A GIF stores delays in 1/100 s, so 30 fps as one delay plays at 33 (3/100 s) or 25 fps; mixing
+    3 and 4 averages to the asked rate.
+    """
+    ticks = np.round(np.arange(count + 1) * _GIF_TICKS_PER_S / fps).astype(int)
+    return (np.diff(ticks) * (1000 // _GIF_TICKS_PER_S)).tolist()
+
+
+def _open_writer(path: Path, fps: int) -> Any:
+    """An MP4 writer (imageio's ffmpeg, libx264) with append_data / close."""
+    import imageio.v2 as imageio  # local: only videos need it
+
+    # macro_block_size=1 keeps the exact size (even sizes suit yuv420p)
+    return imageio.get_writer(path, format="FFMPEG", fps=fps, codec="libx264", macro_block_size=1,
+                              pixelformat="yuv420p", ffmpeg_log_level="error",
+                              output_params=["-preset", _X264_PRESET])
+
+
+def _write_gif(path: Path, frames: Iterable[np.ndarray], fps: int) -> int:
+    """Writes every frame to a GIF (each quantised on arrival: 1 byte a pixel held) at `fps`."""
+    from PIL import Image  # local: only videos need it
+
+    images = [Image.fromarray(f).convert("P", palette=Image.Palette.ADAPTIVE) for f in frames]
+    if images:
+        images[0].save(path, format="GIF", save_all=True, append_images=images[1:], loop=0,
+                       duration=gif_durations(len(images), fps), disposal=1)
+    return len(images)
 
 
 def write_video(path: str | Path, frames: Iterable[np.ndarray], fps: int) -> int:
     """Streams frames to an MP4 (imageio's ffmpeg, libx264) or a GIF, chosen by extension.
 
+    The file is written under a temporary name beside `path` and renamed when complete; on any
+    error or interrupt (SIGTERM included, where the caller turns it into KeyboardInterrupt) the
+    ffmpeg process is closed and waited for, and nothing is left under either name.
+
     Args:
-        path: output file ending in .mp4 or .gif.
+        path: output file ending in .mp4 or .gif (a GIF at most 50 fps).
         frames: (H, W, 3) uint8 each, H and W even.
     Returns:
         The number of frames written.
     """
-    import imageio.v2 as imageio  # local: only videos need it
-
     path = Path(path)
     suffix = path.suffix.lower()
-    if suffix not in _VIDEO_SUFFIXES:
-        raise ValueError(f"unknown video extension {suffix!r}; choose from {list(_VIDEO_SUFFIXES)}")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if suffix == ".mp4":  # macro_block_size=1 keeps the exact size (even sizes suit yuv420p)
-        writer = imageio.get_writer(path, fps=fps, codec="libx264", macro_block_size=1,
-                                    pixelformat="yuv420p", ffmpeg_log_level="error",
-                                    output_params=["-preset", _X264_PRESET])
-    else:
-        writer = imageio.get_writer(path, mode="I", duration=_MS_PER_S / fps, loop=0)
-    count = 0
-    with writer:
-        for frame in frames:
-            writer.append_data(frame)
-            count += 1
-    return count
+    if suffix not in VIDEO_SUFFIXES:
+        raise ValueError(f"unknown video extension {suffix!r}; choose from {list(VIDEO_SUFFIXES)}")
+    if suffix == ".gif" and fps > GIF_MAX_FPS:
+        raise ValueError(f"a GIF plays at most {GIF_MAX_FPS} fps, got {fps}; use .mp4")
+    with replace_when_done(path) as tmp:
+        if suffix == ".gif":
+            return _write_gif(tmp, frames, fps)
+        count, writer = 0, _open_writer(tmp, fps)
+        try:
+            for frame in frames:
+                writer.append_data(frame)
+                count += 1
+        finally:
+            writer.close()  # ends ffmpeg and waits for it (imageio kills it on KeyboardInterrupt)
+        return count
 
 
 def render_video(model: mujoco.MjModel, execution: Execution, plan: Plan, occupancy: np.ndarray,

@@ -15,6 +15,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, fields
 from typing import Any
 
+from arm_idp.config import check_field_types
 from arm_idp.expert import MIN_BINS
 from arm_idp.planners.common import Family, IterConfig, Planner
 from arm_idp.planners.convgppn import ConvGPPNConfig, ConvGPPNFamily
@@ -69,7 +70,8 @@ def build_planner(name: str, bins: int, base: Mapping[str, Any] | None = None,
         The planner module (`name`, `bins`, `config` attributes).
 
     Raises:
-        ValueError: unknown name, unknown config key (both list the valid ones) or bad value.
+        ValueError: unknown name, unknown config key (both list the valid ones), a value of the
+            wrong type (names the key and the type) or a bad value.
     """
     spec = _spec(name)
     if not isinstance(bins, int) or isinstance(bins, bool) or bins < MIN_BINS:
@@ -79,6 +81,7 @@ def build_planner(name: str, bins: int, base: Mapping[str, Any] | None = None,
     unknown = sorted(set(merged) - set(valid))
     if unknown:
         raise ValueError(f"unknown config key(s) {unknown} for planner {name!r}; choose from {valid}")
+    check_field_types(spec.config_cls, merged, f"planner {name!r}")
     cfg = spec.config_cls(**merged)
     return Planner(name, bins, spec.family_cls(cfg), cfg, implicit=spec.implicit)
 

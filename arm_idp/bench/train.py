@@ -1,0 +1,208 @@
+"""Training side by side: wall time per step of one training alone vs two at once.
+
+    python -m arm_idp.bench train                       # id-vin, 18 bins, 1 thread each
+    python -m arm_idp.bench train --threads 2 --steps 40 --json /tmp/side.json
+
+Each training is a separate process running `arm_idp.trainer.train_epoch`, the loop of
+`python -m arm_idp.train`, on the same synthetic in-memory workload (random C-spaces with BFS
+labels, seeded), with --threads intra-op threads. First one process runs alone, then two start
+together (a start barrier lines up their timed steps). Reported: the median wall time per step of
+each, and the ratio side by side / alone. With one thread per run on a machine with two free
+cores the ratio stays near 1; it should stay at most about 2 wherever the runs have a core each,
+while thread counts that add up to more than the cores can make it 10x (the intra-op threads of
+each run then wait for each other's). Other processes on the machine count too: the alone time is
+measured under whatever else runs, so read both numbers. With --threads above 1 the run alone at
+one thread is measured too, since too many threads also slow a run that is alone.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+from arm_idp.config import (
+    OneLineParser,
+    add_dataclass_args,
+    check_writable_dir,
+    dataclass_from_args,
+    os_error_line,
+    to_dict,
+)
+from arm_idp.expert import MIN_BINS
+
+_OCCUPIED = 0.3  # Bernoulli probability of an occupied cell in the synthetic maps
+_WARMUP_STEPS = 2
+
+
+@dataclass(frozen=True)
+class TrainBenchConfig:
+    """What each of the side-by-side trainings runs."""
+
+    planner: str = field(default="id-vin", metadata={"help": "planner name"})
+    bins: int = field(default=18, metadata={"help": "grid size n"})
+    k: int = field(default=30, metadata={"help": "K (steps, or most forward iterations)"})
+    batch_size: int = field(default=32, metadata={"help": "maps per step"})
+    steps: int = field(default=30, metadata={"help": "timed training steps per process"})
+    threads: int = field(default=1, metadata={"help": "torch intra-op threads of each process"})
+    runs: int = field(default=2, metadata={"help": "trainings started together"})
+    seed: int = field(default=0, metadata={"help": "seed of weights and maps"})
+
+
+def _parse(argv: list[str] | None) -> tuple[TrainBenchConfig, argparse.Namespace]:
+    parser = OneLineParser(prog="python -m arm_idp.bench train", description=__doc__.split("\n")[0],
+                           formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
+    add_dataclass_args(parser, TrainBenchConfig)
+    parser.add_argument("--json", default=None, metavar="PATH", help="write the result as JSON")
+    parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    try:
+        cfg = dataclass_from_args(TrainBenchConfig, args)
+    except (TypeError, ValueError) as e:
+        parser.error(str(e))
+    from arm_idp.planners import PLANNERS  # local: --help needs no torch
+
+    if cfg.planner not in PLANNERS:
+        parser.error(f"unknown planner {cfg.planner!r}; choose from {sorted(PLANNERS)}")
+    if cfg.bins < MIN_BINS:
+        parser.error(f"--bins must be >= {MIN_BINS}, got {cfg.bins}")
+    for name in ("k", "batch_size", "steps", "threads", "runs"):
+        if getattr(cfg, name) < 1:
+            parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(cfg, name)}")
+    if args.json:
+        try:
+            check_writable_dir(os.path.dirname(os.path.abspath(args.json)))
+        except OSError as e:
+            parser.error(f"--json {args.json}: {e}")
+    return cfg, args
+
+
+def _samples(cfg: TrainBenchConfig, count: int) -> list[dict[str, Any]]:
+    """`count` random C-spaces with a free goal and their BFS labels, as ArmDataset samples."""
+    import numpy as np
+    import torch
+
+    from arm_idp import expert
+
+    rng = np.random.default_rng(cfg.seed)
+    n, out = cfg.bins, []
+    while len(out) < count:
+        occ = (rng.random((n, n)) < _OCCUPIED).astype(np.uint8)
+        free = np.argwhere(occ == 0)
+        if len(free) < 2:
+            continue
+        goal = free[rng.integers(len(free))]
+        dist, opt = expert.bfs(occ, tuple(goal))
+        goal_map = np.zeros((1, n, n), np.float32)
+        goal_map[0, goal[0], goal[1]] = 1.0
+        out.append({
+            "occupancy": torch.from_numpy(occ.astype(np.float32)[None]),
+            "goal_map": torch.from_numpy(goal_map),
+            "dist": torch.from_numpy(dist.astype(np.int64)),
+            "opt_actions": torch.from_numpy(opt.astype(np.int64)),
+        })
+    return out
+
+
+def _worker(cfg: TrainBenchConfig) -> int:
+    """One training: warm up, wait for "go" on stdin, time each step, print JSON on stdout."""
+    import torch
+    from torch.utils.data import DataLoader
+
+    from arm_idp.config import set_threads
+    from arm_idp.planners import build_planner
+    from arm_idp.trainer import Dist, TrainConfig, train_epoch
+
+    set_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    tcfg = TrainConfig(planner=cfg.planner, bins=cfg.bins, k=cfg.k, batch_size=cfg.batch_size)
+    planner = build_planner(cfg.planner, cfg.bins, k=cfg.k)
+    optimizer = torch.optim.RMSprop(planner.parameters(), lr=tcfg.lr)
+    data = _samples(cfg, cfg.batch_size * max(cfg.steps, _WARMUP_STEPS))
+    d = Dist()
+
+    def epoch(batches: int) -> None:
+        loader = DataLoader(data[: batches * cfg.batch_size], batch_size=cfg.batch_size)
+        train_epoch(tcfg, "planner", 0, 0, planner, None, loader, optimizer, d, 1, progress=False)
+
+    epoch(_WARMUP_STEPS)
+    print("ready", flush=True)
+    sys.stdin.readline()  # the start barrier: every process is warm before any is timed
+    times = []
+    for i in range(cfg.steps):  # one step per call, so each step gets its own clock reading
+        t0 = time.perf_counter()
+        loader = DataLoader(data[i * cfg.batch_size:(i + 1) * cfg.batch_size],
+                            batch_size=cfg.batch_size)
+        train_epoch(tcfg, "planner", 0, 0, planner, None, loader, optimizer, d, 1, progress=False)
+        times.append(time.perf_counter() - t0)
+    print(json.dumps({"step_s": times, "threads": torch.get_num_threads()}), flush=True)
+    return 0
+
+
+def _launch(cfg: TrainBenchConfig, count: int) -> list[dict[str, Any]]:
+    """Starts `count` worker processes, lines up their timed steps, returns their results."""
+    argv = [sys.executable, "-m", "arm_idp.bench.train", "--worker",
+            *(f"--{k.replace('_', '-')}={v}" for k, v in to_dict(cfg).items())]
+    env = {**os.environ, "OMP_NUM_THREADS": str(cfg.threads)}
+    procs = [subprocess.Popen(argv, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+                              env=env) for _ in range(count)]
+    try:
+        for p in procs:
+            if p.stdout.readline().strip() != "ready":
+                raise RuntimeError("a benchmark worker failed before its timed steps")
+        for p in procs:
+            p.stdin.write("go\n")
+            p.stdin.flush()
+        results = [json.loads(p.stdout.readline()) for p in procs]
+    finally:
+        for p in procs:
+            try:
+                p.wait(timeout=60)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+    return results
+
+
+def main(argv: list[str] | None = None) -> int:
+    cfg, args = _parse(argv)
+    if args.worker:
+        return _worker(cfg)
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    print(f"{cfg.planner} n={cfg.bins} k={cfg.k} batch {cfg.batch_size}, {cfg.steps} steps, "
+          f"{cfg.threads} thread(s) per run, {cores} usable cores, load average "
+          f"{os.getloadavg()[0]:.2f}", flush=True)
+    alone = statistics.median(_launch(cfg, 1)[0]["step_s"])
+    together = [statistics.median(r["step_s"]) for r in _launch(cfg, cfg.runs)]
+    ratio = max(together) / alone
+    print(f"alone:        {1e3 * alone:8.1f} ms/step")
+    for i, t in enumerate(together):
+        print(f"side by side: {1e3 * t:8.1f} ms/step (run {i + 1} of {cfg.runs})")
+    print(f"ratio (slowest side by side / alone): {ratio:.2f}x (target: at most about 2x)")
+    single = None
+    if cfg.threads != 1:  # oversubscribed threads also slow the run alone: compare with 1 thread
+        one = dataclasses.replace(cfg, threads=1)
+        single = statistics.median(_launch(one, 1)[0]["step_s"])
+        print(f"alone at 1 thread: {1e3 * single:8.1f} ms/step; slowest side by side at "
+              f"{cfg.threads} threads / that: {max(together) / single:.2f}x")
+    if args.json:
+        from arm_idp.runs import atomic_write_text  # local: a full disk leaves no half file
+
+        doc = {"config": to_dict(cfg), "cores": cores, "alone_s": alone, "together_s": together,
+               "ratio": ratio, "alone_one_thread_s": single}
+        try:
+            atomic_write_text(json.dumps(doc, indent=2) + "\n", args.json)
+        except OSError as e:
+            print(f"error: {os_error_line(e)}", file=sys.stderr)
+            return 1
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,50 @@
+"""Benchmarks as a user runs them: what they print, and their one-line refusals."""
+import json
+import re
+
+import pytest
+
+from arm_idp.bench import planners as bench_planners
+from arm_idp.bench import train as bench_train
+
+
+def test_bench_planners_prints_no_profiler_chatter_and_explains_targets(capfd, tmp_path):
+    out = tmp_path / "b.json"
+    argv = ["--families", "vin", "--bins", "6", "--ks", "30", "80", "--batch-size", "2",
+            "--repeats", "1", "--warmup", "0", "--threads", "1", "--device", "cpu",
+            "--json", str(out)]
+    assert bench_planners.main(argv) == 0
+    captured = capfd.readouterr()  # file-descriptor level: the profiler writes from C++
+    assert "USDT:" not in captured.err and "profiler_start" not in captured.err
+    assert "# vin n=6 k=30:" in captured.err  # the progress lines on stderr are kept
+    assert re.search(r"^targets \(IDP against ADP.*process CPU time", captured.out, re.M)
+    assert "targets from cpu times" not in captured.out
+    assert len(json.loads(out.read_text())["rows"]) == 4
+
+
+def test_bench_planners_refuses_an_unwritable_json_before_the_work(capsys):
+    with pytest.raises(SystemExit) as exc:
+        bench_planners.main(["--families", "vin", "--json", "/proc/nope/b.json"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--json /proc/nope/b.json:" in err
+
+
+def test_bench_train_side_by_side(capsys, tmp_path):
+    out = tmp_path / "t.json"
+    argv = ["--bins", "6", "--k", "2", "--batch-size", "2", "--steps", "2", "--json", str(out)]
+    assert bench_train.main(argv) == 0
+    text = capsys.readouterr().out
+    assert re.search(r"1 thread\(s\) per run", text)
+    assert re.search(r"^alone: +\d+\.\d ms/step$", text, re.M)
+    assert len(re.findall(r"^side by side: +\d+\.\d ms/step \(run \d of 2\)$", text, re.M)) == 2
+    doc = json.loads(out.read_text())
+    assert len(doc["together_s"]) == 2 and doc["ratio"] == pytest.approx(
+        max(doc["together_s"]) / doc["alone_s"])
+
+
+def test_bench_train_bad_input(capsys):
+    with pytest.raises(SystemExit) as exc:
+        bench_train.main(["--threads", "0"])
+    assert exc.value.code == 2
+    assert capsys.readouterr().err.strip().endswith("--threads must be >= 1, got 0")

@@ -1,0 +1,85 @@
+"""config helpers: dataclass flags and their help, type checks of KEY=VALUE options, writability,
+signals as interrupts."""
+import dataclasses
+import os
+import signal
+import tempfile
+
+import pytest
+
+from arm_idp import config
+
+
+@dataclasses.dataclass(frozen=True)
+class _Cfg:
+    path: str | None = dataclasses.field(default=None, metadata={"help": "where", "required": True})
+    k: int | None = dataclasses.field(default=None,
+                                      metadata={"help": "steps (default: the model's)"})
+    lr: float = dataclasses.field(default=0.1, metadata={"help": "rate"})
+    sizes: tuple[int, ...] = dataclasses.field(default=(1, 2), metadata={"help": "sizes"})
+    tags: tuple[str, ...] = dataclasses.field(default=(), metadata={"help": "tags"})
+
+
+def _help(capsys) -> str:
+    parser = config.OneLineParser(prog="p")
+    config.add_dataclass_args(parser, _Cfg)
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--help"])
+    return capsys.readouterr().out
+
+
+def test_help_says_each_default_once_and_never_none(capsys):
+    text = " ".join(_help(capsys).split())
+    assert "(default: None)" not in text and "(default: ())" not in text
+    assert "steps (default: the model's) --lr" in text  # not followed by "(default: None)"
+    assert "rate (default: 0.1)" in text and "sizes (default: 1 2)" in text
+    assert "usage: p [-h] --path PATH " in text  # a required flag shows without brackets
+
+
+def test_required_flag_is_one_line_error(capsys):
+    parser = config.OneLineParser(prog="p")
+    config.add_dataclass_args(parser, _Cfg)
+    with pytest.raises(SystemExit) as exc:
+        parser.parse_args([])
+    assert exc.value.code == 2
+    assert capsys.readouterr().err == "p: error: the following arguments are required: --path\n"
+
+
+@pytest.mark.parametrize("values, message", [
+    ({"k": "abc"}, r"^--opt: k wants an integer or null, got 'abc'$"),
+    ({"lr": "fast"}, r"^--opt: lr wants a number, got 'fast'$"),
+    ({"k": True}, r"wants an integer"),
+    ({"sizes": 3}, r"sizes wants a list"),
+])
+def test_check_field_types_names_key_and_type(values, message):
+    with pytest.raises(ValueError, match=message):
+        config.check_field_types(_Cfg, values, "--opt")
+
+
+def test_check_field_types_accepts_good_values_and_leaves_unknown_keys():
+    config.check_field_types(_Cfg, {"k": 3, "lr": 1, "sizes": [1], "nope": "x", "path": None},
+                             "--opt")
+
+
+def test_check_writable_dir(tmp_path):
+    config.check_writable_dir(tmp_path / "a" / "b")  # not there yet: its ancestor is writable
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(OSError, match="is not a directory"):
+        config.check_writable_dir(tmp_path / "file" / "run")
+    probe = "/sys"
+    try:
+        with tempfile.TemporaryFile(dir=probe):
+            return  # no read-only directory here to try
+    except OSError:
+        pass
+    with pytest.raises(OSError, match=r"^cannot write in /sys: "):
+        config.check_writable_dir("/sys/run")
+    assert os.listdir(tmp_path) == ["file"]  # the probe leaves nothing behind
+
+
+def test_signals_as_interrupt_carries_the_signal():
+    with pytest.raises(config.Interrupted) as exc, config.signals_as_interrupt():
+        os.kill(os.getpid(), signal.SIGTERM)
+    assert exc.value.signum == signal.SIGTERM and exc.value.name == "SIGTERM"
+    assert isinstance(exc.value, KeyboardInterrupt)
+    assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL  # the old handler is back
