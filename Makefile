@@ -21,7 +21,7 @@ setup: $(VENV)/.installed
 demo: setup
 	$(PY) -m arm_idp.gen --bins 18 --train 1600 --val 200 --test 200 --seed 0 --out data/demo.h5 --force
 	$(PY) -m arm_idp.train --data data/demo.h5 --bins 18 --planner id-convgppn --k 30 --hidden 32 --l-h 16 --epochs 5 --out runs/demo --force
-	$(PY) -m arm_idp.replay --data data/demo.h5 --split test --index 0 --bins 18 --run runs/demo --out videos/demo.mp4
+	$(PY) -m arm_idp.replay --data data/demo.h5 --split test --index 0 --bins 18 --run runs/demo --out videos/demo.mp4 --force
 
 test: setup
 	$(PY) -m pytest -q

@@ -1,4 +1,4 @@
-"""Shared dataclass helpers: config <-> JSON, dataclass -> argparse flags, device choice."""
+"""Shared helpers: config <-> JSON, dataclass -> argparse flags, device choice, safe file writes."""
 from __future__ import annotations
 
 import argparse
@@ -7,6 +7,7 @@ import dataclasses
 import json
 import os
 import subprocess
+import tempfile
 import types
 import typing
 from collections.abc import Iterator
@@ -16,6 +17,7 @@ from typing import Any, TypeVar
 T = TypeVar("T")
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
+_FILE_MODE = 0o666  # what open() asks for a new file; the umask takes bits off
 
 
 def to_dict(cfg: Any) -> dict[str, Any]:
@@ -124,8 +126,6 @@ def check_writable_dir(path: str | os.PathLike) -> None:
     A real test file is created, not `os.access`, which says yes to root on a read-only mount.
     Call it before the work, so a run does not fail on its first write after minutes.
     """
-    import tempfile
-
     target = Path(path).absolute()
     probe = target
     while not probe.exists() and probe != probe.parent:
@@ -137,6 +137,68 @@ def check_writable_dir(path: str | os.PathLike) -> None:
             pass
     except OSError as e:
         raise OSError(f"cannot write in {probe}: {e.strerror or e}") from None
+
+
+def check_output(parser: argparse.ArgumentParser, path: str | os.PathLike, force: bool, *,
+                 flag: str = "--out") -> None:
+    """Fails with one line (`parser.error`, status 2) before any work unless `path` can be written.
+
+    Refuses a folder, an existing file without `force`, and a parent that is not a writable folder
+    (check_writable_dir: a real probe file); then creates the parent when it is missing. `flag`
+    names the path in the message: the option ("--out", "--json") or a word ("output", "report").
+    """
+    path = Path(path)
+    if path.is_dir():
+        parser.error(f"{flag} {path} is a directory")
+    if path.exists() and not force:
+        parser.error(f"{flag} {path} exists; pass --force to overwrite it")
+    try:
+        check_writable_dir(path.parent)
+    except OSError as err:
+        parser.error(f"{flag} {path}: {err}")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        parser.error(f"cannot create output folder {path.parent}: {err.strerror or err}")
+
+
+def file_mode() -> int:
+    """The mode of a new file here: rw for all the umask allows (mkstemp's files are 0600)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return _FILE_MODE & ~mask
+
+
+@contextlib.contextmanager
+def replace_when_done(path: str | os.PathLike) -> Iterator[Path]:
+    """Yields a temporary name beside `path` that becomes `path` only when the block succeeds.
+
+    The temporary file, `.STEM.<pid>.<random>.tmp.SUFFIX`, keeps `path`'s suffix (ffmpeg and
+    matplotlib choose the format by it) and has the usual mode (`file_mode()`). A kill, an
+    interrupt or a full disk leaves nothing under the final name; the temporary file is removed on
+    every exit path but SIGKILL (its name starts with "." and holds the pid). A missing parent
+    folder is created.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.{os.getpid()}.", suffix=f".tmp{path.suffix}",
+                               dir=path.parent)
+    os.close(fd)
+    try:
+        os.chmod(tmp, file_mode())
+        yield Path(tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def atomic_write_text(text: str, path: str | os.PathLike) -> None:
+    """Writes `text` to `path` whole or not at all (through `replace_when_done`)."""
+    with replace_when_done(path) as tmp:
+        # no O_CREAT: the file written is the one mkstemp made, with its mode
+        with os.fdopen(os.open(tmp, os.O_WRONLY | os.O_TRUNC), "w") as f:
+            f.write(text)
 
 
 def os_error_line(e: OSError) -> str:

@@ -25,6 +25,7 @@ from typing import Any
 from arm_idp.config import (
     OneLineParser,
     add_dataclass_args,
+    atomic_write_text,
     check_writable_dir,
     dataclass_from_args,
     default_threads,
@@ -184,7 +185,7 @@ def main(argv: list[str] | None = None) -> int:
     loader = DataLoader(subset, batch_size=cfg.batch_size)
     try:
         doc = _evaluate(cfg, run, data, subset, loader, device, k, tqdm)
-        runs.atomic_write_text(json.dumps(doc, indent=2) + "\n", out)
+        atomic_write_text(json.dumps(doc, indent=2) + "\n", out)
     except DatasetError as e:  # a corrupt chunk met mid-way: the message names file, split, index
         print(f"error: {e}; nothing written", file=sys.stderr)
         return 1

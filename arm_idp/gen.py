@@ -371,24 +371,13 @@ def _out_type(text: str) -> Path:
     return Path(text)
 
 
-def _check_out(parser: argparse.ArgumentParser, out: Path, force: bool) -> None:
-    """Fails with one line unless `out` can be written (parent creatable and writable)."""
+def _check_out(parser: argparse.ArgumentParser, out: Path, force: bool, flag: str) -> None:
+    """Fails with one line unless `out` can be written (see config.check_output)."""
     # the writer adds ".", ".<pid>.<random>.tmp" and ".lock" to the name (at most 32 bytes)
     if len(os.fsencode(out.name)) > _NAME_MAX - 32:
         parser.error(f"output file name too long ({len(os.fsencode(out.name))} bytes; at most "
                      f"{_NAME_MAX - 32})")
-    if out.is_dir():
-        parser.error(f"output {out} is a directory")
-    if out.exists() and not force:
-        parser.error(f"output {out} exists; pass --force to overwrite it")
-    try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        parser.error(f"cannot create output folder {out.parent}: {err.strerror}")
-    try:  # a real probe file: os.access says yes to root on a read-only mount
-        config_lib.check_writable_dir(out.parent)
-    except OSError as err:
-        parser.error(f"--out {out}: {err}")
+    config_lib.check_output(parser, out, force, flag=flag)
 
 
 def _interrupted(err: KeyboardInterrupt) -> int:
@@ -442,7 +431,7 @@ def _merge_main(argv: list[str], command_line: str) -> int:
     parser.add_argument("shards", type=Path, nargs="+", help="shard files (any order)")
     parser.add_argument("--force", action="store_true", help="overwrite an existing output file")
     args = parser.parse_args(argv)
-    _check_out(parser, args.out, args.force)
+    _check_out(parser, args.out, args.force, "output")  # OUT is positional
     t0 = time.perf_counter()
     try:
         with open_checked(args.shards[0], allow_shard=True) as f:
@@ -482,7 +471,7 @@ def main(argv: list[str] | None = None) -> int:
                         scene=scene_cfg)
     except (TypeError, ValueError) as err:
         parser.error(str(err))
-    _check_out(parser, args.out, args.force)
+    _check_out(parser, args.out, args.force, "--out")
     workers = args.workers or _default_workers()
     try:
         with config_lib.signals_as_interrupt():

@@ -113,22 +113,6 @@ def _parse_args(argv: list[str] | None) -> tuple[argparse.ArgumentParser, argpar
     return parser, args
 
 
-def check_output(parser: argparse.ArgumentParser, path: str | Path, force: bool) -> None:
-    """Fails with one line, before any work, unless `path` can be written.
-
-    Refuses an existing file without `force` and a folder that cannot be created or written.
-    """
-    path = Path(path)
-    if path.is_dir():
-        parser.error(f"output {path} is a directory")
-    if path.exists() and not force:
-        parser.error(f"output {path} exists; pass --force to overwrite it")
-    try:
-        cfg_lib.check_writable_dir(path.parent)  # a real probe file (root passes os.access)
-    except OSError as err:
-        parser.error(str(err))
-
-
 def select_gl_backend() -> str | None:
     """Sets MUJOCO_GL to the first backend that makes a context: the current one, egl, osmesa.
 
@@ -187,10 +171,11 @@ def main(argv: list[str] | None = None) -> int:
     if not video and args.count > len(data) - args.index:
         parser.error(f"--count {args.count} from --index {args.index}: {args.split} has "
                      f"{len(data) - args.index} scenes from there ({len(data)} in all)")
-    outputs = [args.json] if args.json else []
-    outputs += [args.out, Path(args.out).with_suffix(".json")] if video else []
-    for path in outputs:  # before the work: a refusal costs nothing
-        check_output(parser, path, args.force)
+    outputs = [("--json", args.json)] if args.json else []
+    if video:  # the report goes beside the video
+        outputs += [("--out", args.out), ("report", Path(args.out).with_suffix(".json"))]
+    for flag, path in outputs:  # before the work: a refusal costs nothing
+        cfg_lib.check_output(parser, path, args.force, flag=flag)
     if note:
         print(note)
     try:
@@ -244,8 +229,8 @@ def _replay_one(args: argparse.Namespace, run: Any, data: Any, motion_cfg: Any) 
     policy = "expert" if run is None else Path(args.run).name
     caption = f"{policy}, {report['mode']}: {outcome(report)}"
     report_path = Path(args.out).with_suffix(".json")
-    with motion.replace_when_done(args.out) as video, \
-            motion.replace_when_done(report_path) as tmp_report:
+    with cfg_lib.replace_when_done(args.out) as video, \
+            cfg_lib.replace_when_done(report_path) as tmp_report:
         frames = motion.render_video(model, execution, plan, occupancy, video, render_cfg,
                                      caption=caption)
         report.update(policy=policy, data=str(args.data), split=args.split, index=args.index,
@@ -286,7 +271,7 @@ def _evaluate(args: argparse.Namespace, run: Any, motion_cfg: Any) -> int:
                    split=args.split, first=args.index, threads=args.threads,
                    motion=cfg_lib.to_dict(motion_cfg))
     if args.json:
-        with motion.replace_when_done(args.json) as tmp:
+        with cfg_lib.replace_when_done(args.json) as tmp:
             tmp.write_text(json.dumps(summary, indent=2) + "\n")
     # People read %; the JSON keeps fractions.
     print(f"executed success {100 * summary['executed_success']:.1f} % over {summary['n']} "

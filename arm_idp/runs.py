@@ -22,7 +22,6 @@ import errno
 import json
 import math
 import os
-import tempfile
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,11 +30,11 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from arm_idp.config import atomic_write_text, replace_when_done
 from arm_idp.mapper import build_mapper
 from arm_idp.metrics import action_set_loss, mapper_metrics, policy_metrics
 
 CHECKPOINT_FORMAT = 1
-_FILE_MODE = 0o666
 CHECKPOINT_NAMES = ("best", "last")
 CONFIG_FILE = "config.json"
 METRICS_FILE = "metrics.jsonl"
@@ -45,29 +44,14 @@ class RunError(ValueError):
     """A run directory or checkpoint that is missing, incomplete or foreign (one-line message)."""
 
 
-def _umask_mode() -> int:
-    """rw for everyone the umask allows (mkstemp's files are 0600)."""
-    mask = os.umask(0)
-    os.umask(mask)
-    return _FILE_MODE & ~mask
-
-
 def atomic_torch_save(obj: Any, path: str | os.PathLike) -> None:
-    """torch.save to a temporary file in the same directory, then os.replace (never a partial file)."""
+    """torch.save to a temporary file beside `path`, then os.replace (never a partial file)."""
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        os.chmod(tmp, _umask_mode())
+    with replace_when_done(path) as tmp:
         try:
             torch.save(obj, tmp)
         except RuntimeError as e:  # torch reports a failed write as "file write failed"
             raise _write_error(path, e) from None
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def _write_error(path: Path, e: RuntimeError) -> OSError:
@@ -85,21 +69,6 @@ def _write_error(path: Path, e: RuntimeError) -> OSError:
     if full:
         return OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
     return OSError(errno.EIO, f"write failed ({str(e).splitlines()[0][:120]})", str(path))
-
-
-def atomic_write_text(text: str, path: str | os.PathLike) -> None:
-    """Writes text through a temporary file and os.replace."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        os.chmod(tmp, _umask_mode())
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def all_finite(*modules: nn.Module | None) -> bool:

@@ -49,12 +49,14 @@ from arm_idp.config import (
     Interrupted,
     OneLineParser,
     add_dataclass_args,
+    atomic_write_text,
     check_field_types,
     check_writable_dir,
     dataclass_from_args,
     default_threads,
     git_commit,
     os_error_line,
+    replace_when_done,
     resolve_device,
     set_threads,
     signals_as_interrupt,
@@ -414,12 +416,8 @@ def _commit_staged(staged: Path, out: Path) -> None:
 
 def _atomic_figure(plot: Any, path: Path, *args: Any) -> None:
     """Draws a figure to a temporary name and renames it (a full disk leaves no half PNG)."""
-    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
-    try:
+    with replace_when_done(path) as tmp:
         plot(*args, tmp)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 def train(
@@ -530,16 +528,16 @@ def _train(
         where["saved"] = start_epoch
         if d.main:  # lines past the checkpoint (a crash between the two writes) are dropped
             kept = [r for r in runs.read_metrics(out) if r["epoch"] <= start_epoch]
-            runs.atomic_write_text(
+            atomic_write_text(
                 "".join(json.dumps(r) + "\n" for r in kept), out / runs.METRICS_FILE
             )
     if d.main:
-        runs.atomic_write_text(
+        atomic_write_text(
             json.dumps(config_doc, indent=2, sort_keys=True) + "\n", run_dir / runs.CONFIG_FILE
         )
         command = shlex.join(["python", "-m", "arm_idp.train", *argv]) + "\n"
         old = (run_dir / "argv.txt").read_text() if mode == "resume" else ""
-        runs.atomic_write_text(old + command, run_dir / "argv.txt")  # append-only on resume
+        atomic_write_text(old + command, run_dir / "argv.txt")  # append-only on resume
 
     ddp_planner, ddp_mapper = planner, mapper
     if d.world > 1:
@@ -673,7 +671,7 @@ def _finish(cfg: TrainConfig, out: Path, device: torch.device) -> None:
         "k": run.planner.config.get("k"),
         **{k: runs.finite_or_none(v) for k, v in metrics.items()},
     }
-    runs.atomic_write_text(json.dumps(doc, indent=2) + "\n", out / "test.json")
+    atomic_write_text(json.dumps(doc, indent=2) + "\n", out / "test.json")
     print(
         f"test ({len(test_ds)} scenes, best epoch {doc['epoch']}): success {doc['success']:.2%} "
         f"optimal {doc['optimal']:.2%} episode {doc['episode_success']:.2%}",

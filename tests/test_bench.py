@@ -48,3 +48,18 @@ def test_bench_train_bad_input(capsys):
         bench_train.main(["--threads", "0"])
     assert exc.value.code == 2
     assert capsys.readouterr().err.strip().endswith("--threads must be >= 1, got 0")
+
+
+def test_write_json_failure_is_one_line_and_status_1(tmp_path, capsys):
+    from arm_idp.bench import write_json
+    from arm_idp.config import OneLineParser
+
+    parser = OneLineParser(prog="python -m arm_idp.bench x")
+    assert write_json(parser, tmp_path / "ok.json", {"a": 1}) == 0
+    assert json.loads((tmp_path / "ok.json").read_text()) == {"a": 1}
+    (tmp_path / "file").write_text("")
+    assert write_json(parser, tmp_path / "file" / "b.json", {"a": 1}) == 1
+    err = capsys.readouterr().err
+    assert re.fullmatch(r"python -m arm_idp.bench x: error: writing .*b.json failed: .+; the "
+                        r"table above is all there is\n", err), err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["file", "ok.json"]

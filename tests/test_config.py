@@ -1,7 +1,9 @@
 """config helpers: dataclass flags and their help, type checks of KEY=VALUE options, writability,
 signals as interrupts."""
 import dataclasses
+import errno
 import os
+import re
 import signal
 import tempfile
 
@@ -83,3 +85,66 @@ def test_signals_as_interrupt_carries_the_signal():
     assert exc.value.signum == signal.SIGTERM and exc.value.name == "SIGTERM"
     assert isinstance(exc.value, KeyboardInterrupt)
     assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL  # the old handler is back
+
+
+def _check(path, force=False, flag="--json"):
+    config.check_output(config.OneLineParser(prog="p"), path, force, flag=flag)
+
+
+def test_check_output_refuses_in_one_line_and_creates_the_parent(tmp_path, capsys, monkeypatch):
+    (tmp_path / "old.json").write_text("keep")
+    (tmp_path / "file").write_text("")
+    for path, message in ((tmp_path, r"--json .* is a directory"),
+                          (tmp_path / "old.json", r"--json .*old.json exists; pass --force"),
+                          (tmp_path / "file" / "x.json", r"--json .*x.json: .*file is not a dir")):
+        with pytest.raises(SystemExit) as exc:
+            _check(path)
+        assert exc.value.code == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and re.match(rf"p: error: {message}", err), err
+    _check(tmp_path / "old.json", force=True)
+    _check(tmp_path / "new" / "deeper" / "x.json")
+    assert (tmp_path / "new" / "deeper").is_dir() and (tmp_path / "old.json").read_text() == "keep"
+
+    def cannot(self, *a, **k):
+        raise OSError(errno.EACCES, os.strerror(errno.EACCES))
+
+    monkeypatch.setattr(config.Path, "mkdir", cannot)
+    with pytest.raises(SystemExit):
+        _check(tmp_path / "other" / "x.json", flag="report")
+    assert re.fullmatch(r"p: error: cannot create output folder .*other: Permission denied\n",
+                        capsys.readouterr().err)
+
+
+def test_replace_when_done_renames_on_success_only_with_the_usual_mode(tmp_path):
+    target = tmp_path / "sub" / "v.mp4"
+    mask = os.umask(0o022)
+    try:
+        with config.replace_when_done(target) as tmp:
+            assert tmp.parent == target.parent and tmp.name.startswith(f".v.{os.getpid()}.")
+            assert tmp.name.endswith(".tmp.mp4")  # the suffix kept: ffmpeg picks the format by it
+            tmp.write_bytes(b"new")
+    finally:
+        os.umask(mask)
+    assert target.read_bytes() == b"new" and os.listdir(target.parent) == ["v.mp4"]
+    assert target.stat().st_mode & 0o777 == 0o644  # not mkstemp's 0600
+    with pytest.raises(KeyboardInterrupt), config.replace_when_done(target) as tmp:
+        tmp.write_bytes(b"half")
+        raise KeyboardInterrupt
+    assert target.read_bytes() == b"new" and os.listdir(target.parent) == ["v.mp4"]
+
+
+def test_atomic_write_text_leaves_no_half_file(tmp_path, monkeypatch):
+    path = tmp_path / "a.json"
+    config.atomic_write_text("one\n", path)
+    assert path.read_text() == "one\n"
+    real = os.fdopen
+
+    def full(fd, *a, **k):
+        real(fd, *a, **k).close()
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(os, "fdopen", full)
+    with pytest.raises(OSError, match="No space left"):
+        config.atomic_write_text("two\n", path)
+    assert path.read_text() == "one\n" and os.listdir(tmp_path) == ["a.json"]

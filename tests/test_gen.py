@@ -190,7 +190,7 @@ def test_existing_output_needs_force(tiny, tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         gen.main([*_TINY, "--workers", "1", "--out", str(path)])
     assert exc.value.code == 2 and path.read_bytes() == b"keep me"
-    assert re.fullmatch(r"python -m arm_idp.gen: error: output .* exists; pass --force.*\n", capsys.readouterr().err)
+    assert re.fullmatch(r"python -m arm_idp.gen: error: --out .* exists; pass --force.*\n", capsys.readouterr().err)
     assert gen.main([*_TINY, "--workers", "1", "--out", str(path), "--force"]) == 0
     _assert_same_arrays(_arrays(tiny), _arrays(path))
 
@@ -237,7 +237,8 @@ def test_unwritable_output(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         gen.main([*_TINY, "--out", str(blocker / "x.h5")])
     assert exc.value.code == 2
-    assert re.fullmatch(r"python -m arm_idp.gen: error: cannot create output folder .*\n", capsys.readouterr().err)
+    assert re.fullmatch(r"python -m arm_idp.gen: error: --out .*x.h5: .*a_file is not a directory\n",
+                        capsys.readouterr().err)
 
 
 @pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="needs Linux /proc")

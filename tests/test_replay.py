@@ -209,7 +209,7 @@ def test_existing_output_is_refused_without_force(tiny, tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         replay.main(argv)
     assert exc.value.code == 2
-    assert re.fullmatch(r".*error: output .*r\.mp4 exists; pass --force to overwrite it\n",
+    assert re.fullmatch(r".*error: --out .*r\.mp4 exists; pass --force to overwrite it\n",
                         capsys.readouterr().err)
     assert out.read_bytes() == b"keep me" and not out.with_suffix(".json").exists()
     out.unlink()

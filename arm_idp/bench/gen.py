@@ -14,10 +14,8 @@ full default dataset's time projected from the all-core rate.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -25,6 +23,7 @@ from typing import Any, Callable
 
 from arm_idp import config as config_lib
 from arm_idp import cspace, expert, gen, render
+from arm_idp.bench import write_json
 from arm_idp.datafile.duplicates import translation_key
 from arm_idp.datafile.writer import DatasetWriter
 from arm_idp.scene import sample_scene
@@ -127,7 +126,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.scenes < 1 or args.e2e_scenes < 2:
         parser.error(f"need --scenes >= 1 and --e2e-scenes >= 2, got {args.scenes}, {args.e2e_scenes}")
-    check_json(parser, args.json)
+    if args.json:  # before the work: the measurements take minutes
+        config_lib.check_output(parser, args.json, force=True, flag="--json")
     workers = args.workers or gen._default_workers()
     stages = stage_times(args.scenes)
     runs = [end_to_end(args.e2e_scenes, 1)]
@@ -157,32 +157,6 @@ def main(argv: list[str] | None = None) -> int:
         return write_json(parser, args.json, {
             "scenes": args.scenes, "cpus": os.cpu_count(), "stages": stages, "end_to_end": runs,
             "projected_default_s": projected, "projected_default_idle_s": projected_idle})
-    return 0
-
-
-def check_json(parser: argparse.ArgumentParser, path: Path | None) -> None:
-    """Fails with one line, before the work, unless `path` (a --json) can be written."""
-    if path is None:
-        return
-    if path.is_dir():
-        parser.error(f"--json {path} is a directory")
-    try:
-        config_lib.check_writable_dir(path.parent)
-    except OSError as err:
-        parser.error(f"--json {path}: {err}")
-
-
-def write_json(parser: argparse.ArgumentParser, path: Path, result: dict[str, Any]) -> int:
-    """Writes `result` to `path` whole or not at all; a failed write is one line and status 1."""
-    from arm_idp.datafile.format import error_line
-    from arm_idp.runs import atomic_write_text  # local: it imports torch
-
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(json.dumps(result, indent=2), path)
-    except OSError as err:
-        print(f"{parser.prog}: error: writing {path} failed: {error_line(err)}", file=sys.stderr)
-        return 1
     return 0
 
 

@@ -25,7 +25,7 @@ from tqdm import tqdm
 
 from arm_idp import config as config_lib
 from arm_idp import cspace, render
-from arm_idp.bench.gen import check_json, write_json
+from arm_idp.bench import write_json
 from arm_idp.datafile.format import SPLITS, DatasetError, open_checked, read_item
 from arm_idp.dataset import read_scene
 
@@ -122,7 +122,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.scenes < 0 or args.images < 0 or args.per_side < 2:
         parser.error("need --scenes >= 0, --images >= 0 and --per-side >= 2")
-    check_json(parser, args.json)
+    if args.json:  # before the work
+        config_lib.check_output(parser, args.json, force=True, flag="--json")
     try:
         r = check(args.data, args.split, args.scenes, args.images, args.per_side,
                   not args.no_progress)

@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import os
 import sys
 import tempfile
@@ -43,8 +42,9 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 
-from arm_idp.config import (OneLineParser, add_dataclass_args, check_writable_dir,
-                            dataclass_from_args, git_commit, os_error_line, resolve_device, to_dict)
+from arm_idp.bench import write_json
+from arm_idp.config import (OneLineParser, add_dataclass_args, check_output, dataclass_from_args,
+                            git_commit, resolve_device, to_dict)
 from arm_idp.expert import MIN_BINS
 from arm_idp.planners import build_planner
 
@@ -76,7 +76,8 @@ class BenchConfig:
     threads: int = field(default=0, metadata={"help": "torch intra-op threads (0: torch's default)"})
 
 
-def _parse_args(argv: list[str] | None) -> tuple[BenchConfig, str | None]:
+def _parse_args(argv: list[str] | None
+                ) -> tuple[BenchConfig, argparse.ArgumentParser, str | None]:
     parser = OneLineParser(prog="python -m arm_idp.bench planners",
                            description=__doc__.splitlines()[0],
                            formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
@@ -104,11 +105,8 @@ def _parse_args(argv: list[str] | None) -> tuple[BenchConfig, str | None]:
     except ValueError as err:
         parser.error(str(err))
     if args.json:  # a read-only place fails now, not after the whole benchmark
-        try:
-            check_writable_dir(os.path.dirname(os.path.abspath(args.json)))
-        except OSError as err:
-            parser.error(f"--json {args.json}: {err}")
-    return cfg, args.json
+        check_output(parser, args.json, force=True, flag="--json")
+    return cfg, parser, args.json
 
 
 def _maps(batch: int, n: int, gen: torch.Generator, device: torch.device):
@@ -278,7 +276,7 @@ def _targets(rows: list[dict[str, Any]], clock: str) -> list[dict[str, Any]]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    cfg, json_path = _parse_args(argv)
+    cfg, parser, json_path = _parse_args(argv)
     device = resolve_device(cfg.device)
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
@@ -304,16 +302,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{c['family']:<9} n={c['n']:<3} {c['check']:<38} {c['ratio']:6.3f} "
               f"(target <= {c['target']}) {'met' if c['met'] else 'NOT met'}")
     if json_path:
-        from arm_idp.runs import atomic_write_text  # local: a full disk leaves no half file
-
         doc = {"config": to_dict(cfg), "device": str(device), "git_commit": git_commit(),
                "torch": torch.__version__, "threads": torch.get_num_threads(),
                "rows": rows, "targets": checks}
-        try:
-            atomic_write_text(json.dumps(doc, indent=2), json_path)
-        except OSError as err:
-            print(f"error: {os_error_line(err)}; the table above is all there is", file=sys.stderr)
-            return 1
+        return write_json(parser, json_path, doc)
     return 0
 
 

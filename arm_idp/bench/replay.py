@@ -14,8 +14,6 @@ obstacle: expert paths should execute with zero contacts.
 from __future__ import annotations
 
 import argparse
-import json
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -26,14 +24,14 @@ import numpy as np
 
 from arm_idp import config as cfg_lib
 from arm_idp import cspace, expert, motion, scene
-from arm_idp.replay import check_output
+from arm_idp.bench import write_json
 
 _SCENE_SEED = 0          # first seed tried for the rendering scene (the first with >= 3 obstacles)
 _MIN_OBSTACLES = 3
 _TIMING_SCENES = 20      # scenes averaged for the execution speed
 
 
-def _parse_args(argv: list[str] | None) -> argparse.Namespace:
+def _parse_args(argv: list[str] | None) -> tuple[argparse.ArgumentParser, argparse.Namespace]:
     parser = cfg_lib.OneLineParser(prog="python -m arm_idp.bench replay", description=__doc__,
                                    formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--size", type=int, default=480, help="frame size in px (default: 480)")
@@ -57,8 +55,8 @@ def _parse_args(argv: list[str] | None) -> argparse.Namespace:
     except ValueError as err:
         parser.error(str(err))
     if args.json:  # before the work: the measurements take minutes
-        check_output(parser, args.json, force=True)
-    return args
+        cfg_lib.check_output(parser, args.json, force=True, flag="--json")
+    return parser, args
 
 
 def _problem(rng: np.random.Generator, bins: int, label: str
@@ -167,7 +165,7 @@ def bench_executed(count: int, bins: int, label: str, seed: int,
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = _parse_args(argv)
+    parser, args = _parse_args(argv)
     config = args.motion
     results: dict[str, Any] = {"size": args.size, "frames": args.frames, "shadows": args.shadows,
                                "motion": cfg_lib.to_dict(config), "commit": cfg_lib.git_commit()}
@@ -200,10 +198,5 @@ def main(argv: list[str] | None = None) -> int:
     for name, value, unit in rows:
         print(f"{name:<{width}}  {value:>10.4g}  {unit}")
     if args.json:
-        try:
-            with motion.replace_when_done(args.json) as tmp:  # a full disk leaves no empty file
-                tmp.write_text(json.dumps(results, indent=2) + "\n")
-        except OSError as err:
-            print(f"bench replay: error: {cfg_lib.os_error_line(err)}", file=sys.stderr)
-            return 1
+        return write_json(parser, args.json, results)
     return 0

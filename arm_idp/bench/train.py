@@ -27,12 +27,12 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
+from arm_idp.bench import write_json
 from arm_idp.config import (
     OneLineParser,
     add_dataclass_args,
-    check_writable_dir,
+    check_output,
     dataclass_from_args,
-    os_error_line,
     to_dict,
 )
 from arm_idp.expert import MIN_BINS
@@ -55,7 +55,8 @@ class TrainBenchConfig:
     seed: int = field(default=0, metadata={"help": "seed of weights and maps"})
 
 
-def _parse(argv: list[str] | None) -> tuple[TrainBenchConfig, argparse.Namespace]:
+def _parse(argv: list[str] | None
+           ) -> tuple[TrainBenchConfig, argparse.ArgumentParser, argparse.Namespace]:
     parser = OneLineParser(prog="python -m arm_idp.bench train", description=__doc__.split("\n")[0],
                            formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
     add_dataclass_args(parser, TrainBenchConfig)
@@ -75,12 +76,9 @@ def _parse(argv: list[str] | None) -> tuple[TrainBenchConfig, argparse.Namespace
     for name in ("k", "batch_size", "steps", "threads", "runs"):
         if getattr(cfg, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(cfg, name)}")
-    if args.json:
-        try:
-            check_writable_dir(os.path.dirname(os.path.abspath(args.json)))
-        except OSError as e:
-            parser.error(f"--json {args.json}: {e}")
-    return cfg, args
+    if args.json:  # before the work: a read-only place fails now
+        check_output(parser, args.json, force=True, flag="--json")
+    return cfg, parser, args
 
 
 def _samples(cfg: TrainBenchConfig, count: int) -> list[dict[str, Any]]:
@@ -171,7 +169,7 @@ def _launch(cfg: TrainBenchConfig, count: int) -> list[dict[str, Any]]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    cfg, args = _parse(argv)
+    cfg, parser, args = _parse(argv)
     if args.worker:
         return _worker(cfg)
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
@@ -192,15 +190,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"alone at 1 thread: {1e3 * single:8.1f} ms/step; slowest side by side at "
               f"{cfg.threads} threads / that: {max(together) / single:.2f}x")
     if args.json:
-        from arm_idp.runs import atomic_write_text  # local: a full disk leaves no half file
-
         doc = {"config": to_dict(cfg), "cores": cores, "alone_s": alone, "together_s": together,
                "ratio": ratio, "alone_one_thread_s": single}
-        try:
-            atomic_write_text(json.dumps(doc, indent=2) + "\n", args.json)
-        except OSError as e:
-            print(f"error: {os_error_line(e)}", file=sys.stderr)
-            return 1
+        return write_json(parser, args.json, doc)
     return 0
 
 

@@ -28,7 +28,7 @@ import h5py
 import numpy as np
 
 from arm_idp import __version__
-from arm_idp.config import git_commit
+from arm_idp.config import file_mode, git_commit
 from arm_idp.datafile.duplicates import Redraw, redraw_duplicates
 from arm_idp.datafile.format import FORMAT, FORMAT_VERSION, SPLITS, DatasetError, layout
 
@@ -36,7 +36,6 @@ _COMPRESSION = "gzip"
 _COMPRESSION_LEVEL = 4
 _CHUNK_BYTES = 16 * 1024  # grid chunks hold about this much raw data (one image per chunk)
 _WRITE_BLOCK = 64  # samples buffered per h5py write call
-_FILE_MODE = 0o666
 
 
 class OutputBusyError(DatasetError):
@@ -109,7 +108,7 @@ class DatasetWriter:
             fd, self._tmp = tempfile.mkstemp(prefix=f".{self.path.name}.{os.getpid()}.",
                                              suffix=".tmp", dir=self.path.parent)
             os.close(fd)
-            os.chmod(self._tmp, _FILE_MODE & ~_umask())  # mkstemp makes 0600; give the usual mode
+            os.chmod(self._tmp, file_mode())  # mkstemp makes 0600; give the usual mode
             self._file = h5py.File(self._tmp, "w")
             self._create()
         except BaseException:
@@ -230,7 +229,7 @@ def _lock(path: Path) -> int:
     """Takes the exclusive lock of target `path`; returns its fd. Raises OutputBusyError."""
     lock = _lock_path(path)
     while True:
-        fd = os.open(lock, os.O_RDWR | os.O_CREAT, _FILE_MODE & ~_umask())
+        fd = os.open(lock, os.O_RDWR | os.O_CREAT, file_mode())
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -284,9 +283,3 @@ def _pid_alive(pid: int) -> bool:
     except OverflowError:
         return False
     return True
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask

@@ -12,7 +12,7 @@ kinematics and collision) or dynamically (drive the position actuators with `mj_
     evaluation  per-scene `report`, `summarize`, `replay_sample`, `evaluate_executed`
                 (executed success on a dataset split)
     video       `RenderConfig`, C-space panel, `FrameRenderer`, MP4 / GIF writing under a
-                temporary name (`replace_when_done`)
+                temporary name (`arm_idp.config.replace_when_done`)
 
 Callers import the public names from here (`from arm_idp.motion import execute_plan`).
 """
@@ -42,7 +42,6 @@ from arm_idp.motion.video import (
     draw_cspace,
     gif_durations,
     render_video,
-    replace_when_done,
     write_video,
 )
 
@@ -50,6 +49,6 @@ __all__ = [
     "GL_HINT", "ActionsFn", "Execution", "FrameRenderer", "GLUnavailableError", "MotionConfig",
     "Plan", "RenderConfig", "actuator_gains", "draw_cspace", "evaluate_executed", "execute_dynamic",
     "execute_kinematic", "execute_plan", "expert_actions", "gif_durations", "interpolate",
-    "load_model", "min_jerk_reference", "plan_path", "render_video", "replace_when_done",
-    "replay_sample", "report", "summarize", "unwrap_path", "write_video",
+    "load_model", "min_jerk_reference", "plan_path", "render_video", "replay_sample", "report",
+    "summarize", "unwrap_path", "write_video",
 ]

@@ -1,10 +1,8 @@
 """Video of an execution: MuJoCo frames from camera `top` beside a C-space panel, MP4 / GIF."""
 from __future__ import annotations
 
-import contextlib
 import functools
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Iterator
@@ -13,6 +11,7 @@ import mujoco
 import numpy as np
 
 from arm_idp import palette
+from arm_idp.config import replace_when_done
 from arm_idp.motion.execution import _ARM_GEOMS, _OBSTACLE_PREFIX, _TIP_SITE, Execution, _addresses
 from arm_idp.motion.path import _TWO_PI, Plan
 
@@ -322,26 +321,6 @@ def _with_strip(views: np.ndarray, text: str, legend: np.ndarray) -> np.ndarray:
     font = _fit_font(text, width - line // 2, line)
     ImageDraw.Draw(image).text((line // 4, line // 2), text, fill=_TEXT_RGB, font=font, anchor="lm")
     return np.concatenate([views, np.asarray(image), legend], axis=0)
-
-
-@contextlib.contextmanager
-def replace_when_done(path: str | Path) -> Iterator[Path]:
-    """Yields a temporary name beside `path` (same suffix) that becomes `path` only on success.
-
-    A kill, an interrupt or a full disk leaves nothing under the final name; the temporary file is
-    removed on every exit path but SIGKILL (its name starts with "." and holds the pid).
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.{os.getpid()}.", suffix=path.suffix,
-                               dir=path.parent)
-    os.close(fd)
-    try:
-        yield Path(tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
 
 
 def gif_durations(count: int, fps: int) -> list[int]:
