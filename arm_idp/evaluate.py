@@ -3,13 +3,17 @@
     python -m arm_idp.evaluate --run runs/id-vin-n18-s0-20260101-120000
     python -m arm_idp.evaluate --run runs/NAME --split val --k 80        # test-time K differs
     python -m arm_idp.evaluate --run runs/NAME --executed 200            # + MuJoCo executed success
+    python -m arm_idp.evaluate --run runs/NAME --policy bfs --executed 200   # mapper + BFS baseline
 
 Metrics are always measured on the true C-space; a run with a mapper plans from the image (and
-also reports `oracle_*`, the planner on the true C-space). The grid size is the run's. The result
-is printed (in %) and written as JSON (fractions), by default to
-RUN/eval-{split}-{checkpoint}-k{K}[-data-{stem}][-limit{N}][-executed{N}[-dynamic]].json, so that
-evaluations on other data, fewer scenes or with execution do not replace each other; an existing
-file is only replaced with --force.
+also reports `oracle_*`, the planner on the true C-space, and the mapper's accuracy and IoU of
+occupied cells, pooled over the split and averaged per scene). `--policy bfs` replaces the
+planner by the classical baseline: the mapper's probabilities thresholded at 0.5, the BFS expert
+on that map, its greedy path followed (a run with a mapper only). The grid size is the run's. The
+result is printed (in %) and written as JSON (fractions), by default to
+RUN/eval-{split}-{checkpoint}-{k{K} or bfs}[-data-{stem}][-limit{N}][-executed{N}[-dynamic]].json,
+so that evaluations with another policy, on other data, fewer scenes or with execution do not
+replace each other; an existing file is only replaced with --force.
 """
 
 from __future__ import annotations
@@ -34,6 +38,7 @@ from arm_idp.config import (
     set_threads,
 )
 from arm_idp.dataset import SPLITS, DatasetError
+from arm_idp.runs import POLICIES
 
 
 @dataclass(frozen=True)
@@ -49,6 +54,13 @@ class EvalConfig:
         metadata={"help": "test-time K, forward iterations (default: the trained K)"},
     )
     checkpoint: str = field(default="best", metadata={"help": "best or last"})
+    policy: str = field(
+        default="planner",
+        metadata={
+            "help": f"one of {list(POLICIES)}: the trained planner, or BFS on the mapper's map "
+            "thresholded at 0.5 (runs with a mapper)"
+        },
+    )
     data: str | None = field(default=None, metadata={"help": "dataset file (default: the run's)"})
     device: str = field(default="auto", metadata={"help": "auto, cpu, cuda"})
     batch_size: int = field(default=64, metadata={"help": "evaluation batch size"})
@@ -103,6 +115,10 @@ def _parse(argv: list[str] | None) -> tuple[argparse.ArgumentParser, EvalConfig]
         parser.error(f"unknown split {cfg.split!r}; choose from {list(SPLITS)}")
     if cfg.k is not None and cfg.k < 1:
         parser.error(f"--k must be >= 1, got {cfg.k}")
+    if cfg.policy not in POLICIES:
+        parser.error(f"unknown policy {cfg.policy!r}; choose from {list(POLICIES)}")
+    if cfg.policy == "bfs" and cfg.k is not None:  # a flag that would change nothing is refused
+        parser.error("--k sets the planner's iterations; --policy bfs does not use the planner")
     if cfg.batch_size < 1 or (cfg.limit is not None and cfg.limit < 1) or cfg.executed < 0:
         parser.error("--batch-size and --limit must be >= 1, --executed >= 0")
     if cfg.threads is not None and cfg.threads < 1:
@@ -113,12 +129,15 @@ def _parse(argv: list[str] | None) -> tuple[argparse.ArgumentParser, EvalConfig]
 
 
 def default_output(run_path: Path, cfg: Any, k: int | None, data: str, run_data: str) -> Path:
-    """RUN/eval-{split}-{checkpoint}-k{K}[-data-{stem}][-limit{N}][-executed{N}[-dynamic]].json.
+    """RUN/eval-{split}-{checkpoint}-{k{K} or policy}[-data-{stem}][-limit{N}][-executed{N}
+    [-dynamic]].json.
 
     Every flag that changes the result is in the name, so one evaluation never silently takes
-    another's file (the data file by its stem, when it is not the run's own).
+    another's file (the data file by its stem, when it is not the run's own). A policy other
+    than the planner takes K's place: the planner's K does not change its result.
     """
-    name = f"eval-{cfg.split}-{cfg.checkpoint}-k{k}"
+    chooser = f"k{k}" if cfg.policy == "planner" else cfg.policy
+    name = f"eval-{cfg.split}-{cfg.checkpoint}-{chooser}"
     if Path(data).resolve() != Path(run_data).resolve():
         name += f"-data-{Path(data).stem}"
     if cfg.limit is not None:
@@ -129,14 +148,16 @@ def default_output(run_path: Path, cfg: Any, k: int | None, data: str, run_data:
 
 
 def executed_success(
-    run: Any, data: str, split: str, count: int, dynamic: bool, device: str, progress: bool = False
+    run: Any, data: str, split: str, count: int, dynamic: bool, device: str, progress: bool = False,
+    policy: str = "planner",
 ) -> dict[str, Any]:
-    """MuJoCo executed success (SPEC §4) of the run's first `count` plans on `split`."""
+    """MuJoCo executed success (SPEC §4) of the run's first `count` plans on `split`, planned by
+    `policy` (one of runs.POLICIES)."""
     from arm_idp import motion  # local: mujoco is only needed with --executed
 
     return motion.evaluate_executed(
         data, split, run.bins, count=count, run=run, dynamic=dynamic, device=device,
-        progress=progress,
+        progress=progress, run_policy=policy,
     )
 
 
@@ -157,6 +178,11 @@ def main(argv: list[str] | None = None) -> int:
         run = runs.load_run(cfg.run, device, cfg.checkpoint, k=cfg.k)
     except (runs.RunError, ValueError) as e:
         parser.error(str(e))
+    if cfg.policy == "bfs" and run.mapper is None:
+        parser.error(
+            f"--policy bfs plans on a mapper's C-space and {cfg.run} has no mapper (a C-space "
+            "run: BFS on the true C-space is the expert itself)"
+        )
     data = cfg.data or run.config["data"]
     try:
         ds = ArmDataset(data, cfg.split, run.bins, with_image=run.mapper is not None)
@@ -164,9 +190,10 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"{e} (the run plans on {run.bins}-bin grids)" if "bin" in str(e) else str(e))
     if len(ds) == 0:
         parser.error(f"{data}: the {cfg.split} split is empty")
-    if run.mapper is not None and run.mapper.cfg.image_size != ds.attrs["image_size"]:
+    # `.config` is every mapper's rebuild contract (mapper.build_mapper); `.cfg` is not
+    if run.mapper is not None and run.mapper.config["image_size"] != ds.attrs["image_size"]:
         parser.error(
-            f"the run's mapper takes {run.mapper.cfg.image_size}-pixel images, {data} holds "
+            f"the run's mapper takes {run.mapper.config['image_size']}-pixel images, {data} holds "
             f"{ds.attrs['image_size']}-pixel ones"
         )
     k = run.planner.config.get("k")
@@ -192,18 +219,29 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as e:  # a full disk: atomic_write_text leaves nothing under the final name
         print(f"error: {os_error_line(e)}; nothing written", file=sys.stderr)
         return 1
+    who = (
+        f"{run.planner.name} n{run.bins} K={k}" if cfg.policy == "planner"
+        else f"{run.mapper.name} mapper + BFS n{run.bins}"
+    )
     line = (
-        f"{run.planner.name} n{run.bins} K={k} {cfg.split} ({len(subset)} scenes): "
+        f"{who} {cfg.split} ({len(subset)} scenes): "
         f"success {doc['success']:.2%} optimal {doc['optimal']:.2%} "
         f"episode {doc['episode_success']:.2%}"
     )
-    if doc.get("mapper_iou") is not None:
+    if doc.get("mapper_iou_pooled") is not None:
         line += (
-            f" | mapper acc {doc['mapper_accuracy']:.2%} iou {doc['mapper_iou']:.3f} "
-            f"| true C-space success {doc['oracle_success']:.2%}"
+            f" | mapper acc {doc['mapper_accuracy']:.2%} iou pooled "
+            f"{doc['mapper_iou_pooled']:.3f} per-scene {doc['mapper_iou_per_scene']:.3f}"
         )
+    if doc.get("oracle_success") is not None:
+        line += f" | true C-space success {doc['oracle_success']:.2%}"
     if "executed" in doc:
-        line += f" | executed {doc['executed'].get('executed_success', float('nan')):.2%}"
+        ex, nan = doc["executed"], float("nan")
+        line += (
+            f" | executed {ex.get('executed_success', nan):.2%} (failed with contact "
+            f"{ex.get('contact', nan):.2%}, missed the goal without contact "
+            f"{ex.get('missed_goal', nan):.2%})"
+        )
     print(line)
     print(f"wrote {out}", file=sys.stderr)
     return 0
@@ -221,15 +259,18 @@ def _evaluate(
         disable=cfg.no_progress, dynamic_ncols=True,
     ) as bar:
         metrics = runs.evaluate_loader(
-            run.planner, run.mapper, loader, device, oracle=run.mapper is not None, progress=bar
+            run.planner, run.mapper, loader, device, oracle=run.mapper is not None, progress=bar,
+            policy=cfg.policy,
         )
     doc: dict[str, Any] = {
         "run": str(run.path),
         "checkpoint": cfg.checkpoint,
         "epoch": run.checkpoint["epoch"],
-        "planner": run.planner.name,
+        "policy": cfg.policy,
+        "planner": run.planner.name if cfg.policy == "planner" else None,
+        "mapper": None if run.mapper is None else run.mapper.name,
         "bins": run.bins,
-        "k": k,
+        "k": k if cfg.policy == "planner" else None,
         "trained_k": run.checkpoint["planner_config"].get("k"),
         "data": str(data),
         "split": cfg.split,
@@ -241,7 +282,7 @@ def _evaluate(
     if cfg.executed:
         doc["executed"] = executed_success(
             run, data, cfg.split, cfg.executed, cfg.dynamic, str(device),
-            progress=not cfg.no_progress,
+            progress=not cfg.no_progress, policy=cfg.policy,
         )
         doc["executed_dynamic"] = cfg.dynamic
     return doc

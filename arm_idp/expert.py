@@ -113,6 +113,19 @@ def bfs(occupancy: np.ndarray, goal) -> tuple[np.ndarray, np.ndarray]:
     return dist, optimal_actions(dist)
 
 
+def expert_actions(opt_actions: np.ndarray) -> np.ndarray:
+    """Greedy expert policy: the lowest optimal action bit of every cell (0 where none).
+
+    Args:
+        opt_actions: (..., n, n) uint8 bitmask of optimal actions (SPEC §4).
+    Returns:
+        (..., n, n) int64 action indices in 0..3.
+    """
+    shifts = np.arange(len(ACTIONS))
+    bits = (np.asarray(opt_actions, dtype=np.int64)[..., None] >> shifts) & 1  # (..., n, n, 4)
+    return np.where(bits.any(-1), bits.argmax(-1), 0)
+
+
 def usable_goals(occupancy: np.ndarray) -> np.ndarray:
     """Returns (n, n) bool: free cells with at least one free neighbour (a reachable partner exists).
 

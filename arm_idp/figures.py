@@ -26,7 +26,7 @@ _CURVES = (
     ("train/loss", 0, "-"), ("train/planner_loss", 0, "--s"), ("train/mapper_bce", 0, ":^"),
     ("val/loss", 0, "-.D"), ("val/mapper_bce", 0, ":v"),
     ("val/success", 1, "-o"), ("val/optimal", 1, "--s"), ("val/episode_success", 1, ":^"),
-    ("val/oracle_success", 1, "-.D"), ("val/mapper_iou", 1, ":v"),
+    ("val/oracle_success", 1, "-.D"), ("val/mapper_iou_pooled", 1, ":v"),
     ("train/fwd_iters", 2, "-o"), ("train/bwd_iters", 2, "--s"), ("val/fwd_iters", 2, ":^"),
     ("train/fwd_residual", 3, "-o"), ("train/bwd_residual", 3, "--s"), ("val/fwd_residual", 3, ":^"),
 )

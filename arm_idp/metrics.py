@@ -23,7 +23,6 @@ from arm_idp import expert
 from arm_idp.policy import N_ACTIONS, OCCUPIED_THRESHOLD
 
 
-
 def _as_tensor(
     x: Any, dtype: torch.dtype | None = None, device: torch.device | None = None
 ) -> Tensor:
@@ -184,8 +183,9 @@ def mapper_metrics(logits: Any, occupancy: Any) -> dict[str, Tensor]:
         occupancy: same shape, the true C-space, 1 = occupied.
 
     Returns:
-        dict of (B,) float32: "accuracy" (share of cells labelled right) and "iou" (|pred ∩ true| /
-        |pred ∪ true| over occupied cells; 1.0 when both are empty).
+        dict of (B,) float32: "accuracy" (share of cells labelled right), "iou" (per scene:
+        |pred ∩ true| / |pred ∪ true| over occupied cells; 1.0 when both are empty),
+        "intersection" and "union" (the cell counts, for `pooled_iou` over a split).
     """
     z = _squeeze_channel(_as_tensor(logits, torch.float32), "logits")
     occ = _squeeze_channel(_as_tensor(occupancy, device=z.device), "occupancy") > OCCUPIED_THRESHOLD
@@ -194,7 +194,17 @@ def mapper_metrics(logits: Any, occupancy: Any) -> dict[str, Tensor]:
     inter = (pred & occ).sum((1, 2)).float()
     union = (pred | occ).sum((1, 2)).float()
     iou = torch.where(union > 0, inter / union.clamp(min=1), 1.0)
-    return {"accuracy": acc, "iou": iou}
+    return {"accuracy": acc, "iou": iou, "intersection": inter, "union": union}
+
+
+def pooled_iou(intersection: float, union: float) -> float:
+    """IoU pooled over a split: all predicted-and-true cells over all predicted-or-true cells.
+
+    Unlike the per-scene mean, an all-free scene predicted all free adds nothing (instead of a
+    perfect 1.0), so easy scenes cannot flatter a mapper that misses obstacles elsewhere.
+    1.0 when the split has no occupied cell, predicted or true (nothing to get wrong).
+    """
+    return float(intersection) / float(union) if union > 0 else 1.0
 
 
 def action_set_loss(logits: Tensor, opt_actions: Tensor, dist: Tensor) -> Tensor:

@@ -276,8 +276,10 @@ def _evaluate(args: argparse.Namespace, run: Any, motion_cfg: Any) -> int:
     # People read %; the JSON keeps fractions.
     print(f"executed success {100 * summary['executed_success']:.1f} % over {summary['n']} "
           f"{args.split} scenes ({summary['mode']}; plan success "
-          f"{100 * summary['plan_success']:.1f} %, collided {100 * summary['collided']:.1f} %, "
-          f"max tracking error {summary['tracking_error_max']:.4f} rad)"
+          f"{100 * summary['plan_success']:.1f} %; failed with contact "
+          f"{100 * summary['contact']:.1f} %, missed the goal without contact "
+          f"{100 * summary['missed_goal']:.1f} %; max tracking error "
+          f"{summary['tracking_error_max']:.4f} rad)"
           + (f" -> {args.json}" if args.json else ""))
     return 0
 

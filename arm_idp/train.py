@@ -62,7 +62,7 @@ from arm_idp.config import (
     signals_as_interrupt,
 )
 from arm_idp.dataset import DatasetError
-from arm_idp.mapper import MapperConfig, build_mapper
+from arm_idp.mapper import build_mapper
 from arm_idp.trainer import (
     STAGES,
     Dist,
@@ -220,10 +220,13 @@ def _resolve(
         if cfg.planner in PLANNERS:
             check_field_types(PLANNERS[cfg.planner].config_cls, opts, "--planner-opt")
         if cfg.mapper:  # built for the file's image size, which a mapper cannot change
-            check_field_types(
-                MapperConfig, parse_opts(cfg.mapper_opt, "--mapper-opt"), "--mapper-opt"
-            )
-            build_mapper(cfg.bins, cfg.mapper, **mapper_kwargs(cfg, ds.attrs["image_size"]))
+            try:  # the mapper checks its own options (each registry entry has its own)
+                build_mapper(
+                    name=cfg.mapper, bins=cfg.bins, **mapper_kwargs(cfg, ds.attrs["image_size"])
+                )
+            except (TypeError, ValueError) as e:
+                msg = str(e)
+                raise ValueError(msg if msg.startswith("--") else f"--mapper-opt: {msg}") from e
     except (TypeError, ValueError) as e:
         parser.error(str(e) if str(e).startswith("--") else f"bad --mapper-opt: {e}")
     if cfg.init_planner is not None:
@@ -491,7 +494,9 @@ def _train(
     else:
         planner = build_planner(cfg.planner, cfg.bins, **planner_kwargs(cfg))
     mapper = (
-        build_mapper(cfg.bins, cfg.mapper, **mapper_kwargs(cfg, train_ds.attrs["image_size"]))
+        build_mapper(
+            name=cfg.mapper, bins=cfg.bins, **mapper_kwargs(cfg, train_ds.attrs["image_size"])
+        )
         if cfg.mapper
         else None
     )
@@ -672,11 +677,16 @@ def _finish(cfg: TrainConfig, out: Path, device: torch.device) -> None:
         **{k: runs.finite_or_none(v) for k, v in metrics.items()},
     }
     atomic_write_text(json.dumps(doc, indent=2) + "\n", out / "test.json")
-    print(
+    line = (
         f"test ({len(test_ds)} scenes, best epoch {doc['epoch']}): success {doc['success']:.2%} "
-        f"optimal {doc['optimal']:.2%} episode {doc['episode_success']:.2%}",
-        flush=True,
+        f"optimal {doc['optimal']:.2%} episode {doc['episode_success']:.2%}"
     )
+    if doc.get("mapper_iou_pooled") is not None:
+        line += (
+            f" | mapper acc {doc['mapper_accuracy']:.2%} iou pooled "
+            f"{doc['mapper_iou_pooled']:.3f} per-scene {doc['mapper_iou_per_scene']:.3f}"
+        )
+    print(line, flush=True)
     _atomic_figure(figures.plot_curves, out / "curves.png", runs.read_metrics(out))
     if cfg.figure_scenes:
         scenes = range(min(cfg.figure_scenes, len(test_ds)))

@@ -144,7 +144,8 @@ class TrainConfig:
         default=None, metadata={"help": f"workspace task with this mapper {sorted(MAPPERS)}"}
     )
     mapper_opt: tuple[str, ...] = field(
-        default=(), metadata={"help": "mapper config as KEY=VALUE (arm_idp.mapper.MapperConfig)"}
+        default=(),
+        metadata={"help": "mapper config as KEY=VALUE (each mapper's own, arm_idp.mapper)"},
     )
     mapper_epochs: int = field(default=15, metadata={"help": "stage 1: mapper pre-training epochs"})
     planner_epochs: int | None = field(
@@ -586,8 +587,11 @@ def epoch_summary(row: dict[str, Any], total: int) -> str:
         f"epoch {row['epoch']}/{total} [{row['stage']}] loss {f('train/loss')} "
         f"val success {f('val/success', '{:.2%}')} optimal {f('val/optimal', '{:.2%}')}"
     )
-    if row.get("val/mapper_iou") is not None:
-        text += f" iou {f('val/mapper_iou', '{:.3f}')}"
+    if row.get("val/mapper_iou_pooled") is not None:
+        text += (
+            f" iou pooled {f('val/mapper_iou_pooled', '{:.3f}')} "
+            f"per-scene {f('val/mapper_iou_per_scene', '{:.3f}')}"
+        )
     if row.get("train/fwd_iters") is not None:
         text += f" fwd {f('train/fwd_iters', '{:.1f}')} it res {f('train/fwd_residual', '{:.1e}')}"
     if row.get("train/bwd_iters") is not None:

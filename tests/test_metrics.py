@@ -248,6 +248,52 @@ def test_mapper_metrics():
     m = mapper_metrics(logits, occ)
     assert m["accuracy"][0] == pytest.approx(12 / 16) and m["iou"][0] == pytest.approx(0.5)
     assert m["accuracy"][1] == 1.0 and m["iou"][1] == 1.0  # both empty
+    assert m["intersection"].tolist() == [4, 0] and m["union"].tolist() == [8, 0]
+
+
+class _LogitsInImage(torch.nn.Module):
+    """A mapper whose 'image' is its own logits (so a test chooses the prediction)."""
+
+    def forward(self, image):
+        return image
+
+
+class _UniformPlanner(torch.nn.Module):
+    def forward(self, occupancy, goal_map):
+        return torch.zeros(occupancy.shape[0], 4, *occupancy.shape[-2:]), {}
+
+
+def test_pooled_and_per_scene_iou_over_a_split():
+    """Two 4x4 scenes, one batch each, worked out by hand.
+
+    Scene 0: rows 0-1 occupied (8 cells), row 0 predicted (4 cells): ∩ = 4, ∪ = 8, IoU 0.5.
+    Scene 1: all free, predicted all free: ∩ = ∪ = 0, IoU 1.0 by convention.
+    Per scene: (0.5 + 1.0) / 2 = 0.75. Pooled: (4 + 0) / (8 + 0) = 0.5 — the all-free scene
+    no longer flatters the mapper. One batch per scene, so a mean of per-batch ratios (0.75)
+    would fail too: the pooled IoU is a ratio of sums over the whole loader.
+    """
+    from arm_idp import runs
+
+    n = 4
+    occ = torch.zeros(2, 1, n, n)
+    occ[0, 0, :2] = 1
+    logits = torch.full((2, 1, n, n), -5.0)
+    logits[0, 0, 0] = 5.0
+    goal = torch.tensor([[3, 0], [0, 0]])
+    dist = torus_bfs(occ, goal)
+    batches = [
+        {"occupancy": occ[k:k + 1], "workspace": logits[k:k + 1], "goal": goal[k:k + 1],
+         "start": goal[k:k + 1], "dist": dist[k:k + 1], "goal_map": torch.zeros(1, 1, n, n),
+         "opt_actions": torch.zeros(1, n, n, dtype=torch.int64)}
+        for k in range(2)
+    ]
+    m = runs.evaluate_loader(_UniformPlanner(), _LogitsInImage(), batches, torch.device("cpu"),
+                             oracle=False)
+    assert m["mapper_iou_per_scene"] == pytest.approx(0.75)
+    assert m["mapper_iou_pooled"] == pytest.approx(0.5)
+    assert m["mapper_accuracy"] == pytest.approx((12 / 16 + 1.0) / 2)
+    assert "mapper_iou" not in m  # no unnamed IoU left to be misread
+    assert metrics.pooled_iou(0, 0) == 1.0 and metrics.pooled_iou(1, 4) == 0.25
 
 
 def test_action_set_loss_uses_the_whole_optimal_set():

@@ -317,6 +317,31 @@ def test_policy_walking_into_an_obstacle_reports_the_collision():
     assert dyn.sim_warnings == 0 and np.isfinite(dyn.q).all()
 
 
+def _report(success, reached, contacts, status="reached"):
+    """A hand-made per-scene report with the keys `summarize` reads."""
+    return {"success": success, "reached": reached, "plan_reached_goal": status == "reached",
+            "contacts": contacts, "status": status, "path_length": 4, "optimal_length": 4,
+            "min_clearance": 0.1, "tracking_error_max": 0.0}
+
+
+def test_summary_splits_failures_into_contact_and_missed_goal():
+    """Five scenes: 2 successes; a contact on the way to the goal (reached, still a failure);
+    a blocked plan that pushed into the obstacle (contact); a loop that never touched anything
+    (missed goal). contact = 2/5, missed_goal = 1/5, and together 1 − executed success."""
+    reports = [
+        _report(True, True, 0), _report(True, True, 0),
+        _report(False, True, 7),
+        _report(False, False, 3, status="blocked"),
+        _report(False, False, 0, status="loop"),
+    ]
+    s = motion.summarize(reports)
+    assert s["executed_success"] == pytest.approx(2 / 5)
+    assert s["contact"] == pytest.approx(2 / 5) and s["missed_goal"] == pytest.approx(1 / 5)
+    assert s["contact"] + s["missed_goal"] == pytest.approx(1 - s["executed_success"])
+    assert "collided" not in s  # one name for the contact share
+    assert s["n_failures"] == 3 and s["min_clearance"] == pytest.approx(0.1)
+
+
 # --------------------------------------------------------------------------- video
 
 @needs_gl

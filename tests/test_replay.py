@@ -109,10 +109,12 @@ def test_count_mode_prints_executed_success(tiny, tmp_path, capsys):
     out = capsys.readouterr().out
     # people read %, the JSON keeps fractions
     assert re.search(rf"executed success 100\.0 % over {_TEST} test scenes \(kinematic; plan "
-                     r"success 100\.0 %, collided 0\.0 %", out), out
+                     r"success 100\.0 %; failed with contact 0\.0 %, missed the goal without "
+                     r"contact 0\.0 %", out), out
     assert "using 18 bins from" not in out  # --bins was given
     summary = json.loads(summary_path.read_text())
-    assert summary["n"] == _TEST and summary["collided"] == 0.0 and summary["mean_path_ratio"] == 1.0
+    assert summary["n"] == _TEST and summary["mean_path_ratio"] == 1.0
+    assert summary["contact"] == 0.0 == summary["missed_goal"]
     assert summary["executed_success"] == 1.0
 
 
@@ -124,6 +126,8 @@ def test_evaluate_executed_with_run_and_bad_policy(tiny, run_dir):
     always_north = motion.evaluate_executed(
         tiny, "test", _BINS, actions_fn=lambda batch: np.zeros((len(batch["goal"]), _BINS, _BINS), int))
     assert always_north["executed_success"] < 1.0
+    assert always_north["contact"] + always_north["missed_goal"] == pytest.approx(
+        1 - always_north["executed_success"])
     assert always_north["n_failures"] == len(always_north["failures"]) > 0
     assert {f["status"] for f in always_north["failures"]} <= {"loop", "blocked", "max_steps"}
 

@@ -6,6 +6,7 @@ Runs: a C-space run (3 epochs), its resumed twin, a three-stage workspace run, a
 
 import errno
 import json
+import math
 import os
 import random
 import re
@@ -25,15 +26,18 @@ import torch.multiprocessing as mp
 
 from arm_idp import evaluate, gen, runs, train, trainer
 from arm_idp.dataset import ArmDataset, DatasetError
+from arm_idp.mapper import MAPPERS
 from arm_idp.metrics import success_optimal
 
 BINS = 8
 _SIZES = ("--train", "64", "--val", "16", "--test", "16")
 _PLANNER = ["--planner", "id-vin", "--k", "8", "--hidden", "4", "--l-q", "4"]
 _FAST = ["--batch-size", "8", "--lr", "1e-2", "--seed", "0", "--figure-scenes", "1"]
+# the present design's tiny options; it is named "resfc" once the real U-Net takes "unet"
+_RESFC = "resfc" if "resfc" in MAPPERS else "unet"
 _MAPPER = [
     "--mapper",
-    "unet",
+    _RESFC,
     "--mapper-opt",
     "width=4",
     "levels=3",
@@ -171,14 +175,21 @@ def test_resume_equals_uninterrupted(cspace_run, data, tmp_path):
     assert "--resume" not in doc["argv"] and "--resume" in doc["resume_argvs"][0]
 
 
-def test_workspace_task_three_stages(data, tmp_path):
-    out = tmp_path / "ws"
+@pytest.fixture(scope="module")
+def ws_run(data, tmp_path_factory):
+    """A three-stage workspace run (mapper, planner, joint: one epoch each)."""
+    out = tmp_path_factory.mktemp("runs") / "ws"
     assert (
         _train(
             data, out, *_MAPPER, "--mapper-epochs", "1", "--planner-epochs", "1", "--epochs", "3"
         )
         == 0
     )
+    return out
+
+
+def test_workspace_task_three_stages(ws_run, data):
+    out = ws_run
     for name in RUN_FILES:
         assert (out / name).is_file(), name
     rows = runs.read_metrics(out)
@@ -187,8 +198,12 @@ def test_workspace_task_three_stages(data, tmp_path):
     assert rows[1]["train/planner_loss"] is not None and rows[1].get("train/mapper_bce") is None
     assert rows[2]["train/mapper_bce"] < rows[0]["train/mapper_bce"]  # the BCE keeps falling
     assert rows[2]["train/planner_loss"] < rows[1]["train/planner_loss"]
-    for key in ("val/mapper_iou", "val/mapper_accuracy", "val/oracle_success"):
+    for key in ("val/mapper_iou_pooled", "val/mapper_iou_per_scene", "val/mapper_accuracy",
+                "val/oracle_success"):
         assert rows[-1][key] is not None
+    test = json.loads((out / "test.json").read_text())
+    assert 0 <= test["mapper_iou_pooled"] <= 1 and 0 <= test["mapper_iou_per_scene"] <= 1
+    assert "mapper_iou" not in test and "val/mapper_iou" not in rows[-1]
     assert max(r["val/success"] for r in rows) > _random_policy_success(data) + 0.1
     run = runs.load_run(out, "cpu")
     assert run.mapper is not None
@@ -200,6 +215,107 @@ def test_workspace_task_three_stages(data, tmp_path):
     torch.testing.assert_close(pred["occupancy_in"], torch.sigmoid(logits))
 
 
+class _TableMapper(torch.nn.Module):
+    """A mapper that looks each image up in a table of (image, logits): a perfect mapper when
+    the logits are ±20 from the true C-space, a blind one when they say "all free"."""
+
+    name = "table"
+
+    def __init__(self, data, split, blind=False):
+        super().__init__()
+        ds = ArmDataset(data, split, BINS, with_image=True)
+        self.table = {}
+        for i in range(len(ds)):
+            occ = ds[i]["occupancy"]
+            logits = torch.full_like(occ, -20.0) if blind else 40.0 * occ - 20.0
+            self.table[ds[i]["workspace"].numpy().tobytes()] = logits
+        self.config = {"image_size": int(ds.attrs["image_size"])}
+
+    def forward(self, image):
+        return torch.stack([self.table[im.cpu().numpy().tobytes()] for im in image])
+
+
+def _evaluate_with_mapper(monkeypatch, ws_run, tmp_path, mapper, *extra):
+    """`evaluate --policy bfs` through the real path, the run's mapper replaced by `mapper`."""
+    monkeypatch.setattr(runs, "build_mapper_from", lambda ckpt: mapper)
+    run = tmp_path / "run"
+    shutil.copytree(ws_run, run)
+    argv = ["--run", str(run), "--policy", "bfs", "--no-progress", *extra]
+    assert evaluate.main(argv) == 0
+    (path,) = run.glob("eval-*.json")
+    return path, json.loads(path.read_text())
+
+
+def test_mapper_and_bfs_on_a_perfect_mapper_is_the_expert(ws_run, data, tmp_path, monkeypatch,
+                                                          capsys):
+    """Mapper + BFS with a perfect map: 100 % success and optimal over every cell, the stored
+    episodes, and every plan executed in MuJoCo without contact (the expert's own scores)."""
+    perfect = _TableMapper(data, "test")
+    path, doc = _evaluate_with_mapper(monkeypatch, ws_run, tmp_path, perfect, "--executed", "16")
+    assert path.name == "eval-test-best-bfs-executed16.json"  # the policy is in the name
+    assert doc["policy"] == "bfs" and doc["k"] is None and doc["samples"] == 16
+    assert doc["success"] == doc["optimal"] == doc["episode_success"] == 1.0
+    assert doc["mapper_iou_pooled"] == doc["mapper_iou_per_scene"] == doc["mapper_accuracy"] == 1
+    assert "loss" not in doc and doc.get("oracle_success") is None  # no planner ran
+    ex = doc["executed"]
+    assert ex["policy"] == "run-bfs" and ex["n"] == 16 and ex["executed_success"] == 1.0
+    assert ex["contact"] == ex["missed_goal"] == 0.0
+    out = capsys.readouterr().out
+    assert re.search(r"table mapper \+ BFS n8 test \(16 scenes\): success 100\.00% optimal "
+                     r"100\.00% .*iou pooled 1\.000 per-scene 1\.000.*executed 100\.00%", out)
+
+
+def test_mapper_and_bfs_plans_on_the_mappers_map_not_the_truth(ws_run, data, tmp_path,
+                                                               monkeypatch):
+    """A blind mapper (everything free): BFS walks straight into obstacles the map lacks, so
+    the policy reads the mapper's map and is scored on the true C-space."""
+    blind = _TableMapper(data, "test", blind=True)
+    _, doc = _evaluate_with_mapper(monkeypatch, ws_run, tmp_path, blind)
+    assert doc["success"] < 1.0 and doc["mapper_iou_pooled"] == 0.0
+    run = runs.load_run(ws_run, "cpu")  # the real mapper: the same path gives a valid score
+    sample = ArmDataset(data, "test", BINS, with_image=True)[0]
+    acts = runs.predict_actions(run, sample, "bfs")
+    assert acts.shape == (1, BINS, BINS) and acts.dtype == torch.int64
+
+
+def test_policy_bfs_without_a_mapper_is_refused_in_one_line(cspace_run, capsys):
+    before = sorted(p.name for p in cspace_run.iterdir())
+    with pytest.raises(SystemExit) as exc:
+        evaluate.main(["--run", str(cspace_run), "--policy", "bfs"])
+    assert exc.value.code == 2
+    _one_error_line(capsys.readouterr().err,
+                    r"^python -m arm_idp\.evaluate: error: --policy bfs plans on a mapper's "
+                    r"C-space and .*cspace has no mapper")
+    assert sorted(p.name for p in cspace_run.iterdir()) == before  # nothing written
+
+
+@pytest.mark.parametrize("name", sorted(MAPPERS))  # every registered mapper, as each lands
+def test_train_every_mapper_end_to_end(name, data, tmp_path):
+    """`train --mapper NAME` (the mapper's default architecture) through all three stages, then
+    reload, predict and evaluate with both policies."""
+    out = tmp_path / name
+    assert _train(data, out, "--mapper", name, "--mapper-epochs", "1", "--planner-epochs", "1",
+                  "--epochs", "3", "--train-limit", "16", "--val-limit", "8", "--threads", "1",
+                  "--no-progress") == 0
+    for f in RUN_FILES:
+        assert (out / f).is_file(), f
+    assert json.loads((out / "config.json").read_text())["mapper"]["name"] == name
+    rows = runs.read_metrics(out)
+    assert [r["stage"] for r in rows] == ["mapper", "planner", "joint"]
+    assert all(math.isfinite(r["train/loss"]) for r in rows)
+    test = json.loads((out / "test.json").read_text())
+    for key in ("mapper_iou_pooled", "mapper_iou_per_scene", "mapper_accuracy"):
+        assert 0 <= test[key] <= 1, key
+    run = runs.load_run(out, "cpu")
+    assert run.mapper.name == name
+    sample = ArmDataset(data, "test", BINS, with_image=True)[0]
+    pred = runs.predict(run, sample)
+    assert pred["mapper_logits"].shape == (1, 1, BINS, BINS)
+    assert evaluate.main(["--run", str(out), "--policy", "bfs", "--limit", "4",
+                          "--no-progress", "--threads", "1"]) == 0
+    assert 0 <= json.loads((out / "eval-test-best-bfs-limit4.json").read_text())["success"] <= 1
+
+
 def _tiny_modules(planner="id-vin", **planner_cfg):
     from arm_idp.mapper import build_mapper
     from arm_idp.planners import build_planner
@@ -207,7 +323,8 @@ def _tiny_modules(planner="id-vin", **planner_cfg):
     torch.manual_seed(0)
     cfg = dict(k=8, hidden=4, **({"l_h": 4} if "gppn" in planner else {"l_q": 4}))
     mapper_cfg = trainer.parse_opts(tuple(_MAPPER[3:]), "--mapper-opt")
-    return build_planner(planner, BINS, **{**cfg, **planner_cfg}), build_mapper(BINS, **mapper_cfg)
+    mapper = build_mapper(name=_RESFC, bins=BINS, **mapper_cfg)
+    return build_planner(planner, BINS, **{**cfg, **planner_cfg}), mapper
 
 
 def _loader(data, n=8, batch=4, image=False):
@@ -228,7 +345,7 @@ def test_joint_step_feeds_the_planner_sigmoid_of_the_mappers_logits(data):
     seen = {"mapper": [], "planner": [], "occupancy": []}
     mapper.register_forward_hook(lambda m, args, out: seen["mapper"].append(out.detach()))
     planner.register_forward_pre_hook(lambda m, args: seen["planner"].append(args[0].detach()))
-    cfg = trainer.TrainConfig(data=str(data), bins=BINS, mapper="unet")
+    cfg = trainer.TrainConfig(data=str(data), bins=BINS, mapper=_RESFC)
     loader = _loader(data, image=True)
     for batch in loader:
         seen["occupancy"].append(batch["occupancy"])
@@ -499,7 +616,7 @@ def no_image_data(data, tmp_path_factory):
         ("damping_init", r"bad planner config: damping_bwd must be a number in \(0.0, 1.0\]"),
         ("jac", r"--jac-weight needs an implicit \(id-\) planner"),
         ("opt_type", r"error: --planner-opt: hidden wants an integer, got 'abc'$"),
-        ("mapper_opt_type", r"error: --mapper-opt: width wants an integer, got 'x'$"),
+        ("mapper_opt_type", r"error: --mapper-opt: .*width wants an integer, got 'x'$"),
         ("train_limit0", r"--train-limit must be >= 1, got 0"),
         ("val_limit0", r"--val-limit must be >= 1, got 0"),
         ("threads0", r"--threads must be >= 1, got 0"),
@@ -527,7 +644,7 @@ def test_bad_input_one_line_error(case, pattern, data, no_image_data, tmp_path, 
         argv += ["--optimizer", "sgd"]
     elif case == "noimage":
         argv[1] = str(no_image_data)
-        argv += ["--mapper", "unet", "--mapper-epochs", "0", "--planner-epochs", "0"]
+        argv += ["--mapper", _RESFC, "--mapper-epochs", "0", "--planner-epochs", "0"]
     elif case == "exists":
         out.mkdir()
         (out / "metrics.jsonl").write_text("{}\n")
@@ -549,7 +666,7 @@ def test_bad_input_one_line_error(case, pattern, data, no_image_data, tmp_path, 
     elif case == "opt_type":
         argv += ["--planner", "id-vin", "--planner-opt", "hidden=abc"]
     elif case == "mapper_opt_type":
-        argv += ["--mapper", "unet", "--mapper-opt", "width=x", "--mapper-epochs", "0",
+        argv += ["--mapper", _RESFC, "--mapper-opt", "width=x", "--mapper-epochs", "0",
                  "--planner-epochs", "0"]
     elif case == "train_limit0":
         argv += ["--train-limit", "0"]
@@ -579,6 +696,10 @@ def test_evaluate_bad_input(tmp_path, capsys):
         (["--run", str(tmp_path), "--dynamic"], r"--dynamic needs --executed N"),
         (["--run", str(tmp_path), "--threads", "0"], r"--threads must be >= 1, got 0"),
         (["--run", str(tmp_path), "--planner-opt", "x"], r"unrecognized arguments: --planner-opt"),
+        (["--run", str(tmp_path), "--policy", "astar"],
+         r"unknown policy 'astar'; choose from \['planner', 'bfs'\]"),
+        (["--run", str(tmp_path), "--policy", "bfs", "--k", "5"],
+         r"--k sets the planner's iterations; --policy bfs does not use the planner"),
     ):
         with pytest.raises(SystemExit) as exc:
             evaluate.main(argv)

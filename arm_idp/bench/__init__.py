@@ -1,5 +1,5 @@
-"""Benchmarks: `python -m arm_idp.bench {gen,planners,replay,labels,train}` print a table (JSON with
---json); `write_json` is the one way they write it."""
+"""Benchmarks: `python -m arm_idp.bench {gen,planners,replay,labels,train,mapper}` print a table
+(JSON with --json); `write_json` is the one way they write it."""
 from __future__ import annotations
 
 import argparse

@@ -5,6 +5,7 @@
     python -m arm_idp.bench replay               # rendering frames/s
     python -m arm_idp.bench labels               # stored labels and images against MuJoCo
     python -m arm_idp.bench train                # two trainings side by side vs one alone
+    python -m arm_idp.bench mapper               # mapper forward/backward ms and parameters
 """
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ import importlib
 import sys
 
 # Each subcommand lives in its own module (arm_idp/bench/<name>.py) exposing main(argv) -> int.
-_COMMANDS = ("gen", "planners", "replay", "labels", "train")
+_COMMANDS = ("gen", "planners", "replay", "labels", "train", "mapper")
 
 
 def main(argv: list[str] | None = None) -> int:

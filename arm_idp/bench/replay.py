@@ -188,7 +188,7 @@ def main(argv: list[str] | None = None) -> int:
                     s = res[mode]
                     rows += [(f"{label} {n} bins {mode}: executed success",
                               100 * s["executed_success"], f"% of {s['n']}"),
-                             (f"{label} {n} bins {mode}: collided", 100 * s["collided"], "%")]
+                             (f"{label} {n} bins {mode}: contact", 100 * s["contact"], "%")]
                 rows += [(f"{label} {n} bins dynamic: max tracking error",
                           res["dynamic"]["tracking_error_max"], "rad"),
                          (f"{label} {n} bins dynamic: MuJoCo warnings",

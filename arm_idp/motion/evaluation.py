@@ -59,24 +59,28 @@ _MAX_LISTED = 20  # failures listed by index in evaluate_executed's result
 def evaluate_executed(data_path: str | Path, split: str, bins: int, count: int | None = None,
                       actions_fn: ActionsFn | None = None, run: Any = None, dynamic: bool = False,
                       config: MotionConfig = MotionConfig(), *, first: int = 0, batch_size: int = 32,
-                      device: str = "cpu", progress: bool = False) -> dict[str, Any]:
+                      device: str = "cpu", progress: bool = False,
+                      run_policy: str = "planner") -> dict[str, Any]:
     """Executed success (SPEC §4) of a policy on the first `count` scenes of a split.
 
     The policy is actions_fn, else the trained run (a run directory or a `runs.load_run` result,
-    planning through `runs.predict_actions`, i.e. through the mapper when the run has one), else the
-    BFS expert (lowest optimal action bit of opt_actions).
+    planning through `runs.predict_actions`, i.e. through the mapper when the run has one, with
+    its planner or, run_policy="bfs", the BFS expert on the mapper's map), else the BFS expert on
+    the true C-space (lowest optimal action bit of opt_actions).
 
     Args:
         data_path, split, bins: the HDF5 dataset (SPEC §6), its split and grid size.
         count: scenes to evaluate (None = all from `first` on; clamped to the split).
         actions_fn: batch (dict of stacked `ArmDataset` tensors, B first) -> (B, n, n) int actions.
         dynamic: execute with mj_step and the position actuators instead of kinematically.
+        run_policy: how the run chooses its actions, one of `runs.POLICIES`.
     Returns:
         dict: n, executed_success, plan_success (reached the goal cell in C-space), reached,
-        collided (share with any arm-obstacle contact), mean_path_ratio (path / optimal length over
-        plans that reached), tracking_error_max / _mean (rad), min_clearance (m, over executions
-        without contact), unstable (share with MuJoCo warnings), mode, policy, and up to 20
-        failures as {index, status, contacts}.
+        contact and missed_goal (the failures split, see `summarize`), mean_path_ratio
+        (path / optimal length over plans that reached), tracking_error_max / _mean (rad),
+        min_clearance (m, over executions without contact), unstable (share with MuJoCo
+        warnings), mode, policy ("run", "run-bfs", "expert" or "custom"), and up to 20 failures
+        as {index, status, contacts}.
 
     Raises:
         DatasetError: a bad file, or a scene whose stored data cannot be read (names the index).
@@ -93,7 +97,8 @@ def evaluate_executed(data_path: str | Path, split: str, bins: int, count: int |
         from arm_idp import runs  # local: trained runs pull in the planners
 
         run = runs.load_run(run, device) if isinstance(run, (str, Path)) else run
-        actions_fn, policy = (lambda batch: runs.predict_actions(run, batch)), "run"
+        actions_fn = lambda batch: runs.predict_actions(run, batch, run_policy)  # noqa: E731
+        policy = "run" if run_policy == "planner" else f"run-{run_policy}"
     elif actions_fn is None:
         actions_fn, policy = (lambda batch: expert_actions(_numpy(batch["opt_actions"]))), "expert"
     reports = []
@@ -147,11 +152,18 @@ def _progress(total: int, enabled: bool) -> Any:
 
 
 def summarize(reports: list[dict[str, Any]], **extra: Any) -> dict[str, Any]:
-    """Aggregates per-scene reports (from `report`) into rates and extremes."""
+    """Aggregates per-scene reports (from `report`) into rates and extremes.
+
+    Every failed execution is counted once, in one of two shares of all scenes: `contact` (the
+    arm touched an obstacle, whether or not it got to the goal) and `missed_goal` (no contact,
+    but the plan or the motion did not end at the goal), so contact + missed_goal =
+    1 − executed_success. Contacts are what a mapper's missed obstacle cells cause.
+    """
     n = len(reports)
     if n == 0:
         return dict(n=0, **extra)
     share = lambda key: float(np.mean([bool(r[key]) for r in reports]))  # noqa: E731
+    touched = [r["contacts"] > 0 for r in reports]
     ratios = [r["path_length"] / r["optimal_length"] for r in reports
               if r["plan_reached_goal"] and r["optimal_length"]]
     clear = [r["min_clearance"] for r in reports if r["contacts"] == 0]
@@ -159,8 +171,9 @@ def summarize(reports: list[dict[str, Any]], **extra: Any) -> dict[str, Any]:
     failures = [{"index": r.get("index"), "status": r["status"], "contacts": r["contacts"]}
                 for r in reports if not r["success"]]
     return dict(n=n, executed_success=share("success"), plan_success=share("plan_reached_goal"),
-                reached=share("reached"),
-                collided=float(np.mean([r["contacts"] > 0 for r in reports])),
+                reached=share("reached"), contact=float(np.mean(touched)),
+                missed_goal=float(np.mean([not r["success"] and not t
+                                           for r, t in zip(reports, touched)])),
                 mean_path_ratio=float(np.mean(ratios)) if ratios else None,
                 tracking_error_max=float(np.max(track)), tracking_error_mean=float(np.mean(track)),
                 unstable=float(np.mean([r.get("sim_warnings", 0) > 0 for r in reports])),

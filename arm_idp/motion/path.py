@@ -6,6 +6,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from arm_idp import expert
+from arm_idp.expert import expert_actions  # noqa: F401  (one home, re-exported for motion)
 from arm_idp.policy import rollout
 
 _TWO_PI = 2.0 * np.pi
@@ -74,19 +75,6 @@ def min_jerk_reference(waypoints: np.ndarray, samples: int) -> tuple[np.ndarray,
     for s in shape[1:]:
         out.append(np.concatenate([(s[None, :, None] * diff).reshape(-1, 2), np.zeros((1, 2))]))
     return tuple(out)
-
-
-def expert_actions(opt_actions: np.ndarray) -> np.ndarray:
-    """Greedy expert policy: the lowest optimal action bit of every cell (0 where none).
-
-    Args:
-        opt_actions: (..., n, n) uint8 bitmask of optimal actions (SPEC §4).
-    Returns:
-        (..., n, n) int64 action indices in 0..3.
-    """
-    shifts = np.arange(len(expert.ACTIONS))
-    bits = (np.asarray(opt_actions, dtype=np.int64)[..., None] >> shifts) & 1  # (..., n, n, 4)
-    return np.where(bits.any(-1), bits.argmax(-1), 0)
 
 
 @dataclass

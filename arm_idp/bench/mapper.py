@@ -1,0 +1,133 @@
+"""Mapper benchmark: forward and backward ms per batch, and parameters, per mapper and n.
+
+    python -m arm_idp.bench mapper                            # every mapper, n 18 36, batch 32
+    python -m arm_idp.bench mapper --mappers kinematic --bins 36 --threads 2
+    python -m arm_idp.bench mapper --device cuda --json /tmp/mapper.json
+
+Each mapper takes training steps (BCE against a random C-space) on random images of the default
+size; times are the best of --repeats after --warmup untimed steps (on a shared machine
+interference only adds time), as wall-clock ms (CUDA synchronised around each phase) and as this
+process's CPU time (time.process_time, all threads). One intra-op thread unless --threads.
+"""
+from __future__ import annotations
+
+import argparse
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+
+from arm_idp.bench import write_json
+from arm_idp.config import (OneLineParser, add_dataclass_args, check_output, dataclass_from_args,
+                            git_commit, resolve_device, to_dict)
+from arm_idp.expert import MIN_BINS
+from arm_idp.mapper import IMAGE_SIZE, MAPPERS, build_mapper
+
+_OCCUPIED = 0.1  # Bernoulli probability of an obstacle pixel / an occupied target cell
+_MS = 1e3
+
+
+@dataclass(frozen=True)
+class BenchConfig:
+    """What to benchmark."""
+
+    device: str = field(default="auto", metadata={"help": "auto | cpu | cuda"})
+    batch_size: int = field(default=32, metadata={"help": "images per step"})
+    mappers: tuple[str, ...] = field(default=tuple(sorted(MAPPERS)), metadata={"help": "mappers"})
+    bins: tuple[int, ...] = field(default=(18, 36), metadata={"help": "C-space sizes n"})
+    repeats: int = field(default=3, metadata={"help": "timed steps per configuration (best of)"})
+    warmup: int = field(default=1, metadata={"help": "untimed steps first"})
+    seed: int = field(default=0, metadata={"help": "seed of weights and inputs"})
+    threads: int = field(default=1, metadata={"help": "torch intra-op threads (0: torch's)"})
+
+
+def _parse_args(argv: list[str] | None
+                ) -> tuple[BenchConfig, argparse.ArgumentParser, str | None]:
+    parser = OneLineParser(prog="python -m arm_idp.bench mapper",
+                           description=__doc__.splitlines()[0],
+                           formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
+    add_dataclass_args(parser, BenchConfig)
+    parser.add_argument("--json", default=None, metavar="PATH", help="write the rows as JSON")
+    args = parser.parse_args(argv)
+    try:
+        cfg = dataclass_from_args(BenchConfig, args)
+    except (TypeError, ValueError) as err:
+        parser.error(str(err))
+    unknown = sorted(set(cfg.mappers) - set(MAPPERS))
+    if not cfg.mappers or unknown:
+        parser.error(f"unknown mappers {unknown}; choose from {sorted(MAPPERS)}")
+    if cfg.threads < 0 or cfg.warmup < 0:
+        parser.error(f"threads and warmup must be >= 0, got {cfg.threads}, {cfg.warmup}")
+    if cfg.batch_size < 1 or cfg.repeats < 1:
+        parser.error(f"batch-size and repeats must be >= 1, got {cfg.batch_size}, {cfg.repeats}")
+    if any(n < MIN_BINS for n in cfg.bins):
+        parser.error(f"bins must be >= {MIN_BINS}, got {list(cfg.bins)}")
+    try:
+        resolve_device(cfg.device)
+    except ValueError as err:
+        parser.error(str(err))
+    if args.json:  # a read-only place fails now, not after the whole benchmark
+        check_output(parser, args.json, force=True, flag="--json")
+    return cfg, parser, args.json
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def _step(mapper: torch.nn.Module, image: torch.Tensor, target: torch.Tensor,
+          device: torch.device) -> tuple[float, float, float, float]:
+    """One training step; returns (forward, backward wall s, forward, backward CPU s)."""
+    mapper.zero_grad(set_to_none=True)
+    _sync(device)
+    t0, c0 = time.perf_counter(), time.process_time()
+    loss = F.binary_cross_entropy_with_logits(mapper(image), target)
+    _sync(device)
+    t1, c1 = time.perf_counter(), time.process_time()
+    loss.backward()
+    _sync(device)
+    t2, c2 = time.perf_counter(), time.process_time()
+    return t1 - t0, t2 - t1, c1 - c0, c2 - c1
+
+
+def measure(cfg: BenchConfig, name: str, n: int, device: torch.device) -> dict[str, Any]:
+    """Returns one row {mapper, bins, params, fwd_ms, bwd_ms, fwd_cpu_ms, bwd_cpu_ms}."""
+    gen = torch.Generator().manual_seed(cfg.seed)
+    torch.manual_seed(cfg.seed)
+    mapper = build_mapper(n, name).to(device).train()
+    b, size = cfg.batch_size, IMAGE_SIZE
+    image = (torch.rand(b, 1, size, size, generator=gen) < _OCCUPIED).float().to(device)
+    target = (torch.rand(b, 1, n, n, generator=gen) < _OCCUPIED).float().to(device)
+    for _ in range(cfg.warmup):
+        _step(mapper, image, target, device)
+    times = [_step(mapper, image, target, device) for _ in range(cfg.repeats)]
+    best = [min(t[i] for t in times) * _MS for i in range(4)]
+    return {"mapper": name, "bins": n, "params": sum(p.numel() for p in mapper.parameters()),
+            "fwd_ms": best[0], "bwd_ms": best[1], "fwd_cpu_ms": best[2], "bwd_cpu_ms": best[3]}
+
+
+def main(argv: list[str] | None = None) -> int:
+    cfg, parser, json_path = _parse_args(argv)
+    device = resolve_device(cfg.device)
+    if cfg.threads > 0:
+        torch.set_num_threads(cfg.threads)
+    rows = [measure(cfg, name, n, device) for name in cfg.mappers for n in cfg.bins]
+    print(f"device {device}, batch {cfg.batch_size}, image {IMAGE_SIZE}, "
+          f"threads {torch.get_num_threads()}, torch {torch.__version__}")
+    print(f"{'mapper':<10} {'n':>3} {'params':>10} {'fwd ms':>8} {'bwd ms':>8} "
+          f"{'fwd cpu ms':>10} {'bwd cpu ms':>10}")
+    for r in rows:
+        print(f"{r['mapper']:<10} {r['bins']:>3} {r['params']:>10,} {r['fwd_ms']:>8.1f} "
+              f"{r['bwd_ms']:>8.1f} {r['fwd_cpu_ms']:>10.1f} {r['bwd_cpu_ms']:>10.1f}")
+    if json_path:
+        doc = {"config": to_dict(cfg), "device": str(device), "commit": git_commit(),
+               "torch": torch.__version__, "threads": torch.get_num_threads(), "rows": rows}
+        return write_json(parser, json_path, doc)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

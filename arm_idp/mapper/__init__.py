@@ -1,0 +1,61 @@
+"""Mappers: 1xSxS workspace image -> n x n C-space logits (SPEC §8).
+
+    unet       the reference's residual U-Net, the paper's baseline          (mapper/unet.py)
+    kinematic  kinematic lift into C-space + circular residual U-Net (ours)  (mapper/kinematic.py)
+    resfc      ResNet encoder + fully connected bottleneck + circular decoder (mapper/resfc.py)
+
+Each mapper class has `.name`, `.config_cls` (a MapperConfig subclass: every one has
+`image_size`) and, once built, `.bins` and `.config`.
+"""
+
+from __future__ import annotations
+
+from torch import nn
+
+from arm_idp.config import check_field_types
+from arm_idp.mapper.base import IMAGE_SIZE, MapperConfig
+from arm_idp.mapper.kinematic import KinematicConfig, KinematicMapper
+from arm_idp.mapper.resfc import ResFCConfig, ResFCMapper
+from arm_idp.mapper.unet import UNetConfig, UNetMapper
+
+MAPPERS: dict[str, type[nn.Module]] = {
+    "unet": UNetMapper, "kinematic": KinematicMapper, "resfc": ResFCMapper
+}
+
+__all__ = [
+    "IMAGE_SIZE", "MAPPERS", "KinematicConfig", "MapperConfig", "ResFCConfig", "UNetConfig",
+    "build_mapper", "config_cls", "stored_name",
+]
+
+
+def config_cls(name: str) -> type[MapperConfig]:
+    """The config dataclass of mapper `name` (for checking `--mapper-opt` values)."""
+    if name not in MAPPERS:
+        raise ValueError(f"unknown mapper {name!r}; choose from {sorted(MAPPERS)}")
+    return MAPPERS[name].config_cls
+
+
+def build_mapper(bins: int, name: str = "unet", **config) -> nn.Module:
+    """Builds a mapper for an n x n C-space.
+
+    Args:
+        bins: n, the C-space side (>= 4).
+        name: registry key (see MAPPERS).
+        **config: fields of MAPPERS[name].config_cls; an unknown key raises TypeError, a value of
+            the wrong type ValueError (naming the key and the type).
+
+    Returns:
+        nn.Module with `.name`, `.bins`, `.config` (JSON-able; build_mapper(m.bins, m.name,
+        **m.config) rebuilds it): (B, 1, S, S) float -> (B, 1, n, n) logits, S = image_size.
+    """
+    cls = config_cls(name)
+    if int(bins) != bins or bins < 4:
+        raise ValueError(f"bins must be an integer >= 4, got {bins}")
+    check_field_types(cls, config, f"mapper {name!r}")
+    return MAPPERS[name](int(bins), cls(**config))
+
+
+def stored_name(name: str, config: dict) -> str:
+    """The registry name of a mapper stored as (name, config): runs trained before issue 10 saved
+    the `resfc` design as "unet" (their config has `hidden`, a key no U-Net config has)."""
+    return "resfc" if name == "unet" and "hidden" in config else name
