@@ -1,14 +1,41 @@
 """Benchmarks: `python -m arm_idp.bench {gen,planners,replay,labels,train,mapper}` print a table
-(JSON with --json); `write_json` is the one way they write it."""
+(JSON with --json); `parse_config` is the command line of those configured by a dataclass, and
+`write_json` the one way they all write their JSON."""
 from __future__ import annotations
 
 import argparse
 import json
 import os
 import sys
-from typing import Any
+from typing import Any, Callable, TypeVar
 
-from arm_idp.config import atomic_write_text, os_error_line
+from arm_idp.config import (OneLineParser, add_dataclass_args, atomic_write_text,
+                            dataclass_from_args, os_error_line)
+
+T = TypeVar("T")
+
+
+def parse_config(prog: str, doc: str, cls: type[T], argv: list[str] | None, *,
+                 json_help: str = "write the rows as JSON",
+                 extra: Callable[[argparse.ArgumentParser], None] | None = None
+                 ) -> tuple[T, argparse.ArgumentParser, argparse.Namespace]:
+    """One flag per field of `cls` plus --json (and what `extra` adds); a bad value is one line.
+
+    Returns:
+        (config, parser, parsed args): the parser for the bench's own one-line checks.
+    """
+    parser = OneLineParser(prog=prog, description=doc.splitlines()[0], epilog=doc,
+                           formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_dataclass_args(parser, cls)
+    parser.add_argument("--json", default=None, metavar="PATH", help=json_help)
+    if extra is not None:
+        extra(parser)
+    args = parser.parse_args(argv)
+    try:
+        cfg = dataclass_from_args(cls, args)
+    except (TypeError, ValueError) as err:
+        parser.error(str(err))
+    return cfg, parser, args
 
 
 def write_json(parser: argparse.ArgumentParser, path: str | os.PathLike, doc: Any) -> int:

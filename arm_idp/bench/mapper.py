@@ -19,9 +19,8 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 
-from arm_idp.bench import write_json
-from arm_idp.config import (OneLineParser, add_dataclass_args, check_output, dataclass_from_args,
-                            git_commit, resolve_device, to_dict)
+from arm_idp.bench import parse_config, write_json
+from arm_idp.config import check_output, git_commit, resolve_device, to_dict
 from arm_idp.expert import MIN_BINS
 from arm_idp.mapper import IMAGE_SIZE, MAPPERS, build_mapper
 
@@ -45,16 +44,7 @@ class BenchConfig:
 
 def _parse_args(argv: list[str] | None
                 ) -> tuple[BenchConfig, argparse.ArgumentParser, str | None]:
-    parser = OneLineParser(prog="python -m arm_idp.bench mapper",
-                           description=__doc__.splitlines()[0],
-                           formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
-    add_dataclass_args(parser, BenchConfig)
-    parser.add_argument("--json", default=None, metavar="PATH", help="write the rows as JSON")
-    args = parser.parse_args(argv)
-    try:
-        cfg = dataclass_from_args(BenchConfig, args)
-    except (TypeError, ValueError) as err:
-        parser.error(str(err))
+    cfg, parser, args = parse_config("python -m arm_idp.bench mapper", __doc__, BenchConfig, argv)
     unknown = sorted(set(cfg.mappers) - set(MAPPERS))
     if not cfg.mappers or unknown:
         parser.error(f"unknown mappers {unknown}; choose from {sorted(MAPPERS)}")

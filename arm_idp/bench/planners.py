@@ -42,9 +42,8 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 
-from arm_idp.bench import write_json
-from arm_idp.config import (OneLineParser, add_dataclass_args, check_output, dataclass_from_args,
-                            git_commit, resolve_device, to_dict)
+from arm_idp.bench import parse_config, write_json
+from arm_idp.config import check_output, git_commit, resolve_device, to_dict
 from arm_idp.expert import MIN_BINS
 from arm_idp.planners import build_planner
 
@@ -78,16 +77,7 @@ class BenchConfig:
 
 def _parse_args(argv: list[str] | None
                 ) -> tuple[BenchConfig, argparse.ArgumentParser, str | None]:
-    parser = OneLineParser(prog="python -m arm_idp.bench planners",
-                           description=__doc__.splitlines()[0],
-                           formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
-    add_dataclass_args(parser, BenchConfig)
-    parser.add_argument("--json", default=None, metavar="PATH", help="write the rows as JSON")
-    args = parser.parse_args(argv)
-    try:
-        cfg = dataclass_from_args(BenchConfig, args)
-    except (TypeError, ValueError) as err:
-        parser.error(str(err))
+    cfg, parser, args = parse_config("python -m arm_idp.bench planners", __doc__, BenchConfig, argv)
     unknown = sorted(set(cfg.families) - set(_FAMILIES))
     if unknown:
         parser.error(f"unknown families {unknown}; choose from {list(_FAMILIES)}")

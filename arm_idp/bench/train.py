@@ -27,14 +27,8 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
-from arm_idp.bench import write_json
-from arm_idp.config import (
-    OneLineParser,
-    add_dataclass_args,
-    check_output,
-    dataclass_from_args,
-    to_dict,
-)
+from arm_idp.bench import parse_config, write_json
+from arm_idp.config import check_output, to_dict
 from arm_idp.expert import MIN_BINS
 
 _OCCUPIED = 0.3  # Bernoulli probability of an occupied cell in the synthetic maps
@@ -57,16 +51,10 @@ class TrainBenchConfig:
 
 def _parse(argv: list[str] | None
            ) -> tuple[TrainBenchConfig, argparse.ArgumentParser, argparse.Namespace]:
-    parser = OneLineParser(prog="python -m arm_idp.bench train", description=__doc__.split("\n")[0],
-                           formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
-    add_dataclass_args(parser, TrainBenchConfig)
-    parser.add_argument("--json", default=None, metavar="PATH", help="write the result as JSON")
-    parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
-    args = parser.parse_args(argv)
-    try:
-        cfg = dataclass_from_args(TrainBenchConfig, args)
-    except (TypeError, ValueError) as e:
-        parser.error(str(e))
+    cfg, parser, args = parse_config(
+        "python -m arm_idp.bench train", __doc__, TrainBenchConfig, argv,
+        json_help="write the result as JSON",
+        extra=lambda p: p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS))
     from arm_idp.planners import PLANNERS  # local: --help needs no torch
 
     if cfg.planner not in PLANNERS:
