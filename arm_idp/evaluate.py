@@ -223,16 +223,7 @@ def main(argv: list[str] | None = None) -> int:
         f"{run.planner.name} n{run.bins} K={k}" if cfg.policy == "planner"
         else f"{run.mapper.name} mapper + BFS n{run.bins}"
     )
-    line = (
-        f"{who} {cfg.split} ({len(subset)} scenes): "
-        f"success {doc['success']:.2%} optimal {doc['optimal']:.2%} "
-        f"episode {doc['episode_success']:.2%}"
-    )
-    if doc.get("mapper_iou_pooled") is not None:
-        line += (
-            f" | mapper acc {doc['mapper_accuracy']:.2%} iou pooled "
-            f"{doc['mapper_iou_pooled']:.3f} per-scene {doc['mapper_iou_per_scene']:.3f}"
-        )
+    line = f"{who} {cfg.split} ({len(subset)} scenes): {runs.result_text(doc)}"
     if doc.get("oracle_success") is not None:
         line += f" | true C-space success {doc['oracle_success']:.2%}"
     if "executed" in doc:

@@ -423,6 +423,16 @@ def evaluate_loader(
     return out
 
 
+def result_text(doc: dict[str, Any]) -> str:
+    """The people's summary of an evaluation result (evaluate_loader's keys), in %."""
+    text = (f"success {doc['success']:.2%} optimal {doc['optimal']:.2%} "
+            f"episode {doc['episode_success']:.2%}")
+    if doc.get("mapper_iou_pooled") is not None:
+        text += (f" | mapper acc {doc['mapper_accuracy']:.2%} iou pooled "
+                 f"{doc['mapper_iou_pooled']:.3f} per-scene {doc['mapper_iou_per_scene']:.3f}")
+    return text
+
+
 def append_metrics(run_dir: str | os.PathLike, row: dict[str, Any]) -> None:
     """Appends one row to metrics.jsonl atomically (the file is rewritten through a temporary).
 

@@ -677,15 +677,7 @@ def _finish(cfg: TrainConfig, out: Path, device: torch.device) -> None:
         **{k: runs.finite_or_none(v) for k, v in metrics.items()},
     }
     atomic_write_text(json.dumps(doc, indent=2) + "\n", out / "test.json")
-    line = (
-        f"test ({len(test_ds)} scenes, best epoch {doc['epoch']}): success {doc['success']:.2%} "
-        f"optimal {doc['optimal']:.2%} episode {doc['episode_success']:.2%}"
-    )
-    if doc.get("mapper_iou_pooled") is not None:
-        line += (
-            f" | mapper acc {doc['mapper_accuracy']:.2%} iou pooled "
-            f"{doc['mapper_iou_pooled']:.3f} per-scene {doc['mapper_iou_per_scene']:.3f}"
-        )
+    line = f"test ({len(test_ds)} scenes, best epoch {doc['epoch']}): {runs.result_text(doc)}"
     print(line, flush=True)
     _atomic_figure(figures.plot_curves, out / "curves.png", runs.read_metrics(out))
     if cfg.figure_scenes:
