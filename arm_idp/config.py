@@ -187,6 +187,7 @@ def replace_when_done(path: str | os.PathLike) -> Iterator[Path]:
     try:
         os.chmod(tmp, file_mode())
         yield Path(tmp)
+        raise_if_interrupted()  # a signal whose exception was swallowed must not commit the file
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
@@ -303,17 +304,36 @@ class Interrupted(KeyboardInterrupt):
         return signal.Signals(self.signum).name
 
 
+# signals received inside `signals_as_interrupt`, newest last; see `raise_if_interrupted`
+_received_signals: list[int] = []
+
+
+def raise_if_interrupted() -> None:
+    """Raises `Interrupted` again if a signal arrived inside `signals_as_interrupt`.
+
+    A signal handler's exception is raised in whatever Python code runs at that moment; inside a
+    weakref callback or `__del__` (the garbage collector) Python prints and swallows it, and the
+    work would go on to write its file. Loops call this once per item and every commit of a
+    final file (`replace_when_done`, the dataset writer) calls it just before the rename.
+    """
+    if _received_signals:
+        raise Interrupted(_received_signals[-1])
+
+
 @contextlib.contextmanager
 def signals_as_interrupt() -> Iterator[None]:
     """Turns SIGTERM (timeouts, schedulers, kill) into `Interrupted(SIGTERM)` and Ctrl-C into
     `Interrupted(SIGINT)`, so that `finally` blocks run and the CLI can say where it stopped.
 
-    `Interrupted` is a KeyboardInterrupt, so code that handles Ctrl-C handles SIGTERM too. Outside
-    the main thread signals cannot be set: they are then left alone.
+    `Interrupted` is a KeyboardInterrupt, so code that handles Ctrl-C handles SIGTERM too. A signal
+    whose exception was swallowed (see `raise_if_interrupted`) is raised at the next check, or at
+    the latest when the block ends. Outside the main thread signals cannot be set: they are then
+    left alone.
     """
     import signal
 
     def handler(signum, frame):
+        _received_signals.append(signum)
         raise Interrupted(signum)
 
     try:
@@ -321,8 +341,11 @@ def signals_as_interrupt() -> Iterator[None]:
     except ValueError:  # not the main thread
         yield
         return
+    depth = len(_received_signals)
     try:
         yield
+        raise_if_interrupted()
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
+        del _received_signals[depth:]

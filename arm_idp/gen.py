@@ -268,6 +268,7 @@ def generate(cfg: GenConfig, sizes: dict[str, int], out: str | os.PathLike, *, w
             for n in cfg.bins:
                 stats.occupancy[n].append(float(record[f"{n}/occupancy"].mean()))
             bar.update()
+            config_lib.raise_if_interrupted()
         writer.set_attrs(render_method=",".join(sorted(stats.render_methods)) or "none")
     stats.redrawn = writer.redrawn
     stats.parent_cpu_seconds = time.process_time() - parent_cpu

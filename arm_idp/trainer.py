@@ -25,7 +25,7 @@ import torch.nn.functional as F
 from torch import nn
 from torch.utils.data import DataLoader
 
-from arm_idp.config import default_threads, resolve_device
+from arm_idp.config import default_threads, raise_if_interrupted, resolve_device
 from arm_idp.expert import MIN_BINS
 from arm_idp.mapper import MAPPERS
 from arm_idp.metrics import action_set_loss
@@ -439,6 +439,7 @@ def train_epoch(
         dynamic_ncols=True,
     )
     for batch in bar:
+        raise_if_interrupted()
         b = {k: v.to(device) for k, v in batch.items()}
         step += 1
         if where is not None:

@@ -6,6 +6,7 @@ import os
 import re
 import signal
 import tempfile
+import time
 
 import pytest
 
@@ -85,6 +86,30 @@ def test_signals_as_interrupt_carries_the_signal():
     assert exc.value.signum == signal.SIGTERM and exc.value.name == "SIGTERM"
     assert isinstance(exc.value, KeyboardInterrupt)
     assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL  # the old handler is back
+
+
+class _SignalsInItsFinaliser:
+    """An object whose `__del__` receives SIGTERM: Python prints and swallows the exception the
+    handler raises there, as it does for the garbage collector's weakref callbacks (seen in CI)."""
+
+    def __del__(self):
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(0.05)  # the handler runs here, inside __del__
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
+def test_a_swallowed_signal_still_stops_the_commit_and_the_block(tmp_path):
+    out = tmp_path / "x.txt"
+    with pytest.raises(config.Interrupted) as exc, config.signals_as_interrupt():
+        with config.replace_when_done(out) as tmp:
+            tmp.write_text("partial")
+            _SignalsInItsFinaliser()  # dropped at once: __del__ runs and its exception is lost
+    assert exc.value.signum == signal.SIGTERM
+    assert os.listdir(tmp_path) == []  # neither the final name nor the temporary file
+    with pytest.raises(config.Interrupted), config.signals_as_interrupt():
+        _SignalsInItsFinaliser()  # nothing to commit: the block itself ends with the signal
+    with config.signals_as_interrupt():  # the signal is forgotten once its block has ended
+        pass
 
 
 def _check(path, force=False, flag="--json"):

@@ -28,7 +28,7 @@ import h5py
 import numpy as np
 
 from arm_idp import __version__
-from arm_idp.config import file_mode, git_commit
+from arm_idp.config import file_mode, git_commit, raise_if_interrupted
 from arm_idp.datafile.duplicates import Redraw, redraw_duplicates
 from arm_idp.datafile.format import FORMAT, FORMAT_VERSION, SPLITS, DatasetError, layout
 
@@ -196,6 +196,7 @@ class DatasetWriter:
                 self._file.attrs["redrawn"] = json.dumps(self.redrawn)
             self._file.close()
             self._file = None
+            raise_if_interrupted()  # a signal whose exception was swallowed must not commit it
             os.replace(self._tmp, self.path)
             self._tmp = None
             self._release()
