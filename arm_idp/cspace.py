@@ -51,6 +51,27 @@ class SweepConfig:
             raise ValueError(f"inflation targets must be > 0, got {self}")
 
 
+def finest_checks(n: int, label: str = "swept", arm: ArmConfig = ARM,
+                  cfg: SweepConfig = SweepConfig()) -> tuple[tuple[int, float], tuple[int, float]]:
+    """(depth, inflation in m) of the finest check of link 1 and of link 2 at n bins.
+
+    label="swept" marks a cell occupied iff, for some sub-cell of the finest depth (2^depth per
+    axis: θ1 only for link 1), the link placed at the sub-cell's centre and inflated by that much
+    touches an obstacle (module docstring: every coarser check that passes contains it, and an
+    exact hit at a coarser centre lies in some finest sub-cell). label="center": the cell centre
+    only, uninflated, i.e. ((0, 0.0), (0, 0.0)). The kinematic mapper's lift reproduces this.
+    """
+    if label not in LABELS:
+        raise ValueError(f"unknown label {label!r}; choose from {list(LABELS)}")
+    if label == "center":
+        return (0, 0.0), (0, 0.0)
+    l1, l2 = arm.link_lengths
+    h0 = math.pi / _check_bins(n)  # half-width of a cell
+    reach1, reach2 = l1 * h0, (l1 + 2 * l2) * h0
+    depth1, depth2 = _depth(reach1, cfg.link1_inflation), _depth(reach2, cfg.link2_inflation)
+    return (depth1, reach1 / 2**depth1), (depth2, reach2 / 2**depth2)
+
+
 def cell_centers(n: int) -> np.ndarray:
     """Returns (n,) float64 cell-centre angles (i + 1/2) * 2π/n in radians."""
     _check_bins(n)
@@ -276,8 +297,7 @@ def _sweep_swept(obstacles: fcl.CollisionObject, circles: tuple[np.ndarray, np.n
     l1, l2 = arm.link_lengths
     r = arm.link_radius
     h0 = math.pi / n  # half-width of a cell
-    depth1 = _depth(l1 * h0, cfg.link1_inflation)
-    depth2 = _depth((l1 + 2 * l2) * h0, cfg.link2_inflation)
+    (depth1, _), (depth2, _) = finest_checks(n, "swept", arm, cfg)
     exact1, exact2 = _capsule(r, l1), _capsule(r, l2)
     infl1 = [_capsule(r + l1 * h0 / 2 ** d, l1) for d in range(depth1 + 1)]
     infl2 = [_capsule(r + (l1 + 2 * l2) * h0 / 2 ** d, l2) for d in range(depth2 + 1)]

@@ -9,23 +9,13 @@ import warnings
 import mujoco
 import numpy as np
 
-from arm_idp.scene import ARM_GROUP, OBSTACLE_GROUP, Scene, SceneConfig, mjcf, prism_vertices
+from arm_idp.scene import (ARM_GROUP, OBSTACLE_GROUP, WORKSPACE_HALF_WIDTH, Scene, SceneConfig, mjcf,
+                           pixel_centers, prism_vertices)
 
-WORKSPACE_HALF_WIDTH = 1.0  # the image covers [-1, 1]^2 m (SPEC §5)
 DEFAULT_SIZE = 96
 METHODS = ("mujoco-segmentation", "analytic-raster")
 _CAMERA = "top"
 FALLBACK_WARNING = "no GL context for MuJoCo rendering"  # how the raster fallback's warning starts
-
-
-def pixel_centers(size: int = DEFAULT_SIZE) -> tuple[np.ndarray, np.ndarray]:
-    """Returns (x (size,), y (size,)) float64 metres of pixel-centre columns and rows.
-
-    Row 0 is the +y edge and column 0 the -x edge: x_c = -1 + (c+1/2)*2/size, y_r = 1 - (r+1/2)*2/size.
-    """
-    step = 2 * WORKSPACE_HALF_WIDTH / size
-    centres = -WORKSPACE_HALF_WIDTH + (np.arange(size) + 0.5) * step
-    return centres, centres[::-1].copy()
 
 
 def raster_workspace(scene: Scene, size: int = DEFAULT_SIZE) -> np.ndarray:

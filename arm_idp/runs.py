@@ -168,8 +168,14 @@ def build_mapper_from(ckpt: dict[str, Any]) -> nn.Module | None:
         return None
     # keywords: the registry's one signature, whatever its positional order
     name = stored_name(ckpt["mapper_name"], ckpt["mapper_config"])  # pre-rename runs: "unet"
-    mapper = build_mapper(name=name, bins=ckpt["planner_bins"], **ckpt["mapper_config"])
-    mapper.load_state_dict(ckpt["mapper"])
+    try:
+        mapper = build_mapper(name=name, bins=ckpt["planner_bins"], **ckpt["mapper_config"])
+        mapper.load_state_dict(ckpt["mapper"])
+    except (TypeError, ValueError, RuntimeError) as e:  # a design that changed since the run
+        raise RunError(
+            f"its {name} mapper (config {ckpt['mapper_config']}) does not build with this version "
+            f"of arm_idp ({str(e).splitlines()[0]}): retrain it"
+        ) from e
     return mapper
 
 
@@ -214,7 +220,10 @@ def load_run(
     device = torch.device(device)
     ckpt = read_checkpoint(run_dir / f"{which}.pt", device)
     planner = build_planner_from(ckpt, k=k).to(device).eval()
-    mapper = build_mapper_from(ckpt)
+    try:
+        mapper = build_mapper_from(ckpt)
+    except RunError as e:
+        raise RunError(f"{run_dir / f'{which}.pt'}: {e}") from e.__cause__
     if mapper is not None:
         mapper = mapper.to(device).eval()
     return Run(planner, mapper, dict(ckpt["config"]), ckpt, run_dir, device)

@@ -17,6 +17,7 @@ ARM_XML = REPO_ROOT / "assets" / "arm.xml"
 # tests/test_assets.py checks the compiled model's geom_group against these.
 ARM_GROUP = 1
 OBSTACLE_GROUP = 2
+WORKSPACE_HALF_WIDTH = 1.0  # the workspace image covers [-1, 1]^2 m (SPEC §5)
 
 _FLOAT_FMT = "{:.9g}"  # 9 significant digits round-trip float32 exactly
 
@@ -207,6 +208,16 @@ def _sample_star(rng: np.random.Generator, centre: np.ndarray, size: float,
 # inside the disc of radius s around the centre (any loop: `convex_pieces` decomposes it).
 # New shapes go here only.
 SHAPES: dict[str, Callable[..., np.ndarray]] = {"star": _sample_star}
+
+
+def pixel_centers(size: int) -> tuple[np.ndarray, np.ndarray]:
+    """Returns (x (size,), y (size,)) float64 metres of pixel-centre columns and rows.
+
+    Row 0 is the +y edge and column 0 the -x edge: x_c = -1 + (c+1/2)*2/size, y_r = 1 - (r+1/2)*2/size.
+    """
+    step = 2 * WORKSPACE_HALF_WIDTH / size
+    centres = -WORKSPACE_HALF_WIDTH + (np.arange(size) + 0.5) * step
+    return centres, centres[::-1].copy()
 
 
 def forward_kinematics(q: np.ndarray, arm: ArmConfig = ARM) -> tuple[np.ndarray, np.ndarray]:

@@ -11,6 +11,8 @@ what the uninterrupted one would have.
 
 from __future__ import annotations
 
+import dataclasses
+
 import json
 import math
 import os
@@ -300,19 +302,25 @@ def check_planner(cfg: TrainConfig, planner: nn.Module) -> None:
         )
 
 
-def mapper_kwargs(cfg: TrainConfig, image_size: int) -> dict[str, Any]:
-    """Mapper config from --mapper-opt, built for the dataset's `image_size` (S of S x S).
+def mapper_kwargs(cfg: TrainConfig, attrs: dict[str, Any]) -> dict[str, Any]:
+    """Mapper config from --mapper-opt, built for the dataset (file attributes `attrs`): its
+    `image_size` (S of S x S) and, for a mapper that models the labels (`kinematic`), its `label`
+    unless --mapper-opt sets one.
 
     Raises:
         ValueError: --mapper-opt image_size differs from the file's (the first forward would fail).
     """
     kw = parse_opts(cfg.mapper_opt, "--mapper-opt")
+    image_size = int(attrs["image_size"])
     if kw.get("image_size", image_size) != image_size:
         raise ValueError(
             f"--mapper-opt image_size={kw['image_size']} differs from the dataset's image size "
             f"{image_size}"
         )
-    return {**kw, "image_size": int(image_size)}
+    fields = {f.name for f in dataclasses.fields(MAPPERS[cfg.mapper].config_cls)}
+    if "label" in fields and "label" not in kw and "label" in attrs:
+        kw["label"] = str(attrs["label"])
+    return {**kw, "image_size": image_size}
 
 
 def runs_config_from(d: dict[str, Any]) -> TrainConfig:

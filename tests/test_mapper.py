@@ -8,14 +8,15 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from arm_idp import scene
+from arm_idp import cspace, render, scene
 from arm_idp.mapper import MAPPERS, build_mapper
-from arm_idp.mapper.kinematic import KinematicConfig, KinematicLift, level_factors
+from arm_idp.mapper.kinematic import (LIFT_CHANNELS, LINK_CHANNELS, RINGS, KinematicConfig,
+                                      KinematicLift, level_factors, sweep_pixels)
 
 S = 96
 _TINY = {
     "unet": dict(width=4, levels=3),
-    "kinematic": dict(width=4, levels=2, blocks=1, points=8),
+    "kinematic": dict(width=4, levels=2, blocks=1),
     "resfc": dict(width=4, levels=3, hidden=32, grid=6, dec_channels=8, dec_blocks=1),
 }
 
@@ -44,18 +45,20 @@ def test_shape_and_gradient_to_the_image(name, bins):
     assert x.grad[1].abs().sum() > 0 and x.grad[0].abs().sum() == 0  # samples stay apart
 
 
-def test_kinematic_gradient_comes_through_grid_sample_within_the_reach():
-    """Without dilation the image reaches the logits only through grid_sample at lift points, all
-    within the arm's reach: pixels outside it get no gradient, pixels under the arm do."""
-    m = build_mapper(18, "kinematic", **{**_TINY["kinematic"], "dilate": 0})
+def test_kinematic_gradient_reaches_only_pixels_within_the_arms_reach():
+    """The image reaches the logits only through the lift's pixel lists, all within the arm's
+    reach plus the widest ring: pixels outside get no gradient; inside, the maxima and minima of
+    each cell's pixels (dozens at least) do."""
+    m = build_mapper(18, "kinematic", **_TINY["kinematic"])
     x = torch.rand(1, 1, S, S, requires_grad=True)
     m(x).sum().backward()
     c = (torch.arange(S) + 0.5) * 2 / S - 1
     radius = torch.hypot(c[None, :], c[:, None])  # pixel centre distance from the base
-    reach = sum(scene.arm_xml_config().link_lengths) + 2 * math.sqrt(2) / S  # + one pixel
+    arm = scene.arm_xml_config()
+    reach = sum(arm.link_lengths) + arm.link_radius + 0.02 + (RINGS[-1] + 0.01) * 2 / S
     grad = x.grad[0, 0].abs()
     assert grad[radius > reach].sum() == 0
-    assert (grad[radius < reach] > 0).float().mean() > 0.5
+    assert (grad[radius < sum(arm.link_lengths)] > 0).sum() > 50
 
 
 @pytest.mark.parametrize("name", sorted(MAPPERS))
@@ -75,7 +78,7 @@ def test_kinematic_cspace_network_commutes_with_torus_rolls(bins):
     torch.manual_seed(0)
     m = build_mapper(bins, "kinematic").eval()
     assert math.prod(level_factors(bins, m.cfg.levels)) == 9
-    f = torch.rand(2, 8, bins, bins)
+    f = torch.rand(2, LIFT_CHANNELS, bins, bins)
     with torch.no_grad():
         y = m.cspace(f)
         for dims in (-2, -1):
@@ -105,8 +108,8 @@ def test_bad_config():
         build_mapper(3)
     with pytest.raises(ValueError, match="resize"):
         build_mapper(18, "unet", resize="cubic")
-    with pytest.raises(ValueError, match="points"):
-        build_mapper(18, "kinematic", points=1)
+    with pytest.raises(ValueError, match="label"):
+        build_mapper(18, "kinematic", label="exact")
     assert sorted(MAPPERS) == ["kinematic", "resfc", "unet"]
 
 
@@ -143,13 +146,15 @@ def test_bce_falls_on_tiny_batch(name):
 
 
 def test_kinematic_learns_what_its_lift_sees():
-    """A target the lift determines (a link's max sample >= 0.5) is learnt in a few steps."""
+    """A target the lift determines (an obstacle pixel within +0.5 px of the label's reach) is
+    learnt in a few steps."""
     torch.manual_seed(0)
     m = build_mapper(18, "kinematic", **_TINY["kinematic"])
     image = _blobs(np.random.default_rng(0), 4)
     with torch.no_grad():
         f = m.lift(image)
-    target = (torch.maximum(f[:, 0], f[:, 3]) >= 0.5).float()[:, None]
+    ring = RINGS.index(0.5)
+    target = (torch.maximum(f[:, ring], f[:, LINK_CHANNELS + ring]) >= 0.5).float()[:, None]
     assert 0.05 < target.mean() < 0.95
     opt = torch.optim.Adam(m.parameters(), lr=1e-2)
     for _ in range(40):
@@ -190,123 +195,105 @@ def _lift(bins: int, **cfg) -> KinematicLift:
     return KinematicLift(bins, KinematicConfig(**cfg))
 
 
-def _lattice_q(bins: int, r: int, i: int, j: int, k: int, l: int) -> np.ndarray:
-    """The configuration (k, l) of the closed cell (i, j)'s r x r lattice, edges included."""
-    d = 2 * np.pi / bins
-    return np.array([(i + k / (r - 1)) * d, (j + l / (r - 1)) * d])
+def _cell_distances(bins: int, i: int, j: int, label: str = "swept") -> tuple[np.ndarray, ...]:
+    """(S, S) px distances d of every pixel for row i's link 1 and cell (i, j)'s link 2 (inf:
+    beyond the widest ring)."""
+    idx1, dist1, idx2, dist2 = sweep_pixels(bins, label, S)
+    out = []
+    for idx, dist in ((idx1[i], dist1[i]), (idx2[i * bins + j], dist2[i * bins + j])):
+        full = np.full(S * S, np.inf)
+        keep = np.isfinite(dist)
+        full[idx[keep]] = dist[keep]
+        out.append(full.reshape(S, S))
+    return tuple(out)
 
 
-def _bilinear(image: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    """Image values at world points (..., 2) by SPEC §5 (pixel centres at x = −1 + (c+½)·2/S,
-    y = 1 − (r+½)·2/S), bilinear between centres, zero outside."""
-    size = image.shape[0]
-    u = (xy[..., 0] + 1) * size / 2 - 0.5  # column coordinate, pixel centres at integers
-    v = (1 - xy[..., 1]) * size / 2 - 0.5  # row coordinate
-    c0, r0 = np.floor(u).astype(int), np.floor(v).astype(int)
-    out = np.zeros(u.shape)
-    for dr in (0, 1):
-        for dc in (0, 1):
-            r, c = r0 + dr, c0 + dc
-            w = (1 - abs(u - c)) * (1 - abs(v - r))
-            inside = (r >= 0) & (r < size) & (c >= 0) & (c < size)
-            out += np.where(inside, w * image[r.clip(0, size - 1), c.clip(0, size - 1)], 0)
-    return out
-
-
-def test_lift_samples_the_image_where_forward_kinematics_puts_the_arm():
-    """Each sample equals the SPEC §5 image value at the point scene.forward_kinematics gives
-    (tested against MuJoCo): base to elbow for link 1, elbow to tip for link 2, ends included."""
-    rng = np.random.default_rng(1)
-    bins, r, p = 18, 3, 5
-    lift = _lift(bins, lattice=r, points=p, dilate=0)
-    image = rng.random((S, S)).astype(np.float32)
-    with torch.no_grad():
-        s1, s2 = lift.samples(torch.from_numpy(image)[None, None])
-    t = np.linspace(0, 1, p)[:, None]
-    for _ in range(20):
-        i, j = rng.integers(bins, size=2)
-        k, l = rng.integers(r, size=2)
-        elbow, tip = scene.forward_kinematics(_lattice_q(bins, r, i, j, k, l))
-        np.testing.assert_allclose(s1[0, i, k].numpy(), _bilinear(image, t * elbow), atol=1e-5)
-        link2 = elbow + t * (tip - elbow)
-        np.testing.assert_allclose(s2[0, i, j, k, l].numpy(), _bilinear(image, link2), atol=1e-5)
-
-
-def _arm_mask(q: np.ndarray, size: int, margin: float) -> np.ndarray:
-    """(size, size) bool: pixels whose SPEC §5 centre is within `margin` m of either link."""
+def _link_distance(q: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """(size, size) m from every SPEC §5 pixel centre to link 1 and to link 2 at q."""
     c = (np.arange(size) + 0.5) * 2 / size - 1
     centres = np.stack(np.meshgrid(c, -c), -1)  # (row, col, 2): row 0 is +y
     elbow, tip = scene.forward_kinematics(q)
-    dist = np.full((size, size), np.inf)
+    out = []
     for a, b in ((np.zeros(2), elbow), (elbow, tip)):
         t = np.clip(((centres - a) @ (b - a)) / ((b - a) @ (b - a)), 0, 1)
-        dist = np.minimum(dist, np.linalg.norm(centres - (a + t[..., None] * (b - a)), axis=-1))
-    return dist <= margin
+        out.append(np.linalg.norm(centres - (a + t[..., None] * (b - a)), axis=-1))
+    return out[0], out[1]
 
 
-def test_lift_points_lie_on_the_rendered_arm():
-    """The pixels grid_sample reads each point from (align_corners=False: -1, 1 are the outer
-    edges) are pixels of the arm drawn at that configuration: within the capsule radius plus half
-    a pixel diagonal of a link; the mirror image in y (the classic flip) is not."""
-    rng = np.random.default_rng(2)
-    bins, r, p = 36, 3, 16
-    lift = _lift(bins, lattice=r, points=p)
+@pytest.mark.parametrize("bins", [18, 36])
+def test_lift_covers_the_arm_at_every_configuration_of_the_closed_cell(bins):
+    """Every pixel under the arm (scene.forward_kinematics, tested against MuJoCo) at any
+    configuration of the closed cell, corners included, has d <= 0 for its link; the arm's mirror
+    image in y (the classic flip) mostly does not (link 1); and every pixel with d <= 0 is near the arm at
+    some configuration of the cell (within the radius plus twice the finest inflation)."""
+    rng = np.random.default_rng(1)
     radius = scene.arm_xml_config().link_radius
-    half_diag = math.sqrt(2) / S  # half of a 2/S pixel's diagonal
-
-    def pixels(grid: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
-        g = grid.numpy()
-        rows, cols = np.floor((g[..., 1] + 1) * S / 2), np.floor((g[..., 0] + 1) * S / 2)
-        return rows.astype(int), cols.astype(int)
-
-    g1 = lift.grid1.view(bins, r, p, 2)
-    g2 = lift.grid2.view(bins, bins, r, r, p, 2)
-    for _ in range(20):
+    (_, infl1), (_, infl2) = cspace.finest_checks(bins)
+    step = 2 * np.pi / bins
+    for _ in range(6):
         i, j = rng.integers(bins, size=2)
-        k, l = rng.integers(r, size=2)
-        q = _lattice_q(bins, r, i, j, k, l)
-        if abs(math.sin(q[0] + q[1])) < 0.2 or abs(math.sin(q[0])) < 0.2:
-            continue  # links near the x axis coincide with their mirror image
-        mask = _arm_mask(q, S, radius + half_diag)
-        mirror = _arm_mask(q * [-1, -1], S, radius + half_diag)
-        for rows, cols in (pixels(g1[i, k]), pixels(g2[i, j, k, l])):
-            assert mask[rows, cols].all()
-            assert not mirror[rows, cols].all()
+        d1, d2 = _cell_distances(bins, i, j)
+        frac = np.concatenate([[[0, 0], [1, 1], [0, 1]], rng.random((5, 2))])
+        near1, near2 = np.full((S, S), np.inf), np.full((S, S), np.inf)
+        for f in frac:
+            q = (np.array([i, j]) + f) * step
+            a1, a2 = _link_distance(q, S)
+            assert (d1[a1 <= radius] <= 1e-9).all() and (d2[a2 <= radius] <= 1e-9).all()
+            m1, _ = _link_distance(q * [-1, -1], S)
+            if abs(np.sin(q[0])) > 0.3:  # link 1 off the x axis: its mirror is rows away
+                assert (d1[m1 <= radius] <= 0).mean() < 0.2  # only pixels at the base
+        for f in np.stack(np.meshgrid(*[np.linspace(0, 1, 41)] * 2), -1).reshape(-1, 2):
+            a1, a2 = _link_distance((np.array([i, j]) + f) * step, S)
+            near1, near2 = np.minimum(near1, a1), np.minimum(near2, a2)
+        # the dense sample's gaps are at most (L1 + L2) * step / 80 from the sweep
+        gap = sum(scene.arm_xml_config().link_lengths) * step / 80
+        assert (near1[d1 <= 0] <= radius + 2 * infl1 + gap).all()
+        assert (near2[d2 <= 0] <= radius + 2 * infl2 + gap).all()
+
+
+@pytest.mark.parametrize("label", ["swept", "center"])
+def test_an_obstacle_pixel_within_the_labels_reach_occupies_the_cell(busy_scenes, label):
+    """Soundness against the labels themselves: a pixel is an obstacle when its centre is in one,
+    so an obstacle pixel with d <= 0 (ring 0) lies within the finest check's inflated link:
+    cspace.sweep marks that cell occupied. The lift alone then misses few occupied cells."""
+    bins = 18
+    lift = _lift(bins, label=label)
+    ring0 = RINGS.index(0.0)
+    for s in busy_scenes:
+        occ = torch.from_numpy(cspace.sweep(s, bins, label).astype(bool))
+        image = torch.from_numpy(render.raster_workspace(s)).float()[None, None]
+        with torch.no_grad():
+            f = lift(image)[0]
+        hit = (f[ring0] > 0.5) | (f[LINK_CHANNELS + ring0] > 0.5)
+        assert not (hit & ~occ).any()
+        assert (hit & occ).sum() >= 0.7 * occ.sum()
 
 
 def test_lift_is_local():
-    """A cell's features depend only on the image under its sweep: pixels farther than the
-    dilation plus bilinear support (< 3 px) from the closed cell's sweep leave them unchanged;
-    pixels under it change them."""
+    """A cell's features depend only on the pixels in its lists (d <= the widest ring): any
+    change elsewhere leaves them unchanged; one obstacle pixel with d <= 0 changes them."""
     rng = np.random.default_rng(3)
     bins, i, j = 18, 4, 11
-    lift = _lift(bins, lattice=3, points=24, dilate=1)
-    # dense sweep of the closed cell (finer than the lift: about one pixel at the tip)
-    a = np.linspace(0, 1, 25)
-    q = np.stack(np.meshgrid((i + a) * 2 * np.pi / bins, (j + a) * 2 * np.pi / bins), -1)
-    elbow, tip = scene.forward_kinematics(q.reshape(-1, 2))
-    t = np.linspace(0, 1, 60)[:, None, None]
-    sweep = np.concatenate([(t * elbow).reshape(-1, 2), (elbow + t * (tip - elbow)).reshape(-1, 2)])
-    # the pixels of the sweep (points < 1 px apart, SPEC §5), widened by 4 px > dilation 1 +
-    # bilinear support 1 + the sweep's gaps
-    hit = torch.zeros(1, 1, S, S)
-    hit[0, 0, ((1 - sweep[:, 1]) * S / 2).astype(int), ((sweep[:, 0] + 1) * S / 2).astype(int)] = 1
-    near = F.max_pool2d(hit, 9, 1, 4)[0, 0].bool().numpy()
+    lift = _lift(bins)
+    d1, d2 = _cell_distances(bins, i, j)
+    listed = torch.from_numpy(np.isfinite(d1) | np.isfinite(d2))
     base = _blobs(rng, 1)
     noise = torch.from_numpy(rng.random((S, S)) < 0.5).float()
-    far_changed = torch.where(torch.from_numpy(near), base[0, 0], noise)[None, None]
+    far_changed = torch.where(listed, base[0, 0], noise)[None, None]
     assert (far_changed != base).sum() > 1000
     with torch.no_grad():
         f0, f1 = lift(base), lift(far_changed)
     torch.testing.assert_close(f1[:, :, i, j], f0[:, :, i, j], rtol=0, atol=0)
     assert (f1 != f0).any()  # other cells did see the change
-    # one pixel at the tip of the cell's lower-left lattice configuration changes it
-    _, tip0 = scene.forward_kinematics(_lattice_q(bins, 3, i, j, 0, 0))
-    row, col = int((1 - tip0[1]) * S / 2), int((tip0[0] + 1) * S / 2)
-    under = base.clone()
-    under[0, 0, row, col] = 1 - under[0, 0, row, col]
+    blank = torch.zeros(1, 1, S, S)
+    row, col = np.unravel_index(np.argmin(np.where(np.isfinite(d1), np.inf, d2)), d2.shape)
+    assert d2[row, col] <= 0  # a pixel only link 2 of this cell reaches
+    one = blank.clone()
+    one[0, 0, row, col] = 1
     with torch.no_grad():
-        assert (lift(under)[:, 3:6, i, j] != f0[:, 3:6, i, j]).all()  # link 2's features
+        g0, g1 = lift(blank)[0, :, i, j], lift(one)[0, :, i, j]
+    assert (g1[:LINK_CHANNELS] == g0[:LINK_CHANNELS]).all()  # link 1 does not reach it
+    assert (g1[LINK_CHANNELS:2 * LINK_CHANNELS] != g0[LINK_CHANNELS:2 * LINK_CHANNELS]).all()
 
 
 @pytest.mark.parametrize("bins, quarter_turns", [(36, 1), (36, 2), (18, 2)])
@@ -366,3 +353,18 @@ def test_a_unet_stored_before_issue_10_loads_as_resfc():
     name = stored_name("unet", config)
     assert name == "resfc" and stored_name("unet", build_mapper(18, "unet").config) == "unet"
     build_mapper(18, name, **config).load_state_dict(old.state_dict())
+
+
+def test_a_mapper_whose_design_changed_is_refused_in_one_line():
+    """A kinematic run stored before the lift reproduced the labels (its config has `lattice`)
+    says what it is and what to do, not a TypeError traceback."""
+    from arm_idp import runs
+
+    m = build_mapper(18, "kinematic", **_TINY["kinematic"])
+    ckpt = {"mapper": m.state_dict(), "mapper_name": "kinematic", "planner_bins": 18,
+            "mapper_config": {**m.config, "lattice": 3, "points": 24, "dilate": 1}}
+    with pytest.raises(runs.RunError, match=r"kinematic mapper .* does not build .*lattice.*: "
+                                            r"retrain it$"):
+        runs.build_mapper_from(ckpt)
+    ckpt["mapper_config"] = m.config
+    assert runs.build_mapper_from(ckpt).config == m.config

@@ -1,39 +1,53 @@
 """`kinematic` (ours): a differentiable kinematic lift of the image into C-space, then a circular
 residual U-Net on the torus (SPEC §8).
 
-The lift: the arm's geometry (assets/arm.xml) is known, so for every cell (i, j) the arm is placed
-at an r x r lattice of configurations inside the *closed* cell, θ = (i + k/(r-1))Δ, k = 0..r-1
-(edges included, as the swept labels of SPEC §3), and the image is sampled (bilinear
-`grid_sample`, so gradients reach the image) at p points along each link, ends included. Per link
-three statistics go into the feature map: the max over all samples, their mean, and the share of
-the cell's configurations whose link touches an obstacle (mean over configurations of the max
-over points), plus sin/cos of θ2 at the cell centre: (B, 8, n, n). Link 1 depends on θ1 only, so
-it is sampled once per row. A cell's features depend only on the image under that cell's sweep
-(locality), and because the base is the image centre, rotating the image by 90° rolls them by n/4
-cells along θ1 exactly (no θ1 channel, on purpose).
+The lift reproduces the geometry of the labels. The swept label of SPEC §3 marks a cell occupied iff
+some link, placed at the centre of one of the cell's finest sub-cells and inflated by the finest
+inflation, touches an obstacle (`cspace.finest_checks`; the centre label: the cell centre,
+uninflated). So for every cell and link the lift knows, for every pixel, its distance d (in pixels)
+to that set of inflated links: d <= 0 means an obstacle there occupies the cell. The arm's geometry
+is read from assets/arm.xml. Distances are computed once per (n, label, S) at construction, exactly
+(point-to-segment, float64), for the pixels with d <= RINGS[-1] only.
 
-The C-space U-Net learns what the lift cannot see (pixelisation, the capsule radius, the swept
-labels' conservative inflation). Every conv is circular on both axes. Each level downsamples by a
-strided conv of kernel = stride = f (f = 3 where 3 divides the side, else 2) that tiles the cells
-exactly, and the decoder upsamples by nearest repetition, so the whole mapper commutes with rolls
-along θ1 by multiples of the product of the factors: at 18 and 36 bins that is 9, which divides the
-symmetric rolls (n/2 at 18, n/4 and n/2 at 36); levels stop early where the side would fall below 2.
+Per link the features are the image's max over the pixels with d <= t, for each ring t in RINGS
+(prefix maxima of the pixels sorted by d, so gradients reach the image), and a clearance: the
+smallest d of a pixel, weighted by how much it is an obstacle (d + (1 - image)·C, capped at C).
+Rings beyond 0 stand for what a raster cannot see: an obstacle pixel means only that its centre is
+inside, so the polygon may reach up to ~0.7 px further (measured: the best single ring alone, +0.5
+px, has pooled IoU 0.957 at 18 bins; the exact signed distance of the polygons instead of the
+raster would give 0.994). Plus sin/cos of θ2 at the cell centre: (B, 2·(len(RINGS)+1) + 2, n, n).
+Link 1 depends on θ1 only, so it is lifted once per row. A cell's features depend only on the
+pixels within RINGS[-1] of its own sweep (locality). The base is the image centre and the pixel
+lists of the rows i + n/4 (and i + n/2) are the pixel-exact rotations of row i's, so rotating the
+image by 90° (180°) rolls the features by n/4 (n/2) cells along θ1 exactly (no θ1 channel).
+
+The C-space U-Net learns what the lift cannot see (pixelisation, corners between pixel centres).
+Every conv is circular on both axes. Each level downsamples by a strided conv of kernel = stride = f
+(f = 3 where 3 divides the side, else 2) that tiles the cells exactly, and the decoder upsamples by
+nearest repetition, so the whole mapper commutes with rolls along θ1 by multiples of the product of
+the factors: at 18 and 36 bins that is 9, which divides the symmetric rolls (n/2 at 18, n/4 and n/2
+at 36); levels stop early where the side would fall below 2.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from dataclasses import dataclass, field
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from arm_idp import scene
+from arm_idp import cspace, scene
 from arm_idp.mapper.base import KERNEL, MapperConfig, ResBlock, check_image, norm
 
-LIFT_CHANNELS = 8  # per link: max, mean, share of configurations hit; then sin θ2, cos θ2
+RINGS = (-0.5, 0.0, 0.25, 0.5, 0.75, 1.0, 1.5, 2.0)  # px beyond the label's reach (d <= t)
+LINK_CHANNELS = len(RINGS) + 1  # ring maxima, then the clearance
+LIFT_CHANNELS = 2 * LINK_CHANNELS + 2  # link 1, link 2, then sin θ2, cos θ2
+_CLEAR_CAP = RINGS[-1] + 0.5  # px: the clearance of a cell with no obstacle within the rings
 _FACTORS = (3, 2)  # C-space downsampling factors, tried in this order at each level
 _MIN_SIDE = 2  # a level stops before the C-space side would fall below this
 
@@ -42,12 +56,9 @@ _MIN_SIDE = 2  # a level stops before the C-space side would fall below this
 class KinematicConfig(MapperConfig):
     """The lift and the C-space U-Net of the `kinematic` mapper; every number lives here."""
 
-    lattice: int = field(
-        default=3, metadata={"help": "r: r x r configurations per cell, cell edges included"}
-    )
-    points: int = field(default=24, metadata={"help": "sample points per link, ends included"})
-    dilate: int = field(
-        default=1, metadata={"help": "pixels: max-pool the image by 2k+1 before sampling"}
+    label: str = field(
+        default="swept",
+        metadata={"help": "label geometry the lift reproduces, as gen --label (train: the file's)"},
     )
     width: int = field(default=32, metadata={"help": "channels of the full-resolution level"})
     levels: int = field(
@@ -57,90 +68,155 @@ class KinematicConfig(MapperConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        for name in ("lattice", "width", "blocks"):
+        if self.label not in cspace.LABELS:
+            raise ValueError(f"mapper label must be one of {list(cspace.LABELS)}, got {self.label!r}")
+        for name in ("width", "blocks"):
             if getattr(self, name) < 1:
                 raise ValueError(f"mapper {name} must be >= 1, got {getattr(self, name)}")
-        if self.points < 2:
-            raise ValueError(f"mapper points must be >= 2 (both link ends), got {self.points}")
-        if self.dilate < 0 or self.levels < 0:
-            raise ValueError("mapper dilate and levels must be >= 0")
+        if self.levels < 0:
+            raise ValueError("mapper levels must be >= 0")
 
 
-def lattice_angles(bins: int, lattice: int) -> Tensor:
-    """(n, r) float64 radians: (i + k/(r-1))Δ, the closed cell's lattice (r = 1: the centre)."""
-    if lattice > 1:
-        frac = torch.linspace(0, 1, lattice, dtype=torch.float64)
-    else:
-        frac = torch.full((1,), 0.5, dtype=torch.float64)
-    return (torch.arange(bins, dtype=torch.float64)[:, None] + frac) * (2 * math.pi / bins)
+def _fan_distance(p: np.ndarray, centre: np.ndarray, first: np.ndarray, step: float, count: int,
+                  length: float) -> np.ndarray:
+    """(K,) distance from points p (K, 2) to the nearest of several fans of segments.
+
+    Fan f: `count` segments of `length` from centre[f] (F, 2) at angles first[f] + k·step. The
+    distance to a segment grows with the angle between it and the point (seen from the centre), so
+    the nearest segment of a fan is the one at the angle nearest the point's: exact, at the cost of
+    one segment per fan and point.
+    """
+    best = np.full(len(p), np.inf)
+    for (cx, cy), a0 in zip(centre, first):
+        qx, qy = p[:, 0] - cx, p[:, 1] - cy
+        rho = np.hypot(qx, qy)
+        off = np.mod(np.arctan2(qy, qx) - a0, 2 * math.pi)  # angle past the fan's first segment
+        span = (count - 1) * step
+        k = np.where(off <= span, np.round(off / step),
+                     np.where(off - span < 2 * math.pi - off, count - 1, 0))
+        alpha = np.abs(off - k * step)
+        alpha = np.minimum(alpha, 2 * math.pi - alpha)  # in [0, π]
+        along = rho * np.cos(alpha)  # projection on the segment's line
+        perp = rho * np.sin(alpha)
+        d = np.where(along <= 0, rho,
+                     np.where(along <= length, perp, np.hypot(along - length, perp)))
+        best = np.minimum(best, d)
+    return best
 
 
-def lift_points(bins: int, lattice: int, points: int) -> tuple[Tensor, Tensor]:
-    """World points (metres, float64) where the lift samples, from assets/arm.xml's geometry.
+def _leaf_angles(i: int, bins: int, depth: int) -> np.ndarray:
+    """(2^depth,) centres of cell i's finest sub-cells along one axis, radians."""
+    m = 2**depth
+    return (i + (np.arange(m) + 0.5) / m) * (2 * math.pi / bins)
+
+
+def _rotation(size: int, quarter_turns: int) -> np.ndarray:
+    """(size²,) flat pixel index each pixel goes to when the picture turns by +90° k times (as
+    torch.rot90(k, dims=(-2, -1)): counter-clockwise, row 0 = +y)."""
+    idx = np.arange(size * size).reshape(size, size)
+    dest = np.empty(size * size, np.int64)
+    dest[np.rot90(idx, quarter_turns).ravel()] = np.arange(size * size)
+    return dest
+
+
+@functools.lru_cache(maxsize=8)
+def sweep_pixels(bins: int, label: str, size: int) -> tuple[np.ndarray, ...]:
+    """For each cell and link, the pixels within RINGS[-1] of the label's inflated links, sorted.
 
     Returns:
-        link1 (n, r, p, 2): base -> elbow at θ1 = lattice_angles[i, k];
-        link2 (n, n, r, r, p, 2): elbow -> tip at (θ1, θ2) = (lattice[i, k], lattice[j, l]).
+        idx1, dist1 (n, K1): flat pixel indices and distances d in px (d <= 0: an obstacle pixel
+            there occupies the row) for link 1, by θ1 row; padding: index 0 at distance inf.
+        idx2, dist2 (n·n, K2): the same for link 2, by cell (i, j) row-major.
     """
-    l1, l2 = scene.arm_xml_config().link_lengths
-    a = lattice_angles(bins, lattice)  # (n, r)
-    t = torch.linspace(0, 1, points, dtype=torch.float64)  # (p,)
-    u1 = torch.stack([a.cos(), a.sin()], -1)  # (n, r, 2)
-    link1 = t[:, None] * l1 * u1[:, :, None, :]  # (n, r, p, 2)
-    elbow = (l1 * u1)[:, None, :, None, None, :]  # (n, 1, r, 1, 1, 2)
-    a12 = a[:, None, :, None] + a[None, :, None, :]  # (n, n, r, r): θ1 + θ2
-    u2 = torch.stack([a12.cos(), a12.sin()], -1)[..., None, :]  # (n, n, r, r, 1, 2)
-    link2 = elbow + t[:, None] * l2 * u2  # (n, n, r, r, p, 2)
-    return link1, link2
+    arm = scene.arm_xml_config()
+    l1, l2 = arm.link_lengths
+    (depth1, infl1), (depth2, infl2) = cspace.finest_checks(bins, label, arm)
+    px = 2 / size
+    xs, ys = scene.pixel_centers(size)
+    p = np.stack([c.ravel() for c in np.meshgrid(xs, ys)], 1)  # (S², 2) row-major
+    # rows i and i + n/g are the pixel-exact rotation of each other (g = 4 where 4 divides n)
+    turns = 4 if bins % 4 == 0 else 2 if bins % 2 == 0 else 1
+    base_rows = bins // turns
+    cells1, cells2 = [], []
+    step1, step2 = 2 * math.pi / bins / 2**depth1, 2 * math.pi / bins / 2**depth2
+    for i in range(base_rows):
+        # link 1: one fan from the base over row i's θ1 leaves
+        t1 = _leaf_angles(i, bins, depth1)
+        d = _fan_distance(p, np.zeros((1, 2)), t1[:1], step1, len(t1), l1)
+        cells1.append(_sorted_within(np.arange(len(p)), (d - arm.link_radius - infl1) / px))
+        # link 2: per θ1 leaf, one fan from the elbow over cell (i, j)'s θ2 leaves
+        a = _leaf_angles(i, bins, depth2)
+        elbow = l1 * np.stack([np.cos(a), np.sin(a)], 1)
+        for j in range(bins):
+            first = a + _leaf_angles(j, bins, depth2)[0]  # θ1 + θ2 of each fan's first leaf
+            tips = elbow + l2 * np.stack([np.cos(first), np.sin(first)], 1)
+            last = first + step2 * (2**depth2 - 1)
+            tips_last = elbow + l2 * np.stack([np.cos(last), np.sin(last)], 1)
+            ends = np.concatenate([elbow, tips, tips_last])
+            # a box around the fans with room to spare (a fan's arc bulges past its end points)
+            reach = arm.link_radius + infl2 + (RINGS[-1] + 1) * px + l2 * (1 - math.cos(
+                step2 * 2**depth2 / 2))
+            box = np.flatnonzero(((p >= ends.min(0) - reach) & (p <= ends.max(0) + reach)).all(1))
+            d = _fan_distance(p[box], elbow, first, step2, 2**depth2, l2)
+            cells2.append(_sorted_within(box, (d - arm.link_radius - infl2) / px))
+    for k in range(1, turns):
+        dest = _rotation(size, k * 4 // turns)
+        cells1 += [(dest[idx], d) for idx, d in cells1[:base_rows]]
+        cells2 += [(dest[idx], d) for idx, d in cells2[: base_rows * bins]]
+    return (*_pad(cells1), *_pad(cells2))
 
 
-def to_grid(xy: Tensor) -> Tensor:
-    """World (x, y) -> grid_sample coordinates (float32). With align_corners=False, -1 and 1 are
-    the image's outer pixel edges, as [-1, 1]² in SPEC §5: x maps directly, and y is flipped
-    because row 0 is the +y edge."""
-    return torch.stack([xy[..., 0], -xy[..., 1]], -1).float()
+def _sorted_within(idx: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    keep = d <= RINGS[-1]
+    order = np.argsort(d[keep], kind="stable")
+    return idx[keep][order], d[keep][order]
+
+
+def _pad(cells: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+    k = max(1, max(len(i) for i, _ in cells))
+    idx = np.zeros((len(cells), k), np.int64)
+    dist = np.full((len(cells), k), np.inf)
+    for c, (i, d) in enumerate(cells):
+        idx[c, : len(i)], dist[c, : len(i)] = i, d
+    return idx, dist
 
 
 class KinematicLift(nn.Module):
-    """(B, 1, S, S) image -> (B, 8, n, n) features local in C-space (module docstring)."""
+    """(B, 1, S, S) image -> (B, LIFT_CHANNELS, n, n) features local in C-space (module docstring)."""
 
     def __init__(self, bins: int, cfg: KinematicConfig):
         super().__init__()
-        self.bins, self.lattice, self.points = bins, cfg.lattice, cfg.points
-        self.dilate = cfg.dilate
-        link1, link2 = lift_points(bins, cfg.lattice, cfg.points)
-        # buffers, not parameters or state: rebuilt from the config, once per (n, r, p)
-        self.register_buffer("grid1", to_grid(link1).view(1, -1, cfg.points, 2), persistent=False)
-        self.register_buffer("grid2", to_grid(link2).view(1, -1, cfg.points, 2), persistent=False)
+        self.bins = bins
+        idx1, dist1, idx2, dist2 = sweep_pixels(bins, cfg.label, cfg.image_size)
+        # buffers, not parameters or state: rebuilt from the config
+        for name, idx, dist in (("1", idx1, dist1), ("2", idx2, dist2)):
+            self.register_buffer(f"idx{name}", torch.from_numpy(idx), persistent=False)
+            # position of the last pixel with d <= t in each cell's sorted list, +1 (0: none)
+            ends = np.stack([(dist <= t).sum(1) for t in RINGS], 1)
+            self.register_buffer(f"ends{name}", torch.from_numpy(ends), persistent=False)
+            d = np.minimum(dist, _CLEAR_CAP).astype(np.float32)  # padding: at the cap
+            self.register_buffer(f"dist{name}", torch.from_numpy(d), persistent=False)
         theta = (torch.arange(bins, dtype=torch.float64) + 0.5) * (2 * math.pi / bins)
         t2 = theta.expand(bins, bins)  # (n, n): θ2 varies along columns
         self.register_buffer("angles", torch.stack([t2.sin(), t2.cos()]).float()[None], False)
 
-    def samples(self, image: Tensor) -> tuple[Tensor, Tensor]:
-        """Image values at the lift points: link1 (B, n, r, p), link2 (B, n, n, r, r, p)."""
-        if self.dilate:
-            image = F.max_pool2d(image, 2 * self.dilate + 1, 1, self.dilate)
-        b, n, r, p = image.shape[0], self.bins, self.lattice, self.points
-
-        def sample(grid: Tensor) -> Tensor:
-            grid = grid.expand(b, -1, -1, -1)
-            return F.grid_sample(image, grid, mode="bilinear", align_corners=False)[:, 0]
-
-        return sample(self.grid1).view(b, n, r, p), sample(self.grid2).view(b, n, n, r, r, p)
+    @staticmethod
+    def link_features(flat: Tensor, idx: Tensor, ends: Tensor, dist: Tensor) -> Tensor:
+        """(B, S²) image, a link's sorted pixel lists (C, K) -> (B, LINK_CHANNELS, C)."""
+        v = flat[:, idx]  # (B, C, K), each cell's pixels nearest first
+        prefix = F.pad(v.cummax(-1).values, (1, 0))  # (B, C, K+1): max of the first k pixels
+        rings = prefix.gather(-1, ends.expand(len(v), -1, -1))  # (B, C, len(RINGS))
+        clearance = (dist + (1 - v) * _CLEAR_CAP).amin(-1).clamp(max=_CLEAR_CAP)  # (B, C)
+        return torch.cat([rings, clearance[..., None]], -1).transpose(1, 2)
 
     def forward(self, image: Tensor) -> Tensor:
-        s1, s2 = self.samples(image)
-        b, n = s1.shape[:2]
-        s1 = s1.flatten(2)  # (B, n, r·p)
-        f1 = torch.stack(
-            [s1.amax(-1), s1.mean(-1), s1.view(b, n, self.lattice, -1).amax(-1).mean(-1)], 1
-        )  # (B, 3, n): link 1 depends on θ1 only
-        s2 = s2.flatten(3)  # (B, n, n, r·r·p)
-        hit2 = s2.view(b, n, n, self.lattice**2, -1).amax(-1).mean(-1)  # (B, n, n)
-        f2 = torch.stack([s2.amax(-1), s2.mean(-1), hit2], 1)  # (B, 3, n, n)
+        b, n = image.shape[0], self.bins
+        flat = image.flatten(1)
+        f1 = self.link_features(flat, self.idx1, self.ends1, self.dist1)  # (B, L, n)
+        f2 = self.link_features(flat, self.idx2, self.ends2, self.dist2).view(b, -1, n, n)
         return torch.cat(
             [f1[..., None].expand(-1, -1, -1, n), f2, self.angles.expand(b, -1, -1, -1)], 1
-        )  # (B, 8, n, n)
+        )  # (B, LIFT_CHANNELS, n, n)
 
 
 def level_factors(bins: int, levels: int) -> list[int]:
@@ -199,7 +275,7 @@ class KinematicMapper(nn.Module):
         return self.cspace(self.lift(image))
 
     def cspace(self, features: Tensor) -> Tensor:
-        """The C-space U-Net: (B, 8, n, n) lifted features -> (B, 1, n, n) logits."""
+        """The C-space U-Net: (B, LIFT_CHANNELS, n, n) lifted features -> (B, 1, n, n) logits."""
         h = self.stem(features)  # (B, w, n, n)
         skips = []
         for block in self.down:
