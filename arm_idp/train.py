@@ -222,7 +222,7 @@ def _resolve(
         if cfg.mapper:  # built for the file's image size, which a mapper cannot change
             try:  # the mapper checks its own options (each registry entry has its own)
                 build_mapper(
-                    name=cfg.mapper, bins=cfg.bins, **mapper_kwargs(cfg, ds.attrs["image_size"])
+                    name=cfg.mapper, bins=cfg.bins, **mapper_kwargs(cfg, ds.attrs)
                 )
             except (TypeError, ValueError) as e:
                 msg = str(e)
@@ -495,7 +495,7 @@ def _train(
         planner = build_planner(cfg.planner, cfg.bins, **planner_kwargs(cfg))
     mapper = (
         build_mapper(
-            name=cfg.mapper, bins=cfg.bins, **mapper_kwargs(cfg, train_ds.attrs["image_size"])
+            name=cfg.mapper, bins=cfg.bins, **mapper_kwargs(cfg, train_ds.attrs)
         )
         if cfg.mapper
         else None
@@ -571,6 +571,7 @@ def _train(
             "step": step,
             "lr": optimizer.param_groups[0]["lr"],
             "train/seconds": train_seconds,
+            "train/peak_mb": _peak_mb(device),
         }
         row.update({f"train/{k}": runs.finite_or_none(v) for k, v in stats.items()})
         rng = rng_state()  # state at the end of the epoch, before evaluation touches anything
@@ -619,6 +620,17 @@ def _train(
     if d.main:
         _finish(cfg, out, device)
     barrier(d)
+
+
+def _peak_mb(device: torch.device) -> float:
+    """Peak memory of this process so far, MB: CUDA allocations on a GPU, else the peak resident
+    set (what a second run beside it must leave room for; torch itself is ~0.3 GB of it)."""
+    if device.type == "cuda":
+        return torch.cuda.max_memory_allocated(device) / 1e6
+    import resource  # local: POSIX only
+
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux, bytes on macOS
+    return peak * (1 if sys.platform == "darwin" else 1024) / 1e6
 
 
 def _config_doc(

@@ -150,6 +150,59 @@ def test_output_shapes_and_info(name):
     assert all(p.grad is not None for p in planner.parameters())
 
 
+# ---------------------------------------------------------------- the VIN/SymVIN contraction
+
+def _base_value_filter(planner) -> torch.Tensor:
+    """The learned value filter parameter of a VIN or SymVIN (SymVIN's base filter ψ)."""
+    w = planner.family.q_value
+    return w if isinstance(w, torch.nn.Parameter) else w.weight
+
+
+@pytest.mark.parametrize("name", ["vin", "symvin"])
+def test_contract_on_is_todays_l1_contraction_and_off_uses_the_filter_as_learned(name):
+    from arm_idp.planners.common import l1_contract
+
+    torch.manual_seed(0)
+    on = build_planner(name, 6, **_tiny(name, k=5))
+    with torch.no_grad():
+        _base_value_filter(on).mul_(10.0)  # L1 norms well above 1: the two options differ
+    planners = {(contract, k): build_planner(name, 6, base=on.config, k=k, contract=contract)
+                for contract in (True, False) for k in (5, 20)}
+    for planner in planners.values():
+        planner.load_state_dict(on.state_dict())  # one set of weights: the option adds none
+    assert on.config["contract"] is True and planners[False, 5].config["contract"] is False
+    maps = _maps(2, 6, seed=4)
+    with torch.no_grad():
+        w_on = planners[True, 5].family.encode(*maps)["w_v"]
+        w_off = planners[False, 5].family.encode(*maps)["w_v"]
+        base = _base_value_filter(on)
+        contracted = l1_contract(base, on.config["discount"])
+        if name == "symvin":  # SymVIN contracts its base filter, then expands it over D4
+            expand = on.family.q_value.expanded
+            base, contracted = expand(base)[0], expand(contracted)[0]
+        values = {key: p(*maps)[1]["values"].abs().max().item() for key, p in planners.items()}
+    torch.testing.assert_close(w_off, base, rtol=0, atol=0)  # off: used as learned
+    torch.testing.assert_close(w_on, contracted, rtol=0, atol=0)  # on: as today
+    assert w_on.abs().flatten(1).sum(1).max() <= on.config["discount"] + 1e-6
+    assert w_off.abs().flatten(1).sum(1).max() > 1.0
+    # unrolled values: bounded by the contraction when on, growing with K when off
+    assert values[False, 20] > 100 * values[False, 5]
+    assert values[True, 20] < 2 * values[True, 5]
+
+
+@pytest.mark.parametrize("family", ["vin", "symvin"])
+def test_implicit_planners_refuse_contract_off(family):
+    with pytest.raises(ValueError, match=rf"^planner 'id-{family}' needs contract=true: without it "
+                                         rf"the step need not have a fixed point .*'{family}'"):
+        build_planner("id-" + family, 6, **_tiny(family, contract=False))
+    assert build_planner("id-" + family, 6, **_tiny(family, contract=True)).config["contract"]
+
+
+def test_contract_is_a_vin_and_symvin_option_only():
+    with pytest.raises(ValueError, match=r"unknown config key\(s\) \['contract'\] for planner"):
+        build_planner("convgppn", 6, **_tiny("convgppn", contract=False))
+
+
 def test_jacobian_penalty_in_info():
     planner = build_planner("id-vin", 6, **_tiny("vin", jac_samples=2))
     _, info = planner(*_maps(2, 6))

@@ -116,6 +116,7 @@ def test_cspace_run_learns_and_is_complete(cspace_run, data):
         "train/bwd_iters",
         "train/bwd_residual",
         "train/seconds",
+        "train/peak_mb",
         "lr",
         "val/episode_success",
     ):
@@ -165,7 +166,7 @@ def test_resume_equals_uninterrupted(cspace_run, data, tmp_path):
     ra, rb = runs.read_metrics(cspace_run), runs.read_metrics(out)
 
     def strip(r):
-        return {k: v for k, v in r.items() if "seconds" not in k}
+        return {k: v for k, v in r.items() if "seconds" not in k and "peak_mb" not in k}
 
     assert [strip(r) for r in ra] == [strip(r) for r in rb]
     doc = json.loads((out / "config.json").read_text())
@@ -299,7 +300,10 @@ def test_train_every_mapper_end_to_end(name, data, tmp_path):
                   "--no-progress") == 0
     for f in RUN_FILES:
         assert (out / f).is_file(), f
-    assert json.loads((out / "config.json").read_text())["mapper"]["name"] == name
+    doc = json.loads((out / "config.json").read_text())
+    assert doc["mapper"]["name"] == name
+    if name == "kinematic":  # the lift reproduces the file's labels
+        assert doc["mapper"]["config"]["label"] == doc["data_attrs"]["label"] == "swept"
     rows = runs.read_metrics(out)
     assert [r["stage"] for r in rows] == ["mapper", "planner", "joint"]
     assert all(math.isfinite(r["train/loss"]) for r in rows)
@@ -459,6 +463,17 @@ def test_resume_hands_cuda_rng_states_back_on_the_cpu(monkeypatch):
     assert len(handed) == 2
     assert all(isinstance(t, torch.Tensor) and t.device.type == "cpu" and t.dtype == torch.uint8
                for t in handed)
+
+
+def test_the_kinematic_mapper_takes_the_files_label_unless_told():
+    attrs = {"image_size": 96, "label": "center"}
+
+    def kwargs(mapper, *opts):
+        return trainer.mapper_kwargs(trainer.TrainConfig(mapper=mapper, mapper_opt=opts), attrs)
+
+    assert kwargs("kinematic") == {"label": "center", "image_size": 96}
+    assert kwargs("kinematic", "label=swept")["label"] == "swept"
+    assert "label" not in kwargs("unet")  # a mapper without the field gets none
 
 
 def test_mapper_is_built_for_the_files_image_size(tmp_path, capsys):
@@ -917,8 +932,11 @@ def test_sigterm_says_where_and_the_resume_command_reproduces(cspace_run, data, 
     assert command[:3] == ["python", "-m", "arm_idp.train"]
     assert train.main(command[3:] + ["--no-progress"]) == 0
     a, b = runs.read_metrics(cspace_run), runs.read_metrics(out)
-    assert [{k: v for k, v in r.items() if "seconds" not in k} for r in a] == [
-        {k: v for k, v in r.items() if "seconds" not in k} for r in b]
+
+    def measured(r):  # times and memory are the machine's, not the run's
+        return {k: v for k, v in r.items() if "seconds" not in k and "peak_mb" not in k}
+
+    assert [measured(r) for r in a] == [measured(r) for r in b]
 
 
 def test_resume_refuses_changed_flags_and_says_a_finished_run_is_done(cspace_run, data, tmp_path,

@@ -71,7 +71,8 @@ def build_planner(name: str, bins: int, base: Mapping[str, Any] | None = None,
 
     Raises:
         ValueError: unknown name, unknown config key (both list the valid ones), a value of the
-            wrong type (names the key and the type) or a bad value.
+            wrong type (names the key and the type), a bad value, or contract=False for an
+            implicit planner (no fixed point guarantee).
     """
     spec = _spec(name)
     if not isinstance(bins, int) or isinstance(bins, bool) or bins < MIN_BINS:
@@ -83,6 +84,11 @@ def build_planner(name: str, bins: int, base: Mapping[str, Any] | None = None,
         raise ValueError(f"unknown config key(s) {unknown} for planner {name!r}; choose from {valid}")
     check_field_types(spec.config_cls, merged, f"planner {name!r}")
     cfg = spec.config_cls(**merged)
+    if spec.implicit and not getattr(cfg, "contract", True):
+        # an implicit layer solves for a fixed point, which only the contraction guarantees
+        raise ValueError(f"planner {name!r} needs contract=true: without it the step need not "
+                         "have a fixed point (contract=false is for the unrolled "
+                         f"{name.removeprefix(_IMPLICIT_PREFIX)!r})")
     return Planner(name, bins, spec.family_cls(cfg), cfg, implicit=spec.implicit)
 
 

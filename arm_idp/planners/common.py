@@ -140,14 +140,27 @@ class IterConfig:
 
 @dataclass(frozen=True)
 class DiscountedConfig(IterConfig):
-    """Iteration options plus the discount that makes the value step a contraction (VIN, SymVIN)."""
+    """Iteration options plus the discount that makes the value step a contraction (VIN, SymVIN).
+
+    `contract` off uses the value filter as learned (no normalisation, no discount), as the
+    paper's unrolled baselines did; the step then need not have a fixed point, so only the
+    unrolled forms accept it (`build_planner` refuses it for the implicit ones).
+    """
 
     discount: float = field(default=0.9, metadata={"help": "γ: each value filter's L1 norm is <= γ"})
+    contract: bool = field(default=True, metadata={
+        "help": "value filter scaled to γ W / max(1, ||W||_1) (off: as learned; unrolled only)"})
 
     def __post_init__(self) -> None:
         super().__post_init__()
         if not 0.0 < self.discount < 1.0:
             raise ValueError(f"discount must be in (0, 1), got {self.discount}")
+
+
+def value_filter(weight: Tensor, cfg: DiscountedConfig) -> Tensor:
+    """The value filter the step uses: L1-contracted by γ (`l1_contract`), or as learned when
+    cfg.contract is off."""
+    return l1_contract(weight, cfg.discount) if cfg.contract else weight
 
 
 def check_width(cfg: Any, *names: str) -> None:
@@ -184,7 +197,8 @@ class ValueIterationFamily(Family):
     """The value-iteration step VIN and SymVIN share; z is the value map v (B, 1, n, n).
 
     `encode` must return {"q_r": (B, C_q, n, n) reward term, "w_v": (C_q, 1, k, k) value filters
-    (already L1-contracted)}; Q(v) = q_r + W_v ⋆ v and the step is v' = max over Q's channels.
+    (already passed through `value_filter`)}; Q(v) = q_r + W_v ⋆ v and the step is
+    v' = max over Q's channels.
     """
 
     def init_state(self, x: dict[str, Tensor]) -> Tensor:

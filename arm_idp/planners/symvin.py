@@ -19,7 +19,8 @@ circular padding, so they commute with the group action on the torus (odd kernel
 The head pools the regular field over the cosets of the stabiliser of action N, so transforming
 the maps by g transforms the logits by T_g and permutes the actions by σ_g (`action_permutation`),
 the displacement of each action rotated/flipped by g. The value filters are L1-normalised as in
-VIN (vin.py): the step is a γ-contraction, so ID-SymVIN's fixed point exists.
+VIN (vin.py): the step is a γ-contraction, so ID-SymVIN's fixed point exists (`contract=False`:
+as learned, unrolled `symvin` only).
 """
 from __future__ import annotations
 
@@ -32,7 +33,7 @@ from torch import Tensor, nn
 from arm_idp.expert import ACTION_DELTAS
 from arm_idp.planners.common import (MAP_CHANNELS, N_ACTIONS, DiscountedConfig,
                                      ValueIterationFamily, cat_maps, check_width, circular_conv2d,
-                                     l1_contract)
+                                     value_filter)
 
 ORDER = 8  # |D4|
 _ROTATIONS = 4
@@ -165,7 +166,7 @@ class SymVINFamily(ValueIterationFamily):
     def encode(self, occupancy: Tensor, goal: Tensor) -> dict[str, Tensor]:
         h = self.encoder(cat_maps(occupancy, goal)).relu()            # (B, 8·hidden, n, n)
         r = self.reward(h)                                             # (B, 8, n, n)
-        w_v, _ = self.q_value.expanded(l1_contract(self.q_value.weight, self.cfg.discount))
+        w_v, _ = self.q_value.expanded(value_filter(self.q_value.weight, self.cfg))
         return {"q_r": self.q_reward(r), "w_v": w_v}                   # (B, 8·l_q, n, n), (8·l_q, 1, k, k)
 
     def head(self, v: Tensor, x: dict[str, Tensor]) -> tuple[Tensor, Tensor]:

@@ -14,7 +14,9 @@ fixed point exists, plain iteration converges to it from any start at rate γ^k,
 system w = Jᵀw + g has ||Jᵀ||_1 <= γ, so it converges too. This reads as value iteration with
 discount γ and a learned transition kernel constrained to absolute mass <= 1 (a true transition
 kernel has mass exactly 1). ADP (`vin`) uses the same normalised step, so the two forms iterate one
-recurrence. The reward term is computed once per forward (it does not change across iterations).
+recurrence. `contract=False` uses W_v as learned (the paper's unrolled VIN; `vin` and `symvin`
+only: without the bound the implicit forms have no fixed point to solve for). The reward term is
+computed once per forward (it does not change across iterations).
 """
 from __future__ import annotations
 
@@ -24,7 +26,7 @@ import torch
 from torch import Tensor, nn
 
 from arm_idp.planners.common import (MAP_CHANNELS, N_ACTIONS, CircularConv2d, DiscountedConfig,
-                                     ValueIterationFamily, cat_maps, check_width, l1_contract)
+                                     ValueIterationFamily, cat_maps, check_width, value_filter)
 
 
 @dataclass(frozen=True)
@@ -59,7 +61,7 @@ class VINFamily(ValueIterationFamily):
         h = self.encoder(cat_maps(occupancy, goal)).relu()            # (B, hidden, n, n)
         r = self.reward(h)                                             # (B, 1, n, n)
         return {"q_r": self.q_reward(r),                               # (B, l_q, n, n)
-                "w_v": l1_contract(self.q_value, self.cfg.discount)}   # (l_q, 1, k, k)
+                "w_v": value_filter(self.q_value, self.cfg)}           # (l_q, 1, k, k)
 
     def head(self, v: Tensor, x: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
         return self.policy(self.q(v, x)), v                            # (B, 4, n, n), (B, 1, n, n)

@@ -1,0 +1,739 @@
+"""Experiment grids: one TOML file expands into ordinary `train` runs; `collect` makes the table.
+
+    python -m arm_idp.experiments run experiments/cpu.toml --jobs 2     # into runs/cpu/
+    python -m arm_idp.experiments run experiments/paper.toml --print-commands > commands.txt
+    python -m arm_idp.experiments collect runs/cpu                       # results.md, figures/
+
+A grid is planners x tasks x bins x K x seeds x label modes (the top-level lists, each
+[task.NAME]'s bins, [data] LABEL = FILE), plus train flags by table, a later one winning:
+[train] (every run), [bins.N], [task.NAME], [family.NAME] (vin: vin and id-vin), [planner.NAME];
+planner_opt and mapper_opt are tables merged key by key. Each point is a run directory
+EXP/{task}-{bins}[-{label}]-{planner}-k{K}-s{seed} (EXP: --out, else the grid's out, else
+runs/STEM) trained by `python -m arm_idp.train` in a process of its own (log: EXP/logs/). `run`
+again skips a finished run, resumes an interrupted one (its last.pt) and reports a failed one
+(EXP/logs/NAME.train.log.failed), retried only with --retry-failed. Then, with [evaluate]
+executed = N, the best run of each table cell (by validation %success) is executed in MuJoCo on
+the first N test scenes (`python -m arm_idp.evaluate`), once all the cell's runs are finished or
+failed. A cell is a task and planner, over seeds and K (average_k = true, the paper's) or per K.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import difflib
+import fcntl
+import itertools
+import json
+import os
+import shlex
+import signal
+import statistics
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from arm_idp import runs
+from arm_idp.config import (
+    Interrupted,
+    OneLineParser,
+    atomic_write_text,
+    os_error_line,
+    raise_if_interrupted,
+    replace_when_done,
+    signals_as_interrupt,
+)
+
+_PROG = "python -m arm_idp.experiments"
+_TOP_KEYS = ("out", "planners", "k", "seeds", "labels", "average_k", "data", "train", "bins",
+             "task", "family", "planner", "evaluate")
+_RESERVED = ("data", "bins", "planner", "k", "seed", "out", "threads")  # set by the grid itself
+_OPT_KEYS = ("planner_opt", "mapper_opt")  # KEY=VALUE lists, written as TOML tables
+_DEFAULT_LABEL = "swept"  # the one label mode a run name does not spell out
+_INTERRUPTED = (130, 143, -signal.SIGINT, -signal.SIGTERM)  # train stopped by a signal
+_POLL_S = 0.1
+_DIVERGED = 0.2  # the paper marks a cell with any run below 20 % success
+_STATUS = {"partial": "incomplete", "stale": "incomplete", "new": "missing"}  # collect's words
+
+
+class GridError(ValueError):
+    """A grid file that cannot be run as written (one-line message)."""
+
+
+# ------------------------------------------------------------------------------------------ grid
+@dataclass(frozen=True)
+class RunSpec:
+    """One grid point: a `train` run and its coordinates."""
+
+    name: str
+    task: str
+    bins: int
+    label: str
+    planner: str
+    k: int
+    seed: int
+    argv: tuple[str, ...]  # train's flags, --out included
+    out: Path
+    data: str
+    total_epochs: int
+
+    @property
+    def family(self) -> str:
+        return self.planner.removeprefix("id-")
+
+    @property
+    def form(self) -> str:
+        return "IDP" if self.planner.startswith("id-") else "ADP"
+
+
+@dataclass(frozen=True)
+class Grid:
+    path: Path
+    text: str
+    out: Path
+    runs: tuple[RunSpec, ...]
+    average_k: bool
+    executed: int
+    dynamic: bool
+
+    def cell(self, spec: RunSpec) -> tuple:
+        """The table row a run belongs to (K too unless the grid averages over K)."""
+        key = (spec.task, spec.bins, spec.label, spec.planner)
+        return key if self.average_k else (*key, spec.k)
+
+
+def _table(doc: dict, key: str, where: str) -> dict:
+    value = doc.get(key, {})
+    if not isinstance(value, dict):
+        raise GridError(f"{where}: {key} must be a table")
+    return value
+
+
+def _list(doc: dict, key: str, kind: type, where: str, default: list | None = None) -> list:
+    value = doc.get(key, default)
+    if not isinstance(value, list) or not value or not all(
+            isinstance(v, kind) and not isinstance(v, bool) for v in value) \
+            or len(set(value)) != len(value):
+        raise GridError(f"{where}: {key} must be a non-empty list of distinct {kind.__name__}s, "
+                        f"got {value!r}")
+    return value
+
+
+def _flags(table: dict, where: str, fields: list[str], skip: tuple[str, ...] = ()) -> dict:
+    """A table of train flags (TrainConfig's field names); planner_opt / mapper_opt as tables."""
+    out = {}
+    for key, value in table.items():
+        name = key.replace("-", "_")
+        if name in skip:
+            continue
+        if name in _RESERVED:
+            raise GridError(f"{where}: {key} is set by the grid itself (planners, k, seeds, "
+                            "[data], [task.NAME] bins), not in a flag table")
+        if name not in fields:
+            hint = difflib.get_close_matches(name, fields, n=1)
+            raise GridError(f"{where}: unknown train flag {key!r}"
+                            + (f" (did you mean {hint[0]!r}?)" if hint else ""))
+        if name in _OPT_KEYS and not isinstance(value, dict):
+            raise GridError(f"{where}: {key} must be a table, e.g. {key} = {{ contract = false }}")
+        out[name] = value
+    return out
+
+
+def _argv(*tables: dict) -> list[str]:
+    """Train's flags from flag tables, later tables winning (options merged key by key)."""
+    merged: dict[str, Any] = {}
+    for table in tables:
+        for key, value in table.items():
+            merged[key] = {**merged.get(key, {}), **value} if key in _OPT_KEYS else value
+    argv = []
+    for key, value in merged.items():
+        if key in _OPT_KEYS:  # KEY=VALUE with JSON values, as train parses them
+            value = [f"{k}={v if isinstance(v, str) else json.dumps(v)}" for k, v in value.items()]
+        values = value if isinstance(value, list) else [value]
+        if values:
+            argv += ["--" + key.replace("_", "-"), *map(str, values)]
+    return argv
+
+
+def _train_config(argv: list[str]) -> Any:
+    """TrainConfig of train's command line, parsed by train's own parser (what the run will see);
+    its one-line complaint becomes a GridError."""
+    from arm_idp import train
+    from arm_idp.config import dataclass_from_args
+    from arm_idp.trainer import TrainConfig
+
+    def error(message: str) -> None:
+        raise GridError(message)
+
+    parser = train.build_parser()
+    parser.error = error  # type: ignore[method-assign]
+    try:
+        return dataclass_from_args(TrainConfig, parser.parse_args(argv))
+    except (TypeError, ValueError) as e:
+        raise GridError(str(e)) from None
+
+
+def load_grid(path: str | os.PathLike, out: str | None = None) -> Grid:
+    """Reads and expands a grid file; every run's flags are checked as `train` checks them.
+
+    Raises:
+        GridError: bad TOML, an unknown key or flag, a wrong type or value, an unknown planner or
+            an option a planner refuses (e.g. contract = false for an id- planner).
+    """
+    try:
+        import tomllib
+    except ModuleNotFoundError:  # Python 3.10
+        import tomli as tomllib  # type: ignore[no-redef]
+    from arm_idp.planners import PLANNERS, build_planner
+    from arm_idp.trainer import TrainConfig, check_planner, planner_kwargs
+
+    path, where = Path(path), str(path)
+    try:
+        text = path.read_text()
+        doc = tomllib.loads(text)
+    except OSError as e:
+        raise GridError(f"cannot read grid {path}: {e.strerror or e}") from None
+    except tomllib.TOMLDecodeError as e:
+        raise GridError(f"{where}: not valid TOML: {e}") from None
+    unknown = sorted(set(doc) - set(_TOP_KEYS))
+    if unknown:
+        raise GridError(f"{where}: unknown key(s) {unknown}; a grid holds {list(_TOP_KEYS)}")
+    fields = [f.name for f in dataclasses.fields(TrainConfig)]
+    planners = _list(doc, "planners", str, where)
+    bad = [p for p in planners if p not in PLANNERS]
+    if bad:
+        raise GridError(f"{where}: unknown planner {bad[0]!r}; choose from {sorted(PLANNERS)}")
+    ks, seeds = _list(doc, "k", int, where), _list(doc, "seeds", int, where)
+    labels, data = _list(doc, "labels", str, where, [_DEFAULT_LABEL]), _table(doc, "data", where)
+    for label in labels:
+        if not isinstance(data.get(label), str):
+            raise GridError(f"{where}: [data] needs {label} = \"FILE.h5\", the dataset of label "
+                            f"{label!r}")
+
+    def tables(key: str, names: Any = None, skip: tuple[str, ...] = ()) -> dict[str, dict]:
+        found = _table(doc, key, where)
+        for name, table in found.items():
+            if names is not None and name not in names:  # a typo would silently drop its flags
+                raise GridError(f"{where}: [{key}.{name}] names no {key}; choose from "
+                                f"{sorted(names)}")
+            if not isinstance(table, dict):
+                raise GridError(f"{where}: {key}.{name} must be a table")
+        return {name: _flags(t, f"{where} [{key}.{name}]", fields, skip)
+                for name, t in found.items()}
+
+    train = _flags(_table(doc, "train", where), f"{where} [train]", fields)
+    tasks = tables("task", skip=("bins",))
+    per_bins = tables("bins")
+    if not all(b.isdigit() for b in per_bins):
+        raise GridError(f"{where}: [bins.N] tables are named by a bin count, got {list(per_bins)}")
+    families = tables("family", [p for p in PLANNERS if not p.startswith("id-")])
+    per_planner = tables("planner", PLANNERS)
+    if not tasks:
+        raise GridError(f"{where}: no [task.NAME] table (e.g. [task.cspace] bins = [18])")
+    ev = _table(doc, "evaluate", where)
+    executed, dynamic = ev.get("executed", 0), ev.get("dynamic", False)
+    if set(ev) - {"executed", "dynamic"} or type(executed) is not int or executed < 0 \
+            or not isinstance(dynamic, bool):
+        raise GridError(f"{where}: [evaluate] takes executed = N >= 0 and dynamic = true/false")
+    exp = Path(out or doc.get("out") or Path("runs") / path.stem)
+    specs, checked = [], set()
+    for task, task_flags in tasks.items():
+        bins_list = _list(doc["task"][task], "bins", int, f"{where} [task.{task}]")
+        for label, bins, planner, k, seed in itertools.product(labels, bins_list, planners, ks,
+                                                               seeds):
+            name = f"{task_name(task, bins, label)}-{planner}-k{k}-s{seed}"
+            family = planner.removeprefix("id-")
+            argv = ["--data", data[label], "--bins", str(bins), "--planner", planner, "--k", str(k),
+                    "--seed", str(seed),
+                    *_argv(train, per_bins.get(str(bins), {}), task_flags,
+                           families.get(family, {}), per_planner.get(planner, {})),
+                    "--out", str(exp / name)]
+            try:
+                cfg = _train_config(argv)
+                key = json.dumps([planner, bins, planner_kwargs(cfg)], sort_keys=True)
+                if key not in checked:  # each planner config once: what train would build
+                    check_planner(cfg, build_planner(planner, bins, **planner_kwargs(cfg)))
+                    checked.add(key)
+            except (GridError, TypeError, ValueError) as e:
+                raise GridError(f"{where}: {name}: {e}") from None
+            specs.append(RunSpec(name, task, bins, label, planner, k, seed, tuple(argv),
+                                exp / name, data[label], cfg.total_epochs))
+    return Grid(path, text, exp, tuple(specs), bool(doc.get("average_k", True)), executed,
+                dynamic)
+
+
+# ------------------------------------------------------------------------------------ run state
+def _read_json(path: Path) -> dict | None:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def _log(spec: RunSpec, kind: str) -> Path:
+    return spec.out.parent / "logs" / f"{spec.name}.{kind}.log"
+
+
+def _marker(log: Path) -> Path:
+    """Written beside a job's log when the job failed; `run` does not retry while it is there."""
+    return log.with_name(log.name + ".failed")
+
+
+def run_state(spec: RunSpec) -> str:
+    """finished (tested after every asked epoch), failed (by `run`), partial (a last.pt to resume),
+    stale (a directory without a checkpoint: start over) or new."""
+    config = _read_json(spec.out / "config.json") or {}
+    if (spec.out / "test.json").is_file() and \
+            sum(config.get("stage_epochs", {}).values()) >= spec.total_epochs:
+        return "finished"
+    if _marker(_log(spec, "train")).is_file():
+        return "failed"
+    if (spec.out / "last.pt").is_file():
+        return "partial"
+    return "stale" if spec.out.is_dir() and any(spec.out.iterdir()) else "new"
+
+
+def eval_output(grid: Grid, spec: RunSpec) -> Path:
+    """The JSON `evaluate --executed N` writes for a run (evaluate's own naming)."""
+    from arm_idp.evaluate import EvalConfig, default_output
+
+    cfg = EvalConfig(run=str(spec.out), executed=grid.executed, dynamic=grid.dynamic)
+    return default_output(spec.out, cfg, spec.k, spec.data, spec.data)
+
+
+def _best(specs: list[RunSpec]) -> RunSpec | None:
+    """The best finished run by validation %success, once every run is finished or failed."""
+    states = [run_state(s) for s in specs]
+    done = [s for s, state in zip(specs, states) if state == "finished"]
+    if not done or any(state not in ("finished", "failed") for state in states):
+        return None
+    return max(done, key=lambda s: (_read_json(s.out / "test.json") or {})["val_success"])
+
+
+@dataclass
+class Job:
+    kind: str  # "train" or "evaluate": the arm_idp module it runs
+    name: str
+    argv: list[str]
+    log: Path
+    product: Path  # the file that says the job is done
+    note: str
+
+    def command(self, python: str = "python") -> list[str]:
+        return [python, "-m", f"arm_idp.{self.kind}", *self.argv]
+
+
+def plan_jobs(grid: Grid, threads: int, retry: bool) -> tuple[list[Job], list[Job], int, list]:
+    """(train jobs, evaluate jobs of the cells whose runs are all done, finished runs, the
+    (kind, name, log) of jobs that failed before and are not retried)."""
+    trains, evals, finished, failed = [], [], 0, []
+    cells: dict[tuple, list[RunSpec]] = {}
+    for spec in grid.runs:
+        cells.setdefault(grid.cell(spec), []).append(spec)
+        if retry:
+            _marker(_log(spec, "train")).unlink(missing_ok=True)
+        state = run_state(spec)
+        finished += state == "finished"
+        if state == "failed":
+            failed.append(("train", spec.name, _log(spec, "train")))
+        elif state != "finished":
+            extra = {"partial": ["--resume"], "stale": ["--force"], "new": []}[state]
+            trains.append(Job("train", spec.name, [*spec.argv, "--threads", str(threads),
+                                                   "--no-progress", *extra],
+                              _log(spec, "train"), spec.out / "test.json",
+                              {"partial": "resume", "stale": "start over"}.get(state, "new")))
+    for best in filter(None, map(_best, cells.values() if grid.executed else ())):
+        log, out = _log(best, "evaluate"), eval_output(grid, best)
+        if retry:
+            _marker(log).unlink(missing_ok=True)
+        if _marker(log).is_file():
+            failed.append(("evaluate", best.name, log))
+        elif not out.is_file():
+            argv = ["--run", str(best.out), "--executed", str(grid.executed), "--threads",
+                    str(threads), "--no-progress", *(["--dynamic"] if grid.dynamic else [])]
+            evals.append(Job("evaluate", best.name, argv, log, out, "the best run of its cell"))
+    return trains, evals, finished, failed
+
+
+# ---------------------------------------------------------------------------------- local runs
+def _last_line(log: Path) -> str:
+    lines = [ln.strip() for ln in log.read_text(errors="replace").splitlines() if ln.strip()]
+    return ([ln for ln in lines if ln.startswith("error:")] or lines or ["(empty log)"])[-1]
+
+
+def _took(seconds: float) -> str:
+    return f"{seconds / 60:.1f} min" if seconds >= 60 else f"{seconds:.0f} s"
+
+
+def run_jobs(jobs: list[Job], n: int, threads: int, heartbeat: float) -> dict[str, list[Job]]:
+    """Runs `jobs`, n at a time, each its own process (session) with its log; prints progress."""
+    out: dict[str, list[Job]] = {"done": [], "failed": [], "interrupted": []}
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
+    pending, running, beat = list(jobs), [], time.monotonic()
+    try:
+        while pending or running:
+            while pending and len(running) < n:
+                job = pending.pop(0)
+                job.log.parent.mkdir(parents=True, exist_ok=True)
+                log = open(job.log, "a")
+                log.write(f"=== {time.strftime('%Y-%m-%d %H:%M:%S')} {shlex.join(job.command())}\n")
+                log.flush()
+                # a session of its own: a terminal's Ctrl-C reaches only us, and we stop it
+                proc = subprocess.Popen(job.command(sys.executable), stdout=log,
+                                        stderr=subprocess.STDOUT, env=env, start_new_session=True)
+                running.append((job, proc, time.monotonic(), log))
+                print(f"[{len(jobs) - len(pending)}/{len(jobs)}] start {job.kind} {job.name} "
+                      f"({job.note}); log {job.log}", flush=True)
+            time.sleep(_POLL_S)
+            raise_if_interrupted()  # a signal whose exception the garbage collector swallowed
+            for item in [r for r in running if r[1].poll() is not None]:
+                running.remove(item)
+                item[3].close()
+                out[_finished(item[0], item[1].returncode, time.monotonic() - item[2])].append(
+                    item[0])
+            if heartbeat and running and time.monotonic() - beat >= heartbeat:
+                beat = time.monotonic()
+                now = [f"{j.name} ({len(runs.read_metrics(j.product.parent))} epochs done)"
+                       if j.kind == "train" else j.name for j, *_ in running]
+                print(f"running: {', '.join(now)}; {len(pending)} waiting", flush=True)
+    except Interrupted:
+        for _, proc, _, _ in running:
+            proc.send_signal(signal.SIGTERM)  # train keeps its last.pt and says where it stopped
+        for job, proc, _, log in running:
+            proc.wait()
+            log.close()
+            print(f"stopped {job.kind} {job.name} by a signal; `run` again resumes it", flush=True)
+        raise
+    return out
+
+
+def _finished(job: Job, rc: int, seconds: float) -> str:
+    """Reports a job that ended; returns its outcome (a failure also leaves its marker)."""
+    if rc == 0 and job.product.is_file():
+        doc = _read_json(job.product) or {}
+        ex = doc.get("executed", {}).get("executed_success")
+        what = (f"executed success {100 * ex:.2f} %" if ex is not None else
+                f"test success {100 * doc.get('success', float('nan')):.2f} %")
+        print(f"done {job.kind} {job.name} in {_took(seconds)}: {what}", flush=True)
+        return "done"
+    if rc in _INTERRUPTED:
+        print(f"stopped {job.kind} {job.name} by a signal; `run` again resumes it", flush=True)
+        return "interrupted"
+    error = _last_line(job.log)
+    atomic_write_text(json.dumps({"rc": rc, "error": error}) + "\n", _marker(job.log))
+    print(f"FAILED {job.kind} {job.name} (exit {rc}) after {_took(seconds)}: {error}; "
+          f"log {job.log}", flush=True)
+    return "failed"
+
+
+def cmd_run(grid: Grid, args: argparse.Namespace) -> int:
+    trains, evals, finished, earlier = plan_jobs(grid, args.threads, args.retry_failed)
+    if args.print_commands:
+        for job in trains + evals:
+            print(shlex.join(job.command()))
+        print(f"# {len(trains)} train and {len(evals)} evaluate commands for {grid.out}"
+              + (f"; {len(earlier)} failed jobs left out (--retry-failed)" if earlier else "")
+              + ("; print again when they are done, for the MuJoCo evaluations"
+                 if grid.executed and trains else ""), file=sys.stderr)
+        atomic_write_text(grid.text, grid.out / "grid.toml")  # what `collect` reads
+        return 0
+    missing = sorted({s.data for s in grid.runs if not Path(s.data).is_file()})
+    if missing:
+        raise GridError(f"{grid.path}: no dataset {missing[0]} (python -m arm_idp.gen makes one)")
+    grid.out.mkdir(parents=True, exist_ok=True)
+    lock = open(grid.out / ".run.lock", "w")  # two `run`s of one folder would train runs twice
+    try:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        raise GridError(f"another `run` of {grid.out} is in progress") from None
+    atomic_write_text(grid.text, grid.out / "grid.toml")
+    print(f"experiment {grid.out}: {len(grid.runs)} runs, {finished} finished before, "
+          f"{len(earlier)} failed before, {len(trains)} to train, {args.jobs} at a time, "
+          f"{args.threads} thread(s) each", flush=True)
+    try:
+        with signals_as_interrupt():
+            result = run_jobs(trains, args.jobs, args.threads, args.heartbeat)
+            evals = plan_jobs(grid, args.threads, False)[1]  # with the cells finished just now
+            if evals:
+                print(f"MuJoCo executed success of {len(evals)} cells' best runs", flush=True)
+            for key, jobs in run_jobs(evals, args.jobs, args.threads, args.heartbeat).items():
+                result[key] += jobs
+    except Interrupted as e:
+        print(f"interrupted by {e.name}: stopped runs keep their last checkpoint; the same command "
+              "resumes them", file=sys.stderr)
+        return 128 + e.signum
+    finally:
+        lock.close()
+    failed = [(j.kind, j.name, j.log) for j in result["failed"]] + earlier
+    print(f"summary: {len(result['done'])} done now, {finished} skipped (finished before), "
+          f"{len(failed)} failed" + (" (rerun with --retry-failed):" if failed else ""))
+    for kind, name, log in failed:
+        print(f"  {kind} {name}: {(_read_json(_marker(log)) or {}).get('error')}; log {log}")
+    print(f"table: {_PROG} collect {grid.out}")
+    return 1 if failed else 0
+
+
+# ---------------------------------------------------------------------------------------- collect
+def run_row(grid: Grid, spec: RunSpec) -> dict[str, Any]:
+    """One run's status and numbers (numbers only for a finished run)."""
+    state = run_state(spec)
+    row: dict[str, Any] = {
+        "run": spec.name, "task": spec.task, "bins": spec.bins, "label": spec.label,
+        "planner": spec.planner, "k": spec.k, "seed": spec.seed,
+        "status": _STATUS.get(state, state)}
+    if state == "failed":
+        row["error"] = (_read_json(_marker(_log(spec, "train"))) or {}).get("error")
+    if state != "finished":
+        return row
+    test, metrics = _read_json(spec.out / "test.json") or {}, runs.read_metrics(spec.out)
+    steps = [m["train/seconds"] / m["train/steps"] for m in metrics if m.get("train/steps")]
+    peaks = [m["train/peak_mb"] for m in metrics if m.get("train/peak_mb") is not None]
+    ex = (_read_json(eval_output(grid, spec)) or {}).get("executed", {}) if grid.executed else {}
+    row.update(success=100 * test["success"], optimal=100 * test["optimal"],
+               val_success=100 * test["val_success"], best_epoch=test["epoch"],
+               epochs=len(metrics),
+               s_per_epoch=statistics.median(m["train/seconds"] for m in metrics),
+               step_ms=1e3 * statistics.median(steps) if steps else None,
+               peak_mb=max(peaks) if peaks else None,
+               executed=None if ex.get("executed_success") is None
+               else 100 * ex["executed_success"])
+    return row
+
+
+def _mean_std(values: list[float]) -> tuple[float | None, float | None]:
+    """Mean and sample standard deviation (n - 1; None for fewer than two values)."""
+    if not values:
+        return None, None
+    return statistics.mean(values), statistics.stdev(values) if len(values) > 1 else None
+
+
+def cell_rows(grid: Grid, rows: list[dict]) -> list[dict]:
+    """Per cell: mean and sample std over its finished runs, counts, the best run's executed."""
+    by_cell: dict[tuple, list[dict]] = {}
+    for spec, row in zip(grid.runs, rows):
+        by_cell.setdefault(grid.cell(spec), []).append(row)
+    out = []
+    for key, cell in by_cell.items():
+        done = [r for r in cell if r["status"] == "finished"]
+        best = max(done, key=lambda r: r["val_success"]) if done else {}
+        c = dict(zip(("task", "bins", "label", "planner", "k"), key))
+        for name in ("success", "optimal"):
+            c[f"{name}_mean"], c[f"{name}_std"] = _mean_std([r[name] for r in done])
+        peaks = [r["peak_mb"] for r in done if r["peak_mb"] is not None]
+        c.update(runs=len(cell), finished=len(done),
+                 failed=sum(r["status"] == "failed" for r in cell),
+                 below_20=sum(r["success"] < 100 * _DIVERGED for r in done),
+                 executed=best.get("executed"), best_run=best.get("run"),
+                 s_per_epoch=_mean_std([r["s_per_epoch"] for r in done])[0],
+                 peak_mb=max(peaks) if peaks else None)
+        out.append(c)
+    return out
+
+
+def task_name(task: str, bins: int, label: str) -> str:
+    return f"{task}-{bins}" + ("" if label == _DEFAULT_LABEL else f"-{label}")
+
+
+def _num(value: float | None, digits: int = 2) -> str:
+    return "–" if value is None else f"{value:.{digits}f}"
+
+
+def _pm(mean: float | None, std: float | None) -> str:
+    return _num(mean) + ("" if std is None else f" ± {std:.2f}")
+
+
+def _md(header: list[str], rows: list[list[str]]) -> list[str]:
+    return ["| " + " | ".join(header) + " |", "|" + "---|" * len(header),
+            *("| " + " | ".join(r) + " |" for r in rows)]
+
+
+def markdown(grid: Grid, cells: list[dict], rows: list[dict]) -> str:
+    over = "seeds" + (" and K ∈ {" + ", ".join(str(k) for k in sorted({s.k for s in grid.runs}))
+                      + "}" if grid.average_k else "")
+    table = []
+    for c in cells:
+        count = f"{c['finished']}/{c['runs']}"
+        if c["failed"]:
+            count += f", {c['failed']} failed"
+        if c["below_20"]:
+            count += f", {c['below_20']} below 20 %"
+        success = _pm(c["success_mean"], c["success_std"]) if c["finished"] else \
+            ("failed" if c["failed"] else "–")
+        table.append([task_name(c["task"], c["bins"], c["label"]), c["planner"],
+                      *([] if grid.average_k else [str(c["k"])]), count, success,
+                      _pm(c["optimal_mean"], c["optimal_std"]), _num(c["executed"]),
+                      _num(c["s_per_epoch"], 1), _num(c["peak_mb"], 0)])
+    per_run = []
+    for r in rows:
+        if r["status"] == "finished":
+            per_run.append([r["run"], "finished", _num(r["success"]), _num(r["optimal"]),
+                            _num(r["val_success"]), str(r["epochs"]), _num(r["s_per_epoch"], 1),
+                            _num(r["step_ms"], 0), _num(r["peak_mb"], 0), _num(r["executed"])])
+        else:  # a status, never a number
+            error = f": {r['error']}".replace("|", "\\|") if r.get("error") else ""
+            per_run.append([r["run"], r["status"] + error, r["status"], *["–"] * 7])
+    return "\n".join([
+        f"# Results: {grid.out}", "",
+        f"Test split, each run's best checkpoint by validation; mean ± sample std over {over}, "
+        "of the finished runs (a failed run is counted, never averaged). executed: "
+        + (f"MuJoCo executed success of the cell's best run on {grid.executed} test scenes"
+           if grid.executed else "off in this grid ([evaluate] executed = N)")
+        + ". s/epoch: median per run, mean over runs; peak MB: the largest (CPU: resident set, "
+        "GPU: CUDA allocated).",
+        "", *_md(["task", "planner", *([] if grid.average_k else ["K"]), "runs", "%success",
+                  "%optimal", "executed %", "s/epoch", "peak MB"], table),
+        "", "## Runs", "",
+        *_md(["run", "status", "%success", "%optimal", "val %success", "epochs", "s/epoch",
+              "step ms", "peak MB", "executed %"], per_run)]) + "\n"
+
+
+def write_csv(path: Path, rows: list[dict]) -> None:
+    with replace_when_done(path) as tmp, open(tmp, "w", newline="") as f:
+        writer = csv.DictWriter(f, list(dict.fromkeys(k for r in rows for k in r)))
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def figures(grid: Grid, rows: list[dict], folder: Path) -> list[Path]:
+    """success_vs_k.png (test %success vs K, ADP and IDP per family), cost_vs_k.png (step ms and
+    peak MB vs K per planner) and curves.png (val %success per epoch, ADP and IDP overlaid per
+    family, one line style per K): a row of panels per task, means over finished runs' seeds."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
+
+    done = [(s, r) for s, r in zip(grid.runs, rows) if r["status"] == "finished"]
+    tasks = list(dict.fromkeys((s.task, s.bins, s.label) for s in grid.runs))
+    families = list(dict.fromkeys(s.family for s in grid.runs))
+    planners = list(dict.fromkeys(s.planner for s in grid.runs))
+    ks = sorted({s.k for s in grid.runs})
+    colour, styles = {"ADP": "tab:orange", "IDP": "tab:blue"}, ["-", "--", ":", "-."]
+
+    def by_k(select: list, key: str) -> tuple[list, list, list]:
+        """(K, mean, std) over the selected runs that have `key`."""
+        points = []
+        for k in ks:
+            mean, std = _mean_std([r[key] for s, r in select if s.k == k and r[key] is not None])
+            if mean is not None:
+                points.append((k, mean, std or 0.0))
+        return tuple(map(list, zip(*points))) if points else ([], [], [])  # type: ignore
+
+    def success(ax: Any, at: list, family: str) -> None:
+        for form in colour:
+            x, mean, std = by_k([(s, r) for s, r in at if (s.family, s.form) == (family, form)],
+                                "success")
+            ax.errorbar(x, mean, std, marker="o", capsize=3, color=colour[form], label=form)
+        ax.set(xlabel="K", ylabel="test %success", xticks=ks)
+
+    def cost(ax: Any, at: list, key: str) -> None:
+        for planner in planners:  # one colour per family, IDP dashed
+            x, mean, _ = by_k([(s, r) for s, r in at if s.planner == planner], key)
+            family = families.index(planner.removeprefix("id-"))
+            ax.plot(x, mean, styles[planner.startswith("id-")], color=f"C{family}", marker="o",
+                    label=planner)
+        ax.set(xlabel="K", ylabel={"step_ms": "ms per training step", "peak_mb": "peak MB"}[key],
+               xticks=ks)
+
+    def curves(ax: Any, at: list, family: str) -> None:
+        for form, k in itertools.product(colour, ks):
+            seeds = [val_curve(s) for s, _ in at if (s.family, s.form, s.k) == (family, form, k)]
+            if seeds:
+                length = min(map(len, seeds))
+                mean = [statistics.mean(c[e] for c in seeds) for e in range(length)]
+                ax.plot(range(1, length + 1), mean, styles[ks.index(k) % len(styles)],
+                        color=colour[form], label=f"{form} K={k}")
+        ax.set(xlabel="epoch", ylabel="val %success")
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+
+    paths = []
+    for name, columns, draw in (("success_vs_k.png", families, success),
+                                ("cost_vs_k.png", ["step_ms", "peak_mb"], cost),
+                                ("curves.png", families, curves)):
+        fig, axes = plt.subplots(len(tasks), len(columns), squeeze=False,
+                                 figsize=(4 * len(columns), 3 * len(tasks)))
+        for task, ax_row in zip(tasks, axes):
+            at = [(s, r) for s, r in done if (s.task, s.bins, s.label) == task]
+            for column, ax in zip(columns, ax_row):
+                draw(ax, at, column)
+                ax.set_title(f"{task_name(*task)}: {column}", fontsize=9)
+                if ax.get_legend_handles_labels()[0]:
+                    ax.legend(fontsize=7)
+        fig.tight_layout()
+        paths.append(folder / name)
+        with replace_when_done(paths[-1]) as tmp:
+            fig.savefig(tmp, dpi=110)
+        plt.close(fig)
+    return paths
+
+
+def val_curve(spec: RunSpec) -> list[float]:
+    """Validation %success per epoch (an epoch without validation repeats the last value)."""
+    out = []
+    for row in runs.read_metrics(spec.out):
+        value = row.get("val/success")
+        out.append(100 * value if value is not None else (out[-1] if out else 0.0))
+    return out
+
+
+def cmd_collect(grid: Grid) -> int:
+    rows = [run_row(grid, spec) for spec in grid.runs]
+    cells = cell_rows(grid, rows)
+    text = markdown(grid, cells, rows)
+    atomic_write_text(text, grid.out / "results.md")
+    write_csv(grid.out / "results.csv", cells)
+    write_csv(grid.out / "runs.csv", rows)
+    paths = figures(grid, rows, grid.out / "figures")
+    print(text)
+    print(f"wrote {grid.out / 'results.md'}, results.csv, runs.csv, "
+          + ", ".join(str(p) for p in paths), file=sys.stderr)
+    return 0
+
+
+# ------------------------------------------------------------------------------------------- main
+def build_parser() -> argparse.ArgumentParser:
+    parser = OneLineParser(prog=_PROG, description=__doc__.split("\n")[0], epilog=__doc__,
+                           formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
+    run = sub.add_parser("run", help="train (and evaluate) every run of a grid")
+    run.add_argument("grid", help="grid file (TOML), e.g. experiments/cpu.toml")
+    run.add_argument("--out", help="experiment folder (default: the grid's out, else runs/STEM)")
+    run.add_argument("--jobs", type=int, default=1, help="runs at a time (default: 1)")
+    run.add_argument("--threads", type=int, default=1, help="threads per run (default: 1)")
+    run.add_argument("--print-commands", action="store_true",
+                     help="print one train / evaluate command per line instead of running them")
+    run.add_argument("--retry-failed", action="store_true", help="run failed runs again")
+    run.add_argument("--heartbeat", type=float, default=300.0,
+                     help="seconds between progress lines of the running runs (0: none)")
+    col = sub.add_parser("collect", help="results table (Markdown, CSV) and figures")
+    col.add_argument("exp", help="experiment folder (holds the grid.toml that `run` wrote)")
+    col.add_argument("--grid", help="grid file (default: EXP/grid.toml)")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        if args.command == "run":
+            if args.jobs < 1 or args.threads < 1:
+                parser.error("--jobs and --threads must be >= 1")
+            return cmd_run(load_grid(args.grid, args.out), args)
+        grid_path = Path(args.grid or Path(args.exp) / "grid.toml")
+        if not grid_path.is_file():
+            parser.error(f"{grid_path} does not exist (run the grid first, or pass --grid)")
+        return cmd_collect(load_grid(grid_path, args.exp))
+    except GridError as e:
+        parser.error(str(e))
+    except OSError as e:  # an unwritable experiment folder, a full disk
+        print(f"{_PROG}: error: {os_error_line(e)}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,324 @@
+"""Experiment grids on a tiny generated dataset (8 bins, 48/12/12 scenes): the expansion, each
+flag in its run's config.json, skip / resume / failed, printed commands run as printed, collect's
+means and stds against a hand computation, and bad grids in one line."""
+
+import csv
+import json
+import os
+import re
+import shutil
+import signal
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from arm_idp import experiments, gen, train
+
+BINS = 8
+_TINY = """
+[train]
+epochs = 2
+batch_size = 16
+hidden = 4
+l_q = 4
+val_limit = 8
+figure_scenes = 0
+
+[task.cspace]
+bins = [8]
+
+[planner.vin]
+planner_opt = {{ contract = false }}
+
+[evaluate]
+executed = 4
+"""
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    path = tmp_path_factory.mktemp("data") / "tiny.h5"
+    argv = ["--bins", str(BINS), "--train", "48", "--val", "12", "--test", "12", "--seed", "0",
+            "--out", str(path), "--workers", "1", "--no-progress"]
+    assert gen.main(argv) == 0
+    return path
+
+
+def _grid(folder: Path, data: Path, head: str, body: str = _TINY) -> Path:
+    path = folder / "grid.toml"
+    path.write_text(head + f'\nout = "{folder / "exp"}"\n[data]\nswept = "{data}"\n'
+                    + body.format())
+    return path
+
+
+def _spec(grid, name):
+    return next(s for s in grid.runs if s.name == name)
+
+
+def test_grid_expands_as_written(data, tmp_path):
+    path = tmp_path / "g.toml"
+    path.write_text(f"""
+planners = ["vin", "id-vin", "convgppn"]
+k = [3, 5]
+seeds = [0, 2]
+labels = ["swept", "other"]
+[data]
+swept = "{data}"
+other = "{data}"
+[train]
+epochs = 2
+hidden = 4
+planner_opt = {{ check_every = 2 }}
+[bins.8]
+val_limit = 8
+[task.cspace]
+bins = [8]
+[task.ws]
+bins = [8]
+mapper = "unet"
+mapper_epochs = 1
+planner_epochs = 0
+[family.vin]
+l_q = 3
+[family.convgppn]
+hidden = 5
+l_h = 3
+[planner.vin]
+planner_opt = {{ contract = false }}
+""")
+    grid = experiments.load_grid(path)
+    assert grid.out == Path("runs/g") and grid.average_k and grid.executed == 0
+    names = [s.name for s in grid.runs]
+    expected = [f"{task}-8{'' if label == 'swept' else '-other'}-{p}-k{k}-s{s}"
+                for task in ("cspace", "ws") for label in ("swept", "other")
+                for p in ("vin", "id-vin", "convgppn") for k in (3, 5) for s in (0, 2)]
+    assert names == expected and len(set(names)) == 48
+    vin = _spec(grid, "ws-8-other-vin-k5-s2")
+    assert (vin.task, vin.bins, vin.label, vin.planner, vin.k, vin.seed) == ("ws", 8, "other",
+                                                                            "vin", 5, 2)
+    argv = " ".join(vin.argv)
+    for flag in ("--planner vin", "--k 5", "--seed 2", "--bins 8", "--epochs 2", "--hidden 4",
+                 "--val-limit 8", "--mapper unet", "--mapper-epochs 1", "--l-q 3",
+                 "--planner-opt check_every=2 contract=false", f"--out runs/g/{vin.name}"):
+        assert flag in argv, flag
+    assert vin.total_epochs == 2
+    idvin = " ".join(_spec(grid, "cspace-8-id-vin-k3-s0").argv)
+    assert "--planner-opt check_every=2 --" in idvin and "--mapper" not in idvin  # no contract
+    gppn = " ".join(_spec(grid, "cspace-8-convgppn-k3-s0").argv)
+    assert "--hidden 5" in gppn and "--hidden 4" not in gppn and "--l-q" not in gppn
+    assert experiments.load_grid(path, "elsewhere").runs[0].out == Path("elsewhere") / names[0]
+
+
+@pytest.fixture(scope="module")
+def exp(data, tmp_path_factory):
+    """`run --jobs 2` over four runs: one finished, one interrupted after epoch 1 of 2, one whose
+    --out is a file (train fails), one new."""
+    folder = tmp_path_factory.mktemp("exp")
+    path = _grid(folder, data, 'planners = ["vin", "id-vin"]\nk = [3]\nseeds = [0, 1]\n')
+    grid = experiments.load_grid(path)
+    done, cut, bad, _ = (_spec(grid, f"cspace-8-{p}-k3-s{s}") for p in ("vin", "id-vin")
+                         for s in (0, 1))
+    quiet = ["--threads", "1", "--no-progress"]
+    assert train.main([*done.argv, *quiet]) == 0
+    assert train.main([*cut.argv, *quiet, "--epochs", "1"]) == 0
+    (cut.out / "test.json").unlink()  # what SIGTERM in epoch 2 of 2 leaves: last.pt of epoch 1
+    config = json.loads((cut.out / "config.json").read_text())
+    config["stage_epochs"]["planner"] = config["train"]["epochs"] = 2
+    (cut.out / "config.json").write_text(json.dumps(config))
+    bad.out.parent.mkdir(parents=True, exist_ok=True)
+    bad.out.write_text("not a run directory\n")
+    before = {"done": (done.out / "last.pt").stat().st_mtime_ns,
+              "cut": (cut.out / "metrics.jsonl").read_text()}
+    proc = _cli("run", str(path), "--jobs", "2")
+    return {"path": path, "grid": grid, "before": before, "proc": proc, "folder": folder}
+
+
+def _cli(*argv: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "arm_idp.experiments", *argv],
+                          capture_output=True, text=True, timeout=300)
+
+
+def test_run_skips_finished_resumes_interrupted_and_reports_failed(exp):
+    proc, grid = exp["proc"], exp["grid"]
+    out = proc.stdout
+    assert proc.returncode == 1, proc.stderr  # a failed run: not a clean experiment
+    assert "4 runs, 1 finished before, 0 failed before, 3 to train" in out
+    assert "start train cspace-8-vin-k3-s0" not in out  # finished: skipped
+    assert (grid.runs[0].out / "last.pt").stat().st_mtime_ns == exp["before"]["done"]
+    assert re.search(r"start train cspace-8-vin-k3-s1 \(resume\)", out)  # interrupted: resumed
+    rows = [json.loads(ln) for ln in (grid.runs[1].out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in rows] == [1, 2] and (grid.runs[1].out / "test.json").is_file()
+    assert json.dumps(rows[0]) == exp["before"]["cut"].splitlines()[0]  # epoch 1 not retrained
+    assert re.search(r"FAILED train cspace-8-id-vin-k3-s0 \(exit 2\) .*exists and is not a "
+                     r"directory; log \S+cspace-8-id-vin-k3-s0.train.log", out)
+    assert (exp["folder"] / "exp/logs/cspace-8-id-vin-k3-s0.train.log.failed").is_file()
+    assert re.search(r"done train cspace-8-id-vin-k3-s1 .*: test success", out)
+    # both cells are complete (finished or failed): each best run is executed in MuJoCo
+    assert len(re.findall(r"done evaluate .*: executed success", out)) == 2
+    vin = max(grid.runs[:2], key=lambda s: _test(s)["val_success"])
+    for spec in grid.runs:
+        assert experiments.eval_output(grid, spec).is_file() == (spec in (vin, grid.runs[3]))
+    assert "summary: 4 done now, 1 skipped (finished before), 1 failed" in out
+    again = _cli("run", str(exp["path"]))  # nothing left to do; the failure is not retried
+    assert again.returncode == 1 and "start" not in again.stdout
+    assert "0 done now, 3 skipped (finished before), 1 failed" in again.stdout
+    assert re.search(r"train cspace-8-id-vin-k3-s0: .*exists and is not a directory",
+                     again.stdout)
+
+
+def _test(spec) -> dict:
+    return json.loads((spec.out / "test.json").read_text())
+
+
+def test_each_flag_reaches_its_runs_config_json(exp):
+    grid = exp["grid"]
+    for spec in (grid.runs[0], grid.runs[1], grid.runs[3]):
+        doc = json.loads((spec.out / "config.json").read_text())
+        t = doc["train"]
+        assert (t["planner"], t["k"], t["seed"], t["bins"], t["data"]) == (
+            spec.planner, spec.k, spec.seed, BINS, spec.data)
+        assert (t["epochs"], t["batch_size"], t["hidden"], t["l_q"], t["val_limit"]) == (
+            2, 16, 4, 4, 8)
+        assert doc["planner"]["config"]["contract"] is (spec.planner != "vin")
+        assert t["planner_opt"] == (["contract=false"] if spec.planner == "vin" else [])
+        assert doc["data_attrs"]["label"] == spec.label == "swept"
+        assert t["out"] == str(spec.out)
+
+
+def test_collect_means_by_hand_and_a_failed_run_is_never_a_number(exp):
+    grid = exp["grid"]
+    proc = _cli("collect", str(grid.out))
+    assert proc.returncode == 0, proc.stderr
+    tests = [_test(grid.runs[i]) for i in (0, 1, 3)]
+    with open(grid.out / "results.csv") as f:
+        cells = {r["planner"]: r for r in csv.DictReader(f)}
+    vin = cells["vin"]
+    a, b = 100 * tests[0]["success"], 100 * tests[1]["success"]
+    assert float(vin["success_mean"]) == pytest.approx((a + b) / 2)
+    assert float(vin["success_std"]) == pytest.approx(abs(a - b) / 2 ** 0.5)  # sample std, n = 2
+    opt = [100 * t["optimal"] for t in tests[:2]]
+    assert float(vin["optimal_std"]) == pytest.approx(statistics.stdev(opt))
+    assert (vin["runs"], vin["finished"], vin["failed"]) == ("2", "2", "0")
+    idvin = cells["id-vin"]  # one finished, one failed: the mean is the finished one's
+    assert (idvin["finished"], idvin["failed"]) == ("1", "1")
+    assert float(idvin["success_mean"]) == pytest.approx(100 * tests[2]["success"])
+    assert idvin["success_std"] == ""
+    md = (grid.out / "results.md").read_text()
+    assert md in proc.stdout
+    row = next(ln for ln in md.splitlines() if ln.startswith("| cspace-8-id-vin-k3-s0 |"))
+    cols = [c.strip() for c in row.strip("|").split("|")]
+    assert cols[1].startswith("failed: ") and cols[2] == "failed"
+    assert not any(re.search(r"\d", c) for c in cols[2:]), row  # never a number
+    assert re.search(r"\| cspace-8 \| id-vin \| 1/2, 1 failed[^|]* \| \d+\.\d\d \|", md)
+    mean, std = f"{(a + b) / 2:.2f}", f"{abs(a - b) / 2 ** 0.5:.2f}"
+    assert re.search(rf"\| cspace-8 \| vin \| 2/2[^|]* \| {mean} ± {std} \|", md)
+    with open(grid.out / "runs.csv") as f:
+        failed = next(r for r in csv.DictReader(f) if r["run"] == "cspace-8-id-vin-k3-s0")
+    assert failed["status"] == "failed" and failed["success"] == ""
+    for name in ("success_vs_k", "cost_vs_k", "curves"):
+        assert (grid.out / "figures" / f"{name}.png").stat().st_size > 1000
+
+
+def test_printed_commands_run_as_printed(data, tmp_path):
+    path = _grid(tmp_path, data, 'planners = ["id-vin"]\nk = [3]\nseeds = [0]\n')
+    env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"}
+    printed = _cli("run", str(path), "--print-commands")
+    assert printed.returncode == 0, printed.stderr
+    assert "print again when they are done, for the MuJoCo evaluations" in printed.stderr
+    (line,) = printed.stdout.splitlines()
+    assert line.startswith("python -m arm_idp.train --data ") and "--threads 1" in line
+    ran = subprocess.run(line, shell=True, env=env, capture_output=True, text=True, timeout=300)
+    assert ran.returncode == 0, ran.stderr
+    grid = experiments.load_grid(path)
+    assert experiments.run_state(grid.runs[0]) == "finished"
+    (line,) = _cli("run", str(path), "--print-commands").stdout.splitlines()  # its cell is done
+    assert line == (f"python -m arm_idp.evaluate --run {grid.runs[0].out} --executed 4 "
+                    "--threads 1 --no-progress")
+    assert (grid.out / "grid.toml").read_text() == path.read_text()  # what collect reads
+
+
+@pytest.mark.parametrize("body, pattern", [
+    ("planners = [", r"not valid TOML"),
+    ("seed = 1", r"unknown key\(s\) \['seed'\]; a grid holds"),
+    ("[train]\nepoch = 3", r"\[train\]: unknown train flag 'epoch' \(did you mean 'epochs'\?\)"),
+    ("[train]\nseed = 3", r"\[train\]: seed is set by the grid itself"),
+    ("[train]\nepochs = \"many\"", r"cspace-8-vin-k3-s0: argument --epochs: invalid int value"),
+    ("[train]\noptimizer = \"sgd\"", r"unknown optimizer 'sgd'"),
+    ("[planner.id-vin]\nplanner_opt = { contract = false }",
+     r"cspace-8-id-vin-k3-s0: planner 'id-vin' needs contract=true"),
+    ("[planner.id-vim]\nepochs = 1", r"\[planner.id-vim\] names no planner"),
+    ("[family.vin]\nplanner_opt = \"contract=false\"", r"planner_opt must be a table"),
+    ("[bins.x]\nepochs = 1", r"\[bins.N\] tables are named by a bin count"),
+    ("[evaluate]\nexecuted = -1", r"\[evaluate\] takes executed = N >= 0"),
+])
+def test_bad_grid_is_one_line(body, pattern, data, tmp_path, capsys):
+    text = f'planners = ["vin", "id-vin"]\nk = [3]\nseeds = [0]\n{body}\n'
+    if "[task." not in body:
+        text += f'[data]\nswept = "{data}"\n[task.cspace]\nbins = [8]\n'
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    with pytest.raises(SystemExit) as exc:
+        experiments.main(["run", str(path), "--print-commands"])
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and len(err.strip().splitlines()) == 1, err
+    assert err.startswith("python -m arm_idp.experiments: error: ") and re.search(pattern, err)
+
+
+@pytest.mark.parametrize("head, pattern", [
+    ('planners = ["vin", "gppn"]\nk = [3]\nseeds = [0]', r"unknown planner 'gppn'; choose from"),
+    ('planners = ["vin"]\nk = []\nseeds = [0]', r"k must be a non-empty list of distinct ints"),
+    ('planners = ["vin"]\nk = [3]\nseeds = [0]\nlabels = ["center"]', r"\[data\] needs center ="),
+])
+def test_bad_axes_are_one_line(head, pattern, data, tmp_path, capsys):
+    path = _grid(tmp_path, data, head)
+    with pytest.raises(SystemExit) as exc:
+        experiments.main(["run", str(path), "--print-commands"])
+    assert exc.value.code == 2 and re.search(pattern, capsys.readouterr().err)
+
+
+def test_missing_dataset_and_collect_without_a_grid_are_one_line(data, tmp_path, capsys):
+    copy = tmp_path / "gone.h5"
+    shutil.copy(data, copy)
+    path = _grid(tmp_path, copy, 'planners = ["vin"]\nk = [3]\nseeds = [0]\n')
+    copy.unlink()
+    for argv, pattern in ((["run", str(path)], r"no dataset .*gone.h5 \(python -m arm_idp.gen"),
+                          (["collect", str(tmp_path / "nowhere")], r"grid.toml does not exist"),
+                          (["run", str(path), "--jobs", "0"], r"--jobs and --threads must be")):
+        with pytest.raises(SystemExit) as exc:
+            experiments.main(argv)
+        assert exc.value.code == 2 and re.search(pattern, capsys.readouterr().err)
+
+
+def test_sigterm_stops_the_runs_and_the_same_command_resumes_them(data, tmp_path):
+    body = _TINY.replace("epochs = 2", "epochs = 6").replace("executed = 4", "executed = 0")
+    path = _grid(tmp_path, data, 'planners = ["id-vin"]\nk = [3]\nseeds = [0]\n', body)
+    spec = experiments.load_grid(path).runs[0]
+    proc = subprocess.Popen([sys.executable, "-m", "arm_idp.experiments", "run", str(path)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    metrics = spec.out / "metrics.jsonl"
+    while proc.poll() is None and not (metrics.is_file() and metrics.read_text().count("\n")):
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 143 and "interrupted by SIGTERM" in err, (out, err)
+    assert "stopped train cspace-8-id-vin-k3-s0 by a signal" in out
+    assert experiments.run_state(spec) == "partial"  # its last.pt kept, no failure marker
+    log = (tmp_path / "exp/logs/cspace-8-id-vin-k3-s0.train.log").read_text()
+    assert "interrupted by SIGTERM" in log and "resume with" in log
+    again = _cli("run", str(path), "--heartbeat", "0")
+    assert again.returncode == 0 and "(resume)" in again.stdout, again.stdout
+    assert experiments.run_state(spec) == "finished"
+
+
+@pytest.mark.parametrize("argv", [["--help"], ["run", "--help"], ["collect", "--help"]])
+def test_help(argv, capsys):
+    with pytest.raises(SystemExit) as exc:
+        experiments.main(argv)
+    text = capsys.readouterr().out
+    assert exc.value.code == 0 and "SPEC" not in text and "(default: None)" not in text
+    if argv == ["run", "--help"]:
+        assert "--print-commands" in text and "--jobs" in text and "--retry-failed" in text
