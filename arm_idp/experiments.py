@@ -492,6 +492,7 @@ def run_row(grid: Grid, spec: RunSpec) -> dict[str, Any]:
     test, metrics = _read_json(spec.out / "test.json") or {}, runs.read_metrics(spec.out)
     steps = [m["train/seconds"] / m["train/steps"] for m in metrics if m.get("train/steps")]
     peaks = [m["train/peak_mb"] for m in metrics if m.get("train/peak_mb") is not None]
+    iters = [m["val/fwd_iters"] for m in metrics if m.get("val/fwd_iters") is not None]
     ex = (_read_json(eval_output(grid, spec)) or {}).get("executed", {}) if grid.executed else {}
     row.update(success=100 * test["success"], optimal=100 * test["optimal"],
                val_success=100 * test["val_success"], best_epoch=test["epoch"],
@@ -499,6 +500,7 @@ def run_row(grid: Grid, spec: RunSpec) -> dict[str, Any]:
                s_per_epoch=statistics.median(m["train/seconds"] for m in metrics),
                step_ms=1e3 * statistics.median(steps) if steps else None,
                peak_mb=max(peaks) if peaks else None,
+               fwd_iters=iters[-1] if iters else None,  # at the last validation
                executed=None if ex.get("executed_success") is None
                else 100 * ex["executed_success"])
     return row
@@ -529,6 +531,8 @@ def cell_rows(grid: Grid, rows: list[dict]) -> list[dict]:
                  below_20=sum(r["success"] < 100 * _DIVERGED for r in done),
                  executed=best.get("executed"), best_run=best.get("run"),
                  s_per_epoch=_mean_std([r["s_per_epoch"] for r in done])[0],
+                 fwd_iters=_mean_std([r["fwd_iters"] for r in done
+                                      if r["fwd_iters"] is not None])[0],
                  peak_mb=max(peaks) if peaks else None)
         out.append(c)
     return out
@@ -566,29 +570,31 @@ def markdown(grid: Grid, cells: list[dict], rows: list[dict]) -> str:
         table.append([task_name(c["task"], c["bins"], c["label"]), c["planner"],
                       *([] if grid.average_k else [str(c["k"])]), count, success,
                       _pm(c["optimal_mean"], c["optimal_std"]), _num(c["executed"]),
-                      _num(c["s_per_epoch"], 1), _num(c["peak_mb"], 0)])
+                      _num(c["s_per_epoch"], 1), _num(c["fwd_iters"], 1), _num(c["peak_mb"], 0)])
     per_run = []
     for r in rows:
         if r["status"] == "finished":
             per_run.append([r["run"], "finished", _num(r["success"]), _num(r["optimal"]),
                             _num(r["val_success"]), str(r["epochs"]), _num(r["s_per_epoch"], 1),
-                            _num(r["step_ms"], 0), _num(r["peak_mb"], 0), _num(r["executed"])])
+                            _num(r["step_ms"], 0), _num(r["fwd_iters"], 1), _num(r["peak_mb"], 0),
+                            _num(r["executed"])])
         else:  # a status, never a number
             error = f": {r['error']}".replace("|", "\\|") if r.get("error") else ""
-            per_run.append([r["run"], r["status"] + error, r["status"], *["–"] * 7])
+            per_run.append([r["run"], r["status"] + error, r["status"], *["–"] * 8])
     return "\n".join([
         f"# Results: {grid.out}", "",
         f"Test split, each run's best checkpoint by validation; mean ± sample std over {over}, "
         "of the finished runs (a failed run is counted, never averaged). executed: "
         + (f"MuJoCo executed success of the cell's best run on {grid.executed} test scenes"
            if grid.executed else "off in this grid ([evaluate] executed = N)")
-        + ". s/epoch: median per run, mean over runs; peak MB: the largest (CPU: resident set, "
-        "GPU: CUDA allocated).",
+        + ". s/epoch: median per run, mean over runs; fwd it: forward solver iterations per "
+        "sample at the last validation (unrolled: K); peak MB: the largest (CPU: resident "
+        "set, GPU: CUDA allocated).",
         "", *_md(["task", "planner", *([] if grid.average_k else ["K"]), "runs", "%success",
-                  "%optimal", "executed %", "s/epoch", "peak MB"], table),
+                  "%optimal", "executed %", "s/epoch", "fwd it", "peak MB"], table),
         "", "## Runs", "",
         *_md(["run", "status", "%success", "%optimal", "val %success", "epochs", "s/epoch",
-              "step ms", "peak MB", "executed %"], per_run)]) + "\n"
+              "step ms", "fwd it", "peak MB", "executed %"], per_run)]) + "\n"
 
 
 def write_csv(path: Path, rows: list[dict]) -> None:

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from arm_idp import experiments, gen, train
+from arm_idp import experiments, gen, runs, train
 
 BINS = 8
 _TINY = """
@@ -221,6 +221,12 @@ def test_collect_means_by_hand_and_a_failed_run_is_never_a_number(exp):
     assert failed["status"] == "failed" and failed["success"] == ""
     for name in ("success_vs_k", "cost_vs_k", "curves"):
         assert (grid.out / "figures" / f"{name}.png").stat().st_size > 1000
+    # forward iterations per sample: the last validation's, as metrics.jsonl has them
+    last = runs.read_metrics(grid.runs[0].out)[-1]["val/fwd_iters"]
+    assert float(vin["fwd_iters"]) == pytest.approx(
+        statistics.mean(runs.read_metrics(grid.runs[i].out)[-1]["val/fwd_iters"] for i in (0, 1)))
+    assert f"| {last:.1f} |" in next(ln for ln in md.splitlines()
+                                     if ln.startswith(f"| {grid.runs[0].name} |"))
 
 
 def test_printed_commands_run_as_printed(data, tmp_path):

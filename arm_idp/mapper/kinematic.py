@@ -7,14 +7,15 @@ inflation, touches an obstacle (`cspace.finest_checks`; the centre label: the ce
 uninflated). So for every cell and link the lift knows, for every pixel, its distance d (in pixels)
 to that set of inflated links: d <= 0 means an obstacle there occupies the cell. The arm's geometry
 is read from assets/arm.xml. Distances are computed once per (n, label, S) at construction, exactly
-(point-to-segment, float64), for the pixels with d <= RINGS[-1] only.
+(float64, one segment per fan of sub-cell links: `_fan_distance`), for the pixels with d <= RINGS[-1]
+only.
 
 Per link the features are the image's max over the pixels with d <= t, for each ring t in RINGS
 (prefix maxima of the pixels sorted by d, so gradients reach the image), and a clearance: the
 smallest d of a pixel, weighted by how much it is an obstacle (d + (1 - image)·C, capped at C).
 Rings beyond 0 stand for what a raster cannot see: an obstacle pixel means only that its centre is
 inside, so the polygon may reach up to ~0.7 px further (measured: the best single ring alone, +0.5
-px, has pooled IoU 0.957 at 18 bins; the exact signed distance of the polygons instead of the
+px, has pooled IoU 0.958 at 18 bins; the exact signed distance of the polygons instead of the
 raster would give 0.994). Plus sin/cos of θ2 at the cell centre: (B, 2·(len(RINGS)+1) + 2, n, n).
 Link 1 depends on θ1 only, so it is lifted once per row. A cell's features depend only on the
 pixels within RINGS[-1] of its own sweep (locality). The base is the image centre and the pixel
