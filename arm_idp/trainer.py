@@ -29,7 +29,7 @@ from torch.utils.data import DataLoader
 
 from arm_idp.config import default_threads, raise_if_interrupted, resolve_device
 from arm_idp.expert import MIN_BINS
-from arm_idp.mapper import MAPPERS
+from arm_idp.mapper import MAPPERS, config_cls
 from arm_idp.metrics import action_set_loss
 from arm_idp.planners import PLANNERS, IterConfig
 from arm_idp.runs import planner_input
@@ -317,7 +317,7 @@ def mapper_kwargs(cfg: TrainConfig, attrs: dict[str, Any]) -> dict[str, Any]:
             f"--mapper-opt image_size={kw['image_size']} differs from the dataset's image size "
             f"{image_size}"
         )
-    fields = {f.name for f in dataclasses.fields(MAPPERS[cfg.mapper].config_cls)}
+    fields = {f.name for f in dataclasses.fields(config_cls(cfg.mapper))}
     if "label" in fields and "label" not in kw and "label" in attrs:
         kw["label"] = str(attrs["label"])
     return {**kw, "image_size": image_size}
