@@ -137,17 +137,30 @@ _MAX_ARROW_BINS = 18  # above this an arrow per cell is a dot: the colours alone
 
 
 def plot_scenes(run: Run, dataset: Any, indices: Iterable[int], path: str | os.PathLike) -> None:
+    """Writes `scenes_figure(run, dataset, indices)` to path (nothing without indices)."""
+    import matplotlib.pyplot as plt
+
+    indices = list(indices)
+    if indices:
+        fig = scenes_figure(run, dataset, indices)
+        fig.savefig(path, dpi=_FIG_DPI)
+        plt.close(fig)
+
+
+def scenes_figure(run: Run, dataset: Any, indices: list[int]) -> Any:
     """Figure of a few scenes: workspace, true C-space + path, planner input, value map, policy.
 
-    Colours are `motion.palette`'s (start blue, goal green, path orange, obstacle dark grey), as
-    in the replay video; the policy panel colours each free cell by its greedy action (with
-    arrows up to 18 bins) and the value and probability panels have colour bars.
+    Colours are `arm_idp.palette`'s roles (start blue, goal green, path orange, obstacle dark
+    grey), as in the replay video; the policy panel colours each free cell by its greedy action
+    (with arrows up to 18 bins) and the value and probability panels have colour bars.
 
     Args:
         run: from load_run.
         dataset: an ArmDataset (with images when the run has a mapper).
-        indices: sample indices, one row each.
-        path: the PNG to write.
+        indices: sample indices (at least one), one row each.
+
+    Returns:
+        The matplotlib Figure (len(indices) x 5 panels, plus the colour bars).
     """
     import matplotlib
 
@@ -157,9 +170,6 @@ def plot_scenes(run: Run, dataset: Any, indices: Iterable[int], path: str | os.P
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
 
-    indices = list(indices)
-    if not indices:
-        return
     cols = 5
     fig, axes = plt.subplots(len(indices), cols, squeeze=False,
                              figsize=(cols * _PANEL_SIZE * 1.1, len(indices) * _PANEL_SIZE + 0.7))
@@ -231,8 +241,7 @@ def plot_scenes(run: Run, dataset: Any, indices: Iterable[int], path: str | os.P
               zip(_ACTION_COLOURS, _ACTION_NAMES)]
     fig.legend(handles=roles, loc="upper center", ncol=len(roles), fontsize=7, frameon=False)
     fig.tight_layout(rect=(0, 0, 1, 1 - 0.5 / fig.get_figheight()))
-    fig.savefig(path, dpi=_FIG_DPI)
-    plt.close(fig)
+    return fig
 
 
 def _draw_ends(ax: Any, start: list[int], goal: list[int]) -> None:

@@ -48,7 +48,7 @@ import numpy as np
 from arm_idp import config as config_lib
 from arm_idp import cspace, expert, render
 from arm_idp.datafile.format import SPLIT_IDS, SPLITS, DatasetError, error_line
-from arm_idp.scene import ARM, Scene, SceneConfig, sample_scene
+from arm_idp.scene import ARM, IMAGE_SIZE, Scene, SceneConfig, sample_scene
 
 _DEFAULT_BINS = (18, 36)
 _DEFAULT_SIZES = {"train": 10000, "val": 2000, "test": 2000}
@@ -69,7 +69,7 @@ class GenConfig:
     bins: tuple[int, ...] = field(default=_DEFAULT_BINS, metadata={"help": "C-space resolutions"})
     seed: int = field(default=0, metadata={"help": "dataset seed"})
     label: str = field(default="swept", metadata={"help": f"C-space label mode {cspace.LABELS}"})
-    image_size: int = field(default=render.DEFAULT_SIZE, metadata={"help": "workspace image side"})
+    image_size: int = field(default=IMAGE_SIZE, metadata={"help": "workspace image side"})
     scene: SceneConfig = field(default_factory=SceneConfig, metadata={"help": "obstacle distribution"})
 
     def __post_init__(self) -> None:

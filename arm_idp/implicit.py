@@ -31,18 +31,22 @@ BACKWARD_MODES = ("ift", "one-step")
 _SOLVE_ARGS = ("f", "z0", "max_iter", "tol")  # every solver's own arguments, not options
 
 
-def solver_options() -> list[str]:
-    """Returns the option names some registered solver takes (damping, check_every, m, lam)."""
-    names = {key for solver in SOLVERS.values() for key in inspect.signature(solver).parameters}
+def solver_options(name: str | None = None) -> list[str]:
+    """Returns the option names solver `name` takes, or (None) that some registered solver takes
+    (damping, check_every, m, lam)."""
+    solvers = [get_solver(name)] if name is not None else list(SOLVERS.values())
+    names = {key for solver in solvers for key in inspect.signature(solver).parameters}
     return sorted(names - set(_SOLVE_ARGS))
 
 
-def check_options(options: Mapping[str, Any]) -> None:
-    """Raises ValueError, listing the valid names, for a key no registered solver takes."""
-    valid = solver_options()
+def check_options(options: Mapping[str, Any], name: str) -> None:
+    """Raises ValueError, naming the solver and listing its valid names, for a key solver `name`
+    does not take: a typo (`dampnig`) and another solver's option (Anderson's m for fixed-point)
+    alike, since a silently dropped option is a setting the user believes in but never ran."""
+    valid = solver_options(name)
     unknown = sorted(set(options) - set(valid))
     if unknown:
-        raise ValueError(f"unknown solver option(s) {unknown}; choose from {valid}")
+        raise ValueError(f"solver {name!r} takes no option(s) {unknown}; choose from {valid}")
 
 
 @dataclass
@@ -89,17 +93,10 @@ class ImplicitResult:
 
 def solver_call(name: str, f: Callable[[Tensor], Tensor], z0: Tensor, *, max_iter: int,
                 tol: float, **options: Any) -> tuple[Tensor, SolverInfo]:
-    """Calls solver `name` with `options`.
-
-    One option set serves either solver, so an option of another registered solver that this one
-    does not take (Anderson's m, lam for fixed-point) is left out; a key no solver takes (a typo
-    such as `dampnig`) is a ValueError that lists the valid names.
-    """
+    """Calls solver `name` with `options`, each of which it must take (`check_options`)."""
     solver = get_solver(name)
-    check_options(options)
-    accepted = inspect.signature(solver).parameters
-    return solver(f, z0, max_iter=max_iter, tol=tol,
-                  **{key: value for key, value in options.items() if key in accepted})
+    check_options(options, name)
+    return solver(f, z0, max_iter=max_iter, tol=tol, **options)
 
 
 class _IFTGrad(torch.autograd.Function):
@@ -141,7 +138,7 @@ def implicit_solve(f: Callable[[Tensor], Tensor], z0: Tensor, *, solver_fwd: str
         tol, tol_bwd: per-sample relative residual tolerances of the two solves.
         backward: "ift" (solve the linear fixed point) or "one-step" (w = g).
         options, options_bwd: solver options of the forward and of the backward solve (each its
-            own, as torchdeq's f_/b_ options; keys from `solver_options()`, see `solver_call`).
+            own, as torchdeq's f_/b_ options; keys from `solver_options(solver)`, see `solver_call`).
 
     Returns:
         ImplicitResult; `z` is (B, ...) f(z*), differentiable w.r.t. whatever f closes over
@@ -150,8 +147,8 @@ def implicit_solve(f: Callable[[Tensor], Tensor], z0: Tensor, *, solver_fwd: str
     if backward not in BACKWARD_MODES:
         raise ValueError(f"unknown backward mode {backward!r}; choose from {list(BACKWARD_MODES)}")
     options, options_bwd = dict(options or {}), dict(options_bwd or {})
-    check_options(options)  # both option sets fail here, before any solve
-    check_options(options_bwd)
+    check_options(options, solver_fwd)  # both option sets fail here, before any solve
+    check_options(options_bwd, solver_bwd)
     with torch.no_grad():
         z_star, fwd = solver_call(solver_fwd, f, z0, max_iter=max_iter, tol=tol, **options)
     bwd = BackwardStats.empty(z_star)

@@ -9,16 +9,15 @@ import warnings
 import mujoco
 import numpy as np
 
-from arm_idp.scene import (ARM_GROUP, OBSTACLE_GROUP, WORKSPACE_HALF_WIDTH, Scene, SceneConfig, mjcf,
-                           pixel_centers, prism_vertices)
+from arm_idp.scene import (ARM_GROUP, IMAGE_SIZE, OBSTACLE_GROUP, WORKSPACE_HALF_WIDTH, Scene,
+                           SceneConfig, mjcf, pixel_centers, prism_vertices)
 
-DEFAULT_SIZE = 96
 METHODS = ("mujoco-segmentation", "analytic-raster")
 _CAMERA = "top"
 FALLBACK_WARNING = "no GL context for MuJoCo rendering"  # how the raster fallback's warning starts
 
 
-def raster_workspace(scene: Scene, size: int = DEFAULT_SIZE) -> np.ndarray:
+def raster_workspace(scene: Scene, size: int = IMAGE_SIZE) -> np.ndarray:
     """Analytic obstacle mask: 1 where a pixel centre lies in (or on) a convex piece.
 
     Returns:
@@ -49,7 +48,7 @@ class WorkspaceRenderer:
     `raster_workspace` (warning once) and `method` says so; the dataset records `method`.
     """
 
-    def __init__(self, size: int = DEFAULT_SIZE):
+    def __init__(self, size: int = IMAGE_SIZE):
         if size < 1:
             raise ValueError(f"size must be >= 1, got {size}")
         self.size = size

@@ -18,6 +18,9 @@ ARM_XML = REPO_ROOT / "assets" / "arm.xml"
 ARM_GROUP = 1
 OBSTACLE_GROUP = 2
 WORKSPACE_HALF_WIDTH = 1.0  # the workspace image covers [-1, 1]^2 m (SPEC §5)
+# Default side S of that image (SPEC §5: S x S pixels over the workspace); the renderer, the
+# generator and the mappers read it here. A dataset records its own as `image_size`.
+IMAGE_SIZE = 96
 
 _FLOAT_FMT = "{:.9g}"  # 9 significant digits round-trip float32 exactly
 

@@ -284,6 +284,38 @@ def test_redraw_replaces_translated_copies(tmp_path):
         assert not (tmp_path / "e.h5").exists()
 
 
+@pytest.mark.parametrize("clash_bins", _BINS)
+def test_redraw_checks_every_stored_resolution(clash_bins, tmp_path):
+    """val[0] is a roll of train[0] at one stored resolution only (its other grid is new): it is
+    redrawn all the same, whichever resolution clashes (not just the first stored one)."""
+    ell = lambda n: np.pad(np.ones((3, 2), np.uint8), ((0, n - 3), (0, n - 2)))  # noqa: E731
+    new = lambda n: np.pad(np.eye(3, dtype=np.uint8)[::-1], ((0, n - 3), (0, n - 3)))  # noqa: E731
+    val0 = lambda n: np.roll(ell(n), (1, 2), axis=(0, 1)) if n == clash_bins else new(n)  # noqa: E731
+    assert all((translation_key(val0(n)) == translation_key(ell(n))) == (n == clash_bins)
+               for n in _BINS)
+    override = {("train", 0): ell, ("val", 0): val0}
+    records = {s: [_record(s, i, occ_override=override.get((s, i))) for i in range(_SIZES[s])]
+               for s in SPLITS}
+    calls = []
+
+    def redraw(split, index, attempt):
+        calls.append((split, index, attempt))
+        return _record(split, index, seed=100 + attempt)
+
+    ranges = {s: (0, _SIZES[s], _SIZES[s]) for s in SPLITS}
+    with DatasetWriter(tmp_path / "d.h5", bins=_BINS, ranges=ranges, attrs={"seed": 0},
+                       image_size=_IMAGE, redraw=redraw) as w:
+        for s in SPLITS:
+            for rec in records[s]:
+                w.write(s, rec)
+    assert calls == [("val", 0, 1)]
+    with h5py.File(tmp_path / "d.h5") as f:
+        assert json.loads(f.attrs["redrawn"]) == {"train": 0, "val": 1, "test": 0}
+        for n in _BINS:
+            np.testing.assert_array_equal(f[f"val/{n}/occupancy"][0],
+                                          _record("val", 0, seed=101)[f"{n}/occupancy"])
+
+
 def _shard_ranges(k, total):
     return {s: (*shard_range(_SIZES[s], k, total), _SIZES[s]) for s in SPLITS}
 

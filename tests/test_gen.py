@@ -1,5 +1,7 @@
 """python -m arm_idp.gen in-process on tiny sizes: product, determinism, shards, safety, bad input."""
+import contextlib
 import errno
+import io
 import json
 import os
 import re
@@ -8,6 +10,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections import Counter
 from pathlib import Path
 
 import h5py
@@ -92,10 +95,18 @@ _DUP = ["--train", "16", "--val", "8", "--test", "8", "--bins", "4", "--seed", "
 
 
 @pytest.fixture(scope="module")
-def dup4(tmp_path_factory):
+def dup4_run(tmp_path_factory):
+    """The 4-bin dataset and the summary its gen run printed."""
     path = tmp_path_factory.mktemp("dup") / "dup.h5"
-    assert gen.main([*_DUP, "--workers", "1", "--out", str(path)]) == 0
-    return path
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        assert gen.main([*_DUP, "--workers", "1", "--out", str(path)]) == 0
+    return path, printed.getvalue()
+
+
+@pytest.fixture(scope="module")
+def dup4(dup4_run):
+    return dup4_run[0]
 
 
 def test_no_val_test_cspace_is_a_translated_copy(dup4):
@@ -121,6 +132,22 @@ def test_no_val_test_cspace_is_a_translated_copy(dup4):
                 np.testing.assert_array_equal(cspace.sweep(scene, 4), occ)  # grid belongs to the scene
         redrawn = json.loads(f.attrs["redrawn"])
         assert redrawn["val"] + redrawn["test"] > 0  # the redraw actually happened here
+
+
+def test_summary_reports_the_redraws_the_file_records(dup4_run):
+    """gen's closing summary names the samples redrawn per split, as the file's `redrawn` says;
+    a run without redraws prints no such line."""
+    path, printed = dup4_run
+    with h5py.File(path) as f:
+        redrawn = json.loads(f.attrs["redrawn"])
+    assert sum(redrawn.values()) > 0
+    line = re.search(r"^  redrawn for repeating an earlier C-space up to translation: (.*) "
+                     r"\(the figures above are before the redraw\)$", printed, re.M)
+    assert line, printed
+    assert {s: int(c) for s, c in (part.split() for part in line.group(1).split(", "))} == redrawn
+    stats = gen.GenStats({"train": 1, "val": 0, "test": 0}, {4: [0.5]}, Counter({1: 1}),
+                         {"analytic-raster"}, 1.0, 0.5)
+    assert "redrawn" not in gen.format_summary(stats, path, gen.GenConfig(bins=(4,)))
 
 
 def test_same_seed_identical_and_workers_independent(tiny, tmp_path):

@@ -1,4 +1,6 @@
 """Implicit layer: IFT gradient = unrolled gradient = finite differences; stats; memory; penalty."""
+import re
+
 import pytest
 import torch
 
@@ -7,9 +9,12 @@ from arm_idp.implicit import implicit_solve, jacobian_penalty, solver_call, solv
 from arm_idp.solvers import SOLVERS
 
 _DIM = 8
-_OPTIONS = {"check_every": 1, "lam": 1e-10}
-_TIGHT = {"max_iter": 400, "max_iter_bwd": 400, "tol": 1e-13, "tol_bwd": 1e-13,
-          "options": _OPTIONS, "options_bwd": _OPTIONS}
+_TIGHT = {"max_iter": 400, "max_iter_bwd": 400, "tol": 1e-13, "tol_bwd": 1e-13}
+
+
+def _options(solver: str) -> dict:
+    """Tight options of `solver`: only those it takes (another solver's is an error)."""
+    return {"check_every": 1, **({"lam": 1e-10} if solver == "anderson" else {})}
 
 
 def _problem(seed: int = 0):
@@ -27,7 +32,8 @@ def _f(a, x):
 
 def _implicit_loss(a, x, c, solver_fwd="fixed-point", solver_bwd="anderson", **kw):
     res = implicit_solve(_f(a, x), torch.zeros_like(x), solver_fwd=solver_fwd,
-                         solver_bwd=solver_bwd, **{**_TIGHT, **kw})
+                         solver_bwd=solver_bwd, **{**_TIGHT, "options": _options(solver_fwd),
+                                                   "options_bwd": _options(solver_bwd), **kw})
     return (res.z * c).sum(), res
 
 
@@ -103,7 +109,8 @@ def test_saved_bytes_do_not_grow_with_forward_iterations():
 def test_jacobian_penalty_estimates_frobenius_norm():
     a, x, c = _problem(5)
     res = implicit_solve(_f(a, x), torch.zeros_like(x), solver_fwd="fixed-point",
-                         solver_bwd="anderson", **_TIGHT)
+                         solver_bwd="anderson", **_TIGHT, options=_options("fixed-point"),
+                         options_bwd=_options("anderson"))
     torch.manual_seed(0)
     est = jacobian_penalty(res.z_out, res.z_in, samples=4000)
     # exact: J = diag(1 - tanh²) A per sample; ||J||_F² / dim
@@ -122,19 +129,45 @@ def test_unknown_backward_mode():
 
 @pytest.mark.parametrize("name", sorted(SOLVERS))
 def test_solver_call_rejects_unknown_options(name):
-    """A typo is an error that lists the valid names; another solver's option is not."""
+    """A typo is an error naming the solver and listing its valid names."""
     z0 = torch.zeros(2, 3)
-    with pytest.raises(ValueError, match=r"unknown solver option\(s\) \['dampnig'\]; choose from "
-                                         r"\['check_every', 'damping', 'lam', 'm'\]"):
+    valid = solver_options(name)
+    with pytest.raises(ValueError, match=rf"solver '{name}' takes no option\(s\) \['dampnig'\]; "
+                                         rf"choose from {re.escape(str(valid))}"):
         solver_call(name, lambda z: 0.5 * z + 1, z0, max_iter=5, tol=1e-6, dampnig=0.5)
-    z, _ = solver_call(name, lambda z: 0.5 * z + 1, z0, max_iter=100, tol=1e-10, m=3, lam=1e-8,
-                       damping=0.5, check_every=1)
+    z, _ = solver_call(name, lambda z: 0.5 * z + 1, z0, max_iter=100, tol=1e-10, damping=0.5,
+                       check_every=1, **({"m": 3, "lam": 1e-8} if name == "anderson" else {}))
     torch.testing.assert_close(z, torch.full_like(z0, 2.0))
     assert solver_options() == ["check_every", "damping", "lam", "m"]
+    assert solver_options("fixed-point") == ["check_every", "damping"]
+    assert solver_options("anderson") == ["check_every", "damping", "lam", "m"]
     a, x, c = _problem()
     for key in ("options", "options_bwd"):
         with pytest.raises(ValueError, match="dampnig"):
             _implicit_loss(a, x, c, **{key: {"dampnig": 0.5}})
+
+
+def test_another_solvers_option_is_an_error_not_dropped():
+    """Anderson's m given to fixed-point was once silently left out: the user's setting never
+    ran. It is an error naming the solver and the key, in solver_call and in implicit_solve
+    (forward or backward, before any solve)."""
+    z0 = torch.zeros(2, 3)
+    with pytest.raises(ValueError, match=r"solver 'fixed-point' takes no option\(s\) \['lam', 'm'\]"):
+        solver_call("fixed-point", lambda z: 0.5 * z + 1, z0, max_iter=5, tol=1e-6, m=3, lam=1e-8)
+    a, x, c = _problem()
+    calls = []
+
+    def f(z):
+        calls.append(1)
+        return _f(a, x)(z)
+
+    for solvers, opts in ((("fixed-point", "anderson"), ({"m": 3}, {})),
+                          (("anderson", "fixed-point"), ({}, {"m": 3}))):
+        with pytest.raises(ValueError, match=r"solver 'fixed-point' takes no option\(s\) \['m'\]"):
+            implicit_solve(f, torch.zeros_like(x), solver_fwd=solvers[0], solver_bwd=solvers[1],
+                           **_TIGHT, options=opts[0], options_bwd=opts[1])
+    assert not calls  # refused before the forward solve ran
+    _implicit_loss(a, x, c, solver_fwd="anderson", options={"m": 3})  # anderson takes it
 
 
 def test_forward_and_backward_get_their_own_options(monkeypatch):

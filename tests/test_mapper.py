@@ -180,12 +180,9 @@ def test_too_many_levels_for_the_image(name):
         build_mapper(8, name, **{**_TINY[name], "levels": 4}, image_size=12)
 
 
-def test_default_image_size_is_the_renderers():
-    """The mapper cannot import render (mujoco, a layer up), so this test keeps the two equal."""
-    from arm_idp import render
-
+def test_default_image_size_is_the_scenes():
     for name in MAPPERS:
-        assert build_mapper(8, name).config["image_size"] == render.DEFAULT_SIZE
+        assert build_mapper(8, name).config["image_size"] == scene.IMAGE_SIZE
 
 
 # --- the kinematic lift ---------------------------------------------------------------------

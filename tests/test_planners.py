@@ -85,6 +85,45 @@ def test_forward_and_backward_solver_options_are_separate():
     assert cfg["anderson_lam"] == cfg["anderson_lam_bwd"] == 1e-4
 
 
+@pytest.mark.parametrize("solver_fwd", ["fixed-point", "anderson"])
+def test_each_solve_of_an_implicit_planner_receives_its_own_options(solver_fwd, monkeypatch):
+    """The planner hands the forward options to the forward solve and the _bwd ones to the
+    backward solve, each with only the keys its solver takes (fixed-point has no m, lam)."""
+    from arm_idp import implicit
+
+    seen = []
+    real = implicit.solver_call
+
+    def spy(name, f, z0, *, max_iter, tol, **options):
+        seen.append((name, max_iter, tol, options))
+        return real(name, f, z0, max_iter=max_iter, tol=tol, **options)
+
+    monkeypatch.setattr(implicit, "solver_call", spy)
+    planner = build_planner("id-vin", 6, **_tiny("vin", k=9, k_bwd=7, tol=1e-3, tol_bwd=1e-5,
+                                                 solver_fwd=solver_fwd, solver_bwd="anderson",
+                                                 damping=0.6, check_every=2, anderson_m=4,
+                                                 anderson_lam=1e-3, damping_bwd=0.8,
+                                                 check_every_bwd=1, anderson_m_bwd=3,
+                                                 anderson_lam_bwd=1e-6))
+    logits, _ = planner(*_maps(2, 6))
+    logits.square().sum().backward()
+    fwd = {"damping": 0.6, "check_every": 2}
+    if solver_fwd == "anderson":
+        fwd.update(m=4, lam=1e-3)
+    assert seen == [(solver_fwd, 9, 1e-3, fwd),
+                    ("anderson", 7, 1e-5, {"damping": 0.8, "check_every": 1, "m": 3, "lam": 1e-6})]
+
+
+def test_every_solver_option_has_config_fields():
+    """Each option a solver takes is set by an IterConfig field and its _bwd twin."""
+    from arm_idp.implicit import solver_options
+    from arm_idp.planners.common import SOLVER_FIELDS, IterConfig
+
+    assert sorted(SOLVER_FIELDS) == solver_options()
+    fields = set(IterConfig.__dataclass_fields__)
+    assert {f + s for f in SOLVER_FIELDS.values() for s in ("", "_bwd")} <= fields
+
+
 def test_minimum_grid_is_the_experts():
     from arm_idp.expert import MIN_BINS
 

@@ -92,6 +92,23 @@ def test_raster_size_parameter():
 
 
 @needs_gl
+def test_image_size_has_one_home():
+    """The default image side lives in arm_idp.scene; renderer, generator and mappers take it
+    from there (no module but scene assigns the number)."""
+    import re
+    from pathlib import Path
+
+    from arm_idp import gen, scene
+    from arm_idp.mapper import base
+
+    assert (base.IMAGE_SIZE == base.MapperConfig().image_size
+            == gen.GenConfig().image_size == scene.IMAGE_SIZE)
+    assert WorkspaceRenderer().size == raster_workspace(Scene([])).shape[0] == scene.IMAGE_SIZE
+    homes = [p.name for p in Path(scene.__file__).parent.rglob("*.py")
+             if re.search(rf"^\w*SIZE\w* *(: *int *)?= *{scene.IMAGE_SIZE}\b", p.read_text(), re.M)]
+    assert homes == ["scene.py"]
+
+
 def test_mujoco_image_is_pixel_aligned(renderer):
     box = (0.213, 0.577, -0.41, -0.052)
     scene = Scene([_box(*box)])

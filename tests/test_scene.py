@@ -150,6 +150,48 @@ def test_vertex_angles_are_not_redrawn(scenes):
     assert abs(wide - expected) < 4 * math.sqrt(expected), (wide, expected)
 
 
+def test_vertex_radii_span_their_fraction_of_the_slot_size(monkeypatch):
+    """Vertices lie at U(0.3, 1) * size from their slot centre, size = slot radius - clear
+    radius, and fill that range (the sampler's own centre and size are recorded on the way)."""
+    cfg = SceneConfig()
+    star, drawn = SHAPES["star"], []
+
+    def recording(rng, centre, size, config):
+        poly = star(rng, centre, size, config)
+        drawn.append((centre, size, poly))
+        return poly
+
+    monkeypatch.setitem(SHAPES, "star", recording)
+    for seed in range(200):
+        sample_scene(seed, cfg)
+    lo, hi = cfg.vertex_radius_fraction
+    fractions = []
+    for centre, size, poly in drawn:
+        assert size == pytest.approx(np.linalg.norm(centre) - cfg.clear_radius)
+        fractions += list(np.linalg.norm(poly - centre, axis=1) / size)
+    fractions = np.array(fractions)
+    assert len(fractions) > 1000
+    assert lo - 1e-9 <= fractions.min() < lo + 0.01 and hi - 0.01 < fractions.max() <= hi + 1e-9
+    # uniform in between: each tenth of the range holds about a tenth of the vertices
+    counts = np.histogram(fractions, bins=10, range=(lo, hi))[0]
+    assert np.all(np.abs(counts / len(fractions) - 0.1) < 0.03), counts
+
+
+def test_center_label_occupancy_is_the_references():
+    """Mean occupancy of non-empty centre-label 18-bin C-spaces is the reference's density scaled
+    by our capsules, 0.171 (README; ~0.003 standard error on 800 draws): a guard against the
+    obstacle distribution drifting."""
+    from arm_idp import cspace
+
+    occupancy, seed = [], 0
+    while len(occupancy) < 800:
+        occ = cspace.sweep(sample_scene(seed), 18, "center")
+        seed += 1
+        if occ.any():
+            occupancy.append(occ.mean())
+    assert abs(np.mean(occupancy) - 0.171) < 0.015, np.mean(occupancy)
+
+
 def test_to_mjcf_is_self_contained_and_matches_pieces(scenes):
     for s in scenes[:40]:
         xml = s.to_mjcf()

@@ -26,7 +26,7 @@ from arm_idp import cspace, expert, gen, render
 from arm_idp.bench import write_json
 from arm_idp.datafile.duplicates import translation_key
 from arm_idp.datafile.writer import DatasetWriter
-from arm_idp.scene import sample_scene
+from arm_idp.scene import IMAGE_SIZE, sample_scene
 
 _BINS = (18, 36)
 _DEFAULT_SCENES = 30
@@ -48,7 +48,7 @@ def stage_times(scenes: int) -> list[dict[str, Any]]:
     def add(key: tuple[str, str, str], seconds: float) -> None:
         totals[key] = totals.get(key, 0.0) + seconds
 
-    renderer = render.WorkspaceRenderer(render.DEFAULT_SIZE)
+    renderer = render.WorkspaceRenderer(IMAGE_SIZE)
     cfg = gen.GenConfig(bins=_BINS)
     records = []
     try:
@@ -67,7 +67,7 @@ def stage_times(scenes: int) -> list[dict[str, Any]]:
                     swept = grids  # the generator's labels, reused below
             image, t = _timed(lambda: renderer.render(scene))
             add(("render", "-", renderer.method), t)
-            _, t = _timed(lambda: render.raster_workspace(scene, render.DEFAULT_SIZE))
+            _, t = _timed(lambda: render.raster_workspace(scene, IMAGE_SIZE))
             add(("render", "-", "analytic-raster (check)"), t)
             grids = swept
             _, t = _timed(lambda: [translation_key(grids[n]) for n in _BINS])
@@ -89,7 +89,7 @@ def stage_times(scenes: int) -> list[dict[str, Any]]:
             count = len(records)
             ranges = {"train": (0, count, count), "val": (0, 0, 0), "test": (0, 0, 0)}
             with DatasetWriter(Path(tmp) / "bench.h5", bins=_BINS, ranges=ranges,
-                               attrs={"seed": _SEED}, image_size=render.DEFAULT_SIZE) as w:
+                               attrs={"seed": _SEED}, image_size=IMAGE_SIZE) as w:
                 for rec in records:
                     w.write("train", rec)
         _, t = _timed(write)

@@ -8,7 +8,8 @@ from dataclasses import dataclass, field
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-IMAGE_SIZE = 96  # default S; a mapper is built for its dataset's `image_size` attribute
+from arm_idp.scene import IMAGE_SIZE  # default S; a mapper is built for its file's `image_size`
+
 KERNEL = 3
 _MAX_GROUPS = 8  # GroupNorm groups (batch-size independent, so DDP shards and eval agree)
 

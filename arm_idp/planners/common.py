@@ -14,11 +14,15 @@ from torch import Tensor, nn
 
 from arm_idp.expert import ACTIONS
 from arm_idp.implicit import BACKWARD_MODES, implicit_solve, jacobian_penalty
+from arm_idp.implicit import solver_options as options_of
 from arm_idp.solvers import SOLVERS
 
 N_ACTIONS = len(ACTIONS)  # SPEC §4: N, W, S, E; the action table's one home is arm_idp.expert
 MAP_CHANNELS = 2  # the planner input [occupancy, goal]
 _EPS = 1e-12  # guards a relative change of an all-zero state
+# solver option -> IterConfig field that holds it (plus "_bwd" for the backward solve)
+SOLVER_FIELDS = {"damping": "damping", "check_every": "check_every", "m": "anderson_m",
+                 "lam": "anderson_lam"}
 
 
 def cat_maps(occupancy: Tensor, goal: Tensor) -> Tensor:
@@ -131,11 +135,11 @@ class IterConfig:
         _check_number(self, "jac_samples", 0, integer=True)
 
     def solver_options(self, suffix: str) -> dict[str, Any]:
-        """Solver options of the forward (suffix "") or backward ("_bwd") solve."""
-        return {"damping": getattr(self, "damping" + suffix),
-                "check_every": getattr(self, "check_every" + suffix),
-                "m": getattr(self, "anderson_m" + suffix),
-                "lam": getattr(self, "anderson_lam" + suffix)}
+        """Solver options of the forward (suffix "") or backward ("_bwd") solve: only those its
+        solver takes (fixed-point has no m, lam), as `solver_call` rejects any other."""
+        solver = self.solver_bwd if suffix == "_bwd" else self.solver_fwd
+        return {key: getattr(self, name + suffix) for key, name in SOLVER_FIELDS.items()
+                if key in options_of(solver)}
 
 
 @dataclass(frozen=True)
