@@ -6,6 +6,7 @@ import contextlib
 import dataclasses
 import json
 import os
+import re
 import subprocess
 import tempfile
 import types
@@ -176,11 +177,13 @@ def replace_when_done(path: str | os.PathLike) -> Iterator[Path]:
     The temporary file, `.STEM.<pid>.<random>.tmp.SUFFIX`, keeps `path`'s suffix (ffmpeg and
     matplotlib choose the format by it) and has the usual mode (`file_mode()`). A kill, an
     interrupt or a full disk leaves nothing under the final name; the temporary file is removed on
-    every exit path but SIGKILL (its name starts with "." and holds the pid). A missing parent
+    every exit path but SIGKILL (its name starts with "." and holds the pid), and what a SIGKILLed
+    writer of the same `path` left is removed here (`remove_dead_temporaries`). A missing parent
     folder is created.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    remove_dead_temporaries(path.parent, f".{path.stem}.", f".tmp{path.suffix}")
     fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.{os.getpid()}.", suffix=f".tmp{path.suffix}",
                                dir=path.parent)
     os.close(fd)
@@ -192,6 +195,39 @@ def replace_when_done(path: str | os.PathLike) -> Iterator[Path]:
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
+
+
+def pid_alive(pid: int) -> bool:
+    """Whether process `pid` exists (another user's live process counts as alive)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # alive, another user's
+        return True
+    except OverflowError:  # no such pid can exist
+        return False
+    return True
+
+
+def remove_dead_temporaries(folder: str | os.PathLike, prefix: str, suffix: str) -> list[Path]:
+    """Removes the files `PREFIX<pid>.<random>SUFFIX` in `folder` whose owner pid is dead; returns
+    them.
+
+    A SIGKILLed writer cannot remove its temporary file, so the next writer of the same final name
+    does; a live owner's file (a writer at work) is never touched, nor one without a pid.
+    `replace_when_done` uses (".STEM.", ".tmp.SUFFIX"); the dataset writer's
+    `.NAME.<pid>.<random>.tmp` is (".NAME.", ".tmp").
+    """
+    pattern = re.compile(rf"{re.escape(prefix)}(\d+)\.[^.]+{re.escape(suffix)}")
+    removed = []
+    for entry in Path(folder).iterdir():
+        match = pattern.fullmatch(entry.name)
+        if match and not pid_alive(int(match.group(1))):
+            with contextlib.suppress(FileNotFoundError):  # another writer removed it first
+                entry.unlink()
+                removed.append(entry)
+    return removed
 
 
 def atomic_write_text(text: str, path: str | os.PathLike) -> None:

@@ -13,13 +13,15 @@ on that map, its greedy path followed (a run with a mapper only). The grid size 
 result is printed (in %) and written as JSON (fractions), by default to
 RUN/eval-{split}-{checkpoint}-{k{K} or bfs}[-data-{stem}][-limit{N}][-executed{N}[-dynamic]].json,
 so that evaluations with another policy, on other data, fewer scenes or with execution do not
-replace each other; an existing file is only replaced with --force.
+replace each other; an existing file is only replaced with --force. Ctrl-C or SIGTERM stops with
+one line and writes nothing (exit 130 / 143): the JSON is written whole at the end.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
 import time
 from dataclasses import dataclass, field, fields
@@ -36,6 +38,7 @@ from arm_idp.config import (
     os_error_line,
     resolve_device,
     set_threads,
+    signals_as_interrupt,
 )
 from arm_idp.dataset import SPLITS, DatasetError
 from arm_idp.runs import POLICIES
@@ -190,6 +193,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"{e} (the run plans on {run.bins}-bin grids)" if "bin" in str(e) else str(e))
     if len(ds) == 0:
         parser.error(f"{data}: the {cfg.split} split is empty")
+    if cfg.executed > len(ds):  # refused, not clamped: the file name would claim N executions
+        parser.error(f"--executed {cfg.executed}: {cfg.split} has {len(ds)} scenes")
     # `.config` is every mapper's rebuild contract (mapper.build_mapper); `.cfg` is not
     if run.mapper is not None and run.mapper.config["image_size"] != ds.attrs["image_size"]:
         parser.error(
@@ -211,8 +216,13 @@ def main(argv: list[str] | None = None) -> int:
     subset = ds if cfg.limit is None else Subset(ds, range(min(cfg.limit, len(ds))))
     loader = DataLoader(subset, batch_size=cfg.batch_size)
     try:
-        doc = _evaluate(cfg, run, data, subset, loader, device, k, tqdm)
-        atomic_write_text(json.dumps(doc, indent=2) + "\n", out)
+        with signals_as_interrupt():  # SIGTERM too: the JSON is committed only at the end
+            doc = _evaluate(cfg, run, data, subset, loader, device, k, tqdm)
+            atomic_write_text(json.dumps(doc, indent=2) + "\n", out)
+    except KeyboardInterrupt as e:  # Ctrl-C, or SIGTERM as config.Interrupted
+        signum = getattr(e, "signum", signal.SIGINT)
+        print(f"interrupted ({signal.Signals(signum).name}): nothing written", file=sys.stderr)
+        return 128 + signum
     except DatasetError as e:  # a corrupt chunk met mid-way: the message names file, split, index
         print(f"error: {e}; nothing written", file=sys.stderr)
         return 1

@@ -37,6 +37,8 @@ _OSMESA = "osmesa"
 _GL_BACKENDS = ("egl", _OSMESA)
 _GL_PROBE = "import mujoco; c = mujoco.GLContext(8, 8); c.make_current(); c.free()"
 _GL_PROBE_TIMEOUT = 60  # s; a first context on llvmpipe takes ~1 s
+# MotionConfig fields only mj_step dynamics reads: given without --dynamic they would be ignored
+_DYNAMIC_ONLY = ("step_time", "settle_time", "feedforward", "kp", "kv", "force_limit")
 _GL_INSTALL = ("no headless OpenGL for MuJoCo (tried MUJOCO_GL={tried}): install libegl1 and "
                "libgl1-mesa-dri for egl, or libosmesa6 for osmesa")
 
@@ -94,6 +96,12 @@ def _parse_args(argv: list[str] | None) -> tuple[argparse.ArgumentParser, argpar
         parser.error("--json needs --count (a video's report goes beside --out as .json)")
     if args.index < 0:
         parser.error(f"--index must be >= 0, got {args.index}")
+    ignored = [f"--{name.replace('_', '-')}" for name in _DYNAMIC_ONLY
+               if getattr(args, name) is not None]  # add_dataclass_args: None = not given
+    if ignored and not args.dynamic:
+        one = len(ignored) == 1
+        parser.error(f"{', '.join(ignored)} need{'s' * one} --dynamic (a kinematic replay would "
+                     f"ignore {'it' if one else 'them'})")
     if args.threads < 1:
         parser.error(f"--threads must be >= 1, got {args.threads}")
     if args.size < 16 or args.size % 2:
@@ -183,8 +191,8 @@ def main(argv: list[str] | None = None) -> int:
             if not video:
                 return _evaluate(args, run, motion_cfg)
             return _replay_one(args, run, data, motion_cfg)
-    except dataset.DatasetError as err:
-        parser.error(str(err).splitlines()[0])
+    except dataset.DatasetError as err:  # a corrupt chunk met while working: a fault, not usage
+        print(f"replay: error: {str(err).splitlines()[0]}; nothing written", file=sys.stderr)
     except motion.GLUnavailableError as err:
         print(f"replay: {str(err).splitlines()[0]}", file=sys.stderr)
     except OSError as err:  # a full disk or a folder gone read-only: nothing under a final name

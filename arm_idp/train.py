@@ -56,6 +56,7 @@ from arm_idp.config import (
     default_threads,
     git_commit,
     os_error_line,
+    pid_alive,
     replace_when_done,
     resolve_device,
     set_threads,
@@ -369,22 +370,12 @@ def _staging_dir(out: Path, tag: str) -> Path:
     return out.parent / f".{out.name}.{tag}-{os.getpid()}"
 
 
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # someone else's live process
-        return True
-    return True
-
-
 def _remove_dead_staging(out: Path) -> None:
     """Removes staged new runs of `out` whose process died (SIGKILL leaves them), never a live
     process's."""
     for path in out.parent.glob(f".{out.name}.new-*"):
         pid = path.name.rsplit("-", 1)[-1]
-        if pid.isdigit() and not _pid_alive(int(pid)):
+        if pid.isdigit() and not pid_alive(int(pid)):
             shutil.rmtree(path, ignore_errors=True)
 
 

@@ -43,11 +43,19 @@ def test_bench_train_side_by_side(capsys, tmp_path):
         max(doc["together_s"]) / doc["alone_s"])
 
 
-def test_bench_train_bad_input(capsys):
+@pytest.mark.parametrize("argv, message", [
+    (["--threads", "0"], r"--threads must be >= 1, got 0"),
+    (["--steps", "0"], r"--steps must be >= 1, got 0"),
+    (["--planner", "nope"], r"unknown planner 'nope'; choose from \["),
+])
+def test_bench_train_bad_input(argv, message, capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # nothing may appear here nor at --json
     with pytest.raises(SystemExit) as exc:
-        bench_train.main(["--threads", "0"])
+        bench_train.main([*argv, "--json", str(tmp_path / "t.json")])
     assert exc.value.code == 2
-    assert capsys.readouterr().err.strip().endswith("--threads must be >= 1, got 0")
+    err = capsys.readouterr().err
+    assert re.fullmatch(rf"python -m arm_idp\.bench train: error: {message}.*\n", err), err
+    assert "Traceback" not in err and list(tmp_path.iterdir()) == []
 
 
 def test_write_json_failure_is_one_line_and_status_1(tmp_path, capsys):

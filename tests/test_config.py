@@ -1,10 +1,12 @@
 """config helpers: dataclass flags and their help, type checks of KEY=VALUE options, writability,
-signals as interrupts."""
+signals as interrupts, default threads, dead writers' temporary files."""
 import dataclasses
 import errno
 import os
 import re
 import signal
+import subprocess
+import sys
 import tempfile
 import time
 
@@ -173,3 +175,52 @@ def test_atomic_write_text_leaves_no_half_file(tmp_path, monkeypatch):
     with pytest.raises(OSError, match="No space left"):
         config.atomic_write_text("two\n", path)
     assert path.read_text() == "one\n" and os.listdir(tmp_path) == ["a.json"]
+
+
+@pytest.mark.parametrize("cores, threads", [(8, 4), (3, 1), (2, 1), (1, 1)])
+def test_default_threads_is_half_the_usable_cores_at_least_one(monkeypatch, cores, threads):
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(range(cores)), raising=False)
+    monkeypatch.setattr(os, "cpu_count", lambda: 64)  # the affinity mask wins: it is what is usable
+    assert config.default_threads() == threads
+
+
+def test_default_threads_without_affinity_uses_the_cpu_count(monkeypatch):
+    monkeypatch.delattr(os, "sched_getaffinity", raising=False)  # macOS, Windows
+    monkeypatch.setattr(os, "cpu_count", lambda: 6)
+    assert config.default_threads() == 3
+    monkeypatch.setattr(os, "cpu_count", lambda: None)  # unknown
+    assert config.default_threads() == 1
+
+
+def _dead_pid() -> int:
+    proc = subprocess.Popen([sys.executable, "-c", "pass"])
+    proc.wait()
+    return proc.pid
+
+
+def test_replace_when_done_removes_dead_writers_temporaries_only(tmp_path):
+    """A SIGKILLed writer's `.v.<pid>.<random>.tmp.mp4` goes when v.mp4 is next written; a live
+    owner's stays, as do pid-less ones and other final names' (v.json shares the stem)."""
+    dead, live = _dead_pid(), os.getpid()
+    assert not config.pid_alive(dead) and config.pid_alive(live)
+    names = {"dead": f".v.{dead}.abc123.tmp.mp4", "live": f".v.{live}.def456.tmp.mp4",
+             "no_pid": ".v.x1y2z3.tmp.mp4", "other_suffix": f".v.{dead}.abc123.tmp.json",
+             "other_stem": f".w.{dead}.abc123.tmp.mp4"}
+    for name in names.values():
+        (tmp_path / name).write_bytes(b"partial")
+    with config.replace_when_done(tmp_path / "v.mp4") as tmp:
+        tmp.write_bytes(b"new")
+    assert set(os.listdir(tmp_path)) == {"v.mp4"} | set(names.values()) - {names["dead"]}
+    config.atomic_write_text("{}\n", tmp_path / "v.json")  # the text writer cleans up too
+    assert names["other_suffix"] not in os.listdir(tmp_path)
+    assert (tmp_path / names["live"]).read_bytes() == b"partial"
+
+
+def test_remove_dead_temporaries_takes_the_dataset_writers_names(tmp_path):
+    dead = _dead_pid()
+    for name in (f".d.h5.{dead}.abc123.tmp", f".d.h5.{os.getpid()}.def456.tmp",
+                 f".e.h5.{dead}.abc123.tmp"):
+        (tmp_path / name).write_bytes(b"partial")
+    assert config.remove_dead_temporaries(tmp_path, ".d.h5.", ".tmp") == [
+        tmp_path / f".d.h5.{dead}.abc123.tmp"]
+    assert len(os.listdir(tmp_path)) == 2

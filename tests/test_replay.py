@@ -144,8 +144,15 @@ def test_evaluate_executed_with_run_and_bad_policy(tiny, run_dir):
     (["--data", "{tiny}", "--split", "dev", "--expert"], r"invalid choice: 'dev'"),
     (["--data", "{tiny}", "--expert", "--substeps", "0"], r"substeps must be a finite number > 0, got 0"),
     (["--data", "{tiny}", "--expert", "--dynamic", "--kp", "-5"], r"kp must be a finite number > 0, got -5"),
-    (["--data", "{tiny}", "--expert", "--kv", "0"], r"kv must be a finite number > 0, got 0"),
-    (["--data", "{tiny}", "--expert", "--force-limit", "nan"], r"force_limit must be a finite number"),
+    (["--data", "{tiny}", "--expert", "--dynamic", "--kv", "0"], r"kv must be a finite number > 0, got 0"),
+    (["--data", "{tiny}", "--expert", "--dynamic", "--force-limit", "nan"],
+     r"force_limit must be a finite number"),
+    # dynamics-only flags would be ignored by a kinematic replay: refused, naming each
+    (["--data", "{tiny}", "--expert", "--kp", "5"], r"--kp needs --dynamic \(a kinematic replay would "
+                                                    r"ignore it\)$"),
+    (["--data", "{tiny}", "--expert", "--count", "2", "--force-limit", "2", "--settle-time", "0"],
+     r"--settle-time, --force-limit need --dynamic"),
+    (["--data", "{tiny}", "--expert", "--feedforward", "false"], r"--feedforward needs --dynamic"),
     (["--data", "{tiny}", "--expert", "--count", "100"], r"--count 100 from --index 0: test has 6 scenes"),
     (["--data", "{tiny}", "--expert", "--count", "3", "--index", "4"], r"test has 2 scenes from there"),
     (["--data", "{tiny}", "--expert", "--json", "{out}.json"], r"--json needs --count"),
@@ -336,12 +343,13 @@ def test_corrupt_mjcf_chunk_names_file_split_and_index(tiny, tmp_path, capsys):
         fh.seek(info.byte_offset)
         fh.write(b"\xff" * info.size)
     argv = ["--data", str(bad), "--bins", "18", "--expert", "--count", "2", "--no-progress"]
-    with pytest.raises(SystemExit) as exc:
-        replay.main(argv)
-    assert exc.value.code == 2
+    # a data fault met while working exits 1, as in train and evaluate (2 is for usage errors)
+    assert replay.main(argv) == 1
     err = capsys.readouterr().err
     _one_error_line(err)
-    assert re.search(r"bad\.h5: cannot read test scene 0: ", err), err
+    assert re.fullmatch(r"replay: error: .*bad\.h5: cannot read test scene 0: .+; nothing written\n",
+                        err), err
+    assert os.listdir(tmp_path) == ["bad.h5"]
 
 
 def test_bins_taken_from_the_file_or_the_run_and_said(tiny, run_dir, capsys):

@@ -14,7 +14,10 @@ import shlex
 import shutil
 import signal
 import socket
+import subprocess
+import sys
 import tempfile
+import time
 import types
 from pathlib import Path
 
@@ -27,7 +30,9 @@ import torch.multiprocessing as mp
 from arm_idp import evaluate, gen, runs, train, trainer
 from arm_idp.dataset import ArmDataset, DatasetError
 from arm_idp.mapper import MAPPERS
+from arm_idp.config import REPO_ROOT
 from arm_idp.metrics import success_optimal
+from test_dataset import scribble_attribute_heap, scribble_chunk  # corrupt-file fixtures
 
 BINS = 8
 _SIZES = ("--train", "64", "--val", "16", "--test", "16")
@@ -692,14 +697,15 @@ def test_bad_input_one_line_error(case, pattern, data, no_image_data, tmp_path, 
     elif case == "readonly":
         out = request.getfixturevalue("readonly_dir") / "run"
         argv[5] = str(out)
+    before = _tree(tmp_path)
+    capsys.readouterr()  # what a fixture (cspace_run) printed is not this command's
     with pytest.raises(SystemExit) as exc:
         train.main(argv)
     assert exc.value.code == 2
     err = capsys.readouterr().err
-    last = err.strip().splitlines()[-1]
-    assert re.search(pattern, last), last
-    assert last.startswith("python -m arm_idp.train: error:") and "Traceback" not in err
-    assert not (out / "last.pt").exists()
+    _only_line(err, pattern)
+    assert err.startswith("python -m arm_idp.train: error: "), err
+    assert _tree(tmp_path) == before  # refused before anything was written or removed
     assert case == "exists" or not out.exists()  # one-line errors come before any run directory
 
 
@@ -719,10 +725,22 @@ def test_evaluate_bad_input(tmp_path, capsys):
         with pytest.raises(SystemExit) as exc:
             evaluate.main(argv)
         assert exc.value.code == 2
-        last = capsys.readouterr().err.strip().splitlines()[-1]
-        assert re.search(pattern, last) and last.startswith("python -m arm_idp.evaluate: error:"), (
-            last
-        )
+        err = capsys.readouterr().err
+        _only_line(err, pattern)
+        assert err.startswith("python -m arm_idp.evaluate: error: "), err
+        assert list(tmp_path.iterdir()) == []  # no eval JSON, nothing else
+
+
+def _only_line(err, pattern):
+    """stderr is exactly one non-empty line, matching `pattern`, and no traceback."""
+    assert err.endswith("\n") and err.count("\n") == 1 and err.strip(), err
+    assert "Traceback" not in err and re.search(pattern, err), err
+
+
+def _tree(root):
+    """Every path under `root` with its bytes (None for a folder): the state to compare."""
+    return {str(p.relative_to(root)): None if p.is_dir() else p.read_bytes()
+            for p in Path(root).rglob("*")}
 
 
 # ------------------------------------------------------------- faults, overwrites, resume, prints
@@ -835,6 +853,95 @@ def test_corrupt_sample_stops_evaluate_with_one_line(cspace_run, monkeypatch, ca
     _one_error_line(capsys.readouterr().err, r"^error: .*test index 3: corrupt chunk.*; nothing "
                                              r"written$")
     assert list(tmp_path.iterdir()) == []
+
+
+def _evaluate_cli(*argv, **kwargs):
+    """`python -m arm_idp.evaluate ARGV` as a user runs it (stderr whole: HDF5's own prints too)."""
+    return subprocess.run([sys.executable, "-m", "arm_idp.evaluate", *map(str, argv)],
+                          cwd=REPO_ROOT, capture_output=True, text=True, timeout=300, **kwargs)
+
+
+def test_corrupt_mjcf_chunk_stops_evaluate_executed_in_one_line(cspace_run, data, tmp_path):
+    bad = scribble_chunk(data, tmp_path / "bad.h5", "test/mjcf", 1)
+    before = sorted(p.name for p in cspace_run.iterdir())
+    done = _evaluate_cli("--run", cspace_run, "--data", bad, "--executed", 16, "--no-progress",
+                         "--json", tmp_path / "e.json", "--threads", 1)
+    assert done.returncode == 1, done.stderr  # a fault met while working, not a usage error
+    _only_line(done.stderr, rf"^error: {re.escape(str(bad))}: cannot read test scene \d+: .+; "
+                            r"nothing written$")
+    assert os.listdir(tmp_path) == ["bad.h5"]  # no eval JSON, no temporary
+    assert sorted(p.name for p in cspace_run.iterdir()) == before
+
+
+def test_corrupt_attribute_heap_is_one_line_in_train_and_evaluate(cspace_run, data, tmp_path,
+                                                                   capfd):
+    bad = scribble_attribute_heap(data, tmp_path / "bad.h5")
+    heap = rf"{re.escape(str(bad))}: corrupt HDF5 file \(its attributes cannot be read\)"
+    capfd.readouterr()
+    for main, argv in ((train.main, ["--data", bad, "--out", tmp_path / "run", "--epochs", "1"]),
+                       (evaluate.main, ["--run", cspace_run, "--data", bad, "--executed", "2",
+                                        "--json", tmp_path / "e.json"])):
+        with pytest.raises(SystemExit) as exc:  # found when the file is opened, before any work
+            main([str(a) for a in argv])
+        assert exc.value.code == 2
+        _only_line(capfd.readouterr().err, rf"^python -m arm_idp\.\w+: error: {heap}")
+    assert os.listdir(tmp_path) == ["bad.h5"]
+
+
+def test_evaluate_refuses_more_executions_than_the_split(cspace_run, tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:  # as replay --count: never clamped behind one's back
+        evaluate.main(["--run", str(cspace_run), "--executed", "17", "--json",
+                       str(tmp_path / "e.json")])
+    assert exc.value.code == 2
+    _only_line(capsys.readouterr().err,
+               r"^python -m arm_idp\.evaluate: error: --executed 17: test has 16 scenes$")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_ctrl_c_stops_evaluate_with_one_line_and_no_json(cspace_run, tmp_path, monkeypatch,
+                                                         capsys):
+    def ctrl_c(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(evaluate, "executed_success", ctrl_c)
+    out = tmp_path / "e.json"
+    assert evaluate.main(["--run", str(cspace_run), "--executed", "2", "--json", str(out),
+                          "--no-progress"]) == 130
+    _only_line(capsys.readouterr().err, r"^interrupted \(SIGINT\): nothing written$")
+    assert list(tmp_path.iterdir()) == []
+
+
+# Runs evaluate with each scene's execution slowed, after touching argv[1] (work has started).
+_SLOW_EVALUATE = """
+import sys, time
+from pathlib import Path
+from arm_idp import evaluate
+from arm_idp.motion import evaluation
+real = evaluation.replay_sample
+def slow(*args, **kwargs):
+    Path(sys.argv[1]).touch()
+    time.sleep(0.5)
+    return real(*args, **kwargs)
+evaluation.replay_sample = slow
+raise SystemExit(evaluate.main(sys.argv[2:]))
+"""
+
+
+def test_sigterm_stops_evaluate_executed_with_one_line_and_no_json(cspace_run, tmp_path):
+    started, out = tmp_path / "started", tmp_path / "e.json"
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _SLOW_EVALUATE, str(started), "--run", str(cspace_run),
+         "--executed", "16", "--no-progress", "--threads", "1", "--json", str(out)],
+        cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while not started.exists():  # executing the plans, inside signals_as_interrupt
+        assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 128 + signal.SIGTERM, err
+    _only_line(err, r"^interrupted \(SIGTERM\): nothing written$")
+    assert os.listdir(tmp_path) == ["started"]  # no JSON under the final name, no temporary
 
 
 def test_evaluate_full_disk_and_read_only_json(cspace_run, tmp_path, monkeypatch, capsys,

@@ -18,7 +18,6 @@ import contextlib
 import fcntl
 import json
 import os
-import re
 import tempfile
 from datetime import datetime, timezone
 from pathlib import Path
@@ -28,7 +27,7 @@ import h5py
 import numpy as np
 
 from arm_idp import __version__
-from arm_idp.config import file_mode, git_commit, raise_if_interrupted
+from arm_idp.config import file_mode, git_commit, raise_if_interrupted, remove_dead_temporaries
 from arm_idp.datafile.duplicates import Redraw, redraw_duplicates
 from arm_idp.datafile.format import FORMAT, FORMAT_VERSION, SPLITS, DatasetError, layout
 
@@ -104,7 +103,8 @@ class DatasetWriter:
             # re-checked under the lock: a writer that held it may have finished meanwhile
             if self.path.exists() and not self._force:
                 raise FileExistsError(f"{self.path} exists; pass --force to overwrite it")
-            _remove_stale_temporaries(self.path)
+            # a SIGKILLed writer's .NAME.<pid>.<random>.tmp (never a live one's)
+            remove_dead_temporaries(self.path.parent, f".{self.path.name}.", ".tmp")
             fd, self._tmp = tempfile.mkstemp(prefix=f".{self.path.name}.{os.getpid()}.",
                                              suffix=".tmp", dir=self.path.parent)
             os.close(fd)
@@ -256,31 +256,3 @@ def _unlock(path: Path, fd: int) -> None:
     with contextlib.suppress(FileNotFoundError):
         os.unlink(_lock_path(path))  # unlinked before the unlock, so no one locks a stale inode
     os.close(fd)
-
-
-def _remove_stale_temporaries(path: Path) -> list[Path]:
-    """Removes `.NAME.<pid>.<random>.tmp` files of target `path` whose owner is dead; returns them.
-
-    Called with the lock held. Temporary files without a pid (older arm_idp) are left alone.
-    """
-    pattern = re.compile(rf"\.{re.escape(path.name)}\.(\d+)\.[^.]+\.tmp")
-    removed = []
-    for entry in path.parent.iterdir():
-        match = pattern.fullmatch(entry.name)
-        if match and not _pid_alive(int(match.group(1))):
-            with contextlib.suppress(FileNotFoundError):
-                entry.unlink()
-                removed.append(entry)
-    return removed
-
-
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # alive, another user's
-        return True
-    except OverflowError:
-        return False
-    return True

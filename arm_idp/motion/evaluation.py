@@ -90,7 +90,7 @@ def evaluate_executed(data_path: str | Path, split: str, bins: int, count: int |
     from arm_idp import dataset
 
     data = dataset.ArmDataset(data_path, split, bins)
-    # clamped to the split here (evaluate --executed N means "up to N"); replay --count refuses
+    # clamped to the split here; the CLIs (evaluate --executed, replay --count) refuse a larger N
     stop = len(data) if count is None else min(len(data), first + count)
     policy = "custom"
     if actions_fn is None and run is not None:
