@@ -165,6 +165,15 @@ def mjcf(pieces: list[list[np.ndarray]], half_height: float) -> str:
     return xml
 
 
+@dataclass(frozen=True)
+class Slot:
+    """Where the generator placed one obstacle: its vertices lie in the disc of radius `size`
+    around `centre` (at U(vertex_radius_fraction) * size, sorted angles)."""
+
+    centre: tuple[float, float]
+    size: float
+
+
 def sample_scene(seed_or_rng: int | np.random.Generator,
                  config: SceneConfig | None = None) -> Scene:
     """Draws one scene of SPEC §2's distribution.
@@ -176,6 +185,12 @@ def sample_scene(seed_or_rng: int | np.random.Generator,
     Returns:
         Scene with 0..max_obstacles obstacles, each leaving the disc of radius clear_radius free.
     """
+    return sample_scene_slots(seed_or_rng, config)[0]
+
+
+def sample_scene_slots(seed_or_rng: int | np.random.Generator,
+                       config: SceneConfig | None = None) -> tuple[Scene, list[Slot]]:
+    """`sample_scene` (the same draws, the same scene) and each obstacle's `Slot`, in order."""
     cfg = config if config is not None else SceneConfig()
     rng = np.random.default_rng(seed_or_rng)
     count = int(rng.integers(0, cfg.max_obstacles + 1))
@@ -189,12 +204,14 @@ def sample_scene(seed_or_rng: int | np.random.Generator,
     radii = cfg.slot_radii[0] + (cfg.slot_radii[1] - cfg.slot_radii[0]) * frac
     radii = rng.permutation(radii)
     sampler = SHAPES[cfg.shape]
-    polys = []
+    polys, slots = [], []
     for k in rng.permutation(cfg.n_slots)[:count]:  # the used slots: a random subset, as the reference
         centre = radii[k] * np.array([math.cos(angles[k]), math.sin(angles[k])])
-        poly = sampler(rng, centre, radii[k] - cfg.clear_radius, cfg)
+        size = float(radii[k] - cfg.clear_radius)
+        poly = sampler(rng, centre, size, cfg)
         polys.append(poly.astype(np.float32).astype(np.float64))
-    return Scene(polys, cfg)
+        slots.append(Slot((float(centre[0]), float(centre[1])), size))
+    return Scene(polys, cfg), slots
 
 
 def _sample_star(rng: np.random.Generator, centre: np.ndarray, size: float,

@@ -1,4 +1,4 @@
-"""Benchmarks: `python -m arm_idp.bench {gen,planners,replay,labels,train,mapper}` print a table
+"""Benchmarks: `python -m arm_idp.bench {gen,planners,replay,labels,train,mapper,limit}` print a table
 (JSON with --json); `parse_config` is the command line of those configured by a dataclass, and
 `write_json` the one way they all write their JSON."""
 from __future__ import annotations

@@ -6,6 +6,7 @@
     python -m arm_idp.bench labels               # stored labels and images against MuJoCo
     python -m arm_idp.bench train                # two trainings side by side vs one alone
     python -m arm_idp.bench mapper               # mapper forward/backward ms and parameters
+    python -m arm_idp.bench limit                # the best mapper IoU the image allows (Bayes limit)
 """
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ import importlib
 import sys
 
 # Each subcommand lives in its own module (arm_idp/bench/<name>.py) exposing main(argv) -> int.
-_COMMANDS = ("gen", "planners", "replay", "labels", "train", "mapper")
+_COMMANDS = ("gen", "planners", "replay", "labels", "train", "mapper", "limit")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,0 +1,96 @@
+"""bench limit: the Bayes limit of a mapper's IoU from the image (arm_idp/bench/limit.py)."""
+import json
+
+import numpy as np
+import pytest
+
+from arm_idp import cspace
+from arm_idp.bench import limit
+from arm_idp.render import raster_workspace
+from arm_idp.scene import IMAGE_SIZE, Scene, sample_scene_slots
+
+
+@pytest.fixture(scope="module")
+def drawn() -> list:
+    return [sample_scene_slots(seed) for seed in range(300)]
+
+
+def test_block_raster_is_the_datasets_raster(drawn):
+    raster = limit.Raster(IMAGE_SIZE)
+    for scene, _ in drawn[:60]:
+        np.testing.assert_array_equal(raster.image(scene.obstacles),
+                                      raster_workspace(scene).astype(bool))
+
+
+def test_generated_loops_lie_in_the_support_and_a_changed_order_does_not(drawn):
+    fraction = drawn[0][0].config.vertex_radius_fraction
+    loops = [(loop, slot) for scene, slots in drawn for loop, slot in zip(scene.obstacles, slots)]
+    assert len(loops) > 500
+    assert all(limit.in_support(loop, slot, fraction) for loop, slot in loops)
+    loop, slot = loops[0]
+    assert not limit.in_support(loop[::-1], slot, fraction)  # clockwise: not a sorted draw
+    centre = np.asarray(slot.centre)
+    rmax = np.hypot(*(loop - centre).T).max()
+    grown = centre + (loop - centre) * (1.01 * slot.size / rmax)  # one vertex past the size
+    assert not limit.in_support(grown, slot, fraction)
+
+
+def test_every_draw_renders_the_same_image_and_the_chain_moves(drawn):
+    scene, slots = next((s, sl) for s, sl in drawn if len(s.obstacles) >= 2)
+    raster = limit.Raster(IMAGE_SIZE)
+    draws, rate = limit.sample_consistent(scene, slots, raster, np.random.default_rng(0),
+                                          draws=5, thin=3, step=0.4)
+    assert len(draws) == 5 and 0.05 < rate < 0.9
+    image = raster_workspace(scene)
+    fraction = scene.config.vertex_radius_fraction
+    for loops in draws:
+        np.testing.assert_array_equal(raster_workspace(Scene(loops, scene.config)), image)
+        assert all(limit.in_support(loop, slot, fraction) for loop, slot in zip(loops, slots))
+    moved = max(np.abs(a - b).max() for a, b in zip(draws[-1], scene.obstacles))
+    assert moved > 0.1 * raster.px  # not stuck at the true polygons
+
+
+def test_bayes_iou_by_hand():
+    # p = 1, 1, 0.5, 0: "p >= t" for t <= 0.5 predicts three cells: TP 2.5 over a union of 3;
+    # for t > 0.5 two: TP 2 over 1 + 1 + 0.5 = 2.5. The best is 2.5 / 3, at t up to 0.5.
+    iou, t = limit.bayes_iou(np.array([1.0, 1.0, 0.5, 0.0]))
+    assert iou == pytest.approx(2.5 / 3) and t == pytest.approx(0.5)
+    assert limit.bayes_iou(np.array([1.0, 0.0, 1.0]))[0] == 1.0  # a determined C-space
+
+
+def test_cli_table_and_json(tmp_path, capsys):
+    out = tmp_path / "l.json"
+    assert limit.main(["--scenes", "2", "--draws", "3", "--thin", "1", "--bins", "8",
+                       "--json", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "| n | Bayes IoU limit |" in text and text.count("\n| 8 |") == 1
+    (row,) = json.loads(out.read_text())["rows"]
+    assert row["bins"] == 8 and 0.5 < row["bayes_iou"] <= 1 and 0 <= row["varying_share"] <= 1
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--thin", "0"], "--thin must be >= 1, got 0"),
+    (["--step", "-1"], "--step must be a positive number of pixels, got -1.0"),
+    (["--label", "nope"], "unknown label 'nope'"),
+    (["--bins", "2"], "bins must be >= "),
+])
+def test_bad_input_one_line(argv, message, capsys):
+    with pytest.raises(SystemExit) as exc:
+        limit.main(argv)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and message in err and "Traceback" not in err
+
+
+def test_draws_are_labelled_by_cspace_sweep_with_the_label_asked(monkeypatch):
+    calls = []
+    real = cspace.sweep
+
+    def spy(scene, bins, label="swept", config=None):
+        calls.append((bins, label))
+        return real(scene, bins, label, config)
+
+    monkeypatch.setattr(limit.cspace, "sweep", spy)
+    limit.run(limit.LimitConfig(scenes=1, draws=2, thin=1, bins=(8,), label="center"), False)
+    assert calls.count((8, "center")) >= 1 + 2  # the scene's own check, then each draw
+    assert all(label == "center" for _, label in calls)
