@@ -273,3 +273,19 @@ def test_forward_kinematics_matches_mujoco():
         np.testing.assert_allclose(data.xpos[model.body("link2").id][:2], elbow[k], atol=1e-12)
         np.testing.assert_allclose(data.site("tip").xpos[:2], tip[k], atol=1e-12)
     assert np.linalg.norm(tip, axis=1).max() <= sum(ARM.link_lengths) + 1e-12
+
+
+def test_sample_scene_slots_is_sample_scene_plus_each_obstacles_slot():
+    cfg = SceneConfig()
+    for seed in range(200):
+        scene = sample_scene(seed)
+        same, slots = scene_mod.sample_scene_slots(seed)
+        assert len(slots) == len(same.obstacles) == len(scene.obstacles)
+        for a, b, slot in zip(scene.obstacles, same.obstacles, slots):
+            np.testing.assert_array_equal(a, b)
+            r = np.hypot(*(b - np.asarray(slot.centre)).T)
+            assert (r <= slot.size * (1 + 1e-6)).all()
+            assert (r >= cfg.vertex_radius_fraction[0] * slot.size * (1 - 1e-6)).all()
+            radius = math.hypot(*slot.centre)
+            assert cfg.slot_radii[0] - 1e-9 <= radius <= cfg.slot_radii[1] + 1e-9
+            assert slot.size == pytest.approx(radius - cfg.clear_radius)
