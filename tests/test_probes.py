@@ -1,0 +1,44 @@
+"""experiments/probes/subpixel_sdf.py: the figures it prints rest on exact_sdf and lift_min."""
+import importlib.util
+
+import numpy as np
+import torch
+
+from arm_idp import cspace
+from arm_idp.bench.limit import Raster
+from arm_idp.config import REPO_ROOT
+from arm_idp.scene import IMAGE_SIZE, Scene, pixel_centers, sample_scene
+
+_spec = importlib.util.spec_from_file_location(
+    "subpixel_sdf", REPO_ROOT / "experiments" / "probes" / "subpixel_sdf.py")
+probe = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(probe)
+
+
+def test_exact_sdf_of_a_box_by_hand():
+    x0, x1, y0, y1 = 0.40, 0.62, -0.21, 0.05
+    box = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]])
+    raster = Raster(IMAGE_SIZE)
+    s = probe.exact_sdf(Scene([box]), raster)
+    xs, ys = pixel_centers(IMAGE_SIZE)
+    px, py = np.meshgrid(xs, ys)
+    dx = np.maximum(np.maximum(x0 - px, px - x1), 0)
+    dy = np.maximum(np.maximum(y0 - py, py - y1), 0)
+    outside = np.hypot(dx, dy)
+    inside = np.minimum.reduce([px - x0, x1 - px, py - y0, y1 - py])
+    expected = np.where(outside > 0, outside, -inside) / raster.px
+    np.testing.assert_allclose(s, np.clip(expected, -probe.CAP, probe.CAP), atol=1e-4)
+
+
+def test_lift_of_the_exact_distance_is_sound_against_the_sweep():
+    """d + s <= 0 means an obstacle point within the inflated links the swept label checks, so
+    such a cell is occupied (up to the grid's rounding, hence the margin)."""
+    raster = Raster(IMAGE_SIZE)
+    scenes = [sample_scene(seed) for seed in range(40)]
+    scenes = [sc for sc in scenes if sc.obstacles][:12]
+    sdf = torch.from_numpy(np.stack([probe.exact_sdf(sc, raster) for sc in scenes]))
+    reach = probe.lift_min(sdf, 18)
+    occupied = torch.from_numpy(np.stack([cspace.sweep(sc, 18) for sc in scenes])).bool()
+    assert occupied[reach <= -0.05].all()
+    iou, _ = probe.best_iou(reach, occupied)
+    assert iou > 0.97  # the README's 0.994 on 500 validation scenes
