@@ -227,7 +227,7 @@ def scenes_figure(run: Run, dataset: Any, indices: list[int]) -> Any:
                       scale_units="xy", scale=1, width=0.006, color="0.25")
         _draw_path(ax, cells, color=_role(palette.PATH), lw=1.8)
         _draw_ends(ax, start, goal)
-        ax.set_title("policy (greedy action per cell), path", fontsize=8)
+        ax.set_title("policy (greedy action), path", fontsize=8)
         for a in row[1:]:
             a.set_xlabel("θ2 bin", fontsize=7)
             a.set_ylabel("θ1 bin", fontsize=7)
