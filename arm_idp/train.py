@@ -546,6 +546,8 @@ def _train(
     total = cfg.total_epochs
     for epoch in range(start_epoch, total):
         stage = cfg.stage(epoch)
+        for group in optimizer.param_groups:  # set each epoch: a resumed run gets it too
+            group["lr"] = cfg.stage_lr(stage)
         sampler.set_epoch(epoch)
         t0 = time.perf_counter()
         stats, step = train_epoch(

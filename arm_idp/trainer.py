@@ -162,6 +162,13 @@ class TrainConfig:
     mapper_lambda: float = field(
         default=1.0, metadata={"help": "λ of the mapper BCE in the joint loss"}
     )
+    joint_lr: float | None = field(
+        default=None,
+        metadata={
+            "help": "stage 3's learning rate (default: --lr). The planner's optimizer state starts "
+            "empty there, so RMSprop's first steps are ~10x the rate on a trained planner"
+        },
+    )
     init_planner: str | None = field(
         default=None,
         metadata={"help": "start the planner from this run directory's best.pt (its architecture)"},
@@ -223,6 +230,8 @@ class TrainConfig:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {value}")
         if self.lr <= 0 or (self.clip is not None and self.clip <= 0):
             raise ValueError("--lr and --clip must be > 0")
+        if self.joint_lr is not None and not self.joint_lr > 0:
+            raise ValueError(f"--joint-lr must be > 0, got {self.joint_lr}")
         if self.diverge_residual is not None and not self.diverge_residual > 0:
             raise ValueError(f"--diverge-residual must be > 0, got {self.diverge_residual}")
         for name in ("diverge_share", "unconverged_warn"):
@@ -253,6 +262,10 @@ class TrainConfig:
             else self.epochs - self.mapper_epochs - p
         )
         return self.mapper_epochs, p, j
+
+    def stage_lr(self, stage: str) -> float:
+        """Learning rate of `stage`: --joint-lr in the joint stage when given, else --lr."""
+        return self.joint_lr if stage == "joint" and self.joint_lr is not None else self.lr
 
     @property
     def total_epochs(self) -> int:

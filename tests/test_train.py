@@ -1125,3 +1125,18 @@ def test_help_lists_choices_and_says_no_internal_references(module, capsys):
         assert "'id-convgppn'" in text and "--no-progress" in text and "--threads" in text
     else:
         assert re.search(r"usage: .* --run RUN ", text) and "[--run" not in text
+
+
+def test_joint_lr_is_the_joint_stages_rate(data, cspace_run, tmp_path, capsys):
+    out = tmp_path / "ws"
+    assert _train(data, out, *_MAPPER, "--init-planner", str(cspace_run), "--mapper-epochs", "1",
+                  "--epochs", "3", "--lr", "2e-3", "--joint-lr", "1e-4") == 0
+    rows = runs.read_metrics(out)
+    assert [(r["stage"], r["lr"]) for r in rows] == [("mapper", 2e-3), ("joint", 1e-4),
+                                                     ("joint", 1e-4)]
+    capsys.readouterr()  # the run's own output
+    with pytest.raises(SystemExit) as exc:
+        _train(data, tmp_path / "bad", *_MAPPER, "--joint-lr", "0")
+    assert exc.value.code == 2
+    _only_line(capsys.readouterr().err, r"--joint-lr must be > 0, got 0\.0$")
+    assert not (tmp_path / "bad").exists()
