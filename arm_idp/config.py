@@ -340,6 +340,17 @@ class Interrupted(KeyboardInterrupt):
         return signal.Signals(self.signum).name
 
 
+def report_interrupt(err: KeyboardInterrupt, what: str, prog: str = "") -> int:
+    """Prints one line, "PROGinterrupted (SIGNAME): WHAT", for Ctrl-C or a SIGTERM that stopped
+    the work; returns the exit status 128 + the signal number (130 Ctrl-C, 143 SIGTERM)."""
+    import signal
+    import sys
+
+    signum = getattr(err, "signum", signal.SIGINT)  # a plain Ctrl-C KeyboardInterrupt has none
+    print(f"{prog}interrupted ({signal.Signals(signum).name}): {what}", file=sys.stderr)
+    return 128 + signum
+
+
 # signals received inside `signals_as_interrupt`, newest last; see `raise_if_interrupted`
 _received_signals: list[int] = []
 

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
 import sys
 import time
 from dataclasses import dataclass, field, fields
@@ -36,6 +35,7 @@ from arm_idp.config import (
     dataclass_from_args,
     default_threads,
     os_error_line,
+    report_interrupt,
     resolve_device,
     set_threads,
     signals_as_interrupt,
@@ -220,9 +220,7 @@ def main(argv: list[str] | None = None) -> int:
             doc = _evaluate(cfg, run, data, subset, loader, device, k, tqdm)
             atomic_write_text(json.dumps(doc, indent=2) + "\n", out)
     except KeyboardInterrupt as e:  # Ctrl-C, or SIGTERM as config.Interrupted
-        signum = getattr(e, "signum", signal.SIGINT)
-        print(f"interrupted ({signal.Signals(signum).name}): nothing written", file=sys.stderr)
-        return 128 + signum
+        return report_interrupt(e, "nothing written")
     except DatasetError as e:  # a corrupt chunk met mid-way: the message names file, split, index
         print(f"error: {e}; nothing written", file=sys.stderr)
         return 1

@@ -383,9 +383,7 @@ def _check_out(parser: argparse.ArgumentParser, out: Path, force: bool, flag: st
 
 def _interrupted(err: KeyboardInterrupt) -> int:
     """Says that nothing was written; returns 128 + the signal number (130 Ctrl-C, 143 SIGTERM)."""
-    signum = getattr(err, "signum", signal.SIGINT)  # config.Interrupted carries it
-    print(f"interrupted ({signal.Signals(signum).name}): no file written", file=sys.stderr)
-    return 128 + signum
+    return config_lib.report_interrupt(err, "no file written")
 
 
 def _write_failed(prog: str, out: Path, err: OSError) -> int:

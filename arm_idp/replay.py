@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -198,10 +197,7 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as err:  # a full disk or a folder gone read-only: nothing under a final name
         print(f"replay: error: {cfg_lib.os_error_line(err)}; nothing written", file=sys.stderr)
     except KeyboardInterrupt as err:  # Ctrl-C, or SIGTERM as cfg_lib.Interrupted
-        signum = getattr(err, "signum", signal.SIGINT)
-        print(f"replay: interrupted ({signal.Signals(signum).name}): nothing written",
-              file=sys.stderr)
-        return 128 + signum
+        return cfg_lib.report_interrupt(err, "nothing written", prog="replay: ")
     return 1
 
 
