@@ -165,8 +165,8 @@ class TrainConfig:
     joint_lr: float | None = field(
         default=None,
         metadata={
-            "help": "stage 3's learning rate (default: --lr). The planner's optimizer state starts "
-            "empty there, so RMSprop's first steps are ~10x the rate on a trained planner"
+            "help": "stage 3's learning rate (default: --lr). With --init-planner the planner's "
+            "optimizer state starts empty there, so RMSprop's first steps are ~10x the rate"
         },
     )
     init_planner: str | None = field(
