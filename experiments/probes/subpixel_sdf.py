@@ -27,6 +27,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from arm_idp import cspace
 from arm_idp.bench.limit import Raster
 from arm_idp.mapper.kinematic import sweep_pixels
 from arm_idp.scene import IMAGE_SIZE, Scene, pixel_centers
@@ -45,9 +46,7 @@ def exact_sdf(scene: Scene, raster: Raster) -> np.ndarray:
     p = np.stack([c.ravel() for c in np.meshgrid(xs, ys)], 1)
     a = np.concatenate(scene.obstacles)
     b = np.concatenate([np.roll(loop, -1, 0) for loop in scene.obstacles])
-    ab = b - a
-    t = (((p[:, None] - a[None]) * ab[None]).sum(-1) / (ab * ab).sum(-1)[None]).clip(0, 1)
-    d = np.linalg.norm(p[:, None] - (a[None] + t[..., None] * ab[None]), axis=-1).min(1)
+    d = cspace._segment_point_distance(a, b, p[:, None]).min(1)  # (S², edges) -> nearest edge
     inside = raster.image(scene.obstacles).ravel()
     s = np.where(inside, -d, d).reshape(size, size) / raster.px
     return np.clip(s, -CAP, CAP).astype(np.float32)
