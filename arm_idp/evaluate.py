@@ -41,6 +41,7 @@ from arm_idp.config import (
     signals_as_interrupt,
 )
 from arm_idp.dataset import SPLITS, DatasetError
+from arm_idp.expert import MIN_BINS
 from arm_idp.runs import POLICIES
 
 
@@ -52,9 +53,24 @@ class EvalConfig:
         default=None, metadata={"help": "run directory (arm_idp.train --out)", "required": True}
     )
     split: str = field(default="test", metadata={"help": f"one of {list(SPLITS)}"})
-    k: int | None = field(
+    k: tuple[int, ...] = field(
+        default=(),
+        metadata={
+            "help": "test-time K, forward iterations; several values sweep K, one JSON each "
+            "(default: the trained K, scaled by --bins / trained bins)"
+        },
+    )
+    bins: int | None = field(
         default=None,
-        metadata={"help": "test-time K, forward iterations (default: the trained K)"},
+        metadata={
+            "help": "plan these n-bin grids of --data with a C-space run trained at another "
+            "resolution (default: the run's)"
+        },
+    )
+    tol: float | None = field(
+        default=None,
+        metadata={"help": "forward tolerance of an id- planner (default: the trained one; 0: "
+                          "exactly K iterations)"},
     )
     checkpoint: str = field(default="best", metadata={"help": "best or last"})
     policy: str = field(
@@ -116,12 +132,23 @@ def _parse(argv: list[str] | None) -> tuple[argparse.ArgumentParser, EvalConfig]
         parser.error(str(e))
     if cfg.split not in SPLITS:
         parser.error(f"unknown split {cfg.split!r}; choose from {list(SPLITS)}")
-    if cfg.k is not None and cfg.k < 1:
-        parser.error(f"--k must be >= 1, got {cfg.k}")
+    bad_k = [k for k in cfg.k if k < 1]
+    if bad_k:
+        parser.error(f"--k must be >= 1, got {bad_k[0]}")
+    if len(set(cfg.k)) != len(cfg.k):
+        parser.error(f"--k {' '.join(map(str, cfg.k))}: a value repeats")
+    if cfg.json is not None and len(cfg.k) > 1:
+        parser.error("--json names one file; several --k values write one RUN/eval-...json each")
+    if cfg.bins is not None and cfg.bins < MIN_BINS:
+        parser.error(f"--bins must be an integer >= {MIN_BINS}, got {cfg.bins}")
+    if cfg.tol is not None and not cfg.tol >= 0:
+        parser.error(f"--tol must be >= 0, got {cfg.tol}")
     if cfg.policy not in POLICIES:
         parser.error(f"unknown policy {cfg.policy!r}; choose from {list(POLICIES)}")
-    if cfg.policy == "bfs" and cfg.k is not None:  # a flag that would change nothing is refused
-        parser.error("--k sets the planner's iterations; --policy bfs does not use the planner")
+    for flag, value in (("--k", cfg.k), ("--tol", cfg.tol)):
+        if cfg.policy == "bfs" and value not in ((), None):  # a flag that would change nothing
+            parser.error(f"{flag} sets the planner's iterations; --policy bfs does not use the "
+                         "planner")
     if cfg.batch_size < 1 or (cfg.limit is not None and cfg.limit < 1) or cfg.executed < 0:
         parser.error("--batch-size and --limit must be >= 1, --executed >= 0")
     if cfg.threads is not None and cfg.threads < 1:
@@ -131,16 +158,23 @@ def _parse(argv: list[str] | None) -> tuple[argparse.ArgumentParser, EvalConfig]
     return parser, cfg
 
 
-def default_output(run_path: Path, cfg: Any, k: int | None, data: str, run_data: str) -> Path:
-    """RUN/eval-{split}-{checkpoint}-{k{K} or policy}[-data-{stem}][-limit{N}][-executed{N}
-    [-dynamic]].json.
+def default_output(run_path: Path, cfg: Any, k: int | None, data: str, run_data: str,
+                   bins: int | None = None) -> Path:
+    """RUN/eval-{split}-{checkpoint}-{k{K} or policy}[-tol{T}][-n{bins}][-data-{stem}]
+    [-limit{N}][-executed{N}[-dynamic]].json.
 
     Every flag that changes the result is in the name, so one evaluation never silently takes
-    another's file (the data file by its stem, when it is not the run's own). A policy other
-    than the planner takes K's place: the planner's K does not change its result.
+    another's file (the data file by its stem, when it is not the run's own; `bins` when the
+    planner plans another resolution than it was trained at, else None; the tolerance when
+    --tol overrides the trained one). A policy other than the planner takes K's place: the
+    planner's K does not change its result.
     """
     chooser = f"k{k}" if cfg.policy == "planner" else cfg.policy
     name = f"eval-{cfg.split}-{cfg.checkpoint}-{chooser}"
+    if getattr(cfg, "tol", None) is not None:
+        name += f"-tol{cfg.tol:g}"
+    if bins is not None:
+        name += f"-n{bins}"
     if Path(data).resolve() != Path(run_data).resolve():
         name += f"-data-{Path(data).stem}"
     if cfg.limit is not None:
@@ -177,10 +211,12 @@ def main(argv: list[str] | None = None) -> int:
         device = resolve_device(cfg.device)
     except ValueError as e:
         parser.error(str(e))
-    try:
-        run = runs.load_run(cfg.run, device, cfg.checkpoint, k=cfg.k)
+    ks: tuple[int | None, ...] = cfg.k or (None,)
+    try:  # one Run per K: a planner's K is part of its config (the weights are shared)
+        sweep = [_load(cfg, device, k) for k in ks]
     except (runs.RunError, ValueError) as e:
         parser.error(str(e))
+    run = sweep[0]
     if cfg.policy == "bfs" and run.mapper is None:
         parser.error(
             f"--policy bfs plans on a mapper's C-space and {cfg.run} has no mapper (a C-space "
@@ -201,37 +237,82 @@ def main(argv: list[str] | None = None) -> int:
             f"the run's mapper takes {run.mapper.config['image_size']}-pixel images, {data} holds "
             f"{ds.attrs['image_size']}-pixel ones"
         )
-    k = run.planner.config.get("k")
-    out = Path(cfg.json) if cfg.json else default_output(
-        run.path, cfg, k, data, run.config["data"]
-    )
-    if out.exists() and not cfg.force:  # checked before the work, not after it
-        parser.error(f"{out} exists; pass --force to replace it or --json PATH to write elsewhere")
-    if out.is_dir():
-        parser.error(f"--json {out} is a directory")
+    other_bins = run.bins if run.bins != run.trained_bins else None
+    outs = []
+    for r in sweep:
+        k = r.planner.config.get("k")
+        out = Path(cfg.json) if cfg.json else default_output(
+            run.path, cfg, k, data, run.config["data"], bins=other_bins
+        )
+        if out.exists() and not cfg.force:  # checked before the work, not after it
+            parser.error(
+                f"{out} exists; pass --force to replace it or --json PATH to write elsewhere"
+            )
+        if out.is_dir():
+            parser.error(f"--json {out} is a directory")
+        outs.append(out)
     try:
-        check_writable_dir(out.parent)
+        check_writable_dir(outs[0].parent)
     except OSError as e:
-        parser.error(f"cannot write {out}: {e}")
+        parser.error(f"cannot write {outs[0]}: {e}")
     subset = ds if cfg.limit is None else Subset(ds, range(min(cfg.limit, len(ds))))
     loader = DataLoader(subset, batch_size=cfg.batch_size)
+    docs = []
     try:
-        with signals_as_interrupt():  # SIGTERM too: the JSON is committed only at the end
-            doc = _evaluate(cfg, run, data, subset, loader, device, k, tqdm)
-            atomic_write_text(json.dumps(doc, indent=2) + "\n", out)
+        with signals_as_interrupt():  # SIGTERM too: each JSON is committed only when complete
+            for r, out in zip(sweep, outs):
+                doc = _evaluate(cfg, r, data, subset, loader, device, r.planner.config.get("k"),
+                                tqdm)
+                atomic_write_text(json.dumps(doc, indent=2) + "\n", out)
+                docs.append(doc)
+                _report(cfg, r, subset, doc, out)
     except KeyboardInterrupt as e:  # Ctrl-C, or SIGTERM as config.Interrupted
-        return report_interrupt(e, "nothing written")
+        return report_interrupt(e, _written(docs, outs))
     except DatasetError as e:  # a corrupt chunk met mid-way: the message names file, split, index
-        print(f"error: {e}; nothing written", file=sys.stderr)
+        print(f"error: {e}; {_written(docs, outs)}", file=sys.stderr)
         return 1
     except OSError as e:  # a full disk: atomic_write_text leaves nothing under the final name
-        print(f"error: {os_error_line(e)}; nothing written", file=sys.stderr)
+        print(f"error: {os_error_line(e)}; {_written(docs, outs)}", file=sys.stderr)
         return 1
+    if len(docs) > 1:
+        print(sweep_table(docs))
+    return 0
+
+
+def _load(cfg: EvalConfig, device: Any, k: int | None) -> Any:
+    """The run, its planner built for test-time `k` (and --bins, --tol)."""
+    from arm_idp import runs
+
+    overrides = {} if cfg.tol is None else {"tol": cfg.tol}
+    run = runs.load_run(cfg.run, device, cfg.checkpoint, k=k, bins=cfg.bins, **overrides)
+    if overrides and not run.planner.implicit:
+        raise ValueError(f"--tol is the forward tolerance of an id- planner; {cfg.run} holds "
+                         f"{run.planner.name!r}, which runs exactly K steps")
+    return run
+
+
+def _written(docs: list[dict[str, Any]], outs: list[Path]) -> str:
+    """What an interrupted sweep leaves: nothing, or the evaluations that finished."""
+    if not docs:
+        return "nothing written"
+    return f"wrote {', '.join(str(o) for o in outs[:len(docs)])} (the other K: nothing)"
+
+
+def _report(cfg: EvalConfig, run: Any, subset: Any, doc: dict[str, Any], out: Path) -> None:
+    """The one line per evaluation (stdout) and the file it went to (stderr)."""
+    from arm_idp import runs
+
+    k = doc["k"]
     who = (
         f"{run.planner.name} n{run.bins} K={k}" if cfg.policy == "planner"
         else f"{run.mapper.name} mapper + BFS n{run.bins}"
     )
+    if run.bins != run.trained_bins:
+        who += f" (trained at n{run.trained_bins}, K={doc['trained_k']})"
     line = f"{who} {cfg.split} ({len(subset)} scenes): {runs.result_text(doc)}"
+    if doc.get("fwd_converged") is not None:
+        line += (f" | forward solve met tol {doc['tol']:g} in {doc['fwd_converged']:.2%} of "
+                 f"samples, {doc['fwd_iters']:.1f} iterations")
     if doc.get("oracle_success") is not None:
         line += f" | true C-space success {doc['oracle_success']:.2%}"
     if "executed" in doc:
@@ -241,9 +322,24 @@ def main(argv: list[str] | None = None) -> int:
             f"{ex.get('contact', nan):.2%}, missed the goal without contact "
             f"{ex.get('missed_goal', nan):.2%})"
         )
-    print(line)
+    print(line, flush=True)
     print(f"wrote {out}", file=sys.stderr)
-    return 0
+
+
+def sweep_table(docs: list[dict[str, Any]]) -> str:
+    """A Markdown table of a K sweep: per K %success, %optimal, the share of samples whose
+    forward solve met the tolerance, and the mean forward iterations (SPEC §7's judgement of an
+    implicit planner: at its fixed point the rows agree)."""
+
+    def pct(x: float | None) -> str:
+        return "—" if x is None else f"{100 * x:.2f}"
+
+    rows = ["| K | %success | %optimal | met tol | fwd iterations |", "|---|---|---|---|---|"]
+    for d in docs:
+        iters = "—" if d.get("fwd_iters") is None else f"{d['fwd_iters']:.1f}"
+        rows.append(f"| {d['k']} | {pct(d['success'])} | {pct(d['optimal'])} | "
+                    f"{pct(d.get('fwd_converged'))} | {iters} |")
+    return "\n".join(rows)
 
 
 def _evaluate(
@@ -269,8 +365,10 @@ def _evaluate(
         "planner": run.planner.name if cfg.policy == "planner" else None,
         "mapper": None if run.mapper is None else run.mapper.name,
         "bins": run.bins,
+        "trained_bins": run.trained_bins,
         "k": k if cfg.policy == "planner" else None,
         "trained_k": run.checkpoint["planner_config"].get("k"),
+        "tol": run.planner.config.get("tol") if run.planner.implicit else None,
         "data": str(data),
         "split": cfg.split,
         "limit": cfg.limit,

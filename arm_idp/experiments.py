@@ -38,6 +38,7 @@ from pathlib import Path
 from typing import Any
 
 from arm_idp import runs
+from arm_idp.expert import MIN_BINS
 from arm_idp.config import (
     Interrupted,
     OneLineParser,
@@ -89,6 +90,10 @@ class RunSpec:
     def form(self) -> str:
         return "IDP" if self.planner.startswith("id-") else "ADP"
 
+    @property
+    def has_mapper(self) -> bool:
+        return "--mapper" in self.argv
+
 
 @dataclass(frozen=True)
 class Grid:
@@ -99,6 +104,8 @@ class Grid:
     average_k: bool
     executed: int
     dynamic: bool
+    k_scale: tuple[int, ...] = ()  # test-time K sweep of each cell's best run, x its K
+    eval_bins: tuple[int, ...] = ()  # other resolutions its best C-space runs also plan
 
     def cell(self, spec: RunSpec) -> tuple:
         """The table row a run belongs to (K too unless the grid averages over K)."""
@@ -236,9 +243,17 @@ def load_grid(path: str | os.PathLike, out: str | None = None) -> Grid:
         raise GridError(f"{where}: no [task.NAME] table (e.g. [task.cspace] bins = [18])")
     ev = _table(doc, "evaluate", where)
     executed, dynamic = ev.get("executed", 0), ev.get("dynamic", False)
-    if set(ev) - {"executed", "dynamic"} or type(executed) is not int or executed < 0 \
-            or not isinstance(dynamic, bool):
-        raise GridError(f"{where}: [evaluate] takes executed = N >= 0 and dynamic = true/false")
+    if set(ev) - {"executed", "dynamic", "k_scale", "bins"} or type(executed) is not int \
+            or executed < 0 or not isinstance(dynamic, bool):
+        raise GridError(f"{where}: [evaluate] takes executed = N >= 0, dynamic = true/false, "
+                        "k_scale = [1, 2, 4] and bins = [36, 72]")
+    k_scale, eval_bins = ([] if key not in ev else _list(ev, key, int, f"{where} [evaluate]")
+                          for key in ("k_scale", "bins"))
+    for key, values, low in (("k_scale", k_scale, 1), ("bins", eval_bins, MIN_BINS)):
+        if any(v < low for v in values):
+            raise GridError(f"{where}: [evaluate] {key} must be integers >= {low}, got {values}")
+    if eval_bins and not k_scale:
+        k_scale = [1]  # each other resolution at its scaled K
     exp = Path(out or doc.get("out") or Path("runs") / path.stem)
     specs, checked = [], set()
     for task, task_flags in tasks.items():
@@ -263,7 +278,7 @@ def load_grid(path: str | os.PathLike, out: str | None = None) -> Grid:
             specs.append(RunSpec(name, task, bins, label, planner, k, seed, tuple(argv),
                                 exp / name, data[label], cfg.total_epochs))
     return Grid(path, text, exp, tuple(specs), bool(doc.get("average_k", True)), executed,
-                dynamic)
+                dynamic, tuple(k_scale), tuple(eval_bins))
 
 
 # ------------------------------------------------------------------------------------ run state
@@ -303,6 +318,21 @@ def eval_output(grid: Grid, spec: RunSpec) -> Path:
 
     cfg = EvalConfig(run=str(spec.out), executed=grid.executed, dynamic=grid.dynamic)
     return default_output(spec.out, cfg, spec.k, spec.data, spec.data)
+
+
+def sweep_points(grid: Grid, spec: RunSpec) -> list[tuple[int, int, Path]]:
+    """(bins, test-time K, evaluate's JSON) of a best run's test-time K sweep ([evaluate] k_scale
+    and bins): at its own resolution K x each scale, at another one (C-space runs only: a mapper
+    outputs its own resolution) the K scaled by bins / trained bins, x each scale."""
+    from arm_idp.evaluate import EvalConfig, default_output
+
+    resolutions = [spec.bins] + ([] if spec.has_mapper else
+                                 [m for m in grid.eval_bins if m != spec.bins])
+    cfg = EvalConfig(run=str(spec.out))
+    return [(m, k, default_output(spec.out, cfg, k, spec.data, spec.data,
+                                  bins=None if m == spec.bins else m))
+            for m in resolutions
+            for k in (runs.scaled_k(spec.k, spec.bins, m) * s for s in grid.k_scale)]
 
 
 def _best(specs: list[RunSpec]) -> RunSpec | None:
@@ -346,16 +376,29 @@ def plan_jobs(grid: Grid, threads: int, retry: bool) -> tuple[list[Job], list[Jo
                                                    "--no-progress", *extra],
                               _log(spec, "train"), spec.out / "test.json",
                               {"partial": "resume", "stale": "start over"}.get(state, "new")))
-    for best in filter(None, map(_best, cells.values() if grid.executed else ())):
-        log, out = _log(best, "evaluate"), eval_output(grid, best)
-        if retry:
-            _marker(log).unlink(missing_ok=True)
-        if _marker(log).is_file():
-            failed.append(("evaluate", best.name, log))
-        elif not out.is_file():
-            argv = ["--run", str(best.out), "--executed", str(grid.executed), "--threads",
-                    str(threads), "--no-progress", *(["--dynamic"] if grid.dynamic else [])]
-            evals.append(Job("evaluate", best.name, argv, log, out, "the best run of its cell"))
+    wanted = grid.executed or grid.k_scale
+    for best in filter(None, map(_best, cells.values() if wanted else ())):
+        common = ["--threads", str(threads), "--no-progress"]
+        points = sweep_points(grid, best)
+        todo: list[tuple[Path, Path, list[str], str]] = []  # (log, product, argv, note)
+        if grid.executed:
+            todo.append((_log(best, "evaluate"), eval_output(grid, best),
+                         ["--run", str(best.out), "--executed", str(grid.executed), *common,
+                          *(["--dynamic"] if grid.dynamic else [])], "the best run of its cell"))
+        for m in dict.fromkeys(m for m, _, _ in points):  # one job per resolution, its K sweep
+            missing = [(k, path) for b, k, path in points if b == m and not path.is_file()]
+            if missing:  # the K an interrupted sweep finished keep their files
+                todo.append((_log(best, f"sweep{m}"), missing[-1][1],
+                             ["--run", str(best.out), "--k", *(str(k) for k, _ in missing),
+                              *([] if m == best.bins else ["--bins", str(m)]), *common],
+                             f"test-time K sweep at {m} bins"))
+        for log, out, argv, note in todo:
+            if retry:
+                _marker(log).unlink(missing_ok=True)
+            if _marker(log).is_file():
+                failed.append(("evaluate", best.name, log))
+            elif not out.is_file():
+                evals.append(Job("evaluate", best.name, argv, log, out, note))
     return trains, evals, finished, failed
 
 
@@ -430,6 +473,23 @@ def _finished(job: Job, rc: int, seconds: float) -> str:
     return "failed"
 
 
+def _check_eval_bins(grid: Grid) -> None:
+    """[evaluate] bins must be stored in every C-space run's data file (before any training)."""
+    from arm_idp.datafile.format import DatasetError, file_attrs, open_checked
+
+    for data in sorted({s.data for s in grid.runs if not s.has_mapper}) if grid.eval_bins else ():
+        try:
+            with open_checked(data) as f:
+                stored = [int(b) for b in file_attrs(f)["bins"]]
+        except DatasetError as e:
+            raise GridError(f"{grid.path}: {e}") from None
+        lacking = [m for m in grid.eval_bins if m not in stored]
+        if lacking:
+            both = " ".join(map(str, sorted(set(stored) | set(lacking))))
+            raise GridError(f"{grid.path}: [evaluate] bins {lacking} are not in {data} (it holds "
+                            f"{stored}; gen --bins {both} makes a file with them)")
+
+
 def cmd_run(grid: Grid, args: argparse.Namespace) -> int:
     trains, evals, finished, earlier = plan_jobs(grid, args.threads, args.retry_failed)
     if args.print_commands:
@@ -444,6 +504,7 @@ def cmd_run(grid: Grid, args: argparse.Namespace) -> int:
     missing = sorted({s.data for s in grid.runs if not Path(s.data).is_file()})
     if missing:
         raise GridError(f"{grid.path}: no dataset {missing[0]} (python -m arm_idp.gen makes one)")
+    _check_eval_bins(grid)
     grid.out.mkdir(parents=True, exist_ok=True)
     lock = open(grid.out / ".run.lock", "w")  # two `run`s of one folder would train runs twice
     try:
@@ -538,6 +599,31 @@ def cell_rows(grid: Grid, rows: list[dict]) -> list[dict]:
     return out
 
 
+def sweep_rows(grid: Grid, cells: list[dict]) -> list[dict]:
+    """Each cell's best run at each point of the test-time K sweep (`sweep_points`): %success,
+    %optimal, the share of samples whose forward solve met the tolerance, forward iterations;
+    a point without its JSON yet shows as missing."""
+    specs = {s.name: s for s in grid.runs}
+    out = []
+    for c in cells:
+        spec = specs.get(c["best_run"]) if c["best_run"] else None
+        if spec is None or not grid.k_scale:
+            continue
+        for m, k, path in sweep_points(grid, spec):
+            doc = _read_json(path)
+            row: dict[str, Any] = {
+                "task": spec.task, "bins": spec.bins, "label": spec.label,
+                "planner": spec.planner, "run": spec.name, "plan_bins": m, "k": k,
+                "k_scale": k / runs.scaled_k(spec.k, spec.bins, m),
+                "status": "finished" if doc else "missing"}
+            if doc:
+                row.update({key: None if doc.get(key) is None else 100 * doc[key]
+                            for key in ("success", "optimal", "fwd_converged")},
+                           fwd_iters=doc.get("fwd_iters"))
+            out.append(row)
+    return out
+
+
 def task_name(task: str, bins: int, label: str) -> str:
     return f"{task}-{bins}" + ("" if label == _DEFAULT_LABEL else f"-{label}")
 
@@ -555,7 +641,8 @@ def _md(header: list[str], rows: list[list[str]]) -> list[str]:
             *("| " + " | ".join(r) + " |" for r in rows)]
 
 
-def markdown(grid: Grid, cells: list[dict], rows: list[dict]) -> str:
+def markdown(grid: Grid, cells: list[dict], rows: list[dict],
+             sweep: list[dict] | None = None) -> str:
     over = "seeds" + (" and K ∈ {" + ", ".join(str(k) for k in sorted({s.k for s in grid.runs}))
                       + "}" if grid.average_k else "")
     table = []
@@ -592,9 +679,28 @@ def markdown(grid: Grid, cells: list[dict], rows: list[dict]) -> str:
         "set, GPU: CUDA allocated).",
         "", *_md(["task", "planner", *([] if grid.average_k else ["K"]), "runs", "%success",
                   "%optimal", "executed %", "s/epoch", "fwd it", "peak MB"], table),
+        *_sweep_markdown(sweep or []),
         "", "## Runs", "",
         *_md(["run", "status", "%success", "%optimal", "val %success", "epochs", "s/epoch",
               "step ms", "fwd it", "peak MB", "executed %"], per_run)]) + "\n"
+
+
+def _sweep_markdown(sweep: list[dict]) -> list[str]:
+    """The test-time K section: a planner at its fixed point gives the same plans at every K."""
+    if not sweep:
+        return []
+    table = [[task_name(r["task"], r["bins"], r["label"]), r["planner"], str(r["plan_bins"]),
+              str(r["k"]), f"{r['k_scale']:g}",
+              *((_num(r[key]) for key in ("success", "optimal", "fwd_converged"))
+                if r["status"] == "finished" else ["missing", "–", "–"]),
+              _num(r.get("fwd_iters"), 1)] for r in sweep]
+    return ["", "## Test-time K", "",
+            "Each cell's best run evaluated on the test split at other K (x its trained K; at "
+            "another resolution x the K scaled by bins / trained bins): an implicit planner at "
+            "its fixed point gives the same %success at every K. met tol: % of samples whose "
+            "forward solve met its tolerance within K (implicit planners).", "",
+            *_md(["task", "planner", "plans bins", "K", "x K", "%success", "%optimal",
+                  "met tol %", "fwd it"], table)]
 
 
 def write_csv(path: Path, rows: list[dict]) -> None:
@@ -604,10 +710,12 @@ def write_csv(path: Path, rows: list[dict]) -> None:
         writer.writerows(rows)
 
 
-def figures(grid: Grid, rows: list[dict], folder: Path) -> list[Path]:
+def figures(grid: Grid, rows: list[dict], folder: Path,
+            sweep: list[dict] | None = None) -> list[Path]:
     """success_vs_k.png (test %success vs K, ADP and IDP per family), cost_vs_k.png (step ms and
     peak MB vs K per planner) and curves.png (val %success per epoch, ADP and IDP overlaid per
-    family, one line style per K): a row of panels per task, means over finished runs' seeds."""
+    family, one line style per K): a row of panels per task, means over finished runs' seeds.
+    With a test-time K sweep also success_vs_test_k.png (`sweep_figure`)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -675,7 +783,40 @@ def figures(grid: Grid, rows: list[dict], folder: Path) -> list[Path]:
         with replace_when_done(paths[-1]) as tmp:
             fig.savefig(tmp, dpi=110)
         plt.close(fig)
+    if sweep:
+        paths.append(sweep_figure(sweep, folder / "success_vs_test_k.png"))
     return paths
+
+
+def sweep_figure(sweep: list[dict], path: Path) -> Path:
+    """Test %success of each cell's best run vs test-time K (as a multiple of its K), one panel
+    per task, a line per planner and planned resolution: flat lines are fixed points."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = list(dict.fromkeys((r["task"], r["bins"], r["label"]) for r in sweep))
+    fig, axes = plt.subplots(1, len(tasks), squeeze=False, figsize=(4.5 * len(tasks), 3.2))
+    for task, ax in zip(tasks, axes[0]):
+        at = [r for r in sweep if (r["task"], r["bins"], r["label"]) == task
+              and r["status"] == "finished"]
+        for i, line in enumerate(dict.fromkeys((r["planner"], r["plan_bins"]) for r in at)):
+            points = sorted((r["k_scale"], r["success"]) for r in at
+                            if (r["planner"], r["plan_bins"]) == line)
+            ax.plot(*zip(*points), "--" if line[1] != task[1] else "-", marker="o",
+                    color=f"C{i % 10}", label=f"{line[0]} on {line[1]} bins")
+        ax.set(xlabel="test-time K / trained K (scaled by bins)", ylabel="test %success",
+               xscale="log", title=task_name(*task))
+        ax.set_xticks(sorted({r["k_scale"] for r in at}) or [1])
+        ax.set_xticklabels([f"{x:g}" for x in sorted({r["k_scale"] for r in at})] or ["1"])
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7)
+    fig.tight_layout()
+    with replace_when_done(path) as tmp:
+        fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    return path
 
 
 def val_curve(spec: RunSpec) -> list[float]:
@@ -690,11 +831,14 @@ def val_curve(spec: RunSpec) -> list[float]:
 def cmd_collect(grid: Grid) -> int:
     rows = [run_row(grid, spec) for spec in grid.runs]
     cells = cell_rows(grid, rows)
-    text = markdown(grid, cells, rows)
+    sweep = sweep_rows(grid, cells)
+    text = markdown(grid, cells, rows, sweep)
     atomic_write_text(text, grid.out / "results.md")
     write_csv(grid.out / "results.csv", cells)
     write_csv(grid.out / "runs.csv", rows)
-    paths = figures(grid, rows, grid.out / "figures")
+    if sweep:
+        write_csv(grid.out / "sweep.csv", sweep)
+    paths = figures(grid, rows, grid.out / "figures", sweep)
     print(text)
     print(f"wrote {grid.out / 'results.md'}, results.csv, runs.csv, "
           + ", ".join(str(p) for p in paths), file=sys.stderr)

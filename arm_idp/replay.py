@@ -54,7 +54,8 @@ def _parse_args(argv: list[str] | None) -> tuple[argparse.ArgumentParser, argpar
     parser.add_argument("--index", type=int, default=0, help="scene index in the split (default: 0)")
     parser.add_argument("--bins", type=int, default=None,
                         help="C-space resolution (default: the run's; with --expert the file's, "
-                             "the smallest when it has several)")
+                             "the smallest when it has several). A C-space run plans another "
+                             "resolution with its K scaled by bins / trained bins")
     who = parser.add_mutually_exclusive_group(required=True)
     who.add_argument("--run", help="trained run directory (runs/NAME)")
     who.add_argument("--expert", action="store_true", help="plan with the BFS expert")
@@ -207,9 +208,11 @@ def _choose_bins(args: argparse.Namespace, run: Any) -> tuple[int, str]:
 
     if run is None:
         return dataset.choose_bins(args.data, args.bins)
-    if args.bins is not None and args.bins != run.bins:
-        raise ValueError(f"--bins {args.bins}, but run {args.run} plans on {run.bins} bins")
     bins, _ = dataset.choose_bins(args.data, run.bins)
+    if run.bins != run.trained_bins:
+        k = run.planner.config["k"]
+        return bins, (f"planning {bins}-bin grids with a planner trained at {run.trained_bins} "
+                      f"bins, K={k}")
     return bins, "" if args.bins is not None else f"using the run's {bins} bins"
 
 
@@ -250,7 +253,8 @@ def _replay_one(args: argparse.Namespace, run: Any, data: Any, motion_cfg: Any) 
 def _load_run(args: argparse.Namespace) -> Any:
     from arm_idp import runs
 
-    return runs.load_run(args.run, cfg_lib.resolve_device(args.device))
+    # --bins other than the run's plans those grids with the same weights, K scaled by bins
+    return runs.load_run(args.run, cfg_lib.resolve_device(args.device), bins=args.bins)
 
 
 def _actions(run: Any, sample: dict[str, Any]) -> Any:
@@ -272,7 +276,9 @@ def _evaluate(args: argparse.Namespace, run: Any, motion_cfg: Any) -> int:
                                        dynamic=args.dynamic, config=motion_cfg, first=args.index,
                                        progress=not args.no_progress)
     summary.update(policy="expert" if run is None else Path(args.run).name, data=str(args.data),
-                   split=args.split, first=args.index, threads=args.threads,
+                   split=args.split, first=args.index, threads=args.threads, bins=args.bins,
+                   trained_bins=None if run is None else run.trained_bins,
+                   k=None if run is None else run.planner.config["k"],
                    motion=cfg_lib.to_dict(motion_cfg))
     if args.json:
         with cfg_lib.replace_when_done(args.json) as tmp:

@@ -149,15 +149,37 @@ def read_checkpoint(path: str | os.PathLike, device: torch.device | str = "cpu")
     return ckpt
 
 
-def build_planner_from(ckpt: dict[str, Any], k: int | None = None, **overrides: Any) -> nn.Module:
-    """Rebuilds and loads the checkpoint's planner; `k` (test-time K) overrides the trained one."""
+def scaled_k(trained_k: int, trained_bins: int, bins: int) -> int:
+    """K for `bins`-bin grids of a planner trained with K = trained_k at trained_bins (SPEC §7:
+    paths grow with n, so K scales by n / trained n), at least 1."""
+    return max(1, round(trained_k * bins / trained_bins))
+
+
+def build_planner_from(ckpt: dict[str, Any], k: int | None = None, bins: int | None = None,
+                       name: str | None = None, **overrides: Any) -> nn.Module:
+    """Rebuilds and loads the checkpoint's planner.
+
+    Args:
+        ckpt: a checkpoint dict (`read_checkpoint`).
+        name: the planner to build (default: the checkpoint's); the other form of its family
+            (`convgppn` for `id-convgppn`) shares its parameters.
+        k: test-time K replacing the trained one (default: the trained K, scaled by
+            bins / trained bins when `bins` differs).
+        bins: grid size to plan (default: the trained one). The planners are fully
+            convolutional on the torus, so the same weights plan any n.
+        **overrides: other planner config keys.
+    """
     from arm_idp.planners import build_planner
 
     config = dict(ckpt["planner_config"])
+    trained_bins = int(ckpt["planner_bins"])
+    bins = trained_bins if bins is None else bins
+    if k is None and bins != trained_bins:
+        k = scaled_k(int(config["k"]), trained_bins, bins)
     if k is not None:
         config["k"] = k
     config.update(overrides)
-    planner = build_planner(ckpt["planner_name"], ckpt["planner_bins"], **config)
+    planner = build_planner(name or ckpt["planner_name"], bins, **config)
     planner.load_state_dict(ckpt["planner"])
     return planner
 
@@ -192,7 +214,12 @@ class Run:
 
     @property
     def bins(self) -> int:
+        """The grid size the planner plans now (`load_run(bins=...)`)."""
         return int(self.planner.bins)
+
+    @property
+    def trained_bins(self) -> int:
+        return int(self.checkpoint["planner_bins"])
 
 
 def load_run(
@@ -200,6 +227,8 @@ def load_run(
     device: torch.device | str = "cpu",
     which: str = "best",
     k: int | None = None,
+    bins: int | None = None,
+    **overrides: Any,
 ) -> Run:
     """Reloads a run directory's `best.pt` or `last.pt`.
 
@@ -208,9 +237,17 @@ def load_run(
         device: where the modules go.
         which: "best" or "last".
         k: optional test-time K (forward iterations) replacing the trained one.
+        bins: optional grid size to plan, other than the trained one (a C-space run only: a
+            mapper outputs its own resolution); K then defaults to the trained K scaled by
+            bins / trained bins (`scaled_k`).
+        **overrides: other planner config keys for the test-time planner (e.g. tol).
 
     Returns:
         Run with .planner, .mapper (None for a C-space run), .config (training config dict).
+
+    Raises:
+        RunError: a missing or foreign checkpoint, or `bins` other than the trained one for a
+            run with a mapper.
     """
     if which not in CHECKPOINT_NAMES:
         raise ValueError(f"unknown checkpoint {which!r}; choose from {list(CHECKPOINT_NAMES)}")
@@ -219,7 +256,14 @@ def load_run(
         raise RunError(f"run directory {run_dir} does not exist")
     device = torch.device(device)
     ckpt = read_checkpoint(run_dir / f"{which}.pt", device)
-    planner = build_planner_from(ckpt, k=k).to(device).eval()
+    trained_bins = int(ckpt["planner_bins"])
+    if bins is not None and bins != trained_bins and ckpt.get("mapper") is not None:
+        raise RunError(
+            f"{run_dir} plans through its {ckpt['mapper_name']} mapper, which outputs "
+            f"{trained_bins}-bin maps: a run with a mapper plans only at {trained_bins} bins "
+            "(a C-space run plans any resolution)"
+        )
+    planner = build_planner_from(ckpt, k=k, bins=bins, **overrides).to(device).eval()
     try:
         mapper = build_mapper_from(ckpt)
     except RunError as e:
@@ -370,8 +414,10 @@ def evaluate_loader(
             solver statistics or oracle.
 
     Returns:
-        dict of floats: success, optimal, episode_success, episode_optimal, loss, fwd_iters,
-        fwd_residual; with a mapper also mapper_accuracy, mapper_iou_pooled (over every cell of
+        dict of floats: success, optimal, episode_success, episode_optimal, loss, fwd_iters
+        (mean forward iterations per sample), fwd_residual (mean final relative residual),
+        fwd_converged (IDP only: the share of samples whose forward solve met its tolerance
+        within K); with a mapper also mapper_accuracy, mapper_iou_pooled (over every cell of
         the loader), mapper_iou_per_scene (mean over scenes, an all-free scene predicted all
         free counting 1.0), mapper_bce and (when `oracle`) oracle_success / oracle_optimal (the
         planner on the true C-space).
@@ -402,7 +448,7 @@ def evaluate_loader(
             add(key, v, bsz)
         if logits is not None:
             add("loss", action_set_loss(logits, b["opt_actions"], b["dist"]), bsz)
-        for key in ("fwd_iters", "fwd_residual"):
+        for key in ("fwd_iters", "fwd_residual", "fwd_converged"):  # converged: IDP only
             mean = _mean_info(info, key)
             if mean is not None:
                 add(key, mean, bsz)

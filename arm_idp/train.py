@@ -235,15 +235,12 @@ def _resolve(
             ck = runs.read_checkpoint(Path(cfg.init_planner) / "best.pt")
         except runs.RunError as e:
             parser.error(f"--init-planner: {e}")
-        if ck["planner_bins"] != cfg.bins:
-            parser.error(
-                f"--init-planner: {cfg.init_planner} was trained at {ck['planner_bins']} bins, "
-                f"not {cfg.bins}"
-            )
-        cfg = dataclasses.replace(cfg, planner=ck["planner_name"])
+        cfg, note = _init_planner_config(parser, args, cfg, ck)
+        notes += [note] if note else []
     try:  # every planner value is checked at build time, before any file is written
         if cfg.init_planner is not None:
-            planner = runs.build_planner_from(ck, **planner_kwargs(cfg))
+            planner = runs.build_planner_from(ck, bins=cfg.bins, name=cfg.planner,
+                                              **planner_kwargs(cfg))
         else:
             planner = build_planner(cfg.planner, cfg.bins, **planner_kwargs(cfg))
         check_planner(cfg, planner)
@@ -278,6 +275,38 @@ def _resolve(
             )
             mode = "finished"
     return dataclasses.replace(cfg, out=str(out)), out, mode, notes
+
+
+def _init_planner_config(
+    parser: argparse.ArgumentParser, args: argparse.Namespace, cfg: TrainConfig,
+    ck: dict[str, Any],
+) -> tuple[TrainConfig, str]:
+    """The config of a run that starts from --init-planner's checkpoint `ck`: its planner (or
+    --planner, when that is the other form of the same family: `convgppn` and `id-convgppn`
+    share their parameters) and, at another resolution, its K scaled by bins / trained bins
+    unless --k is given. Returns (config, a note for the user or "")."""
+    from arm_idp.planners import PLANNERS
+
+    held = ck["planner_name"]
+    family = held.removeprefix("id-")
+    name = cfg.planner if args.resume else held  # a resumed run keeps the name it chose
+    if args.planner is not None and not args.resume:
+        if args.planner.removeprefix("id-") != family or args.planner not in PLANNERS:
+            parser.error(
+                f"--init-planner: {cfg.init_planner} holds a {held!r} planner; --planner "
+                f"{args.planner!r} cannot start from it (choose {family!r} or 'id-{family}', "
+                "or drop --planner)"
+            )
+        name = args.planner
+    note = ""
+    trained_bins = int(ck["planner_bins"])
+    if trained_bins != cfg.bins and cfg.k is None:
+        k = runs.scaled_k(int(ck["planner_config"]["k"]), trained_bins, cfg.bins)
+        cfg = dataclasses.replace(cfg, k=k)
+        note = (f"--init-planner: {cfg.init_planner} was trained at {trained_bins} bins with "
+                f"K={ck['planner_config']['k']}; fine-tuning at {cfg.bins} bins with K={k} "
+                "(scaled by bins; --k sets it)")
+    return dataclasses.replace(cfg, planner=name), note
 
 
 # ------------------------------------------------------------------------------------------ main
@@ -481,7 +510,8 @@ def _train(
     # -- model / optimizer ----------------------------------------------------------------------
     if cfg.init_planner is not None:
         init = runs.read_checkpoint(Path(cfg.init_planner) / "best.pt")
-        planner = runs.build_planner_from(init, **planner_kwargs(cfg))
+        planner = runs.build_planner_from(init, bins=cfg.bins, name=cfg.planner,
+                                          **planner_kwargs(cfg))
     else:
         planner = build_planner(cfg.planner, cfg.bins, **planner_kwargs(cfg))
     mapper = (

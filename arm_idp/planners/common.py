@@ -114,6 +114,9 @@ class IterConfig:
     backward: str = field(default="ift", metadata={"help": f"IDP gradient {list(BACKWARD_MODES)}"})
     jac_samples: int = field(default=0, metadata={
         "help": "Hutchinson probes for info['jac_penalty'] at z* (IDP; 0: off; --jac-weight)"})
+    init_noise: float = field(default=0.0, metadata={
+        "help": "in training, start each iteration from z0 + this std of Gaussian noise (path "
+                "independence, Anil et al. 2022; 0: off)"})
 
     def __post_init__(self) -> None:
         # every value is checked here, at build time: a bad one must not wait for the first
@@ -133,6 +136,7 @@ class IterConfig:
             _check_number(self, "anderson_lam" + suffix, 0.0)
             _check_number(self, "check_every" + suffix, 0, integer=True)
         _check_number(self, "jac_samples", 0, integer=True)
+        _check_number(self, "init_noise", 0.0)
 
     def solver_options(self, suffix: str) -> dict[str, Any]:
         """Solver options of the forward (suffix "") or backward ("_bwd") solve: only those its
@@ -254,6 +258,8 @@ class Planner(nn.Module):
         cfg = self._cfg
         x = self.family.encode(occupancy, goal)
         z0 = self.family.init_state(x)
+        if self.training and cfg.init_noise > 0:  # a fixed point that forgets where it started
+            z0 = z0 + cfg.init_noise * torch.randn_like(z0)
         info: dict[str, Tensor] = {}
         if self.implicit:
             res = implicit_solve(lambda z: self.family.step(z, x), z0, solver_fwd=cfg.solver_fwd,
