@@ -2,6 +2,8 @@
 
     python -m arm_idp.evaluate --run runs/id-vin-n18-s0-20260101-120000
     python -m arm_idp.evaluate --run runs/NAME --split val --k 80        # test-time K differs
+    python -m arm_idp.evaluate --run runs/NAME --k 60 120 240            # a K sweep: one JSON each
+    python -m arm_idp.evaluate --run runs/NAME --bins 36                 # an 18-bin planner, K x 2
     python -m arm_idp.evaluate --run runs/NAME --executed 200            # + MuJoCo executed success
     python -m arm_idp.evaluate --run runs/NAME --policy bfs --executed 200   # mapper + BFS baseline
 
@@ -9,12 +11,17 @@ Metrics are always measured on the true C-space; a run with a mapper plans from 
 also reports `oracle_*`, the planner on the true C-space, and the mapper's accuracy and IoU of
 occupied cells, pooled over the split and averaged per scene). `--policy bfs` replaces the
 planner by the classical baseline: the mapper's probabilities thresholded at 0.5, the BFS expert
-on that map, its greedy path followed (a run with a mapper only). The grid size is the run's. The
-result is printed (in %) and written as JSON (fractions), by default to
-RUN/eval-{split}-{checkpoint}-{k{K} or bfs}[-data-{stem}][-limit{N}][-executed{N}[-dynamic]].json,
-so that evaluations with another policy, on other data, fewer scenes or with execution do not
-replace each other; an existing file is only replaced with --force. Ctrl-C or SIGTERM stops with
-one line and writes nothing (exit 130 / 143): the JSON is written whole at the end.
+on that map, its greedy path followed (a run with a mapper only). The grid size is the run's, or
+--bins M for a C-space run: the planners are fully convolutional on the torus, so the same weights
+plan M-bin grids, with K scaled by M / trained bins unless --k is given (SPEC §7). An implicit
+planner is judged at its fixed point: each evaluation reports the share of samples whose forward
+solve met its tolerance within K (`fwd_converged`) and the mean iterations (`fwd_iters`); a K
+sweep prints them per K. The result is printed (in %) and written as JSON (fractions), by default
+to RUN/eval-{split}-{checkpoint}-{k{K} or bfs}[-tol{T}][-n{M}][-data-{stem}][-limit{N}]
+[-executed{N}[-dynamic]].json, so that evaluations with another policy, K, resolution, data, fewer
+scenes or with execution do not replace each other; an existing file is only replaced with
+--force. Ctrl-C or SIGTERM stops with one line (exit 130 / 143) and writes nothing more: each
+JSON is written whole when its evaluation ends (a sweep keeps the K it finished).
 """
 
 from __future__ import annotations

@@ -845,6 +845,22 @@ def cmd_collect(grid: Grid) -> int:
     return 0
 
 
+def cmd_publish(run_dirs: list[str], to: Path) -> int:
+    """Each run's weights (no optimizer state) and records under TO/NAME (`runs.publish_run`)."""
+    for run_dir in run_dirs:  # every run is checked before any is copied
+        if not (Path(run_dir) / "best.pt").is_file() or not (Path(run_dir) / "test.json").is_file():
+            raise GridError(f"{run_dir} is not a finished run (it needs best.pt and test.json)")
+    for run_dir in run_dirs:
+        try:
+            files = runs.publish_run(run_dir, to / Path(run_dir).name)
+        except runs.RunError as e:
+            raise GridError(str(e)) from None
+        size = sum(f.stat().st_size for f in files)
+        print(f"published {run_dir} -> {to / Path(run_dir).name} ({len(files)} files, "
+              f"{size / 1e6:.2f} MB)")
+    return 0
+
+
 # ------------------------------------------------------------------------------------------- main
 def build_parser() -> argparse.ArgumentParser:
     parser = OneLineParser(prog=_PROG, description=__doc__.split("\n")[0], epilog=__doc__,
@@ -860,6 +876,10 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--retry-failed", action="store_true", help="run failed runs again")
     run.add_argument("--heartbeat", type=float, default=300.0,
                      help="seconds between progress lines of the running runs (0: none)")
+    pub = sub.add_parser("publish", help="copy finished runs into results/ (weights only)")
+    pub.add_argument("runs", nargs="+", help="run directories (finished: best.pt, test.json)")
+    pub.add_argument("--to", required=True,
+                     help="folder that receives one folder per run, e.g. results/fixed-point")
     col = sub.add_parser("collect", help="results table (Markdown, CSV) and figures")
     col.add_argument("exp", help="experiment folder (holds the grid.toml that `run` wrote)")
     col.add_argument("--grid", help="grid file (default: EXP/grid.toml)")
@@ -874,6 +894,8 @@ def main(argv: list[str] | None = None) -> int:
             if args.jobs < 1 or args.threads < 1:
                 parser.error("--jobs and --threads must be >= 1")
             return cmd_run(load_grid(args.grid, args.out), args)
+        if args.command == "publish":
+            return cmd_publish(args.runs, Path(args.to))
         grid_path = Path(args.grid or Path(args.exp) / "grid.toml")
         if not grid_path.is_file():
             parser.error(f"{grid_path} does not exist (run the grid first, or pass --grid)")

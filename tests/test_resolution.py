@@ -243,3 +243,26 @@ def test_experiments_bad_sweep_is_one_line(data, tmp_path, capsys, body, pattern
                          f'[evaluate]\n{body}\n')
     _one_line_exit_2(capsys, lambda: experiments.main(["run", str(grid_file)]), pattern)
     assert not (tmp_path / "exp").exists()
+
+
+def test_publish_keeps_weights_and_records_and_the_copy_evaluates(run8, data, tmp_path, capsys):
+    from arm_idp import experiments
+
+    assert evaluate.main(["--run", str(run8), "--k", "4", "--force", "--no-progress"]) == 0
+    assert experiments.main(["publish", str(run8), "--to", str(tmp_path / "results")]) == 0
+    copy = tmp_path / "results" / run8.name
+    names = {p.name for p in copy.iterdir()}
+    assert {"best.pt", "config.json", "metrics.jsonl", "test.json", "eval-test-best-k4.json"} <= names
+    ck = torch.load(copy / "best.pt", weights_only=False)
+    assert "optimizer" not in ck and "rng" not in ck
+    assert (copy / "best.pt").stat().st_size < (run8 / "best.pt").stat().st_size
+    # the copy plans exactly as the run: evaluate reproduces the published evaluation
+    assert evaluate.main(["--run", str(copy), "--k", "4", "--force", "--no-progress",
+                          "--data", str(data)]) == 0
+    ours = json.loads((copy / "eval-test-best-k4.json").read_text())
+    theirs = json.loads((run8 / "eval-test-best-k4.json").read_text())
+    assert ours["success"] == theirs["success"] and ours["optimal"] == theirs["optimal"]
+    capsys.readouterr()
+    _one_line_exit_2(capsys, lambda: experiments.main(["publish", str(tmp_path), "--to",
+                                                       str(tmp_path / "x")]),
+                     r"is not a finished run")
