@@ -353,6 +353,7 @@ def report_interrupt(err: KeyboardInterrupt, what: str, prog: str = "") -> int:
 
 # signals received inside `signals_as_interrupt`, newest last; see `raise_if_interrupted`
 _received_signals: list[int] = []
+_deferring: list[bool] = []  # one entry per open `interrupts_deferred` block
 
 
 def raise_if_interrupted() -> None:
@@ -363,8 +364,22 @@ def raise_if_interrupted() -> None:
     work would go on to write its file. Loops call this once per item and every commit of a
     final file (`replace_when_done`, the dataset writer) calls it just before the rename.
     """
-    if _received_signals:
+    if _received_signals and not _deferring:
         raise Interrupted(_received_signals[-1])
+
+
+@contextlib.contextmanager
+def interrupts_deferred() -> Iterator[None]:
+    """Holds a SIGTERM or Ctrl-C that arrives inside the block until the block ends, then raises
+    it as `Interrupted`: for writes that must land together or not at all (an epoch's metrics
+    row and its checkpoints: a run stopped between them looked unstarted and was removed). Inside
+    `signals_as_interrupt` only; the block should be short."""
+    _deferring.append(True)
+    try:
+        yield
+    finally:
+        _deferring.pop()
+    raise_if_interrupted()
 
 
 @contextlib.contextmanager
@@ -381,7 +396,8 @@ def signals_as_interrupt() -> Iterator[None]:
 
     def handler(signum, frame):
         _received_signals.append(signum)
-        raise Interrupted(signum)
+        if not _deferring:
+            raise Interrupted(signum)
 
     try:
         previous = {s: signal.signal(s, handler) for s in (signal.SIGTERM, signal.SIGINT)}

@@ -55,6 +55,7 @@ from arm_idp.config import (
     dataclass_from_args,
     default_threads,
     git_commit,
+    interrupts_deferred,
     os_error_line,
     pid_alive,
     replace_when_done,
@@ -627,14 +628,15 @@ def _train(
                 config=config_doc["train"],
                 rng=rng,
             )
-            runs.append_metrics(run_dir, row)
-            if improved:
-                runs.save_checkpoint(ck, run_dir / "best.pt")
-            runs.save_checkpoint(ck, run_dir / "last.pt")
-            if staged and not where["saved"]:  # the new run has a checkpoint: replace the old
-                _commit_staged(run_dir, out)
-                run_dir = out
-            where["saved"] = epoch + 1
+            with interrupts_deferred():  # the epoch's row and its checkpoints, or neither
+                runs.append_metrics(run_dir, row)
+                if improved:
+                    runs.save_checkpoint(ck, run_dir / "best.pt")
+                runs.save_checkpoint(ck, run_dir / "last.pt")
+                if staged and not where["saved"]:  # the new run has a checkpoint: replace the old
+                    _commit_staged(run_dir, out)
+                    run_dir = out
+                where["saved"] = epoch + 1
             print(epoch_summary(row, total), flush=True)
         barrier(d)
         set_rng_state(rng)

@@ -114,6 +114,25 @@ def test_a_swallowed_signal_still_stops_the_commit_and_the_block(tmp_path):
         pass
 
 
+def test_a_deferred_signal_lets_the_writes_land_then_stops(tmp_path):
+    """The race of an epoch's end: SIGTERM between the metrics row and the checkpoint left a row
+    without its checkpoint, and the run looked unstarted. Inside `interrupts_deferred` both land."""
+    rows, ckpt = tmp_path / "metrics.jsonl", tmp_path / "last.pt"
+    with pytest.raises(config.Interrupted) as exc, config.signals_as_interrupt():
+        with config.interrupts_deferred():
+            config.atomic_write_text("row\n", rows)
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(0.05)  # the handler runs here and only records the signal
+            with config.replace_when_done(ckpt) as tmp:  # its pre-rename check waits too
+                tmp.write_text("weights")
+            reached_the_end = True
+    assert exc.value.signum == signal.SIGTERM and reached_the_end
+    assert rows.read_text() == "row\n" and ckpt.read_text() == "weights"
+    assert sorted(os.listdir(tmp_path)) == ["last.pt", "metrics.jsonl"]
+    with config.signals_as_interrupt(), config.interrupts_deferred():  # nothing pending: no raise
+        pass
+
+
 def _check(path, force=False, flag="--json"):
     config.check_output(config.OneLineParser(prog="p"), path, force, flag=flag)
 
