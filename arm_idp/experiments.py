@@ -320,19 +320,20 @@ def eval_output(grid: Grid, spec: RunSpec) -> Path:
     return default_output(spec.out, cfg, spec.k, spec.data, spec.data)
 
 
-def sweep_points(grid: Grid, spec: RunSpec) -> list[tuple[int, int, Path]]:
-    """(bins, test-time K, evaluate's JSON) of a best run's test-time K sweep ([evaluate] k_scale
-    and bins): at its own resolution K x each scale, at another one (C-space runs only: a mapper
-    outputs its own resolution) the K scaled by bins / trained bins, x each scale."""
+def sweep_points(grid: Grid, spec: RunSpec) -> list[tuple[int, int, int, Path]]:
+    """(bins, test-time K, its scale, evaluate's JSON) of a best run's test-time K sweep
+    ([evaluate] k_scale and bins): at its own resolution K x each scale, at another one
+    (C-space runs only: a mapper outputs its own resolution) the K scaled by bins / trained
+    bins, x each scale."""
     from arm_idp.evaluate import EvalConfig, default_output
 
     resolutions = [spec.bins] + ([] if spec.has_mapper else
                                  [m for m in grid.eval_bins if m != spec.bins])
     cfg = EvalConfig(run=str(spec.out))
-    return [(m, k, default_output(spec.out, cfg, k, spec.data, spec.data,
-                                  bins=None if m == spec.bins else m))
+    return [(m, k, s, default_output(spec.out, cfg, k, spec.data, spec.data,
+                                     bins=None if m == spec.bins else m))
             for m in resolutions
-            for k in (runs.scaled_k(spec.k, spec.bins, m) * s for s in grid.k_scale)]
+            for s, k in ((s, runs.scaled_k(spec.k, spec.bins, m) * s) for s in grid.k_scale)]
 
 
 def _best(specs: list[RunSpec]) -> RunSpec | None:
@@ -385,8 +386,8 @@ def plan_jobs(grid: Grid, threads: int, retry: bool) -> tuple[list[Job], list[Jo
             todo.append((_log(best, "evaluate"), eval_output(grid, best),
                          ["--run", str(best.out), "--executed", str(grid.executed), *common,
                           *(["--dynamic"] if grid.dynamic else [])], "the best run of its cell"))
-        for m in dict.fromkeys(m for m, _, _ in points):  # one job per resolution, its K sweep
-            missing = [(k, path) for b, k, path in points if b == m and not path.is_file()]
+        for m in dict.fromkeys(m for m, *_ in points):  # one job per resolution, its K sweep
+            missing = [(k, path) for b, k, _, path in points if b == m and not path.is_file()]
             if missing:  # the K an interrupted sweep finished keep their files
                 todo.append((_log(best, f"sweep{m}"), missing[-1][1],
                              ["--run", str(best.out), "--k", *(str(k) for k, _ in missing),
@@ -609,12 +610,12 @@ def sweep_rows(grid: Grid, cells: list[dict]) -> list[dict]:
         spec = specs.get(c["best_run"]) if c["best_run"] else None
         if spec is None or not grid.k_scale:
             continue
-        for m, k, path in sweep_points(grid, spec):
+        for m, k, scale, path in sweep_points(grid, spec):
             doc = _read_json(path)
             row: dict[str, Any] = {
                 "task": spec.task, "bins": spec.bins, "label": spec.label,
                 "planner": spec.planner, "run": spec.name, "plan_bins": m, "k": k,
-                "k_scale": k / runs.scaled_k(spec.k, spec.bins, m),
+                "k_scale": scale,
                 "status": "finished" if doc else "missing"}
             if doc:
                 row.update({key: None if doc.get(key) is None else 100 * doc[key]
@@ -847,17 +848,16 @@ def cmd_collect(grid: Grid) -> int:
 
 def cmd_publish(run_dirs: list[str], to: Path) -> int:
     """Each run's weights (no optimizer state) and records under TO/NAME (`runs.publish_run`)."""
-    for run_dir in run_dirs:  # every run is checked before any is copied
-        if not (Path(run_dir) / "best.pt").is_file() or not (Path(run_dir) / "test.json").is_file():
-            raise GridError(f"{run_dir} is not a finished run (it needs best.pt and test.json)")
-    for run_dir in run_dirs:
-        try:
+    try:
+        for run_dir in run_dirs:  # every run is checked before any is copied
+            runs.check_finished(run_dir)
+        for run_dir in run_dirs:
             files = runs.publish_run(run_dir, to / Path(run_dir).name)
-        except runs.RunError as e:
-            raise GridError(str(e)) from None
-        size = sum(f.stat().st_size for f in files)
-        print(f"published {run_dir} -> {to / Path(run_dir).name} ({len(files)} files, "
-              f"{size / 1e6:.2f} MB)")
+            size = sum(f.stat().st_size for f in files)
+            print(f"published {run_dir} -> {to / Path(run_dir).name} ({len(files)} files, "
+                  f"{size / 1e6:.2f} MB)")
+    except runs.RunError as e:
+        raise GridError(str(e)) from None
     return 0
 
 

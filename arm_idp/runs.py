@@ -493,6 +493,13 @@ PUBLISHED_FILES = (CONFIG_FILE, "argv.txt", METRICS_FILE, "test.json", "curves.p
 _TRAINING_STATE = ("optimizer", "rng")  # a published checkpoint plans, it does not resume
 
 
+def check_finished(run_dir: str | os.PathLike) -> None:
+    """Raises RunError unless `run_dir` is a finished run (best.pt and test.json)."""
+    run_dir = Path(run_dir)
+    if not (run_dir / "best.pt").is_file() or not (run_dir / "test.json").is_file():
+        raise RunError(f"{run_dir} is not a finished run (it needs best.pt and test.json)")
+
+
 def publish_run(run_dir: str | os.PathLike, dest: str | os.PathLike) -> list[Path]:
     """Copies a finished run into `dest` for the repository's results/: best.pt without the
     optimizer and RNG state (weights only: small, enough for evaluate, replay and --init-planner),
@@ -505,9 +512,8 @@ def publish_run(run_dir: str | os.PathLike, dest: str | os.PathLike) -> list[Pat
         RunError: not a finished run (no best.pt or test.json).
     """
     run_dir, dest = Path(run_dir), Path(dest)
+    check_finished(run_dir)
     ckpt = read_checkpoint(run_dir / "best.pt")
-    if not (run_dir / "test.json").is_file():
-        raise RunError(f"{run_dir} has no test.json: publish a finished run")
     dest.mkdir(parents=True, exist_ok=True)
     written = [dest / "best.pt"]
     save_checkpoint({k: v for k, v in ckpt.items() if k not in _TRAINING_STATE}, written[0])
