@@ -33,7 +33,7 @@ import statistics
 import subprocess
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -81,6 +81,7 @@ class RunSpec:
     out: Path
     data: str
     total_epochs: int
+    config: Any = field(default=None, compare=False)  # the TrainConfig train will see
 
     @property
     def family(self) -> str:
@@ -195,8 +196,9 @@ def load_grid(path: str | os.PathLike, out: str | None = None) -> Grid:
         import tomllib
     except ModuleNotFoundError:  # Python 3.10
         import tomli as tomllib  # type: ignore[no-redef]
+    from arm_idp.mapper import build_mapper, config_cls
     from arm_idp.planners import PLANNERS, build_planner
-    from arm_idp.trainer import TrainConfig, check_planner, planner_kwargs
+    from arm_idp.trainer import TrainConfig, check_planner, mapper_kwargs, planner_kwargs
 
     path, where = Path(path), str(path)
     try:
@@ -235,8 +237,13 @@ def load_grid(path: str | os.PathLike, out: str | None = None) -> Grid:
     train = _flags(_table(doc, "train", where), f"{where} [train]", fields)
     tasks = tables("task", skip=("bins",))
     per_bins = tables("bins")
-    if not all(b.isdigit() for b in per_bins):
-        raise GridError(f"{where}: [bins.N] tables are named by a bin count, got {list(per_bins)}")
+    task_bins = {task: _list(doc["task"][task], "bins", int, f"{where} [task.{task}]")
+                 for task in tasks}
+    every_bins = sorted({b for bins in task_bins.values() for b in bins})
+    for name in per_bins:  # [bins.036] would never match a run's "36": its flags silently lost
+        if name not in map(str, every_bins):
+            raise GridError(f"{where}: [bins.{name}] names no bin count of the grid's tasks; "
+                            f"choose from {every_bins} (written as [bins.{every_bins[0]}])")
     families = tables("family", [p for p in PLANNERS if not p.startswith("id-")])
     per_planner = tables("planner", PLANNERS)
     if not tasks:
@@ -257,9 +264,8 @@ def load_grid(path: str | os.PathLike, out: str | None = None) -> Grid:
     exp = Path(out or doc.get("out") or Path("runs") / path.stem)
     specs, checked = [], set()
     for task, task_flags in tasks.items():
-        bins_list = _list(doc["task"][task], "bins", int, f"{where} [task.{task}]")
-        for label, bins, planner, k, seed in itertools.product(labels, bins_list, planners, ks,
-                                                               seeds):
+        for label, bins, planner, k, seed in itertools.product(labels, task_bins[task], planners,
+                                                               ks, seeds):
             name = f"{task_name(task, bins, label)}-{planner}-k{k}-s{seed}"
             family = planner.removeprefix("id-")
             argv = ["--data", data[label], "--bins", str(bins), "--planner", planner, "--k", str(k),
@@ -273,12 +279,43 @@ def load_grid(path: str | os.PathLike, out: str | None = None) -> Grid:
                 if key not in checked:  # each planner config once: what train would build
                     check_planner(cfg, build_planner(planner, bins, **planner_kwargs(cfg)))
                     checked.add(key)
+                key = json.dumps([cfg.mapper, bins, cfg.mapper_opt, data[label]])
+                if cfg.mapper and key not in checked:  # and each mapper config
+                    try:
+                        build_mapper(name=cfg.mapper, bins=bins,
+                                     **mapper_kwargs(cfg, _image_attrs(data[label])))
+                    except (TypeError, ValueError) as e:  # a typo'd key: every run would fail
+                        keys = [f.name for f in dataclasses.fields(config_cls(cfg.mapper))]
+                        raise GridError(f"mapper_opt of the {cfg.mapper} mapper: {e} (its keys: "
+                                        f"{', '.join(keys)})") from None
+                    checked.add(key)
             except (GridError, TypeError, ValueError) as e:
                 raise GridError(f"{where}: {name}: {e}") from None
             specs.append(RunSpec(name, task, bins, label, planner, k, seed, tuple(argv),
-                                exp / name, data[label], cfg.total_epochs))
+                                exp / name, data[label], cfg.total_epochs, cfg))
+    seen: dict[str, RunSpec] = {}
+    for spec in specs:  # e.g. label "id" with planner "vin" and planner "id-vin"
+        other = seen.setdefault(spec.name, spec)
+        if other is not spec:
+            raise GridError(
+                f"{where}: two runs would share the directory {spec.name} (label {other.label!r}"
+                f" planner {other.planner!r}, and label {spec.label!r} planner {spec.planner!r});"
+                " rename a label")
     return Grid(path, text, exp, tuple(specs), bool(doc.get("average_k", True)), executed,
                 dynamic, tuple(k_scale), tuple(eval_bins))
+
+
+def _image_attrs(data: str) -> dict[str, Any]:
+    """The file attributes a mapper is built for (the default image size when the file is not
+    made yet: --print-commands)."""
+    from arm_idp.datafile.format import DatasetError, file_attrs, open_checked
+    from arm_idp.scene import IMAGE_SIZE
+
+    try:
+        with open_checked(data) as f:
+            return file_attrs(f)
+    except DatasetError:
+        return {"image_size": IMAGE_SIZE}
 
 
 # ------------------------------------------------------------------------------------ run state
@@ -298,12 +335,42 @@ def _marker(log: Path) -> Path:
     return log.with_name(log.name + ".failed")
 
 
+_DONE = ("finished", "diverged")  # states with a result
+
+
+def changed_flags(spec: RunSpec) -> list[str]:
+    """How the flags the run was trained with differ from what the grid gives it now
+    ("--lr 0.001 -> 0.0005"); only what a resume may change (--epochs, ...) may differ."""
+    from arm_idp.train import changed_flags
+    from arm_idp.trainer import runs_config_from
+
+    saved = (_read_json(spec.out / runs.CONFIG_FILE) or {}).get("train")
+    try:
+        return [] if saved is None else changed_flags(runs_config_from(saved), spec.config)
+    except (TypeError, ValueError):  # a config.json of another version of train
+        return ["config.json unreadable as this version's train config"]
+
+
+def tested(spec: RunSpec) -> dict | None:
+    """The run's test.json when it tests the run as it stands (`runs.current_test`), else None."""
+    try:
+        return runs.current_test(spec.out)
+    except runs.RunError:  # an unreadable last.pt: resuming it says what is wrong
+        return None
+
+
 def run_state(spec: RunSpec) -> str:
-    """finished (tested after every asked epoch), failed (by `run`), partial (a last.pt to resume),
-    stale (a directory without a checkpoint: start over) or new."""
-    config = _read_json(spec.out / "config.json") or {}
-    if (spec.out / "test.json").is_file() and \
-            sum(config.get("stage_epochs", {}).values()) >= spec.total_epochs:
+    """changed (trained with other flags than the grid now gives: `run` refuses), diverged
+    (stopped diverging, its best checkpoint tested: a result), finished (tested after every
+    asked epoch, decided by last.pt's epoch as train does), failed (by `run`), partial (a
+    last.pt to resume: an extended run too, whatever its old test.json says), stale (a
+    directory without a checkpoint: start over) or new."""
+    if changed_flags(spec):
+        return "changed"
+    test = tested(spec)
+    if test is not None and test.get("diverged"):
+        return "diverged"
+    if test is not None and test["epochs_done"] >= spec.total_epochs:
         return "finished"
     if _marker(_log(spec, "train")).is_file():
         return "failed"
@@ -336,13 +403,21 @@ def sweep_points(grid: Grid, spec: RunSpec) -> list[tuple[int, int, int, Path]]:
             for s, k in ((s, runs.scaled_k(spec.k, spec.bins, m) * s) for s in grid.k_scale)]
 
 
+def current_eval(path: Path, spec: RunSpec) -> dict | None:
+    """evaluate's JSON at `path` if it evaluated the run's best.pt as it stands (its epoch is
+    test.json's: an extension that found a better epoch makes it stale), else None."""
+    doc, test = _read_json(path), tested(spec)
+    return doc if doc is not None and test is not None and doc.get("epoch") == test["epoch"] \
+        else None
+
+
 def _best(specs: list[RunSpec]) -> RunSpec | None:
-    """The best finished run by validation %success, once every run is finished or failed."""
+    """The best run with a result by validation %success, once every run has one or failed."""
     states = [run_state(s) for s in specs]
-    done = [s for s, state in zip(specs, states) if state == "finished"]
-    if not done or any(state not in ("finished", "failed") for state in states):
+    done = [s for s, state in zip(specs, states) if state in _DONE]
+    if not done or any(state not in (*_DONE, "failed") for state in states):
         return None
-    return max(done, key=lambda s: (_read_json(s.out / "test.json") or {})["val_success"])
+    return max(done, key=lambda s: (tested(s) or {})["val_success"])
 
 
 @dataclass
@@ -363,15 +438,23 @@ def plan_jobs(grid: Grid, threads: int, retry: bool) -> tuple[list[Job], list[Jo
     (kind, name, log) of jobs that failed before and are not retried)."""
     trains, evals, finished, failed = [], [], 0, []
     cells: dict[tuple, list[RunSpec]] = {}
+    changed = [(s, changed_flags(s)) for s in grid.runs]
+    changed = [(s, c) for s, c in changed if c]
+    if changed:  # never retrain over a result, never report it under flags it was not run with
+        spec, flags = changed[0]
+        raise GridError(
+            f"{grid.path}: {len(changed)} run(s) were trained with other flags than the grid now "
+            f"gives, e.g. {spec.out}: {', '.join(flags)}; move them aside (or restore the grid): "
+            "`run` does not overwrite a trained run")
     for spec in grid.runs:
         cells.setdefault(grid.cell(spec), []).append(spec)
         if retry:
             _marker(_log(spec, "train")).unlink(missing_ok=True)
         state = run_state(spec)
-        finished += state == "finished"
+        finished += state in _DONE
         if state == "failed":
             failed.append(("train", spec.name, _log(spec, "train")))
-        elif state != "finished":
+        elif state not in _DONE:
             extra = {"partial": ["--resume"], "stale": ["--force"], "new": []}[state]
             trains.append(Job("train", spec.name, [*spec.argv, "--threads", str(threads),
                                                    "--no-progress", *extra],
@@ -387,7 +470,8 @@ def plan_jobs(grid: Grid, threads: int, retry: bool) -> tuple[list[Job], list[Jo
                          ["--run", str(best.out), "--executed", str(grid.executed), *common,
                           *(["--dynamic"] if grid.dynamic else [])], "the best run of its cell"))
         for m in dict.fromkeys(m for m, *_ in points):  # one job per resolution, its K sweep
-            missing = [(k, path) for b, k, _, path in points if b == m and not path.is_file()]
+            missing = [(k, path) for b, k, _, path in points
+                       if b == m and current_eval(path, best) is None]
             if missing:  # the K an interrupted sweep finished keep their files
                 todo.append((_log(best, f"sweep{m}"), missing[-1][1],
                              ["--run", str(best.out), "--k", *(str(k) for k, _ in missing),
@@ -398,8 +482,10 @@ def plan_jobs(grid: Grid, threads: int, retry: bool) -> tuple[list[Job], list[Jo
                 _marker(log).unlink(missing_ok=True)
             if _marker(log).is_file():
                 failed.append(("evaluate", best.name, log))
-            elif not out.is_file():
-                evals.append(Job("evaluate", best.name, argv, log, out, note))
+            elif current_eval(out, best) is None:  # none yet, or of a best.pt since replaced
+                stale = out.is_file() or any(p.is_file() for _, _, _, p in points)
+                evals.append(Job("evaluate", best.name, [*argv, *["--force"] * stale], log, out,
+                                 note))
     return trains, evals, finished, failed
 
 
@@ -415,7 +501,7 @@ def _took(seconds: float) -> str:
 
 def run_jobs(jobs: list[Job], n: int, threads: int, heartbeat: float) -> dict[str, list[Job]]:
     """Runs `jobs`, n at a time, each its own process (session) with its log; prints progress."""
-    out: dict[str, list[Job]] = {"done": [], "failed": [], "interrupted": []}
+    out: dict[str, list[Job]] = {"done": [], "diverged": [], "failed": [], "interrupted": []}
     env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
     pending, running, beat = list(jobs), [], time.monotonic()
     try:
@@ -457,6 +543,14 @@ def run_jobs(jobs: list[Job], n: int, threads: int, heartbeat: float) -> dict[st
 
 def _finished(job: Job, rc: int, seconds: float) -> str:
     """Reports a job that ended; returns its outcome (a failure also leaves its marker)."""
+    from arm_idp.train import DIVERGED_EXIT
+
+    test = runs.current_test(job.product.parent) if job.kind == "train" else None
+    if rc == DIVERGED_EXIT and test is not None and test.get("diverged"):
+        print(f"diverged train {job.name} after {_took(seconds)}: {test['diverged']}; test "
+              f"success of its best epoch ({test['epoch']}) {100 * test['success']:.2f} %, "
+              "counted in its cell, flagged", flush=True)
+        return "diverged"
     if rc == 0 and job.product.is_file():
         doc = _read_json(job.product) or {}
         ex = doc.get("executed", {}).get("executed_success")
@@ -531,12 +625,17 @@ def cmd_run(grid: Grid, args: argparse.Namespace) -> int:
     finally:
         lock.close()
     failed = [(j.kind, j.name, j.log) for j in result["failed"]] + earlier
-    print(f"summary: {len(result['done'])} done now, {finished} skipped (finished before), "
-          f"{len(failed)} failed" + (" (rerun with --retry-failed):" if failed else ""))
+    done, diverged, stopped = (result[k] for k in ("done", "diverged", "interrupted"))
+    print(f"summary: {len(done) + len(diverged)} done now"
+          + (f" ({len(diverged)} diverged)" if diverged else "")
+          + f", {finished} skipped (finished before), "
+          + (f"{len(stopped)} stopped by a signal (the same command resumes them), "
+             if stopped else "")
+          + f"{len(failed)} failed" + (" (rerun with --retry-failed):" if failed else ""))
     for kind, name, log in failed:
         print(f"  {kind} {name}: {(_read_json(_marker(log)) or {}).get('error')}; log {log}")
     print(f"table: {_PROG} collect {grid.out}")
-    return 1 if failed else 0
+    return 1 if failed or stopped else 0
 
 
 # ---------------------------------------------------------------------------------------- collect
@@ -549,13 +648,18 @@ def run_row(grid: Grid, spec: RunSpec) -> dict[str, Any]:
         "status": _STATUS.get(state, state)}
     if state == "failed":
         row["error"] = (_read_json(_marker(_log(spec, "train"))) or {}).get("error")
-    if state != "finished":
+    elif state == "changed":
+        row["error"] = ", ".join(changed_flags(spec))
+    if state not in _DONE:
         return row
-    test, metrics = _read_json(spec.out / "test.json") or {}, runs.read_metrics(spec.out)
+    test, metrics = tested(spec) or {}, runs.read_metrics(spec.out)
+    if state == "diverged":  # a result: its best checkpoint's numbers, flagged
+        row["error"] = test["diverged"]
     steps = [m["train/seconds"] / m["train/steps"] for m in metrics if m.get("train/steps")]
     peaks = [m["train/peak_mb"] for m in metrics if m.get("train/peak_mb") is not None]
     iters = [m["val/fwd_iters"] for m in metrics if m.get("val/fwd_iters") is not None]
-    ex = (_read_json(eval_output(grid, spec)) or {}).get("executed", {}) if grid.executed else {}
+    ex = (current_eval(eval_output(grid, spec), spec) or {}).get("executed", {}) \
+        if grid.executed else {}
     row.update(success=100 * test["success"], optimal=100 * test["optimal"],
                val_success=100 * test["val_success"], best_epoch=test["epoch"],
                epochs=len(metrics),
@@ -576,13 +680,14 @@ def _mean_std(values: list[float]) -> tuple[float | None, float | None]:
 
 
 def cell_rows(grid: Grid, rows: list[dict]) -> list[dict]:
-    """Per cell: mean and sample std over its finished runs, counts, the best run's executed."""
+    """Per cell: mean and sample std over its runs with a result (finished or diverged: the
+    paper averages diverged runs in), counts, the best run's executed."""
     by_cell: dict[tuple, list[dict]] = {}
     for spec, row in zip(grid.runs, rows):
         by_cell.setdefault(grid.cell(spec), []).append(row)
     out = []
     for key, cell in by_cell.items():
-        done = [r for r in cell if r["status"] == "finished"]
+        done = [r for r in cell if r["status"] in _DONE]
         best = max(done, key=lambda r: r["val_success"]) if done else {}
         c = dict(zip(("task", "bins", "label", "planner", "k"), key))
         for name in ("success", "optimal"):
@@ -590,6 +695,7 @@ def cell_rows(grid: Grid, rows: list[dict]) -> list[dict]:
         peaks = [r["peak_mb"] for r in done if r["peak_mb"] is not None]
         c.update(runs=len(cell), finished=len(done),
                  failed=sum(r["status"] == "failed" for r in cell),
+                 diverged=sum(r["status"] == "diverged" for r in cell),
                  below_20=sum(r["success"] < 100 * _DIVERGED for r in done),
                  executed=best.get("executed"), best_run=best.get("run"),
                  s_per_epoch=_mean_std([r["s_per_epoch"] for r in done])[0],
@@ -611,7 +717,7 @@ def sweep_rows(grid: Grid, cells: list[dict]) -> list[dict]:
         if spec is None or not grid.k_scale:
             continue
         for m, k, scale, path in sweep_points(grid, spec):
-            doc = _read_json(path)
+            doc = current_eval(path, spec)
             row: dict[str, Any] = {
                 "task": spec.task, "bins": spec.bins, "label": spec.label,
                 "planner": spec.planner, "run": spec.name, "plan_bins": m, "k": k,
@@ -649,20 +755,23 @@ def markdown(grid: Grid, cells: list[dict], rows: list[dict],
     table = []
     for c in cells:
         count = f"{c['finished']}/{c['runs']}"
-        if c["failed"]:
-            count += f", {c['failed']} failed"
-        if c["below_20"]:
-            count += f", {c['below_20']} below 20 %"
+        for key, word in (("failed", "failed"), ("diverged", "diverged"),
+                          ("below_20", "below 20 %")):
+            count += f", {c[key]} {word}" if c[key] else ""
         success = _pm(c["success_mean"], c["success_std"]) if c["finished"] else \
             ("failed" if c["failed"] else "–")
+        if c["finished"] and (c["diverged"] or c["below_20"]):
+            success = f"*{success}*"  # the paper's mark of a cell with a diverged run
         table.append([task_name(c["task"], c["bins"], c["label"]), c["planner"],
                       *([] if grid.average_k else [str(c["k"])]), count, success,
                       _pm(c["optimal_mean"], c["optimal_std"]), _num(c["executed"]),
                       _num(c["s_per_epoch"], 1), _num(c["fwd_iters"], 1), _num(c["peak_mb"], 0)])
     per_run = []
     for r in rows:
-        if r["status"] == "finished":
-            per_run.append([r["run"], "finished", _num(r["success"]), _num(r["optimal"]),
+        if r["status"] in _DONE:
+            status = r["status"] + (f": {r['error']}".replace("|", "\\|") if r.get("error")
+                                    else "")
+            per_run.append([r["run"], status, _num(r["success"]), _num(r["optimal"]),
                             _num(r["val_success"]), str(r["epochs"]), _num(r["s_per_epoch"], 1),
                             _num(r["step_ms"], 0), _num(r["fwd_iters"], 1), _num(r["peak_mb"], 0),
                             _num(r["executed"])])
@@ -672,7 +781,9 @@ def markdown(grid: Grid, cells: list[dict], rows: list[dict],
     return "\n".join([
         f"# Results: {grid.out}", "",
         f"Test split, each run's best checkpoint by validation; mean ± sample std over {over}, "
-        "of the finished runs (a failed run is counted, never averaged). executed: "
+        "of the runs with a result (a failed run is counted, never averaged; a diverged run, "
+        "its best checkpoint's numbers, is averaged in, and a cell with a diverged run or one "
+        "below 20 % is in italics, as in the paper). executed: "
         + (f"MuJoCo executed success of the cell's best run on {grid.executed} test scenes"
            if grid.executed else "off in this grid ([evaluate] executed = N)")
         + ". s/epoch: median per run, mean over runs; fwd it: forward solver iterations per "
@@ -723,7 +834,7 @@ def figures(grid: Grid, rows: list[dict], folder: Path,
     import matplotlib.pyplot as plt
     from matplotlib.ticker import MaxNLocator
 
-    done = [(s, r) for s, r in zip(grid.runs, rows) if r["status"] == "finished"]
+    done = [(s, r) for s, r in zip(grid.runs, rows) if r["status"] in _DONE]
     tasks = list(dict.fromkeys((s.task, s.bins, s.label) for s in grid.runs))
     families = list(dict.fromkeys(s.family for s in grid.runs))
     planners = list(dict.fromkeys(s.planner for s in grid.runs))

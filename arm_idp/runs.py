@@ -493,11 +493,38 @@ PUBLISHED_FILES = (CONFIG_FILE, "argv.txt", METRICS_FILE, "test.json", "curves.p
 _TRAINING_STATE = ("optimizer", "rng")  # a published checkpoint plans, it does not resume
 
 
-def check_finished(run_dir: str | os.PathLike) -> None:
-    """Raises RunError unless `run_dir` is a finished run (best.pt and test.json)."""
+def current_test(run_dir: str | os.PathLike) -> dict[str, Any] | None:
+    """test.json if it tests the run as it stands, else None (missing, or older than training).
+
+    train writes `epochs_done` (last.pt's epoch when it tested) into test.json; the test is
+    current when last.pt still holds that epoch: an extended run (a larger --epochs, resumed)
+    keeps its old test.json until it is tested again, and must not pass for finished with the old
+    numbers. A diverged run's test.json also says `diverged` (the error). Without last.pt (a
+    published run) test.json stands; a test.json from before `epochs_done` stands when it is
+    newer than last.pt. The returned doc always holds `epochs_done`.
+    """
     run_dir = Path(run_dir)
-    if not (run_dir / "best.pt").is_file() or not (run_dir / "test.json").is_file():
-        raise RunError(f"{run_dir} is not a finished run (it needs best.pt and test.json)")
+    try:
+        test = json.loads((run_dir / "test.json").read_text())
+    except (OSError, ValueError):
+        return None
+    last = run_dir / "last.pt"
+    if not last.is_file():
+        return {"epochs_done": test.get("epochs_done", test.get("epoch")), **test}
+    epoch = read_checkpoint(last)["epoch"]
+    if "epochs_done" not in test:  # legacy: tested after last.pt was written
+        fresh = (run_dir / "test.json").stat().st_mtime_ns >= last.stat().st_mtime_ns
+        return {**test, "epochs_done": epoch} if fresh else None
+    return test if test["epochs_done"] == epoch else None
+
+
+def check_finished(run_dir: str | os.PathLike) -> None:
+    """Raises RunError unless `run_dir` is a tested run (best.pt, and a test.json that tests the
+    checkpoints as they stand: `current_test`)."""
+    run_dir = Path(run_dir)
+    if not (run_dir / "best.pt").is_file() or current_test(run_dir) is None:
+        raise RunError(f"{run_dir} is not a finished run (it needs best.pt and a test.json "
+                       "written after its last epoch)")
 
 
 def publish_run(run_dir: str | os.PathLike, dest: str | os.PathLike) -> list[Path]:

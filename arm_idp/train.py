@@ -14,6 +14,9 @@ seeded from (seed, epoch) and every RNG state travels in the checkpoint. A resum
 config; only --epochs, --joint-epochs, --workers, --device, --eval-batch-size, --val-every,
 --figure-scenes, --threads and --no-progress may differ (any other flag that differs is refused).
 Ctrl-C or SIGTERM stops with one line saying where, and the command that resumes (exit 130 / 143).
+A run that diverges (a non-finite loss, gradient or weight, or a forward solve that does not
+settle) stops with exit 3, its best checkpoint tested into test.json with `diverged` (the error):
+a result, as the paper counts such runs; diverged before its first checkpoint, it exits 1.
 `--force` over an existing run writes the new run aside and replaces the old one only once the
 new one has its first checkpoint, so a run killed early loses neither.
 
@@ -67,6 +70,7 @@ from arm_idp.dataset import DatasetError
 from arm_idp.mapper import build_mapper
 from arm_idp.trainer import (
     STAGES,
+    Diverged,
     Dist,
     TrainConfig,
     TrainingError,
@@ -96,6 +100,7 @@ _RESUME_MAY_CHANGE = (
     "figure_scenes",
     "threads",
 )
+DIVERGED_EXIT = 3  # the run diverged; its test.json holds best.pt's test metrics, flagged
 _RUNS_DIR = "runs"
 _STAMP = "%Y%m%d-%H%M%S"
 _PROG = "python -m arm_idp.train"
@@ -131,6 +136,20 @@ def _same(key: str, old: Any, new: Any) -> bool:
     return old == new
 
 
+def changed_flags(
+    saved: TrainConfig, cfg: TrainConfig, names: list[str] | None = None
+) -> list[str]:
+    """"--FLAG OLD -> NEW" for each field of `names` (default: all) in which `cfg` differs from
+    the `saved` run's config, leaving out what a resume may change (how long, where, how fast)."""
+    names = [f.name for f in dataclasses.fields(TrainConfig)] if names is None else names
+    return [
+        f"{flag(k)} {_flag_value(k, getattr(saved, k))} -> {_flag_value(k, getattr(cfg, k))}"
+        for k in names
+        if k not in (*_RESUME_MAY_CHANGE, "out")
+        and not _same(k, getattr(saved, k), getattr(cfg, k))
+    ]
+
+
 def _resume_config(
     parser: argparse.ArgumentParser, args: argparse.Namespace, cfg: TrainConfig
 ) -> TrainConfig:
@@ -144,14 +163,8 @@ def _resume_config(
         saved = runs_config_from(json.loads(saved_path.read_text())["train"])
     except (OSError, KeyError, TypeError, ValueError) as e:
         parser.error(f"--resume: cannot read {saved_path}: {e}")
-    differ = [
-        f"{flag(f.name)} {_flag_value(f.name, getattr(saved, f.name))} -> "
-        f"{_flag_value(f.name, getattr(cfg, f.name))}"
-        for f in dataclasses.fields(TrainConfig)
-        if f.name not in (*_RESUME_MAY_CHANGE, "out")
-        and getattr(args, f.name, None) is not None
-        and not _same(f.name, getattr(saved, f.name), getattr(cfg, f.name))
-    ]
+    differ = changed_flags(saved, cfg, [f.name for f in dataclasses.fields(TrainConfig)
+                                        if getattr(args, f.name, None) is not None])
     if differ:
         parser.error(
             f"--resume: {', '.join(differ)} differ from the run in {cfg.out}; a resume may only "
@@ -269,7 +282,12 @@ def _resolve(
             done = runs.read_checkpoint(out / "last.pt")["epoch"]
         except runs.RunError as e:
             parser.error(f"--resume: {e}")
-        if done >= cfg.total_epochs and (out / "test.json").is_file():
+        test = runs.current_test(out)
+        if test is not None and test.get("diverged"):
+            notes.append(f"{out} diverged after {done} epochs ({test['diverged']}); its test.json "
+                         "is its result, nothing rewritten (--force starts it over)")
+            mode = "finished"
+        elif test is not None and done >= cfg.total_epochs:
             notes.append(
                 f"{out} is finished: {done} of {cfg.total_epochs} epochs done and tested; "
                 f"nothing rewritten (--epochs N with N > {done} extends it)"
@@ -350,6 +368,16 @@ def main(argv: list[str] | None = None) -> int:
             if d.main:
                 print(_interrupt_line(e, out, mode, where), file=sys.stderr, flush=True)
             return 128 + e.signum
+        except Diverged as e:
+            test = runs.current_test(out) if d.main else None
+            if d.main:
+                print(f"error: {e}", file=sys.stderr)
+            if test is None or not test.get("diverged"):
+                return 1  # diverged before its first checkpoint: there is nothing to test
+            print(f"the run diverged: {out / 'test.json'} holds the test metrics of best.pt "
+                  f"(epoch {test['epoch']}), flagged diverged: {runs.result_text(test)}",
+                  file=sys.stderr, flush=True)
+            return DIVERGED_EXIT
         except (TrainingError, runs.RunError) as e:
             if d.main:
                 print(f"error: {e}", file=sys.stderr)
@@ -468,6 +496,10 @@ def train(
     barrier(d)
     try:
         _train(cfg, out, run_dir, staged, mode, d, argv, progress, where)
+    except Diverged as e:  # a result, not a crash: its best checkpoint is tested, flagged
+        if d.main and where["saved"] and (out / "best.pt").is_file():
+            _finish(cfg, out, d.device, epochs_done=where["saved"], diverged=str(e))
+        raise
     finally:
         if d.main and fresh and not where["saved"]:  # stopped before its first checkpoint
             shutil.rmtree(run_dir, ignore_errors=True)
@@ -601,7 +633,7 @@ def _train(
         rng = rng_state()  # state at the end of the epoch, before evaluation touches anything
         if d.main:
             if not runs.all_finite(planner, mapper):
-                raise TrainingError(
+                raise Diverged(
                     f"non-finite weights after epoch {epoch + 1} (step {step}); "
                     "no checkpoint written"
                 )
@@ -643,7 +675,7 @@ def _train(
 
     # -- final: test metrics of the best checkpoint, figures ---------------------------------
     if d.main:
-        _finish(cfg, out, device)
+        _finish(cfg, out, device, epochs_done=total)
     barrier(d)
 
 
@@ -693,7 +725,12 @@ def _config_doc(
     }
 
 
-def _finish(cfg: TrainConfig, out: Path, device: torch.device) -> None:
+def _finish(
+    cfg: TrainConfig, out: Path, device: torch.device, epochs_done: int,
+    diverged: str | None = None,
+) -> None:
+    """test.json (the test metrics of best.pt, with `epochs_done`, and `diverged` when the run
+    stopped diverging: `runs.current_test`), curves.png and scenes.png."""
     from arm_idp.dataset import ArmDataset
 
     run = runs.load_run(out, device, "best")
@@ -711,6 +748,8 @@ def _finish(cfg: TrainConfig, out: Path, device: torch.device) -> None:
         "samples": len(test_ds),
         "seconds": time.perf_counter() - t0,
         "k": run.planner.config.get("k"),
+        "epochs_done": epochs_done,  # last.pt's epoch: an extended run's old test is not current
+        **({"diverged": diverged} if diverged else {}),
         **{k: runs.finite_or_none(v) for k, v in metrics.items()},
     }
     atomic_write_text(json.dumps(doc, indent=2) + "\n", out / "test.json")

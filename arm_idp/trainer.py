@@ -424,6 +424,12 @@ class TrainingError(RuntimeError):
     """The run cannot go on (non-finite loss, diverging solve); the message names epoch and step."""
 
 
+class Diverged(TrainingError):
+    """Training left the finite, settled regime: a non-finite loss, gradient or weight, or a
+    forward solve that did not settle. A result of the run (its best checkpoint is tested and
+    flagged diverged, as the paper counts such runs), not a crash."""
+
+
 def train_epoch(
     cfg: TrainConfig,
     stage: str,
@@ -487,7 +493,9 @@ def train_epoch(
                     parts["jac_penalty"] = info["jac_penalty"].mean()
                     loss = loss + cfg.jac_weight * parts["jac_penalty"]
         except (RuntimeError, ValueError, FloatingPointError) as e:
-            raise TrainingError(
+            # a solver's non-finite residual is divergence; anything else is a crash
+            error = Diverged if isinstance(e, FloatingPointError) else TrainingError
+            raise error(
                 f"forward failed at {at}: {type(e).__name__}: "
                 f"{str(e).splitlines()[0] if str(e) else ''}"
             ) from e
@@ -497,11 +505,11 @@ def train_epoch(
             dist.ReduceOp.MAX if d.world > 1 else None,
         )
         if bad_loss:
-            raise TrainingError(
+            raise Diverged(
                 f"non-finite loss at {at} (stage {stage}); stopped, last good checkpoint kept"
             )
         if bad_res:
-            raise TrainingError(
+            raise Diverged(
                 f"forward solve diverged at {at}: {unsettled:.0%} of the batch ended with "
                 f"relative residual > {cfg.diverge_residual} (more than --diverge-share "
                 f"{cfg.diverge_share}; lower --lr, set --clip, or raise --diverge-residual)"
@@ -511,7 +519,7 @@ def train_epoch(
         params = [p for g in optimizer.param_groups for p in g["params"] if p.grad is not None]
         norm = float(torch.nn.utils.clip_grad_norm_(params, cfg.clip if cfg.clip else float("inf")))
         if not math.isfinite(norm):
-            raise TrainingError(
+            raise Diverged(
                 f"non-finite gradient at {at} (stage {stage}); stopped, last good "
                 "checkpoint kept"
             )

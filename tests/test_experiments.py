@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from arm_idp import experiments, gen, runs, train
+from arm_idp import experiments, gen, runs, train, trainer
 
 BINS = 8
 _TINY = """
@@ -213,9 +213,13 @@ def test_collect_means_by_hand_and_a_failed_run_is_never_a_number(exp):
     cols = [c.strip() for c in row.strip("|").split("|")]
     assert cols[1].startswith("failed: ") and cols[2] == "failed"
     assert not any(re.search(r"\d", c) for c in cols[2:]), row  # never a number
-    assert re.search(r"\| cspace-8 \| id-vin \| 1/2, 1 failed[^|]* \| \d+\.\d\d \|", md)
+    # a cell with a run below 20 % is in italics, as the paper marks it
+    low = tests[2]["success"] < 0.2
+    assert re.search(r"\| cspace-8 \| id-vin \| 1/2, 1 failed[^|]* \| "
+                     + (r"\*\d+\.\d\d\*" if low else r"\d+\.\d\d") + r" \|", md)
     mean, std = f"{(a + b) / 2:.2f}", f"{abs(a - b) / 2 ** 0.5:.2f}"
-    assert re.search(rf"\| cspace-8 \| vin \| 2/2[^|]* \| {mean} ± {std} \|", md)
+    star = "\\*" if min(a, b) < 20 else ""
+    assert re.search(rf"\| cspace-8 \| vin \| 2/2[^|]* \| {star}{mean} ± {std}{star} \|", md)
     with open(grid.out / "runs.csv") as f:
         failed = next(r for r in csv.DictReader(f) if r["run"] == "cspace-8-id-vin-k3-s0")
     assert failed["status"] == "failed" and failed["success"] == ""
@@ -258,7 +262,15 @@ def test_printed_commands_run_as_printed(data, tmp_path):
      r"cspace-8-id-vin-k3-s0: planner 'id-vin' needs contract=true"),
     ("[planner.id-vim]\nepochs = 1", r"\[planner.id-vim\] names no planner"),
     ("[family.vin]\nplanner_opt = \"contract=false\"", r"planner_opt must be a table"),
-    ("[bins.x]\nepochs = 1", r"\[bins.N\] tables are named by a bin count"),
+    ("[bins.x]\nepochs = 1", r"\[bins.x\] names no bin count of the grid's tasks; choose "
+                             r"from \[8\]"),
+    ("[bins.008]\nepochs = 1", r"\[bins.008\] names no bin count .* \(written as \[bins.8\]\)"),
+    ("[bins.36]\nepochs = 1", r"\[bins.36\] names no bin count of the grid's tasks"),
+    ('[data]\nswept = "x.h5"\n[task.ws]\nbins = [8]\nmapper = "unet"\n'
+     'mapper_opt = { widht = 4 }', r"ws-8-vin-k3-s0: mapper_opt of the unet mapper: .*'widht' \(its keys: .*width"),
+    ('labels = ["swept", "id"]\n[data]\nswept = "x.h5"\nid = "y.h5"\n[task.cspace]\nbins = [8]',
+     r"two runs would share the directory cspace-8-id-vin-k3-s0 \(label 'swept' planner "
+     r"'id-vin', and label 'id' planner 'vin'\); rename a label"),
     ("[evaluate]\nexecuted = -1", r"\[evaluate\] takes executed = N >= 0"),
 ])
 def test_bad_grid_is_one_line(body, pattern, data, tmp_path, capsys):
@@ -315,9 +327,135 @@ def test_sigterm_stops_the_runs_and_the_same_command_resumes_them(data, tmp_path
     assert experiments.run_state(spec) == "partial"  # its last.pt kept, no failure marker
     log = (tmp_path / "exp/logs/cspace-8-id-vin-k3-s0.train.log").read_text()
     assert "interrupted by SIGTERM" in log and "resume with" in log
+    # a train process stopped by a signal that `run` did not send: not a clean experiment
+    proc = subprocess.Popen([sys.executable, "-m", "arm_idp.experiments", "run", str(path)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    while proc.poll() is None and (pid := _train_pid(spec.out)) is None:
+        time.sleep(0.05)
+    os.kill(pid, signal.SIGTERM)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 1, (out, err)
+    assert "stopped train cspace-8-id-vin-k3-s0 by a signal" in out
+    assert "1 stopped by a signal (the same command resumes them), 0 failed" in out
     again = _cli("run", str(path), "--heartbeat", "0")
     assert again.returncode == 0 and "(resume)" in again.stdout, again.stdout
     assert experiments.run_state(spec) == "finished"
+
+
+def _train_pid(out: Path) -> int | None:
+    """The pid of the `train` process writing run directory `out` (Linux /proc), or None."""
+    for proc in Path("/proc").iterdir():
+        try:
+            argv = (proc / "cmdline").read_bytes().split(b"\0")
+        except OSError:  # not a process, or gone
+            continue
+        if b"arm_idp.train" in argv and str(out).encode() in argv:
+            return int(proc.name)
+    return None
+
+
+def _collected(grid, *argv: str) -> dict[str, dict]:
+    """runs.csv of `collect` (EXP/grid.toml, or --grid FILE), by run name."""
+    assert _cli("collect", str(grid.out), *argv).returncode == 0
+    with open(grid.out / "runs.csv") as f:
+        return {r["run"]: r for r in csv.DictReader(f)}
+
+
+def test_an_extended_run_is_finished_only_when_tested_again(data, tmp_path):
+    """A finished 1-epoch grid raised to 3 epochs and stopped after epoch 2 (last.pt of epoch 2,
+    config.json saying 3, test.json of epoch 1) is partial, never finished with the old numbers;
+    `run` resumes it and redoes an evaluation of a best.pt since replaced; a run trained with
+    other flags than the grid now gives is refused in one line."""
+    path = _grid(tmp_path, data, 'planners = ["vin"]\nk = [3]\nseeds = [0]\n',
+                 _TINY.replace("epochs = 2", "epochs = 1"))
+    assert _cli("run", str(path)).returncode == 0
+    spec = experiments.load_grid(path).runs[0]
+    old_test = (spec.out / "test.json").read_text()
+    assert experiments.run_state(spec) == "finished" and json.loads(old_test)["epochs_done"] == 1
+    path.write_text(path.read_text().replace("epochs = 1", "epochs = 3"))
+    grid = experiments.load_grid(path)
+    spec = grid.runs[0]
+    assert experiments.run_state(spec) == "partial"  # asked for more: not finished
+    assert train.main([*spec.argv, "--threads", "1", "--no-progress", "--resume",
+                       "--epochs", "2"]) == 0
+    (spec.out / "test.json").write_text(old_test)  # what a stop in epoch 3 leaves
+    config = json.loads((spec.out / "config.json").read_text())
+    config["train"]["epochs"] = config["stage_epochs"]["planner"] = 3
+    (spec.out / "config.json").write_text(json.dumps(config))
+    assert experiments.run_state(spec) == "partial"
+    row = _collected(grid)[spec.name]
+    assert row["status"] == "incomplete" and row.get("success", "") == ""  # no old numbers
+    trains, evals, finished, _ = experiments.plan_jobs(grid, 1, False)
+    assert [j.note for j in trains] == ["resume"] and not evals and finished == 0
+    legacy = json.loads(old_test)  # a test.json from before epochs_done: older than last.pt
+    del legacy["epochs_done"]
+    (spec.out / "test.json").write_text(json.dumps(legacy))
+    last = (spec.out / "last.pt").stat().st_mtime_ns
+    os.utime(spec.out / "test.json", ns=(last - 10**9, last - 10**9))  # written before last.pt
+    assert runs.current_test(spec.out) is None and experiments.run_state(spec) == "partial"
+    proc = _cli("run", str(path))
+    assert proc.returncode == 0 and "(resume)" in proc.stdout, proc.stdout
+    test = json.loads((spec.out / "test.json").read_text())
+    assert test["epochs_done"] == 3 and experiments.run_state(spec) == "finished"
+    assert float(_collected(grid)[spec.name]["success"]) == pytest.approx(100 * test["success"])
+    evaluation = experiments.eval_output(grid, spec)
+    doc = json.loads(evaluation.read_text())
+    assert doc["epoch"] == test["epoch"]  # of the best.pt that stands
+    doc["epoch"] = test["epoch"] + 7  # an evaluation of another best.pt is redone, replaced
+    evaluation.write_text(json.dumps(doc))
+    (job,) = experiments.plan_jobs(grid, 1, False)[1]
+    assert job.product == evaluation and "--force" in job.argv
+    path.write_text(path.read_text().replace("[train]\n", "[train]\nlr = 0.0005\n"))
+    proc = _cli("run", str(path))
+    assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+    assert re.search(r"1 run\(s\) were trained with other flags than the grid now gives, e.g. "
+                     r"\S+cspace-8-vin-k3-s0: --lr 0.001 -> 0.0005; move them aside", proc.stderr)
+    grid = experiments.load_grid(path)
+    assert experiments.run_state(grid.runs[0]) == "changed"
+    assert _collected(grid)[spec.name]["status"] == "finished"  # under the grid it ran
+    row = _collected(grid, "--grid", str(path))[spec.name]
+    assert row["status"] == "changed" and row.get("success", "") == "" and "--lr" in row["error"]
+
+
+def test_a_diverged_run_is_a_result_averaged_into_its_cell(data, tmp_path, monkeypatch, capsys):
+    path = _grid(tmp_path, data, 'planners = ["id-vin"]\nk = [3]\nseeds = [0, 1]\n',
+                 _TINY.replace("executed = 4", "executed = 0"))
+    grid = experiments.load_grid(path)
+    calm, wild = grid.runs
+    quiet = ["--threads", "1", "--no-progress"]
+    assert train.main([*calm.argv, *quiet]) == 0
+    real = train.train_epoch
+
+    def diverging_in_epoch_2(cfg, stage, epoch, *args, **kwargs):
+        if epoch >= 1:  # every forward solve of epoch 2 "does not settle"
+            monkeypatch.setattr(trainer, "_divergence", lambda cfg, info: (1.0, 1.0))
+        return real(cfg, stage, epoch, *args, **kwargs)
+
+    monkeypatch.setattr(train, "train_epoch", diverging_in_epoch_2)
+    assert train.main([*wild.argv, *quiet]) == train.DIVERGED_EXIT
+    err = capsys.readouterr().err
+    assert "forward solve diverged at epoch 2 step 4" in err and "flagged diverged" in err
+    test = _test(wild)
+    assert test["diverged"].startswith("forward solve diverged at epoch 2")
+    assert test["epochs_done"] == 1 and test["epoch"] == 1
+    assert experiments.run_state(wild) == "diverged"
+    assert train.main([*wild.argv, *quiet, "--resume"]) == 0  # its result stands
+    assert "diverged after 1 epochs" in capsys.readouterr().out
+    job = experiments.Job("train", wild.name, [], tmp_path / "log", wild.out / "test.json", "new")
+    assert experiments._finished(job, train.DIVERGED_EXIT, 1.0) == "diverged"
+    proc = _cli("run", str(path))
+    assert proc.returncode == 0 and "2 finished before" in proc.stdout, proc.stdout
+    rows = _collected(grid)
+    assert rows[wild.name]["status"] == "diverged"
+    assert float(rows[wild.name]["success"]) == pytest.approx(100 * test["success"])
+    with open(grid.out / "results.csv") as f:
+        (cell,) = csv.DictReader(f)
+    both = [100 * _test(s)["success"] for s in grid.runs]
+    assert float(cell["success_mean"]) == pytest.approx(statistics.mean(both))  # averaged in
+    assert (cell["finished"], cell["diverged"], cell["failed"]) == ("2", "1", "0")
+    md = (grid.out / "results.md").read_text()
+    assert re.search(rf"\| cspace-8 \| id-vin \| 2/2, 1 diverged[^|]* \| "
+                     rf"\*{statistics.mean(both):.2f} ± [\d.]+\* \|", md)  # italics
 
 
 @pytest.mark.parametrize("argv", [["--help"], ["run", "--help"], ["collect", "--help"]])
