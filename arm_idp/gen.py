@@ -7,8 +7,11 @@
 
 Determinism: sample `index` of split `s` draws everything (scene, then goal and start at each
 resolution in ascending order) from its own stream np.random.default_rng(SeedSequence([seed,
-SPLIT_IDS[s], index])), so the arrays do not depend on --workers, on sharding, or on the other
-splits' sizes. A scene is redrawn from the same stream when its C-space is all free at some
+SPLIT_IDS[s], index])), so the arrays do not depend on --workers or on sharding. They do depend
+on the other splits' sizes through the duplicate redraws below (a val/test sample that repeats a
+train one is replaced, so more train scenes replace more of them: at 4 bins 12 of 20 val samples
+differ between --train 20 and --train 200); a split's draws before redrawing do not. A scene is
+redrawn from the same stream when its C-space is all free at some
 resolution (every all-free C-space is one problem up to translation; the reference kept at most
 one), or has no usable (start, goal) pair (every free cell isolated).
 

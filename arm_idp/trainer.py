@@ -558,8 +558,8 @@ def _divergence(cfg: TrainConfig, info: dict[str, Any]) -> tuple[float, float]:
     iteration then oscillates or wanders instead of settling, and after K_fwd iterations its last
     step still moves the state by a large fraction of its own size (ConvGPPN's GRU state lives in
     [-1, 1], so it cannot blow up, only fail to settle; a state growing geometrically by ρ per
-    step ends near (ρ - 1) / ρ). A slow but healthy solve ends small (trained ID-ConvGPPN: ~0.07
-    at K = 30, counted by `_unconverged_counts` instead). So a sample has not settled when its
+    step ends near (ρ - 1) / ρ). A slow but healthy solve ends small (`make demo`'s ID-ConvGPPN at
+    K = 30: 0.02 mean on validation; counted by `_unconverged_counts` instead). So a sample has not settled when its
     final residual exceeds `diverge_residual` (0.5: the last step moved the state by half its
     norm), and the solve diverged when more than `diverge_share` of the batch has not settled.
     Only implicit planners are checked: an unrolled planner needs no fixed point. A non-finite

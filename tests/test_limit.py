@@ -50,6 +50,29 @@ def test_every_draw_renders_the_same_image_and_the_chain_moves(drawn):
     assert moved > 0.1 * raster.px  # not stuck at the true polygons
 
 
+class _BlindRaster(limit.Raster):
+    """A raster that sees nothing: every move keeps the (empty) image, so the chain is left with
+    the prior and the support alone."""
+
+    def loop_mask(self, loop, rows, cols):
+        return np.zeros((len(rows), len(cols)), bool)
+
+
+def test_the_chain_samples_the_prior_uniform_in_radius(drawn):
+    """With the image constraint out of the way the chain's stationary law is the generator's
+    prior: radius uniform in vertex_radius_fraction x slot size (a density 1/r in the plane, which
+    the Metropolis ratio r_old / r_new makes of a Gaussian step). Without the ratio the radius has
+    density ∝ r (mean 0.59 of the normalised range here), flipped ∝ r² (0.66); uniform is 0.5."""
+    scene, slots = min(drawn[:40], key=lambda d: (not d[0].obstacles, len(d[0].obstacles)))
+    f0, f1 = scene.config.vertex_radius_fraction
+    draws, _ = limit.sample_consistent(scene, slots, _BlindRaster(IMAGE_SIZE),
+                                       np.random.default_rng(0), draws=2000, thin=1, step=6.0)
+    u = np.concatenate([(np.hypot(*(loop - np.asarray(slot.centre)).T) / slot.size - f0)
+                        / (f1 - f0) for loops in draws[50:] for loop, slot in zip(loops, slots)])
+    assert len(u) > 5000 and 0 <= u.min() and u.max() <= 1
+    assert abs(u.mean() - 0.5) < 0.04, u.mean()
+
+
 def test_bayes_iou_by_hand():
     # p = 1, 1, 0.5, 0: "p >= t" for t <= 0.5 predicts three cells: TP 2.5 over a union of 3;
     # for t > 0.5 two: TP 2 over 1 + 1 + 0.5 = 2.5. The best is 2.5 / 3, at t up to 0.5.

@@ -275,15 +275,18 @@ def test_forward_kinematics_matches_mujoco():
     assert np.linalg.norm(tip, axis=1).max() <= sum(ARM.link_lengths) + 1e-12
 
 
-def test_sample_scene_slots_is_sample_scene_plus_each_obstacles_slot():
+def test_each_slot_is_the_one_its_obstacle_was_drawn_in():
+    """sample_scene_slots' slots (what bench limit's support test relies on): the star polygon
+    of each obstacle lies around its own slot's centre (sorted angles, radii within the slot's
+    size) and the slot sits on the generator's ring. (sample_scene is sample_scene_slots' scene.)"""
     cfg = SceneConfig()
     for seed in range(200):
-        scene = sample_scene(seed)
-        same, slots = scene_mod.sample_scene_slots(seed)
-        assert len(slots) == len(same.obstacles) == len(scene.obstacles)
-        for a, b, slot in zip(scene.obstacles, same.obstacles, slots):
-            np.testing.assert_array_equal(a, b)
-            r = np.hypot(*(b - np.asarray(slot.centre)).T)
+        scene, slots = scene_mod.sample_scene_slots(seed)
+        assert len(slots) == len(scene.obstacles) <= cfg.max_obstacles
+        for b, slot in zip(scene.obstacles, slots):
+            rel = b - np.asarray(slot.centre)
+            assert (np.diff(np.mod(np.arctan2(rel[:, 1], rel[:, 0]), 2 * math.pi)) > 0).all()
+            r = np.hypot(*rel.T)
             assert (r <= slot.size * (1 + 1e-6)).all()
             assert (r >= cfg.vertex_radius_fraction[0] * slot.size * (1 - 1e-6)).all()
             radius = math.hypot(*slot.centre)

@@ -462,9 +462,11 @@ def test_resume_hands_cuda_rng_states_back_on_the_cpu(monkeypatch):
     monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
     monkeypatch.setattr(torch.cuda, "set_rng_state_all", lambda states: handed.extend(states))
     saved = torch.get_rng_state()
-    state = {"torch": saved, "numpy": np.random.get_state(), "python": random.getstate(),
+    torch.rand(3)  # the generator moves on; set_rng_state must bring it back
+    state = {"torch": GpuState(saved), "numpy": np.random.get_state(), "python": random.getstate(),
              "cuda": [GpuState(torch.zeros(16, dtype=torch.uint8))] * 2}
     trainer.set_rng_state(state)
+    assert torch.equal(torch.get_rng_state(), saved)  # the host state, handed as a CPU tensor
     assert len(handed) == 2
     assert all(isinstance(t, torch.Tensor) and t.device.type == "cpu" and t.dtype == torch.uint8
                for t in handed)
@@ -1134,7 +1136,15 @@ def test_joint_lr_is_the_joint_stages_rate(data, cspace_run, tmp_path, capsys):
     rows = runs.read_metrics(out)
     assert [(r["stage"], r["lr"]) for r in rows] == [("mapper", 2e-3), ("joint", 1e-4),
                                                      ("joint", 1e-4)]
-    capsys.readouterr()  # the run's own output
+    # stopped in the mapper stage and resumed without the flag: the saved --joint-lr still
+    # takes over at the joint stage (the checkpoint's optimizer holds the mapper's rate)
+    cut = tmp_path / "cut"
+    flags = [*_MAPPER, "--init-planner", str(cspace_run), "--mapper-epochs", "1", "--lr", "2e-3"]
+    assert _train(data, cut, *flags, "--epochs", "1", "--joint-lr", "1e-4") == 0
+    assert _train(data, cut, *flags, "--epochs", "3", "--resume") == 0
+    assert [(r["stage"], r["lr"]) for r in runs.read_metrics(cut)] == [
+        (r["stage"], r["lr"]) for r in rows]
+    capsys.readouterr()  # the runs' own output
     with pytest.raises(SystemExit) as exc:
         _train(data, tmp_path / "bad", *_MAPPER, "--joint-lr", "0")
     assert exc.value.code == 2

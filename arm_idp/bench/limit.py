@@ -18,8 +18,13 @@ p = P(occupied | image) per cell (the mean over draws), the best pooled IoU is a
 rule "occupied iff p >= t" scored in expectation against the draws,
 IoU = sum(pred * p) / sum(pred + p - pred * p), maximised over t.
 
+The scenes are the generator's fresh draws rendered with the analytic raster
+(`render.raster_workspace`, which `Raster` reproduces), not the test split's stored MuJoCo images.
+
 Read the figure as an upper bound: the chain knows each obstacle's slot and vertex count, which a
-mapper does not, and it is exact only once the chain has mixed (raise --thin until the figure stops
+mapper does not; its support test keeps the angle order from each polygon's first vertex, so no
+vertex crosses its slot's +x ray (the generator's polygons may straddle it: a narrower posterior,
+so a higher limit); and it is exact only once the chain has mixed (raise --thin until the figure stops
 falling; a chain that has not mixed stays near the true polygons and reports too high a limit).
 """
 from __future__ import annotations
