@@ -3,6 +3,8 @@
     python -m arm_idp.experiments run experiments/cpu.toml --jobs 2     # into runs/cpu/
     python -m arm_idp.experiments run experiments/paper.toml --print-commands > commands.txt
     python -m arm_idp.experiments collect runs/cpu                       # results.md, figures/
+    python -m arm_idp.experiments publish runs/cpu/RUN --to results/cpu  # weights + records
+    python -m arm_idp.experiments verify results/                        # re-check them all
 
 A grid is planners x tasks x bins x K x seeds x label modes (the top-level lists, each
 [task.NAME]'s bins, [data] LABEL = FILE), plus train flags by table, a later one winning:
@@ -958,18 +960,30 @@ def cmd_collect(grid: Grid) -> int:
 
 
 def cmd_publish(run_dirs: list[str], to: Path) -> int:
-    """Each run's weights (no optimizer state) and records under TO/NAME (`runs.publish_run`)."""
+    """Each run's weights (no optimizer state) and records under TO/NAME (`published.publish_run`)."""
+    from arm_idp.published import publish_run
+
     try:
         for run_dir in run_dirs:  # every run is checked before any is copied
             runs.check_finished(run_dir)
         for run_dir in run_dirs:
-            files = runs.publish_run(run_dir, to / Path(run_dir).name)
+            files = publish_run(run_dir, to / Path(run_dir).name)
             size = sum(f.stat().st_size for f in files)
             print(f"published {run_dir} -> {to / Path(run_dir).name} ({len(files)} files, "
                   f"{size / 1e6:.2f} MB)")
     except runs.RunError as e:
         raise GridError(str(e)) from None
     return 0
+
+
+def cmd_verify(folder: Path, args: argparse.Namespace) -> int:
+    """Regenerates the data, re-evaluates every published checkpoint, compares (`published`)."""
+    from arm_idp.published import VerifyError, verify
+
+    try:
+        return verify(folder, Path(args.data_dir), args.jobs, args.threads)
+    except VerifyError as e:
+        raise GridError(str(e)) from None
 
 
 # ------------------------------------------------------------------------------------------- main
@@ -991,6 +1005,13 @@ def build_parser() -> argparse.ArgumentParser:
     pub.add_argument("runs", nargs="+", help="run directories (finished: best.pt, test.json)")
     pub.add_argument("--to", required=True,
                      help="folder that receives one folder per run, e.g. results/fixed-point")
+    ver = sub.add_parser("verify", help="re-check published results: regenerate their data, "
+                                        "re-evaluate every checkpoint, compare each number")
+    ver.add_argument("folder", help="published results, e.g. results/ (every run under it)")
+    ver.add_argument("--data-dir", default="data/verify",
+                     help="where regenerated data files go (default: data/verify)")
+    ver.add_argument("--jobs", type=int, default=2, help="evaluations at a time (default: 2)")
+    ver.add_argument("--threads", type=int, default=1, help="threads per evaluation (default: 1)")
     col = sub.add_parser("collect", help="results table (Markdown, CSV) and figures")
     col.add_argument("exp", help="experiment folder (holds the grid.toml that `run` wrote)")
     col.add_argument("--grid", help="grid file (default: EXP/grid.toml)")
@@ -1007,6 +1028,10 @@ def main(argv: list[str] | None = None) -> int:
             return cmd_run(load_grid(args.grid, args.out), args)
         if args.command == "publish":
             return cmd_publish(args.runs, Path(args.to))
+        if args.command == "verify":
+            if args.jobs < 1 or args.threads < 1:
+                parser.error("--jobs and --threads must be >= 1")
+            return cmd_verify(Path(args.folder), args)
         grid_path = Path(args.grid or Path(args.exp) / "grid.toml")
         if not grid_path.is_file():
             parser.error(f"{grid_path} does not exist (run the grid first, or pass --grid)")

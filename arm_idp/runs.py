@@ -488,11 +488,6 @@ def result_text(doc: dict[str, Any]) -> str:
     return text
 
 
-# what a published run keeps (besides best.pt): every file a reader needs to re-check its numbers
-PUBLISHED_FILES = (CONFIG_FILE, "argv.txt", METRICS_FILE, "test.json", "curves.png")
-_TRAINING_STATE = ("optimizer", "rng")  # a published checkpoint plans, it does not resume
-
-
 def current_test(run_dir: str | os.PathLike) -> dict[str, Any] | None:
     """test.json if it tests the run as it stands, else None (missing, or older than training).
 
@@ -525,32 +520,6 @@ def check_finished(run_dir: str | os.PathLike) -> None:
     if not (run_dir / "best.pt").is_file() or current_test(run_dir) is None:
         raise RunError(f"{run_dir} is not a finished run (it needs best.pt and a test.json "
                        "written after its last epoch)")
-
-
-def publish_run(run_dir: str | os.PathLike, dest: str | os.PathLike) -> list[Path]:
-    """Copies a finished run into `dest` for the repository's results/: best.pt without the
-    optimizer and RNG state (weights only: small, enough for evaluate, replay and --init-planner),
-    config.json, argv.txt, metrics.jsonl, test.json, curves.png and every eval-*.json.
-
-    Returns:
-        The files written, each written atomically.
-
-    Raises:
-        RunError: not a finished run (no best.pt or test.json).
-    """
-    run_dir, dest = Path(run_dir), Path(dest)
-    check_finished(run_dir)
-    ckpt = read_checkpoint(run_dir / "best.pt")
-    dest.mkdir(parents=True, exist_ok=True)
-    written = [dest / "best.pt"]
-    save_checkpoint({k: v for k, v in ckpt.items() if k not in _TRAINING_STATE}, written[0])
-    names = [n for n in PUBLISHED_FILES if (run_dir / n).is_file()]
-    names += sorted(p.name for p in run_dir.glob("eval-*.json"))
-    for name in names:
-        with replace_when_done(dest / name) as tmp:
-            tmp.write_bytes((run_dir / name).read_bytes())
-        written.append(dest / name)
-    return written
 
 
 def append_metrics(run_dir: str | os.PathLike, row: dict[str, Any]) -> None:

@@ -1,0 +1,330 @@
+"""Published results: copy a finished run into the repository's results/, and re-check them.
+
+    python -m arm_idp.experiments publish runs/cpu/cspace-18-id-vin-k30-s0 --to results/cpu
+    python -m arm_idp.experiments verify results/                 # every published run under it
+
+A published run is a folder with `best.pt` (weights and configs, no optimizer or RNG state: it
+evaluates, replays and serves --init-planner; it does not resume), config.json, argv.txt,
+metrics.jsonl, test.json, curves.png, every eval-*.json, and data.json: per data file its numbers
+were measured on, the gen command that made it, its attributes and a SHA-256 of every array of
+each split they read.
+
+`verify` regenerates each data file from its recorded command (gen is deterministic; a file
+already at the recorded path, or in --data-dir, is used when its digests match), re-evaluates
+every checkpoint as each JSON was made (`python -m arm_idp.evaluate`, its split, K, tolerance,
+resolution, limit, MuJoCo execution) and compares each number at the digits the tables print:
+one line per mismatch and exit 1, or one summary line and exit 0. A folder that is not a
+published result, a checkpoint that does not load or data that cannot be regenerated: one line
+naming the file, exit 2.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shlex
+import subprocess
+import sys
+import tempfile
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from arm_idp import runs
+from arm_idp.config import replace_when_done
+
+DATA_FILE = "data.json"
+# what a published run keeps (besides best.pt): every file a reader needs to re-check its numbers
+PUBLISHED_FILES = (runs.CONFIG_FILE, "argv.txt", runs.METRICS_FILE, "test.json", "curves.png")
+_TRAINING_STATE = ("optimizer", "rng")  # a published checkpoint plans, it does not resume
+_GEN = ("python", "-m", "arm_idp.gen")
+# the numbers verify compares, at the digits the tables print them (percent for fractions)
+_PERCENT = {"success": 2, "optimal": 2, "episode_success": 2, "episode_optimal": 2,
+            "fwd_converged": 1, "mapper_accuracy": 2}
+_PLAIN = {"mapper_iou_pooled": 3, "mapper_iou_per_scene": 3, "fwd_iters": 1}
+_EXECUTED = {"executed_success": 2, "plan_success": 2}
+
+
+class VerifyError(ValueError):
+    """A folder, checkpoint or data file verify cannot work with (one-line message: exit 2)."""
+
+
+# ------------------------------------------------------------------------------------- publish
+def split_digests(path: str | os.PathLike, split: str) -> dict[str, str]:
+    """SHA-256 of every array of `split` in a dataset file, by its name within the split."""
+    from arm_idp.datafile.format import open_checked
+
+    out: dict[str, str] = {}
+    with open_checked(path) as f:
+        def add(name: str, obj: Any) -> None:
+            if not hasattr(obj, "shape"):  # a group
+                return
+            values = obj[()]
+            if getattr(values, "dtype", None) is not None and values.dtype.kind != "O":
+                raw = values.tobytes()
+            else:  # variable-length strings (MJCF): their bytes, not the object pointers
+                items = values.ravel() if hasattr(values, "ravel") else [values]
+                raw = b"\0".join(v if isinstance(v, bytes) else str(v).encode() for v in items)
+            out[name] = hashlib.sha256(raw).hexdigest()
+        f[split].visititems(add)
+    return out
+
+
+def _evaluations(run_dir: Path) -> list[tuple[Path, dict[str, Any]]]:
+    """(file, doc) of test.json and every eval-*.json of a run."""
+    paths = [run_dir / "test.json", *sorted(run_dir.glob("eval-*.json"))]
+    return [(p, json.loads(p.read_text())) for p in paths]
+
+
+def _data_of(doc: dict[str, Any], config: dict[str, Any]) -> str:
+    return doc.get("data") or config["train"]["data"]  # test.json: the run's own file
+
+
+def data_records(run_dir: str | os.PathLike) -> dict[str, Any]:
+    """data.json of a run: per data file its evaluations read, the gen command, attributes and
+    the digests of the splits they read (what `verify` regenerates and checks)."""
+    from arm_idp.datafile.format import file_attrs, open_checked
+
+    run_dir = Path(run_dir)
+    config = json.loads((run_dir / runs.CONFIG_FILE).read_text())
+    splits: dict[str, set[str]] = {}
+    for _, doc in _evaluations(run_dir):
+        splits.setdefault(_data_of(doc, config), set()).add(doc.get("split", "test"))
+    out = {}
+    for data, names in sorted(splits.items()):
+        with open_checked(data) as f:
+            attrs = file_attrs(f)
+        out[data] = {
+            "command": attrs.get("command_line", ""),
+            "attrs": {k: attrs.get(k) for k in ("format_version", "seed", "sizes", "bins",
+                                                "label", "git_commit", "created")},
+            "digests": {s: split_digests(data, s) for s in sorted(names)},
+        }
+    return out
+
+
+def publish_run(run_dir: str | os.PathLike, dest: str | os.PathLike) -> list[Path]:
+    """Copies a finished run into `dest` for the repository's results/: best.pt without the
+    optimizer and RNG state, PUBLISHED_FILES, every eval-*.json and data.json (`data_records`).
+
+    Returns:
+        The files written, each written atomically.
+
+    Raises:
+        RunError: not a finished run (`runs.check_finished`), or a data file it names is gone.
+    """
+    from arm_idp.datafile.format import DatasetError
+
+    run_dir, dest = Path(run_dir), Path(dest)
+    runs.check_finished(run_dir)
+    try:
+        records = data_records(run_dir)
+    except DatasetError as e:
+        raise runs.RunError(f"{run_dir}: {e} (publish needs the data its numbers were measured on)"
+                            ) from None
+    ckpt = runs.read_checkpoint(run_dir / "best.pt")
+    dest.mkdir(parents=True, exist_ok=True)
+    written = [dest / "best.pt"]
+    runs.save_checkpoint({k: v for k, v in ckpt.items() if k not in _TRAINING_STATE}, written[0])
+    names = [n for n in PUBLISHED_FILES if (run_dir / n).is_file()]
+    names += sorted(p.name for p in run_dir.glob("eval-*.json"))
+    for name in names:
+        with replace_when_done(dest / name) as tmp:
+            tmp.write_bytes((run_dir / name).read_bytes())
+        written.append(dest / name)
+    with replace_when_done(dest / DATA_FILE) as tmp:
+        tmp.write_text(json.dumps(records, indent=2) + "\n")
+    return [*written, dest / DATA_FILE]
+
+
+# -------------------------------------------------------------------------------------- verify
+@dataclass
+class Check:
+    """One published evaluation to redo: its file, its doc and evaluate's flags for it."""
+
+    run: Path
+    path: Path
+    doc: dict[str, Any]
+    argv: list[str]
+
+
+def published_runs(folder: Path) -> list[Path]:
+    """Every published run under `folder` (a folder with best.pt), sorted.
+
+    Raises:
+        VerifyError: none there, or one without config.json, test.json or data.json.
+    """
+    if not folder.is_dir():
+        raise VerifyError(f"{folder} is not a folder")
+    found = sorted(p.parent for p in folder.rglob("best.pt"))
+    if not found:
+        raise VerifyError(f"{folder} holds no published run (a folder with best.pt, config.json, "
+                          f"test.json and {DATA_FILE}: experiments publish makes one)")
+    for run in found:
+        for name in (runs.CONFIG_FILE, "test.json", DATA_FILE):
+            if not (run / name).is_file():
+                raise VerifyError(f"{run}: no {name}; not a published result (experiments "
+                                  "publish RUN --to DIR writes it)")
+    return found
+
+
+def _gen_argv(command: str, out: Path) -> list[str]:
+    """gen's flags from a recorded command line, writing to `out`."""
+    words = shlex.split(command)
+    if tuple(words[:3]) != _GEN or (len(words) > 3 and words[3] == "merge") \
+            or any(w.startswith("--shard") for w in words):
+        raise ValueError("not a single gen command (a merge of shards is not regenerated)")
+    argv, skip = [], False
+    for w in words[3:]:
+        if skip:
+            skip = False
+        elif w == "--out":
+            skip = True
+        elif not w.startswith("--out="):
+            argv.append(w)
+    return [*argv, "--out", str(out), "--force", "--no-progress"]
+
+
+def _matches(path: Path, record: dict[str, Any]) -> list[str]:
+    """The arrays of `path` whose digests differ from the record's ([] when all agree)."""
+    bad = []
+    for split, digests in record["digests"].items():
+        now = split_digests(path, split)
+        bad += [f"{split}/{name}" for name in sorted(set(digests) | set(now))
+                if digests.get(name) != now.get(name)]
+    return bad
+
+
+def resolve_data(name: str, record: dict[str, Any], data_dir: Path) -> Path:
+    """A local file with the recorded data: `name` itself, data_dir's copy, or regenerated there.
+
+    Raises:
+        VerifyError: no command to regenerate it, gen failed, or its arrays differ.
+    """
+    from arm_idp import gen
+    from arm_idp.datafile.format import DatasetError
+
+    for path in (Path(name), data_dir / Path(name).name):
+        try:
+            if path.is_file() and not _matches(path, record):
+                return path
+        except DatasetError:
+            pass  # unreadable or foreign: regenerate
+    out = data_dir / Path(name).name
+    try:
+        argv = _gen_argv(record["command"], out)
+    except ValueError as e:
+        raise VerifyError(f"{name}: cannot be regenerated from {record['command']!r}: {e}") \
+            from None
+    print(f"regenerating {name}: python -m arm_idp.gen {shlex.join(argv)}", flush=True)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if gen.main(argv) != 0:
+        raise VerifyError(f"{name}: python -m arm_idp.gen {shlex.join(argv)} failed")
+    bad = _matches(out, record)
+    if bad:
+        raise VerifyError(f"{name}: regenerated as {out}, but {len(bad)} array(s) differ from the "
+                          f"published digests ({', '.join(bad[:3])}): gen no longer makes this "
+                          f"data (recorded at commit {record['attrs'].get('git_commit')})")
+    return out
+
+
+def plan_checks(run: Path, data: dict[str, Path]) -> list[Check]:
+    """evaluate's flags that redo each of a published run's evaluations."""
+    config = json.loads((run / runs.CONFIG_FILE).read_text())
+    trained_bins = config["planner"]["bins"]
+    checks = []
+    for path, doc in _evaluations(run):
+        argv = ["--run", str(run), "--split", doc.get("split", "test"),
+                "--data", str(data[_data_of(doc, config)])]
+        if doc.get("policy", "planner") != "planner":
+            argv += ["--policy", doc["policy"]]
+        elif doc.get("k") is not None:
+            argv += ["--k", str(doc["k"])]
+            if doc.get("tol") is not None:
+                argv += ["--tol", repr(doc["tol"])]
+        if doc.get("bins") not in (None, trained_bins):
+            argv += ["--bins", str(doc["bins"])]
+        if doc.get("limit") is not None:
+            argv += ["--limit", str(doc["limit"])]
+        if doc.get("executed"):
+            argv += ["--executed", str(doc["executed"]["n"])]
+            argv += ["--dynamic"] if doc.get("executed_dynamic") else []
+        checks.append(Check(run, path, doc, argv))
+    return checks
+
+
+def printed_numbers(doc: dict[str, Any]) -> dict[str, str]:
+    """An evaluation's numbers as the tables print them (fractions in %), by key."""
+    executed = doc.get("executed") or {}
+    out = {}
+    for source, keys, scale in ((doc, _PERCENT, 100.0), (doc, _PLAIN, 1.0),
+                                (executed, _EXECUTED, 100.0)):
+        for key, digits in keys.items():
+            if source.get(key) is not None:
+                out[key] = f"{scale * source[key]:.{digits}f}"
+    return out
+
+
+def compare(published: dict[str, Any], now: dict[str, Any]) -> list[str]:
+    """'KEY PUBLISHED -> NOW' for each published number that differs at its printed digits."""
+    old, new = printed_numbers(published), printed_numbers(now)
+    return [f"{key} {value} -> {new.get(key)}" for key, value in old.items()
+            if new.get(key) != value]
+
+
+def _evaluate(check: Check, threads: int) -> dict[str, Any]:
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "eval.json"
+        argv = [sys.executable, "-m", "arm_idp.evaluate", *check.argv, "--json", str(out),
+                "--threads", str(threads), "--no-progress"]
+        proc = subprocess.run(argv, capture_output=True, text=True)
+        if proc.returncode != 0:
+            lines = (proc.stderr or proc.stdout).strip().splitlines() or ["(no output)"]
+            raise VerifyError(f"{check.path}: evaluate failed (exit {proc.returncode}): "
+                              f"{lines[-1]}")
+        return json.loads(out.read_text())
+
+
+def verify(folder: Path, data_dir: Path, jobs: int = 1, threads: int = 1) -> int:
+    """Re-checks every published run under `folder`; prints mismatches or a summary line.
+
+    Returns:
+        0 when every number agrees, 1 when one does not.
+
+    Raises:
+        VerifyError: see the module docstring (exit 2).
+    """
+    t0 = time.monotonic()
+    found = published_runs(folder)
+    records: dict[str, dict[str, Any]] = {}
+    for run in found:
+        try:
+            runs.read_checkpoint(run / "best.pt")
+            for name, record in json.loads((run / DATA_FILE).read_text()).items():
+                records.setdefault(name, record)
+        except runs.RunError as e:
+            raise VerifyError(str(e)) from None
+        except (OSError, ValueError, AttributeError) as e:
+            raise VerifyError(f"{run / DATA_FILE}: unreadable ({e})") from None
+    data = {name: resolve_data(name, record, data_dir) for name, record in records.items()}
+    checks = [c for run in found for c in plan_checks(run, data)]
+    print(f"verify {folder}: {len(found)} runs, {len(checks)} evaluations, {len(data)} data "
+          f"files; {jobs} at a time", flush=True)
+    with ThreadPoolExecutor(jobs) as pool:  # each evaluation is its own process
+        results = list(pool.map(lambda c: _evaluate(c, threads), checks))
+    mismatches, numbers = 0, 0
+    for check, now in zip(checks, results):
+        numbers += len(printed_numbers(check.doc))
+        for line in compare(check.doc, now):
+            print(f"MISMATCH {check.path}: {line}", flush=True)
+            mismatches += 1
+    took = (time.monotonic() - t0) / 60
+    if mismatches:
+        print(f"verify {folder}: {mismatches} of {numbers} numbers differ ({took:.1f} min)")
+        return 1
+    print(f"verify {folder}: all {numbers} numbers of {len(checks)} evaluations of {len(found)} "
+          f"runs agree ({took:.1f} min)")
+    return 0

@@ -1,0 +1,122 @@
+"""Published results: `experiments publish` and `experiments verify` on a tiny published run
+(8 bins, an ID-VIN trained one epoch, a K sweep and a MuJoCo execution), agreeing, with its data
+regenerated, with a number changed by hand, and on what verify cannot work with."""
+
+import json
+import re
+import shutil
+
+import pytest
+
+from arm_idp import evaluate, experiments, gen, train
+from arm_idp.published import DATA_FILE, split_digests
+
+
+@pytest.fixture(scope="module")
+def published(tmp_path_factory):
+    root = tmp_path_factory.mktemp("pub")
+    data = root / "data" / "tiny.h5"
+    data.parent.mkdir()
+    assert gen.main(["--bins", "8", "--train", "24", "--val", "8", "--test", "8", "--seed", "5",
+                     "--out", str(data), "--workers", "1", "--no-progress"]) == 0
+    run = root / "runs" / "vin8"
+    assert train.main(["--data", str(data), "--bins", "8", "--planner", "id-vin", "--k", "6",
+                       "--hidden", "4", "--l-q", "4", "--batch-size", "8", "--epochs", "1",
+                       "--figure-scenes", "0", "--out", str(run), "--no-progress"]) == 0
+    assert evaluate.main(["--run", str(run), "--k", "3", "12", "--no-progress"]) == 0
+    assert evaluate.main(["--run", str(run), "--executed", "4", "--no-progress"]) == 0
+    assert experiments.main(["publish", str(run), "--to", str(root / "results")]) == 0
+    return {"root": root, "data": data, "run": root / "results" / "vin8"}
+
+
+def _verify(folder, data_dir, capsys) -> tuple[int, str]:
+    capsys.readouterr()
+    code = experiments.main(["verify", str(folder), "--data-dir", str(data_dir)])
+    return code, capsys.readouterr().out
+
+
+def _copy(published, tmp_path):
+    folder = tmp_path / "results"
+    shutil.copytree(published["run"].parent, folder)
+    return folder, folder / "vin8"
+
+
+def test_publish_records_the_data_and_its_digests(published):
+    run = published["run"]
+    names = {p.name for p in run.iterdir()}
+    assert {"best.pt", "test.json", DATA_FILE, "eval-test-best-k3.json", "eval-test-best-k12.json",
+            "eval-test-best-k6-executed4.json"} <= names
+    (record,) = json.loads((run / DATA_FILE).read_text()).values()
+    assert record["command"].startswith("python -m arm_idp.gen --bins 8 --train 24")
+    assert record["attrs"]["seed"] == 5 and list(record["digests"]) == ["test"]
+    assert record["digests"]["test"] == split_digests(published["data"], "test")
+    assert {"8/occupancy", "8/goal", "8/start", "workspace"} <= set(record["digests"]["test"])
+
+
+def test_verify_agrees_and_regenerates_data_that_is_gone(published, tmp_path, capsys):
+    folder, _ = _copy(published, tmp_path)
+    code, out = _verify(folder, tmp_path / "cache", capsys)  # the data is where it was
+    assert code == 0 and "regenerating" not in out, out
+    assert re.search(r"all \d+ numbers of 4 evaluations of 1 runs agree", out)
+    moved = published["data"].with_suffix(".away")
+    published["data"].rename(moved)
+    try:
+        code, out = _verify(folder, tmp_path / "cache", capsys)
+        assert code == 0 and "regenerating" in out, out
+        assert (tmp_path / "cache" / "tiny.h5").is_file()
+        code, out = _verify(folder, tmp_path / "cache", capsys)  # the regenerated copy serves
+        assert code == 0 and "regenerating" not in out
+    finally:
+        moved.rename(published["data"])
+
+
+def test_a_number_changed_by_hand_is_a_mismatch(published, tmp_path, capsys):
+    folder, run = _copy(published, tmp_path)
+    path = run / "eval-test-best-k6-executed4.json"
+    doc = json.loads(path.read_text())
+    value = doc["executed"]["executed_success"]
+    doc["executed"]["executed_success"] = value + (0.25 if value < 0.5 else -0.25)
+    doc["optimal"] += 2e-6  # 0.0002 %, below the printed digits: not a mismatch
+    path.write_text(json.dumps(doc))
+    code, out = _verify(folder, tmp_path / "cache", capsys)
+    assert code == 1
+    (line,) = [ln for ln in out.splitlines() if ln.startswith("MISMATCH")]
+    assert re.search(r"eval-test-best-k6-executed4.json: executed_success \d+\.\d\d -> "
+                     r"\d+\.\d\d$", line)
+    assert re.search(r"1 of \d+ numbers differ", out)
+
+
+def _one_line_exit_2(capsys, argv, pattern):
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as e:
+        experiments.main(argv)
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and re.search(pattern, err[0]), err
+
+
+def test_what_verify_cannot_work_with_is_one_line(published, tmp_path, capsys):
+    (tmp_path / "empty").mkdir()
+    _one_line_exit_2(capsys, ["verify", str(tmp_path / "empty")], r"holds no published run")
+    folder, run = _copy(published, tmp_path)
+    (run / DATA_FILE).unlink()
+    _one_line_exit_2(capsys, ["verify", str(folder)], rf"vin8: no {DATA_FILE}; not a published")
+    folder, run = _copy(published, tmp_path / "b")
+    (run / "best.pt").write_bytes(b"not a checkpoint")
+    _one_line_exit_2(capsys, ["verify", str(folder)], r"cannot read checkpoint .*best.pt")
+    folder, run = _copy(published, tmp_path / "c")
+    records = json.loads((run / DATA_FILE).read_text())
+    (name, record), = records.items()
+    records = {str(tmp_path / "gone.h5"): record}  # nowhere, and gen makes other arrays
+    record["command"] = record["command"].replace("--seed 5", "--seed 6")
+    (run / DATA_FILE).write_text(json.dumps(records))
+    config = json.loads((run / "config.json").read_text())
+    config["train"]["data"] = str(tmp_path / "gone.h5")
+    (run / "config.json").write_text(json.dumps(config))
+    for p in run.glob("eval-*.json"):
+        p.unlink()
+    _one_line_exit_2(capsys, ["verify", str(folder), "--data-dir", str(tmp_path / "cache")],
+                     r"gone.h5: regenerated as .*, but \d+ array\(s\) differ from the published")
+    record["command"] = "python -m arm_idp.gen merge out.h5 a.h5 b.h5"
+    (run / DATA_FILE).write_text(json.dumps(records))
+    _one_line_exit_2(capsys, ["verify", str(folder)], r"gone.h5: cannot be regenerated from")
