@@ -6,7 +6,7 @@ TORCH_SPEC ?= torch==2.13.0
 PY := $(VENV)/bin/python
 export MUJOCO_GL ?= egl
 
-.PHONY: setup demo test clean-demo
+.PHONY: setup demo test gpu-check clean-demo
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -25,3 +25,8 @@ demo: setup
 
 test: setup
 	$(PY) -m pytest -q
+
+# On a CUDA machine (make setup TORCH_SPEC="torch==2.13.0 --index-url ..."): every planner one
+# epoch on CUDA, a CUDA resume, evaluate + MuJoCo, torchrun with nccl; skips in one line without.
+gpu-check: setup
+	$(PY) -m pytest -q -m gpu -rs tests/test_gpu.py

@@ -719,6 +719,7 @@ def _config_doc(
         "package_version": __version__,
         "torch_version": torch.__version__,
         "world_size": d.world,
+        "backend": dist.get_backend() if dist.is_available() and dist.is_initialized() else None,
         "device": str(d.device),
         "argv": list(argv),
         "repo_root": str(REPO_ROOT),

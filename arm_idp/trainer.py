@@ -358,10 +358,11 @@ class Dist:
 
 
 def init_distributed(device_name: str) -> Dist:
-    """torchrun sets WORLD_SIZE/RANK/LOCAL_RANK; gloo on CPU, nccl on CUDA."""
+    """torchrun sets WORLD_SIZE/RANK/LOCAL_RANK; gloo on CPU, nccl on CUDA. Under torchrun the
+    process group starts even for one process (what `make gpu-check` tests nccl with)."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
     device = resolve_device(device_name)
-    if world <= 1:
+    if world <= 1 and "RANK" not in os.environ:  # a plain process
         return Dist(0, 1, device)
     rank = int(os.environ["RANK"])
     if device.type == "cuda":

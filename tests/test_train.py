@@ -609,7 +609,22 @@ def test_ddp_two_cpu_processes(data, tmp_path):
     rows = runs.read_metrics(out)
     assert len(rows) == 1
     assert rows[0]["train/steps"] == 4  # 64 samples / 2 ranks / batch 8
-    assert json.loads((out / "config.json").read_text())["world_size"] == 2
+    config = json.loads((out / "config.json").read_text())
+    assert (config["world_size"], config["backend"]) == (2, "gloo")
+
+
+def test_torchrun_with_one_process_starts_the_process_group(data, cspace_run, tmp_path):
+    """torchrun's one process still runs the distributed set-up (gloo here; make gpu-check
+    tests nccl the same way); a plain process starts none."""
+    out = tmp_path / "one"
+    codes = mp.Manager().dict()
+    argv = ["--data", str(data), "--bins", str(BINS), *_PLANNER, *_FAST, "--epochs", "1",
+            "--device", "cpu", "--figure-scenes", "0", "--out", str(out)]
+    mp.spawn(_ddp_worker, args=(1, _free_port(), argv, codes), nprocs=1, join=True)
+    assert dict(codes) == {0: 0}
+    config = json.loads((out / "config.json").read_text())
+    assert (config["world_size"], config["backend"]) == (1, "gloo")
+    assert json.loads((cspace_run / "config.json").read_text())["backend"] is None
 
 
 @pytest.fixture(scope="module")
