@@ -289,6 +289,14 @@ def git_commit() -> str:
     return (commit + ("+dirty" if dirty.strip() else "")) if commit else "unknown"
 
 
+def show_progress(progress: bool = True) -> bool:
+    """Progress bars only on a terminal: to a file or a pipe (a job log) a bar's redraws are
+    thousands of lines, so there each long step prints its one summary line instead."""
+    import sys
+
+    return progress and sys.stderr.isatty()
+
+
 def default_threads() -> int:
     """Intra-op threads per process by default: half the usable cores (at least 1), so two runs
     side by side do not fight over the cores (on 2 shared cores two threads each made a training

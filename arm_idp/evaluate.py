@@ -45,6 +45,7 @@ from arm_idp.config import (
     report_interrupt,
     resolve_device,
     set_threads,
+    show_progress,
     signals_as_interrupt,
 )
 from arm_idp.dataset import SPLITS, DatasetError
@@ -358,7 +359,7 @@ def _evaluate(
     t0 = time.perf_counter()
     with tqdm(
         total=len(loader), desc=f"evaluate {cfg.split}", unit="batch", leave=False,
-        disable=cfg.no_progress, dynamic_ncols=True,
+        disable=not show_progress(not cfg.no_progress), dynamic_ncols=True,
     ) as bar:
         metrics = runs.evaluate_loader(
             run.planner, run.mapper, loader, device, oracle=run.mapper is not None, progress=bar,

@@ -252,8 +252,8 @@ def generate(cfg: GenConfig, sizes: dict[str, int], out: str | os.PathLike, *, w
             DatasetWriter(out, bins=cfg.bins, ranges=ranges, attrs=attrs, image_size=cfg.image_size,
                                   obstacles_shape=cfg.obstacles_shape, shard=shard_name, force=force,
                                   redraw=redraw) as writer, \
-            tqdm(total=len(tasks), unit="scene", disable=not progress, mininterval=0.5,
-                 file=sys.stderr) as bar:
+            tqdm(total=len(tasks), unit="scene", disable=not config_lib.show_progress(progress),
+                 mininterval=0.5, file=sys.stderr) as bar:
         workers = min(workers, max(len(tasks), 1))
         if workers > 1:
             _ = redraw.renderer  # probe GL here, so a fallback is said once, not once per worker

@@ -607,6 +607,7 @@ def _train(
 
     # -- loop -----------------------------------------------------------------------------------
     total = cfg.total_epochs
+    warned = False  # the unconverged-share warning, said once a run
     for epoch in range(start_epoch, total):
         stage = cfg.stage(epoch)
         for group in optimizer.param_groups:  # set each epoch: a resumed run gets it too
@@ -619,8 +620,9 @@ def _train(
         )
         train_seconds = time.perf_counter() - t0
         warning = unconverged_warning(stats, cfg, epoch)
-        if warning and d.main:
+        if warning and d.main and not warned:  # once a run: each epoch line shows the share
             print(warning, file=sys.stderr, flush=True)
+            warned = True
         row: dict[str, Any] = {
             "epoch": epoch + 1,
             "stage": stage,

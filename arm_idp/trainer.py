@@ -27,7 +27,12 @@ import torch.nn.functional as F
 from torch import nn
 from torch.utils.data import DataLoader
 
-from arm_idp.config import default_threads, raise_if_interrupted, resolve_device
+from arm_idp.config import (
+    default_threads,
+    raise_if_interrupted,
+    resolve_device,
+    show_progress,
+)
 from arm_idp.expert import MIN_BINS
 from arm_idp.mapper import MAPPERS, config_cls
 from arm_idp.metrics import action_set_loss
@@ -463,7 +468,7 @@ def train_epoch(
         loader,
         desc=f"epoch {epoch + 1}/{total} [{stage}]",
         leave=False,
-        disable=not (d.main and progress),
+        disable=not (d.main and show_progress(progress)),
         dynamic_ncols=True,
     )
     for batch in bar:
@@ -604,7 +609,9 @@ def unconverged_warning(stats: dict[str, float], cfg: TrainConfig, epoch: int) -
         f"warning: epoch {epoch + 1}: {share:.1%} of samples missed a solver tolerance "
         f"(forward {stats['fwd_unconverged']:.1%}, backward {stats['bwd_unconverged']:.1%}), "
         f"above --unconverged-warn {cfg.unconverged_warn:.0%}: their implicit gradient is taken "
-        "away from a fixed point (raise --k / k_bwd, or loosen tol / tol_bwd)"
+        "away from a fixed point (raise --k / k_bwd, loosen tol / tol_bwd, or add --jac-weight "
+        "0.5 for a planner that reaches its fixed point; said once, each epoch line's `unconv` "
+        "shows the share)"
     )
 
 

@@ -418,7 +418,9 @@ def test_unconverged_share_is_counted_and_warned(data, tmp_path, capsys):
     assert all(r["train/unconverged"] == 1.0 for r in rows)
     assert all(0.0 <= r["train/bwd_unconverged"] <= 1.0 for r in rows)
     captured = capsys.readouterr()
-    assert len(re.findall(r"warning: epoch \d: 100.0% of samples missed", captured.err)) == 2
+    # said once a run (the first epoch that misses), not every epoch; each epoch line has it
+    assert re.findall(r"warning: epoch (\d): 100.0% of samples missed", captured.err) == ["1"]
+    assert "said once" in captured.err
     assert re.search(r"epoch 2/2 \[planner\] .* unconv 100.0%", captured.out)
     out = tmp_path / "loose"
     assert _train(data, out, "--tol", "1.5", "--planner-opt", "tol_bwd=1.5", *extra) == 0

@@ -75,7 +75,8 @@ def check(path: Path, split: str, scenes: int, images: int, per_side: int, progr
            "center_free_contacts": 0, "occupied_cells": 0, "occupied_touched": 0,
            "swept_only_cells": 0, "cells": 0}
     fine = bins[-1]
-    for i in tqdm(range(scenes), desc="scenes", unit="scene", disable=not progress):
+    for i in tqdm(range(scenes), desc="scenes", unit="scene",
+                  disable=not config_lib.show_progress(progress)):
         scene, mjcf = read_scene(path, split, i)
         probe = ContactProbe(mjcf)
         for n in bins:

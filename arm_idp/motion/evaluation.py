@@ -144,7 +144,9 @@ class _NoBar:
 
 def _progress(total: int, enabled: bool) -> Any:
     """A tqdm bar counting scenes (a no-op stand-in when disabled)."""
-    if not enabled:
+    from arm_idp.config import show_progress
+
+    if not show_progress(enabled):
         return _NoBar()
     from tqdm import tqdm
 
