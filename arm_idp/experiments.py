@@ -5,6 +5,7 @@
     python -m arm_idp.experiments collect runs/cpu                       # results.md, figures/
     python -m arm_idp.experiments publish runs/cpu/RUN --to results/cpu  # weights + records
     python -m arm_idp.experiments verify results/                        # re-check them all
+    python -m arm_idp.experiments table results/ --readme README.md      # the README's table
 
 A grid is planners x tasks x bins x K x seeds x label modes (the top-level lists, each
 [task.NAME]'s bins, [data] LABEL = FILE), plus train flags by table, a later one winning:
@@ -960,7 +961,7 @@ def cmd_collect(grid: Grid) -> int:
 
 
 def cmd_publish(run_dirs: list[str], to: Path) -> int:
-    """Each run's weights (no optimizer state) and records under TO/NAME (`published.publish_run`)."""
+    """Each run's weights (no optimizer state) and records under TO/NAME (`publish_run`)."""
     from arm_idp.published import publish_run
 
     try:
@@ -984,6 +985,21 @@ def cmd_verify(folder: Path, args: argparse.Namespace) -> int:
         return verify(folder, Path(args.data_dir), args.jobs, args.threads)
     except VerifyError as e:
         raise GridError(str(e)) from None
+
+
+def cmd_table(folder: Path, readme: str | None) -> int:
+    """Prints the README's results table (`published.results_table`), or writes it in place."""
+    from arm_idp.published import VerifyError, results_table, write_table
+
+    try:
+        if readme is None:
+            print(results_table(folder), end="")
+        else:
+            changed = write_table(folder, Path(readme))
+            print(f"{readme}: results table {'rewritten' if changed else 'already current'}")
+    except VerifyError as e:
+        raise GridError(str(e)) from None
+    return 0
 
 
 # ------------------------------------------------------------------------------------------- main
@@ -1012,6 +1028,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="where regenerated data files go (default: data/verify)")
     ver.add_argument("--jobs", type=int, default=2, help="evaluations at a time (default: 2)")
     ver.add_argument("--threads", type=int, default=1, help="threads per evaluation (default: 1)")
+    tab = sub.add_parser("table", help="the README's results table from published results")
+    tab.add_argument("folder", help="published results holding headline.toml, e.g. results/")
+    tab.add_argument("--readme", help="write it between the markers of this file (README.md)")
     col = sub.add_parser("collect", help="results table (Markdown, CSV) and figures")
     col.add_argument("exp", help="experiment folder (holds the grid.toml that `run` wrote)")
     col.add_argument("--grid", help="grid file (default: EXP/grid.toml)")
@@ -1028,6 +1047,8 @@ def main(argv: list[str] | None = None) -> int:
             return cmd_run(load_grid(args.grid, args.out), args)
         if args.command == "publish":
             return cmd_publish(args.runs, Path(args.to))
+        if args.command == "table":
+            return cmd_table(Path(args.folder), args.readme)
         if args.command == "verify":
             if args.jobs < 1 or args.threads < 1:
                 parser.error("--jobs and --threads must be >= 1")

@@ -9,7 +9,7 @@ import shutil
 import pytest
 
 from arm_idp import evaluate, experiments, gen, train
-from arm_idp.published import DATA_FILE, split_digests
+from arm_idp.published import DATA_FILE, TABLE_BEGIN, TABLE_END, split_digests
 
 
 @pytest.fixture(scope="module")
@@ -120,3 +120,30 @@ def test_what_verify_cannot_work_with_is_one_line(published, tmp_path, capsys):
     record["command"] = "python -m arm_idp.gen merge out.h5 a.h5 b.h5"
     (run / DATA_FILE).write_text(json.dumps(records))
     _one_line_exit_2(capsys, ["verify", str(folder)], r"gone.h5: cannot be regenerated from")
+
+
+def test_the_results_table_is_made_from_the_published_files(published, tmp_path, capsys):
+    folder, run = _copy(published, tmp_path)
+    (folder / "headline.toml").write_text(
+        '[[row]]\ntask = "C-space 8x8"\nrun = "vin8"\nexecuted = "eval-test-best-k6-executed4.json"'
+        '\npaper = "n/a"\n[[row]]\ntask = "old"\nplanner = "vin"\n'
+        'measured = { success = "12.34" }\n')
+    test = json.loads((run / "test.json").read_text())
+    ex = json.loads((run / "eval-test-best-k6-executed4.json").read_text())["executed"]
+    readme = tmp_path / "README.md"
+    readme.write_text(f"intro\n{TABLE_BEGIN}\nstale\n{TABLE_END}\noutro\n")
+    capsys.readouterr()
+    assert experiments.main(["table", str(folder), "--readme", str(readme)]) == 0
+    text = readme.read_text()
+    assert text.startswith(f"intro\n{TABLE_BEGIN}\n| task |")
+    assert text.endswith(f"{TABLE_END}\noutro\n")
+    row = next(ln for ln in text.splitlines() if ln.startswith("| C-space 8x8 |"))
+    assert row == (f"| C-space 8x8 | id-vin ([`vin8`](results/vin8)) | "
+                   f"{100 * test['success']:.2f} | {100 * test['optimal']:.2f} | "
+                   f"{100 * ex['executed_success']:.2f} | n/a |")
+    assert "| old | vin (not published†) | *12.34* | – | – |" in text and "stale" not in text
+    assert experiments.main(["table", str(folder), "--readme", str(readme)]) == 0
+    assert "already current" in capsys.readouterr().out
+    readme.write_text("no markers\n")
+    _one_line_exit_2(capsys, ["table", str(folder), "--readme", str(readme)],
+                     r"README.md: no results-table markers")
