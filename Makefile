@@ -6,7 +6,7 @@ TORCH_SPEC ?= torch==2.13.0
 PY := $(VENV)/bin/python
 export MUJOCO_GL ?= egl
 
-.PHONY: setup demo test gpu-check clean-demo
+.PHONY: setup demo test gpu-check notebook clean-demo
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -25,6 +25,12 @@ demo: setup
 
 test: setup
 	$(PY) -m pytest -q
+
+# Re-execute the walkthrough in place, so the committed notebook shows its figures (about 2 min).
+notebook: setup
+	$(PY) -c "import nbformat; from nbclient import NotebookClient; \
+	p = 'notebooks/walkthrough.ipynb'; nb = nbformat.read(p, as_version=4); \
+	NotebookClient(nb, timeout=600, kernel_name='python3').execute(); nbformat.write(nb, p)"
 
 # On a CUDA machine (make setup TORCH_SPEC="torch==2.13.0 --index-url ..."): every planner one
 # epoch on CUDA, a CUDA resume, evaluate + MuJoCo, torchrun with nccl; skips in one line without.

@@ -29,3 +29,18 @@ def test_walkthrough_notebook_executes(tmp_path):
     assert "'success': True" in text                             # the expert's report
     assert text.count("executed success") == 4
     assert "expert       kinematic: executed success 1.000" in text
+
+
+def test_the_committed_notebook_shows_its_outputs():
+    """The repository's walkthrough is committed executed (`make notebook`), so a reader browsing
+    it sees every figure: each code cell ran, in order, without an error, and the figures are
+    there."""
+    import json
+
+    cells = [c for c in json.loads(_NOTEBOOK.read_text())["cells"] if c["cell_type"] == "code"]
+    assert [c["execution_count"] for c in cells] == list(range(1, len(cells) + 1)), \
+        "the notebook is not committed executed: run `make notebook`"
+    outputs = [o for c in cells for o in c["outputs"]]
+    assert not [o for o in outputs if o["output_type"] == "error"]
+    kinds = {k for o in outputs for k in o.get("data", {})}
+    assert {"image/png", "image/gif", "text/html"} <= kinds
