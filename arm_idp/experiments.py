@@ -175,7 +175,7 @@ def _train_config(argv: list[str]) -> Any:
     its one-line complaint becomes a GridError."""
     from arm_idp import train
     from arm_idp.config import dataclass_from_args
-    from arm_idp.trainer import TrainConfig
+    from arm_idp.learning import TrainConfig
 
     def error(message: str) -> None:
         raise GridError(message)
@@ -201,7 +201,7 @@ def load_grid(path: str | os.PathLike, out: str | None = None) -> Grid:
         import tomli as tomllib  # type: ignore[no-redef]
     from arm_idp.mapper import build_mapper, config_cls
     from arm_idp.planners import PLANNERS, build_planner
-    from arm_idp.trainer import TrainConfig, check_planner, mapper_kwargs, planner_kwargs
+    from arm_idp.learning import TrainConfig, check_planner, mapper_kwargs, planner_kwargs
 
     path, where = Path(path), str(path)
     try:
@@ -345,7 +345,7 @@ def changed_flags(spec: RunSpec) -> list[str]:
     """How the flags the run was trained with differ from what the grid gives it now
     ("--lr 0.001 -> 0.0005"); only what a resume may change (--epochs, ...) may differ."""
     from arm_idp.train import changed_flags
-    from arm_idp.trainer import runs_config_from
+    from arm_idp.learning import runs_config_from
 
     saved = (_read_json(spec.out / runs.CONFIG_FILE) or {}).get("train")
     try:

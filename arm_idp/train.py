@@ -20,6 +20,9 @@ a result, as the paper counts such runs; diverged before its first checkpoint, i
 `--force` over an existing run writes the new run aside and replaces the old one only once the
 new one has its first checkpoint, so a run killed early loses neither.
 
+This module is the CLI (flags, checks before anything is written, messages, exit codes); the
+stages, their config and the loop live in arm_idp.learning.
+
 Workspace task (--mapper unet), three stages over the epochs: `mapper` (BCE against the true
 C-space), `planner` (planner on true C-spaces; skipped by default with --init-planner RUN), then
 `joint` (planner fed sigmoid(mapper(image)); loss = planner loss + λ·BCE). Evaluation always scores
@@ -32,62 +35,42 @@ import argparse
 import dataclasses
 import datetime
 import json
-import math
-import os
 import shlex
-import shutil
 import sys
-import time
 from pathlib import Path
 from typing import Any
 
-import torch
 import torch.distributed as dist
-from torch import nn
-from torch.utils.data import DataLoader, DistributedSampler, Subset
 
-from arm_idp import __version__, figures, runs
+from arm_idp import runs
 from arm_idp.config import (
-    REPO_ROOT,
     Interrupted,
     OneLineParser,
     add_dataclass_args,
-    atomic_write_text,
     check_field_types,
     check_writable_dir,
     dataclass_from_args,
     default_threads,
-    git_commit,
-    interrupts_deferred,
     os_error_line,
-    pid_alive,
-    replace_when_done,
     resolve_device,
     set_threads,
     signals_as_interrupt,
 )
 from arm_idp.dataset import DatasetError
-from arm_idp.mapper import build_mapper
-from arm_idp.trainer import (
-    STAGES,
+from arm_idp.learning import (
     Diverged,
-    Dist,
     TrainConfig,
     TrainingError,
     barrier,
     check_planner,
-    epoch_summary,
     init_distributed,
     mapper_kwargs,
     parse_opts,
     planner_kwargs,
-    rng_state,
     runs_config_from,
-    seed_all,
-    set_rng_state,
-    train_epoch,
-    unconverged_warning,
+    train,
 )
+from arm_idp.mapper import build_mapper
 
 # flags that may differ on --resume: how long, where and how fast, not what is trained
 _RESUME_MAY_CHANGE = (
@@ -421,347 +404,6 @@ def _kept(out: Path, mode: str, where: dict[str, int]) -> str:
 def _interrupt_line(e: Interrupted, out: Path, mode: str, where: dict[str, int]) -> str:
     at = f"epoch {where['epoch']} step {where['step']}" if where["epoch"] else "before training"
     return f"interrupted by {e.name} at {at}; {_kept(out, mode, where)}"
-
-
-# ------------------------------------------------------------------------------- run directory
-def _staging_dir(out: Path, tag: str) -> Path:
-    return out.parent / f".{out.name}.{tag}-{os.getpid()}"
-
-
-def _remove_dead_staging(out: Path) -> None:
-    """Removes staged new runs of `out` whose process died (SIGKILL leaves them), never a live
-    process's."""
-    for path in out.parent.glob(f".{out.name}.new-*"):
-        pid = path.name.rsplit("-", 1)[-1]
-        if pid.isdigit() and not pid_alive(int(pid)):
-            shutil.rmtree(path, ignore_errors=True)
-
-
-def _prepare_out(out: Path, mode: str) -> tuple[Path, bool, bool]:
-    """(directory this run writes to, staged beside `out`, a fresh directory of this run's).
-
-    A new run over an existing one (--force) writes into a hidden sibling until its first
-    checkpoint (`_commit_staged`), so a run killed in its first seconds loses neither run. A
-    run stopped before its first checkpoint removes what it wrote (staged or fresh): nothing of
-    it could be resumed, and the same command then works again.
-    """
-    if mode == "force" and out.exists() and any(out.iterdir()):
-        out = out.resolve()  # "--out ." cannot be renamed, its resolved path can
-        _remove_dead_staging(out)
-        staged = _staging_dir(out, "new")
-        shutil.rmtree(staged, ignore_errors=True)
-        staged.mkdir(parents=True)
-        return staged, True, True
-    fresh = mode != "resume" and not (out.exists() and any(out.iterdir()))
-    out.mkdir(parents=True, exist_ok=True)
-    return out, False, fresh
-
-
-def _commit_staged(staged: Path, out: Path) -> None:
-    """Puts the staged new run in place of the old one: old aside, new in, old removed."""
-    out = out.resolve()
-    aside = _staging_dir(out, "old")
-    os.rename(out, aside)
-    os.rename(staged, out)
-    shutil.rmtree(aside)
-
-
-def _atomic_figure(plot: Any, path: Path, *args: Any) -> None:
-    """Draws a figure to a temporary name and renames it (a full disk leaves no half PNG)."""
-    with replace_when_done(path) as tmp:
-        plot(*args, tmp)
-
-
-def train(
-    cfg: TrainConfig,
-    out: Path,
-    mode: str,
-    d: Dist,
-    argv: list[str],
-    *,
-    progress: bool = True,
-    where: dict[str, int] | None = None,
-) -> None:
-    """The training loop (section order of nanoGPT's train.py, inside a function).
-
-    `where` ({"epoch", "step", "saved"}) is kept current: the step in progress and the epoch
-    last.pt holds, for the line an interrupt prints.
-    """
-    where = where if where is not None else {"epoch": 0, "step": 0, "saved": 0}
-    # -- seeds / device -------------------------------------------------------------------------
-    seed_all(cfg.seed)
-    run_dir, staged, fresh = out, False, False
-    if d.main:
-        run_dir, staged, fresh = _prepare_out(out, mode)
-    barrier(d)
-    try:
-        _train(cfg, out, run_dir, staged, mode, d, argv, progress, where)
-    except Diverged as e:  # a result, not a crash: its best checkpoint is tested, flagged
-        if d.main and where["saved"] and (out / "best.pt").is_file():
-            _finish(cfg, out, d.device, epochs_done=where["saved"], diverged=str(e))
-        raise
-    finally:
-        if d.main and fresh and not where["saved"]:  # stopped before its first checkpoint
-            shutil.rmtree(run_dir, ignore_errors=True)
-
-
-def _train(
-    cfg: TrainConfig,
-    out: Path,
-    run_dir: Path,
-    staged: bool,
-    mode: str,
-    d: Dist,
-    argv: list[str],
-    progress: bool,
-    where: dict[str, int],
-) -> None:
-    from arm_idp.dataset import ArmDataset
-    from arm_idp.planners import build_planner
-
-    device = d.device
-    # -- data -----------------------------------------------------------------------------------
-    with_image = cfg.mapper is not None
-    train_ds = ArmDataset(cfg.data, "train", cfg.bins, with_image=with_image or False)
-    val_ds = ArmDataset(cfg.data, "val", cfg.bins, with_image=with_image or False)
-    train_set = (
-        train_ds
-        if cfg.train_limit is None
-        else Subset(train_ds, range(min(cfg.train_limit, len(train_ds))))
-    )
-    val_set = (
-        val_ds if cfg.val_limit is None else Subset(val_ds, range(min(cfg.val_limit, len(val_ds))))
-    )
-    sampler = DistributedSampler(
-        train_set, num_replicas=d.world, rank=d.rank, shuffle=True, seed=cfg.seed
-    )  # epoch seed = (seed, epoch) through set_epoch
-    loader = DataLoader(
-        train_set, batch_size=cfg.batch_size, sampler=sampler, num_workers=cfg.workers
-    )
-    val_loader = DataLoader(val_set, batch_size=cfg.eval_batch_size, num_workers=cfg.workers)
-
-    # -- model / optimizer ----------------------------------------------------------------------
-    if cfg.init_planner is not None:
-        init = runs.read_checkpoint(Path(cfg.init_planner) / "best.pt")
-        planner = runs.build_planner_from(init, bins=cfg.bins, name=cfg.planner,
-                                          **planner_kwargs(cfg))
-    else:
-        planner = build_planner(cfg.planner, cfg.bins, **planner_kwargs(cfg))
-    mapper = (
-        build_mapper(
-            name=cfg.mapper, bins=cfg.bins, **mapper_kwargs(cfg, train_ds.attrs)
-        )
-        if cfg.mapper
-        else None
-    )
-    planner.to(device)
-    if mapper is not None:
-        mapper.to(device)
-    params = list(planner.parameters()) + (list(mapper.parameters()) if mapper is not None else [])
-    opt_cls = {"rmsprop": torch.optim.RMSprop, "adam": torch.optim.Adam}[cfg.optimizer]
-    optimizer = opt_cls(params, lr=cfg.lr)
-    config_doc = _config_doc(cfg, planner, mapper, train_ds.attrs, d, argv)
-
-    # -- resume ---------------------------------------------------------------------------------
-    start_epoch, step, best_val, best_epoch = 0, 0, -math.inf, 0
-    if mode == "resume":
-        # read on the CPU: load_state_dict copies onto each module's (and the optimizer's
-        # parameters') device, and the RNG states must stay CPU ByteTensors
-        ck = runs.read_checkpoint(out / "last.pt")
-        planner.load_state_dict(ck["planner"])
-        if mapper is not None:
-            mapper.load_state_dict(ck["mapper"])
-        optimizer.load_state_dict(ck["optimizer"])
-        start_epoch, step, best_val, best_epoch = (
-            ck["epoch"],
-            ck["step"],
-            ck["best_val"],
-            ck["best_epoch"],
-        )
-        set_rng_state(ck["rng"])
-        old_doc = json.loads((out / runs.CONFIG_FILE).read_text())
-        config_doc["resumed_at_epochs"] = old_doc.get("resumed_at_epochs", []) + [start_epoch]
-        # the command that made the run stays its argv; each resume's is added to the list
-        config_doc["argv"] = old_doc.get("argv", config_doc["argv"])
-        config_doc["resume_argvs"] = old_doc.get("resume_argvs", []) + [list(argv)]
-        where["saved"] = start_epoch
-        if d.main:  # lines past the checkpoint (a crash between the two writes) are dropped
-            kept = [r for r in runs.read_metrics(out) if r["epoch"] <= start_epoch]
-            atomic_write_text(
-                "".join(json.dumps(r) + "\n" for r in kept), out / runs.METRICS_FILE
-            )
-    if d.main:
-        atomic_write_text(
-            json.dumps(config_doc, indent=2, sort_keys=True) + "\n", run_dir / runs.CONFIG_FILE
-        )
-        command = shlex.join(["python", "-m", "arm_idp.train", *argv]) + "\n"
-        old = (run_dir / "argv.txt").read_text() if mode == "resume" else ""
-        atomic_write_text(old + command, run_dir / "argv.txt")  # append-only on resume
-
-    ddp_planner, ddp_mapper = planner, mapper
-    if d.world > 1:
-        ids = [device.index] if device.type == "cuda" else None
-        ddp_planner = nn.parallel.DistributedDataParallel(planner, device_ids=ids)
-        if mapper is not None:
-            ddp_mapper = nn.parallel.DistributedDataParallel(mapper, device_ids=ids)
-
-    # -- loop -----------------------------------------------------------------------------------
-    total = cfg.total_epochs
-    warned = False  # the unconverged-share warning, said once a run
-    for epoch in range(start_epoch, total):
-        stage = cfg.stage(epoch)
-        for group in optimizer.param_groups:  # set each epoch: a resumed run gets it too
-            group["lr"] = cfg.stage_lr(stage)
-        sampler.set_epoch(epoch)
-        t0 = time.perf_counter()
-        stats, step = train_epoch(
-            cfg, stage, epoch, step, ddp_planner, ddp_mapper, loader, optimizer, d, total,
-            progress=progress, where=where,
-        )
-        train_seconds = time.perf_counter() - t0
-        warning = unconverged_warning(stats, cfg, epoch)
-        if warning and d.main and not warned:  # once a run: each epoch line shows the share
-            print(warning, file=sys.stderr, flush=True)
-            warned = True
-        row: dict[str, Any] = {
-            "epoch": epoch + 1,
-            "stage": stage,
-            "step": step,
-            "lr": optimizer.param_groups[0]["lr"],
-            "train/seconds": train_seconds,
-            "train/peak_mb": _peak_mb(device),
-        }
-        row.update({f"train/{k}": runs.finite_or_none(v) for k, v in stats.items()})
-        rng = rng_state()  # state at the end of the epoch, before evaluation touches anything
-        if d.main:
-            if not runs.all_finite(planner, mapper):
-                raise Diverged(
-                    f"non-finite weights after epoch {epoch + 1} (step {step}); "
-                    "no checkpoint written"
-                )
-            improved = False
-            if (epoch + 1) % cfg.val_every == 0 or epoch + 1 == total:
-                t1 = time.perf_counter()
-                val = runs.evaluate_loader(
-                    planner, mapper, val_loader, device, oracle=mapper is not None
-                )
-                row["val/seconds"] = time.perf_counter() - t1
-                row.update({f"val/{k}": runs.finite_or_none(v) for k, v in val.items()})
-                improved = val["success"] > best_val
-            if improved:
-                best_val, best_epoch = val["success"], epoch + 1
-            row["best/val_success"], row["best/epoch"] = best_val, best_epoch
-            ck = runs.make_checkpoint(
-                planner,
-                mapper,
-                optimizer,
-                epoch=epoch + 1,
-                step=step,
-                best_val=best_val,
-                best_epoch=best_epoch,
-                config=config_doc["train"],
-                rng=rng,
-            )
-            with interrupts_deferred():  # the epoch's row and its checkpoints, or neither
-                runs.append_metrics(run_dir, row)
-                if improved:
-                    runs.save_checkpoint(ck, run_dir / "best.pt")
-                runs.save_checkpoint(ck, run_dir / "last.pt")
-                if staged and not where["saved"]:  # the new run has a checkpoint: replace the old
-                    _commit_staged(run_dir, out)
-                    run_dir = out
-                where["saved"] = epoch + 1
-            print(epoch_summary(row, total), flush=True)
-        barrier(d)
-        set_rng_state(rng)
-
-    # -- final: test metrics of the best checkpoint, figures ---------------------------------
-    if d.main:
-        _finish(cfg, out, device, epochs_done=total)
-    barrier(d)
-
-
-def _peak_mb(device: torch.device) -> float:
-    """Peak memory of this process so far, MB: CUDA allocations on a GPU, else the peak resident
-    set (what a second run beside it must leave room for; torch itself is ~0.3 GB of it)."""
-    if device.type == "cuda":
-        return torch.cuda.max_memory_allocated(device) / 1e6
-    import resource  # local: POSIX only
-
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux, bytes on macOS
-    return peak * (1 if sys.platform == "darwin" else 1024) / 1e6
-
-
-def _config_doc(
-    cfg: TrainConfig,
-    planner: nn.Module,
-    mapper: nn.Module | None,
-    attrs: dict[str, Any],
-    d: Dist,
-    argv: list[str],
-) -> dict[str, Any]:
-    return {
-        "train": json.loads(json.dumps(dataclasses.asdict(cfg))),
-        "stage_epochs": dict(zip(STAGES, cfg.stage_epochs())),
-        "planner": {
-            "name": planner.name,
-            "bins": planner.bins,
-            "config": dict(planner.config),
-            "parameters": sum(p.numel() for p in planner.parameters()),
-        },
-        "mapper": None
-        if mapper is None
-        else {
-            "name": mapper.name,
-            "config": dict(mapper.config),
-            "parameters": sum(p.numel() for p in mapper.parameters()),
-        },
-        "data_attrs": json.loads(json.dumps(attrs, default=str)),
-        "git_commit": git_commit(),
-        "package_version": __version__,
-        "torch_version": torch.__version__,
-        "world_size": d.world,
-        "backend": dist.get_backend() if dist.is_available() and dist.is_initialized() else None,
-        "device": str(d.device),
-        "argv": list(argv),
-        "repo_root": str(REPO_ROOT),
-    }
-
-
-def _finish(
-    cfg: TrainConfig, out: Path, device: torch.device, epochs_done: int,
-    diverged: str | None = None,
-) -> None:
-    """test.json (the test metrics of best.pt, with `epochs_done`, and `diverged` when the run
-    stopped diverging: `runs.current_test`), curves.png and scenes.png."""
-    from arm_idp.dataset import ArmDataset
-
-    run = runs.load_run(out, device, "best")
-    test_ds = ArmDataset(cfg.data, "test", cfg.bins, with_image=cfg.mapper is not None or None)
-    loader = DataLoader(test_ds, batch_size=cfg.eval_batch_size, num_workers=cfg.workers)
-    t0 = time.perf_counter()
-    metrics = runs.evaluate_loader(
-        run.planner, run.mapper, loader, device, oracle=run.mapper is not None
-    )
-    doc = {
-        "split": "test",
-        "checkpoint": "best.pt",
-        "epoch": run.checkpoint["epoch"],
-        "val_success": run.checkpoint["best_val"],
-        "samples": len(test_ds),
-        "seconds": time.perf_counter() - t0,
-        "k": run.planner.config.get("k"),
-        "epochs_done": epochs_done,  # last.pt's epoch: an extended run's old test is not current
-        **({"diverged": diverged} if diverged else {}),
-        **{k: runs.finite_or_none(v) for k, v in metrics.items()},
-    }
-    atomic_write_text(json.dumps(doc, indent=2) + "\n", out / "test.json")
-    line = f"test ({len(test_ds)} scenes, best epoch {doc['epoch']}): {runs.result_text(doc)}"
-    print(line, flush=True)
-    _atomic_figure(figures.plot_curves, out / "curves.png", runs.read_metrics(out))
-    if cfg.figure_scenes:
-        scenes = range(min(cfg.figure_scenes, len(test_ds)))
-        _atomic_figure(figures.plot_scenes, out / "scenes.png", run, test_ds, scenes)
 
 
 if __name__ == "__main__":

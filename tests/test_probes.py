@@ -41,4 +41,4 @@ def test_lift_of_the_exact_distance_is_sound_against_the_sweep():
     occupied = torch.from_numpy(np.stack([cspace.sweep(sc, 18) for sc in scenes])).bool()
     assert occupied[reach <= -0.05].all()
     iou, _ = probe.best_iou(reach, occupied)
-    assert iou > 0.97  # the README's 0.994 on 500 validation scenes
+    assert iou > 0.97  # docs/results.md: 0.994 on 500 validation scenes

@@ -4,6 +4,7 @@ Runs: a C-space run (3 epochs), its resumed twin, a three-stage workspace run, a
 --init-planner run, a 2-process DDP run (gloo), the failure stops and every bad input.
 """
 
+import dataclasses
 import errno
 import json
 import math
@@ -27,7 +28,7 @@ import pytest
 import torch
 import torch.multiprocessing as mp
 
-from arm_idp import evaluate, gen, runs, train, trainer
+from arm_idp import evaluate, gen, learning, runs, train
 from arm_idp.dataset import ArmDataset, DatasetError
 from arm_idp.mapper import MAPPERS
 from arm_idp.config import REPO_ROOT
@@ -131,7 +132,7 @@ def test_cspace_run_learns_and_is_complete(cspace_run, data):
     best = max(r["val/success"] for r in rows)
     assert best > _random_policy_success(data) + 0.1
     doc = json.loads((cspace_run / "config.json").read_text())
-    flags = {f.name for f in train.dataclasses.fields(train.TrainConfig)}
+    flags = {f.name for f in dataclasses.fields(learning.TrainConfig)}
     assert flags <= set(doc["train"])
     assert doc["data_attrs"]["bins"] == [BINS] and doc["git_commit"]
     assert doc["planner"]["config"]["k"] == 8 and doc["planner"]["config"]["hidden"] == 4
@@ -331,7 +332,7 @@ def _tiny_modules(planner="id-vin", **planner_cfg):
 
     torch.manual_seed(0)
     cfg = dict(k=8, hidden=4, **({"l_h": 4} if "gppn" in planner else {"l_q": 4}))
-    mapper_cfg = trainer.parse_opts(tuple(_MAPPER[3:]), "--mapper-opt")
+    mapper_cfg = learning.parse_opts(tuple(_MAPPER[3:]), "--mapper-opt")
     mapper = build_mapper(name=_RESFC, bins=BINS, **mapper_cfg)
     return build_planner(planner, BINS, **{**cfg, **planner_cfg}), mapper
 
@@ -344,7 +345,7 @@ def _loader(data, n=8, batch=4, image=False):
 def _epoch(cfg, stage, planner, mapper, loader, lr=1e-2):
     params = list(planner.parameters()) + (list(mapper.parameters()) if mapper else [])
     opt = torch.optim.SGD(params, lr=lr)
-    return trainer.train_epoch(cfg, stage, 0, 0, planner, mapper, loader, opt, trainer.Dist(), 1)
+    return learning.train_epoch(cfg, stage, 0, 0, planner, mapper, loader, opt, learning.Dist(), 1)
 
 
 def test_joint_step_feeds_the_planner_sigmoid_of_the_mappers_logits(data):
@@ -354,7 +355,7 @@ def test_joint_step_feeds_the_planner_sigmoid_of_the_mappers_logits(data):
     seen = {"mapper": [], "planner": [], "occupancy": []}
     mapper.register_forward_hook(lambda m, args, out: seen["mapper"].append(out.detach()))
     planner.register_forward_pre_hook(lambda m, args: seen["planner"].append(args[0].detach()))
-    cfg = trainer.TrainConfig(data=str(data), bins=BINS, mapper=_RESFC)
+    cfg = learning.TrainConfig(data=str(data), bins=BINS, mapper=_RESFC)
     loader = _loader(data, image=True)
     for batch in loader:
         seen["occupancy"].append(batch["occupancy"])
@@ -383,11 +384,11 @@ def _oscillating(planner):
 
 
 def test_diverging_solve_stops_at_the_default_threshold(data):
-    cfg = trainer.TrainConfig(data=str(data), bins=BINS)  # default --diverge-residual / -share
+    cfg = learning.TrainConfig(data=str(data), bins=BINS)  # default --diverge-residual / -share
     planner, _ = _tiny_modules("id-convgppn", k=30)
     stats, _ = _epoch(cfg, "planner", planner, None, _loader(data))  # healthy: no stop
     assert stats["fwd_residual"] < cfg.diverge_residual
-    with pytest.raises(trainer.TrainingError,
+    with pytest.raises(learning.TrainingError,
                        match=r"forward solve diverged at epoch 1 step 1: 100% of the batch"):
         _epoch(cfg, "planner", _oscillating(planner), None, _loader(data))
     # the same oscillation unrolled is no divergence: an ADP planner needs no fixed point
@@ -435,7 +436,7 @@ def test_jac_weight_adds_the_penalty_to_loss_and_gradient(data):
     results = []
     for weight in (0.0, 10.0):
         planner, _ = _tiny_modules("id-vin", jac_samples=1)
-        cfg = trainer.TrainConfig(data=str(data), bins=BINS, jac_weight=weight)
+        cfg = learning.TrainConfig(data=str(data), bins=BINS, jac_weight=weight)
         torch.manual_seed(1)
         stats, _ = _epoch(cfg, "planner", planner, None, _loader(data, n=4), lr=1.0)
         results.append((stats, [p.detach().clone() for p in planner.parameters()]))
@@ -445,7 +446,7 @@ def test_jac_weight_adds_the_penalty_to_loss_and_gradient(data):
     assert plain["loss"] == pytest.approx(plain["planner_loss"])
     assert any(not torch.equal(a, b) for a, b in zip(w_plain, w_reg))
     # the CLI asks the planner for a probe when --jac-weight is on
-    kw = trainer.planner_kwargs(trainer.TrainConfig(jac_weight=0.1))
+    kw = learning.planner_kwargs(learning.TrainConfig(jac_weight=0.1))
     assert kw["jac_samples"] == 1
 
 
@@ -467,7 +468,7 @@ def test_resume_hands_cuda_rng_states_back_on_the_cpu(monkeypatch):
     torch.rand(3)  # the generator moves on; set_rng_state must bring it back
     state = {"torch": GpuState(saved), "numpy": np.random.get_state(), "python": random.getstate(),
              "cuda": [GpuState(torch.zeros(16, dtype=torch.uint8))] * 2}
-    trainer.set_rng_state(state)
+    learning.set_rng_state(state)
     assert torch.equal(torch.get_rng_state(), saved)  # the host state, handed as a CPU tensor
     assert len(handed) == 2
     assert all(isinstance(t, torch.Tensor) and t.device.type == "cpu" and t.dtype == torch.uint8
@@ -478,7 +479,7 @@ def test_the_kinematic_mapper_takes_the_files_label_unless_told():
     attrs = {"image_size": 96, "label": "center"}
 
     def kwargs(mapper, *opts):
-        return trainer.mapper_kwargs(trainer.TrainConfig(mapper=mapper, mapper_opt=opts), attrs)
+        return learning.mapper_kwargs(learning.TrainConfig(mapper=mapper, mapper_opt=opts), attrs)
 
     assert kwargs("kinematic") == {"label": "center", "image_size": 96}
     assert kwargs("kinematic", "label=swept")["label"] == "swept"
@@ -542,14 +543,14 @@ def test_init_planner_starts_from_a_cspace_run(cspace_run, data, tmp_path):
 
 def test_nonfinite_loss_stops_with_epoch_and_step(data, tmp_path, monkeypatch, capsys):
     calls = {"n": 0}
-    real = trainer.action_set_loss
+    real = learning.action_set_loss
 
     def poisoned(*args):
         calls["n"] += 1
         loss = real(*args)
         return loss * float("nan") if calls["n"] == 10 else loss  # 8 steps per epoch: epoch 2
 
-    monkeypatch.setattr(trainer, "action_set_loss", poisoned)
+    monkeypatch.setattr(learning, "action_set_loss", poisoned)
     out = tmp_path / "nan"
     assert _train(data, out, "--epochs", "3", "--val-every", "2") == 1
     err = capsys.readouterr().err
@@ -1026,7 +1027,7 @@ def test_force_keeps_the_old_run_until_the_new_one_has_a_checkpoint(cspace_run, 
     def killed(*args):
         os.kill(os.getpid(), signal.SIGTERM)  # in the new run's first step
 
-    monkeypatch.setattr(trainer, "action_set_loss", killed)
+    monkeypatch.setattr(learning, "action_set_loss", killed)
     assert _train(data, out, "--epochs", "2", "--force", "--no-progress") == 143
     _one_error_line(capsys.readouterr().err, r"^interrupted by SIGTERM at epoch 1 step 1; no "
                                              r"checkpoint yet: nothing kept, and the previous run")
@@ -1041,7 +1042,7 @@ def test_force_keeps_the_old_run_until_the_new_one_has_a_checkpoint(cspace_run, 
 def test_sigterm_says_where_and_the_resume_command_reproduces(cspace_run, data, tmp_path,
                                                               monkeypatch, capsys):
     calls = {"n": 0}
-    real = trainer.action_set_loss
+    real = learning.action_set_loss
 
     def term_at_step_10(*args):
         calls["n"] += 1
@@ -1049,7 +1050,7 @@ def test_sigterm_says_where_and_the_resume_command_reproduces(cspace_run, data, 
             os.kill(os.getpid(), signal.SIGTERM)
         return real(*args)
 
-    monkeypatch.setattr(trainer, "action_set_loss", term_at_step_10)
+    monkeypatch.setattr(learning, "action_set_loss", term_at_step_10)
     out = tmp_path / "term"
     assert _train(data, out, "--epochs", "3", "--no-progress") == 143
     line = _one_error_line(capsys.readouterr().err, r"^interrupted by SIGTERM at epoch 2 step 10; "
@@ -1125,10 +1126,17 @@ def test_default_threads_is_recorded(cspace_run):
         default_threads())
 
 
-def test_evaluate_threads_and_progress(cspace_run, tmp_path, capsys):
+def test_evaluate_threads_and_progress(cspace_run, tmp_path, capsys, monkeypatch):
+    """A progress bar on a terminal; to a file or pipe, only the one summary line (a job log
+    would otherwise fill with the bar's redraws)."""
     out = tmp_path / "e.json"
-    assert evaluate.main(["--run", str(cspace_run), "--json", str(out), "--threads", "1"]) == 0
+    argv = ["--run", str(cspace_run), "--json", str(out), "--threads", "1", "--force"]
+    assert evaluate.main(argv) == 0  # pytest's captured stderr is not a terminal
     assert torch.get_num_threads() == 1
+    captured = capsys.readouterr()
+    assert "evaluate test:" not in captured.err and captured.out.count("\n") == 1
+    monkeypatch.setattr(sys.stderr, "isatty", lambda: True)
+    assert evaluate.main(argv) == 0
     assert re.search(r"evaluate test: .*\d+/\d+", capsys.readouterr().err)  # a progress bar
 
 
