@@ -360,7 +360,10 @@ def test_bins_taken_from_the_file_or_the_run_and_said(tiny, run_dir, capsys):
     assert "using the run's 18 bins" in capsys.readouterr().out
 
 
-def test_progress_bar_counts_scenes(tiny, capsys):
+def test_progress_bar_counts_scenes(tiny, capsys, monkeypatch):
+    motion.evaluate_executed(tiny, "test", _BINS, progress=True, batch_size=4)
+    assert capsys.readouterr().err == ""  # not a terminal: no bar's redraws in a log
+    monkeypatch.setattr(sys.stderr, "isatty", lambda: True)
     motion.evaluate_executed(tiny, "test", _BINS, progress=True, batch_size=4)
     err = capsys.readouterr().err
     assert f"{_TEST}/{_TEST}" in err and "scene" in err and "batch" not in err
