@@ -548,8 +548,11 @@ def _finished(job: Job, rc: int, seconds: float) -> str:
     """Reports a job that ended; returns its outcome (a failure also leaves its marker)."""
     from arm_idp.train import DIVERGED_EXIT
 
-    test = runs.current_test(job.product.parent) if job.kind == "train" else None
-    if rc == DIVERGED_EXIT and test is not None and test.get("diverged"):
+    try:
+        test = runs.current_test(job.product.parent) if rc == DIVERGED_EXIT else None
+    except runs.RunError:  # its last.pt unreadable: a failure, said below
+        test = None
+    if job.kind == "train" and test is not None and test.get("diverged"):
         print(f"diverged train {job.name} after {_took(seconds)}: {test['diverged']}; test "
               f"success of its best epoch ({test['epoch']}) {100 * test['success']:.2f} %, "
               "counted in its cell, flagged", flush=True)

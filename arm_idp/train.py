@@ -352,7 +352,10 @@ def main(argv: list[str] | None = None) -> int:
                 print(_interrupt_line(e, out, mode, where), file=sys.stderr, flush=True)
             return 128 + e.signum
         except Diverged as e:
-            test = runs.current_test(out) if d.main else None
+            try:
+                test = runs.current_test(out) if d.main else None
+            except runs.RunError:  # its checkpoint unreadable: nothing tested
+                test = None
             if d.main:
                 print(f"error: {e}", file=sys.stderr)
             if test is None or not test.get("diverged"):
