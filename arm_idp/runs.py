@@ -19,6 +19,7 @@ curves.png and scenes.png (see arm_idp.train; the figures come from arm_idp.figu
 from __future__ import annotations
 
 import errno
+import functools
 import json
 import math
 import os
@@ -488,6 +489,19 @@ def result_text(doc: dict[str, Any]) -> str:
     return text
 
 
+@functools.lru_cache(maxsize=256)
+def _epoch_of(path: str, mtime_ns: int, size: int) -> int:
+    """The epoch a checkpoint holds; keyed by its stat, so a rewritten file is read again (a grid's
+    bookkeeping asks each run's last.pt several times per command)."""
+    return int(read_checkpoint(path)["epoch"])
+
+
+def checkpoint_epoch(path: str | os.PathLike) -> int:
+    """The completed epochs a checkpoint file holds (read once per version of the file)."""
+    st = Path(path).stat()
+    return _epoch_of(str(Path(path).resolve()), st.st_mtime_ns, st.st_size)
+
+
 def current_test(run_dir: str | os.PathLike) -> dict[str, Any] | None:
     """test.json if it tests the run as it stands, else None (missing, or older than training).
 
@@ -506,7 +520,7 @@ def current_test(run_dir: str | os.PathLike) -> dict[str, Any] | None:
     last = run_dir / "last.pt"
     if not last.is_file():
         return {"epochs_done": test.get("epochs_done", test.get("epoch")), **test}
-    epoch = read_checkpoint(last)["epoch"]
+    epoch = checkpoint_epoch(last)
     if "epochs_done" not in test:  # legacy: tested after last.pt was written
         fresh = (run_dir / "test.json").stat().st_mtime_ns >= last.stat().st_mtime_ns
         return {**test, "epochs_done": epoch} if fresh else None

@@ -262,7 +262,7 @@ def _resolve(
     mode = "resume" if args.resume else ("force" if args.force else "new")
     if args.resume:
         try:
-            done = runs.read_checkpoint(out / "last.pt")["epoch"]
+            done = runs.checkpoint_epoch(out / "last.pt")
         except runs.RunError as e:
             parser.error(f"--resume: {e}")
         test = runs.current_test(out)
