@@ -23,8 +23,10 @@ demo: setup
 	$(PY) -m arm_idp.train --data data/demo.h5 --bins 18 --planner id-convgppn --k 30 --hidden 32 --l-h 16 --epochs 5 --out runs/demo --force
 	$(PY) -m arm_idp.replay --data data/demo.h5 --split test --index 0 --bins 18 --run runs/demo --out videos/demo.mp4 --force
 
+# One pytest worker per core (files kept whole, so module fixtures are built once per worker).
+TEST_JOBS ?= 2
 test: setup
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n $(TEST_JOBS) --dist loadfile
 
 # Re-execute the walkthrough in place, so the committed notebook shows its figures (about 2 min).
 notebook: setup

@@ -1,11 +1,20 @@
 """Shared fixtures: seeded rng, tiny scenes, and an independent numpy arm-obstacle checker."""
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
+import torch
 
 import arm_idp  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
 from arm_idp.scene import ARM, Scene, SceneConfig, sample_scene
+
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    # `make test` runs one pytest worker per core: two threads each would oversubscribe the cores
+    # (torch's intra-op pool collapses under contention), and the CLIs the tests spawn inherit this.
+    torch.set_num_threads(1)
+    os.environ["OMP_NUM_THREADS"] = "1"
 
 
 @pytest.fixture
