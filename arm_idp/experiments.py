@@ -3,7 +3,7 @@
     python -m arm_idp.experiments run experiments/cpu.toml --jobs 2     # into runs/cpu/
     python -m arm_idp.experiments run experiments/paper.toml --print-commands > commands.txt
     python -m arm_idp.experiments collect runs/cpu                       # results.md, figures/
-    python -m arm_idp.experiments publish runs/cpu/RUN --to results/cpu  # weights + records
+    python -m arm_idp.experiments publish runs/cpu --to results/cpu      # tables + best runs
     python -m arm_idp.experiments verify results/                        # re-check them all
     python -m arm_idp.experiments table results/ --readme README.md      # the README's table
 
@@ -23,6 +23,7 @@ failed. A cell is a task and planner, over seeds and K (average_k = true, the pa
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import dataclasses
 import difflib
@@ -754,6 +755,42 @@ def _md(header: list[str], rows: list[list[str]]) -> list[str]:
             *("| " + " | ".join(r) + " |" for r in rows)]
 
 
+def success_text(cell: dict) -> str:
+    """A cell's %success as the tables print it: mean ± std of the runs with a result, in
+    italics when one diverged or scored below 20 % (the paper's mark), else its status."""
+    if not cell["finished"]:
+        return "failed" if cell["failed"] else "–"
+    text = _pm(cell["success_mean"], cell["success_std"])
+    return f"*{text}*" if cell["diverged"] or cell["below_20"] else text
+
+
+def read_cells(path: Path) -> list[dict]:
+    """The cells of a results.csv (`cell_rows`, as `collect` wrote them) with their numbers."""
+    with open(path, newline="") as f:
+        cells = list(csv.DictReader(f))
+    for c in cells:
+        for key, value in c.items():
+            if key in ("runs", "finished", "failed", "diverged", "below_20", "bins"):
+                c[key] = int(value)
+            elif key.endswith(("_mean", "_std")):
+                c[key] = float(value) if value else None
+    return cells
+
+
+def grid_table(folder: Path, paper: dict[str, dict[str, str]]) -> str:
+    """The README's table of a published experiment: per planner (rows) and task (columns,
+    "cspace-18" as `task_name` writes it) %success from FOLDER/results.csv beside the paper's
+    figure for that task and planner (`paper[task][planner]`, "–" where it has none)."""
+    cells = read_cells(folder / "results.csv")
+    tasks = list(dict.fromkeys(task_name(c["task"], c["bins"], c["label"]) for c in cells))
+    planners = list(dict.fromkeys(c["planner"] for c in cells))
+    by = {(task_name(c["task"], c["bins"], c["label"]), c["planner"]): c for c in cells}
+    rows = [[p, *(x for t in tasks for x in (success_text(by[t, p]) if (t, p) in by else "–",
+                                             paper.get(t, {}).get(p, "–")))]
+            for p in planners]
+    return "\n".join(_md(["planner", *(x for t in tasks for x in (t, "paper"))], rows)) + "\n"
+
+
 def markdown(grid: Grid, cells: list[dict], rows: list[dict],
              sweep: list[dict] | None = None) -> str:
     over = "seeds" + (" and K ∈ {" + ", ".join(str(k) for k in sorted({s.k for s in grid.runs}))
@@ -764,12 +801,8 @@ def markdown(grid: Grid, cells: list[dict], rows: list[dict],
         for key, word in (("failed", "failed"), ("diverged", "diverged"),
                           ("below_20", "below 20 %")):
             count += f", {c[key]} {word}" if c[key] else ""
-        success = _pm(c["success_mean"], c["success_std"]) if c["finished"] else \
-            ("failed" if c["failed"] else "–")
-        if c["finished"] and (c["diverged"] or c["below_20"]):
-            success = f"*{success}*"  # the paper's mark of a cell with a diverged run
         table.append([task_name(c["task"], c["bins"], c["label"]), c["planner"],
-                      *([] if grid.average_k else [str(c["k"])]), count, success,
+                      *([] if grid.average_k else [str(c["k"])]), count, success_text(c),
                       _pm(c["optimal_mean"], c["optimal_std"]), _num(c["executed"]),
                       _num(c["s_per_epoch"], 1), _num(c["fwd_iters"], 1), _num(c["peak_mb"], 0)])
     per_run = []
@@ -963,11 +996,65 @@ def cmd_collect(grid: Grid) -> int:
     return 0
 
 
+_EXPERIMENT_FILES = ("grid.toml", "results.md", "results.csv", "runs.csv", "sweep.csv")
+RUNS_FOLDER = "runs"  # a published experiment's best runs: TO/runs/NAME
+
+
+def publish_experiment(exp: Path, to: Path) -> list[Path]:
+    """A finished experiment for results/: collect's tables and figures (made afresh), the grid
+    file, and each cell's best run by validation under TO/runs/NAME (`published.publish_run`).
+
+    Raises:
+        GridError: a run or an evaluation of the grid is still to do (`run` it first), or one
+            was trained with other flags than its grid.toml gives.
+    """
+    from arm_idp.published import publish_run
+
+    grid = load_grid(exp / "grid.toml", str(exp))
+    trains, evals, _, failed = plan_jobs(grid, 1, False)
+    if trains or evals:
+        todo = [j.name for j in trains + evals]
+        raise GridError(f"{exp}: {len(trains)} train and {len(evals)} evaluate jobs still to do "
+                        f"(e.g. {todo[0]}): `{_PROG} run {exp / 'grid.toml'}` first")
+    if failed:
+        print(f"note: {len(failed)} failed jobs stay out (the table counts them), e.g. "
+              f"{failed[0][1]}", file=sys.stderr)
+    with contextlib.redirect_stdout(sys.stderr):
+        cmd_collect(grid)
+    written = []
+    to.mkdir(parents=True, exist_ok=True)
+    for name in _EXPERIMENT_FILES:
+        if (exp / name).is_file():
+            with replace_when_done(to / name) as tmp:
+                tmp.write_bytes((exp / name).read_bytes())
+            written.append(to / name)
+    for png in sorted((exp / "figures").glob("*.png")):
+        (to / "figures").mkdir(exist_ok=True)
+        with replace_when_done(to / "figures" / png.name) as tmp:
+            tmp.write_bytes(png.read_bytes())
+        written.append(to / "figures" / png.name)
+    best = [c["best_run"] for c in cell_rows(grid, [run_row(grid, s) for s in grid.runs])
+            if c["best_run"]]
+    for name in best:
+        written += publish_run(exp / name, to / RUNS_FOLDER / name)
+    return written
+
+
 def cmd_publish(run_dirs: list[str], to: Path) -> int:
-    """Each run's weights (no optimizer state) and records under TO/NAME (`publish_run`)."""
+    """Each run's weights (no optimizer state) and records under TO/NAME (`publish_run`); an
+    experiment folder (its grid.toml) is published whole (`publish_experiment`)."""
     from arm_idp.published import publish_run
 
     try:
+        exps = [Path(d) for d in run_dirs if (Path(d) / "grid.toml").is_file()]
+        if exps:
+            if len(run_dirs) > 1:
+                raise GridError(f"publish takes one experiment folder ({exps[0]}) or run "
+                                "directories, not both")
+            files = publish_experiment(exps[0], to)
+            size = sum(f.stat().st_size for f in files)
+            print(f"published {exps[0]} -> {to} ({len(files)} files, {size / 1e6:.2f} MB)")
+            return 0
         for run_dir in run_dirs:  # every run is checked before any is copied
             runs.check_finished(run_dir)
         for run_dir in run_dirs:
@@ -990,18 +1077,46 @@ def cmd_verify(folder: Path, args: argparse.Namespace) -> int:
         raise GridError(str(e)) from None
 
 
-def cmd_table(folder: Path, readme: str | None) -> int:
-    """Prints the README's results table (`published.results_table`), or writes it in place."""
-    from arm_idp.published import VerifyError, results_table, write_table
+def readme_tables(folder: Path) -> dict[tuple[str, str], str]:
+    """The README's generated blocks, by their markers: the results table (headline.toml's
+    rows, `published.results_table`) and, with its [grid], the published experiment's table
+    beside the paper's (`grid_table`).
+
+    Raises:
+        GridError: headline.toml, a run, or the experiment's results.csv cannot be read.
+    """
+    from arm_idp.published import (GRID_BEGIN, GRID_END, TABLE_BEGIN, TABLE_END, VerifyError,
+                                   read_headline, results_table)
 
     try:
-        if readme is None:
-            print(results_table(folder), end="")
-        else:
-            changed = write_table(folder, Path(readme))
-            print(f"{readme}: results table {'rewritten' if changed else 'already current'}")
+        headline = read_headline(folder)
+        blocks = {(TABLE_BEGIN, TABLE_END): results_table(folder)}
     except VerifyError as e:
         raise GridError(str(e)) from None
+    if "grid" in headline:
+        exp = folder / str(headline["grid"].get("folder", ""))
+        try:
+            blocks[GRID_BEGIN, GRID_END] = grid_table(exp, headline["grid"].get("paper", {}))
+        except (OSError, KeyError, TypeError, ValueError) as e:
+            raise GridError(f"{folder / 'headline.toml'}: [grid] folder {exp}: cannot table its "
+                            f"results.csv ({os_error_line(e) if isinstance(e, OSError) else e})"
+                            ) from None
+    return blocks
+
+
+def cmd_table(folder: Path, readme: str | None) -> int:
+    """Prints the README's generated tables (`readme_tables`), or writes them in place."""
+    from arm_idp.published import VerifyError, write_blocks
+
+    blocks = readme_tables(folder)
+    if readme is None:
+        print("\n".join(blocks.values()), end="")
+        return 0
+    try:
+        changed = write_blocks(Path(readme), blocks)
+    except VerifyError as e:
+        raise GridError(str(e)) from None
+    print(f"{readme}: results tables {'rewritten' if changed else 'already current'}")
     return 0
 
 
@@ -1021,9 +1136,12 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--heartbeat", type=float, default=300.0,
                      help="seconds between progress lines of the running runs (0: none)")
     pub = sub.add_parser("publish", help="copy finished runs into results/ (weights only)")
-    pub.add_argument("runs", nargs="+", help="run directories (finished: best.pt, test.json)")
+    pub.add_argument("runs", nargs="+",
+                     help="finished run directories, or one experiment folder (its grid.toml): "
+                          "its tables, figures and each cell's best run")
     pub.add_argument("--to", required=True,
-                     help="folder that receives one folder per run, e.g. results/fixed-point")
+                     help="folder that receives one folder per run (an experiment: the tables "
+                          "and runs/NAME), e.g. results/fixed-point or results/cpu")
     ver = sub.add_parser("verify", help="re-check published results: regenerate their data, "
                                         "re-evaluate every checkpoint, compare each number")
     ver.add_argument("folder", help="published results, e.g. results/ (every run under it)")
@@ -1031,7 +1149,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="where regenerated data files go (default: data/verify)")
     ver.add_argument("--jobs", type=int, default=2, help="evaluations at a time (default: 2)")
     ver.add_argument("--threads", type=int, default=1, help="threads per evaluation (default: 1)")
-    tab = sub.add_parser("table", help="the README's results table from published results")
+    tab = sub.add_parser("table", help="the README's results tables from published results")
     tab.add_argument("folder", help="published results holding headline.toml, e.g. results/")
     tab.add_argument("--readme", help="write it between the markers of this file (README.md)")
     col = sub.add_parser("collect", help="results table (Markdown, CSV) and figures")

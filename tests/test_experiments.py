@@ -233,6 +233,44 @@ def test_collect_means_by_hand_and_a_failed_run_is_never_a_number(exp):
                                      if ln.startswith(f"| {grid.runs[0].name} |"))
 
 
+def test_an_experiment_is_published_whole_and_tabled_beside_the_paper(exp, tmp_path, capsys):
+    grid, to = exp["grid"], tmp_path / "results" / "tiny"
+    assert experiments.main(["publish", str(grid.out), "--to", str(to)]) == 0
+    assert "1 failed jobs stay out" in capsys.readouterr().err
+    for name in ("grid.toml", "results.md", "results.csv", "runs.csv"):
+        assert (to / name).read_bytes() == (grid.out / name).read_bytes(), name
+    assert {p.name for p in (to / "figures").iterdir()} >= {"success_vs_k.png", "curves.png"}
+    vin = max(grid.runs[:2], key=lambda s: _test(s)["val_success"])
+    assert sorted(p.name for p in (to / "runs").iterdir()) == sorted([vin.name,
+                                                                      grid.runs[3].name])
+    ckpt = runs.read_checkpoint(to / "runs" / vin.name / "best.pt")
+    assert "optimizer" not in ckpt and (to / "runs" / vin.name / "data.json").is_file()
+    assert (to / "runs" / vin.name / experiments.eval_output(grid, vin).name).is_file()
+    # the README's grid table: %success as results.md prints it, beside the paper's figure
+    root = to.parent
+    (root / "headline.toml").write_text(
+        '[[row]]\ntask = "t"\nplanner = "p"\nmeasured = { success = "1.00" }\n'
+        '[grid]\nfolder = "tiny"\n[grid.paper.cspace-8]\nvin = "89.65"\n')
+    capsys.readouterr()
+    assert experiments.main(["table", str(root)]) == 0
+    out = capsys.readouterr().out
+    md = (to / "results.md").read_text()
+    for planner, paper in (("vin", "89.65"), ("id-vin", "–")):
+        ours = next(ln for ln in md.splitlines() if ln.startswith(f"| cspace-8 | {planner} |")
+                    ).split(" | ")[3]  # the %success column of results.md
+        assert f"| {planner} | {ours} | {paper} |" in out, out
+    assert "| planner | cspace-8 | paper |" in out
+    # an experiment with a run still to train is refused in one line, nothing written
+    todo = _grid(tmp_path, exp["grid"].runs[0].data, 'planners = ["vin"]\nk = [3]\nseeds = [7]\n')
+    assert experiments.main(["run", str(todo), "--print-commands"]) == 0
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as e:
+        experiments.main(["publish", str(tmp_path / "exp"), "--to", str(tmp_path / "nope")])
+    assert e.value.code == 2 and "1 train and 0 evaluate jobs still to do" in \
+        capsys.readouterr().err
+    assert not (tmp_path / "nope").exists()
+
+
 def test_printed_commands_run_as_printed(data, tmp_path):
     path = _grid(tmp_path, data, 'planners = ["id-vin"]\nk = [3]\nseeds = [0]\n')
     env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"}

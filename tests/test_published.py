@@ -150,11 +150,12 @@ def test_the_results_table_is_made_from_the_published_files(published, tmp_path,
 
 
 def test_the_readme_results_table_is_the_generated_one():
-    """README.md's table is `experiments table results/`, never typed: after a publish, run
+    """README.md's tables are `experiments table results/`, never typed: after a publish, run
     `python -m arm_idp.experiments table results/ --readme README.md`."""
     from arm_idp.config import REPO_ROOT
-    from arm_idp.published import results_table
 
     text = (REPO_ROOT / "README.md").read_text()
-    block = text.split(TABLE_BEGIN, 1)[1].split(TABLE_END, 1)[0]
-    assert block == "\n" + results_table(REPO_ROOT / "results")
+    blocks = experiments.readme_tables(REPO_ROOT / "results")
+    assert (TABLE_BEGIN, TABLE_END) in blocks
+    for (begin, end), block in blocks.items():
+        assert text.split(begin, 1)[1].split(end, 1)[0] == "\n" + block
