@@ -219,6 +219,13 @@ class TrainConfig:
             "planners; 0: off; probes: --planner-opt jac_samples=N, default 1)"
         },
     )
+    dist_power: float = field(
+        default=0.0,
+        metadata={
+            "help": "weight each cell's training loss by its BFS distance ** P (0: the plain "
+            "mean; validation and test losses stay plain)"
+        },
+    )
     figure_scenes: int = field(default=4, metadata={"help": "test scenes in scenes.png"})
 
     def __post_init__(self) -> None:
@@ -262,6 +269,8 @@ class TrainConfig:
                 )
         if not self.jac_weight >= 0:
             raise ValueError(f"--jac-weight must be >= 0, got {self.jac_weight}")
+        if not self.dist_power >= 0:
+            raise ValueError(f"--dist-power must be >= 0, got {self.dist_power}")
         if self.mapper is not None and self.stage_epochs()[2] < 0:
             m, p, _ = self.stage_epochs()
             raise ValueError(
@@ -509,7 +518,8 @@ def train_epoch(
                         m_logits, b["occupancy"]
                     )
                 logits, info = planner(occ_in, b["goal_map"])
-                parts["planner_loss"] = action_set_loss(logits, b["opt_actions"], b["dist"])
+                parts["planner_loss"] = action_set_loss(logits, b["opt_actions"], b["dist"],
+                                                        cfg.dist_power)
                 loss = parts["planner_loss"] + cfg.mapper_lambda * parts.get("mapper_bce", 0.0)
                 if cfg.jac_weight > 0:
                     parts["jac_penalty"] = info["jac_penalty"].mean()

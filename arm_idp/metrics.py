@@ -114,6 +114,36 @@ def policy_metrics(
         from the goal, goal excluded; 1.0 when there are none) and, with `start`,
         "episode_success", "episode_optimal" (0/1).
     """
+    cells = follow_policy(actions, occupancy, goal, dist)
+    b, n = cells["dist"].shape[0], cells["dist"].shape[1]
+    jump, pos_at_dist, flat_goal = cells["end"], cells["at_dist"], cells["flat_goal"]
+    mask, reached, optimal = cells["dist"] > 0, cells["reached"], cells["optimal"]
+    count = mask.sum((1, 2))
+    denom = count.clamp(min=1).to(torch.float32)
+    empty = count == 0
+    out = {
+        "success": torch.where(empty, 1.0, reached.sum((1, 2)) / denom).float(),
+        "optimal": torch.where(empty, 1.0, optimal.sum((1, 2)) / denom).float(),
+    }
+    if start is not None:
+        s = _as_tensor(start, torch.int64, jump.device).reshape(b, 2)
+        flat_start = (s[:, 0] * n + s[:, 1])[:, None]
+        goal_col = flat_goal[:, None]
+        out["episode_success"] = (jump.gather(1, flat_start) == goal_col)[:, 0].float()
+        out["episode_optimal"] = (pos_at_dist.gather(1, flat_start) == goal_col)[:, 0].float()
+    return out
+
+
+def follow_policy(actions: Any, occupancy: Any, goal: Any, dist: Any | None = None
+                  ) -> dict[str, Tensor]:
+    """Where the greedy policies lead from every cell (SPEC §4), per cell.
+
+    Returns:
+        dict: "reached" and "optimal" (B, n, n) bool (the cell's path ends at the goal; it is
+        there after exactly its BFS distance; False at the goal, occupied and unreachable
+        cells), "dist" (B, n, n) int64 BFS distance (−1 unreachable), and for `policy_metrics`
+        "end" / "at_dist" (B, n²) the flat cell after n² and after dist steps, "flat_goal" (B,).
+    """
     a = _check_actions(_squeeze_channel(_as_tensor(actions), "actions"))
     occ = _squeeze_channel(_as_tensor(occupancy, device=a.device), "occupancy") > OCCUPIED_THRESHOLD
     if occ.shape != a.shape:
@@ -136,21 +166,10 @@ def policy_metrics(
     # jump is now T^(2^n_bits), at least n² steps
     goal_col = flat_goal[:, None]
     mask = d > 0
-    count = mask.sum(1)
-    reached = (jump == goal_col) & mask
-    optimal = (pos_at_dist == goal_col) & mask
-    denom = count.clamp(min=1).to(torch.float32)
-    empty = count == 0
-    out = {
-        "success": torch.where(empty, 1.0, reached.sum(1) / denom).float(),
-        "optimal": torch.where(empty, 1.0, optimal.sum(1) / denom).float(),
-    }
-    if start is not None:
-        s = _as_tensor(start, torch.int64, a.device).reshape(b, 2)
-        flat_start = (s[:, 0] * n + s[:, 1])[:, None]
-        out["episode_success"] = (jump.gather(1, flat_start) == goal_col)[:, 0].float()
-        out["episode_optimal"] = (pos_at_dist.gather(1, flat_start) == goal_col)[:, 0].float()
-    return out
+    return {"reached": ((jump == goal_col) & mask).reshape(b, n, n),
+            "optimal": ((pos_at_dist == goal_col) & mask).reshape(b, n, n),
+            "dist": d.reshape(b, n, n), "end": jump, "at_dist": pos_at_dist,
+            "flat_goal": flat_goal}
 
 
 def success_optimal(actions: Any, occupancy: Any, goal: Any) -> tuple[Any, Any]:
@@ -207,15 +226,19 @@ def pooled_iou(intersection: float, union: float) -> float:
     return float(intersection) / float(union) if union > 0 else 1.0
 
 
-def action_set_loss(logits: Tensor, opt_actions: Tensor, dist: Tensor) -> Tensor:
+def action_set_loss(logits: Tensor, opt_actions: Tensor, dist: Tensor,
+                    dist_power: float = 0.0) -> Tensor:
     """Planner loss of SPEC §4: −log of the softmax mass on the optimal-action set.
 
-    Averaged over free cells reachable from the goal (goal excluded), over the whole batch.
+    Averaged over free cells reachable from the goal (goal excluded), over the whole batch;
+    with `dist_power` p > 0 a weighted mean, each cell weighted by its BFS distance ** p (far
+    cells are few, and the planner fails there first).
 
     Args:
         logits: (B, 4, n, n) float action logits (SPEC §4 order).
         opt_actions: (B, n, n) int bitmask, bit a set iff action a is optimal.
         dist: (B, n, n) int BFS distance, −1 occupied/unreachable, 0 at the goal.
+        dist_power: p of the distance weights (0: the plain mean of SPEC §4).
 
     Returns:
         scalar tensor (0 with a gradient path when the batch has no supervised cell).
@@ -232,4 +255,7 @@ def action_set_loss(logits: Tensor, opt_actions: Tensor, dist: Tensor) -> Tensor
     mask = (dist > 0) & has_opt
     if not bool(mask.any()):
         return logits.sum() * 0.0
+    if dist_power:
+        weight = dist[mask].to(nll.dtype) ** dist_power
+        return (nll[mask] * weight).sum() / weight.sum()
     return nll[mask].mean()

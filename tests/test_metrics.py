@@ -155,6 +155,9 @@ def test_cycle_and_blocked_moves_fail():
     s, _ = success_optimal(acts, occ, goal)
     # (2,1) E and (3,2) N hit the obstacle; (3,1) E enters (3,2) and is stuck there too
     assert s[0] == pytest.approx(11 / 14)
+    reached = metrics.follow_policy(acts, occ, goal)["reached"][0].numpy()  # per cell
+    stuck = {(2, 1), (3, 2), (3, 1), (2, 2), (0, 0)}  # hit the obstacle, or not a start cell
+    assert {tuple(c) for c in np.argwhere(~reached)} == stuck
     path, status = rollout(acts[0], occ[0], (3, 2), (0, 0))
     assert status == "blocked" and path == [(3, 2)]
     path, status = rollout(np.zeros((n, n), int), occ[0], (1, 1), (0, 0))
@@ -313,6 +316,18 @@ def test_action_set_loss_uses_the_whole_optimal_set():
     better[0, 0, 0, 1] = 20.0
     better[0, 3, 1, 1] = 20.0
     assert float(action_set_loss(better, opt, dist)) < 1e-6
+
+
+def test_dist_power_weights_each_cell_by_its_distance():
+    logits = torch.zeros(1, 4, 1, 3)
+    logits[0, 0, 0, 0] = 2.0  # cell 0 puts more mass on N
+    opt = torch.tensor([[[1, 1, 2]]])  # optimal: N, N, W
+    dist = torch.tensor([[[1, 3, 0]]])  # the goal cell (dist 0) is not supervised
+    nll = torch.tensor([-torch.log_softmax(logits[0, :, 0, c], 0)[a] for c, a in ((0, 0), (1, 0))])
+    assert float(action_set_loss(logits, opt, dist)) == pytest.approx(float(nll.mean()))
+    weighted = (1 * nll[0] + 9 * nll[1]) / 10  # distance ** 2
+    assert float(action_set_loss(logits, opt, dist, dist_power=2.0)) == pytest.approx(
+        float(weighted))
 
 
 def test_loop_metrics_are_vectorised():

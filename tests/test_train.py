@@ -660,6 +660,7 @@ def no_image_data(data, tmp_path_factory):
         ("train_limit0", r"--train-limit must be >= 1, got 0"),
         ("val_limit0", r"--val-limit must be >= 1, got 0"),
         ("threads0", r"--threads must be >= 1, got 0"),
+        ("dist_power", r"--dist-power must be >= 0, got -1.0"),
         ("readonly", r"--out .*: cannot write in .*"),
         pytest.param(
             "device",
@@ -714,6 +715,8 @@ def test_bad_input_one_line_error(case, pattern, data, no_image_data, tmp_path, 
         argv += ["--val-limit", "0"]
     elif case == "threads0":
         argv += ["--threads", "0"]
+    elif case == "dist_power":
+        argv += ["--dist-power", "-1"]
     elif case == "readonly":
         out = request.getfixturevalue("readonly_dir") / "run"
         argv[5] = str(out)
