@@ -380,7 +380,9 @@ def results_table(root: Path) -> str:
             if row.get("run"):
                 run = root / row["run"]
                 test = json.loads((run / "test.json").read_text())
-                planner = json.loads((run / runs.CONFIG_FILE).read_text())["planner"]["name"]
+                config = json.loads((run / runs.CONFIG_FILE).read_text())
+                planner = config["planner"]["name"] + (
+                    f" + {config['mapper']['name']} mapper" if config.get("mapper") else "")
                 ex = (json.loads((run / row["executed"]).read_text())["executed"]
                       ["executed_success"] if row.get("executed") else None)
                 cells = [f"{planner} ([`{row['run']}`](results/{row['run']}))",
