@@ -144,6 +144,11 @@ def test_the_results_table_is_made_from_the_published_files(published, tmp_path,
     assert "| old | vin (not published†) | *12.34* | – | – |" in text and "stale" not in text
     assert experiments.main(["table", str(folder), "--readme", str(readme)]) == 0
     assert "already current" in capsys.readouterr().out
+    config = json.loads((run / "config.json").read_text())  # a workspace run names its mapper
+    (run / "config.json").write_text(json.dumps({**config, "mapper": {"name": "kinematic"}}))
+    assert experiments.main(["table", str(folder), "--readme", str(readme)]) == 0
+    assert "| C-space 8x8 | id-vin + kinematic mapper ([`vin8`]" in readme.read_text()
+    (run / "config.json").write_text(json.dumps(config))
     readme.write_text("no markers\n")
     _one_line_exit_2(capsys, ["table", str(folder), "--readme", str(readme)],
                      r"README.md: no results-table markers")
