@@ -355,9 +355,10 @@ def read_headline(root: Path) -> dict[str, Any]:
     path = root / HEADLINE_FILE
     try:
         doc = tomllib.loads(path.read_text())
-        doc["row"]
-    except (OSError, KeyError, tomllib.TOMLDecodeError) as e:
+    except (OSError, tomllib.TOMLDecodeError) as e:
         raise VerifyError(f"{path}: cannot read its [[row]] tables ({e})") from None
+    if not isinstance(doc.get("row"), list):
+        raise VerifyError(f"{path}: no [[row]] tables")
     return doc
 
 

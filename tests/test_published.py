@@ -149,6 +149,14 @@ def test_the_results_table_is_made_from_the_published_files(published, tmp_path,
     assert experiments.main(["table", str(folder), "--readme", str(readme)]) == 0
     assert "| C-space 8x8 | id-vin + kinematic mapper ([`vin8`]" in readme.read_text()
     (run / "config.json").write_text(json.dumps(config))
+    headline = (folder / "headline.toml").read_text()
+    (folder / "headline.toml").write_text('[grid]\nfolder = "x"\n')
+    _one_line_exit_2(capsys, ["table", str(folder)], r"headline.toml: no \[\[row\]\] tables")
+    (folder / "headline.toml").write_text('[[row]]\ntask = "t"\nplanner = "p"\n'
+                                          'measured = {}\n[grid]\nfolder = "nowhere"\n')
+    _one_line_exit_2(capsys, ["table", str(folder)],
+                     r"\[grid\] folder .*nowhere: cannot table its results.csv")
+    (folder / "headline.toml").write_text(headline)
     readme.write_text("no markers\n")
     _one_line_exit_2(capsys, ["table", str(folder), "--readme", str(readme)],
                      r"README.md: no results-table markers")
