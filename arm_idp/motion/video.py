@@ -210,7 +210,6 @@ class FrameRenderer:
         trace_px = max(1.0, cfg.trace_width * cfg.size / _VIEW_METRES)
         cells = plan.executed_cells(True)
         base = draw_cspace(occupancy, cells, cfg.size, goal=plan.goal, blocked=plan.blocked_cell)
-        frame = None
         hits = np.cumsum(execution.contacts > 0)  # samples in contact up to each frame
         for k, q in enumerate(execution.q):
             self.model.geom_rgba[self.arm] = _CONTACT_RGBA if execution.contacts[k] else _ARM_RGBA
