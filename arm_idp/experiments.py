@@ -979,7 +979,9 @@ def val_curve(spec: RunSpec) -> list[float]:
     return out
 
 
-def cmd_collect(grid: Grid) -> int:
+def collect(grid: Grid) -> list[dict]:
+    """Writes results.md, results.csv, runs.csv, sweep.csv and figures/ into the experiment
+    folder and prints the Markdown; returns the cells (`cell_rows`)."""
     rows = [run_row(grid, spec) for spec in grid.runs]
     cells = cell_rows(grid, rows)
     sweep = sweep_rows(grid, cells)
@@ -993,6 +995,11 @@ def cmd_collect(grid: Grid) -> int:
     print(text)
     print(f"wrote {grid.out / 'results.md'}, results.csv, runs.csv, "
           + ", ".join(str(p) for p in paths), file=sys.stderr)
+    return cells
+
+
+def cmd_collect(grid: Grid) -> int:
+    collect(grid)
     return 0
 
 
@@ -1008,7 +1015,7 @@ def publish_experiment(exp: Path, to: Path) -> list[Path]:
         GridError: a run or an evaluation of the grid is still to do (`run` it first), or one
             was trained with other flags than its grid.toml gives.
     """
-    from arm_idp.published import publish_run
+    from arm_idp.published import copy_file, publish_run
 
     grid = load_grid(exp / "grid.toml", str(exp))
     trains, evals, _, failed = plan_jobs(grid, 1, False)
@@ -1020,22 +1027,13 @@ def publish_experiment(exp: Path, to: Path) -> list[Path]:
         print(f"note: {len(failed)} failed jobs stay out (the table counts them), e.g. "
               f"{failed[0][1]}", file=sys.stderr)
     with contextlib.redirect_stdout(sys.stderr):
-        cmd_collect(grid)
-    written = []
-    to.mkdir(parents=True, exist_ok=True)
-    for name in _EXPERIMENT_FILES:
-        if (exp / name).is_file():
-            with replace_when_done(to / name) as tmp:
-                tmp.write_bytes((exp / name).read_bytes())
-            written.append(to / name)
-    for png in sorted((exp / "figures").glob("*.png")):
-        (to / "figures").mkdir(exist_ok=True)
-        with replace_when_done(to / "figures" / png.name) as tmp:
-            tmp.write_bytes(png.read_bytes())
-        written.append(to / "figures" / png.name)
-    best = [c["best_run"] for c in cell_rows(grid, [run_row(grid, s) for s in grid.runs])
-            if c["best_run"]]
-    for name in best:
+        cells = collect(grid)
+    (to / "figures").mkdir(parents=True, exist_ok=True)
+    written = [copy_file(exp / name, to / name) for name in _EXPERIMENT_FILES
+               if (exp / name).is_file()]
+    written += [copy_file(png, to / "figures" / png.name)
+                for png in sorted((exp / "figures").glob("*.png"))]
+    for name in (c["best_run"] for c in cells if c["best_run"]):
         written += publish_run(exp / name, to / RUNS_FOLDER / name)
     return written
 

@@ -106,6 +106,13 @@ def data_records(run_dir: str | os.PathLike) -> dict[str, Any]:
     return out
 
 
+def copy_file(src: Path, dst: Path) -> Path:
+    """Copies `src` to `dst` atomically (a reader never sees half a file); returns `dst`."""
+    with replace_when_done(dst) as tmp:
+        tmp.write_bytes(src.read_bytes())
+    return dst
+
+
 def publish_run(run_dir: str | os.PathLike, dest: str | os.PathLike) -> list[Path]:
     """Copies a finished run into `dest` for the repository's results/: best.pt without the
     optimizer and RNG state, PUBLISHED_FILES, every eval-*.json and data.json (`data_records`).
@@ -131,10 +138,7 @@ def publish_run(run_dir: str | os.PathLike, dest: str | os.PathLike) -> list[Pat
     runs.save_checkpoint({k: v for k, v in ckpt.items() if k not in _TRAINING_STATE}, written[0])
     names = [n for n in PUBLISHED_FILES if (run_dir / n).is_file()]
     names += sorted(p.name for p in run_dir.glob("eval-*.json"))
-    for name in names:
-        with replace_when_done(dest / name) as tmp:
-            tmp.write_bytes((run_dir / name).read_bytes())
-        written.append(dest / name)
+    written += [copy_file(run_dir / name, dest / name) for name in names]
     with replace_when_done(dest / DATA_FILE) as tmp:
         tmp.write_text(json.dumps(records, indent=2) + "\n")
     return [*written, dest / DATA_FILE]
