@@ -15,8 +15,9 @@ from torch.utils.data import Dataset
 # The reader's vocabulary, importable from here too: split names, the error of a bad file.
 from arm_idp.datafile.format import (GRID_KEYS, SPLITS, DatasetError, error_line, file_attrs,
                                      open_checked, read_item)
+from arm_idp.expert import bfs
 
-__all__ = ["ArmDataset", "choose_bins", "read_scene", "SPLITS", "DatasetError", "open_checked", "file_attrs"]
+__all__ = ["ArmDataset", "LongerPaths", "choose_bins", "read_scene", "SPLITS", "DatasetError", "open_checked", "file_attrs"]
 
 
 class ArmDataset(Dataset):
@@ -104,6 +105,56 @@ class ArmDataset(Dataset):
         if self._file is not None:
             self._file.close()
             self._file, self._ds = None, {}
+
+
+class LongerPaths(Dataset):
+    """C-space samples made larger, their labels recomputed: training on paths longer than the
+    stored resolution holds (a planner trained on 18-bin grids reaches only about 20 cells;
+    docs/results.md, "Where a transferred planner fails").
+
+    Each (n, n) occupancy grid is first upsampled `upsample` times (every cell a u x u block: the
+    same scene at u times the resolution, in coarse steps), then tiled `tile` x `tile` (a torus of
+    t times the side holding t² copies of the scene and one goal, so its paths are up to t times
+    longer). The goal keeps its cell (its block's first cell); BFS relabels the grid (expert.bfs).
+    The result is an (N, N) sample, N = n·u·t, in ArmDataset's format, without the workspace image
+    (it shows one scene at the stored resolution).
+
+    Args:
+        base: an ArmDataset (or a Subset of one) of C-space samples.
+        tile, upsample: factors >= 1.
+    """
+
+    def __init__(self, base: Dataset, tile: int = 1, upsample: int = 1):
+        if tile < 1 or upsample < 1:
+            raise ValueError(f"tile and upsample must be >= 1, got {tile} and {upsample}")
+        self.base, self.tile, self.upsample = base, int(tile), int(upsample)
+
+    def __len__(self) -> int:
+        return len(self.base)
+
+    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
+        item = self.base[index]
+        u, t = self.upsample, self.tile
+        occupancy = item["occupancy"][0].numpy()
+        occupancy = np.tile(np.kron(occupancy, np.ones((u, u), occupancy.dtype)), (t, t))
+        n, side = occupancy.shape[0], occupancy.shape[0] // t
+        goal = item["goal"] * u
+        dist, opt_actions = bfs(occupancy, goal.tolist())
+        # the first copy of the start that reaches the goal: a path that winds around the stored
+        # torus ends at another copy of the goal, and one copy always lies on a path to this one
+        copies = [item["start"] * u + side * torch.tensor([a, b]) for a in range(t) for b in range(t)]
+        start = next(c for c in copies if dist[c[0], c[1]] >= 0)
+        goal_map = np.zeros((1, n, n), np.float32)
+        goal_map[0, goal[0], goal[1]] = 1.0
+        return {
+            "occupancy": torch.from_numpy(occupancy[None].astype(np.float32)),
+            "goal_map": torch.from_numpy(goal_map),
+            "goal": goal,
+            "start": start,
+            "dist": torch.from_numpy(dist.astype(np.int64)),
+            "opt_actions": torch.from_numpy(opt_actions.astype(np.int64)),
+            "index": item["index"],
+        }
 
 
 def choose_bins(path: str | os.PathLike, bins: int | None) -> tuple[int, str]:

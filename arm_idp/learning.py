@@ -226,6 +226,20 @@ class TrainConfig:
             "mean; validation and test losses stay plain)"
         },
     )
+    tile: int = field(
+        default=1,
+        metadata={
+            "help": "train and validate on each C-space tiled T x T (one goal, BFS labels "
+            "recomputed): paths up to T times longer at the same resolution; the test stays plain"
+        },
+    )
+    upsample: int = field(
+        default=1,
+        metadata={
+            "help": "train and validate on each C-space upsampled U times (U x U blocks, BFS "
+            "labels recomputed), before --tile; the test stays plain"
+        },
+    )
     figure_scenes: int = field(default=4, metadata={"help": "test scenes in scenes.png"})
 
     def __post_init__(self) -> None:
@@ -271,6 +285,12 @@ class TrainConfig:
             raise ValueError(f"--jac-weight must be >= 0, got {self.jac_weight}")
         if not self.dist_power >= 0:
             raise ValueError(f"--dist-power must be >= 0, got {self.dist_power}")
+        for name in ("tile", "upsample"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name} must be >= 1, got {getattr(self, name)}")
+        if self.mapper is not None and (self.tile, self.upsample) != (1, 1):
+            raise ValueError("--tile and --upsample reshape the C-space, not the workspace image: "
+                             "they train a planner without --mapper")
         if self.mapper is not None and self.stage_epochs()[2] < 0:
             m, p, _ = self.stage_epochs()
             raise ValueError(
@@ -758,7 +778,7 @@ def _train(
     progress: bool,
     where: dict[str, int],
 ) -> None:
-    from arm_idp.dataset import ArmDataset
+    from arm_idp.dataset import ArmDataset, LongerPaths
     from arm_idp.planners import build_planner
 
     device = d.device
@@ -774,6 +794,8 @@ def _train(
     val_set = (
         val_ds if cfg.val_limit is None else Subset(val_ds, range(min(cfg.val_limit, len(val_ds))))
     )
+    if (cfg.tile, cfg.upsample) != (1, 1):
+        train_set, val_set = (LongerPaths(s, cfg.tile, cfg.upsample) for s in (train_set, val_set))
     sampler = DistributedSampler(
         train_set, num_replicas=d.world, rank=d.rank, shuffle=True, seed=cfg.seed
     )  # epoch seed = (seed, epoch) through set_epoch

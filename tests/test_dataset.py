@@ -453,3 +453,62 @@ def test_corrupt_chunk_names_file_split_and_index(name, read, tmp_path):
         read(bad)
     assert re.fullmatch(rf"{re.escape(str(bad))}: cannot read {name} at index 1 \(corrupt file\?\): .+",
                         _one_line(err.value))
+
+
+def _item(occupancy, goal, start):
+    """One sample as ArmDataset returns it, labelled by BFS."""
+    occupancy = np.asarray(occupancy, np.uint8)
+    dist, opt = expert.bfs(occupancy, goal)
+    goal_map = np.zeros((1, *occupancy.shape), np.float32)
+    goal_map[0, goal[0], goal[1]] = 1.0
+    return {"occupancy": torch.tensor(occupancy[None], dtype=torch.float32),
+            "goal_map": torch.from_numpy(goal_map), "goal": torch.tensor(goal),
+            "start": torch.tensor(start), "dist": torch.from_numpy(dist.astype(np.int64)),
+            "opt_actions": torch.from_numpy(opt.astype(np.int64)), "index": torch.tensor(0)}
+
+
+def test_longer_paths_by_hand():
+    # column 1 is a wall: from (0, 2) the goal (0, 0) lies 2 steps east, across the seam
+    occupancy = np.zeros((4, 4), np.uint8)
+    occupancy[:, 1] = 1
+    base = [_item(occupancy, (0, 0), (0, 2))]
+    assert int(base[0]["dist"][0, 2]) == 2
+    tiled = dataset.LongerPaths(base, tile=2)[0]
+    assert tiled["occupancy"].shape == (1, 8, 8) and tiled["dist"].shape == (8, 8)
+    assert tiled["occupancy"][0, :, 5].all() and not tiled["occupancy"][0, :, 4].any()
+    dist = tiled["dist"]
+    # the copy of the start in tile (0, 0) lies between walls 1 and 5, cut off from the goal;
+    # its copy in tile (0, 1) reaches it across the seam in 2 steps
+    assert int(dist[0, 2]) == -1 and tiled["start"].tolist() == [0, 6] and int(dist[0, 6]) == 2
+    assert int(dist[4, 0]) == 4 and int(dist[4, 6]) == 6  # 4 rows away on the 8-row torus
+    assert tiled["goal"].tolist() == [0, 0] and tiled["goal_map"].sum() == 1
+    assert tiled["goal_map"][0, 0, 0] == 1
+    assert int(tiled["opt_actions"][0, 7]) == 1 << expert.ACTIONS.index("E")
+
+    up = dataset.LongerPaths(base, upsample=2)[0]
+    assert up["occupancy"][0, :, 2:4].all() and up["occupancy"].sum() == 16
+    assert up["start"].tolist() == [0, 4] and int(up["dist"][0, 4]) == 4  # 4, 5, 6, 7, 0
+
+
+def test_longer_paths_relabel_the_stored_grids(tmp_path):
+    path = tmp_path / "d.h5"
+    _write(path)
+    ds = ArmDataset(path, "train", 8, with_image=False)
+    for i in range(len(ds)):
+        item, n = ds[i], 8
+        same = dataset.LongerPaths(ds)[i]  # factors 1: BFS relabels to the stored labels
+        assert same.keys() == item.keys()
+        for key in item:
+            assert torch.equal(same[key], item[key]), key
+        # the tiled torus covers the stored one: a cell's distance is its nearest copy's
+        tiled = dataset.LongerPaths(ds, tile=2)[i]["dist"].reshape(2, n, 2, n).permute(0, 2, 1, 3)
+        copies = tiled.reshape(4, n, n).where(tiled.reshape(4, n, n) >= 0, 10**6).amin(0)
+        assert torch.equal(copies.where(copies < 10**6, -1), item["dist"])
+        # upsampled u times: the same cells reach the goal, a block's corner at least one step
+        # per block and at most u, and every cell of a free block within 2(u - 1) of its corner
+        up = dataset.LongerPaths(ds, upsample=3)[i]["dist"]
+        corner, coarse = up[::3, ::3], item["dist"]
+        assert torch.equal(corner >= 0, coarse >= 0)
+        assert bool(((coarse <= corner) & (corner <= 3 * coarse))[coarse >= 0].all())
+        blocks = up.reshape(n, 3, n, 3).permute(0, 2, 1, 3).reshape(n, n, 9)
+        assert bool((blocks.amax(-1) - blocks.amin(-1) <= 4)[coarse >= 0].all())

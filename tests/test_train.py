@@ -505,6 +505,27 @@ def test_mapper_is_built_for_the_files_image_size(tmp_path, capsys):
     assert not bad.exists()
 
 
+def test_tile_and_upsample_train_and_validate_on_longer_paths(data, tmp_path, monkeypatch):
+    from arm_idp import dataset
+
+    sizes = []
+    original = dataset.LongerPaths.__getitem__
+
+    def recording(self, index):
+        item = original(self, index)
+        sizes.append(item["occupancy"].shape[-1])
+        return item
+
+    monkeypatch.setattr(dataset.LongerPaths, "__getitem__", recording)
+    out = tmp_path / "run"
+    assert _train(data, out, "--epochs", "1", "--tile", "2", "--upsample", "2") == 0
+    # every training and validation sample, at 2 x 2 x 8 bins; the test split stays plain
+    assert sizes == [4 * BINS] * (64 + 16)
+    config = json.loads((out / "config.json").read_text())
+    assert (config["train"]["tile"], config["train"]["upsample"]) == (2, 2)
+    assert json.loads((out / "test.json").read_text())["samples"] == 16
+
+
 def test_init_planner_starts_from_a_cspace_run(cspace_run, data, tmp_path):
     out = tmp_path / "init"
     # only the mapper stage: the planner must stay exactly the C-space run's best planner
@@ -661,6 +682,8 @@ def no_image_data(data, tmp_path_factory):
         ("val_limit0", r"--val-limit must be >= 1, got 0"),
         ("threads0", r"--threads must be >= 1, got 0"),
         ("dist_power", r"--dist-power must be >= 0, got -1.0"),
+        ("tile0", r"--tile must be >= 1, got 0"),
+        ("tile_mapper", r"--tile and --upsample reshape the C-space, not the workspace image"),
         ("readonly", r"--out .*: cannot write in .*"),
         pytest.param(
             "device",
@@ -717,6 +740,10 @@ def test_bad_input_one_line_error(case, pattern, data, no_image_data, tmp_path, 
         argv += ["--threads", "0"]
     elif case == "dist_power":
         argv += ["--dist-power", "-1"]
+    elif case == "tile0":
+        argv += ["--tile", "0"]
+    elif case == "tile_mapper":
+        argv += ["--mapper", _RESFC, "--upsample", "2"]
     elif case == "readonly":
         out = request.getfixturevalue("readonly_dir") / "run"
         argv[5] = str(out)
