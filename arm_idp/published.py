@@ -35,6 +35,7 @@ from typing import Any
 
 from arm_idp import runs
 from arm_idp.config import replace_when_done
+from arm_idp.planners import PLANNERS
 
 DATA_FILE = "data.json"
 # what a published run keeps (besides best.pt): every file a reader needs to re-check its numbers
@@ -239,6 +240,9 @@ def plan_checks(run: Path, data: dict[str, Path]) -> list[Check]:
     """evaluate's flags that redo each of a published run's evaluations."""
     config = json.loads((run / runs.CONFIG_FILE).read_text())
     trained_bins = config["planner"]["bins"]
+    # an implicit planner's tolerance (only they take --tol): what train's test.json ran at
+    implicit = PLANNERS[config["planner"]["name"]].implicit
+    trained_tol = config["planner"]["config"].get("tol") if implicit else None
     checks = []
     for path, doc in _evaluations(run):
         argv = ["--run", str(run), "--split", doc.get("split", "test"),
@@ -247,8 +251,11 @@ def plan_checks(run: Path, data: dict[str, Path]) -> list[Check]:
             argv += ["--policy", doc["policy"]]
         elif doc.get("k") is not None:
             argv += ["--k", str(doc["k"])]
-            if doc.get("tol") is not None:
-                argv += ["--tol", repr(doc["tol"])]
+            # test.json records no tolerance: train tested at the trained one, which is spelled
+            # out so that an evaluation JSON at the same K shares its evaluate run
+            tol = doc.get("tol", trained_tol)
+            if tol is not None:
+                argv += ["--tol", repr(tol)]
         if doc.get("bins") not in (None, trained_bins):
             argv += ["--bins", str(doc["bins"])]
         if doc.get("limit") is not None:
@@ -258,6 +265,21 @@ def plan_checks(run: Path, data: dict[str, Path]) -> list[Check]:
             argv += ["--dynamic"] if doc.get("executed_dynamic") else []
         checks.append(Check(run, path, doc, argv))
     return checks
+
+
+def shared_runs(checks: list[Check]) -> list[list[Check]]:
+    """The checks grouped by the evaluate run that redoes them: those with the same flags share
+    one, and a check without --executed rides along with an executed one of otherwise the same
+    flags (MuJoCo runs after the planner's evaluation and changes none of its numbers)."""
+    groups: dict[tuple[str, ...], list[Check]] = {}
+    for check in checks:
+        groups.setdefault(tuple(check.argv), []).append(check)
+    for key in [k for k in groups if "--executed" in k]:
+        i = key.index("--executed")
+        plain = tuple(w for w in key[:i] + key[i + 2:] if w != "--dynamic")
+        if plain in groups:
+            groups[key] += groups.pop(plain)
+    return list(groups.values())
 
 
 def printed_numbers(doc: dict[str, Any]) -> dict[str, str]:
@@ -315,16 +337,19 @@ def verify(folder: Path, data_dir: Path, jobs: int = 1, threads: int = 1) -> int
             raise VerifyError(f"{run / DATA_FILE}: unreadable ({e})") from None
     data = {name: resolve_data(name, record, data_dir) for name, record in records.items()}
     checks = [c for run in found for c in plan_checks(run, data)]
-    print(f"verify {folder}: {len(found)} runs, {len(checks)} evaluations, {len(data)} data "
-          f"files; {jobs} at a time", flush=True)
-    with ThreadPoolExecutor(jobs) as pool:  # each evaluation is its own process
-        results = list(pool.map(lambda c: _evaluate(c, threads), checks))
+    # longest first (by the seconds each took when published), so no long one starts last
+    groups = sorted(shared_runs(checks), key=lambda g: -max(c.doc.get("seconds", 0) for c in g))
+    print(f"verify {folder}: {len(found)} runs, {len(checks)} evaluations in {len(groups)} "
+          f"evaluate runs, {len(data)} data files; {jobs} at a time", flush=True)
+    with ThreadPoolExecutor(jobs) as pool:  # each evaluate run is its own process
+        results = list(pool.map(lambda g: _evaluate(g[0], threads), groups))
     mismatches, numbers = 0, 0
-    for check, now in zip(checks, results):
-        numbers += len(printed_numbers(check.doc))
-        for line in compare(check.doc, now):
-            print(f"MISMATCH {check.path}: {line}", flush=True)
-            mismatches += 1
+    for group, now in zip(groups, results):
+        for check in group:
+            numbers += len(printed_numbers(check.doc))
+            for line in compare(check.doc, now):
+                print(f"MISMATCH {check.path}: {line}", flush=True)
+                mismatches += 1
     took = (time.monotonic() - t0) / 60
     if mismatches:
         print(f"verify {folder}: {mismatches} of {numbers} numbers differ ({took:.1f} min)")

@@ -57,6 +57,8 @@ def test_verify_agrees_and_regenerates_data_that_is_gone(published, tmp_path, ca
     folder, _ = _copy(published, tmp_path)
     code, out = _verify(folder, tmp_path / "cache", capsys)  # the data is where it was
     assert code == 0 and "regenerating" not in out, out
+    # test.json (K 6) shares the executed evaluation's run: 4 evaluations, 3 evaluate runs
+    assert "4 evaluations in 3 evaluate runs" in out, out
     assert re.search(r"all \d+ numbers of 4 evaluations of 1 runs agree", out)
     moved = published["data"].with_suffix(".away")
     published["data"].rename(moved)
@@ -84,6 +86,17 @@ def test_a_number_changed_by_hand_is_a_mismatch(published, tmp_path, capsys):
     assert re.search(r"eval-test-best-k6-executed4.json: executed_success \d+\.\d\d -> "
                      r"\d+\.\d\d$", line)
     assert re.search(r"1 of \d+ numbers differ", out)
+
+
+def test_an_evaluation_sharing_another_ones_run_is_still_checked(published, tmp_path, capsys):
+    folder, run = _copy(published, tmp_path)
+    doc = json.loads((run / "test.json").read_text())  # redone by the executed evaluation's run
+    doc["success"] = doc["success"] + (0.25 if doc["success"] < 0.5 else -0.25)
+    (run / "test.json").write_text(json.dumps(doc))
+    code, out = _verify(folder, tmp_path / "cache", capsys)
+    assert code == 1
+    (line,) = [ln for ln in out.splitlines() if ln.startswith("MISMATCH")]
+    assert re.search(r"test.json: success \d+\.\d\d -> \d+\.\d\d$", line), line
 
 
 def _one_line_exit_2(capsys, argv, pattern):
