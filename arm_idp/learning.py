@@ -194,6 +194,14 @@ class TrainConfig:
         default=None,
         metadata={"help": "start the planner from this run directory's best.pt (its architecture)"},
     )
+    init_mapper: str | None = field(
+        default=None,
+        metadata={
+            "help": "start the mapper from this workspace run directory's best.pt (its mapper "
+            "and config; implies --mapper). --mapper-epochs still pre-trains it: 0 goes "
+            "straight to the joint stage"
+        },
+    )
     diverge_residual: float | None = field(
         default=0.5,
         metadata={
@@ -811,13 +819,12 @@ def _train(
                                           **planner_kwargs(cfg))
     else:
         planner = build_planner(cfg.planner, cfg.bins, **planner_kwargs(cfg))
-    mapper = (
-        build_mapper(
-            name=cfg.mapper, bins=cfg.bins, **mapper_kwargs(cfg, train_ds.attrs)
-        )
-        if cfg.mapper
-        else None
-    )
+    if cfg.init_mapper is not None:  # its weights and config (train.py checked they fit)
+        mapper = runs.build_mapper_from(runs.read_checkpoint(Path(cfg.init_mapper) / "best.pt"))
+    elif cfg.mapper:
+        mapper = build_mapper(name=cfg.mapper, bins=cfg.bins, **mapper_kwargs(cfg, train_ds.attrs))
+    else:
+        mapper = None
     planner.to(device)
     if mapper is not None:
         mapper.to(device)

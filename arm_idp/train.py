@@ -27,6 +27,8 @@ Workspace task (--mapper unet), three stages over the epochs: `mapper` (BCE agai
 C-space), `planner` (planner on true C-spaces; skipped by default with --init-planner RUN), then
 `joint` (planner fed sigmoid(mapper(image)); loss = planner loss + λ·BCE). Evaluation always scores
 on the true C-space, with the planner fed what it would see at test time (the image's mapping).
+`--init-mapper RUN` starts the mapper from another workspace run's best.pt, so a mapper pre-trained
+once can be tuned jointly under other flags (`--mapper-epochs 0`: straight to the joint stage).
 """
 
 from __future__ import annotations
@@ -114,7 +116,7 @@ def _flag_value(key: str, value: Any) -> str:
 
 
 def _same(key: str, old: Any, new: Any) -> bool:
-    if key in ("data", "init_planner") and old is not None and new is not None:
+    if key in ("data", "init_planner", "init_mapper") and old is not None and new is not None:
         return Path(old).resolve() == Path(new).resolve()  # one file, however it is spelled
     return old == new
 
@@ -202,7 +204,8 @@ def _resolve(
         parser.error(str(e))
     try:
         for split in SPLITS:
-            ds = ArmDataset(cfg.data, split, cfg.bins, with_image=True if cfg.mapper else None)
+            with_image = True if cfg.mapper or cfg.init_mapper else None
+            ds = ArmDataset(cfg.data, split, cfg.bins, with_image=with_image)
             if len(ds) == 0:  # an empty split trains, validates or tests nothing
                 parser.error(
                     f"{cfg.data}: the {split} split is empty; training needs train, val and "
@@ -210,14 +213,16 @@ def _resolve(
                 )
     except DatasetError as e:
         msg = str(e)
-        if cfg.mapper and "workspace" in msg:
-            msg += f" (--mapper {cfg.mapper} needs them)"
+        if (cfg.mapper or cfg.init_mapper) and "workspace" in msg:
+            msg += " (a mapper needs them)"
         parser.error(msg)
+    if cfg.init_mapper is not None:
+        cfg = _init_mapper_config(parser, args, cfg, ds.attrs)
     try:  # say which key wants which type, naming the flag (not a failed comparison later)
         opts = parse_opts(cfg.planner_opt, "--planner-opt")
         if cfg.planner in PLANNERS:
             check_field_types(PLANNERS[cfg.planner].config_cls, opts, "--planner-opt")
-        if cfg.mapper:  # built for the file's image size, which a mapper cannot change
+        if cfg.mapper and cfg.init_mapper is None:  # built for the file's image size
             try:  # the mapper checks its own options (each registry entry has its own)
                 build_mapper(
                     name=cfg.mapper, bins=cfg.bins, **mapper_kwargs(cfg, ds.attrs)
@@ -309,6 +314,36 @@ def _init_planner_config(
                 f"K={ck['planner_config']['k']}; fine-tuning at {cfg.bins} bins with K={k} "
                 "(scaled by bins; --k sets it)")
     return dataclasses.replace(cfg, planner=name), note
+
+
+def _init_mapper_config(
+    parser: argparse.ArgumentParser, args: argparse.Namespace, cfg: TrainConfig,
+    attrs: dict[str, Any],
+) -> TrainConfig:
+    """The config of a run whose mapper starts from --init-mapper's best.pt: that mapper, which
+    must fit --bins and the data file's images (`attrs`). Its config travels with its weights,
+    so --mapper may only name it and --mapper-opt is refused."""
+    try:
+        ck = runs.read_checkpoint(Path(cfg.init_mapper) / "best.pt")
+        mapper = runs.build_mapper_from(ck)
+    except runs.RunError as e:
+        parser.error(f"--init-mapper: {e}")
+    if mapper is None:
+        parser.error(f"--init-mapper: {cfg.init_mapper} is a C-space run; it holds no mapper")
+    if args.mapper is not None and args.mapper != mapper.name:
+        parser.error(f"--init-mapper: {cfg.init_mapper} holds a {mapper.name!r} mapper; "
+                     f"--mapper {args.mapper!r} cannot start from it (drop --mapper)")
+    if args.mapper_opt is not None and not args.resume:
+        parser.error(f"--mapper-opt: the mapper's config comes from --init-mapper "
+                     f"{cfg.init_mapper} ({ck['mapper_config']})")
+    if int(ck["planner_bins"]) != cfg.bins:
+        parser.error(f"--init-mapper: {cfg.init_mapper}'s mapper outputs {ck['planner_bins']}-bin "
+                     f"maps, not --bins {cfg.bins}")
+    if mapper.config["image_size"] != int(attrs["image_size"]):
+        parser.error(f"--init-mapper: {cfg.init_mapper}'s mapper takes "
+                     f"{mapper.config['image_size']}-pixel images, {cfg.data} holds "
+                     f"{attrs['image_size']}-pixel ones")
+    return dataclasses.replace(cfg, mapper=mapper.name)
 
 
 # ------------------------------------------------------------------------------------------ main

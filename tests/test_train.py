@@ -30,7 +30,7 @@ import torch.multiprocessing as mp
 
 from arm_idp import evaluate, gen, learning, runs, train
 from arm_idp.dataset import ArmDataset, DatasetError
-from arm_idp.mapper import MAPPERS
+from arm_idp.mapper import MAPPERS, build_mapper
 from arm_idp.config import REPO_ROOT
 from arm_idp.metrics import success_optimal
 from test_dataset import scribble_attribute_heap, scribble_chunk  # corrupt-file fixtures
@@ -685,6 +685,10 @@ def no_image_data(data, tmp_path_factory):
         ("tile0", r"--tile must be >= 1, got 0"),
         ("tile_mapper", r"--tile and --upsample reshape the C-space, not the workspace image"),
         ("readonly", r"--out .*: cannot write in .*"),
+        ("init_mapper_cspace", r"--init-mapper: .* is a C-space run; it holds no mapper$"),
+        ("init_mapper_name", r"--init-mapper: .* holds a '[a-z]+' mapper; --mapper 'kinematic' "
+                             r"cannot start from it \(drop --mapper\)$"),
+        ("init_mapper_opt", r"--mapper-opt: the mapper's config comes from --init-mapper .*"),
         pytest.param(
             "device",
             r"CUDA is not available",
@@ -695,7 +699,9 @@ def no_image_data(data, tmp_path_factory):
     ],
 )
 def test_bad_input_one_line_error(case, pattern, data, no_image_data, tmp_path, capsys, request):
-    cspace_run = request.getfixturevalue("cspace_run") if case == "damping_init" else None
+    cspace_run = (request.getfixturevalue("cspace_run")
+                  if case in ("damping_init", "init_mapper_cspace") else None)
+    ws_run = request.getfixturevalue("ws_run") if case.startswith("init_mapper_") else None
     out = tmp_path / "run"
     argv = ["--data", str(data), "--bins", str(BINS), "--out", str(out), "--epochs", "1"]
     if case == "missing":
@@ -747,6 +753,13 @@ def test_bad_input_one_line_error(case, pattern, data, no_image_data, tmp_path, 
     elif case == "readonly":
         out = request.getfixturevalue("readonly_dir") / "run"
         argv[5] = str(out)
+    elif case == "init_mapper_cspace":
+        argv += ["--init-mapper", str(cspace_run)]
+    elif case == "init_mapper_name":
+        argv += ["--init-mapper", str(ws_run), "--mapper", "kinematic", "--mapper-epochs", "0",
+                 "--planner-epochs", "0"]
+    elif case == "init_mapper_opt":
+        argv += ["--init-mapper", str(ws_run), "--mapper-opt", "width=8"]
     before = _tree(tmp_path)
     capsys.readouterr()  # what a fixture (cspace_run) printed is not this command's
     with pytest.raises(SystemExit) as exc:
@@ -1182,6 +1195,24 @@ def test_help_lists_choices_and_says_no_internal_references(module, capsys):
         assert "'id-convgppn'" in text and "--no-progress" in text and "--threads" in text
     else:
         assert re.search(r"usage: .* --run RUN ", text) and "[--run" not in text
+
+
+def test_init_mapper_starts_from_the_runs_mapper(data, ws_run, cspace_run, tmp_path):
+    """--init-mapper takes the run's mapper (name, config, weights): with a learning rate too
+    small to move them, the new run's mapper is the old one, where a fresh mapper would not be."""
+    out = tmp_path / "joint"
+    assert _train(data, out, "--init-mapper", str(ws_run), "--init-planner", str(cspace_run),
+                  "--mapper-epochs", "0", "--epochs", "1", "--lr", "1e-12") == 0
+    assert [r["stage"] for r in runs.read_metrics(out)] == ["joint"]
+    old, new = runs.load_run(ws_run, "cpu"), runs.load_run(out, "cpu")
+    assert new.mapper.name == old.mapper.name and new.mapper.config == old.mapper.config
+    for (name, a), b in zip(old.mapper.state_dict().items(), new.mapper.state_dict().values()):
+        torch.testing.assert_close(b, a, atol=1e-6, rtol=0, msg=name)
+    fresh = build_mapper(name=old.mapper.name, bins=BINS, **old.mapper.config)
+    assert any(not torch.allclose(a, b, atol=1e-3) for a, b in
+               zip(fresh.state_dict().values(), old.mapper.state_dict().values())
+               if a.is_floating_point())
+    assert json.loads((out / "config.json").read_text())["train"]["init_mapper"] == str(ws_run)
 
 
 def test_joint_lr_is_the_joint_stages_rate(data, cspace_run, tmp_path, capsys):
