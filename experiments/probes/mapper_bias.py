@@ -4,8 +4,9 @@ calibration, by shifting its logits before the planner sees them.
     MUJOCO_GL=egl python experiments/probes/mapper_bias.py --run results/workspace/i16-ws36-kin \
         --split val --limit 300 --bias -1 0 1 2
 
-The planner sees sigmoid(mapper logits + b) (with --hard also that map thresholded at 0.5): b > 0 marks uncertain cells occupied (a cautious
-map: fewer plans through an obstacle the mapper missed, more detours), b < 0 marks them free.
+The planner sees sigmoid(mapper logits + b) (with --hard also that map thresholded at 0.5):
+b > 0 marks uncertain cells occupied (a cautious map: fewer plans through an obstacle the mapper
+missed, more detours), b < 0 marks them free.
 Also reports, per b, the map's errors: the share of truly occupied cells it calls free (p < 0.5:
 the errors a plan can collide through) and of free cells it calls occupied. Choose b on the
 validation split, never the test split.
@@ -63,7 +64,8 @@ def main() -> None:
     print("| bias | map | %success | %optimal | occupied called free | free called occupied |")
     print("|---|---|---|---|---|---|")
     for (b, hard), s in sums.items():
-        print(f"| {b:g} | {'binary' if hard else 'probabilities'} | {100 * s['success'] / scenes:.2f} | {100 * s['optimal'] / scenes:.2f} | "
+        print(f"| {b:g} | {'binary' if hard else 'probabilities'} | "
+              f"{100 * s['success'] / scenes:.2f} | {100 * s['optimal'] / scenes:.2f} | "
               f"{100 * s['missed'] / occupied:.2f} % | {100 * s['phantom'] / free:.2f} % |")
 
 
