@@ -214,7 +214,8 @@ def _resolve(
     except DatasetError as e:
         msg = str(e)
         if (cfg.mapper or cfg.init_mapper) and "workspace" in msg:
-            msg += " (a mapper needs them)"
+            msg += (f" (--mapper {cfg.mapper} needs them)" if cfg.mapper
+                    else " (--init-mapper needs them)")
         parser.error(msg)
     if cfg.init_mapper is not None:
         cfg = _init_mapper_config(parser, args, cfg, ds.attrs)
@@ -333,7 +334,7 @@ def _init_mapper_config(
     if args.mapper is not None and args.mapper != mapper.name:
         parser.error(f"--init-mapper: {cfg.init_mapper} holds a {mapper.name!r} mapper; "
                      f"--mapper {args.mapper!r} cannot start from it (drop --mapper)")
-    if args.mapper_opt is not None and not args.resume:
+    if args.mapper_opt is not None:  # on --resume the changed-flags check refused it already
         parser.error(f"--mapper-opt: the mapper's config comes from --init-mapper "
                      f"{cfg.init_mapper} ({ck['mapper_config']})")
     if int(ck["planner_bins"]) != cfg.bins:
