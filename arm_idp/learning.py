@@ -248,6 +248,14 @@ class TrainConfig:
             "labels recomputed), before --tile; the test stays plain"
         },
     )
+    mirror: float = field(
+        default=0.0,
+        metadata={
+            "help": "mirror each training sample with this probability (y -> -y: the image's "
+            "rows and both joint angles reversed, an exact symmetry of the labels; 0: off); "
+            "validation and test stay as stored"
+        },
+    )
     figure_scenes: int = field(default=4, metadata={"help": "test scenes in scenes.png"})
 
     def __post_init__(self) -> None:
@@ -293,6 +301,8 @@ class TrainConfig:
             raise ValueError(f"--jac-weight must be >= 0, got {self.jac_weight}")
         if not self.dist_power >= 0:
             raise ValueError(f"--dist-power must be >= 0, got {self.dist_power}")
+        if not 0.0 <= self.mirror <= 1.0:
+            raise ValueError(f"--mirror is a probability in [0, 1], got {self.mirror}")
         for name in ("tile", "upsample"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name} must be >= 1, got {getattr(self, name)}")
@@ -510,6 +520,8 @@ def train_epoch(
     """
     from tqdm import tqdm
 
+    from arm_idp.dataset import mirror
+
     device = d.device
     planner.train()
     if mapper is not None:
@@ -526,6 +538,8 @@ def train_epoch(
     )
     for batch in bar:
         raise_if_interrupted()
+        if cfg.mirror > 0:  # the global torch RNG: seeded by --seed, restored on --resume
+            batch = mirror(batch, torch.rand(len(batch["goal"])) < cfg.mirror)
         b = {k: v.to(device) for k, v in batch.items()}
         step += 1
         if where is not None:

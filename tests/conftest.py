@@ -29,6 +29,12 @@ def tiny_scene() -> Scene:
     return Scene([square], SceneConfig())
 
 
+def mirrored_scene(scene: Scene) -> Scene:
+    """The scene mirrored in the x axis (y -> -y), each vertex loop reversed to stay
+    counter-clockwise (dataset.mirror's symmetry)."""
+    return Scene([poly[::-1] * np.array([1.0, -1.0]) for poly in scene.obstacles], scene.config)
+
+
 @pytest.fixture(scope="module")
 def busy_scenes() -> list[Scene]:
     """Sampled scenes with 4-5 obstacles (the hard cases for sweeps and renders)."""

@@ -6,7 +6,7 @@ import math
 import mujoco
 import numpy as np
 import pytest
-from conftest import arm_clearance, cell_samples
+from conftest import arm_clearance, cell_samples, mirrored_scene
 
 from arm_idp.cspace import LABELS, SweepConfig, cell_centers, pool_any, sweep, sweep_grids
 from arm_idp.scene import ARM, SHAPES, Scene, SceneConfig, sample_scene
@@ -221,3 +221,12 @@ def test_center_grids_are_swept_directly():
 def test_deterministic():
     scene = sample_scene(11)
     np.testing.assert_array_equal(sweep(scene, 36), sweep(sample_scene(11), 36))
+
+
+@pytest.mark.parametrize("label", LABELS)
+def test_the_mirrored_scene_has_the_mirrored_labels(busy_scenes, label):
+    # dataset.mirror trains on (θ1, θ2) -> (-θ1, -θ2): cell i -> n-1-i on both axes
+    for scene in busy_scenes[:2]:
+        for n in (18, 36):
+            np.testing.assert_array_equal(sweep(mirrored_scene(scene), n, label),
+                                          sweep(scene, n, label)[::-1, ::-1])

@@ -10,6 +10,7 @@ import warnings
 import mujoco
 import numpy as np
 import pytest
+from conftest import mirrored_scene
 
 from arm_idp import render as render_mod
 from arm_idp.render import METHODS, WorkspaceRenderer, pixel_centers, raster_workspace
@@ -241,3 +242,12 @@ def test_real_osmesa_failure_prints_the_warning_only(tmp_path):
 def test_bad_size():
     with pytest.raises(ValueError, match="size"):
         WorkspaceRenderer(0)
+
+
+@needs_gl
+def test_the_mirrored_scene_has_the_mirrored_image(renderer, busy_scenes):
+    # dataset.mirror reverses the image's rows: pixel centres are symmetric about y = 0
+    for scene in busy_scenes:
+        mirrored = mirrored_scene(scene)
+        np.testing.assert_array_equal(raster_workspace(mirrored), raster_workspace(scene)[::-1])
+        np.testing.assert_array_equal(renderer.render(mirrored), renderer.render(scene)[::-1])

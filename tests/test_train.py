@@ -367,6 +367,26 @@ def test_joint_step_feeds_the_planner_sigmoid_of_the_mappers_logits(data):
     assert stats["mapper_bce"] > 0 and stats["planner_loss"] > 0
 
 
+@pytest.mark.parametrize("share", [0.0, 1.0])
+def test_mirror_trains_on_the_mirrored_samples(data, share):
+    """--mirror P: the modules see the mirrored batch (dataset.mirror) with probability P."""
+    planner, mapper = _tiny_modules()
+    seen = {"mapper": [], "planner": []}
+    mapper.register_forward_pre_hook(lambda m, args: seen["mapper"].append(args[0]))
+    planner.register_forward_pre_hook(lambda m, args: seen["planner"].append(args[0]))
+    loader = _loader(data, image=True)
+    for stage in ("mapper", "planner"):
+        cfg = learning.TrainConfig(data=str(data), bins=BINS, mapper=_RESFC, mirror=share)
+        _epoch(cfg, stage, planner, mapper, loader)
+    stored = list(loader)
+    assert len(seen["mapper"]) == len(seen["planner"]) == len(stored)
+    for image, occ_in, batch in zip(seen["mapper"], seen["planner"], stored):
+        flip = share == 1.0
+        assert torch.equal(image, batch["workspace"].flip(-2) if flip else batch["workspace"])
+        want = batch["occupancy"].flip(-2, -1) if flip else batch["occupancy"]
+        assert torch.equal(occ_in, want)
+
+
 def _oscillating(planner):
     """Makes an ID-ConvGPPN's step expansive: gates open (z, u ≈ 1) and candidate
     c = tanh(0.1 − 5 h), so h' ≈ tanh(0.1 − 5 h) whose fixed point is unstable (slope ≈ −5):
@@ -683,6 +703,7 @@ def no_image_data(data, tmp_path_factory):
         ("threads0", r"--threads must be >= 1, got 0"),
         ("dist_power", r"--dist-power must be >= 0, got -1.0"),
         ("tile0", r"--tile must be >= 1, got 0"),
+        ("mirror", r"--mirror is a probability in \[0, 1\], got 1.5"),
         ("tile_mapper", r"--tile and --upsample reshape the C-space, not the workspace image"),
         ("readonly", r"--out .*: cannot write in .*"),
         ("init_mapper_cspace", r"--init-mapper: .* is a C-space run; it holds no mapper$"),
@@ -748,6 +769,8 @@ def test_bad_input_one_line_error(case, pattern, data, no_image_data, tmp_path, 
         argv += ["--dist-power", "-1"]
     elif case == "tile0":
         argv += ["--tile", "0"]
+    elif case == "mirror":
+        argv += ["--mirror", "1.5"]
     elif case == "tile_mapper":
         argv += ["--mapper", _RESFC, "--upsample", "2"]
     elif case == "readonly":

@@ -1,0 +1,87 @@
+"""Probe (not part of the package): does a workspace run's mapper gain from the scene's mirror
+symmetry, averaged at test time?
+
+    MUJOCO_GL=egl python experiments/probes/mapper_flip.py --run results/workspace/i20-ws36-map10k \
+        --split val --limit 500
+
+Mirroring the workspace in its x axis (y -> -y) maps the joint angles (θ1, θ2) to (-θ1, -θ2): the
+image's rows reverse, and the C-space cell (i, j) goes to (n-1-i, n-1-j). The labels follow
+exactly (the swept links and sub-cell centres are mirror-symmetric), the lift's link features
+follow exactly (pixel centres are symmetric about the base; checked below), but the learned
+C-space U-Net is not mirror-equivariant: on a mirrored image it is a second, different guess.
+Rotations by 90° give nothing of the kind: the whole mapper commutes with them (kinematic.py).
+
+Reports, per map fed to the planner: %success, %optimal and the pooled IoU of the map
+thresholded at 0.5:
+- plain: the mapper as trained;
+- mirrored: the mapper on the mirrored image, mirrored back;
+- averaged: the mean of the two logits.
+"""
+from __future__ import annotations
+
+import argparse
+
+import torch
+from torch.utils.data import DataLoader, Subset
+
+from arm_idp import runs
+from arm_idp.dataset import ArmDataset
+from arm_idp.mapper.kinematic import LINK_CHANNELS
+from arm_idp.metrics import policy_metrics, pooled_iou
+
+
+def mirror_cspace(x: torch.Tensor) -> torch.Tensor:
+    """(..., n, n) C-space map of a scene -> the map of its mirror image (θ -> -θ on both axes)."""
+    return x.flip(-2, -1)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--run", required=True, help="a run with a mapper")
+    parser.add_argument("--split", default="val")
+    parser.add_argument("--limit", type=int, default=500, help="scenes")
+    parser.add_argument("--k", type=int, help="test-time K (default: the trained one)")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    run = runs.load_run(args.run, "cpu", k=args.k)
+    if run.mapper is None:
+        parser.error(f"{args.run} has no mapper")
+    ds = ArmDataset(run.config["data"], args.split, run.bins, with_image=True)
+    loader = DataLoader(Subset(ds, range(min(args.limit, len(ds)))), batch_size=32)
+    names = ("plain", "mirrored", "averaged")
+    sums = {m: {"success": 0.0, "optimal": 0.0, "inter": 0.0, "union": 0.0} for m in names}
+    scenes, lift_error = 0, 0.0
+    with torch.no_grad():
+        for batch in loader:
+            image = batch["workspace"]
+            mirrored_image = image.flip(-2)  # rows run along y
+            if hasattr(run.mapper, "lift"):  # the link features must mirror exactly
+                f = run.mapper.lift(image)[:, : 2 * LINK_CHANNELS]
+                g = run.mapper.lift(mirrored_image)[:, : 2 * LINK_CHANNELS]
+                lift_error = max(lift_error, float((mirror_cspace(g) - f).abs().max()))
+            plain = run.mapper(image)
+            mirrored = mirror_cspace(run.mapper(mirrored_image))
+            occ = batch["occupancy"] > 0.5
+            scenes += len(occ)
+            for name, logits in zip(names, (plain, mirrored, (plain + mirrored) / 2)):
+                p = torch.sigmoid(logits)
+                out, _ = run.planner(p, batch["goal_map"])
+                pm = policy_metrics(out.argmax(1), batch["occupancy"], batch["goal"],
+                                    start=batch["start"], dist=batch["dist"])
+                s = sums[name]
+                s["success"] += float(pm["success"].float().sum())
+                s["optimal"] += float(pm["optimal"].float().sum())
+                pred = p[:, 0] >= 0.5 if p.dim() == 4 else p >= 0.5
+                s["inter"] += int((pred & occ.view_as(pred)).sum())
+                s["union"] += int((pred | occ.view_as(pred)).sum())
+    print(f"{args.run}, {args.split}, {scenes} scenes, K {run.planner.config.get('k')}; "
+          f"largest mismatch of the mirrored lift: {lift_error:.2e}")
+    print("| map | %success | %optimal | pooled IoU |")
+    print("|---|---|---|---|")
+    for name, s in sums.items():
+        print(f"| {name} | {100 * s['success'] / scenes:.2f} | {100 * s['optimal'] / scenes:.2f} | "
+              f"{pooled_iou(s['inter'], s['union']):.4f} |")
+
+
+if __name__ == "__main__":
+    main()
