@@ -190,6 +190,14 @@ class TrainConfig:
             "optimizer state starts empty there, so RMSprop's first steps are ~10x the rate"
         },
     )
+    freeze_planner: bool = field(
+        default=False,
+        metadata={
+            "help": "stage 3 trains the mapper alone, through the fixed planner's loss (and its "
+            "BCE): the planner stays the one measured on the true C-space, and --jac-weight, "
+            "a penalty on the planner, is not added"
+        },
+    )
     init_planner: str | None = field(
         default=None,
         metadata={"help": "start the planner from this run directory's best.pt (its architecture)"},
@@ -306,6 +314,9 @@ class TrainConfig:
         for name in ("tile", "upsample"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name} must be >= 1, got {getattr(self, name)}")
+        if self.freeze_planner and self.mapper is None and self.init_mapper is None:
+            raise ValueError("--freeze-planner fixes the planner in the joint stage of the "
+                             "workspace task: give --mapper NAME or --init-mapper RUN")
         if self.mapper is not None and (self.tile, self.upsample) != (1, 1):
             raise ValueError("--tile and --upsample reshape the C-space, not the workspace image: "
                              "they train a planner without --mapper")
@@ -523,6 +534,7 @@ def train_epoch(
     from arm_idp.dataset import mirror
 
     device = d.device
+    frozen = stage == "joint" and cfg.freeze_planner
     planner.train()
     if mapper is not None:
         mapper.train()
@@ -563,7 +575,7 @@ def train_epoch(
                 parts["planner_loss"] = action_set_loss(logits, b["opt_actions"], b["dist"],
                                                         cfg.dist_power)
                 loss = parts["planner_loss"] + cfg.mapper_lambda * parts.get("mapper_bce", 0.0)
-                if cfg.jac_weight > 0:
+                if cfg.jac_weight > 0 and not frozen:
                     parts["jac_penalty"] = info["jac_penalty"].mean()
                     loss = loss + cfg.jac_weight * parts["jac_penalty"]
         except (RuntimeError, ValueError, FloatingPointError) as e:
@@ -590,6 +602,9 @@ def train_epoch(
             )
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
+        if frozen:  # no gradient, so no step (the optimizers skip them; DDP has reduced them)
+            for p in planner.parameters():
+                p.grad = None
         params = [p for g in optimizer.param_groups for p in g["params"] if p.grad is not None]
         norm = float(torch.nn.utils.clip_grad_norm_(params, cfg.clip if cfg.clip else float("inf")))
         if not math.isfinite(norm):

@@ -387,6 +387,20 @@ def test_mirror_trains_on_the_mirrored_samples(data, share):
         assert torch.equal(occ_in, want)
 
 
+@pytest.mark.parametrize("freeze", [False, True])
+def test_freeze_planner_trains_the_mapper_alone_in_the_joint_stage(data, freeze):
+    planner, mapper = _tiny_modules("id-vin", jac_samples=1)
+    before = {k: v.clone() for k, v in planner.state_dict().items()}
+    mapper_before = {k: v.clone() for k, v in mapper.state_dict().items()}
+    cfg = learning.TrainConfig(data=str(data), bins=BINS, mapper=_RESFC, jac_weight=0.5,
+                               freeze_planner=freeze)
+    stats, _ = _epoch(cfg, "joint", planner, mapper, _loader(data, image=True))
+    same = [torch.equal(v, planner.state_dict()[k]) for k, v in before.items()]
+    assert all(same) if freeze else not all(same)
+    assert not all(torch.equal(v, mapper.state_dict()[k]) for k, v in mapper_before.items())
+    assert ("jac_penalty" in stats) != freeze  # a penalty on the planner: not added when fixed
+
+
 def _oscillating(planner):
     """Makes an ID-ConvGPPN's step expansive: gates open (z, u ≈ 1) and candidate
     c = tanh(0.1 − 5 h), so h' ≈ tanh(0.1 − 5 h) whose fixed point is unstable (slope ≈ −5):
@@ -704,6 +718,8 @@ def no_image_data(data, tmp_path_factory):
         ("dist_power", r"--dist-power must be >= 0, got -1.0"),
         ("tile0", r"--tile must be >= 1, got 0"),
         ("mirror", r"--mirror is a probability in \[0, 1\], got 1.5"),
+        ("freeze", r"--freeze-planner fixes the planner in the joint stage of the workspace "
+                   r"task: give --mapper NAME or --init-mapper RUN"),
         ("tile_mapper", r"--tile and --upsample reshape the C-space, not the workspace image"),
         ("readonly", r"--out .*: cannot write in .*"),
         ("init_mapper_cspace", r"--init-mapper: .* is a C-space run; it holds no mapper$"),
@@ -771,6 +787,8 @@ def test_bad_input_one_line_error(case, pattern, data, no_image_data, tmp_path, 
         argv += ["--tile", "0"]
     elif case == "mirror":
         argv += ["--mirror", "1.5"]
+    elif case == "freeze":
+        argv += ["--freeze-planner", "true"]
     elif case == "tile_mapper":
         argv += ["--mapper", _RESFC, "--upsample", "2"]
     elif case == "readonly":
