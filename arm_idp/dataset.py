@@ -172,9 +172,8 @@ def mirror(batch: dict[str, torch.Tensor], which: torch.Tensor) -> dict[str, tor
     distribution, whose swept labels, image and BFS labels are the mirrored ones (the swept links
     and the sub-cell centres are mirror-symmetric, and so are the pixel centres about the base:
     tests/test_cspace.py and tests/test_render.py check both on sampled scenes, through fcl and
-    MuJoCo). Training on
-    both halves doubles the scenes a model sees; rotations add nothing (the kinematic mapper
-    commutes with them already).
+    MuJoCo). Training on both halves doubles the scenes a model sees; rotations add nothing (the
+    kinematic mapper commutes with them already).
     """
     n = batch["occupancy"].shape[-1]
     flipped = {

@@ -27,7 +27,7 @@ from torch.utils.data import DataLoader, Subset
 from arm_idp import runs
 from arm_idp.dataset import ArmDataset
 from arm_idp.mapper.kinematic import LINK_CHANNELS
-from arm_idp.metrics import policy_metrics, pooled_iou
+from arm_idp.metrics import mapper_metrics, policy_metrics, pooled_iou
 
 
 def mirror_cspace(x: torch.Tensor) -> torch.Tensor:
@@ -61,19 +61,18 @@ def main() -> None:
                 lift_error = max(lift_error, float((mirror_cspace(g) - f).abs().max()))
             plain = run.mapper(image)
             mirrored = mirror_cspace(run.mapper(mirrored_image))
-            occ = batch["occupancy"] > 0.5
-            scenes += len(occ)
+            scenes += len(image)
             for name, logits in zip(names, (plain, mirrored, (plain + mirrored) / 2)):
                 p = torch.sigmoid(logits)
                 out, _ = run.planner(p, batch["goal_map"])
                 pm = policy_metrics(out.argmax(1), batch["occupancy"], batch["goal"],
                                     start=batch["start"], dist=batch["dist"])
                 s = sums[name]
+                mm = mapper_metrics(logits, batch["occupancy"])
                 s["success"] += float(pm["success"].float().sum())
                 s["optimal"] += float(pm["optimal"].float().sum())
-                pred = p[:, 0] >= 0.5 if p.dim() == 4 else p >= 0.5
-                s["inter"] += int((pred & occ.view_as(pred)).sum())
-                s["union"] += int((pred | occ.view_as(pred)).sum())
+                s["inter"] += float(mm["intersection"].sum())
+                s["union"] += float(mm["union"].sum())
     print(f"{args.run}, {args.split}, {scenes} scenes, K {run.planner.config.get('k')}; "
           f"largest mismatch of the mirrored lift: {lift_error:.2e}")
     print("| map | %success | %optimal | pooled IoU |")
