@@ -57,6 +57,7 @@ from arm_idp.runs import planner_input
 from arm_idp.solvers import SOLVERS
 
 OPTIMIZERS = ("rmsprop", "adam")
+LR_DECAYS = ("constant", "cosine")
 DEVICES = ("auto", "cpu", "cuda")
 STAGES = ("mapper", "planner", "joint")
 _PLANNER_FLAGS = ("k", "k_bwd", "solver_fwd", "solver_bwd", "tol", "hidden", "l_q", "l_h", "kernel")
@@ -132,7 +133,14 @@ class TrainConfig:
     eval_batch_size: int = field(
         default=64, metadata={"help": "batch size for validation and test"}
     )
-    lr: float = field(default=1e-3, metadata={"help": "learning rate (constant)"})
+    lr: float = field(default=1e-3, metadata={"help": "learning rate (each stage's start)"})
+    lr_decay: str = field(
+        default="constant",
+        metadata={
+            "help": f"learning-rate schedule within each stage, one of {list(LR_DECAYS)} "
+            "(cosine: from the stage's rate to 0 at its last step)"
+        },
+    )
     optimizer: str = field(default="rmsprop", metadata={"help": f"one of {list(OPTIMIZERS)}"})
     clip: float | None = field(
         default=None, metadata={"help": "clip the gradient norm to this (default: no clipping)"}
@@ -271,6 +279,8 @@ class TrainConfig:
             raise ValueError(
                 f"unknown optimizer {self.optimizer!r}; choose from {list(OPTIMIZERS)}"
             )
+        if self.lr_decay not in LR_DECAYS:
+            raise ValueError(f"unknown --lr-decay {self.lr_decay!r}; choose from {list(LR_DECAYS)}")
         if self.mapper is not None and self.mapper not in MAPPERS:
             raise ValueError(f"unknown mapper {self.mapper!r}; choose from {sorted(MAPPERS)}")
         for name in (
@@ -342,9 +352,19 @@ class TrainConfig:
         )
         return self.mapper_epochs, p, j
 
-    def stage_lr(self, stage: str) -> float:
-        """Learning rate of `stage`: --joint-lr in the joint stage when given, else --lr."""
-        return self.joint_lr if stage == "joint" and self.joint_lr is not None else self.lr
+    def stage_span(self, stage: str) -> tuple[int, int]:
+        """(first 0-based epoch, epochs) of `stage`."""
+        epochs = self.stage_epochs()
+        i = STAGES.index(stage)
+        return sum(epochs[:i]), epochs[i]
+
+    def stage_lr(self, stage: str, progress: float = 0.0) -> float:
+        """Learning rate of `stage` (--joint-lr in the joint stage when given, else --lr) after
+        `progress` (0 to 1) of its steps: constant, or decayed by --lr-decay cosine."""
+        lr = self.joint_lr if stage == "joint" and self.joint_lr is not None else self.lr
+        if self.lr_decay == "cosine":
+            lr *= 0.5 * (1.0 + math.cos(math.pi * progress))
+        return lr
 
     @property
     def total_epochs(self) -> int:
@@ -548,8 +568,13 @@ def train_epoch(
         disable=not (d.main and show_progress(progress)),
         dynamic_ncols=True,
     )
-    for batch in bar:
+    first, count = cfg.stage_span(stage)
+    for i, batch in enumerate(bar):
         raise_if_interrupted()
+        if cfg.lr_decay != "constant":  # from the step's place in its stage, so resumes match
+            lr = cfg.stage_lr(stage, ((epoch - first) * len(loader) + i) / (count * len(loader)))
+            for group in optimizer.param_groups:
+                group["lr"] = lr
         if cfg.mirror > 0:  # the global torch RNG: seeded by --seed, restored on --resume
             batch = mirror(batch, torch.rand(len(batch["goal"])) < cfg.mirror)
         b = {k: v.to(device) for k, v in batch.items()}
@@ -927,7 +952,7 @@ def _train(
             "epoch": epoch + 1,
             "stage": stage,
             "step": step,
-            "lr": optimizer.param_groups[0]["lr"],
+            "lr": optimizer.param_groups[0]["lr"],  # the epoch's last step's
             "train/seconds": train_seconds,
             "train/peak_mb": _peak_mb(device),
         }

@@ -718,6 +718,7 @@ def no_image_data(data, tmp_path_factory):
         ("dist_power", r"--dist-power must be >= 0, got -1.0"),
         ("tile0", r"--tile must be >= 1, got 0"),
         ("mirror", r"--mirror is a probability in \[0, 1\], got 1.5"),
+        ("lr_decay", r"unknown --lr-decay 'step'; choose from \['constant', 'cosine'\]"),
         ("freeze", r"--freeze-planner fixes the planner in the joint stage of the workspace "
                    r"task: give --mapper NAME or --init-mapper RUN"),
         ("tile_mapper", r"--tile and --upsample reshape the C-space, not the workspace image"),
@@ -787,6 +788,8 @@ def test_bad_input_one_line_error(case, pattern, data, no_image_data, tmp_path, 
         argv += ["--tile", "0"]
     elif case == "mirror":
         argv += ["--mirror", "1.5"]
+    elif case == "lr_decay":
+        argv += ["--lr-decay", "step"]
     elif case == "freeze":
         argv += ["--freeze-planner", "true"]
     elif case == "tile_mapper":
@@ -1148,6 +1151,39 @@ def test_sigterm_says_where_and_the_resume_command_reproduces(cspace_run, data, 
         return {k: v for k, v in r.items() if "seconds" not in k and "peak_mb" not in k}
 
     assert [measured(r) for r in a] == [measured(r) for r in b]
+
+
+def test_cosine_lr_decay_falls_to_zero_over_the_stage_and_resumes_exactly(data, tmp_path,
+                                                                          monkeypatch):
+    out = tmp_path / "cos"
+    assert _train(data, out, "--epochs", "3", "--lr-decay", "cosine", "--no-progress") == 0
+    rows = runs.read_metrics(out)
+    n = int(rows[0]["train/steps"])
+    # each epoch's row has its last step's rate: step i of 3n runs at lr (1 + cos(pi i / 3n)) / 2
+    want = [1e-2 * 0.5 * (1 + math.cos(math.pi * ((e + 1) * n - 1) / (3 * n))) for e in range(3)]
+    assert [r["lr"] for r in rows] == pytest.approx(want, rel=1e-12)
+    assert rows[-1]["lr"] < 1e-2 * 0.01
+    # stopped mid-epoch 2 and resumed with the same command: the same schedule, the same run
+    calls = {"n": 0}
+    real = learning.action_set_loss
+
+    def term_at_step_10(*args):
+        calls["n"] += 1
+        if calls["n"] == 10:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return real(*args)
+
+    monkeypatch.setattr(learning, "action_set_loss", term_at_step_10)
+    cut = tmp_path / "cut"
+    assert _train(data, cut, "--epochs", "3", "--lr-decay", "cosine", "--no-progress") == 143
+    monkeypatch.setattr(learning, "action_set_loss", real)
+    assert _train(data, cut, "--epochs", "3", "--lr-decay", "cosine", "--no-progress",
+                  "--resume") == 0
+
+    def measured(r):
+        return {k: v for k, v in r.items() if "seconds" not in k and "peak_mb" not in k}
+
+    assert [measured(r) for r in runs.read_metrics(cut)] == [measured(r) for r in rows]
 
 
 def test_resume_refuses_changed_flags_and_says_a_finished_run_is_done(cspace_run, data, tmp_path,
