@@ -1126,6 +1126,11 @@ def test_force_keeps_the_old_run_until_the_new_one_has_a_checkpoint(cspace_run, 
     assert not (out / "eval.json").exists() and _no_temporaries(tmp_path) == []
 
 
+def _measured(row):
+    """A metrics row without what the machine measured (times, memory), not the run."""
+    return {k: v for k, v in row.items() if "seconds" not in k and "peak_mb" not in k}
+
+
 def test_sigterm_says_where_and_the_resume_command_reproduces(cspace_run, data, tmp_path,
                                                               monkeypatch, capsys):
     calls = {"n": 0}
@@ -1146,11 +1151,7 @@ def test_sigterm_says_where_and_the_resume_command_reproduces(cspace_run, data, 
     assert command[:3] == ["python", "-m", "arm_idp.train"]
     assert train.main(command[3:] + ["--no-progress"]) == 0
     a, b = runs.read_metrics(cspace_run), runs.read_metrics(out)
-
-    def measured(r):  # times and memory are the machine's, not the run's
-        return {k: v for k, v in r.items() if "seconds" not in k and "peak_mb" not in k}
-
-    assert [measured(r) for r in a] == [measured(r) for r in b]
+    assert [_measured(r) for r in a] == [_measured(r) for r in b]
 
 
 def test_cosine_lr_decay_falls_to_zero_over_the_stage_and_resumes_exactly(data, tmp_path,
@@ -1179,11 +1180,7 @@ def test_cosine_lr_decay_falls_to_zero_over_the_stage_and_resumes_exactly(data, 
     monkeypatch.setattr(learning, "action_set_loss", real)
     assert _train(data, cut, "--epochs", "3", "--lr-decay", "cosine", "--no-progress",
                   "--resume") == 0
-
-    def measured(r):
-        return {k: v for k, v in r.items() if "seconds" not in k and "peak_mb" not in k}
-
-    assert [measured(r) for r in runs.read_metrics(cut)] == [measured(r) for r in rows]
+    assert [_measured(r) for r in runs.read_metrics(cut)] == [_measured(r) for r in rows]
 
 
 def test_resume_refuses_changed_flags_and_says_a_finished_run_is_done(cspace_run, data, tmp_path,
