@@ -358,7 +358,7 @@ class TrainConfig:
         i = STAGES.index(stage)
         return sum(epochs[:i]), epochs[i]
 
-    def stage_lr(self, stage: str, progress: float = 0.0) -> float:
+    def stage_lr(self, stage: str, progress: float) -> float:
         """Learning rate of `stage` (--joint-lr in the joint stage when given, else --lr) after
         `progress` (0 to 1) of its steps: constant, or decayed by --lr-decay cosine."""
         lr = self.joint_lr if stage == "joint" and self.joint_lr is not None else self.lr
@@ -571,10 +571,10 @@ def train_epoch(
     first, count = cfg.stage_span(stage)
     for i, batch in enumerate(bar):
         raise_if_interrupted()
-        if cfg.lr_decay != "constant":  # from the step's place in its stage, so resumes match
-            lr = cfg.stage_lr(stage, ((epoch - first) * len(loader) + i) / (count * len(loader)))
-            for group in optimizer.param_groups:
-                group["lr"] = lr
+        # each step's rate from its place in its stage, so a resumed run follows the same curve
+        lr = cfg.stage_lr(stage, ((epoch - first) * len(loader) + i) / (count * len(loader)))
+        for group in optimizer.param_groups:
+            group["lr"] = lr
         if cfg.mirror > 0:  # the global torch RNG: seeded by --seed, restored on --resume
             batch = mirror(batch, torch.rand(len(batch["goal"])) < cfg.mirror)
         b = {k: v.to(device) for k, v in batch.items()}
@@ -935,8 +935,6 @@ def _train(
     warned = False  # the unconverged-share warning, said once a run
     for epoch in range(start_epoch, total):
         stage = cfg.stage(epoch)
-        for group in optimizer.param_groups:  # set each epoch: a resumed run gets it too
-            group["lr"] = cfg.stage_lr(stage)
         sampler.set_epoch(epoch)
         t0 = time.perf_counter()
         stats, step = train_epoch(

@@ -1126,6 +1126,21 @@ def test_force_keeps_the_old_run_until_the_new_one_has_a_checkpoint(cspace_run, 
     assert not (out / "eval.json").exists() and _no_temporaries(tmp_path) == []
 
 
+def _sigterm_at_step_10():
+    """learning.action_set_loss that sends this process SIGTERM on its 10th call (8 steps per
+    epoch: epoch 2, after epoch 1's checkpoint)."""
+    calls = {"n": 0}
+    real = learning.action_set_loss
+
+    def term_at_step_10(*args):
+        calls["n"] += 1
+        if calls["n"] == 10:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return real(*args)
+
+    return term_at_step_10
+
+
 def _measured(row):
     """A metrics row without what the machine measured (times, memory), not the run."""
     return {k: v for k, v in row.items() if "seconds" not in k and "peak_mb" not in k}
@@ -1133,16 +1148,7 @@ def _measured(row):
 
 def test_sigterm_says_where_and_the_resume_command_reproduces(cspace_run, data, tmp_path,
                                                               monkeypatch, capsys):
-    calls = {"n": 0}
-    real = learning.action_set_loss
-
-    def term_at_step_10(*args):
-        calls["n"] += 1
-        if calls["n"] == 10:  # 8 steps per epoch: epoch 2, after epoch 1's checkpoint
-            os.kill(os.getpid(), signal.SIGTERM)
-        return real(*args)
-
-    monkeypatch.setattr(learning, "action_set_loss", term_at_step_10)
+    monkeypatch.setattr(learning, "action_set_loss", _sigterm_at_step_10())
     out = tmp_path / "term"
     assert _train(data, out, "--epochs", "3", "--no-progress") == 143
     line = _one_error_line(capsys.readouterr().err, r"^interrupted by SIGTERM at epoch 2 step 10; "
@@ -1165,16 +1171,8 @@ def test_cosine_lr_decay_falls_to_zero_over_the_stage_and_resumes_exactly(data, 
     assert [r["lr"] for r in rows] == pytest.approx(want, rel=1e-12)
     assert rows[-1]["lr"] < 1e-2 * 0.01
     # stopped mid-epoch 2 and resumed with the same command: the same schedule, the same run
-    calls = {"n": 0}
     real = learning.action_set_loss
-
-    def term_at_step_10(*args):
-        calls["n"] += 1
-        if calls["n"] == 10:
-            os.kill(os.getpid(), signal.SIGTERM)
-        return real(*args)
-
-    monkeypatch.setattr(learning, "action_set_loss", term_at_step_10)
+    monkeypatch.setattr(learning, "action_set_loss", _sigterm_at_step_10())
     cut = tmp_path / "cut"
     assert _train(data, cut, "--epochs", "3", "--lr-decay", "cosine", "--no-progress") == 143
     monkeypatch.setattr(learning, "action_set_loss", real)
