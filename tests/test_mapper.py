@@ -293,6 +293,33 @@ def test_lift_is_local():
     assert (g1[LINK_CHANNELS:2 * LINK_CHANNELS] != g0[LINK_CHANNELS:2 * LINK_CHANNELS]).all()
 
 
+def test_subpixel_clearance_is_the_min_of_distance_plus_signed_distance():
+    """`subpixel` adds per link min over the cell's pixels of d + s; at initialisation s is the
+    raster's +-0.5 px, so one obstacle pixel at distance d0 gives d0 - 0.5 (clamped) where it is
+    the nearest candidate, and the CNN's correction then trains from the mapper's loss."""
+    bins, i, j = 18, 4, 11
+    d1, d2 = _cell_distances(bins, i, j)
+    row, col = np.unravel_index(np.argmin(np.where(np.isfinite(d1), np.inf, d2)), d2.shape)
+    image = torch.zeros(1, 1, S, S)
+    image[0, 0, row, col] = 1
+    m = build_mapper(bins, "kinematic", subpixel=4, **_TINY["kinematic"])
+    signed = m.signed(image)
+    assert torch.equal(signed, 0.5 - image)  # the correction starts at zero
+    f = m.lift(image, signed)[0, :, i, j]
+    assert f.shape[0] == LIFT_CHANNELS + 2
+    reach1, reach2 = f[LINK_CHANNELS], f[2 * LINK_CHANNELS + 1]
+    expect2 = min(d2[row, col] - 0.5, float(np.nanmin(np.where(np.isfinite(d2), d2, np.nan))) + 0.5)
+    assert reach2.item() == pytest.approx(max(expect2, -(RINGS[-1] + 0.5)), abs=1e-5)
+    expect1 = float(np.nanmin(np.where(np.isfinite(d1), d1, np.nan))) + 0.5  # all free for link 1
+    assert reach1.item() == pytest.approx(min(expect1, RINGS[-1] + 0.5), abs=1e-5)
+    assert torch.equal(f[:LINK_CHANNELS], m.lift(image)[0, :LINK_CHANNELS, i, j])
+    m(_blobs(np.random.default_rng(0))).mean().backward()
+    assert m.signed.net[-1].weight.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="subpixel must be >= 0, got -1"):
+        build_mapper(bins, "kinematic", subpixel=-1)
+    assert build_mapper(bins, "kinematic").signed is None  # off by default: older runs load
+
+
 @pytest.mark.parametrize("bins, quarter_turns", [(36, 1), (36, 2), (18, 2)])
 def test_rotating_the_image_rolls_the_lift_along_theta1(bins, quarter_turns):
     """The base is the image centre: torch.rot90(k=1) turns the picture +90° (counter-clockwise,

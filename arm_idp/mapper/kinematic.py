@@ -49,6 +49,7 @@ RINGS = (-0.5, 0.0, 0.25, 0.5, 0.75, 1.0, 1.5, 2.0)  # px beyond the label's rea
 LINK_CHANNELS = len(RINGS) + 1  # ring maxima, then the clearance
 LIFT_CHANNELS = 2 * LINK_CHANNELS + 2  # link 1, link 2, then sin θ2, cos θ2
 _CLEAR_CAP = RINGS[-1] + 0.5  # px: the clearance of a cell with no obstacle within the rings
+_FAR = 1e3  # px: the distance of a padding entry, beyond any clearance
 _FACTORS = (3, 2)  # C-space downsampling factors, tried in this order at each level
 _MIN_SIDE = 2  # a level stops before the C-space side would fall below this
 
@@ -66,6 +67,13 @@ class KinematicConfig(MapperConfig):
         default=2, metadata={"help": "strided levels of the C-space U-Net (by 3, else 2)"}
     )
     blocks: int = field(default=2, metadata={"help": "circular residual blocks per level"})
+    subpixel: int = field(
+        default=0,
+        metadata={"help": "channels of a pixel CNN that estimates each pixel's signed distance to "
+                          "the obstacles' edges, lifted as one more clearance per link (0: off; "
+                          "on, the mapper commutes with the image's quarter turns only "
+                          "approximately)"},
+    )
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -74,8 +82,9 @@ class KinematicConfig(MapperConfig):
         for name in ("width", "blocks"):
             if getattr(self, name) < 1:
                 raise ValueError(f"mapper {name} must be >= 1, got {getattr(self, name)}")
-        if self.levels < 0:
-            raise ValueError("mapper levels must be >= 0")
+        for name in ("levels", "subpixel"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"mapper {name} must be >= 0, got {getattr(self, name)}")
 
 
 def _fan_distance(p: np.ndarray, centre: np.ndarray, first: np.ndarray, step: float, count: int,
@@ -197,27 +206,58 @@ class KinematicLift(nn.Module):
             self.register_buffer(f"ends{name}", torch.from_numpy(ends), persistent=False)
             d = np.minimum(dist, _CLEAR_CAP).astype(np.float32)  # padding: at the cap
             self.register_buffer(f"dist{name}", torch.from_numpy(d), persistent=False)
+            raw = np.where(np.isfinite(dist), dist, _FAR).astype(np.float32)  # padding: never a min
+            self.register_buffer(f"raw{name}", torch.from_numpy(raw), persistent=False)
         theta = (torch.arange(bins, dtype=torch.float64) + 0.5) * (2 * math.pi / bins)
         t2 = theta.expand(bins, bins)  # (n, n): θ2 varies along columns
         self.register_buffer("angles", torch.stack([t2.sin(), t2.cos()]).float()[None], False)
 
     @staticmethod
-    def link_features(flat: Tensor, idx: Tensor, ends: Tensor, dist: Tensor) -> Tensor:
-        """(B, S²) image, a link's sorted pixel lists (C, K) -> (B, LINK_CHANNELS, C)."""
+    def link_features(flat: Tensor, idx: Tensor, ends: Tensor, dist: Tensor, raw: Tensor,
+                      signed: Tensor | None = None) -> Tensor:
+        """(B, S²) image, a link's sorted pixel lists (C, K) -> (B, LINK_CHANNELS, C), plus
+        min over the pixels of d + s (the cell's clearance by the signed distance s, (B, S²))
+        as one more channel when `signed` is given."""
         v = flat[:, idx]  # (B, C, K), each cell's pixels nearest first
         prefix = F.pad(v.cummax(-1).values, (1, 0))  # (B, C, K+1): max of the first k pixels
         rings = prefix.gather(-1, ends.expand(len(v), -1, -1))  # (B, C, len(RINGS))
         clearance = (dist + (1 - v) * _CLEAR_CAP).amin(-1).clamp(max=_CLEAR_CAP)  # (B, C)
-        return torch.cat([rings, clearance[..., None]], -1).transpose(1, 2)
+        feats = [rings, clearance[..., None]]
+        if signed is not None:  # <= 0: some obstacle edge reaches the cell's inflated links
+            reach = (raw + signed[:, idx]).amin(-1).clamp(-_CLEAR_CAP, _CLEAR_CAP)
+            feats.append(reach[..., None])
+        return torch.cat(feats, -1).transpose(1, 2)
 
-    def forward(self, image: Tensor) -> Tensor:
+    def forward(self, image: Tensor, signed: Tensor | None = None) -> Tensor:
+        """`signed`: optional (B, 1, S, S) signed distance in px (negative inside obstacles)."""
         b, n = image.shape[0], self.bins
         flat = image.flatten(1)
-        f1 = self.link_features(flat, self.idx1, self.ends1, self.dist1)  # (B, L, n)
-        f2 = self.link_features(flat, self.idx2, self.ends2, self.dist2).view(b, -1, n, n)
+        s = None if signed is None else signed.flatten(1)
+        f1 = self.link_features(flat, self.idx1, self.ends1, self.dist1, self.raw1, s)  # (B, L, n)
+        f2 = self.link_features(flat, self.idx2, self.ends2, self.dist2, self.raw2, s).view(
+            b, -1, n, n)
         return torch.cat(
             [f1[..., None].expand(-1, -1, -1, n), f2, self.angles.expand(b, -1, -1, -1)], 1
         )  # (B, LIFT_CHANNELS, n, n)
+
+
+class SignedDistance(nn.Module):
+    """(B, 1, S, S) image -> (B, 1, S, S) signed distance in px from each pixel centre to the
+    obstacles' edges (negative inside): the raster's +-0.5 px plus a correction read from the
+    pixel's 9 x 9 neighbourhood (the run of an edge across nearby pixels says where it passes
+    between their centres). The correction starts at zero, so training starts from the raster."""
+
+    def __init__(self, width: int):
+        super().__init__()
+        layers: list[nn.Module] = [nn.Conv2d(1, width, 3, padding=1), nn.ReLU()]
+        for dilation in (2, 1):  # zero padding: outside the image is free, as the scene is
+            layers += [nn.Conv2d(width, width, 3, padding=dilation, dilation=dilation), nn.ReLU()]
+        self.net = nn.Sequential(*layers, nn.Conv2d(width, 1, 1))
+        nn.init.zeros_(self.net[-1].weight)
+        nn.init.zeros_(self.net[-1].bias)
+
+    def forward(self, image: Tensor) -> Tensor:
+        return 0.5 - image + self.net(image)
 
 
 def level_factors(bins: int, levels: int) -> list[int]:
@@ -244,6 +284,8 @@ class KinematicMapper(nn.Module):
         self.bins, self.cfg = bins, cfg
         self.config = dataclasses.asdict(cfg)
         self.lift = KinematicLift(bins, cfg)
+        self.signed = SignedDistance(cfg.subpixel) if cfg.subpixel else None
+        lift_channels = LIFT_CHANNELS + (2 if cfg.subpixel else 0)  # one more per link
         self.factors = level_factors(bins, cfg.levels)
         chans = [cfg.width * 2**level for level in range(len(self.factors) + 1)]
 
@@ -258,7 +300,7 @@ class KinematicMapper(nn.Module):
             return [nn.Conv2d(c_in, c_out, f, f, bias=False), norm(c_out), nn.ReLU()]
 
         self.stem = nn.Sequential(
-            nn.Conv2d(LIFT_CHANNELS, chans[0], 1, bias=False), norm(chans[0]), nn.ReLU(),
+            nn.Conv2d(lift_channels, chans[0], 1, bias=False), norm(chans[0]), nn.ReLU(),
             *blocks(chans[0], chans[0]),
         )  # (B, w, n, n)
         self.down = nn.ModuleList(
@@ -273,7 +315,8 @@ class KinematicMapper(nn.Module):
 
     def forward(self, image: Tensor) -> Tensor:
         check_image(image, self.cfg.image_size)
-        return self.cspace(self.lift(image))
+        signed = None if self.signed is None else self.signed(image)
+        return self.cspace(self.lift(image, signed))
 
     def cspace(self, features: Tensor) -> Tensor:
         """The C-space U-Net: (B, LIFT_CHANNELS, n, n) lifted features -> (B, 1, n, n) logits."""
