@@ -79,7 +79,8 @@ def main() -> None:
         drawn = scene_slots(seed, args.split, index, scene_cfg, label, file_bins)
         truth = read_scene(run.config["data"], args.split, index)[0]
         if drawn is None or len(drawn[0].obstacles) != len(truth.obstacles) or not all(
-                np.allclose(a, b) for a, b in zip(drawn[0].obstacles, truth.obstacles)):
+                a.shape == b.shape and np.allclose(a, b)
+                for a, b in zip(drawn[0].obstacles, truth.obstacles)):
             skipped += 1
             continue
         scene, slots = drawn
