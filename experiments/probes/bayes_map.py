@@ -16,7 +16,6 @@ this planner.
 """
 from __future__ import annotations
 
-import argparse
 import time
 
 import h5py
@@ -24,9 +23,10 @@ import h5py
 import numpy as np
 import torch
 
-from arm_idp import cspace, gen, runs
+import _workspace
+from arm_idp import cspace, gen
 from arm_idp.bench.limit import Raster, sample_consistent
-from arm_idp.dataset import ArmDataset, read_scene
+from arm_idp.dataset import read_scene
 from arm_idp.metrics import policy_metrics
 from arm_idp.scene import Scene, SceneConfig, sample_scene_slots
 
@@ -50,22 +50,14 @@ def scene_slots(seed: int, split: str, index: int, cfg: SceneConfig, label: str,
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--run", required=True, help="a workspace run (with a mapper)")
-    parser.add_argument("--split", default="val")
-    parser.add_argument("--limit", type=int, default=300, help="scenes tried (from the first)")
+    parser = _workspace.parser(__doc__, limit=300)
     parser.add_argument("--start", type=int, default=0, help="first scene index")
     parser.add_argument("--draws", type=int, default=20)
     parser.add_argument("--thin", type=int, default=20, help="chain sweeps between draws")
     parser.add_argument("--step", type=float, default=0.4, help="vertex step, pixels")
-    parser.add_argument("--k", type=int, help="test-time K (default: the trained one)")
     parser.add_argument("--seed", type=int, default=0, help="the chains' seed")
     args = parser.parse_args()
-    torch.set_num_threads(1)
-    run = runs.load_run(args.run, "cpu", k=args.k)
-    if run.mapper is None:
-        parser.error(f"{args.run} has no mapper")
-    ds = ArmDataset(run.config["data"], args.split, run.bins, with_image=True)
+    run, ds = _workspace.load(parser, args)
     with h5py.File(run.config["data"]) as f:  # the generator's settings
         seed, label = int(f.attrs["seed"]), str(f.attrs["label"])
         file_bins = tuple(int(b) for b in f.attrs["bins"])

@@ -13,32 +13,21 @@ validation split, never the test split.
 """
 from __future__ import annotations
 
-import argparse
-
 import torch
 from torch.utils.data import DataLoader, Subset
 
-from arm_idp import runs
-from arm_idp.dataset import ArmDataset
+import _workspace
 from arm_idp.metrics import policy_metrics
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--run", required=True, help="a run with a mapper")
-    parser.add_argument("--split", default="val")
-    parser.add_argument("--limit", type=int, default=300, help="scenes")
+    parser = _workspace.parser(__doc__, limit=300)
     parser.add_argument("--bias", type=float, nargs="+", default=[-1.0, 0.0, 1.0, 2.0])
-    parser.add_argument("--k", type=int, help="test-time K (default: the trained one)")
     parser.add_argument("--hard", action="store_true",
                         help="also feed each shifted map thresholded at 0.5 (a binary map, as in "
                              "the planner's own training)")
     args = parser.parse_args()
-    torch.set_num_threads(1)
-    run = runs.load_run(args.run, "cpu", k=args.k)
-    if run.mapper is None:
-        parser.error(f"{args.run} has no mapper")
-    ds = ArmDataset(run.config["data"], args.split, run.bins, with_image=True)
+    run, ds = _workspace.load(parser, args)
     loader = DataLoader(Subset(ds, range(min(args.limit, len(ds)))), batch_size=32)
     rows = [(b, hard) for b in args.bias for hard in ((False, True) if args.hard else (False,))]
     sums = {r: {"success": 0.0, "optimal": 0.0, "missed": 0.0, "phantom": 0.0} for r in rows}

@@ -19,13 +19,10 @@ thresholded at 0.5:
 """
 from __future__ import annotations
 
-import argparse
-
 import torch
 from torch.utils.data import DataLoader, Subset
 
-from arm_idp import runs
-from arm_idp.dataset import ArmDataset
+import _workspace
 from arm_idp.mapper.kinematic import LINK_CHANNELS
 from arm_idp.metrics import mapper_metrics, policy_metrics, pooled_iou
 
@@ -36,17 +33,9 @@ def mirror_cspace(x: torch.Tensor) -> torch.Tensor:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--run", required=True, help="a run with a mapper")
-    parser.add_argument("--split", default="val")
-    parser.add_argument("--limit", type=int, default=500, help="scenes")
-    parser.add_argument("--k", type=int, help="test-time K (default: the trained one)")
+    parser = _workspace.parser(__doc__, limit=500)
     args = parser.parse_args()
-    torch.set_num_threads(1)
-    run = runs.load_run(args.run, "cpu", k=args.k)
-    if run.mapper is None:
-        parser.error(f"{args.run} has no mapper")
-    ds = ArmDataset(run.config["data"], args.split, run.bins, with_image=True)
+    run, ds = _workspace.load(parser, args)
     loader = DataLoader(Subset(ds, range(min(args.limit, len(ds)))), batch_size=32)
     names = ("plain", "mirrored", "averaged")
     sums = {m: {"success": 0.0, "optimal": 0.0, "inter": 0.0, "union": 0.0} for m in names}
