@@ -42,3 +42,31 @@ def test_lift_of_the_exact_distance_is_sound_against_the_sweep():
     assert occupied[reach <= -0.05].all()
     iou, _ = probe.best_iou(reach, occupied)
     assert iou > 0.97  # docs/results.md: 0.994 on 500 validation scenes
+
+
+_bayes_spec = importlib.util.spec_from_file_location(
+    "bayes_map", REPO_ROOT / "experiments" / "probes" / "bayes_map.py")
+
+
+def test_bayes_map_rebuilds_the_slots_gen_drew():
+    """bayes_map.py's posterior rests on each stored scene's slots, which the file does not keep:
+    it redraws them from the sample's stream. They must give gen's scene, and contain it."""
+    import sys
+
+    from arm_idp import gen
+    from arm_idp.bench.limit import in_support
+
+    sys.path.insert(0, str(REPO_ROOT / "experiments" / "probes"))  # its _workspace helper
+    try:
+        bayes = importlib.util.module_from_spec(_bayes_spec)
+        _bayes_spec.loader.exec_module(bayes)
+    finally:
+        sys.path.pop(0)
+    cfg = gen.GenConfig(bins=(8, 12), seed=5)
+    for index in range(6):  # gen redraws samples 0 and 5 (their first scenes are rejected)
+        scene = gen.draw_sample(cfg, "val", index)[0]
+        redrawn, slots = bayes.scene_slots(cfg.seed, "val", index, cfg.scene, cfg.label, cfg.bins)
+        assert len(redrawn.obstacles) == len(scene.obstacles) == len(slots) > 0
+        for a, b, slot in zip(redrawn.obstacles, scene.obstacles, slots):
+            np.testing.assert_array_equal(a, b)
+            assert in_support(a, slot, cfg.scene.vertex_radius_fraction)
