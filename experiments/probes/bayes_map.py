@@ -11,15 +11,14 @@ rasterise to the same pixels, under the generator's prior) and feeds the run's p
 P(occupied | image), the mean of the draws' swept C-spaces. Beside it, on the same scenes: the
 run's own mapper and the true C-space. The posterior map is an optimistic bound, as bench limit's
 figure is (the chain knows each obstacle's slot and vertex count; a chain that has not mixed stays
-near the true polygons): a success rate it does not reach, no mapper of this image reaches with
-this planner.
+near the true polygons): a success rate that the posterior map does not reach, no mapper of this
+image reaches with this planner.
 """
 from __future__ import annotations
 
 import time
 
 import h5py
-
 import numpy as np
 import torch
 
