@@ -32,7 +32,7 @@ import fcl
 import numpy as np
 
 from arm_idp.expert import MIN_BINS
-from arm_idp.scene import ARM, ArmConfig, Scene
+from arm_idp.scene import ARM, ArmConfig, Scene, segment_point_distance
 
 LABELS = ("swept", "center")
 
@@ -201,19 +201,12 @@ def _bounding_circles(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
     return centres, radii
 
 
-def _segment_point_distance(a: np.ndarray, b: np.ndarray, p: np.ndarray) -> np.ndarray:
-    """Distances (...,) from points p (2,) to segments a->b (..., 2)."""
-    ab, ap = b - a, p - a
-    t = np.clip((ab * ap).sum(-1) / (ab * ab).sum(-1), 0.0, 1.0)
-    return np.linalg.norm(ap - t[..., None] * ab, axis=-1)
-
-
 def _may_hit(a: np.ndarray, b: np.ndarray, radius: float,
              circles: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
     """Broad phase: False where the capsule a->b (..., 2) of `radius` misses every bounding disc."""
     out = np.zeros(a.shape[:-1], dtype=bool)
     for c, r in zip(*circles):
-        out |= _segment_point_distance(a, b, c) <= r + radius
+        out |= segment_point_distance(a, b, c) <= r + radius
     return out
 
 

@@ -20,6 +20,9 @@ from arm_idp.expert import bfs
 __all__ = ["ArmDataset", "LongerPaths", "mirror", "choose_bins", "read_scene", "SPLITS", "DatasetError", "open_checked", "file_attrs"]
 
 
+_SPLIT_KEYS = ("workspace", "obstacles", "n_obstacles")  # per scene, not per resolution
+
+
 class ArmDataset(Dataset):
     """One split at one resolution of a dataset file, read lazily one sample at a time.
 
@@ -31,14 +34,18 @@ class ArmDataset(Dataset):
         split: "train", "val" or "test".
         bins: resolution n, one of the file's `bins`.
         with_image: include "workspace"; None = when the file has images, True = require them.
+        sdf_cap: include "sdf", the signed distance (px) from each pixel centre to the stored
+            polygons' edges clipped to +-sdf_cap (`scene.signed_distance_px`; needs the images);
+            None: not read.
 
     `__getitem__(i)` returns a dict of tensors: "occupancy" float32 (1, n, n); "goal_map" float32
     (1, n, n) one-hot; "goal", "start" int64 (2,); "dist" int64 (n, n) (−1 occupied/unreachable);
-    "opt_actions" int64 (n, n) bitmask; "workspace" float32 (1, S, S) (see with_image); "index"
-    int64 ().
+    "opt_actions" int64 (n, n) bitmask; "workspace" float32 (1, S, S) (see with_image); "sdf" float32
+    (1, S, S) (see sdf_cap); "index" int64 ().
     """
 
-    def __init__(self, path: str | os.PathLike, split: str, bins: int, with_image: bool | None = None):
+    def __init__(self, path: str | os.PathLike, split: str, bins: int, with_image: bool | None = None,
+                 sdf_cap: float | None = None):
         self.path, self.split, self.bins = Path(path), split, int(bins)
         with open_checked(self.path) as f:
             self.attrs = file_attrs(f)
@@ -52,6 +59,9 @@ class ArmDataset(Dataset):
         if with_image and not has_image:
             raise DatasetError(f"{self.path}: has no workspace images")
         self.with_image = has_image if with_image is None else bool(with_image)
+        if sdf_cap is not None and not (self.with_image and sdf_cap > 0):
+            raise DatasetError(f"{self.path}: the signed distance needs the images and a cap > 0")
+        self.sdf_cap = sdf_cap
         self._file: h5py.File | None = None
         self._pid: int | None = None
         self._ds: dict[str, h5py.Dataset] = {}
@@ -76,6 +86,9 @@ class ArmDataset(Dataset):
             self._ds = {key: group[f"{self.bins}/{key}"] for key in GRID_KEYS}
             if self.with_image:
                 self._ds["workspace"] = group["workspace"]
+            if self.sdf_cap is not None:
+                self._ds["obstacles"], self._ds["n_obstacles"] = (group["obstacles"],
+                                                                  group["n_obstacles"])
         return self._ds
 
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
@@ -83,7 +96,7 @@ class ArmDataset(Dataset):
             raise IndexError(f"index {index} out of range for {self._len} samples")
         index = int(index) % self._len
         ds, n = self._datasets(), self.bins
-        raw = {key: read_item(self.path, self.split, key if key == "workspace" else f"{n}/{key}",
+        raw = {key: read_item(self.path, self.split, key if key in _SPLIT_KEYS else f"{n}/{key}",
                               d, index) for key, d in ds.items()}
         goal = raw["goal"].astype(np.int64)
         goal_map = np.zeros((1, n, n), np.float32)
@@ -99,6 +112,12 @@ class ArmDataset(Dataset):
         }
         if self.with_image:
             item["workspace"] = torch.from_numpy(raw["workspace"].astype(np.float32)[None])
+        if self.sdf_cap is not None:
+            from arm_idp.scene import Scene, signed_distance_px  # local: only this path needs it
+
+            polygons = Scene.from_padded(raw["obstacles"], int(raw["n_obstacles"])).obstacles
+            sdf = signed_distance_px(polygons, raw["workspace"], self.sdf_cap)
+            item["sdf"] = torch.from_numpy(sdf[None])
         return item
 
     def close(self) -> None:
@@ -184,8 +203,9 @@ def mirror(batch: dict[str, torch.Tensor], which: torch.Tensor) -> dict[str, tor
         "dist": batch["dist"].flip(-2, -1),
         "opt_actions": _mirror_actions(batch["opt_actions"].flip(-2, -1)),
     }
-    if "workspace" in batch:
-        flipped["workspace"] = batch["workspace"].flip(-2)  # rows run along y
+    for key in ("workspace", "sdf"):
+        if key in batch:
+            flipped[key] = batch[key].flip(-2)  # rows run along y
     out = dict(batch)
     for key, value in flipped.items():
         w = which.view(-1, *([1] * (value.dim() - 1)))

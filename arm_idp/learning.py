@@ -51,6 +51,7 @@ from arm_idp.config import (
 )
 from arm_idp.expert import MIN_BINS
 from arm_idp.mapper import MAPPERS, build_mapper, config_cls
+from arm_idp.mapper.kinematic import SDF_REACH, signed_distance_loss
 from arm_idp.metrics import action_set_loss
 from arm_idp.planners import PLANNERS, IterConfig
 from arm_idp.runs import planner_input
@@ -272,6 +273,15 @@ class TrainConfig:
             "validation and test stay as stored"
         },
     )
+    sdf_weight: float = field(
+        default=0.0,
+        metadata={
+            "help": "weight of a loss on the kinematic mapper's sub-pixel stage (--mapper-opt "
+            "subpixel=W) in the mapper stage: the L1 error of its signed distance against the "
+            "exact one of the stored polygons, near their edges (0: off, the stage learns from "
+            "the mapper's BCE alone)"
+        },
+    )
     figure_scenes: int = field(default=4, metadata={"help": "test scenes in scenes.png"})
 
     def __post_init__(self) -> None:
@@ -319,6 +329,11 @@ class TrainConfig:
             raise ValueError(f"--jac-weight must be >= 0, got {self.jac_weight}")
         if not self.dist_power >= 0:
             raise ValueError(f"--dist-power must be >= 0, got {self.dist_power}")
+        if not self.sdf_weight >= 0:
+            raise ValueError(f"--sdf-weight must be >= 0, got {self.sdf_weight}")
+        if self.sdf_weight > 0 and self.mapper is None and self.init_mapper is None:
+            raise ValueError("--sdf-weight trains a mapper's sub-pixel stage: give --mapper "
+                             "kinematic --mapper-opt subpixel=W")
         if not 0.0 <= self.mirror <= 1.0:
             raise ValueError(f"--mirror is a probability in [0, 1], got {self.mirror}")
         for name in ("tile", "upsample"):
@@ -412,6 +427,13 @@ def check_planner(cfg: TrainConfig, planner: nn.Module) -> None:
             f"--jac-weight needs an implicit (id-) planner with jac_samples >= 1, got "
             f"{planner.name} with jac_samples={planner.config['jac_samples']}"
         )
+
+
+def check_mapper(cfg: TrainConfig, mapper: nn.Module) -> None:
+    """Raises ValueError when the flags ask the mapper for what it cannot give."""
+    if cfg.sdf_weight > 0 and getattr(mapper, "signed", None) is None:
+        raise ValueError(f"--sdf-weight needs the kinematic mapper's sub-pixel stage "
+                         f"(--mapper-opt subpixel=W); this {mapper.name} mapper has none")
 
 
 def mapper_kwargs(cfg: TrainConfig, attrs: dict[str, Any]) -> dict[str, Any]:
@@ -586,9 +608,13 @@ def train_epoch(
         info: dict[str, Any] = {}
         try:
             if stage == "mapper":
-                m_logits = mapper(b["workspace"])
+                if cfg.sdf_weight > 0:
+                    m_logits, signed = mapper(b["workspace"], with_signed=True)
+                    parts["mapper_sdf"] = signed_distance_loss(signed, b["sdf"])
+                else:
+                    m_logits = mapper(b["workspace"])
                 parts["mapper_bce"] = F.binary_cross_entropy_with_logits(m_logits, b["occupancy"])
-                loss = parts["mapper_bce"]
+                loss = parts["mapper_bce"] + cfg.sdf_weight * parts.get("mapper_sdf", 0.0)
             else:
                 # what the planner sees: the one function evaluation and prediction use too
                 occ_in, m_logits = planner_input(mapper if stage == "joint" else None, b)
@@ -846,7 +872,8 @@ def _train(
     device = d.device
     # -- data -----------------------------------------------------------------------------------
     with_image = cfg.mapper is not None
-    train_ds = ArmDataset(cfg.data, "train", cfg.bins, with_image=with_image or False)
+    train_ds = ArmDataset(cfg.data, "train", cfg.bins, with_image=with_image or False,
+                          sdf_cap=SDF_REACH if cfg.sdf_weight > 0 else None)
     val_ds = ArmDataset(cfg.data, "val", cfg.bins, with_image=with_image or False)
     train_set = (
         train_ds

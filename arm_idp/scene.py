@@ -240,6 +240,36 @@ def pixel_centers(size: int) -> tuple[np.ndarray, np.ndarray]:
     return centres, centres[::-1].copy()
 
 
+def segment_point_distance(a: np.ndarray, b: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Distances (...,) from points p (..., 2) to segments a->b (..., 2), broadcast."""
+    ab, ap = b - a, p - a
+    t = np.clip((ab * ap).sum(-1) / (ab * ab).sum(-1), 0.0, 1.0)
+    return np.linalg.norm(ap - t[..., None] * ab, axis=-1)
+
+
+def signed_distance_px(obstacles: list[np.ndarray], image: np.ndarray, cap: float) -> np.ndarray:
+    """(S, S) float32 signed distance in pixels from each pixel centre of `image` (S, S) to the
+    nearest edge of the polygons (each (v, 2) m), negative on the image's obstacle pixels and
+    clipped to +-cap: what the raster hides of where the edges pass (the target of the kinematic
+    mapper's sub-pixel stage). The sign is the image's, so it agrees with what a mapper sees."""
+    size = image.shape[-1]
+    px = 2 * WORKSPACE_HALF_WIDTH / size
+    xs, ys = pixel_centers(size)
+    d = np.full((size, size), float(cap))
+    for loop in obstacles:  # only the pixels within cap of the polygon's box can come nearer
+        lo, hi = loop.min(0) - cap * px, loop.max(0) + cap * px
+        cols = np.flatnonzero((xs >= lo[0]) & (xs <= hi[0]))
+        rows = np.flatnonzero((ys >= lo[1]) & (ys <= hi[1]))
+        if not (len(rows) and len(cols)):
+            continue
+        p = np.stack(np.meshgrid(xs[cols], ys[rows]), -1)[:, :, None]  # (r, c, 1, 2)
+        near = segment_point_distance(loop, np.roll(loop, -1, 0), p).min(-1) / px  # edges
+        block = np.ix_(rows, cols)
+        d[block] = np.minimum(d[block], near)
+    s = np.where(np.asarray(image) > 0.5, -d, d)
+    return np.clip(s, -cap, cap).astype(np.float32)
+
+
 def forward_kinematics(q: np.ndarray, arm: ArmConfig = ARM) -> tuple[np.ndarray, np.ndarray]:
     """Returns (elbow (..., 2), tip (..., 2)) in metres for joint angles q (..., 2) in radians."""
     q = np.asarray(q, dtype=np.float64)

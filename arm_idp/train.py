@@ -64,6 +64,7 @@ from arm_idp.learning import (
     TrainConfig,
     TrainingError,
     barrier,
+    check_mapper,
     check_planner,
     init_distributed,
     mapper_kwargs,
@@ -225,9 +226,9 @@ def _resolve(
             check_field_types(PLANNERS[cfg.planner].config_cls, opts, "--planner-opt")
         if cfg.mapper and cfg.init_mapper is None:  # built for the file's image size
             try:  # the mapper checks its own options (each registry entry has its own)
-                build_mapper(
+                check_mapper(cfg, build_mapper(
                     name=cfg.mapper, bins=cfg.bins, **mapper_kwargs(cfg, ds.attrs)
-                )
+                ))
             except (TypeError, ValueError) as e:
                 msg = str(e)
                 raise ValueError(msg if msg.startswith("--") else f"--mapper-opt: {msg}") from e
@@ -340,6 +341,10 @@ def _init_mapper_config(
     if int(ck["planner_bins"]) != cfg.bins:
         parser.error(f"--init-mapper: {cfg.init_mapper}'s mapper outputs {ck['planner_bins']}-bin "
                      f"maps, not --bins {cfg.bins}")
+    try:
+        check_mapper(cfg, mapper)
+    except ValueError as e:
+        parser.error(f"--init-mapper: {e}")
     if mapper.config["image_size"] != int(attrs["image_size"]):
         parser.error(f"--init-mapper: {cfg.init_mapper}'s mapper takes "
                      f"{mapper.config['image_size']}-pixel images, {cfg.data} holds "

@@ -387,6 +387,52 @@ def test_mirror_trains_on_the_mirrored_samples(data, share):
         assert torch.equal(occ_in, want)
 
 
+def test_sdf_weight_trains_the_subpixel_stage_toward_the_polygons_signed_distance(data):
+    """--sdf-weight: the batch carries the stored polygons' signed distance (mirrored with the
+    image, so it stays the mirrored scene's), and the mapper stage's L1 loss on the sub-pixel
+    stage pulls its estimate toward it."""
+    from conftest import mirrored_scene
+
+    from arm_idp import dataset
+    from arm_idp.mapper.kinematic import SDF_REACH, signed_distance_loss
+    from arm_idp.scene import Scene, signed_distance_px
+
+    ds = ArmDataset(data, "train", BINS, with_image=True, sdf_cap=SDF_REACH)
+    batch = torch.utils.data.default_collate([ds[i] for i in range(8)])
+    flipped = dataset.mirror(batch, torch.ones(8, dtype=torch.bool))
+    with h5py.File(data) as f:
+        obstacles, counts = f["train/obstacles"][:8], f["train/n_obstacles"][:8]
+    for i in range(8):
+        scene = mirrored_scene(Scene.from_padded(obstacles[i], counts[i]))
+        want = signed_distance_px(scene.obstacles, flipped["workspace"][i, 0].numpy(), SDF_REACH)
+        np.testing.assert_allclose(flipped["sdf"][i, 0].numpy(), want, atol=1e-5)
+        inside = batch["workspace"][i, 0] > 0.5
+        sdf = batch["sdf"][i, 0]
+        assert bool((sdf[inside] <= 0).all() and (sdf[~inside] >= 0).all())
+
+    torch.manual_seed(0)
+    mapper = build_mapper(name="kinematic", bins=BINS, subpixel=16, width=4, levels=2, blocks=1)
+    loader = torch.utils.data.DataLoader(torch.utils.data.Subset(ds, range(8)), batch_size=4)
+    planner, _ = _tiny_modules()
+
+    def sdf_error():
+        with torch.no_grad():
+            return float(signed_distance_loss(mapper.signed(batch["workspace"]), batch["sdf"]))
+
+    before = sdf_error()
+    cfg = learning.TrainConfig(data=str(data), bins=BINS, mapper="kinematic", sdf_weight=1.0,
+                               lr=1e-2)  # train_epoch sets each step's rate from the config
+    opt = torch.optim.Adam(mapper.parameters())
+    for epoch in range(10):  # 20 steps
+        stats, _ = learning.train_epoch(cfg, "mapper", epoch, 0, planner, mapper, loader, opt,
+                                        learning.Dist(), 10)
+    assert stats["mapper_sdf"] > 0 and stats["loss"] > stats["mapper_bce"]
+    assert sdf_error() < 0.8 * before  # `before`: the raster's +-0.5 px, far off 2 px out
+    plain = learning.TrainConfig(data=str(data), bins=BINS, mapper="kinematic")
+    stats, _ = _epoch(plain, "mapper", planner, mapper, _loader(data, image=True))
+    assert "mapper_sdf" not in stats
+
+
 @pytest.mark.parametrize("freeze", [False, True])
 def test_freeze_planner_trains_the_mapper_alone_in_the_joint_stage(data, freeze):
     planner, mapper = _tiny_modules("id-vin", jac_samples=1)
@@ -727,6 +773,12 @@ def no_image_data(data, tmp_path_factory):
         ("init_mapper_name", r"--init-mapper: .* holds a '[a-z]+' mapper; --mapper 'kinematic' "
                              r"cannot start from it \(drop --mapper\)$"),
         ("init_mapper_opt", r"--mapper-opt: the mapper's config comes from --init-mapper .*"),
+        ("sdf_weight", r"--sdf-weight must be >= 0, got -1.0"),
+        ("sdf_cspace", r"--sdf-weight trains a mapper's sub-pixel stage: give --mapper kinematic"),
+        ("sdf_nostage", r"--sdf-weight needs the kinematic mapper's sub-pixel stage "
+                        r"\(--mapper-opt subpixel=W\); this kinematic mapper has none$"),
+        ("init_mapper_sdf", r"--init-mapper: --sdf-weight needs the kinematic mapper's sub-pixel "
+                            r"stage .*; this [a-z]+ mapper has none$"),
         pytest.param(
             "device",
             r"CUDA is not available",
@@ -804,6 +856,15 @@ def test_bad_input_one_line_error(case, pattern, data, no_image_data, tmp_path, 
                  "--planner-epochs", "0"]
     elif case == "init_mapper_opt":
         argv += ["--init-mapper", str(ws_run), "--mapper-opt", "width=8"]
+    elif case == "sdf_weight":
+        argv += ["--sdf-weight", "-1"]
+    elif case == "sdf_cspace":
+        argv += ["--sdf-weight", "0.5"]
+    elif case == "sdf_nostage":
+        argv += ["--mapper", "kinematic", "--mapper-opt", "width=4", "--sdf-weight", "0.5",
+                 "--mapper-epochs", "0", "--planner-epochs", "0"]
+    elif case == "init_mapper_sdf":
+        argv += ["--init-mapper", str(ws_run), "--sdf-weight", "0.5"]
     before = _tree(tmp_path)
     capsys.readouterr()  # what a fixture (cspace_run) printed is not this command's
     with pytest.raises(SystemExit) as exc:

@@ -50,6 +50,7 @@ LINK_CHANNELS = len(RINGS) + 1  # ring maxima, then the clearance
 LIFT_CHANNELS = 2 * LINK_CHANNELS + 2  # link 1, link 2, then sin θ2, cos θ2
 _CLEAR_CAP = RINGS[-1] + 0.5  # px: the clearance of a cell with no obstacle within the rings
 _FAR = 1e3  # px: the distance of a padding entry, beyond any clearance
+SDF_REACH = _CLEAR_CAP  # px: the sub-pixel stage's loss counts the pixels nearer an edge than this
 _FACTORS = (3, 2)  # C-space downsampling factors, tried in this order at each level
 _MIN_SIDE = 2  # a level stops before the C-space side would fall below this
 
@@ -260,6 +261,14 @@ class SignedDistance(nn.Module):
         return 0.5 - image + self.net(image)
 
 
+def signed_distance_loss(signed: Tensor, target: Tensor) -> Tensor:
+    """Mean |signed - target| (px) over the pixels whose exact signed distance `target` (as
+    `scene.signed_distance_px`, clipped at SDF_REACH) lies within SDF_REACH of an edge: the only
+    ones the lift reads (it clamps d + s there); 0 for a batch with no such pixel."""
+    near = target.abs() < SDF_REACH
+    return ((signed - target).abs() * near).sum() / near.sum().clamp(min=1)
+
+
 def level_factors(bins: int, levels: int) -> list[int]:
     """Downsampling factor of each C-space level: 3 where it divides the side, else 2 (18: [3, 3],
     36: [3, 3], 8: [2, 2]); fewer levels where the side would fall below 2 or neither divides."""
@@ -313,10 +322,17 @@ class KinematicMapper(nn.Module):
         )
         self.head = nn.Conv2d(chans[0], 1, KERNEL, 1, KERNEL // 2, padding_mode="circular")
 
-    def forward(self, image: Tensor) -> Tensor:
+    def forward(self, image: Tensor, with_signed: bool = False) -> Tensor | tuple[Tensor, Tensor]:
+        """Logits; with `with_signed` (the sub-pixel stage on), also the stage's signed distance
+        (B, 1, S, S) px, for its own loss (train --sdf-weight; through forward, so DDP sees it)."""
         check_image(image, self.cfg.image_size)
         signed = None if self.signed is None else self.signed(image)
-        return self.cspace(self.lift(image, signed))
+        logits = self.cspace(self.lift(image, signed))
+        if not with_signed:
+            return logits
+        if signed is None:
+            raise ValueError("with_signed needs the sub-pixel stage (--mapper-opt subpixel=W)")
+        return logits, signed
 
     def cspace(self, features: Tensor) -> Tensor:
         """The C-space U-Net: (B, LIFT_CHANNELS, n, n) lifted features -> (B, 1, n, n) logits."""

@@ -27,10 +27,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from arm_idp import cspace
 from arm_idp.bench.limit import Raster
 from arm_idp.mapper.kinematic import sweep_pixels
-from arm_idp.scene import IMAGE_SIZE, Scene, pixel_centers
+from arm_idp.scene import IMAGE_SIZE, Scene, signed_distance_px
 
 CAP = 4.0  # px: signed distances are clipped here (the lift looks 2 px past a sweep)
 TAUS = np.round(np.arange(-1.0, 1.01, 0.1), 2)
@@ -39,17 +38,7 @@ TAUS = np.round(np.arange(-1.0, 1.01, 0.1), 2)
 def exact_sdf(scene: Scene, raster: Raster) -> np.ndarray:
     """(S, S) float32 signed distance in px from pixel centres to the obstacles' edges (negative
     inside), clipped to +-CAP."""
-    size = raster.size
-    if not scene.obstacles:
-        return np.full((size, size), CAP, np.float32)
-    xs, ys = pixel_centers(size)
-    p = np.stack([c.ravel() for c in np.meshgrid(xs, ys)], 1)
-    a = np.concatenate(scene.obstacles)
-    b = np.concatenate([np.roll(loop, -1, 0) for loop in scene.obstacles])
-    d = cspace._segment_point_distance(a, b, p[:, None]).min(1)  # (S², edges) -> nearest edge
-    inside = raster.image(scene.obstacles).ravel()
-    s = np.where(inside, -d, d).reshape(size, size) / raster.px
-    return np.clip(s, -CAP, CAP).astype(np.float32)
+    return signed_distance_px(scene.obstacles, raster.image(scene.obstacles), CAP)
 
 
 def load(path: str, split: str, count: int, bins: int) -> tuple[torch.Tensor, ...]:
