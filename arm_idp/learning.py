@@ -207,6 +207,14 @@ class TrainConfig:
             "a penalty on the planner, is not added"
         },
     )
+    freeze_mapper: bool = field(
+        default=False,
+        metadata={
+            "help": "stage 3 trains the planner alone, on the fixed mapper's maps: the planner "
+            "learns the mapper's errors, the mapper stays the one pre-trained (its BCE is "
+            "logged, not trained)"
+        },
+    )
     init_planner: str | None = field(
         default=None,
         metadata={"help": "start the planner from this run directory's best.pt (its architecture)"},
@@ -342,6 +350,12 @@ class TrainConfig:
         if self.freeze_planner and self.mapper is None and self.init_mapper is None:
             raise ValueError("--freeze-planner fixes the planner in the joint stage of the "
                              "workspace task: give --mapper NAME or --init-mapper RUN")
+        if self.freeze_mapper and self.mapper is None and self.init_mapper is None:
+            raise ValueError("--freeze-mapper fixes the mapper in the joint stage of the "
+                             "workspace task: give --mapper NAME or --init-mapper RUN")
+        if self.freeze_mapper and self.freeze_planner:
+            raise ValueError("--freeze-mapper with --freeze-planner leaves nothing to train in "
+                             "the joint stage: fix one of them")
         if self.mapper is not None and (self.tile, self.upsample) != (1, 1):
             raise ValueError("--tile and --upsample reshape the C-space, not the workspace image: "
                              "they train a planner without --mapper")
@@ -577,9 +591,10 @@ def train_epoch(
 
     device = d.device
     frozen = stage == "joint" and cfg.freeze_planner
+    mapper_frozen = stage == "joint" and cfg.freeze_mapper
     planner.train()
-    if mapper is not None:
-        mapper.train()
+    if mapper is not None:  # a fixed mapper gives the maps evaluation sees (no dropout)
+        mapper.train(not mapper_frozen)
     sums: dict[str, float] = {}
     counts: dict[str, float] = {}  # unconverged samples (summed, not averaged per step)
     n_steps = 0
@@ -617,7 +632,8 @@ def train_epoch(
                 loss = parts["mapper_bce"] + cfg.sdf_weight * parts.get("mapper_sdf", 0.0)
             else:
                 # what the planner sees: the one function evaluation and prediction use too
-                occ_in, m_logits = planner_input(mapper if stage == "joint" else None, b)
+                with torch.set_grad_enabled(not mapper_frozen):  # a fixed mapper: no graph
+                    occ_in, m_logits = planner_input(mapper if stage == "joint" else None, b)
                 if m_logits is not None:
                     parts["mapper_bce"] = F.binary_cross_entropy_with_logits(
                         m_logits, b["occupancy"]
@@ -625,7 +641,9 @@ def train_epoch(
                 logits, info = planner(occ_in, b["goal_map"])
                 parts["planner_loss"] = action_set_loss(logits, b["opt_actions"], b["dist"],
                                                         cfg.dist_power)
-                loss = parts["planner_loss"] + cfg.mapper_lambda * parts.get("mapper_bce", 0.0)
+                loss = parts["planner_loss"]
+                if not mapper_frozen:
+                    loss = loss + cfg.mapper_lambda * parts.get("mapper_bce", 0.0)
                 if cfg.jac_weight > 0 and not frozen:
                     parts["jac_penalty"] = info["jac_penalty"].mean()
                     loss = loss + cfg.jac_weight * parts["jac_penalty"]

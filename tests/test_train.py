@@ -447,6 +447,25 @@ def test_freeze_planner_trains_the_mapper_alone_in_the_joint_stage(data, freeze)
     assert ("jac_penalty" in stats) != freeze  # a penalty on the planner: not added when fixed
 
 
+def test_freeze_mapper_trains_the_planner_alone_on_the_fixed_mappers_maps(data):
+    """--freeze-mapper: the joint stage changes the planner, not the mapper; the mapper runs in
+    eval mode (its dropout off: the maps evaluation sees) and its BCE is logged, not trained."""
+    planner, mapper = _tiny_modules("id-vin", jac_samples=1)
+    mapper.apply(lambda m: setattr(m, "p", 0.5) if isinstance(m, torch.nn.Dropout) else None)
+    modes = []
+    mapper.register_forward_pre_hook(lambda m, args: modes.append(m.training))
+    before = {k: v.clone() for k, v in planner.state_dict().items()}
+    mapper_before = {k: v.clone() for k, v in mapper.state_dict().items()}
+    cfg = learning.TrainConfig(data=str(data), bins=BINS, mapper=_RESFC, jac_weight=0.5,
+                               mapper_lambda=1.0, freeze_mapper=True)
+    stats, _ = _epoch(cfg, "joint", planner, mapper, _loader(data, image=True))
+    assert all(torch.equal(v, mapper.state_dict()[k]) for k, v in mapper_before.items())
+    assert not all(torch.equal(v, planner.state_dict()[k]) for k, v in before.items())
+    assert modes and not any(modes)
+    assert stats["mapper_bce"] > 0  # logged, and not in the loss:
+    assert stats["loss"] == pytest.approx(stats["planner_loss"] + 0.5 * stats["jac_penalty"])
+
+
 def _oscillating(planner):
     """Makes an ID-ConvGPPN's step expansive: gates open (z, u ≈ 1) and candidate
     c = tanh(0.1 − 5 h), so h' ≈ tanh(0.1 − 5 h) whose fixed point is unstable (slope ≈ −5):
@@ -767,6 +786,10 @@ def no_image_data(data, tmp_path_factory):
         ("lr_decay", r"unknown --lr-decay 'step'; choose from \['constant', 'cosine'\]"),
         ("freeze", r"--freeze-planner fixes the planner in the joint stage of the workspace "
                    r"task: give --mapper NAME or --init-mapper RUN"),
+        ("freeze_mapper", r"--freeze-mapper fixes the mapper in the joint stage of the workspace "
+                          r"task: give --mapper NAME or --init-mapper RUN"),
+        ("freeze_both", r"--freeze-mapper with --freeze-planner leaves nothing to train in the "
+                        r"joint stage: fix one of them"),
         ("tile_mapper", r"--tile and --upsample reshape the C-space, not the workspace image"),
         ("readonly", r"--out .*: cannot write in .*"),
         ("init_mapper_cspace", r"--init-mapper: .* is a C-space run; it holds no mapper$"),
@@ -844,6 +867,10 @@ def test_bad_input_one_line_error(case, pattern, data, no_image_data, tmp_path, 
         argv += ["--lr-decay", "step"]
     elif case == "freeze":
         argv += ["--freeze-planner", "true"]
+    elif case == "freeze_mapper":
+        argv += ["--freeze-mapper", "true"]
+    elif case == "freeze_both":
+        argv += [*_MAPPER, "--freeze-mapper", "true", "--freeze-planner", "true"]
     elif case == "tile_mapper":
         argv += ["--mapper", _RESFC, "--upsample", "2"]
     elif case == "readonly":
