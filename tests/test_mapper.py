@@ -320,6 +320,27 @@ def test_subpixel_clearance_is_the_min_of_distance_plus_signed_distance():
     assert build_mapper(bins, "kinematic").signed is None  # off by default: older runs load
 
 
+@pytest.mark.parametrize("depth, field", [(1, 5), (2, 9), (3, 17), (4, 33)])
+def test_subpixel_depth_sets_the_stages_receptive_field(depth, field):
+    """One pixel changes the stage's output over exactly a field x field square around it; depth
+    2 is the stage of the runs trained before the option (the same layers, so they load)."""
+    torch.manual_seed(0)
+    m = build_mapper(18, "kinematic", subpixel=8, subpixel_depth=depth, **_TINY["kinematic"])
+    torch.nn.init.normal_(m.signed.net[-1].weight)  # the correction's head starts at zero
+    blank = torch.zeros(1, 1, S, S)
+    dot = blank.clone()
+    dot[0, 0, S // 2, S // 2] = 1
+    with torch.no_grad():
+        changed = ((m.signed.net(dot) - m.signed.net(blank)).abs() > 0)[0, 0]  # the correction
+    rows, cols = changed.nonzero().T
+    assert (int(rows.max() - rows.min()) + 1, int(cols.max() - cols.min()) + 1) == (field, field)
+    if depth == 2:
+        assert sorted(m.signed.state_dict()) == [f"net.{i}.{p}" for i in (0, 2, 4, 6)
+                                                 for p in ("bias", "weight")]
+    with pytest.raises(ValueError, match="subpixel_depth must be >= 1, got 0"):
+        build_mapper(18, "kinematic", subpixel=8, subpixel_depth=0)
+
+
 @pytest.mark.parametrize("bins, quarter_turns", [(36, 1), (36, 2), (18, 2)])
 def test_rotating_the_image_rolls_the_lift_along_theta1(bins, quarter_turns):
     """The base is the image centre: torch.rot90(k=1) turns the picture +90° (counter-clockwise,

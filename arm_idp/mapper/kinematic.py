@@ -75,12 +75,18 @@ class KinematicConfig(MapperConfig):
                           "on, the mapper commutes with the image's quarter turns only "
                           "approximately)"},
     )
+    subpixel_depth: int = field(
+        default=2,
+        metadata={"help": "dilated 3x3 layers of the sub-pixel CNN after its first (dilations 2, "
+                          "4, ..., then 1): it reads a pixel's 9 x 9 neighbourhood at 2, 17 x 17 "
+                          "at 3, 33 x 33 at 4"},
+    )
 
     def __post_init__(self) -> None:
         super().__post_init__()
         if self.label not in cspace.LABELS:
             raise ValueError(f"mapper label must be one of {list(cspace.LABELS)}, got {self.label!r}")
-        for name in ("width", "blocks"):
+        for name in ("width", "blocks", "subpixel_depth"):
             if getattr(self, name) < 1:
                 raise ValueError(f"mapper {name} must be >= 1, got {getattr(self, name)}")
         for name in ("levels", "subpixel"):
@@ -245,13 +251,15 @@ class KinematicLift(nn.Module):
 class SignedDistance(nn.Module):
     """(B, 1, S, S) image -> (B, 1, S, S) signed distance in px from each pixel centre to the
     obstacles' edges (negative inside): the raster's +-0.5 px plus a correction read from the
-    pixel's 9 x 9 neighbourhood (the run of an edge across nearby pixels says where it passes
-    between their centres). The correction starts at zero, so training starts from the raster."""
+    pixel's neighbourhood, 9 x 9 at the default depth 2 (the run of an edge across nearby pixels
+    says where it passes between their centres; a wider one sees both edges of a corner). The
+    correction starts at zero, so training starts from the raster."""
 
-    def __init__(self, width: int):
+    def __init__(self, width: int, depth: int = 2):
         super().__init__()
         layers: list[nn.Module] = [nn.Conv2d(1, width, 3, padding=1), nn.ReLU()]
-        for dilation in (2, 1):  # zero padding: outside the image is free, as the scene is
+        dilations = [2**k for k in range(1, depth)] + [1]  # depth 2: (2, 1), 9 x 9 pixels
+        for dilation in dilations:  # zero padding: outside the image is free, as the scene is
             layers += [nn.Conv2d(width, width, 3, padding=dilation, dilation=dilation), nn.ReLU()]
         self.net = nn.Sequential(*layers, nn.Conv2d(width, 1, 1))
         nn.init.zeros_(self.net[-1].weight)
@@ -293,7 +301,7 @@ class KinematicMapper(nn.Module):
         self.bins, self.cfg = bins, cfg
         self.config = dataclasses.asdict(cfg)
         self.lift = KinematicLift(bins, cfg)
-        self.signed = SignedDistance(cfg.subpixel) if cfg.subpixel else None
+        self.signed = SignedDistance(cfg.subpixel, cfg.subpixel_depth) if cfg.subpixel else None
         lift_channels = LIFT_CHANNELS + (2 if cfg.subpixel else 0)  # one more per link
         self.factors = level_factors(bins, cfg.levels)
         chans = [cfg.width * 2**level for level in range(len(self.factors) + 1)]
