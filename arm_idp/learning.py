@@ -590,7 +590,7 @@ def train_epoch(
     from arm_idp.dataset import mirror
 
     device = d.device
-    frozen = stage == "joint" and cfg.freeze_planner
+    planner_frozen = stage == "joint" and cfg.freeze_planner
     mapper_frozen = stage == "joint" and cfg.freeze_mapper
     planner.train()
     if mapper is not None:  # a fixed mapper gives the maps evaluation sees (no dropout)
@@ -644,7 +644,7 @@ def train_epoch(
                 loss = parts["planner_loss"]
                 if not mapper_frozen:
                     loss = loss + cfg.mapper_lambda * parts.get("mapper_bce", 0.0)
-                if cfg.jac_weight > 0 and not frozen:
+                if cfg.jac_weight > 0 and not planner_frozen:
                     parts["jac_penalty"] = info["jac_penalty"].mean()
                     loss = loss + cfg.jac_weight * parts["jac_penalty"]
         except (RuntimeError, ValueError, FloatingPointError) as e:
@@ -671,7 +671,7 @@ def train_epoch(
             )
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        if frozen:  # no gradient, so no step (the optimizers skip them; DDP has reduced them)
+        if planner_frozen:  # no gradient, so no step (optimizers skip them; DDP has reduced them)
             for p in planner.parameters():
                 p.grad = None
         params = [p for g in optimizer.param_groups for p in g["params"] if p.grad is not None]
