@@ -51,7 +51,7 @@ from arm_idp.config import (
 )
 from arm_idp.expert import MIN_BINS
 from arm_idp.mapper import MAPPERS, build_mapper, config_cls
-from arm_idp.mapper.kinematic import SDF_REACH, signed_distance_loss
+from arm_idp.mapper.kinematic import SDF_REACH, reach_loss, signed_distance_loss
 from arm_idp.metrics import action_set_loss
 from arm_idp.planners import PLANNERS, IterConfig
 from arm_idp.runs import planner_input
@@ -290,6 +290,14 @@ class TrainConfig:
             "the mapper's BCE alone)"
         },
     )
+    reach_weight: float = field(
+        default=0.0,
+        metadata={
+            "help": "weight of a second loss on the sub-pixel stage in the mapper stage: the BCE "
+            "of the lift's own decision from it (occupied iff min over a cell's pixels of "
+            "distance + signed distance <= 0, softened) against the labels (0: off)"
+        },
+    )
     figure_scenes: int = field(default=4, metadata={"help": "test scenes in scenes.png"})
 
     def __post_init__(self) -> None:
@@ -337,11 +345,12 @@ class TrainConfig:
             raise ValueError(f"--jac-weight must be >= 0, got {self.jac_weight}")
         if not self.dist_power >= 0:
             raise ValueError(f"--dist-power must be >= 0, got {self.dist_power}")
-        if not self.sdf_weight >= 0:
-            raise ValueError(f"--sdf-weight must be >= 0, got {self.sdf_weight}")
-        if self.sdf_weight > 0 and self.mapper is None and self.init_mapper is None:
-            raise ValueError("--sdf-weight trains a mapper's sub-pixel stage: give --mapper "
-                             "kinematic --mapper-opt subpixel=W")
+        for flag, weight in self.subpixel_weights().items():
+            if not weight >= 0:
+                raise ValueError(f"{flag} must be >= 0, got {weight}")
+            if weight > 0 and self.mapper is None and self.init_mapper is None:
+                raise ValueError(f"{flag} trains a mapper's sub-pixel stage: give --mapper "
+                                 "kinematic --mapper-opt subpixel=W")
         if not 0.0 <= self.mirror <= 1.0:
             raise ValueError(f"--mirror is a probability in [0, 1], got {self.mirror}")
         for name in ("tile", "upsample"):
@@ -380,6 +389,10 @@ class TrainConfig:
             else self.epochs - self.mapper_epochs - p
         )
         return self.mapper_epochs, p, j
+
+    def subpixel_weights(self) -> dict[str, float]:
+        """The flags that weight a loss on the kinematic mapper's sub-pixel stage."""
+        return {"--sdf-weight": self.sdf_weight, "--reach-weight": self.reach_weight}
 
     def stage_span(self, stage: str) -> tuple[int, int]:
         """(first 0-based epoch, epochs) of `stage`."""
@@ -445,9 +458,10 @@ def check_planner(cfg: TrainConfig, planner: nn.Module) -> None:
 
 def check_mapper(cfg: TrainConfig, mapper: nn.Module) -> None:
     """Raises ValueError when the flags ask the mapper for what it cannot give."""
-    if cfg.sdf_weight > 0 and getattr(mapper, "signed", None) is None:
-        raise ValueError(f"--sdf-weight needs the kinematic mapper's sub-pixel stage "
-                         f"(--mapper-opt subpixel=W); this {mapper.name} mapper has none")
+    for flag, weight in cfg.subpixel_weights().items():
+        if weight > 0 and getattr(mapper, "signed", None) is None:
+            raise ValueError(f"{flag} needs the kinematic mapper's sub-pixel stage "
+                             f"(--mapper-opt subpixel=W); this {mapper.name} mapper has none")
 
 
 def mapper_kwargs(cfg: TrainConfig, attrs: dict[str, Any]) -> dict[str, Any]:
@@ -623,13 +637,17 @@ def train_epoch(
         info: dict[str, Any] = {}
         try:
             if stage == "mapper":
-                if cfg.sdf_weight > 0:
-                    m_logits, signed = mapper(b["workspace"], with_signed=True)
-                    parts["mapper_sdf"] = signed_distance_loss(signed, b["sdf"])
+                if any(cfg.subpixel_weights().values()):
+                    m_logits, aux = mapper(b["workspace"], with_aux=True)
+                    if cfg.sdf_weight > 0:
+                        parts["mapper_sdf"] = signed_distance_loss(aux["signed"], b["sdf"])
+                    if cfg.reach_weight > 0:
+                        parts["mapper_reach"] = reach_loss(aux["reach"], b["occupancy"])
                 else:
                     m_logits = mapper(b["workspace"])
                 parts["mapper_bce"] = F.binary_cross_entropy_with_logits(m_logits, b["occupancy"])
-                loss = parts["mapper_bce"] + cfg.sdf_weight * parts.get("mapper_sdf", 0.0)
+                loss = (parts["mapper_bce"] + cfg.sdf_weight * parts.get("mapper_sdf", 0.0)
+                        + cfg.reach_weight * parts.get("mapper_reach", 0.0))
             else:
                 # what the planner sees: the one function evaluation and prediction use too
                 with torch.set_grad_enabled(not mapper_frozen):  # a fixed mapper: no graph

@@ -433,6 +433,36 @@ def test_sdf_weight_trains_the_subpixel_stage_toward_the_polygons_signed_distanc
     assert "mapper_sdf" not in stats
 
 
+def test_reach_weight_trains_the_subpixel_stage_on_the_lifts_own_decision(data):
+    """--reach-weight: the mapper stage adds the BCE of the lift's reach channel against the
+    labels, logged as mapper_reach, and training lowers it (at initialisation the raster's +0.5 px
+    puts every cell inside its own links' reach: all occupied)."""
+    from arm_idp.mapper.kinematic import reach_loss
+
+    ds = ArmDataset(data, "train", BINS, with_image=True)
+    batch = torch.utils.data.default_collate([ds[i] for i in range(8)])
+    torch.manual_seed(0)
+    mapper = build_mapper(name="kinematic", bins=BINS, subpixel=16, width=4, levels=2, blocks=1)
+    loader = torch.utils.data.DataLoader(torch.utils.data.Subset(ds, range(8)), batch_size=4)
+    planner, _ = _tiny_modules()
+
+    def reach_error():
+        with torch.no_grad():
+            return float(reach_loss(mapper(batch["workspace"], with_aux=True)[1]["reach"],
+                                    batch["occupancy"]))
+
+    before = reach_error()
+    cfg = learning.TrainConfig(data=str(data), bins=BINS, mapper="kinematic", reach_weight=1.0,
+                               lr=1e-2)
+    opt = torch.optim.Adam(mapper.parameters())
+    for epoch in range(10):  # 20 steps
+        stats, _ = learning.train_epoch(cfg, "mapper", epoch, 0, planner, mapper, loader, opt,
+                                        learning.Dist(), 10)
+    assert stats["mapper_reach"] > 0
+    assert stats["loss"] == pytest.approx(stats["mapper_bce"] + stats["mapper_reach"], rel=1e-5)
+    assert reach_error() < 0.5 * before
+
+
 @pytest.mark.parametrize("freeze", [False, True])
 def test_freeze_planner_trains_the_mapper_alone_in_the_joint_stage(data, freeze):
     planner, mapper = _tiny_modules("id-vin", jac_samples=1)
@@ -802,6 +832,9 @@ def no_image_data(data, tmp_path_factory):
                         r"\(--mapper-opt subpixel=W\); this kinematic mapper has none$"),
         ("init_mapper_sdf", r"--init-mapper: --sdf-weight needs the kinematic mapper's sub-pixel "
                             r"stage .*; this [a-z]+ mapper has none$"),
+        ("reach_weight", r"--reach-weight must be >= 0, got -1.0"),
+        ("reach_nostage", r"--reach-weight needs the kinematic mapper's sub-pixel stage "
+                          r"\(--mapper-opt subpixel=W\); this kinematic mapper has none$"),
         pytest.param(
             "device",
             r"CUDA is not available",
@@ -892,6 +925,11 @@ def test_bad_input_one_line_error(case, pattern, data, no_image_data, tmp_path, 
                  "--mapper-epochs", "0", "--planner-epochs", "0"]
     elif case == "init_mapper_sdf":
         argv += ["--init-mapper", str(ws_run), "--sdf-weight", "0.5"]
+    elif case == "reach_weight":
+        argv += ["--reach-weight", "-1"]
+    elif case == "reach_nostage":
+        argv += ["--mapper", "kinematic", "--mapper-opt", "width=4", "--reach-weight", "0.5",
+                 "--mapper-epochs", "0", "--planner-epochs", "0"]
     before = _tree(tmp_path)
     capsys.readouterr()  # what a fixture (cspace_run) printed is not this command's
     with pytest.raises(SystemExit) as exc:
