@@ -387,6 +387,23 @@ def test_mirror_trains_on_the_mirrored_samples(data, share):
         assert torch.equal(occ_in, want)
 
 
+def _subpixel_mapper():
+    torch.manual_seed(0)
+    return build_mapper(name="kinematic", bins=BINS, subpixel=16, width=4, levels=2, blocks=1)
+
+
+def _train_mapper_stage(cfg, mapper, ds, epochs=10):
+    """`epochs` mapper-stage epochs of Adam on ds's first 8 samples (2 steps each); the last
+    epoch's stats and the (untouched) planner."""
+    loader = torch.utils.data.DataLoader(torch.utils.data.Subset(ds, range(8)), batch_size=4)
+    planner, _ = _tiny_modules()
+    opt = torch.optim.Adam(mapper.parameters())
+    for epoch in range(epochs):
+        stats, _ = learning.train_epoch(cfg, "mapper", epoch, 0, planner, mapper, loader, opt,
+                                        learning.Dist(), epochs)
+    return stats, planner
+
+
 def test_sdf_weight_trains_the_subpixel_stage_toward_the_polygons_signed_distance(data):
     """--sdf-weight: the batch carries the stored polygons' signed distance (mirrored with the
     image, so it stays the mirrored scene's), and the mapper stage's L1 loss on the sub-pixel
@@ -410,10 +427,7 @@ def test_sdf_weight_trains_the_subpixel_stage_toward_the_polygons_signed_distanc
         sdf = batch["sdf"][i, 0]
         assert bool((sdf[inside] <= 0).all() and (sdf[~inside] >= 0).all())
 
-    torch.manual_seed(0)
-    mapper = build_mapper(name="kinematic", bins=BINS, subpixel=16, width=4, levels=2, blocks=1)
-    loader = torch.utils.data.DataLoader(torch.utils.data.Subset(ds, range(8)), batch_size=4)
-    planner, _ = _tiny_modules()
+    mapper = _subpixel_mapper()
 
     def sdf_error():
         with torch.no_grad():
@@ -422,10 +436,7 @@ def test_sdf_weight_trains_the_subpixel_stage_toward_the_polygons_signed_distanc
     before = sdf_error()
     cfg = learning.TrainConfig(data=str(data), bins=BINS, mapper="kinematic", sdf_weight=1.0,
                                lr=1e-2)  # train_epoch sets each step's rate from the config
-    opt = torch.optim.Adam(mapper.parameters())
-    for epoch in range(10):  # 20 steps
-        stats, _ = learning.train_epoch(cfg, "mapper", epoch, 0, planner, mapper, loader, opt,
-                                        learning.Dist(), 10)
+    stats, planner = _train_mapper_stage(cfg, mapper, ds)
     assert stats["mapper_sdf"] > 0 and stats["loss"] > stats["mapper_bce"]
     assert sdf_error() < 0.8 * before  # `before`: the raster's +-0.5 px, far off 2 px out
     plain = learning.TrainConfig(data=str(data), bins=BINS, mapper="kinematic")
@@ -441,10 +452,7 @@ def test_reach_weight_trains_the_subpixel_stage_on_the_lifts_own_decision(data):
 
     ds = ArmDataset(data, "train", BINS, with_image=True)
     batch = torch.utils.data.default_collate([ds[i] for i in range(8)])
-    torch.manual_seed(0)
-    mapper = build_mapper(name="kinematic", bins=BINS, subpixel=16, width=4, levels=2, blocks=1)
-    loader = torch.utils.data.DataLoader(torch.utils.data.Subset(ds, range(8)), batch_size=4)
-    planner, _ = _tiny_modules()
+    mapper = _subpixel_mapper()
 
     def reach_error():
         with torch.no_grad():
@@ -454,10 +462,7 @@ def test_reach_weight_trains_the_subpixel_stage_on_the_lifts_own_decision(data):
     before = reach_error()
     cfg = learning.TrainConfig(data=str(data), bins=BINS, mapper="kinematic", reach_weight=1.0,
                                lr=1e-2)
-    opt = torch.optim.Adam(mapper.parameters())
-    for epoch in range(10):  # 20 steps
-        stats, _ = learning.train_epoch(cfg, "mapper", epoch, 0, planner, mapper, loader, opt,
-                                        learning.Dist(), 10)
+    stats, _ = _train_mapper_stage(cfg, mapper, ds)
     assert stats["mapper_reach"] > 0
     assert stats["loss"] == pytest.approx(stats["mapper_bce"] + stats["mapper_reach"], rel=1e-5)
     assert reach_error() < 0.5 * before

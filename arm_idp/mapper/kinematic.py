@@ -278,6 +278,13 @@ def signed_distance_loss(signed: Tensor, target: Tensor) -> Tensor:
     return ((signed - target).abs() * near).sum() / near.sum().clamp(min=1)
 
 
+def reach_channel(features: Tensor) -> Tensor:
+    """(B, LIFT_CHANNELS + 2, n, n) lifted features with the sub-pixel stage -> (B, 1, n, n) the
+    smaller of the two links' reach (each link's last channel): occupied iff <= 0."""
+    per_link = LINK_CHANNELS + 1
+    return features[:, per_link - 1 : 2 * per_link : per_link].amin(1, keepdim=True)
+
+
 def reach_loss(reach: Tensor, occupancy: Tensor) -> Tensor:
     """BCE of the lift's own decision, "occupied iff min over the cell's links and pixels of
     d + s <= 0", softened as sigmoid(-reach / REACH_TAU), against the labels (B, 1, n, n). It
@@ -353,9 +360,7 @@ class KinematicMapper(nn.Module):
             return logits
         if signed is None:
             raise ValueError("with_aux needs the sub-pixel stage (--mapper-opt subpixel=W)")
-        per_link = LINK_CHANNELS + 1  # the reach is each link's last channel
-        reach = features[:, per_link - 1 : 2 * per_link : per_link].amin(1, keepdim=True)
-        return logits, {"signed": signed, "reach": reach}
+        return logits, {"signed": signed, "reach": reach_channel(features)}
 
     def cspace(self, features: Tensor) -> Tensor:
         """The C-space U-Net: (B, LIFT_CHANNELS, n, n) lifted features -> (B, 1, n, n) logits."""

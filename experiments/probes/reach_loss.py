@@ -20,8 +20,8 @@ import torch
 from torch.utils.data import DataLoader, Subset
 
 from arm_idp.dataset import ArmDataset
-from arm_idp.mapper.kinematic import (LINK_CHANNELS, KinematicConfig, KinematicLift,
-                                      SignedDistance, reach_loss)
+from arm_idp.mapper.kinematic import (KinematicConfig, KinematicLift, SignedDistance,
+                                      reach_channel, reach_loss)
 
 THRESHOLDS = (-0.2, -0.1, 0.0, 0.1, 0.2)  # px
 
@@ -29,12 +29,6 @@ THRESHOLDS = (-0.2, -0.1, 0.0, 0.1, 0.2)  # px
 def load(path: str, split: str, bins: int, count: int) -> dict[str, torch.Tensor]:
     ds = ArmDataset(path, split, bins, with_image=True)
     return next(iter(DataLoader(Subset(ds, range(min(count, len(ds)))), batch_size=count)))
-
-
-def reach(lift: KinematicLift, image: torch.Tensor, signed: torch.Tensor) -> torch.Tensor:
-    """(B, 1, n, n) the reach channel: as KinematicMapper.forward(with_aux=True)["reach"]."""
-    f = lift(image, signed)
-    return torch.minimum(f[:, LINK_CHANNELS], f[:, 2 * LINK_CHANNELS + 1])[:, None]
 
 
 def main() -> None:
@@ -63,7 +57,7 @@ def main() -> None:
         with torch.no_grad():
             for i in range(0, len(val["workspace"]), 50):
                 image, occ = val["workspace"][i:i + 50], val["occupancy"][i:i + 50] > 0.5
-                r = reach(lift, image, net(image))
+                r = reach_channel(lift(image, net(image)))
                 for t in THRESHOLDS:
                     hits[t][0] += int(((r <= t) & occ).sum())
                     hits[t][1] += int(((r <= t) | occ).sum())
@@ -78,7 +72,7 @@ def main() -> None:
             group["lr"] = 2e-3 * 0.5 * (1 + math.cos(math.pi * step / args.steps))
         batch = torch.randint(0, len(train["workspace"]), (16,), generator=g)
         image = train["workspace"][batch]
-        loss = reach_loss(reach(lift, image, net(image)), train["occupancy"][batch])
+        loss = reach_loss(reach_channel(lift(image, net(image))), train["occupancy"][batch])
         opt.zero_grad()
         loss.backward()
         opt.step()
