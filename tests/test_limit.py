@@ -117,3 +117,20 @@ def test_draws_are_labelled_by_cspace_sweep_with_the_label_asked(monkeypatch):
     limit.run(limit.LimitConfig(scenes=1, draws=2, thin=1, bins=(8,), label="center"), False)
     assert calls.count((8, "center")) >= 1 + 2  # the scene's own check, then each draw
     assert all(label == "center" for _, label in calls)
+
+
+def test_without_slots_the_chain_keeps_the_image_and_has_no_support(drawn):
+    """slots=None (polygons fitted to an image, experiments/probes/polygon_fit.py): every draw
+    still renders the same image, and with the image out of the way every move is accepted (a
+    uniform prior in the plane, no support test)."""
+    scene, _ = next((s, sl) for s, sl in drawn if len(s.obstacles) >= 2)
+    raster = limit.Raster(IMAGE_SIZE)
+    draws, rate = limit.sample_consistent(scene, None, raster, np.random.default_rng(0),
+                                          draws=4, thin=3, step=0.4)
+    assert len(draws) == 4 and 0.05 < rate < 1
+    for loops in draws:
+        np.testing.assert_array_equal(raster_workspace(Scene(loops, scene.config)),
+                                      raster_workspace(scene))
+    _, blind_rate = limit.sample_consistent(scene, None, _BlindRaster(IMAGE_SIZE),
+                                            np.random.default_rng(0), draws=2, thin=1, step=6.0)
+    assert blind_rate == 1.0

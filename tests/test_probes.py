@@ -70,3 +70,57 @@ def test_bayes_map_rebuilds_the_slots_gen_drew():
         for a, b, slot in zip(redrawn.obstacles, scene.obstacles, slots):
             np.testing.assert_array_equal(a, b)
             assert in_support(a, slot, cfg.scene.vertex_radius_fraction)
+
+
+_fit_spec = importlib.util.spec_from_file_location(
+    "polygon_fit", REPO_ROOT / "experiments" / "probes" / "polygon_fit.py")
+
+
+def _polygon_fit():
+    import sys
+
+    sys.path.insert(0, str(REPO_ROOT / "experiments" / "probes"))  # its _workspace helper
+    try:
+        module = importlib.util.module_from_spec(_fit_spec)
+        _fit_spec.loader.exec_module(module)
+    finally:
+        sys.path.pop(0)
+    return module
+
+
+def test_a_ring_keeps_its_hole_through_the_fit():
+    """A ring around the image's centre (the arm's base sits in such a hole when obstacles close
+    around it): the level lines are a counter-clockwise boundary and a clockwise hole whose total
+    winding is the image, pixel for pixel; the fit bridges the hole in, so its one loop alone
+    (what Scene and Raster take: a union of loops) still leaves the hole free."""
+    from arm_idp.render import raster_workspace
+
+    fit = _polygon_fit()
+    raster = Raster(IMAGE_SIZE)
+    image = np.zeros((IMAGE_SIZE, IMAGE_SIZE), np.float32)
+    image[30:66, 30:66] = 1
+    image[40:56, 40:56] = 0
+    loops = fit.level_loops(image)
+    area = sorted(fit._signed_area(loop) for loop in loops)
+    assert len(loops) == 2 and area[0] < 0 < area[1] and abs(area[0]) < area[1]
+    np.testing.assert_array_equal(fit.region(loops, IMAGE_SIZE), image > 0.5)
+    fitted = fit.fit_polygons(image, raster)
+    assert len(fitted) == 1
+    np.testing.assert_array_equal(raster.image(fitted), image > 0.5)
+    # the pieces the sweep and MuJoCo collide leave the hole free too
+    np.testing.assert_array_equal(raster_workspace(Scene(fitted)), image)
+
+
+def test_fitted_polygons_explain_the_image_with_few_vertices():
+    fit = _polygon_fit()
+    raster = Raster(IMAGE_SIZE)
+    scenes = [sc for sc in (sample_scene(seed) for seed in range(30)) if sc.obstacles][:8]
+    inter = union = 0
+    for sc in scenes:
+        image = raster.image(sc.obstacles)
+        loops = fit.fit_polygons(image.astype(np.float32), raster)
+        assert (raster.image(loops) != image).sum() <= 0.02 * image.sum() + 3
+        assert sum(map(len, loops)) < sum(map(len, fit.level_loops(image))) / 3
+        got, true = cspace.sweep(Scene(loops), 18).astype(bool), cspace.sweep(sc, 18).astype(bool)
+        inter, union = inter + (got & true).sum(), union + (got | true).sum()
+    assert inter / union > 0.9  # docs/results.md: 0.95 at 36 bins on 200 validation scenes

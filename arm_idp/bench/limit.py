@@ -110,9 +110,13 @@ def in_support(loop: np.ndarray, slot: Slot, fraction: tuple[float, float]) -> b
     return bool(np.all(np.diff(np.mod(np.arctan2(rel[:, 1], rel[:, 0]), 2 * math.pi)) > 0))
 
 
-def sample_consistent(scene: Scene, slots: list[Slot], raster: Raster, rng: np.random.Generator,
-                      draws: int, thin: int, step: float) -> tuple[list[list[np.ndarray]], float]:
+def sample_consistent(scene: Scene, slots: list[Slot] | None, raster: Raster,
+                      rng: np.random.Generator, draws: int, thin: int,
+                      step: float) -> tuple[list[list[np.ndarray]], float]:
     """Polygon sets that rasterise to `scene`'s image, drawn from the prior restricted to it.
+
+    `slots` None: a uniform prior in the plane and no support test, for polygons fitted to an
+    image (which have no slots; experiments/probes/polygon_fit.py).
 
     Returns:
         (draws vertex-loop lists, the chain's acceptance rate).
@@ -124,14 +128,15 @@ def sample_consistent(scene: Scene, slots: list[Slot], raster: Raster, rng: np.r
     for sweep in range(draws * thin):
         for i, loop in enumerate(loops):
             others = raster.image(loops[:i] + loops[i + 1:])
-            centre = np.asarray(slots[i].centre)
             for v in range(len(loop)):
                 moved = loop.copy()
                 moved[v] += rng.normal(0.0, step * raster.px, 2)
                 proposed += 1
-                ratio = np.hypot(*(loop[v] - centre)) / np.hypot(*(moved[v] - centre))
-                if rng.random() >= ratio or not in_support(moved, slots[i], fraction):
-                    continue
+                if slots is not None:
+                    centre = np.asarray(slots[i].centre)
+                    ratio = np.hypot(*(loop[v] - centre)) / np.hypot(*(moved[v] - centre))
+                    if rng.random() >= ratio or not in_support(moved, slots[i], fraction):
+                        continue
                 rows, cols = raster.block(np.concatenate([loop, moved]))
                 mask = raster.loop_mask(moved, rows, cols) | others[np.ix_(rows, cols)]
                 if np.array_equal(mask, image[np.ix_(rows, cols)]):
