@@ -1,4 +1,4 @@
-"""experiments/probes/subpixel_sdf.py: the figures it prints rest on exact_sdf and lift_min."""
+"""experiments/probes: the figures they print rest on these pieces (subpixel_sdf, bayes_map, polygon_fit)."""
 import importlib.util
 
 import numpy as np
@@ -44,24 +44,28 @@ def test_lift_of_the_exact_distance_is_sound_against_the_sweep():
     assert iou > 0.97  # docs/results.md: 0.994 on 500 validation scenes
 
 
-_bayes_spec = importlib.util.spec_from_file_location(
-    "bayes_map", REPO_ROOT / "experiments" / "probes" / "bayes_map.py")
+def _workspace_probe(name: str):
+    """A probe that imports its _workspace helper (from its own folder), loaded as a module."""
+    import sys
+
+    folder = REPO_ROOT / "experiments" / "probes"
+    spec = importlib.util.spec_from_file_location(name, folder / f"{name}.py")
+    sys.path.insert(0, str(folder))
+    try:
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+    finally:
+        sys.path.pop(0)
+    return module
 
 
 def test_bayes_map_rebuilds_the_slots_gen_drew():
     """bayes_map.py's posterior rests on each stored scene's slots, which the file does not keep:
     it redraws them from the sample's stream. They must give gen's scene, and contain it."""
-    import sys
-
     from arm_idp import gen
     from arm_idp.bench.limit import in_support
 
-    sys.path.insert(0, str(REPO_ROOT / "experiments" / "probes"))  # its _workspace helper
-    try:
-        bayes = importlib.util.module_from_spec(_bayes_spec)
-        _bayes_spec.loader.exec_module(bayes)
-    finally:
-        sys.path.pop(0)
+    bayes = _workspace_probe("bayes_map")
     cfg = gen.GenConfig(bins=(8, 12), seed=5)
     for index in range(6):  # gen redraws samples 0 and 5 (their first scenes are rejected)
         scene = gen.draw_sample(cfg, "val", index)[0]
@@ -72,22 +76,6 @@ def test_bayes_map_rebuilds_the_slots_gen_drew():
             assert in_support(a, slot, cfg.scene.vertex_radius_fraction)
 
 
-_fit_spec = importlib.util.spec_from_file_location(
-    "polygon_fit", REPO_ROOT / "experiments" / "probes" / "polygon_fit.py")
-
-
-def _polygon_fit():
-    import sys
-
-    sys.path.insert(0, str(REPO_ROOT / "experiments" / "probes"))  # its _workspace helper
-    try:
-        module = importlib.util.module_from_spec(_fit_spec)
-        _fit_spec.loader.exec_module(module)
-    finally:
-        sys.path.pop(0)
-    return module
-
-
 def test_a_ring_keeps_its_hole_through_the_fit():
     """A ring around the image's centre (the arm's base sits in such a hole when obstacles close
     around it): the level lines are a counter-clockwise boundary and a clockwise hole whose total
@@ -95,7 +83,7 @@ def test_a_ring_keeps_its_hole_through_the_fit():
     (what Scene and Raster take: a union of loops) still leaves the hole free."""
     from arm_idp.render import raster_workspace
 
-    fit = _polygon_fit()
+    fit = _workspace_probe("polygon_fit")
     raster = Raster(IMAGE_SIZE)
     image = np.zeros((IMAGE_SIZE, IMAGE_SIZE), np.float32)
     image[30:66, 30:66] = 1
@@ -112,7 +100,7 @@ def test_a_ring_keeps_its_hole_through_the_fit():
 
 
 def test_fitted_polygons_explain_the_image_with_few_vertices():
-    fit = _polygon_fit()
+    fit = _workspace_probe("polygon_fit")
     raster = Raster(IMAGE_SIZE)
     scenes = [sc for sc in (sample_scene(seed) for seed in range(30)) if sc.obstacles][:8]
     inter = union = 0
