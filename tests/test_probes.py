@@ -1,4 +1,4 @@
-"""experiments/probes: the figures they print rest on these pieces (subpixel_sdf, bayes_map, polygon_fit)."""
+"""experiments/probes: what their figures rest on (subpixel_sdf, bayes_map, polygon_fit)."""
 import importlib.util
 
 import numpy as np
