@@ -80,17 +80,14 @@ class Raster:
     def loop_mask(self, loop: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
         """(len(rows), len(cols)) bool: pixel centres inside or on `loop`."""
         px, py = np.meshgrid(self.xs[cols], self.ys[rows])
-        winding = np.zeros(px.shape, np.int64)
         on_edge = np.zeros(px.shape, bool)
         for a, b in zip(loop, np.roll(loop, -1, 0)):
             cross = (b[0] - a[0]) * (py - a[1]) - (b[1] - a[1]) * (px - a[0])
-            winding += ((a[1] <= py) & (b[1] > py) & (cross > 0)).astype(np.int64)
-            winding -= ((a[1] > py) & (b[1] <= py) & (cross < 0)).astype(np.int64)
             # the closed region: a centre on an edge counts, as the raster's >= 0 does
             inside_box = ((np.minimum(a[0], b[0]) <= px) & (px <= np.maximum(a[0], b[0]))
                           & (np.minimum(a[1], b[1]) <= py) & (py <= np.maximum(a[1], b[1])))
             on_edge |= (cross == 0) & inside_box
-        return (winding != 0) | on_edge
+        return (winding(loop, px, py) != 0) | on_edge
 
     def image(self, loops: list[np.ndarray]) -> np.ndarray:
         out = np.zeros((self.size, self.size), bool)
@@ -98,6 +95,16 @@ class Raster:
             rows, cols = self.block(loop)
             out[np.ix_(rows, cols)] |= self.loop_mask(loop, rows, cols)
         return out
+
+
+def winding(loop: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Winding number (int64, the shape of x and y) of `loop` (k, 2) around the points (x, y)."""
+    w = np.zeros(np.shape(x), np.int64)
+    for a, b in zip(loop, np.roll(loop, -1, 0)):
+        cross = (b[0] - a[0]) * (y - a[1]) - (b[1] - a[1]) * (x - a[0])
+        w += (a[1] <= y) & (b[1] > y) & (cross > 0)
+        w -= (a[1] > y) & (b[1] <= y) & (cross < 0)
+    return w
 
 
 def in_support(loop: np.ndarray, slot: Slot, fraction: tuple[float, float]) -> bool:

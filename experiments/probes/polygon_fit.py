@@ -30,7 +30,7 @@ from matplotlib.path import Path
 
 import _workspace
 from arm_idp import cspace
-from arm_idp.bench.limit import Raster, sample_consistent
+from arm_idp.bench.limit import Raster, sample_consistent, winding
 from arm_idp.dataset import read_scene
 from arm_idp.metrics import policy_metrics
 from arm_idp.scene import Scene, pixel_centers, segment_point_distance
@@ -46,14 +46,8 @@ _NAMES = {"true": "the true C-space", "visible": "the true C-space of the visibl
 def _winding(loops: list[np.ndarray], points: np.ndarray) -> np.ndarray:
     """(P,) winding numbers of points (P, 2) summed over the loops: a clockwise hole inside a
     counter-clockwise boundary cancels it, which `Raster.image` (a union of loops) cannot do."""
-    w = np.zeros(len(points), np.int64)
-    x, y = points[:, 0], points[:, 1]
-    for loop in loops:
-        for a, b in zip(loop, np.roll(loop, -1, 0)):
-            cross = (b[0] - a[0]) * (y - a[1]) - (b[1] - a[1]) * (x - a[0])
-            w += (a[1] <= y) & (b[1] > y) & (cross > 0)
-            w -= (a[1] > y) & (b[1] <= y) & (cross < 0)
-    return w
+    return sum((winding(loop, points[:, 0], points[:, 1]) for loop in loops),
+               np.zeros(len(points), np.int64))
 
 
 def region(loops: list[np.ndarray], size: int) -> np.ndarray:
