@@ -6,7 +6,7 @@ import argparse
 import torch
 
 from arm_idp import runs
-from arm_idp.dataset import ArmDataset
+from arm_idp.dataset import ArmDataset, DatasetError
 
 
 def parser(doc: str, limit: int) -> argparse.ArgumentParser:
@@ -22,7 +22,10 @@ def parser(doc: str, limit: int) -> argparse.ArgumentParser:
 def load(p: argparse.ArgumentParser, args: argparse.Namespace) -> tuple[runs.Run, ArmDataset]:
     """The run (on one CPU thread) and its data file's split, with images."""
     torch.set_num_threads(1)
-    run = runs.load_run(args.run, "cpu", k=args.k)
-    if run.mapper is None:
-        p.error(f"{args.run} has no mapper")
-    return run, ArmDataset(run.config["data"], args.split, run.bins, with_image=True)
+    try:
+        run = runs.load_run(args.run, "cpu", k=args.k)
+        if run.mapper is None:
+            p.error(f"{args.run} has no mapper")
+        return run, ArmDataset(run.config["data"], args.split, run.bins, with_image=True)
+    except (runs.RunError, DatasetError) as e:  # one line for a bad run, split or data file
+        p.error(str(e))
