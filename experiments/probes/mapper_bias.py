@@ -26,9 +26,13 @@ def main() -> None:
     parser.add_argument("--hard", action="store_true",
                         help="also feed each shifted map thresholded at 0.5 (a binary map, as in "
                              "the planner's own training)")
+    parser.add_argument("--batch", type=int, default=64,
+                        help="batch size (evaluate's default: the implicit planner's forward stops "
+                             "on its batch's tolerance, so b = 0 reproduces evaluate only at equal "
+                             "batches)")
     args = parser.parse_args()
     run, ds = _workspace.load(parser, args)
-    loader = DataLoader(Subset(ds, range(min(args.limit, len(ds)))), batch_size=32)
+    loader = DataLoader(Subset(ds, range(min(args.limit, len(ds)))), batch_size=args.batch)
     rows = [(b, hard) for b in args.bias for hard in ((False, True) if args.hard else (False,))]
     sums = {r: {"success": 0.0, "optimal": 0.0, "missed": 0.0, "phantom": 0.0} for r in rows}
     occupied = free = scenes = 0
