@@ -4,24 +4,39 @@ from __future__ import annotations
 import argparse
 
 import torch
+from torch.utils.data import DataLoader, Subset
 
 from arm_idp import runs
 from arm_idp.dataset import ArmDataset, DatasetError
 
 
-def parser(doc: str, limit: int) -> argparse.ArgumentParser:
-    """A probe's parser with --run, --split, --limit (default `limit` scenes) and --k."""
+def parser(doc: str, limit: int, batch: int | None = None) -> argparse.ArgumentParser:
+    """A probe's parser with --run, --split, --limit (default `limit` scenes) and --k, and
+    --batch (default `batch`) for a probe that plans in batches."""
     p = argparse.ArgumentParser(description=doc.split("\n")[0])
     p.add_argument("--run", required=True, help="a run with a mapper")
     p.add_argument("--split", default="val")
     p.add_argument("--limit", type=int, default=limit, help="scenes")
     p.add_argument("--k", type=int, help="test-time K (default: the trained one)")
+    if batch is not None:
+        p.add_argument("--batch", type=int, default=batch,
+                       help="scenes per planner batch (the implicit planner's forward stops on "
+                            "its batch's tolerance, so figures agree only at equal batches; "
+                            "evaluate's is 64)")
     return p
+
+
+def loader(ds: ArmDataset, args: argparse.Namespace) -> DataLoader:
+    """The first --limit scenes of the split, in batches of --batch."""
+    return DataLoader(Subset(ds, range(min(args.limit, len(ds)))), batch_size=args.batch)
 
 
 def load(p: argparse.ArgumentParser, args: argparse.Namespace) -> tuple[runs.Run, ArmDataset]:
     """The run (on one CPU thread) and its data file's split, with images."""
     torch.set_num_threads(1)
+    for flag in ("limit", "batch"):
+        if getattr(args, flag, 1) < 1:
+            p.error(f"--{flag} must be >= 1, got {getattr(args, flag)}")
     try:
         run = runs.load_run(args.run, "cpu", k=args.k)
         if run.mapper is None:

@@ -14,25 +14,20 @@ validation split, never the test split.
 from __future__ import annotations
 
 import torch
-from torch.utils.data import DataLoader, Subset
 
 import _workspace
 from arm_idp.metrics import policy_metrics
 
 
 def main() -> None:
-    parser = _workspace.parser(__doc__, limit=300)
+    parser = _workspace.parser(__doc__, limit=300, batch=64)
     parser.add_argument("--bias", type=float, nargs="+", default=[-1.0, 0.0, 1.0, 2.0])
     parser.add_argument("--hard", action="store_true",
                         help="also feed each shifted map thresholded at 0.5 (a binary map, as in "
                              "the planner's own training)")
-    parser.add_argument("--batch", type=int, default=64,
-                        help="batch size (evaluate's default: the implicit planner's forward stops "
-                             "on its batch's tolerance, so b = 0 reproduces evaluate only at equal "
-                             "batches)")
     args = parser.parse_args()
     run, ds = _workspace.load(parser, args)
-    loader = DataLoader(Subset(ds, range(min(args.limit, len(ds)))), batch_size=args.batch)
+    loader = _workspace.loader(ds, args)
     rows = [(b, hard) for b in args.bias for hard in ((False, True) if args.hard else (False,))]
     sums = {r: {"success": 0.0, "optimal": 0.0, "missed": 0.0, "phantom": 0.0} for r in rows}
     occupied = free = scenes = 0

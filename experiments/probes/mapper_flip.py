@@ -20,7 +20,6 @@ thresholded at 0.5:
 from __future__ import annotations
 
 import torch
-from torch.utils.data import DataLoader, Subset
 
 import _workspace
 from arm_idp.mapper.kinematic import LINK_CHANNELS
@@ -33,10 +32,10 @@ def mirror_cspace(x: torch.Tensor) -> torch.Tensor:
 
 
 def main() -> None:
-    parser = _workspace.parser(__doc__, limit=500)
+    parser = _workspace.parser(__doc__, limit=500, batch=32)
     args = parser.parse_args()
     run, ds = _workspace.load(parser, args)
-    loader = DataLoader(Subset(ds, range(min(args.limit, len(ds)))), batch_size=32)
+    loader = _workspace.loader(ds, args)
     names = ("plain", "mirrored", "averaged")
     sums = {m: {"success": 0.0, "optimal": 0.0, "inter": 0.0, "union": 0.0} for m in names}
     scenes, lift_error = 0, 0.0

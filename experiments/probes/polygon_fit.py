@@ -203,7 +203,7 @@ def fit_polygons(image: np.ndarray, raster: Raster, tol: float = 0.7, steps: int
 
 
 def main() -> None:
-    parser = _workspace.parser(__doc__, limit=200)
+    parser = _workspace.parser(__doc__, limit=200, batch=25)
     parser.add_argument("--start", type=int, default=0, help="first scene index")
     parser.add_argument("--tol", type=float, default=0.7, help="Douglas-Peucker tolerance, px")
     parser.add_argument("--steps", type=int, default=60, help="refinement steps")
@@ -212,7 +212,6 @@ def main() -> None:
     parser.add_argument("--thin", type=int, default=10, help="chain sweeps between draws")
     parser.add_argument("--step", type=float, default=0.4, help="chain vertex step, px")
     parser.add_argument("--seed", type=int, default=0, help="the chains' seed")
-    parser.add_argument("--batch", type=int, default=25, help="scenes per planner batch")
     parser.add_argument("--maps", nargs="+", choices=MAPS, default=list(MAPS),
                         help="the maps fed to the planner (mix needs mapper and mean)")
     args = parser.parse_args()
