@@ -1,0 +1,62 @@
+"""Probe (not part of the package): do independently trained mappers make different mistakes?
+
+    MUJOCO_GL=egl python experiments/probes/mapper_ensemble.py --run results/workspace/i24-ws36-sub16 \
+        --with runs/i29-ws36-30k-scratch --split val --limit 500
+
+Feeds --run's planner the map of each mapper (--run's, then each of --with's) and the mean of
+their logits. A mirror image's second guess makes the same mistakes (mapper_flip.py); mappers
+trained from other seeds or on other scenes may not, and where they do not their mean helps.
+Reports %success, %optimal and pooled IoU (>= 0.5) per map.
+"""
+from __future__ import annotations
+
+import torch
+
+import _workspace
+from arm_idp import runs
+from arm_idp.metrics import mapper_metrics, policy_metrics, pooled_iou
+
+
+def main() -> None:
+    parser = _workspace.parser(__doc__, limit=500, batch=64)
+    parser.add_argument("--with", dest="others", nargs="+", required=True,
+                        help="other workspace runs at --run's resolution; their mappers only")
+    args = parser.parse_args()
+    run, ds = _workspace.load(parser, args)
+    mappers = [run.mapper]
+    for other in args.others:
+        try:
+            o = runs.load_run(other, "cpu")
+        except runs.RunError as e:
+            parser.error(str(e))
+        if o.mapper is None or o.bins != run.bins:
+            parser.error(f"{other} has no mapper at {run.bins} bins")
+        mappers.append(o.mapper)
+    names = [args.run, *args.others, "mean of the logits"]
+    sums = {m: {"success": 0.0, "optimal": 0.0, "inter": 0.0, "union": 0.0} for m in names}
+    scenes = 0
+    with torch.no_grad():
+        for batch in _workspace.loader(ds, args):
+            logits = [m(batch["workspace"]) for m in mappers]
+            logits.append(torch.stack(logits).mean(0))
+            scenes += len(batch["workspace"])
+            for name, lg in zip(names, logits):
+                out, _ = run.planner(torch.sigmoid(lg), batch["goal_map"])
+                pm = policy_metrics(out.argmax(1), batch["occupancy"], batch["goal"],
+                                    start=batch["start"], dist=batch["dist"])
+                mm = mapper_metrics(lg, batch["occupancy"])
+                s = sums[name]
+                s["success"] += float(pm["success"].float().sum())
+                s["optimal"] += float(pm["optimal"].float().sum())
+                s["inter"] += float(mm["intersection"].sum())
+                s["union"] += float(mm["union"].sum())
+    print(f"planner of {args.run}, {args.split}, {scenes} scenes, K {run.planner.config.get('k')}")
+    print("| map | %success | %optimal | pooled IoU |")
+    print("|---|---|---|---|")
+    for name, s in sums.items():
+        print(f"| {name} | {100 * s['success'] / scenes:.2f} | {100 * s['optimal'] / scenes:.2f} | "
+              f"{pooled_iou(s['inter'], s['union']):.4f} |")
+
+
+if __name__ == "__main__":
+    main()
