@@ -13,7 +13,13 @@ This script scores that rule's pooled IoU on validation scenes for three s:
 3. cnn: a small dilated residual CNN regressing s from the image, trained on random crops of
    training images against the exact s near the edges (the stored vertices are the supervision).
 
-tau is the best of a scan (reported). Compare with `python -m arm_idp.bench limit` (the Bayes
+With --near R the same CNN is trained as a classifier instead, of "the polygons pass within R px
+of this free pixel centre", and scored on the hidden cells below.
+
+tau is the best of a scan (reported). Each line also gives the rule's recall on the occupied cells
+the raster hides: no obstacle pixel centre within RINGS[-1] px of the cell's inflated links, so
+every lift feature reads "clear" (mostly sharp tips passing between pixel centres; they are few of
+the occupied cells but many of the cells where a workspace plan collides, docs/results.md). Compare with `python -m arm_idp.bench limit` (the Bayes
 limit of any mapper) and the trained kinematic mapper's IoU in the README.
 """
 from __future__ import annotations
@@ -28,7 +34,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from arm_idp.bench.limit import Raster
-from arm_idp.mapper.kinematic import sweep_pixels
+from arm_idp.mapper.kinematic import RINGS, sweep_pixels
 from arm_idp.scene import IMAGE_SIZE, Scene, signed_distance_px
 
 CAP = 4.0  # px: signed distances are clipped here (the lift looks 2 px past a sweep)
@@ -61,6 +67,26 @@ def lift_min(s: torch.Tensor, bins: int) -> torch.Tensor:
     return torch.minimum(link1[:, :, None], link2)
 
 
+def hidden_cells(images: torch.Tensor, occupancy: torch.Tensor, bins: int,
+                 within: float = RINGS[-1]) -> torch.Tensor:
+    """(B, n, n) bool: occupied cells with no obstacle pixel centre (image > 0.5) within `within`
+    px (at most RINGS[-1], the pixels the lift lists) of either link's inflated set."""
+    if within > RINGS[-1]:
+        raise ValueError(f"within must be <= {RINGS[-1]} px (the lift's pixel lists), got {within}")
+    idx1, d1, idx2, d2 = (torch.from_numpy(a) for a in sweep_pixels(bins, "swept", images.shape[-1]))
+    flat = images.flatten(1) > 0.5
+    seen1 = (flat[:, idx1] & (d1 <= within)).any(-1)  # (B, n); padding entries: d = inf
+    seen2 = (flat[:, idx2] & (d2 <= within)).any(-1).view(-1, bins, bins)
+    return occupancy.bool() & ~(seen1[:, :, None] | seen2)
+
+
+def report(name: str, reach: torch.Tensor, occupancy: torch.Tensor, hidden: torch.Tensor) -> str:
+    iou, tau = best_iou(reach, occupancy)
+    recall = (reach[hidden] <= tau).float().mean().item()
+    return (f"{name} IoU {iou:.4f} (tau {tau:g}); recall on the {int(hidden.sum())} hidden "
+            f"occupied cells {recall:.3f}")
+
+
 def best_iou(reach: torch.Tensor, occupancy: torch.Tensor) -> tuple[float, float]:
     occ = occupancy.bool()
     scores = []
@@ -90,9 +116,45 @@ class SubpixelSDF(nn.Module):
         self.blocks = nn.Sequential(*[Block(width, d) for d in dilations])
         self.head = nn.Conv2d(width, 1, 1)
 
-    def forward(self, image: torch.Tensor) -> torch.Tensor:
+    def correction(self, image: torch.Tensor) -> torch.Tensor:
+        """(B, S, S) image -> (B, S, S) the head's output (under --near: logits)."""
         x = image[:, None] * 2 - 1
-        return (-0.5 * x + self.head(F.relu(self.blocks(self.stem(x)))))[:, 0]
+        return self.head(F.relu(self.blocks(self.stem(x))))[:, 0]
+
+    def forward(self, image: torch.Tensor) -> torch.Tensor:
+        return 0.5 - image + self.correction(image)
+
+
+def ring_max(q: torch.Tensor, bins: int, within: float) -> torch.Tensor:
+    """(B, S, S) per-pixel values -> (B, n, n) max over the pixels within `within` px of either
+    of a cell's inflated links."""
+    idx1, d1, idx2, d2 = (torch.from_numpy(a) for a in sweep_pixels(bins, "swept", q.shape[-1]))
+    flat = q.flatten(1)
+    link1 = torch.where(d1 <= within, flat[:, idx1], 0.0).amax(-1)
+    link2 = torch.where(d2 <= within, flat[:, idx2], 0.0).amax(-1).view(-1, bins, bins)
+    return torch.maximum(link1[:, :, None], link2)
+
+
+def report_near(q: torch.Tensor, images: torch.Tensor, sdf: torch.Tensor, occupancy: torch.Tensor,
+                hidden: torch.Tensor, radius: float, bins: int) -> None:
+    """--near: how well q = P(the polygons pass within `radius` px of a free pixel centre), max
+    over a cell's pixels, tells the hidden cells from the free cells with no obstacle pixel
+    centre within RINGS[-1] px (the ones the lift cannot tell them from); q's calibration."""
+    q = torch.where(images > 0.5, 1.0, q)
+    unseen_free = ~occupancy.bool() & (ring_max(images, bins, RINGS[-1]) < 0.5)
+    print(f"{int(hidden.sum())} hidden occupied cells, {int(unseen_free.sum())} unseen free ones")
+    for within in (0.0, 0.5, 1.0):
+        m = ring_max(q, bins, within)
+        for level in (0.1, 0.3, 0.5):
+            print(f"max q within {within:g} px >= {level:g}: hidden recall "
+                  f"{(m[hidden] >= level).float().mean():.3f}, unseen free cells flagged "
+                  f"{int((m[unseen_free] >= level).sum())}")
+    free_near = (images < 0.5) & (sdf < CAP)
+    truth, pq = (sdf <= radius)[free_near].float(), q[free_near]
+    for lo, hi in ((0, 0.05), (0.05, 0.2), (0.2, 0.5), (0.5, 1.01)):
+        m = (pq >= lo) & (pq < hi)
+        print(f"free pixels near an obstacle with q in [{lo:g}, {hi:g}): {int(m.sum())}, "
+              f"true rate {truth[m].mean():.3f}")
 
 
 def main() -> None:
@@ -105,13 +167,19 @@ def main() -> None:
     ap.add_argument("--crop", type=int, default=40, help="crop side, px")
     ap.add_argument("--width", type=int, default=24)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--near", type=float, metavar="R",
+                    help="train a classifier instead: P(the polygons pass within R px of a free "
+                         "pixel centre), BCE on the free pixels near an obstacle; report how "
+                         "well it finds the hidden cells")
     args = ap.parse_args()
     torch.set_num_threads(1)
     torch.manual_seed(args.seed)
     t0 = time.time()
     val_images, val_sdf, val_occ = load(args.data, "val", args.val, args.bins)
-    print(f"exact s:  IoU {best_iou(lift_min(val_sdf, args.bins), val_occ)}")
-    print(f"raster s: IoU {best_iou(lift_min(0.5 - val_images, args.bins), val_occ)}")
+    hidden = hidden_cells(val_images, val_occ, args.bins)
+    print(f"{int(hidden.sum())} of {int(val_occ.sum())} occupied cells hidden from the lift")
+    print(report("exact s: ", lift_min(val_sdf, args.bins), val_occ, hidden))
+    print(report("raster s:", lift_min(0.5 - val_images, args.bins), val_occ, hidden))
     images, sdf, _ = load(args.data, "train", args.train, args.bins)
     net = SubpixelSDF(args.width)
     steps = args.epochs * args.train // 16
@@ -123,10 +191,16 @@ def main() -> None:
         batch = torch.randint(0, args.train, (16,), generator=g)
         r, c = torch.randint(0, side - args.crop, (2,), generator=g).tolist()
         window = (batch, slice(r, r + args.crop), slice(c, c + args.crop))
-        target = sdf[window]
-        near = (target.abs() < 3).float()  # only the edges matter to the lift
-        loss = (F.smooth_l1_loss(net(images[window]), target, reduction="none", beta=0.2)
-                * near).sum() / near.sum().clamp(min=1)
+        target, image = sdf[window], images[window]
+        if args.near is None:
+            near = (target.abs() < 3).float()  # only the edges matter to the lift
+            loss = F.smooth_l1_loss(net(image), target, reduction="none", beta=0.2)
+        else:  # only free pixels near an obstacle pose the question
+            near = ((image < 0.5) & (target < CAP)).float()
+            loss = F.binary_cross_entropy_with_logits(net.correction(image),
+                                                      (target <= args.near).float(),
+                                                      reduction="none")
+        loss = (loss * near).sum() / near.sum().clamp(min=1)
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -134,10 +208,16 @@ def main() -> None:
         if step % 200 == 0:
             print(f"step {step}/{steps} loss {loss.item():.4f} {time.time() - t0:.0f} s", flush=True)
     with torch.no_grad():
-        pred = torch.cat([net(val_images[k:k + 50]) for k in range(0, args.val, 50)])
+        chunks = [val_images[k:k + 50] for k in range(0, args.val, 50)]
+        if args.near is not None:
+            q = torch.cat([torch.sigmoid(net.correction(c)) for c in chunks])
+            report_near(q, val_images, val_sdf, val_occ, hidden, args.near, args.bins)
+            return
+        pred = torch.cat([net(c) for c in chunks])
     err = (pred - val_sdf)[val_sdf.abs() < 2].abs()
-    print(f"cnn s:    IoU {best_iou(lift_min(pred, args.bins), val_occ)}; |error| near edges "
-          f"mean {err.mean():.3f} px, 99th percentile {err.quantile(0.99):.3f} px")
+    print(report("cnn s:   ", lift_min(pred, args.bins), val_occ, hidden)
+          + f"; |error| near edges mean {err.mean():.3f} px, 99th percentile "
+          f"{err.quantile(0.99):.3f} px")
 
 
 if __name__ == "__main__":
