@@ -112,3 +112,37 @@ def test_fitted_polygons_explain_the_image_with_few_vertices():
         got, true = cspace.sweep(Scene(loops), 18).astype(bool), cspace.sweep(sc, 18).astype(bool)
         inter, union = inter + (got & true).sum(), union + (got | true).sum()
     assert inter / union > 0.9  # docs/results.md: 0.95 at 36 bins on 200 validation scenes
+
+
+def test_a_sliver_between_pixel_centres_is_hidden_and_a_box_is_not():
+    """hidden_cells (the probes' "the raster shows nothing near this occupied cell"): a bar a
+    fifth of a pixel thick, midway between two rows of pixel centres, covers no centre, so every
+    cell it occupies is hidden; a box 10 px wide leaves none hidden."""
+    raster = Raster(IMAGE_SIZE)
+    _, ys = pixel_centers(IMAGE_SIZE)
+    y0, half = (ys[33] + ys[34]) / 2, raster.px / 10
+    sliver = np.array([[0.2, y0 - half], [0.7, y0 - half], [0.7, y0 + half], [0.2, y0 + half]])
+    box = np.array([[0.3, 0.2], [0.3 + 10 * raster.px, 0.2], [0.3 + 10 * raster.px, 0.4],
+                    [0.3, 0.4]])
+    for loop, all_hidden in ((sliver, True), (box, False)):
+        image = torch.from_numpy(raster.image([loop]).astype(np.float32))[None]
+        occ = torch.from_numpy(cspace.sweep(Scene([loop]), 18))[None]
+        hidden = probe.hidden_cells(image, occ, 18)
+        assert occ.sum() > 0 and (image.sum() == 0) == all_hidden
+        assert torch.equal(hidden, occ.bool()) if all_hidden else hidden.sum() == 0
+        # a nearer reach hides more (here: all the bar's cells at any reach)
+        assert (probe.hidden_cells(image, occ, 18, 1.0) >= hidden).all()
+
+
+def test_blocking_cells_by_hand():
+    """4 x 4 torus, goal (0, 0), (0, 2) occupied; every cell moves W (θ2 − 1) but column 0 moves
+    N: only (0, 3) fails, stopped against (0, 2)."""
+    probe_cells = _workspace_probe("hidden_cells")
+    occ = torch.zeros(1, 4, 4)
+    occ[0, 0, 2] = 1
+    actions = torch.ones(1, 4, 4, dtype=torch.int64)  # W
+    actions[0, :, 0] = 0  # N
+    block = probe_cells.blocking_cells(actions, occ, torch.tensor([[0, 0]]), None)
+    expected = torch.zeros(1, 4, 4, dtype=torch.bool)
+    expected[0, 0, 2] = True
+    assert torch.equal(block, expected)

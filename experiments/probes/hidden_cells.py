@@ -27,7 +27,7 @@ from subpixel_sdf import hidden_cells
 
 
 def blocking_cells(actions: torch.Tensor, occupancy: torch.Tensor, goal: torch.Tensor,
-                   dist: torch.Tensor) -> torch.Tensor:
+                   dist: torch.Tensor | None = None) -> torch.Tensor:
     """(B, n, n) bool: occupied cells that some failing start's greedy path runs into and stops
     at (the metrics' rule: a blocked move stays)."""
     b, n, _ = actions.shape
