@@ -8,6 +8,7 @@ from torch.utils.data import DataLoader, Subset
 
 from arm_idp import runs
 from arm_idp.dataset import ArmDataset, DatasetError
+from arm_idp.metrics import mapper_metrics, policy_metrics, pooled_iou
 
 
 def parser(doc: str, limit: int, batch: int | None = None) -> argparse.ArgumentParser:
@@ -44,3 +45,35 @@ def load(p: argparse.ArgumentParser, args: argparse.Namespace) -> tuple[runs.Run
         return run, ArmDataset(run.config["data"], args.split, run.bins, with_image=True)
     except (runs.RunError, DatasetError) as e:  # one line for a bad run, split or data file
         p.error(str(e))
+
+
+class MapScores:
+    """Per named map of the mapper's logits: the run's planner's %success and %optimal on it, and
+    its pooled IoU (>= 0.5), summed over batches and printed as one table."""
+
+    def __init__(self, names: list[str]):
+        self.sums = {m: {"success": 0.0, "optimal": 0.0, "inter": 0.0, "union": 0.0}
+                     for m in names}
+        self.scenes = 0
+
+    def add(self, run: runs.Run, batch: dict[str, torch.Tensor],
+            logits: list[torch.Tensor]) -> None:
+        """One batch: `logits` (B, 1, n, n) per name, in order."""
+        self.scenes += len(batch["goal"])
+        for name, lg in zip(self.sums, logits):
+            out, _ = run.planner(torch.sigmoid(lg), batch["goal_map"])
+            pm = policy_metrics(out.argmax(1), batch["occupancy"], batch["goal"],
+                                start=batch["start"], dist=batch["dist"])
+            mm = mapper_metrics(lg, batch["occupancy"])
+            s = self.sums[name]
+            s["success"] += float(pm["success"].float().sum())
+            s["optimal"] += float(pm["optimal"].float().sum())
+            s["inter"] += float(mm["intersection"].sum())
+            s["union"] += float(mm["union"].sum())
+
+    def table(self) -> str:
+        rows = ["| map | %success | %optimal | pooled IoU |", "|---|---|---|---|"]
+        rows += [f"| {name} | {100 * s['success'] / self.scenes:.2f} | "
+                 f"{100 * s['optimal'] / self.scenes:.2f} | "
+                 f"{pooled_iou(s['inter'], s['union']):.4f} |" for name, s in self.sums.items()]
+        return "\n".join(rows)

@@ -14,7 +14,6 @@ import torch
 
 import _workspace
 from arm_idp import runs
-from arm_idp.metrics import mapper_metrics, policy_metrics, pooled_iou
 
 
 def main() -> None:
@@ -32,31 +31,14 @@ def main() -> None:
         if o.mapper is None or o.bins != run.bins:
             parser.error(f"{other} has no mapper at {run.bins} bins")
         mappers.append(o.mapper)
-    names = [args.run, *args.others, "mean of the logits"]
-    sums = {m: {"success": 0.0, "optimal": 0.0, "inter": 0.0, "union": 0.0} for m in names}
-    scenes = 0
+    scores = _workspace.MapScores([args.run, *args.others, "mean of the logits"])
     with torch.no_grad():
         for batch in _workspace.loader(ds, args):
             logits = [m(batch["workspace"]) for m in mappers]
-            logits.append(torch.stack(logits).mean(0))
-            scenes += len(batch["workspace"])
-            for name, lg in zip(names, logits):
-                out, _ = run.planner(torch.sigmoid(lg), batch["goal_map"])
-                pm = policy_metrics(out.argmax(1), batch["occupancy"], batch["goal"],
-                                    start=batch["start"], dist=batch["dist"])
-                mm = mapper_metrics(lg, batch["occupancy"])
-                s = sums[name]
-                s["success"] += float(pm["success"].float().sum())
-                s["optimal"] += float(pm["optimal"].float().sum())
-                s["inter"] += float(mm["intersection"].sum())
-                s["union"] += float(mm["union"].sum())
-    print(f"planner of {args.run}, {args.split}, {scenes} scenes, K {run.planner.config.get('k')}")
-    print("| map | %success | %optimal | pooled IoU |")
-    print("|---|---|---|---|")
-    for name, s in sums.items():
-        print(f"| {name} | {100 * s['success'] / scenes:.2f} | {100 * s['optimal'] / scenes:.2f} | "
-              f"{pooled_iou(s['inter'], s['union']):.4f} |")
-
+            scores.add(run, batch, logits + [torch.stack(logits).mean(0)])
+    print(f"planner of {args.run}, {args.split}, {scores.scenes} scenes, "
+          f"K {run.planner.config.get('k')}")
+    print(scores.table())
 
 if __name__ == "__main__":
     main()

@@ -23,7 +23,6 @@ import torch
 
 import _workspace
 from arm_idp.mapper.kinematic import LINK_CHANNELS
-from arm_idp.metrics import mapper_metrics, policy_metrics, pooled_iou
 
 
 def mirror_cspace(x: torch.Tensor) -> torch.Tensor:
@@ -36,9 +35,8 @@ def main() -> None:
     args = parser.parse_args()
     run, ds = _workspace.load(parser, args)
     loader = _workspace.loader(ds, args)
-    names = ("plain", "mirrored", "averaged")
-    sums = {m: {"success": 0.0, "optimal": 0.0, "inter": 0.0, "union": 0.0} for m in names}
-    scenes, lift_error = 0, 0.0
+    scores = _workspace.MapScores(["plain", "mirrored", "averaged"])
+    lift_error = 0.0
     with torch.no_grad():
         for batch in loader:
             image = batch["workspace"]
@@ -49,26 +47,10 @@ def main() -> None:
                 lift_error = max(lift_error, float((mirror_cspace(g) - f).abs().max()))
             plain = run.mapper(image)
             mirrored = mirror_cspace(run.mapper(mirrored_image))
-            scenes += len(image)
-            for name, logits in zip(names, (plain, mirrored, (plain + mirrored) / 2)):
-                p = torch.sigmoid(logits)
-                out, _ = run.planner(p, batch["goal_map"])
-                pm = policy_metrics(out.argmax(1), batch["occupancy"], batch["goal"],
-                                    start=batch["start"], dist=batch["dist"])
-                s = sums[name]
-                mm = mapper_metrics(logits, batch["occupancy"])
-                s["success"] += float(pm["success"].float().sum())
-                s["optimal"] += float(pm["optimal"].float().sum())
-                s["inter"] += float(mm["intersection"].sum())
-                s["union"] += float(mm["union"].sum())
-    print(f"{args.run}, {args.split}, {scenes} scenes, K {run.planner.config.get('k')}; "
+            scores.add(run, batch, [plain, mirrored, (plain + mirrored) / 2])
+    print(f"{args.run}, {args.split}, {scores.scenes} scenes, K {run.planner.config.get('k')}; "
           f"largest mismatch of the mirrored lift: {lift_error:.2e}")
-    print("| map | %success | %optimal | pooled IoU |")
-    print("|---|---|---|---|")
-    for name, s in sums.items():
-        print(f"| {name} | {100 * s['success'] / scenes:.2f} | {100 * s['optimal'] / scenes:.2f} | "
-              f"{pooled_iou(s['inter'], s['union']):.4f} |")
-
+    print(scores.table())
 
 if __name__ == "__main__":
     main()

@@ -19,8 +19,9 @@ of this free pixel centre", and scored on the hidden cells below.
 tau is the best of a scan (reported). Each line also gives the rule's recall on the occupied cells
 the raster hides: no obstacle pixel centre within RINGS[-1] px of the cell's inflated links, so
 every lift feature reads "clear" (mostly sharp tips passing between pixel centres; they are few of
-the occupied cells but many of the cells where a workspace plan collides, docs/results.md). Compare with `python -m arm_idp.bench limit` (the Bayes
-limit of any mapper) and the trained kinematic mapper's IoU in the README.
+the occupied cells but many of the cells where a workspace plan collides, docs/results.md).
+Compare with `python -m arm_idp.bench limit` (the Bayes limit of any mapper) and the trained
+kinematic mapper's IoU in the README.
 """
 from __future__ import annotations
 
@@ -67,17 +68,23 @@ def lift_min(s: torch.Tensor, bins: int) -> torch.Tensor:
     return torch.minimum(link1[:, :, None], link2)
 
 
+def ring_max(q: torch.Tensor, bins: int, within: float) -> torch.Tensor:
+    """(B, S, S) per-pixel values -> (B, n, n) max over the pixels within `within` px of either
+    of a cell's inflated links."""
+    idx1, d1, idx2, d2 = (torch.from_numpy(a) for a in sweep_pixels(bins, "swept", q.shape[-1]))
+    flat = q.flatten(1)
+    link1 = torch.where(d1 <= within, flat[:, idx1], 0.0).amax(-1)
+    link2 = torch.where(d2 <= within, flat[:, idx2], 0.0).amax(-1).view(-1, bins, bins)
+    return torch.maximum(link1[:, :, None], link2)
+
+
 def hidden_cells(images: torch.Tensor, occupancy: torch.Tensor, bins: int,
                  within: float = RINGS[-1]) -> torch.Tensor:
     """(B, n, n) bool: occupied cells with no obstacle pixel centre (image > 0.5) within `within`
     px (at most RINGS[-1], the pixels the lift lists) of either link's inflated set."""
     if within > RINGS[-1]:
         raise ValueError(f"within must be <= {RINGS[-1]} px (the lift's pixel lists), got {within}")
-    idx1, d1, idx2, d2 = (torch.from_numpy(a) for a in sweep_pixels(bins, "swept", images.shape[-1]))
-    flat = images.flatten(1) > 0.5
-    seen1 = (flat[:, idx1] & (d1 <= within)).any(-1)  # (B, n); padding entries: d = inf
-    seen2 = (flat[:, idx2] & (d2 <= within)).any(-1).view(-1, bins, bins)
-    return occupancy.bool() & ~(seen1[:, :, None] | seen2)
+    return occupancy.bool() & (ring_max((images > 0.5).float(), bins, within) < 0.5)
 
 
 def report(name: str, reach: torch.Tensor, occupancy: torch.Tensor, hidden: torch.Tensor) -> str:
@@ -123,16 +130,6 @@ class SubpixelSDF(nn.Module):
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
         return 0.5 - image + self.correction(image)
-
-
-def ring_max(q: torch.Tensor, bins: int, within: float) -> torch.Tensor:
-    """(B, S, S) per-pixel values -> (B, n, n) max over the pixels within `within` px of either
-    of a cell's inflated links."""
-    idx1, d1, idx2, d2 = (torch.from_numpy(a) for a in sweep_pixels(bins, "swept", q.shape[-1]))
-    flat = q.flatten(1)
-    link1 = torch.where(d1 <= within, flat[:, idx1], 0.0).amax(-1)
-    link2 = torch.where(d2 <= within, flat[:, idx2], 0.0).amax(-1).view(-1, bins, bins)
-    return torch.maximum(link1[:, :, None], link2)
 
 
 def report_near(q: torch.Tensor, images: torch.Tensor, sdf: torch.Tensor, occupancy: torch.Tensor,
