@@ -21,6 +21,8 @@ def main() -> None:
     parser.add_argument("--with", dest="others", nargs="+", required=True,
                         help="other workspace runs at --run's resolution; their mappers only")
     args = parser.parse_args()
+    if len({args.run, *args.others}) < 1 + len(args.others):
+        parser.error("--run and --with must name different runs")
     run, ds = _workspace.load(parser, args)
     mappers = [run.mapper]
     for other in args.others:
@@ -39,6 +41,7 @@ def main() -> None:
     print(f"planner of {args.run}, {args.split}, {scores.scenes} scenes, "
           f"K {run.planner.config.get('k')}")
     print(scores.table())
+
 
 if __name__ == "__main__":
     main()
