@@ -61,12 +61,12 @@ def main() -> None:
     with torch.no_grad():
         for batch in _workspace.loader(ds, args):
             occ, image = batch["occupancy"], batch["workspace"]
-            hidden = hidden_cells(image[:, 0], occ[:, 0], run.bins)[:, None]
+            unseen = {t: hidden_cells(image[:, 0], occ[:, 0], run.bins, t)[:, None]
+                      for t in {RINGS[-1], *args.within}}  # each reach once
+            hidden = unseen[RINGS[-1]]
             p = torch.sigmoid(run.mapper(image))
-            maps = [occ, torch.where(hidden, 0.0, occ), p]
-            for t in args.within:
-                unseen = hidden_cells(image[:, 0], occ[:, 0], run.bins, t)[:, None]
-                maps.append(torch.where(unseen, occ, p))
+            maps = [occ, torch.where(hidden, 0.0, occ), p,
+                    *(torch.where(unseen[t], occ, p) for t in args.within)]
             for name, m in zip(names, maps):
                 out, _ = run.planner(m, batch["goal_map"])
                 actions = out.argmax(1)

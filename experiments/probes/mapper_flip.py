@@ -52,5 +52,6 @@ def main() -> None:
           f"largest mismatch of the mirrored lift: {lift_error:.2e}")
     print(scores.table())
 
+
 if __name__ == "__main__":
     main()

@@ -172,12 +172,15 @@ def main() -> None:
     torch.set_num_threads(1)
     torch.manual_seed(args.seed)
     t0 = time.time()
-    val_images, val_sdf, val_occ = load(args.data, "val", args.val, args.bins)
+    try:  # one line for a missing or foreign file, or bins it lacks
+        val_images, val_sdf, val_occ = load(args.data, "val", args.val, args.bins)
+        images, sdf, _ = load(args.data, "train", args.train, args.bins)
+    except (OSError, KeyError) as e:
+        ap.error(f"--data {args.data}: {e}")
     hidden = hidden_cells(val_images, val_occ, args.bins)
     print(f"{int(hidden.sum())} of {int(val_occ.sum())} occupied cells hidden from the lift")
     print(report("exact s: ", lift_min(val_sdf, args.bins), val_occ, hidden))
     print(report("raster s:", lift_min(0.5 - val_images, args.bins), val_occ, hidden))
-    images, sdf, _ = load(args.data, "train", args.train, args.bins)
     net = SubpixelSDF(args.width)
     steps = args.epochs * args.train // 16
     opt = torch.optim.Adam(net.parameters(), 1e-3)
