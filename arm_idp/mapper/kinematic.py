@@ -82,6 +82,12 @@ class KinematicConfig(MapperConfig):
                           "4, ..., then 1): it reads a pixel's 9 x 9 neighbourhood at 2, 17 x 17 "
                           "at 3, 33 x 33 at 4"},
     )
+    subpixel_blocks: int = field(
+        default=0,
+        metadata={"help": "residual dilated blocks of the sub-pixel CNN instead of its plain "
+                          "stack (0: the plain stack of subpixel_depth; k: dilations 1, 2, 4, ... "
+                          "up and back down, 7 read a pixel's 61 x 61 neighbourhood)"},
+    )
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -90,9 +96,14 @@ class KinematicConfig(MapperConfig):
         for name in ("width", "blocks", "subpixel_depth"):
             if getattr(self, name) < 1:
                 raise ValueError(f"mapper {name} must be >= 1, got {getattr(self, name)}")
-        for name in ("levels", "subpixel"):
+        for name in ("levels", "subpixel", "subpixel_blocks"):
             if getattr(self, name) < 0:
                 raise ValueError(f"mapper {name} must be >= 0, got {getattr(self, name)}")
+        if self.subpixel_blocks and self.subpixel_depth != 2:
+            raise ValueError("mapper subpixel_blocks replaces the plain stack of subpixel_depth: "
+                             "give one of them")
+        if self.subpixel_blocks and not self.subpixel:
+            raise ValueError("mapper subpixel_blocks needs the sub-pixel stage: give subpixel=W")
 
 
 def _fan_distance(p: np.ndarray, centre: np.ndarray, first: np.ndarray, step: float, count: int,
@@ -249,19 +260,45 @@ class KinematicLift(nn.Module):
         )  # (B, LIFT_CHANNELS, n, n)
 
 
+def block_dilations(blocks: int) -> list[int]:
+    """Dilations of the residual sub-pixel CNN's blocks, doubling up and back down: 7 -> 1, 2, 4,
+    8, 4, 2, 1 (each scale seen once on the way in and once on the way out)."""
+    up = [2**k for k in range((blocks + 1) // 2)]
+    return up + up[: blocks // 2][::-1]
+
+
+class DilatedBlock(nn.Module):
+    """x + conv3(relu(dilated conv3(relu(x)))), zero padding (outside the image is free)."""
+
+    def __init__(self, width: int, dilation: int):
+        super().__init__()
+        self.wide = nn.Conv2d(width, width, 3, padding=dilation, dilation=dilation)
+        self.near = nn.Conv2d(width, width, 3, padding=1)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return x + self.near(F.relu(self.wide(F.relu(x))))
+
+
 class SignedDistance(nn.Module):
     """(B, 1, S, S) image -> (B, 1, S, S) signed distance in px from each pixel centre to the
     obstacles' edges (negative inside): the raster's +-0.5 px plus a correction read from the
     pixel's neighbourhood, 9 x 9 at the default depth 2 (the run of an edge across nearby pixels
-    says where it passes between their centres; a wider one sees both edges of a corner). The
-    correction starts at zero, so training starts from the raster."""
+    says where it passes between their centres; a wider one sees both edges of a corner). With
+    `blocks` > 0 the correction is a residual dilated CNN instead (`block_dilations`), whose view
+    takes in a star's whole tip, at ~2x the plain stack's cost per block. The correction starts
+    at zero, so training starts from the raster."""
 
-    def __init__(self, width: int, depth: int = 2):
+    def __init__(self, width: int, depth: int = 2, blocks: int = 0):
         super().__init__()
         layers: list[nn.Module] = [nn.Conv2d(1, width, 3, padding=1), nn.ReLU()]
-        dilations = [2**k for k in range(1, depth)] + [1]  # depth 2: (2, 1), 9 x 9 pixels
-        for dilation in dilations:  # zero padding: outside the image is free, as the scene is
-            layers += [nn.Conv2d(width, width, 3, padding=dilation, dilation=dilation), nn.ReLU()]
+        if blocks:
+            layers = [nn.Conv2d(1, width, 3, padding=1),
+                      *(DilatedBlock(width, d) for d in block_dilations(blocks)), nn.ReLU()]
+        else:
+            dilations = [2**k for k in range(1, depth)] + [1]  # depth 2: (2, 1), 9 x 9 pixels
+            for dilation in dilations:  # zero padding: outside the image is free, as the scene is
+                layers += [nn.Conv2d(width, width, 3, padding=dilation, dilation=dilation),
+                           nn.ReLU()]
         self.net = nn.Sequential(*layers, nn.Conv2d(width, 1, 1))
         nn.init.zeros_(self.net[-1].weight)
         nn.init.zeros_(self.net[-1].bias)
@@ -317,7 +354,8 @@ class KinematicMapper(nn.Module):
         self.bins, self.cfg = bins, cfg
         self.config = dataclasses.asdict(cfg)
         self.lift = KinematicLift(bins, cfg)
-        self.signed = SignedDistance(cfg.subpixel, cfg.subpixel_depth) if cfg.subpixel else None
+        self.signed = (SignedDistance(cfg.subpixel, cfg.subpixel_depth, cfg.subpixel_blocks)
+                       if cfg.subpixel else None)
         lift_channels = LIFT_CHANNELS + (2 if cfg.subpixel else 0)  # one more per link
         self.factors = level_factors(bins, cfg.levels)
         chans = [cfg.width * 2**level for level in range(len(self.factors) + 1)]
