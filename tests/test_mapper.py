@@ -11,8 +11,8 @@ import torch.nn.functional as F
 from arm_idp import cspace, render, scene
 from arm_idp.mapper import MAPPERS, build_mapper
 from arm_idp.mapper.kinematic import (LIFT_CHANNELS, LINK_CHANNELS, REACH_TAU, RINGS,
-                                      KinematicConfig, KinematicLift, level_factors, reach_loss,
-                                      sweep_pixels)
+                                      KinematicConfig, KinematicLift, block_dilations,
+                                      level_factors, reach_loss, sweep_pixels)
 
 S = 96
 _TINY = {
@@ -364,6 +364,28 @@ def test_subpixel_depth_sets_the_stages_receptive_field(depth, field):
                                                  for p in ("bias", "weight")]
     with pytest.raises(ValueError, match="subpixel_depth must be >= 1, got 0"):
         build_mapper(18, "kinematic", subpixel=8, subpixel_depth=0)
+
+
+@pytest.mark.parametrize("blocks, field", [(1, 7), (3, 17), (7, 61)])
+def test_subpixel_blocks_set_the_residual_stages_receptive_field(blocks, field):
+    """The residual stage: a pixel's correction reads exactly a field x field square around it
+    (radius 1 for the stem, then dilation + 1 per block); it starts at the raster's +-0.5."""
+    assert block_dilations(7) == [1, 2, 4, 8, 4, 2, 1] and block_dilations(4) == [1, 2, 2, 1]
+    torch.manual_seed(0)
+    m = build_mapper(18, "kinematic", subpixel=8, subpixel_blocks=blocks, **_TINY["kinematic"])
+    image = torch.rand(1, 1, S, S, requires_grad=True)
+    assert torch.equal(m.signed(image), 0.5 - image)  # the head starts at zero
+    with torch.no_grad():
+        for w in m.signed.parameters():  # positive: no ReLU hides a path, no two paths cancel
+            w.abs_().add_(0.01)
+    m.signed.net(image)[0, 0, S // 2, S // 2].backward()  # the gradient: no float cancellation
+    rows, cols = (image.grad[0, 0] > 0).nonzero().T
+    assert (int(rows.max() - rows.min()) + 1, int(cols.max() - cols.min()) + 1) == (field, field)
+    for bad, match in (({"subpixel": 8, "subpixel_depth": 3}, "give one of them"),
+                       ({"subpixel": 0}, "needs the sub-pixel stage"),
+                       ({"subpixel": 8, "subpixel_blocks": -1}, "must be >= 0, got -1")):
+        with pytest.raises(ValueError, match=match):
+            build_mapper(18, "kinematic", **{"subpixel_blocks": 7, **bad})
 
 
 @pytest.mark.parametrize("bins, quarter_turns", [(36, 1), (36, 2), (18, 2)])

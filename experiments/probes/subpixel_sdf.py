@@ -16,6 +16,11 @@ This script scores that rule's pooled IoU on validation scenes for three s:
 With --near R the same CNN is trained as a classifier instead, of "the polygons pass within R px
 of this free pixel centre", and scored on the hidden cells below.
 
+With --run RUN (a workspace run at --bins) the rule's maps also go to that run's planner: %success
+on the first --val validation scenes of the run's data file for the exact and the cnn lift rules,
+softened as sigmoid(-(r - tau) / 0.2 px) (the mapper's reach loss), beside the run's own mapper.
+`--save FILE` keeps the trained net, `--load FILE` scores a kept one without training.
+
 tau is the best of a scan (reported). Each line also gives the rule's recall on the occupied cells
 the raster hides: no obstacle pixel centre within RINGS[-1] px of the cell's inflated links, so
 every lift feature reads "clear" (mostly sharp tips passing between pixel centres; they are few of
@@ -34,8 +39,11 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+import _workspace
+from arm_idp import runs
 from arm_idp.bench.limit import Raster
-from arm_idp.mapper.kinematic import RINGS, sweep_pixels
+from arm_idp.dataset import ArmDataset, DatasetError
+from arm_idp.mapper.kinematic import REACH_TAU, RINGS, sweep_pixels
 from arm_idp.scene import IMAGE_SIZE, Scene, signed_distance_px
 
 CAP = 4.0  # px: signed distances are clipped here (the lift looks 2 px past a sweep)
@@ -115,7 +123,8 @@ class Block(nn.Module):
 
 class SubpixelSDF(nn.Module):
     """(B, S, S) binary image -> (B, S, S) signed distance px: the raster's +-0.5 plus a learned
-    correction (receptive field 2 x (1+2+4+8+4+2+1) + 1 = 45 px)."""
+    correction (receptive field 61 x 61 px: radius 1 for the stem, then dilation + 1 per block;
+    the package's `--mapper-opt subpixel=W subpixel_blocks=7` has the same layers)."""
 
     def __init__(self, width: int = 24, dilations: tuple[int, ...] = (1, 2, 4, 8, 4, 2, 1)):
         super().__init__()
@@ -154,6 +163,23 @@ def report_near(q: torch.Tensor, images: torch.Tensor, sdf: torch.Tensor, occupa
               f"true rate {truth[m].mean():.3f}")
 
 
+def score_planner(net: SubpixelSDF, run: runs.Run, count: int, bins: int, taus: dict[str, float]
+                  ) -> str:
+    """--run: the run's planner on the soft lift-rule maps of the exact and the cnn signed
+    distance (each at its own best tau), and on the run's mapper; MapScores' table."""
+    ds = ArmDataset(run.config["data"], "val", bins, with_image=True, sdf_cap=CAP)
+    scores = _workspace.MapScores(["exact s, lift rule", "cnn s, lift rule", "the run's mapper"])
+    batches = torch.utils.data.DataLoader(torch.utils.data.Subset(ds, range(min(count, len(ds)))),
+                                          batch_size=64)
+    with torch.no_grad():
+        for batch in batches:
+            image = batch["workspace"]
+            rules = [(lift_min(s, bins)[:, None] - taus[name]) / -REACH_TAU for name, s in
+                     (("exact", batch["sdf"][:, 0]), ("cnn", net(image[:, 0])))]
+            scores.add(run, batch, [*rules, run.mapper(image)])
+    return scores.table()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", default="data/arm2dof.h5")
@@ -168,25 +194,44 @@ def main() -> None:
                     help="train a classifier instead: P(the polygons pass within R px of a free "
                          "pixel centre), BCE on the free pixels near an obstacle; report how "
                          "well it finds the hidden cells")
+    ap.add_argument("--run", help="a workspace run at --bins whose planner scores the rule's maps")
+    ap.add_argument("--save", metavar="FILE", help="keep the trained net's weights here")
+    ap.add_argument("--load", metavar="FILE", help="score a net kept by --save (no training)")
     args = ap.parse_args()
+    if args.near is not None and (args.run or args.save or args.load):
+        ap.error("--near trains a classifier: --run, --save and --load take the regressor")
     torch.set_num_threads(1)
     torch.manual_seed(args.seed)
     t0 = time.time()
     try:  # one line for a missing or foreign file, or bins it lacks
         val_images, val_sdf, val_occ = load(args.data, "val", args.val, args.bins)
-        images, sdf, _ = load(args.data, "train", args.train, args.bins)
+        if not args.load:
+            images, sdf, _ = load(args.data, "train", args.train, args.bins)
     except (OSError, KeyError) as e:
         ap.error(f"--data {args.data}: {e}")
+    run = None
+    if args.run:
+        try:
+            run = runs.load_run(args.run, "cpu")
+        except runs.RunError as e:
+            ap.error(str(e))
+        if run.mapper is None or run.bins != args.bins:
+            ap.error(f"--run {args.run}: needs a workspace run at --bins {args.bins}")
     hidden = hidden_cells(val_images, val_occ, args.bins)
     print(f"{int(hidden.sum())} of {int(val_occ.sum())} occupied cells hidden from the lift")
     print(report("exact s: ", lift_min(val_sdf, args.bins), val_occ, hidden))
     print(report("raster s:", lift_min(0.5 - val_images, args.bins), val_occ, hidden))
     net = SubpixelSDF(args.width)
-    steps = args.epochs * args.train // 16
+    steps = 0 if args.load else args.epochs * args.train // 16
+    if args.load:
+        try:
+            net.load_state_dict(torch.load(args.load))
+        except (OSError, RuntimeError) as e:
+            ap.error(f"--load {args.load}: {e}".splitlines()[0])
     opt = torch.optim.Adam(net.parameters(), 1e-3)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, 2e-3, total_steps=steps)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, 2e-3, total_steps=max(steps, 1))
     g = torch.Generator().manual_seed(args.seed)
-    side = images.shape[-1]
+    side = val_images.shape[-1]
     for step in range(steps):
         batch = torch.randint(0, args.train, (16,), generator=g)
         r, c = torch.randint(0, side - args.crop, (2,), generator=g).tolist()
@@ -214,10 +259,19 @@ def main() -> None:
             report_near(q, val_images, val_sdf, val_occ, hidden, args.near, args.bins)
             return
         pred = torch.cat([net(c) for c in chunks])
+    if args.save:
+        torch.save(net.state_dict(), args.save)
     err = (pred - val_sdf)[val_sdf.abs() < 2].abs()
     print(report("cnn s:   ", lift_min(pred, args.bins), val_occ, hidden)
           + f"; |error| near edges mean {err.mean():.3f} px, 99th percentile "
           f"{err.quantile(0.99):.3f} px")
+    if run is not None:
+        taus = {"exact": best_iou(lift_min(val_sdf, args.bins), val_occ)[1],
+                "cnn": best_iou(lift_min(pred, args.bins), val_occ)[1]}
+        try:
+            print(score_planner(net, run, args.val, args.bins, taus))
+        except DatasetError as e:
+            ap.error(str(e))
 
 
 if __name__ == "__main__":
