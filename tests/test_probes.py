@@ -1,5 +1,6 @@
 """experiments/probes: what their figures rest on (subpixel_sdf, bayes_map, polygon_fit)."""
 import importlib.util
+import sys
 
 import numpy as np
 import torch
@@ -9,10 +10,21 @@ from arm_idp.bench.limit import Raster
 from arm_idp.config import REPO_ROOT
 from arm_idp.scene import IMAGE_SIZE, Scene, pixel_centers, sample_scene
 
-_spec = importlib.util.spec_from_file_location(
-    "subpixel_sdf", REPO_ROOT / "experiments" / "probes" / "subpixel_sdf.py")
-probe = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(probe)
+
+def _workspace_probe(name: str):
+    """A probe that imports its _workspace helper (from its own folder), loaded as a module."""
+    folder = REPO_ROOT / "experiments" / "probes"
+    spec = importlib.util.spec_from_file_location(name, folder / f"{name}.py")
+    sys.path.insert(0, str(folder))
+    try:
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+    finally:
+        sys.path.pop(0)
+    return module
+
+
+probe = _workspace_probe("subpixel_sdf")
 
 
 def test_exact_sdf_of_a_box_by_hand():
@@ -44,19 +56,21 @@ def test_lift_of_the_exact_distance_is_sound_against_the_sweep():
     assert iou > 0.97  # docs/results.md: 0.994 on 500 validation scenes
 
 
-def _workspace_probe(name: str):
-    """A probe that imports its _workspace helper (from its own folder), loaded as a module."""
-    import sys
-
-    folder = REPO_ROOT / "experiments" / "probes"
-    spec = importlib.util.spec_from_file_location(name, folder / f"{name}.py")
-    sys.path.insert(0, str(folder))
-    try:
-        module = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(module)
-    finally:
-        sys.path.pop(0)
-    return module
+def test_the_pixel_rule_is_sound_at_any_image_size_and_finer_images_decide_more():
+    """image_size.py's raster rule, "an obstacle pixel centre within tau px of the inflated
+    links": at tau 0 such a cell is occupied at 96 and at 192 px (the pixel lists and the raster
+    hold at any size), and the finer image gets the better best IoU."""
+    scenes = [sc for sc in (sample_scene(seed) for seed in range(40)) if sc.obstacles][:12]
+    occupied = torch.from_numpy(np.stack([cspace.sweep(sc, 18) for sc in scenes])).bool()
+    best = {}
+    for size in (IMAGE_SIZE, 2 * IMAGE_SIZE):
+        raster = Raster(size)
+        far = torch.from_numpy(np.stack(
+            [np.where(raster.image(sc.obstacles), 0.0, probe.CAP) for sc in scenes])).float()
+        reach = probe.lift_min(far, 18)
+        assert occupied[reach <= -0.05].all()
+        best[size] = probe.best_iou(reach, occupied)[0]
+    assert best[2 * IMAGE_SIZE] > best[IMAGE_SIZE] + 0.01, best
 
 
 def test_bayes_map_rebuilds_the_slots_gen_drew():
