@@ -31,6 +31,8 @@ kinematic mapper's IoU in the README.
 from __future__ import annotations
 
 import argparse
+import os
+import pickle
 import time
 
 import h5py
@@ -200,6 +202,8 @@ def main() -> None:
     args = ap.parse_args()
     if args.near is not None and (args.run or args.save or args.load):
         ap.error("--near trains a classifier: --run, --save and --load take the regressor")
+    if args.save and not os.path.isdir(os.path.dirname(args.save) or "."):
+        ap.error(f"--save {args.save}: no such folder")  # before training, not after
     torch.set_num_threads(1)
     torch.manual_seed(args.seed)
     t0 = time.time()
@@ -225,9 +229,11 @@ def main() -> None:
     steps = 0 if args.load else args.epochs * args.train // 16
     if args.load:
         try:
-            net.load_state_dict(torch.load(args.load))
-        except (OSError, RuntimeError) as e:
-            ap.error(f"--load {args.load}: {e}".splitlines()[0])
+            net.load_state_dict(torch.load(args.load, weights_only=True))
+        except (OSError, RuntimeError, pickle.UnpicklingError) as e:
+            reason = e.strerror if isinstance(e, OSError) else type(e).__name__
+            ap.error(f"--load {args.load}: not a net this probe saved at --width {args.width} "
+                     f"({reason})")
     opt = torch.optim.Adam(net.parameters(), 1e-3)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, 2e-3, total_steps=max(steps, 1))
     g = torch.Generator().manual_seed(args.seed)
