@@ -284,17 +284,17 @@ class SignedDistance(nn.Module):
     obstacles' edges (negative inside): the raster's +-0.5 px plus a correction read from the
     pixel's neighbourhood, 9 x 9 at the default depth 2 (the run of an edge across nearby pixels
     says where it passes between their centres; a wider one sees both edges of a corner). With
-    `blocks` > 0 the correction is a residual dilated CNN instead (`block_dilations`), whose view
-    takes in a star's whole tip, at ~2x the plain stack's cost per block. The correction starts
-    at zero, so training starts from the raster."""
+    `blocks` > 0 the correction is a residual dilated CNN instead (`block_dilations`, two 3x3
+    convs per block), whose view takes in a star's whole tip. The correction starts at zero, so
+    training starts from the raster."""
 
     def __init__(self, width: int, depth: int = 2, blocks: int = 0):
         super().__init__()
-        layers: list[nn.Module] = [nn.Conv2d(1, width, 3, padding=1), nn.ReLU()]
+        stem = nn.Conv2d(1, width, 3, padding=1)
         if blocks:
-            layers = [nn.Conv2d(1, width, 3, padding=1),
-                      *(DilatedBlock(width, d) for d in block_dilations(blocks)), nn.ReLU()]
+            layers = [stem, *(DilatedBlock(width, d) for d in block_dilations(blocks)), nn.ReLU()]
         else:
+            layers = [stem, nn.ReLU()]
             dilations = [2**k for k in range(1, depth)] + [1]  # depth 2: (2, 1), 9 x 9 pixels
             for dilation in dilations:  # zero padding: outside the image is free, as the scene is
                 layers += [nn.Conv2d(width, width, 3, padding=dilation, dilation=dilation),

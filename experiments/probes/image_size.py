@@ -1,5 +1,5 @@
-"""Probe (not part of the package): what a finer workspace image would be worth to a workspace run's
-planner, with no mapper trained.
+"""Probe (not part of the package): what a finer workspace image would be worth to a workspace
+run's planner, with no mapper trained.
 
     MUJOCO_GL=egl python experiments/probes/image_size.py --run results/workspace/i24-ws36-sub16 \
         --split val --limit 500 --sizes 96 192
@@ -9,11 +9,12 @@ render convention: a pixel is 1 iff its centre is inside) and decided by the kin
 rule alone: occupied iff min over a cell's links and pixels of d + s <= tau (d: the pixel's
 distance in S's pixels to the inflated links, `sweep_pixels` at S), softened as the reach loss
 reads it, sigmoid(-(r - tau) / 0.2 px), with tau the best pooled IoU of a scan on these scenes.
-Two s per size: the raster's (0 on an obstacle pixel, far elsewhere, so the rule reads "an
-obstacle pixel centre lies within tau px of the links": the lift's ring features, what a mapper
-has before it learns anything) and the polygons' exact signed distance (what no raster shows). The run's own mapper on the stored image
-is the row to beat. The probe asks whether the issue's 97 % needs a finer image rather than a
-better mapper: the raster rule is a floor for a mapper at S, the exact rule a ceiling.
+Two s per size: the raster's (0 on an obstacle pixel, far elsewhere, so the rule reads "an obstacle
+pixel centre lies within tau px of the links": the lift's ring features, what a mapper has before
+it learns anything) and the polygons' exact signed distance (what no raster shows). The run's own
+mapper on the stored image is the row to beat. The probe asks whether the issue's 97 % needs a
+finer image rather than a better mapper: the raster rule is what a mapper at S starts from, the
+exact rule what it could reach.
 """
 from __future__ import annotations
 
