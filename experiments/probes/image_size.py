@@ -18,15 +18,14 @@ exact rule what it could reach.
 """
 from __future__ import annotations
 
-import h5py
 import numpy as np
 import torch
 
 import _workspace
 from arm_idp.bench.limit import Raster
 from arm_idp.mapper.kinematic import REACH_TAU
-from arm_idp.scene import Scene, signed_distance_px
-from subpixel_sdf import CAP, best_iou, lift_min
+from arm_idp.scene import signed_distance_px
+from subpixel_sdf import CAP, best_iou, lift_min, read_scenes
 
 
 def main() -> None:
@@ -38,10 +37,7 @@ def main() -> None:
         parser.error(f"--sizes takes image sides of at least 16 px, got {args.sizes}")
     run, ds = _workspace.load(parser, args)
     count = min(args.limit, len(ds))
-    with h5py.File(run.config["data"], "r") as f:
-        g = f[args.split]
-        loops = [Scene.from_padded(o, n).obstacles
-                 for o, n in zip(g["obstacles"][:count], g["n_obstacles"][:count])]
+    loops = [scene.obstacles for scene in read_scenes(run.config["data"], args.split, count)]
     occupancy = torch.stack([ds[i]["occupancy"][0] for i in range(count)])
     reach = {}  # (size, s) -> (count, n, n) the lift's min of d + s
     for size in args.sizes:

@@ -17,7 +17,7 @@ With --near R the same CNN is trained as a classifier instead, of "the polygons 
 of this free pixel centre", and scored on the hidden cells below.
 
 With --run RUN (a workspace run at --bins) the rule's maps also go to that run's planner: %success
-on the first --val validation scenes of the run's data file for the exact and the cnn lift rules,
+on the same first --val validation scenes (of --data) for the exact and the cnn lift rules,
 softened as sigmoid(-(r - tau) / 0.2 px) (the mapper's reach loss), beside the run's own mapper.
 `--save FILE` keeps the trained net, `--load FILE` scores a kept one without training.
 
@@ -58,14 +58,21 @@ def exact_sdf(scene: Scene, raster: Raster) -> np.ndarray:
     return signed_distance_px(scene.obstacles, raster.image(scene.obstacles), CAP)
 
 
+def read_scenes(path: str, split: str, count: int) -> list[Scene]:
+    """The first `count` scenes of a split, rebuilt from their stored polygons."""
+    with h5py.File(path, "r") as f:
+        g = f[split]
+        return [Scene.from_padded(o, n)
+                for o, n in zip(g["obstacles"][:count], g["n_obstacles"][:count])]
+
+
 def load(path: str, split: str, count: int, bins: int) -> tuple[torch.Tensor, ...]:
     raster = Raster(IMAGE_SIZE)
     with h5py.File(path, "r") as f:
         g = f[split]
-        obstacles, counts = g["obstacles"][:count], g["n_obstacles"][:count]
         images = torch.from_numpy(g["workspace"][:count].astype(np.float32))
         occupancy = torch.from_numpy(g[f"{bins}/occupancy"][:count])
-    sdf = np.stack([exact_sdf(Scene.from_padded(o, n), raster) for o, n in zip(obstacles, counts)])
+    sdf = np.stack([exact_sdf(scene, raster) for scene in read_scenes(path, split, count)])
     return images, torch.from_numpy(sdf), occupancy
 
 
@@ -97,11 +104,13 @@ def hidden_cells(images: torch.Tensor, occupancy: torch.Tensor, bins: int,
     return occupancy.bool() & (ring_max((images > 0.5).float(), bins, within) < 0.5)
 
 
-def report(name: str, reach: torch.Tensor, occupancy: torch.Tensor, hidden: torch.Tensor) -> str:
+def report(name: str, reach: torch.Tensor, occupancy: torch.Tensor, hidden: torch.Tensor
+           ) -> tuple[str, float]:
+    """The rule's line (best IoU, its tau, recall on the hidden cells) and that tau."""
     iou, tau = best_iou(reach, occupancy)
     recall = (reach[hidden] <= tau).float().mean().item()
     return (f"{name} IoU {iou:.4f} (tau {tau:g}); recall on the {int(hidden.sum())} hidden "
-            f"occupied cells {recall:.3f}")
+            f"occupied cells {recall:.3f}"), tau
 
 
 def best_iou(reach: torch.Tensor, occupancy: torch.Tensor) -> tuple[float, float]:
@@ -165,20 +174,19 @@ def report_near(q: torch.Tensor, images: torch.Tensor, sdf: torch.Tensor, occupa
               f"true rate {truth[m].mean():.3f}")
 
 
-def score_planner(net: SubpixelSDF, run: runs.Run, count: int, bins: int, taus: dict[str, float]
-                  ) -> str:
-    """--run: the run's planner on the soft lift-rule maps of the exact and the cnn signed
-    distance (each at its own best tau), and on the run's mapper; MapScores' table."""
-    ds = ArmDataset(run.config["data"], "val", bins, with_image=True, sdf_cap=CAP)
-    scores = _workspace.MapScores(["exact s, lift rule", "cnn s, lift rule", "the run's mapper"])
-    batches = torch.utils.data.DataLoader(torch.utils.data.Subset(ds, range(min(count, len(ds)))),
-                                          batch_size=64)
+def score_planner(run: runs.Run, path: str, rules: dict[str, tuple[torch.Tensor, float]]) -> str:
+    """--run: the run's planner on the first validation scenes of `path`, fed each soft lift-rule
+    map of `rules` (name -> (reach (count, n, n) of those scenes, its tau)), and the run's mapper;
+    MapScores' table."""
+    count = len(next(iter(rules.values()))[0])
+    ds = ArmDataset(path, "val", run.bins, with_image=True)
+    scores = _workspace.MapScores([*rules, "the run's mapper"])
+    batches = torch.utils.data.DataLoader(torch.utils.data.Subset(ds, range(count)), batch_size=64)
     with torch.no_grad():
         for batch in batches:
-            image = batch["workspace"]
-            rules = [(lift_min(s, bins)[:, None] - taus[name]) / -REACH_TAU for name, s in
-                     (("exact", batch["sdf"][:, 0]), ("cnn", net(image[:, 0])))]
-            scores.add(run, batch, [*rules, run.mapper(image)])
+            i = batch["index"]
+            maps = [(reach[i][:, None] - tau) / -REACH_TAU for reach, tau in rules.values()]
+            scores.add(run, batch, [*maps, run.mapper(batch["workspace"])])
     return scores.table()
 
 
@@ -223,8 +231,10 @@ def main() -> None:
             ap.error(f"--run {args.run}: needs a workspace run at --bins {args.bins}")
     hidden = hidden_cells(val_images, val_occ, args.bins)
     print(f"{int(hidden.sum())} of {int(val_occ.sum())} occupied cells hidden from the lift")
-    print(report("exact s: ", lift_min(val_sdf, args.bins), val_occ, hidden))
-    print(report("raster s:", lift_min(0.5 - val_images, args.bins), val_occ, hidden))
+    exact = lift_min(val_sdf, args.bins)
+    line, exact_tau = report("exact s: ", exact, val_occ, hidden)
+    print(line)
+    print(report("raster s:", lift_min(0.5 - val_images, args.bins), val_occ, hidden)[0])
     net = SubpixelSDF(args.width)
     steps = 0 if args.load else args.epochs * args.train // 16
     if args.load:
@@ -268,14 +278,14 @@ def main() -> None:
     if args.save:
         torch.save(net.state_dict(), args.save)
     err = (pred - val_sdf)[val_sdf.abs() < 2].abs()
-    print(report("cnn s:   ", lift_min(pred, args.bins), val_occ, hidden)
-          + f"; |error| near edges mean {err.mean():.3f} px, 99th percentile "
+    cnn = lift_min(pred, args.bins)
+    line, cnn_tau = report("cnn s:   ", cnn, val_occ, hidden)
+    print(line + f"; |error| near edges mean {err.mean():.3f} px, 99th percentile "
           f"{err.quantile(0.99):.3f} px")
     if run is not None:
-        taus = {"exact": best_iou(lift_min(val_sdf, args.bins), val_occ)[1],
-                "cnn": best_iou(lift_min(pred, args.bins), val_occ)[1]}
         try:
-            print(score_planner(net, run, args.val, args.bins, taus))
+            print(score_planner(run, args.data, {"exact s, lift rule": (exact, exact_tau),
+                                                 "cnn s, lift rule": (cnn, cnn_tau)}))
         except DatasetError as e:
             ap.error(str(e))
 
