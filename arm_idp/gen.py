@@ -63,6 +63,8 @@ _HIST_BAR = 40  # characters of the widest histogram bar in the summary
 # The seed goes into SeedSequence (any integer >= 0) and into an int64 file attribute.
 _SEED_MAX = 2 ** 63 - 1
 _NAME_MAX = 255  # bytes in a file name on Linux and macOS file systems
+# --image-size: below 16 px an obstacle is a few pixels; at 1024 px the default splits hold 15 GB of images
+_IMAGE_SIZE_RANGE = (16, 1024)
 
 
 @dataclass(frozen=True)
@@ -342,6 +344,18 @@ def _seed_type(text: str) -> int:
     return n
 
 
+def _image_size_type(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if not _IMAGE_SIZE_RANGE[0] <= n <= _IMAGE_SIZE_RANGE[1]:
+        raise argparse.ArgumentTypeError(
+            f"image size must be an integer in {_IMAGE_SIZE_RANGE[0]}..{_IMAGE_SIZE_RANGE[1]}, "
+            f"got {text!r}")
+    return n
+
+
 def _workers_type(text: str) -> int:
     try:
         n = int(text)
@@ -409,6 +423,11 @@ def _gen_parser() -> argparse.ArgumentParser:
     parser.add_argument("--label", choices=cspace.LABELS, default="swept",
                         help="C-space labels: swept (a cell is occupied if any configuration in "
                              "it collides) or center (only its centre is checked) (default: swept)")
+    parser.add_argument("--image-size", type=_image_size_type, default=IMAGE_SIZE,
+                        help=f"workspace image side S in pixels, {_IMAGE_SIZE_RANGE[0]}.."
+                             f"{_IMAGE_SIZE_RANGE[1]} (default: {IMAGE_SIZE}, the benchmark's; other "
+                             "sizes are for studies of what the image's resolution costs: every "
+                             "mapper takes its file's size)")
     parser.add_argument("--out", type=_out_type, default=Path(_DEFAULT_OUT),
                         help=f"output file (default: {_DEFAULT_OUT})")
     parser.add_argument("--workers", type=_workers_type, default=None,
@@ -470,7 +489,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         scene_cfg = config_lib.dataclass_from_args(SceneConfig, args)
         cfg = GenConfig(bins=tuple(sorted(args.bins)), seed=args.seed, label=args.label,
-                        scene=scene_cfg)
+                        image_size=args.image_size, scene=scene_cfg)
     except (TypeError, ValueError) as err:
         parser.error(str(err))
     _check_out(parser, args.out, args.force, "--out")

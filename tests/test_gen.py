@@ -18,7 +18,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from arm_idp import cspace, dataset, expert, gen
+from arm_idp import cspace, dataset, expert, gen, render
+from arm_idp.scene import Scene
 from arm_idp.dataset import ArmDataset
 from test_dataset import scribble_attribute_heap, scribble_chunk  # corrupt-file fixtures
 
@@ -222,6 +223,28 @@ def test_existing_output_needs_force(tiny, tmp_path, capsys):
     _assert_same_arrays(_arrays(tiny), _arrays(path))
 
 
+def test_image_size_renders_the_same_scenes_at_that_size(tiny, tmp_path):
+    """--image-size changes the images (MuJoCo's render agrees with the raster at that size) and
+    the file's attribute, and nothing else: the scenes and labels are those of the 96-px file."""
+    path = tmp_path / "s48.h5"
+    assert gen.main([*_TINY, "--workers", "1", "--image-size", "48", "--out", str(path)]) == 0
+    small, ref = _arrays(path), _arrays(tiny)
+    assert small.keys() == ref.keys()
+    for key in ref:
+        if key.endswith("workspace"):
+            assert small[key].shape == (ref[key].shape[0], 48, 48)
+        else:
+            np.testing.assert_array_equal(small[key], ref[key], err_msg=key)  # NaN pads match
+    with h5py.File(path) as f:
+        assert f.attrs["image_size"] == 48
+    for split in ("train", "val"):
+        for i, (polys, count) in enumerate(zip(small[f"{split}/obstacles"],
+                                               small[f"{split}/n_obstacles"])):
+            raster = render.raster_workspace(Scene.from_padded(polys, int(count)), 48)
+            # a pixel centre on an edge may go either way in the render (SPEC §5): a few at most
+            assert (raster != small[f"{split}/workspace"][i]).sum() <= 2, (split, i)
+
+
 _BAD_GEN = [
     (["--bins", "3"], r"bins must be an integer >= 4, got '3'"),
     (["--bins", "x"], r"bins must be an integer >= 4, got 'x'"),
@@ -232,6 +255,8 @@ _BAD_GEN = [
     (["--shard=-1/2"], r"shard must be K/N"),
     (["--shard", "one"], r"shard must be K/N"),
     (["--workers", "0"], r"workers must be an integer >= 1"),
+    (["--image-size", "8"], r"image size must be an integer in 16..1024, got '8'"),
+    (["--image-size", "big"], r"image size must be an integer in 16..1024"),
     (["--label", "fuzzy"], r"invalid choice: 'fuzzy'"),
     (["--max-obstacles", "9"], r"max_obstacles must be in 0..n_slots=5"),
     (["--max-obstacles", "0"], r"max_obstacles must be >= 1: all-free C-spaces are not stored"),
