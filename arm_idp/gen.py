@@ -63,7 +63,8 @@ _HIST_BAR = 40  # characters of the widest histogram bar in the summary
 # The seed goes into SeedSequence (any integer >= 0) and into an int64 file attribute.
 _SEED_MAX = 2 ** 63 - 1
 _NAME_MAX = 255  # bytes in a file name on Linux and macOS file systems
-# --image-size: below 16 px an obstacle is a few pixels; at 1024 px the default splits hold 15 GB of images
+# --image-size: below 16 px an obstacle is a few pixels; at 1024 px the default splits hold
+# 15 GB of images
 _IMAGE_SIZE_RANGE = (16, 1024)
 
 

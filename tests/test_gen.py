@@ -19,8 +19,8 @@ import numpy as np
 import pytest
 
 from arm_idp import cspace, dataset, expert, gen, render
-from arm_idp.scene import Scene
 from arm_idp.dataset import ArmDataset
+from arm_idp.scene import Scene
 from test_dataset import scribble_attribute_heap, scribble_chunk  # corrupt-file fixtures
 
 _TINY = ["--train", "6", "--val", "3", "--test", "3", "--bins", "4", "8", "--seed", "3", "--no-progress"]
