@@ -85,19 +85,22 @@ def _data_of(doc: dict[str, Any], config: dict[str, Any]) -> str:
 
 
 def data_records(run_dir: str | os.PathLike) -> dict[str, Any]:
-    """data.json of a run: per data file its evaluations read, the gen command, attributes and
-    the digests of the splits they read (what `verify` regenerates and checks)."""
+    """data.json of a run: per data file its training or evaluations read, the gen command,
+    attributes and the digests of the splits they read (what `verify` regenerates and checks).
+    The training file's train and val splits are among them, so that a re-training can show it
+    saw the same scenes."""
     from arm_idp.datafile.format import file_attrs, open_checked
 
     run_dir = Path(run_dir)
     config = json.loads((run_dir / runs.CONFIG_FILE).read_text())
-    splits: dict[str, set[str]] = {}
+    splits: dict[str, set[str]] = {config["train"]["data"]: {"train", "val"}}
     for _, doc in _evaluations(run_dir):
         splits.setdefault(_data_of(doc, config), set()).add(doc.get("split", "test"))
     out = {}
     for data, names in sorted(splits.items()):
         with open_checked(data) as f:
             attrs = file_attrs(f)
+            names = {s for s in names if s in f}  # a file written with --val 0 has no val
         out[data] = {
             "command": attrs.get("command_line", ""),
             "attrs": {k: attrs.get(k) for k in ("format_version", "seed", "sizes", "bins",

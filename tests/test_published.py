@@ -48,8 +48,10 @@ def test_publish_records_the_data_and_its_digests(published):
             "eval-test-best-k6-executed4.json"} <= names
     (record,) = json.loads((run / DATA_FILE).read_text()).values()
     assert record["command"].startswith("python -m arm_idp.gen --bins 8 --train 24")
-    assert record["attrs"]["seed"] == 5 and list(record["digests"]) == ["test"]
-    assert record["digests"]["test"] == split_digests(published["data"], "test")
+    # the splits training read (train, val) and the evaluations' (test)
+    assert record["attrs"]["seed"] == 5 and list(record["digests"]) == ["test", "train", "val"]
+    for split in ("test", "train", "val"):
+        assert record["digests"][split] == split_digests(published["data"], split)
     assert {"8/occupancy", "8/goal", "8/start", "workspace"} <= set(record["digests"]["test"])
 
 
