@@ -100,7 +100,6 @@ def data_records(run_dir: str | os.PathLike) -> dict[str, Any]:
     for data, names in sorted(splits.items()):
         with open_checked(data) as f:
             attrs = file_attrs(f)
-            names = {s for s in names if s in f}  # a file written with --val 0 has no val
         out[data] = {
             "command": attrs.get("command_line", ""),
             "attrs": {k: attrs.get(k) for k in ("format_version", "seed", "sizes", "bins",
