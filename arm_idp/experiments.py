@@ -1070,7 +1070,7 @@ def cmd_verify(folder: Path, args: argparse.Namespace) -> int:
     from arm_idp.published import VerifyError, verify
 
     try:
-        return verify(folder, Path(args.data_dir), args.jobs, args.threads)
+        return verify(folder, Path(args.data_dir), args.jobs, args.threads, args.record)
     except VerifyError as e:
         raise GridError(str(e)) from None
 
@@ -1147,6 +1147,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="where regenerated data files go (default: data/verify)")
     ver.add_argument("--jobs", type=int, default=2, help="evaluations at a time (default: 2)")
     ver.add_argument("--threads", type=int, default=1, help="threads per evaluation (default: 1)")
+    ver.add_argument("--record", action="store_true",
+                     help="write a number that moved into its JSON (with the commit) instead of "
+                          "failing: after a change that moves numbers on purpose")
     tab = sub.add_parser("table", help="the README's results tables from published results")
     tab.add_argument("folder", help="published results holding headline.toml, e.g. results/")
     tab.add_argument("--readme", help="write it between the markers of this file (README.md)")

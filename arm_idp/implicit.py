@@ -11,6 +11,11 @@ vector–Jacobian product through the tracked step, then hand w to that step, so
 wᵀ ∂f/∂θ and wᵀ ∂f/∂x. `backward="one-step"` skips the solve (w = g: Jacobian-free
 backpropagation, Fung et al. 2022, the one-step case of Geng et al. 2021's phantom gradient).
 
+Per-sample stopping (`stop="sample"`, `arm_idp.solvers`): given `restrict` (sample indices ->
+f on those samples), both solves compute only the samples still iterating; the backward restricts
+by building the tracked step anew on the samples left when some have stopped (one step's graph on
+the survivors, against a VJP through the whole batch's at every later iteration).
+
 Backward statistics: `implicit_solve` returns a `BackwardStats` whose (B,) tensors `iterations` and
 `residual` are preallocated (-1 and NaN) and overwritten in place when autograd runs the backward,
 so a caller reads them after `loss.backward()` from the same tensor objects it got at forward time.
@@ -25,15 +30,15 @@ from typing import Any, Callable
 import torch
 from torch import Tensor
 
-from arm_idp.solvers import SOLVERS, SolverInfo, get_solver
+from arm_idp.solvers import SOLVERS, Restrict, SolverInfo, Step, get_solver
 
 BACKWARD_MODES = ("ift", "one-step")
-_SOLVE_ARGS = ("f", "z0", "max_iter", "tol")  # every solver's own arguments, not options
+_SOLVE_ARGS = ("f", "z0", "max_iter", "tol", "restrict")  # every solver's own arguments, not options
 
 
 def solver_options(name: str | None = None) -> list[str]:
     """Returns the option names solver `name` takes, or (None) that some registered solver takes
-    (damping, check_every, m, lam)."""
+    (damping, check_every, m, lam, stop)."""
     solvers = [get_solver(name)] if name is not None else list(SOLVERS.values())
     names = {key for solver in solvers for key in inspect.signature(solver).parameters}
     return sorted(names - set(_SOLVE_ARGS))
@@ -91,43 +96,55 @@ class ImplicitResult:
     z_out: Tensor | None = None
 
 
-def solver_call(name: str, f: Callable[[Tensor], Tensor], z0: Tensor, *, max_iter: int,
-                tol: float, **options: Any) -> tuple[Tensor, SolverInfo]:
+def solver_call(name: str, f: Step, z0: Tensor, *, max_iter: int, tol: float,
+                restrict: Restrict | None = None, **options: Any) -> tuple[Tensor, SolverInfo]:
     """Calls solver `name` with `options`, each of which it must take (`check_options`)."""
     solver = get_solver(name)
     check_options(options, name)
-    return solver(f, z0, max_iter=max_iter, tol=tol, **options)
+    return solver(f, z0, max_iter=max_iter, tol=tol, restrict=restrict, **options)
 
 
 class _IFTGrad(torch.autograd.Function):
     """Identity on z_out = f(z_in); its backward solves w = (∂f/∂z)ᵀ w + g and returns w."""
 
     @staticmethod
-    def forward(ctx, z_out: Tensor, z_in: Tensor, solve_bwd: Callable, stats: BackwardStats):
+    def forward(ctx, z_out: Tensor, z_in: Tensor, solve_bwd: Callable,
+                restrict: Restrict | None, stats: BackwardStats):
         ctx.save_for_backward(z_out, z_in)
-        ctx.solve_bwd, ctx.stats = solve_bwd, stats
+        ctx.solve_bwd, ctx.restrict, ctx.stats = solve_bwd, restrict, stats
         return z_out.clone()
 
     @staticmethod
     def backward(ctx, grad: Tensor):
         z_out, z_in = ctx.saved_tensors
+        restrict = ctx.restrict
 
-        def vjp_step(w: Tensor) -> Tensor:  # w ↦ (∂f/∂z)ᵀ w + g, one VJP through the tracked step
+        def vjp_step(z_out: Tensor, z_in: Tensor, g: Tensor) -> Step:
+            def step(w: Tensor) -> Tensor:  # w ↦ (∂f/∂z)ᵀ w + g, one VJP through a tracked step
+                with torch.enable_grad():
+                    (jtw,) = torch.autograd.grad(z_out, z_in, w, retain_graph=True)
+                return jtw + g
+            return step
+
+        def vjp_rows(rows: Tensor) -> Step:  # the same on the samples `rows`, a graph of their own
             with torch.enable_grad():
-                (jtw,) = torch.autograd.grad(z_out, z_in, w, retain_graph=True)
-            return jtw + grad
+                z_in_rows = z_in[rows].detach().requires_grad_()
+                z_out_rows = restrict(rows)(z_in_rows)
+            return vjp_step(z_out_rows, z_in_rows, grad[rows])
 
-        w, info = ctx.solve_bwd(vjp_step, torch.zeros_like(grad))
+        w, info = ctx.solve_bwd(vjp_step(z_out, z_in, grad), torch.zeros_like(grad),
+                                None if restrict is None else vjp_rows)
         ctx.stats.iterations.copy_(info.iterations)
         ctx.stats.residual.copy_(info.residual)
         ctx.stats.converged.copy_(info.converged)
-        return w, None, None, None
+        return w, None, None, None, None
 
 
-def implicit_solve(f: Callable[[Tensor], Tensor], z0: Tensor, *, solver_fwd: str, solver_bwd: str,
+def implicit_solve(f: Step, z0: Tensor, *, solver_fwd: str, solver_bwd: str,
                    max_iter: int, max_iter_bwd: int, tol: float, tol_bwd: float,
                    backward: str = "ift", options: Mapping[str, Any] | None = None,
-                   options_bwd: Mapping[str, Any] | None = None) -> ImplicitResult:
+                   options_bwd: Mapping[str, Any] | None = None,
+                   restrict: Restrict | None = None) -> ImplicitResult:
     """Solves z* = f(z*) without a graph and makes z* differentiable by the IFT.
 
     Args:
@@ -139,6 +156,8 @@ def implicit_solve(f: Callable[[Tensor], Tensor], z0: Tensor, *, solver_fwd: str
         backward: "ift" (solve the linear fixed point) or "one-step" (w = g).
         options, options_bwd: solver options of the forward and of the backward solve (each its
             own, as torchdeq's f_/b_ options; keys from `solver_options(solver)`, see `solver_call`).
+        restrict: sample indices (A,) -> f on those samples alone (`arm_idp.solvers`), so that
+            a sample that stopped is no longer computed, forward and backward; None: f only.
 
     Returns:
         ImplicitResult; `z` is (B, ...) f(z*), differentiable w.r.t. whatever f closes over
@@ -150,7 +169,8 @@ def implicit_solve(f: Callable[[Tensor], Tensor], z0: Tensor, *, solver_fwd: str
     check_options(options, solver_fwd)  # both option sets fail here, before any solve
     check_options(options_bwd, solver_bwd)
     with torch.no_grad():
-        z_star, fwd = solver_call(solver_fwd, f, z0, max_iter=max_iter, tol=tol, **options)
+        z_star, fwd = solver_call(solver_fwd, f, z0, max_iter=max_iter, tol=tol,
+                                  restrict=restrict, **options)
     bwd = BackwardStats.empty(z_star)
     if not torch.is_grad_enabled():
         return ImplicitResult(z_star, fwd, bwd)
@@ -163,11 +183,12 @@ def implicit_solve(f: Callable[[Tensor], Tensor], z0: Tensor, *, solver_fwd: str
         bwd.converged.fill_(True)
         return ImplicitResult(z_out, fwd, bwd, z_in, z_out)
 
-    def solve_bwd(step: Callable[[Tensor], Tensor], w0: Tensor) -> tuple[Tensor, SolverInfo]:
+    def solve_bwd(step: Step, w0: Tensor, rows: Restrict | None) -> tuple[Tensor, SolverInfo]:
         return solver_call(solver_bwd, step, w0, max_iter=max_iter_bwd, tol=tol_bwd,
-                           **options_bwd)
+                           restrict=rows, **options_bwd)
 
-    return ImplicitResult(_IFTGrad.apply(z_out, z_in, solve_bwd, bwd), fwd, bwd, z_in, z_out)
+    z = _IFTGrad.apply(z_out, z_in, solve_bwd, restrict, bwd)
+    return ImplicitResult(z, fwd, bwd, z_in, z_out)
 
 
 def jacobian_penalty(z_out: Tensor, z_in: Tensor, *, samples: int = 1) -> Tensor:

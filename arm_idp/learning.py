@@ -737,9 +737,11 @@ def _divergence(cfg: TrainConfig, info: dict[str, Any]) -> tuple[float, float]:
     step ends near (ρ - 1) / ρ). A slow but healthy solve ends small (`make demo`'s ID-ConvGPPN at
     K = 30: 0.02 mean on validation; counted by `_unconverged_counts` instead). So a sample has not settled when its
     final residual exceeds `diverge_residual` (0.5: the last step moved the state by half its
-    norm), and the solve diverged when more than `diverge_share` of the batch has not settled.
-    Only implicit planners are checked: an unrolled planner needs no fixed point. A non-finite
-    residual of any planner is divergence too (the solvers raise on one first).
+    norm) and it missed its tolerance (a sample that met it has settled, whatever the tolerance:
+    it stops at its first iterate within it), and the solve diverged when more than
+    `diverge_share` of the batch has not settled. Only implicit planners are checked: an unrolled
+    planner needs no fixed point. A non-finite residual of any planner is divergence too (the
+    solvers raise on one first).
     """
     residual = info.get("fwd_residual")
     if residual is None:
@@ -749,7 +751,8 @@ def _divergence(cfg: TrainConfig, info: dict[str, Any]) -> tuple[float, float]:
         return 1.0, 1.0
     if "fwd_converged" not in info or cfg.diverge_residual is None:  # ADP, or the stop is off
         return 0.0, 0.0
-    share = float((residual > cfg.diverge_residual).float().mean())
+    unsettled = (residual > cfg.diverge_residual) & ~info["fwd_converged"].detach()
+    share = float(unsettled.float().mean())
     return float(share > cfg.diverge_share), share
 
 

@@ -13,7 +13,10 @@ each split they read.
 already at the recorded path, or in --data-dir, is used when its digests match), re-evaluates
 every checkpoint as each JSON was made (`python -m arm_idp.evaluate`, its split, K, tolerance,
 resolution, limit, MuJoCo execution) and compares each number at the digits the tables print:
-one line per mismatch and exit 1, or one summary line and exit 0. A folder that is not a
+one line per mismatch and exit 1, or one summary line and exit 0. With `--record` a number that
+moved is written into its JSON instead (every measured value of that evaluation, with a
+"recorded" entry naming the commit and what moved; after a change that moves numbers on
+purpose, listed in docs/results.md), one line per JSON, exit 0. A folder that is not a
 published result, a checkpoint that does not load or data that cannot be regenerated: one line
 naming the file, exit 2.
 """
@@ -316,11 +319,35 @@ def _evaluate(check: Check, threads: int) -> dict[str, Any]:
         return json.loads(out.read_text())
 
 
-def verify(folder: Path, data_dir: Path, jobs: int = 1, threads: int = 1) -> int:
+# what an evaluation measured (what --record rewrites); the rest says what was evaluated
+_MEASURED = ("seconds", "success", "optimal", "episode_success", "episode_optimal", "loss",
+             "fwd_iters", "fwd_residual", "fwd_converged", "executed")
+
+
+def record_moved(path: Path, published: dict[str, Any], now: dict[str, Any],
+                 moved: list[str]) -> None:
+    """Rewrites the JSON at `path` with `now`'s measured values (those `published` holds, plus
+    the mapper's and oracle's), and a "recorded" entry: the commit and the moved numbers."""
+    from arm_idp.config import atomic_write_text, git_commit
+
+    doc = dict(published)
+    for key, value in now.items():
+        if key in doc and (key in _MEASURED or key.startswith(("mapper_", "oracle_"))):
+            doc[key] = value
+    doc["recorded"] = {"commit": git_commit(), "by": "experiments verify --record",
+                       "moved": moved}
+    atomic_write_text(json.dumps(doc, indent=2) + "\n", path)
+
+
+def verify(folder: Path, data_dir: Path, jobs: int = 1, threads: int = 1,
+           write: bool = False) -> int:
     """Re-checks every published run under `folder`; prints mismatches or a summary line.
 
+    Args:
+        write: record each moved number in its JSON (`record_moved`) instead of failing.
+
     Returns:
-        0 when every number agrees, 1 when one does not.
+        0 when every number agrees (or was recorded), 1 when one does not.
 
     Raises:
         VerifyError: see the module docstring (exit 2).
@@ -345,14 +372,24 @@ def verify(folder: Path, data_dir: Path, jobs: int = 1, threads: int = 1) -> int
           f"evaluate runs, {len(data)} data files; {jobs} at a time", flush=True)
     with ThreadPoolExecutor(jobs) as pool:  # each evaluate run is its own process
         results = list(pool.map(lambda g: _evaluate(g[0], threads), groups))
-    mismatches, numbers = 0, 0
+    mismatches, numbers, recorded = 0, 0, 0
     for group, now in zip(groups, results):
         for check in group:
             numbers += len(printed_numbers(check.doc))
-            for line in compare(check.doc, now):
+            moved = compare(check.doc, now)
+            if write and moved:
+                record_moved(check.path, check.doc, now, moved)
+                print(f"RECORDED {check.path}: {'; '.join(moved)}", flush=True)
+                recorded += len(moved)
+                continue
+            for line in moved:
                 print(f"MISMATCH {check.path}: {line}", flush=True)
                 mismatches += 1
     took = (time.monotonic() - t0) / 60
+    if recorded:
+        print(f"verify {folder}: {recorded} of {numbers} numbers moved and were recorded "
+              f"({took:.1f} min)")
+        return 0
     if mismatches:
         print(f"verify {folder}: {mismatches} of {numbers} numbers differ ({took:.1f} min)")
         return 1

@@ -4,8 +4,13 @@ import re
 
 import pytest
 
+from arm_idp import gen
 from arm_idp.bench import planners as bench_planners
+from arm_idp.bench import stop as bench_stop
 from arm_idp.bench import train as bench_train
+from arm_idp.config import REPO_ROOT
+
+_I16 = str(REPO_ROOT / "results" / "fixed-point" / "i16-n18-k120")  # a planner at its fixed point
 
 
 def test_bench_planners_prints_no_profiler_chatter_and_explains_targets(capfd, tmp_path):
@@ -71,3 +76,50 @@ def test_write_json_failure_is_one_line_and_status_1(tmp_path, capsys):
     assert re.fullmatch(r"python -m arm_idp.bench x: error: writing .*b.json failed: .+; the "
                         r"table above is all there is\n", err), err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["file", "ok.json"]
+
+
+@pytest.fixture(scope="module")
+def scenes18(tmp_path_factory):
+    path = tmp_path_factory.mktemp("stop") / "s.h5"
+    assert gen.main(["--bins", "18", "--train", "16", "--val", "0", "--test", "12", "--seed", "3",
+                     "--out", str(path), "--workers", "1", "--no-progress"]) == 0
+    return str(path)
+
+
+def test_bench_stop_side_by_side(scenes18, capsys, tmp_path):
+    """Both rules plan the same scenes with the same weights: the same plans and iterations,
+    and the per-sample rule computes fewer samples (counted where the step runs)."""
+    out = tmp_path / "s.json"
+    argv = ["--runs", _I16, "--bins", "18", "--k-factor", "2", "--data", scenes18, "--limit", "12",
+            "--batch-size", "12", "--train-data", scenes18, "--epoch-scenes", "16",
+            "--device", "cpu", "--json", str(out)]
+    assert bench_stop.main(argv) == 0
+    text = capsys.readouterr().out
+    assert re.search(r"^i16-n18-k120 +18 +240 sample .* \d+\.\d\dx$", text, re.M), text
+    assert re.search(r"^training epoch of i16-n18-k120 \(K 120, 16 scenes\):$", text, re.M)
+    doc = json.loads(out.read_text())
+    batch, sample = doc["evaluation"]
+    assert (batch["rule"], sample["rule"]) == ("batch", "sample")
+    assert batch["fwd_iters"] == sample["fwd_iters"] and batch["k"] == 240
+    assert abs(batch["success"] - sample["success"]) < 0.02
+    assert sample["evaluations"] == pytest.approx(sample["fwd_iters"], abs=5)
+    assert batch["evaluations"] > sample["evaluations"]
+    epoch_batch, epoch_sample = doc["epoch"]
+    assert epoch_batch["evaluations"] > epoch_sample["evaluations"] > 0
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--runs", "results"], r"results: no best.pt"),
+    (["--data", "nope.h5"], r"nope.h5: no such data file"),
+    (["--k-factor", "0"], r"--k-factor must be > 0, got 0.0"),
+    (["--limit", "0"], r"--limit, --batch-size and --threads must be >= 1"),
+])
+def test_bench_stop_bad_input(argv, message, capsys, tmp_path, monkeypatch, scenes18):
+    monkeypatch.chdir(tmp_path)
+    base = ["--runs", _I16, "--data", scenes18, "--epoch-scenes", "0"]
+    with pytest.raises(SystemExit) as exc:
+        bench_stop.main([*base, *argv, "--json", str(tmp_path / "s.json")])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert re.fullmatch(rf"python -m arm_idp\.bench stop: error: {message}.*\n", err), err
+    assert list(tmp_path.iterdir()) == []

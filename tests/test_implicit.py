@@ -138,9 +138,9 @@ def test_solver_call_rejects_unknown_options(name):
     z, _ = solver_call(name, lambda z: 0.5 * z + 1, z0, max_iter=100, tol=1e-10, damping=0.5,
                        check_every=1, **({"m": 3, "lam": 1e-8} if name == "anderson" else {}))
     torch.testing.assert_close(z, torch.full_like(z0, 2.0))
-    assert solver_options() == ["check_every", "damping", "lam", "m"]
-    assert solver_options("fixed-point") == ["check_every", "damping"]
-    assert solver_options("anderson") == ["check_every", "damping", "lam", "m"]
+    assert solver_options() == ["check_every", "damping", "lam", "m", "stop"]
+    assert solver_options("fixed-point") == ["check_every", "damping", "stop"]
+    assert solver_options("anderson") == ["check_every", "damping", "lam", "m", "stop"]
     a, x, c = _problem()
     for key in ("options", "options_bwd"):
         with pytest.raises(ValueError, match="dampnig"):
@@ -176,7 +176,7 @@ def test_forward_and_backward_get_their_own_options(monkeypatch):
     real = implicit.solver_call
 
     def spy(name, f, z0, **kw):
-        seen.append({k: v for k, v in kw.items() if k not in ("max_iter", "tol")})
+        seen.append({k: v for k, v in kw.items() if k not in ("max_iter", "tol", "restrict")})
         return real(name, f, z0, **kw)
 
     monkeypatch.setattr(implicit, "solver_call", spy)
@@ -186,3 +186,64 @@ def test_forward_and_backward_get_their_own_options(monkeypatch):
     loss.backward()
     assert seen == [{"damping": 0.7, "check_every": 1}, {"damping": 0.9, "check_every": 2, "m": 3}]
     assert res.bwd.converged.all() and res.fwd.converged.all()
+
+
+class _CountRows(torch.autograd.Function):
+    """Identity that counts, per sample of the batch, the VJPs that pass through it."""
+
+    @staticmethod
+    def forward(ctx, z, rows, counter):
+        ctx.rows, ctx.counter = rows, counter
+        return z.view_as(z)
+
+    @staticmethod
+    def backward(ctx, grad):
+        ctx.counter[ctx.rows] += 1
+        return grad, None, None
+
+
+def _restrictable_problem(batch: int = 6):
+    """_f with a restrict and a counter of backward VJPs per sample; x scaled so that the
+    samples need different numbers of iterations."""
+    gen = torch.Generator().manual_seed(5)
+    a = torch.randn(_DIM, _DIM, generator=gen, dtype=torch.float64)
+    a = (0.9 * a / torch.linalg.matrix_norm(a, ord=2)).requires_grad_()
+    scale = torch.logspace(-3, 0.5, batch, dtype=torch.float64)[:, None]
+    x = (torch.randn(batch, _DIM, generator=gen, dtype=torch.float64) * scale).requires_grad_()
+    c = torch.randn(batch, _DIM, generator=gen, dtype=torch.float64)
+    vjps = torch.zeros(batch, dtype=torch.int64)
+
+    def restrict(rows):
+        return lambda z: _CountRows.apply(torch.tanh(z @ a.T + x[rows]), rows, vjps)
+
+    return a, x, c, restrict, vjps
+
+
+@pytest.mark.parametrize("solver_bwd", sorted(SOLVERS))
+def test_per_sample_stop_keeps_the_implicit_gradient(solver_bwd):
+    """With restrict, a sample that met tol_bwd takes no more VJPs (counted in the graph), and
+    the gradient equals the batch rule's and the unrolled one's at convergence."""
+    a, x, c, restrict, vjps = _restrictable_problem()
+    full = restrict(torch.arange(x.shape[0]))
+    grads, counts, iters = {}, {}, {}
+    for stop in ("sample", "batch"):
+        vjps.zero_()
+        res = implicit_solve(full, torch.zeros_like(x), solver_fwd="fixed-point",
+                             solver_bwd=solver_bwd, **{**_TIGHT, "tol": 1e-12, "tol_bwd": 1e-10},
+                             options={"stop": stop}, options_bwd={"stop": stop, "check_every": 1},
+                             restrict=restrict)
+        vjps.zero_()  # the forward's tracked step is not a VJP
+        grads[stop] = torch.autograd.grad((res.z * c).sum(), (a, x))
+        counts[stop], iters[stop] = vjps.clone(), res.bwd.iterations.clone()
+    assert iters["sample"].tolist() == iters["batch"].tolist()
+    assert iters["sample"].max() > iters["sample"].min()
+    # sample: its own iterations, plus the VJP that hands w to the tracked step
+    assert counts["sample"].tolist() == (iters["sample"] + 1).tolist()
+    assert (counts["batch"] == iters["batch"].max() + 1).all()
+    z = torch.zeros_like(x)
+    for _ in range(400):
+        z = torch.tanh(z @ a.T + x)
+    unrolled = torch.autograd.grad((z * c).sum(), (a, x))
+    for g, g_batch, g_unrolled in zip(grads["sample"], grads["batch"], unrolled):
+        torch.testing.assert_close(g, g_batch, atol=1e-8, rtol=0)
+        torch.testing.assert_close(g, g_unrolled, atol=1e-8, rtol=0)

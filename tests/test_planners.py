@@ -94,9 +94,9 @@ def test_each_solve_of_an_implicit_planner_receives_its_own_options(solver_fwd, 
     seen = []
     real = implicit.solver_call
 
-    def spy(name, f, z0, *, max_iter, tol, **options):
+    def spy(name, f, z0, *, max_iter, tol, restrict, **options):
         seen.append((name, max_iter, tol, options))
-        return real(name, f, z0, max_iter=max_iter, tol=tol, **options)
+        return real(name, f, z0, max_iter=max_iter, tol=tol, restrict=restrict, **options)
 
     monkeypatch.setattr(implicit, "solver_call", spy)
     planner = build_planner("id-vin", 6, **_tiny("vin", k=9, k_bwd=7, tol=1e-3, tol_bwd=1e-5,
@@ -107,21 +107,23 @@ def test_each_solve_of_an_implicit_planner_receives_its_own_options(solver_fwd, 
                                                  anderson_lam_bwd=1e-6))
     logits, _ = planner(*_maps(2, 6))
     logits.square().sum().backward()
-    fwd = {"damping": 0.6, "check_every": 2}
+    fwd = {"damping": 0.6, "check_every": 2, "stop": "sample"}
     if solver_fwd == "anderson":
         fwd.update(m=4, lam=1e-3)
-    assert seen == [(solver_fwd, 9, 1e-3, fwd),
-                    ("anderson", 7, 1e-5, {"damping": 0.8, "check_every": 1, "m": 3, "lam": 1e-6})]
+    bwd = {"damping": 0.8, "check_every": 1, "m": 3, "lam": 1e-6, "stop": "sample"}
+    assert seen == [(solver_fwd, 9, 1e-3, fwd), ("anderson", 7, 1e-5, bwd)]
 
 
 def test_every_solver_option_has_config_fields():
-    """Each option a solver takes is set by an IterConfig field and its _bwd twin."""
+    """Each option a solver takes is set by an IterConfig field and its _bwd twin, or by one
+    field both solves share (stop)."""
     from arm_idp.implicit import solver_options
-    from arm_idp.planners.common import SOLVER_FIELDS, IterConfig
+    from arm_idp.planners.common import SHARED_SOLVER_FIELDS, SOLVER_FIELDS, IterConfig
 
-    assert sorted(SOLVER_FIELDS) == solver_options()
+    assert sorted(SOLVER_FIELDS | SHARED_SOLVER_FIELDS) == solver_options()
     fields = set(IterConfig.__dataclass_fields__)
     assert {f + s for f in SOLVER_FIELDS.values() for s in ("", "_bwd")} <= fields
+    assert set(SHARED_SOLVER_FIELDS.values()) <= fields
 
 
 def test_minimum_grid_is_the_experts():
@@ -451,3 +453,54 @@ def test_bench_planners_bad_family(capsys):
         main(["--families", "spt"])
     assert err.value.code == 2
     assert "unknown families ['spt']" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("family", ["vin", "symvin", "convgppn"])
+def test_implicit_planner_computes_each_sample_until_it_converges(family):
+    """Per-sample stopping in a planner: the step runs on each sample only until its own
+    residual met tol (counted where the step runs, on the samples it was given), and the plans
+    are those of the batch rule, whose batch ran until the slowest sample converged."""
+    n, batch = 8, 8
+    maps = _maps(batch, n, seed=3)
+    computed, out = [], {}
+    for stop in ("sample", "batch"):
+        torch.manual_seed(0)  # the same weights for both rules
+        planner = build_planner("id-" + family, n, **_tiny(family, k=200, tol=1e-5,
+                                                             check_every=1, stop=stop))
+        planner.double().eval()
+        step = planner.family.step
+        planner.family.step = lambda z, x, step=step: computed.append(z.shape[0]) or step(z, x)
+        computed.clear()
+        with torch.no_grad():
+            logits, info = planner(*(m.double() for m in maps))
+        out[stop] = logits, info["fwd_iters"], sum(computed)
+    (logits, iters, work), (logits_b, iters_b, work_b) = out["sample"], out["batch"]
+    assert bool(info["fwd_converged"].all()) and iters.max() > iters.min()
+    assert iters.tolist() == iters_b.tolist()
+    assert work == int(iters.sum()) and work_b == batch * int(iters.max())
+    torch.testing.assert_close(logits, logits_b, atol=1e-3, rtol=1e-3)
+    assert (logits.argmax(1) == logits_b.argmax(1)).float().mean() > 0.99
+
+
+@pytest.mark.parametrize("family", ["vin", "symvin", "convgppn"])
+def test_step_in_chunks_gives_the_same_plans_and_gradients(family, monkeypatch):
+    """On a CPU a step over many cells runs in chunks of samples (common._CHUNK_CELLS): the
+    logits, solver statistics and implicit gradients are those of the step in one piece."""
+    from arm_idp.planners import common
+
+    n, batch = 8, 5
+    maps = tuple(m.double() for m in _maps(batch, n, seed=4))
+    results = []
+    for cells in (10 ** 9, 2 * n * n):  # one piece; chunks of 2, 2, 1 samples
+        monkeypatch.setattr(common, "_CHUNK_CELLS", cells)
+        torch.manual_seed(0)
+        planner = build_planner("id-" + family, n, **_tiny(family, k=60, tol=1e-6)).double()
+        logits, info = planner(*maps)
+        logits.square().sum().backward()
+        grads = [p.grad.clone() for p in planner.parameters()]
+        results.append((logits.detach(), info["fwd_iters"], info["bwd_iters"], grads))
+    (l1, f1, b1, g1), (l2, f2, b2, g2) = results
+    torch.testing.assert_close(l1, l2, atol=1e-10, rtol=0)
+    assert f1.tolist() == f2.tolist() and b1.tolist() == b2.tolist()
+    for a, b in zip(g1, g2):
+        torch.testing.assert_close(a, b, atol=1e-10, rtol=1e-8)

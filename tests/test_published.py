@@ -90,6 +90,31 @@ def test_a_number_changed_by_hand_is_a_mismatch(published, tmp_path, capsys):
     assert re.search(r"1 of \d+ numbers differ", out)
 
 
+def test_record_writes_a_moved_number_and_then_it_agrees(published, tmp_path, capsys):
+    """verify --record rewrites a JSON whose number moved (with the commit and what moved), and
+    leaves what says what was evaluated alone; the next verify then agrees."""
+    folder, run = _copy(published, tmp_path)
+    path = run / "eval-test-best-k12.json"
+    doc = json.loads(path.read_text())
+    true = doc["success"]
+    doc["success"] = true + (0.25 if true < 0.5 else -0.25)
+    path.write_text(json.dumps(doc))
+    capsys.readouterr()
+    code = experiments.main(["verify", str(folder), "--data-dir", str(tmp_path / "cache"),
+                             "--record"])
+    out = capsys.readouterr().out
+    assert code == 0, out
+    (line,) = [ln for ln in out.splitlines() if ln.startswith("RECORDED")]
+    assert re.search(r"eval-test-best-k12.json: success \d+\.\d\d -> \d+\.\d\d$", line)
+    assert re.search(r"1 of \d+ numbers moved and were recorded", out)
+    now = json.loads(path.read_text())
+    assert abs(now["success"] - true) < 1e-6 and now["k"] == 12 and now["run"] == doc["run"]
+    assert now["recorded"]["by"] == "experiments verify --record"
+    assert now["recorded"]["moved"] == [line.split(": ", 1)[1]]
+    code, out = _verify(folder, tmp_path / "cache", capsys)
+    assert code == 0 and "agree" in out, out
+
+
 def test_an_evaluation_sharing_another_ones_run_is_still_checked(published, tmp_path, capsys):
     folder, run = _copy(published, tmp_path)
     doc = json.loads((run / "test.json").read_text())  # redone by the executed evaluation's run

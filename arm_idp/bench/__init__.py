@@ -1,5 +1,5 @@
-"""Benchmarks: `python -m arm_idp.bench {gen,planners,replay,labels,train,mapper,limit}` print a table
-(JSON with --json); `parse_config` is the command line of those configured by a dataclass, and
+"""Benchmarks: `python -m arm_idp.bench {gen,planners,stop,replay,labels,train,mapper,limit}` print a
+table (JSON with --json); `parse_config` is the command line of those configured by a dataclass, and
 `write_json` the one way they all write their JSON."""
 from __future__ import annotations
 

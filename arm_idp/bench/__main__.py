@@ -2,6 +2,7 @@
 
     python -m arm_idp.bench gen                  # seconds per scene per stage, scenes/s
     python -m arm_idp.bench planners --json b.json
+    python -m arm_idp.bench stop                 # per-sample vs batch-wise stopping: scenes/s, epoch
     python -m arm_idp.bench replay               # rendering frames/s
     python -m arm_idp.bench labels               # stored labels and images against MuJoCo
     python -m arm_idp.bench train                # two trainings side by side vs one alone
@@ -14,7 +15,7 @@ import importlib
 import sys
 
 # Each subcommand lives in its own module (arm_idp/bench/<name>.py) exposing main(argv) -> int.
-_COMMANDS = ("gen", "planners", "replay", "labels", "train", "mapper", "limit")
+_COMMANDS = ("gen", "planners", "stop", "replay", "labels", "train", "mapper", "limit")
 
 
 def main(argv: list[str] | None = None) -> int:

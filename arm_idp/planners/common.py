@@ -6,7 +6,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Callable
 
 import torch
 import torch.nn.functional as F
@@ -15,14 +15,18 @@ from torch import Tensor, nn
 from arm_idp.expert import ACTIONS
 from arm_idp.implicit import BACKWARD_MODES, implicit_solve, jacobian_penalty
 from arm_idp.implicit import solver_options as options_of
-from arm_idp.solvers import SOLVERS
+from arm_idp.solvers import SOLVERS, STOPS
 
 N_ACTIONS = len(ACTIONS)  # SPEC §4: N, W, S, E; the action table's one home is arm_idp.expert
 MAP_CHANNELS = 2  # the planner input [occupancy, goal]
 _EPS = 1e-12  # guards a relative change of an all-zero state
+# On a CPU a step over more cells (samples x n x n) than this runs in chunks: at 72 bins a batch
+# of 64 costs up to 1.5x more per sample than chunks of 8 (`python -m arm_idp.bench stop`)
+_CHUNK_CELLS = 8 * 72 * 72
 # solver option -> IterConfig field that holds it (plus "_bwd" for the backward solve)
 SOLVER_FIELDS = {"damping": "damping", "check_every": "check_every", "m": "anderson_m",
                  "lam": "anderson_lam"}
+SHARED_SOLVER_FIELDS = {"stop": "stop"}  # one field for both solves
 
 
 def cat_maps(occupancy: Tensor, goal: Tensor) -> Tensor:
@@ -111,6 +115,9 @@ class IterConfig:
     anderson_lam_bwd: float = field(default=1e-4, metadata={"help": "backward Anderson ridge λ"})
     check_every: int = field(default=5, metadata={"help": "forward host check period (0: never)"})
     check_every_bwd: int = field(default=5, metadata={"help": "backward host check period (0: never)"})
+    stop: str = field(default="sample", metadata={
+        "help": f"{list(STOPS)}: each sample's solves stop at its own tolerance, or the batch's "
+                "once every sample met it (the older rule, for comparisons)"})
     backward: str = field(default="ift", metadata={"help": f"IDP gradient {list(BACKWARD_MODES)}"})
     jac_samples: int = field(default=0, metadata={
         "help": "Hutchinson probes for info['jac_penalty'] at z* (IDP; 0: off; --jac-weight)"})
@@ -127,6 +134,8 @@ class IterConfig:
         for key in ("solver_fwd", "solver_bwd"):
             if getattr(self, key) not in SOLVERS:
                 raise ValueError(f"unknown {key} {getattr(self, key)!r}; choose from {sorted(SOLVERS)}")
+        if self.stop not in STOPS:
+            raise ValueError(f"unknown stop {self.stop!r}; choose from {list(STOPS)}")
         if self.backward not in BACKWARD_MODES:
             raise ValueError(f"unknown backward {self.backward!r}; choose from {list(BACKWARD_MODES)}")
         for suffix in ("", "_bwd"):
@@ -142,8 +151,9 @@ class IterConfig:
         """Solver options of the forward (suffix "") or backward ("_bwd") solve: only those its
         solver takes (fixed-point has no m, lam), as `solver_call` rejects any other."""
         solver = self.solver_bwd if suffix == "_bwd" else self.solver_fwd
-        return {key: getattr(self, name + suffix) for key, name in SOLVER_FIELDS.items()
-                if key in options_of(solver)}
+        options = {key: getattr(self, name + suffix) for key, name in SOLVER_FIELDS.items()
+                   if key in options_of(solver)}
+        return options | {key: getattr(self, name) for key, name in SHARED_SOLVER_FIELDS.items()}
 
 
 @dataclass(frozen=True)
@@ -185,11 +195,15 @@ class Family(nn.Module):
 
     Subclasses define `encode(occupancy, goal) -> x` (whatever the step needs, computed once),
     `init_state(x) -> z0`, `step(z, x) -> z` and `head(z, x) -> (logits (B,4,n,n), values
-    (B,1,n,n))`.
+    (B,1,n,n))`; `select(x, rows)` is x of the samples `rows` (indices or a slice) alone, so that
+    a solve computes only the samples still iterating (x a (B, ...) tensor unless overridden).
     """
 
     def encode(self, occupancy: Tensor, goal: Tensor) -> Any:
         raise NotImplementedError
+
+    def select(self, x: Any, rows: Tensor | slice) -> Any:
+        return x[rows]
 
     def init_state(self, x: Any) -> Tensor:
         raise NotImplementedError
@@ -212,6 +226,9 @@ class ValueIterationFamily(Family):
     def init_state(self, x: dict[str, Tensor]) -> Tensor:
         q_r = x["q_r"]
         return q_r.new_zeros(q_r.shape[0], 1, *q_r.shape[2:])          # (B, 1, n, n)
+
+    def select(self, x: dict[str, Tensor], rows: Tensor | slice) -> dict[str, Tensor]:
+        return {"q_r": x["q_r"][rows], "w_v": x["w_v"]}                # filters are shared
 
     def q(self, v: Tensor, x: dict[str, Tensor]) -> Tensor:
         return x["q_r"] + circular_conv2d(v, x["w_v"])                 # (B, C_q, n, n)
@@ -262,11 +279,12 @@ class Planner(nn.Module):
             z0 = z0 + cfg.init_noise * torch.randn_like(z0)
         info: dict[str, Tensor] = {}
         if self.implicit:
-            res = implicit_solve(lambda z: self.family.step(z, x), z0, solver_fwd=cfg.solver_fwd,
+            res = implicit_solve(self._step_on(x), z0, solver_fwd=cfg.solver_fwd,
                                  solver_bwd=cfg.solver_bwd, max_iter=cfg.k, max_iter_bwd=cfg.k_bwd,
                                  tol=cfg.tol, tol_bwd=cfg.tol_bwd, backward=cfg.backward,
                                  options=cfg.solver_options(""),
-                                 options_bwd=cfg.solver_options("_bwd"))
+                                 options_bwd=cfg.solver_options("_bwd"),
+                                 restrict=lambda rows: self._step_on(self.family.select(x, rows)))
             z = res.z
             info.update(fwd_iters=res.fwd.iterations, fwd_residual=res.fwd.residual,
                         fwd_converged=res.fwd.converged, bwd_iters=res.bwd.iterations,
@@ -287,6 +305,18 @@ class Planner(nn.Module):
         logits, values = self.family.head(z, x)
         info["values"] = values.detach()
         return logits, info
+
+    def _step_on(self, x: Any) -> Callable[[Tensor], Tensor]:
+        """The step on encode's output x, in chunks of at most _CHUNK_CELLS cells on a CPU."""
+        family = self.family
+
+        def step(z: Tensor) -> Tensor:
+            per = max(1, _CHUNK_CELLS // z[0, 0].numel())
+            if z.device.type != "cpu" or z.shape[0] <= per:
+                return family.step(z, x)
+            return torch.cat([family.step(z[i:i + per], family.select(x, slice(i, i + per)))
+                              for i in range(0, z.shape[0], per)])
+        return step
 
 
 def _check_maps(occupancy: Tensor, goal: Tensor) -> None:
