@@ -1065,12 +1065,12 @@ def cmd_publish(run_dirs: list[str], to: Path) -> int:
     return 0
 
 
-def cmd_verify(folder: Path, args: argparse.Namespace) -> int:
+def cmd_verify(folders: list[Path], args: argparse.Namespace) -> int:
     """Regenerates the data, re-evaluates every published checkpoint, compares (`published`)."""
     from arm_idp.published import VerifyError, verify
 
     try:
-        return verify(folder, Path(args.data_dir), args.jobs, args.threads, args.record)
+        return verify(folders, Path(args.data_dir), args.jobs, args.threads, args.record)
     except VerifyError as e:
         raise GridError(str(e)) from None
 
@@ -1142,7 +1142,8 @@ def build_parser() -> argparse.ArgumentParser:
                           "and runs/NAME), e.g. results/fixed-point or results/cpu")
     ver = sub.add_parser("verify", help="re-check published results: regenerate their data, "
                                         "re-evaluate every checkpoint, compare each number")
-    ver.add_argument("folder", help="published results, e.g. results/ (every run under it)")
+    ver.add_argument("folder", nargs="+",
+                     help="published results, e.g. results/ (every run under each folder)")
     ver.add_argument("--data-dir", default="data/verify",
                      help="where regenerated data files go (default: data/verify)")
     ver.add_argument("--jobs", type=int, default=2, help="evaluations at a time (default: 2)")
@@ -1174,7 +1175,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "verify":
             if args.jobs < 1 or args.threads < 1:
                 parser.error("--jobs and --threads must be >= 1")
-            return cmd_verify(Path(args.folder), args)
+            return cmd_verify([Path(f) for f in args.folder], args)
         grid_path = Path(args.grid or Path(args.exp) / "grid.toml")
         if not grid_path.is_file():
             parser.error(f"{grid_path} does not exist (run the grid first, or pass --grid)")

@@ -339,9 +339,10 @@ def record_moved(path: Path, published: dict[str, Any], now: dict[str, Any],
     atomic_write_text(json.dumps(doc, indent=2) + "\n", path)
 
 
-def verify(folder: Path, data_dir: Path, jobs: int = 1, threads: int = 1,
+def verify(folders: Path | list[Path], data_dir: Path, jobs: int = 1, threads: int = 1,
            write: bool = False) -> int:
-    """Re-checks every published run under `folder`; prints mismatches or a summary line.
+    """Re-checks every published run under `folders` (one or several); prints mismatches or a
+    summary line.
 
     Args:
         write: record each moved number in its JSON (`record_moved`) instead of failing.
@@ -353,7 +354,9 @@ def verify(folder: Path, data_dir: Path, jobs: int = 1, threads: int = 1,
         VerifyError: see the module docstring (exit 2).
     """
     t0 = time.monotonic()
-    found = published_runs(folder)
+    folders = folders if isinstance(folders, list) else [folders]
+    found = sorted({run for folder in folders for run in published_runs(folder)})
+    folder = " ".join(str(f) for f in folders)  # what the summary lines name
     records: dict[str, dict[str, Any]] = {}
     for run in found:
         try:

@@ -62,6 +62,10 @@ def test_verify_agrees_and_regenerates_data_that_is_gone(published, tmp_path, ca
     # test.json (K 6) shares the executed evaluation's run: 4 evaluations, 3 evaluate runs
     assert "4 evaluations in 3 evaluate runs" in out, out
     assert re.search(r"all \d+ numbers of 4 evaluations of 1 runs agree", out)
+    capsys.readouterr()  # several folders, one inside another: each run checked once
+    assert experiments.main(["verify", str(folder), str(folder / "vin8"), "--data-dir",
+                             str(tmp_path / "cache")]) == 0
+    assert re.search(r"1 runs, 4 evaluations in 3 evaluate runs", capsys.readouterr().out)
     moved = published["data"].with_suffix(".away")
     published["data"].rename(moved)
     try:
