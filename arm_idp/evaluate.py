@@ -385,10 +385,12 @@ def _evaluate(
         **{key: runs.finite_or_none(v) for key, v in metrics.items()},
     }
     if cfg.executed:
+        t1 = time.perf_counter()
         doc["executed"] = executed_success(
             run, data, cfg.split, cfg.executed, cfg.dynamic, str(device),
             progress=not cfg.no_progress, policy=cfg.policy,
         )
+        doc["executed"]["seconds"] = time.perf_counter() - t1
         doc["executed_dynamic"] = cfg.dynamic
     return doc
 

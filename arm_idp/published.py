@@ -50,6 +50,7 @@ _PERCENT = {"success": 2, "optimal": 2, "episode_success": 2, "episode_optimal":
             "fwd_converged": 1, "mapper_accuracy": 2}
 _PLAIN = {"mapper_iou_pooled": 3, "mapper_iou_per_scene": 3, "fwd_iters": 1}
 _EXECUTED = {"executed_success": 2, "plan_success": 2}
+_EXECUTION_SECONDS = 0.12  # one plan executed in MuJoCo (2,000 of i32-ws36-b7sdf-e4's: ~250 s)
 
 
 class VerifyError(ValueError):
@@ -306,6 +307,14 @@ def compare(published: dict[str, Any], now: dict[str, Any]) -> list[str]:
             if new.get(key) != value]
 
 
+def expected_seconds(doc: dict[str, Any]) -> float:
+    """What an evaluation took when recorded: the planner's loop plus its MuJoCo executions (their
+    own seconds, or _EXECUTION_SECONDS a plan where the JSON predates them)."""
+    executed = doc.get("executed") or {}
+    execution = executed.get("seconds", _EXECUTION_SECONDS * executed.get("n", 0))
+    return doc.get("seconds", 0.0) + execution
+
+
 def _evaluate(check: Check, threads: int) -> dict[str, Any]:
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "eval.json"
@@ -369,12 +378,21 @@ def verify(folders: Path | list[Path], data_dir: Path, jobs: int = 1, threads: i
             raise VerifyError(f"{run / DATA_FILE}: unreadable ({e})") from None
     data = {name: resolve_data(name, record, data_dir) for name, record in records.items()}
     checks = [c for run in found for c in plan_checks(run, data)]
-    # longest first (by the seconds each took when published), so no long one starts last
-    groups = sorted(shared_runs(checks), key=lambda g: -max(c.doc.get("seconds", 0) for c in g))
+    # longest first, so no long one starts last
+    groups = sorted(shared_runs(checks), key=lambda g: -max(expected_seconds(c.doc) for c in g))
     print(f"verify {folder}: {len(found)} runs, {len(checks)} evaluations in {len(groups)} "
           f"evaluate runs, {len(data)} data files; {jobs} at a time", flush=True)
+    done = iter(range(1, len(groups) + 1))
+
+    def evaluate(group: list[Check]) -> dict[str, Any]:
+        start = time.monotonic()
+        now = _evaluate(group[0], threads)
+        print(f"[{next(done)}/{len(groups)}] {group[0].path}: {time.monotonic() - start:.0f} s",
+              flush=True)
+        return now
+
     with ThreadPoolExecutor(jobs) as pool:  # each evaluate run is its own process
-        results = list(pool.map(lambda g: _evaluate(g[0], threads), groups))
+        results = list(pool.map(evaluate, groups))
     mismatches, numbers, recorded = 0, 0, 0
     for group, now in zip(groups, results):
         for check in group:

@@ -93,7 +93,8 @@ class _ActiveSet:
             raise ValueError(f"{name}: stop must be one of {list(STOPS)}, got {stop!r}")
         batch, device = z0.shape[0], z0.device
         self.name, self.tol, self.check_every = name, tol, check_every
-        self.per_sample, self.restrict, self.f = stop == "sample", restrict, f
+        # with tol <= 0 no sample stops, so both rules are the batch rule (no bookkeeping)
+        self.per_sample, self.restrict, self.f = stop == "sample" and tol > 0, restrict, f
         self.batch = batch
         self.rows: Tensor | None = None  # active samples' indices into the batch (None: all)
         self.evaluations, self._checked = 0, False

@@ -53,6 +53,8 @@ def test_publish_records_the_data_and_its_digests(published):
     for split in ("test", "train", "val"):
         assert record["digests"][split] == split_digests(published["data"], split)
     assert {"8/occupancy", "8/goal", "8/start", "workspace"} <= set(record["digests"]["test"])
+    executed = json.loads((run / "eval-test-best-k6-executed4.json").read_text())["executed"]
+    assert executed["seconds"] > 0  # what verify orders its evaluations by, with the loop's
 
 
 def test_verify_agrees_and_regenerates_data_that_is_gone(published, tmp_path, capsys):
@@ -61,6 +63,7 @@ def test_verify_agrees_and_regenerates_data_that_is_gone(published, tmp_path, ca
     assert code == 0 and "regenerating" not in out, out
     # test.json (K 6) shares the executed evaluation's run: 4 evaluations, 3 evaluate runs
     assert "4 evaluations in 3 evaluate runs" in out, out
+    assert len(re.findall(r"^\[[123]/3\] .*vin8/\S+\.json: \d+ s$", out, re.M)) == 3, out
     assert re.search(r"all \d+ numbers of 4 evaluations of 1 runs agree", out)
     capsys.readouterr()  # several folders, one inside another: each run checked once
     assert experiments.main(["verify", str(folder), str(folder / "vin8"), "--data-dir",
