@@ -580,6 +580,12 @@ class Diverged(TrainingError):
     flagged diverged, as the paper counts such runs), not a crash."""
 
 
+def make_optimizer(cfg: TrainConfig, params: list[nn.Parameter]) -> torch.optim.Optimizer:
+    """cfg.optimizer (RMSprop or Adam) at cfg.lr over `params`."""
+    opt_cls = {"rmsprop": torch.optim.RMSprop, "adam": torch.optim.Adam}[cfg.optimizer]
+    return opt_cls(params, lr=cfg.lr)
+
+
 def train_epoch(
     cfg: TrainConfig,
     stage: str,
@@ -949,8 +955,7 @@ def _train(
     if mapper is not None:
         mapper.to(device)
     params = list(planner.parameters()) + (list(mapper.parameters()) if mapper is not None else [])
-    opt_cls = {"rmsprop": torch.optim.RMSprop, "adam": torch.optim.Adam}[cfg.optimizer]
-    optimizer = opt_cls(params, lr=cfg.lr)
+    optimizer = make_optimizer(cfg, params)
     config_doc = _config_doc(cfg, planner, mapper, train_ds.attrs, d, argv)
 
     # -- resume ---------------------------------------------------------------------------------

@@ -120,7 +120,7 @@ def _epoch(cfg: StopBenchConfig, run: str, rule: str) -> dict[str, Any]:
     from torch.utils.data import DataLoader, Subset
 
     from arm_idp.dataset import ArmDataset
-    from arm_idp.learning import Dist, TrainConfig, train_epoch
+    from arm_idp.learning import Dist, TrainConfig, make_optimizer, train_epoch
     from arm_idp.runs import build_planner_from, read_checkpoint
 
     ckpt = read_checkpoint(Path(run) / "best.pt")
@@ -132,8 +132,7 @@ def _epoch(cfg: StopBenchConfig, run: str, rule: str) -> dict[str, Any]:
     torch.manual_seed(cfg.seed)
     planner = build_planner_from(ckpt, stop=rule).to(device)
     counts = _counting(planner)
-    opt_cls = {"rmsprop": torch.optim.RMSprop, "adam": torch.optim.Adam}[tcfg.optimizer]
-    optimizer = opt_cls(planner.parameters(), lr=tcfg.lr)
+    optimizer = make_optimizer(tcfg, list(planner.parameters()))
     data = ArmDataset(cfg.train_data, "train", bins=tcfg.bins, with_image=False)
     scenes = Subset(data, range(min(cfg.epoch_scenes, len(data))))
     loader = DataLoader(scenes, batch_size=tcfg.batch_size, shuffle=True,
