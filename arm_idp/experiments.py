@@ -86,6 +86,7 @@ class RunSpec:
     data: str
     total_epochs: int
     config: Any = field(default=None, compare=False)  # the TrainConfig train will see
+    after: tuple[str, ...] = ()  # a recipe's: the runs (names) this one starts from
 
     @property
     def family(self) -> str:
@@ -111,11 +112,24 @@ class Grid:
     dynamic: bool
     k_scale: tuple[int, ...] = ()  # test-time K sweep of each cell's best run, x its K
     eval_bins: tuple[int, ...] = ()  # other resolutions its best C-space runs also plan
+    kind: str = "grid"  # or "recipe" (`recipes.load_recipe`)
+    final: tuple[str, ...] = ()  # a recipe's: the runs evaluated (each seed's last stage)
+    records: dict = field(default_factory=dict, compare=False)  # a recipe's, by run name
 
     def cell(self, spec: RunSpec) -> tuple:
         """The table row a run belongs to (K too unless the grid averages over K)."""
         key = (spec.task, spec.bins, spec.label, spec.planner)
         return key if self.average_k else (*key, spec.k)
+
+    def evaluated(self) -> list[RunSpec]:
+        """The runs [evaluate] evaluates, once they have a result: a recipe's last stages, a
+        grid's best run of each cell (once all the cell's runs are done)."""
+        if self.kind == "recipe":
+            return [s for s in self.runs if s.name in self.final and run_state(s) in _DONE]
+        cells: dict[tuple, list[RunSpec]] = {}
+        for spec in self.runs:
+            cells.setdefault(self.cell(spec), []).append(spec)
+        return [b for b in map(_best, cells.values()) if b is not None]
 
 
 def _table(doc: dict, key: str, where: str) -> dict:
@@ -135,14 +149,15 @@ def _list(doc: dict, key: str, kind: type, where: str, default: list | None = No
     return value
 
 
-def _flags(table: dict, where: str, fields: list[str], skip: tuple[str, ...] = ()) -> dict:
+def _flags(table: dict, where: str, fields: list[str], skip: tuple[str, ...] = (),
+           reserved: tuple[str, ...] = _RESERVED) -> dict:
     """A table of train flags (TrainConfig's field names); planner_opt / mapper_opt as tables."""
     out = {}
     for key, value in table.items():
         name = key.replace("-", "_")
         if name in skip:
             continue
-        if name in _RESERVED:
+        if name in reserved:
             raise GridError(f"{where}: {key} is set by the grid itself (planners, k, seeds, "
                             "[data], [task.NAME] bins), not in a flag table")
         if name not in fields:
@@ -189,7 +204,47 @@ def _train_config(argv: list[str]) -> Any:
         raise GridError(str(e)) from None
 
 
-def load_grid(path: str | os.PathLike, out: str | None = None) -> Grid:
+def _evaluate_table(ev: dict, where: str) -> tuple[int, bool, tuple[int, ...], tuple[int, ...]]:
+    """(executed, dynamic, k_scale, bins) of an [evaluate] table."""
+    executed, dynamic = ev.get("executed", 0), ev.get("dynamic", False)
+    if set(ev) - {"executed", "dynamic", "k_scale", "bins"} or type(executed) is not int \
+            or executed < 0 or not isinstance(dynamic, bool):
+        raise GridError(f"{where}: [evaluate] takes executed = N >= 0, dynamic = true/false, "
+                        "k_scale = [1, 2, 4] and bins = [36, 72]")
+    k_scale, eval_bins = ([] if key not in ev else _list(ev, key, int, f"{where} [evaluate]")
+                          for key in ("k_scale", "bins"))
+    for key, values, low in (("k_scale", k_scale, 1), ("bins", eval_bins, MIN_BINS)):
+        if any(v < low for v in values):
+            raise GridError(f"{where}: [evaluate] {key} must be integers >= {low}, got {values}")
+    if eval_bins and not k_scale:
+        k_scale = [1]  # each other resolution at its scaled K
+    return executed, dynamic, tuple(k_scale), tuple(eval_bins)
+
+
+def check_run_config(cfg: Any, data: str, checked: set) -> None:
+    """Builds the planner (and mapper) a run's config asks for, as train would, each config once
+    (`checked` holds those seen): a refused option fails here, before any training."""
+    from arm_idp.mapper import build_mapper, config_cls
+    from arm_idp.planners import PLANNERS, build_planner
+    from arm_idp.learning import check_planner, mapper_kwargs, planner_kwargs
+
+    key = json.dumps([cfg.planner, cfg.bins, planner_kwargs(cfg)], sort_keys=True)
+    if cfg.planner in PLANNERS and key not in checked:
+        check_planner(cfg, build_planner(cfg.planner, cfg.bins, **planner_kwargs(cfg)))
+        checked.add(key)
+    key = json.dumps([cfg.mapper, cfg.bins, cfg.mapper_opt, data])
+    if cfg.mapper and key not in checked:
+        try:
+            build_mapper(name=cfg.mapper, bins=cfg.bins, **mapper_kwargs(cfg, _image_attrs(data)))
+        except (TypeError, ValueError) as e:  # a typo'd key: every run would fail
+            keys = [f.name for f in dataclasses.fields(config_cls(cfg.mapper))]
+            raise GridError(f"mapper_opt of the {cfg.mapper} mapper: {e} (its keys: "
+                            f"{', '.join(keys)})") from None
+        checked.add(key)
+
+
+def load_grid(path: str | os.PathLike, out: str | None = None, seeds: list[int] | None = None
+              ) -> Grid:
     """Reads and expands a grid file; every run's flags are checked as `train` checks them.
 
     Raises:
@@ -200,9 +255,8 @@ def load_grid(path: str | os.PathLike, out: str | None = None) -> Grid:
         import tomllib
     except ModuleNotFoundError:  # Python 3.10
         import tomli as tomllib  # type: ignore[no-redef]
-    from arm_idp.mapper import build_mapper, config_cls
-    from arm_idp.planners import PLANNERS, build_planner
-    from arm_idp.learning import TrainConfig, check_planner, mapper_kwargs, planner_kwargs
+    from arm_idp.planners import PLANNERS
+    from arm_idp.learning import TrainConfig
 
     path, where = Path(path), str(path)
     try:
@@ -220,7 +274,7 @@ def load_grid(path: str | os.PathLike, out: str | None = None) -> Grid:
     bad = [p for p in planners if p not in PLANNERS]
     if bad:
         raise GridError(f"{where}: unknown planner {bad[0]!r}; choose from {sorted(PLANNERS)}")
-    ks, seeds = _list(doc, "k", int, where), _list(doc, "seeds", int, where)
+    ks, seeds = _list(doc, "k", int, where), seeds or _list(doc, "seeds", int, where)
     labels, data = _list(doc, "labels", str, where, [_DEFAULT_LABEL]), _table(doc, "data", where)
     for label in labels:
         if not isinstance(data.get(label), str):
@@ -252,19 +306,7 @@ def load_grid(path: str | os.PathLike, out: str | None = None) -> Grid:
     per_planner = tables("planner", PLANNERS)
     if not tasks:
         raise GridError(f"{where}: no [task.NAME] table (e.g. [task.cspace] bins = [18])")
-    ev = _table(doc, "evaluate", where)
-    executed, dynamic = ev.get("executed", 0), ev.get("dynamic", False)
-    if set(ev) - {"executed", "dynamic", "k_scale", "bins"} or type(executed) is not int \
-            or executed < 0 or not isinstance(dynamic, bool):
-        raise GridError(f"{where}: [evaluate] takes executed = N >= 0, dynamic = true/false, "
-                        "k_scale = [1, 2, 4] and bins = [36, 72]")
-    k_scale, eval_bins = ([] if key not in ev else _list(ev, key, int, f"{where} [evaluate]")
-                          for key in ("k_scale", "bins"))
-    for key, values, low in (("k_scale", k_scale, 1), ("bins", eval_bins, MIN_BINS)):
-        if any(v < low for v in values):
-            raise GridError(f"{where}: [evaluate] {key} must be integers >= {low}, got {values}")
-    if eval_bins and not k_scale:
-        k_scale = [1]  # each other resolution at its scaled K
+    executed, dynamic, k_scale, eval_bins = _evaluate_table(_table(doc, "evaluate", where), where)
     exp = Path(out or doc.get("out") or Path("runs") / path.stem)
     specs, checked = [], set()
     for task, task_flags in tasks.items():
@@ -279,20 +321,7 @@ def load_grid(path: str | os.PathLike, out: str | None = None) -> Grid:
                     "--out", str(exp / name)]
             try:
                 cfg = _train_config(argv)
-                key = json.dumps([planner, bins, planner_kwargs(cfg)], sort_keys=True)
-                if key not in checked:  # each planner config once: what train would build
-                    check_planner(cfg, build_planner(planner, bins, **planner_kwargs(cfg)))
-                    checked.add(key)
-                key = json.dumps([cfg.mapper, bins, cfg.mapper_opt, data[label]])
-                if cfg.mapper and key not in checked:  # and each mapper config
-                    try:
-                        build_mapper(name=cfg.mapper, bins=bins,
-                                     **mapper_kwargs(cfg, _image_attrs(data[label])))
-                    except (TypeError, ValueError) as e:  # a typo'd key: every run would fail
-                        keys = [f.name for f in dataclasses.fields(config_cls(cfg.mapper))]
-                        raise GridError(f"mapper_opt of the {cfg.mapper} mapper: {e} (its keys: "
-                                        f"{', '.join(keys)})") from None
-                    checked.add(key)
+                check_run_config(cfg, data[label], checked)
             except (GridError, TypeError, ValueError) as e:
                 raise GridError(f"{where}: {name}: {e}") from None
             specs.append(RunSpec(name, task, bins, label, planner, k, seed, tuple(argv),
@@ -307,6 +336,23 @@ def load_grid(path: str | os.PathLike, out: str | None = None) -> Grid:
                 " rename a label")
     return Grid(path, text, exp, tuple(specs), bool(doc.get("average_k", True)), executed,
                 dynamic, tuple(k_scale), tuple(eval_bins))
+
+
+def load(path: str | os.PathLike, out: str | None = None, seeds: list[int] | None = None
+         ) -> Grid:
+    """A grid file (`load_grid`) or a recipe, a file with [stage.NAME] tables
+    (`recipes.load_recipe`)."""
+    import tomllib
+
+    from arm_idp import recipes
+
+    try:
+        doc = tomllib.loads(Path(path).read_text())
+    except (OSError, tomllib.TOMLDecodeError):
+        doc = {}  # load_grid says what is wrong
+    if recipes.is_recipe(doc):
+        return recipes.load_recipe(path, out, seeds=seeds)
+    return load_grid(path, out, seeds)
 
 
 def _image_attrs(data: str) -> dict[str, Any]:
@@ -432,6 +478,7 @@ class Job:
     log: Path
     product: Path  # the file that says the job is done
     note: str
+    after: tuple[str, ...] = ()  # jobs (names) of the same run that must be done first
 
     def command(self, python: str = "python") -> list[str]:
         return [python, "-m", f"arm_idp.{self.kind}", *self.argv]
@@ -441,31 +488,38 @@ def plan_jobs(grid: Grid, threads: int, retry: bool) -> tuple[list[Job], list[Jo
     """(train jobs, evaluate jobs of the cells whose runs are all done, finished runs, the
     (kind, name, log) of jobs that failed before and are not retried)."""
     trains, evals, finished, failed = [], [], 0, []
-    cells: dict[tuple, list[RunSpec]] = {}
     changed = [(s, changed_flags(s)) for s in grid.runs]
     changed = [(s, c) for s, c in changed if c]
     if changed:  # never retrain over a result, never report it under flags it was not run with
         spec, flags = changed[0]
+        what = f"stage {spec.task} ({spec.out})" if grid.kind == "recipe" else str(spec.out)
         raise GridError(
-            f"{grid.path}: {len(changed)} run(s) were trained with other flags than the grid now "
-            f"gives, e.g. {spec.out}: {', '.join(flags)}; move them aside (or restore the grid): "
-            "`run` does not overwrite a trained run")
+            f"{grid.path}: {len(changed)} run(s) were trained with other flags than the "
+            f"{grid.kind} now gives, e.g. {what}: {', '.join(flags)}; move them aside (or restore "
+            f"the {grid.kind}): `run` does not overwrite a trained run")
+    states = {}
     for spec in grid.runs:
-        cells.setdefault(grid.cell(spec), []).append(spec)
         if retry:
             _marker(_log(spec, "train")).unlink(missing_ok=True)
-        state = run_state(spec)
+        state = states[spec.name] = run_state(spec)
         finished += state in _DONE
         if state == "failed":
             failed.append(("train", spec.name, _log(spec, "train")))
         elif state not in _DONE:
+            blocked = [a for a in spec.after if states[a] in ("failed", "diverged", "blocked")]
+            if blocked:  # a stage starts only from a run that trained to its end
+                states[spec.name] = "blocked"
+                failed.append((f"blocked by {blocked[0]} ({states[blocked[0]]})", spec.name,
+                               _log(spec, "train")))
+                continue
             extra = {"partial": ["--resume"], "stale": ["--force"], "new": []}[state]
             trains.append(Job("train", spec.name, [*spec.argv, "--threads", str(threads),
                                                    "--no-progress", *extra],
                               _log(spec, "train"), spec.out / "test.json",
-                              {"partial": "resume", "stale": "start over"}.get(state, "new")))
+                              {"partial": "resume", "stale": "start over"}.get(state, "new"),
+                              after=tuple(a for a in spec.after if states[a] not in _DONE)))
     wanted = grid.executed or grid.k_scale
-    for best in filter(None, map(_best, cells.values() if wanted else ())):
+    for best in grid.evaluated() if wanted else ():
         common = ["--threads", str(threads), "--no-progress"]
         points = sweep_points(grid, best)
         todo: list[tuple[Path, Path, list[str], str]] = []  # (log, product, argv, note)
@@ -505,13 +559,27 @@ def _took(seconds: float) -> str:
 
 def run_jobs(jobs: list[Job], n: int, threads: int, heartbeat: float) -> dict[str, list[Job]]:
     """Runs `jobs`, n at a time, each its own process (session) with its log; prints progress."""
-    out: dict[str, list[Job]] = {"done": [], "diverged": [], "failed": [], "interrupted": []}
+    out: dict[str, list[Job]] = {"done": [], "diverged": [], "failed": [], "interrupted": [],
+                                 "blocked": []}
     env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
     pending, running, beat = list(jobs), [], time.monotonic()
     try:
         while pending or running:
-            while pending and len(running) < n:
-                job = pending.pop(0)
+            done = {j.name for j in out["done"]}
+            ended = {j.name for key in ("diverged", "failed", "interrupted", "blocked")
+                     for j in out[key]}
+            for job in [j for j in pending if ended.intersection(j.after)]:
+                pending.remove(job)  # it would start from a run that did not train to its end
+                out["blocked"].append(job)
+                print(f"blocked {job.kind} {job.name}: it starts from "
+                      f"{sorted(ended.intersection(job.after))[0]}, which did not finish",
+                      flush=True)
+            ready = [j for j in pending if done.issuperset(j.after)]
+            if not ready and not running:
+                break
+            while ready and len(running) < n:
+                job = ready.pop(0)
+                pending.remove(job)
                 job.log.parent.mkdir(parents=True, exist_ok=True)
                 log = open(job.log, "a")
                 log.write(f"=== {time.strftime('%Y-%m-%d %H:%M:%S')} {shlex.join(job.command())}\n")
@@ -592,6 +660,18 @@ def _check_eval_bins(grid: Grid) -> None:
                             f"{stored}; gen --bins {both} makes a file with them)")
 
 
+def _keep_file(grid: Grid) -> None:
+    """A grid's text as EXP/grid.toml (what `collect` and `publish` read); a recipe's as
+    OUT/recipes/STEM.toml (recipes share OUT) with each stage's record."""
+    if grid.kind == "grid":
+        atomic_write_text(grid.text, grid.out / "grid.toml")
+        return
+    from arm_idp.recipes import write_records
+
+    atomic_write_text(grid.text, grid.out / "recipes" / grid.path.name)
+    write_records(grid)
+
+
 def cmd_run(grid: Grid, args: argparse.Namespace) -> int:
     trains, evals, finished, earlier = plan_jobs(grid, args.threads, args.retry_failed)
     if args.print_commands:
@@ -601,7 +681,7 @@ def cmd_run(grid: Grid, args: argparse.Namespace) -> int:
               + (f"; {len(earlier)} failed jobs left out (--retry-failed)" if earlier else "")
               + ("; print again when they are done, for the MuJoCo evaluations"
                  if grid.executed and trains else ""), file=sys.stderr)
-        atomic_write_text(grid.text, grid.out / "grid.toml")  # what `collect` reads
+        _keep_file(grid)
         return 0
     missing = sorted({s.data for s in grid.runs if not Path(s.data).is_file()})
     if missing:
@@ -613,8 +693,8 @@ def cmd_run(grid: Grid, args: argparse.Namespace) -> int:
         fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except OSError:
         raise GridError(f"another `run` of {grid.out} is in progress") from None
-    atomic_write_text(grid.text, grid.out / "grid.toml")
-    print(f"experiment {grid.out}: {len(grid.runs)} runs, {finished} finished before, "
+    _keep_file(grid)
+    print(f"{grid.kind} {grid.path} in {grid.out}: {len(grid.runs)} runs, {finished} finished before, "
           f"{len(earlier)} failed before, {len(trains)} to train, {args.jobs} at a time, "
           f"{args.threads} thread(s) each", flush=True)
     try:
@@ -632,6 +712,7 @@ def cmd_run(grid: Grid, args: argparse.Namespace) -> int:
     finally:
         lock.close()
     failed = [(j.kind, j.name, j.log) for j in result["failed"]] + earlier
+    failed += [("blocked by an earlier stage", j.name, j.log) for j in result["blocked"]]
     done, diverged, stopped = (result[k] for k in ("done", "diverged", "interrupted"))
     print(f"summary: {len(done) + len(diverged)} done now"
           + (f" ({len(diverged)} diverged)" if diverged else "")
@@ -640,7 +721,10 @@ def cmd_run(grid: Grid, args: argparse.Namespace) -> int:
              if stopped else "")
           + f"{len(failed)} failed" + (" (rerun with --retry-failed):" if failed else ""))
     for kind, name, log in failed:
-        print(f"  {kind} {name}: {(_read_json(_marker(log)) or {}).get('error')}; log {log}")
+        if kind.startswith("blocked"):
+            print(f"  {name}: not run, {kind}")
+        else:
+            print(f"  {kind} {name}: {(_read_json(_marker(log)) or {}).get('error')}; log {log}")
     print(f"table: {_PROG} collect {grid.out}")
     return 1 if failed or stopped else 0
 
@@ -1126,6 +1210,8 @@ def build_parser() -> argparse.ArgumentParser:
     run = sub.add_parser("run", help="train (and evaluate) every run of a grid")
     run.add_argument("grid", help="grid file (TOML), e.g. experiments/cpu.toml")
     run.add_argument("--out", help="experiment folder (default: the grid's out, else runs/STEM)")
+    run.add_argument("--seeds", type=int, nargs="+",
+                     help="run these seeds instead of the file's (e.g. --seeds 1 2)")
     run.add_argument("--jobs", type=int, default=1, help="runs at a time (default: 1)")
     run.add_argument("--threads", type=int, default=1, help="threads per run (default: 1)")
     run.add_argument("--print-commands", action="store_true",
@@ -1167,7 +1253,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "run":
             if args.jobs < 1 or args.threads < 1:
                 parser.error("--jobs and --threads must be >= 1")
-            return cmd_run(load_grid(args.grid, args.out), args)
+            return cmd_run(load(args.grid, args.out, args.seeds), args)
         if args.command == "publish":
             return cmd_publish(args.runs, Path(args.to))
         if args.command == "table":

@@ -36,7 +36,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from arm_idp import runs
+from arm_idp import recipes, runs
 from arm_idp.config import replace_when_done
 from arm_idp.planners import PLANNERS
 
@@ -122,7 +122,8 @@ def copy_file(src: Path, dst: Path) -> Path:
 
 def publish_run(run_dir: str | os.PathLike, dest: str | os.PathLike) -> list[Path]:
     """Copies a finished run into `dest` for the repository's results/: best.pt without the
-    optimizer and RNG state, PUBLISHED_FILES, every eval-*.json and data.json (`data_records`).
+    optimizer and RNG state, PUBLISHED_FILES, every eval-*.json, data.json (`data_records`) and,
+    for a run a recipe made, its record as recipe.json (`recipes.record_of`).
 
     Returns:
         The files written, each written atomically.
@@ -146,6 +147,9 @@ def publish_run(run_dir: str | os.PathLike, dest: str | os.PathLike) -> list[Pat
     names = [n for n in PUBLISHED_FILES if (run_dir / n).is_file()]
     names += sorted(p.name for p in run_dir.glob("eval-*.json"))
     written += [copy_file(run_dir / name, dest / name) for name in names]
+    record = recipes.record_of(run_dir)
+    if record is not None:  # the recipe and stage that made it
+        written.append(copy_file(record, dest / recipes.RECIPE_FILE))
     with replace_when_done(dest / DATA_FILE) as tmp:
         tmp.write_text(json.dumps(records, indent=2) + "\n")
     return [*written, dest / DATA_FILE]

@@ -1,0 +1,188 @@
+"""Recipes on a tiny generated dataset (8 bins): two stages run in order, the second from the
+first's planner; killed in stage 2 and resumed by the same command; an edited stage refused; the
+record publish copies; bad recipes in one line (exit 2, nothing written)."""
+
+import json
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from arm_idp import experiments, gen, recipes, runs
+
+BINS = 8
+_TWO_STAGES = """
+description = "a tiny two-stage recipe"
+data = "{data}"
+out = "{out}"
+seeds = [0]
+
+[evaluate]
+executed = 2
+
+[stage.base]
+bins = 8
+planner = "id-vin"
+k = 3
+hidden = 4
+l_q = 4
+epochs = 2
+batch_size = 16
+val_limit = 8
+figure_scenes = 0
+
+[stage.tune]
+init_planner = "base"
+bins = 8
+planner = "id-vin"
+k = 4
+lr = 5e-4
+epochs = 6
+batch_size = 16
+val_limit = 8
+figure_scenes = 0
+"""
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    path = tmp_path_factory.mktemp("data") / "tiny.h5"
+    argv = ["--bins", str(BINS), "--train", "48", "--val", "12", "--test", "12", "--seed", "0",
+            "--out", str(path), "--workers", "1", "--no-progress"]
+    assert gen.main(argv) == 0
+    return path
+
+
+def _recipe(folder: Path, data: Path, text: str = _TWO_STAGES) -> Path:
+    path = folder / "two.toml"
+    path.write_text(text.format(data=data, out=folder / "out"))
+    return path
+
+
+def _run(path: Path, *argv: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "arm_idp.experiments", "run", str(path),
+                             "--heartbeat", "0", *argv],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def test_stages_run_in_order_resume_after_a_kill_and_an_edit_is_refused(data, tmp_path):
+    path = _recipe(tmp_path, data)
+    grid = experiments.load(path)
+    base, tune = grid.runs
+    assert grid.kind == "recipe" and grid.final == ("tune-s0",)
+    assert tune.after == ("base-s0",)
+    assert tune.argv[tune.argv.index("--init-planner") + 1] == str(tmp_path / "out/base-s0")
+    proc = _run(path, "--jobs", "2")  # two slots, yet stage 2 waits for stage 1
+    metrics = tune.out / "metrics.jsonl"
+    while proc.poll() is None and not (metrics.is_file() and metrics.read_text().count("\n")):
+        time.sleep(0.05)
+    assert runs.current_test(base.out)["epochs_done"] == 2  # stage 1 finished before it started
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 143 and "stopped train tune-s0 by a signal" in out, (out, err)
+    assert experiments.run_state(base) == "finished"
+    assert experiments.run_state(tune) == "partial"
+    base_mtime = (base.out / "best.pt").stat().st_mtime_ns
+    proc = _run(path)
+    out, err = proc.communicate(timeout=300)
+    assert proc.returncode == 0, (out, err)
+    assert "1 finished before" in out and "start train tune-s0 (resume)" in out
+    assert "base-s0" not in out.split("finished before")[1].split("summary")[0]
+    assert (base.out / "best.pt").stat().st_mtime_ns == base_mtime  # stage 1 not retrained
+    assert experiments.run_state(tune) == "finished"
+    saved = json.loads((tune.out / runs.CONFIG_FILE).read_text())["train"]
+    assert Path(saved["init_planner"]) == base.out and saved["seed"] == 0
+    # the last stage alone is executed in MuJoCo
+    assert list(tune.out.glob("eval-*executed2.json")) and not list(base.out.glob("eval-*"))
+    # the record publish copies: recipe, stage, seed, the chain of commands in order
+    record = json.loads(recipes.record_of(tune.out).read_text())
+    assert record["recipes"] == [str(path)] and record["stage"] == "tune"
+    assert [c["run"] for c in record["chain"]] == ["base-s0", "tune-s0"]
+    assert record["chain"][1]["command"][3:] == list(tune.argv)
+    published = tmp_path / "pub"
+    assert experiments.main(["publish", str(tune.out), "--to", str(published)]) == 0
+    assert json.loads((published / "tune-s0" / recipes.RECIPE_FILE).read_text()) == record
+    # an edited stage that already ran: refused in one line naming the recipe, stage and value
+    path.write_text(path.read_text().replace("lr = 5e-4", "lr = 2e-4"))
+    proc = _run(path)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 2 and out == "", (out, err)
+    assert len(err.strip().splitlines()) == 1
+    assert str(path) in err and "stage tune" in err and "--lr 0.0005 -> 0.0002" in err, err
+
+
+def test_a_failed_stage_blocks_the_stages_after_it(data, tmp_path):
+    path = _recipe(tmp_path, data)
+    grid = experiments.load(path)
+    base = grid.runs[0]
+    log = base.out.parent / "logs" / f"{base.name}.train.log"
+    log.parent.mkdir(parents=True)
+    log.write_text("error: made up\n")
+    (log.parent / (log.name + ".failed")).write_text(json.dumps({"rc": 1, "error": "made up"}))
+    proc = _run(path)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 1, (out, err)
+    assert "tune-s0: not run, blocked by base-s0 (failed)" in out, out
+    assert not grid.runs[1].out.exists()
+
+
+@pytest.mark.parametrize("edit, pattern", [
+    (lambda t: "mystery = 1\n" + t, r"unknown key\(s\) \['mystery'\]"),
+    (lambda t: t.replace('init_planner = "base"', 'init_planner = "bsae"'),
+     r"stage tune: init_planner = 'bsae' names no stage of the recipe \(its stages: base, tune\)"),
+    (lambda t: t.replace("[stage.base]", '[stage.base]\ninit_planner = "tune"'),
+     r"stage base: init_planner = 'tune' names a stage that does not run before it .*no cycles"),
+    (lambda t: t.replace("[stage.tune]\n", "[stage.tune]\nseed = 3\n"),
+     r"stage tune: seed is set by the recipe itself"),
+    (lambda t: t.replace("lr = 5e-4", "lr = -1.0"), r"stage tune: .*--lr"),
+    (lambda t: t.replace("lr = 5e-4", "lrr = 5e-4"),
+     r"\[stage.tune\]: unknown train flag 'lrr' \(did you mean 'lr'\?\)"),
+    (lambda t: t.replace("[stage.tune]\ninit_planner = \"base\"\nbins = 8",
+                         "[stage.tune]\ninit_planner = \"base\"\nbins = 36"),
+     r"stage tune: bins = 36 is not in .*tiny.h5 \(it holds \[8\]\)"),
+    (lambda t: t.replace('data = "{data}"', 'data = "{data}.nope"'),
+     r"stage base: .*nope"),
+])
+def test_a_bad_recipe_is_one_line_and_writes_nothing(edit, pattern, data, tmp_path, capsys):
+    path = _recipe(tmp_path, data, edit(_TWO_STAGES))
+    with pytest.raises(SystemExit) as e:
+        experiments.main(["run", str(path)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert e.value.code == 2 and len(err) == 1, err
+    assert str(path) in err[0] and re.search(pattern, err[0]), err[0]
+    assert not (tmp_path / "out").exists()
+
+
+def test_the_repository_recipes_load():
+    """Every recipe under recipes/ parses, its stages start from earlier ones, and its flags are
+    train's (the data files are not checked: they are made by gen)."""
+    found = sorted(Path(__file__).parents[1].glob("recipes/*.toml"))
+    assert found
+    for path in found:
+        grid = recipes.load_recipe(path, check_data=False)
+        assert grid.runs and grid.final
+
+
+def test_each_stage_is_the_command_of_the_published_run_it_names():
+    """A stage with published = FOLDER trains with the flags results/FOLDER was trained with
+    (its init_planner / init_mapper: the recipe's stage instead of a folder no checkout holds)."""
+    from arm_idp.learning import runs_config_from
+    from arm_idp.train import changed_flags
+
+    root = Path(__file__).parents[1]
+    compared = set()
+    for path in sorted(root.glob("recipes/*.toml")):
+        grid = recipes.load_recipe(path, check_data=False)
+        for spec in grid.runs:
+            published = grid.records[spec.name].get("published")
+            if published is None or spec.seed != 0:
+                continue
+            saved = json.loads((root / "results" / published / runs.CONFIG_FILE).read_text())
+            differ = changed_flags(runs_config_from(saved["train"]), spec.config)
+            assert [d for d in differ if not d.startswith("--init-")] == [], (path, spec.name)
+            compared.add(published)
+    assert len(compared) == 9, compared
