@@ -1,19 +1,36 @@
 # Two entry points (README): `make demo` and `make test`. Both create .venv on first use.
 PYTHON ?= python3
 VENV ?= .venv
-# CPU build from local disk by default; GPU users: make setup TORCH_SPEC="torch==2.13.0 --index-url ..."
+# torch==2.13.0: on this project's machines pip finds the CPU build on local disk; from the public
+# index it is the CUDA build (several GB). CPU-only elsewhere:
+#   make setup TORCH_SPEC="torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu"
 TORCH_SPEC ?= torch==2.13.0
 PY := $(VENV)/bin/python
 export MUJOCO_GL ?= egl
 
-.PHONY: setup demo test gpu-check notebook clean-demo
+.PHONY: setup demo test gpu-check notebook clean-demo lock
 
-$(VENV)/.installed: pyproject.toml
+# Every other dependency from the lock file (pinned, `make lock` refreshes it), then the package
+# itself without resolving anything again.
+$(VENV)/.installed: pyproject.toml requirements.lock
 	$(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet $$(grep '^pip==' requirements.lock)
 	$(PY) -m pip install --quiet $(TORCH_SPEC)
-	$(PY) -m pip install --quiet -e ".[dev]"
+	$(PY) -m pip install --quiet -r requirements.lock
+	$(PY) -m pip install --quiet --no-deps --no-build-isolation -e .
 	touch $@
+
+# A fresh lock: pyproject.toml's ranges resolved in a new venv (newest releases), frozen.
+lock:
+	rm -rf .lock-venv
+	$(PYTHON) -m venv .lock-venv
+	.lock-venv/bin/python -m pip install --quiet --upgrade pip
+	.lock-venv/bin/python -m pip install --quiet $(TORCH_SPEC)
+	.lock-venv/bin/python -m pip install --quiet ".[dev]"
+	(sed -n '1,/^$$/p' requirements.lock; .lock-venv/bin/python -m pip freeze --all \
+	  --exclude-editable --exclude torch --exclude arm_idp) > requirements.lock.new
+	mv requirements.lock.new requirements.lock
+	rm -rf .lock-venv
 
 setup: $(VENV)/.installed
 

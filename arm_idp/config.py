@@ -289,6 +289,33 @@ def git_commit() -> str:
     return (commit + ("+dirty" if dirty.strip() else "")) if commit else "unknown"
 
 
+def cpu_model() -> str:
+    """The CPU's model name (Linux /proc/cpuinfo; else what `platform` knows)."""
+    import platform
+
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine() or "unknown"
+
+
+def environment() -> dict:
+    """What a run's numbers may depend on beyond its flags: Python, the platform, the CPU model,
+    its core count and the version of every installed distribution (the lock file's pins, torch
+    included)."""
+    import importlib.metadata
+    import platform
+
+    packages = {d.metadata["Name"].lower(): d.version for d in importlib.metadata.distributions()
+                if d.metadata["Name"]}
+    return {"python": platform.python_version(), "platform": platform.platform(),
+            "cpu": cpu_model(), "cpu_count": os.cpu_count(),
+            "packages": dict(sorted(packages.items()))}
+
+
 def show_progress(progress: bool = True) -> bool:
     """Progress bars only on a terminal: to a file or a pipe (a job log) a bar's redraws are
     thousands of lines, so there each long step prints its one summary line instead."""

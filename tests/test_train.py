@@ -182,6 +182,30 @@ def test_resume_equals_uninterrupted(cspace_run, data, tmp_path):
     assert "--resume" not in doc["argv"] and "--resume" in doc["resume_argvs"][0]
 
 
+def test_the_same_command_twice_trains_the_same_run(cspace_run, data, tmp_path):
+    """The fixture's command again, in a fresh interpreter: the same losses and metrics at every
+    epoch and the same weights, bit for bit; config.json records the environment it ran in."""
+    out = tmp_path / "again"
+    argv = ["--data", str(data), "--bins", str(BINS), *_PLANNER, *_FAST, "--out", str(out),
+            "--epochs", "3", "--no-progress"]
+    subprocess.run([sys.executable, "-m", "arm_idp.train", *argv], check=True,
+                   capture_output=True)
+
+    def strip(r):
+        return {k: v for k, v in r.items() if "seconds" not in k and "peak_mb" not in k}
+
+    first, again = runs.read_metrics(cspace_run), runs.read_metrics(out)
+    assert [r["train/loss"] for r in first] == [r["train/loss"] for r in again]
+    assert [strip(r) for r in first] == [strip(r) for r in again]
+    a, b = (torch.load(d / "best.pt", weights_only=False)["planner"] for d in (cspace_run, out))
+    for key, tensor in a.items():
+        torch.testing.assert_close(b[key], tensor, rtol=0, atol=0)
+    env = json.loads((out / "config.json").read_text())["environment"]
+    assert env["cpu"] and env["python"] and env["cpu_count"] >= 1
+    for name in ("torch", "numpy", "mujoco", "h5py", "python-fcl", "trimesh"):
+        assert env["packages"][name], name
+
+
 @pytest.fixture(scope="module")
 def ws_run(data, tmp_path_factory):
     """A three-stage workspace run (mapper, planner, joint: one epoch each)."""
