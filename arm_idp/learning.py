@@ -60,6 +60,14 @@ from arm_idp.solvers import SOLVERS
 
 OPTIMIZERS = ("rmsprop", "adam")
 LR_DECAYS = ("constant", "cosine")
+# --schedule: the planner stage's epochs in phases, each (its weight in the epochs, factors of
+# --lr, --jac-weight and K). "fixed-point" is the three chained runs that reach ID-ConvGPPN's fixed
+# point (15 epochs; 5 at a fifth of the rate with twice the penalty; 2 more at a tenth and twice
+# K: docs/results.md) made one run.
+SCHEDULES: dict[str, tuple[tuple[int, float, float, int], ...]] = {
+    "constant": ((1, 1.0, 1.0, 1),),
+    "fixed-point": ((15, 1.0, 1.0, 1), (5, 0.2, 2.0, 1), (2, 0.1, 2.0, 2)),
+}
 DEVICES = ("auto", "cpu", "cuda")
 STAGES = ("mapper", "planner", "joint")
 _PLANNER_FLAGS = ("k", "k_bwd", "solver_fwd", "solver_bwd", "tol", "hidden", "l_q", "l_h", "kernel")
@@ -141,6 +149,14 @@ class TrainConfig:
         metadata={
             "help": f"learning-rate schedule within each stage, one of {list(LR_DECAYS)} "
             "(cosine: from the stage's rate to 0 at its last step)"
+        },
+    )
+    schedule: str = field(
+        default="constant",
+        metadata={
+            "help": f"one of {list(SCHEDULES)}: fixed-point splits the planner's epochs 15:5:2, "
+            "the later phases at 0.2 and 0.1 x --lr with 2 x --jac-weight, the last at 2 x K "
+            "(the joint stage keeps the last phase's)"
         },
     )
     optimizer: str = field(default="rmsprop", metadata={"help": f"one of {list(OPTIMIZERS)}"})
@@ -306,6 +322,9 @@ class TrainConfig:
             raise ValueError(
                 f"unknown optimizer {self.optimizer!r}; choose from {list(OPTIMIZERS)}"
             )
+        if self.schedule not in SCHEDULES:
+            raise ValueError(f"unknown --schedule {self.schedule!r}; choose from "
+                             f"{list(SCHEDULES)}")
         if self.lr_decay not in LR_DECAYS:
             raise ValueError(f"unknown --lr-decay {self.lr_decay!r}; choose from {list(LR_DECAYS)}")
         if self.mapper is not None and self.mapper not in MAPPERS:
@@ -401,10 +420,24 @@ class TrainConfig:
         i = STAGES.index(stage)
         return sum(epochs[:i]), epochs[i]
 
-    def stage_lr(self, stage: str, progress: float) -> float:
-        """Learning rate of `stage` (--joint-lr in the joint stage when given, else --lr) after
-        `progress` (0 to 1) of its steps: constant, or decayed by --lr-decay cosine."""
+    def phase(self, epoch: int) -> tuple[float, float, int]:
+        """(factors of --lr, --jac-weight and K) of 0-based `epoch` under --schedule: its phase
+        of the planner stage (the first before it, the last after it)."""
+        first, count = self.stage_span("planner")
+        phases = SCHEDULES[self.schedule]
+        whole = sum(p[0] for p in phases)  # each phase ends at its share of count, rounded half up
+        ends = [(2 * count * sum(p[0] for p in phases[: i + 1]) + whole) // (2 * whole)
+                for i in range(len(phases))]
+        at = next((i for i, end in enumerate(ends) if epoch - first < end), len(phases) - 1)
+        return phases[at][1:]
+
+    def stage_lr(self, stage: str, progress: float, epoch: int = 0) -> float:
+        """Learning rate of `stage` (--joint-lr in the joint stage when given, else --lr, times
+        the planner stage's --schedule factor at 0-based `epoch`) after `progress` (0 to 1) of
+        its steps: constant, or decayed by --lr-decay cosine."""
         lr = self.joint_lr if stage == "joint" and self.joint_lr is not None else self.lr
+        if stage == "planner":
+            lr *= self.phase(epoch)[0]
         if self.lr_decay == "cosine":
             lr *= 0.5 * (1.0 + math.cos(math.pi * progress))
         return lr
@@ -613,6 +646,7 @@ def train_epoch(
     device = d.device
     planner_frozen = stage == "joint" and cfg.freeze_planner
     mapper_frozen = stage == "joint" and cfg.freeze_mapper
+    jac_weight = cfg.jac_weight * cfg.phase(epoch)[1]
     planner.train()
     if mapper is not None:  # a fixed mapper gives the maps evaluation sees (no dropout)
         mapper.train(not mapper_frozen)
@@ -630,7 +664,8 @@ def train_epoch(
     for i, batch in enumerate(bar):
         raise_if_interrupted()
         # each step's rate from its place in its stage, so a resumed run follows the same curve
-        lr = cfg.stage_lr(stage, ((epoch - first) * len(loader) + i) / (count * len(loader)))
+        lr = cfg.stage_lr(stage, ((epoch - first) * len(loader) + i) / (count * len(loader)),
+                          epoch)
         for group in optimizer.param_groups:
             group["lr"] = lr
         if cfg.mirror > 0:  # the global torch RNG: seeded by --seed, restored on --resume
@@ -669,9 +704,9 @@ def train_epoch(
                 loss = parts["planner_loss"]
                 if not mapper_frozen:
                     loss = loss + cfg.mapper_lambda * parts.get("mapper_bce", 0.0)
-                if cfg.jac_weight > 0 and not planner_frozen:
+                if jac_weight > 0 and not planner_frozen:
                     parts["jac_penalty"] = info["jac_penalty"].mean()
-                    loss = loss + cfg.jac_weight * parts["jac_penalty"]
+                    loss = loss + jac_weight * parts["jac_penalty"]
         except (RuntimeError, ValueError, FloatingPointError) as e:
             # a solver's non-finite residual is divergence; anything else is a crash
             error = Diverged if isinstance(e, FloatingPointError) else TrainingError
@@ -1005,8 +1040,10 @@ def _train(
     # -- loop -----------------------------------------------------------------------------------
     total = cfg.total_epochs
     warned = False  # the unconverged-share warning, said once a run
+    base_k = planner.config["k"]  # --schedule's K factors multiply the K the planner was built with
     for epoch in range(start_epoch, total):
         stage = cfg.stage(epoch)
+        planner.set_k(base_k * cfg.phase(epoch)[2])
         sampler.set_epoch(epoch)
         t0 = time.perf_counter()
         stats, step = train_epoch(
@@ -1023,6 +1060,7 @@ def _train(
             "stage": stage,
             "step": step,
             "lr": optimizer.param_groups[0]["lr"],  # the epoch's last step's
+            "k": planner.config["k"],
             "train/seconds": train_seconds,
             "train/peak_mb": _peak_mb(device),
         }

@@ -1281,19 +1281,19 @@ def test_force_keeps_the_old_run_until_the_new_one_has_a_checkpoint(cspace_run, 
     assert not (out / "eval.json").exists() and _no_temporaries(tmp_path) == []
 
 
-def _sigterm_at_step_10():
-    """learning.action_set_loss that sends this process SIGTERM on its 10th call (8 steps per
-    epoch: epoch 2, after epoch 1's checkpoint)."""
+def _sigterm_at_step(n=10):
+    """learning.action_set_loss that sends this process SIGTERM on its n-th call (8 steps per
+    epoch: 10 is in epoch 2, after epoch 1's checkpoint)."""
     calls = {"n": 0}
     real = learning.action_set_loss
 
-    def term_at_step_10(*args):
+    def term_at_step(*args):
         calls["n"] += 1
-        if calls["n"] == 10:
+        if calls["n"] == n:
             os.kill(os.getpid(), signal.SIGTERM)
         return real(*args)
 
-    return term_at_step_10
+    return term_at_step
 
 
 def _measured(row):
@@ -1303,7 +1303,7 @@ def _measured(row):
 
 def test_sigterm_says_where_and_the_resume_command_reproduces(cspace_run, data, tmp_path,
                                                               monkeypatch, capsys):
-    monkeypatch.setattr(learning, "action_set_loss", _sigterm_at_step_10())
+    monkeypatch.setattr(learning, "action_set_loss", _sigterm_at_step())
     out = tmp_path / "term"
     assert _train(data, out, "--epochs", "3", "--no-progress") == 143
     line = _one_error_line(capsys.readouterr().err, r"^interrupted by SIGTERM at epoch 2 step 10; "
@@ -1327,12 +1327,48 @@ def test_cosine_lr_decay_falls_to_zero_over_the_stage_and_resumes_exactly(data, 
     assert rows[-1]["lr"] < 1e-2 * 0.01
     # stopped mid-epoch 2 and resumed with the same command: the same schedule, the same run
     real = learning.action_set_loss
-    monkeypatch.setattr(learning, "action_set_loss", _sigterm_at_step_10())
+    monkeypatch.setattr(learning, "action_set_loss", _sigterm_at_step())
     cut = tmp_path / "cut"
     assert _train(data, cut, "--epochs", "3", "--lr-decay", "cosine", "--no-progress") == 143
     monkeypatch.setattr(learning, "action_set_loss", real)
     assert _train(data, cut, "--epochs", "3", "--lr-decay", "cosine", "--no-progress",
                   "--resume") == 0
+    assert [_measured(r) for r in runs.read_metrics(cut)] == [_measured(r) for r in rows]
+
+
+def test_fixed_point_schedule_splits_the_planner_epochs_15_5_2():
+    cfg = learning.TrainConfig(epochs=22, schedule="fixed-point")
+    phases = [cfg.phase(e) for e in range(22)]
+    assert phases == [(1.0, 1.0, 1)] * 15 + [(0.2, 2.0, 1)] * 5 + [(0.1, 2.0, 2)] * 2
+    assert cfg.stage_lr("planner", 0.9, 16) == pytest.approx(0.2 * cfg.lr)
+    assert learning.TrainConfig(epochs=22).phase(21) == (1.0, 1.0, 1)  # constant: no phases
+    # a workspace run: the planner stage's epochs are split; the mapper stage before it runs at
+    # the first phase's, the joint stage after it at the last phase's (--joint-lr not scaled)
+    ws = learning.TrainConfig(epochs=30, mapper="unet", mapper_epochs=4, planner_epochs=22,
+                              schedule="fixed-point", joint_lr=1e-4)
+    assert [ws.phase(e)[2] for e in (0, 3, 4, 18, 19, 23, 24, 25, 29)] == [1] * 6 + [2] * 3
+    assert ws.stage_lr("joint", 0.5, 29) == pytest.approx(1e-4)
+    with pytest.raises(ValueError, match=r"unknown --schedule 'ramp'"):
+        learning.TrainConfig(schedule="ramp")
+
+
+def test_a_scheduled_run_follows_its_phases_and_resumes_on_them(data, tmp_path, monkeypatch):
+    """11 epochs: 8 at --lr and K, 2 at a fifth of the rate, 1 at a tenth and 2K; best.pt keeps
+    the K of its epoch; stopped and resumed, the same run."""
+    out = tmp_path / "phases"
+    flags = ["--epochs", "11", "--schedule", "fixed-point", "--no-progress"]
+    assert _train(data, out, *flags) == 0
+    rows = runs.read_metrics(out)
+    assert [r["k"] for r in rows] == [8] * 10 + [16]
+    assert [r["lr"] for r in rows] == pytest.approx([1e-2] * 8 + [2e-3] * 2 + [1e-3])
+    best = runs.read_checkpoint(out / "best.pt")
+    assert best["planner_config"]["k"] == rows[best["epoch"] - 1]["k"]
+    real = learning.action_set_loss
+    monkeypatch.setattr(learning, "action_set_loss", _sigterm_at_step(9 * 8 + 3))
+    cut = tmp_path / "cut"
+    assert _train(data, cut, *flags) == 143
+    monkeypatch.setattr(learning, "action_set_loss", real)
+    assert _train(data, cut, *flags, "--resume") == 0
     assert [_measured(r) for r in runs.read_metrics(cut)] == [_measured(r) for r in rows]
 
 

@@ -270,6 +270,12 @@ class Planner(nn.Module):
         """JSON-able config: build_planner(self.name, self.bins, **self.config) rebuilds it."""
         return dataclasses.asdict(self._cfg)
 
+    def set_k(self, k: int) -> None:
+        """Sets K (ADP steps, IDP's most forward iterations): a training schedule's phases."""
+        if k < 1:
+            raise ValueError(f"K must be >= 1, got {k}")
+        self._cfg = dataclasses.replace(self._cfg, k=int(k))
+
     def forward(self, occupancy: Tensor, goal: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
         _check_maps(occupancy, goal)
         cfg = self._cfg
