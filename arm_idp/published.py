@@ -455,6 +455,18 @@ def read_headline(root: Path) -> dict[str, Any]:
     return doc
 
 
+def seeds_text(root: Path, seeds: list[str]) -> str:
+    """Test %success over a row's seeds (published runs of one recipe, one per seed): mean ± std
+    (sample std) and the count, or "1 run" when the row names none."""
+    import statistics
+
+    if not seeds:
+        return "1 run"
+    values = [100 * json.loads((root / s / "test.json").read_text())["success"] for s in seeds]
+    spread = statistics.stdev(values) if len(values) > 1 else 0.0
+    return f"{statistics.mean(values):.2f} ± {spread:.2f} ({len(values)} seeds)"
+
+
 def results_table(root: Path) -> str:
     """The README's results table from ROOT/headline.toml: per row (task) the published run's
     test %success and %optimal (its test.json), MuJoCo executed success (the eval JSON the row
@@ -465,12 +477,14 @@ def results_table(root: Path) -> str:
         VerifyError: no headline.toml, a bad row, or a run or JSON it names is missing.
     """
     path, rows = root / HEADLINE_FILE, read_headline(root)["row"]
-    lines = ["| task | planner (published run) | %success | %optimal | executed in MuJoCo | "
-             "paper's best |", "|---|---|---|---|---|---|"]
+    lines = ["| task | planner (best published run) | recipe | %success | over seeds | %optimal | "
+             "executed in MuJoCo | paper's best |", "|---|---|---|---|---|---|---|---|"]
     notes = False
     for row in rows:
         try:
             task, paper = row["task"], row.get("paper", "not reported")
+            recipe = f"[`{Path(row['recipe']).stem}`]({row['recipe']})" if row.get("recipe") \
+                else "–"
             if row.get("run"):
                 run = root / row["run"]
                 test = json.loads((run / "test.json").read_text())
@@ -479,15 +493,15 @@ def results_table(root: Path) -> str:
                     f" + {config['mapper']['name']} mapper" if config.get("mapper") else "")
                 ex = (json.loads((run / row["executed"]).read_text())["executed"]
                       ["executed_success"] if row.get("executed") else None)
-                cells = [f"{planner} ([`{row['run']}`](results/{row['run']}))",
-                         f"{100 * test['success']:.2f}", f"{100 * test['optimal']:.2f}",
-                         "–" if ex is None else f"{100 * ex:.2f}"]
+                cells = [f"{planner} ([`{row['run']}`](results/{row['run']}))", recipe,
+                         f"{100 * test['success']:.2f}", seeds_text(root, row.get("seeds", [])),
+                         f"{100 * test['optimal']:.2f}", "–" if ex is None else f"{100 * ex:.2f}"]
             else:  # measured once, weights not published
                 notes = True
                 got = row["measured"]  # {success, optimal, executed} as printed then
-                cells = [f"{row['planner']} (not published†)",
-                         *(f"*{got[k]}*" if k in got else "–"
-                           for k in ("success", "optimal", "executed"))]
+                cells = [f"{row['planner']} (not published†)", recipe,
+                         f"*{got['success']}*" if "success" in got else "–", "–",
+                         *(f"*{got[k]}*" if k in got else "–" for k in ("optimal", "executed"))]
         except (OSError, KeyError, TypeError, ValueError) as e:
             raise VerifyError(f"{path}: row {row.get('task', row)!r}: {e}") from None
         lines.append("| " + " | ".join([task, *cells, paper]) + " |")

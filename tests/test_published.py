@@ -185,10 +185,22 @@ def test_the_results_table_is_made_from_the_published_files(published, tmp_path,
     assert text.startswith(f"intro\n{TABLE_BEGIN}\n| task |")
     assert text.endswith(f"{TABLE_END}\noutro\n")
     row = next(ln for ln in text.splitlines() if ln.startswith("| C-space 8x8 |"))
-    assert row == (f"| C-space 8x8 | id-vin ([`vin8`](results/vin8)) | "
-                   f"{100 * test['success']:.2f} | {100 * test['optimal']:.2f} | "
+    assert row == (f"| C-space 8x8 | id-vin ([`vin8`](results/vin8)) | – | "
+                   f"{100 * test['success']:.2f} | 1 run | {100 * test['optimal']:.2f} | "
                    f"{100 * ex['executed_success']:.2f} | n/a |")
-    assert "| old | vin (not published†) | *12.34* | – | – |" in text and "stale" not in text
+    assert "| old | vin (not published†) | – | *12.34* | – | – | – |" in text
+    assert "stale" not in text
+    # a row with its recipe and its seeds: their mean and sample std, by hand
+    twin = folder / "vin8b"
+    shutil.copytree(run, twin)
+    (twin / "test.json").write_text(json.dumps({**test, "success": test["success"] - 0.02}))
+    (folder / "headline.toml").write_text(
+        (folder / "headline.toml").read_text().replace(
+            'paper = "n/a"', 'paper = "n/a"\nrecipe = "recipes/r.toml"\nseeds = ["vin8", "vin8b"]'))
+    assert experiments.main(["table", str(folder), "--readme", str(readme)]) == 0
+    mean, std = 100 * test["success"] - 1, (2 * 1.0 ** 2 / 1) ** 0.5  # values s and s - 2 points
+    assert (f"| [`r`](recipes/r.toml) | {100 * test['success']:.2f} | {mean:.2f} ± {std:.2f} "
+            "(2 seeds) |") in readme.read_text()
     assert experiments.main(["table", str(folder), "--readme", str(readme)]) == 0
     assert "already current" in capsys.readouterr().out
     config = json.loads((run / "config.json").read_text())  # a workspace run names its mapper
