@@ -69,7 +69,10 @@ SCHEDULES: dict[str, tuple[tuple[int, float, float, int], ...]] = {
     "fixed-point": ((15, 1.0, 1.0, 1), (5, 0.2, 2.0, 1), (2, 0.1, 2.0, 2)),
 }
 DEVICES = ("auto", "cpu", "cuda")
-STAGES = ("mapper", "planner", "joint")
+# A workspace run's stages in order: the planner on the true C-space first, so that the mapper
+# stage is measured through a trained planner; best.pt is chosen among the mapper and joint
+# stages' epochs only (those measure the workspace task).
+STAGES = ("planner", "mapper", "joint")
 _PLANNER_FLAGS = ("k", "k_bwd", "solver_fwd", "solver_bwd", "tol", "hidden", "l_q", "l_h", "kernel")
 _UNCONVERGED_KEYS = ("unconverged", "fwd_unconverged", "bwd_unconverged")
 
@@ -389,15 +392,18 @@ class TrainConfig:
             raise ValueError("--tile and --upsample reshape the C-space, not the workspace image: "
                              "they train a planner without --mapper")
         if self.mapper is not None and self.stage_epochs()[2] < 0:
-            m, p, _ = self.stage_epochs()
+            p, m, _ = self.stage_epochs()
             raise ValueError(
                 f"--epochs {self.epochs} is less than --mapper-epochs {m} + --planner-epochs {p}"
             )
+        if self.mapper is not None and sum(self.stage_epochs()[1:]) == 0:
+            raise ValueError("a workspace run needs a mapper or joint epoch (its best.pt is "
+                             "chosen among them): raise --epochs or --mapper-epochs")
 
     def stage_epochs(self) -> tuple[int, int, int]:
-        """(mapper, planner, joint) epochs; a C-space run is all `planner`."""
+        """(planner, mapper, joint) epochs, in STAGES' order; a C-space run is all `planner`."""
         if self.mapper is None:
-            return 0, self.epochs, 0
+            return self.epochs, 0, 0
         p = (
             self.planner_epochs
             if self.planner_epochs is not None
@@ -408,7 +414,7 @@ class TrainConfig:
             if self.joint_epochs is not None
             else self.epochs - self.mapper_epochs - p
         )
-        return self.mapper_epochs, p, j
+        return p, self.mapper_epochs, j
 
     def subpixel_weights(self) -> dict[str, float]:
         """The flags that weight a loss on the kinematic mapper's sub-pixel stage."""
@@ -448,8 +454,8 @@ class TrainConfig:
 
     def stage(self, epoch: int) -> str:
         """Stage of 0-based `epoch`."""
-        m, p, _ = self.stage_epochs()
-        return STAGES[0] if epoch < m else STAGES[1] if epoch < m + p else STAGES[2]
+        a, b, _ = self.stage_epochs()
+        return STAGES[0] if epoch < a else STAGES[1] if epoch < a + b else STAGES[2]
 
 
 def parse_opts(items: tuple[str, ...], flag: str) -> dict[str, Any]:
@@ -815,6 +821,49 @@ def _unconverged_counts(info: dict[str, Any]) -> dict[str, float]:
     }
 
 
+# Seconds per sample on one core of this project's 2-core AMD EPYC, one thread (the runs of
+# docs/results.md): a planner training step per C-space cell and iteration, a mapper step per
+# cell; validation about a third of a training step. A first guess only: each epoch line's `eta`
+# rescales it by the seconds measured so far.
+_PLANNER_S_PER_CELL_ITER = 6.4e-7
+_MAPPER_S_PER_CELL = 4e-5
+_VAL_SHARE = 1 / 3
+
+
+def stage_plan(cfg: TrainConfig, k: int, n_train: int, n_val: int) -> list[tuple[str, int, float]]:
+    """(stage, epochs, estimated seconds) of each stage the run has, in order; `k`: the planner's
+    K before --schedule's factors."""
+    cells = (cfg.bins * cfg.upsample * cfg.tile) ** 2
+    plan = []
+    for stage, epochs in zip(STAGES, cfg.stage_epochs()):
+        first = cfg.stage_span(stage)[0]
+        seconds = 0.0
+        for epoch in range(first, first + epochs):
+            planner = _PLANNER_S_PER_CELL_ITER * cells * k * cfg.phase(epoch)[2]
+            mapper = _MAPPER_S_PER_CELL * cfg.bins ** 2 if cfg.mapper is not None else 0.0
+            step = {"planner": planner, "mapper": mapper, "joint": planner + mapper}[stage]
+            seconds += n_train * step + n_val * _VAL_SHARE * (planner + (stage != "planner")
+                                                               * mapper)
+        if epochs:
+            plan.append((stage, epochs, seconds))
+    return plan
+
+
+def plan_text(cfg: TrainConfig, plan: list[tuple[str, int, float]]) -> str:
+    """The stages ahead for a run's first lines: each stage's epochs and what it measures."""
+    measures = {"planner": "the planner on the true C-space", "mapper": "the mapper alone "
+                "(IoU, mapper + planner and mapper + BFS success)", "joint": "mapper and planner "
+                "together"}
+    what = measures if cfg.mapper is not None else {"planner": "the planner"}
+    text = "; ".join(f"{stage} {epochs} epoch{'s' * (epochs != 1)} ({what[stage]})"
+                     for stage, epochs, _ in plan)
+    if cfg.schedule != "constant":
+        text += f"; --schedule {cfg.schedule}"
+    minutes = sum(seconds for *_, seconds in plan) / 60
+    return (f"stages: {text}; about {minutes:.0f} min on one core of a 2-core CPU like this "
+            "project's (each epoch line gives its eta)")
+
+
 def unconverged_warning(stats: dict[str, float], cfg: TrainConfig, epoch: int) -> str | None:
     """The epoch's one warning when too many samples missed a tolerance, else None."""
     share = stats.get("unconverged")
@@ -830,16 +879,20 @@ def unconverged_warning(stats: dict[str, float], cfg: TrainConfig, epoch: int) -
     )
 
 
-def epoch_summary(row: dict[str, Any], total: int) -> str:
-    """The one-line progress print of a metrics.jsonl row."""
+def epoch_summary(row: dict[str, Any], total: int, cspace_of_workspace: bool = False) -> str:
+    """The one-line progress print of a metrics.jsonl row (`cspace_of_workspace`: the planner
+    stage of a workspace run, validated on the true C-space)."""
     def f(key: str, fmt: str = "{:.4f}") -> str:
         v = row.get(key)
         return "-" if v is None else fmt.format(v)
 
     text = (
         f"epoch {row['epoch']}/{total} [{row['stage']}] loss {f('train/loss')} "
-        f"val success {f('val/success', '{:.2%}')} optimal {f('val/optimal', '{:.2%}')}"
+        f"val success{' (true C-space)' if cspace_of_workspace else ''} "
+        f"{f('val/success', '{:.2%}')} optimal {f('val/optimal', '{:.2%}')}"
     )
+    if row.get("val/bfs_success") is not None:
+        text += f" mapper+BFS {f('val/bfs_success', '{:.2%}')}"
     if row.get("val/mapper_iou_pooled") is not None:
         text += (
             f" iou pooled {f('val/mapper_iou_pooled', '{:.3f}')} "
@@ -1041,6 +1094,11 @@ def _train(
     total = cfg.total_epochs
     warned = False  # the unconverged-share warning, said once a run
     base_k = planner.config["k"]  # --schedule's K factors multiply the K the planner was built with
+    plan = stage_plan(cfg, base_k, len(train_set), len(val_set))
+    if d.main and start_epoch == 0:
+        print(plan_text(cfg, plan), flush=True)
+    guess = [seconds / epochs for _, epochs, seconds in plan for _ in range(epochs)]  # by epoch
+    took: list[float] = []  # measured seconds of the epochs this process ran
     for epoch in range(start_epoch, total):
         stage = cfg.stage(epoch)
         planner.set_k(base_k * cfg.phase(epoch)[2])
@@ -1075,12 +1133,17 @@ def _train(
             improved = False
             if (epoch + 1) % cfg.val_every == 0 or epoch + 1 == total:
                 t1 = time.perf_counter()
-                val = runs.evaluate_loader(
-                    planner, mapper, val_loader, device, oracle=mapper is not None
-                )
+                # a workspace run's planner stage is measured on the true C-space (its mapper is
+                # not trained yet), its later stages on the mapper's maps, also by BFS on them
+                workspace = mapper is not None and stage != "planner"
+                val = runs.evaluate_loader(planner, mapper if workspace else None, val_loader,
+                                           device, oracle=workspace)
+                if workspace:
+                    val["bfs_success"] = runs.evaluate_loader(planner, mapper, val_loader, device,
+                                                              policy="bfs")["success"]
                 row["val/seconds"] = time.perf_counter() - t1
                 row.update({f"val/{k}": runs.finite_or_none(v) for k, v in val.items()})
-                improved = val["success"] > best_val
+                improved = (mapper is None or workspace) and val["success"] > best_val
             if improved:
                 best_val, best_epoch = val["success"], epoch + 1
             row["best/val_success"], row["best/epoch"] = best_val, best_epoch
@@ -1104,7 +1167,11 @@ def _train(
                     _commit_staged(run_dir, out)
                     run_dir = out
                 where["saved"] = epoch + 1
-            print(epoch_summary(row, total), flush=True)
+            took.append(time.perf_counter() - t0)
+            scale = sum(took) / max(sum(guess[start_epoch: epoch + 1]), 1e-9)  # this machine
+            eta = scale * sum(guess[epoch + 1:]) / 60
+            print(epoch_summary(row, total, cspace_of_workspace=mapper is not None
+                                and stage == "planner") + f", eta {eta:.0f} min", flush=True)
         barrier(d)
         set_rng_state(rng)
 

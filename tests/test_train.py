@@ -208,7 +208,7 @@ def test_the_same_command_twice_trains_the_same_run(cspace_run, data, tmp_path):
 
 @pytest.fixture(scope="module")
 def ws_run(data, tmp_path_factory):
-    """A three-stage workspace run (mapper, planner, joint: one epoch each)."""
+    """A three-stage workspace run (planner, mapper, joint: one epoch each)."""
     out = tmp_path_factory.mktemp("runs") / "ws"
     assert (
         _train(
@@ -219,19 +219,52 @@ def ws_run(data, tmp_path_factory):
     return out
 
 
+def test_the_first_line_names_the_stages_ahead_and_each_epoch_its_eta(data, tmp_path, capsys):
+    cfg = learning.TrainConfig(epochs=30, mapper="unet", mapper_epochs=4, planner_epochs=22,
+                               schedule="fixed-point")
+    plan = learning.stage_plan(cfg, 60, 10000, 2000)
+    assert [(stage, epochs) for stage, epochs, _ in plan] == [("planner", 22), ("mapper", 4),
+                                                               ("joint", 4)]
+    planner = [learning.stage_plan(dataclasses.replace(cfg, schedule=s), 60, 10000, 2000)[0][2]
+               for s in ("constant", "fixed-point")]
+    assert planner[1] == pytest.approx(planner[0] * 24 / 22)  # 2 of 22 epochs at twice K
+    text = learning.plan_text(cfg, plan)
+    assert text.startswith("stages: planner 22 epochs (the planner on the true C-space); mapper "
+                           "4 epochs (the mapper alone (IoU, mapper + planner and mapper + BFS "
+                           "success)); joint 4 epochs (mapper and planner together); --schedule "
+                           "fixed-point; about ")
+    out = tmp_path / "eta"
+    assert _train(data, out, *_MAPPER, "--mapper-epochs", "1", "--planner-epochs", "1",
+                  "--epochs", "3", "--no-progress") == 0
+    lines = capsys.readouterr().out.splitlines()
+    first = next(i for i, ln in enumerate(lines) if ln.startswith("stages: "))
+    assert lines[first].startswith("stages: planner 1 epoch (the planner on the true C-space);")
+    epochs = [ln for ln in lines if ln.startswith("epoch ")]
+    assert epochs[0].startswith("epoch 1/3 [planner] loss") and "val success (true C-space)" in \
+        epochs[0] and "mapper+BFS" not in epochs[0]
+    assert "mapper+BFS" in epochs[1] and "iou pooled" in epochs[1]
+    assert all(re.search(r", eta \d+ min$", ln) for ln in epochs) and epochs[-1].endswith("eta 0 min")
+
+
 def test_workspace_task_three_stages(ws_run, data):
     out = ws_run
     for name in RUN_FILES:
         assert (out / name).is_file(), name
     rows = runs.read_metrics(out)
-    assert [r["stage"] for r in rows] == ["mapper", "planner", "joint"]
-    assert rows[0]["train/mapper_bce"] is not None and rows[0].get("train/planner_loss") is None
-    assert rows[1]["train/planner_loss"] is not None and rows[1].get("train/mapper_bce") is None
-    assert rows[2]["train/mapper_bce"] < rows[0]["train/mapper_bce"]  # the BCE keeps falling
-    assert rows[2]["train/planner_loss"] < rows[1]["train/planner_loss"]
-    for key in ("val/mapper_iou_pooled", "val/mapper_iou_per_scene", "val/mapper_accuracy",
-                "val/oracle_success"):
-        assert rows[-1][key] is not None
+    # the planner first, on the true C-space, so the mapper stage is measured through it
+    assert [r["stage"] for r in rows] == ["planner", "mapper", "joint"]
+    assert rows[0]["train/planner_loss"] is not None and rows[0].get("train/mapper_bce") is None
+    assert rows[0].get("val/mapper_iou_pooled") is None and rows[0].get("val/bfs_success") is None
+    assert rows[1]["train/mapper_bce"] is not None and rows[1].get("train/planner_loss") is None
+    assert rows[2]["train/mapper_bce"] < rows[1]["train/mapper_bce"]  # the BCE keeps falling
+    assert rows[2]["train/planner_loss"] < rows[0]["train/planner_loss"]
+    for row in rows[1:]:  # the workspace task: the mapper's maps, by the planner and by BFS
+        for key in ("val/mapper_iou_pooled", "val/mapper_iou_per_scene", "val/mapper_accuracy",
+                    "val/oracle_success", "val/bfs_success"):
+            assert row[key] is not None, key
+    # best.pt is one of the workspace epochs, never the planner stage's C-space score
+    assert rows[-1]["best/epoch"] in (2, 3)
+    assert rows[-1]["best/val_success"] == max(r["val/success"] for r in rows[1:])
     test = json.loads((out / "test.json").read_text())
     assert 0 <= test["mapper_iou_pooled"] <= 1 and 0 <= test["mapper_iou_per_scene"] <= 1
     assert "mapper_iou" not in test and "val/mapper_iou" not in rows[-1]
@@ -335,7 +368,7 @@ def test_train_every_mapper_end_to_end(name, data, tmp_path):
     if name == "kinematic":  # the lift reproduces the file's labels
         assert doc["mapper"]["config"]["label"] == doc["data_attrs"]["label"] == "swept"
     rows = runs.read_metrics(out)
-    assert [r["stage"] for r in rows] == ["mapper", "planner", "joint"]
+    assert [r["stage"] for r in rows] == ["planner", "mapper", "joint"]
     assert all(math.isfinite(r["train/loss"]) for r in rows)
     test = json.loads((out / "test.json").read_text())
     for key in ("mapper_iou_pooled", "mapper_iou_per_scene", "mapper_accuracy"):
@@ -1342,11 +1375,12 @@ def test_fixed_point_schedule_splits_the_planner_epochs_15_5_2():
     assert phases == [(1.0, 1.0, 1)] * 15 + [(0.2, 2.0, 1)] * 5 + [(0.1, 2.0, 2)] * 2
     assert cfg.stage_lr("planner", 0.9, 16) == pytest.approx(0.2 * cfg.lr)
     assert learning.TrainConfig(epochs=22).phase(21) == (1.0, 1.0, 1)  # constant: no phases
-    # a workspace run: the planner stage's epochs are split; the mapper stage before it runs at
-    # the first phase's, the joint stage after it at the last phase's (--joint-lr not scaled)
+    # a workspace run: the planner stage (first) is split; the mapper and joint stages after
+    # it keep the last phase's K and penalty (--joint-lr not scaled)
     ws = learning.TrainConfig(epochs=30, mapper="unet", mapper_epochs=4, planner_epochs=22,
                               schedule="fixed-point", joint_lr=1e-4)
-    assert [ws.phase(e)[2] for e in (0, 3, 4, 18, 19, 23, 24, 25, 29)] == [1] * 6 + [2] * 3
+    assert [ws.stage(e) for e in (21, 22, 25, 26)] == ["planner", "mapper", "mapper", "joint"]
+    assert [ws.phase(e)[2] for e in (0, 14, 15, 19, 20, 21, 22, 29)] == [1] * 4 + [2] * 4
     assert ws.stage_lr("joint", 0.5, 29) == pytest.approx(1e-4)
     with pytest.raises(ValueError, match=r"unknown --schedule 'ramp'"):
         learning.TrainConfig(schedule="ramp")
