@@ -64,6 +64,9 @@ LR_DECAYS = ("constant", "cosine")
 # --lr, --jac-weight and K). "fixed-point" is the three chained runs that reach ID-ConvGPPN's fixed
 # point (15 epochs; 5 at a fifth of the rate with twice the penalty; 2 more at a tenth and twice
 # K: docs/results.md) made one run.
+DEFAULT_JAC_WEIGHT = 0.5  # --jac-weight of implicit planners: keeps them near a fixed point
+DEFAULT_EPOCHS = 22  # the planner's epochs: the fixed-point schedule's 15 + 5 + 2
+DEFAULT_JOINT_EPOCHS = 3  # a workspace run's joint epochs after its mapper's
 SCHEDULES: dict[str, tuple[tuple[int, float, float, int], ...]] = {
     "constant": ((1, 1.0, 1.0, 1),),
     "fixed-point": ((15, 1.0, 1.0, 1), (5, 0.2, 2.0, 1), (2, 0.1, 2.0, 2)),
@@ -99,7 +102,7 @@ class TrainConfig:
         default=None,
         metadata={
             "help": "unrolled steps (vin, symvin, convgppn) or most forward iterations (id-) "
-            f"(default: {IterConfig.k})"
+            f"(default: 60 for convgppn, {IterConfig.k} for vin and symvin)"
         },
     )
     k_bwd: int | None = field(
@@ -141,7 +144,11 @@ class TrainConfig:
         default=(),
         metadata={"help": "more planner config as KEY=VALUE (JSON values), e.g. hidden=32 l_q=20"},
     )
-    epochs: int = field(default=60, metadata={"help": "total epochs (all stages)"})
+    epochs: int | None = field(
+        default=None,
+        metadata={"help": f"total epochs, all stages (default: {DEFAULT_EPOCHS}, the planner's; a "
+                          "workspace run: the sum of its stages')"},
+    )
     batch_size: int = field(default=32, metadata={"help": "batch size (per process under DDP)"})
     eval_batch_size: int = field(
         default=64, metadata={"help": "batch size for validation and test"}
@@ -154,17 +161,18 @@ class TrainConfig:
             "(cosine: from the stage's rate to 0 at its last step)"
         },
     )
-    schedule: str = field(
-        default="constant",
+    schedule: str | None = field(
+        default=None,
         metadata={
-            "help": f"one of {list(SCHEDULES)}: fixed-point splits the planner's epochs 15:5:2, "
-            "the later phases at 0.2 and 0.1 x --lr with 2 x --jac-weight, the last at 2 x K "
-            "(the joint stage keeps the last phase's)"
+            "help": f"one of {list(SCHEDULES)} (default: fixed-point for id- planners, constant "
+            "for unrolled ones): fixed-point splits the planner's epochs 15:5:2, the later "
+            "phases at 0.2 and 0.1 x --lr with 2 x --jac-weight, the last at 2 x K (the mapper "
+            "and joint stages after it keep the last phase's)"
         },
     )
     optimizer: str = field(default="rmsprop", metadata={"help": f"one of {list(OPTIMIZERS)}"})
     clip: float | None = field(
-        default=None, metadata={"help": "clip the gradient norm to this (default: no clipping)"}
+        default=10.0, metadata={"help": "clip the gradient norm to this (inf: no clipping)"}
     )
     seed: int = field(default=0, metadata={"help": "seed of initialisation and sampling"})
     device: str = field(default="auto", metadata={"help": f"one of {list(DEVICES)} (or cuda:K)"})
@@ -199,15 +207,18 @@ class TrainConfig:
         default=(),
         metadata={"help": "mapper config as KEY=VALUE (each mapper's own, arm_idp.mapper)"},
     )
-    mapper_epochs: int = field(default=15, metadata={"help": "stage 1: mapper pre-training epochs"})
     planner_epochs: int | None = field(
         default=None,
         metadata={
-            "help": "stage 2: planner pre-training epochs (default 15, or 0 with --init-planner)"
+            "help": f"stage 1: planner pre-training epochs on the true C-space (default "
+            f"{DEFAULT_EPOCHS}, or 0 with --init-planner)"
         },
     )
+    mapper_epochs: int = field(default=6, metadata={"help": "stage 2: mapper pre-training epochs"})
     joint_epochs: int | None = field(
-        default=None, metadata={"help": "stage 3: joint epochs (default: the rest of --epochs)"}
+        default=None,
+        metadata={"help": f"stage 3: joint epochs (default: the rest of --epochs, else "
+                          f"{DEFAULT_JOINT_EPOCHS})"},
     )
     mapper_lambda: float = field(
         default=1.0, metadata={"help": "λ of the mapper BCE in the joint loss"}
@@ -261,15 +272,17 @@ class TrainConfig:
     unconverged_warn: float = field(
         default=0.1,
         metadata={
-            "help": "warn (once per epoch) when more than this share of samples missed the "
-            "forward or backward tolerance (id- planners)"
+            "help": "warn at the planner stage's last epoch when more than this share of the "
+            "validation samples missed the forward tolerance within K (id- planners: not at "
+            "their fixed point, so their plans may change with K)"
         },
     )
-    jac_weight: float = field(
-        default=0.0,
+    jac_weight: float | None = field(
+        default=None,
         metadata={
             "help": "weight of the Jacobian penalty ||df/dz||_F^2 / dim at z* (Hutchinson; id- "
-            "planners; 0: off; probes: --planner-opt jac_samples=N, default 1)"
+            f"planners, default {DEFAULT_JAC_WEIGHT}; 0: off; unrolled planners: 0; probes: "
+            "--planner-opt jac_samples=N, default 1)"
         },
     )
     dist_power: float = field(
@@ -325,7 +338,7 @@ class TrainConfig:
             raise ValueError(
                 f"unknown optimizer {self.optimizer!r}; choose from {list(OPTIMIZERS)}"
             )
-        if self.schedule not in SCHEDULES:
+        if self.schedule is not None and self.schedule not in SCHEDULES:
             raise ValueError(f"unknown --schedule {self.schedule!r}; choose from "
                              f"{list(SCHEDULES)}")
         if self.lr_decay not in LR_DECAYS:
@@ -333,7 +346,6 @@ class TrainConfig:
         if self.mapper is not None and self.mapper not in MAPPERS:
             raise ValueError(f"unknown mapper {self.mapper!r}; choose from {sorted(MAPPERS)}")
         for name in (
-            "epochs",
             "batch_size",
             "eval_batch_size",
             "bins",
@@ -345,6 +357,8 @@ class TrainConfig:
                 raise ValueError(
                     f"--{name.replace('_', '-')} is out of range: {getattr(self, name)}"
                 )
+        if self.epochs is not None and self.epochs < 1:
+            raise ValueError(f"--epochs is out of range: {self.epochs}")
         for name in ("train_limit", "val_limit", "threads"):  # 0 samples would train nothing
             value = getattr(self, name)
             if value is not None and value < 1:
@@ -364,7 +378,7 @@ class TrainConfig:
                 raise ValueError(
                     f"--{name.replace('_', '-')} must be in [0, 1), got {getattr(self, name)}"
                 )
-        if not self.jac_weight >= 0:
+        if self.jac_weight is not None and not self.jac_weight >= 0:
             raise ValueError(f"--jac-weight must be >= 0, got {self.jac_weight}")
         if not self.dist_power >= 0:
             raise ValueError(f"--dist-power must be >= 0, got {self.dist_power}")
@@ -403,17 +417,16 @@ class TrainConfig:
     def stage_epochs(self) -> tuple[int, int, int]:
         """(planner, mapper, joint) epochs, in STAGES' order; a C-space run is all `planner`."""
         if self.mapper is None:
-            return self.epochs, 0, 0
+            return (self.epochs or DEFAULT_EPOCHS), 0, 0
         p = (
             self.planner_epochs
             if self.planner_epochs is not None
-            else (0 if self.init_planner else 15)
+            else (0 if self.init_planner else DEFAULT_EPOCHS)
         )
-        j = (
-            self.joint_epochs
-            if self.joint_epochs is not None
-            else self.epochs - self.mapper_epochs - p
-        )
+        if self.joint_epochs is not None:
+            j = self.joint_epochs
+        else:
+            j = DEFAULT_JOINT_EPOCHS if self.epochs is None else self.epochs - self.mapper_epochs - p
         return p, self.mapper_epochs, j
 
     def subpixel_weights(self) -> dict[str, float]:
@@ -430,12 +443,30 @@ class TrainConfig:
         """(factors of --lr, --jac-weight and K) of 0-based `epoch` under --schedule: its phase
         of the planner stage (the first before it, the last after it)."""
         first, count = self.stage_span("planner")
-        phases = SCHEDULES[self.schedule]
+        phases = SCHEDULES[self.planner_schedule]
         whole = sum(p[0] for p in phases)  # each phase ends at its share of count, rounded half up
         ends = [(2 * count * sum(p[0] for p in phases[: i + 1]) + whole) // (2 * whole)
                 for i in range(len(phases))]
         at = next((i for i, end in enumerate(ends) if epoch - first < end), len(phases) - 1)
         return phases[at][1:]
+
+    @property
+    def implicit(self) -> bool:
+        return self.planner.startswith("id-")
+
+    @property
+    def penalty(self) -> float:
+        """--jac-weight, or its default: DEFAULT_JAC_WEIGHT for an implicit planner, else 0."""
+        if self.jac_weight is not None:
+            return self.jac_weight
+        return DEFAULT_JAC_WEIGHT if self.implicit else 0.0
+
+    @property
+    def planner_schedule(self) -> str:
+        """--schedule, or its default: fixed-point for an implicit planner, else constant."""
+        if self.schedule is not None:
+            return self.schedule
+        return "fixed-point" if self.implicit else "constant"
 
     def stage_lr(self, stage: str, progress: float, epoch: int = 0) -> float:
         """Learning rate of `stage` (--joint-lr in the joint stage when given, else --lr, times
@@ -482,14 +513,14 @@ def planner_kwargs(cfg: TrainConfig) -> dict[str, Any]:
     for key in _PLANNER_FLAGS:
         if getattr(cfg, key) is not None:
             kw[key] = getattr(cfg, key)
-    if cfg.jac_weight > 0:
+    if cfg.penalty > 0:
         kw.setdefault("jac_samples", 1)
     return kw
 
 
 def check_planner(cfg: TrainConfig, planner: nn.Module) -> None:
     """Raises ValueError when the flags ask the planner for what it cannot give."""
-    if cfg.jac_weight > 0 and not (planner.implicit and planner.config["jac_samples"] > 0):
+    if cfg.penalty > 0 and not (planner.implicit and planner.config["jac_samples"] > 0):
         raise ValueError(
             f"--jac-weight needs an implicit (id-) planner with jac_samples >= 1, got "
             f"{planner.name} with jac_samples={planner.config['jac_samples']}"
@@ -525,11 +556,18 @@ def mapper_kwargs(cfg: TrainConfig, attrs: dict[str, Any]) -> dict[str, Any]:
     return {**kw, "image_size": image_size}
 
 
+# What a field meant before its default changed (or before it existed): a saved config without
+# the key was trained with this value.
+_LEGACY_DEFAULTS = {"epochs": 60, "mapper_epochs": 15, "clip": None, "jac_weight": 0.0,
+                    "schedule": "constant"}
+
+
 def runs_config_from(d: dict[str, Any]) -> TrainConfig:
-    """TrainConfig from a saved config.json "train" dict (lists back to tuples)."""
+    """TrainConfig from a saved config.json "train" dict (lists back to tuples; a key it lacks
+    takes the value the run was trained with, `_LEGACY_DEFAULTS`)."""
     from arm_idp.config import from_dict
 
-    return from_dict(TrainConfig, d)
+    return from_dict(TrainConfig, {**_LEGACY_DEFAULTS, **d})
 
 
 # ----------------------------------------------------------------------------------- distributed
@@ -652,7 +690,7 @@ def train_epoch(
     device = d.device
     planner_frozen = stage == "joint" and cfg.freeze_planner
     mapper_frozen = stage == "joint" and cfg.freeze_mapper
-    jac_weight = cfg.jac_weight * cfg.phase(epoch)[1]
+    jac_weight = cfg.penalty * cfg.phase(epoch)[1]
     planner.train()
     if mapper is not None:  # a fixed mapper gives the maps evaluation sees (no dropout)
         mapper.train(not mapper_frozen)
@@ -857,25 +895,27 @@ def plan_text(cfg: TrainConfig, plan: list[tuple[str, int, float]]) -> str:
     what = measures if cfg.mapper is not None else {"planner": "the planner"}
     text = "; ".join(f"{stage} {epochs} epoch{'s' * (epochs != 1)} ({what[stage]})"
                      for stage, epochs, _ in plan)
-    if cfg.schedule != "constant":
-        text += f"; --schedule {cfg.schedule}"
+    if cfg.planner_schedule != "constant":
+        text += f"; --schedule {cfg.planner_schedule}"
     minutes = sum(seconds for *_, seconds in plan) / 60
     return (f"stages: {text}; about {minutes:.0f} min on one core of a 2-core CPU like this "
             "project's (each epoch line gives its eta)")
 
 
-def unconverged_warning(stats: dict[str, float], cfg: TrainConfig, epoch: int) -> str | None:
-    """The epoch's one warning when too many samples missed a tolerance, else None."""
-    share = stats.get("unconverged")
-    if share is None or share <= cfg.unconverged_warn:
+def unconverged_warning(val: dict[str, float], cfg: TrainConfig, k: int) -> str | None:
+    """The run's one warning, from the validation at the planner stage's last epoch: an implicit
+    planner that is not at its fixed point (more than --unconverged-warn of the samples missed
+    the forward tolerance within K), else None. Early epochs and the backward solve are not
+    judged: a schedule reaches the fixed point at its end, and the backward solve's few
+    iterations give a gradient good enough to get there (docs/methods.md)."""
+    converged = val.get("fwd_converged")
+    if converged is None or 1 - converged <= cfg.unconverged_warn:
         return None
     return (
-        f"warning: epoch {epoch + 1}: {share:.1%} of samples missed a solver tolerance "
-        f"(forward {stats['fwd_unconverged']:.1%}, backward {stats['bwd_unconverged']:.1%}), "
-        f"above --unconverged-warn {cfg.unconverged_warn:.0%}: their implicit gradient is taken "
-        "away from a fixed point (raise --k / k_bwd, loosen tol / tol_bwd, or add --jac-weight "
-        "0.5 for a planner that reaches its fixed point; said once, each epoch line's `unconv` "
-        "shows the share)"
+        f"warning: the planner is not at its fixed point: {1 - converged:.1%} of the validation "
+        f"samples missed the forward tolerance within K {k} (above --unconverged-warn "
+        f"{cfg.unconverged_warn:.0%}), so its plans may change with K (`evaluate --k {k} "
+        f"{2 * k}` compares them); train with --schedule fixed-point and --jac-weight, or longer"
     )
 
 
@@ -1092,7 +1132,6 @@ def _train(
 
     # -- loop -----------------------------------------------------------------------------------
     total = cfg.total_epochs
-    warned = False  # the unconverged-share warning, said once a run
     base_k = planner.config["k"]  # --schedule's K factors multiply the K the planner was built with
     plan = stage_plan(cfg, base_k, len(train_set), len(val_set))
     if d.main and start_epoch == 0:
@@ -1109,10 +1148,6 @@ def _train(
             progress=progress, where=where,
         )
         train_seconds = time.perf_counter() - t0
-        warning = unconverged_warning(stats, cfg, epoch)
-        if warning and d.main and not warned:  # once a run: each epoch line shows the share
-            print(warning, file=sys.stderr, flush=True)
-            warned = True
         row: dict[str, Any] = {
             "epoch": epoch + 1,
             "stage": stage,
@@ -1143,6 +1178,10 @@ def _train(
                                                               policy="bfs")["success"]
                 row["val/seconds"] = time.perf_counter() - t1
                 row.update({f"val/{k}": runs.finite_or_none(v) for k, v in val.items()})
+                if stage == "planner" and epoch + 1 == sum(cfg.stage_span("planner")):
+                    warning = unconverged_warning(val, cfg, planner.config["k"])
+                    if warning:
+                        print(warning, file=sys.stderr, flush=True)
                 improved = (mapper is None or workspace) and val["success"] > best_val
             if improved:
                 best_val, best_epoch = val["success"], epoch + 1

@@ -86,6 +86,9 @@ _RESUME_MAY_CHANGE = (
     "figure_scenes",
     "threads",
 )
+# flags that mean nothing to a C-space run (no mapper)
+_WORKSPACE_ONLY = ("mapper_opt", "mapper_epochs", "planner_epochs", "mapper_lambda", "joint_lr",
+                   "freeze_planner", "freeze_mapper", "sdf_weight", "reach_weight")
 DIVERGED_EXIT = 3  # the run diverged; its test.json holds best.pt's test metrics, flagged
 _RUNS_DIR = "runs"
 _STAMP = "%Y%m%d-%H%M%S"
@@ -129,11 +132,23 @@ def changed_flags(
     the `saved` run's config, leaving out what a resume may change (how long, where, how fast)."""
     names = [f.name for f in dataclasses.fields(TrainConfig)] if names is None else names
     return [
-        f"{flag(k)} {_flag_value(k, getattr(saved, k))} -> {_flag_value(k, getattr(cfg, k))}"
+        f"{flag(k)} {_flag_value(k, _meant(saved, k))} -> {_flag_value(k, _meant(cfg, k))}"
         for k in names
         if k not in (*_RESUME_MAY_CHANGE, "out")
-        and not _same(k, getattr(saved, k), getattr(cfg, k))
+        and not _same(k, _meant(saved, k), _meant(cfg, k))
     ]
+
+
+def _meant(cfg: TrainConfig, key: str) -> Any:
+    """What a field means for the run: a default that depends on the planner resolved
+    (--jac-weight, --schedule), a workspace field of a C-space run unused (None)."""
+    if key == "jac_weight":
+        return cfg.penalty
+    if key == "schedule":
+        return cfg.planner_schedule
+    if key in _WORKSPACE_ONLY and cfg.mapper is None and cfg.init_mapper is None:
+        return None
+    return getattr(cfg, key)
 
 
 def _resume_config(

@@ -29,7 +29,8 @@ def data(tmp_path_factory):
 def run8(data, tmp_path_factory):
     out = tmp_path_factory.mktemp("runs") / "n8"
     assert train.main(["--data", str(data), "--bins", "8", "--planner", "id-convgppn", "--k", "6",
-                       *_TINY, "--epochs", "1", "--out", str(out), "--no-progress"]) == 0
+                       *_TINY, "--epochs", "1", "--jac-weight", "0", "--schedule", "constant",
+                       "--out", str(out), "--no-progress"]) == 0  # off its fixed point: a mix
     return out
 
 

@@ -219,6 +219,25 @@ def ws_run(data, tmp_path_factory):
     return out
 
 
+def test_one_warning_at_the_end_when_the_planner_is_not_at_its_fixed_point(data, tmp_path,
+                                                                          capsys):
+    """K 2 cannot reach tol: one warning, after the last epoch, naming the share and the K to
+    compare; the fixture's K 8 settles: no warning."""
+    assert _train(data, tmp_path / "k2", "--epochs", "2", "--k", "2", "--schedule", "constant",
+                  "--no-progress") == 0
+    err = capsys.readouterr().err
+    warnings = [ln for ln in err.splitlines() if ln.startswith("warning:")]
+    assert len(warnings) == 1, err
+    assert re.search(r"not at its fixed point: \d+\.\d% of the validation samples missed the "
+                     r"forward tolerance within K 2 .*`evaluate --k 2 4`", warnings[0])
+    conv = runs.read_metrics(tmp_path / "k2")[-1]["val/fwd_converged"]
+    assert f"{1 - conv:.1%}" in warnings[0]
+    assert _train(data, tmp_path / "k8", "--epochs", "2", "--schedule", "constant",
+                  "--no-progress") == 0
+    assert runs.read_metrics(tmp_path / "k8")[-1]["val/fwd_converged"] > 0.9
+    assert "warning:" not in capsys.readouterr().err
+
+
 def test_the_first_line_names_the_stages_ahead_and_each_epoch_its_eta(data, tmp_path, capsys):
     cfg = learning.TrainConfig(epochs=30, mapper="unet", mapper_epochs=4, planner_epochs=22,
                                schedule="fixed-point")
@@ -412,7 +431,7 @@ def test_joint_step_feeds_the_planner_sigmoid_of_the_mappers_logits(data):
     seen = {"mapper": [], "planner": [], "occupancy": []}
     mapper.register_forward_hook(lambda m, args, out: seen["mapper"].append(out.detach()))
     planner.register_forward_pre_hook(lambda m, args: seen["planner"].append(args[0].detach()))
-    cfg = learning.TrainConfig(data=str(data), bins=BINS, mapper=_RESFC)
+    cfg = learning.TrainConfig(data=str(data), bins=BINS, mapper=_RESFC, jac_weight=0.0)
     loader = _loader(data, image=True)
     for batch in loader:
         seen["occupancy"].append(batch["occupancy"])
@@ -433,7 +452,7 @@ def test_mirror_trains_on_the_mirrored_samples(data, share):
     planner.register_forward_pre_hook(lambda m, args: seen["planner"].append(args[0]))
     loader = _loader(data, image=True)
     for stage in ("mapper", "planner"):
-        cfg = learning.TrainConfig(data=str(data), bins=BINS, mapper=_RESFC, mirror=share)
+        cfg = learning.TrainConfig(data=str(data), bins=BINS, mapper=_RESFC, mirror=share, jac_weight=0.0)
         _epoch(cfg, stage, planner, mapper, loader)
     stored = list(loader)
     assert len(seen["mapper"]) == len(seen["planner"]) == len(stored)
@@ -575,7 +594,7 @@ def _oscillating(planner):
 
 
 def test_diverging_solve_stops_at_the_default_threshold(data):
-    cfg = learning.TrainConfig(data=str(data), bins=BINS)  # default --diverge-residual / -share
+    cfg = learning.TrainConfig(data=str(data), bins=BINS, jac_weight=0.0)  # default --diverge-residual / -share
     planner, _ = _tiny_modules("id-convgppn", k=30)
     stats, _ = _epoch(cfg, "planner", planner, None, _loader(data))  # healthy: no stop
     assert stats["fwd_residual"] < cfg.diverge_residual
@@ -610,9 +629,10 @@ def test_unconverged_share_is_counted_and_warned(data, tmp_path, capsys):
     assert all(r["train/unconverged"] == 1.0 for r in rows)
     assert all(0.0 <= r["train/bwd_unconverged"] <= 1.0 for r in rows)
     captured = capsys.readouterr()
-    # said once a run (the first epoch that misses), not every epoch; each epoch line has it
-    assert re.findall(r"warning: epoch (\d): 100.0% of samples missed", captured.err) == ["1"]
-    assert "said once" in captured.err
+    # said once, after the planner stage's last validation; each epoch line has the share
+    assert captured.err.count("warning:") == 1
+    assert ("warning: the planner is not at its fixed point: 100.0% of the validation samples "
+            "missed the forward tolerance within K 8") in captured.err
     assert re.search(r"epoch 2/2 \[planner\] .* unconv 100.0%", captured.out)
     out = tmp_path / "loose"
     assert _train(data, out, "--tol", "1.5", "--planner-opt", "tol_bwd=1.5", *extra) == 0
@@ -1351,7 +1371,7 @@ def test_sigterm_says_where_and_the_resume_command_reproduces(cspace_run, data, 
 def test_cosine_lr_decay_falls_to_zero_over_the_stage_and_resumes_exactly(data, tmp_path,
                                                                           monkeypatch):
     out = tmp_path / "cos"
-    assert _train(data, out, "--epochs", "3", "--lr-decay", "cosine", "--no-progress") == 0
+    assert _train(data, out, "--epochs", "3", "--lr-decay", "cosine", "--schedule", "constant", "--no-progress") == 0
     rows = runs.read_metrics(out)
     n = int(rows[0]["train/steps"])
     # each epoch's row has its last step's rate: step i of 3n runs at lr (1 + cos(pi i / 3n)) / 2
@@ -1362,9 +1382,9 @@ def test_cosine_lr_decay_falls_to_zero_over_the_stage_and_resumes_exactly(data, 
     real = learning.action_set_loss
     monkeypatch.setattr(learning, "action_set_loss", _sigterm_at_step())
     cut = tmp_path / "cut"
-    assert _train(data, cut, "--epochs", "3", "--lr-decay", "cosine", "--no-progress") == 143
+    assert _train(data, cut, "--epochs", "3", "--lr-decay", "cosine", "--schedule", "constant", "--no-progress") == 143
     monkeypatch.setattr(learning, "action_set_loss", real)
-    assert _train(data, cut, "--epochs", "3", "--lr-decay", "cosine", "--no-progress",
+    assert _train(data, cut, "--epochs", "3", "--lr-decay", "cosine", "--schedule", "constant", "--no-progress",
                   "--resume") == 0
     assert [_measured(r) for r in runs.read_metrics(cut)] == [_measured(r) for r in rows]
 
@@ -1374,7 +1394,7 @@ def test_fixed_point_schedule_splits_the_planner_epochs_15_5_2():
     phases = [cfg.phase(e) for e in range(22)]
     assert phases == [(1.0, 1.0, 1)] * 15 + [(0.2, 2.0, 1)] * 5 + [(0.1, 2.0, 2)] * 2
     assert cfg.stage_lr("planner", 0.9, 16) == pytest.approx(0.2 * cfg.lr)
-    assert learning.TrainConfig(epochs=22).phase(21) == (1.0, 1.0, 1)  # constant: no phases
+    assert learning.TrainConfig(epochs=22, planner="vin").phase(21) == (1.0, 1.0, 1)  # unrolled: constant
     # a workspace run: the planner stage (first) is split; the mapper and joint stages after
     # it keep the last phase's K and penalty (--joint-lr not scaled)
     ws = learning.TrainConfig(epochs=30, mapper="unet", mapper_epochs=4, planner_epochs=22,

@@ -107,7 +107,8 @@ def _worker(cfg: TrainBenchConfig) -> int:
 
     set_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
-    tcfg = TrainConfig(planner=cfg.planner, bins=cfg.bins, k=cfg.k, batch_size=cfg.batch_size)
+    tcfg = TrainConfig(planner=cfg.planner, bins=cfg.bins, k=cfg.k, batch_size=cfg.batch_size,
+                       jac_weight=0.0, schedule="constant")  # a plain step: no penalty, one K
     planner = build_planner(cfg.planner, cfg.bins, k=cfg.k)
     optimizer = torch.optim.RMSprop(planner.parameters(), lr=tcfg.lr)
     data = _samples(cfg, cfg.batch_size * max(cfg.steps, _WARMUP_STEPS))

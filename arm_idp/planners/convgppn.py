@@ -32,11 +32,13 @@ _GATES = 3         # update, reset, candidate
 
 @dataclass(frozen=True)
 class ConvGPPNConfig(IterConfig):
-    """ConvGPPN widths. The paper's GPPN used l_h = 40 and a 150-channel encoder; the defaults here
-    are smaller (64 / 32) to keep ADP at K = 80 trainable on a 2-core CPU."""
+    """ConvGPPN widths and K. The paper's GPPN used l_h = 40 and a 150-channel encoder; the
+    defaults are those of the fixed-point recipe (32 / 16, K 60: docs/results.md), which reach
+    99.8 % at 18 bins, smaller than the paper's and trainable on a 2-core CPU."""
 
-    hidden: int = field(default=64, metadata={"help": "map encoder channels"})
-    l_h: int = field(default=32, metadata={"help": "ConvGRU hidden channels"})
+    k: int = field(default=60, metadata={"help": "K_layer (ADP) or K_fwd (IDP): steps / max forward iterations"})
+    hidden: int = field(default=32, metadata={"help": "map encoder channels"})
+    l_h: int = field(default=16, metadata={"help": "ConvGRU hidden channels"})
     kernel: int = field(default=3, metadata={"help": "kernel size of every spatial conv (odd)"})
     recurrent_gain: float = field(default=0.5, metadata={"help": "init scale of the h-side GRU filters"})
 
