@@ -36,12 +36,13 @@ setup: $(VENV)/.installed
 
 # Main job on small embedded defaults: generate -> train -> replay (a video at the end). train's
 # defaults are the fixed-point recipe (ID-ConvGPPN, --schedule fixed-point), cut to 6 epochs on
-# 1,600 scenes; evaluate shows its plans at K and 2K.
+# 1,600 scenes; evaluate shows its plans at K and 2K. The video is test scene 1, the first the
+# demo's planner solves (scene 0 is one of its 4.5 % failures from the stored start).
 demo: setup
 	$(PY) -m arm_idp.gen --bins 18 --train 1600 --val 200 --test 200 --seed 0 --out data/demo.h5 --force
 	$(PY) -m arm_idp.train --data data/demo.h5 --epochs 6 --out runs/demo --force
 	$(PY) -m arm_idp.evaluate --run runs/demo --k 120 240
-	$(PY) -m arm_idp.replay --data data/demo.h5 --split test --index 0 --bins 18 --run runs/demo --out videos/demo.mp4 --force
+	$(PY) -m arm_idp.replay --data data/demo.h5 --split test --index 1 --bins 18 --run runs/demo --out videos/demo.mp4 --force
 
 # One pytest worker per core (files kept whole, so module fixtures are built once per worker).
 TEST_JOBS ?= 2

@@ -73,8 +73,7 @@ SCHEDULES: dict[str, tuple[tuple[int, float, float, int], ...]] = {
 }
 DEVICES = ("auto", "cpu", "cuda")
 # A workspace run's stages in order: the planner on the true C-space first, so that the mapper
-# stage is measured through a trained planner; best.pt is chosen among the mapper and joint
-# stages' epochs only (those measure the workspace task).
+# stage is measured through a trained planner (best.pt: `TrainConfig.chooses_best`).
 STAGES = ("planner", "mapper", "joint")
 _PLANNER_FLAGS = ("k", "k_bwd", "solver_fwd", "solver_bwd", "tol", "hidden", "l_q", "l_h", "kernel")
 _UNCONVERGED_KEYS = ("unconverged", "fwd_unconverged", "bwd_unconverged")
@@ -467,6 +466,14 @@ class TrainConfig:
         if self.schedule is not None:
             return self.schedule
         return "fixed-point" if self.implicit else "constant"
+
+    def chooses_best(self, epoch: int) -> bool:
+        """Whether 0-based `epoch` may be best.pt: a workspace run's mapper and joint epochs (they
+        measure the workspace task), a C-space run's epochs of its schedule's last phase (the
+        planner at the K it keeps; every epoch under a constant schedule)."""
+        if self.mapper is not None:
+            return self.stage(epoch) != "planner"
+        return self.phase(epoch) == self.phase(self.total_epochs - 1)
 
     def stage_lr(self, stage: str, progress: float, epoch: int = 0) -> float:
         """Learning rate of `stage` (--joint-lr in the joint stage when given, else --lr, times
@@ -940,10 +947,12 @@ def epoch_summary(row: dict[str, Any], total: int, cspace_of_workspace: bool = F
         )
     if row.get("train/fwd_iters") is not None:
         text += f" fwd {f('train/fwd_iters', '{:.1f}')} it res {f('train/fwd_residual', '{:.1e}')}"
+    if row.get("train/fwd_unconverged") is not None:  # the forward solve's: off the fixed point
+        text += f" unconv {f('train/fwd_unconverged', '{:.1%}')}"
+    if row.get("val/fwd_converged") is not None:
+        text += f" val met tol {f('val/fwd_converged', '{:.1%}')}"
     if row.get("train/bwd_iters") is not None:
         text += f" bwd {f('train/bwd_iters', '{:.1f}')} it"
-    if row.get("train/unconverged") is not None:
-        text += f" unconv {f('train/unconverged', '{:.1%}')}"
     return text + f" | {row['train/seconds']:.1f}s"
 
 
@@ -1182,7 +1191,7 @@ def _train(
                     warning = unconverged_warning(val, cfg, planner.config["k"])
                     if warning:
                         print(warning, file=sys.stderr, flush=True)
-                improved = (mapper is None or workspace) and val["success"] > best_val
+                improved = cfg.chooses_best(epoch) and val["success"] > best_val
             if improved:
                 best_val, best_epoch = val["success"], epoch + 1
             row["best/val_success"], row["best/epoch"] = best_val, best_epoch

@@ -633,7 +633,7 @@ def test_unconverged_share_is_counted_and_warned(data, tmp_path, capsys):
     assert captured.err.count("warning:") == 1
     assert ("warning: the planner is not at its fixed point: 100.0% of the validation samples "
             "missed the forward tolerance within K 8") in captured.err
-    assert re.search(r"epoch 2/2 \[planner\] .* unconv 100.0%", captured.out)
+    assert re.search(r"epoch 2/2 \[planner\] .* unconv 100.0% val met tol 0.0%", captured.out)
     out = tmp_path / "loose"
     assert _train(data, out, "--tol", "1.5", "--planner-opt", "tol_bwd=1.5", *extra) == 0
     rows = runs.read_metrics(out)
@@ -1402,6 +1402,11 @@ def test_fixed_point_schedule_splits_the_planner_epochs_15_5_2():
     assert [ws.stage(e) for e in (21, 22, 25, 26)] == ["planner", "mapper", "mapper", "joint"]
     assert [ws.phase(e)[2] for e in (0, 14, 15, 19, 20, 21, 22, 29)] == [1] * 4 + [2] * 4
     assert ws.stage_lr("joint", 0.5, 29) == pytest.approx(1e-4)
+    # best.pt: the last phase's epochs (the K it keeps), a workspace run's workspace epochs
+    assert [e for e in range(22) if cfg.chooses_best(e)] == [20, 21]
+    assert all(learning.TrainConfig(epochs=5, schedule="constant").chooses_best(e)
+               for e in range(5))
+    assert [e for e in range(30) if ws.chooses_best(e)] == list(range(22, 30))
     with pytest.raises(ValueError, match=r"unknown --schedule 'ramp'"):
         learning.TrainConfig(schedule="ramp")
 
@@ -1415,8 +1420,8 @@ def test_a_scheduled_run_follows_its_phases_and_resumes_on_them(data, tmp_path, 
     rows = runs.read_metrics(out)
     assert [r["k"] for r in rows] == [8] * 10 + [16]
     assert [r["lr"] for r in rows] == pytest.approx([1e-2] * 8 + [2e-3] * 2 + [1e-3])
-    best = runs.read_checkpoint(out / "best.pt")
-    assert best["planner_config"]["k"] == rows[best["epoch"] - 1]["k"]
+    best = runs.read_checkpoint(out / "best.pt")  # from the last phase: the K the planner keeps
+    assert best["epoch"] == 11 and best["planner_config"]["k"] == 16
     real = learning.action_set_loss
     monkeypatch.setattr(learning, "action_set_loss", _sigterm_at_step(9 * 8 + 3))
     cut = tmp_path / "cut"
