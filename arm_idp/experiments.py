@@ -121,11 +121,13 @@ class Grid:
         key = (spec.task, spec.bins, spec.label, spec.planner)
         return key if self.average_k else (*key, spec.k)
 
-    def evaluated(self) -> list[RunSpec]:
-        """The runs [evaluate] evaluates, once they have a result: a recipe's last stages, a
-        grid's best run of each cell (once all the cell's runs are done)."""
+    def evaluated(self, pending: set[str] = frozenset()) -> list[RunSpec]:
+        """The runs [evaluate] evaluates: a recipe's last stages once they have a result or are
+        `pending` (to be trained first), a grid's best run of each cell (once all the cell's
+        runs are done)."""
         if self.kind == "recipe":
-            return [s for s in self.runs if s.name in self.final and run_state(s) in _DONE]
+            return [s for s in self.runs if s.name in self.final
+                    and (s.name in pending or run_state(s) in _DONE)]
         cells: dict[tuple, list[RunSpec]] = {}
         for spec in self.runs:
             cells.setdefault(self.cell(spec), []).append(spec)
@@ -429,12 +431,18 @@ def run_state(spec: RunSpec) -> str:
     return "stale" if spec.out.is_dir() and any(spec.out.iterdir()) else "new"
 
 
+def final_k(spec: RunSpec) -> int:
+    """The K a run's planner ends with (and is evaluated at): its K times its --schedule's last
+    phase factor (fixed-point: 2)."""
+    return spec.k * spec.config.phase(spec.config.total_epochs - 1)[2]
+
+
 def eval_output(grid: Grid, spec: RunSpec) -> Path:
     """The JSON `evaluate --executed N` writes for a run (evaluate's own naming)."""
     from arm_idp.evaluate import EvalConfig, default_output
 
     cfg = EvalConfig(run=str(spec.out), executed=grid.executed, dynamic=grid.dynamic)
-    return default_output(spec.out, cfg, spec.k, spec.data, spec.data)
+    return default_output(spec.out, cfg, final_k(spec), spec.data, spec.data)
 
 
 def sweep_points(grid: Grid, spec: RunSpec) -> list[tuple[int, int, int, Path]]:
@@ -450,7 +458,8 @@ def sweep_points(grid: Grid, spec: RunSpec) -> list[tuple[int, int, int, Path]]:
     return [(m, k, s, default_output(spec.out, cfg, k, spec.data, spec.data,
                                      bins=None if m == spec.bins else m))
             for m in resolutions
-            for s, k in ((s, runs.scaled_k(spec.k, spec.bins, m) * s) for s in grid.k_scale)]
+            for s, k in ((s, runs.scaled_k(final_k(spec), spec.bins, m) * s)
+                         for s in grid.k_scale)]
 
 
 def current_eval(path: Path, spec: RunSpec) -> dict | None:
@@ -519,14 +528,16 @@ def plan_jobs(grid: Grid, threads: int, retry: bool) -> tuple[list[Job], list[Jo
                               {"partial": "resume", "stale": "start over"}.get(state, "new"),
                               after=tuple(a for a in spec.after if states[a] not in _DONE)))
     wanted = grid.executed or grid.k_scale
-    for best in grid.evaluated() if wanted else ():
+    pending = {j.name for j in trains}  # a recipe evaluates a last stage once it is trained
+    for best in grid.evaluated(pending) if wanted else ():
         common = ["--threads", str(threads), "--no-progress"]
         points = sweep_points(grid, best)
         todo: list[tuple[Path, Path, list[str], str]] = []  # (log, product, argv, note)
         if grid.executed:
             todo.append((_log(best, "evaluate"), eval_output(grid, best),
                          ["--run", str(best.out), "--executed", str(grid.executed), *common,
-                          *(["--dynamic"] if grid.dynamic else [])], "the best run of its cell"))
+                          *(["--dynamic"] if grid.dynamic else [])],
+                         "the best run of its cell" if grid.kind == "grid" else "a last stage"))
         for m in dict.fromkeys(m for m, *_ in points):  # one job per resolution, its K sweep
             missing = [(k, path) for b, k, _, path in points
                        if b == m and current_eval(path, best) is None]
@@ -543,7 +554,7 @@ def plan_jobs(grid: Grid, threads: int, retry: bool) -> tuple[list[Job], list[Jo
             elif current_eval(out, best) is None:  # none yet, or of a best.pt since replaced
                 stale = out.is_file() or any(p.is_file() for _, _, _, p in points)
                 evals.append(Job("evaluate", best.name, [*argv, *["--force"] * stale], log, out,
-                                 note))
+                                 note, after=(best.name,) if best.name in pending else ()))
     return trains, evals, finished, failed
 
 
@@ -699,7 +710,9 @@ def cmd_run(grid: Grid, args: argparse.Namespace) -> int:
           f"{args.threads} thread(s) each", flush=True)
     try:
         with signals_as_interrupt():
-            result = run_jobs(trains, args.jobs, args.threads, args.heartbeat)
+            # a recipe's evaluations wait for their own stage only; a grid's for whole cells
+            first = trains + (evals if grid.kind == "recipe" else [])
+            result = run_jobs(first, args.jobs, args.threads, args.heartbeat)
             evals = plan_jobs(grid, args.threads, False)[1]  # with the cells finished just now
             if evals:
                 print(f"MuJoCo executed success of {len(evals)} cells' best runs", flush=True)

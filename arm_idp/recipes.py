@@ -154,7 +154,8 @@ def load_recipe(path: str | os.PathLike, out: str | None = None, check_data: boo
                 image_sizes[stage] = _check_data(str(table_data), stage, cfg.bins,
                                                  image_sizes.get(mapper_from), where)
             after = tuple(f"{source}-s{seed}" for source in refs.values())
-            spec = RunSpec(name, stage, cfg.bins, f"s{seed}", cfg.planner, cfg.k or 0, seed,
+            k = _start_k(cfg, refs, seed, specs)
+            spec = RunSpec(name, stage, cfg.bins, f"s{seed}", cfg.planner, k, seed,
                            tuple(argv), exp / name, str(table_data), cfg.total_epochs, cfg,
                            after=after)
             specs.append(spec)
@@ -168,6 +169,22 @@ def load_recipe(path: str | os.PathLike, out: str | None = None, check_data: boo
     final = tuple(f"{order[-1]}-s{seed}" for seed in seeds)
     return Grid(path, text, exp, tuple(specs), False, executed, dynamic, k_scale, eval_bins,
                 kind="recipe", final=final, records=records)
+
+
+def _start_k(cfg: Any, refs: dict[str, str], seed: int, specs: list) -> int:
+    """The K a stage's planner is built with, as train resolves it: --k, else the K the stage it
+    starts from ended with (scaled by bins when the bins differ), else the planner's default."""
+    from arm_idp import runs
+    from arm_idp.experiments import final_k
+    from arm_idp.planners import PLANNERS
+
+    if cfg.k is not None:
+        return cfg.k
+    source = refs.get("init_planner")
+    if source is not None:
+        upstream = next(s for s in specs if s.name == f"{source}-s{seed}")
+        return runs.scaled_k(final_k(upstream), upstream.bins, cfg.bins)
+    return PLANNERS[cfg.planner].config_cls().k
 
 
 def write_records(grid: Any) -> None:

@@ -21,6 +21,8 @@ from arm_idp import experiments, gen, learning, runs, train
 BINS = 8
 _TINY = """
 [train]
+schedule = "constant"
+jac_weight = 0.0
 epochs = 2
 batch_size = 16
 hidden = 4
