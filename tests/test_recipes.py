@@ -186,3 +186,20 @@ def test_each_stage_is_the_command_of_the_published_run_it_names():
             assert [d for d in differ if not d.startswith("--init-")] == [], (path, spec.name)
             compared.add(published)
     assert len(compared) == 9, compared
+
+
+def test_the_default_recipe_is_what_train_does_with_no_flags():
+    """recipes/default-18.toml spells out train's defaults: the same config, flag for flag (the
+    planner's widths and K by what they build)."""
+    from arm_idp.learning import TrainConfig, planner_kwargs
+    from arm_idp.planners import build_planner
+    from arm_idp.train import changed_flags
+
+    root = Path(__file__).parents[1]
+    spec = recipes.load_recipe(root / "recipes/default-18.toml", check_data=False).runs[0]
+    default = TrainConfig(data=spec.config.data, bins=18, out=spec.config.out)
+    widths = ("hidden", "l_h", "k")
+    assert [d for d in changed_flags(default, spec.config)
+            if d.split()[0].lstrip("-").replace("-", "_") not in widths] == []
+    built = [build_planner(c.planner, 18, **planner_kwargs(c)).config for c in (default, spec.config)]
+    assert built[0] == built[1]
