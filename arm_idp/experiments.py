@@ -396,9 +396,9 @@ def changed_flags(spec: RunSpec) -> list[str]:
     from arm_idp.train import changed_flags
     from arm_idp.learning import runs_config_from
 
-    saved = (_read_json(spec.out / runs.CONFIG_FILE) or {}).get("train")
+    saved = _read_json(spec.out / runs.CONFIG_FILE) or {}
     try:
-        return [] if saved is None else changed_flags(runs_config_from(saved), spec.config)
+        return [] if "train" not in saved else changed_flags(runs_config_from(saved), spec.config)
     except (TypeError, ValueError):  # a config.json of another version of train
         return ["config.json unreadable as this version's train config"]
 

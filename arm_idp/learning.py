@@ -51,7 +51,7 @@ from arm_idp.config import (
     show_progress,
 )
 from arm_idp.expert import MIN_BINS
-from arm_idp.mapper import MAPPERS, build_mapper, config_cls
+from arm_idp.mapper import MAPPERS, build_mapper, canonical, config_cls, stored_name
 from arm_idp.mapper.kinematic import SDF_REACH, reach_loss, signed_distance_loss
 from arm_idp.metrics import action_set_loss
 from arm_idp.planners import PLANNERS, IterConfig
@@ -225,8 +225,10 @@ class TrainConfig:
     joint_lr: float | None = field(
         default=None,
         metadata={
-            "help": "stage 3's learning rate (default: --lr). With --init-planner the planner's "
-            "optimizer state starts empty there, so RMSprop's first steps are ~10x the rate"
+            "help": "stage 3's learning rate (default: --lr x the --schedule's last phase, the "
+            "planner's last rate: 1e-4 under fixed-point; --lr with --init-planner). With "
+            "--init-planner the planner's optimizer state starts empty there, so RMSprop's first "
+            "steps are ~10x the rate"
         },
     )
     freeze_planner: bool = field(
@@ -316,7 +318,7 @@ class TrainConfig:
     sdf_weight: float = field(
         default=0.0,
         metadata={
-            "help": "weight of a loss on the kinematic mapper's sub-pixel stage (--mapper-opt "
+            "help": "weight of a loss on the unet mapper's sub-pixel stage (--mapper-opt "
             "subpixel=W) in the mapper stage: the L1 error of its signed distance against the "
             "exact one of the stored polygons, near their edges (0: off, the stage learns from "
             "the mapper's BCE alone)"
@@ -342,8 +344,10 @@ class TrainConfig:
                              f"{list(SCHEDULES)}")
         if self.lr_decay not in LR_DECAYS:
             raise ValueError(f"unknown --lr-decay {self.lr_decay!r}; choose from {list(LR_DECAYS)}")
-        if self.mapper is not None and self.mapper not in MAPPERS:
-            raise ValueError(f"unknown mapper {self.mapper!r}; choose from {sorted(MAPPERS)}")
+        if self.mapper is not None:
+            object.__setattr__(self, "mapper", canonical(self.mapper))  # `kinematic` -> `unet`
+            if self.mapper not in MAPPERS:
+                raise ValueError(f"unknown mapper {self.mapper!r}; choose from {sorted(MAPPERS)}")
         for name in (
             "batch_size",
             "eval_batch_size",
@@ -386,7 +390,7 @@ class TrainConfig:
                 raise ValueError(f"{flag} must be >= 0, got {weight}")
             if weight > 0 and self.mapper is None and self.init_mapper is None:
                 raise ValueError(f"{flag} trains a mapper's sub-pixel stage: give --mapper "
-                                 "kinematic --mapper-opt subpixel=W")
+                                 "unet --mapper-opt subpixel=W")
         if not 0.0 <= self.mirror <= 1.0:
             raise ValueError(f"--mirror is a probability in [0, 1], got {self.mirror}")
         for name in ("tile", "upsample"):
@@ -429,7 +433,7 @@ class TrainConfig:
         return p, self.mapper_epochs, j
 
     def subpixel_weights(self) -> dict[str, float]:
-        """The flags that weight a loss on the kinematic mapper's sub-pixel stage."""
+        """The flags that weight a loss on the unet mapper's sub-pixel stage."""
         return {"--sdf-weight": self.sdf_weight, "--reach-weight": self.reach_weight}
 
     def stage_span(self, stage: str) -> tuple[int, int]:
@@ -440,9 +444,12 @@ class TrainConfig:
 
     def phase(self, epoch: int) -> tuple[float, float, int]:
         """(factors of --lr, --jac-weight and K) of 0-based `epoch` under --schedule: its phase
-        of the planner stage (the first before it, the last after it)."""
+        of the planner stage (the last after it; the first, all ones, for a run without one:
+        a planner from --init-planner is tuned as it was trained)."""
         first, count = self.stage_span("planner")
         phases = SCHEDULES[self.planner_schedule]
+        if count == 0:
+            return phases[0][1:]
         whole = sum(p[0] for p in phases)  # each phase ends at its share of count, rounded half up
         ends = [(2 * count * sum(p[0] for p in phases[: i + 1]) + whole) // (2 * whole)
                 for i in range(len(phases))]
@@ -476,12 +483,14 @@ class TrainConfig:
         return self.phase(epoch) == self.phase(self.total_epochs - 1)
 
     def stage_lr(self, stage: str, progress: float, epoch: int = 0) -> float:
-        """Learning rate of `stage` (--joint-lr in the joint stage when given, else --lr, times
-        the planner stage's --schedule factor at 0-based `epoch`) after `progress` (0 to 1) of
-        its steps: constant, or decayed by --lr-decay cosine."""
-        lr = self.joint_lr if stage == "joint" and self.joint_lr is not None else self.lr
-        if stage == "planner":
-            lr *= self.phase(epoch)[0]
+        """Learning rate of `stage` after `progress` (0 to 1) of its steps: --lr times the
+        --schedule factor at 0-based `epoch` (the joint stage: --joint-lr when given, else the
+        last phase's, where the planner ended; the fresh mapper's stage: --lr), constant or
+        decayed by --lr-decay cosine."""
+        if stage == "joint" and self.joint_lr is not None:
+            lr = self.joint_lr
+        else:
+            lr = self.lr * (self.phase(epoch)[0] if stage != "mapper" else 1.0)
         if self.lr_decay == "cosine":
             lr *= 0.5 * (1.0 + math.cos(math.pi * progress))
         return lr
@@ -538,13 +547,13 @@ def check_mapper(cfg: TrainConfig, mapper: nn.Module) -> None:
     """Raises ValueError when the flags ask the mapper for what it cannot give."""
     for flag, weight in cfg.subpixel_weights().items():
         if weight > 0 and getattr(mapper, "signed", None) is None:
-            raise ValueError(f"{flag} needs the kinematic mapper's sub-pixel stage "
+            raise ValueError(f"{flag} needs the unet mapper's sub-pixel stage "
                              f"(--mapper-opt subpixel=W); this {mapper.name} mapper has none")
 
 
 def mapper_kwargs(cfg: TrainConfig, attrs: dict[str, Any]) -> dict[str, Any]:
     """Mapper config from --mapper-opt, built for the dataset (file attributes `attrs`): its
-    `image_size` (S of S x S) and, for a mapper that models the labels (`kinematic`), its `label`
+    `image_size` (S of S x S) and, for a mapper that models the labels (`unet`), its `label`
     unless --mapper-opt sets one.
 
     Raises:
@@ -569,12 +578,16 @@ _LEGACY_DEFAULTS = {"epochs": 60, "mapper_epochs": 15, "clip": None, "jac_weight
                     "schedule": "constant"}
 
 
-def runs_config_from(d: dict[str, Any]) -> TrainConfig:
-    """TrainConfig from a saved config.json "train" dict (lists back to tuples; a key it lacks
-    takes the value the run was trained with, `_LEGACY_DEFAULTS`)."""
+def runs_config_from(saved: dict[str, Any]) -> TrainConfig:
+    """TrainConfig from a saved config.json (lists back to tuples; a key its "train" dict lacks
+    takes the value the run was trained with, `_LEGACY_DEFAULTS`; its mapper by today's name,
+    `mapper.stored_name`)."""
     from arm_idp.config import from_dict
 
-    return from_dict(TrainConfig, {**_LEGACY_DEFAULTS, **d})
+    d = {**_LEGACY_DEFAULTS, **saved["train"]}
+    if saved.get("mapper"):
+        d["mapper"] = stored_name(saved["mapper"]["name"], saved["mapper"]["config"])
+    return from_dict(TrainConfig, d)
 
 
 # ----------------------------------------------------------------------------------- distributed
@@ -1194,7 +1207,9 @@ def _train(
                 improved = cfg.chooses_best(epoch) and val["success"] > best_val
             if improved:
                 best_val, best_epoch = val["success"], epoch + 1
-            row["best/val_success"], row["best/epoch"] = best_val, best_epoch
+            # none before the schedule's last phase (a phase best.pt never comes from)
+            row["best/val_success"], row["best/epoch"] = (
+                (best_val, best_epoch) if best_epoch else (None, None))
             ck = runs.make_checkpoint(
                 planner,
                 mapper,

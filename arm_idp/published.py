@@ -38,6 +38,7 @@ from typing import Any
 
 from arm_idp import recipes, runs
 from arm_idp.config import replace_when_done
+from arm_idp.mapper import stored_name
 from arm_idp.planners import PLANNERS
 
 DATA_FILE = "data.json"
@@ -490,7 +491,8 @@ def results_table(root: Path) -> str:
                 test = json.loads((run / "test.json").read_text())
                 config = json.loads((run / runs.CONFIG_FILE).read_text())
                 planner = config["planner"]["name"] + (
-                    f" + {config['mapper']['name']} mapper" if config.get("mapper") else "")
+                    f" + {stored_name(config['mapper']['name'], config['mapper']['config'])} mapper"
+                    if config.get("mapper") else "")
                 ex = (json.loads((run / row["executed"]).read_text())["executed"]
                       ["executed_success"] if row.get("executed") else None)
                 cells = [f"{planner} ([`{row['run']}`](results/{row['run']}))", recipe,

@@ -1,9 +1,8 @@
 """Train a planner on true C-spaces, or a mapper + planner on workspace images.
 
-    python -m arm_idp.train --data data/arm2dof.h5 --planner id-convgppn     # bins: the file's
+    python -m arm_idp.train --data data/arm2dof.h5       # ID-ConvGPPN to its fixed point; bins: the file's
     python -m arm_idp.train --data data/arm2dof.h5 --bins 18 --planner id-vin --k 30 --epochs 10 --out runs/vin
-    python -m arm_idp.train --data data/arm2dof.h5 --bins 18 --planner id-convgppn --mapper unet \\
-        --mapper-epochs 15 --planner-epochs 15 --epochs 60          # or --init-planner runs/vin
+    python -m arm_idp.train --data data/arm2dof.h5 --bins 18 --mapper unet   # or --init-planner runs/vin
     torchrun --nproc-per-node 2 -m arm_idp.train --data data/arm2dof.h5 --planner id-vin --device cpu
 
 A run directory (default runs/{planner}-n{bins}-s{seed}-{YYYYmmdd-HHMMSS}) receives config.json,
@@ -23,8 +22,8 @@ new one has its first checkpoint, so a run killed early loses neither.
 This module is the CLI (flags, checks before anything is written, messages, exit codes); the
 stages, their config and the loop live in arm_idp.learning.
 
-Workspace task (--mapper unet), three stages over the epochs: `mapper` (BCE against the true
-C-space), `planner` (planner on true C-spaces; skipped by default with --init-planner RUN), then
+Workspace task (--mapper unet), three stages over the epochs: `planner` (planner on true
+C-spaces; skipped by default with --init-planner RUN), `mapper` (BCE against the true C-space), then
 `joint` (planner fed sigmoid(mapper(image)); loss = planner loss + λ·BCE). Evaluation always scores
 on the true C-space, with the planner fed what it would see at test time (the image's mapping).
 `--init-mapper RUN` starts the mapper from another workspace run's best.pt, so a mapper pre-trained
@@ -73,7 +72,7 @@ from arm_idp.learning import (
     runs_config_from,
     train,
 )
-from arm_idp.mapper import build_mapper
+from arm_idp.mapper import build_mapper, canonical
 
 # flags that may differ on --resume: how long, where and how fast, not what is trained
 _RESUME_MAY_CHANGE = (
@@ -161,7 +160,7 @@ def _resume_config(
     if not (Path(cfg.out) / "last.pt").is_file() or not saved_path.is_file():
         parser.error(f"--resume: {cfg.out} holds no last.pt / config.json to resume from")
     try:
-        saved = runs_config_from(json.loads(saved_path.read_text())["train"])
+        saved = runs_config_from(json.loads(saved_path.read_text()))
     except (OSError, KeyError, TypeError, ValueError) as e:
         parser.error(f"--resume: cannot read {saved_path}: {e}")
     differ = changed_flags(saved, cfg, [f.name for f in dataclasses.fields(TrainConfig)
@@ -347,7 +346,7 @@ def _init_mapper_config(
         parser.error(f"--init-mapper: {e}")
     if mapper is None:
         parser.error(f"--init-mapper: {cfg.init_mapper} is a C-space run; it holds no mapper")
-    if args.mapper is not None and args.mapper != mapper.name:
+    if args.mapper is not None and canonical(args.mapper) != mapper.name:
         parser.error(f"--init-mapper: {cfg.init_mapper} holds a {mapper.name!r} mapper; "
                      f"--mapper {args.mapper!r} cannot start from it (drop --mapper)")
     if args.mapper_opt is not None:  # on --resume the changed-flags check refused it already

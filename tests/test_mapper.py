@@ -16,8 +16,8 @@ from arm_idp.mapper.kinematic import (LIFT_CHANNELS, LINK_CHANNELS, REACH_TAU, R
 
 S = 96
 _TINY = {
-    "unet": dict(width=4, levels=3),
-    "kinematic": dict(width=4, levels=2, blocks=1),
+    "unet-image": dict(width=4, levels=3),
+    "unet": dict(width=4, levels=2, blocks=1),
     "resfc": dict(width=4, levels=3, hidden=32, grid=6, dec_channels=8, dec_blocks=1),
 }
 
@@ -50,7 +50,7 @@ def test_kinematic_gradient_reaches_only_pixels_within_the_arms_reach():
     """The image reaches the logits only through the lift's pixel lists, all within the arm's
     reach plus the widest ring: pixels outside get no gradient; inside, the maxima and minima of
     each cell's pixels (dozens at least) do."""
-    m = build_mapper(18, "kinematic", **_TINY["kinematic"])
+    m = build_mapper(18, "unet", **_TINY["unet"])
     x = torch.rand(1, 1, S, S, requires_grad=True)
     m(x).sum().backward()
     c = (torch.arange(S) + 0.5) * 2 / S - 1
@@ -77,7 +77,7 @@ def test_last_conv_is_circular(name):
 def test_kinematic_cspace_network_commutes_with_torus_rolls(bins):
     """Circular on both axes and strided by factors dividing 9: rolls by 9 cells commute."""
     torch.manual_seed(0)
-    m = build_mapper(bins, "kinematic").eval()
+    m = build_mapper(bins, "unet").eval()
     assert math.prod(level_factors(bins, m.cfg.levels)) == 9
     f = torch.rand(2, LIFT_CHANNELS, bins, bins)
     with torch.no_grad():
@@ -102,22 +102,22 @@ def test_bad_config():
     with pytest.raises(TypeError):
         build_mapper(18, widht=4)
     with pytest.raises(TypeError):  # a resfc key is not a unet key
-        build_mapper(18, "unet", hidden=32)
-    with pytest.raises(ValueError, match="kinematic.*resfc.*unet"):
+        build_mapper(18, "unet-image", hidden=32)
+    with pytest.raises(ValueError, match=r"resfc.*unet.*unet-image"):
         build_mapper(18, name="resnet")
     with pytest.raises(ValueError, match="bins"):
         build_mapper(3)
     with pytest.raises(ValueError, match="resize"):
-        build_mapper(18, "unet", resize="cubic")
+        build_mapper(18, "unet-image", resize="cubic")
     with pytest.raises(ValueError, match="label"):
-        build_mapper(18, "kinematic", label="exact")
-    assert sorted(MAPPERS) == ["kinematic", "resfc", "unet"]
+        build_mapper(18, "unet", label="exact")
+    assert sorted(MAPPERS) == ["resfc", "unet", "unet-image"]
 
 
 @pytest.mark.parametrize(
     "name, key, value",
-    [("unet", "width", "x"), ("resfc", "dropout", "0.1"), ("kinematic", "levels", 2.0),
-     ("unet", "norm", 1)],
+    [("unet-image", "width", "x"), ("resfc", "dropout", "0.1"), ("unet", "levels", 2.0),
+     ("unet-image", "norm", 1)],
 )
 def test_wrong_type_names_the_key_and_the_type(name, key, value):
     """A string from `--mapper-opt width=x` once failed deep inside as a str/int comparison."""
@@ -126,7 +126,7 @@ def test_wrong_type_names_the_key_and_the_type(name, key, value):
         build_mapper(18, name, **{key: value})
 
 
-@pytest.mark.parametrize("name", ["unet", "resfc"])
+@pytest.mark.parametrize("name", ["unet-image", "resfc"])
 def test_bce_falls_on_tiny_batch(name):
     torch.manual_seed(0)
     bins = 18
@@ -150,7 +150,7 @@ def test_kinematic_learns_what_its_lift_sees():
     """A target the lift determines (an obstacle pixel within +0.5 px of the label's reach) is
     learnt in a few steps."""
     torch.manual_seed(0)
-    m = build_mapper(18, "kinematic", **_TINY["kinematic"])
+    m = build_mapper(18, "unet", **_TINY["unet"])
     image = _blobs(np.random.default_rng(0), 4)
     with torch.no_grad():
         f = m.lift(image)
@@ -175,7 +175,7 @@ def test_mapper_takes_the_image_size_it_was_built_for(name):
         m(torch.rand(2, 1, 96, 96))
 
 
-@pytest.mark.parametrize("name", ["unet", "resfc"])
+@pytest.mark.parametrize("name", ["unet-image", "resfc"])
 def test_too_many_levels_for_the_image(name):
     with pytest.raises(ValueError, match="shrinks a 12-pixel image"):
         build_mapper(8, name, **{**_TINY[name], "levels": 4}, image_size=12)
@@ -303,7 +303,7 @@ def test_subpixel_clearance_is_the_min_of_distance_plus_signed_distance():
     row, col = np.unravel_index(np.argmin(np.where(np.isfinite(d1), np.inf, d2)), d2.shape)
     image = torch.zeros(1, 1, S, S)
     image[0, 0, row, col] = 1
-    m = build_mapper(bins, "kinematic", subpixel=4, **_TINY["kinematic"])
+    m = build_mapper(bins, "unet", subpixel=4, **_TINY["unet"])
     signed = m.signed(image)
     assert torch.equal(signed, 0.5 - image)  # the correction starts at zero
     f = m.lift(image, signed)[0, :, i, j]
@@ -317,8 +317,8 @@ def test_subpixel_clearance_is_the_min_of_distance_plus_signed_distance():
     m(_blobs(np.random.default_rng(0))).mean().backward()
     assert m.signed.net[-1].weight.grad.abs().sum() > 0
     with pytest.raises(ValueError, match="subpixel must be >= 0, got -1"):
-        build_mapper(bins, "kinematic", subpixel=-1)
-    assert build_mapper(bins, "kinematic").signed is None  # off by default: older runs load
+        build_mapper(bins, "unet", subpixel=-1)
+    assert build_mapper(bins, "unet").signed is None  # off by default: older runs load
 
 
 def test_reach_is_the_min_over_both_links_and_its_loss_reads_it_as_a_logit():
@@ -326,7 +326,7 @@ def test_reach_is_the_min_over_both_links_and_its_loss_reads_it_as_a_logit():
     min of d + s (the lift's decision: occupied iff <= 0); reach_loss is the BCE of
     sigmoid(-reach / REACH_TAU), by hand."""
     bins = 18
-    m = build_mapper(bins, "kinematic", subpixel=4, **_TINY["kinematic"])
+    m = build_mapper(bins, "unet", subpixel=4, **_TINY["unet"])
     image = _blobs(np.random.default_rng(1))
     logits, aux = m(image, with_aux=True)
     assert torch.equal(logits, m(image))
@@ -336,7 +336,7 @@ def test_reach_is_the_min_over_both_links_and_its_loss_reads_it_as_a_logit():
     assert aux["reach"].shape == (len(image), 1, bins, bins)
     assert torch.equal(aux["reach"], want)
     with pytest.raises(ValueError, match="with_aux needs the sub-pixel stage"):
-        build_mapper(bins, "kinematic", **_TINY["kinematic"])(image, with_aux=True)
+        build_mapper(bins, "unet", **_TINY["unet"])(image, with_aux=True)
 
     reach = torch.tensor([[[[0.0, -REACH_TAU], [REACH_TAU, 2.0]]]])
     occ = torch.tensor([[[[1.0, 1.0], [0.0, 1.0]]]])
@@ -350,7 +350,7 @@ def test_subpixel_depth_sets_the_stages_receptive_field(depth, field):
     """One pixel changes the stage's output over exactly a field x field square around it; depth
     2 is the stage of the runs trained before the option (the same layers, so they load)."""
     torch.manual_seed(0)
-    m = build_mapper(18, "kinematic", subpixel=8, subpixel_depth=depth, **_TINY["kinematic"])
+    m = build_mapper(18, "unet", subpixel=8, subpixel_depth=depth, **_TINY["unet"])
     torch.nn.init.normal_(m.signed.net[-1].weight)  # the correction's head starts at zero
     blank = torch.zeros(1, 1, S, S)
     dot = blank.clone()
@@ -363,7 +363,7 @@ def test_subpixel_depth_sets_the_stages_receptive_field(depth, field):
         assert sorted(m.signed.state_dict()) == [f"net.{i}.{p}" for i in (0, 2, 4, 6)
                                                  for p in ("bias", "weight")]
     with pytest.raises(ValueError, match="subpixel_depth must be >= 1, got 0"):
-        build_mapper(18, "kinematic", subpixel=8, subpixel_depth=0)
+        build_mapper(18, "unet", subpixel=8, subpixel_depth=0)
 
 
 @pytest.mark.parametrize("blocks, field", [(1, 7), (3, 17), (7, 61)])
@@ -372,7 +372,7 @@ def test_subpixel_blocks_set_the_residual_stages_receptive_field(blocks, field):
     (radius 1 for the stem, then dilation + 1 per block); it starts at the raster's +-0.5."""
     assert block_dilations(7) == [1, 2, 4, 8, 4, 2, 1] and block_dilations(4) == [1, 2, 2, 1]
     torch.manual_seed(0)
-    m = build_mapper(18, "kinematic", subpixel=8, subpixel_blocks=blocks, **_TINY["kinematic"])
+    m = build_mapper(18, "unet", subpixel=8, subpixel_blocks=blocks, **_TINY["unet"])
     image = torch.rand(1, 1, S, S, requires_grad=True)
     assert torch.equal(m.signed(image), 0.5 - image)  # the head starts at zero
     with torch.no_grad():
@@ -385,7 +385,7 @@ def test_subpixel_blocks_set_the_residual_stages_receptive_field(blocks, field):
                        ({"subpixel": 0}, "needs the sub-pixel stage"),
                        ({"subpixel": 8, "subpixel_blocks": -1}, "must be >= 0, got -1")):
         with pytest.raises(ValueError, match=match):
-            build_mapper(18, "kinematic", **{"subpixel_blocks": 7, **bad})
+            build_mapper(18, "unet", **{"subpixel_blocks": 7, **bad})
 
 
 @pytest.mark.parametrize("bins, quarter_turns", [(36, 1), (36, 2), (18, 2)])
@@ -407,7 +407,7 @@ def test_rotating_the_image_rolls_the_lift_along_theta1(bins, quarter_turns):
 @pytest.mark.parametrize("bins, quarter_turns", [(36, 1), (18, 2)])
 def test_kinematic_mapper_is_rotation_equivariant_at_initialisation(bins, quarter_turns):
     torch.manual_seed(0)
-    m = build_mapper(bins, "kinematic").eval()
+    m = build_mapper(bins, "unet").eval()
     image = _blobs(np.random.default_rng(5), 2)
     with torch.no_grad():
         y = m(image)
@@ -422,40 +422,49 @@ def test_bench_mapper_writes_a_row_per_mapper_and_size(tmp_path, capsys):
     from arm_idp.bench import mapper as bench_mapper
 
     path = tmp_path / "b.json"
-    argv = ["--mappers", "unet", "kinematic", "--bins", "8", "--batch-size", "2", "--repeats", "1",
+    argv = ["--mappers", "unet-image", "unet", "--bins", "8", "--batch-size", "2", "--repeats", "1",
             "--warmup", "0", "--device", "cpu", "--json", str(path)]
     assert bench_mapper.main(argv) == 0
     rows = json.loads(path.read_text())["rows"]
-    assert [(r["mapper"], r["bins"]) for r in rows] == [("unet", 8), ("kinematic", 8)]
+    assert [(r["mapper"], r["bins"]) for r in rows] == [("unet-image", 8), ("unet", 8)]
     for r in rows:
         assert r["params"] == sum(p.numel() for p in build_mapper(8, r["mapper"]).parameters())
         assert r["fwd_ms"] > 0 and r["bwd_ms"] > 0
-    assert "kinematic" in capsys.readouterr().out
+    assert "unet" in capsys.readouterr().out
     with pytest.raises(SystemExit) as e:
         bench_mapper.main(["--mappers", "nope"])
     assert e.value.code == 2
-    assert "choose from ['kinematic', 'resfc', 'unet']" in capsys.readouterr().err
+    assert "choose from ['resfc', 'unet', 'unet-image']" in capsys.readouterr().err
 
 
-def test_a_unet_stored_before_issue_10_loads_as_resfc():
+def test_a_mapper_stored_under_an_earlier_name_loads_under_its_name_today():
+    """"unet" named resfc first, then the image-space U-Net; "kinematic" is today's unet."""
     from arm_idp.mapper import stored_name
 
     old = build_mapper(18, "resfc", **_TINY["resfc"])
     config = {k: v for k, v in old.config.items() if k != "image_size"}  # as those runs stored it
     name = stored_name("unet", config)
-    assert name == "resfc" and stored_name("unet", build_mapper(18, "unet").config) == "unet"
+    assert name == "resfc"
     build_mapper(18, name, **config).load_state_dict(old.state_dict())
+    image = build_mapper(18, "unet-image", **_TINY["unet-image"])
+    assert stored_name("unet", image.config) == "unet-image"
+    build_mapper(18, "unet-image", **image.config).load_state_dict(image.state_dict())
+    lifted = build_mapper(18, "kinematic", **_TINY["unet"])  # the alias a user may still type
+    assert lifted.name == "unet" and stored_name("kinematic", lifted.config) == "unet"
+    assert stored_name("unet", lifted.config) == "unet"
+    for name in ("unet-image", "resfc", "unet"):
+        assert stored_name(name, build_mapper(18, name).config) == name
 
 
 def test_a_mapper_whose_design_changed_is_refused_in_one_line():
-    """A kinematic run stored before the lift reproduced the labels (its config has `lattice`)
+    """A lifted-U-Net run stored before the lift reproduced the labels (its config has `lattice`)
     says what it is and what to do, not a TypeError traceback."""
     from arm_idp import runs
 
-    m = build_mapper(18, "kinematic", **_TINY["kinematic"])
+    m = build_mapper(18, "unet", **_TINY["unet"])
     ckpt = {"mapper": m.state_dict(), "mapper_name": "kinematic", "planner_bins": 18,
             "mapper_config": {**m.config, "lattice": 3, "points": 24, "dilate": 1}}
-    with pytest.raises(runs.RunError, match=r"kinematic mapper .* does not build .*lattice.*: "
+    with pytest.raises(runs.RunError, match=r"unet mapper .* does not build .*lattice.*: "
                                             r"retrain it$"):
         runs.build_mapper_from(ckpt)
     ckpt["mapper_config"] = m.config

@@ -204,9 +204,10 @@ def test_the_results_table_is_made_from_the_published_files(published, tmp_path,
     assert experiments.main(["table", str(folder), "--readme", str(readme)]) == 0
     assert "already current" in capsys.readouterr().out
     config = json.loads((run / "config.json").read_text())  # a workspace run names its mapper
-    (run / "config.json").write_text(json.dumps({**config, "mapper": {"name": "kinematic"}}))
+    mapper = {"name": "kinematic", "config": {"label": "swept"}}  # by its name today
+    (run / "config.json").write_text(json.dumps({**config, "mapper": mapper}))
     assert experiments.main(["table", str(folder), "--readme", str(readme)]) == 0
-    assert "| C-space 8x8 | id-vin + kinematic mapper ([`vin8`]" in readme.read_text()
+    assert "| C-space 8x8 | id-vin + unet mapper ([`vin8`]" in readme.read_text()
     (run / "config.json").write_text(json.dumps(config))
     headline = (folder / "headline.toml").read_text()
     (folder / "headline.toml").write_text('[grid]\nfolder = "x"\n')

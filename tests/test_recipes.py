@@ -182,7 +182,7 @@ def test_each_stage_is_the_command_of_the_published_run_it_names():
             if published is None or spec.seed != 0:
                 continue
             saved = json.loads((root / "results" / published / runs.CONFIG_FILE).read_text())
-            differ = changed_flags(runs_config_from(saved["train"]), spec.config)
+            differ = changed_flags(runs_config_from(saved), spec.config)
             assert [d for d in differ if not d.startswith("--init-")] == [], (path, spec.name)
             compared.add(published)
     assert len(compared) == 9, compared

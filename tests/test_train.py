@@ -137,7 +137,10 @@ def test_cspace_run_learns_and_is_complete(cspace_run, data):
     assert doc["data_attrs"]["bins"] == [BINS] and doc["git_commit"]
     assert doc["planner"]["config"]["k"] == 8 and doc["planner"]["config"]["hidden"] == 4
     test = json.loads((cspace_run / "test.json").read_text())
-    assert test["epoch"] == max(rows, key=lambda r: r["val/success"])["epoch"]
+    cfg = learning.runs_config_from(doc)  # best.pt: the best epoch of the schedule's last phase
+    assert test["epoch"] == max((r for r in rows if cfg.chooses_best(r["epoch"] - 1)),
+                                key=lambda r: r["val/success"])["epoch"]
+    assert [r["best/epoch"] for r in rows][:2] == [None, None]  # 3 epochs: phases 2 : 1
     assert 0 <= test["optimal"] <= test["success"] <= 1
 
 
@@ -171,8 +174,8 @@ def test_resume_equals_uninterrupted(cspace_run, data, tmp_path):
         torch.testing.assert_close(b["planner"][key], tensor, rtol=0, atol=0)
     ra, rb = runs.read_metrics(cspace_run), runs.read_metrics(out)
 
-    def strip(r):
-        return {k: v for k, v in r.items() if "seconds" not in k and "peak_mb" not in k}
+    def strip(r):  # best/: a 1-epoch run's only epoch is its schedule's last phase, not so at 3
+        return {k: v for k, v in _measured(r).items() if not k.startswith("best/")}
 
     assert [strip(r) for r in ra] == [strip(r) for r in rb]
     doc = json.loads((out / "config.json").read_text())
@@ -191,12 +194,9 @@ def test_the_same_command_twice_trains_the_same_run(cspace_run, data, tmp_path):
     subprocess.run([sys.executable, "-m", "arm_idp.train", *argv], check=True,
                    capture_output=True)
 
-    def strip(r):
-        return {k: v for k, v in r.items() if "seconds" not in k and "peak_mb" not in k}
-
     first, again = runs.read_metrics(cspace_run), runs.read_metrics(out)
     assert [r["train/loss"] for r in first] == [r["train/loss"] for r in again]
-    assert [strip(r) for r in first] == [strip(r) for r in again]
+    assert [_measured(r) for r in first] == [_measured(r) for r in again]
     a, b = (torch.load(d / "best.pt", weights_only=False)["planner"] for d in (cspace_run, out))
     for key, tensor in a.items():
         torch.testing.assert_close(b[key], tensor, rtol=0, atol=0)
@@ -384,7 +384,7 @@ def test_train_every_mapper_end_to_end(name, data, tmp_path):
         assert (out / f).is_file(), f
     doc = json.loads((out / "config.json").read_text())
     assert doc["mapper"]["name"] == name
-    if name == "kinematic":  # the lift reproduces the file's labels
+    if name == "unet":  # the lift reproduces the file's labels
         assert doc["mapper"]["config"]["label"] == doc["data_attrs"]["label"] == "swept"
     rows = runs.read_metrics(out)
     assert [r["stage"] for r in rows] == ["planner", "mapper", "joint"]
@@ -465,7 +465,7 @@ def test_mirror_trains_on_the_mirrored_samples(data, share):
 
 def _subpixel_mapper():
     torch.manual_seed(0)
-    return build_mapper(name="kinematic", bins=BINS, subpixel=16, width=4, levels=2, blocks=1)
+    return build_mapper(name="unet", bins=BINS, subpixel=16, width=4, levels=2, blocks=1)
 
 
 def _train_mapper_stage(cfg, mapper, ds, epochs=10):
@@ -510,12 +510,12 @@ def test_sdf_weight_trains_the_subpixel_stage_toward_the_polygons_signed_distanc
             return float(signed_distance_loss(mapper.signed(batch["workspace"]), batch["sdf"]))
 
     before = sdf_error()
-    cfg = learning.TrainConfig(data=str(data), bins=BINS, mapper="kinematic", sdf_weight=1.0,
+    cfg = learning.TrainConfig(data=str(data), bins=BINS, mapper="unet", sdf_weight=1.0,
                                lr=1e-2)  # train_epoch sets each step's rate from the config
     stats, planner = _train_mapper_stage(cfg, mapper, ds)
     assert stats["mapper_sdf"] > 0 and stats["loss"] > stats["mapper_bce"]
     assert sdf_error() < 0.8 * before  # `before`: the raster's +-0.5 px, far off 2 px out
-    plain = learning.TrainConfig(data=str(data), bins=BINS, mapper="kinematic")
+    plain = learning.TrainConfig(data=str(data), bins=BINS, mapper="unet")
     stats, _ = _epoch(plain, "mapper", planner, mapper, _loader(data, image=True))
     assert "mapper_sdf" not in stats
 
@@ -536,7 +536,7 @@ def test_reach_weight_trains_the_subpixel_stage_on_the_lifts_own_decision(data):
                                     batch["occupancy"]))
 
     before = reach_error()
-    cfg = learning.TrainConfig(data=str(data), bins=BINS, mapper="kinematic", reach_weight=1.0,
+    cfg = learning.TrainConfig(data=str(data), bins=BINS, mapper="unet", reach_weight=1.0,
                                lr=1e-2)
     stats, _ = _train_mapper_stage(cfg, mapper, ds)
     assert stats["mapper_reach"] > 0
@@ -686,15 +686,15 @@ def test_resume_hands_cuda_rng_states_back_on_the_cpu(monkeypatch):
                for t in handed)
 
 
-def test_the_kinematic_mapper_takes_the_files_label_unless_told():
+def test_the_lifted_unet_mapper_takes_the_files_label_unless_told():
     attrs = {"image_size": 96, "label": "center"}
 
     def kwargs(mapper, *opts):
         return learning.mapper_kwargs(learning.TrainConfig(mapper=mapper, mapper_opt=opts), attrs)
 
-    assert kwargs("kinematic") == {"label": "center", "image_size": 96}
-    assert kwargs("kinematic", "label=swept")["label"] == "swept"
-    assert "label" not in kwargs("unet")  # a mapper without the field gets none
+    assert kwargs("unet") == {"label": "center", "image_size": 96}
+    assert kwargs("kinematic", "label=swept")["label"] == "swept"  # its earlier name
+    assert "label" not in kwargs("unet-image")  # a mapper without the field gets none
 
 
 def test_mapper_is_built_for_the_files_image_size(tmp_path, capsys):
@@ -905,18 +905,18 @@ def no_image_data(data, tmp_path_factory):
         ("tile_mapper", r"--tile and --upsample reshape the C-space, not the workspace image"),
         ("readonly", r"--out .*: cannot write in .*"),
         ("init_mapper_cspace", r"--init-mapper: .* is a C-space run; it holds no mapper$"),
-        ("init_mapper_name", r"--init-mapper: .* holds a '[a-z]+' mapper; --mapper 'kinematic' "
+        ("init_mapper_name", r"--init-mapper: .* holds a '[a-z]+' mapper; --mapper 'unet' "
                              r"cannot start from it \(drop --mapper\)$"),
         ("init_mapper_opt", r"--mapper-opt: the mapper's config comes from --init-mapper .*"),
         ("sdf_weight", r"--sdf-weight must be >= 0, got -1.0"),
-        ("sdf_cspace", r"--sdf-weight trains a mapper's sub-pixel stage: give --mapper kinematic"),
-        ("sdf_nostage", r"--sdf-weight needs the kinematic mapper's sub-pixel stage "
-                        r"\(--mapper-opt subpixel=W\); this kinematic mapper has none$"),
-        ("init_mapper_sdf", r"--init-mapper: --sdf-weight needs the kinematic mapper's sub-pixel "
+        ("sdf_cspace", r"--sdf-weight trains a mapper's sub-pixel stage: give --mapper unet"),
+        ("sdf_nostage", r"--sdf-weight needs the unet mapper's sub-pixel stage "
+                        r"\(--mapper-opt subpixel=W\); this unet mapper has none$"),
+        ("init_mapper_sdf", r"--init-mapper: --sdf-weight needs the unet mapper's sub-pixel "
                             r"stage .*; this [a-z]+ mapper has none$"),
         ("reach_weight", r"--reach-weight must be >= 0, got -1.0"),
-        ("reach_nostage", r"--reach-weight needs the kinematic mapper's sub-pixel stage "
-                          r"\(--mapper-opt subpixel=W\); this kinematic mapper has none$"),
+        ("reach_nostage", r"--reach-weight needs the unet mapper's sub-pixel stage "
+                          r"\(--mapper-opt subpixel=W\); this unet mapper has none$"),
         pytest.param(
             "device",
             r"CUDA is not available",
@@ -994,7 +994,7 @@ def test_bad_input_one_line_error(case, pattern, data, no_image_data, tmp_path, 
     elif case == "init_mapper_cspace":
         argv += ["--init-mapper", str(cspace_run)]
     elif case == "init_mapper_name":
-        argv += ["--init-mapper", str(ws_run), "--mapper", "kinematic", "--mapper-epochs", "0",
+        argv += ["--init-mapper", str(ws_run), "--mapper", "unet", "--mapper-epochs", "0",
                  "--planner-epochs", "0"]
     elif case == "init_mapper_opt":
         argv += ["--init-mapper", str(ws_run), "--mapper-opt", "width=8"]
@@ -1003,14 +1003,14 @@ def test_bad_input_one_line_error(case, pattern, data, no_image_data, tmp_path, 
     elif case == "sdf_cspace":
         argv += ["--sdf-weight", "0.5"]
     elif case == "sdf_nostage":
-        argv += ["--mapper", "kinematic", "--mapper-opt", "width=4", "--sdf-weight", "0.5",
+        argv += ["--mapper", "unet", "--mapper-opt", "width=4", "--sdf-weight", "0.5",
                  "--mapper-epochs", "0", "--planner-epochs", "0"]
     elif case == "init_mapper_sdf":
         argv += ["--init-mapper", str(ws_run), "--sdf-weight", "0.5"]
     elif case == "reach_weight":
         argv += ["--reach-weight", "-1"]
     elif case == "reach_nostage":
-        argv += ["--mapper", "kinematic", "--mapper-opt", "width=4", "--reach-weight", "0.5",
+        argv += ["--mapper", "unet", "--mapper-opt", "width=4", "--reach-weight", "0.5",
                  "--mapper-epochs", "0", "--planner-epochs", "0"]
     before = _tree(tmp_path)
     capsys.readouterr()  # what a fixture (cspace_run) printed is not this command's
@@ -1396,12 +1396,19 @@ def test_fixed_point_schedule_splits_the_planner_epochs_15_5_2():
     assert cfg.stage_lr("planner", 0.9, 16) == pytest.approx(0.2 * cfg.lr)
     assert learning.TrainConfig(epochs=22, planner="vin").phase(21) == (1.0, 1.0, 1)  # unrolled: constant
     # a workspace run: the planner stage (first) is split; the mapper and joint stages after
-    # it keep the last phase's K and penalty (--joint-lr not scaled)
+    # it keep the last phase's K and penalty; the fresh mapper trains at --lr, the joint stage
+    # at the last phase's rate unless --joint-lr says (which is not scaled)
     ws = learning.TrainConfig(epochs=30, mapper="unet", mapper_epochs=4, planner_epochs=22,
-                              schedule="fixed-point", joint_lr=1e-4)
+                              schedule="fixed-point")
     assert [ws.stage(e) for e in (21, 22, 25, 26)] == ["planner", "mapper", "mapper", "joint"]
     assert [ws.phase(e)[2] for e in (0, 14, 15, 19, 20, 21, 22, 29)] == [1] * 4 + [2] * 4
-    assert ws.stage_lr("joint", 0.5, 29) == pytest.approx(1e-4)
+    assert ws.stage_lr("mapper", 0.5, 23) == pytest.approx(ws.lr)
+    assert ws.stage_lr("joint", 0.5, 29) == pytest.approx(0.1 * ws.lr)
+    assert dataclasses.replace(ws, joint_lr=3e-4).stage_lr("joint", 0.5, 29) == pytest.approx(3e-4)
+    # no planner stage (--init-planner): nothing to ramp, that planner tuned at its own K
+    tuned = learning.TrainConfig(mapper="unet", init_planner="RUN", schedule="fixed-point")
+    assert [tuned.phase(e) for e in range(tuned.total_epochs)] == [(1.0, 1.0, 1)] * 9
+    assert tuned.stage_lr("joint", 0.5, 8) == pytest.approx(tuned.lr)
     # best.pt: the last phase's epochs (the K it keeps), a workspace run's workspace epochs
     assert [e for e in range(22) if cfg.chooses_best(e)] == [20, 21]
     assert all(learning.TrainConfig(epochs=5, schedule="constant").chooses_best(e)

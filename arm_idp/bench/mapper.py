@@ -1,7 +1,7 @@
 """Mapper benchmark: forward and backward ms per batch, and parameters, per mapper and n.
 
     python -m arm_idp.bench mapper                            # every mapper, n 18 36, batch 32
-    python -m arm_idp.bench mapper --mappers kinematic --bins 36 --threads 2
+    python -m arm_idp.bench mapper --mappers unet --bins 36 --threads 2
     python -m arm_idp.bench mapper --device cuda --json /tmp/mapper.json
 
 Each mapper takes training steps (BCE against a random C-space) on random images of the default

@@ -1,8 +1,10 @@
 """Mappers: 1xSxS workspace image -> n x n C-space logits (SPEC §8).
 
-    unet       the reference's residual U-Net, the paper's baseline          (mapper/unet.py)
-    kinematic  kinematic lift into C-space + circular residual U-Net (ours)  (mapper/kinematic.py)
-    resfc      ResNet encoder + fully connected bottleneck + circular decoder (mapper/resfc.py)
+    unet        kinematic lift into C-space + circular residual U-Net (ours)  (mapper/kinematic.py)
+    unet-image  the reference's residual U-Net in image space, the paper's baseline (mapper/unet.py)
+    resfc       ResNet encoder + fully connected bottleneck + circular decoder (mapper/resfc.py)
+
+`kinematic`, the lifted U-Net's name before it became the default `unet`, still names it.
 
 Each mapper class has `.name`, `.config_cls` (a MapperConfig subclass: every one has
 `image_size`) and, once built, `.bins` and `.config`.
@@ -19,17 +21,24 @@ from arm_idp.mapper.resfc import ResFCConfig, ResFCMapper
 from arm_idp.mapper.unet import UNetConfig, UNetMapper
 
 MAPPERS: dict[str, type[nn.Module]] = {
-    "unet": UNetMapper, "kinematic": KinematicMapper, "resfc": ResFCMapper
+    "unet": KinematicMapper, "unet-image": UNetMapper, "resfc": ResFCMapper
 }
+ALIASES = {"kinematic": "unet"}  # earlier names a user may still type (published argv.txt)
 
 __all__ = [
     "IMAGE_SIZE", "MAPPERS", "KinematicConfig", "MapperConfig", "ResFCConfig", "UNetConfig",
-    "build_mapper", "config_cls", "stored_name",
+    "build_mapper", "canonical", "config_cls", "stored_name",
 ]
+
+
+def canonical(name: str) -> str:
+    """The registry key of a mapper name a user typed (an alias resolved)."""
+    return ALIASES.get(name, name)
 
 
 def config_cls(name: str) -> type[MapperConfig]:
     """The config dataclass of mapper `name` (for checking `--mapper-opt` values)."""
+    name = canonical(name)
     if name not in MAPPERS:
         raise ValueError(f"unknown mapper {name!r}; choose from {sorted(MAPPERS)}")
     return MAPPERS[name].config_cls
@@ -52,10 +61,13 @@ def build_mapper(bins: int, name: str = "unet", **config) -> nn.Module:
     if int(bins) != bins or bins < 4:
         raise ValueError(f"bins must be an integer >= 4, got {bins}")
     check_field_types(cls, config, f"mapper {name!r}")
-    return MAPPERS[name](int(bins), cls(**config))
+    return MAPPERS[canonical(name)](int(bins), cls(**config))
 
 
 def stored_name(name: str, config: dict) -> str:
-    """The registry name of a mapper stored as (name, config): runs trained before issue 10 saved
-    the `resfc` design as "unet" (their config has `hidden`, a key no U-Net config has)."""
-    return "resfc" if name == "unet" and "hidden" in config else name
+    """The registry name of a mapper stored as (name, config) by any version of arm_idp. "unet"
+    named the `resfc` design first (its config has `hidden`), then the image-space U-Net (no
+    `label`: only the lift models the labels), and "kinematic" today's `unet`."""
+    if name == "unet" and "label" not in config:
+        return "resfc" if "hidden" in config else "unet-image"
+    return canonical(name)

@@ -1,4 +1,4 @@
-"""`kinematic` (ours): a differentiable kinematic lift of the image into C-space, then a circular
+"""`unet` (ours; `kinematic` before it became the default): a differentiable kinematic lift of the image into C-space, then a circular
 residual U-Net on the torus (SPEC §8).
 
 The lift reproduces the geometry of the labels. The swept label of SPEC §3 marks a cell occupied iff
@@ -58,7 +58,7 @@ _MIN_SIDE = 2  # a level stops before the C-space side would fall below this
 
 @dataclass(frozen=True)
 class KinematicConfig(MapperConfig):
-    """The lift and the C-space U-Net of the `kinematic` mapper; every number lives here."""
+    """The lift and the C-space U-Net of the `unet` mapper; every number lives here."""
 
     label: str = field(
         default="swept",
@@ -346,7 +346,7 @@ def level_factors(bins: int, levels: int) -> list[int]:
 class KinematicMapper(nn.Module):
     """(B, 1, S, S) float image (1 = obstacle, S = cfg.image_size) -> (B, 1, n, n) logits."""
 
-    name = "kinematic"
+    name = "unet"
     config_cls = KinematicConfig
 
     def __init__(self, bins: int, cfg: KinematicConfig):

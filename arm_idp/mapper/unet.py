@@ -1,4 +1,5 @@
-"""`unet`: the reference's residual U-Net (SPEC §8), the paper's workspace baseline.
+"""`unet-image`: the reference's residual U-Net in image space (SPEC §8), the paper's workspace
+baseline (named `unet` until the lifted U-Net of mapper/kinematic.py, the better one, took the name).
 
 Stride-3 stem (96 -> 32) and a residual block, then levels of max-pool + residual block with
 16/32/64/128 channels and one more pool to a 128-channel 2x2 bottleneck; a bilinear decoder that
@@ -27,7 +28,7 @@ _RESIZES = ("nearest", "bilinear", "area")
 
 @dataclass(frozen=True)
 class UNetConfig(MapperConfig):
-    """Architecture of the `unet` mapper (the reference's defaults); every number lives here."""
+    """Architecture of the `unet-image` mapper (the reference's defaults); every number lives here."""
 
     width: int = field(default=16, metadata={"help": "channels of the first level (then doubled)"})
     levels: int = field(
@@ -60,7 +61,7 @@ def stem_side(size: int) -> int:
 class UNetMapper(nn.Module):
     """(B, 1, S, S) float image (1 = obstacle, S = cfg.image_size) -> (B, 1, n, n) logits."""
 
-    name = "unet"
+    name = "unet-image"
     config_cls = UNetConfig
 
     def __init__(self, bins: int, cfg: UNetConfig):
