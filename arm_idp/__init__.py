@@ -3,7 +3,7 @@ import os
 import warnings
 
 # MuJoCo reads MUJOCO_GL once, at import time; every submodule is imported through this
-# package first, so this is the one place that can default it to headless EGL (SPEC §5).
+# package first, so this is the one place that can default it to headless EGL (docs/spec.md §5).
 # An unknown value would make `import mujoco` itself fail, in every CLI (training included,
 # which renders nothing): fall back to EGL and say so. Nothing is lost: the renderer falls back
 # to the analytic raster where EGL fails too, and the dataset records which one drew its images.

@@ -1,4 +1,4 @@
-"""Swept C-space occupancy of the 2-link arm by python-fcl (SPEC §3).
+"""Swept C-space occupancy of the 2-link arm by python-fcl (docs/spec.md §3).
 
 Soundness of label="swept". For a closed cell (or sub-cell) of half-width h around a centre
 configuration, every point of link 1 stays within L1*h of its place at the centre, and every point of
@@ -14,7 +14,7 @@ The obstacles are one fcl BVHModel of the side walls of all prisms, so each quer
 suffice: a capsule with its axis in z = 0 meets a vertical prism iff its cross-section in z = 0 meets
 the polygon, which then either crosses the polygon's boundary (a wall) or lies wholly inside it. The
 second case cannot turn a colliding cell free: link 1 (even inflated) always contains the base, which
-is outside every obstacle (SPEC §2 keeps a disc around the base free); and if link 2 at some
+is outside every obstacle (docs/spec.md §2 keeps a disc around the base free); and if link 2 at some
 configuration lies wholly inside an obstacle, so does the elbow, so link 1 collides at that
 configuration and the link-1 pass has already marked the cell occupied. A bounding-disc test in numpy
 skips cells whose inflated links are far from every obstacle.
@@ -85,7 +85,7 @@ def sweep(scene: Scene, bins: int, label: str = "swept",
     Args:
         scene: the obstacles (the arm is scene.ARM).
         bins: n >= 4; cell (i, j) covers θ1 in [iΔ, (i+1)Δ], θ2 in [jΔ, (j+1)Δ], Δ = 2π/n.
-        label: "swept" (SPEC §3: a cell in which any configuration of the closed cell collides is
+        label: "swept" (docs/spec.md §3: a cell in which any configuration of the closed cell collides is
             always occupied, i.e. free cells are sound; a free cell is marked occupied only when
             the check cannot rule a contact out at the finest inflation of `config`, measured
             tightness >= 0.9 at 36 bins) or "center" (the paper's: occupied iff the cell-centre
@@ -112,7 +112,7 @@ def sweep_grids(scene: Scene, bins: Sequence[int], label: str = "swept",
     """Occupancy at several resolutions: {n: (n, n) uint8}.
 
     For "swept", a resolution that divides a finer requested one is the any-pool of the finer grid
-    (an 18-bin cell is exactly four 36-bin cells, SPEC §3): sound, and one sweep instead of two.
+    (an 18-bin cell is exactly four 36-bin cells, docs/spec.md §3): sound, and one sweep instead of two.
     With the default SweepConfig both resolutions refine to the same finest sub-cells (288 per
     axis) and a coarser failed check implies a failed finer one, so the pool equals a direct
     18-bin sweep (tests/test_cspace.py checks it); the pool is what is stored. "center" grids are

@@ -13,7 +13,7 @@ occupied cells, pooled over the split and averaged per scene). `--policy bfs` re
 planner by the classical baseline: the mapper's probabilities thresholded at 0.5, the BFS expert
 on that map, its greedy path followed (a run with a mapper only). The grid size is the run's, or
 --bins M for a C-space run: the planners are fully convolutional on the torus, so the same weights
-plan M-bin grids, with K scaled by M / trained bins unless --k is given (SPEC §7). An implicit
+plan M-bin grids, with K scaled by M / trained bins unless --k is given (docs/spec.md §7). An implicit
 planner is judged at its fixed point: each evaluation reports the share of samples whose forward
 solve met its tolerance within K (`fwd_converged`) and the mean iterations (`fwd_iters`); a K
 sweep prints them per K. The result is printed (in %) and written as JSON (fractions), by default
@@ -196,7 +196,7 @@ def executed_success(
     run: Any, data: str, split: str, count: int, dynamic: bool, device: str, progress: bool = False,
     policy: str = "planner",
 ) -> dict[str, Any]:
-    """MuJoCo executed success (SPEC §4) of the run's first `count` plans on `split`, planned by
+    """MuJoCo executed success (docs/spec.md §4) of the run's first `count` plans on `split`, planned by
     `policy` (one of runs.POLICIES)."""
     from arm_idp import motion  # local: mujoco is only needed with --executed
 
@@ -336,7 +336,7 @@ def _report(cfg: EvalConfig, run: Any, subset: Any, doc: dict[str, Any], out: Pa
 
 def sweep_table(docs: list[dict[str, Any]]) -> str:
     """A Markdown table of a K sweep: per K %success, %optimal, the share of samples whose
-    forward solve met the tolerance, and the mean forward iterations (SPEC §7's judgement of an
+    forward solve met the tolerance, and the mean forward iterations (docs/spec.md §7's judgement of an
     implicit planner: at its fixed point the rows agree)."""
 
     def pct(x: float | None) -> str:

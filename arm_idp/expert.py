@@ -1,9 +1,9 @@
-"""Expert labels on the C-space torus: BFS distances, optimal-action masks, start/goal (SPEC §4).
+"""Expert labels on the C-space torus: BFS distances, optimal-action masks, start/goal (docs/spec.md §4).
 
 Everything here is numpy only (no torch, no geometry), so the dataset writer, the merge step and
 the metrics can all relabel a stored occupancy grid without touching a scene.
 
-Conventions (SPEC §3, §4): occupancy is (n, n), 1 = occupied, axis 0 = θ1, axis 1 = θ2, index n ≡ 0.
+Conventions (docs/spec.md §3, §4): occupancy is (n, n), 1 = occupied, axis 0 = θ1, axis 1 = θ2, index n ≡ 0.
 Action a moves by ACTION_DELTAS[a] (mod n): 0 = N (θ1 − 1), 1 = W (θ2 − 1), 2 = S (θ1 + 1),
 3 = E (θ2 + 1).
 """
@@ -17,7 +17,7 @@ ACTIONS = ("N", "W", "S", "E")
 ACTION_DELTAS = np.array([(-1, 0), (0, -1), (1, 0), (0, 1)], dtype=np.int64)
 
 MIN_BINS = 4  # smallest grid any stage accepts (one home: gen, cspace, planners, replay)
-UNREACHABLE = -1  # dist value of occupied and unreachable cells (SPEC §4)
+UNREACHABLE = -1  # dist value of occupied and unreachable cells (docs/spec.md §4)
 _OCCUPIED_MARK = -2  # internal: occupied cells, so one "== UNREACHABLE" test finds unvisited free cells
 
 
@@ -98,7 +98,7 @@ def optimal_actions(dist: np.ndarray) -> np.ndarray:
 
 
 def bfs(occupancy: np.ndarray, goal) -> tuple[np.ndarray, np.ndarray]:
-    """Expert labels for one goal (SPEC §4).
+    """Expert labels for one goal (docs/spec.md §4).
 
     Args:
         occupancy: (n, n) array, nonzero = occupied, axis 0 = θ1.
@@ -117,7 +117,7 @@ def expert_actions(opt_actions: np.ndarray) -> np.ndarray:
     """Greedy expert policy: the lowest optimal action bit of every cell (0 where none).
 
     Args:
-        opt_actions: (..., n, n) uint8 bitmask of optimal actions (SPEC §4).
+        opt_actions: (..., n, n) uint8 bitmask of optimal actions (docs/spec.md §4).
     Returns:
         (..., n, n) int64 action indices in 0..3.
     """
@@ -141,7 +141,7 @@ def usable_goals(occupancy: np.ndarray) -> np.ndarray:
 
 def sample_task(occupancy: np.ndarray, rng: np.random.Generator, goal_mask: np.ndarray | None = None
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Draws a goal and a start (SPEC §4) and labels them: (start, goal, dist, opt_actions).
+    """Draws a goal and a start (docs/spec.md §4) and labels them: (start, goal, dist, opt_actions).
 
     The goal is uniform over free cells that have a reachable partner (a goal alone in its
     component has no legal start, so such cells are left out rather than redrawn in a loop,
@@ -176,6 +176,6 @@ def sample_task(occupancy: np.ndarray, rng: np.random.Generator, goal_mask: np.n
 
 def sample_start_goal(occupancy: np.ndarray, rng: np.random.Generator,
                       goal_mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Returns (start (2,), goal (2,)) int64 as drawn by `sample_task` (SPEC §4)."""
+    """Returns (start (2,), goal (2,)) int64 as drawn by `sample_task` (docs/spec.md §4)."""
     start, goal, _, _ = sample_task(occupancy, rng, goal_mask)
     return start, goal

@@ -120,7 +120,7 @@ def _draw_path(ax: Any, path: list[tuple[int, int]], **kw: Any) -> None:
 
 
 def _arm_points(cell: Tensor | tuple[int, int], n: int) -> np.ndarray:
-    """(3, 2) base, elbow, tip (m) at a cell's centre configuration (SPEC §3)."""
+    """(3, 2) base, elbow, tip (m) at a cell's centre configuration (docs/spec.md §3)."""
     q = cell_centers(n)[[int(cell[0]), int(cell[1])]]  # (2,) rad
     elbow, tip = forward_kinematics(q)
     return np.stack([np.zeros(2), elbow, tip])
@@ -130,7 +130,7 @@ def _role(colour: tuple[int, int, int]) -> tuple[float, float, float, float]:
     return palette.rgba(colour)
 
 
-# Policy cells coloured by action (N, W, S, E; SPEC §4): light hues none of the roles use.
+# Policy cells coloured by action (N, W, S, E; docs/spec.md §4): light hues none of the roles use.
 _ACTION_COLOURS = ((0.99, 0.87, 0.45), (0.96, 0.71, 0.84), (0.62, 0.85, 0.90), (0.80, 0.74, 0.60))
 _ACTION_NAMES = ("N (θ1 −)", "W (θ2 −)", "S (θ1 +)", "E (θ2 +)")
 _MAX_ARROW_BINS = 18  # above this an arrow per cell is a dot: the colours alone tell the action

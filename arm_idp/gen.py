@@ -92,7 +92,7 @@ class GenConfig:
 
     @property
     def obstacles_shape(self) -> tuple[int, int]:
-        """(max obstacles, max vertices) of the padded polygon array: (5, 7) for SPEC §2."""
+        """(max obstacles, max vertices) of the padded polygon array: (5, 7) for docs/spec.md §2."""
         return self.scene.max_obstacles, self.scene.n_vertices[1]
 
 

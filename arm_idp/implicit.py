@@ -5,7 +5,7 @@
     z_out = f(z_in)                             # the one tracked step (graph to θ and x)
     z = _IFTGrad.apply(z_out, z_in, ...)        # identity forward; backward below
 
-Backward (Bai et al. 2019, DEQ; SPEC §7): given g = ∂ℓ/∂z, solve the linear fixed point
+Backward (Bai et al. 2019, DEQ; docs/spec.md §7): given g = ∂ℓ/∂z, solve the linear fixed point
 w = (∂f/∂z)ᵀ w + g at z* with `get_solver(solver_bwd)` (at most K_bwd iterations), each iteration one
 vector–Jacobian product through the tracked step, then hand w to that step, so autograd delivers
 wᵀ ∂f/∂θ and wᵀ ∂f/∂x. `backward="one-step"` skips the solve (w = g: Jacobian-free

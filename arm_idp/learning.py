@@ -3,8 +3,8 @@ epoch, the loop of a run and its test.
 
 `TrainConfig` holds every flag of the CLI (arm_idp.train parses them and calls `train`). `train`
 runs the stages over the epochs (mapper pre-training, planner pre-training, joint fine-tuning;
-SPEC §8), validates, checkpoints (the epoch's metrics row and its checkpoints land together) and
-finally tests best.pt into test.json. `train_epoch` runs the stage's loss (SPEC §7, §8: mapper
+docs/spec.md §8), validates, checkpoints (the epoch's metrics row and its checkpoints land together) and
+finally tests best.pt into test.json. `train_epoch` runs the stage's loss (docs/spec.md §7, §8: mapper
 BCE, planner action-set loss, or both in the joint stage; plus the optional Jacobian penalty),
 stops with `Diverged` on a non-finite loss or gradient or a diverging forward solve (a run's
 result: its best checkpoint is tested, flagged) and `TrainingError` on a crash, clips, steps,
@@ -82,7 +82,7 @@ _UNCONVERGED_KEYS = ("unconverged", "fwd_unconverged", "bwd_unconverged")
 # ---------------------------------------------------------------------------------------- config
 @dataclass(frozen=True)
 class TrainConfig:
-    """Every flag of `python -m arm_idp.train` (SPEC §7 defaults: RMSprop 1e-3, batch 32)."""
+    """Every flag of `python -m arm_idp.train` (docs/spec.md §7 defaults: RMSprop 1e-3, batch 32)."""
 
     data: str = field(default="data/arm2dof.h5", metadata={"help": "dataset file (arm_idp.gen)"})
     # the CLI reads --bins from the file when it is not given (dataset.choose_bins); 18 is the

@@ -1,4 +1,4 @@
-"""Policy and mapper metrics on the C-space torus (SPEC §4, §8): %success, %optimal, IoU.
+"""Policy and mapper metrics on the C-space torus (docs/spec.md §4, §8): %success, %optimal, IoU.
 
 Everything is vectorised over the batch and over the cells: the greedy policy is a map
 T: cell -> next cell on the true C-space (a move into an occupied cell leaves the state
@@ -8,7 +8,7 @@ one, no cell reaches the goal in fewer than `dist` steps; "reached in exactly `d
 therefore "T^dist(c) = goal", and "reaches at all within n² steps" is "T^(2^L)(c) = goal" for
 any 2^L ≥ n² (a deterministic walk on n² states that has not reached the goal by then never does).
 
-Action order is SPEC §4's: 0 = N (θ1 index −1), 1 = W (θ2 −1), 2 = S (θ1 +1), 3 = E (θ2 +1).
+Action order is docs/spec.md §4's: 0 = N (θ1 index −1), 1 = W (θ2 −1), 2 = S (θ1 +1), 3 = E (θ2 +1).
 """
 
 from __future__ import annotations
@@ -100,10 +100,10 @@ def _check_actions(actions: Tensor) -> Tensor:
 def policy_metrics(
     actions: Any, occupancy: Any, goal: Any, start: Any | None = None, dist: Any | None = None
 ) -> dict[str, Tensor]:
-    """All policy metrics of SPEC §4 for a batch of greedy policies, as torch tensors.
+    """All policy metrics of docs/spec.md §4 for a batch of greedy policies, as torch tensors.
 
     Args:
-        actions: (B, n, n) int, the argmax action at every cell (0..3, SPEC §4 order).
+        actions: (B, n, n) int, the argmax action at every cell (0..3, docs/spec.md §4 order).
         occupancy: (B, n, n) or (B, 1, n, n), the TRUE C-space, 1 = occupied.
         goal: (B, 2) int cell indices.
         start: optional (B, 2) int stored start cells (single-episode metrics).
@@ -136,7 +136,7 @@ def policy_metrics(
 
 def follow_policy(actions: Any, occupancy: Any, goal: Any, dist: Any | None = None
                   ) -> dict[str, Tensor]:
-    """Where the greedy policies lead from every cell (SPEC §4), per cell.
+    """Where the greedy policies lead from every cell (docs/spec.md §4), per cell.
 
     Returns:
         dict: "reached" and "optimal" (B, n, n) bool (the cell's path ends at the goal; it is
@@ -173,14 +173,14 @@ def follow_policy(actions: Any, occupancy: Any, goal: Any, dist: Any | None = No
 
 
 def success_optimal(actions: Any, occupancy: Any, goal: Any) -> tuple[Any, Any]:
-    """Per-sample %success and %optimal of greedy policies (SPEC §4), as fractions in [0, 1].
+    """Per-sample %success and %optimal of greedy policies (docs/spec.md §4), as fractions in [0, 1].
 
     Over every free cell reachable from the goal (goal excluded), follow the argmax action on the
     true C-space for at most n² steps; a move into an occupied cell leaves the state unchanged.
     success = share that reach the goal; optimal = share that reach it in exactly `dist` steps.
 
     Args:
-        actions: (B, n, n) int in 0..3 (SPEC §4 order N, W, S, E); torch or numpy.
+        actions: (B, n, n) int in 0..3 (docs/spec.md §4 order N, W, S, E); torch or numpy.
         occupancy: (B, n, n) (or (B, 1, n, n)) true C-space, 1 = occupied.
         goal: (B, 2) int cell indices (i, j).
 
@@ -228,17 +228,17 @@ def pooled_iou(intersection: float, union: float) -> float:
 
 def action_set_loss(logits: Tensor, opt_actions: Tensor, dist: Tensor,
                     dist_power: float = 0.0) -> Tensor:
-    """Planner loss of SPEC §4: −log of the softmax mass on the optimal-action set.
+    """Planner loss of docs/spec.md §4: −log of the softmax mass on the optimal-action set.
 
     Averaged over free cells reachable from the goal (goal excluded), over the whole batch;
     with `dist_power` p > 0 a weighted mean, each cell weighted by its BFS distance ** p (far
     cells are few, and the planner fails there first).
 
     Args:
-        logits: (B, 4, n, n) float action logits (SPEC §4 order).
+        logits: (B, 4, n, n) float action logits (docs/spec.md §4 order).
         opt_actions: (B, n, n) int bitmask, bit a set iff action a is optimal.
         dist: (B, n, n) int BFS distance, −1 occupied/unreachable, 0 at the goal.
-        dist_power: p of the distance weights (0: the plain mean of SPEC §4).
+        dist_power: p of the distance weights (0: the plain mean of docs/spec.md §4).
 
     Returns:
         scalar tensor (0 with a gradient path when the batch has no supervised cell).

@@ -1,8 +1,8 @@
-"""Greedy policies on the C-space torus, numpy only: one episode's rollout (SPEC §4).
+"""Greedy policies on the C-space torus, numpy only: one episode's rollout (docs/spec.md §4).
 
 Torch-free so that the motion stage (`arm_idp.motion`) can roll a plan out without the learning
 stack; `arm_idp.metrics` scores whole batches of policies with torch, `rollout` follows one.
-Action order is SPEC §4's, from its one home `arm_idp.expert`: 0 = N (θ1 index −1), 1 = W (θ2 −1),
+Action order is docs/spec.md §4's, from its one home `arm_idp.expert`: 0 = N (θ1 index −1), 1 = W (θ2 −1),
 2 = S (θ1 +1), 3 = E (θ2 +1).
 """
 
@@ -34,7 +34,7 @@ def rollout(
     """Follows one greedy policy from `start` on the true C-space (one episode).
 
     Args:
-        actions: (n, n) int in 0..3, SPEC §4 order; numpy or torch.
+        actions: (n, n) int in 0..3, docs/spec.md §4 order; numpy or torch.
         occupancy: (n, n) true C-space, 1 = occupied.
         start, goal: (i, j) cells; start must be free.
         max_steps: step limit (default n²).

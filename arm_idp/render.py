@@ -21,7 +21,7 @@ def raster_workspace(scene: Scene, size: int = IMAGE_SIZE) -> np.ndarray:
     """Analytic obstacle mask: 1 where a pixel centre lies in (or on) a convex piece.
 
     Returns:
-        (size, size) uint8, 1 = obstacle, row 0 = +y edge, column 0 = -x edge (SPEC §5).
+        (size, size) uint8, 1 = obstacle, row 0 = +y edge, column 0 = -x edge (docs/spec.md §5).
     """
     xs, ys = pixel_centers(size)
     px, py = np.meshgrid(xs, ys)  # (size, size) each, [row, col]
@@ -59,7 +59,7 @@ class WorkspaceRenderer:
         self._opt = mujoco.MjvOption()
         self._opt.geomgroup[:] = 0
         self._opt.geomgroup[OBSTACLE_GROUP] = 1
-        self._opt.geomgroup[ARM_GROUP] = 0  # the mask shows obstacles only (SPEC §5)
+        self._opt.geomgroup[ARM_GROUP] = 0  # the mask shows obstacles only (docs/spec.md §5)
         self._opt.sitegroup[:] = 0
         self._viewport = mujoco.MjrRect(0, 0, size, size)
         self._rgb = np.zeros((size, size, 3), dtype=np.uint8)
@@ -82,7 +82,7 @@ class WorkspaceRenderer:
             raise
 
     def render(self, scene: Scene) -> np.ndarray:
-        """Returns the (size, size) uint8 obstacle mask of `scene` (1 = obstacle), SPEC §5 layout."""
+        """Returns the (size, size) uint8 obstacle mask of `scene` (1 = obstacle), docs/spec.md §5 layout."""
         if self._gl is None:
             return raster_workspace(scene, self.size)
         pieces = scene.convex_pieces()

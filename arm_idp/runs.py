@@ -151,7 +151,7 @@ def read_checkpoint(path: str | os.PathLike, device: torch.device | str = "cpu")
 
 
 def scaled_k(trained_k: int, trained_bins: int, bins: int) -> int:
-    """K for `bins`-bin grids of a planner trained with K = trained_k at trained_bins (SPEC §7:
+    """K for `bins`-bin grids of a planner trained with K = trained_k at trained_bins (docs/spec.md §7:
     paths grow with n, so K scales by n / trained n), at least 1."""
     return max(1, round(trained_k * bins / trained_bins))
 
@@ -285,7 +285,7 @@ def _batched(batch: dict[str, Tensor], device: torch.device) -> dict[str, Tensor
 def planner_input(
     mapper: nn.Module | None, batch: dict[str, Tensor]
 ) -> tuple[Tensor, Tensor | None]:
-    """The occupancy the planner sees: the true C-space, or sigmoid(mapper(image)) (SPEC §8).
+    """The occupancy the planner sees: the true C-space, or sigmoid(mapper(image)) (docs/spec.md §8).
 
     The one definition: the trainer's joint stage, evaluation and prediction all call it.
 
@@ -301,7 +301,7 @@ def planner_input(
 
 
 def bfs_actions(occupancy: Tensor, goal: Tensor) -> Tensor:
-    """The classical baseline's policy: the BFS expert (SPEC §4) on a thresholded C-space map.
+    """The classical baseline's policy: the BFS expert (docs/spec.md §4) on a thresholded C-space map.
 
     Args:
         occupancy: (B, 1, n, n) or (B, n, n) float, a map in [0, 1] (the mapper's probabilities);
@@ -309,7 +309,7 @@ def bfs_actions(occupancy: Tensor, goal: Tensor) -> Tensor:
         goal: (B, 2) int cell indices.
 
     Returns:
-        (B, n, n) int64 actions (SPEC §4 order) on the occupancy's device: the expert's lowest
+        (B, n, n) int64 actions (docs/spec.md §4 order) on the occupancy's device: the expert's lowest
         optimal action, 0 (N) where the map offers no path (the metrics then score the failure).
         The goal cell counts as free whatever the map says: the task names it, so it is known to
         be reachable, and a map that blocked it would leave every cell without an action.
@@ -376,7 +376,7 @@ def predict(
         policy: one of POLICIES (see `choose_actions`).
 
     Returns:
-        `choose_actions`'s dict: "actions" (B, n, n) int64 (SPEC §4 order), "logits" (B, 4, n, n)
+        `choose_actions`'s dict: "actions" (B, n, n) int64 (docs/spec.md §4 order), "logits" (B, 4, n, n)
         (None for bfs), "occupancy_in" (B, 1, n, n) what the policy saw, "mapper_logits" or
         None, "info".
     """
@@ -408,7 +408,7 @@ def evaluate_loader(
     progress: Any | None = None,
     policy: str = "planner",
 ) -> dict[str, float]:
-    """Mean metrics over a loader; always measured on the TRUE C-space (SPEC §8).
+    """Mean metrics over a loader; always measured on the TRUE C-space (docs/spec.md §8).
 
     Args:
         policy: one of POLICIES (`choose_actions`); "bfs" has no planner logits, so no loss,

@@ -17,8 +17,8 @@ ARM_XML = REPO_ROOT / "assets" / "arm.xml"
 # tests/test_assets.py checks the compiled model's geom_group against these.
 ARM_GROUP = 1
 OBSTACLE_GROUP = 2
-WORKSPACE_HALF_WIDTH = 1.0  # the workspace image covers [-1, 1]^2 m (SPEC §5)
-# Default side S of that image (SPEC §5: S x S pixels over the workspace); the renderer, the
+WORKSPACE_HALF_WIDTH = 1.0  # the workspace image covers [-1, 1]^2 m (docs/spec.md §5)
+# Default side S of that image (docs/spec.md §5: S x S pixels over the workspace); the renderer, the
 # generator and the mappers read it here. A dataset records its own as `image_size`.
 IMAGE_SIZE = 96
 
@@ -27,7 +27,7 @@ _FLOAT_FMT = "{:.9g}"  # 9 significant digits round-trip float32 exactly
 
 @dataclass(frozen=True)
 class ArmConfig:
-    """Arm geometry of SPEC §2. The one home of these numbers in Python; arm.xml must agree."""
+    """Arm geometry of docs/spec.md §2. The one home of these numbers in Python; arm.xml must agree."""
 
     link_lengths: tuple[float, float] = field(default=(0.42, 0.42), metadata={"help": "L1, L2 (m)"})
     link_radius: float = field(default=0.01, metadata={"help": "capsule radius of both links (m)"})
@@ -38,7 +38,7 @@ ARM = ArmConfig()
 
 @dataclass(frozen=True)
 class SceneConfig:
-    """Obstacle distribution of SPEC §2. Every number a scene depends on lives here."""
+    """Obstacle distribution of docs/spec.md §2. Every number a scene depends on lives here."""
 
     shape: str = field(default="star", metadata={"help": "obstacle shape family"})
     max_obstacles: int = field(default=5, metadata={"help": "obstacle count is uniform in 0..max"})
@@ -100,7 +100,7 @@ class Scene:
         the reference's renderer and point-in-polygon test. Sorted vertex angles with a gap over
         π give a loop that does not contain its slot centre and may cross itself, so no fan is
         exact; a slab (trapezoidal) decomposition is, for any loop. MuJoCo collides a mesh by its
-        hull, so each triangle is its own prism (SPEC §2). The pieces depend on the vertices only,
+        hull, so each triangle is its own prism (docs/spec.md §2). The pieces depend on the vertices only,
         so a scene rebuilt from stored vertices gets the same pieces, bit for bit.
         """
         return [_slab_pieces(poly) for poly in self.obstacles]
@@ -176,7 +176,7 @@ class Slot:
 
 def sample_scene(seed_or_rng: int | np.random.Generator,
                  config: SceneConfig | None = None) -> Scene:
-    """Draws one scene of SPEC §2's distribution.
+    """Draws one scene of docs/spec.md §2's distribution.
 
     Args:
         seed_or_rng: an int seed or a numpy Generator (advanced in place).
@@ -194,7 +194,7 @@ def sample_scene_slots(seed_or_rng: int | np.random.Generator,
     cfg = config if config is not None else SceneConfig()
     rng = np.random.default_rng(seed_or_rng)
     count = int(rng.integers(0, cfg.max_obstacles + 1))
-    # slots: random global phase, gaps from normalised U(a,b) increments (SPEC §2)
+    # slots: random global phase, gaps from normalised U(a,b) increments (docs/spec.md §2)
     phase = rng.uniform(0.0, 2 * math.pi)
     inc = rng.uniform(*cfg.slot_gap_increments, size=cfg.n_slots)
     angles = phase + 2 * math.pi * np.concatenate([[0.0], np.cumsum(inc)[:-1]]) / inc.sum()

@@ -74,7 +74,7 @@ def _point_in_polygon(p: np.ndarray, poly: np.ndarray) -> np.ndarray:
 def segment_polygon_distance(a: np.ndarray, b: np.ndarray, poly: np.ndarray) -> np.ndarray:
     """Distance (...,) from segments a->b (..., 2) to a filled polygon (k, 2); 0 if they meet.
 
-    Written from scratch (no fcl, no mujoco) as the independent reference of SPEC §3.
+    Written from scratch (no fcl, no mujoco) as the independent reference of docs/spec.md §3.
     """
     dist = np.full(a.shape[:-1], np.inf)
     hit = _point_in_polygon(a, poly) | _point_in_polygon(b, poly)

@@ -1,4 +1,4 @@
-"""Swept C-space (SPEC §3): soundness against MuJoCo itself, tightness, fcl vs numpy, any n >= 4."""
+"""Swept C-space (docs/spec.md §3): soundness against MuJoCo itself, tightness, fcl vs numpy, any n >= 4."""
 from __future__ import annotations
 
 import math
@@ -65,7 +65,7 @@ def test_swept_free_cells_are_collision_free_in_mujoco(busy_scenes, grids):
 
 
 def test_the_soundness_check_can_fail(busy_scenes):
-    """Centre labels are unsound (SPEC §3): the same MuJoCo probe finds contacts in their free cells."""
+    """Centre labels are unsound (docs/spec.md §3): the same MuJoCo probe finds contacts in their free cells."""
     scene = busy_scenes[0]
     free = np.argwhere(sweep(scene, 36, label="center") == 0)
     q = cell_samples(36, free, _SOUNDNESS_PER_SIDE).reshape(-1, 2)

@@ -1,4 +1,4 @@
-"""BFS expert against a brute-force reference; optimal actions; start/goal sampling (SPEC §4)."""
+"""BFS expert against a brute-force reference; optimal actions; start/goal sampling (docs/spec.md §4)."""
 import numpy as np
 import pytest
 

@@ -241,7 +241,7 @@ def test_image_size_renders_the_same_scenes_at_that_size(tiny, tmp_path):
         for i, (polys, count) in enumerate(zip(small[f"{split}/obstacles"],
                                                small[f"{split}/n_obstacles"])):
             raster = render.raster_workspace(Scene.from_padded(polys, int(count)), 48)
-            # a pixel centre on an edge may go either way in the render (SPEC §5): a few at most
+            # a pixel centre on an edge may go either way in the render (docs/spec.md §5): a few at most
             assert (raster != small[f"{split}/workspace"][i]).sum() <= 2, (split, i)
 
 

@@ -1,5 +1,5 @@
 """Mappers: shapes at 18 and 36 bins, gradients to the image, circular heads, config round trip;
-the kinematic lift against forward kinematics and SPEC §5, its locality and its exact symmetry."""
+the kinematic lift against forward kinematics and docs/spec.md §5, its locality and its exact symmetry."""
 
 import math
 
@@ -25,7 +25,7 @@ _TINY = {
 def _blobs(rng: np.random.Generator, b: int = 2, size: int = S) -> torch.Tensor:
     """(b, 1, size, size) binary images of a few random discs (obstacle-like, not noise)."""
     c = (np.arange(size) + 0.5) * 2 / size - 1
-    x, y = np.meshgrid(c, -c)  # SPEC §5: row 0 is +y
+    x, y = np.meshgrid(c, -c)  # docs/spec.md §5: row 0 is +y
     out = np.zeros((b, 1, size, size), np.float32)
     for i in range(b):
         for _ in range(4):
@@ -207,7 +207,7 @@ def _cell_distances(bins: int, i: int, j: int, label: str = "swept") -> tuple[np
 
 
 def _link_distance(q: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
-    """(size, size) m from every SPEC §5 pixel centre to link 1 and to link 2 at q."""
+    """(size, size) m from every docs/spec.md §5 pixel centre to link 1 and to link 2 at q."""
     c = (np.arange(size) + 0.5) * 2 / size - 1
     centres = np.stack(np.meshgrid(c, -c), -1)  # (row, col, 2): row 0 is +y
     elbow, tip = scene.forward_kinematics(q)

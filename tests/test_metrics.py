@@ -1,4 +1,4 @@
-"""Metrics against hand-made policies and a brute-force per-cell rollout (SPEC §4)."""
+"""Metrics against hand-made policies and a brute-force per-cell rollout (docs/spec.md §4)."""
 
 import collections
 
@@ -78,7 +78,7 @@ def _expert_policy(occ, goal):
 
 def test_action_table_matches_expert():
     np.testing.assert_array_equal(np.asarray(ACTION_DELTAS), expert.ACTION_DELTAS)
-    assert ACTION_DELTAS == ((-1, 0), (0, -1), (1, 0), (0, 1))  # SPEC §4: N, W, S, E
+    assert ACTION_DELTAS == ((-1, 0), (0, -1), (1, 0), (0, 1))  # docs/spec.md §4: N, W, S, E
 
 
 def test_neighbours_and_bfs_are_the_experts(monkeypatch):

@@ -10,7 +10,7 @@ import pytest
 from arm_idp import cspace, expert, motion, scene
 
 _TWO_PI = 2 * np.pi
-_N_SCENES = 50        # issue 5: expert paths execute with zero contacts on at least 50 scenes
+_N_SCENES = 50        # expert paths execute with zero contacts on at least 50 scenes
 _N_DYNAMIC = 12
 _DENSE = 16           # substeps per cell step for the contact test
 

@@ -1,4 +1,4 @@
-"""Workspace image (SPEC §5): pixel convention, MuJoCo segmentation vs analytic raster, fallback."""
+"""Workspace image (docs/spec.md §5): pixel convention, MuJoCo segmentation vs analytic raster, fallback."""
 from __future__ import annotations
 
 import gc

@@ -1,4 +1,4 @@
-"""Scene sampler (SPEC §2), convex decomposition, MJCF export, padding round-trip."""
+"""Scene sampler (docs/spec.md §2), convex decomposition, MJCF export, padding round-trip."""
 from __future__ import annotations
 
 import math

@@ -241,7 +241,7 @@ def _print_table(rows: list[dict[str, Any]]) -> None:
 
 
 def _targets(rows: list[dict[str, Any]], clock: str) -> list[dict[str, Any]]:
-    """Issue 3 targets per (family, n) where the needed rows exist; times from `clock` columns."""
+    """The speed targets per (family, n) where the needed rows exist; times from `clock` columns."""
     step, bwd = ("step_cpu_ms", "backward_cpu_ms") if clock == "cpu" else ("step_ms", "backward_ms")
     index = {(r["family"], r["n"], r["k"], r["mode"]): r for r in rows}
     checks = []

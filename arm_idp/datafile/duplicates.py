@@ -1,4 +1,4 @@
-"""No val/test problem is a training problem in disguise (SPEC §6).
+"""No val/test problem is a training problem in disguise (docs/spec.md §6).
 
 The planners are equivariant to torus translations, so a C-space that is a roll of another (along
 θ1, θ2 or both) is the same problem. `translation_key` names a grid's class under rolls; when a

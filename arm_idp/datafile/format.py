@@ -1,15 +1,15 @@
-"""Layout, version and validation of the HDF5 dataset file (SPEC §6).
+"""Layout, version and validation of the HDF5 dataset file (docs/spec.md §6).
 
 Per split group `train` / `val` / `test` (N samples each):
 
-    workspace      (N, S, S) uint8        obstacle mask, SPEC §5 (S = image size, 96)
+    workspace      (N, S, S) uint8        obstacle mask, docs/spec.md §5 (S = image size, 96)
     mjcf           (N,) vlen UTF-8 str    the scene, loadable by mujoco.MjModel.from_xml_string
     obstacles      (N, 5, 7, 2) float32   vertex loops (m), NaN-padded
     n_obstacles    (N,) uint8
     <n>/occupancy  (N, n, n) uint8        1 = occupied, axis 0 = θ1
     <n>/goal       (N, 2) int16           cell (i, j);  <n>/start likewise
     <n>/dist       (N, n, n) int16        BFS steps to the goal, −1 = occupied or unreachable
-    <n>/opt_actions (N, n, n) uint8       bitmask of optimal actions (SPEC §4)
+    <n>/opt_actions (N, n, n) uint8       bitmask of optimal actions (docs/spec.md §4)
 
 Version history: 1 = first release; 2 = reference obstacle shapes (no vertex-gap redraw, slots a
 random subset), no all-free C-space, no val/test C-space a torus translation of another split's.

@@ -1,4 +1,4 @@
-"""Mappers: 1xSxS workspace image -> n x n C-space logits (SPEC §8).
+"""Mappers: 1xSxS workspace image -> n x n C-space logits (docs/spec.md §8).
 
     unet        kinematic lift into C-space + circular residual U-Net (ours)  (mapper/kinematic.py)
     unet-image  the reference's residual U-Net in image space, the paper's baseline (mapper/unet.py)

@@ -1,7 +1,7 @@
 """`unet` (ours; `kinematic` before it became the default): a differentiable kinematic lift of the image into C-space, then a circular
-residual U-Net on the torus (SPEC §8).
+residual U-Net on the torus (docs/spec.md §8).
 
-The lift reproduces the geometry of the labels. The swept label of SPEC §3 marks a cell occupied iff
+The lift reproduces the geometry of the labels. The swept label of docs/spec.md §3 marks a cell occupied iff
 some link, placed at the centre of one of the cell's finest sub-cells and inflated by the finest
 inflation, touches an obstacle (`cspace.finest_checks`; the centre label: the cell centre,
 uninflated). So for every cell and link the lift knows, for every pixel, its distance d (in pixels)

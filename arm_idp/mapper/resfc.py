@@ -7,7 +7,7 @@ decoder by a global stage: the bottleneck is flattened and mapped by two fully c
 coarse g x g C-space feature grid, which is resized to n x n and refined by residual blocks with
 circular padding (the C-space is a torus), with the cell angles (sin, cos of θ1 and θ2 at the cell
 centres) as extra input channels, then a circular last conv to one logit. (It was `--mapper unet`
-before issue 10; runs trained then hold its config under that name.)
+before the U-Nets took the name; runs trained then hold its config under that name.)
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""`unet-image`: the reference's residual U-Net in image space (SPEC §8), the paper's workspace
+"""`unet-image`: the reference's residual U-Net in image space (docs/spec.md §8), the paper's workspace
 baseline (named `unet` until the lifted U-Net of mapper/kinematic.py, the better one, took the name).
 
 Stride-3 stem (96 -> 32) and a residual block, then levels of max-pool + residual block with

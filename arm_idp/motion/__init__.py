@@ -1,6 +1,6 @@
 """Execute C-space plans in MuJoCo: cell path -> joint motion -> contacts, clearance, video.
 
-A plan is a path of C-space cells (SPEC §3-§4). It becomes joint waypoints at cell centres, unwrapped
+A plan is a path of C-space cells (docs/spec.md §3-§4). It becomes joint waypoints at cell centres, unwrapped
 so every step moves one joint by ±Δ (the 0/2π seam is crossed the short way), then a dense
 interpolation that is executed on the scene's stored MJCF, either kinematically (set `qpos`, run
 kinematics and collision) or dynamically (drive the position actuators with `mj_step`).

@@ -61,7 +61,7 @@ def evaluate_executed(data_path: str | Path, split: str, bins: int, count: int |
                       config: MotionConfig = MotionConfig(), *, first: int = 0, batch_size: int = 32,
                       device: str = "cpu", progress: bool = False,
                       run_policy: str = "planner") -> dict[str, Any]:
-    """Executed success (SPEC §4) of a policy on the first `count` scenes of a split.
+    """Executed success (docs/spec.md §4) of a policy on the first `count` scenes of a split.
 
     The policy is actions_fn, else the trained run (a run directory or a `runs.load_run` result,
     planning through `runs.predict_actions`, i.e. through the mapper when the run has one, with
@@ -69,7 +69,7 @@ def evaluate_executed(data_path: str | Path, split: str, bins: int, count: int |
     the true C-space (lowest optimal action bit of opt_actions).
 
     Args:
-        data_path, split, bins: the HDF5 dataset (SPEC §6), its split and grid size.
+        data_path, split, bins: the HDF5 dataset (docs/spec.md §6), its split and grid size.
         count: scenes to evaluate (None = all from `first` on; clamped to the split).
         actions_fn: batch (dict of stacked `ArmDataset` tensors, B first) -> (B, n, n) int actions.
         dynamic: execute with mj_step and the position actuators instead of kinematically.

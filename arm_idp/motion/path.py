@@ -99,7 +99,7 @@ def plan_path(actions: np.ndarray, occupancy: np.ndarray, start: np.ndarray,
     """Greedy rollout of a policy (`policy.rollout`) from start, with the blocked move, if any.
 
     Args:
-        actions: (n, n) int action per cell, 0..3 = N, W, S, E (SPEC §4).
+        actions: (n, n) int action per cell, 0..3 = N, W, S, E (docs/spec.md §4).
         occupancy: (n, n) uint8, 1 = occupied, axis 0 = θ1.
         start, goal: (2,) int cell indices.
     """

@@ -70,7 +70,7 @@ _HEADLIGHT_WITH_SHADOWS = {"ambient": 0.35, "diffuse": 0.25}  # dimmer: leaves r
 _SHADOW_LIGHT = {"pos": (-1.2, 1.2, 2.0), "dir": (0.45, -0.45, -0.77), "diffuse": 0.6,
                  "cutoff": 45.0, "exponent": 10.0, "range": 10.0, "attenuation": (1.0, 0.0, 0.0),
                  "bulbradius": 0.02, "softness": 0.2}  # MuJoCo's <light> defaults, spot type
-_VIEW_METRES = 2.0  # camera `top` shows [-1, 1]² (SPEC §5): metres across the view
+_VIEW_METRES = 2.0  # camera `top` shows [-1, 1]² (docs/spec.md §5): metres across the view
 _MAX_TRACE = 200      # segments drawn; longer traces are subsampled to keep frames fast
 _DOT_FRACTION = 60    # dot radius = size / this
 _STRIP_RGB, _TEXT_RGB = (255, 255, 255), (20, 20, 20)

@@ -6,7 +6,7 @@
     clone = build_planner(planner.name, planner.bins, **planner.config)
 
 `vin`, `symvin`, `convgppn` unroll their step k times (ADP); the `id-` names solve the same step's
-fixed point with at most k forward iterations and differentiate it implicitly (IDP, SPEC §7). See
+fixed point with at most k forward iterations and differentiate it implicitly (IDP, docs/spec.md §7). See
 `arm_idp.planners.common.Planner` for the `info` dict.
 """
 from __future__ import annotations

@@ -17,7 +17,7 @@ from arm_idp.implicit import BACKWARD_MODES, implicit_solve, jacobian_penalty
 from arm_idp.implicit import solver_options as options_of
 from arm_idp.solvers import SOLVERS, STOPS
 
-N_ACTIONS = len(ACTIONS)  # SPEC §4: N, W, S, E; the action table's one home is arm_idp.expert
+N_ACTIONS = len(ACTIONS)  # docs/spec.md §4: N, W, S, E; the action table's one home is arm_idp.expert
 MAP_CHANNELS = 2  # the planner input [occupancy, goal]
 _EPS = 1e-12  # guards a relative change of an all-zero state
 # On a CPU a step over more cells (samples x n x n) than this runs in chunks: at 72 bins a batch
@@ -247,7 +247,7 @@ class Planner(nn.Module):
     Call: `logits, info = planner(occupancy, goal_map)`:
         occupancy: (B, 1, n, n) float in [0, 1], 1 = occupied, axis 2 = θ1.
         goal_map: (B, 1, n, n) one-hot goal.
-        logits: (B, 4, n, n), actions N, W, S, E (SPEC §4).
+        logits: (B, 4, n, n), actions N, W, S, E (docs/spec.md §4).
         info: "fwd_iters" (B,) int64, "fwd_residual" (B,), "bwd_iters" (B,) int64,
             "bwd_residual" (B,), "values" (B, 1, n, n) detached, and "jac_penalty" (B,) when
             config jac_samples > 0 and a graph is built. IDP adds "fwd_converged" and

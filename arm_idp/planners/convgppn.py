@@ -9,7 +9,7 @@
     h' = (1 - z) ⊙ h + z ⊙ c                     # the step f(h, x)
     logits = conv_1(h_final)                     # (B, 4, n, n)
 
-Every convolution, the gates' included, pads circularly (SPEC §7; the reference code padded the
+Every convolution, the gates' included, pads circularly (docs/spec.md §7; the reference code padded the
 GRU with zeros). `convgppn` unrolls exactly this step k times and `id-convgppn` solves its fixed
 point: one recurrence, one set of parameters. The x-side gate terms do not change across steps and
 are computed once per forward. No norm bound is imposed; the recurrent filters start at

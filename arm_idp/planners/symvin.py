@@ -65,7 +65,7 @@ def group_tables() -> tuple[tuple[tuple[int, ...], ...], tuple[int, ...]]:
 @lru_cache(maxsize=None)
 def action_permutation() -> tuple[tuple[int, ...], ...]:
     """σ[g][a]: the action whose displacement is action a's, transformed by g."""
-    deltas = [tuple(d) for d in ACTION_DELTAS.tolist()]  # (dθ1, dθ2) per action, SPEC §4
+    deltas = [tuple(d) for d in ACTION_DELTAS.tolist()]  # (dθ1, dθ2) per action, docs/spec.md §4
     perm = []
     for g in range(ORDER):
         row = []

@@ -6,7 +6,7 @@
     v' = max_a Q_a(v)                            # (B, 1, n, n)        the step f(v, x)
     logits = conv_1(Q(v_final))                  # (B, 4, n, n)        policy
 
-Fixed point (SPEC §7): an undiscounted learned Bellman step need not have one. Each value filter
+Fixed point (docs/spec.md §7): an undiscounted learned Bellman step need not have one. Each value filter
 W_v,a is used as W_eff,a = γ W_v,a / max(1, ||W_v,a||_1) (`discount` γ < 1). For sup-norm
 distances, |Q_a(v) - Q_a(u)| <= ||W_eff,a||_1 ||v - u||_∞ <= γ ||v - u||_∞, and a max over a of
 γ-Lipschitz maps is γ-Lipschitz, so f(·, x) is a γ-contraction for any learned weights: a unique
