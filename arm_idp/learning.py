@@ -879,11 +879,12 @@ def _unconverged_counts(info: dict[str, Any]) -> dict[str, float]:
     }
 
 
-# Seconds per sample on one core of this project's 2-core AMD EPYC, one thread (the runs of
-# docs/results.md): a planner training step per C-space cell and iteration, a mapper step per
-# cell; validation about a third of a training step. A first guess only: each epoch line's `eta`
-# rescales it by the seconds measured so far.
-_PLANNER_S_PER_CELL_ITER = 6.4e-7
+# Seconds per sample on one core of this project's 2-core AMD EPYC, one thread, beside another
+# run (how it trains; the default run's 22 epochs took 82 min): a planner training step per
+# C-space cell and iteration, a mapper step per cell (the workspace runs); validation about a
+# third of a training step. A first guess only: each epoch line's `eta` rescales it by the
+# seconds measured so far.
+_PLANNER_S_PER_CELL_ITER = 1.0e-6
 _MAPPER_S_PER_CELL = 4e-5
 _VAL_SHARE = 1 / 3
 
@@ -919,7 +920,7 @@ def plan_text(cfg: TrainConfig, plan: list[tuple[str, int, float]]) -> str:
         text += f"; --schedule {cfg.planner_schedule}"
     minutes = sum(seconds for *_, seconds in plan) / 60
     return (f"stages: {text}; about {minutes:.0f} min on one core of a 2-core CPU like this "
-            "project's (each epoch line gives its eta)")
+            "project's, beside another run (each epoch line gives its eta)")
 
 
 def unconverged_warning(val: dict[str, float], cfg: TrainConfig, k: int) -> str | None:
