@@ -129,7 +129,7 @@ class ArmDataset(Dataset):
 class LongerPaths(Dataset):
     """C-space samples made larger, their labels recomputed: training on paths longer than the
     stored resolution holds (a planner trained on 18-bin grids reaches only about 20 cells;
-    docs/results.md, "Where a transferred planner fails").
+    docs/studies/transfer.md, "Where a transferred planner fails").
 
     Each (n, n) occupancy grid is first upsampled `upsample` times (every cell a u x u block: the
     same scene at u times the resolution, in coarse steps), then tiled `tile` x `tile` (a torus of

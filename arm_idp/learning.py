@@ -63,7 +63,7 @@ LR_DECAYS = ("constant", "cosine")
 # --schedule: the planner stage's epochs in phases, each (its weight in the epochs, factors of
 # --lr, --jac-weight and K). "fixed-point" is the three chained runs that reach ID-ConvGPPN's fixed
 # point (15 epochs; 5 at a fifth of the rate with twice the penalty; 2 more at a tenth and twice
-# K: docs/results.md) made one run.
+# K: docs/studies/fixed-point.md) made one run.
 DEFAULT_JAC_WEIGHT = 0.5  # --jac-weight of implicit planners: keeps them near a fixed point
 DEFAULT_EPOCHS = 22  # the planner's epochs: the fixed-point schedule's 15 + 5 + 2
 DEFAULT_JOINT_EPOCHS = 3  # a workspace run's joint epochs after its mapper's

@@ -16,7 +16,7 @@ resolution, limit, MuJoCo execution) and compares each number at the digits the 
 one line per mismatch and exit 1, or one summary line and exit 0. With `--record` a number that
 moved is written into its JSON instead (every measured value of that evaluation, with a
 "recorded" entry naming the commit and what moved; after a change that moves numbers on
-purpose, listed in docs/results.md), one line per JSON, exit 0. A folder that is not a
+purpose, listed in docs/studies/pipeline.md), one line per JSON, exit 0. A folder that is not a
 published result, a checkpoint that does not load or data that cannot be regenerated: one line
 naming the file, exit 2.
 """

@@ -53,7 +53,7 @@ def test_lift_of_the_exact_distance_is_sound_against_the_sweep():
     occupied = torch.from_numpy(np.stack([cspace.sweep(sc, 18) for sc in scenes])).bool()
     assert occupied[reach <= -0.05].all()
     iou, _ = probe.best_iou(reach, occupied)
-    assert iou > 0.97  # docs/results.md: 0.994 on 500 validation scenes
+    assert iou > 0.97  # docs/studies/image-limit.md: 0.994 on 500 validation scenes
 
 
 def test_the_pixel_rule_is_sound_at_any_image_size_and_finer_images_decide_more():
@@ -125,7 +125,7 @@ def test_fitted_polygons_explain_the_image_with_few_vertices():
         assert sum(map(len, loops)) < sum(map(len, fit.level_loops(image))) / 3
         got, true = cspace.sweep(Scene(loops), 18).astype(bool), cspace.sweep(sc, 18).astype(bool)
         inter, union = inter + (got & true).sum(), union + (got | true).sum()
-    assert inter / union > 0.9  # docs/results.md: 0.95 at 36 bins on 200 validation scenes
+    assert inter / union > 0.9  # docs/studies/image-limit.md: 0.95 at 36 bins on 200 validation scenes
 
 
 def test_a_sliver_between_pixel_centres_is_hidden_and_a_box_is_not():

@@ -179,7 +179,7 @@ def test_vertex_radii_span_their_fraction_of_the_slot_size(monkeypatch):
 
 def test_center_label_occupancy_is_the_references():
     """Mean occupancy of non-empty centre-label 18-bin C-spaces is the reference's density scaled
-    by our capsules, 0.171 (docs/results.md; ~0.003 standard error on 800 draws): a guard against the
+    by our capsules, 0.171 (docs/studies/pipeline.md; ~0.003 standard error on 800 draws): a guard against the
     obstacle distribution drifting."""
     from arm_idp import cspace
 

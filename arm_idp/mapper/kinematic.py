@@ -326,7 +326,7 @@ def reach_loss(reach: Tensor, occupancy: Tensor) -> Tensor:
     """BCE of the lift's own decision, "occupied iff min over the cell's links and pixels of
     d + s <= 0", softened as sigmoid(-reach / REACH_TAU), against the labels (B, 1, n, n). It
     trains the sub-pixel stage on the decision the lift makes with it, where plain regression of
-    s saturates (docs/results.md)."""
+    s saturates (docs/studies/image-limit.md)."""
     return F.binary_cross_entropy_with_logits(-reach / REACH_TAU, occupancy)
 
 

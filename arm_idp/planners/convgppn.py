@@ -33,7 +33,7 @@ _GATES = 3         # update, reset, candidate
 @dataclass(frozen=True)
 class ConvGPPNConfig(IterConfig):
     """ConvGPPN widths and K. The paper's GPPN used l_h = 40 and a 150-channel encoder; the
-    defaults are those of the fixed-point recipe (32 / 16, K 60: docs/results.md), which reach
+    defaults are those of the fixed-point recipe (32 / 16, K 60: docs/studies/fixed-point.md), which reach
     99.8 % at 18 bins, smaller than the paper's and trainable on a 2-core CPU."""
 
     k: int = field(default=60, metadata={"help": "K_layer (ADP) or K_fwd (IDP): steps / max forward iterations"})

@@ -24,7 +24,7 @@ softened as sigmoid(-(r - tau) / 0.2 px) (the mapper's reach loss), beside the r
 tau is the best of a scan (reported). Each line also gives the rule's recall on the occupied cells
 the raster hides: no obstacle pixel centre within RINGS[-1] px of the cell's inflated links, so
 every lift feature reads "clear" (mostly sharp tips passing between pixel centres; they are few of
-the occupied cells but many of the cells where a workspace plan collides, docs/results.md).
+the occupied cells but many of the cells where a workspace plan collides, docs/studies/image-limit.md).
 Compare with `python -m arm_idp.bench limit` (the Bayes limit of any mapper) and the trained
 kinematic mapper's IoU in the README.
 """
