@@ -25,6 +25,7 @@ def test_walkthrough_notebook_executes(tmp_path):
     data = [o.get("data", {}) for o in outputs if o.output_type in ("display_data", "execute_result")]
     assert any("image/png" in d for d in data)                  # the scene / C-space / image figure
     assert any("<video" in d.get("text/html", "") for d in data)  # the embedded MP4
+    assert "published planner: reached" in text  # results/'s planner on the notebook's scene
     assert any("image/gif" in d for d in data)                  # the embedded GIF
     assert "'success': True" in text                             # the expert's report
     assert text.count("executed success") == 4

@@ -5,6 +5,7 @@ regenerated, with a number changed by hand, and on what verify cannot work with.
 import json
 import re
 import shutil
+from pathlib import Path
 
 import pytest
 
@@ -232,3 +233,20 @@ def test_the_readme_results_table_is_the_generated_one():
     assert (TABLE_BEGIN, TABLE_END) in blocks
     for (begin, end), block in blocks.items():
         assert text.split(begin, 1)[1].split(end, 1)[0] == "\n" + block
+
+
+def test_the_docs_python_example_plans_a_stored_scene_with_a_published_planner(
+        tmp_path, capsys, monkeypatch):
+    """docs/python.md's code, as written, in a folder holding results/ and a fresh 18-bin
+    data/arm2dof.h5: a published run is reloaded, plans a stored test scene, MuJoCo runs it."""
+    root = Path(__file__).parents[1]
+    code = re.search(r"```python\n(.*?)```", (root / "docs" / "python.md").read_text(), re.S)[1]
+    assert gen.main(["--bins", "18", "--train", "1", "--val", "0", "--test", "1", "--seed", "11",
+                     "--out", str(tmp_path / "data" / "arm2dof.h5"), "--workers", "1",
+                     "--no-progress"]) == 0
+    (tmp_path / "results").symlink_to(root / "results")
+    monkeypatch.chdir(tmp_path)
+    exec(compile(code, "docs/python.md", "exec"), {})
+    line = capsys.readouterr().out.strip().splitlines()[-1]
+    assert re.match(r"(reached|blocked|loop): \d+ steps \(BFS: \d+\), (executed|failed) in "
+                    r"MuJoCo, \d+ contacts, clearance -?\d+ mm$", line), line
