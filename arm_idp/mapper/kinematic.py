@@ -1,5 +1,5 @@
-"""`unet` (ours; `kinematic` before it became the default): a differentiable kinematic lift of the image into C-space, then a circular
-residual U-Net on the torus (docs/spec.md §8).
+"""`unet` (ours; `kinematic` before it became the default): a differentiable kinematic lift of
+the image into C-space, then a circular residual U-Net on the torus (docs/spec.md §8).
 
 The lift reproduces the geometry of the labels. The swept label of docs/spec.md §3 marks a cell occupied iff
 some link, placed at the centre of one of the cell's finest sub-cells and inflated by the finest
