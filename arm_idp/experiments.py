@@ -1096,6 +1096,11 @@ def collect(grid: Grid) -> list[dict]:
 
 
 def cmd_collect(grid: Grid) -> int:
+    # a published experiment holds each cell's best run only (each with data.json): collect would
+    # table the others as missing over the tables published
+    if any((grid.out / RUNS_FOLDER).glob("*/data.json")):
+        raise GridError(f"{grid.out} is a published experiment (each cell's best run, its tables "
+                        "as collect made them): collect the experiment it was published from")
     collect(grid)
     return 0
 

@@ -248,6 +248,11 @@ def test_an_experiment_is_published_whole_and_tabled_beside_the_paper(exp, tmp_p
     ckpt = runs.read_checkpoint(to / "runs" / vin.name / "best.pt")
     assert "optimizer" not in ckpt and (to / "runs" / vin.name / "data.json").is_file()
     assert (to / "runs" / vin.name / experiments.eval_output(grid, vin).name).is_file()
+    tables = (to / "results.md").read_text()  # collect there would table the others as missing
+    with pytest.raises(SystemExit) as e:
+        experiments.main(["collect", str(to)])
+    assert e.value.code == 2 and "is a published experiment" in capsys.readouterr().err
+    assert (to / "results.md").read_text() == tables
     # the README's grid table: %success as results.md prints it, beside the paper's figure
     root = to.parent
     (root / "headline.toml").write_text(
