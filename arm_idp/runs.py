@@ -1,7 +1,7 @@
 """Trained runs: checkpoint format, atomic save, reload, prediction and evaluation on a loader.
 
 Imported by `train`, `evaluate` and `replay`; it is not a CLI. A checkpoint is a flat dict
-(nanoGPT style, STYLE §5)::
+(nanoGPT style)::
 
     format        int, CHECKPOINT_FORMAT
     planner       planner state_dict          planner_name, planner_bins, planner_config

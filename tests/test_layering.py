@@ -1,4 +1,4 @@
-"""Layers only import downward (STYLE §2): torch-free stages and mujoco-free planners.
+"""Layers only import downward (dm_control style): torch-free stages and mujoco-free planners.
 
 Importing a module is not enough to see its layer: an import inside a function body runs only
 when that function is called (motion/path.py once reached torch that way). So the subprocess also
