@@ -57,11 +57,12 @@ def build_mapper(bins: int, name: str = "unet", **config) -> nn.Module:
         nn.Module with `.name`, `.bins`, `.config` (JSON-able; build_mapper(m.bins, m.name,
         **m.config) rebuilds it): (B, 1, S, S) float -> (B, 1, n, n) logits, S = image_size.
     """
+    name = canonical(name)
     cls = config_cls(name)
     if int(bins) != bins or bins < 4:
         raise ValueError(f"bins must be an integer >= 4, got {bins}")
     check_field_types(cls, config, f"mapper {name!r}")
-    return MAPPERS[canonical(name)](int(bins), cls(**config))
+    return MAPPERS[name](int(bins), cls(**config))
 
 
 def stored_name(name: str, config: dict) -> str:
