@@ -1292,4 +1292,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    # through the module's importable name: arm_idp.recipes imports arm_idp.experiments, whose
+    # GridError a __main__ copy of this file would not catch (a traceback, not one line)
+    from arm_idp.experiments import main as _main
+
+    raise SystemExit(_main())
