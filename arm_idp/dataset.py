@@ -15,9 +15,10 @@ from torch.utils.data import Dataset
 # The reader's vocabulary, importable from here too: split names, the error of a bad file.
 from arm_idp.datafile.format import (GRID_KEYS, SPLITS, DatasetError, error_line, file_attrs,
                                      open_checked, read_item)
-from arm_idp.expert import bfs
+from arm_idp.cspace import pool_any
+from arm_idp.expert import bfs, usable_goals
 
-__all__ = ["ArmDataset", "LongerPaths", "mirror", "choose_bins", "read_scene", "SPLITS", "DatasetError", "open_checked", "file_attrs"]
+__all__ = ["ArmDataset", "LongerPaths", "CoarserGrids", "mirror", "choose_bins", "read_scene", "SPLITS", "DatasetError", "open_checked", "file_attrs"]
 
 
 _SPLIT_KEYS = ("workspace", "obstacles", "n_obstacles")  # per scene, not per resolution
@@ -174,6 +175,69 @@ class LongerPaths(Dataset):
             "opt_actions": torch.from_numpy(opt_actions.astype(np.int64)),
             "index": item["index"],
         }
+
+
+class CoarserGrids(Dataset):
+    """C-space samples at 1/`factor` of their resolution, their labels recomputed: the coarse
+    phases of `train --schedule coarse-to-fine` (a planner trained to its fixed point at 18 bins
+    costs a quarter of one at 36 per epoch: docs/studies/transfer.md), from a file that holds the
+    fine grids only.
+
+    The (n, n) grid is any-pooled to (n/f, n/f) (`cspace.pool_any`: a coarse cell is occupied iff
+    one of its fine cells is, the grid a direct sweep at n/f bins gives: docs/spec.md §3). The goal
+    keeps its coarse cell, or, when that cell is occupied or has no free neighbour, moves to the
+    nearest usable goal on the torus (the lowest index among equals); the start likewise to the
+    nearest cell reachable from it. BFS relabels the grid (expert.bfs). A grid with no usable goal
+    keeps its goal's cell (start there too) and has no labelled cell (the loss skips it). No
+    workspace image.
+
+    Args:
+        base: an ArmDataset (or a Subset of one) of C-space samples.
+        factor: f >= 1, dividing the resolution.
+    """
+
+    def __init__(self, base: Dataset, factor: int):
+        if factor < 1:
+            raise ValueError(f"factor must be >= 1, got {factor}")
+        self.base, self.factor = base, int(factor)
+
+    def __len__(self) -> int:
+        return len(self.base)
+
+    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
+        item = self.base[index]
+        n = item["occupancy"].shape[-1] // self.factor
+        occupancy = pool_any(item["occupancy"][0].numpy().astype(np.uint8), n)
+        usable = usable_goals(occupancy)
+        goal = _nearest(usable, item["goal"].numpy() // self.factor)
+        if not usable[goal[0], goal[1]]:  # no usable goal: nothing to learn from this grid
+            dist, opt_actions = np.full((n, n), -1, np.int16), np.zeros((n, n), np.uint8)
+            start = goal
+        else:
+            dist, opt_actions = bfs(occupancy, goal.tolist())
+            start = _nearest(dist > 0, item["start"].numpy() // self.factor)
+        goal_map = np.zeros((1, n, n), np.float32)
+        goal_map[0, goal[0], goal[1]] = 1.0
+        return {
+            "occupancy": torch.from_numpy(occupancy[None].astype(np.float32)),
+            "goal_map": torch.from_numpy(goal_map),
+            "goal": torch.from_numpy(goal),
+            "start": torch.from_numpy(start),
+            "dist": torch.from_numpy(dist.astype(np.int64)),
+            "opt_actions": torch.from_numpy(opt_actions.astype(np.int64)),
+            "index": item["index"],
+        }
+
+
+def _nearest(mask: np.ndarray, cell: np.ndarray) -> np.ndarray:
+    """The cell of (n, n) bool `mask` nearest `cell` in torus L1 distance (the lowest flat index
+    among equals): `cell` itself when set, and when the mask is empty."""
+    n = mask.shape[0]
+    cells = np.argwhere(mask)
+    if not len(cells) or mask[cell[0], cell[1]]:
+        return cell.astype(np.int64)
+    gap = np.abs(cells - cell)
+    return cells[np.argmin(np.minimum(gap, n - gap).sum(1))].astype(np.int64)
 
 
 # Mirroring the workspace in its x axis (y -> -y) maps (θ1, θ2) to (-θ1, -θ2): the image's rows and

@@ -61,16 +61,24 @@ from arm_idp.solvers import SOLVERS
 OPTIMIZERS = ("rmsprop", "adam")
 LR_DECAYS = ("constant", "cosine")
 # --schedule: the planner stage's epochs in phases, each (its weight in the epochs, factors of
-# --lr, --jac-weight and K). "fixed-point" is the three chained runs that reach ID-ConvGPPN's fixed
+# --lr, --jac-weight and K, and the pooling of the grid: 2 trains on grids of half the --bins,
+# dataset.CoarserGrids). "fixed-point" is the three chained runs that reach ID-ConvGPPN's fixed
 # point (15 epochs; 5 at a fifth of the rate with twice the penalty; 2 more at a tenth and twice
-# K: docs/studies/fixed-point.md) made one run.
+# K: docs/studies/fixed-point.md) made one run. "coarse-to-fine" (a fresh implicit planner's
+# default from 36 bins up) runs those phases on the grids pooled to half the bins, then one epoch
+# at the full resolution with K scaled with the grid (4 x K): the 36-bin recipe's chain, whose
+# 18-bin stages cost a quarter per epoch (docs/studies/transfer.md), from the fine grids alone.
 DEFAULT_JAC_WEIGHT = 0.5  # --jac-weight of implicit planners: keeps them near a fixed point
-DEFAULT_EPOCHS = 22  # the planner's epochs: the fixed-point schedule's 15 + 5 + 2
-DEFAULT_JOINT_EPOCHS = 3  # a workspace run's joint epochs after its mapper's
-SCHEDULES: dict[str, tuple[tuple[int, float, float, int], ...]] = {
-    "constant": ((1, 1.0, 1.0, 1),),
-    "fixed-point": ((15, 1.0, 1.0, 1), (5, 0.2, 2.0, 1), (2, 0.1, 2.0, 2)),
+DEFAULT_EPOCHS = 22  # the planner's epochs under a constant schedule (else its weights' sum)
+DEFAULT_JOINT_EPOCHS = 3  # a workspace run's joint epochs after its mapper's, below 36 bins
+COARSE_FROM_BINS = 36  # the bins from which a fresh implicit planner trains coarse-to-fine
+SCHEDULES: dict[str, tuple[tuple[int, float, float, int, int], ...]] = {
+    "constant": ((1, 1.0, 1.0, 1, 1),),
+    "fixed-point": ((15, 1.0, 1.0, 1, 1), (5, 0.2, 2.0, 1, 1), (2, 0.1, 2.0, 2, 1)),
+    "coarse-to-fine": ((15, 1.0, 1.0, 1, 2), (5, 0.2, 2.0, 1, 2), (2, 0.1, 2.0, 2, 2),
+                       (1, 0.1, 2.0, 4, 1)),
 }
+_NO_PHASE = (1.0, 1.0, 1, 1)  # the factors of a run without a planner stage
 DEVICES = ("auto", "cpu", "cuda")
 # A workspace run's stages in order: the planner on the true C-space first, so that the mapper
 # stage is measured through a trained planner (best.pt: `TrainConfig.chooses_best`).
@@ -145,8 +153,8 @@ class TrainConfig:
     )
     epochs: int | None = field(
         default=None,
-        metadata={"help": f"total epochs, all stages (default: {DEFAULT_EPOCHS}, the planner's; a "
-                          "workspace run: the sum of its stages')"},
+        metadata={"help": "total epochs, all stages (default: the planner's, 22, or 23 under "
+                          "coarse-to-fine; a workspace run: the sum of its stages')"},
     )
     batch_size: int = field(default=32, metadata={"help": "batch size (per process under DDP)"})
     eval_batch_size: int = field(
@@ -163,9 +171,11 @@ class TrainConfig:
     schedule: str | None = field(
         default=None,
         metadata={
-            "help": f"one of {list(SCHEDULES)} (default: fixed-point for id- planners, constant "
-            "for unrolled ones): fixed-point splits the planner's epochs 15:5:2, the later "
-            "phases at 0.2 and 0.1 x --lr with 2 x --jac-weight, the last at 2 x K (the mapper "
+            "help": f"one of {list(SCHEDULES)} (default: fixed-point for id- planners, "
+            f"coarse-to-fine for a fresh one from {COARSE_FROM_BINS} bins, constant for unrolled "
+            "ones): fixed-point splits the planner's epochs 15:5:2, the later phases at 0.2 and "
+            "0.1 x --lr with 2 x --jac-weight, the last at 2 x K; coarse-to-fine runs them on "
+            "grids pooled to half the bins, then 1 epoch at the full bins and 4 x K (the mapper "
             "and joint stages after it keep the last phase's)"
         },
     )
@@ -209,15 +219,16 @@ class TrainConfig:
     planner_epochs: int | None = field(
         default=None,
         metadata={
-            "help": f"stage 1: planner pre-training epochs on the true C-space (default "
-            f"{DEFAULT_EPOCHS}, or 0 with --init-planner)"
+            "help": "stage 1: planner pre-training epochs on the true C-space (default: "
+            "the --schedule's, 22 or 23, or 0 with --init-planner)"
         },
     )
     mapper_epochs: int = field(default=6, metadata={"help": "stage 2: mapper pre-training epochs"})
     joint_epochs: int | None = field(
         default=None,
         metadata={"help": f"stage 3: joint epochs (default: the rest of --epochs, else "
-                          f"{DEFAULT_JOINT_EPOCHS})"},
+                          f"{DEFAULT_JOINT_EPOCHS}, or 0 from {COARSE_FROM_BINS} bins, where joint "
+                          "tuning lowered every measured run)"},
     )
     mapper_lambda: float = field(
         default=1.0, metadata={"help": "λ of the mapper BCE in the joint loss"}
@@ -405,6 +416,13 @@ class TrainConfig:
         if self.freeze_mapper and self.freeze_planner:
             raise ValueError("--freeze-mapper with --freeze-planner leaves nothing to train in "
                              "the joint stage: fix one of them")
+        if any(p[4] > 1 for p in SCHEDULES[self.planner_schedule]):
+            if (self.tile, self.upsample) != (1, 1):
+                raise ValueError("--schedule coarse-to-fine pools the stored grids: it cannot "
+                                 "also --tile or --upsample them")
+            if self.bins % 2 or self.bins // 2 < MIN_BINS:
+                raise ValueError(f"--schedule coarse-to-fine trains on half the bins: --bins "
+                                 f"{self.bins} is not an even number >= {2 * MIN_BINS}")
         if self.mapper is not None and (self.tile, self.upsample) != (1, 1):
             raise ValueError("--tile and --upsample reshape the C-space, not the workspace image: "
                              "they train a planner without --mapper")
@@ -419,17 +437,21 @@ class TrainConfig:
 
     def stage_epochs(self) -> tuple[int, int, int]:
         """(planner, mapper, joint) epochs, in STAGES' order; a C-space run is all `planner`."""
+        phases = SCHEDULES[self.planner_schedule]
+        default = DEFAULT_EPOCHS if len(phases) == 1 else sum(p[0] for p in phases)
         if self.mapper is None:
-            return (self.epochs or DEFAULT_EPOCHS), 0, 0
+            return (self.epochs or default), 0, 0
         p = (
             self.planner_epochs
             if self.planner_epochs is not None
-            else (0 if self.init_planner else DEFAULT_EPOCHS)
+            else (0 if self.init_planner else default)
         )
         if self.joint_epochs is not None:
             j = self.joint_epochs
+        elif self.epochs is None:
+            j = DEFAULT_JOINT_EPOCHS if self.bins < COARSE_FROM_BINS else 0
         else:
-            j = DEFAULT_JOINT_EPOCHS if self.epochs is None else self.epochs - self.mapper_epochs - p
+            j = self.epochs - self.mapper_epochs - p
         return p, self.mapper_epochs, j
 
     def subpixel_weights(self) -> dict[str, float]:
@@ -442,17 +464,19 @@ class TrainConfig:
         i = STAGES.index(stage)
         return sum(epochs[:i]), epochs[i]
 
-    def phase(self, epoch: int) -> tuple[float, float, int]:
-        """(factors of --lr, --jac-weight and K) of 0-based `epoch` under --schedule: its phase
-        of the planner stage (the last after it; the first, all ones, for a run without one:
-        a planner from --init-planner is tuned as it was trained)."""
+    def phase(self, epoch: int) -> tuple[float, float, int, int]:
+        """(factors of --lr, --jac-weight and K, and the grid's pooling) of 0-based `epoch`
+        under --schedule: its phase of the planner stage (the last after it; all ones for a run
+        without one: a planner from --init-planner is tuned as it was trained)."""
         first, count = self.stage_span("planner")
         phases = SCHEDULES[self.planner_schedule]
         if count == 0:
-            return phases[0][1:]
+            return _NO_PHASE
         whole = sum(p[0] for p in phases)  # each phase ends at its share of count, rounded half up
         ends = [(2 * count * sum(p[0] for p in phases[: i + 1]) + whole) // (2 * whole)
                 for i in range(len(phases))]
+        if phases[-1][4] < phases[0][4]:  # the full grid, however few the epochs: the last one
+            ends = [min(end, count - 1) for end in ends[:-1]] + [count]
         at = next((i for i, end in enumerate(ends) if epoch - first < end), len(phases) - 1)
         return phases[at][1:]
 
@@ -472,7 +496,10 @@ class TrainConfig:
         """--schedule, or its default: fixed-point for an implicit planner, else constant."""
         if self.schedule is not None:
             return self.schedule
-        return "fixed-point" if self.implicit else "constant"
+        if not self.implicit:
+            return "constant"
+        fresh = self.init_planner is None and (self.tile, self.upsample) == (1, 1)
+        return "coarse-to-fine" if fresh and self.bins >= COARSE_FROM_BINS else "fixed-point"
 
     def chooses_best(self, epoch: int) -> bool:
         """Whether 0-based `epoch` may be best.pt: a workspace run's mapper and joint epochs (they
@@ -892,13 +919,14 @@ _VAL_SHARE = 1 / 3
 def stage_plan(cfg: TrainConfig, k: int, n_train: int, n_val: int) -> list[tuple[str, int, float]]:
     """(stage, epochs, estimated seconds) of each stage the run has, in order; `k`: the planner's
     K before --schedule's factors."""
-    cells = (cfg.bins * cfg.upsample * cfg.tile) ** 2
     plan = []
     for stage, epochs in zip(STAGES, cfg.stage_epochs()):
         first = cfg.stage_span(stage)[0]
         seconds = 0.0
         for epoch in range(first, first + epochs):
-            planner = _PLANNER_S_PER_CELL_ITER * cells * k * cfg.phase(epoch)[2]
+            *_, k_factor, pool = cfg.phase(epoch)
+            cells = (cfg.bins * cfg.upsample * cfg.tile // pool) ** 2
+            planner = _PLANNER_S_PER_CELL_ITER * cells * k * k_factor
             mapper = _MAPPER_S_PER_CELL * cfg.bins ** 2 if cfg.mapper is not None else 0.0
             step = {"planner": planner, "mapper": mapper, "joint": planner + mapper}[stage]
             seconds += n_train * step + n_val * _VAL_SHARE * (planner + (stage != "planner")
@@ -918,6 +946,10 @@ def plan_text(cfg: TrainConfig, plan: list[tuple[str, int, float]]) -> str:
                      for stage, epochs, _ in plan)
     if cfg.planner_schedule != "constant":
         text += f"; --schedule {cfg.planner_schedule}"
+        first, count = cfg.stage_span("planner")
+        coarse = sum(cfg.phase(e)[3] > 1 for e in range(first, first + count))
+        if coarse:
+            text += f" (its first {coarse} epochs on grids pooled to {cfg.bins // 2} bins)"
     minutes = sum(seconds for *_, seconds in plan) / 60
     return (f"stages: {text}; about {minutes:.0f} min on one core of a 2-core CPU like this "
             "project's, beside another run (each epoch line gives its eta)")
@@ -947,8 +979,10 @@ def epoch_summary(row: dict[str, Any], total: int, cspace_of_workspace: bool = F
         v = row.get(key)
         return "-" if v is None else fmt.format(v)
 
+    coarse = f" at {row['bins']} bins" if row.get("pooled") else ""
+
     text = (
-        f"epoch {row['epoch']}/{total} [{row['stage']}] loss {f('train/loss')} "
+        f"epoch {row['epoch']}/{total} [{row['stage']}{coarse}] loss {f('train/loss')} "
         f"val success{' (true C-space)' if cspace_of_workspace else ''} "
         f"{f('val/success', '{:.2%}')} optimal {f('val/optimal', '{:.2%}')}"
     )
@@ -1063,7 +1097,7 @@ def _train(
     progress: bool,
     where: dict[str, int],
 ) -> None:
-    from arm_idp.dataset import ArmDataset, LongerPaths
+    from arm_idp.dataset import ArmDataset, CoarserGrids, LongerPaths
     from arm_idp.planners import build_planner
 
     device = d.device
@@ -1089,6 +1123,13 @@ def _train(
         train_set, batch_size=cfg.batch_size, sampler=sampler, num_workers=cfg.workers
     )
     val_loader = DataLoader(val_set, batch_size=cfg.eval_batch_size, num_workers=cfg.workers)
+    loaders = {1: (loader, val_loader)}  # by the grid's pooling (--schedule coarse-to-fine: 2)
+    for pool in {p[4] for p in SCHEDULES[cfg.planner_schedule]} - {1}:
+        coarse = [CoarserGrids(s, pool) for s in (train_set, val_set)]
+        loaders[pool] = (DataLoader(coarse[0], batch_size=cfg.batch_size, sampler=sampler,
+                                    num_workers=cfg.workers),
+                         DataLoader(coarse[1], batch_size=cfg.eval_batch_size,
+                                    num_workers=cfg.workers))
 
     # -- model / optimizer ----------------------------------------------------------------------
     if cfg.init_planner is not None:
@@ -1163,7 +1204,9 @@ def _train(
     took: list[float] = []  # measured seconds of the epochs this process ran
     for epoch in range(start_epoch, total):
         stage = cfg.stage(epoch)
-        planner.set_k(base_k * cfg.phase(epoch)[2])
+        *_, k_factor, pool = cfg.phase(epoch)
+        planner.set_k(base_k * k_factor)
+        loader, val_loader = loaders[pool]
         sampler.set_epoch(epoch)
         t0 = time.perf_counter()
         stats, step = train_epoch(
@@ -1177,6 +1220,8 @@ def _train(
             "step": step,
             "lr": optimizer.param_groups[0]["lr"],  # the epoch's last step's
             "k": planner.config["k"],
+            "bins": cfg.bins // pool,
+            "pooled": pool > 1,  # a coarse phase: trained and validated on pooled grids
             "train/seconds": train_seconds,
             "train/peak_mb": _peak_mb(device),
         }

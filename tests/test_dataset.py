@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from arm_idp import dataset, expert
+from arm_idp import cspace, dataset, expert
 from arm_idp.datafile.duplicates import translation_key
 from arm_idp.datafile.format import FORMAT, FORMAT_VERSION, shard_range
 from arm_idp.datafile.merge import merge
@@ -488,6 +488,52 @@ def test_longer_paths_by_hand():
     up = dataset.LongerPaths(base, upsample=2)[0]
     assert up["occupancy"][0, :, 2:4].all() and up["occupancy"].sum() == 16
     assert up["start"].tolist() == [0, 4] and int(up["dist"][0, 4]) == 4  # 4, 5, 6, 7, 0
+
+
+def test_coarser_grids_by_hand():
+    # fine cell (1, 1) occupies coarse cell (0, 0), the goal's: the goal moves to the nearest
+    # usable coarse cell, (0, 1) before (0, 3), (1, 0) and (3, 0) (the lowest index among equals)
+    occupancy = np.zeros((8, 8), np.uint8)
+    occupancy[1, 1] = 1
+    coarse = dataset.CoarserGrids([_item(occupancy, (0, 0), (7, 7))], 2)[0]
+    assert coarse["occupancy"].shape == (1, 4, 4) and coarse["occupancy"].sum() == 1
+    assert coarse["occupancy"][0, 0, 0] == 1
+    assert coarse["goal"].tolist() == [0, 1] and coarse["goal_map"][0, 0, 1] == 1
+    assert coarse["start"].tolist() == [3, 3]  # reachable: kept
+    assert torch.equal(coarse["dist"], torch.from_numpy(expert.bfs(
+        coarse["occupancy"][0].numpy(), (0, 1))[0].astype(np.int64)))
+    # a start whose coarse cell is occupied moves to the nearest reachable cell; the goal stays
+    occupancy = np.zeros((8, 8), np.uint8)
+    occupancy[4:6, 6] = 1  # coarse cells (2, 3)
+    coarse = dataset.CoarserGrids([_item(occupancy, (0, 0), (4, 7))], 2)[0]
+    assert coarse["goal"].tolist() == [0, 0] and coarse["start"].tolist() == [1, 3]
+    assert int(coarse["dist"][1, 3]) == 2 and int(coarse["dist"][2, 3]) == -1
+    # no usable goal left (every coarse cell occupied): nothing labelled, the goal's cell kept
+    occupancy = np.ones((8, 8), np.uint8)
+    occupancy[0, 0] = occupancy[0, 1] = 0
+    coarse = dataset.CoarserGrids([_item(occupancy, (0, 0), (0, 1))], 2)[0]
+    assert coarse["goal"].tolist() == [0, 0] and coarse["start"].tolist() == [0, 0]
+    assert (coarse["dist"] == -1).all() and not coarse["opt_actions"].any()
+
+
+def test_coarser_grids_pool_the_stored_grids(tmp_path):
+    path = tmp_path / "d.h5"
+    _write(path)
+    ds = ArmDataset(path, "train", 8, with_image=False)
+    for i in range(len(ds)):
+        item, coarse = ds[i], dataset.CoarserGrids(ds, 2)[i]
+        occupancy = cspace.pool_any(item["occupancy"][0].numpy().astype(np.uint8), 4)
+        assert np.array_equal(coarse["occupancy"][0].numpy(), occupancy)
+        goal, start = coarse["goal"].tolist(), coarse["start"].tolist()
+        if not expert.usable_goals(occupancy).any():
+            assert start == goal and (coarse["dist"] == -1).all()
+            continue
+        assert expert.usable_goals(occupancy)[goal[0], goal[1]]
+        dist, opt = expert.bfs(occupancy, goal)
+        assert torch.equal(coarse["dist"], torch.from_numpy(dist.astype(np.int64)))
+        assert torch.equal(coarse["opt_actions"], torch.from_numpy(opt.astype(np.int64)))
+        assert dist[start[0], start[1]] > 0
+    assert torch.equal(dataset.CoarserGrids(ds, 1)[0]["occupancy"], ds[0]["occupancy"])
 
 
 def test_longer_paths_relabel_the_stored_grids(tmp_path):

@@ -157,6 +157,16 @@ def test_a_bad_recipe_is_one_line_and_writes_nothing(edit, pattern, data, tmp_pa
     assert not (tmp_path / "out").exists()
 
 
+def test_a_bad_recipe_is_one_line_from_the_command_line_too(data, tmp_path):
+    """As a user types it (`python -m arm_idp.experiments`, the module run as __main__ while
+    arm_idp.recipes imports it by name): the same one line and exit 2, no traceback."""
+    path = _recipe(tmp_path, data, _TWO_STAGES.replace("lr = 5e-4", "lrr = 5e-4"))
+    proc = _run(path)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 2 and len(err.strip().splitlines()) == 1, err
+    assert "unknown train flag 'lrr'" in err and not (tmp_path / "out").exists()
+
+
 def test_the_repository_recipes_load():
     """Every recipe under recipes/ parses, its stages start from earlier ones, and its flags are
     train's (the data files are not checked: they are made by gen)."""
@@ -188,18 +198,23 @@ def test_each_stage_is_the_command_of_the_published_run_it_names():
     assert len(compared) == 9, compared
 
 
-def test_the_default_recipe_is_what_train_does_with_no_flags():
-    """recipes/default-18.toml spells out train's defaults: the same config, flag for flag (the
-    planner's widths and K by what they build)."""
+@pytest.mark.parametrize("name, bins, mapper", [("default-18", 18, None), ("default-36", 36, "unet")])
+def test_the_default_recipe_is_what_train_does_with_no_flags(name, bins, mapper):
+    """recipes/default-18.toml spells out train's defaults (default-36.toml: `--mapper unet` on a
+    36-bin file): the same config, flag for flag (the planner's widths and K by what they build,
+    the stages' epochs by their count)."""
     from arm_idp.learning import TrainConfig, planner_kwargs
     from arm_idp.planners import build_planner
     from arm_idp.train import changed_flags
 
     root = Path(__file__).parents[1]
-    spec = recipes.load_recipe(root / "recipes/default-18.toml", check_data=False).runs[0]
-    default = TrainConfig(data=spec.config.data, bins=18, out=spec.config.out)
-    widths = ("hidden", "l_h", "k")
+    spec = recipes.load_recipe(root / f"recipes/{name}.toml", check_data=False).runs[0]
+    default = TrainConfig(data=spec.config.data, bins=bins, out=spec.config.out, mapper=mapper)
+    spelled = ("hidden", "l_h", "k", "epochs", "planner_epochs")
     assert [d for d in changed_flags(default, spec.config)
-            if d.split()[0].lstrip("-").replace("-", "_") not in widths] == []
-    built = [build_planner(c.planner, 18, **planner_kwargs(c)).config for c in (default, spec.config)]
+            if d.split()[0].lstrip("-").replace("-", "_") not in spelled] == []
+    assert default.stage_epochs() == spec.config.stage_epochs()
+    assert default.planner_schedule == spec.config.planner_schedule
+    built = [build_planner(c.planner, bins, **planner_kwargs(c)).config
+             for c in (default, spec.config)]
     assert built[0] == built[1]

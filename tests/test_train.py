@@ -1392,9 +1392,9 @@ def test_cosine_lr_decay_falls_to_zero_over_the_stage_and_resumes_exactly(data, 
 def test_fixed_point_schedule_splits_the_planner_epochs_15_5_2():
     cfg = learning.TrainConfig(epochs=22, schedule="fixed-point")
     phases = [cfg.phase(e) for e in range(22)]
-    assert phases == [(1.0, 1.0, 1)] * 15 + [(0.2, 2.0, 1)] * 5 + [(0.1, 2.0, 2)] * 2
+    assert phases == [(1.0, 1.0, 1, 1)] * 15 + [(0.2, 2.0, 1, 1)] * 5 + [(0.1, 2.0, 2, 1)] * 2
     assert cfg.stage_lr("planner", 0.9, 16) == pytest.approx(0.2 * cfg.lr)
-    assert learning.TrainConfig(epochs=22, planner="vin").phase(21) == (1.0, 1.0, 1)  # unrolled: constant
+    assert learning.TrainConfig(epochs=22, planner="vin").phase(21) == (1.0, 1.0, 1, 1)  # unrolled: constant
     # a workspace run: the planner stage (first) is split; the mapper and joint stages after
     # it keep the last phase's K and penalty; the fresh mapper trains at --lr, the joint stage
     # at the last phase's rate unless --joint-lr says (which is not scaled)
@@ -1407,7 +1407,7 @@ def test_fixed_point_schedule_splits_the_planner_epochs_15_5_2():
     assert dataclasses.replace(ws, joint_lr=3e-4).stage_lr("joint", 0.5, 29) == pytest.approx(3e-4)
     # no planner stage (--init-planner): nothing to ramp, that planner tuned at its own K
     tuned = learning.TrainConfig(mapper="unet", init_planner="RUN", schedule="fixed-point")
-    assert [tuned.phase(e) for e in range(tuned.total_epochs)] == [(1.0, 1.0, 1)] * 9
+    assert [tuned.phase(e) for e in range(tuned.total_epochs)] == [(1.0, 1.0, 1, 1)] * 9
     assert tuned.stage_lr("joint", 0.5, 8) == pytest.approx(tuned.lr)
     # best.pt: the last phase's epochs (the K it keeps), a workspace run's workspace epochs
     assert [e for e in range(22) if cfg.chooses_best(e)] == [20, 21]
@@ -1416,6 +1416,47 @@ def test_fixed_point_schedule_splits_the_planner_epochs_15_5_2():
     assert [e for e in range(30) if ws.chooses_best(e)] == list(range(22, 30))
     with pytest.raises(ValueError, match=r"unknown --schedule 'ramp'"):
         learning.TrainConfig(schedule="ramp")
+
+
+def test_coarse_to_fine_is_a_fresh_implicit_planners_default_from_36_bins():
+    cfg = learning.TrainConfig(bins=36)
+    assert cfg.planner_schedule == "coarse-to-fine" and cfg.total_epochs == 23
+    phases = [cfg.phase(e) for e in range(23)]
+    # the fixed-point phases on grids pooled to 18 bins, then one epoch at 36 bins and 4 x K
+    assert phases == ([(1.0, 1.0, 1, 2)] * 15 + [(0.2, 2.0, 1, 2)] * 5 + [(0.1, 2.0, 2, 2)] * 2
+                      + [(0.1, 2.0, 4, 1)])
+    assert [e for e in range(23) if cfg.chooses_best(e)] == [22]
+    # however few the epochs, the last is at the full grid
+    assert [learning.TrainConfig(bins=36, epochs=n).phase(n - 1)[3] for n in (1, 2, 4)] == [1] * 3
+    assert learning.TrainConfig(bins=36, epochs=4).phase(2)[3] == 2
+    # below 36 bins, from --init-planner, unrolled, or upsampled/tiled: not coarse-to-fine
+    for kw in ({}, {"bins": 36, "init_planner": "RUN"}, {"bins": 36, "planner": "convgppn"},
+               {"bins": 36, "upsample": 2}):
+        assert learning.TrainConfig(**kw).planner_schedule != "coarse-to-fine", kw
+    # the workspace task from 36 bins: no joint stage by default (joint tuning lowered every
+    # measured 36-bin run: docs/studies/workspace.md)
+    assert learning.TrainConfig(bins=36, mapper="unet").stage_epochs() == (23, 6, 0)
+    assert learning.TrainConfig(bins=18, mapper="unet").stage_epochs() == (22, 6, 3)
+    assert "its first 22 epochs on grids pooled to 18 bins" in learning.plan_text(
+        cfg, learning.stage_plan(cfg, 60, 100, 10))
+    with pytest.raises(ValueError, match="not an even number >= 8"):
+        learning.TrainConfig(bins=37, schedule="coarse-to-fine")
+    with pytest.raises(ValueError, match="cannot also --tile or --upsample"):
+        learning.TrainConfig(bins=36, schedule="coarse-to-fine", tile=2)
+
+
+def test_a_coarse_to_fine_run_trains_on_pooled_grids_then_the_full_ones(data, tmp_path, capsys):
+    out = tmp_path / "c2f"
+    assert _train(data, out, "--schedule", "coarse-to-fine", "--epochs", "3", "--no-progress") == 0
+    rows = runs.read_metrics(out)
+    assert [(r["bins"], r["pooled"], r["k"]) for r in rows] == [(BINS // 2, True, 8)] * 2 + [
+        (BINS, False, 32)]
+    assert [r["best/epoch"] for r in rows] == [None, None, 3]
+    lines = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("epoch ")]
+    assert lines[0].startswith(f"epoch 1/3 [planner at {BINS // 2} bins]")
+    assert lines[2].startswith("epoch 3/3 [planner]")
+    test = json.loads((out / "test.json").read_text())
+    assert test["k"] == 32 and test["epoch"] == 3  # tested at the full grid and its K
 
 
 def test_a_scheduled_run_follows_its_phases_and_resumes_on_them(data, tmp_path, monkeypatch):
