@@ -13,10 +13,17 @@ import torch
 from torch.utils.data import Dataset
 
 # The reader's vocabulary, importable from here too: split names, the error of a bad file.
-from arm_idp.datafile.format import (GRID_KEYS, SPLITS, DatasetError, error_line, file_attrs,
-                                     open_checked, read_item)
-from arm_idp.cspace import pool_any
-from arm_idp.expert import bfs, usable_goals
+from arm_idp.datafile.format import (
+    GRID_KEYS,
+    SPLITS,
+    DatasetError,
+    error_line,
+    file_attrs,
+    open_checked,
+    read_item,
+)
+from arm_idp.world.cspace import pool_any
+from arm_idp.world.expert import bfs, usable_goals
 
 __all__ = ["ArmDataset", "LongerPaths", "CoarserGrids", "mirror", "choose_bins", "read_scene", "SPLITS", "DatasetError", "open_checked", "file_attrs"]
 
@@ -114,7 +121,10 @@ class ArmDataset(Dataset):
         if self.with_image:
             item["workspace"] = torch.from_numpy(raw["workspace"].astype(np.float32)[None])
         if self.sdf_cap is not None:
-            from arm_idp.scene import Scene, signed_distance_px  # local: only this path needs it
+            from arm_idp.world.scene import (  # local: only this path needs it
+                Scene,
+                signed_distance_px,
+            )
 
             polygons = Scene.from_padded(raw["obstacles"], int(raw["n_obstacles"])).obstacles
             sdf = signed_distance_px(polygons, raw["workspace"], self.sdf_cap)
@@ -307,7 +317,10 @@ def read_scene(path: str | os.PathLike, split: str, index: int):
         DatasetError: a bad file, split or index, or a damaged chunk (naming split and index).
     """
     from arm_idp.config import from_dict
-    from arm_idp.scene import Scene, SceneConfig  # local: training loaders need no mujoco/trimesh
+    from arm_idp.world.scene import (  # local: training loaders need no mujoco/trimesh
+        Scene,
+        SceneConfig,
+    )
 
     if split not in SPLITS:
         raise DatasetError(f"unknown split {split!r}; choose from {list(SPLITS)}")

@@ -49,8 +49,8 @@ from arm_idp.config import (
     signals_as_interrupt,
 )
 from arm_idp.dataset import SPLITS, DatasetError
-from arm_idp.expert import MIN_BINS
 from arm_idp.runs import POLICIES
+from arm_idp.world.expert import MIN_BINS
 
 
 @dataclass(frozen=True)

@@ -42,7 +42,6 @@ from pathlib import Path
 from typing import Any
 
 from arm_idp import runs
-from arm_idp.expert import MIN_BINS
 from arm_idp.config import (
     Interrupted,
     OneLineParser,
@@ -52,6 +51,7 @@ from arm_idp.config import (
     replace_when_done,
     signals_as_interrupt,
 )
+from arm_idp.world.expert import MIN_BINS
 
 _PROG = "python -m arm_idp.experiments"
 _TOP_KEYS = ("out", "planners", "k", "seeds", "labels", "average_k", "data", "train", "bins",
@@ -226,9 +226,9 @@ def _evaluate_table(ev: dict, where: str) -> tuple[int, bool, tuple[int, ...], t
 def check_run_config(cfg: Any, data: str, checked: set) -> None:
     """Builds the planner (and mapper) a run's config asks for, as train would, each config once
     (`checked` holds those seen): a refused option fails here, before any training."""
-    from arm_idp.mapper import build_mapper, config_cls
-    from arm_idp.planners import PLANNERS, build_planner
     from arm_idp.learning import check_planner, mapper_kwargs, planner_kwargs
+    from arm_idp.nets.mapper import build_mapper, config_cls
+    from arm_idp.nets.planners import PLANNERS, build_planner
 
     key = json.dumps([cfg.planner, cfg.bins, planner_kwargs(cfg)], sort_keys=True)
     if cfg.planner in PLANNERS and key not in checked:
@@ -257,8 +257,8 @@ def load_grid(path: str | os.PathLike, out: str | None = None, seeds: list[int] 
         import tomllib
     except ModuleNotFoundError:  # Python 3.10
         import tomli as tomllib  # type: ignore[no-redef]
-    from arm_idp.planners import PLANNERS
     from arm_idp.learning import TrainConfig
+    from arm_idp.nets.planners import PLANNERS
 
     path, where = Path(path), str(path)
     try:
@@ -361,7 +361,7 @@ def _image_attrs(data: str) -> dict[str, Any]:
     """The file attributes a mapper is built for (the default image size when the file is not
     made yet: --print-commands)."""
     from arm_idp.datafile.format import DatasetError, file_attrs, open_checked
-    from arm_idp.scene import IMAGE_SIZE
+    from arm_idp.world.scene import IMAGE_SIZE
 
     try:
         with open_checked(data) as f:
@@ -393,8 +393,8 @@ _DONE = ("finished", "diverged")  # states with a result
 def changed_flags(spec: RunSpec) -> list[str]:
     """How the flags the run was trained with differ from what the grid gives it now
     ("--lr 0.001 -> 0.0005"); only what a resume may change (--epochs, ...) may differ."""
-    from arm_idp.train import changed_flags
     from arm_idp.learning import runs_config_from
+    from arm_idp.train import changed_flags
 
     saved = _read_json(spec.out / runs.CONFIG_FILE) or {}
     try:
@@ -1185,8 +1185,15 @@ def readme_tables(folder: Path) -> dict[tuple[str, str], str]:
     Raises:
         GridError: headline.toml, a run, or the experiment's results.csv cannot be read.
     """
-    from arm_idp.published import (GRID_BEGIN, GRID_END, TABLE_BEGIN, TABLE_END, VerifyError,
-                                   read_headline, results_table)
+    from arm_idp.published import (
+        GRID_BEGIN,
+        GRID_END,
+        TABLE_BEGIN,
+        TABLE_END,
+        VerifyError,
+        read_headline,
+        results_table,
+    )
 
     try:
         headline = read_headline(folder)

@@ -9,11 +9,11 @@ from typing import Any
 import numpy as np
 from torch import Tensor
 
-from arm_idp.cspace import cell_centers
 from arm_idp import palette
-from arm_idp.policy import ACTION_DELTAS, rollout
 from arm_idp.runs import Run, predict
-from arm_idp.scene import forward_kinematics
+from arm_idp.world.cspace import cell_centers
+from arm_idp.world.policy import ACTION_DELTAS, rollout
+from arm_idp.world.scene import forward_kinematics
 
 _FIG_DPI = 110
 _ARROW_LEN = 0.4  # cells

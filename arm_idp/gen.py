@@ -49,9 +49,9 @@ from typing import Any, Iterator
 import numpy as np
 
 from arm_idp import config as config_lib
-from arm_idp import cspace, expert, render
 from arm_idp.datafile.format import SPLIT_IDS, SPLITS, DatasetError, error_line
-from arm_idp.scene import ARM, IMAGE_SIZE, Scene, SceneConfig, sample_scene
+from arm_idp.world import cspace, expert, render
+from arm_idp.world.scene import ARM, IMAGE_SIZE, Scene, SceneConfig, sample_scene
 
 _DEFAULT_BINS = (18, 36)
 _DEFAULT_SIZES = {"train": 10000, "val": 2000, "test": 2000}

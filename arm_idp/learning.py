@@ -50,13 +50,13 @@ from arm_idp.config import (
     resolve_device,
     show_progress,
 )
-from arm_idp.expert import MIN_BINS
-from arm_idp.mapper import MAPPERS, build_mapper, canonical, config_cls, stored_name
-from arm_idp.mapper.kinematic import SDF_REACH, reach_loss, signed_distance_loss
-from arm_idp.metrics import action_set_loss
-from arm_idp.planners import PLANNERS, IterConfig
+from arm_idp.nets.mapper import MAPPERS, build_mapper, canonical, config_cls, stored_name
+from arm_idp.nets.mapper.kinematic import SDF_REACH, reach_loss, signed_distance_loss
+from arm_idp.nets.metrics import action_set_loss
+from arm_idp.nets.planners import PLANNERS, IterConfig
+from arm_idp.nets.solvers import SOLVERS
 from arm_idp.runs import planner_input
-from arm_idp.solvers import SOLVERS
+from arm_idp.world.expert import MIN_BINS
 
 OPTIMIZERS = ("rmsprop", "adam")
 LR_DECAYS = ("constant", "cosine")
@@ -214,7 +214,7 @@ class TrainConfig:
     )
     mapper_opt: tuple[str, ...] = field(
         default=(),
-        metadata={"help": "mapper config as KEY=VALUE (each mapper's own, arm_idp.mapper)"},
+        metadata={"help": "mapper config as KEY=VALUE (each mapper's own, arm_idp.nets.mapper)"},
     )
     planner_epochs: int | None = field(
         default=None,
@@ -1098,7 +1098,7 @@ def _train(
     where: dict[str, int],
 ) -> None:
     from arm_idp.dataset import ArmDataset, CoarserGrids, LongerPaths
-    from arm_idp.planners import build_planner
+    from arm_idp.nets.planners import build_planner
 
     device = d.device
     # -- data -----------------------------------------------------------------------------------

@@ -38,8 +38,8 @@ from typing import Any
 
 from arm_idp import recipes, runs
 from arm_idp.config import replace_when_done
-from arm_idp.mapper import stored_name
-from arm_idp.planners import PLANNERS
+from arm_idp.nets.mapper import stored_name
+from arm_idp.nets.planners import PLANNERS
 
 DATA_FILE = "data.json"
 # what a published run keeps (besides best.pt): every file a reader needs to re-check its numbers

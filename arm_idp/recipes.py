@@ -89,10 +89,21 @@ def load_recipe(path: str | os.PathLike, out: str | None = None, check_data: boo
             a stage that starts from no earlier stage, bins or images the data file lacks.
     """
     import dataclasses
+
     import tomllib
 
-    from arm_idp.experiments import (Grid, GridError, RunSpec, _argv, _evaluate_table, _flags,
-                                     _list, _table, _train_config, check_run_config)
+    from arm_idp.experiments import (
+        Grid,
+        GridError,
+        RunSpec,
+        _argv,
+        _evaluate_table,
+        _flags,
+        _list,
+        _table,
+        _train_config,
+        check_run_config,
+    )
     from arm_idp.learning import TrainConfig
 
     path, where = Path(path), str(path)
@@ -176,7 +187,7 @@ def _start_k(cfg: Any, refs: dict[str, str], seed: int, specs: list) -> int:
     starts from ended with (scaled by bins when the bins differ), else the planner's default."""
     from arm_idp import runs
     from arm_idp.experiments import final_k
-    from arm_idp.planners import PLANNERS
+    from arm_idp.nets.planners import PLANNERS
 
     if cfg.k is not None:
         return cfg.k

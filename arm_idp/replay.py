@@ -29,7 +29,7 @@ from pathlib import Path
 from typing import Any
 
 from arm_idp import config as cfg_lib
-from arm_idp.expert import MIN_BINS
+from arm_idp.world.expert import MIN_BINS
 
 _DEFAULT_OUT = "videos/replay.mp4"
 _OSMESA = "osmesa"

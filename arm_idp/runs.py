@@ -32,10 +32,16 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from arm_idp import expert
 from arm_idp.config import atomic_write_text, replace_when_done
-from arm_idp.mapper import build_mapper, stored_name
-from arm_idp.metrics import action_set_loss, mapper_metrics, policy_metrics, pooled_iou, torus_bfs
+from arm_idp.nets.mapper import build_mapper, stored_name
+from arm_idp.nets.metrics import (
+    action_set_loss,
+    mapper_metrics,
+    policy_metrics,
+    pooled_iou,
+    torus_bfs,
+)
+from arm_idp.world import expert
 
 CHECKPOINT_FORMAT = 1
 CHECKPOINT_NAMES = ("best", "last")
@@ -170,7 +176,7 @@ def build_planner_from(ckpt: dict[str, Any], k: int | None = None, bins: int | N
             convolutional on the torus, so the same weights plan any n.
         **overrides: other planner config keys.
     """
-    from arm_idp.planners import build_planner
+    from arm_idp.nets.planners import build_planner
 
     config = dict(ckpt["planner_config"])
     trained_bins = int(ckpt["planner_bins"])

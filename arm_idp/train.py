@@ -72,7 +72,7 @@ from arm_idp.learning import (
     runs_config_from,
     train,
 )
-from arm_idp.mapper import build_mapper, canonical
+from arm_idp.nets.mapper import build_mapper, canonical
 
 # flags that may differ on --resume: how long, where and how fast, not what is trained
 _RESUME_MAY_CHANGE = (
@@ -194,7 +194,7 @@ def _resolve(
         "finished" (a resume of a run that has done every asked epoch: nothing to do).
     """
     from arm_idp.dataset import SPLITS, ArmDataset, choose_bins
-    from arm_idp.planners import PLANNERS, build_planner
+    from arm_idp.nets.planners import PLANNERS, build_planner
 
     try:
         cfg = dataclass_from_args(TrainConfig, args)
@@ -308,7 +308,7 @@ def _init_planner_config(
     --planner, when that is the other form of the same family: `convgppn` and `id-convgppn`
     share their parameters) and, at another resolution, its K scaled by bins / trained bins
     unless --k is given. Returns (config, a note for the user or "")."""
-    from arm_idp.planners import PLANNERS
+    from arm_idp.nets.planners import PLANNERS
 
     held = ck["planner_name"]
     family = held.removeprefix("id-")

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 import arm_idp  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
-from arm_idp.scene import ARM, Scene, SceneConfig, sample_scene
+from arm_idp.world.scene import ARM, Scene, SceneConfig, sample_scene
 
 if os.environ.get("PYTEST_XDIST_WORKER"):
     # `make test` runs one pytest worker per core: two threads each would oversubscribe the cores

@@ -6,7 +6,14 @@ import numpy as np
 import pytest
 
 from arm_idp.config import REPO_ROOT
-from arm_idp.scene import ARM, ARM_GROUP, ARM_XML, OBSTACLE_GROUP, arm_xml_config, sample_scene
+from arm_idp.world.scene import (
+    ARM,
+    ARM_GROUP,
+    ARM_XML,
+    OBSTACLE_GROUP,
+    arm_xml_config,
+    sample_scene,
+)
 
 _STEP_SECONDS = 1.0
 _CTRL_NOISE = 1.0  # rad, std of the random position targets

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from conftest import arm_clearance, cell_samples, mirrored_scene
 
-from arm_idp.cspace import LABELS, SweepConfig, cell_centers, pool_any, sweep, sweep_grids
-from arm_idp.scene import ARM, SHAPES, Scene, SceneConfig, sample_scene
+from arm_idp.world.cspace import LABELS, SweepConfig, cell_centers, pool_any, sweep, sweep_grids
+from arm_idp.world.scene import ARM, SHAPES, Scene, SceneConfig, sample_scene
 
 _SOUNDNESS_PER_SIDE = 6  # 6x6 lattice per free cell, edges and corners included
 _SOUNDNESS_MIN_SAMPLES = 100_000

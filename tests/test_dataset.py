@@ -12,12 +12,13 @@ import numpy as np
 import pytest
 import torch
 
-from arm_idp import cspace, dataset, expert
+from arm_idp import dataset
 from arm_idp.datafile.duplicates import translation_key
 from arm_idp.datafile.format import FORMAT, FORMAT_VERSION, shard_range
 from arm_idp.datafile.merge import merge
 from arm_idp.datafile.writer import DatasetWriter, OutputBusyError
 from arm_idp.dataset import SPLITS, ArmDataset, DatasetError
+from arm_idp.world import cspace, expert
 
 _BINS = (4, 8)
 _SIZES = {"train": 5, "val": 3, "test": 2}

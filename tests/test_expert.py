@@ -2,8 +2,8 @@
 import numpy as np
 import pytest
 
-from arm_idp import expert
-from arm_idp.expert import ACTION_DELTAS, ACTIONS, bfs, sample_start_goal, sample_task
+from arm_idp.world import expert
+from arm_idp.world.expert import ACTION_DELTAS, ACTIONS, bfs, sample_start_goal, sample_task
 
 
 def _reference_dist(occ: np.ndarray, goal) -> np.ndarray:

@@ -55,9 +55,9 @@ def _scene_run(n: int, seeds: tuple[int, ...]):
 
     import torch
 
-    from arm_idp import cspace, expert, render, scene
-    from arm_idp.planners import build_planner
+    from arm_idp.nets.planners import build_planner
     from arm_idp.runs import Run
+    from arm_idp.world import cspace, expert, render, scene
 
     planner = build_planner("vin", n, hidden=6, l_q=5, k=8).eval()
     run = Run(planner, None, {}, {}, Path("."), torch.device("cpu"))
@@ -89,8 +89,8 @@ def test_scenes_figure_panels(n, tmp_path):
     coloured by its greedy action (legend: one distinct colour per action), with an arrow per
     free cell up to 18 bins and none above (a 36-bin arrow is a dot)."""
     from arm_idp import palette
-    from arm_idp.policy import ACTION_DELTAS
     from arm_idp.runs import predict
+    from arm_idp.world.policy import ACTION_DELTAS
 
     run, samples = _scene_run(n, (2, 5))
     fig = figures.scenes_figure(run, samples, [0, 1])

@@ -17,11 +17,12 @@ import h5py
 import mujoco
 import numpy as np
 import pytest
-
-from arm_idp import cspace, dataset, expert, gen, render
-from arm_idp.dataset import ArmDataset
-from arm_idp.scene import Scene
 from test_dataset import scribble_attribute_heap, scribble_chunk  # corrupt-file fixtures
+
+from arm_idp import dataset, gen
+from arm_idp.dataset import ArmDataset
+from arm_idp.world import cspace, expert, render
+from arm_idp.world.scene import Scene
 
 _TINY = ["--train", "6", "--val", "3", "--test", "3", "--bins", "4", "8", "--seed", "3", "--no-progress"]
 

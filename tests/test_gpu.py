@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from arm_idp import evaluate, gen, runs, train
-from arm_idp.planners import PLANNERS
+from arm_idp.nets.planners import PLANNERS
 
 if not torch.cuda.is_available():
     pytest.skip("GPU check: no CUDA device here", allow_module_level=True)

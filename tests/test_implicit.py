@@ -4,9 +4,9 @@ import re
 import pytest
 import torch
 
-from arm_idp import implicit
-from arm_idp.implicit import implicit_solve, jacobian_penalty, solver_call, solver_options
-from arm_idp.solvers import SOLVERS
+from arm_idp.nets import implicit
+from arm_idp.nets.implicit import implicit_solve, jacobian_penalty, solver_call, solver_options
+from arm_idp.nets.solvers import SOLVERS
 
 _DIM = 8
 _TIGHT = {"max_iter": 400, "max_iter_bwd": 400, "tol": 1e-13, "tol_bwd": 1e-13}

@@ -13,11 +13,11 @@ import sys
 import pytest
 
 _BANNED = [
-    ("arm_idp.scene", "torch"), ("arm_idp.cspace", "torch"), ("arm_idp.expert", "torch"),
-    ("arm_idp.render", "torch"), ("arm_idp.policy", "torch"),
-    ("arm_idp.solvers", "mujoco"), ("arm_idp.solvers", "h5py"), ("arm_idp.implicit", "mujoco"),
-    ("arm_idp.planners", "mujoco"), ("arm_idp.planners", "fcl"), ("arm_idp.planners", "h5py"),
-    ("arm_idp.metrics", "mujoco"), ("arm_idp.mapper", "mujoco"), ("arm_idp.motion", "torch"),
+    ("arm_idp.world", "torch"),  # scene, C-space, image, expert, rollout
+    ("arm_idp.datafile", "torch"),  # the HDF5 file
+    ("arm_idp.nets", "mujoco"), ("arm_idp.nets", "h5py"),  # networks, losses, metrics
+    ("arm_idp.nets.planners", "fcl"),  # (the kinematic mapper reads world.cspace's cell grid)
+    ("arm_idp.motion", "torch"),
     ("arm_idp.figures", "mujoco"), ("arm_idp.palette", "numpy"),
 ]
 

@@ -4,10 +4,10 @@ import json
 import numpy as np
 import pytest
 
-from arm_idp import cspace
 from arm_idp.bench import limit
-from arm_idp.render import raster_workspace
-from arm_idp.scene import IMAGE_SIZE, Scene, sample_scene_slots
+from arm_idp.world import cspace
+from arm_idp.world.render import raster_workspace
+from arm_idp.world.scene import IMAGE_SIZE, Scene, sample_scene_slots
 
 
 @pytest.fixture(scope="module")

@@ -8,11 +8,20 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from arm_idp import cspace, render, scene
-from arm_idp.mapper import MAPPERS, build_mapper
-from arm_idp.mapper.kinematic import (LIFT_CHANNELS, LINK_CHANNELS, REACH_TAU, RINGS,
-                                      KinematicConfig, KinematicLift, block_dilations,
-                                      level_factors, reach_loss, sweep_pixels)
+from arm_idp.nets.mapper import MAPPERS, build_mapper
+from arm_idp.nets.mapper.kinematic import (
+    LIFT_CHANNELS,
+    LINK_CHANNELS,
+    REACH_TAU,
+    RINGS,
+    KinematicConfig,
+    KinematicLift,
+    block_dilations,
+    level_factors,
+    reach_loss,
+    sweep_pixels,
+)
+from arm_idp.world import cspace, render, scene
 
 S = 96
 _TINY = {
@@ -439,7 +448,7 @@ def test_bench_mapper_writes_a_row_per_mapper_and_size(tmp_path, capsys):
 
 def test_a_mapper_stored_under_an_earlier_name_loads_under_its_name_today():
     """"unet" named resfc first, then the image-space U-Net; "kinematic" is today's unet."""
-    from arm_idp.mapper import stored_name
+    from arm_idp.nets.mapper import stored_name
 
     old = build_mapper(18, "resfc", **_TINY["resfc"])
     config = {k: v for k, v in old.config.items() if k != "image_size"}  # as those runs stored it

@@ -6,15 +6,16 @@ import numpy as np
 import pytest
 import torch
 
-from arm_idp import expert, metrics
-from arm_idp.metrics import (
+from arm_idp.nets import metrics
+from arm_idp.nets.metrics import (
     action_set_loss,
     mapper_metrics,
     policy_metrics,
     success_optimal,
     torus_bfs,
 )
-from arm_idp.policy import ACTION_DELTAS, rollout
+from arm_idp.world import expert
+from arm_idp.world.policy import ACTION_DELTAS, rollout
 
 N, W, S, E = range(4)
 

@@ -1,13 +1,14 @@
 """arm_idp.motion: path -> joint motion, MuJoCo execution (contacts, clearance, tracking), video."""
 import functools
 
-import arm_idp  # noqa: F401  first: it defaults MUJOCO_GL to egl before mujoco is imported
 import imageio.v3 as iio
 import mujoco
 import numpy as np
 import pytest
 
-from arm_idp import cspace, expert, motion, scene
+import arm_idp  # noqa: F401  first: it defaults MUJOCO_GL to egl before mujoco is imported
+from arm_idp import motion
+from arm_idp.world import cspace, expert, scene
 
 _TWO_PI = 2 * np.pi
 _N_SCENES = 50        # expert paths execute with zero contacts on at least 50 scenes
@@ -154,8 +155,7 @@ def test_cspace_panel_rows_are_theta1():
 
 def test_one_colour_per_role_in_panel_view_and_figures():
     """Start, goal, path, obstacle, contact: the panel, the MuJoCo view and the figures agree."""
-    from arm_idp import figures
-    from arm_idp import palette
+    from arm_idp import figures, palette
 
     video = motion.video
     assert video._START == palette.START and video._GOAL == palette.GOAL

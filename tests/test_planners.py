@@ -6,8 +6,8 @@ import re
 import pytest
 import torch
 
-from arm_idp.planners import PLANNERS, build_planner, config_keys
-from arm_idp.planners.symvin import ORDER, action_permutation, group_tables, transform
+from arm_idp.nets.planners import PLANNERS, build_planner, config_keys
+from arm_idp.nets.planners.symvin import ORDER, action_permutation, group_tables, transform
 
 _FAMILIES = ("vin", "symvin", "convgppn")
 _TINY = {"vin": {"hidden": 6, "l_q": 5}, "symvin": {"hidden": 2, "l_q": 2},
@@ -89,7 +89,7 @@ def test_forward_and_backward_solver_options_are_separate():
 def test_each_solve_of_an_implicit_planner_receives_its_own_options(solver_fwd, monkeypatch):
     """The planner hands the forward options to the forward solve and the _bwd ones to the
     backward solve, each with only the keys its solver takes (fixed-point has no m, lam)."""
-    from arm_idp import implicit
+    from arm_idp.nets import implicit
 
     seen = []
     real = implicit.solver_call
@@ -117,8 +117,8 @@ def test_each_solve_of_an_implicit_planner_receives_its_own_options(solver_fwd, 
 def test_every_solver_option_has_config_fields():
     """Each option a solver takes is set by an IterConfig field and its _bwd twin, or by one
     field both solves share (stop)."""
-    from arm_idp.implicit import solver_options
-    from arm_idp.planners.common import SHARED_SOLVER_FIELDS, SOLVER_FIELDS, IterConfig
+    from arm_idp.nets.implicit import solver_options
+    from arm_idp.nets.planners.common import SHARED_SOLVER_FIELDS, SOLVER_FIELDS, IterConfig
 
     assert sorted(SOLVER_FIELDS | SHARED_SOLVER_FIELDS) == solver_options()
     fields = set(IterConfig.__dataclass_fields__)
@@ -127,7 +127,7 @@ def test_every_solver_option_has_config_fields():
 
 
 def test_minimum_grid_is_the_experts():
-    from arm_idp.expert import MIN_BINS
+    from arm_idp.world.expert import MIN_BINS
 
     build_planner("vin", MIN_BINS, **_tiny("vin"))
     message = rf"bins must be an integer >= {MIN_BINS}, got {MIN_BINS - 1}"
@@ -137,11 +137,11 @@ def test_minimum_grid_is_the_experts():
 
 def test_action_table_is_the_experts():
     """The planners read the action table from the expert, they hold no copy."""
-    from arm_idp.expert import ACTION_DELTAS, ACTIONS
-    from arm_idp.planners import common
+    from arm_idp.nets.planners import common
+    from arm_idp.world.expert import ACTION_DELTAS, ACTIONS
 
     assert common.N_ACTIONS == len(ACTIONS) == len(ACTION_DELTAS)
-    assert not hasattr(common, "ACTION_DELTAS")  # one home: arm_idp.expert
+    assert not hasattr(common, "ACTION_DELTAS")  # one home: arm_idp.world.expert
 
 
 def test_required_config_keys_exist():
@@ -201,7 +201,7 @@ def _base_value_filter(planner) -> torch.Tensor:
 
 @pytest.mark.parametrize("name", ["vin", "symvin"])
 def test_contract_on_is_todays_l1_contraction_and_off_uses_the_filter_as_learned(name):
-    from arm_idp.planners.common import l1_contract
+    from arm_idp.nets.planners.common import l1_contract
 
     torch.manual_seed(0)
     on = build_planner(name, 6, **_tiny(name, k=5))
@@ -486,7 +486,7 @@ def test_implicit_planner_computes_each_sample_until_it_converges(family):
 def test_step_in_chunks_gives_the_same_plans_and_gradients(family, monkeypatch):
     """On a CPU a step over many cells runs in chunks of samples (common._CHUNK_CELLS): the
     logits, solver statistics and implicit gradients are those of the step in one piece."""
-    from arm_idp.planners import common
+    from arm_idp.nets.planners import common
 
     n, batch = 8, 5
     maps = tuple(m.double() for m in _maps(batch, n, seed=4))

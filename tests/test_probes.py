@@ -5,10 +5,10 @@ import sys
 import numpy as np
 import torch
 
-from arm_idp import cspace
 from arm_idp.bench.limit import Raster
 from arm_idp.config import REPO_ROOT
-from arm_idp.scene import IMAGE_SIZE, Scene, pixel_centers, sample_scene
+from arm_idp.world import cspace
+from arm_idp.world.scene import IMAGE_SIZE, Scene, pixel_centers, sample_scene
 
 
 def _workspace_probe(name: str):
@@ -95,7 +95,7 @@ def test_a_ring_keeps_its_hole_through_the_fit():
     around it): the level lines are a counter-clockwise boundary and a clockwise hole whose total
     winding is the image, pixel for pixel; the fit bridges the hole in, so its one loop alone
     (what Scene and Raster take: a union of loops) still leaves the hole free."""
-    from arm_idp.render import raster_workspace
+    from arm_idp.world.render import raster_workspace
 
     fit = _workspace_probe("polygon_fit")
     raster = Raster(IMAGE_SIZE)

@@ -204,7 +204,7 @@ def test_the_default_recipe_is_what_train_does_with_no_flags(name, bins, mapper)
     36-bin file): the same config, flag for flag (the planner's widths and K by what they build,
     the stages' epochs by their count)."""
     from arm_idp.learning import TrainConfig, planner_kwargs
-    from arm_idp.planners import build_planner
+    from arm_idp.nets.planners import build_planner
     from arm_idp.train import changed_flags
 
     root = Path(__file__).parents[1]

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 from conftest import mirrored_scene
 
-from arm_idp import render as render_mod
-from arm_idp.render import METHODS, WorkspaceRenderer, pixel_centers, raster_workspace
-from arm_idp.scene import ARM_GROUP, OBSTACLE_GROUP, Scene, sample_scene
+from arm_idp.world import render as render_mod
+from arm_idp.world.render import METHODS, WorkspaceRenderer, pixel_centers, raster_workspace
+from arm_idp.world.scene import ARM_GROUP, OBSTACLE_GROUP, Scene, sample_scene
 
 _IOU_MIN = 0.99
 
@@ -94,18 +94,19 @@ def test_raster_size_parameter():
 
 @needs_gl
 def test_image_size_has_one_home():
-    """The default image side lives in arm_idp.scene; renderer, generator and mappers take it
+    """The default image side lives in arm_idp.world.scene; renderer, generator and mappers take it
     from there (no module but scene assigns the number)."""
     import re
     from pathlib import Path
 
-    from arm_idp import gen, scene
-    from arm_idp.mapper import base
+    from arm_idp import gen
+    from arm_idp.nets.mapper import base
+    from arm_idp.world import scene
 
     assert (base.IMAGE_SIZE == base.MapperConfig().image_size
             == gen.GenConfig().image_size == scene.IMAGE_SIZE)
     assert WorkspaceRenderer().size == raster_workspace(Scene([])).shape[0] == scene.IMAGE_SIZE
-    homes = [p.name for p in Path(scene.__file__).parent.rglob("*.py")
+    homes = [p.name for p in Path(scene.__file__).parents[1].rglob("*.py")
              if re.search(rf"^\w*SIZE\w* *(: *int *)?= *{scene.IMAGE_SIZE}\b", p.read_text(), re.M)]
     assert homes == ["scene.py"]
 
@@ -230,7 +231,8 @@ def _osmesa_works() -> bool:
 
 @pytest.mark.skipif(_osmesa_works(), reason="libosmesa is installed: osmesa does not fail here")
 def test_real_osmesa_failure_prints_the_warning_only(tmp_path):
-    code = ("import arm_idp.render as r; x = r.WorkspaceRenderer(8); assert x.method == 'analytic-raster'")
+    code = ("import arm_idp.world.render as r; x = r.WorkspaceRenderer(8); "
+            "assert x.method == 'analytic-raster'")
     proc = subprocess.run([sys.executable, "-c", code], env={**os.environ, "MUJOCO_GL": "osmesa"},
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr

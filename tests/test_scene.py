@@ -7,9 +7,9 @@ import mujoco
 import numpy as np
 import pytest
 
-from arm_idp import scene as scene_mod
 from arm_idp.config import from_dict, to_dict
-from arm_idp.scene import (ARM, SHAPES, Scene, SceneConfig, forward_kinematics, sample_scene)
+from arm_idp.world import scene as scene_mod
+from arm_idp.world.scene import ARM, SHAPES, Scene, SceneConfig, forward_kinematics, sample_scene
 
 _SEEDS = range(300)
 
@@ -181,7 +181,7 @@ def test_center_label_occupancy_is_the_references():
     """Mean occupancy of non-empty centre-label 18-bin C-spaces is the reference's density scaled
     by our capsules, 0.171 (docs/studies/pipeline.md; ~0.003 standard error on 800 draws): a guard against the
     obstacle distribution drifting."""
-    from arm_idp import cspace
+    from arm_idp.world import cspace
 
     occupancy, seed = [], 0
     while len(occupancy) < 800:

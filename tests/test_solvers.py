@@ -2,7 +2,7 @@
 import pytest
 import torch
 
-from arm_idp.solvers import SOLVERS, SolverDivergedError, anderson, fixed_point, get_solver
+from arm_idp.nets.solvers import SOLVERS, SolverDivergedError, anderson, fixed_point, get_solver
 
 _DIM = 12
 

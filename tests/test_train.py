@@ -27,13 +27,13 @@ import numpy as np
 import pytest
 import torch
 import torch.multiprocessing as mp
+from test_dataset import scribble_attribute_heap, scribble_chunk  # corrupt-file fixtures
 
 from arm_idp import evaluate, gen, learning, runs, train
-from arm_idp.dataset import ArmDataset, DatasetError
-from arm_idp.mapper import MAPPERS, build_mapper
 from arm_idp.config import REPO_ROOT
-from arm_idp.metrics import success_optimal
-from test_dataset import scribble_attribute_heap, scribble_chunk  # corrupt-file fixtures
+from arm_idp.dataset import ArmDataset, DatasetError
+from arm_idp.nets.mapper import MAPPERS, build_mapper
+from arm_idp.nets.metrics import success_optimal
 
 BINS = 8
 _SIZES = ("--train", "64", "--val", "16", "--test", "16")
@@ -403,8 +403,8 @@ def test_train_every_mapper_end_to_end(name, data, tmp_path):
 
 
 def _tiny_modules(planner="id-vin", **planner_cfg):
-    from arm_idp.mapper import build_mapper
-    from arm_idp.planners import build_planner
+    from arm_idp.nets.mapper import build_mapper
+    from arm_idp.nets.planners import build_planner
 
     torch.manual_seed(0)
     cfg = dict(k=8, hidden=4, **({"l_h": 4} if "gppn" in planner else {"l_q": 4}))
@@ -487,8 +487,8 @@ def test_sdf_weight_trains_the_subpixel_stage_toward_the_polygons_signed_distanc
     from conftest import mirrored_scene
 
     from arm_idp import dataset
-    from arm_idp.mapper.kinematic import SDF_REACH, signed_distance_loss
-    from arm_idp.scene import Scene, signed_distance_px
+    from arm_idp.nets.mapper.kinematic import SDF_REACH, signed_distance_loss
+    from arm_idp.world.scene import Scene, signed_distance_px
 
     ds = ArmDataset(data, "train", BINS, with_image=True, sdf_cap=SDF_REACH)
     batch = torch.utils.data.default_collate([ds[i] for i in range(8)])
@@ -524,7 +524,7 @@ def test_reach_weight_trains_the_subpixel_stage_on_the_lifts_own_decision(data):
     """--reach-weight: the mapper stage adds the BCE of the lift's reach channel against the
     labels, logged as mapper_reach, and training lowers it (at initialisation the raster's +0.5 px
     puts every cell inside its own links' reach: all occupied)."""
-    from arm_idp.mapper.kinematic import reach_loss
+    from arm_idp.nets.mapper.kinematic import reach_loss
 
     ds = ArmDataset(data, "train", BINS, with_image=True)
     batch = torch.utils.data.default_collate([ds[i] for i in range(8)])
@@ -608,7 +608,7 @@ def test_diverging_solve_stops_at_the_default_threshold(data):
 
 
 def test_diverging_solve_stops_the_run(data, tmp_path, capsys, monkeypatch):
-    from arm_idp import planners
+    from arm_idp.nets import planners
 
     real = planners.build_planner
     monkeypatch.setattr(planners, "build_planner", lambda *a, **k: _oscillating(real(*a, **k)))

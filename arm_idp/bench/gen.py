@@ -22,11 +22,12 @@ from pathlib import Path
 from typing import Any, Callable
 
 from arm_idp import config as config_lib
-from arm_idp import cspace, expert, gen, render
+from arm_idp import gen
 from arm_idp.bench import write_json
 from arm_idp.datafile.duplicates import translation_key
 from arm_idp.datafile.writer import DatasetWriter
-from arm_idp.scene import IMAGE_SIZE, sample_scene
+from arm_idp.world import cspace, expert, render
+from arm_idp.world.scene import IMAGE_SIZE, sample_scene
 
 _BINS = (18, 36)
 _DEFAULT_SCENES = 30

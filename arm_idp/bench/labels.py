@@ -24,10 +24,10 @@ import numpy as np
 from tqdm import tqdm
 
 from arm_idp import config as config_lib
-from arm_idp import cspace, render
 from arm_idp.bench import write_json
 from arm_idp.datafile.format import SPLITS, DatasetError, open_checked, read_item
 from arm_idp.dataset import read_scene
+from arm_idp.world import cspace, render
 
 _TIGHTNESS_PER_SIDE = 9
 

@@ -37,11 +37,18 @@ from typing import Any
 
 import numpy as np
 
-from arm_idp import cspace
 from arm_idp.bench import parse_config, write_json
 from arm_idp.config import check_output, git_commit, to_dict
-from arm_idp.expert import MIN_BINS
-from arm_idp.scene import IMAGE_SIZE, Scene, SceneConfig, Slot, pixel_centers, sample_scene_slots
+from arm_idp.world import cspace
+from arm_idp.world.expert import MIN_BINS
+from arm_idp.world.scene import (
+    IMAGE_SIZE,
+    Scene,
+    SceneConfig,
+    Slot,
+    pixel_centers,
+    sample_scene_slots,
+)
 
 _THRESHOLDS = np.round(np.arange(0.05, 1.0, 0.05), 2)  # the rule's t, scanned
 _PAD = 3  # px: room around a moved polygon's box in which the image is compared

@@ -21,8 +21,8 @@ import torch.nn.functional as F
 
 from arm_idp.bench import parse_config, write_json
 from arm_idp.config import check_output, git_commit, resolve_device, to_dict
-from arm_idp.expert import MIN_BINS
-from arm_idp.mapper import IMAGE_SIZE, MAPPERS, build_mapper
+from arm_idp.nets.mapper import IMAGE_SIZE, MAPPERS, build_mapper
+from arm_idp.world.expert import MIN_BINS
 
 _OCCUPIED = 0.1  # Bernoulli probability of an obstacle pixel / an occupied target cell
 _MS = 1e3

@@ -44,8 +44,8 @@ import torch.nn.functional as F
 
 from arm_idp.bench import parse_config, write_json
 from arm_idp.config import check_output, git_commit, resolve_device, to_dict
-from arm_idp.expert import MIN_BINS
-from arm_idp.planners import build_planner
+from arm_idp.nets.planners import build_planner
+from arm_idp.world.expert import MIN_BINS
 
 _FAMILIES = ("vin", "symvin", "convgppn")
 _MODES = {"ADP": "", "IDP": "id-"}  # mode -> planner name prefix

@@ -23,8 +23,9 @@ import mujoco
 import numpy as np
 
 from arm_idp import config as cfg_lib
-from arm_idp import cspace, expert, motion, scene
+from arm_idp import motion
 from arm_idp.bench import write_json
+from arm_idp.world import cspace, expert, scene
 
 _SCENE_SEED = 0          # first seed tried for the rendering scene (the first with >= 3 obstacles)
 _MIN_OBSTACLES = 3

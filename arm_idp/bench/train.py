@@ -29,7 +29,7 @@ from typing import Any
 
 from arm_idp.bench import parse_config, write_json
 from arm_idp.config import check_output, to_dict
-from arm_idp.expert import MIN_BINS
+from arm_idp.world.expert import MIN_BINS
 
 _OCCUPIED = 0.3  # Bernoulli probability of an occupied cell in the synthetic maps
 _WARMUP_STEPS = 2
@@ -55,7 +55,7 @@ def _parse(argv: list[str] | None
         "python -m arm_idp.bench train", __doc__, TrainBenchConfig, argv,
         json_help="write the result as JSON",
         extra=lambda p: p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS))
-    from arm_idp.planners import PLANNERS  # local: --help needs no torch
+    from arm_idp.nets.planners import PLANNERS  # local: --help needs no torch
 
     if cfg.planner not in PLANNERS:
         parser.error(f"unknown planner {cfg.planner!r}; choose from {sorted(PLANNERS)}")
@@ -74,7 +74,7 @@ def _samples(cfg: TrainBenchConfig, count: int) -> list[dict[str, Any]]:
     import numpy as np
     import torch
 
-    from arm_idp import expert
+    from arm_idp.world import expert
 
     rng = np.random.default_rng(cfg.seed)
     n, out = cfg.bins, []
@@ -102,8 +102,8 @@ def _worker(cfg: TrainBenchConfig) -> int:
     from torch.utils.data import DataLoader
 
     from arm_idp.config import set_threads
-    from arm_idp.planners import build_planner
     from arm_idp.learning import Dist, TrainConfig, train_epoch
+    from arm_idp.nets.planners import build_planner
 
     set_threads(cfg.threads)
     torch.manual_seed(cfg.seed)

@@ -5,9 +5,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from arm_idp import expert
-from arm_idp.expert import expert_actions  # noqa: F401  (one home, re-exported for motion)
-from arm_idp.policy import rollout
+from arm_idp.world import expert
+from arm_idp.world.expert import expert_actions  # noqa: F401  (one home, re-exported for motion)
+from arm_idp.world.policy import rollout
 
 _TWO_PI = 2.0 * np.pi
 
@@ -82,7 +82,7 @@ class Plan:
     """A rolled-out policy: the visited cells and what happened."""
 
     cells: np.ndarray               # (T, 2) int64 visited cells, start first
-    status: str                     # arm_idp.policy.rollout's status string
+    status: str                     # arm_idp.world.policy.rollout's status string
     reached_goal: bool              # the last visited cell is the goal
     blocked_cell: tuple[int, int] | None   # occupied cell the final action tried to enter
     goal: tuple[int, int]

@@ -19,7 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from arm_idp.mapper.base import KERNEL, MapperConfig, ResBlock, check_image, norm
+from arm_idp.nets.mapper.base import KERNEL, MapperConfig, ResBlock, check_image, norm
 
 _STEM_STRIDE = 3  # 96 -> 32 (the reference's stem, padding 1)
 _POOL = 2

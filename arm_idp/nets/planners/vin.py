@@ -25,8 +25,16 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor, nn
 
-from arm_idp.planners.common import (MAP_CHANNELS, N_ACTIONS, CircularConv2d, DiscountedConfig,
-                                     ValueIterationFamily, cat_maps, check_width, value_filter)
+from arm_idp.nets.planners.common import (
+    MAP_CHANNELS,
+    N_ACTIONS,
+    CircularConv2d,
+    DiscountedConfig,
+    ValueIterationFamily,
+    cat_maps,
+    check_width,
+    value_filter,
+)
 
 
 @dataclass(frozen=True)

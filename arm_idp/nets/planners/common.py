@@ -12,12 +12,12 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from arm_idp.expert import ACTIONS
-from arm_idp.implicit import BACKWARD_MODES, implicit_solve, jacobian_penalty
-from arm_idp.implicit import solver_options as options_of
-from arm_idp.solvers import SOLVERS, STOPS
+from arm_idp.nets.implicit import BACKWARD_MODES, implicit_solve, jacobian_penalty
+from arm_idp.nets.implicit import solver_options as options_of
+from arm_idp.nets.solvers import SOLVERS, STOPS
+from arm_idp.world.expert import ACTIONS
 
-N_ACTIONS = len(ACTIONS)  # docs/spec.md §4: N, W, S, E; the action table's one home is arm_idp.expert
+N_ACTIONS = len(ACTIONS)  # docs/spec.md §4: N, W, S, E (the action table's home: world.expert)
 MAP_CHANNELS = 2  # the planner input [occupancy, goal]
 _EPS = 1e-12  # guards a relative change of an all-zero state
 # On a CPU a step over more cells (samples x n x n) than this runs in chunks: at 72 bins a batch

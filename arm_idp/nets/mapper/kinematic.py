@@ -42,8 +42,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from arm_idp import cspace, scene
-from arm_idp.mapper.base import KERNEL, MapperConfig, ResBlock, check_image, norm
+from arm_idp.nets.mapper.base import KERNEL, MapperConfig, ResBlock, check_image, norm
+from arm_idp.world import cspace, scene
 
 RINGS = (-0.5, 0.0, 0.25, 0.5, 0.75, 1.0, 1.5, 2.0)  # px beyond the label's reach (d <= t)
 LINK_CHANNELS = len(RINGS) + 1  # ring maxima, then the clearance

@@ -7,7 +7,7 @@
 
 `vin`, `symvin`, `convgppn` unroll their step k times (ADP); the `id-` names solve the same step's
 fixed point with at most k forward iterations and differentiate it implicitly (IDP, docs/spec.md §7). See
-`arm_idp.planners.common.Planner` for the `info` dict.
+`arm_idp.nets.planners.common.Planner` for the `info` dict.
 """
 from __future__ import annotations
 
@@ -16,11 +16,11 @@ from dataclasses import dataclass, fields
 from typing import Any
 
 from arm_idp.config import check_field_types
-from arm_idp.expert import MIN_BINS
-from arm_idp.planners.common import Family, IterConfig, Planner
-from arm_idp.planners.convgppn import ConvGPPNConfig, ConvGPPNFamily
-from arm_idp.planners.symvin import SymVINConfig, SymVINFamily
-from arm_idp.planners.vin import VINConfig, VINFamily
+from arm_idp.nets.planners.common import Family, IterConfig, Planner
+from arm_idp.nets.planners.convgppn import ConvGPPNConfig, ConvGPPNFamily
+from arm_idp.nets.planners.symvin import SymVINConfig, SymVINFamily
+from arm_idp.nets.planners.vin import VINConfig, VINFamily
+from arm_idp.world.expert import MIN_BINS
 
 _IMPLICIT_PREFIX = "id-"
 

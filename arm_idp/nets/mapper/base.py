@@ -8,7 +8,9 @@ from dataclasses import dataclass, field
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from arm_idp.scene import IMAGE_SIZE  # default S; a mapper is built for its file's `image_size`
+from arm_idp.world.scene import (
+    IMAGE_SIZE,  # default S; a mapper is built for its file's `image_size`
+)
 
 KERNEL = 3
 _MAX_GROUPS = 8  # GroupNorm groups (batch-size independent, so DDP shards and eval agree)

@@ -24,8 +24,15 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor, nn
 
-from arm_idp.planners.common import (MAP_CHANNELS, N_ACTIONS, CircularConv2d, Family, IterConfig,
-                                     cat_maps, check_width)
+from arm_idp.nets.planners.common import (
+    MAP_CHANNELS,
+    N_ACTIONS,
+    CircularConv2d,
+    Family,
+    IterConfig,
+    cat_maps,
+    check_width,
+)
 
 _GATES = 3         # update, reset, candidate
 

@@ -15,10 +15,10 @@ from __future__ import annotations
 from torch import nn
 
 from arm_idp.config import check_field_types
-from arm_idp.mapper.base import IMAGE_SIZE, MapperConfig
-from arm_idp.mapper.kinematic import KinematicConfig, KinematicMapper
-from arm_idp.mapper.resfc import ResFCConfig, ResFCMapper
-from arm_idp.mapper.unet import UNetConfig, UNetMapper
+from arm_idp.nets.mapper.base import IMAGE_SIZE, MapperConfig
+from arm_idp.nets.mapper.kinematic import KinematicConfig, KinematicMapper
+from arm_idp.nets.mapper.resfc import ResFCConfig, ResFCMapper
+from arm_idp.nets.mapper.unet import UNetConfig, UNetMapper
 
 MAPPERS: dict[str, type[nn.Module]] = {
     "unet": KinematicMapper, "unet-image": UNetMapper, "resfc": ResFCMapper

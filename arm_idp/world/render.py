@@ -9,8 +9,16 @@ import warnings
 import mujoco
 import numpy as np
 
-from arm_idp.scene import (ARM_GROUP, IMAGE_SIZE, OBSTACLE_GROUP, Scene, SceneConfig, mjcf,
-                           pixel_centers, prism_vertices)
+from arm_idp.world.scene import (
+    ARM_GROUP,
+    IMAGE_SIZE,
+    OBSTACLE_GROUP,
+    Scene,
+    SceneConfig,
+    mjcf,
+    pixel_centers,
+    prism_vertices,
+)
 
 METHODS = ("mujoco-segmentation", "analytic-raster")
 _CAMERA = "top"

@@ -1,9 +1,9 @@
 """Greedy policies on the C-space torus, numpy only: one episode's rollout (docs/spec.md §4).
 
 Torch-free so that the motion stage (`arm_idp.motion`) can roll a plan out without the learning
-stack; `arm_idp.metrics` scores whole batches of policies with torch, `rollout` follows one.
-Action order is docs/spec.md §4's, from its one home `arm_idp.expert`: 0 = N (θ1 index −1), 1 = W (θ2 −1),
-2 = S (θ1 +1), 3 = E (θ2 +1).
+stack; `arm_idp.nets.metrics` scores whole batches of policies with torch, `rollout` follows one.
+Action order is docs/spec.md §4's, from its one home `arm_idp.world.expert`: 0 = N (θ1 index
+−1), 1 = W (θ2 −1), 2 = S (θ1 +1), 3 = E (θ2 +1).
 """
 
 from __future__ import annotations
@@ -12,8 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from arm_idp.expert import ACTIONS
-from arm_idp.expert import ACTION_DELTAS as _EXPERT_DELTAS
+from arm_idp.world.expert import ACTION_DELTAS as _EXPERT_DELTAS, ACTIONS
 
 ACTION_DELTAS: tuple[tuple[int, int], ...] = tuple((int(di), int(dj)) for di, dj in _EXPERT_DELTAS)
 N_ACTIONS = len(ACTIONS)

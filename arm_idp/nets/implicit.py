@@ -11,7 +11,7 @@ vector–Jacobian product through the tracked step, then hand w to that step, so
 wᵀ ∂f/∂θ and wᵀ ∂f/∂x. `backward="one-step"` skips the solve (w = g: Jacobian-free
 backpropagation, Fung et al. 2022, the one-step case of Geng et al. 2021's phantom gradient).
 
-Per-sample stopping (`stop="sample"`, `arm_idp.solvers`): given `restrict` (sample indices ->
+Per-sample stopping (`stop="sample"`, `arm_idp.nets.solvers`): given `restrict` (sample indices ->
 f on those samples), both solves compute only the samples still iterating; the backward restricts
 by building the tracked step anew on the samples left when some have stopped (one step's graph on
 the survivors, against a VJP through the whole batch's at every later iteration).
@@ -30,7 +30,7 @@ from typing import Any, Callable
 import torch
 from torch import Tensor
 
-from arm_idp.solvers import SOLVERS, Restrict, SolverInfo, Step, get_solver
+from arm_idp.nets.solvers import SOLVERS, Restrict, SolverInfo, Step, get_solver
 
 BACKWARD_MODES = ("ift", "one-step")
 _SOLVE_ARGS = ("f", "z0", "max_iter", "tol", "restrict")  # every solver's own arguments, not options
@@ -150,13 +150,13 @@ def implicit_solve(f: Step, z0: Tensor, *, solver_fwd: str, solver_bwd: str,
     Args:
         f: the weight-tied step (B, ...) -> (B, ...); may close over tensors that require grad.
         z0: (B, ...) initial state.
-        solver_fwd, solver_bwd: names in `arm_idp.solvers.SOLVERS`.
+        solver_fwd, solver_bwd: names in `arm_idp.nets.solvers.SOLVERS`.
         max_iter, max_iter_bwd: K_fwd and K_bwd.
         tol, tol_bwd: per-sample relative residual tolerances of the two solves.
         backward: "ift" (solve the linear fixed point) or "one-step" (w = g).
         options, options_bwd: solver options of the forward and of the backward solve (each its
             own, as torchdeq's f_/b_ options; keys from `solver_options(solver)`, see `solver_call`).
-        restrict: sample indices (A,) -> f on those samples alone (`arm_idp.solvers`), so that
+        restrict: sample indices (A,) -> f on those samples alone (`arm_idp.nets.solvers`), so that
             a sample that stopped is no longer computed, forward and backward; None: f only.
 
     Returns:

@@ -19,8 +19,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from arm_idp import expert
-from arm_idp.policy import N_ACTIONS, OCCUPIED_THRESHOLD
+from arm_idp.world import expert
+from arm_idp.world.policy import N_ACTIONS, OCCUPIED_THRESHOLD
 
 
 def _as_tensor(

@@ -31,8 +31,8 @@ from typing import Sequence
 import fcl
 import numpy as np
 
-from arm_idp.expert import MIN_BINS
-from arm_idp.scene import ARM, ArmConfig, Scene, segment_point_distance
+from arm_idp.world.expert import MIN_BINS
+from arm_idp.world.scene import ARM, ArmConfig, Scene, segment_point_distance
 
 LABELS = ("swept", "center")
 

@@ -30,10 +30,17 @@ from functools import lru_cache
 import torch
 from torch import Tensor, nn
 
-from arm_idp.expert import ACTION_DELTAS
-from arm_idp.planners.common import (MAP_CHANNELS, N_ACTIONS, DiscountedConfig,
-                                     ValueIterationFamily, cat_maps, check_width, circular_conv2d,
-                                     value_filter)
+from arm_idp.nets.planners.common import (
+    MAP_CHANNELS,
+    N_ACTIONS,
+    DiscountedConfig,
+    ValueIterationFamily,
+    cat_maps,
+    check_width,
+    circular_conv2d,
+    value_filter,
+)
+from arm_idp.world.expert import ACTION_DELTAS
 
 ORDER = 8  # |D4|
 _ROTATIONS = 4
