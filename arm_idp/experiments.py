@@ -193,7 +193,7 @@ def _train_config(argv: list[str]) -> Any:
     its one-line complaint becomes a GridError."""
     from arm_idp import train
     from arm_idp.config import dataclass_from_args
-    from arm_idp.learning import TrainConfig
+    from arm_idp.learn import TrainConfig
 
     def error(message: str) -> None:
         raise GridError(message)
@@ -226,7 +226,7 @@ def _evaluate_table(ev: dict, where: str) -> tuple[int, bool, tuple[int, ...], t
 def check_run_config(cfg: Any, data: str, checked: set) -> None:
     """Builds the planner (and mapper) a run's config asks for, as train would, each config once
     (`checked` holds those seen): a refused option fails here, before any training."""
-    from arm_idp.learning import check_planner, mapper_kwargs, planner_kwargs
+    from arm_idp.learn import check_planner, mapper_kwargs, planner_kwargs
     from arm_idp.nets.mapper import build_mapper, config_cls
     from arm_idp.nets.planners import PLANNERS, build_planner
 
@@ -257,7 +257,7 @@ def load_grid(path: str | os.PathLike, out: str | None = None, seeds: list[int] 
         import tomllib
     except ModuleNotFoundError:  # Python 3.10
         import tomli as tomllib  # type: ignore[no-redef]
-    from arm_idp.learning import TrainConfig
+    from arm_idp.learn import TrainConfig
     from arm_idp.nets.planners import PLANNERS
 
     path, where = Path(path), str(path)
@@ -393,7 +393,7 @@ _DONE = ("finished", "diverged")  # states with a result
 def changed_flags(spec: RunSpec) -> list[str]:
     """How the flags the run was trained with differ from what the grid gives it now
     ("--lr 0.001 -> 0.0005"); only what a resume may change (--epochs, ...) may differ."""
-    from arm_idp.learning import runs_config_from
+    from arm_idp.learn import runs_config_from
     from arm_idp.train import changed_flags
 
     saved = _read_json(spec.out / runs.CONFIG_FILE) or {}

@@ -104,7 +104,7 @@ def load_recipe(path: str | os.PathLike, out: str | None = None, check_data: boo
         _train_config,
         check_run_config,
     )
-    from arm_idp.learning import TrainConfig
+    from arm_idp.learn import TrainConfig
 
     path, where = Path(path), str(path)
     try:

@@ -20,7 +20,7 @@ a result, as the paper counts such runs; diverged before its first checkpoint, i
 new one has its first checkpoint, so a run killed early loses neither.
 
 This module is the CLI (flags, checks before anything is written, messages, exit codes); the
-stages, their config and the loop live in arm_idp.learning.
+stages, their config and the loop live in arm_idp.learn.
 
 Workspace task (--mapper unet), three stages over the epochs: `planner` (planner on true
 C-spaces; skipped by default with --init-planner RUN), `mapper` (BCE against the true C-space), then
@@ -58,7 +58,7 @@ from arm_idp.config import (
     signals_as_interrupt,
 )
 from arm_idp.dataset import DatasetError
-from arm_idp.learning import (
+from arm_idp.learn import (
     Diverged,
     TrainConfig,
     TrainingError,

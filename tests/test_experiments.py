@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from arm_idp import experiments, gen, learning, runs, train
+from arm_idp import experiments, gen, learn, runs, train
 
 BINS = 8
 _TINY = """
@@ -469,14 +469,14 @@ def test_a_diverged_run_is_a_result_averaged_into_its_cell(data, tmp_path, monke
     calm, wild = grid.runs
     quiet = ["--threads", "1", "--no-progress"]
     assert train.main([*calm.argv, *quiet]) == 0
-    real = learning.train_epoch
+    real = learn.train_epoch
 
     def diverging_in_epoch_2(cfg, stage, epoch, *args, **kwargs):
         if epoch >= 1:  # every forward solve of epoch 2 "does not settle"
-            monkeypatch.setattr(learning, "_divergence", lambda cfg, info: (1.0, 1.0))
+            monkeypatch.setattr(learn.loop, "_divergence", lambda cfg, info: (1.0, 1.0))
         return real(cfg, stage, epoch, *args, **kwargs)
 
-    monkeypatch.setattr(learning, "train_epoch", diverging_in_epoch_2)
+    monkeypatch.setattr(learn.loop, "train_epoch", diverging_in_epoch_2)
     assert train.main([*wild.argv, *quiet]) == train.DIVERGED_EXIT
     err = capsys.readouterr().err
     assert "forward solve diverged at epoch 2 step 4" in err and "flagged diverged" in err

@@ -29,7 +29,7 @@ import torch
 import torch.multiprocessing as mp
 from test_dataset import scribble_attribute_heap, scribble_chunk  # corrupt-file fixtures
 
-from arm_idp import evaluate, gen, learning, runs, train
+from arm_idp import evaluate, gen, learn, runs, train
 from arm_idp.config import REPO_ROOT
 from arm_idp.dataset import ArmDataset, DatasetError
 from arm_idp.nets.mapper import MAPPERS, build_mapper
@@ -132,12 +132,12 @@ def test_cspace_run_learns_and_is_complete(cspace_run, data):
     best = max(r["val/success"] for r in rows)
     assert best > _random_policy_success(data) + 0.1
     doc = json.loads((cspace_run / "config.json").read_text())
-    flags = {f.name for f in dataclasses.fields(learning.TrainConfig)}
+    flags = {f.name for f in dataclasses.fields(learn.TrainConfig)}
     assert flags <= set(doc["train"])
     assert doc["data_attrs"]["bins"] == [BINS] and doc["git_commit"]
     assert doc["planner"]["config"]["k"] == 8 and doc["planner"]["config"]["hidden"] == 4
     test = json.loads((cspace_run / "test.json").read_text())
-    cfg = learning.runs_config_from(doc)  # best.pt: the best epoch of the schedule's last phase
+    cfg = learn.runs_config_from(doc)  # best.pt: the best epoch of the schedule's last phase
     assert test["epoch"] == max((r for r in rows if cfg.chooses_best(r["epoch"] - 1)),
                                 key=lambda r: r["val/success"])["epoch"]
     assert [r["best/epoch"] for r in rows][:2] == [None, None]  # 3 epochs: phases 2 : 1
@@ -239,15 +239,15 @@ def test_one_warning_at_the_end_when_the_planner_is_not_at_its_fixed_point(data,
 
 
 def test_the_first_line_names_the_stages_ahead_and_each_epoch_its_eta(data, tmp_path, capsys):
-    cfg = learning.TrainConfig(epochs=30, mapper="unet", mapper_epochs=4, planner_epochs=22,
+    cfg = learn.TrainConfig(epochs=30, mapper="unet", mapper_epochs=4, planner_epochs=22,
                                schedule="fixed-point")
-    plan = learning.stage_plan(cfg, 60, 10000, 2000)
+    plan = learn.stage_plan(cfg, 60, 10000, 2000)
     assert [(stage, epochs) for stage, epochs, _ in plan] == [("planner", 22), ("mapper", 4),
                                                                ("joint", 4)]
-    planner = [learning.stage_plan(dataclasses.replace(cfg, schedule=s), 60, 10000, 2000)[0][2]
+    planner = [learn.stage_plan(dataclasses.replace(cfg, schedule=s), 60, 10000, 2000)[0][2]
                for s in ("constant", "fixed-point")]
     assert planner[1] == pytest.approx(planner[0] * 24 / 22)  # 2 of 22 epochs at twice K
-    text = learning.plan_text(cfg, plan)
+    text = learn.plan_text(cfg, plan)
     assert text.startswith("stages: planner 22 epochs (the planner on the true C-space); mapper "
                            "4 epochs (the mapper alone (IoU, mapper + planner and mapper + BFS "
                            "success)); joint 4 epochs (mapper and planner together); --schedule "
@@ -408,7 +408,7 @@ def _tiny_modules(planner="id-vin", **planner_cfg):
 
     torch.manual_seed(0)
     cfg = dict(k=8, hidden=4, **({"l_h": 4} if "gppn" in planner else {"l_q": 4}))
-    mapper_cfg = learning.parse_opts(tuple(_MAPPER[3:]), "--mapper-opt")
+    mapper_cfg = learn.parse_opts(tuple(_MAPPER[3:]), "--mapper-opt")
     mapper = build_mapper(name=_RESFC, bins=BINS, **mapper_cfg)
     return build_planner(planner, BINS, **{**cfg, **planner_cfg}), mapper
 
@@ -421,7 +421,7 @@ def _loader(data, n=8, batch=4, image=False):
 def _epoch(cfg, stage, planner, mapper, loader, lr=1e-2):
     params = list(planner.parameters()) + (list(mapper.parameters()) if mapper else [])
     opt = torch.optim.SGD(params, lr=lr)
-    return learning.train_epoch(cfg, stage, 0, 0, planner, mapper, loader, opt, learning.Dist(), 1)
+    return learn.train_epoch(cfg, stage, 0, 0, planner, mapper, loader, opt, learn.Dist(), 1)
 
 
 def test_joint_step_feeds_the_planner_sigmoid_of_the_mappers_logits(data):
@@ -431,7 +431,7 @@ def test_joint_step_feeds_the_planner_sigmoid_of_the_mappers_logits(data):
     seen = {"mapper": [], "planner": [], "occupancy": []}
     mapper.register_forward_hook(lambda m, args, out: seen["mapper"].append(out.detach()))
     planner.register_forward_pre_hook(lambda m, args: seen["planner"].append(args[0].detach()))
-    cfg = learning.TrainConfig(data=str(data), bins=BINS, mapper=_RESFC, jac_weight=0.0)
+    cfg = learn.TrainConfig(data=str(data), bins=BINS, mapper=_RESFC, jac_weight=0.0)
     loader = _loader(data, image=True)
     for batch in loader:
         seen["occupancy"].append(batch["occupancy"])
@@ -452,7 +452,7 @@ def test_mirror_trains_on_the_mirrored_samples(data, share):
     planner.register_forward_pre_hook(lambda m, args: seen["planner"].append(args[0]))
     loader = _loader(data, image=True)
     for stage in ("mapper", "planner"):
-        cfg = learning.TrainConfig(data=str(data), bins=BINS, mapper=_RESFC, mirror=share, jac_weight=0.0)
+        cfg = learn.TrainConfig(data=str(data), bins=BINS, mapper=_RESFC, mirror=share, jac_weight=0.0)
         _epoch(cfg, stage, planner, mapper, loader)
     stored = list(loader)
     assert len(seen["mapper"]) == len(seen["planner"]) == len(stored)
@@ -475,8 +475,8 @@ def _train_mapper_stage(cfg, mapper, ds, epochs=10):
     planner, _ = _tiny_modules()
     opt = torch.optim.Adam(mapper.parameters())
     for epoch in range(epochs):
-        stats, _ = learning.train_epoch(cfg, "mapper", epoch, 0, planner, mapper, loader, opt,
-                                        learning.Dist(), epochs)
+        stats, _ = learn.train_epoch(cfg, "mapper", epoch, 0, planner, mapper, loader, opt,
+                                        learn.Dist(), epochs)
     return stats, planner
 
 
@@ -510,12 +510,12 @@ def test_sdf_weight_trains_the_subpixel_stage_toward_the_polygons_signed_distanc
             return float(signed_distance_loss(mapper.signed(batch["workspace"]), batch["sdf"]))
 
     before = sdf_error()
-    cfg = learning.TrainConfig(data=str(data), bins=BINS, mapper="unet", sdf_weight=1.0,
+    cfg = learn.TrainConfig(data=str(data), bins=BINS, mapper="unet", sdf_weight=1.0,
                                lr=1e-2)  # train_epoch sets each step's rate from the config
     stats, planner = _train_mapper_stage(cfg, mapper, ds)
     assert stats["mapper_sdf"] > 0 and stats["loss"] > stats["mapper_bce"]
     assert sdf_error() < 0.8 * before  # `before`: the raster's +-0.5 px, far off 2 px out
-    plain = learning.TrainConfig(data=str(data), bins=BINS, mapper="unet")
+    plain = learn.TrainConfig(data=str(data), bins=BINS, mapper="unet")
     stats, _ = _epoch(plain, "mapper", planner, mapper, _loader(data, image=True))
     assert "mapper_sdf" not in stats
 
@@ -536,7 +536,7 @@ def test_reach_weight_trains_the_subpixel_stage_on_the_lifts_own_decision(data):
                                     batch["occupancy"]))
 
     before = reach_error()
-    cfg = learning.TrainConfig(data=str(data), bins=BINS, mapper="unet", reach_weight=1.0,
+    cfg = learn.TrainConfig(data=str(data), bins=BINS, mapper="unet", reach_weight=1.0,
                                lr=1e-2)
     stats, _ = _train_mapper_stage(cfg, mapper, ds)
     assert stats["mapper_reach"] > 0
@@ -549,7 +549,7 @@ def test_freeze_planner_trains_the_mapper_alone_in_the_joint_stage(data, freeze)
     planner, mapper = _tiny_modules("id-vin", jac_samples=1)
     before = {k: v.clone() for k, v in planner.state_dict().items()}
     mapper_before = {k: v.clone() for k, v in mapper.state_dict().items()}
-    cfg = learning.TrainConfig(data=str(data), bins=BINS, mapper=_RESFC, jac_weight=0.5,
+    cfg = learn.TrainConfig(data=str(data), bins=BINS, mapper=_RESFC, jac_weight=0.5,
                                freeze_planner=freeze)
     stats, _ = _epoch(cfg, "joint", planner, mapper, _loader(data, image=True))
     same = [torch.equal(v, planner.state_dict()[k]) for k, v in before.items()]
@@ -567,7 +567,7 @@ def test_freeze_mapper_trains_the_planner_alone_on_the_fixed_mappers_maps(data):
     mapper.register_forward_pre_hook(lambda m, args: modes.append(m.training))
     before = {k: v.clone() for k, v in planner.state_dict().items()}
     mapper_before = {k: v.clone() for k, v in mapper.state_dict().items()}
-    cfg = learning.TrainConfig(data=str(data), bins=BINS, mapper=_RESFC, jac_weight=0.5,
+    cfg = learn.TrainConfig(data=str(data), bins=BINS, mapper=_RESFC, jac_weight=0.5,
                                mapper_lambda=1.0, freeze_mapper=True)
     stats, _ = _epoch(cfg, "joint", planner, mapper, _loader(data, image=True))
     assert all(torch.equal(v, mapper.state_dict()[k]) for k, v in mapper_before.items())
@@ -594,11 +594,11 @@ def _oscillating(planner):
 
 
 def test_diverging_solve_stops_at_the_default_threshold(data):
-    cfg = learning.TrainConfig(data=str(data), bins=BINS, jac_weight=0.0)  # default --diverge-residual / -share
+    cfg = learn.TrainConfig(data=str(data), bins=BINS, jac_weight=0.0)  # default --diverge-residual / -share
     planner, _ = _tiny_modules("id-convgppn", k=30)
     stats, _ = _epoch(cfg, "planner", planner, None, _loader(data))  # healthy: no stop
     assert stats["fwd_residual"] < cfg.diverge_residual
-    with pytest.raises(learning.TrainingError,
+    with pytest.raises(learn.TrainingError,
                        match=r"forward solve diverged at epoch 1 step 1: 100% of the batch"):
         _epoch(cfg, "planner", _oscillating(planner), None, _loader(data))
     # the same oscillation unrolled is no divergence: an ADP planner needs no fixed point
@@ -647,7 +647,7 @@ def test_jac_weight_adds_the_penalty_to_loss_and_gradient(data):
     results = []
     for weight in (0.0, 10.0):
         planner, _ = _tiny_modules("id-vin", jac_samples=1)
-        cfg = learning.TrainConfig(data=str(data), bins=BINS, jac_weight=weight)
+        cfg = learn.TrainConfig(data=str(data), bins=BINS, jac_weight=weight)
         torch.manual_seed(1)
         stats, _ = _epoch(cfg, "planner", planner, None, _loader(data, n=4), lr=1.0)
         results.append((stats, [p.detach().clone() for p in planner.parameters()]))
@@ -657,7 +657,7 @@ def test_jac_weight_adds_the_penalty_to_loss_and_gradient(data):
     assert plain["loss"] == pytest.approx(plain["planner_loss"])
     assert any(not torch.equal(a, b) for a, b in zip(w_plain, w_reg))
     # the CLI asks the planner for a probe when --jac-weight is on
-    kw = learning.planner_kwargs(learning.TrainConfig(jac_weight=0.1))
+    kw = learn.planner_kwargs(learn.TrainConfig(jac_weight=0.1))
     assert kw["jac_samples"] == 1
 
 
@@ -679,7 +679,7 @@ def test_resume_hands_cuda_rng_states_back_on_the_cpu(monkeypatch):
     torch.rand(3)  # the generator moves on; set_rng_state must bring it back
     state = {"torch": GpuState(saved), "numpy": np.random.get_state(), "python": random.getstate(),
              "cuda": [GpuState(torch.zeros(16, dtype=torch.uint8))] * 2}
-    learning.set_rng_state(state)
+    learn.set_rng_state(state)
     assert torch.equal(torch.get_rng_state(), saved)  # the host state, handed as a CPU tensor
     assert len(handed) == 2
     assert all(isinstance(t, torch.Tensor) and t.device.type == "cpu" and t.dtype == torch.uint8
@@ -690,7 +690,7 @@ def test_the_lifted_unet_mapper_takes_the_files_label_unless_told():
     attrs = {"image_size": 96, "label": "center"}
 
     def kwargs(mapper, *opts):
-        return learning.mapper_kwargs(learning.TrainConfig(mapper=mapper, mapper_opt=opts), attrs)
+        return learn.mapper_kwargs(learn.TrainConfig(mapper=mapper, mapper_opt=opts), attrs)
 
     assert kwargs("unet") == {"label": "center", "image_size": 96}
     assert kwargs("kinematic", "label=swept")["label"] == "swept"  # its earlier name
@@ -775,14 +775,14 @@ def test_init_planner_starts_from_a_cspace_run(cspace_run, data, tmp_path):
 
 def test_nonfinite_loss_stops_with_epoch_and_step(data, tmp_path, monkeypatch, capsys):
     calls = {"n": 0}
-    real = learning.action_set_loss
+    real = learn.loop.action_set_loss
 
     def poisoned(*args):
         calls["n"] += 1
         loss = real(*args)
         return loss * float("nan") if calls["n"] == 10 else loss  # 8 steps per epoch: epoch 2
 
-    monkeypatch.setattr(learning, "action_set_loss", poisoned)
+    monkeypatch.setattr(learn.loop, "action_set_loss", poisoned)
     out = tmp_path / "nan"
     assert _train(data, out, "--epochs", "3", "--val-every", "2") == 1
     err = capsys.readouterr().err
@@ -1322,7 +1322,7 @@ def test_force_keeps_the_old_run_until_the_new_one_has_a_checkpoint(cspace_run, 
     def killed(*args):
         os.kill(os.getpid(), signal.SIGTERM)  # in the new run's first step
 
-    monkeypatch.setattr(learning, "action_set_loss", killed)
+    monkeypatch.setattr(learn.loop, "action_set_loss", killed)
     assert _train(data, out, "--epochs", "2", "--force", "--no-progress") == 143
     _one_error_line(capsys.readouterr().err, r"^interrupted by SIGTERM at epoch 1 step 1; no "
                                              r"checkpoint yet: nothing kept, and the previous run")
@@ -1335,10 +1335,10 @@ def test_force_keeps_the_old_run_until_the_new_one_has_a_checkpoint(cspace_run, 
 
 
 def _sigterm_at_step(n=10):
-    """learning.action_set_loss that sends this process SIGTERM on its n-th call (8 steps per
+    """learn.loop.action_set_loss that sends this process SIGTERM on its n-th call (8 steps per
     epoch: 10 is in epoch 2, after epoch 1's checkpoint)."""
     calls = {"n": 0}
-    real = learning.action_set_loss
+    real = learn.loop.action_set_loss
 
     def term_at_step(*args):
         calls["n"] += 1
@@ -1356,7 +1356,7 @@ def _measured(row):
 
 def test_sigterm_says_where_and_the_resume_command_reproduces(cspace_run, data, tmp_path,
                                                               monkeypatch, capsys):
-    monkeypatch.setattr(learning, "action_set_loss", _sigterm_at_step())
+    monkeypatch.setattr(learn.loop, "action_set_loss", _sigterm_at_step())
     out = tmp_path / "term"
     assert _train(data, out, "--epochs", "3", "--no-progress") == 143
     line = _one_error_line(capsys.readouterr().err, r"^interrupted by SIGTERM at epoch 2 step 10; "
@@ -1379,26 +1379,26 @@ def test_cosine_lr_decay_falls_to_zero_over_the_stage_and_resumes_exactly(data, 
     assert [r["lr"] for r in rows] == pytest.approx(want, rel=1e-12)
     assert rows[-1]["lr"] < 1e-2 * 0.01
     # stopped mid-epoch 2 and resumed with the same command: the same schedule, the same run
-    real = learning.action_set_loss
-    monkeypatch.setattr(learning, "action_set_loss", _sigterm_at_step())
+    real = learn.loop.action_set_loss
+    monkeypatch.setattr(learn.loop, "action_set_loss", _sigterm_at_step())
     cut = tmp_path / "cut"
     assert _train(data, cut, "--epochs", "3", "--lr-decay", "cosine", "--schedule", "constant", "--no-progress") == 143
-    monkeypatch.setattr(learning, "action_set_loss", real)
+    monkeypatch.setattr(learn.loop, "action_set_loss", real)
     assert _train(data, cut, "--epochs", "3", "--lr-decay", "cosine", "--schedule", "constant", "--no-progress",
                   "--resume") == 0
     assert [_measured(r) for r in runs.read_metrics(cut)] == [_measured(r) for r in rows]
 
 
 def test_fixed_point_schedule_splits_the_planner_epochs_15_5_2():
-    cfg = learning.TrainConfig(epochs=22, schedule="fixed-point")
+    cfg = learn.TrainConfig(epochs=22, schedule="fixed-point")
     phases = [cfg.phase(e) for e in range(22)]
     assert phases == [(1.0, 1.0, 1, 1)] * 15 + [(0.2, 2.0, 1, 1)] * 5 + [(0.1, 2.0, 2, 1)] * 2
     assert cfg.stage_lr("planner", 0.9, 16) == pytest.approx(0.2 * cfg.lr)
-    assert learning.TrainConfig(epochs=22, planner="vin").phase(21) == (1.0, 1.0, 1, 1)  # unrolled: constant
+    assert learn.TrainConfig(epochs=22, planner="vin").phase(21) == (1.0, 1.0, 1, 1)  # unrolled: constant
     # a workspace run: the planner stage (first) is split; the mapper and joint stages after
     # it keep the last phase's K and penalty; the fresh mapper trains at --lr, the joint stage
     # at the last phase's rate unless --joint-lr says (which is not scaled)
-    ws = learning.TrainConfig(epochs=30, mapper="unet", mapper_epochs=4, planner_epochs=22,
+    ws = learn.TrainConfig(epochs=30, mapper="unet", mapper_epochs=4, planner_epochs=22,
                               schedule="fixed-point")
     assert [ws.stage(e) for e in (21, 22, 25, 26)] == ["planner", "mapper", "mapper", "joint"]
     assert [ws.phase(e)[2] for e in (0, 14, 15, 19, 20, 21, 22, 29)] == [1] * 4 + [2] * 4
@@ -1406,20 +1406,20 @@ def test_fixed_point_schedule_splits_the_planner_epochs_15_5_2():
     assert ws.stage_lr("joint", 0.5, 29) == pytest.approx(0.1 * ws.lr)
     assert dataclasses.replace(ws, joint_lr=3e-4).stage_lr("joint", 0.5, 29) == pytest.approx(3e-4)
     # no planner stage (--init-planner): nothing to ramp, that planner tuned at its own K
-    tuned = learning.TrainConfig(mapper="unet", init_planner="RUN", schedule="fixed-point")
+    tuned = learn.TrainConfig(mapper="unet", init_planner="RUN", schedule="fixed-point")
     assert [tuned.phase(e) for e in range(tuned.total_epochs)] == [(1.0, 1.0, 1, 1)] * 9
     assert tuned.stage_lr("joint", 0.5, 8) == pytest.approx(tuned.lr)
     # best.pt: the last phase's epochs (the K it keeps), a workspace run's workspace epochs
     assert [e for e in range(22) if cfg.chooses_best(e)] == [20, 21]
-    assert all(learning.TrainConfig(epochs=5, schedule="constant").chooses_best(e)
+    assert all(learn.TrainConfig(epochs=5, schedule="constant").chooses_best(e)
                for e in range(5))
     assert [e for e in range(30) if ws.chooses_best(e)] == list(range(22, 30))
     with pytest.raises(ValueError, match=r"unknown --schedule 'ramp'"):
-        learning.TrainConfig(schedule="ramp")
+        learn.TrainConfig(schedule="ramp")
 
 
 def test_coarse_to_fine_is_a_fresh_implicit_planners_default_from_36_bins():
-    cfg = learning.TrainConfig(bins=36)
+    cfg = learn.TrainConfig(bins=36)
     assert cfg.planner_schedule == "coarse-to-fine" and cfg.total_epochs == 23
     phases = [cfg.phase(e) for e in range(23)]
     # the fixed-point phases on grids pooled to 18 bins, then one epoch at 36 bins and 4 x K
@@ -1427,22 +1427,22 @@ def test_coarse_to_fine_is_a_fresh_implicit_planners_default_from_36_bins():
                       + [(0.1, 2.0, 4, 1)])
     assert [e for e in range(23) if cfg.chooses_best(e)] == [22]
     # however few the epochs, the last is at the full grid
-    assert [learning.TrainConfig(bins=36, epochs=n).phase(n - 1)[3] for n in (1, 2, 4)] == [1] * 3
-    assert learning.TrainConfig(bins=36, epochs=4).phase(2)[3] == 2
+    assert [learn.TrainConfig(bins=36, epochs=n).phase(n - 1)[3] for n in (1, 2, 4)] == [1] * 3
+    assert learn.TrainConfig(bins=36, epochs=4).phase(2)[3] == 2
     # below 36 bins, from --init-planner, unrolled, or upsampled/tiled: not coarse-to-fine
     for kw in ({}, {"bins": 36, "init_planner": "RUN"}, {"bins": 36, "planner": "convgppn"},
                {"bins": 36, "upsample": 2}):
-        assert learning.TrainConfig(**kw).planner_schedule != "coarse-to-fine", kw
+        assert learn.TrainConfig(**kw).planner_schedule != "coarse-to-fine", kw
     # the workspace task from 36 bins: no joint stage by default (joint tuning lowered every
     # measured 36-bin run: docs/studies/workspace.md)
-    assert learning.TrainConfig(bins=36, mapper="unet").stage_epochs() == (23, 6, 0)
-    assert learning.TrainConfig(bins=18, mapper="unet").stage_epochs() == (22, 6, 3)
-    assert "its first 22 epochs on grids pooled to 18 bins" in learning.plan_text(
-        cfg, learning.stage_plan(cfg, 60, 100, 10))
+    assert learn.TrainConfig(bins=36, mapper="unet").stage_epochs() == (23, 6, 0)
+    assert learn.TrainConfig(bins=18, mapper="unet").stage_epochs() == (22, 6, 3)
+    assert "its first 22 epochs on grids pooled to 18 bins" in learn.plan_text(
+        cfg, learn.stage_plan(cfg, 60, 100, 10))
     with pytest.raises(ValueError, match="not an even number >= 8"):
-        learning.TrainConfig(bins=37, schedule="coarse-to-fine")
+        learn.TrainConfig(bins=37, schedule="coarse-to-fine")
     with pytest.raises(ValueError, match="cannot also --tile or --upsample"):
-        learning.TrainConfig(bins=36, schedule="coarse-to-fine", tile=2)
+        learn.TrainConfig(bins=36, schedule="coarse-to-fine", tile=2)
 
 
 def test_a_coarse_to_fine_run_trains_on_pooled_grids_then_the_full_ones(data, tmp_path, capsys):
@@ -1470,11 +1470,11 @@ def test_a_scheduled_run_follows_its_phases_and_resumes_on_them(data, tmp_path, 
     assert [r["lr"] for r in rows] == pytest.approx([1e-2] * 8 + [2e-3] * 2 + [1e-3])
     best = runs.read_checkpoint(out / "best.pt")  # from the last phase: the K the planner keeps
     assert best["epoch"] == 11 and best["planner_config"]["k"] == 16
-    real = learning.action_set_loss
-    monkeypatch.setattr(learning, "action_set_loss", _sigterm_at_step(9 * 8 + 3))
+    real = learn.loop.action_set_loss
+    monkeypatch.setattr(learn.loop, "action_set_loss", _sigterm_at_step(9 * 8 + 3))
     cut = tmp_path / "cut"
     assert _train(data, cut, *flags) == 143
-    monkeypatch.setattr(learning, "action_set_loss", real)
+    monkeypatch.setattr(learn.loop, "action_set_loss", real)
     assert _train(data, cut, *flags, "--resume") == 0
     assert [_measured(r) for r in runs.read_metrics(cut)] == [_measured(r) for r in rows]
 

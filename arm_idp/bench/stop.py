@@ -120,7 +120,7 @@ def _epoch(cfg: StopBenchConfig, run: str, rule: str) -> dict[str, Any]:
     from torch.utils.data import DataLoader, Subset
 
     from arm_idp.dataset import ArmDataset
-    from arm_idp.learning import Dist, TrainConfig, make_optimizer, train_epoch
+    from arm_idp.learn import Dist, TrainConfig, make_optimizer, train_epoch
     from arm_idp.runs import build_planner_from, read_checkpoint
 
     ckpt = read_checkpoint(Path(run) / "best.pt")

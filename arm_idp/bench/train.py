@@ -3,7 +3,7 @@
     python -m arm_idp.bench train                       # id-vin, 18 bins, 1 thread each
     python -m arm_idp.bench train --threads 2 --steps 40 --json /tmp/side.json
 
-Each training is a separate process running `arm_idp.learning.train_epoch`, the loop of
+Each training is a separate process running `arm_idp.learn.train_epoch`, the loop of
 `python -m arm_idp.train`, on the same synthetic in-memory workload (random C-spaces with BFS
 labels, seeded), with --threads intra-op threads. First one process runs alone, then two start
 together (a start barrier lines up their timed steps). Reported: the median wall time per step of
@@ -102,7 +102,7 @@ def _worker(cfg: TrainBenchConfig) -> int:
     from torch.utils.data import DataLoader
 
     from arm_idp.config import set_threads
-    from arm_idp.learning import Dist, TrainConfig, train_epoch
+    from arm_idp.learn import Dist, TrainConfig, train_epoch
     from arm_idp.nets.planners import build_planner
 
     set_threads(cfg.threads)

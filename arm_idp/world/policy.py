@@ -12,7 +12,8 @@ from typing import Any
 
 import numpy as np
 
-from arm_idp.world.expert import ACTION_DELTAS as _EXPERT_DELTAS, ACTIONS
+from arm_idp.world.expert import ACTION_DELTAS as _EXPERT_DELTAS
+from arm_idp.world.expert import ACTIONS
 
 ACTION_DELTAS: tuple[tuple[int, int], ...] = tuple((int(di), int(dj)) for di, dj in _EXPERT_DELTAS)
 N_ACTIONS = len(ACTIONS)

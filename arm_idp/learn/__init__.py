@@ -1,0 +1,26 @@
+"""Training, behind `python -m arm_idp.train`: the config (config), the process group and random
+state (dist), the loop (loop), what a run prints (report) and its folder's life (rundir).
+
+    from arm_idp.learn import TrainConfig, train
+"""
+from arm_idp.learn.config import (
+                                  DEFAULT_EPOCHS,
+                                  SCHEDULES,
+                                  STAGES,
+                                  TrainConfig,
+                                  check_mapper,
+                                  check_planner,
+                                  mapper_kwargs,
+                                  parse_opts,
+                                  planner_kwargs,
+                                  runs_config_from,
+)
+from arm_idp.learn.dist import Dist, barrier, init_distributed, rng_state, set_rng_state
+from arm_idp.learn.loop import Diverged, TrainingError, make_optimizer, train, train_epoch
+from arm_idp.learn.report import epoch_summary, plan_text, stage_plan, unconverged_warning
+
+__all__ = ["DEFAULT_EPOCHS", "SCHEDULES", "STAGES", "TrainConfig", "check_mapper", "check_planner",
+           "mapper_kwargs", "parse_opts", "planner_kwargs", "runs_config_from", "Dist", "barrier",
+           "init_distributed", "rng_state", "set_rng_state", "Diverged", "TrainingError",
+           "make_optimizer", "train", "train_epoch", "epoch_summary", "plan_text", "stage_plan",
+           "unconverged_warning"]

@@ -1,0 +1,577 @@
+"""`TrainConfig`: every flag of `python -m arm_idp.train`, checked where it is built, with the
+schedule it implies (stages, phases, rates); and the helpers that turn it into a planner's or a
+mapper's keyword arguments, or read one back from a saved config.json."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+from torch import nn
+
+from arm_idp.config import (
+    default_threads,
+)
+from arm_idp.nets.mapper import MAPPERS, canonical, config_cls, stored_name
+from arm_idp.nets.planners import PLANNERS, IterConfig
+from arm_idp.nets.solvers import SOLVERS
+from arm_idp.world.expert import MIN_BINS
+
+OPTIMIZERS = ("rmsprop", "adam")
+LR_DECAYS = ("constant", "cosine")
+# --schedule: the planner stage's epochs in phases, each (its weight in the epochs, factors of
+# --lr, --jac-weight and K, and the pooling of the grid: 2 trains on grids of half the --bins,
+# dataset.CoarserGrids). "fixed-point" is the three chained runs that reach ID-ConvGPPN's fixed
+# point (15 epochs; 5 at a fifth of the rate with twice the penalty; 2 more at a tenth and twice
+# K: docs/studies/fixed-point.md) made one run. "coarse-to-fine" (a fresh implicit planner's
+# default from 36 bins up) runs those phases on the grids pooled to half the bins, then one epoch
+# at the full resolution with K scaled with the grid (4 x K): the 36-bin recipe's chain, whose
+# 18-bin stages cost a quarter per epoch (docs/studies/transfer.md), from the fine grids alone.
+DEFAULT_JAC_WEIGHT = 0.5  # --jac-weight of implicit planners: keeps them near a fixed point
+DEFAULT_EPOCHS = 22  # the planner's epochs under a constant schedule (else its weights' sum)
+DEFAULT_JOINT_EPOCHS = 3  # a workspace run's joint epochs after its mapper's, below 36 bins
+COARSE_FROM_BINS = 36  # the bins from which a fresh implicit planner trains coarse-to-fine
+SCHEDULES: dict[str, tuple[tuple[int, float, float, int, int], ...]] = {
+    "constant": ((1, 1.0, 1.0, 1, 1),),
+    "fixed-point": ((15, 1.0, 1.0, 1, 1), (5, 0.2, 2.0, 1, 1), (2, 0.1, 2.0, 2, 1)),
+    "coarse-to-fine": ((15, 1.0, 1.0, 1, 2), (5, 0.2, 2.0, 1, 2), (2, 0.1, 2.0, 2, 2),
+                       (1, 0.1, 2.0, 4, 1)),
+}
+_NO_PHASE = (1.0, 1.0, 1, 1)  # the factors of a run without a planner stage
+DEVICES = ("auto", "cpu", "cuda")
+# A workspace run's stages in order: the planner on the true C-space first, so that the mapper
+# stage is measured through a trained planner (best.pt: `TrainConfig.chooses_best`).
+STAGES = ("planner", "mapper", "joint")
+_PLANNER_FLAGS = ("k", "k_bwd", "solver_fwd", "solver_bwd", "tol", "hidden", "l_q", "l_h", "kernel")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Every flag of `python -m arm_idp.train` (docs/spec.md §7 defaults: RMSprop 1e-3, batch 32)."""
+
+    data: str = field(default="data/arm2dof.h5", metadata={"help": "dataset file (arm_idp.gen)"})
+    # the CLI reads --bins from the file when it is not given (dataset.choose_bins); 18 is the
+    # default of a TrainConfig built in code
+    bins: int = field(
+        default=18,
+        metadata={
+            "help": "C-space resolution n, one of the file's (default: the file's only one, or "
+            "the smallest of several)"
+        },
+    )
+    planner: str = field(
+        default="id-convgppn", metadata={"help": f"planner, one of {sorted(PLANNERS)}"}
+    )
+    k: int | None = field(
+        default=None,
+        metadata={
+            "help": "unrolled steps (vin, symvin, convgppn) or most forward iterations (id-) "
+            f"(default: 60 for convgppn, {IterConfig.k} for vin and symvin)"
+        },
+    )
+    k_bwd: int | None = field(
+        default=None,
+        metadata={
+            "help": f"most backward iterations, id- planners (default: {IterConfig.k_bwd})"
+        },
+    )
+    solver_fwd: str | None = field(
+        default=None,
+        metadata={"help": f"forward solver of id- planners, one of {sorted(SOLVERS)} "
+                          f"(default: {IterConfig.solver_fwd})"},
+    )
+    solver_bwd: str | None = field(
+        default=None,
+        metadata={"help": f"backward solver of id- planners, one of {sorted(SOLVERS)} "
+                          f"(default: {IterConfig.solver_bwd})"},
+    )
+    tol: float | None = field(
+        default=None,
+        metadata={
+            "help": "forward relative residual tolerance, id- planners "
+            f"(default: {IterConfig.tol})"
+        },
+    )
+    hidden: int | None = field(
+        default=None, metadata={"help": "planner map-encoder channels (default: the planner's)"}
+    )
+    l_q: int | None = field(
+        default=None, metadata={"help": "Q channels of vin, symvin (default: the planner's)"}
+    )
+    l_h: int | None = field(
+        default=None, metadata={"help": "ConvGRU channels of convgppn (default: the planner's)"}
+    )
+    kernel: int | None = field(
+        default=None, metadata={"help": "planner kernel size, odd (default: the planner's)"}
+    )
+    planner_opt: tuple[str, ...] = field(
+        default=(),
+        metadata={"help": "more planner config as KEY=VALUE (JSON values), e.g. hidden=32 l_q=20"},
+    )
+    epochs: int | None = field(
+        default=None,
+        metadata={"help": "total epochs, all stages (default: the planner's, 22, or 23 under "
+                          "coarse-to-fine; a workspace run: the sum of its stages')"},
+    )
+    batch_size: int = field(default=32, metadata={"help": "batch size (per process under DDP)"})
+    eval_batch_size: int = field(
+        default=64, metadata={"help": "batch size for validation and test"}
+    )
+    lr: float = field(default=1e-3, metadata={"help": "learning rate (each stage's start)"})
+    lr_decay: str = field(
+        default="constant",
+        metadata={
+            "help": f"learning-rate schedule within each stage, one of {list(LR_DECAYS)} "
+            "(cosine: from the stage's rate to 0 at its last step)"
+        },
+    )
+    schedule: str | None = field(
+        default=None,
+        metadata={
+            "help": f"one of {list(SCHEDULES)} (default: fixed-point for id- planners, "
+            f"coarse-to-fine for a fresh one from {COARSE_FROM_BINS} bins, constant for unrolled "
+            "ones): fixed-point splits the planner's epochs 15:5:2, the later phases at 0.2 and "
+            "0.1 x --lr with 2 x --jac-weight, the last at 2 x K; coarse-to-fine runs them on "
+            "grids pooled to half the bins, then 1 epoch at the full bins and 4 x K (the mapper "
+            "and joint stages after it keep the last phase's)"
+        },
+    )
+    optimizer: str = field(default="rmsprop", metadata={"help": f"one of {list(OPTIMIZERS)}"})
+    clip: float | None = field(
+        default=10.0, metadata={"help": "clip the gradient norm to this (inf: no clipping)"}
+    )
+    seed: int = field(default=0, metadata={"help": "seed of initialisation and sampling"})
+    device: str = field(default="auto", metadata={"help": f"one of {list(DEVICES)} (or cuda:K)"})
+    workers: int = field(default=0, metadata={"help": "DataLoader worker processes"})
+    threads: int | None = field(
+        default=None,
+        metadata={
+            "help": "torch intra-op threads of this process (default: half the usable cores, "
+            f"at least 1; here {default_threads()}), so that two runs can share the machine"
+        },
+    )
+    out: str | None = field(
+        default=None,
+        metadata={
+            "help": "run directory (default runs/{planner}-n{bins}-s{seed}-{YYYYmmdd-HHMMSS})"
+        },
+    )
+    train_limit: int | None = field(
+        default=None, metadata={"help": "use only the first N train samples (default: all)"}
+    )
+    val_limit: int | None = field(
+        default=None, metadata={"help": "use only the first N val samples (default: all)"}
+    )
+    val_every: int = field(
+        default=1,
+        metadata={"help": "validate (and update best.pt) every N epochs and after the last"},
+    )
+    mapper: str | None = field(
+        default=None, metadata={"help": f"workspace task with this mapper {sorted(MAPPERS)}"}
+    )
+    mapper_opt: tuple[str, ...] = field(
+        default=(),
+        metadata={"help": "mapper config as KEY=VALUE (each mapper's own, arm_idp.nets.mapper)"},
+    )
+    planner_epochs: int | None = field(
+        default=None,
+        metadata={
+            "help": "stage 1: planner pre-training epochs on the true C-space (default: "
+            "the --schedule's, 22 or 23, or 0 with --init-planner)"
+        },
+    )
+    mapper_epochs: int = field(default=6, metadata={"help": "stage 2: mapper pre-training epochs"})
+    joint_epochs: int | None = field(
+        default=None,
+        metadata={"help": f"stage 3: joint epochs (default: the rest of --epochs, else "
+                          f"{DEFAULT_JOINT_EPOCHS}, or 0 from {COARSE_FROM_BINS} bins, where joint "
+                          "tuning lowered every measured run)"},
+    )
+    mapper_lambda: float = field(
+        default=1.0, metadata={"help": "λ of the mapper BCE in the joint loss"}
+    )
+    joint_lr: float | None = field(
+        default=None,
+        metadata={
+            "help": "stage 3's learning rate (default: --lr x the --schedule's last phase, the "
+            "planner's last rate: 1e-4 under fixed-point; --lr with --init-planner). With "
+            "--init-planner the planner's optimizer state starts empty there, so RMSprop's first "
+            "steps are ~10x the rate"
+        },
+    )
+    freeze_planner: bool = field(
+        default=False,
+        metadata={
+            "help": "stage 3 trains the mapper alone, through the fixed planner's loss (and its "
+            "BCE): the planner stays the one measured on the true C-space, and --jac-weight, "
+            "a penalty on the planner, is not added"
+        },
+    )
+    freeze_mapper: bool = field(
+        default=False,
+        metadata={
+            "help": "stage 3 trains the planner alone, on the fixed mapper's maps: the planner "
+            "learns the mapper's errors, the mapper stays the one pre-trained (its BCE is "
+            "logged, not trained)"
+        },
+    )
+    init_planner: str | None = field(
+        default=None,
+        metadata={"help": "start the planner from this run directory's best.pt (its architecture)"},
+    )
+    init_mapper: str | None = field(
+        default=None,
+        metadata={
+            "help": "start the mapper from this workspace run directory's best.pt (its mapper "
+            "and config; implies --mapper). --mapper-epochs still pre-trains it: 0 goes "
+            "straight to the joint stage"
+        },
+    )
+    diverge_residual: float | None = field(
+        default=0.5,
+        metadata={
+            "help": "id- planners: a forward solve ending with relative residual above this did "
+            "not settle (non-finite residuals always stop the run)"
+        },
+    )
+    diverge_share: float = field(
+        default=0.5,
+        metadata={"help": "stop when more than this share of a batch did not settle (id-)"},
+    )
+    unconverged_warn: float = field(
+        default=0.1,
+        metadata={
+            "help": "warn at the planner stage's last epoch when more than this share of the "
+            "validation samples missed the forward tolerance within K (id- planners: not at "
+            "their fixed point, so their plans may change with K)"
+        },
+    )
+    jac_weight: float | None = field(
+        default=None,
+        metadata={
+            "help": "weight of the Jacobian penalty ||df/dz||_F^2 / dim at z* (Hutchinson; id- "
+            f"planners, default {DEFAULT_JAC_WEIGHT}; 0: off; unrolled planners: 0; probes: "
+            "--planner-opt jac_samples=N, default 1)"
+        },
+    )
+    dist_power: float = field(
+        default=0.0,
+        metadata={
+            "help": "weight each cell's training loss by its BFS distance ** P (0: the plain "
+            "mean; validation and test losses stay plain)"
+        },
+    )
+    tile: int = field(
+        default=1,
+        metadata={
+            "help": "train and validate on each C-space tiled T x T (one goal, BFS labels "
+            "recomputed): paths up to T times longer at the same resolution; the test stays plain"
+        },
+    )
+    upsample: int = field(
+        default=1,
+        metadata={
+            "help": "train and validate on each C-space upsampled U times (U x U blocks, BFS "
+            "labels recomputed), before --tile; the test stays plain"
+        },
+    )
+    mirror: float = field(
+        default=0.0,
+        metadata={
+            "help": "mirror each training sample with this probability (y -> -y: the image's "
+            "rows and both joint angles reversed, an exact symmetry of the labels; 0: off); "
+            "validation and test stay as stored"
+        },
+    )
+    sdf_weight: float = field(
+        default=0.0,
+        metadata={
+            "help": "weight of a loss on the unet mapper's sub-pixel stage (--mapper-opt "
+            "subpixel=W) in the mapper stage: the L1 error of its signed distance against the "
+            "exact one of the stored polygons, near their edges (0: off, the stage learns from "
+            "the mapper's BCE alone)"
+        },
+    )
+    reach_weight: float = field(
+        default=0.0,
+        metadata={
+            "help": "weight of a second loss on the sub-pixel stage in the mapper stage: the BCE "
+            "of the lift's own decision from it (occupied iff min over a cell's pixels of "
+            "distance + signed distance <= 0, softened) against the labels (0: off)"
+        },
+    )
+    figure_scenes: int = field(default=4, metadata={"help": "test scenes in scenes.png"})
+
+    def __post_init__(self) -> None:
+        if self.optimizer not in OPTIMIZERS:
+            raise ValueError(
+                f"unknown optimizer {self.optimizer!r}; choose from {list(OPTIMIZERS)}"
+            )
+        if self.schedule is not None and self.schedule not in SCHEDULES:
+            raise ValueError(f"unknown --schedule {self.schedule!r}; choose from "
+                             f"{list(SCHEDULES)}")
+        if self.lr_decay not in LR_DECAYS:
+            raise ValueError(f"unknown --lr-decay {self.lr_decay!r}; choose from {list(LR_DECAYS)}")
+        if self.mapper is not None:
+            object.__setattr__(self, "mapper", canonical(self.mapper))  # `kinematic` -> `unet`
+            if self.mapper not in MAPPERS:
+                raise ValueError(f"unknown mapper {self.mapper!r}; choose from {sorted(MAPPERS)}")
+        for name in (
+            "batch_size",
+            "eval_batch_size",
+            "bins",
+            "figure_scenes",
+            "val_every",
+        ):
+            low = MIN_BINS if name == "bins" else 0 if name == "figure_scenes" else 1
+            if getattr(self, name) < low:
+                raise ValueError(
+                    f"--{name.replace('_', '-')} is out of range: {getattr(self, name)}"
+                )
+        if self.epochs is not None and self.epochs < 1:
+            raise ValueError(f"--epochs is out of range: {self.epochs}")
+        for name in ("train_limit", "val_limit", "threads"):  # 0 samples would train nothing
+            value = getattr(self, name)
+            if value is not None and value < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
+        for name in ("workers", "mapper_epochs", "planner_epochs", "joint_epochs"):
+            value = getattr(self, name)
+            if value is not None and value < 0:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {value}")
+        if self.lr <= 0 or (self.clip is not None and self.clip <= 0):
+            raise ValueError("--lr and --clip must be > 0")
+        if self.joint_lr is not None and not self.joint_lr > 0:
+            raise ValueError(f"--joint-lr must be > 0, got {self.joint_lr}")
+        if self.diverge_residual is not None and not self.diverge_residual > 0:
+            raise ValueError(f"--diverge-residual must be > 0, got {self.diverge_residual}")
+        for name in ("diverge_share", "unconverged_warn"):
+            if not 0.0 <= getattr(self, name) < 1.0:
+                raise ValueError(
+                    f"--{name.replace('_', '-')} must be in [0, 1), got {getattr(self, name)}"
+                )
+        if self.jac_weight is not None and not self.jac_weight >= 0:
+            raise ValueError(f"--jac-weight must be >= 0, got {self.jac_weight}")
+        if not self.dist_power >= 0:
+            raise ValueError(f"--dist-power must be >= 0, got {self.dist_power}")
+        for flag, weight in self.subpixel_weights().items():
+            if not weight >= 0:
+                raise ValueError(f"{flag} must be >= 0, got {weight}")
+            if weight > 0 and self.mapper is None and self.init_mapper is None:
+                raise ValueError(f"{flag} trains a mapper's sub-pixel stage: give --mapper "
+                                 "unet --mapper-opt subpixel=W")
+        if not 0.0 <= self.mirror <= 1.0:
+            raise ValueError(f"--mirror is a probability in [0, 1], got {self.mirror}")
+        for name in ("tile", "upsample"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name} must be >= 1, got {getattr(self, name)}")
+        if self.freeze_planner and self.mapper is None and self.init_mapper is None:
+            raise ValueError("--freeze-planner fixes the planner in the joint stage of the "
+                             "workspace task: give --mapper NAME or --init-mapper RUN")
+        if self.freeze_mapper and self.mapper is None and self.init_mapper is None:
+            raise ValueError("--freeze-mapper fixes the mapper in the joint stage of the "
+                             "workspace task: give --mapper NAME or --init-mapper RUN")
+        if self.freeze_mapper and self.freeze_planner:
+            raise ValueError("--freeze-mapper with --freeze-planner leaves nothing to train in "
+                             "the joint stage: fix one of them")
+        if any(p[4] > 1 for p in SCHEDULES[self.planner_schedule]):
+            if (self.tile, self.upsample) != (1, 1):
+                raise ValueError("--schedule coarse-to-fine pools the stored grids: it cannot "
+                                 "also --tile or --upsample them")
+            if self.bins % 2 or self.bins // 2 < MIN_BINS:
+                raise ValueError(f"--schedule coarse-to-fine trains on half the bins: --bins "
+                                 f"{self.bins} is not an even number >= {2 * MIN_BINS}")
+        if self.mapper is not None and (self.tile, self.upsample) != (1, 1):
+            raise ValueError("--tile and --upsample reshape the C-space, not the workspace image: "
+                             "they train a planner without --mapper")
+        if self.mapper is not None and self.stage_epochs()[2] < 0:
+            p, m, _ = self.stage_epochs()
+            raise ValueError(
+                f"--epochs {self.epochs} is less than --mapper-epochs {m} + --planner-epochs {p}"
+            )
+        if self.mapper is not None and sum(self.stage_epochs()[1:]) == 0:
+            raise ValueError("a workspace run needs a mapper or joint epoch (its best.pt is "
+                             "chosen among them): raise --epochs or --mapper-epochs")
+
+    def stage_epochs(self) -> tuple[int, int, int]:
+        """(planner, mapper, joint) epochs, in STAGES' order; a C-space run is all `planner`."""
+        phases = SCHEDULES[self.planner_schedule]
+        default = DEFAULT_EPOCHS if len(phases) == 1 else sum(p[0] for p in phases)
+        if self.mapper is None:
+            return (self.epochs or default), 0, 0
+        p = (
+            self.planner_epochs
+            if self.planner_epochs is not None
+            else (0 if self.init_planner else default)
+        )
+        if self.joint_epochs is not None:
+            j = self.joint_epochs
+        elif self.epochs is None:
+            j = DEFAULT_JOINT_EPOCHS if self.bins < COARSE_FROM_BINS else 0
+        else:
+            j = self.epochs - self.mapper_epochs - p
+        return p, self.mapper_epochs, j
+
+    def subpixel_weights(self) -> dict[str, float]:
+        """The flags that weight a loss on the unet mapper's sub-pixel stage."""
+        return {"--sdf-weight": self.sdf_weight, "--reach-weight": self.reach_weight}
+
+    def stage_span(self, stage: str) -> tuple[int, int]:
+        """(first 0-based epoch, epochs) of `stage`."""
+        epochs = self.stage_epochs()
+        i = STAGES.index(stage)
+        return sum(epochs[:i]), epochs[i]
+
+    def phase(self, epoch: int) -> tuple[float, float, int, int]:
+        """(factors of --lr, --jac-weight and K, and the grid's pooling) of 0-based `epoch`
+        under --schedule: its phase of the planner stage (the last after it; all ones for a run
+        without one: a planner from --init-planner is tuned as it was trained)."""
+        first, count = self.stage_span("planner")
+        phases = SCHEDULES[self.planner_schedule]
+        if count == 0:
+            return _NO_PHASE
+        whole = sum(p[0] for p in phases)  # each phase ends at its share of count, rounded half up
+        ends = [(2 * count * sum(p[0] for p in phases[: i + 1]) + whole) // (2 * whole)
+                for i in range(len(phases))]
+        if phases[-1][4] < phases[0][4]:  # the full grid, however few the epochs: the last one
+            ends = [min(end, count - 1) for end in ends[:-1]] + [count]
+        at = next((i for i, end in enumerate(ends) if epoch - first < end), len(phases) - 1)
+        return phases[at][1:]
+
+    @property
+    def implicit(self) -> bool:
+        return self.planner.startswith("id-")
+
+    @property
+    def penalty(self) -> float:
+        """--jac-weight, or its default: DEFAULT_JAC_WEIGHT for an implicit planner, else 0."""
+        if self.jac_weight is not None:
+            return self.jac_weight
+        return DEFAULT_JAC_WEIGHT if self.implicit else 0.0
+
+    @property
+    def planner_schedule(self) -> str:
+        """--schedule, or its default: fixed-point for an implicit planner, else constant."""
+        if self.schedule is not None:
+            return self.schedule
+        if not self.implicit:
+            return "constant"
+        fresh = self.init_planner is None and (self.tile, self.upsample) == (1, 1)
+        return "coarse-to-fine" if fresh and self.bins >= COARSE_FROM_BINS else "fixed-point"
+
+    def chooses_best(self, epoch: int) -> bool:
+        """Whether 0-based `epoch` may be best.pt: a workspace run's mapper and joint epochs (they
+        measure the workspace task), a C-space run's epochs of its schedule's last phase (the
+        planner at the K it keeps; every epoch under a constant schedule)."""
+        if self.mapper is not None:
+            return self.stage(epoch) != "planner"
+        return self.phase(epoch) == self.phase(self.total_epochs - 1)
+
+    def stage_lr(self, stage: str, progress: float, epoch: int = 0) -> float:
+        """Learning rate of `stage` after `progress` (0 to 1) of its steps: --lr times the
+        --schedule factor at 0-based `epoch` (the joint stage: --joint-lr when given, else the
+        last phase's, where the planner ended; the fresh mapper's stage: --lr), constant or
+        decayed by --lr-decay cosine."""
+        if stage == "joint" and self.joint_lr is not None:
+            lr = self.joint_lr
+        else:
+            lr = self.lr * (self.phase(epoch)[0] if stage != "mapper" else 1.0)
+        if self.lr_decay == "cosine":
+            lr *= 0.5 * (1.0 + math.cos(math.pi * progress))
+        return lr
+
+    @property
+    def total_epochs(self) -> int:
+        return sum(self.stage_epochs())
+
+    def stage(self, epoch: int) -> str:
+        """Stage of 0-based `epoch`."""
+        a, b, _ = self.stage_epochs()
+        return STAGES[0] if epoch < a else STAGES[1] if epoch < a + b else STAGES[2]
+
+
+def parse_opts(items: tuple[str, ...], flag: str) -> dict[str, Any]:
+    """KEY=VALUE items (`flag` names them in errors) -> dict; JSON values, else the string."""
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"{flag} expects KEY=VALUE, got {item!r}")
+        try:
+            out[key.replace("-", "_")] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key.replace("-", "_")] = value
+    return out
+
+
+def planner_kwargs(cfg: TrainConfig) -> dict[str, Any]:
+    """Planner config from the flags: --planner-opt, then the named flags (which win).
+
+    --jac-weight needs a Hutchinson probe: jac_samples defaults to 1 then (an explicit
+    --planner-opt jac_samples=N wins).
+    """
+    kw = parse_opts(cfg.planner_opt, "--planner-opt")
+    for key in _PLANNER_FLAGS:
+        if getattr(cfg, key) is not None:
+            kw[key] = getattr(cfg, key)
+    if cfg.penalty > 0:
+        kw.setdefault("jac_samples", 1)
+    return kw
+
+
+def check_planner(cfg: TrainConfig, planner: nn.Module) -> None:
+    """Raises ValueError when the flags ask the planner for what it cannot give."""
+    if cfg.penalty > 0 and not (planner.implicit and planner.config["jac_samples"] > 0):
+        raise ValueError(
+            f"--jac-weight needs an implicit (id-) planner with jac_samples >= 1, got "
+            f"{planner.name} with jac_samples={planner.config['jac_samples']}"
+        )
+
+
+def check_mapper(cfg: TrainConfig, mapper: nn.Module) -> None:
+    """Raises ValueError when the flags ask the mapper for what it cannot give."""
+    for flag, weight in cfg.subpixel_weights().items():
+        if weight > 0 and getattr(mapper, "signed", None) is None:
+            raise ValueError(f"{flag} needs the unet mapper's sub-pixel stage "
+                             f"(--mapper-opt subpixel=W); this {mapper.name} mapper has none")
+
+
+def mapper_kwargs(cfg: TrainConfig, attrs: dict[str, Any]) -> dict[str, Any]:
+    """Mapper config from --mapper-opt, built for the dataset (file attributes `attrs`): its
+    `image_size` (S of S x S) and, for a mapper that models the labels (`unet`), its `label`
+    unless --mapper-opt sets one.
+
+    Raises:
+        ValueError: --mapper-opt image_size differs from the file's (the first forward would fail).
+    """
+    kw = parse_opts(cfg.mapper_opt, "--mapper-opt")
+    image_size = int(attrs["image_size"])
+    if kw.get("image_size", image_size) != image_size:
+        raise ValueError(
+            f"--mapper-opt image_size={kw['image_size']} differs from the dataset's image size "
+            f"{image_size}"
+        )
+    fields = {f.name for f in dataclasses.fields(config_cls(cfg.mapper))}
+    if "label" in fields and "label" not in kw and "label" in attrs:
+        kw["label"] = str(attrs["label"])
+    return {**kw, "image_size": image_size}
+
+
+# What a field meant before its default changed (or before it existed): a saved config without
+# the key was trained with this value.
+_LEGACY_DEFAULTS = {"epochs": 60, "mapper_epochs": 15, "clip": None, "jac_weight": 0.0,
+                    "schedule": "constant"}
+
+
+def runs_config_from(saved: dict[str, Any]) -> TrainConfig:
+    """TrainConfig from a saved config.json (lists back to tuples; a key its "train" dict lacks
+    takes the value the run was trained with, `_LEGACY_DEFAULTS`; its mapper by today's name,
+    `mapper.stored_name`)."""
+    from arm_idp.config import from_dict
+
+    d = {**_LEGACY_DEFAULTS, **saved["train"]}
+    if saved.get("mapper"):
+        d["mapper"] = stored_name(saved["mapper"]["name"], saved["mapper"]["config"])
+    return from_dict(TrainConfig, d)
