@@ -17,6 +17,9 @@ from pathlib import Path
 import pytest
 
 from arm_idp import experiments, gen, learn, runs, train
+from arm_idp.lab import grid as lab_grid
+from arm_idp.lab import scheduler
+from arm_idp.lab import state as lab_state
 
 BINS = 8
 _TINY = """
@@ -92,7 +95,7 @@ l_h = 3
 [planner.vin]
 planner_opt = {{ contract = false }}
 """)
-    grid = experiments.load_grid(path)
+    grid = lab_grid.load_grid(path)
     assert grid.out == Path("runs/g") and grid.average_k and grid.executed == 0
     names = [s.name for s in grid.runs]
     expected = [f"{task}-8{'' if label == 'swept' else '-other'}-{p}-k{k}-s{s}"
@@ -112,7 +115,7 @@ planner_opt = {{ contract = false }}
     assert "--planner-opt check_every=2 --" in idvin and "--mapper" not in idvin  # no contract
     gppn = " ".join(_spec(grid, "cspace-8-convgppn-k3-s0").argv)
     assert "--hidden 5" in gppn and "--hidden 4" not in gppn and "--l-q" not in gppn
-    assert experiments.load_grid(path, "elsewhere").runs[0].out == Path("elsewhere") / names[0]
+    assert lab_grid.load_grid(path, "elsewhere").runs[0].out == Path("elsewhere") / names[0]
 
 
 @pytest.fixture(scope="module")
@@ -121,7 +124,7 @@ def exp(data, tmp_path_factory):
     --out is a file (train fails), one new."""
     folder = tmp_path_factory.mktemp("exp")
     path = _grid(folder, data, 'planners = ["vin", "id-vin"]\nk = [3]\nseeds = [0, 1]\n')
-    grid = experiments.load_grid(path)
+    grid = lab_grid.load_grid(path)
     done, cut, bad, _ = (_spec(grid, f"cspace-8-{p}-k3-s{s}") for p in ("vin", "id-vin")
                          for s in (0, 1))
     quiet = ["--threads", "1", "--no-progress"]
@@ -163,7 +166,7 @@ def test_run_skips_finished_resumes_interrupted_and_reports_failed(exp):
     assert len(re.findall(r"done evaluate .*: executed success", out)) == 2
     vin = max(grid.runs[:2], key=lambda s: _test(s)["val_success"])
     for spec in grid.runs:
-        assert experiments.eval_output(grid, spec).is_file() == (spec in (vin, grid.runs[3]))
+        assert lab_state.eval_output(grid, spec).is_file() == (spec in (vin, grid.runs[3]))
     assert "summary: 4 done now, 1 skipped (finished before), 1 failed" in out
     again = _cli("run", str(exp["path"]))  # nothing left to do; the failure is not retried
     assert again.returncode == 1 and "start" not in again.stdout
@@ -247,7 +250,7 @@ def test_an_experiment_is_published_whole_and_tabled_beside_the_paper(exp, tmp_p
                                                                       grid.runs[3].name])
     ckpt = runs.read_checkpoint(to / "runs" / vin.name / "best.pt")
     assert "optimizer" not in ckpt and (to / "runs" / vin.name / "data.json").is_file()
-    assert (to / "runs" / vin.name / experiments.eval_output(grid, vin).name).is_file()
+    assert (to / "runs" / vin.name / lab_state.eval_output(grid, vin).name).is_file()
     tables = (to / "results.md").read_text()  # collect there would table the others as missing
     with pytest.raises(SystemExit) as e:
         experiments.main(["collect", str(to)])
@@ -288,8 +291,8 @@ def test_printed_commands_run_as_printed(data, tmp_path):
     assert line.startswith("python -m arm_idp.train --data ") and "--threads 1" in line
     ran = subprocess.run(line, shell=True, env=env, capture_output=True, text=True, timeout=300)
     assert ran.returncode == 0, ran.stderr
-    grid = experiments.load_grid(path)
-    assert experiments.run_state(grid.runs[0]) == "finished"
+    grid = lab_grid.load_grid(path)
+    assert lab_state.run_state(grid.runs[0]) == "finished"
     (line,) = _cli("run", str(path), "--print-commands").stdout.splitlines()  # its cell is done
     assert line == (f"python -m arm_idp.evaluate --run {grid.runs[0].out} --executed 4 "
                     "--threads 1 --no-progress")
@@ -359,7 +362,7 @@ def test_missing_dataset_and_collect_without_a_grid_are_one_line(data, tmp_path,
 def test_sigterm_stops_the_runs_and_the_same_command_resumes_them(data, tmp_path):
     body = _TINY.replace("epochs = 2", "epochs = 6").replace("executed = 4", "executed = 0")
     path = _grid(tmp_path, data, 'planners = ["id-vin"]\nk = [3]\nseeds = [0]\n', body)
-    spec = experiments.load_grid(path).runs[0]
+    spec = lab_grid.load_grid(path).runs[0]
     proc = subprocess.Popen([sys.executable, "-m", "arm_idp.experiments", "run", str(path)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     metrics = spec.out / "metrics.jsonl"
@@ -369,7 +372,7 @@ def test_sigterm_stops_the_runs_and_the_same_command_resumes_them(data, tmp_path
     out, err = proc.communicate(timeout=60)
     assert proc.returncode == 143 and "interrupted by SIGTERM" in err, (out, err)
     assert "stopped train cspace-8-id-vin-k3-s0 by a signal" in out
-    assert experiments.run_state(spec) == "partial"  # its last.pt kept, no failure marker
+    assert lab_state.run_state(spec) == "partial"  # its last.pt kept, no failure marker
     log = (tmp_path / "exp/logs/cspace-8-id-vin-k3-s0.train.log").read_text()
     assert "interrupted by SIGTERM" in log and "resume with" in log
     # a train process stopped by a signal that `run` did not send: not a clean experiment
@@ -384,7 +387,7 @@ def test_sigterm_stops_the_runs_and_the_same_command_resumes_them(data, tmp_path
     assert "1 stopped by a signal (the same command resumes them), 0 failed" in out
     again = _cli("run", str(path), "--heartbeat", "0")
     assert again.returncode == 0 and "(resume)" in again.stdout, again.stdout
-    assert experiments.run_state(spec) == "finished"
+    assert lab_state.run_state(spec) == "finished"
 
 
 def _train_pid(out: Path) -> int | None:
@@ -414,49 +417,49 @@ def test_an_extended_run_is_finished_only_when_tested_again(data, tmp_path):
     path = _grid(tmp_path, data, 'planners = ["vin"]\nk = [3]\nseeds = [0]\n',
                  _TINY.replace("epochs = 2", "epochs = 1"))
     assert _cli("run", str(path)).returncode == 0
-    spec = experiments.load_grid(path).runs[0]
+    spec = lab_grid.load_grid(path).runs[0]
     old_test = (spec.out / "test.json").read_text()
-    assert experiments.run_state(spec) == "finished" and json.loads(old_test)["epochs_done"] == 1
+    assert lab_state.run_state(spec) == "finished" and json.loads(old_test)["epochs_done"] == 1
     path.write_text(path.read_text().replace("epochs = 1", "epochs = 3"))
-    grid = experiments.load_grid(path)
+    grid = lab_grid.load_grid(path)
     spec = grid.runs[0]
-    assert experiments.run_state(spec) == "partial"  # asked for more: not finished
+    assert lab_state.run_state(spec) == "partial"  # asked for more: not finished
     assert train.main([*spec.argv, "--threads", "1", "--no-progress", "--resume",
                        "--epochs", "2"]) == 0
     (spec.out / "test.json").write_text(old_test)  # what a stop in epoch 3 leaves
     config = json.loads((spec.out / "config.json").read_text())
     config["train"]["epochs"] = config["stage_epochs"]["planner"] = 3
     (spec.out / "config.json").write_text(json.dumps(config))
-    assert experiments.run_state(spec) == "partial"
+    assert lab_state.run_state(spec) == "partial"
     row = _collected(grid)[spec.name]
     assert row["status"] == "incomplete" and row.get("success", "") == ""  # no old numbers
-    trains, evals, finished, _ = experiments.plan_jobs(grid, 1, False)
+    trains, evals, finished, _ = scheduler.plan_jobs(grid, 1, False)
     assert [j.note for j in trains] == ["resume"] and not evals and finished == 0
     legacy = json.loads(old_test)  # a test.json from before epochs_done: older than last.pt
     del legacy["epochs_done"]
     (spec.out / "test.json").write_text(json.dumps(legacy))
     last = (spec.out / "last.pt").stat().st_mtime_ns
     os.utime(spec.out / "test.json", ns=(last - 10**9, last - 10**9))  # written before last.pt
-    assert runs.current_test(spec.out) is None and experiments.run_state(spec) == "partial"
+    assert runs.current_test(spec.out) is None and lab_state.run_state(spec) == "partial"
     proc = _cli("run", str(path))
     assert proc.returncode == 0 and "(resume)" in proc.stdout, proc.stdout
     test = json.loads((spec.out / "test.json").read_text())
-    assert test["epochs_done"] == 3 and experiments.run_state(spec) == "finished"
+    assert test["epochs_done"] == 3 and lab_state.run_state(spec) == "finished"
     assert float(_collected(grid)[spec.name]["success"]) == pytest.approx(100 * test["success"])
-    evaluation = experiments.eval_output(grid, spec)
+    evaluation = lab_state.eval_output(grid, spec)
     doc = json.loads(evaluation.read_text())
     assert doc["epoch"] == test["epoch"]  # of the best.pt that stands
     doc["epoch"] = test["epoch"] + 7  # an evaluation of another best.pt is redone, replaced
     evaluation.write_text(json.dumps(doc))
-    (job,) = experiments.plan_jobs(grid, 1, False)[1]
+    (job,) = scheduler.plan_jobs(grid, 1, False)[1]
     assert job.product == evaluation and "--force" in job.argv
     path.write_text(path.read_text().replace("[train]\n", "[train]\nlr = 0.0005\n"))
     proc = _cli("run", str(path))
     assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
     assert re.search(r"1 run\(s\) were trained with other flags than the grid now gives, e.g. "
                      r"\S+cspace-8-vin-k3-s0: --lr 0.001 -> 0.0005; move them aside", proc.stderr)
-    grid = experiments.load_grid(path)
-    assert experiments.run_state(grid.runs[0]) == "changed"
+    grid = lab_grid.load_grid(path)
+    assert lab_state.run_state(grid.runs[0]) == "changed"
     assert _collected(grid)[spec.name]["status"] == "finished"  # under the grid it ran
     row = _collected(grid, "--grid", str(path))[spec.name]
     assert row["status"] == "changed" and row.get("success", "") == "" and "--lr" in row["error"]
@@ -465,7 +468,7 @@ def test_an_extended_run_is_finished_only_when_tested_again(data, tmp_path):
 def test_a_diverged_run_is_a_result_averaged_into_its_cell(data, tmp_path, monkeypatch, capsys):
     path = _grid(tmp_path, data, 'planners = ["id-vin"]\nk = [3]\nseeds = [0, 1]\n',
                  _TINY.replace("executed = 4", "executed = 0"))
-    grid = experiments.load_grid(path)
+    grid = lab_grid.load_grid(path)
     calm, wild = grid.runs
     quiet = ["--threads", "1", "--no-progress"]
     assert train.main([*calm.argv, *quiet]) == 0
@@ -483,11 +486,11 @@ def test_a_diverged_run_is_a_result_averaged_into_its_cell(data, tmp_path, monke
     test = _test(wild)
     assert test["diverged"].startswith("forward solve diverged at epoch 2")
     assert test["epochs_done"] == 1 and test["epoch"] == 1
-    assert experiments.run_state(wild) == "diverged"
+    assert lab_state.run_state(wild) == "diverged"
     assert train.main([*wild.argv, *quiet, "--resume"]) == 0  # its result stands
     assert "diverged after 1 epochs" in capsys.readouterr().out
-    job = experiments.Job("train", wild.name, [], tmp_path / "log", wild.out / "test.json", "new")
-    assert experiments._finished(job, train.DIVERGED_EXIT, 1.0) == "diverged"
+    job = scheduler.Job("train", wild.name, [], tmp_path / "log", wild.out / "test.json", "new")
+    assert scheduler._finished(job, train.DIVERGED_EXIT, 1.0) == "diverged"
     proc = _cli("run", str(path))
     assert proc.returncode == 0 and "2 finished before" in proc.stdout, proc.stdout
     rows = _collected(grid)

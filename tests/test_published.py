@@ -10,7 +10,9 @@ from pathlib import Path
 import pytest
 
 from arm_idp import evaluate, experiments, gen, train
-from arm_idp.published import DATA_FILE, TABLE_BEGIN, TABLE_END, split_digests
+from arm_idp.lab import tables
+from arm_idp.lab.publish import DATA_FILE, split_digests
+from arm_idp.lab.tables import TABLE_BEGIN, TABLE_END
 
 
 @pytest.fixture(scope="module")
@@ -229,7 +231,7 @@ def test_the_readme_results_table_is_the_generated_one():
     from arm_idp.config import REPO_ROOT
 
     text = (REPO_ROOT / "README.md").read_text()
-    blocks = experiments.readme_tables(REPO_ROOT / "results")
+    blocks = tables.readme_tables(REPO_ROOT / "results")
     assert (TABLE_BEGIN, TABLE_END) in blocks
     for (begin, end), block in blocks.items():
         assert text.split(begin, 1)[1].split(end, 1)[0] == "\n" + block

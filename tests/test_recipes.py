@@ -12,7 +12,10 @@ from pathlib import Path
 
 import pytest
 
-from arm_idp import experiments, gen, recipes, runs
+from arm_idp import experiments, gen, runs
+from arm_idp.lab import grid as lab_grid
+from arm_idp.lab import recipes
+from arm_idp.lab import state as lab_state
 
 BINS = 8
 _TWO_STAGES = """
@@ -71,7 +74,7 @@ def _run(path: Path, *argv: str) -> subprocess.Popen:
 
 def test_stages_run_in_order_resume_after_a_kill_and_an_edit_is_refused(data, tmp_path):
     path = _recipe(tmp_path, data)
-    grid = experiments.load(path)
+    grid = lab_grid.load(path)
     base, tune = grid.runs
     assert grid.kind == "recipe" and grid.final == ("tune-s0",)
     assert tune.after == ("base-s0",)
@@ -84,8 +87,8 @@ def test_stages_run_in_order_resume_after_a_kill_and_an_edit_is_refused(data, tm
     proc.send_signal(signal.SIGTERM)
     out, err = proc.communicate(timeout=120)
     assert proc.returncode == 143 and "stopped train tune-s0 by a signal" in out, (out, err)
-    assert experiments.run_state(base) == "finished"
-    assert experiments.run_state(tune) == "partial"
+    assert lab_state.run_state(base) == "finished"
+    assert lab_state.run_state(tune) == "partial"
     base_mtime = (base.out / "best.pt").stat().st_mtime_ns
     proc = _run(path)
     out, err = proc.communicate(timeout=300)
@@ -93,7 +96,7 @@ def test_stages_run_in_order_resume_after_a_kill_and_an_edit_is_refused(data, tm
     assert "1 finished before" in out and "start train tune-s0 (resume)" in out
     assert "base-s0" not in out.split("finished before")[1].split("summary")[0]
     assert (base.out / "best.pt").stat().st_mtime_ns == base_mtime  # stage 1 not retrained
-    assert experiments.run_state(tune) == "finished"
+    assert lab_state.run_state(tune) == "finished"
     saved = json.loads((tune.out / runs.CONFIG_FILE).read_text())["train"]
     assert Path(saved["init_planner"]) == base.out and saved["seed"] == 0
     # the last stage alone is executed in MuJoCo
@@ -117,7 +120,7 @@ def test_stages_run_in_order_resume_after_a_kill_and_an_edit_is_refused(data, tm
 
 def test_a_failed_stage_blocks_the_stages_after_it(data, tmp_path):
     path = _recipe(tmp_path, data)
-    grid = experiments.load(path)
+    grid = lab_grid.load(path)
     base = grid.runs[0]
     log = base.out.parent / "logs" / f"{base.name}.train.log"
     log.parent.mkdir(parents=True)
@@ -159,7 +162,7 @@ def test_a_bad_recipe_is_one_line_and_writes_nothing(edit, pattern, data, tmp_pa
 
 def test_a_bad_recipe_is_one_line_from_the_command_line_too(data, tmp_path):
     """As a user types it (`python -m arm_idp.experiments`, the module run as __main__ while
-    arm_idp.recipes imports it by name): the same one line and exit 2, no traceback."""
+    the library imports its GridError by name): the same one line and exit 2, no traceback."""
     path = _recipe(tmp_path, data, _TWO_STAGES.replace("lr = 5e-4", "lrr = 5e-4"))
     proc = _run(path)
     out, err = proc.communicate(timeout=120)

@@ -12,6 +12,8 @@ import torch
 
 from arm_idp import evaluate, gen, runs, train
 from arm_idp.dataset import ArmDataset
+from arm_idp.lab import grid as lab_grid
+from arm_idp.lab import scheduler
 
 _TINY = ["--hidden", "4", "--l-h", "4", "--batch-size", "8", "--lr", "1e-2", "--seed", "0",
          "--figure-scenes", "1"]
@@ -226,7 +228,7 @@ bins = [16]
     assert (tmp_path / "exp" / "figures" / "success_vs_test_k.png").stat().st_size > 0
     assert len((tmp_path / "exp" / "sweep.csv").read_text().splitlines()) == 5
     # a second run has nothing left to do
-    assert experiments.plan_jobs(experiments.load_grid(grid_file), 1, False)[1] == []
+    assert scheduler.plan_jobs(lab_grid.load_grid(grid_file), 1, False)[1] == []
 
 
 @pytest.mark.parametrize("body, pattern", [

@@ -1,17 +1,8 @@
-"""Published results: copy a finished run into the repository's results/, and re-check them.
+"""`verify`: re-check published results from scratch.
 
-    python -m arm_idp.experiments publish runs/cpu/cspace-18-id-vin-k30-s0 --to results/cpu
-    python -m arm_idp.experiments verify results/                 # every published run under it
-
-A published run is a folder with `best.pt` (weights and configs, no optimizer or RNG state: it
-evaluates, replays and serves --init-planner; it does not resume), config.json, argv.txt,
-metrics.jsonl, test.json, curves.png, every eval-*.json, and data.json: per data file its numbers
-were measured on, the gen command that made it, its attributes and a SHA-256 of every array of
-each split they read.
-
-`verify` regenerates each data file from its recorded command (gen is deterministic; a file
-already at the recorded path, or in --data-dir, is used when its digests match), re-evaluates
-every checkpoint as each JSON was made (`python -m arm_idp.evaluate`, its split, K, tolerance,
+It regenerates each data file from its recorded command (gen is deterministic; a file already at
+the recorded path, or in --data-dir, is used when its digests match), re-evaluates every
+checkpoint as each JSON was made (`python -m arm_idp.evaluate`, its split, K, tolerance,
 resolution, limit, MuJoCo execution) and compares each number at the digits the tables print:
 one line per mismatch and exit 1, or one summary line and exit 0. With `--record` a number that
 moved is written into its JSON instead (every measured value of that evaluation, with a
@@ -23,9 +14,8 @@ naming the file, exit 2.
 
 from __future__ import annotations
 
-import hashlib
+import argparse
 import json
-import os
 import shlex
 import subprocess
 import sys
@@ -36,16 +26,18 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from arm_idp import recipes, runs
-from arm_idp.config import replace_when_done
-from arm_idp.nets.mapper import stored_name
+from arm_idp import runs
+from arm_idp.lab.grid import GridError
+from arm_idp.lab.publish import (
+    DATA_FILE,
+    GEN_COMMAND,
+    VerifyError,
+    data_of,
+    evaluations,
+    split_digests,
+)
 from arm_idp.nets.planners import PLANNERS
 
-DATA_FILE = "data.json"
-# what a published run keeps (besides best.pt): every file a reader needs to re-check its numbers
-PUBLISHED_FILES = (runs.CONFIG_FILE, "argv.txt", runs.METRICS_FILE, "test.json", "curves.png")
-_TRAINING_STATE = ("optimizer", "rng")  # a published checkpoint plans, it does not resume
-_GEN = ("python", "-m", "arm_idp.gen")
 # the numbers verify compares, at the digits the tables print them (percent for fractions)
 _PERCENT = {"success": 2, "optimal": 2, "episode_success": 2, "episode_optimal": 2,
             "fwd_converged": 1, "mapper_accuracy": 2}
@@ -54,109 +46,6 @@ _EXECUTED = {"executed_success": 2, "plan_success": 2}
 _EXECUTION_SECONDS = 0.12  # one plan executed in MuJoCo (2,000 of i32-ws36-b7sdf-e4's: ~250 s)
 
 
-class VerifyError(ValueError):
-    """A folder, checkpoint or data file verify cannot work with (one-line message: exit 2)."""
-
-
-# ------------------------------------------------------------------------------------- publish
-def split_digests(path: str | os.PathLike, split: str) -> dict[str, str]:
-    """SHA-256 of every array of `split` in a dataset file, by its name within the split."""
-    from arm_idp.datafile.format import open_checked
-
-    out: dict[str, str] = {}
-    with open_checked(path) as f:
-        def add(name: str, obj: Any) -> None:
-            if not hasattr(obj, "shape"):  # a group
-                return
-            values = obj[()]
-            if getattr(values, "dtype", None) is not None and values.dtype.kind != "O":
-                raw = values.tobytes()
-            else:  # variable-length strings (MJCF): their bytes, not the object pointers
-                items = values.ravel() if hasattr(values, "ravel") else [values]
-                raw = b"\0".join(v if isinstance(v, bytes) else str(v).encode() for v in items)
-            out[name] = hashlib.sha256(raw).hexdigest()
-        f[split].visititems(add)
-    return out
-
-
-def _evaluations(run_dir: Path) -> list[tuple[Path, dict[str, Any]]]:
-    """(file, doc) of test.json and every eval-*.json of a run."""
-    paths = [run_dir / "test.json", *sorted(run_dir.glob("eval-*.json"))]
-    return [(p, json.loads(p.read_text())) for p in paths]
-
-
-def _data_of(doc: dict[str, Any], config: dict[str, Any]) -> str:
-    return doc.get("data") or config["train"]["data"]  # test.json: the run's own file
-
-
-def data_records(run_dir: str | os.PathLike) -> dict[str, Any]:
-    """data.json of a run: per data file its training or evaluations read, the gen command,
-    attributes and the digests of the splits they read (what `verify` regenerates and checks).
-    The training file's train and val splits are among them, so that a re-training can show it
-    saw the same scenes."""
-    from arm_idp.datafile.format import file_attrs, open_checked
-
-    run_dir = Path(run_dir)
-    config = json.loads((run_dir / runs.CONFIG_FILE).read_text())
-    splits: dict[str, set[str]] = {config["train"]["data"]: {"train", "val"}}
-    for _, doc in _evaluations(run_dir):
-        splits.setdefault(_data_of(doc, config), set()).add(doc.get("split", "test"))
-    out = {}
-    for data, names in sorted(splits.items()):
-        with open_checked(data) as f:
-            attrs = file_attrs(f)
-        out[data] = {
-            "command": attrs.get("command_line", ""),
-            "attrs": {k: attrs.get(k) for k in ("format_version", "seed", "sizes", "bins",
-                                                "label", "git_commit", "created")},
-            "digests": {s: split_digests(data, s) for s in sorted(names)},
-        }
-    return out
-
-
-def copy_file(src: Path, dst: Path) -> Path:
-    """Copies `src` to `dst` atomically (a reader never sees half a file); returns `dst`."""
-    with replace_when_done(dst) as tmp:
-        tmp.write_bytes(src.read_bytes())
-    return dst
-
-
-def publish_run(run_dir: str | os.PathLike, dest: str | os.PathLike) -> list[Path]:
-    """Copies a finished run into `dest` for the repository's results/: best.pt without the
-    optimizer and RNG state, PUBLISHED_FILES, every eval-*.json, data.json (`data_records`) and,
-    for a run a recipe made, its record as recipe.json (`recipes.record_of`).
-
-    Returns:
-        The files written, each written atomically.
-
-    Raises:
-        RunError: not a finished run (`runs.check_finished`), or a data file it names is gone.
-    """
-    from arm_idp.datafile.format import DatasetError
-
-    run_dir, dest = Path(run_dir), Path(dest)
-    runs.check_finished(run_dir)
-    try:
-        records = data_records(run_dir)
-    except DatasetError as e:
-        raise runs.RunError(f"{run_dir}: {e} (publish needs the data its numbers were measured on)"
-                            ) from None
-    ckpt = runs.read_checkpoint(run_dir / "best.pt")
-    dest.mkdir(parents=True, exist_ok=True)
-    written = [dest / "best.pt"]
-    runs.save_checkpoint({k: v for k, v in ckpt.items() if k not in _TRAINING_STATE}, written[0])
-    names = [n for n in PUBLISHED_FILES if (run_dir / n).is_file()]
-    names += sorted(p.name for p in run_dir.glob("eval-*.json"))
-    written += [copy_file(run_dir / name, dest / name) for name in names]
-    record = recipes.record_of(run_dir)
-    if record is not None:  # the recipe and stage that made it
-        written.append(copy_file(record, dest / recipes.RECIPE_FILE))
-    with replace_when_done(dest / DATA_FILE) as tmp:
-        tmp.write_text(json.dumps(records, indent=2) + "\n")
-    return [*written, dest / DATA_FILE]
-
-
-# -------------------------------------------------------------------------------------- verify
 @dataclass
 class Check:
     """One published evaluation to redo: its file, its doc and evaluate's flags for it."""
@@ -190,7 +79,7 @@ def published_runs(folder: Path) -> list[Path]:
 def _gen_argv(command: str, out: Path) -> list[str]:
     """gen's flags from a recorded command line, writing to `out`."""
     words = shlex.split(command)
-    if tuple(words[:3]) != _GEN or (len(words) > 3 and words[3] == "merge") \
+    if tuple(words[:3]) != GEN_COMMAND or (len(words) > 3 and words[3] == "merge") \
             or any(w.startswith("--shard") for w in words):
         raise ValueError("not a single gen command (a merge of shards is not regenerated)")
     argv, skip = [], False
@@ -255,9 +144,9 @@ def plan_checks(run: Path, data: dict[str, Path]) -> list[Check]:
     implicit = PLANNERS[config["planner"]["name"]].implicit
     trained_tol = config["planner"]["config"].get("tol") if implicit else None
     checks = []
-    for path, doc in _evaluations(run):
+    for path, doc in evaluations(run):
         argv = ["--run", str(run), "--split", doc.get("split", "test"),
-                "--data", str(data[_data_of(doc, config)])]
+                "--data", str(data[data_of(doc, config)])]
         if doc.get("policy", "planner") != "planner":
             argv += ["--policy", doc["policy"]]
         elif doc.get("k") is not None:
@@ -424,112 +313,9 @@ def verify(folders: Path | list[Path], data_dir: Path, jobs: int = 1, threads: i
     return 0
 
 
-# --------------------------------------------------------------------------- the README's table
-HEADLINE_FILE = "headline.toml"  # in results/: the rows of the README's results table
-TABLE_BEGIN = ("<!-- results table: generated by python -m arm_idp.experiments table results/ "
-               "(do not edit by hand) -->")
-TABLE_END = "<!-- end of results table -->"
-GRID_BEGIN = ("<!-- grid table: generated by python -m arm_idp.experiments table results/ "
-              "(do not edit by hand) -->")
-GRID_END = "<!-- end of grid table -->"
-
-
-def read_headline(root: Path) -> dict[str, Any]:
-    """ROOT/headline.toml: its [[row]] tables (`results_table`) and, for a published
-    experiment's table, [grid] (folder, and paper.TASK.PLANNER figures).
-
-    Raises:
-        VerifyError: missing, not TOML, or without rows.
-    """
+def cmd_verify(folders: list[Path], args: argparse.Namespace) -> int:
+    """Regenerates the data, re-evaluates every published checkpoint, compares (`published`)."""
     try:
-        import tomllib
-    except ModuleNotFoundError:  # Python 3.10
-        import tomli as tomllib  # type: ignore[no-redef]
-
-    path = root / HEADLINE_FILE
-    try:
-        doc = tomllib.loads(path.read_text())
-    except (OSError, tomllib.TOMLDecodeError) as e:
-        raise VerifyError(f"{path}: cannot read its [[row]] tables ({e})") from None
-    if not isinstance(doc.get("row"), list):
-        raise VerifyError(f"{path}: no [[row]] tables")
-    return doc
-
-
-def seeds_text(root: Path, seeds: list[str]) -> str:
-    """Test %success over a row's seeds (published runs of one recipe, one per seed): mean ± std
-    (sample std) and the count, or "1 run" when the row names none."""
-    import statistics
-
-    if not seeds:
-        return "1 run"
-    values = [100 * json.loads((root / s / "test.json").read_text())["success"] for s in seeds]
-    spread = statistics.stdev(values) if len(values) > 1 else 0.0
-    return f"{statistics.mean(values):.2f} ± {spread:.2f} ({len(values)} seeds)"
-
-
-def results_table(root: Path) -> str:
-    """The README's results table from ROOT/headline.toml: per row (task) the published run's
-    test %success and %optimal (its test.json), MuJoCo executed success (the eval JSON the row
-    names) and the paper's best beside it. A row without a published run shows its last
-    measured figure in italics, marked as not re-checkable.
-
-    Raises:
-        VerifyError: no headline.toml, a bad row, or a run or JSON it names is missing.
-    """
-    path, rows = root / HEADLINE_FILE, read_headline(root)["row"]
-    lines = ["| task | planner (best published run) | recipe | %success | over seeds | %optimal | "
-             "executed in MuJoCo | paper's best |", "|---|---|---|---|---|---|---|---|"]
-    notes = False
-    for row in rows:
-        try:
-            task, paper = row["task"], row.get("paper", "not reported")
-            recipe = f"[`{Path(row['recipe']).stem}`]({row['recipe']})" if row.get("recipe") \
-                else "–"
-            if row.get("run"):
-                run = root / row["run"]
-                test = json.loads((run / "test.json").read_text())
-                config = json.loads((run / runs.CONFIG_FILE).read_text())
-                planner = config["planner"]["name"] + (
-                    f" + {stored_name(config['mapper']['name'], config['mapper']['config'])} mapper"
-                    if config.get("mapper") else "")
-                ex = (json.loads((run / row["executed"]).read_text())["executed"]
-                      ["executed_success"] if row.get("executed") else None)
-                cells = [f"{planner} ([`{row['run']}`](results/{row['run']}))", recipe,
-                         f"{100 * test['success']:.2f}", seeds_text(root, row.get("seeds", [])),
-                         f"{100 * test['optimal']:.2f}", "–" if ex is None else f"{100 * ex:.2f}"]
-            else:  # measured once, weights not published
-                notes = True
-                got = row["measured"]  # {success, optimal, executed} as printed then
-                cells = [f"{row['planner']} (not published†)", recipe,
-                         f"*{got['success']}*" if "success" in got else "–", "–",
-                         *(f"*{got[k]}*" if k in got else "–" for k in ("optimal", "executed"))]
-        except (OSError, KeyError, TypeError, ValueError) as e:
-            raise VerifyError(f"{path}: row {row.get('task', row)!r}: {e}") from None
-        lines.append("| " + " | ".join([task, *cells, paper]) + " |")
-    if notes:
-        lines.append("")
-        lines.append("† measured before results/ existed; its weights are not in the repository, "
-                     "so `verify` cannot re-check it (docs/results.md has its command).")
-    return "\n".join(lines) + "\n"
-
-
-def write_blocks(readme: Path, blocks: dict[tuple[str, str], str]) -> bool:
-    """Replaces the text between each (begin, end) marker pair of `readme` with its block;
-    returns whether the file changed.
-
-    Raises:
-        VerifyError: a pair of markers is missing.
-    """
-    text = new = readme.read_text()
-    for (begin, end), block in blocks.items():
-        if begin not in new or end not in new:
-            what = "results-table" if begin == TABLE_BEGIN else "grid-table"
-            raise VerifyError(f"{readme}: no {what} markers ({begin} ... {end})")
-        head, rest = new.split(begin, 1)
-        _, tail = rest.split(end, 1)
-        new = f"{head}{begin}\n{block}{end}{tail}"
-    if new != text:
-        with replace_when_done(readme) as tmp:
-            tmp.write_text(new)
-    return new != text
+        return verify(folders, Path(args.data_dir), args.jobs, args.threads, args.record)
+    except VerifyError as e:
+        raise GridError(str(e)) from None

@@ -38,7 +38,7 @@ def is_recipe(doc: dict) -> bool:
 
 def _stage_order(stages: dict[str, dict], where: str) -> list[str]:
     """The stages in file order, after checking that each starts from an earlier one."""
-    from arm_idp.experiments import GridError
+    from arm_idp.lab.grid import GridError
 
     names = list(stages)
     for name, table in stages.items():
@@ -60,7 +60,7 @@ def _check_data(data: str, stage: str, bins: int, image_size: int | None, where:
     """The data file's image size, after checking that it stores the stage's bins (and the image
     size of the mapper the stage starts from)."""
     from arm_idp.datafile.format import DatasetError, file_attrs, open_checked
-    from arm_idp.experiments import GridError
+    from arm_idp.lab.grid import GridError
 
     try:
         with open_checked(data) as f:
@@ -92,7 +92,7 @@ def load_recipe(path: str | os.PathLike, out: str | None = None, check_data: boo
 
     import tomllib
 
-    from arm_idp.experiments import (
+    from arm_idp.lab.grid import (
         Grid,
         GridError,
         RunSpec,
@@ -186,7 +186,7 @@ def _start_k(cfg: Any, refs: dict[str, str], seed: int, specs: list) -> int:
     """The K a stage's planner is built with, as train resolves it: --k, else the K the stage it
     starts from ended with (scaled by bins when the bins differ), else the planner's default."""
     from arm_idp import runs
-    from arm_idp.experiments import final_k
+    from arm_idp.lab.state import final_k
     from arm_idp.nets.planners import PLANNERS
 
     if cfg.k is not None:

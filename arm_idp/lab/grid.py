@@ -1,0 +1,344 @@
+"""Grid and recipe files → runs: a grid TOML expands into ordinary `train` runs (`load_grid`), a
+recipe into its stages (`lab.recipes`, through `load`), each a `RunSpec` (its name, its train
+command, its checked `TrainConfig`) in a `Grid`.
+
+A grid is planners x tasks x bins x K x seeds x label modes (the top-level lists, each
+[task.NAME]'s bins, [data] LABEL = FILE), plus train flags by table, a later one winning:
+[train] (every run), [bins.N], [task.NAME], [family.NAME] (vin: vin and id-vin), [planner.NAME];
+planner_opt and mapper_opt are tables merged key by key. Each point is a run directory
+EXP/{task}-{bins}[-{label}]-{planner}-k{K}-s{seed} (EXP: --out, else the grid's out, else
+runs/STEM). A cell is a task and planner, over seeds and K (average_k = true, the paper's) or per
+K; with [evaluate] executed = N, the best run of each cell (by validation %success) is executed in
+MuJoCo on the first N test scenes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import itertools
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from arm_idp.world.expert import MIN_BINS
+
+PROG = "python -m arm_idp.experiments"
+RUNS_FOLDER = "runs"  # a published experiment's best runs: TO/runs/NAME
+_TOP_KEYS = ("out", "planners", "k", "seeds", "labels", "average_k", "data", "train", "bins",
+             "task", "family", "planner", "evaluate")
+_RESERVED = ("data", "bins", "planner", "k", "seed", "out", "threads")  # set by the grid itself
+_OPT_KEYS = ("planner_opt", "mapper_opt")  # KEY=VALUE lists, written as TOML tables
+DEFAULT_LABEL = "swept"  # the one label mode a run name does not spell out
+
+
+def task_name(task: str, bins: int, label: str) -> str:
+    return f"{task}-{bins}" + ("" if label == DEFAULT_LABEL else f"-{label}")
+
+
+class GridError(ValueError):
+    """A grid file that cannot be run as written (one-line message)."""
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One grid point: a `train` run and its coordinates."""
+
+    name: str
+    task: str
+    bins: int
+    label: str
+    planner: str
+    k: int
+    seed: int
+    argv: tuple[str, ...]  # train's flags, --out included
+    out: Path
+    data: str
+    total_epochs: int
+    config: Any = field(default=None, compare=False)  # the TrainConfig train will see
+    after: tuple[str, ...] = ()  # a recipe's: the runs (names) this one starts from
+
+    @property
+    def family(self) -> str:
+        return self.planner.removeprefix("id-")
+
+    @property
+    def form(self) -> str:
+        return "IDP" if self.planner.startswith("id-") else "ADP"
+
+    @property
+    def has_mapper(self) -> bool:
+        return "--mapper" in self.argv
+
+
+@dataclass(frozen=True)
+class Grid:
+    path: Path
+    text: str
+    out: Path
+    runs: tuple[RunSpec, ...]
+    average_k: bool
+    executed: int
+    dynamic: bool
+    k_scale: tuple[int, ...] = ()  # test-time K sweep of each cell's best run, x its K
+    eval_bins: tuple[int, ...] = ()  # other resolutions its best C-space runs also plan
+    kind: str = "grid"  # or "recipe" (`recipes.load_recipe`)
+    final: tuple[str, ...] = ()  # a recipe's: the runs evaluated (each seed's last stage)
+    records: dict = field(default_factory=dict, compare=False)  # a recipe's, by run name
+
+    def cell(self, spec: RunSpec) -> tuple:
+        """The table row a run belongs to (K too unless the grid averages over K)."""
+        key = (spec.task, spec.bins, spec.label, spec.planner)
+        return key if self.average_k else (*key, spec.k)
+
+    def evaluated(self, pending: set[str] = frozenset()) -> list[RunSpec]:
+        """The runs [evaluate] evaluates: a recipe's last stages once they have a result or are
+        `pending` (to be trained first), a grid's best run of each cell (once all the cell's
+        runs are done)."""
+        from arm_idp.lab.state import DONE, best_of_cell, run_state
+
+        if self.kind == "recipe":
+            return [s for s in self.runs if s.name in self.final
+                    and (s.name in pending or run_state(s) in DONE)]
+        cells: dict[tuple, list[RunSpec]] = {}
+        for spec in self.runs:
+            cells.setdefault(self.cell(spec), []).append(spec)
+        return [b for b in map(best_of_cell, cells.values()) if b is not None]
+
+
+def _table(doc: dict, key: str, where: str) -> dict:
+    value = doc.get(key, {})
+    if not isinstance(value, dict):
+        raise GridError(f"{where}: {key} must be a table")
+    return value
+
+
+def _list(doc: dict, key: str, kind: type, where: str, default: list | None = None) -> list:
+    value = doc.get(key, default)
+    if not isinstance(value, list) or not value or not all(
+            isinstance(v, kind) and not isinstance(v, bool) for v in value) \
+            or len(set(value)) != len(value):
+        raise GridError(f"{where}: {key} must be a non-empty list of distinct {kind.__name__}s, "
+                        f"got {value!r}")
+    return value
+
+
+def _flags(table: dict, where: str, fields: list[str], skip: tuple[str, ...] = (),
+           reserved: tuple[str, ...] = _RESERVED) -> dict:
+    """A table of train flags (TrainConfig's field names); planner_opt / mapper_opt as tables."""
+    out = {}
+    for key, value in table.items():
+        name = key.replace("-", "_")
+        if name in skip:
+            continue
+        if name in reserved:
+            raise GridError(f"{where}: {key} is set by the grid itself (planners, k, seeds, "
+                            "[data], [task.NAME] bins), not in a flag table")
+        if name not in fields:
+            hint = difflib.get_close_matches(name, fields, n=1)
+            raise GridError(f"{where}: unknown train flag {key!r}"
+                            + (f" (did you mean {hint[0]!r}?)" if hint else ""))
+        if name in _OPT_KEYS and not isinstance(value, dict):
+            raise GridError(f"{where}: {key} must be a table, e.g. {key} = {{ contract = false }}")
+        out[name] = value
+    return out
+
+
+def _argv(*tables: dict) -> list[str]:
+    """Train's flags from flag tables, later tables winning (options merged key by key)."""
+    merged: dict[str, Any] = {}
+    for table in tables:
+        for key, value in table.items():
+            merged[key] = {**merged.get(key, {}), **value} if key in _OPT_KEYS else value
+    argv = []
+    for key, value in merged.items():
+        if key in _OPT_KEYS:  # KEY=VALUE with JSON values, as train parses them
+            value = [f"{k}={v if isinstance(v, str) else json.dumps(v)}" for k, v in value.items()]
+        values = value if isinstance(value, list) else [value]
+        if values:
+            argv += ["--" + key.replace("_", "-"), *map(str, values)]
+    return argv
+
+
+def _train_config(argv: list[str]) -> Any:
+    """TrainConfig of train's command line, parsed by train's own parser (what the run will see);
+    its one-line complaint becomes a GridError."""
+    from arm_idp import train
+    from arm_idp.config import dataclass_from_args
+    from arm_idp.learn import TrainConfig
+
+    def error(message: str) -> None:
+        raise GridError(message)
+
+    parser = train.build_parser()
+    parser.error = error  # type: ignore[method-assign]
+    try:
+        return dataclass_from_args(TrainConfig, parser.parse_args(argv))
+    except (TypeError, ValueError) as e:
+        raise GridError(str(e)) from None
+
+
+def _evaluate_table(ev: dict, where: str) -> tuple[int, bool, tuple[int, ...], tuple[int, ...]]:
+    """(executed, dynamic, k_scale, bins) of an [evaluate] table."""
+    executed, dynamic = ev.get("executed", 0), ev.get("dynamic", False)
+    if set(ev) - {"executed", "dynamic", "k_scale", "bins"} or type(executed) is not int \
+            or executed < 0 or not isinstance(dynamic, bool):
+        raise GridError(f"{where}: [evaluate] takes executed = N >= 0, dynamic = true/false, "
+                        "k_scale = [1, 2, 4] and bins = [36, 72]")
+    k_scale, eval_bins = ([] if key not in ev else _list(ev, key, int, f"{where} [evaluate]")
+                          for key in ("k_scale", "bins"))
+    for key, values, low in (("k_scale", k_scale, 1), ("bins", eval_bins, MIN_BINS)):
+        if any(v < low for v in values):
+            raise GridError(f"{where}: [evaluate] {key} must be integers >= {low}, got {values}")
+    if eval_bins and not k_scale:
+        k_scale = [1]  # each other resolution at its scaled K
+    return executed, dynamic, tuple(k_scale), tuple(eval_bins)
+
+
+def check_run_config(cfg: Any, data: str, checked: set) -> None:
+    """Builds the planner (and mapper) a run's config asks for, as train would, each config once
+    (`checked` holds those seen): a refused option fails here, before any training."""
+    from arm_idp.learn import check_planner, mapper_kwargs, planner_kwargs
+    from arm_idp.nets.mapper import build_mapper, config_cls
+    from arm_idp.nets.planners import PLANNERS, build_planner
+
+    key = json.dumps([cfg.planner, cfg.bins, planner_kwargs(cfg)], sort_keys=True)
+    if cfg.planner in PLANNERS and key not in checked:
+        check_planner(cfg, build_planner(cfg.planner, cfg.bins, **planner_kwargs(cfg)))
+        checked.add(key)
+    key = json.dumps([cfg.mapper, cfg.bins, cfg.mapper_opt, data])
+    if cfg.mapper and key not in checked:
+        try:
+            build_mapper(name=cfg.mapper, bins=cfg.bins, **mapper_kwargs(cfg, _image_attrs(data)))
+        except (TypeError, ValueError) as e:  # a typo'd key: every run would fail
+            keys = [f.name for f in dataclasses.fields(config_cls(cfg.mapper))]
+            raise GridError(f"mapper_opt of the {cfg.mapper} mapper: {e} (its keys: "
+                            f"{', '.join(keys)})") from None
+        checked.add(key)
+
+
+def load_grid(path: str | os.PathLike, out: str | None = None, seeds: list[int] | None = None
+              ) -> Grid:
+    """Reads and expands a grid file; every run's flags are checked as `train` checks them.
+
+    Raises:
+        GridError: bad TOML, an unknown key or flag, a wrong type or value, an unknown planner or
+            an option a planner refuses (e.g. contract = false for an id- planner).
+    """
+    try:
+        import tomllib
+    except ModuleNotFoundError:  # Python 3.10
+        import tomli as tomllib  # type: ignore[no-redef]
+    from arm_idp.learn import TrainConfig
+    from arm_idp.nets.planners import PLANNERS
+
+    path, where = Path(path), str(path)
+    try:
+        text = path.read_text()
+        doc = tomllib.loads(text)
+    except OSError as e:
+        raise GridError(f"cannot read grid {path}: {e.strerror or e}") from None
+    except tomllib.TOMLDecodeError as e:
+        raise GridError(f"{where}: not valid TOML: {e}") from None
+    unknown = sorted(set(doc) - set(_TOP_KEYS))
+    if unknown:
+        raise GridError(f"{where}: unknown key(s) {unknown}; a grid holds {list(_TOP_KEYS)}")
+    fields = [f.name for f in dataclasses.fields(TrainConfig)]
+    planners = _list(doc, "planners", str, where)
+    bad = [p for p in planners if p not in PLANNERS]
+    if bad:
+        raise GridError(f"{where}: unknown planner {bad[0]!r}; choose from {sorted(PLANNERS)}")
+    ks, seeds = _list(doc, "k", int, where), seeds or _list(doc, "seeds", int, where)
+    labels, data = _list(doc, "labels", str, where, [DEFAULT_LABEL]), _table(doc, "data", where)
+    for label in labels:
+        if not isinstance(data.get(label), str):
+            raise GridError(f"{where}: [data] needs {label} = \"FILE.h5\", the dataset of label "
+                            f"{label!r}")
+
+    def tables(key: str, names: Any = None, skip: tuple[str, ...] = ()) -> dict[str, dict]:
+        found = _table(doc, key, where)
+        for name, table in found.items():
+            if names is not None and name not in names:  # a typo would silently drop its flags
+                raise GridError(f"{where}: [{key}.{name}] names no {key}; choose from "
+                                f"{sorted(names)}")
+            if not isinstance(table, dict):
+                raise GridError(f"{where}: {key}.{name} must be a table")
+        return {name: _flags(t, f"{where} [{key}.{name}]", fields, skip)
+                for name, t in found.items()}
+
+    train = _flags(_table(doc, "train", where), f"{where} [train]", fields)
+    tasks = tables("task", skip=("bins",))
+    per_bins = tables("bins")
+    task_bins = {task: _list(doc["task"][task], "bins", int, f"{where} [task.{task}]")
+                 for task in tasks}
+    every_bins = sorted({b for bins in task_bins.values() for b in bins})
+    for name in per_bins:  # [bins.036] would never match a run's "36": its flags silently lost
+        if name not in map(str, every_bins):
+            raise GridError(f"{where}: [bins.{name}] names no bin count of the grid's tasks; "
+                            f"choose from {every_bins} (written as [bins.{every_bins[0]}])")
+    families = tables("family", [p for p in PLANNERS if not p.startswith("id-")])
+    per_planner = tables("planner", PLANNERS)
+    if not tasks:
+        raise GridError(f"{where}: no [task.NAME] table (e.g. [task.cspace] bins = [18])")
+    executed, dynamic, k_scale, eval_bins = _evaluate_table(_table(doc, "evaluate", where), where)
+    exp = Path(out or doc.get("out") or Path("runs") / path.stem)
+    specs, checked = [], set()
+    for task, task_flags in tasks.items():
+        for label, bins, planner, k, seed in itertools.product(labels, task_bins[task], planners,
+                                                               ks, seeds):
+            name = f"{task_name(task, bins, label)}-{planner}-k{k}-s{seed}"
+            family = planner.removeprefix("id-")
+            argv = ["--data", data[label], "--bins", str(bins), "--planner", planner, "--k", str(k),
+                    "--seed", str(seed),
+                    *_argv(train, per_bins.get(str(bins), {}), task_flags,
+                           families.get(family, {}), per_planner.get(planner, {})),
+                    "--out", str(exp / name)]
+            try:
+                cfg = _train_config(argv)
+                check_run_config(cfg, data[label], checked)
+            except (GridError, TypeError, ValueError) as e:
+                raise GridError(f"{where}: {name}: {e}") from None
+            specs.append(RunSpec(name, task, bins, label, planner, k, seed, tuple(argv),
+                                exp / name, data[label], cfg.total_epochs, cfg))
+    seen: dict[str, RunSpec] = {}
+    for spec in specs:  # e.g. label "id" with planner "vin" and planner "id-vin"
+        other = seen.setdefault(spec.name, spec)
+        if other is not spec:
+            raise GridError(
+                f"{where}: two runs would share the directory {spec.name} (label {other.label!r}"
+                f" planner {other.planner!r}, and label {spec.label!r} planner {spec.planner!r});"
+                " rename a label")
+    return Grid(path, text, exp, tuple(specs), bool(doc.get("average_k", True)), executed,
+                dynamic, tuple(k_scale), tuple(eval_bins))
+
+
+def load(path: str | os.PathLike, out: str | None = None, seeds: list[int] | None = None
+         ) -> Grid:
+    """A grid file (`load_grid`) or a recipe, a file with [stage.NAME] tables
+    (`recipes.load_recipe`)."""
+    import tomllib
+
+    from arm_idp.lab import recipes
+
+    try:
+        doc = tomllib.loads(Path(path).read_text())
+    except (OSError, tomllib.TOMLDecodeError):
+        doc = {}  # load_grid says what is wrong
+    if recipes.is_recipe(doc):
+        return recipes.load_recipe(path, out, seeds=seeds)
+    return load_grid(path, out, seeds)
+
+
+def _image_attrs(data: str) -> dict[str, Any]:
+    """The file attributes a mapper is built for (the default image size when the file is not
+    made yet: --print-commands)."""
+    from arm_idp.datafile.format import DatasetError, file_attrs, open_checked
+    from arm_idp.world.scene import IMAGE_SIZE
+
+    try:
+        with open_checked(data) as f:
+            return file_attrs(f)
+    except DatasetError:
+        return {"image_size": IMAGE_SIZE}
