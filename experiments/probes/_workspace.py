@@ -8,7 +8,7 @@ from torch.utils.data import DataLoader, Subset
 
 from arm_idp import runs
 from arm_idp.dataset import ArmDataset, DatasetError
-from arm_idp.metrics import mapper_metrics, policy_metrics, pooled_iou
+from arm_idp.nets.metrics import mapper_metrics, policy_metrics, pooled_iou
 
 
 def parser(doc: str, limit: int, batch: int | None = None) -> argparse.ArgumentParser:

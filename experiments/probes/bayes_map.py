@@ -18,16 +18,17 @@ from __future__ import annotations
 
 import time
 
+import _workspace
 import h5py
 import numpy as np
 import torch
 
-import _workspace
-from arm_idp import cspace, gen
+from arm_idp import gen
 from arm_idp.bench.limit import Raster, sample_consistent
 from arm_idp.dataset import read_scene
-from arm_idp.metrics import policy_metrics
-from arm_idp.scene import Scene, SceneConfig, sample_scene_slots
+from arm_idp.nets.metrics import policy_metrics
+from arm_idp.world import cspace
+from arm_idp.world.scene import Scene, SceneConfig, sample_scene_slots
 
 
 def scene_slots(seed: int, split: str, index: int, cfg: SceneConfig, label: str,

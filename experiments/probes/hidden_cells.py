@@ -18,12 +18,12 @@ start's path stops against them), and how many of them are hidden.
 """
 from __future__ import annotations
 
-import torch
-
 import _workspace
-from arm_idp.metrics import follow_policy, neighbour_table, policy_metrics
-from arm_idp.mapper.kinematic import RINGS
+import torch
 from subpixel_sdf import hidden_cells
+
+from arm_idp.nets.mapper.kinematic import RINGS
+from arm_idp.nets.metrics import follow_policy, neighbour_table, policy_metrics
 
 
 def blocking_cells(actions: torch.Tensor, occupancy: torch.Tensor, goal: torch.Tensor,

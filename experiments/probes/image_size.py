@@ -18,14 +18,14 @@ exact rule what it could reach.
 """
 from __future__ import annotations
 
+import _workspace
 import numpy as np
 import torch
-
-import _workspace
-from arm_idp.bench.limit import Raster
-from arm_idp.mapper.kinematic import REACH_TAU
-from arm_idp.scene import signed_distance_px
 from subpixel_sdf import CAP, best_iou, lift_min, read_scenes
+
+from arm_idp.bench.limit import Raster
+from arm_idp.nets.mapper.kinematic import REACH_TAU
+from arm_idp.world.scene import signed_distance_px
 
 
 def main() -> None:

@@ -13,10 +13,10 @@ validation split, never the test split.
 """
 from __future__ import annotations
 
+import _workspace
 import torch
 
-import _workspace
-from arm_idp.metrics import policy_metrics
+from arm_idp.nets.metrics import policy_metrics
 
 
 def main() -> None:

@@ -19,10 +19,10 @@ thresholded at 0.5:
 """
 from __future__ import annotations
 
+import _workspace
 import torch
 
-import _workspace
-from arm_idp.mapper.kinematic import LINK_CHANNELS
+from arm_idp.nets.mapper.kinematic import LINK_CHANNELS
 
 
 def mirror_cspace(x: torch.Tensor) -> torch.Tensor:

@@ -23,17 +23,17 @@ from __future__ import annotations
 
 import time
 
+import _workspace
 import contourpy
 import numpy as np
 import torch
 from matplotlib.path import Path
 
-import _workspace
-from arm_idp import cspace
 from arm_idp.bench.limit import Raster, sample_consistent, winding
 from arm_idp.dataset import read_scene
-from arm_idp.metrics import policy_metrics
-from arm_idp.scene import Scene, pixel_centers, segment_point_distance
+from arm_idp.nets.metrics import policy_metrics
+from arm_idp.world import cspace
+from arm_idp.world.scene import Scene, pixel_centers, segment_point_distance
 
 _BAND = 2.5  # px: the pixel centres that pull on the refined loops
 MAPS = ("true", "visible", "mapper", "fit", "mean", "mix")

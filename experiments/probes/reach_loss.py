@@ -20,8 +20,13 @@ import torch
 from torch.utils.data import DataLoader, Subset
 
 from arm_idp.dataset import ArmDataset
-from arm_idp.mapper.kinematic import (KinematicConfig, KinematicLift, SignedDistance,
-                                      reach_channel, reach_loss)
+from arm_idp.nets.mapper.kinematic import (
+    KinematicConfig,
+    KinematicLift,
+    SignedDistance,
+    reach_channel,
+    reach_loss,
+)
 
 THRESHOLDS = (-0.2, -0.1, 0.0, 0.1, 0.2)  # px
 

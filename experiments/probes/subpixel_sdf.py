@@ -3,7 +3,7 @@ mapper's IoU, measured without building it.
 
     MUJOCO_GL=egl python experiments/probes/subpixel_sdf.py --train 3000 --val 500 --epochs 6
 
-The kinematic lift (arm_idp/mapper/kinematic.py) knows, for every cell and link, each pixel's
+The kinematic lift (arm_idp/nets/mapper/kinematic.py) knows, for every cell and link, each pixel's
 distance d (px) to the inflated links the swept label checks. Given a signed distance s (px) from
 each pixel centre to the obstacles, "min over the cell's pixels of d + s <= tau" decides the cell.
 This script scores that rule's pooled IoU on validation scenes for three s:
@@ -35,18 +35,18 @@ import os
 import pickle
 import time
 
+import _workspace
 import h5py
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-import _workspace
 from arm_idp import runs
 from arm_idp.bench.limit import Raster
 from arm_idp.dataset import ArmDataset, DatasetError
-from arm_idp.mapper.kinematic import REACH_TAU, RINGS, sweep_pixels
-from arm_idp.scene import IMAGE_SIZE, Scene, signed_distance_px
+from arm_idp.nets.mapper.kinematic import REACH_TAU, RINGS, sweep_pixels
+from arm_idp.world.scene import IMAGE_SIZE, Scene, signed_distance_px
 
 CAP = 4.0  # px: signed distances are clipped here (the lift looks 2 px past a sweep)
 TAUS = np.round(np.arange(-1.0, 1.01, 0.1), 2)

@@ -19,7 +19,7 @@ from torch.utils.data import DataLoader, Subset
 
 from arm_idp import runs
 from arm_idp.dataset import ArmDataset
-from arm_idp.metrics import follow_policy
+from arm_idp.nets.metrics import follow_policy
 
 
 def main() -> None:
