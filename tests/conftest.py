@@ -1,4 +1,5 @@
-"""Shared fixtures: seeded rng, tiny scenes, and an independent numpy arm-obstacle checker."""
+"""Shared fixtures: seeded rng, tiny scenes, an independent numpy arm-obstacle checker, and the
+tiny dataset and runs of tests/tiny_runs.py."""
 from __future__ import annotations
 
 import os
@@ -6,6 +7,7 @@ import os
 import numpy as np
 import pytest
 import torch
+from tiny_runs import cspace_run, data, no_image_data, readonly_dir, ws_run  # noqa: F401
 
 import arm_idp  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
 from arm_idp.world.scene import ARM, Scene, SceneConfig, sample_scene

@@ -1,15 +1,12 @@
-"""Training and evaluation end to end on a tiny generated dataset (8 bins, 64/16/16 scenes).
-
-Runs: a C-space run (3 epochs), its resumed twin, a three-stage workspace run, an
---init-planner run, a 2-process DDP run (gloo), the failure stops and every bad input.
-"""
+"""`python -m arm_idp.train` end to end on the tiny dataset (tests/tiny_runs.py): a C-space run,
+its resumed twin, a workspace run, --init-planner, DDP (gloo), the failure stops and every bad
+input."""
 
 import dataclasses
 import errno
 import json
 import math
 import os
-import random
 import re
 import shlex
 import shutil
@@ -17,87 +14,34 @@ import signal
 import socket
 import subprocess
 import sys
-import tempfile
-import time
 import types
 from pathlib import Path
 
-import h5py
 import numpy as np
 import pytest
 import torch
 import torch.multiprocessing as mp
-from test_dataset import scribble_attribute_heap, scribble_chunk  # corrupt-file fixtures
-
-from arm_idp import evaluate, gen, learn, runs, train
-from arm_idp.config import REPO_ROOT
-from arm_idp.dataset import ArmDataset, DatasetError
-from arm_idp.nets.mapper import MAPPERS, build_mapper
-from arm_idp.nets.metrics import success_optimal
-
-BINS = 8
-_SIZES = ("--train", "64", "--val", "16", "--test", "16")
-_PLANNER = ["--planner", "id-vin", "--k", "8", "--hidden", "4", "--l-q", "4"]
-_FAST = ["--batch-size", "8", "--lr", "1e-2", "--seed", "0", "--figure-scenes", "1"]
-# the present design's tiny options; it is named "resfc" once the real U-Net takes "unet"
-_RESFC = "resfc" if "resfc" in MAPPERS else "unet"
-_MAPPER = [
-    "--mapper",
+from test_dataset import scribble_attribute_heap  # corrupt-file fixtures
+from tiny_runs import (
+    _FAST,
+    _MAPPER,
+    _PLANNER,
     _RESFC,
-    "--mapper-opt",
-    "width=4",
-    "levels=3",
-    "hidden=32",
-    "grid=4",
-    "dec_channels=8",
-    "dec_blocks=1",
-]
-RUN_FILES = (
-    "config.json",
-    "argv.txt",
-    "metrics.jsonl",
-    "best.pt",
-    "last.pt",
-    "test.json",
-    "curves.png",
-    "scenes.png",
+    BINS,
+    RUN_FILES,
+    _corrupt_at,
+    _no_temporaries,
+    _one_error_line,
+    _only_line,
+    _oscillating,
+    _train,
+    _tree,
 )
 
-
-@pytest.fixture(scope="session")
-def data(tmp_path_factory):
-    path = tmp_path_factory.mktemp("data") / "tiny.h5"
-    assert (
-        gen.main(
-            [
-                "--bins",
-                str(BINS),
-                *_SIZES,
-                "--seed",
-                "0",
-                "--out",
-                str(path),
-                "--workers",
-                "1",
-                "--no-progress",
-            ]
-        )
-        == 0
-    )
-    return path
-
-
-def _train(data, out, *extra):
-    return train.main(
-        ["--data", str(data), "--bins", str(BINS), *_PLANNER, *_FAST, "--out", str(out), *extra]
-    )
-
-
-@pytest.fixture(scope="module")
-def cspace_run(data, tmp_path_factory):
-    out = tmp_path_factory.mktemp("runs") / "cspace"
-    assert _train(data, out, "--epochs", "3") == 0
-    return out
+from arm_idp import evaluate, gen, learn, runs, train
+from arm_idp.dataset import ArmDataset
+from arm_idp.nets.mapper import MAPPERS, build_mapper
+from arm_idp.nets.metrics import success_optimal
 
 
 def _random_policy_success(data, split="val"):
@@ -144,24 +88,6 @@ def test_cspace_run_learns_and_is_complete(cspace_run, data):
     assert 0 <= test["optimal"] <= test["success"] <= 1
 
 
-def test_load_run_predict_and_evaluate(cspace_run, data, capsys, tmp_path):
-    run = runs.load_run(cspace_run, "cpu", k=12)
-    assert run.planner.config["k"] == 12 and run.mapper is None
-    ds = ArmDataset(data, "test", BINS)
-    single = runs.predict_actions(run, ds[0])
-    assert single.shape == (1, BINS, BINS) and single.dtype == torch.int64
-    assert int(single.min()) >= 0 and int(single.max()) <= 3
-    out = tmp_path / "eval.json"
-    assert evaluate.main(["--run", str(cspace_run), "--k", "12", "--json", str(out)]) == 0
-    doc = json.loads(out.read_text())
-    assert doc["k"] == 12 and doc["trained_k"] == 8 and doc["samples"] == 16
-    assert re.search(r"K=12 test \(16 scenes\): success", capsys.readouterr().out)
-    # the trained K reproduces test.json exactly
-    assert evaluate.main(["--run", str(cspace_run), "--json", str(out), "--force"]) == 0
-    test = json.loads((cspace_run / "test.json").read_text())
-    assert json.loads(out.read_text())["success"] == pytest.approx(test["success"])
-
-
 def test_resume_equals_uninterrupted(cspace_run, data, tmp_path):
     """1 epoch (2 loader workers) + resume to 3 (no workers) == 3 uninterrupted epochs, bit for bit."""
     out = tmp_path / "resumed"
@@ -204,19 +130,6 @@ def test_the_same_command_twice_trains_the_same_run(cspace_run, data, tmp_path):
     assert env["cpu"] and env["python"] and env["cpu_count"] >= 1
     for name in ("torch", "numpy", "mujoco", "h5py", "python-fcl", "trimesh"):
         assert env["packages"][name], name
-
-
-@pytest.fixture(scope="module")
-def ws_run(data, tmp_path_factory):
-    """A three-stage workspace run (planner, mapper, joint: one epoch each)."""
-    out = tmp_path_factory.mktemp("runs") / "ws"
-    assert (
-        _train(
-            data, out, *_MAPPER, "--mapper-epochs", "1", "--planner-epochs", "1", "--epochs", "3"
-        )
-        == 0
-    )
-    return out
 
 
 def test_one_warning_at_the_end_when_the_planner_is_not_at_its_fixed_point(data, tmp_path,
@@ -298,80 +211,6 @@ def test_workspace_task_three_stages(ws_run, data):
     torch.testing.assert_close(pred["occupancy_in"], torch.sigmoid(logits))
 
 
-class _TableMapper(torch.nn.Module):
-    """A mapper that looks each image up in a table of (image, logits): a perfect mapper when
-    the logits are ±20 from the true C-space, a blind one when they say "all free"."""
-
-    name = "table"
-
-    def __init__(self, data, split, blind=False):
-        super().__init__()
-        ds = ArmDataset(data, split, BINS, with_image=True)
-        self.table = {}
-        for i in range(len(ds)):
-            occ = ds[i]["occupancy"]
-            logits = torch.full_like(occ, -20.0) if blind else 40.0 * occ - 20.0
-            self.table[ds[i]["workspace"].numpy().tobytes()] = logits
-        self.config = {"image_size": int(ds.attrs["image_size"])}
-
-    def forward(self, image):
-        return torch.stack([self.table[im.cpu().numpy().tobytes()] for im in image])
-
-
-def _evaluate_with_mapper(monkeypatch, ws_run, tmp_path, mapper, *extra):
-    """`evaluate --policy bfs` through the real path, the run's mapper replaced by `mapper`."""
-    monkeypatch.setattr(runs, "build_mapper_from", lambda ckpt: mapper)
-    run = tmp_path / "run"
-    shutil.copytree(ws_run, run)
-    argv = ["--run", str(run), "--policy", "bfs", "--no-progress", *extra]
-    assert evaluate.main(argv) == 0
-    (path,) = run.glob("eval-*.json")
-    return path, json.loads(path.read_text())
-
-
-def test_mapper_and_bfs_on_a_perfect_mapper_is_the_expert(ws_run, data, tmp_path, monkeypatch,
-                                                          capsys):
-    """Mapper + BFS with a perfect map: 100 % success and optimal over every cell, the stored
-    episodes, and every plan executed in MuJoCo without contact (the expert's own scores)."""
-    perfect = _TableMapper(data, "test")
-    path, doc = _evaluate_with_mapper(monkeypatch, ws_run, tmp_path, perfect, "--executed", "16")
-    assert path.name == "eval-test-best-bfs-executed16.json"  # the policy is in the name
-    assert doc["policy"] == "bfs" and doc["k"] is None and doc["samples"] == 16
-    assert doc["success"] == doc["optimal"] == doc["episode_success"] == 1.0
-    assert doc["mapper_iou_pooled"] == doc["mapper_iou_per_scene"] == doc["mapper_accuracy"] == 1
-    assert "loss" not in doc and doc.get("oracle_success") is None  # no planner ran
-    ex = doc["executed"]
-    assert ex["policy"] == "run-bfs" and ex["n"] == 16 and ex["executed_success"] == 1.0
-    assert ex["contact"] == ex["missed_goal"] == 0.0
-    out = capsys.readouterr().out
-    assert re.search(r"table mapper \+ BFS n8 test \(16 scenes\): success 100\.00% optimal "
-                     r"100\.00% .*iou pooled 1\.000 per-scene 1\.000.*executed 100\.00%", out)
-
-
-def test_mapper_and_bfs_plans_on_the_mappers_map_not_the_truth(ws_run, data, tmp_path,
-                                                               monkeypatch):
-    """A blind mapper (everything free): BFS walks straight into obstacles the map lacks, so
-    the policy reads the mapper's map and is scored on the true C-space."""
-    blind = _TableMapper(data, "test", blind=True)
-    _, doc = _evaluate_with_mapper(monkeypatch, ws_run, tmp_path, blind)
-    assert doc["success"] < 1.0 and doc["mapper_iou_pooled"] == 0.0
-    run = runs.load_run(ws_run, "cpu")  # the real mapper: the same path gives a valid score
-    sample = ArmDataset(data, "test", BINS, with_image=True)[0]
-    acts = runs.predict_actions(run, sample, "bfs")
-    assert acts.shape == (1, BINS, BINS) and acts.dtype == torch.int64
-
-
-def test_policy_bfs_without_a_mapper_is_refused_in_one_line(cspace_run, capsys):
-    before = sorted(p.name for p in cspace_run.iterdir())
-    with pytest.raises(SystemExit) as exc:
-        evaluate.main(["--run", str(cspace_run), "--policy", "bfs"])
-    assert exc.value.code == 2
-    _one_error_line(capsys.readouterr().err,
-                    r"^python -m arm_idp\.evaluate: error: --policy bfs plans on a mapper's "
-                    r"C-space and .*cspace has no mapper")
-    assert sorted(p.name for p in cspace_run.iterdir()) == before  # nothing written
-
-
 @pytest.mark.parametrize("name", sorted(MAPPERS))  # every registered mapper, as each lands
 def test_train_every_mapper_end_to_end(name, data, tmp_path):
     """`train --mapper NAME` (the mapper's default architecture) through all three stages, then
@@ -400,211 +239,6 @@ def test_train_every_mapper_end_to_end(name, data, tmp_path):
     assert evaluate.main(["--run", str(out), "--policy", "bfs", "--limit", "4",
                           "--no-progress", "--threads", "1"]) == 0
     assert 0 <= json.loads((out / "eval-test-best-bfs-limit4.json").read_text())["success"] <= 1
-
-
-def _tiny_modules(planner="id-vin", **planner_cfg):
-    from arm_idp.nets.mapper import build_mapper
-    from arm_idp.nets.planners import build_planner
-
-    torch.manual_seed(0)
-    cfg = dict(k=8, hidden=4, **({"l_h": 4} if "gppn" in planner else {"l_q": 4}))
-    mapper_cfg = learn.parse_opts(tuple(_MAPPER[3:]), "--mapper-opt")
-    mapper = build_mapper(name=_RESFC, bins=BINS, **mapper_cfg)
-    return build_planner(planner, BINS, **{**cfg, **planner_cfg}), mapper
-
-
-def _loader(data, n=8, batch=4, image=False):
-    ds = torch.utils.data.Subset(ArmDataset(data, "train", BINS, with_image=image), range(n))
-    return torch.utils.data.DataLoader(ds, batch_size=batch)
-
-
-def _epoch(cfg, stage, planner, mapper, loader, lr=1e-2):
-    params = list(planner.parameters()) + (list(mapper.parameters()) if mapper else [])
-    opt = torch.optim.SGD(params, lr=lr)
-    return learn.train_epoch(cfg, stage, 0, 0, planner, mapper, loader, opt, learn.Dist(), 1)
-
-
-def test_joint_step_feeds_the_planner_sigmoid_of_the_mappers_logits(data):
-    """Hooks on the real modules during joint training steps: the planner's input is exactly
-    sigmoid(mapper logits) of the same batch (not the true C-space, not the raw logits)."""
-    planner, mapper = _tiny_modules()
-    seen = {"mapper": [], "planner": [], "occupancy": []}
-    mapper.register_forward_hook(lambda m, args, out: seen["mapper"].append(out.detach()))
-    planner.register_forward_pre_hook(lambda m, args: seen["planner"].append(args[0].detach()))
-    cfg = learn.TrainConfig(data=str(data), bins=BINS, mapper=_RESFC, jac_weight=0.0)
-    loader = _loader(data, image=True)
-    for batch in loader:
-        seen["occupancy"].append(batch["occupancy"])
-    stats, step = _epoch(cfg, "joint", planner, mapper, loader)
-    assert step == 2 and len(seen["planner"]) == len(seen["mapper"]) == 2
-    for logits, occ_in, occ in zip(seen["mapper"], seen["planner"], seen["occupancy"]):
-        torch.testing.assert_close(occ_in, torch.sigmoid(logits), rtol=0, atol=0)
-        assert not torch.equal(occ_in, occ)
-    assert stats["mapper_bce"] > 0 and stats["planner_loss"] > 0
-
-
-@pytest.mark.parametrize("share", [0.0, 1.0])
-def test_mirror_trains_on_the_mirrored_samples(data, share):
-    """--mirror P: the modules see the mirrored batch (dataset.mirror) with probability P."""
-    planner, mapper = _tiny_modules()
-    seen = {"mapper": [], "planner": []}
-    mapper.register_forward_pre_hook(lambda m, args: seen["mapper"].append(args[0]))
-    planner.register_forward_pre_hook(lambda m, args: seen["planner"].append(args[0]))
-    loader = _loader(data, image=True)
-    for stage in ("mapper", "planner"):
-        cfg = learn.TrainConfig(data=str(data), bins=BINS, mapper=_RESFC, mirror=share, jac_weight=0.0)
-        _epoch(cfg, stage, planner, mapper, loader)
-    stored = list(loader)
-    assert len(seen["mapper"]) == len(seen["planner"]) == len(stored)
-    for image, occ_in, batch in zip(seen["mapper"], seen["planner"], stored):
-        flip = share == 1.0
-        assert torch.equal(image, batch["workspace"].flip(-2) if flip else batch["workspace"])
-        want = batch["occupancy"].flip(-2, -1) if flip else batch["occupancy"]
-        assert torch.equal(occ_in, want)
-
-
-def _subpixel_mapper():
-    torch.manual_seed(0)
-    return build_mapper(name="unet", bins=BINS, subpixel=16, width=4, levels=2, blocks=1)
-
-
-def _train_mapper_stage(cfg, mapper, ds, epochs=10):
-    """`epochs` mapper-stage epochs of Adam on ds's first 8 samples (2 steps each); the last
-    epoch's stats and the (untouched) planner."""
-    loader = torch.utils.data.DataLoader(torch.utils.data.Subset(ds, range(8)), batch_size=4)
-    planner, _ = _tiny_modules()
-    opt = torch.optim.Adam(mapper.parameters())
-    for epoch in range(epochs):
-        stats, _ = learn.train_epoch(cfg, "mapper", epoch, 0, planner, mapper, loader, opt,
-                                        learn.Dist(), epochs)
-    return stats, planner
-
-
-def test_sdf_weight_trains_the_subpixel_stage_toward_the_polygons_signed_distance(data):
-    """--sdf-weight: the batch carries the stored polygons' signed distance (mirrored with the
-    image, so it stays the mirrored scene's), and the mapper stage's L1 loss on the sub-pixel
-    stage pulls its estimate toward it."""
-    from conftest import mirrored_scene
-
-    from arm_idp import dataset
-    from arm_idp.nets.mapper.kinematic import SDF_REACH, signed_distance_loss
-    from arm_idp.world.scene import Scene, signed_distance_px
-
-    ds = ArmDataset(data, "train", BINS, with_image=True, sdf_cap=SDF_REACH)
-    batch = torch.utils.data.default_collate([ds[i] for i in range(8)])
-    flipped = dataset.mirror(batch, torch.ones(8, dtype=torch.bool))
-    with h5py.File(data) as f:
-        obstacles, counts = f["train/obstacles"][:8], f["train/n_obstacles"][:8]
-    for i in range(8):
-        scene = mirrored_scene(Scene.from_padded(obstacles[i], counts[i]))
-        want = signed_distance_px(scene.obstacles, flipped["workspace"][i, 0].numpy(), SDF_REACH)
-        np.testing.assert_allclose(flipped["sdf"][i, 0].numpy(), want, atol=1e-5)
-        inside = batch["workspace"][i, 0] > 0.5
-        sdf = batch["sdf"][i, 0]
-        assert bool((sdf[inside] <= 0).all() and (sdf[~inside] >= 0).all())
-
-    mapper = _subpixel_mapper()
-
-    def sdf_error():
-        with torch.no_grad():
-            return float(signed_distance_loss(mapper.signed(batch["workspace"]), batch["sdf"]))
-
-    before = sdf_error()
-    cfg = learn.TrainConfig(data=str(data), bins=BINS, mapper="unet", sdf_weight=1.0,
-                               lr=1e-2)  # train_epoch sets each step's rate from the config
-    stats, planner = _train_mapper_stage(cfg, mapper, ds)
-    assert stats["mapper_sdf"] > 0 and stats["loss"] > stats["mapper_bce"]
-    assert sdf_error() < 0.8 * before  # `before`: the raster's +-0.5 px, far off 2 px out
-    plain = learn.TrainConfig(data=str(data), bins=BINS, mapper="unet")
-    stats, _ = _epoch(plain, "mapper", planner, mapper, _loader(data, image=True))
-    assert "mapper_sdf" not in stats
-
-
-def test_reach_weight_trains_the_subpixel_stage_on_the_lifts_own_decision(data):
-    """--reach-weight: the mapper stage adds the BCE of the lift's reach channel against the
-    labels, logged as mapper_reach, and training lowers it (at initialisation the raster's +0.5 px
-    puts every cell inside its own links' reach: all occupied)."""
-    from arm_idp.nets.mapper.kinematic import reach_loss
-
-    ds = ArmDataset(data, "train", BINS, with_image=True)
-    batch = torch.utils.data.default_collate([ds[i] for i in range(8)])
-    mapper = _subpixel_mapper()
-
-    def reach_error():
-        with torch.no_grad():
-            return float(reach_loss(mapper(batch["workspace"], with_aux=True)[1]["reach"],
-                                    batch["occupancy"]))
-
-    before = reach_error()
-    cfg = learn.TrainConfig(data=str(data), bins=BINS, mapper="unet", reach_weight=1.0,
-                               lr=1e-2)
-    stats, _ = _train_mapper_stage(cfg, mapper, ds)
-    assert stats["mapper_reach"] > 0
-    assert stats["loss"] == pytest.approx(stats["mapper_bce"] + stats["mapper_reach"], rel=1e-5)
-    assert reach_error() < 0.5 * before
-
-
-@pytest.mark.parametrize("freeze", [False, True])
-def test_freeze_planner_trains_the_mapper_alone_in_the_joint_stage(data, freeze):
-    planner, mapper = _tiny_modules("id-vin", jac_samples=1)
-    before = {k: v.clone() for k, v in planner.state_dict().items()}
-    mapper_before = {k: v.clone() for k, v in mapper.state_dict().items()}
-    cfg = learn.TrainConfig(data=str(data), bins=BINS, mapper=_RESFC, jac_weight=0.5,
-                               freeze_planner=freeze)
-    stats, _ = _epoch(cfg, "joint", planner, mapper, _loader(data, image=True))
-    same = [torch.equal(v, planner.state_dict()[k]) for k, v in before.items()]
-    assert all(same) if freeze else not all(same)
-    assert not all(torch.equal(v, mapper.state_dict()[k]) for k, v in mapper_before.items())
-    assert ("jac_penalty" in stats) != freeze  # a penalty on the planner: not added when fixed
-
-
-def test_freeze_mapper_trains_the_planner_alone_on_the_fixed_mappers_maps(data):
-    """--freeze-mapper: the joint stage changes the planner, not the mapper; the mapper runs in
-    eval mode (its dropout off: the maps evaluation sees) and its BCE is logged, not trained."""
-    planner, mapper = _tiny_modules("id-vin", jac_samples=1)
-    mapper.apply(lambda m: setattr(m, "p", 0.5) if isinstance(m, torch.nn.Dropout) else None)
-    modes = []
-    mapper.register_forward_pre_hook(lambda m, args: modes.append(m.training))
-    before = {k: v.clone() for k, v in planner.state_dict().items()}
-    mapper_before = {k: v.clone() for k, v in mapper.state_dict().items()}
-    cfg = learn.TrainConfig(data=str(data), bins=BINS, mapper=_RESFC, jac_weight=0.5,
-                               mapper_lambda=1.0, freeze_mapper=True)
-    stats, _ = _epoch(cfg, "joint", planner, mapper, _loader(data, image=True))
-    assert all(torch.equal(v, mapper.state_dict()[k]) for k, v in mapper_before.items())
-    assert not all(torch.equal(v, planner.state_dict()[k]) for k, v in before.items())
-    assert modes and not any(modes)
-    assert stats["mapper_bce"] > 0  # logged, and not in the loss:
-    assert stats["loss"] == pytest.approx(stats["planner_loss"] + 0.5 * stats["jac_penalty"])
-
-
-def _oscillating(planner):
-    """Makes an ID-ConvGPPN's step expansive: gates open (z, u ≈ 1) and candidate
-    c = tanh(0.1 − 5 h), so h' ≈ tanh(0.1 − 5 h) whose fixed point is unstable (slope ≈ −5):
-    the iteration settles into a ±0.99 two-cycle, as a step that lost its contraction does."""
-    fam, l_h = planner.family, planner.family.cfg.l_h
-    with torch.no_grad():
-        fam.gates_x.weight.zero_()
-        fam.gates_x.bias[: 2 * l_h] = 10.0  # update and reset gates open
-        fam.gates_x.bias[2 * l_h :] = 0.1   # candidate input
-        fam.gates_h.weight.zero_()
-        fam.cand_h.weight.zero_()
-        centre = fam.cfg.kernel // 2
-        fam.cand_h.weight[range(l_h), range(l_h), centre, centre] = -5.0
-    return planner
-
-
-def test_diverging_solve_stops_at_the_default_threshold(data):
-    cfg = learn.TrainConfig(data=str(data), bins=BINS, jac_weight=0.0)  # default --diverge-residual / -share
-    planner, _ = _tiny_modules("id-convgppn", k=30)
-    stats, _ = _epoch(cfg, "planner", planner, None, _loader(data))  # healthy: no stop
-    assert stats["fwd_residual"] < cfg.diverge_residual
-    with pytest.raises(learn.TrainingError,
-                       match=r"forward solve diverged at epoch 1 step 1: 100% of the batch"):
-        _epoch(cfg, "planner", _oscillating(planner), None, _loader(data))
-    # the same oscillation unrolled is no divergence: an ADP planner needs no fixed point
-    adp, _ = _tiny_modules("convgppn", k=30)
-    adp.load_state_dict(planner.state_dict())
-    _epoch(cfg, "planner", adp, None, _loader(data))
 
 
 def test_diverging_solve_stops_the_run(data, tmp_path, capsys, monkeypatch):
@@ -639,62 +273,6 @@ def test_unconverged_share_is_counted_and_warned(data, tmp_path, capsys):
     rows = runs.read_metrics(out)
     assert all(r["train/unconverged"] == 0.0 for r in rows)
     assert "warning" not in capsys.readouterr().err
-
-
-def test_jac_weight_adds_the_penalty_to_loss_and_gradient(data):
-    """--jac-weight adds weight * Hutchinson ||J||_F² / dim at z* to the loss, and so changes the
-    step (paper appendix: Jacobian regularisation)."""
-    results = []
-    for weight in (0.0, 10.0):
-        planner, _ = _tiny_modules("id-vin", jac_samples=1)
-        cfg = learn.TrainConfig(data=str(data), bins=BINS, jac_weight=weight)
-        torch.manual_seed(1)
-        stats, _ = _epoch(cfg, "planner", planner, None, _loader(data, n=4), lr=1.0)
-        results.append((stats, [p.detach().clone() for p in planner.parameters()]))
-    (plain, w_plain), (reg, w_reg) = results
-    assert "jac_penalty" not in plain and reg["jac_penalty"] > 0
-    assert reg["loss"] == pytest.approx(reg["planner_loss"] + 10.0 * reg["jac_penalty"])
-    assert plain["loss"] == pytest.approx(plain["planner_loss"])
-    assert any(not torch.equal(a, b) for a, b in zip(w_plain, w_reg))
-    # the CLI asks the planner for a probe when --jac-weight is on
-    kw = learn.planner_kwargs(learn.TrainConfig(jac_weight=0.1))
-    assert kw["jac_samples"] == 1
-
-
-def test_resume_hands_cuda_rng_states_back_on_the_cpu(monkeypatch):
-    """A checkpoint read with map_location="cuda" holds GPU tensors;
-    torch.cuda.set_rng_state_all needs CPU ByteTensors (checked without a GPU)."""
-
-    class GpuState:  # what torch.load(map_location="cuda") makes of a saved state
-        def __init__(self, state):
-            self.state = state
-
-        def cpu(self):
-            return self.state
-
-    handed = []
-    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
-    monkeypatch.setattr(torch.cuda, "set_rng_state_all", lambda states: handed.extend(states))
-    saved = torch.get_rng_state()
-    torch.rand(3)  # the generator moves on; set_rng_state must bring it back
-    state = {"torch": GpuState(saved), "numpy": np.random.get_state(), "python": random.getstate(),
-             "cuda": [GpuState(torch.zeros(16, dtype=torch.uint8))] * 2}
-    learn.set_rng_state(state)
-    assert torch.equal(torch.get_rng_state(), saved)  # the host state, handed as a CPU tensor
-    assert len(handed) == 2
-    assert all(isinstance(t, torch.Tensor) and t.device.type == "cpu" and t.dtype == torch.uint8
-               for t in handed)
-
-
-def test_the_lifted_unet_mapper_takes_the_files_label_unless_told():
-    attrs = {"image_size": 96, "label": "center"}
-
-    def kwargs(mapper, *opts):
-        return learn.mapper_kwargs(learn.TrainConfig(mapper=mapper, mapper_opt=opts), attrs)
-
-    assert kwargs("unet") == {"label": "center", "image_size": 96}
-    assert kwargs("kinematic", "label=swept")["label"] == "swept"  # its earlier name
-    assert "label" not in kwargs("unet-image")  # a mapper without the field gets none
 
 
 def test_mapper_is_built_for_the_files_image_size(tmp_path, capsys):
@@ -862,16 +440,6 @@ def test_torchrun_with_one_process_starts_the_process_group(data, cspace_run, tm
     assert json.loads((cspace_run / "config.json").read_text())["backend"] is None
 
 
-@pytest.fixture(scope="module")
-def no_image_data(data, tmp_path_factory):
-    path = tmp_path_factory.mktemp("noimg") / "noimg.h5"
-    shutil.copy(data, path)
-    with h5py.File(path, "a") as f:
-        for split in ("train", "val", "test"):
-            del f[split]["workspace"]
-    return path
-
-
 @pytest.mark.parametrize(
     "case, pattern",
     [
@@ -1024,74 +592,6 @@ def test_bad_input_one_line_error(case, pattern, data, no_image_data, tmp_path, 
     assert case == "exists" or not out.exists()  # one-line errors come before any run directory
 
 
-def test_evaluate_bad_input(tmp_path, capsys):
-    for argv, pattern in (
-        (["--run", str(tmp_path / "nope")], r"run directory .* does not exist"),
-        ([], r"the following arguments are required: --run"),
-        (["--run", str(tmp_path), "--split", "dev"], r"unknown split 'dev'"),
-        (["--run", str(tmp_path), "--dynamic"], r"--dynamic needs --executed N"),
-        (["--run", str(tmp_path), "--threads", "0"], r"--threads must be >= 1, got 0"),
-        (["--run", str(tmp_path), "--planner-opt", "x"], r"unrecognized arguments: --planner-opt"),
-        (["--run", str(tmp_path), "--policy", "astar"],
-         r"unknown policy 'astar'; choose from \['planner', 'bfs'\]"),
-        (["--run", str(tmp_path), "--policy", "bfs", "--k", "5"],
-         r"--k sets the planner's iterations; --policy bfs does not use the planner"),
-    ):
-        with pytest.raises(SystemExit) as exc:
-            evaluate.main(argv)
-        assert exc.value.code == 2
-        err = capsys.readouterr().err
-        _only_line(err, pattern)
-        assert err.startswith("python -m arm_idp.evaluate: error: "), err
-        assert list(tmp_path.iterdir()) == []  # no eval JSON, nothing else
-
-
-def _only_line(err, pattern):
-    """stderr is exactly one non-empty line, matching `pattern`, and no traceback."""
-    assert err.endswith("\n") and err.count("\n") == 1 and err.strip(), err
-    assert "Traceback" not in err and re.search(pattern, err), err
-
-
-def _tree(root):
-    """Every path under `root` with its bytes (None for a folder): the state to compare."""
-    return {str(p.relative_to(root)): None if p.is_dir() else p.read_bytes()
-            for p in Path(root).rglob("*")}
-
-
-# ------------------------------------------------------------- faults, overwrites, resume, prints
-@pytest.fixture
-def readonly_dir(tmp_path):
-    """A directory nobody can create files in: chmod 555, or for root (whom chmod does not stop)
-    /sys, which refuses new files."""
-    if os.geteuid() != 0:
-        path = tmp_path / "ro"
-        path.mkdir()
-        path.chmod(0o555)
-        yield path
-        path.chmod(0o755)
-        return
-    probe = "/sys"
-    try:
-        with tempfile.TemporaryFile(dir=probe):
-            pytest.skip("no read-only directory: running as root and /sys accepts files")
-    except OSError:
-        yield Path(probe)
-
-
-def _one_error_line(err, pattern):
-    """stderr holds exactly one line (besides training's solver warnings), matching `pattern`,
-    and no traceback."""
-    lines = [ln for ln in err.strip().splitlines() if ln.strip() and not ln.startswith("warning:")]
-    assert len(lines) == 1 and "Traceback" not in err, err
-    assert re.search(pattern, lines[0]), lines[0]
-    return lines[0]
-
-
-def _no_temporaries(directory):
-    return [p.name for p in Path(directory).rglob("*") if p.name.endswith(".tmp")
-            or ".tmp." in p.name or ".new-" in p.name or ".old-" in p.name]
-
-
 def test_full_disk_stops_train_with_one_line_and_no_half_file(data, tmp_path, monkeypatch, capsys):
     real = runs.torch.save
 
@@ -1140,17 +640,6 @@ def test_torch_save_failure_on_a_full_disk_is_enospc(tmp_path, monkeypatch):
     assert list(tmp_path.iterdir()) == []
 
 
-def _corrupt_at(monkeypatch, split, index):
-    real = ArmDataset.__getitem__
-
-    def getitem(self, i):
-        if self.split == split and int(i) == index:
-            raise DatasetError(f"{self.path}: {split} index {index}: corrupt chunk in 8/dist")
-        return real(self, i)
-
-    monkeypatch.setattr(ArmDataset, "__getitem__", getitem)
-
-
 @pytest.mark.parametrize("workers", ["0", "2"])
 def test_corrupt_sample_stops_train_with_one_line(data, tmp_path, monkeypatch, capsys, workers):
     _corrupt_at(monkeypatch, "train", 5)
@@ -1159,33 +648,6 @@ def test_corrupt_sample_stops_train_with_one_line(data, tmp_path, monkeypatch, c
     _one_error_line(capsys.readouterr().err,
                     r"^error: .*tiny.h5: train index 5: corrupt chunk in 8/dist; no checkpoint yet")
     assert not out.exists()
-
-
-def test_corrupt_sample_stops_evaluate_with_one_line(cspace_run, monkeypatch, capsys, tmp_path):
-    _corrupt_at(monkeypatch, "test", 3)
-    out = tmp_path / "e.json"
-    assert evaluate.main(["--run", str(cspace_run), "--json", str(out), "--no-progress"]) == 1
-    _one_error_line(capsys.readouterr().err, r"^error: .*test index 3: corrupt chunk.*; nothing "
-                                             r"written$")
-    assert list(tmp_path.iterdir()) == []
-
-
-def _evaluate_cli(*argv, **kwargs):
-    """`python -m arm_idp.evaluate ARGV` as a user runs it (stderr whole: HDF5's own prints too)."""
-    return subprocess.run([sys.executable, "-m", "arm_idp.evaluate", *map(str, argv)],
-                          cwd=REPO_ROOT, capture_output=True, text=True, timeout=300, **kwargs)
-
-
-def test_corrupt_mjcf_chunk_stops_evaluate_executed_in_one_line(cspace_run, data, tmp_path):
-    bad = scribble_chunk(data, tmp_path / "bad.h5", "test/mjcf", 1)
-    before = sorted(p.name for p in cspace_run.iterdir())
-    done = _evaluate_cli("--run", cspace_run, "--data", bad, "--executed", 16, "--no-progress",
-                         "--json", tmp_path / "e.json", "--threads", 1)
-    assert done.returncode == 1, done.stderr  # a fault met while working, not a usage error
-    _only_line(done.stderr, rf"^error: {re.escape(str(bad))}: cannot read test scene \d+: .+; "
-                            r"nothing written$")
-    assert os.listdir(tmp_path) == ["bad.h5"]  # no eval JSON, no temporary
-    assert sorted(p.name for p in cspace_run.iterdir()) == before
 
 
 def test_corrupt_attribute_heap_is_one_line_in_train_and_evaluate(cspace_run, data, tmp_path,
@@ -1201,116 +663,6 @@ def test_corrupt_attribute_heap_is_one_line_in_train_and_evaluate(cspace_run, da
         assert exc.value.code == 2
         _only_line(capfd.readouterr().err, rf"^python -m arm_idp\.\w+: error: {heap}")
     assert os.listdir(tmp_path) == ["bad.h5"]
-
-
-def test_evaluate_refuses_more_executions_than_the_split(cspace_run, tmp_path, capsys):
-    with pytest.raises(SystemExit) as exc:  # as replay --count: never clamped behind one's back
-        evaluate.main(["--run", str(cspace_run), "--executed", "17", "--json",
-                       str(tmp_path / "e.json")])
-    assert exc.value.code == 2
-    _only_line(capsys.readouterr().err,
-               r"^python -m arm_idp\.evaluate: error: --executed 17: test has 16 scenes$")
-    assert list(tmp_path.iterdir()) == []
-
-
-def test_ctrl_c_stops_evaluate_with_one_line_and_no_json(cspace_run, tmp_path, monkeypatch,
-                                                         capsys):
-    def ctrl_c(*args, **kwargs):
-        raise KeyboardInterrupt
-
-    monkeypatch.setattr(evaluate, "executed_success", ctrl_c)
-    out = tmp_path / "e.json"
-    assert evaluate.main(["--run", str(cspace_run), "--executed", "2", "--json", str(out),
-                          "--no-progress"]) == 130
-    _only_line(capsys.readouterr().err, r"^interrupted \(SIGINT\): nothing written$")
-    assert list(tmp_path.iterdir()) == []
-
-
-# Runs evaluate with each scene's execution slowed, after touching argv[1] (work has started).
-_SLOW_EVALUATE = """
-import sys, time
-from pathlib import Path
-from arm_idp import evaluate
-from arm_idp.motion import evaluation
-real = evaluation.replay_sample
-def slow(*args, **kwargs):
-    Path(sys.argv[1]).touch()
-    time.sleep(0.5)
-    return real(*args, **kwargs)
-evaluation.replay_sample = slow
-raise SystemExit(evaluate.main(sys.argv[2:]))
-"""
-
-
-def test_sigterm_stops_evaluate_executed_with_one_line_and_no_json(cspace_run, tmp_path):
-    started, out = tmp_path / "started", tmp_path / "e.json"
-    proc = subprocess.Popen(
-        [sys.executable, "-c", _SLOW_EVALUATE, str(started), "--run", str(cspace_run),
-         "--executed", "16", "--no-progress", "--threads", "1", "--json", str(out)],
-        cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 120
-    while not started.exists():  # executing the plans, inside signals_as_interrupt
-        assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
-        time.sleep(0.05)
-    proc.send_signal(signal.SIGTERM)
-    _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 128 + signal.SIGTERM, err
-    _only_line(err, r"^interrupted \(SIGTERM\): nothing written$")
-    assert os.listdir(tmp_path) == ["started"]  # no JSON under the final name, no temporary
-
-
-def test_evaluate_full_disk_and_read_only_json(cspace_run, tmp_path, monkeypatch, capsys,
-                                               readonly_dir):
-    with pytest.raises(SystemExit) as exc:  # read-only: refused before the work
-        evaluate.main(["--run", str(cspace_run), "--json", str(readonly_dir / "e.json")])
-    assert exc.value.code == 2
-    _one_error_line(capsys.readouterr().err, r"^python -m arm_idp.evaluate: error: cannot write "
-                                             r".*e.json: cannot write in ")
-    real_fdopen = os.fdopen
-
-    class Full:
-        def __init__(self, f):
-            self.f = f
-
-        def __enter__(self):
-            return self
-
-        def __exit__(self, *exc):
-            self.f.close()
-
-        def write(self, text):
-            self.f.write(text[: len(text) // 2])
-            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
-
-    monkeypatch.setattr(runs.os, "fdopen", lambda fd, *a, **k: Full(real_fdopen(fd, *a, **k)))
-    out = tmp_path / "full.json"
-    assert evaluate.main(["--run", str(cspace_run), "--json", str(out), "--no-progress"]) == 1
-    _one_error_line(capsys.readouterr().err, r"^error: No space left on device; nothing written$")
-    assert list(tmp_path.iterdir()) == []  # no half JSON under the final name, no temporary
-
-
-def test_evaluate_names_each_input_and_overwrites_only_with_force(cspace_run, data, tmp_path,
-                                                                  capsys):
-    run = tmp_path / "run"
-    shutil.copytree(cspace_run, run)
-    other = tmp_path / "other.h5"
-    shutil.copy(data, other)
-    base = ["--run", str(run), "--no-progress"]
-    assert evaluate.main(base) == 0
-    assert evaluate.main([*base, "--limit", "4"]) == 0
-    assert evaluate.main([*base, "--data", str(other)]) == 0
-    names = sorted(p.name for p in run.glob("eval-*.json"))
-    assert names == ["eval-test-best-k8-data-other.json", "eval-test-best-k8-limit4.json",
-                     "eval-test-best-k8.json"]
-    assert json.loads((run / "eval-test-best-k8-limit4.json").read_text())["samples"] == 4
-    before = (run / "eval-test-best-k8.json").read_text()
-    capsys.readouterr()
-    with pytest.raises(SystemExit) as exc:
-        evaluate.main(base)
-    assert exc.value.code == 2
-    _one_error_line(capsys.readouterr().err, r"eval-test-best-k8.json exists; pass --force")
-    assert (run / "eval-test-best-k8.json").read_text() == before
-    assert evaluate.main([*base, "--force"]) == 0
 
 
 def test_force_keeps_the_old_run_until_the_new_one_has_a_checkpoint(cspace_run, data, tmp_path,
@@ -1387,62 +739,6 @@ def test_cosine_lr_decay_falls_to_zero_over_the_stage_and_resumes_exactly(data, 
     assert _train(data, cut, "--epochs", "3", "--lr-decay", "cosine", "--schedule", "constant", "--no-progress",
                   "--resume") == 0
     assert [_measured(r) for r in runs.read_metrics(cut)] == [_measured(r) for r in rows]
-
-
-def test_fixed_point_schedule_splits_the_planner_epochs_15_5_2():
-    cfg = learn.TrainConfig(epochs=22, schedule="fixed-point")
-    phases = [cfg.phase(e) for e in range(22)]
-    assert phases == [(1.0, 1.0, 1, 1)] * 15 + [(0.2, 2.0, 1, 1)] * 5 + [(0.1, 2.0, 2, 1)] * 2
-    assert cfg.stage_lr("planner", 0.9, 16) == pytest.approx(0.2 * cfg.lr)
-    assert learn.TrainConfig(epochs=22, planner="vin").phase(21) == (1.0, 1.0, 1, 1)  # unrolled: constant
-    # a workspace run: the planner stage (first) is split; the mapper and joint stages after
-    # it keep the last phase's K and penalty; the fresh mapper trains at --lr, the joint stage
-    # at the last phase's rate unless --joint-lr says (which is not scaled)
-    ws = learn.TrainConfig(epochs=30, mapper="unet", mapper_epochs=4, planner_epochs=22,
-                              schedule="fixed-point")
-    assert [ws.stage(e) for e in (21, 22, 25, 26)] == ["planner", "mapper", "mapper", "joint"]
-    assert [ws.phase(e)[2] for e in (0, 14, 15, 19, 20, 21, 22, 29)] == [1] * 4 + [2] * 4
-    assert ws.stage_lr("mapper", 0.5, 23) == pytest.approx(ws.lr)
-    assert ws.stage_lr("joint", 0.5, 29) == pytest.approx(0.1 * ws.lr)
-    assert dataclasses.replace(ws, joint_lr=3e-4).stage_lr("joint", 0.5, 29) == pytest.approx(3e-4)
-    # no planner stage (--init-planner): nothing to ramp, that planner tuned at its own K
-    tuned = learn.TrainConfig(mapper="unet", init_planner="RUN", schedule="fixed-point")
-    assert [tuned.phase(e) for e in range(tuned.total_epochs)] == [(1.0, 1.0, 1, 1)] * 9
-    assert tuned.stage_lr("joint", 0.5, 8) == pytest.approx(tuned.lr)
-    # best.pt: the last phase's epochs (the K it keeps), a workspace run's workspace epochs
-    assert [e for e in range(22) if cfg.chooses_best(e)] == [20, 21]
-    assert all(learn.TrainConfig(epochs=5, schedule="constant").chooses_best(e)
-               for e in range(5))
-    assert [e for e in range(30) if ws.chooses_best(e)] == list(range(22, 30))
-    with pytest.raises(ValueError, match=r"unknown --schedule 'ramp'"):
-        learn.TrainConfig(schedule="ramp")
-
-
-def test_coarse_to_fine_is_a_fresh_implicit_planners_default_from_36_bins():
-    cfg = learn.TrainConfig(bins=36)
-    assert cfg.planner_schedule == "coarse-to-fine" and cfg.total_epochs == 23
-    phases = [cfg.phase(e) for e in range(23)]
-    # the fixed-point phases on grids pooled to 18 bins, then one epoch at 36 bins and 4 x K
-    assert phases == ([(1.0, 1.0, 1, 2)] * 15 + [(0.2, 2.0, 1, 2)] * 5 + [(0.1, 2.0, 2, 2)] * 2
-                      + [(0.1, 2.0, 4, 1)])
-    assert [e for e in range(23) if cfg.chooses_best(e)] == [22]
-    # however few the epochs, the last is at the full grid
-    assert [learn.TrainConfig(bins=36, epochs=n).phase(n - 1)[3] for n in (1, 2, 4)] == [1] * 3
-    assert learn.TrainConfig(bins=36, epochs=4).phase(2)[3] == 2
-    # below 36 bins, from --init-planner, unrolled, or upsampled/tiled: not coarse-to-fine
-    for kw in ({}, {"bins": 36, "init_planner": "RUN"}, {"bins": 36, "planner": "convgppn"},
-               {"bins": 36, "upsample": 2}):
-        assert learn.TrainConfig(**kw).planner_schedule != "coarse-to-fine", kw
-    # the workspace task from 36 bins: no joint stage by default (joint tuning lowered every
-    # measured 36-bin run: docs/studies/workspace.md)
-    assert learn.TrainConfig(bins=36, mapper="unet").stage_epochs() == (23, 6, 0)
-    assert learn.TrainConfig(bins=18, mapper="unet").stage_epochs() == (22, 6, 3)
-    assert "its first 22 epochs on grids pooled to 18 bins" in learn.plan_text(
-        cfg, learn.stage_plan(cfg, 60, 100, 10))
-    with pytest.raises(ValueError, match="not an even number >= 8"):
-        learn.TrainConfig(bins=37, schedule="coarse-to-fine")
-    with pytest.raises(ValueError, match="cannot also --tile or --upsample"):
-        learn.TrainConfig(bins=36, schedule="coarse-to-fine", tile=2)
 
 
 def test_a_coarse_to_fine_run_trains_on_pooled_grids_then_the_full_ones(data, tmp_path, capsys):
@@ -1537,20 +833,6 @@ def test_default_threads_is_recorded(cspace_run):
 
     assert json.loads((cspace_run / "config.json").read_text())["train"]["threads"] == (
         default_threads())
-
-
-def test_evaluate_threads_and_progress(cspace_run, tmp_path, capsys, monkeypatch):
-    """A progress bar on a terminal; to a file or pipe, only the one summary line (a job log
-    would otherwise fill with the bar's redraws)."""
-    out = tmp_path / "e.json"
-    argv = ["--run", str(cspace_run), "--json", str(out), "--threads", "1", "--force"]
-    assert evaluate.main(argv) == 0  # pytest's captured stderr is not a terminal
-    assert torch.get_num_threads() == 1
-    captured = capsys.readouterr()
-    assert "evaluate test:" not in captured.err and captured.out.count("\n") == 1
-    monkeypatch.setattr(sys.stderr, "isatty", lambda: True)
-    assert evaluate.main(argv) == 0
-    assert re.search(r"evaluate test: .*\d+/\d+", capsys.readouterr().err)  # a progress bar
 
 
 @pytest.mark.parametrize("module", [train, evaluate])

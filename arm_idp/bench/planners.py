@@ -133,7 +133,9 @@ def _memory_step(planner, occupancy, goal, labels, device) -> tuple[int, int]:
     """One untimed step (it doubles as the warm-up); returns (peak bytes, saved bytes).
 
     Peak: bytes allocated beyond those live before the step (see the module docstring). Saved:
-    distinct non-parameter storages that autograd saves for backward.
+    distinct non-parameter storages that autograd saves for backward in the forward pass (all
+    alive until the backward, so no address is counted twice; the implicit backward's own vjp
+    graphs, freed one by one, would let the allocator reuse addresses and blur the count).
     """
     params = {p.untyped_storage().data_ptr() for p in planner.parameters()}
     storages: dict[int, int] = {}
@@ -144,19 +146,24 @@ def _memory_step(planner, occupancy, goal, labels, device) -> tuple[int, int]:
             storages[storage.data_ptr()] = storage.nbytes()
         return t
 
-    hooks = torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t)
+    def step() -> None:
+        planner.zero_grad(set_to_none=True)
+        with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+            loss = F.cross_entropy(planner(occupancy, goal)[0], labels)
+        loss.backward()
+        _sync(device)
+
     if device.type == "cuda":
         _sync(device)
         before = torch.cuda.memory_allocated(device)
         torch.cuda.reset_peak_memory_stats(device)
-        with hooks:
-            _step(planner, occupancy, goal, labels, device)
+        step()
         return torch.cuda.max_memory_allocated(device) - before, sum(storages.values())
     from torch.profiler import ProfilerActivity, profile
 
     with _without_profiler_chatter(), profile(activities=[ProfilerActivity.CPU],
-                                               profile_memory=True) as prof, hooks:
-        _step(planner, occupancy, goal, labels, device)
+                                               profile_memory=True) as prof:
+        step()
     events = sorted((e.start_ns(), e.nbytes()) for e in prof.profiler.kineto_results.events()
                     if e.name() == "[memory]")
     live = peak = 0
