@@ -10,8 +10,8 @@ argv.txt, metrics.jsonl (one line per epoch), last.pt and best.pt (by validation
 test.json (test metrics of best.pt), curves.png and scenes.png. `--out DIR --resume` continues
 from DIR/last.pt and reproduces the uninterrupted run with the same seed exactly: the sampler is
 seeded from (seed, epoch) and every RNG state travels in the checkpoint. A resume takes the run's
-config; only --epochs, --joint-epochs, --workers, --device, --eval-batch-size, --val-every,
---figure-scenes, --threads and --no-progress may differ (any other flag that differs is refused).
+config; only --epochs, --workers, --device, --figure-scenes, --threads and --no-progress may
+differ (any other flag that differs is refused).
 Ctrl-C or SIGTERM stops with one line saying where, and the command that resumes (exit 130 / 143).
 A run that diverges (a non-finite loss, gradient or weight, or a forward solve that does not
 settle) stops with exit 3, its best checkpoint tested into test.json with `diverged` (the error):
@@ -77,17 +77,14 @@ from arm_idp.nets.mapper import build_mapper, canonical
 # flags that may differ on --resume: how long, where and how fast, not what is trained
 _RESUME_MAY_CHANGE = (
     "epochs",
-    "joint_epochs",
     "workers",
     "device",
-    "eval_batch_size",
-    "val_every",
     "figure_scenes",
     "threads",
 )
 # flags that mean nothing to a C-space run (no mapper)
-_WORKSPACE_ONLY = ("mapper_opt", "mapper_epochs", "planner_epochs", "mapper_lambda", "joint_lr",
-                   "freeze_planner", "freeze_mapper", "sdf_weight", "reach_weight")
+_WORKSPACE_ONLY = ("mapper_opt", "mapper_epochs", "planner_epochs", "joint_lr", "sdf_weight",
+                   "reach_weight")
 DIVERGED_EXIT = 3  # the run diverged; its test.json holds best.pt's test metrics, flagged
 _RUNS_DIR = "runs"
 _STAMP = "%Y%m%d-%H%M%S"

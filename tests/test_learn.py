@@ -157,44 +157,22 @@ def test_reach_weight_trains_the_subpixel_stage_on_the_lifts_own_decision(data):
     assert reach_error() < 0.5 * before
 
 
-@pytest.mark.parametrize("freeze", [False, True])
-def test_freeze_planner_trains_the_mapper_alone_in_the_joint_stage(data, freeze):
+def test_the_joint_stage_trains_planner_and_mapper_on_both_losses(data):
     planner, mapper = _tiny_modules("id-vin", jac_samples=1)
     before = {k: v.clone() for k, v in planner.state_dict().items()}
     mapper_before = {k: v.clone() for k, v in mapper.state_dict().items()}
-    cfg = learn.TrainConfig(data=str(data), bins=BINS, mapper=_RESFC, jac_weight=0.5,
-                               freeze_planner=freeze)
+    cfg = learn.TrainConfig(data=str(data), bins=BINS, mapper=_RESFC, jac_weight=0.5)
     stats, _ = _epoch(cfg, "joint", planner, mapper, _loader(data, image=True))
-    same = [torch.equal(v, planner.state_dict()[k]) for k, v in before.items()]
-    assert all(same) if freeze else not all(same)
-    assert not all(torch.equal(v, mapper.state_dict()[k]) for k, v in mapper_before.items())
-    assert ("jac_penalty" in stats) != freeze  # a penalty on the planner: not added when fixed
-
-
-def test_freeze_mapper_trains_the_planner_alone_on_the_fixed_mappers_maps(data):
-    """--freeze-mapper: the joint stage changes the planner, not the mapper; the mapper runs in
-    eval mode (its dropout off: the maps evaluation sees) and its BCE is logged, not trained."""
-    planner, mapper = _tiny_modules("id-vin", jac_samples=1)
-    mapper.apply(lambda m: setattr(m, "p", 0.5) if isinstance(m, torch.nn.Dropout) else None)
-    modes = []
-    mapper.register_forward_pre_hook(lambda m, args: modes.append(m.training))
-    before = {k: v.clone() for k, v in planner.state_dict().items()}
-    mapper_before = {k: v.clone() for k, v in mapper.state_dict().items()}
-    cfg = learn.TrainConfig(data=str(data), bins=BINS, mapper=_RESFC, jac_weight=0.5,
-                               mapper_lambda=1.0, freeze_mapper=True)
-    stats, _ = _epoch(cfg, "joint", planner, mapper, _loader(data, image=True))
-    assert all(torch.equal(v, mapper.state_dict()[k]) for k, v in mapper_before.items())
     assert not all(torch.equal(v, planner.state_dict()[k]) for k, v in before.items())
-    assert modes and not any(modes)
-    assert stats["mapper_bce"] > 0  # logged, and not in the loss:
-    assert stats["loss"] == pytest.approx(stats["planner_loss"] + 0.5 * stats["jac_penalty"])
+    assert not all(torch.equal(v, mapper.state_dict()[k]) for k, v in mapper_before.items())
+    assert stats["jac_penalty"] > 0 and stats["mapper_bce"] > 0
 
 
 def test_diverging_solve_stops_at_the_default_threshold(data):
-    cfg = learn.TrainConfig(data=str(data), bins=BINS, jac_weight=0.0)  # default --diverge-residual / -share
+    cfg = learn.TrainConfig(data=str(data), bins=BINS, jac_weight=0.0)
     planner, _ = _tiny_modules("id-convgppn", k=30)
     stats, _ = _epoch(cfg, "planner", planner, None, _loader(data))  # healthy: no stop
-    assert stats["fwd_residual"] < cfg.diverge_residual
+    assert stats["fwd_residual"] < learn.config.DIVERGE_RESIDUAL
     with pytest.raises(learn.TrainingError,
                        match=r"forward solve diverged at epoch 1 step 1: 100% of the batch"):
         _epoch(cfg, "planner", _oscillating(planner), None, _loader(data))
@@ -314,3 +292,15 @@ def test_coarse_to_fine_is_a_fresh_implicit_planners_default_from_36_bins():
         learn.TrainConfig(bins=37, schedule="coarse-to-fine")
     with pytest.raises(ValueError, match="cannot also --tile or --upsample"):
         learn.TrainConfig(bins=36, schedule="coarse-to-fine", tile=2)
+
+
+def test_a_saved_config_with_a_retired_flag_reads_at_its_value_or_is_refused():
+    """--diverge-residual, --diverge-share, --unconverged-warn and --joint-epochs are gone: a
+    config.json holding them at today's constants (every published run) still reads; another
+    value trained something today's flags cannot say."""
+    saved = {"train": {"diverge_residual": 0.5, "diverge_share": 0.5, "unconverged_warn": 0.1,
+                       "joint_epochs": None, "epochs": 3}}
+    assert learn.runs_config_from(saved).epochs == 3
+    saved["train"]["diverge_share"] = 0.3
+    with pytest.raises(ValueError, match=r"--diverge-share 0.3, a flag since retired"):
+        learn.runs_config_from(saved)

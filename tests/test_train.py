@@ -362,14 +362,14 @@ def test_nonfinite_loss_stops_with_epoch_and_step(data, tmp_path, monkeypatch, c
 
     monkeypatch.setattr(learn.loop, "action_set_loss", poisoned)
     out = tmp_path / "nan"
-    assert _train(data, out, "--epochs", "3", "--val-every", "2") == 1
+    assert _train(data, out, "--epochs", "3") == 1
     err = capsys.readouterr().err
     assert re.search(r"non-finite loss at epoch 2 step 10", err)
     rows = runs.read_metrics(out)
-    assert len(rows) == 1 and "val/success" not in rows[0]  # --val-every 2: no validation yet
+    assert len(rows) == 1 and rows[0]["epoch"] == 1
     ck = torch.load(out / "last.pt", weights_only=False)
     assert ck["epoch"] == 1 and runs.all_finite(runs.build_planner_from(ck))
-    assert not (out / "best.pt").exists()  # best.pt only ever follows a validation
+    assert not (out / "best.pt").exists()  # best.pt: from the last phase (epoch 3) only
 
 
 def test_save_refuses_nan_weights(tmp_path):
@@ -464,12 +464,6 @@ def test_torchrun_with_one_process_starts_the_process_group(data, cspace_run, tm
         ("tile0", r"--tile must be >= 1, got 0"),
         ("mirror", r"--mirror is a probability in \[0, 1\], got 1.5"),
         ("lr_decay", r"unknown --lr-decay 'step'; choose from \['constant', 'cosine'\]"),
-        ("freeze", r"--freeze-planner fixes the planner in the joint stage of the workspace "
-                   r"task: give --mapper NAME or --init-mapper RUN"),
-        ("freeze_mapper", r"--freeze-mapper fixes the mapper in the joint stage of the workspace "
-                          r"task: give --mapper NAME or --init-mapper RUN"),
-        ("freeze_both", r"--freeze-mapper with --freeze-planner leaves nothing to train in the "
-                        r"joint stage: fix one of them"),
         ("tile_mapper", r"--tile and --upsample reshape the C-space, not the workspace image"),
         ("readonly", r"--out .*: cannot write in .*"),
         ("init_mapper_cspace", r"--init-mapper: .* is a C-space run; it holds no mapper$"),
@@ -548,12 +542,6 @@ def test_bad_input_one_line_error(case, pattern, data, no_image_data, tmp_path, 
         argv += ["--mirror", "1.5"]
     elif case == "lr_decay":
         argv += ["--lr-decay", "step"]
-    elif case == "freeze":
-        argv += ["--freeze-planner", "true"]
-    elif case == "freeze_mapper":
-        argv += ["--freeze-mapper", "true"]
-    elif case == "freeze_both":
-        argv += [*_MAPPER, "--freeze-mapper", "true", "--freeze-planner", "true"]
     elif case == "tile_mapper":
         argv += ["--mapper", _RESFC, "--upsample", "2"]
     elif case == "readonly":

@@ -34,6 +34,13 @@ DEFAULT_JAC_WEIGHT = 0.5  # --jac-weight of implicit planners: keeps them near a
 DEFAULT_EPOCHS = 22  # the planner's epochs under a constant schedule (else its weights' sum)
 DEFAULT_JOINT_EPOCHS = 3  # a workspace run's joint epochs after its mapper's, below 36 bins
 COARSE_FROM_BINS = 36  # the bins from which a fresh implicit planner trains coarse-to-fine
+# An implicit planner's forward solve that ends above this relative residual did not settle; a
+# batch where more than DIVERGE_SHARE did not stops the run (non-finite residuals always do).
+DIVERGE_RESIDUAL, DIVERGE_SHARE = 0.5, 0.5
+# The planner stage's last validation warns when more than this share of its samples missed the
+# forward tolerance within K (not at their fixed point: plans may change with K).
+UNCONVERGED_WARN = 0.1
+EVAL_BATCH_SIZE = 64  # validation and test batches (no gradient: larger than training's)
 SCHEDULES: dict[str, tuple[tuple[int, float, float, int, int], ...]] = {
     "constant": ((1, 1.0, 1.0, 1, 1),),
     "fixed-point": ((15, 1.0, 1.0, 1, 1), (5, 0.2, 2.0, 1, 1), (2, 0.1, 2.0, 2, 1)),
@@ -117,9 +124,6 @@ class TrainConfig:
                           "coarse-to-fine; a workspace run: the sum of its stages')"},
     )
     batch_size: int = field(default=32, metadata={"help": "batch size (per process under DDP)"})
-    eval_batch_size: int = field(
-        default=64, metadata={"help": "batch size for validation and test"}
-    )
     lr: float = field(default=1e-3, metadata={"help": "learning rate (each stage's start)"})
     lr_decay: str = field(
         default="constant",
@@ -165,10 +169,6 @@ class TrainConfig:
     val_limit: int | None = field(
         default=None, metadata={"help": "use only the first N val samples (default: all)"}
     )
-    val_every: int = field(
-        default=1,
-        metadata={"help": "validate (and update best.pt) every N epochs and after the last"},
-    )
     mapper: str | None = field(
         default=None, metadata={"help": f"workspace task with this mapper {sorted(MAPPERS)}"}
     )
@@ -184,15 +184,6 @@ class TrainConfig:
         },
     )
     mapper_epochs: int = field(default=6, metadata={"help": "stage 2: mapper pre-training epochs"})
-    joint_epochs: int | None = field(
-        default=None,
-        metadata={"help": f"stage 3: joint epochs (default: the rest of --epochs, else "
-                          f"{DEFAULT_JOINT_EPOCHS}, or 0 from {COARSE_FROM_BINS} bins, where joint "
-                          "tuning lowered every measured run)"},
-    )
-    mapper_lambda: float = field(
-        default=1.0, metadata={"help": "λ of the mapper BCE in the joint loss"}
-    )
     joint_lr: float | None = field(
         default=None,
         metadata={
@@ -200,22 +191,6 @@ class TrainConfig:
             "planner's last rate: 1e-4 under fixed-point; --lr with --init-planner). With "
             "--init-planner the planner's optimizer state starts empty there, so RMSprop's first "
             "steps are ~10x the rate"
-        },
-    )
-    freeze_planner: bool = field(
-        default=False,
-        metadata={
-            "help": "stage 3 trains the mapper alone, through the fixed planner's loss (and its "
-            "BCE): the planner stays the one measured on the true C-space, and --jac-weight, "
-            "a penalty on the planner, is not added"
-        },
-    )
-    freeze_mapper: bool = field(
-        default=False,
-        metadata={
-            "help": "stage 3 trains the planner alone, on the fixed mapper's maps: the planner "
-            "learns the mapper's errors, the mapper stays the one pre-trained (its BCE is "
-            "logged, not trained)"
         },
     )
     init_planner: str | None = field(
@@ -228,25 +203,6 @@ class TrainConfig:
             "help": "start the mapper from this workspace run directory's best.pt (its mapper "
             "and config; implies --mapper). --mapper-epochs still pre-trains it: 0 goes "
             "straight to the joint stage"
-        },
-    )
-    diverge_residual: float | None = field(
-        default=0.5,
-        metadata={
-            "help": "id- planners: a forward solve ending with relative residual above this did "
-            "not settle (non-finite residuals always stop the run)"
-        },
-    )
-    diverge_share: float = field(
-        default=0.5,
-        metadata={"help": "stop when more than this share of a batch did not settle (id-)"},
-    )
-    unconverged_warn: float = field(
-        default=0.1,
-        metadata={
-            "help": "warn at the planner stage's last epoch when more than this share of the "
-            "validation samples missed the forward tolerance within K (id- planners: not at "
-            "their fixed point, so their plans may change with K)"
         },
     )
     jac_weight: float | None = field(
@@ -319,13 +275,7 @@ class TrainConfig:
             object.__setattr__(self, "mapper", canonical(self.mapper))  # `kinematic` -> `unet`
             if self.mapper not in MAPPERS:
                 raise ValueError(f"unknown mapper {self.mapper!r}; choose from {sorted(MAPPERS)}")
-        for name in (
-            "batch_size",
-            "eval_batch_size",
-            "bins",
-            "figure_scenes",
-            "val_every",
-        ):
+        for name in ("batch_size", "bins", "figure_scenes"):
             low = MIN_BINS if name == "bins" else 0 if name == "figure_scenes" else 1
             if getattr(self, name) < low:
                 raise ValueError(
@@ -337,7 +287,7 @@ class TrainConfig:
             value = getattr(self, name)
             if value is not None and value < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
-        for name in ("workers", "mapper_epochs", "planner_epochs", "joint_epochs"):
+        for name in ("workers", "mapper_epochs", "planner_epochs"):
             value = getattr(self, name)
             if value is not None and value < 0:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {value}")
@@ -345,13 +295,6 @@ class TrainConfig:
             raise ValueError("--lr and --clip must be > 0")
         if self.joint_lr is not None and not self.joint_lr > 0:
             raise ValueError(f"--joint-lr must be > 0, got {self.joint_lr}")
-        if self.diverge_residual is not None and not self.diverge_residual > 0:
-            raise ValueError(f"--diverge-residual must be > 0, got {self.diverge_residual}")
-        for name in ("diverge_share", "unconverged_warn"):
-            if not 0.0 <= getattr(self, name) < 1.0:
-                raise ValueError(
-                    f"--{name.replace('_', '-')} must be in [0, 1), got {getattr(self, name)}"
-                )
         if self.jac_weight is not None and not self.jac_weight >= 0:
             raise ValueError(f"--jac-weight must be >= 0, got {self.jac_weight}")
         if not self.dist_power >= 0:
@@ -367,15 +310,6 @@ class TrainConfig:
         for name in ("tile", "upsample"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name} must be >= 1, got {getattr(self, name)}")
-        if self.freeze_planner and self.mapper is None and self.init_mapper is None:
-            raise ValueError("--freeze-planner fixes the planner in the joint stage of the "
-                             "workspace task: give --mapper NAME or --init-mapper RUN")
-        if self.freeze_mapper and self.mapper is None and self.init_mapper is None:
-            raise ValueError("--freeze-mapper fixes the mapper in the joint stage of the "
-                             "workspace task: give --mapper NAME or --init-mapper RUN")
-        if self.freeze_mapper and self.freeze_planner:
-            raise ValueError("--freeze-mapper with --freeze-planner leaves nothing to train in "
-                             "the joint stage: fix one of them")
         if any(p[4] > 1 for p in SCHEDULES[self.planner_schedule]):
             if (self.tile, self.upsample) != (1, 1):
                 raise ValueError("--schedule coarse-to-fine pools the stored grids: it cannot "
@@ -406,9 +340,7 @@ class TrainConfig:
             if self.planner_epochs is not None
             else (0 if self.init_planner else default)
         )
-        if self.joint_epochs is not None:
-            j = self.joint_epochs
-        elif self.epochs is None:
+        if self.epochs is None:
             j = DEFAULT_JOINT_EPOCHS if self.bins < COARSE_FROM_BINS else 0
         else:
             j = self.epochs - self.mapper_epochs - p
@@ -563,6 +495,13 @@ def mapper_kwargs(cfg: TrainConfig, attrs: dict[str, Any]) -> dict[str, Any]:
 # the key was trained with this value.
 _LEGACY_DEFAULTS = {"epochs": 60, "mapper_epochs": 15, "clip": None, "jac_weight": 0.0,
                     "schedule": "constant"}
+# Flags since made constants or removed: a saved config holds them at these values (any other
+# value trained something today's flags cannot say, and is refused; `_ANY`: it never changed
+# what was trained).
+_ANY = object()
+_RETIRED = {"diverge_residual": DIVERGE_RESIDUAL, "diverge_share": DIVERGE_SHARE,
+            "unconverged_warn": UNCONVERGED_WARN, "joint_epochs": None, "eval_batch_size": _ANY,
+            "val_every": 1, "mapper_lambda": 1.0, "freeze_planner": False, "freeze_mapper": False}
 
 
 def runs_config_from(saved: dict[str, Any]) -> TrainConfig:
@@ -572,6 +511,10 @@ def runs_config_from(saved: dict[str, Any]) -> TrainConfig:
     from arm_idp.config import from_dict
 
     d = {**_LEGACY_DEFAULTS, **saved["train"]}
+    for key, value in _RETIRED.items():
+        if key in d and d.pop(key) != value and value is not _ANY:
+            raise ValueError(f"trained with --{key.replace('_', '-')} {saved['train'][key]}, a "
+                             f"flag since retired (today's value: {value})")
     if saved.get("mapper"):
         d["mapper"] = stored_name(saved["mapper"]["name"], saved["mapper"]["config"])
     return from_dict(TrainConfig, d)

@@ -32,7 +32,16 @@ from arm_idp.config import (
     raise_if_interrupted,
     show_progress,
 )
-from arm_idp.learn.config import SCHEDULES, STAGES, TrainConfig, mapper_kwargs, planner_kwargs
+from arm_idp.learn.config import (
+    DIVERGE_RESIDUAL,
+    DIVERGE_SHARE,
+    EVAL_BATCH_SIZE,
+    SCHEDULES,
+    STAGES,
+    TrainConfig,
+    mapper_kwargs,
+    planner_kwargs,
+)
 from arm_idp.learn.dist import (
     Dist,
     all_reduce,
@@ -91,12 +100,10 @@ def train_epoch(
     from arm_idp.dataset import mirror
 
     device = d.device
-    planner_frozen = stage == "joint" and cfg.freeze_planner
-    mapper_frozen = stage == "joint" and cfg.freeze_mapper
     jac_weight = cfg.penalty * cfg.phase(epoch)[1]
     planner.train()
-    if mapper is not None:  # a fixed mapper gives the maps evaluation sees (no dropout)
-        mapper.train(not mapper_frozen)
+    if mapper is not None:
+        mapper.train()
     sums: dict[str, float] = {}
     counts: dict[str, float] = {}  # unconverged samples (summed, not averaged per step)
     n_steps = 0
@@ -139,8 +146,7 @@ def train_epoch(
                         + cfg.reach_weight * parts.get("mapper_reach", 0.0))
             else:
                 # what the planner sees: the one function evaluation and prediction use too
-                with torch.set_grad_enabled(not mapper_frozen):  # a fixed mapper: no graph
-                    occ_in, m_logits = planner_input(mapper if stage == "joint" else None, b)
+                occ_in, m_logits = planner_input(mapper if stage == "joint" else None, b)
                 if m_logits is not None:
                     parts["mapper_bce"] = F.binary_cross_entropy_with_logits(
                         m_logits, b["occupancy"]
@@ -148,10 +154,8 @@ def train_epoch(
                 logits, info = planner(occ_in, b["goal_map"])
                 parts["planner_loss"] = action_set_loss(logits, b["opt_actions"], b["dist"],
                                                         cfg.dist_power)
-                loss = parts["planner_loss"]
-                if not mapper_frozen:
-                    loss = loss + cfg.mapper_lambda * parts.get("mapper_bce", 0.0)
-                if jac_weight > 0 and not planner_frozen:
+                loss = parts["planner_loss"] + parts.get("mapper_bce", 0.0)  # the joint loss, λ 1
+                if jac_weight > 0:
                     parts["jac_penalty"] = info["jac_penalty"].mean()
                     loss = loss + jac_weight * parts["jac_penalty"]
         except (RuntimeError, ValueError, FloatingPointError) as e:
@@ -173,14 +177,11 @@ def train_epoch(
         if bad_res:
             raise Diverged(
                 f"forward solve diverged at {at}: {unsettled:.0%} of the batch ended with "
-                f"relative residual > {cfg.diverge_residual} (more than --diverge-share "
-                f"{cfg.diverge_share}; lower --lr, set --clip, or raise --diverge-residual)"
+                f"relative residual > {DIVERGE_RESIDUAL} (more than {DIVERGE_SHARE:.0%} of a "
+                "batch did not settle; lower --lr or set --clip)"
             )
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        if planner_frozen:  # no gradient, so no step (optimizers skip them; DDP has reduced them)
-            for p in planner.parameters():
-                p.grad = None
         params = [p for g in optimizer.param_groups for p in g["params"] if p.grad is not None]
         norm = float(torch.nn.utils.clip_grad_norm_(params, cfg.clip if cfg.clip else float("inf")))
         if not math.isfinite(norm):
@@ -225,10 +226,10 @@ def _divergence(cfg: TrainConfig, info: dict[str, Any]) -> tuple[float, float]:
     [-1, 1], so it cannot blow up, only fail to settle; a state growing geometrically by ρ per
     step ends near (ρ - 1) / ρ). A slow but healthy solve ends small (`make demo`'s ID-ConvGPPN at
     K = 30: 0.02 mean on validation; counted by `_unconverged_counts` instead). So a sample has not settled when its
-    final residual exceeds `diverge_residual` (0.5: the last step moved the state by half its
+    final residual exceeds `DIVERGE_RESIDUAL` (0.5: the last step moved the state by half its
     norm) and it missed its tolerance (a sample that met it has settled, whatever the tolerance:
     it stops at its first iterate within it), and the solve diverged when more than
-    `diverge_share` of the batch has not settled. Only implicit planners are checked: an unrolled
+    `DIVERGE_SHARE` of the batch has not settled. Only implicit planners are checked: an unrolled
     planner needs no fixed point. A non-finite residual of any planner is divergence too (the
     solvers raise on one first).
     """
@@ -238,11 +239,11 @@ def _divergence(cfg: TrainConfig, info: dict[str, Any]) -> tuple[float, float]:
     residual = residual.detach()
     if not bool(torch.isfinite(residual).all()):
         return 1.0, 1.0
-    if "fwd_converged" not in info or cfg.diverge_residual is None:  # ADP, or the stop is off
+    if "fwd_converged" not in info:  # ADP
         return 0.0, 0.0
-    unsettled = (residual > cfg.diverge_residual) & ~info["fwd_converged"].detach()
+    unsettled = (residual > DIVERGE_RESIDUAL) & ~info["fwd_converged"].detach()
     share = float(unsettled.float().mean())
-    return float(share > cfg.diverge_share), share
+    return float(share > DIVERGE_SHARE), share
 
 
 def _unconverged_counts(info: dict[str, Any]) -> dict[str, float]:
@@ -331,13 +332,13 @@ def _train(
     loader = DataLoader(
         train_set, batch_size=cfg.batch_size, sampler=sampler, num_workers=cfg.workers
     )
-    val_loader = DataLoader(val_set, batch_size=cfg.eval_batch_size, num_workers=cfg.workers)
+    val_loader = DataLoader(val_set, batch_size=EVAL_BATCH_SIZE, num_workers=cfg.workers)
     loaders = {1: (loader, val_loader)}  # by the grid's pooling (--schedule coarse-to-fine: 2)
     for pool in {p[4] for p in SCHEDULES[cfg.planner_schedule]} - {1}:
         coarse = [CoarserGrids(s, pool) for s in (train_set, val_set)]
         loaders[pool] = (DataLoader(coarse[0], batch_size=cfg.batch_size, sampler=sampler,
                                     num_workers=cfg.workers),
-                         DataLoader(coarse[1], batch_size=cfg.eval_batch_size,
+                         DataLoader(coarse[1], batch_size=EVAL_BATCH_SIZE,
                                     num_workers=cfg.workers))
 
     # -- model / optimizer ----------------------------------------------------------------------
@@ -442,24 +443,23 @@ def _train(
                     f"non-finite weights after epoch {epoch + 1} (step {step}); "
                     "no checkpoint written"
                 )
-            improved = False
-            if (epoch + 1) % cfg.val_every == 0 or epoch + 1 == total:
-                t1 = time.perf_counter()
-                # a workspace run's planner stage is measured on the true C-space (its mapper is
-                # not trained yet), its later stages on the mapper's maps, also by BFS on them
-                workspace = mapper is not None and stage != "planner"
-                val = runs.evaluate_loader(planner, mapper if workspace else None, val_loader,
-                                           device, oracle=workspace)
-                if workspace:
-                    val["bfs_success"] = runs.evaluate_loader(planner, mapper, val_loader, device,
-                                                              policy="bfs")["success"]
-                row["val/seconds"] = time.perf_counter() - t1
-                row.update({f"val/{k}": runs.finite_or_none(v) for k, v in val.items()})
-                if stage == "planner" and epoch + 1 == sum(cfg.stage_span("planner")):
-                    warning = unconverged_warning(val, cfg, planner.config["k"])
-                    if warning:
-                        print(warning, file=sys.stderr, flush=True)
-                improved = cfg.chooses_best(epoch) and val["success"] > best_val
+            # every epoch validates (best.pt, the epoch line)
+            t1 = time.perf_counter()
+            # a workspace run's planner stage is measured on the true C-space (its mapper is
+            # not trained yet), its later stages on the mapper's maps, also by BFS on them
+            workspace = mapper is not None and stage != "planner"
+            val = runs.evaluate_loader(planner, mapper if workspace else None, val_loader,
+                                       device, oracle=workspace)
+            if workspace:
+                val["bfs_success"] = runs.evaluate_loader(planner, mapper, val_loader, device,
+                                                          policy="bfs")["success"]
+            row["val/seconds"] = time.perf_counter() - t1
+            row.update({f"val/{k}": runs.finite_or_none(v) for k, v in val.items()})
+            if stage == "planner" and epoch + 1 == sum(cfg.stage_span("planner")):
+                warning = unconverged_warning(val, cfg, planner.config["k"])
+                if warning:
+                    print(warning, file=sys.stderr, flush=True)
+            improved = cfg.chooses_best(epoch) and val["success"] > best_val
             if improved:
                 best_val, best_epoch = val["success"], epoch + 1
             # none before the schedule's last phase (a phase best.pt never comes from)
@@ -559,7 +559,7 @@ def _finish(
 
     run = runs.load_run(out, device, "best")
     test_ds = ArmDataset(cfg.data, "test", cfg.bins, with_image=cfg.mapper is not None or None)
-    loader = DataLoader(test_ds, batch_size=cfg.eval_batch_size, num_workers=cfg.workers)
+    loader = DataLoader(test_ds, batch_size=EVAL_BATCH_SIZE, num_workers=cfg.workers)
     t0 = time.perf_counter()
     metrics = runs.evaluate_loader(
         run.planner, run.mapper, loader, device, oracle=run.mapper is not None

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from arm_idp.learn.config import STAGES, TrainConfig
+from arm_idp.learn.config import STAGES, UNCONVERGED_WARN, TrainConfig
 
 # Seconds per sample on one core of this project's 2-core AMD EPYC, one thread, beside another
 # run (how it trains; the default run's 22 epochs took 82 min): a planner training step per
@@ -58,17 +58,17 @@ def plan_text(cfg: TrainConfig, plan: list[tuple[str, int, float]]) -> str:
 
 def unconverged_warning(val: dict[str, float], cfg: TrainConfig, k: int) -> str | None:
     """The run's one warning, from the validation at the planner stage's last epoch: an implicit
-    planner that is not at its fixed point (more than --unconverged-warn of the samples missed
+    planner that is not at its fixed point (more than UNCONVERGED_WARN of the samples missed
     the forward tolerance within K), else None. Early epochs and the backward solve are not
     judged: a schedule reaches the fixed point at its end, and the backward solve's few
     iterations give a gradient good enough to get there (docs/methods.md)."""
     converged = val.get("fwd_converged")
-    if converged is None or 1 - converged <= cfg.unconverged_warn:
+    if converged is None or 1 - converged <= UNCONVERGED_WARN:
         return None
     return (
         f"warning: the planner is not at its fixed point: {1 - converged:.1%} of the validation "
-        f"samples missed the forward tolerance within K {k} (above --unconverged-warn "
-        f"{cfg.unconverged_warn:.0%}), so its plans may change with K (`evaluate --k {k} "
+        f"samples missed the forward tolerance within K {k} (above {UNCONVERGED_WARN:.0%}), "
+        f"so its plans may change with K (`evaluate --k {k} "
         f"{2 * k}` compares them); train with --schedule fixed-point and --jac-weight, or longer"
     )
 
