@@ -219,6 +219,29 @@ def check_run_config(cfg: Any, data: str, checked: set) -> None:
         checked.add(key)
 
 
+def read_toml(path: Path, kind: str, keys: tuple[str, ...]) -> tuple[str, dict]:
+    """(text, table) of a grid or recipe file (`kind`), whose top-level keys must be `keys`.
+
+    Raises:
+        GridError: the file cannot be read, is not TOML, or holds an unknown key.
+    """
+    try:
+        import tomllib
+    except ModuleNotFoundError:  # Python 3.10
+        import tomli as tomllib  # type: ignore[no-redef]
+    try:
+        text = path.read_text()
+        doc = tomllib.loads(text)
+    except OSError as e:
+        raise GridError(f"cannot read {kind} {path}: {e.strerror or e}") from None
+    except tomllib.TOMLDecodeError as e:
+        raise GridError(f"{path}: not valid TOML: {e}") from None
+    unknown = sorted(set(doc) - set(keys))
+    if unknown:
+        raise GridError(f"{path}: unknown key(s) {unknown}; a {kind} holds {list(keys)}")
+    return text, doc
+
+
 def load_grid(path: str | os.PathLike, out: str | None = None, seeds: list[int] | None = None
               ) -> Grid:
     """Reads and expands a grid file; every run's flags are checked as `train` checks them.
@@ -227,24 +250,11 @@ def load_grid(path: str | os.PathLike, out: str | None = None, seeds: list[int] 
         GridError: bad TOML, an unknown key or flag, a wrong type or value, an unknown planner or
             an option a planner refuses (e.g. contract = false for an id- planner).
     """
-    try:
-        import tomllib
-    except ModuleNotFoundError:  # Python 3.10
-        import tomli as tomllib  # type: ignore[no-redef]
     from arm_idp.learn import TrainConfig
     from arm_idp.nets.planners import PLANNERS
 
     path, where = Path(path), str(path)
-    try:
-        text = path.read_text()
-        doc = tomllib.loads(text)
-    except OSError as e:
-        raise GridError(f"cannot read grid {path}: {e.strerror or e}") from None
-    except tomllib.TOMLDecodeError as e:
-        raise GridError(f"{where}: not valid TOML: {e}") from None
-    unknown = sorted(set(doc) - set(_TOP_KEYS))
-    if unknown:
-        raise GridError(f"{where}: unknown key(s) {unknown}; a grid holds {list(_TOP_KEYS)}")
+    text, doc = read_toml(path, "grid", _TOP_KEYS)
     fields = [f.name for f in dataclasses.fields(TrainConfig)]
     planners = _list(doc, "planners", str, where)
     bad = [p for p in planners if p not in PLANNERS]

@@ -90,8 +90,6 @@ def load_recipe(path: str | os.PathLike, out: str | None = None, check_data: boo
     """
     import dataclasses
 
-    import tomllib
-
     from arm_idp.lab.grid import (
         Grid,
         GridError,
@@ -103,20 +101,12 @@ def load_recipe(path: str | os.PathLike, out: str | None = None, check_data: boo
         _table,
         _train_config,
         check_run_config,
+        read_toml,
     )
     from arm_idp.learn import TrainConfig
 
     path, where = Path(path), str(path)
-    try:
-        text = path.read_text()
-        doc = tomllib.loads(text)
-    except OSError as e:
-        raise GridError(f"cannot read recipe {path}: {e.strerror or e}") from None
-    except tomllib.TOMLDecodeError as e:
-        raise GridError(f"{where}: not valid TOML: {e}") from None
-    unknown = sorted(set(doc) - set(_TOP_KEYS))
-    if unknown:
-        raise GridError(f"{where}: unknown key(s) {unknown}; a recipe holds {list(_TOP_KEYS)}")
+    text, doc = read_toml(path, "recipe", _TOP_KEYS)
     data = doc.get("data")
     if not isinstance(data, str):
         raise GridError(f"{where}: data = \"FILE.h5\" (the dataset every stage trains on) is "
