@@ -1,6 +1,6 @@
 """Probe (not part of the package): the workspace success a mapper at the image's limit would give.
 
-    MUJOCO_GL=egl python experiments/probes/bayes_map.py --run results/workspace/i20-ws36-map10k \
+    MUJOCO_GL=egl python experiments/probes/bayes_map.py --run results/workspace/i32-ws36-b7sdf-e4 \
         --split val --limit 300 --thin 20
 
 `python -m arm_idp.bench limit` scores the best IoU any mapper could reach from the image; this

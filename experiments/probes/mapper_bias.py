@@ -1,7 +1,7 @@
 """Probe (not part of the package): how a workspace run's success depends on the mapper's
 calibration, by shifting its logits before the planner sees them.
 
-    MUJOCO_GL=egl python experiments/probes/mapper_bias.py --run results/workspace/i16-ws36-kin \
+    MUJOCO_GL=egl python experiments/probes/mapper_bias.py --run results/workspace/i32-ws36-b7sdf-e4 \
         --split val --limit 300 --bias -1 0 1 2
 
 The planner sees sigmoid(mapper logits + b) (with --hard also that map thresholded at 0.5):

@@ -1,7 +1,7 @@
 """Probe (not part of the package): does a workspace run's mapper gain from the scene's mirror
 symmetry, averaged at test time?
 
-    MUJOCO_GL=egl python experiments/probes/mapper_flip.py --run results/workspace/i20-ws36-map10k \
+    MUJOCO_GL=egl python experiments/probes/mapper_flip.py --run results/workspace/i32-ws36-b7sdf-e4 \
         --split val --limit 500
 
 Mirroring the workspace in its x axis (y -> -y) maps the joint angles (θ1, θ2) to (-θ1, -θ2): the
