@@ -60,7 +60,8 @@ def add_dataclass_args(parser: argparse.ArgumentParser, cls: type, *, skip: tupl
     `field(metadata={"help": ...})` shows in --help, followed by "(default: X)" unless the help
     already says what the default is, or the default is None or empty (the help then says what an
     unset flag means: "(default: None)" tells a user nothing). `metadata={"required": True}` makes
-    the flag required (so usage shows it without brackets). Every flag defaults to None so
+    the flag required (so usage shows it without brackets), `{"extend": True}` makes a list flag
+    given twice add up (KEY=VALUE options), `{"metavar": M}` names its value. Every flag defaults to None so
     `dataclass_from_args` keeps the dataclass default when a flag is not given.
     """
     hints = typing.get_type_hints(cls)
@@ -74,8 +75,10 @@ def add_dataclass_args(parser: argparse.ArgumentParser, cls: type, *, skip: tupl
             shown = " ".join(map(str, default)) if isinstance(default, tuple) else default
             help_text = f"{help_text} (default: {shown})".strip()
         kind, nargs = _argparse_type(hint)
+        extend = {"action": "extend"} if f.metadata.get("extend") else {}
         parser.add_argument(_flag(f.name), type=kind, nargs=nargs, default=None, help=help_text,
-                            required=bool(f.metadata.get("required", False)))
+                            required=bool(f.metadata.get("required", False)),
+                            metavar=f.metadata.get("metavar"), **extend)
 
 
 def check_field_types(cls: type, values: dict[str, Any], flag: str) -> None:

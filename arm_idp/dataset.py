@@ -25,7 +25,7 @@ from arm_idp.datafile.format import (
 from arm_idp.world.cspace import pool_any
 from arm_idp.world.expert import bfs, usable_goals
 
-__all__ = ["ArmDataset", "LongerPaths", "CoarserGrids", "mirror", "choose_bins", "read_scene", "SPLITS", "DatasetError", "open_checked", "file_attrs"]
+__all__ = ["ArmDataset", "LongerPaths", "CoarserGrids", "choose_bins", "read_scene", "SPLITS", "DatasetError", "open_checked", "file_attrs"]
 
 
 _SPLIT_KEYS = ("workspace", "obstacles", "n_obstacles")  # per scene, not per resolution
@@ -252,41 +252,6 @@ def _nearest(mask: np.ndarray, cell: np.ndarray) -> np.ndarray:
 
 # Mirroring the workspace in its x axis (y -> -y) maps (θ1, θ2) to (-θ1, -θ2): the image's rows and
 # both C-space axes reverse (cell i -> n-1-i), and the actions N <-> S, W <-> E (expert.ACTIONS).
-def _mirror_actions(mask: torch.Tensor) -> torch.Tensor:
-    """An optimal-action bitmask (bits N, W, S, E) with N <-> S and W <-> E swapped."""
-    return ((mask & 0b0011) << 2) | ((mask >> 2) & 0b0011)
-
-
-def mirror(batch: dict[str, torch.Tensor], which: torch.Tensor) -> dict[str, torch.Tensor]:
-    """A batch in ArmDataset's format with the samples where `which` (B,) bool is set replaced
-    by their mirror images (y -> -y in the workspace).
-
-    An exact symmetry of the task: the mirror of a scene is another scene of the same
-    distribution, whose swept labels, image and BFS labels are the mirrored ones (the swept links
-    and the sub-cell centres are mirror-symmetric, and so are the pixel centres about the base:
-    tests/test_cspace.py and tests/test_render.py check both on sampled scenes, through fcl and
-    MuJoCo). Training on both halves doubles the scenes a model sees; rotations add nothing (the
-    kinematic mapper commutes with them already).
-    """
-    n = batch["occupancy"].shape[-1]
-    flipped = {
-        "occupancy": batch["occupancy"].flip(-2, -1),
-        "goal_map": batch["goal_map"].flip(-2, -1),
-        "goal": n - 1 - batch["goal"],
-        "start": n - 1 - batch["start"],
-        "dist": batch["dist"].flip(-2, -1),
-        "opt_actions": _mirror_actions(batch["opt_actions"].flip(-2, -1)),
-    }
-    for key in ("workspace", "sdf"):
-        if key in batch:
-            flipped[key] = batch[key].flip(-2)  # rows run along y
-    out = dict(batch)
-    for key, value in flipped.items():
-        w = which.view(-1, *([1] * (value.dim() - 1)))
-        out[key] = torch.where(w, value, batch[key])
-    return out
-
-
 def choose_bins(path: str | os.PathLike, bins: int | None) -> tuple[int, str]:
     """The resolution a CLI reads from a dataset file: `bins` when given (it must be stored), else
     the file's only one, or with several the smallest (the paper's main task is 18x18).

@@ -10,8 +10,8 @@ argv.txt, metrics.jsonl (one line per epoch), last.pt and best.pt (by validation
 test.json (test metrics of best.pt), curves.png and scenes.png. `--out DIR --resume` continues
 from DIR/last.pt and reproduces the uninterrupted run with the same seed exactly: the sampler is
 seeded from (seed, epoch) and every RNG state travels in the checkpoint. A resume takes the run's
-config; only --epochs, --workers, --device, --figure-scenes, --threads and --no-progress may
-differ (any other flag that differs is refused).
+config; only --epochs, --device, --threads, --no-progress and --train-opt workers /
+figure_scenes may differ (any other flag that differs is refused).
 Ctrl-C or SIGTERM stops with one line saying where, and the command that resumes (exit 130 / 143).
 A run that diverges (a non-finite loss, gradient or weight, or a forward solve that does not
 settle) stops with exit 3, its best checkpoint tested into test.json with `diverged` (the error):
@@ -47,10 +47,8 @@ from arm_idp import runs
 from arm_idp.config import (
     Interrupted,
     OneLineParser,
-    add_dataclass_args,
     check_field_types,
     check_writable_dir,
-    dataclass_from_args,
     default_threads,
     os_error_line,
     resolve_device,
@@ -59,12 +57,19 @@ from arm_idp.config import (
 )
 from arm_idp.dataset import DatasetError
 from arm_idp.learn import (
+    DIVERGED_EXIT,
+    RESUME_MAY_CHANGE,
     Diverged,
     TrainConfig,
     TrainingError,
+    add_train_args,
     barrier,
+    changed_flags,
     check_mapper,
     check_planner,
+    config_from_args,
+    flag,
+    given_fields,
     init_distributed,
     mapper_kwargs,
     parse_opts,
@@ -74,18 +79,6 @@ from arm_idp.learn import (
 )
 from arm_idp.nets.mapper import build_mapper, canonical
 
-# flags that may differ on --resume: how long, where and how fast, not what is trained
-_RESUME_MAY_CHANGE = (
-    "epochs",
-    "workers",
-    "device",
-    "figure_scenes",
-    "threads",
-)
-# flags that mean nothing to a C-space run (no mapper)
-_WORKSPACE_ONLY = ("mapper_opt", "mapper_epochs", "planner_epochs", "joint_lr", "sdf_weight",
-                   "reach_weight")
-DIVERGED_EXIT = 3  # the run diverged; its test.json holds best.pt's test metrics, flagged
 _RUNS_DIR = "runs"
 _STAMP = "%Y%m%d-%H%M%S"
 _PROG = "python -m arm_idp.train"
@@ -98,7 +91,7 @@ def build_parser() -> argparse.ArgumentParser:
         description=__doc__.split("\n")[0],
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    add_dataclass_args(parser, TrainConfig)
+    add_train_args(parser)
     parser.add_argument(
         "--resume", action="store_true", help="continue the run in --out from last.pt"
     )
@@ -109,42 +102,6 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     return parser
-
-
-def _flag_value(key: str, value: Any) -> str:
-    return " ".join(map(str, value)) if isinstance(value, tuple) else str(value)
-
-
-def _same(key: str, old: Any, new: Any) -> bool:
-    if key in ("data", "init_planner", "init_mapper") and old is not None and new is not None:
-        return Path(old).resolve() == Path(new).resolve()  # one file, however it is spelled
-    return old == new
-
-
-def changed_flags(
-    saved: TrainConfig, cfg: TrainConfig, names: list[str] | None = None
-) -> list[str]:
-    """"--FLAG OLD -> NEW" for each field of `names` (default: all) in which `cfg` differs from
-    the `saved` run's config, leaving out what a resume may change (how long, where, how fast)."""
-    names = [f.name for f in dataclasses.fields(TrainConfig)] if names is None else names
-    return [
-        f"{flag(k)} {_flag_value(k, _meant(saved, k))} -> {_flag_value(k, _meant(cfg, k))}"
-        for k in names
-        if k not in (*_RESUME_MAY_CHANGE, "out")
-        and not _same(k, _meant(saved, k), _meant(cfg, k))
-    ]
-
-
-def _meant(cfg: TrainConfig, key: str) -> Any:
-    """What a field means for the run: a default that depends on the planner resolved
-    (--jac-weight, --schedule), a workspace field of a C-space run unused (None)."""
-    if key == "jac_weight":
-        return cfg.penalty
-    if key == "schedule":
-        return cfg.planner_schedule
-    if key in _WORKSPACE_ONLY and cfg.mapper is None and cfg.init_mapper is None:
-        return None
-    return getattr(cfg, key)
 
 
 def _resume_config(
@@ -160,25 +117,19 @@ def _resume_config(
         saved = runs_config_from(json.loads(saved_path.read_text()))
     except (OSError, KeyError, TypeError, ValueError) as e:
         parser.error(f"--resume: cannot read {saved_path}: {e}")
-    differ = changed_flags(saved, cfg, [f.name for f in dataclasses.fields(TrainConfig)
-                                        if getattr(args, f.name, None) is not None])
+    differ = changed_flags(saved, cfg, given_fields(args))
     if differ:
         parser.error(
             f"--resume: {', '.join(differ)} differ from the run in {cfg.out}; a resume may only "
-            f"change {', '.join(flag(k) for k in _RESUME_MAY_CHANGE)} and --no-progress "
+            f"change {', '.join(flag(k) for k in RESUME_MAY_CHANGE)} and --no-progress "
             "(start a new run with another --out to train something else)"
         )
-    given = {k: getattr(cfg, k) for k in _RESUME_MAY_CHANGE if getattr(args, k, None) is not None}
+    given = {k: getattr(cfg, k) for k in RESUME_MAY_CHANGE if k in given_fields(args)}
     given.setdefault("threads", None)  # a thread count belongs to the machine, not to the run
     try:
         return dataclasses.replace(saved, **given, out=cfg.out)
     except (TypeError, ValueError) as e:
         parser.error(f"--resume: {e}")
-
-
-def flag(name: str) -> str:
-    """The command-line flag of a TrainConfig field."""
-    return "--" + name.replace("_", "-")
 
 
 def _resolve(
@@ -194,7 +145,7 @@ def _resolve(
     from arm_idp.nets.planners import PLANNERS, build_planner
 
     try:
-        cfg = dataclass_from_args(TrainConfig, args)
+        cfg = config_from_args(args)
     except (TypeError, ValueError) as e:
         parser.error(str(e))
     notes = []

@@ -33,7 +33,7 @@ def tiny_scene() -> Scene:
 
 def mirrored_scene(scene: Scene) -> Scene:
     """The scene mirrored in the x axis (y -> -y), each vertex loop reversed to stay
-    counter-clockwise (dataset.mirror's symmetry)."""
+    counter-clockwise."""
     return Scene([poly[::-1] * np.array([1.0, -1.0]) for poly in scene.obstacles], scene.config)
 
 

@@ -225,7 +225,7 @@ def test_deterministic():
 
 @pytest.mark.parametrize("label", LABELS)
 def test_the_mirrored_scene_has_the_mirrored_labels(busy_scenes, label):
-    # dataset.mirror trains on (θ1, θ2) -> (-θ1, -θ2): cell i -> n-1-i on both axes
+    # an exact symmetry (probes/mapper_flip.py relies on it): cell i -> n-1-i on both axes
     for scene in busy_scenes[:2]:
         for n in (18, 36):
             np.testing.assert_array_equal(sweep(mirrored_scene(scene), n, label),

@@ -559,30 +559,3 @@ def test_longer_paths_relabel_the_stored_grids(tmp_path):
         assert bool(((coarse <= corner) & (corner <= 3 * coarse))[coarse >= 0].all())
         blocks = up.reshape(n, 3, n, 3).permute(0, 2, 1, 3).reshape(n, n, 9)
         assert bool((blocks.amax(-1) - blocks.amin(-1) <= 4)[coarse >= 0].all())
-
-
-def test_mirror_relabels_like_bfs_on_the_mirrored_grid(tmp_path):
-    path = tmp_path / "d.h5"
-    _write(path)
-    ds = ArmDataset(path, "train", 8, with_image=True)
-    batch = torch.utils.data.default_collate([ds[i] for i in range(len(ds))])
-    which = torch.arange(len(ds)) % 2 == 0
-    out = dataset.mirror(batch, which)
-    for i in range(len(ds)):
-        if not which[i]:  # left as stored
-            for key in batch:
-                assert torch.equal(out[key][i], batch[key][i]), key
-            continue
-        occ = batch["occupancy"][i, 0].numpy()[::-1, ::-1].astype(np.uint8)
-        goal = [7 - int(g) for g in batch["goal"][i]]
-        dist, opt = expert.bfs(occ, goal)  # labelled afresh, not by the mirrored bits
-        want = _item(occ, goal, [7 - int(s) for s in batch["start"][i]])
-        for key in ("occupancy", "goal_map", "goal", "start"):
-            assert torch.equal(out[key][i], want[key]), key
-        assert torch.equal(out["dist"][i], torch.from_numpy(dist.astype(np.int64)))
-        assert torch.equal(out["opt_actions"][i], torch.from_numpy(opt.astype(np.int64)))
-        assert torch.equal(out["workspace"][i, 0], batch["workspace"][i, 0].flip(0))
-        assert int(out["index"][i]) == int(batch["index"][i])
-    twice = dataset.mirror(out, which)
-    for key in batch:
-        assert torch.equal(twice[key], batch[key]), key

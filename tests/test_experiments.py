@@ -106,15 +106,18 @@ planner_opt = {{ contract = false }}
     assert (vin.task, vin.bins, vin.label, vin.planner, vin.k, vin.seed) == ("ws", 8, "other",
                                                                             "vin", 5, 2)
     argv = " ".join(vin.argv)
-    for flag in ("--planner vin", "--k 5", "--seed 2", "--bins 8", "--epochs 2", "--hidden 4",
-                 "--val-limit 8", "--mapper unet", "--mapper-epochs 1", "--l-q 3",
-                 "--planner-opt check_every=2 contract=false", f"--out runs/g/{vin.name}"):
+    # planner keys join --planner-opt, settings without a flag --train-opt; later tables win
+    for flag in ("--planner vin", "--k 5", "--seed 2", "--bins 8", "--epochs 2",
+                 "--train-opt val_limit=8", "--mapper unet", "--mapper-epochs 1",
+                 "--planner-opt hidden=4 check_every=2 l_q=3 contract=false",
+                 f"--out runs/g/{vin.name}"):
         assert flag in argv, flag
-    assert vin.total_epochs == 2
+    assert vin.total_epochs == 2 and vin.config.val_limit == 8
     idvin = " ".join(_spec(grid, "cspace-8-id-vin-k3-s0").argv)
-    assert "--planner-opt check_every=2 --" in idvin and "--mapper" not in idvin  # no contract
+    assert "--planner-opt hidden=4 check_every=2 l_q=3 --" in idvin  # no contract
+    assert "--mapper" not in idvin
     gppn = " ".join(_spec(grid, "cspace-8-convgppn-k3-s0").argv)
-    assert "--hidden 5" in gppn and "--hidden 4" not in gppn and "--l-q" not in gppn
+    assert "--planner-opt hidden=5 check_every=2 l_h=3 --" in gppn
     assert lab_grid.load_grid(path, "elsewhere").runs[0].out == Path("elsewhere") / names[0]
 
 
@@ -186,10 +189,11 @@ def test_each_flag_reaches_its_runs_config_json(exp):
         t = doc["train"]
         assert (t["planner"], t["k"], t["seed"], t["bins"], t["data"]) == (
             spec.planner, spec.k, spec.seed, BINS, spec.data)
-        assert (t["epochs"], t["batch_size"], t["hidden"], t["l_q"], t["val_limit"]) == (
-            2, 16, 4, 4, 8)
+        assert (t["epochs"], t["batch_size"], t["val_limit"]) == (2, 16, 8)
+        assert (doc["planner"]["config"]["hidden"], doc["planner"]["config"]["l_q"]) == (4, 4)
         assert doc["planner"]["config"]["contract"] is (spec.planner != "vin")
-        assert t["planner_opt"] == (["contract=false"] if spec.planner == "vin" else [])
+        assert t["planner_opt"] == ["hidden=4", "l_q=4",
+                                    *(["contract=false"] if spec.planner == "vin" else [])]
         assert doc["data_attrs"]["label"] == spec.label == "swept"
         assert t["out"] == str(spec.out)
 
@@ -305,7 +309,7 @@ def test_printed_commands_run_as_printed(data, tmp_path):
     ("[train]\nepoch = 3", r"\[train\]: unknown train flag 'epoch' \(did you mean 'epochs'\?\)"),
     ("[train]\nseed = 3", r"\[train\]: seed is set by the grid itself"),
     ("[train]\nepochs = \"many\"", r"cspace-8-vin-k3-s0: argument --epochs: invalid int value"),
-    ("[train]\noptimizer = \"sgd\"", r"unknown optimizer 'sgd'"),
+    ("[train]\noptimizer = \"sgd\"", r"unknown --train-opt optimizer 'sgd'"),
     ("[planner.id-vin]\nplanner_opt = { contract = false }",
      r"cspace-8-id-vin-k3-s0: planner 'id-vin' needs contract=true"),
     ("[planner.id-vim]\nepochs = 1", r"\[planner.id-vim\] names no planner"),

@@ -15,8 +15,8 @@ from arm_idp.nets.planners import PLANNERS
 if not torch.cuda.is_available():
     pytest.skip("GPU check: no CUDA device here", allow_module_level=True)
 pytestmark = pytest.mark.gpu
-_SMALL = ["--hidden", "4", "--l-q", "4", "--l-h", "4", "--k", "6", "--batch-size", "8",
-          "--figure-scenes", "0", "--no-progress", "--device", "cuda"]
+_SMALL = ["--planner-opt", "hidden=4", "--planner-opt", "l_q=4", "--planner-opt", "l_h=4", "--k", "6", "--batch-size", "8",
+          "--train-opt", "figure_scenes=0", "--no-progress", "--device", "cuda"]
 
 
 @pytest.fixture(scope="module")

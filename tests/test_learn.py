@@ -1,5 +1,5 @@
-"""arm_idp.learn below the CLI: one epoch of each stage (the joint step, mirroring, the sub-pixel
-losses, frozen parts, divergence, the penalty), the RNG state, and the schedules' phases."""
+"""arm_idp.learn below the CLI: one epoch of each stage (the joint step, the sub-pixel loss,
+divergence, the penalty), the RNG state, and the schedules' phases."""
 
 import dataclasses
 import random
@@ -56,26 +56,6 @@ def test_joint_step_feeds_the_planner_sigmoid_of_the_mappers_logits(data):
     assert stats["mapper_bce"] > 0 and stats["planner_loss"] > 0
 
 
-@pytest.mark.parametrize("share", [0.0, 1.0])
-def test_mirror_trains_on_the_mirrored_samples(data, share):
-    """--mirror P: the modules see the mirrored batch (dataset.mirror) with probability P."""
-    planner, mapper = _tiny_modules()
-    seen = {"mapper": [], "planner": []}
-    mapper.register_forward_pre_hook(lambda m, args: seen["mapper"].append(args[0]))
-    planner.register_forward_pre_hook(lambda m, args: seen["planner"].append(args[0]))
-    loader = _loader(data, image=True)
-    for stage in ("mapper", "planner"):
-        cfg = learn.TrainConfig(data=str(data), bins=BINS, mapper=_RESFC, mirror=share, jac_weight=0.0)
-        _epoch(cfg, stage, planner, mapper, loader)
-    stored = list(loader)
-    assert len(seen["mapper"]) == len(seen["planner"]) == len(stored)
-    for image, occ_in, batch in zip(seen["mapper"], seen["planner"], stored):
-        flip = share == 1.0
-        assert torch.equal(image, batch["workspace"].flip(-2) if flip else batch["workspace"])
-        want = batch["occupancy"].flip(-2, -1) if flip else batch["occupancy"]
-        assert torch.equal(occ_in, want)
-
-
 def _subpixel_mapper():
     torch.manual_seed(0)
     return build_mapper(name="unet", bins=BINS, subpixel=16, width=4, levels=2, blocks=1)
@@ -94,24 +74,19 @@ def _train_mapper_stage(cfg, mapper, ds, epochs=10):
 
 
 def test_sdf_weight_trains_the_subpixel_stage_toward_the_polygons_signed_distance(data):
-    """--sdf-weight: the batch carries the stored polygons' signed distance (mirrored with the
-    image, so it stays the mirrored scene's), and the mapper stage's L1 loss on the sub-pixel
-    stage pulls its estimate toward it."""
-    from conftest import mirrored_scene
-
-    from arm_idp import dataset
+    """sdf_weight: the batch carries the stored polygons' signed distance, and the mapper stage's
+    L1 loss on the sub-pixel stage pulls its estimate toward it."""
     from arm_idp.nets.mapper.kinematic import SDF_REACH, signed_distance_loss
     from arm_idp.world.scene import Scene, signed_distance_px
 
     ds = ArmDataset(data, "train", BINS, with_image=True, sdf_cap=SDF_REACH)
     batch = torch.utils.data.default_collate([ds[i] for i in range(8)])
-    flipped = dataset.mirror(batch, torch.ones(8, dtype=torch.bool))
     with h5py.File(data) as f:
         obstacles, counts = f["train/obstacles"][:8], f["train/n_obstacles"][:8]
     for i in range(8):
-        scene = mirrored_scene(Scene.from_padded(obstacles[i], counts[i]))
-        want = signed_distance_px(scene.obstacles, flipped["workspace"][i, 0].numpy(), SDF_REACH)
-        np.testing.assert_allclose(flipped["sdf"][i, 0].numpy(), want, atol=1e-5)
+        scene = Scene.from_padded(obstacles[i], counts[i])
+        want = signed_distance_px(scene.obstacles, batch["workspace"][i, 0].numpy(), SDF_REACH)
+        np.testing.assert_allclose(batch["sdf"][i, 0].numpy(), want, atol=1e-5)
         inside = batch["workspace"][i, 0] > 0.5
         sdf = batch["sdf"][i, 0]
         assert bool((sdf[inside] <= 0).all() and (sdf[~inside] >= 0).all())
@@ -131,30 +106,6 @@ def test_sdf_weight_trains_the_subpixel_stage_toward_the_polygons_signed_distanc
     plain = learn.TrainConfig(data=str(data), bins=BINS, mapper="unet")
     stats, _ = _epoch(plain, "mapper", planner, mapper, _loader(data, image=True))
     assert "mapper_sdf" not in stats
-
-
-def test_reach_weight_trains_the_subpixel_stage_on_the_lifts_own_decision(data):
-    """--reach-weight: the mapper stage adds the BCE of the lift's reach channel against the
-    labels, logged as mapper_reach, and training lowers it (at initialisation the raster's +0.5 px
-    puts every cell inside its own links' reach: all occupied)."""
-    from arm_idp.nets.mapper.kinematic import reach_loss
-
-    ds = ArmDataset(data, "train", BINS, with_image=True)
-    batch = torch.utils.data.default_collate([ds[i] for i in range(8)])
-    mapper = _subpixel_mapper()
-
-    def reach_error():
-        with torch.no_grad():
-            return float(reach_loss(mapper(batch["workspace"], with_aux=True)[1]["reach"],
-                                    batch["occupancy"]))
-
-    before = reach_error()
-    cfg = learn.TrainConfig(data=str(data), bins=BINS, mapper="unet", reach_weight=1.0,
-                               lr=1e-2)
-    stats, _ = _train_mapper_stage(cfg, mapper, ds)
-    assert stats["mapper_reach"] > 0
-    assert stats["loss"] == pytest.approx(stats["mapper_bce"] + stats["mapper_reach"], rel=1e-5)
-    assert reach_error() < 0.5 * before
 
 
 def test_the_joint_stage_trains_planner_and_mapper_on_both_losses(data):
@@ -290,7 +241,7 @@ def test_coarse_to_fine_is_a_fresh_implicit_planners_default_from_36_bins():
         cfg, learn.stage_plan(cfg, 60, 100, 10))
     with pytest.raises(ValueError, match="not an even number >= 8"):
         learn.TrainConfig(bins=37, schedule="coarse-to-fine")
-    with pytest.raises(ValueError, match="cannot also --tile or --upsample"):
+    with pytest.raises(ValueError, match="cannot also tile or upsample"):
         learn.TrainConfig(bins=36, schedule="coarse-to-fine", tile=2)
 
 

@@ -319,16 +319,13 @@ def test_action_set_loss_uses_the_whole_optimal_set():
     assert float(action_set_loss(better, opt, dist)) < 1e-6
 
 
-def test_dist_power_weights_each_cell_by_its_distance():
+def test_the_loss_is_the_mean_over_supervised_cells():
     logits = torch.zeros(1, 4, 1, 3)
     logits[0, 0, 0, 0] = 2.0  # cell 0 puts more mass on N
     opt = torch.tensor([[[1, 1, 2]]])  # optimal: N, N, W
     dist = torch.tensor([[[1, 3, 0]]])  # the goal cell (dist 0) is not supervised
     nll = torch.tensor([-torch.log_softmax(logits[0, :, 0, c], 0)[a] for c, a in ((0, 0), (1, 0))])
     assert float(action_set_loss(logits, opt, dist)) == pytest.approx(float(nll.mean()))
-    weighted = (1 * nll[0] + 9 * nll[1]) / 10  # distance ** 2
-    assert float(action_set_loss(logits, opt, dist, dist_power=2.0)) == pytest.approx(
-        float(weighted))
 
 
 def test_loop_metrics_are_vectorised():

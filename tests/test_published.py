@@ -24,8 +24,8 @@ def published(tmp_path_factory):
                      "--out", str(data), "--workers", "1", "--no-progress"]) == 0
     run = root / "runs" / "vin8"
     assert train.main(["--data", str(data), "--bins", "8", "--planner", "id-vin", "--k", "6",
-                       "--hidden", "4", "--l-q", "4", "--batch-size", "8", "--epochs", "1",
-                       "--figure-scenes", "0", "--out", str(run), "--no-progress"]) == 0
+                       "--planner-opt", "hidden=4", "--planner-opt", "l_q=4", "--batch-size", "8", "--epochs", "1",
+                       "--train-opt", "figure_scenes=0", "--out", str(run), "--no-progress"]) == 0
     assert evaluate.main(["--run", str(run), "--k", "3", "12", "--no-progress"]) == 0
     assert evaluate.main(["--run", str(run), "--executed", "4", "--no-progress"]) == 0
     assert experiments.main(["publish", str(run), "--to", str(root / "results")]) == 0

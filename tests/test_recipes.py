@@ -183,8 +183,7 @@ def test_the_repository_recipes_load():
 def test_each_stage_is_the_command_of_the_published_run_it_names():
     """A stage with published = FOLDER trains with the flags results/FOLDER was trained with
     (its init_planner / init_mapper: the recipe's stage instead of a folder no checkout holds)."""
-    from arm_idp.learn import runs_config_from
-    from arm_idp.train import changed_flags
+    from arm_idp.learn import changed_flags, runs_config_from
 
     root = Path(__file__).parents[1]
     compared = set()
@@ -206,14 +205,13 @@ def test_the_default_recipe_is_what_train_does_with_no_flags(name, bins, mapper)
     """recipes/default-18.toml spells out train's defaults (default-36.toml: `--mapper unet` on a
     36-bin file): the same config, flag for flag (the planner's widths and K by what they build,
     the stages' epochs by their count)."""
-    from arm_idp.learn import TrainConfig, planner_kwargs
+    from arm_idp.learn import TrainConfig, changed_flags, planner_kwargs
     from arm_idp.nets.planners import build_planner
-    from arm_idp.train import changed_flags
 
     root = Path(__file__).parents[1]
     spec = recipes.load_recipe(root / f"recipes/{name}.toml", check_data=False).runs[0]
     default = TrainConfig(data=spec.config.data, bins=bins, out=spec.config.out, mapper=mapper)
-    spelled = ("hidden", "l_h", "k", "epochs", "planner_epochs")
+    spelled = ("planner_opt", "k", "epochs", "planner_epochs")
     assert [d for d in changed_flags(default, spec.config)
             if d.split()[0].lstrip("-").replace("-", "_") not in spelled] == []
     assert default.stage_epochs() == spec.config.stage_epochs()

@@ -39,8 +39,8 @@ def tiny(tmp_path_factory):
 def run_dir(tiny, tmp_path_factory):
     """A barely trained VIN: its greedy policy mostly loops or walks into obstacles."""
     out = tmp_path_factory.mktemp("runs") / "vin"
-    argv = ["--data", str(tiny), "--bins", "18", "--planner", "vin", "--k", "4", "--hidden", "4",
-            "--l-q", "4", "--epochs", "1", "--device", "cpu", "--out", str(out)]
+    argv = ["--data", str(tiny), "--bins", "18", "--planner", "vin", "--k", "4", "--planner-opt", "hidden=4",
+            "--planner-opt", "l_q=4", "--epochs", "1", "--device", "cpu", "--out", str(out)]
     assert train.main(argv) == 0
     return out
 

@@ -15,8 +15,8 @@ from arm_idp.dataset import ArmDataset
 from arm_idp.lab import grid as lab_grid
 from arm_idp.lab import scheduler
 
-_TINY = ["--hidden", "4", "--l-h", "4", "--batch-size", "8", "--lr", "1e-2", "--seed", "0",
-         "--figure-scenes", "1"]
+_TINY = ["--planner-opt", "hidden=4", "--planner-opt", "l_h=4", "--batch-size", "8", "--lr", "1e-2", "--seed", "0",
+         "--train-opt", "figure_scenes=1"]
 
 
 @pytest.fixture(scope="module")
@@ -137,7 +137,7 @@ def test_tol_refused_for_an_unrolled_planner(data, tmp_path, capsys):
 def test_init_planner_from_another_resolution_fine_tunes_it(run8, data, tmp_path, capsys):
     out = tmp_path / "n16"
     assert train.main(["--data", str(data), "--bins", "16", "--init-planner", str(run8),
-                       "--batch-size", "8", "--seed", "0", "--figure-scenes", "1", "--epochs", "1",
+                       "--batch-size", "8", "--seed", "0", "--train-opt", "figure_scenes=1", "--epochs", "1",
                        "--lr", "1e-3", "--out", str(out), "--no-progress"]) == 0
     assert "fine-tuning at 16 bins with K=12" in capsys.readouterr().out
     doc = json.loads((out / "config.json").read_text())
@@ -148,7 +148,7 @@ def test_init_planner_from_another_resolution_fine_tunes_it(run8, data, tmp_path
     adp = tmp_path / "adp16"
     assert train.main(["--data", str(data), "--bins", "16", "--init-planner", str(run8),
                        "--planner", "convgppn", "--k", "10", "--batch-size", "8",
-                       "--figure-scenes", "1", "--epochs", "1", "--out", str(adp),
+                       "--train-opt", "figure_scenes=1", "--epochs", "1", "--out", str(adp),
                        "--no-progress"]) == 0
     assert runs.read_checkpoint(adp / "best.pt")["planner_name"] == "convgppn"
 

@@ -91,8 +91,8 @@ def test_cspace_run_learns_and_is_complete(cspace_run, data):
 def test_resume_equals_uninterrupted(cspace_run, data, tmp_path):
     """1 epoch (2 loader workers) + resume to 3 (no workers) == 3 uninterrupted epochs, bit for bit."""
     out = tmp_path / "resumed"
-    assert _train(data, out, "--epochs", "1", "--workers", "2") == 0
-    assert _train(data, out, "--epochs", "3", "--resume", "--workers", "0") == 0
+    assert _train(data, out, "--epochs", "1", "--train-opt", "workers=2") == 0
+    assert _train(data, out, "--epochs", "3", "--resume", "--train-opt", "workers=0") == 0
     a = torch.load(cspace_run / "last.pt", weights_only=False)
     b = torch.load(out / "last.pt", weights_only=False)
     assert a["epoch"] == b["epoch"] == 3 and a["step"] == b["step"]
@@ -107,7 +107,7 @@ def test_resume_equals_uninterrupted(cspace_run, data, tmp_path):
     doc = json.loads((out / "config.json").read_text())
     assert doc["resumed_at_epochs"] == [1] and doc["train"]["workers"] == 0
     lines = (out / "argv.txt").read_text().splitlines()  # append-only: both commands, in order
-    assert len(lines) == 2 and "--workers 2" in lines[0] and "--resume" in lines[1]
+    assert len(lines) == 2 and "--train-opt workers=2" in lines[0] and "--resume" in lines[1]
     assert "--resume" not in doc["argv"] and "--resume" in doc["resume_argvs"][0]
 
 
@@ -217,7 +217,7 @@ def test_train_every_mapper_end_to_end(name, data, tmp_path):
     reload, predict and evaluate with both policies."""
     out = tmp_path / name
     assert _train(data, out, "--mapper", name, "--mapper-epochs", "1", "--planner-epochs", "1",
-                  "--epochs", "3", "--train-limit", "16", "--val-limit", "8", "--threads", "1",
+                  "--epochs", "3", "--train-limit", "16", "--train-opt", "val_limit=8", "--threads", "1",
                   "--no-progress") == 0
     for f in RUN_FILES:
         assert (out / f).is_file(), f
@@ -248,16 +248,16 @@ def test_diverging_solve_stops_the_run(data, tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(planners, "build_planner", lambda *a, **k: _oscillating(real(*a, **k)))
     out = tmp_path / "div"
     argv = ["--data", str(data), "--bins", str(BINS), "--planner", "id-convgppn", "--k", "20",
-            "--hidden", "4", "--l-h", "4", *_FAST, "--out", str(out), "--epochs", "1"]
+            "--planner-opt", "hidden=4", "--planner-opt", "l_h=4", *_FAST, "--out", str(out), "--epochs", "1"]
     assert train.main(argv) == 1
     assert re.search(r"forward solve diverged at epoch 1 step 1", capsys.readouterr().err)
     assert not (out / "last.pt").exists() and not (out / "best.pt").exists()
 
 
 def test_unconverged_share_is_counted_and_warned(data, tmp_path, capsys):
-    extra = ["--epochs", "2", "--val-limit", "4", "--figure-scenes", "0"]
+    extra = ["--epochs", "2", "--train-opt", "val_limit=4", "--train-opt", "figure_scenes=0"]
     out = tmp_path / "tight"
-    assert _train(data, out, "--tol", "1e-12", *extra) == 0  # K = 8 cannot reach 1e-12
+    assert _train(data, out, "--planner-opt", "tol=1e-12", *extra) == 0  # K = 8 cannot reach 1e-12
     rows = runs.read_metrics(out)
     assert [r["train/fwd_unconverged"] for r in rows] == [1.0, 1.0]
     assert all(r["train/unconverged"] == 1.0 for r in rows)
@@ -269,7 +269,7 @@ def test_unconverged_share_is_counted_and_warned(data, tmp_path, capsys):
             "missed the forward tolerance within K 8") in captured.err
     assert re.search(r"epoch 2/2 \[planner\] .* unconv 100.0% val met tol 0.0%", captured.out)
     out = tmp_path / "loose"
-    assert _train(data, out, "--tol", "1.5", "--planner-opt", "tol_bwd=1.5", *extra) == 0
+    assert _train(data, out, "--planner-opt", "tol=1.5", "--planner-opt", "tol_bwd=1.5", *extra) == 0
     rows = runs.read_metrics(out)
     assert all(r["train/unconverged"] == 0.0 for r in rows)
     assert "warning" not in capsys.readouterr().err
@@ -307,7 +307,7 @@ def test_tile_and_upsample_train_and_validate_on_longer_paths(data, tmp_path, mo
 
     monkeypatch.setattr(dataset.LongerPaths, "__getitem__", recording)
     out = tmp_path / "run"
-    assert _train(data, out, "--epochs", "1", "--tile", "2", "--upsample", "2") == 0
+    assert _train(data, out, "--epochs", "1", "--train-opt", "tile=2", "--train-opt", "upsample=2") == 0
     # every training and validation sample, at 2 x 2 x 8 bins; the test split stays plain
     assert sizes == [4 * BINS] * (64 + 16)
     config = json.loads((out / "config.json").read_text())
@@ -432,7 +432,7 @@ def test_torchrun_with_one_process_starts_the_process_group(data, cspace_run, tm
     out = tmp_path / "one"
     codes = mp.Manager().dict()
     argv = ["--data", str(data), "--bins", str(BINS), *_PLANNER, *_FAST, "--epochs", "1",
-            "--device", "cpu", "--figure-scenes", "0", "--out", str(out)]
+            "--device", "cpu", "--train-opt", "figure_scenes=0", "--out", str(out)]
     mp.spawn(_ddp_worker, args=(1, _free_port(), argv, codes), nprocs=1, join=True)
     assert dict(codes) == {0: 0}
     config = json.loads((out / "config.json").read_text())
@@ -446,7 +446,10 @@ def test_torchrun_with_one_process_starts_the_process_group(data, cspace_run, tm
         ("missing", r"no such file"),
         ("bins", r"no 18-bin grids; available bins \[8\]"),
         ("planner", r"unknown planner 'id-nope'; choose from \["),
-        ("optimizer", r"unknown optimizer 'sgd'; choose from \['rmsprop', 'adam'\]"),
+        ("optimizer", r"unknown --train-opt optimizer 'sgd'; choose from \['rmsprop', 'adam'\]"),
+        ("train_opt_key", r"--train-opt: unknown key\(s\) mirror; choose from lr_decay, "),
+        ("train_opt_type", r"--train-opt: tile wants an integer, got 'two'$"),
+        ("planner_flag_gone", r"unrecognized arguments: --hidden 4"),
         ("noimage", r"workspace"),
         ("exists", r"exists; pass --force to overwrite or --resume to continue"),
         ("resume", r"--resume: .* holds no last.pt"),
@@ -458,27 +461,22 @@ def test_torchrun_with_one_process_starts_the_process_group(data, cspace_run, tm
         ("opt_type", r"error: --planner-opt: hidden wants an integer, got 'abc'$"),
         ("mapper_opt_type", r"error: --mapper-opt: .*width wants an integer, got 'x'$"),
         ("train_limit0", r"--train-limit must be >= 1, got 0"),
-        ("val_limit0", r"--val-limit must be >= 1, got 0"),
+        ("val_limit0", r"--train-opt val_limit must be >= 1, got 0"),
         ("threads0", r"--threads must be >= 1, got 0"),
-        ("dist_power", r"--dist-power must be >= 0, got -1.0"),
-        ("tile0", r"--tile must be >= 1, got 0"),
-        ("mirror", r"--mirror is a probability in \[0, 1\], got 1.5"),
-        ("lr_decay", r"unknown --lr-decay 'step'; choose from \['constant', 'cosine'\]"),
-        ("tile_mapper", r"--tile and --upsample reshape the C-space, not the workspace image"),
+        ("tile0", r"--train-opt tile must be >= 1, got 0"),
+        ("lr_decay", r"unknown --train-opt lr_decay 'step'; choose from \['constant', 'cosine'\]"),
+        ("tile_mapper", r"--train-opt tile and upsample reshape the C-space, not the workspace "),
         ("readonly", r"--out .*: cannot write in .*"),
         ("init_mapper_cspace", r"--init-mapper: .* is a C-space run; it holds no mapper$"),
         ("init_mapper_name", r"--init-mapper: .* holds a '[a-z]+' mapper; --mapper 'unet' "
                              r"cannot start from it \(drop --mapper\)$"),
         ("init_mapper_opt", r"--mapper-opt: the mapper's config comes from --init-mapper .*"),
-        ("sdf_weight", r"--sdf-weight must be >= 0, got -1.0"),
-        ("sdf_cspace", r"--sdf-weight trains a mapper's sub-pixel stage: give --mapper unet"),
-        ("sdf_nostage", r"--sdf-weight needs the unet mapper's sub-pixel stage "
+        ("sdf_weight", r"--train-opt sdf_weight must be >= 0, got -1.0"),
+        ("sdf_cspace", r"--train-opt sdf_weight trains a mapper's sub-pixel stage: give --mapper "),
+        ("sdf_nostage", r"--train-opt sdf_weight needs the unet mapper's sub-pixel stage "
                         r"\(--mapper-opt subpixel=W\); this unet mapper has none$"),
-        ("init_mapper_sdf", r"--init-mapper: --sdf-weight needs the unet mapper's sub-pixel "
-                            r"stage .*; this [a-z]+ mapper has none$"),
-        ("reach_weight", r"--reach-weight must be >= 0, got -1.0"),
-        ("reach_nostage", r"--reach-weight needs the unet mapper's sub-pixel stage "
-                          r"\(--mapper-opt subpixel=W\); this unet mapper has none$"),
+        ("init_mapper_sdf", r"--init-mapper: --train-opt sdf_weight needs the unet mapper's "
+                            r"sub-pixel stage .*; this [a-z]+ mapper has none$"),
         pytest.param(
             "device",
             r"CUDA is not available",
@@ -501,7 +499,7 @@ def test_bad_input_one_line_error(case, pattern, data, no_image_data, tmp_path, 
     elif case == "planner":
         argv += ["--planner", "id-nope"]
     elif case == "optimizer":
-        argv += ["--optimizer", "sgd"]
+        argv += ["--train-opt", "optimizer=sgd"]
     elif case == "noimage":
         argv[1] = str(no_image_data)
         argv += ["--mapper", _RESFC, "--mapper-epochs", "0", "--planner-epochs", "0"]
@@ -511,7 +509,7 @@ def test_bad_input_one_line_error(case, pattern, data, no_image_data, tmp_path, 
     elif case == "resume":
         argv += ["--resume"]
     elif case == "width":
-        argv += ["--planner", "id-vin", "--l-h", "4"]
+        argv += ["--planner", "id-vin", "--planner-opt", "l_h=4"]
     elif case == "init":
         argv += [*_MAPPER, "--init-planner", str(tmp_path / "norun"), "--mapper-epochs", "1"]
     elif case == "device":
@@ -531,19 +529,21 @@ def test_bad_input_one_line_error(case, pattern, data, no_image_data, tmp_path, 
     elif case == "train_limit0":
         argv += ["--train-limit", "0"]
     elif case == "val_limit0":
-        argv += ["--val-limit", "0"]
+        argv += ["--train-opt", "val_limit=0"]
     elif case == "threads0":
         argv += ["--threads", "0"]
-    elif case == "dist_power":
-        argv += ["--dist-power", "-1"]
     elif case == "tile0":
-        argv += ["--tile", "0"]
-    elif case == "mirror":
-        argv += ["--mirror", "1.5"]
+        argv += ["--train-opt", "tile=0"]
+    elif case == "train_opt_key":
+        argv += ["--train-opt", "mirror=0.5"]
+    elif case == "train_opt_type":
+        argv += ["--train-opt", "tile=two"]
+    elif case == "planner_flag_gone":  # folded into --planner-opt
+        argv += ["--hidden", "4"]
     elif case == "lr_decay":
-        argv += ["--lr-decay", "step"]
+        argv += ["--train-opt", "lr_decay=step"]
     elif case == "tile_mapper":
-        argv += ["--mapper", _RESFC, "--upsample", "2"]
+        argv += ["--mapper", _RESFC, "--train-opt", "upsample=2"]
     elif case == "readonly":
         out = request.getfixturevalue("readonly_dir") / "run"
         argv[5] = str(out)
@@ -555,19 +555,14 @@ def test_bad_input_one_line_error(case, pattern, data, no_image_data, tmp_path, 
     elif case == "init_mapper_opt":
         argv += ["--init-mapper", str(ws_run), "--mapper-opt", "width=8"]
     elif case == "sdf_weight":
-        argv += ["--sdf-weight", "-1"]
+        argv += ["--train-opt", "sdf_weight=-1"]
     elif case == "sdf_cspace":
-        argv += ["--sdf-weight", "0.5"]
+        argv += ["--train-opt", "sdf_weight=0.5"]
     elif case == "sdf_nostage":
-        argv += ["--mapper", "unet", "--mapper-opt", "width=4", "--sdf-weight", "0.5",
+        argv += ["--mapper", "unet", "--mapper-opt", "width=4", "--train-opt", "sdf_weight=0.5",
                  "--mapper-epochs", "0", "--planner-epochs", "0"]
     elif case == "init_mapper_sdf":
-        argv += ["--init-mapper", str(ws_run), "--sdf-weight", "0.5"]
-    elif case == "reach_weight":
-        argv += ["--reach-weight", "-1"]
-    elif case == "reach_nostage":
-        argv += ["--mapper", "unet", "--mapper-opt", "width=4", "--reach-weight", "0.5",
-                 "--mapper-epochs", "0", "--planner-epochs", "0"]
+        argv += ["--init-mapper", str(ws_run), "--train-opt", "sdf_weight=0.5"]
     before = _tree(tmp_path)
     capsys.readouterr()  # what a fixture (cspace_run) printed is not this command's
     with pytest.raises(SystemExit) as exc:
@@ -632,7 +627,8 @@ def test_torch_save_failure_on_a_full_disk_is_enospc(tmp_path, monkeypatch):
 def test_corrupt_sample_stops_train_with_one_line(data, tmp_path, monkeypatch, capsys, workers):
     _corrupt_at(monkeypatch, "train", 5)
     out = tmp_path / "corrupt"
-    assert _train(data, out, "--epochs", "1", "--no-progress", "--workers", workers) == 1
+    assert _train(data, out, "--epochs", "1", "--no-progress", "--train-opt",
+                  f"workers={workers}") == 1
     _one_error_line(capsys.readouterr().err,
                     r"^error: .*tiny.h5: train index 5: corrupt chunk in 8/dist; no checkpoint yet")
     assert not out.exists()
@@ -711,7 +707,7 @@ def test_sigterm_says_where_and_the_resume_command_reproduces(cspace_run, data, 
 def test_cosine_lr_decay_falls_to_zero_over_the_stage_and_resumes_exactly(data, tmp_path,
                                                                           monkeypatch):
     out = tmp_path / "cos"
-    assert _train(data, out, "--epochs", "3", "--lr-decay", "cosine", "--schedule", "constant", "--no-progress") == 0
+    assert _train(data, out, "--epochs", "3", "--train-opt", "lr_decay=cosine", "--schedule", "constant", "--no-progress") == 0
     rows = runs.read_metrics(out)
     n = int(rows[0]["train/steps"])
     # each epoch's row has its last step's rate: step i of 3n runs at lr (1 + cos(pi i / 3n)) / 2
@@ -722,9 +718,9 @@ def test_cosine_lr_decay_falls_to_zero_over_the_stage_and_resumes_exactly(data, 
     real = learn.loop.action_set_loss
     monkeypatch.setattr(learn.loop, "action_set_loss", _sigterm_at_step())
     cut = tmp_path / "cut"
-    assert _train(data, cut, "--epochs", "3", "--lr-decay", "cosine", "--schedule", "constant", "--no-progress") == 143
+    assert _train(data, cut, "--epochs", "3", "--train-opt", "lr_decay=cosine", "--schedule", "constant", "--no-progress") == 143
     monkeypatch.setattr(learn.loop, "action_set_loss", real)
-    assert _train(data, cut, "--epochs", "3", "--lr-decay", "cosine", "--schedule", "constant", "--no-progress",
+    assert _train(data, cut, "--epochs", "3", "--train-opt", "lr_decay=cosine", "--schedule", "constant", "--no-progress",
                   "--resume") == 0
     assert [_measured(r) for r in runs.read_metrics(cut)] == [_measured(r) for r in rows]
 
@@ -778,7 +774,7 @@ def test_resume_refuses_changed_flags_and_says_a_finished_run_is_done(cspace_run
             train.main(["--out", str(out), "--resume", *extra])
         assert exc.value.code == 2
         _one_error_line(capsys.readouterr().err, pattern)
-    assert train.main(["--out", str(out), "--resume", "--epochs", "3", "--workers", "0",
+    assert train.main(["--out", str(out), "--resume", "--epochs", "3", "--train-opt", "workers=0",
                        "--threads", "1", "--no-progress"]) == 0
     assert re.search(r"is finished: 3 of 3 epochs done and tested; nothing rewritten",
                      capsys.readouterr().out)
@@ -858,7 +854,7 @@ def test_init_mapper_starts_from_the_runs_mapper(data, ws_run, cspace_run, tmp_p
 def test_joint_lr_is_the_joint_stages_rate(data, cspace_run, tmp_path, capsys):
     out = tmp_path / "ws"
     assert _train(data, out, *_MAPPER, "--init-planner", str(cspace_run), "--mapper-epochs", "1",
-                  "--epochs", "3", "--lr", "2e-3", "--joint-lr", "1e-4") == 0
+                  "--epochs", "3", "--lr", "2e-3", "--train-opt", "joint_lr=1e-4") == 0
     rows = runs.read_metrics(out)
     assert [(r["stage"], r["lr"]) for r in rows] == [("mapper", 2e-3), ("joint", 1e-4),
                                                      ("joint", 1e-4)]
@@ -866,13 +862,13 @@ def test_joint_lr_is_the_joint_stages_rate(data, cspace_run, tmp_path, capsys):
     # takes over at the joint stage (the checkpoint's optimizer holds the mapper's rate)
     cut = tmp_path / "cut"
     flags = [*_MAPPER, "--init-planner", str(cspace_run), "--mapper-epochs", "1", "--lr", "2e-3"]
-    assert _train(data, cut, *flags, "--epochs", "1", "--joint-lr", "1e-4") == 0
+    assert _train(data, cut, *flags, "--epochs", "1", "--train-opt", "joint_lr=1e-4") == 0
     assert _train(data, cut, *flags, "--epochs", "3", "--resume") == 0
     assert [(r["stage"], r["lr"]) for r in runs.read_metrics(cut)] == [
         (r["stage"], r["lr"]) for r in rows]
     capsys.readouterr()  # the runs' own output
     with pytest.raises(SystemExit) as exc:
-        _train(data, tmp_path / "bad", *_MAPPER, "--joint-lr", "0")
+        _train(data, tmp_path / "bad", *_MAPPER, "--train-opt", "joint_lr=0")
     assert exc.value.code == 2
     _only_line(capsys.readouterr().err, r"--joint-lr must be > 0, got 0\.0$")
     assert not (tmp_path / "bad").exists()

@@ -18,8 +18,8 @@ from arm_idp.nets.mapper import MAPPERS
 
 BINS = 8
 _SIZES = ("--train", "64", "--val", "16", "--test", "16")
-_PLANNER = ["--planner", "id-vin", "--k", "8", "--hidden", "4", "--l-q", "4"]
-_FAST = ["--batch-size", "8", "--lr", "1e-2", "--seed", "0", "--figure-scenes", "1"]
+_PLANNER = ["--planner", "id-vin", "--k", "8", "--planner-opt", "hidden=4", "--planner-opt", "l_q=4"]
+_FAST = ["--batch-size", "8", "--lr", "1e-2", "--seed", "0", "--train-opt", "figure_scenes=1"]
 
 
 # the present design's tiny options; it is named "resfc" once the real U-Net takes "unet"

@@ -127,8 +127,12 @@ def _list(doc: dict, key: str, kind: type, where: str, default: list | None = No
 
 def _flags(table: dict, where: str, fields: list[str], skip: tuple[str, ...] = (),
            reserved: tuple[str, ...] = _RESERVED) -> dict:
-    """A table of train flags (TrainConfig's field names); planner_opt / mapper_opt as tables."""
-    out = {}
+    """A table of train settings: TrainConfig's field names (planner_opt / mapper_opt as
+    tables), and any planner config key (hidden = 32), which joins planner_opt."""
+    from arm_idp.nets.planners import PLANNERS, config_keys
+
+    planner_keys = {k for p in PLANNERS for k in config_keys(p)} - set(fields)
+    out: dict[str, Any] = {}
     for key, value in table.items():
         name = key.replace("-", "_")
         if name in skip:
@@ -136,46 +140,45 @@ def _flags(table: dict, where: str, fields: list[str], skip: tuple[str, ...] = (
         if name in reserved:
             raise GridError(f"{where}: {key} is set by the grid itself (planners, k, seeds, "
                             "[data], [task.NAME] bins), not in a flag table")
-        if name not in fields:
-            hint = difflib.get_close_matches(name, fields, n=1)
+        if name in planner_keys:
+            name, value = "planner_opt", {name: value}
+        elif name not in fields:
+            hint = difflib.get_close_matches(name, [*fields, *planner_keys], n=1)
             raise GridError(f"{where}: unknown train flag {key!r}"
                             + (f" (did you mean {hint[0]!r}?)" if hint else ""))
         if name in _OPT_KEYS and not isinstance(value, dict):
             raise GridError(f"{where}: {key} must be a table, e.g. {key} = {{ contract = false }}")
-        out[name] = value
+        out[name] = {**out.get(name, {}), **value} if name in _OPT_KEYS else value
     return out
 
 
 def _argv(*tables: dict) -> list[str]:
-    """Train's flags from flag tables, later tables winning (options merged key by key)."""
+    """Train's command line from tables of settings, later tables winning (options merged key
+    by key); the settings without a flag of their own go through --train-opt."""
+    from arm_idp.learn import TRAIN_OPTS, format_opts
+
     merged: dict[str, Any] = {}
     for table in tables:
         for key, value in table.items():
-            merged[key] = {**merged.get(key, {}), **value} if key in _OPT_KEYS else value
+            if key in TRAIN_OPTS:
+                key, value = "train_opt", {key: value}
+            merged[key] = {**merged.get(key, {}), **value} if key in (*_OPT_KEYS, "train_opt") \
+                else value
     argv = []
     for key, value in merged.items():
-        if key in _OPT_KEYS:  # KEY=VALUE with JSON values, as train parses them
-            value = [f"{k}={v if isinstance(v, str) else json.dumps(v)}" for k, v in value.items()]
-        values = value if isinstance(value, list) else [value]
+        values = (format_opts(value) if isinstance(value, dict)
+                  else value if isinstance(value, list) else [value])
         if values:
             argv += ["--" + key.replace("_", "-"), *map(str, values)]
     return argv
 
 
 def _train_config(argv: list[str]) -> Any:
-    """TrainConfig of train's command line, parsed by train's own parser (what the run will see);
-    its one-line complaint becomes a GridError."""
-    from arm_idp import train
-    from arm_idp.config import dataclass_from_args
-    from arm_idp.learn import TrainConfig
+    """TrainConfig of train's command line, as train reads it; a complaint becomes a GridError."""
+    from arm_idp.learn import config_from_argv
 
-    def error(message: str) -> None:
-        raise GridError(message)
-
-    parser = train.build_parser()
-    parser.error = error  # type: ignore[method-assign]
     try:
-        return dataclass_from_args(TrainConfig, parser.parse_args(argv))
+        return config_from_argv(argv)
     except (TypeError, ValueError) as e:
         raise GridError(str(e)) from None
 

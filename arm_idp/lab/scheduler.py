@@ -189,7 +189,7 @@ def run_jobs(jobs: list[Job], n: int, threads: int, heartbeat: float) -> dict[st
 
 def _finished(job: Job, rc: int, seconds: float) -> str:
     """Reports a job that ended; returns its outcome (a failure also leaves its marker)."""
-    from arm_idp.train import DIVERGED_EXIT
+    from arm_idp.learn import DIVERGED_EXIT
 
     try:
         test = runs.current_test(job.product.parent) if rc == DIVERGED_EXIT else None

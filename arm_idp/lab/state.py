@@ -32,8 +32,7 @@ DONE = ("finished", "diverged")  # states with a result
 def changed_flags(spec: RunSpec) -> list[str]:
     """How the flags the run was trained with differ from what the grid gives it now
     ("--lr 0.001 -> 0.0005"); only what a resume may change (--epochs, ...) may differ."""
-    from arm_idp.learn import runs_config_from
-    from arm_idp.train import changed_flags
+    from arm_idp.learn import changed_flags, runs_config_from
 
     saved = read_json(spec.out / runs.CONFIG_FILE) or {}
     try:

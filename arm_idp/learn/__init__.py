@@ -1,5 +1,6 @@
-"""Training, behind `python -m arm_idp.train`: the config (config), the process group and random
-state (dist), the loop (loop), what a run prints (report) and its folder's life (rundir).
+"""Training, behind `python -m arm_idp.train`: the config (config) and its flags (flags), the
+process group and random state (dist), the loop (loop), what a run prints (report) and its
+folder's life (rundir).
 
     from arm_idp.learn import TrainConfig, train
 """
@@ -7,20 +8,29 @@ from arm_idp.learn.config import (
                                   DEFAULT_EPOCHS,
                                   SCHEDULES,
                                   STAGES,
+                                  TRAIN_OPTS,
                                   TrainConfig,
                                   check_mapper,
                                   check_planner,
+                                  flag,
+                                  format_opts,
                                   mapper_kwargs,
                                   parse_opts,
                                   planner_kwargs,
                                   runs_config_from,
 )
+from arm_idp.learn.flags import (RESUME_MAY_CHANGE, add_train_args, changed_flags,
+                                 config_from_args, config_from_argv, given_fields)
 from arm_idp.learn.dist import Dist, barrier, init_distributed, rng_state, set_rng_state
-from arm_idp.learn.loop import Diverged, TrainingError, make_optimizer, train, train_epoch
+from arm_idp.learn.loop import (DIVERGED_EXIT, Diverged, TrainingError, make_optimizer, train,
+                                train_epoch)
 from arm_idp.learn.report import epoch_summary, plan_text, stage_plan, unconverged_warning
 
-__all__ = ["DEFAULT_EPOCHS", "SCHEDULES", "STAGES", "TrainConfig", "check_mapper", "check_planner",
-           "mapper_kwargs", "parse_opts", "planner_kwargs", "runs_config_from", "Dist", "barrier",
-           "init_distributed", "rng_state", "set_rng_state", "Diverged", "TrainingError",
-           "make_optimizer", "train", "train_epoch", "epoch_summary", "plan_text", "stage_plan",
-           "unconverged_warning"]
+__all__ = [
+    "DEFAULT_EPOCHS", "SCHEDULES", "STAGES", "TRAIN_OPTS", "TrainConfig", "check_mapper",
+    "check_planner", "flag", "format_opts", "RESUME_MAY_CHANGE", "add_train_args", "changed_flags",
+    "config_from_args", "config_from_argv", "given_fields", "mapper_kwargs", "parse_opts",
+    "planner_kwargs", "runs_config_from", "Dist", "barrier", "init_distributed", "rng_state",
+    "set_rng_state", "DIVERGED_EXIT", "Diverged", "TrainingError", "make_optimizer", "train",
+    "train_epoch", "epoch_summary", "plan_text", "stage_plan", "unconverged_warning"
+]

@@ -17,7 +17,6 @@ from arm_idp.config import (
 )
 from arm_idp.nets.mapper import MAPPERS, canonical, config_cls, stored_name
 from arm_idp.nets.planners import PLANNERS, IterConfig
-from arm_idp.nets.solvers import SOLVERS
 from arm_idp.world.expert import MIN_BINS
 
 OPTIMIZERS = ("rmsprop", "adam")
@@ -52,7 +51,6 @@ DEVICES = ("auto", "cpu", "cuda")
 # A workspace run's stages in order: the planner on the true C-space first, so that the mapper
 # stage is measured through a trained planner (best.pt: `TrainConfig.chooses_best`).
 STAGES = ("planner", "mapper", "joint")
-_PLANNER_FLAGS = ("k", "k_bwd", "solver_fwd", "solver_bwd", "tol", "hidden", "l_q", "l_h", "kernel")
 
 
 @dataclass(frozen=True)
@@ -79,44 +77,11 @@ class TrainConfig:
             f"(default: 60 for convgppn, {IterConfig.k} for vin and symvin)"
         },
     )
-    k_bwd: int | None = field(
-        default=None,
-        metadata={
-            "help": f"most backward iterations, id- planners (default: {IterConfig.k_bwd})"
-        },
-    )
-    solver_fwd: str | None = field(
-        default=None,
-        metadata={"help": f"forward solver of id- planners, one of {sorted(SOLVERS)} "
-                          f"(default: {IterConfig.solver_fwd})"},
-    )
-    solver_bwd: str | None = field(
-        default=None,
-        metadata={"help": f"backward solver of id- planners, one of {sorted(SOLVERS)} "
-                          f"(default: {IterConfig.solver_bwd})"},
-    )
-    tol: float | None = field(
-        default=None,
-        metadata={
-            "help": "forward relative residual tolerance, id- planners "
-            f"(default: {IterConfig.tol})"
-        },
-    )
-    hidden: int | None = field(
-        default=None, metadata={"help": "planner map-encoder channels (default: the planner's)"}
-    )
-    l_q: int | None = field(
-        default=None, metadata={"help": "Q channels of vin, symvin (default: the planner's)"}
-    )
-    l_h: int | None = field(
-        default=None, metadata={"help": "ConvGRU channels of convgppn (default: the planner's)"}
-    )
-    kernel: int | None = field(
-        default=None, metadata={"help": "planner kernel size, odd (default: the planner's)"}
-    )
     planner_opt: tuple[str, ...] = field(
         default=(),
-        metadata={"help": "more planner config as KEY=VALUE (JSON values), e.g. hidden=32 l_q=20"},
+        metadata={"extend": True, "metavar": "KEY=VALUE",
+                  "help": "planner config, JSON values: hidden=32 l_h=16 k_bwd=15 tol=1e-3 ... "
+                          "(each planner's keys: docs/cli.md)"},
     )
     epochs: int | None = field(
         default=None,
@@ -128,6 +93,7 @@ class TrainConfig:
     lr_decay: str = field(
         default="constant",
         metadata={
+            "opt": True,
             "help": f"learning-rate schedule within each stage, one of {list(LR_DECAYS)} "
             "(cosine: from the stage's rate to 0 at its last step)"
         },
@@ -137,24 +103,23 @@ class TrainConfig:
         metadata={
             "help": f"one of {list(SCHEDULES)} (default: fixed-point for id- planners, "
             f"coarse-to-fine for a fresh one from {COARSE_FROM_BINS} bins, constant for unrolled "
-            "ones): fixed-point splits the planner's epochs 15:5:2, the later phases at 0.2 and "
-            "0.1 x --lr with 2 x --jac-weight, the last at 2 x K; coarse-to-fine runs them on "
-            "grids pooled to half the bins, then 1 epoch at the full bins and 4 x K (the mapper "
-            "and joint stages after it keep the last phase's)"
+            "ones; docs/cli.md)"
         },
     )
-    optimizer: str = field(default="rmsprop", metadata={"help": f"one of {list(OPTIMIZERS)}"})
+    optimizer: str = field(default="rmsprop",
+                           metadata={"opt": True, "help": f"one of {list(OPTIMIZERS)}"})
     clip: float | None = field(
-        default=10.0, metadata={"help": "clip the gradient norm to this (inf: no clipping)"}
+        default=10.0,
+        metadata={"opt": True, "help": "clip the gradient norm to this (inf: no clipping)"},
     )
     seed: int = field(default=0, metadata={"help": "seed of initialisation and sampling"})
     device: str = field(default="auto", metadata={"help": f"one of {list(DEVICES)} (or cuda:K)"})
-    workers: int = field(default=0, metadata={"help": "DataLoader worker processes"})
+    workers: int = field(default=0, metadata={"opt": True, "help": "DataLoader worker processes"})
     threads: int | None = field(
         default=None,
         metadata={
-            "help": "torch intra-op threads of this process (default: half the usable cores, "
-            f"at least 1; here {default_threads()}), so that two runs can share the machine"
+            "help": "torch threads of this process (default: half the usable cores, here "
+            f"{default_threads()}, so that two runs share the machine)"
         },
     )
     out: str | None = field(
@@ -167,26 +132,29 @@ class TrainConfig:
         default=None, metadata={"help": "use only the first N train samples (default: all)"}
     )
     val_limit: int | None = field(
-        default=None, metadata={"help": "use only the first N val samples (default: all)"}
+        default=None,
+        metadata={"opt": True, "help": "use only the first N val samples (default: all)"},
     )
     mapper: str | None = field(
         default=None, metadata={"help": f"workspace task with this mapper {sorted(MAPPERS)}"}
     )
     mapper_opt: tuple[str, ...] = field(
         default=(),
-        metadata={"help": "mapper config as KEY=VALUE (each mapper's own, arm_idp.nets.mapper)"},
+        metadata={"extend": True, "metavar": "KEY=VALUE",
+                  "help": "mapper config, each mapper's own (docs/cli.md)"},
     )
     planner_epochs: int | None = field(
         default=None,
         metadata={
-            "help": "stage 1: planner pre-training epochs on the true C-space (default: "
-            "the --schedule's, 22 or 23, or 0 with --init-planner)"
+            "help": "stage 1: planner epochs on the true C-space (default: the --schedule's, "
+            "or 0 with --init-planner)"
         },
     )
     mapper_epochs: int = field(default=6, metadata={"help": "stage 2: mapper pre-training epochs"})
     joint_lr: float | None = field(
         default=None,
         metadata={
+            "opt": True,
             "help": "stage 3's learning rate (default: --lr x the --schedule's last phase, the "
             "planner's last rate: 1e-4 under fixed-point; --lr with --init-planner). With "
             "--init-planner the planner's optimizer state starts empty there, so RMSprop's first "
@@ -200,29 +168,21 @@ class TrainConfig:
     init_mapper: str | None = field(
         default=None,
         metadata={
-            "help": "start the mapper from this workspace run directory's best.pt (its mapper "
-            "and config; implies --mapper). --mapper-epochs still pre-trains it: 0 goes "
-            "straight to the joint stage"
+            "help": "start the mapper from this workspace run's best.pt (its mapper and config; "
+            "implies --mapper; --mapper-epochs 0: straight to the joint stage)"
         },
     )
     jac_weight: float | None = field(
         default=None,
         metadata={
-            "help": "weight of the Jacobian penalty ||df/dz||_F^2 / dim at z* (Hutchinson; id- "
-            f"planners, default {DEFAULT_JAC_WEIGHT}; 0: off; unrolled planners: 0; probes: "
-            "--planner-opt jac_samples=N, default 1)"
-        },
-    )
-    dist_power: float = field(
-        default=0.0,
-        metadata={
-            "help": "weight each cell's training loss by its BFS distance ** P (0: the plain "
-            "mean; validation and test losses stay plain)"
+            "help": "weight of the Jacobian penalty at z* (default: "
+            f"{DEFAULT_JAC_WEIGHT} for id- planners, 0 (off) for unrolled ones)"
         },
     )
     tile: int = field(
         default=1,
         metadata={
+            "opt": True,
             "help": "train and validate on each C-space tiled T x T (one goal, BFS labels "
             "recomputed): paths up to T times longer at the same resolution; the test stays plain"
         },
@@ -230,96 +190,61 @@ class TrainConfig:
     upsample: int = field(
         default=1,
         metadata={
+            "opt": True,
             "help": "train and validate on each C-space upsampled U times (U x U blocks, BFS "
-            "labels recomputed), before --tile; the test stays plain"
-        },
-    )
-    mirror: float = field(
-        default=0.0,
-        metadata={
-            "help": "mirror each training sample with this probability (y -> -y: the image's "
-            "rows and both joint angles reversed, an exact symmetry of the labels; 0: off); "
-            "validation and test stay as stored"
+            "labels recomputed), before tiling; the test stays plain"
         },
     )
     sdf_weight: float = field(
         default=0.0,
         metadata={
+            "opt": True,
             "help": "weight of a loss on the unet mapper's sub-pixel stage (--mapper-opt "
             "subpixel=W) in the mapper stage: the L1 error of its signed distance against the "
             "exact one of the stored polygons, near their edges (0: off, the stage learns from "
             "the mapper's BCE alone)"
         },
     )
-    reach_weight: float = field(
-        default=0.0,
-        metadata={
-            "help": "weight of a second loss on the sub-pixel stage in the mapper stage: the BCE "
-            "of the lift's own decision from it (occupied iff min over a cell's pixels of "
-            "distance + signed distance <= 0, softened) against the labels (0: off)"
-        },
-    )
-    figure_scenes: int = field(default=4, metadata={"help": "test scenes in scenes.png"})
+    figure_scenes: int = field(default=4,
+                               metadata={"opt": True, "help": "test scenes in scenes.png"})
 
     def __post_init__(self) -> None:
-        if self.optimizer not in OPTIMIZERS:
-            raise ValueError(
-                f"unknown optimizer {self.optimizer!r}; choose from {list(OPTIMIZERS)}"
-            )
-        if self.schedule is not None and self.schedule not in SCHEDULES:
-            raise ValueError(f"unknown --schedule {self.schedule!r}; choose from "
-                             f"{list(SCHEDULES)}")
-        if self.lr_decay not in LR_DECAYS:
-            raise ValueError(f"unknown --lr-decay {self.lr_decay!r}; choose from {list(LR_DECAYS)}")
+        for name, choices in (("optimizer", OPTIMIZERS), ("schedule", SCHEDULES),
+                              ("lr_decay", LR_DECAYS)):
+            if getattr(self, name) not in (*choices, None):
+                raise ValueError(f"unknown {flag(name)} {getattr(self, name)!r}; choose from "
+                                 f"{list(choices)}")
         if self.mapper is not None:
             object.__setattr__(self, "mapper", canonical(self.mapper))  # `kinematic` -> `unet`
             if self.mapper not in MAPPERS:
                 raise ValueError(f"unknown mapper {self.mapper!r}; choose from {sorted(MAPPERS)}")
-        for name in ("batch_size", "bins", "figure_scenes"):
-            low = MIN_BINS if name == "bins" else 0 if name == "figure_scenes" else 1
-            if getattr(self, name) < low:
-                raise ValueError(
-                    f"--{name.replace('_', '-')} is out of range: {getattr(self, name)}"
-                )
-        if self.epochs is not None and self.epochs < 1:
-            raise ValueError(f"--epochs is out of range: {self.epochs}")
-        for name in ("train_limit", "val_limit", "threads"):  # 0 samples would train nothing
+        lowest = {"bins": MIN_BINS, "batch_size": 1, "epochs": 1, "train_limit": 1,
+                  "val_limit": 1, "threads": 1, "tile": 1, "upsample": 1, "figure_scenes": 0,
+                  "workers": 0, "mapper_epochs": 0, "planner_epochs": 0}
+        for name, low in lowest.items():  # 0 samples or epochs would train nothing
             value = getattr(self, name)
-            if value is not None and value < 1:
-                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
-        for name in ("workers", "mapper_epochs", "planner_epochs"):
-            value = getattr(self, name)
-            if value is not None and value < 0:
-                raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {value}")
-        if self.lr <= 0 or (self.clip is not None and self.clip <= 0):
-            raise ValueError("--lr and --clip must be > 0")
-        if self.joint_lr is not None and not self.joint_lr > 0:
-            raise ValueError(f"--joint-lr must be > 0, got {self.joint_lr}")
-        if self.jac_weight is not None and not self.jac_weight >= 0:
-            raise ValueError(f"--jac-weight must be >= 0, got {self.jac_weight}")
-        if not self.dist_power >= 0:
-            raise ValueError(f"--dist-power must be >= 0, got {self.dist_power}")
-        for flag, weight in self.subpixel_weights().items():
-            if not weight >= 0:
-                raise ValueError(f"{flag} must be >= 0, got {weight}")
-            if weight > 0 and self.mapper is None and self.init_mapper is None:
-                raise ValueError(f"{flag} trains a mapper's sub-pixel stage: give --mapper "
-                                 "unet --mapper-opt subpixel=W")
-        if not 0.0 <= self.mirror <= 1.0:
-            raise ValueError(f"--mirror is a probability in [0, 1], got {self.mirror}")
-        for name in ("tile", "upsample"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"--{name} must be >= 1, got {getattr(self, name)}")
+            if value is not None and value < low:
+                raise ValueError(f"{flag(name)} must be >= {low}, got {value}")
+        for name in ("lr", "clip", "joint_lr"):
+            if getattr(self, name) is not None and not getattr(self, name) > 0:
+                raise ValueError(f"{flag(name)} must be > 0, got {getattr(self, name)}")
+        for name in ("jac_weight", "sdf_weight"):
+            if getattr(self, name) is not None and not getattr(self, name) >= 0:
+                raise ValueError(f"{flag(name)} must be >= 0, got {getattr(self, name)}")
+        if self.sdf_weight > 0 and self.mapper is None and self.init_mapper is None:
+            raise ValueError(f"{flag('sdf_weight')} trains a mapper's sub-pixel stage: give "
+                             "--mapper unet --mapper-opt subpixel=W")
+        reshaped = (self.tile, self.upsample) != (1, 1)
         if any(p[4] > 1 for p in SCHEDULES[self.planner_schedule]):
-            if (self.tile, self.upsample) != (1, 1):
+            if reshaped:
                 raise ValueError("--schedule coarse-to-fine pools the stored grids: it cannot "
-                                 "also --tile or --upsample them")
+                                 "also tile or upsample them")
             if self.bins % 2 or self.bins // 2 < MIN_BINS:
                 raise ValueError(f"--schedule coarse-to-fine trains on half the bins: --bins "
                                  f"{self.bins} is not an even number >= {2 * MIN_BINS}")
-        if self.mapper is not None and (self.tile, self.upsample) != (1, 1):
-            raise ValueError("--tile and --upsample reshape the C-space, not the workspace image: "
-                             "they train a planner without --mapper")
+        if self.mapper is not None and reshaped:
+            raise ValueError("--train-opt tile and upsample reshape the C-space, not the "
+                             "workspace image: they train a planner without --mapper")
         if self.mapper is not None and self.stage_epochs()[2] < 0:
             p, m, _ = self.stage_epochs()
             raise ValueError(
@@ -345,10 +270,6 @@ class TrainConfig:
         else:
             j = self.epochs - self.mapper_epochs - p
         return p, self.mapper_epochs, j
-
-    def subpixel_weights(self) -> dict[str, float]:
-        """The flags that weight a loss on the unet mapper's sub-pixel stage."""
-        return {"--sdf-weight": self.sdf_weight, "--reach-weight": self.reach_weight}
 
     def stage_span(self, stage: str) -> tuple[int, int]:
         """(first 0-based epoch, epochs) of `stage`."""
@@ -403,9 +324,9 @@ class TrainConfig:
 
     def stage_lr(self, stage: str, progress: float, epoch: int = 0) -> float:
         """Learning rate of `stage` after `progress` (0 to 1) of its steps: --lr times the
-        --schedule factor at 0-based `epoch` (the joint stage: --joint-lr when given, else the
+        --schedule factor at 0-based `epoch` (the joint stage: joint_lr when given, else the
         last phase's, where the planner ended; the fresh mapper's stage: --lr), constant or
-        decayed by --lr-decay cosine."""
+        decayed by lr_decay cosine."""
         if stage == "joint" and self.joint_lr is not None:
             lr = self.joint_lr
         else:
@@ -424,6 +345,15 @@ class TrainConfig:
         return STAGES[0] if epoch < a else STAGES[1] if epoch < a + b else STAGES[2]
 
 
+# Settings that are not flags of their own (one study's, or rarely changed): --train-opt KEY=VALUE.
+TRAIN_OPTS = tuple(f.name for f in dataclasses.fields(TrainConfig) if f.metadata.get("opt"))
+
+
+def flag(name: str) -> str:
+    """How a user sets TrainConfig field `name` on train's command line."""
+    return f"--train-opt {name}" if name in TRAIN_OPTS else "--" + name.replace("_", "-")
+
+
 def parse_opts(items: tuple[str, ...], flag: str) -> dict[str, Any]:
     """KEY=VALUE items (`flag` names them in errors) -> dict; JSON values, else the string."""
     out = {}
@@ -438,16 +368,20 @@ def parse_opts(items: tuple[str, ...], flag: str) -> dict[str, Any]:
     return out
 
 
+def format_opts(opts: dict[str, Any]) -> tuple[str, ...]:
+    """dict -> KEY=VALUE items, as `parse_opts` reads them back (JSON values; plain strings)."""
+    return tuple(f"{k}={v if isinstance(v, str) else json.dumps(v)}" for k, v in opts.items())
+
+
 def planner_kwargs(cfg: TrainConfig) -> dict[str, Any]:
-    """Planner config from the flags: --planner-opt, then the named flags (which win).
+    """Planner config from --planner-opt and --k.
 
     --jac-weight needs a Hutchinson probe: jac_samples defaults to 1 then (an explicit
     --planner-opt jac_samples=N wins).
     """
     kw = parse_opts(cfg.planner_opt, "--planner-opt")
-    for key in _PLANNER_FLAGS:
-        if getattr(cfg, key) is not None:
-            kw[key] = getattr(cfg, key)
+    if cfg.k is not None:
+        kw["k"] = cfg.k
     if cfg.penalty > 0:
         kw.setdefault("jac_samples", 1)
     return kw
@@ -464,10 +398,9 @@ def check_planner(cfg: TrainConfig, planner: nn.Module) -> None:
 
 def check_mapper(cfg: TrainConfig, mapper: nn.Module) -> None:
     """Raises ValueError when the flags ask the mapper for what it cannot give."""
-    for flag, weight in cfg.subpixel_weights().items():
-        if weight > 0 and getattr(mapper, "signed", None) is None:
-            raise ValueError(f"{flag} needs the unet mapper's sub-pixel stage "
-                             f"(--mapper-opt subpixel=W); this {mapper.name} mapper has none")
+    if cfg.sdf_weight > 0 and getattr(mapper, "signed", None) is None:
+        raise ValueError(f"{flag('sdf_weight')} needs the unet mapper's sub-pixel stage "
+                         f"(--mapper-opt subpixel=W); this {mapper.name} mapper has none")
 
 
 def mapper_kwargs(cfg: TrainConfig, attrs: dict[str, Any]) -> dict[str, Any]:
@@ -501,7 +434,10 @@ _LEGACY_DEFAULTS = {"epochs": 60, "mapper_epochs": 15, "clip": None, "jac_weight
 _ANY = object()
 _RETIRED = {"diverge_residual": DIVERGE_RESIDUAL, "diverge_share": DIVERGE_SHARE,
             "unconverged_warn": UNCONVERGED_WARN, "joint_epochs": None, "eval_batch_size": _ANY,
-            "val_every": 1, "mapper_lambda": 1.0, "freeze_planner": False, "freeze_mapper": False}
+            "val_every": 1, "mapper_lambda": 1.0, "freeze_planner": False, "freeze_mapper": False,
+            "dist_power": 0.0, "mirror": 0.0, "reach_weight": 0.0}
+# Planner flags since folded into --planner-opt: a saved value joins the config's planner_opt.
+_PLANNER_FLAGS = ("k_bwd", "solver_fwd", "solver_bwd", "tol", "hidden", "l_q", "l_h", "kernel")
 
 
 def runs_config_from(saved: dict[str, Any]) -> TrainConfig:
@@ -515,6 +451,10 @@ def runs_config_from(saved: dict[str, Any]) -> TrainConfig:
         if key in d and d.pop(key) != value and value is not _ANY:
             raise ValueError(f"trained with --{key.replace('_', '-')} {saved['train'][key]}, a "
                              f"flag since retired (today's value: {value})")
+    folded = {k: d.pop(k) for k in _PLANNER_FLAGS if k in d}
+    opts = {**parse_opts(tuple(d.get("planner_opt", ())), "planner_opt"),
+            **{k: v for k, v in folded.items() if v is not None}}  # the named flags won
+    d["planner_opt"] = format_opts(opts)
     if saved.get("mapper"):
         d["mapper"] = stored_name(saved["mapper"]["name"], saved["mapper"]["config"])
     return from_dict(TrainConfig, d)

@@ -53,7 +53,7 @@ from arm_idp.learn.dist import (
 from arm_idp.learn.report import epoch_summary, plan_text, stage_plan, unconverged_warning
 from arm_idp.learn.rundir import atomic_figure, commit_staged, prepare_out
 from arm_idp.nets.mapper import build_mapper
-from arm_idp.nets.mapper.kinematic import SDF_REACH, reach_loss, signed_distance_loss
+from arm_idp.nets.mapper.kinematic import SDF_REACH, signed_distance_loss
 from arm_idp.nets.metrics import action_set_loss
 from arm_idp.runs import planner_input
 
@@ -62,6 +62,9 @@ _UNCONVERGED_KEYS = ("unconverged", "fwd_unconverged", "bwd_unconverged")
 
 class TrainingError(RuntimeError):
     """The run cannot go on (non-finite loss, diverging solve); the message names epoch and step."""
+
+
+DIVERGED_EXIT = 3  # train's exit status when the run diverged (its test.json holds best.pt's)
 
 
 class Diverged(TrainingError):
@@ -97,8 +100,6 @@ def train_epoch(
     """
     from tqdm import tqdm
 
-    from arm_idp.dataset import mirror
-
     device = d.device
     jac_weight = cfg.penalty * cfg.phase(epoch)[1]
     planner.train()
@@ -122,8 +123,6 @@ def train_epoch(
                           epoch)
         for group in optimizer.param_groups:
             group["lr"] = lr
-        if cfg.mirror > 0:  # the global torch RNG: seeded by --seed, restored on --resume
-            batch = mirror(batch, torch.rand(len(batch["goal"])) < cfg.mirror)
         b = {k: v.to(device) for k, v in batch.items()}
         step += 1
         if where is not None:
@@ -133,17 +132,13 @@ def train_epoch(
         info: dict[str, Any] = {}
         try:
             if stage == "mapper":
-                if any(cfg.subpixel_weights().values()):
+                if cfg.sdf_weight > 0:
                     m_logits, aux = mapper(b["workspace"], with_aux=True)
-                    if cfg.sdf_weight > 0:
-                        parts["mapper_sdf"] = signed_distance_loss(aux["signed"], b["sdf"])
-                    if cfg.reach_weight > 0:
-                        parts["mapper_reach"] = reach_loss(aux["reach"], b["occupancy"])
+                    parts["mapper_sdf"] = signed_distance_loss(aux["signed"], b["sdf"])
                 else:
                     m_logits = mapper(b["workspace"])
                 parts["mapper_bce"] = F.binary_cross_entropy_with_logits(m_logits, b["occupancy"])
-                loss = (parts["mapper_bce"] + cfg.sdf_weight * parts.get("mapper_sdf", 0.0)
-                        + cfg.reach_weight * parts.get("mapper_reach", 0.0))
+                loss = parts["mapper_bce"] + cfg.sdf_weight * parts.get("mapper_sdf", 0.0)
             else:
                 # what the planner sees: the one function evaluation and prediction use too
                 occ_in, m_logits = planner_input(mapper if stage == "joint" else None, b)
@@ -152,8 +147,7 @@ def train_epoch(
                         m_logits, b["occupancy"]
                     )
                 logits, info = planner(occ_in, b["goal_map"])
-                parts["planner_loss"] = action_set_loss(logits, b["opt_actions"], b["dist"],
-                                                        cfg.dist_power)
+                parts["planner_loss"] = action_set_loss(logits, b["opt_actions"], b["dist"])
                 loss = parts["planner_loss"] + parts.get("mapper_bce", 0.0)  # the joint loss, λ 1
                 if jac_weight > 0:
                     parts["jac_penalty"] = info["jac_penalty"].mean()
@@ -178,7 +172,7 @@ def train_epoch(
             raise Diverged(
                 f"forward solve diverged at {at}: {unsettled:.0%} of the batch ended with "
                 f"relative residual > {DIVERGE_RESIDUAL} (more than {DIVERGE_SHARE:.0%} of a "
-                "batch did not settle; lower --lr or set --clip)"
+                "batch did not settle; lower --lr or --train-opt clip)"
             )
         optimizer.zero_grad(set_to_none=True)
         loss.backward()

@@ -226,19 +226,15 @@ def pooled_iou(intersection: float, union: float) -> float:
     return float(intersection) / float(union) if union > 0 else 1.0
 
 
-def action_set_loss(logits: Tensor, opt_actions: Tensor, dist: Tensor,
-                    dist_power: float = 0.0) -> Tensor:
+def action_set_loss(logits: Tensor, opt_actions: Tensor, dist: Tensor) -> Tensor:
     """Planner loss of docs/spec.md §4: −log of the softmax mass on the optimal-action set.
 
-    Averaged over free cells reachable from the goal (goal excluded), over the whole batch;
-    with `dist_power` p > 0 a weighted mean, each cell weighted by its BFS distance ** p (far
-    cells are few, and the planner fails there first).
+    Averaged over free cells reachable from the goal (goal excluded), over the whole batch.
 
     Args:
         logits: (B, 4, n, n) float action logits (docs/spec.md §4 order).
         opt_actions: (B, n, n) int bitmask, bit a set iff action a is optimal.
         dist: (B, n, n) int BFS distance, −1 occupied/unreachable, 0 at the goal.
-        dist_power: p of the distance weights (0: the plain mean of docs/spec.md §4).
 
     Returns:
         scalar tensor (0 with a gradient path when the batch has no supervised cell).
@@ -255,7 +251,4 @@ def action_set_loss(logits: Tensor, opt_actions: Tensor, dist: Tensor,
     mask = (dist > 0) & has_opt
     if not bool(mask.any()):
         return logits.sum() * 0.0
-    if dist_power:
-        weight = dist[mask].to(nll.dtype) ** dist_power
-        return (nll[mask] * weight).sum() / weight.sum()
     return nll[mask].mean()

@@ -388,8 +388,8 @@ class KinematicMapper(nn.Module):
                 ) -> Tensor | tuple[Tensor, dict[str, Tensor]]:
         """Logits; with `with_aux` (the sub-pixel stage on), also the stage's signed distance
         "signed" (B, 1, S, S) px and the lift's "reach" (B, 1, n, n) px, the min over both links
-        of d + s, for their own losses (train --sdf-weight, --reach-weight; through forward, so
-        DDP sees them)."""
+        of d + s, for their own losses (train --train-opt sdf_weight, the reach_loss probe;
+        through forward, so DDP sees them)."""
         check_image(image, self.cfg.image_size)
         signed = None if self.signed is None else self.signed(image)
         features = self.lift(image, signed)
