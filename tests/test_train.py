@@ -870,5 +870,5 @@ def test_joint_lr_is_the_joint_stages_rate(data, cspace_run, tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         _train(data, tmp_path / "bad", *_MAPPER, "--train-opt", "joint_lr=0")
     assert exc.value.code == 2
-    _only_line(capsys.readouterr().err, r"--joint-lr must be > 0, got 0\.0$")
+    _only_line(capsys.readouterr().err, r"--train-opt joint_lr must be > 0, got 0\.0$")
     assert not (tmp_path / "bad").exists()

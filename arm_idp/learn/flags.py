@@ -50,6 +50,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         raise ValueError(f"--train-opt: unknown key(s) {', '.join(unknown)}; choose from "
                          f"{', '.join(TRAIN_OPTS)}")
     check_field_types(TrainConfig, opts, "--train-opt")
+    floats = {f.name for f in dataclasses.fields(TrainConfig) if "float" in str(f.type)}
+    opts = {k: float(v) if k in floats and type(v) is int else v for k, v in opts.items()}
     return dataclass_from_args(TrainConfig, args, **opts)
 
 
