@@ -49,7 +49,7 @@ from arm_idp.config import (
     signals_as_interrupt,
 )
 from arm_idp.dataset import SPLITS, DatasetError
-from arm_idp.runs import POLICIES
+from arm_idp.evaluation import POLICIES
 from arm_idp.world.expert import MIN_BINS
 
 
@@ -197,7 +197,7 @@ def executed_success(
     policy: str = "planner",
 ) -> dict[str, Any]:
     """MuJoCo executed success (docs/spec.md §4) of the run's first `count` plans on `split`, planned by
-    `policy` (one of runs.POLICIES)."""
+    `policy` (one of evaluation.POLICIES)."""
     from arm_idp import motion  # local: mujoco is only needed with --executed
 
     return motion.evaluate_executed(
@@ -308,7 +308,7 @@ def _written(docs: list[dict[str, Any]], outs: list[Path]) -> str:
 
 def _report(cfg: EvalConfig, run: Any, subset: Any, doc: dict[str, Any], out: Path) -> None:
     """The one line per evaluation (stdout) and the file it went to (stderr)."""
-    from arm_idp import runs
+    from arm_idp import evaluation
 
     k = doc["k"]
     who = (
@@ -317,7 +317,7 @@ def _report(cfg: EvalConfig, run: Any, subset: Any, doc: dict[str, Any], out: Pa
     )
     if run.bins != run.trained_bins:
         who += f" (trained at n{run.trained_bins}, K={doc['trained_k']})"
-    line = f"{who} {cfg.split} ({len(subset)} scenes): {runs.result_text(doc)}"
+    line = f"{who} {cfg.split} ({len(subset)} scenes): {evaluation.result_text(doc)}"
     if doc.get("fwd_converged") is not None:
         line += (f" | forward solve met tol {doc['tol']:g} in {doc['fwd_converged']:.2%} of "
                  f"samples, {doc['fwd_iters']:.1f} iterations")
@@ -354,36 +354,20 @@ def _evaluate(
     cfg: Any, run: Any, data: str, subset: Any, loader: Any, device: Any, k: int | None, tqdm: Any
 ) -> dict[str, Any]:
     """The metrics document: loader metrics, then (with --executed) MuJoCo execution."""
-    from arm_idp import runs
+    from arm_idp import evaluation
 
     t0 = time.perf_counter()
     with tqdm(
         total=len(loader), desc=f"evaluate {cfg.split}", unit="batch", leave=False,
         disable=not show_progress(not cfg.no_progress), dynamic_ncols=True,
     ) as bar:
-        metrics = runs.evaluate_loader(
+        metrics = evaluation.evaluate_loader(
             run.planner, run.mapper, loader, device, oracle=run.mapper is not None, progress=bar,
             policy=cfg.policy,
         )
-    doc: dict[str, Any] = {
-        "run": str(run.path),
-        "checkpoint": cfg.checkpoint,
-        "epoch": run.checkpoint["epoch"],
-        "policy": cfg.policy,
-        "planner": run.planner.name if cfg.policy == "planner" else None,
-        "mapper": None if run.mapper is None else run.mapper.name,
-        "bins": run.bins,
-        "trained_bins": run.trained_bins,
-        "k": k if cfg.policy == "planner" else None,
-        "trained_k": run.checkpoint["planner_config"].get("k"),
-        "tol": run.planner.config.get("tol") if run.planner.implicit else None,
-        "data": str(data),
-        "split": cfg.split,
-        "limit": cfg.limit,
-        "samples": len(subset),
-        "seconds": time.perf_counter() - t0,
-        **{key: runs.finite_or_none(v) for key, v in metrics.items()},
-    }
+    doc = evaluation.document(run, metrics, data=data, split=cfg.split, samples=len(subset),
+                              seconds=time.perf_counter() - t0, checkpoint=cfg.checkpoint,
+                              policy=cfg.policy, limit=cfg.limit)
     if cfg.executed:
         t1 = time.perf_counter()
         doc["executed"] = executed_success(

@@ -10,10 +10,23 @@ import numpy as np
 from torch import Tensor
 
 from arm_idp import palette
-from arm_idp.runs import Run, predict
+from arm_idp.evaluation import predict
+from arm_idp.runs import Run
 from arm_idp.world.cspace import cell_centers
 from arm_idp.world.policy import ACTION_DELTAS, rollout
 from arm_idp.world.scene import forward_kinematics
+
+
+def pyplot() -> Any:
+    """matplotlib.pyplot on the file-only Agg backend (no display here; imported when a figure
+    is drawn, so that importing arm_idp does not pull in matplotlib)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
 
 _FIG_DPI = 110
 _ARROW_LEN = 0.4  # cells
@@ -37,7 +50,7 @@ _PANELS = (("loss", "loss (log)"), ("validation", "% of cells / scenes"),
 
 def plot_curves(rows: list[dict[str, Any]], path: str | os.PathLike) -> None:
     """Writes `curves_figure(rows)` to path (nothing without rows)."""
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     if rows:
         fig = curves_figure(rows)
@@ -54,10 +67,7 @@ def curves_figure(rows: list[dict[str, Any]]) -> Any:
     Returns:
         The matplotlib Figure (2 x 2 axes).
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     from matplotlib.ticker import MaxNLocator
 
     ep = [r["epoch"] for r in rows]
@@ -138,7 +148,7 @@ _MAX_ARROW_BINS = 18  # above this an arrow per cell is a dot: the colours alone
 
 def plot_scenes(run: Run, dataset: Any, indices: Iterable[int], path: str | os.PathLike) -> None:
     """Writes `scenes_figure(run, dataset, indices)` to path (nothing without indices)."""
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     indices = list(indices)
     if indices:
@@ -162,10 +172,7 @@ def scenes_figure(run: Run, dataset: Any, indices: list[int]) -> Any:
     Returns:
         The matplotlib Figure (len(indices) x 5 panels, plus the colour bars).
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     from matplotlib.colors import ListedColormap
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch

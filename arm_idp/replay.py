@@ -261,12 +261,12 @@ def _actions(run: Any, sample: dict[str, Any]) -> Any:
     """(n, n) actions for one sample: the run's greedy policy or the BFS expert's."""
     import torch
 
-    from arm_idp import motion, runs
+    from arm_idp import evaluation, motion
 
     if run is None:
         return motion.expert_actions(sample["opt_actions"].numpy())
     with torch.no_grad():
-        return runs.predict_actions(run, {k: v[None] for k, v in sample.items()})[0].cpu().numpy()
+        return evaluation.predict_actions(run, {k: v[None] for k, v in sample.items()})[0].cpu().numpy()
 
 
 def _evaluate(args: argparse.Namespace, run: Any, motion_cfg: Any) -> int:

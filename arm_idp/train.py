@@ -39,19 +39,15 @@ import json
 import shlex
 import sys
 from pathlib import Path
-from typing import Any
 
 import torch.distributed as dist
 
-from arm_idp import runs
+from arm_idp import evaluation, runs
 from arm_idp.config import (
     Interrupted,
     OneLineParser,
-    check_field_types,
     check_writable_dir,
-    default_threads,
     os_error_line,
-    resolve_device,
     set_threads,
     signals_as_interrupt,
 )
@@ -59,25 +55,21 @@ from arm_idp.dataset import DatasetError
 from arm_idp.learn import (
     DIVERGED_EXIT,
     RESUME_MAY_CHANGE,
+    ConfigError,
     Diverged,
     TrainConfig,
     TrainingError,
     add_train_args,
     barrier,
     changed_flags,
-    check_mapper,
-    check_planner,
     config_from_args,
     flag,
     given_fields,
     init_distributed,
-    mapper_kwargs,
-    parse_opts,
-    planner_kwargs,
+    resolve,
     runs_config_from,
     train,
 )
-from arm_idp.nets.mapper import build_mapper, canonical
 
 _RUNS_DIR = "runs"
 _STAMP = "%Y%m%d-%H%M%S"
@@ -141,77 +133,16 @@ def _resolve(
         (config, run directory, mode, notes to print): mode is "new", "force", "resume" or
         "finished" (a resume of a run that has done every asked epoch: nothing to do).
     """
-    from arm_idp.dataset import SPLITS, ArmDataset, choose_bins
-    from arm_idp.nets.planners import PLANNERS, build_planner
-
     try:
         cfg = config_from_args(args)
     except (TypeError, ValueError) as e:
         parser.error(str(e))
-    notes = []
     if args.resume:
         cfg = _resume_config(parser, args, cfg)
-    elif args.bins is None:  # the file's resolution, said aloud (the card's gen --bins 36 case)
-        try:
-            bins, note = choose_bins(cfg.data, None)
-        except DatasetError as e:
-            parser.error(str(e))
-        cfg = dataclasses.replace(cfg, bins=bins)
-        notes.append(note)
-    cfg = dataclasses.replace(cfg, threads=cfg.threads or default_threads())
-    if cfg.planner not in PLANNERS and cfg.init_planner is None:
-        parser.error(f"unknown planner {cfg.planner!r}; choose from {sorted(PLANNERS)}")
     try:
-        resolve_device(cfg.device)
-    except ValueError as e:
+        cfg, notes = resolve(cfg, given_fields(args), resumed=args.resume)
+    except ConfigError as e:
         parser.error(str(e))
-    try:
-        for split in SPLITS:
-            with_image = True if cfg.mapper or cfg.init_mapper else None
-            ds = ArmDataset(cfg.data, split, cfg.bins, with_image=with_image)
-            if len(ds) == 0:  # an empty split trains, validates or tests nothing
-                parser.error(
-                    f"{cfg.data}: the {split} split is empty; training needs train, val and "
-                    "test scenes"
-                )
-    except DatasetError as e:
-        msg = str(e)
-        if (cfg.mapper or cfg.init_mapper) and "workspace" in msg:
-            msg += (f" (--mapper {cfg.mapper} needs them)" if cfg.mapper
-                    else " (--init-mapper needs them)")
-        parser.error(msg)
-    if cfg.init_mapper is not None:
-        cfg = _init_mapper_config(parser, args, cfg, ds.attrs)
-    try:  # say which key wants which type, naming the flag (not a failed comparison later)
-        opts = parse_opts(cfg.planner_opt, "--planner-opt")
-        if cfg.planner in PLANNERS:
-            check_field_types(PLANNERS[cfg.planner].config_cls, opts, "--planner-opt")
-        if cfg.mapper and cfg.init_mapper is None:  # built for the file's image size
-            try:  # the mapper checks its own options (each registry entry has its own)
-                check_mapper(cfg, build_mapper(
-                    name=cfg.mapper, bins=cfg.bins, **mapper_kwargs(cfg, ds.attrs)
-                ))
-            except (TypeError, ValueError) as e:
-                msg = str(e)
-                raise ValueError(msg if msg.startswith("--") else f"--mapper-opt: {msg}") from e
-    except (TypeError, ValueError) as e:
-        parser.error(str(e) if str(e).startswith("--") else f"bad --mapper-opt: {e}")
-    if cfg.init_planner is not None:
-        try:
-            ck = runs.read_checkpoint(Path(cfg.init_planner) / "best.pt")
-        except runs.RunError as e:
-            parser.error(f"--init-planner: {e}")
-        cfg, note = _init_planner_config(parser, args, cfg, ck)
-        notes += [note] if note else []
-    try:  # every planner value is checked at build time, before any file is written
-        if cfg.init_planner is not None:
-            planner = runs.build_planner_from(ck, bins=cfg.bins, name=cfg.planner,
-                                              **planner_kwargs(cfg))
-        else:
-            planner = build_planner(cfg.planner, cfg.bins, **planner_kwargs(cfg))
-        check_planner(cfg, planner)
-    except (TypeError, ValueError) as e:
-        parser.error(f"bad planner config: {e}")
     stamp = datetime.datetime.now().strftime(_STAMP)
     out = (
         Path(cfg.out)
@@ -246,72 +177,6 @@ def _resolve(
             )
             mode = "finished"
     return dataclasses.replace(cfg, out=str(out)), out, mode, notes
-
-
-def _init_planner_config(
-    parser: argparse.ArgumentParser, args: argparse.Namespace, cfg: TrainConfig,
-    ck: dict[str, Any],
-) -> tuple[TrainConfig, str]:
-    """The config of a run that starts from --init-planner's checkpoint `ck`: its planner (or
-    --planner, when that is the other form of the same family: `convgppn` and `id-convgppn`
-    share their parameters) and, at another resolution, its K scaled by bins / trained bins
-    unless --k is given. Returns (config, a note for the user or "")."""
-    from arm_idp.nets.planners import PLANNERS
-
-    held = ck["planner_name"]
-    family = held.removeprefix("id-")
-    name = cfg.planner if args.resume else held  # a resumed run keeps the name it chose
-    if args.planner is not None and not args.resume:
-        if args.planner.removeprefix("id-") != family or args.planner not in PLANNERS:
-            parser.error(
-                f"--init-planner: {cfg.init_planner} holds a {held!r} planner; --planner "
-                f"{args.planner!r} cannot start from it (choose {family!r} or 'id-{family}', "
-                "or drop --planner)"
-            )
-        name = args.planner
-    note = ""
-    trained_bins = int(ck["planner_bins"])
-    if trained_bins != cfg.bins and cfg.k is None:
-        k = runs.scaled_k(int(ck["planner_config"]["k"]), trained_bins, cfg.bins)
-        cfg = dataclasses.replace(cfg, k=k)
-        note = (f"--init-planner: {cfg.init_planner} was trained at {trained_bins} bins with "
-                f"K={ck['planner_config']['k']}; fine-tuning at {cfg.bins} bins with K={k} "
-                "(scaled by bins; --k sets it)")
-    return dataclasses.replace(cfg, planner=name), note
-
-
-def _init_mapper_config(
-    parser: argparse.ArgumentParser, args: argparse.Namespace, cfg: TrainConfig,
-    attrs: dict[str, Any],
-) -> TrainConfig:
-    """The config of a run whose mapper starts from --init-mapper's best.pt: that mapper, which
-    must fit --bins and the data file's images (`attrs`). Its config travels with its weights,
-    so --mapper may only name it and --mapper-opt is refused."""
-    try:
-        ck = runs.read_checkpoint(Path(cfg.init_mapper) / "best.pt")
-        mapper = runs.build_mapper_from(ck)
-    except runs.RunError as e:
-        parser.error(f"--init-mapper: {e}")
-    if mapper is None:
-        parser.error(f"--init-mapper: {cfg.init_mapper} is a C-space run; it holds no mapper")
-    if args.mapper is not None and canonical(args.mapper) != mapper.name:
-        parser.error(f"--init-mapper: {cfg.init_mapper} holds a {mapper.name!r} mapper; "
-                     f"--mapper {args.mapper!r} cannot start from it (drop --mapper)")
-    if args.mapper_opt is not None:  # on --resume the changed-flags check refused it already
-        parser.error(f"--mapper-opt: the mapper's config comes from --init-mapper "
-                     f"{cfg.init_mapper} ({ck['mapper_config']})")
-    if int(ck["planner_bins"]) != cfg.bins:
-        parser.error(f"--init-mapper: {cfg.init_mapper}'s mapper outputs {ck['planner_bins']}-bin "
-                     f"maps, not --bins {cfg.bins}")
-    try:
-        check_mapper(cfg, mapper)
-    except ValueError as e:
-        parser.error(f"--init-mapper: {e}")
-    if mapper.config["image_size"] != int(attrs["image_size"]):
-        parser.error(f"--init-mapper: {cfg.init_mapper}'s mapper takes "
-                     f"{mapper.config['image_size']}-pixel images, {cfg.data} holds "
-                     f"{attrs['image_size']}-pixel ones")
-    return dataclasses.replace(cfg, mapper=mapper.name)
 
 
 # ------------------------------------------------------------------------------------------ main
@@ -364,7 +229,7 @@ def main(argv: list[str] | None = None) -> int:
             if test is None or not test.get("diverged"):
                 return 1  # diverged before its first checkpoint: there is nothing to test
             print(f"the run diverged: {out / 'test.json'} holds the test metrics of best.pt "
-                  f"(epoch {test['epoch']}), flagged diverged: {runs.result_text(test)}",
+                  f"(epoch {test['epoch']}), flagged diverged: {evaluation.result_text(test)}",
                   file=sys.stderr, flush=True)
             return DIVERGED_EXIT
         except (TrainingError, runs.RunError) as e:

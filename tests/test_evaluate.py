@@ -16,7 +16,7 @@ import torch
 from test_dataset import scribble_chunk  # corrupt-file fixtures
 from tiny_runs import BINS, _corrupt_at, _one_error_line, _only_line
 
-from arm_idp import evaluate, runs
+from arm_idp import evaluate, evaluation, runs
 from arm_idp.config import REPO_ROOT
 from arm_idp.dataset import ArmDataset
 
@@ -25,7 +25,7 @@ def test_load_run_predict_and_evaluate(cspace_run, data, capsys, tmp_path):
     run = runs.load_run(cspace_run, "cpu", k=12)
     assert run.planner.config["k"] == 12 and run.mapper is None
     ds = ArmDataset(data, "test", BINS)
-    single = runs.predict_actions(run, ds[0])
+    single = evaluation.predict_actions(run, ds[0])
     assert single.shape == (1, BINS, BINS) and single.dtype == torch.int64
     assert int(single.min()) >= 0 and int(single.max()) <= 3
     out = tmp_path / "eval.json"
@@ -57,6 +57,33 @@ class _TableMapper(torch.nn.Module):
 
     def forward(self, image):
         return torch.stack([self.table[im.cpu().numpy().tobytes()] for im in image])
+
+
+def test_test_json_and_an_evaluation_are_one_document(cspace_run, tmp_path):
+    """train's test.json and evaluate's JSON come from one writer (evaluation.document): the
+    same keys in the same order (test.json adds val_success and epochs_done), the same values
+    for the same checkpoint, K and data."""
+    out = tmp_path / "eval.json"
+    assert evaluate.main(["--run", str(cspace_run), "--json", str(out), "--no-progress"]) == 0
+    ev, test = (json.loads(p.read_text()) for p in (out, cspace_run / "test.json"))
+    assert list(test) == [*ev, "val_success", "epochs_done"]
+    for key in set(ev) - {"seconds", "run"}:
+        assert test[key] == pytest.approx(ev[key]) if isinstance(ev[key], float) \
+            else test[key] == ev[key], key
+
+
+def test_a_test_json_of_an_older_version_reads_in_todays_schema(cspace_run):
+    """Before one writer, test.json held no run, planner, resolution, tolerance or data, and
+    named its checkpoint "best.pt": `upgraded` (what verify and publish read through) fills
+    them from config.json as train tested, equal to what train writes today."""
+    test = json.loads((cspace_run / "test.json").read_text())
+    config = json.loads((cspace_run / "config.json").read_text())
+    new_keys = ("run", "policy", "planner", "mapper", "bins", "trained_bins", "trained_k", "tol",
+                "data", "limit")
+    old = {**{k: v for k, v in test.items() if k not in new_keys}, "checkpoint": "best.pt"}
+    assert list(evaluation.upgraded(old, config)) == list(test)
+    assert evaluation.upgraded(old, config) == {**test, "run": config["train"]["out"]}
+    assert evaluation.upgraded(test, config) == test  # today's document: unchanged
 
 
 def _evaluate_with_mapper(monkeypatch, ws_run, tmp_path, mapper, *extra):
@@ -98,7 +125,7 @@ def test_mapper_and_bfs_plans_on_the_mappers_map_not_the_truth(ws_run, data, tmp
     assert doc["success"] < 1.0 and doc["mapper_iou_pooled"] == 0.0
     run = runs.load_run(ws_run, "cpu")  # the real mapper: the same path gives a valid score
     sample = ArmDataset(data, "test", BINS, with_image=True)[0]
-    acts = runs.predict_actions(run, sample, "bfs")
+    acts = evaluation.predict_actions(run, sample, "bfs")
     assert acts.shape == (1, BINS, BINS) and acts.dtype == torch.int64
 
 

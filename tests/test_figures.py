@@ -89,7 +89,7 @@ def test_scenes_figure_panels(n, tmp_path):
     coloured by its greedy action (legend: one distinct colour per action), with an arrow per
     free cell up to 18 bins and none above (a 36-bin arrow is a dot)."""
     from arm_idp import palette
-    from arm_idp.runs import predict
+    from arm_idp.evaluation import predict
     from arm_idp.world.policy import ACTION_DELTAS
 
     run, samples = _scene_run(n, (2, 5))

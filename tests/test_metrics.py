@@ -276,7 +276,7 @@ def test_pooled_and_per_scene_iou_over_a_split():
     no longer flatters the mapper. One batch per scene, so a mean of per-batch ratios (0.75)
     would fail too: the pooled IoU is a ratio of sums over the whole loader.
     """
-    from arm_idp import runs
+    from arm_idp import evaluation
 
     n = 4
     occ = torch.zeros(2, 1, n, n)
@@ -291,7 +291,7 @@ def test_pooled_and_per_scene_iou_over_a_split():
          "opt_actions": torch.zeros(1, n, n, dtype=torch.int64)}
         for k in range(2)
     ]
-    m = runs.evaluate_loader(_UniformPlanner(), _LogitsInImage(), batches, torch.device("cpu"),
+    m = evaluation.evaluate_loader(_UniformPlanner(), _LogitsInImage(), batches, torch.device("cpu"),
                              oracle=False)
     assert m["mapper_iou_per_scene"] == pytest.approx(0.75)
     assert m["mapper_iou_pooled"] == pytest.approx(0.5)

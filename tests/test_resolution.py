@@ -10,7 +10,7 @@ import re
 import pytest
 import torch
 
-from arm_idp import evaluate, gen, runs, train
+from arm_idp import evaluate, evaluation, gen, runs, train
 from arm_idp.dataset import ArmDataset
 from arm_idp.lab import grid as lab_grid
 from arm_idp.lab import scheduler
@@ -98,7 +98,7 @@ def test_bins_plans_another_resolution_with_k_scaled(run8, data, capsys):
     assert run.planner.bins == 16 and run.planner.config["k"] == 12
     ds = ArmDataset(data, "test", 16)
     loader = torch.utils.data.DataLoader(ds, batch_size=64)
-    metrics = runs.evaluate_loader(run.planner, None, loader, torch.device("cpu"))
+    metrics = evaluation.evaluate_loader(run.planner, None, loader, torch.device("cpu"))
     assert metrics["success"] == pytest.approx(doc["success"])
     assert evaluate.main(["--run", str(run8), "--bins", "16", "--k", "20", "--no-progress"]) == 0
     assert json.loads((run8 / "eval-test-best-k20-n16.json").read_text())["k"] == 20

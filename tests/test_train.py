@@ -38,7 +38,7 @@ from tiny_runs import (
     _tree,
 )
 
-from arm_idp import evaluate, gen, learn, runs, train
+from arm_idp import evaluate, evaluation, gen, learn, runs, train
 from arm_idp.dataset import ArmDataset
 from arm_idp.nets.mapper import MAPPERS, build_mapper
 from arm_idp.nets.metrics import success_optimal
@@ -204,7 +204,7 @@ def test_workspace_task_three_stages(ws_run, data):
     run = runs.load_run(out, "cpu")
     assert run.mapper is not None
     sample = ArmDataset(data, "test", BINS, with_image=True)[0]
-    pred = runs.predict(run, sample)
+    pred = evaluation.predict(run, sample)
     # at test time the planner plans from sigmoid(mapper(image)) (the training loop: below)
     with torch.no_grad():
         logits = run.mapper(sample["workspace"][None])
@@ -234,7 +234,7 @@ def test_train_every_mapper_end_to_end(name, data, tmp_path):
     run = runs.load_run(out, "cpu")
     assert run.mapper.name == name
     sample = ArmDataset(data, "test", BINS, with_image=True)[0]
-    pred = runs.predict(run, sample)
+    pred = evaluation.predict(run, sample)
     assert pred["mapper_logits"].shape == (1, 1, BINS, BINS)
     assert evaluate.main(["--run", str(out), "--policy", "bfs", "--limit", "4",
                           "--no-progress", "--threads", "1"]) == 0

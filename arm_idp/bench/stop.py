@@ -90,7 +90,8 @@ def _evaluate(cfg: StopBenchConfig, run: str, bins: int, rule: str) -> dict[str,
     from torch.utils.data import DataLoader, Subset
 
     from arm_idp.dataset import ArmDataset
-    from arm_idp.runs import evaluate_loader, load_run, read_checkpoint, scaled_k
+    from arm_idp.runs import load_run, read_checkpoint, scaled_k
+    from arm_idp.evaluation import evaluate_loader
 
     ckpt = read_checkpoint(Path(run) / "best.pt")
     k = max(1, round(scaled_k(int(ckpt["planner_config"]["k"]), int(ckpt["planner_bins"]), bins)

@@ -17,7 +17,6 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import itertools
-import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -200,26 +199,19 @@ def _evaluate_table(ev: dict, where: str) -> tuple[int, bool, tuple[int, ...], t
     return executed, dynamic, tuple(k_scale), tuple(eval_bins)
 
 
-def check_run_config(cfg: Any, data: str, checked: set) -> None:
-    """Builds the planner (and mapper) a run's config asks for, as train would, each config once
-    (`checked` holds those seen): a refused option fails here, before any training."""
-    from arm_idp.learn import check_planner, mapper_kwargs, planner_kwargs
-    from arm_idp.nets.mapper import build_mapper, config_cls
-    from arm_idp.nets.planners import PLANNERS, build_planner
+def check_run_config(cfg: Any, data: str, attrs: dict[str, dict]) -> None:
+    """`learn.resolve` of a run's config before its files exist: a refused option fails here,
+    before any training (`attrs`: the image attributes of each data file, read once)."""
+    from arm_idp.learn import ConfigError, resolve
 
-    key = json.dumps([cfg.planner, cfg.bins, planner_kwargs(cfg)], sort_keys=True)
-    if cfg.planner in PLANNERS and key not in checked:
-        check_planner(cfg, build_planner(cfg.planner, cfg.bins, **planner_kwargs(cfg)))
-        checked.add(key)
-    key = json.dumps([cfg.mapper, cfg.bins, cfg.mapper_opt, data])
-    if cfg.mapper and key not in checked:
-        try:
-            build_mapper(name=cfg.mapper, bins=cfg.bins, **mapper_kwargs(cfg, _image_attrs(data)))
-        except (TypeError, ValueError) as e:  # a typo'd key: every run would fail
-            keys = [f.name for f in dataclasses.fields(config_cls(cfg.mapper))]
-            raise GridError(f"mapper_opt of the {cfg.mapper} mapper: {e} (its keys: "
-                            f"{', '.join(keys)})") from None
-        checked.add(key)
+    if data not in attrs:
+        attrs[data] = _image_attrs(data)
+    try:
+        resolve(cfg, files=False, attrs=attrs[data] if cfg.mapper else None)
+    except ConfigError as e:
+        msg = str(e).removeprefix("bad planner config: ")  # a grid's tables, not train's flags
+        raise GridError(msg.replace("--mapper-opt: ", f"mapper_opt of the {cfg.mapper} mapper: ",
+                                    1)) from None
 
 
 def read_toml(path: Path, kind: str, keys: tuple[str, ...]) -> tuple[str, dict]:
@@ -297,7 +289,7 @@ def load_grid(path: str | os.PathLike, out: str | None = None, seeds: list[int] 
         raise GridError(f"{where}: no [task.NAME] table (e.g. [task.cspace] bins = [18])")
     executed, dynamic, k_scale, eval_bins = _evaluate_table(_table(doc, "evaluate", where), where)
     exp = Path(out or doc.get("out") or Path("runs") / path.stem)
-    specs, checked = [], set()
+    specs, attrs = [], {}
     for task, task_flags in tasks.items():
         for label, bins, planner, k, seed in itertools.product(labels, task_bins[task], planners,
                                                                ks, seeds):
@@ -310,7 +302,7 @@ def load_grid(path: str | os.PathLike, out: str | None = None, seeds: list[int] 
                     "--out", str(exp / name)]
             try:
                 cfg = _train_config(argv)
-                check_run_config(cfg, data[label], checked)
+                check_run_config(cfg, data[label], attrs)
             except (GridError, TypeError, ValueError) as e:
                 raise GridError(f"{where}: {name}: {e}") from None
             specs.append(RunSpec(name, task, bins, label, planner, k, seed, tuple(argv),

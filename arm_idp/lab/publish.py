@@ -19,7 +19,8 @@ from pathlib import Path
 from typing import Any
 
 from arm_idp import runs
-from arm_idp.config import replace_when_done
+from arm_idp.config import atomic_write_text, replace_when_done
+from arm_idp.evaluation import upgraded
 from arm_idp.lab import recipes
 from arm_idp.lab.grid import PROG, RUNS_FOLDER, GridError, load_grid
 from arm_idp.lab.report import collect
@@ -57,13 +58,11 @@ def split_digests(path: str | os.PathLike, split: str) -> dict[str, str]:
 
 
 def evaluations(run_dir: Path) -> list[tuple[Path, dict[str, Any]]]:
-    """(file, doc) of test.json and every eval-*.json of a run."""
+    """(file, document) of test.json and every eval-*.json of a run, each in today's schema
+    (`evaluation.upgraded`: a document written by an older version reads the same)."""
+    config = json.loads((run_dir / runs.CONFIG_FILE).read_text())
     paths = [run_dir / "test.json", *sorted(run_dir.glob("eval-*.json"))]
-    return [(p, json.loads(p.read_text())) for p in paths]
-
-
-def data_of(doc: dict[str, Any], config: dict[str, Any]) -> str:
-    return doc.get("data") or config["train"]["data"]  # test.json: the run's own file
+    return [(p, upgraded(json.loads(p.read_text()), config)) for p in paths]
 
 
 def data_records(run_dir: str | os.PathLike) -> dict[str, Any]:
@@ -77,7 +76,7 @@ def data_records(run_dir: str | os.PathLike) -> dict[str, Any]:
     config = json.loads((run_dir / runs.CONFIG_FILE).read_text())
     splits: dict[str, set[str]] = {config["train"]["data"]: {"train", "val"}}
     for _, doc in evaluations(run_dir):
-        splits.setdefault(data_of(doc, config), set()).add(doc.get("split", "test"))
+        splits.setdefault(doc["data"], set()).add(doc["split"])
     out = {}
     for data, names in sorted(splits.items()):
         with open_checked(data) as f:
@@ -122,9 +121,11 @@ def publish_run(run_dir: str | os.PathLike, dest: str | os.PathLike) -> list[Pat
     dest.mkdir(parents=True, exist_ok=True)
     written = [dest / "best.pt"]
     runs.save_checkpoint({k: v for k, v in ckpt.items() if k not in _TRAINING_STATE}, written[0])
-    names = [n for n in PUBLISHED_FILES if (run_dir / n).is_file()]
-    names += sorted(p.name for p in run_dir.glob("eval-*.json"))
+    names = [n for n in PUBLISHED_FILES if (run_dir / n).is_file() and n != "test.json"]
     written += [copy_file(run_dir / name, dest / name) for name in names]
+    for path, doc in evaluations(run_dir):  # one schema under results/, whatever wrote them
+        atomic_write_text(json.dumps(doc, indent=2) + "\n", dest / path.name)
+        written.append(dest / path.name)
     record = recipes.record_of(run_dir)
     if record is not None:  # the recipe and stage that made it
         written.append(copy_file(record, dest / recipes.RECIPE_FILE))

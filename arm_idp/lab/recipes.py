@@ -128,7 +128,7 @@ def load_recipe(path: str | os.PathLike, out: str | None = None, check_data: boo
     order = _stage_order(flags, where)
     executed, dynamic, k_scale, eval_bins = _evaluate_table(_table(doc, "evaluate", where), where)
     exp = Path(out or doc.get("out") or DEFAULT_OUT)
-    specs, records, image_sizes, checked = [], {}, {}, set()
+    specs, records, image_sizes, attrs = [], {}, {}, {}
     for seed in seeds:
         for stage in order:
             name = f"{stage}-s{seed}"
@@ -147,7 +147,7 @@ def load_recipe(path: str | os.PathLike, out: str | None = None, check_data: boo
             argv += ["--out", str(exp / name)]
             try:
                 cfg = _train_config(argv)
-                check_run_config(cfg, str(table_data), checked)
+                check_run_config(cfg, str(table_data), attrs)
             except (GridError, TypeError, ValueError) as e:
                 raise GridError(f"{where}: stage {stage}: {e}") from None
             if check_data:

@@ -251,10 +251,9 @@ def figures(grid: Grid, rows: list[dict], folder: Path,
     peak MB vs K per planner) and curves.png (val %success per epoch, ADP and IDP overlaid per
     family, one line style per K): a row of panels per task, means over finished runs' seeds.
     With a test-time K sweep also success_vs_test_k.png (`sweep_figure`)."""
-    import matplotlib
+    from arm_idp.figures import pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     from matplotlib.ticker import MaxNLocator
 
     done = [(s, r) for s, r in zip(grid.runs, rows) if r["status"] in DONE]
@@ -326,10 +325,9 @@ def figures(grid: Grid, rows: list[dict], folder: Path,
 def sweep_figure(sweep: list[dict], path: Path) -> Path:
     """Test %success of each cell's best run vs test-time K (as a multiple of its K), one panel
     per task, a line per planner and planned resolution: flat lines are fixed points."""
-    import matplotlib
+    from arm_idp.figures import pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     tasks = list(dict.fromkeys((r["task"], r["bins"], r["label"]) for r in sweep))
     fig, axes = plt.subplots(1, len(tasks), squeeze=False, figsize=(4.5 * len(tasks), 3.2))

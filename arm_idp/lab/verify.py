@@ -32,11 +32,9 @@ from arm_idp.lab.publish import (
     DATA_FILE,
     GEN_COMMAND,
     VerifyError,
-    data_of,
     evaluations,
     split_digests,
 )
-from arm_idp.nets.planners import PLANNERS
 
 # the numbers verify compares, at the digits the tables print them (percent for fractions)
 _PERCENT = {"success": 2, "optimal": 2, "episode_success": 2, "episode_optimal": 2,
@@ -138,27 +136,18 @@ def resolve_data(name: str, record: dict[str, Any], data_dir: Path) -> Path:
 
 def plan_checks(run: Path, data: dict[str, Path]) -> list[Check]:
     """evaluate's flags that redo each of a published run's evaluations."""
-    config = json.loads((run / runs.CONFIG_FILE).read_text())
-    trained_bins = config["planner"]["bins"]
-    # an implicit planner's tolerance (only they take --tol): what train's test.json ran at
-    implicit = PLANNERS[config["planner"]["name"]].implicit
-    trained_tol = config["planner"]["config"].get("tol") if implicit else None
     checks = []
     for path, doc in evaluations(run):
-        argv = ["--run", str(run), "--split", doc.get("split", "test"),
-                "--data", str(data[data_of(doc, config)])]
-        if doc.get("policy", "planner") != "planner":
+        argv = ["--run", str(run), "--split", doc["split"], "--data", str(data[doc["data"]])]
+        if doc["policy"] != "planner":
             argv += ["--policy", doc["policy"]]
-        elif doc.get("k") is not None:
+        elif doc["k"] is not None:
             argv += ["--k", str(doc["k"])]
-            # test.json records no tolerance: train tested at the trained one, which is spelled
-            # out so that an evaluation JSON at the same K shares its evaluate run
-            tol = doc.get("tol", trained_tol)
-            if tol is not None:
-                argv += ["--tol", repr(tol)]
-        if doc.get("bins") not in (None, trained_bins):
+            if doc["tol"] is not None:  # spelled out: an evaluation at the same K and tolerance
+                argv += ["--tol", repr(doc["tol"])]  # shares test.json's evaluate run
+        if doc["bins"] != doc["trained_bins"]:
             argv += ["--bins", str(doc["bins"])]
-        if doc.get("limit") is not None:
+        if doc["limit"] is not None:
             argv += ["--limit", str(doc["limit"])]
         if doc.get("executed"):
             argv += ["--executed", str(doc["executed"]["n"])]

@@ -1,6 +1,6 @@
 """Training, behind `python -m arm_idp.train`: the config (config) and its flags (flags), the
-process group and random state (dist), the loop (loop), what a run prints (report) and its
-folder's life (rundir).
+check before training (resolve), the process group and random state (dist), the loop (loop),
+what a run prints (report) and its folder's life (rundir).
 
     from arm_idp.learn import TrainConfig, train
 """
@@ -19,15 +19,28 @@ from arm_idp.learn.config import (
                                   planner_kwargs,
                                   runs_config_from,
 )
-from arm_idp.learn.flags import (RESUME_MAY_CHANGE, add_train_args, changed_flags,
-                                 config_from_args, config_from_argv, given_fields)
 from arm_idp.learn.dist import Dist, barrier, init_distributed, rng_state, set_rng_state
-from arm_idp.learn.loop import (DIVERGED_EXIT, Diverged, TrainingError, make_optimizer, train,
-                                train_epoch)
+from arm_idp.learn.flags import (
+                                  RESUME_MAY_CHANGE,
+                                  add_train_args,
+                                  changed_flags,
+                                  config_from_args,
+                                  config_from_argv,
+                                  given_fields,
+)
+from arm_idp.learn.loop import (
+                                  DIVERGED_EXIT,
+                                  Diverged,
+                                  TrainingError,
+                                  make_optimizer,
+                                  train,
+                                  train_epoch,
+)
 from arm_idp.learn.report import epoch_summary, plan_text, stage_plan, unconverged_warning
+from arm_idp.learn.resolve import ConfigError, resolve
 
 __all__ = [
-    "DEFAULT_EPOCHS", "SCHEDULES", "STAGES", "TRAIN_OPTS", "TrainConfig", "check_mapper",
+    "ConfigError", "resolve", "DEFAULT_EPOCHS", "SCHEDULES", "STAGES", "TRAIN_OPTS", "TrainConfig", "check_mapper",
     "check_planner", "flag", "format_opts", "RESUME_MAY_CHANGE", "add_train_args", "changed_flags",
     "config_from_args", "config_from_argv", "given_fields", "mapper_kwargs", "parse_opts",
     "planner_kwargs", "runs_config_from", "Dist", "barrier", "init_distributed", "rng_state",

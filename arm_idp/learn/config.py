@@ -10,8 +10,6 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
-from torch import nn
-
 from arm_idp.config import (
     default_threads,
 )
@@ -387,20 +385,22 @@ def planner_kwargs(cfg: TrainConfig) -> dict[str, Any]:
     return kw
 
 
-def check_planner(cfg: TrainConfig, planner: nn.Module) -> None:
-    """Raises ValueError when the flags ask the planner for what it cannot give."""
-    if cfg.penalty > 0 and not (planner.implicit and planner.config["jac_samples"] > 0):
+def check_planner(cfg: TrainConfig, name: str, planner: Any) -> None:
+    """Raises ValueError when the flags ask planner `name` (its checked config `planner`,
+    `nets.planners.planner_config`) for what it cannot give."""
+    if cfg.penalty > 0 and not (PLANNERS[name].implicit and planner.jac_samples > 0):
         raise ValueError(
             f"--jac-weight needs an implicit (id-) planner with jac_samples >= 1, got "
-            f"{planner.name} with jac_samples={planner.config['jac_samples']}"
+            f"{name} with jac_samples={planner.jac_samples}"
         )
 
 
-def check_mapper(cfg: TrainConfig, mapper: nn.Module) -> None:
-    """Raises ValueError when the flags ask the mapper for what it cannot give."""
-    if cfg.sdf_weight > 0 and getattr(mapper, "signed", None) is None:
+def check_mapper(cfg: TrainConfig, name: str, mapper: Any) -> None:
+    """Raises ValueError when the flags ask mapper `name` (its checked config `mapper`,
+    `nets.mapper.mapper_config`) for what it cannot give."""
+    if cfg.sdf_weight > 0 and not getattr(mapper, "subpixel", 0):
         raise ValueError(f"{flag('sdf_weight')} needs the unet mapper's sub-pixel stage "
-                         f"(--mapper-opt subpixel=W); this {mapper.name} mapper has none")
+                         f"(--mapper-opt subpixel=W); this {name} mapper has none")
 
 
 def mapper_kwargs(cfg: TrainConfig, attrs: dict[str, Any]) -> dict[str, Any]:

@@ -64,7 +64,7 @@ def evaluate_executed(data_path: str | Path, split: str, bins: int, count: int |
     """Executed success (docs/spec.md §4) of a policy on the first `count` scenes of a split.
 
     The policy is actions_fn, else the trained run (a run directory or a `runs.load_run` result,
-    planning through `runs.predict_actions`, i.e. through the mapper when the run has one, with
+    planning through `evaluation.predict_actions`, i.e. through the mapper when the run has one, with
     its planner or, run_policy="bfs", the BFS expert on the mapper's map), else the BFS expert on
     the true C-space (lowest optimal action bit of opt_actions).
 
@@ -73,7 +73,7 @@ def evaluate_executed(data_path: str | Path, split: str, bins: int, count: int |
         count: scenes to evaluate (None = all from `first` on; clamped to the split).
         actions_fn: batch (dict of stacked `ArmDataset` tensors, B first) -> (B, n, n) int actions.
         dynamic: execute with mj_step and the position actuators instead of kinematically.
-        run_policy: how the run chooses its actions, one of `runs.POLICIES`.
+        run_policy: how the run chooses its actions, one of `evaluation.POLICIES`.
     Returns:
         dict: n, executed_success, plan_success (reached the goal cell in C-space), reached,
         contact and missed_goal (the failures split, see `summarize`), mean_path_ratio
@@ -94,10 +94,10 @@ def evaluate_executed(data_path: str | Path, split: str, bins: int, count: int |
     stop = len(data) if count is None else min(len(data), first + count)
     policy = "custom"
     if actions_fn is None and run is not None:
-        from arm_idp import runs  # local: trained runs pull in the planners
+        from arm_idp import evaluation, runs  # local: trained runs pull in the planners
 
         run = runs.load_run(run, device) if isinstance(run, (str, Path)) else run
-        actions_fn = lambda batch: runs.predict_actions(run, batch, run_policy)  # noqa: E731
+        actions_fn = lambda batch: evaluation.predict_actions(run, batch, run_policy)  # noqa: E731
         policy = "run" if run_policy == "planner" else f"run-{run_policy}"
     elif actions_fn is None:
         actions_fn, policy = (lambda batch: expert_actions(_numpy(batch["opt_actions"]))), "expert"

@@ -17,7 +17,7 @@ import argparse
 import torch
 from torch.utils.data import DataLoader, Subset
 
-from arm_idp import runs
+from arm_idp import evaluation, runs
 from arm_idp.dataset import ArmDataset
 from arm_idp.nets.metrics import follow_policy
 
@@ -38,7 +38,7 @@ def main() -> None:
     counts: dict[int, list[int]] = {}  # band -> [cells, reached, optimal]
     with torch.no_grad():
         for batch in loader:
-            chosen = runs.choose_actions(run.planner, None, batch)
+            chosen = evaluation.choose_actions(run.planner, None, batch)
             cells = follow_policy(chosen["actions"], batch["occupancy"], batch["goal"],
                                   batch["dist"])
             d = cells["dist"]

@@ -27,7 +27,7 @@ ALIASES = {"kinematic": "unet"}  # earlier names a user may still type (publishe
 
 __all__ = [
     "IMAGE_SIZE", "MAPPERS", "KinematicConfig", "MapperConfig", "ResFCConfig", "UNetConfig",
-    "build_mapper", "canonical", "config_cls", "stored_name",
+    "build_mapper", "canonical", "config_cls", "mapper_config", "stored_name",
 ]
 
 
@@ -58,11 +58,20 @@ def build_mapper(bins: int, name: str = "unet", **config) -> nn.Module:
         **m.config) rebuilds it): (B, 1, S, S) float -> (B, 1, n, n) logits, S = image_size.
     """
     name = canonical(name)
+    return MAPPERS[name](int(bins), mapper_config(bins, name, **config))
+
+
+def mapper_config(bins: int, name: str = "unet", **config) -> MapperConfig:
+    """The checked config of the mapper `build_mapper` would build (no module is built).
+
+    Raises:
+        TypeError, ValueError: as build_mapper.
+    """
     cls = config_cls(name)
     if int(bins) != bins or bins < 4:
         raise ValueError(f"bins must be an integer >= 4, got {bins}")
-    check_field_types(cls, config, f"mapper {name!r}")
-    return MAPPERS[name](int(bins), cls(**config))
+    check_field_types(cls, config, f"mapper {canonical(name)!r}")
+    return cls(**config)
 
 
 def stored_name(name: str, config: dict) -> str:

@@ -75,6 +75,18 @@ def build_planner(name: str, bins: int, base: Mapping[str, Any] | None = None,
             implicit planner (no fixed point guarantee).
     """
     spec = _spec(name)
+    cfg = planner_config(name, bins, base, **config)
+    return Planner(name, bins, spec.family_cls(cfg), cfg, implicit=spec.implicit)
+
+
+def planner_config(name: str, bins: int, base: Mapping[str, Any] | None = None,
+                   **config: Any) -> IterConfig:
+    """The checked config of the planner `build_planner` would build (no module is built).
+
+    Raises:
+        ValueError: as build_planner.
+    """
+    spec = _spec(name)
     if not isinstance(bins, int) or isinstance(bins, bool) or bins < MIN_BINS:
         raise ValueError(f"bins must be an integer >= {MIN_BINS}, got {bins!r}")
     merged = {**(base or {}), **config}
@@ -89,7 +101,7 @@ def build_planner(name: str, bins: int, base: Mapping[str, Any] | None = None,
         raise ValueError(f"planner {name!r} needs contract=true: without it the step need not "
                          "have a fixed point (contract=false is for the unrolled "
                          f"{name.removeprefix(_IMPLICIT_PREFIX)!r})")
-    return Planner(name, bins, spec.family_cls(cfg), cfg, implicit=spec.implicit)
+    return cfg
 
 
-__all__ = ["PLANNERS", "Planner", "PlannerSpec", "build_planner", "config_keys"]
+__all__ = ["PLANNERS", "Planner", "PlannerSpec", "build_planner", "config_keys", "planner_config"]

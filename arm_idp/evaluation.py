@@ -1,0 +1,299 @@
+"""The one evaluation engine: how a run chooses its actions (its planner, or BFS on its mapper's
+map), the metrics of a loader on the true C-space (docs/spec.md §4), and the evaluation document
+that train's test.json and every `evaluate` JSON share (`document`), which `verify`, `collect`
+and the tables read.
+
+Document keys: run, checkpoint (best / last), epoch, policy, planner, mapper, bins, trained_bins,
+k, trained_k, tol, data, split, limit, samples, seconds, then the metrics of `evaluate_loader`;
+`evaluate --executed` adds executed (MuJoCo) and executed_dynamic, train's test.json adds
+val_success, epochs_done (`runs.current_test`) and diverged (when the run stopped diverging).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from arm_idp.nets.metrics import (
+    action_set_loss,
+    mapper_metrics,
+    policy_metrics,
+    pooled_iou,
+    torus_bfs,
+)
+from arm_idp.runs import Run, RunError
+from arm_idp.world import expert
+
+# how a run chooses its actions: the trained planner, or the classical baseline (BFS on the
+# mapper's thresholded map); `choose_actions` is the one place that tells them apart
+POLICIES = ("planner", "bfs")
+
+
+def _batched(batch: dict[str, Tensor], device: torch.device) -> dict[str, Tensor]:
+    """Moves a batch to `device`; a single sample (occupancy (1, n, n)) gains a batch axis."""
+    single = batch["occupancy"].dim() == 3
+    return {
+        k: (v[None] if single else v).to(device) for k, v in batch.items() if isinstance(v, Tensor)
+    }
+
+
+def planner_input(
+    mapper: nn.Module | None, batch: dict[str, Tensor]
+) -> tuple[Tensor, Tensor | None]:
+    """The occupancy the planner sees: the true C-space, or sigmoid(mapper(image)) (docs/spec.md §8).
+
+    The one definition: the trainer's joint stage, evaluation and prediction all call it.
+
+    Returns:
+        (occupancy (B, 1, n, n) float, mapper logits (B, 1, n, n) or None).
+    """
+    if mapper is None:
+        return batch["occupancy"], None
+    if "workspace" not in batch:
+        raise RunError("this run has a mapper but the batch holds no workspace image")
+    logits = mapper(batch["workspace"])
+    return torch.sigmoid(logits), logits
+
+
+def bfs_actions(occupancy: Tensor, goal: Tensor) -> Tensor:
+    """The classical baseline's policy: the BFS expert (docs/spec.md §4) on a thresholded C-space map.
+
+    Args:
+        occupancy: (B, 1, n, n) or (B, n, n) float, a map in [0, 1] (the mapper's probabilities);
+            a cell is occupied above OCCUPIED_THRESHOLD (0.5), as everywhere else.
+        goal: (B, 2) int cell indices.
+
+    Returns:
+        (B, n, n) int64 actions (docs/spec.md §4 order) on the occupancy's device: the expert's lowest
+        optimal action, 0 (N) where the map offers no path (the metrics then score the failure).
+        The goal cell counts as free whatever the map says: the task names it, so it is known to
+        be reachable, and a map that blocked it would leave every cell without an action.
+    """
+    occ = occupancy.reshape(-1, *occupancy.shape[-2:]).clone()
+    g = goal.reshape(-1, 2).long()
+    occ[torch.arange(len(g)), g[:, 0], g[:, 1]] = 0.0
+    dist = torus_bfs(occ, g).cpu().numpy()
+    opt = np.stack([expert.optimal_actions(d) for d in dist])
+    return torch.from_numpy(expert.expert_actions(opt)).to(occupancy.device)
+
+
+def choose_actions(
+    planner: nn.Module, mapper: nn.Module | None, b: dict[str, Tensor], policy: str = "planner"
+) -> dict[str, Any]:
+    """The one place a run's actions are chosen, for evaluation, prediction and execution.
+
+    Args:
+        planner, mapper: the run's modules (mapper None for a C-space run).
+        b: a batch on the modules' device ("occupancy", "goal_map", "goal", and "workspace" with
+            a mapper).
+        policy: "planner" (argmax of the planner's logits on `planner_input`) or "bfs" (the BFS
+            expert on the mapper's probabilities thresholded at 0.5, `bfs_actions`).
+
+    Returns:
+        dict: "actions" (B, n, n) int64, "logits" (B, 4, n, n) or None (bfs), "occupancy_in"
+        (B, 1, n, n) the map the policy saw, "mapper_logits" or None, "info" (solver stats).
+
+    Raises:
+        ValueError: an unknown policy; RunError: "bfs" without a mapper (on the true C-space
+            the BFS expert is the label itself, not a baseline).
+    """
+    if policy not in POLICIES:
+        raise ValueError(f"unknown policy {policy!r}; choose from {list(POLICIES)}")
+    if policy == "bfs" and mapper is None:
+        raise RunError("policy bfs plans on a mapper's C-space, and this run has no mapper")
+    occ_in, m_logits = planner_input(mapper, b)
+    if policy == "bfs":
+        actions, logits, info = bfs_actions(occ_in, b["goal"]), None, {}
+    else:
+        logits, info = planner(occ_in, b["goal_map"])
+        actions = logits.argmax(1)
+    return {
+        "actions": actions,
+        "logits": logits,
+        "occupancy_in": occ_in,
+        "mapper_logits": m_logits,
+        "info": info,
+    }
+
+
+@torch.no_grad()
+def predict(
+    run: Run, batch: dict[str, Tensor], use_mapper: bool = True, policy: str = "planner"
+) -> dict[str, Any]:
+    """Plans one batch with a reloaded run.
+
+    Args:
+        run: from load_run.
+        batch: ArmDataset sample(s): "occupancy" (B, 1, n, n), "goal_map" (B, 1, n, n), "goal"
+            (B, 2) and, for a run with a mapper, "workspace" (B, 1, S, S); a single unbatched
+            sample also works.
+        use_mapper: False plans on the true C-space even when the run has a mapper.
+        policy: one of POLICIES (see `choose_actions`).
+
+    Returns:
+        `choose_actions`'s dict: "actions" (B, n, n) int64 (docs/spec.md §4 order), "logits" (B, 4, n, n)
+        (None for bfs), "occupancy_in" (B, 1, n, n) what the policy saw, "mapper_logits" or
+        None, "info".
+    """
+    b = _batched(batch, run.device)
+    return choose_actions(run.planner, run.mapper if use_mapper else None, b, policy)
+
+
+def predict_actions(run: Run, batch: dict[str, Tensor], policy: str = "planner") -> Tensor:
+    """(B, n, n) int64 actions of `policy`, from the image through the mapper when the run has
+    one."""
+    return predict(run, batch, policy=policy)["actions"]
+
+
+def _mean_info(info: dict[str, Any], key: str) -> float | None:
+    v = info.get(key)
+    if v is None:
+        return None
+    return float(torch.as_tensor(v, dtype=torch.float32).mean())
+
+
+@torch.no_grad()
+def evaluate_loader(
+    planner: nn.Module,
+    mapper: nn.Module | None,
+    loader: Iterable[dict[str, Tensor]],
+    device: torch.device,
+    *,
+    oracle: bool = True,
+    progress: Any | None = None,
+    policy: str = "planner",
+) -> dict[str, float]:
+    """Mean metrics over a loader; always measured on the TRUE C-space (docs/spec.md §8).
+
+    Args:
+        policy: one of POLICIES (`choose_actions`); "bfs" has no planner logits, so no loss,
+            solver statistics or oracle.
+
+    Returns:
+        dict of floats: success, optimal, episode_success, episode_optimal, loss, fwd_iters
+        (mean forward iterations per sample), fwd_residual (mean final relative residual),
+        fwd_converged (IDP only: the share of samples whose forward solve met its tolerance
+        within K); with a mapper also mapper_accuracy, mapper_iou_pooled (over every cell of
+        the loader), mapper_iou_per_scene (mean over scenes, an all-free scene predicted all
+        free counting 1.0), mapper_bce and (when `oracle`) oracle_success / oracle_optimal (the
+        planner on the true C-space).
+    """
+    was = [(m, m.training) for m in (planner, mapper) if m is not None]
+    for m, _ in was:
+        m.eval()
+    sums: dict[str, float] = {}
+    count = 0
+    inter = union = 0.0  # occupied-cell counts over the whole loader (pooled IoU)
+
+    def add(key: str, values: Tensor | float, weight: int) -> None:
+        if isinstance(values, Tensor) and values.dim() > 0:  # per-sample values
+            v = float(values.float().sum())
+        else:  # a batch mean
+            v = float(values) * weight
+        sums[key] = sums.get(key, 0.0) + v
+
+    for batch in loader:
+        b = _batched(batch, device)
+        bsz = b["occupancy"].shape[0]
+        chosen = choose_actions(planner, mapper, b, policy)
+        logits, info, m_logits = chosen["logits"], chosen["info"], chosen["mapper_logits"]
+        pm = policy_metrics(
+            chosen["actions"], b["occupancy"], b["goal"], start=b["start"], dist=b["dist"]
+        )
+        for key, v in pm.items():
+            add(key, v, bsz)
+        if logits is not None:
+            add("loss", action_set_loss(logits, b["opt_actions"], b["dist"]), bsz)
+        for key in ("fwd_iters", "fwd_residual", "fwd_converged"):  # converged: IDP only
+            mean = _mean_info(info, key)
+            if mean is not None:
+                add(key, mean, bsz)
+        if m_logits is not None:
+            mm = mapper_metrics(m_logits, b["occupancy"])
+            add("mapper_accuracy", mm["accuracy"], bsz)
+            add("mapper_iou_per_scene", mm["iou"], bsz)
+            inter += float(mm["intersection"].sum())
+            union += float(mm["union"].sum())
+            bce = torch.nn.functional.binary_cross_entropy_with_logits(m_logits, b["occupancy"])
+            add("mapper_bce", bce, bsz)
+            if oracle and logits is not None:
+                logits_o, _ = planner(b["occupancy"], b["goal_map"])
+                po = policy_metrics(logits_o.argmax(1), b["occupancy"], b["goal"], dist=b["dist"])
+                add("oracle_success", po["success"], bsz)
+                add("oracle_optimal", po["optimal"], bsz)
+        count += bsz
+        if progress is not None:
+            progress.update(1)
+    for m, mode in was:
+        m.train(mode)
+    if count == 0:
+        raise RunError("evaluation loader is empty")
+    out = {k: v / count for k, v in sums.items()}
+    if mapper is not None:  # a ratio of sums, not a mean of per-batch ratios
+        out["mapper_iou_pooled"] = pooled_iou(inter, union)
+    return out
+
+
+def result_text(doc: dict[str, Any]) -> str:
+    """The people's summary of an evaluation result (evaluate_loader's keys), in %."""
+    text = (f"success {doc['success']:.2%} optimal {doc['optimal']:.2%} "
+            f"episode {doc['episode_success']:.2%}")
+    if doc.get("mapper_iou_pooled") is not None:
+        text += (f" | mapper acc {doc['mapper_accuracy']:.2%} iou pooled "
+                 f"{doc['mapper_iou_pooled']:.3f} per-scene {doc['mapper_iou_per_scene']:.3f}")
+    return text
+
+
+def finite_or_none(x: float | None) -> float | None:
+    """JSON has no NaN: non-finite floats become None."""
+    return None if x is None or not math.isfinite(x) else x
+
+
+def document(run: Run, metrics: dict[str, float], *, data: str, split: str, samples: int,
+             seconds: float, checkpoint: str = "best", policy: str = "planner",
+             limit: int | None = None, **extra: Any) -> dict[str, Any]:
+    """The evaluation document of `run` (its planner at the K and resolution it was loaded
+    with) scored `metrics` on `samples` scenes of `split` of `data`; `extra` keys follow."""
+    planner = run.planner
+    return {
+        "run": str(run.path),
+        "checkpoint": checkpoint,
+        "epoch": run.checkpoint["epoch"],
+        "policy": policy,
+        "planner": planner.name if policy == "planner" else None,
+        "mapper": None if run.mapper is None else run.mapper.name,
+        "bins": run.bins,
+        "trained_bins": run.trained_bins,
+        "k": planner.config.get("k") if policy == "planner" else None,
+        "trained_k": run.checkpoint["planner_config"].get("k"),
+        "tol": planner.config.get("tol") if planner.implicit else None,
+        "data": str(data),
+        "split": split,
+        "limit": limit,
+        "samples": samples,
+        "seconds": seconds,
+        **{key: finite_or_none(v) for key, v in metrics.items()},
+        **extra,
+    }
+
+
+def upgraded(doc: dict[str, Any], config: dict[str, Any]) -> dict[str, Any]:
+    """`doc` in today's keys and order. train's test.json, before `document` wrote it, lacked
+    the run, policy, planner, mapper, resolution, tolerance, data and limit: they come from the
+    run's `config` (config.json), as train tested (best.pt at the trained K and tolerance, on
+    the whole test split of the run's own file)."""
+    p = config["planner"]
+    known = {"run": config["train"]["out"], "checkpoint": "best", "epoch": None,
+             "policy": "planner", "planner": p["name"],
+             "mapper": (config.get("mapper") or {}).get("name"), "bins": p["bins"],
+             "trained_bins": p["bins"], "k": None, "trained_k": p["config"].get("k"),
+             "tol": p["config"].get("tol") if p["name"].startswith("id-") else None,
+             "data": config["train"]["data"], "split": "test", "limit": None}
+    out = {**{k: doc.get(k, v) for k, v in known.items()}, **doc}
+    out["checkpoint"] = out["checkpoint"].removesuffix(".pt")  # test.json said "best.pt"
+    return out
