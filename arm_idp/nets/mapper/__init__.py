@@ -57,8 +57,8 @@ def build_mapper(bins: int, name: str = "unet", **config) -> nn.Module:
         nn.Module with `.name`, `.bins`, `.config` (JSON-able; build_mapper(m.bins, m.name,
         **m.config) rebuilds it): (B, 1, S, S) float -> (B, 1, n, n) logits, S = image_size.
     """
-    name = canonical(name)
-    return MAPPERS[name](int(bins), mapper_config(bins, name, **config))
+    cfg = mapper_config(bins, name, **config)  # an unknown name fails here, listing the known
+    return MAPPERS[canonical(name)](int(bins), cfg)
 
 
 def mapper_config(bins: int, name: str = "unet", **config) -> MapperConfig:
