@@ -181,7 +181,6 @@ def scenes_figure(run: Run, dataset: Any, indices: list[int]) -> Any:
     fig, axes = plt.subplots(len(indices), cols, squeeze=False,
                              figsize=(cols * _PANEL_SIZE * 1.1, len(indices) * _PANEL_SIZE + 0.7))
     occupancy_cmap = ListedColormap([_role(palette.FREE), _role(palette.OBSTACLE)])
-    deltas = np.asarray(ACTION_DELTAS, dtype=float)
     for row, idx in zip(axes, indices):
         sample = dataset[idx]
         pred = predict(run, sample)
@@ -221,20 +220,7 @@ def scenes_figure(run: Run, dataset: Any, indices: list[int]) -> Any:
         _draw_path(ax, cells, color=_role(palette.PATH), lw=1.8)
         _draw_ends(ax, start, goal)
         ax.set_title("value map, path", fontsize=8)
-        ax = row[4]
-        policy = np.ones((n, n, 4))
-        policy[occ > 0.5] = _role(palette.OBSTACLE)
-        free = occ < 0.5
-        policy[free, :3] = np.asarray(_ACTION_COLOURS)[actions[free]]
-        ax.imshow(policy)
-        if n <= _MAX_ARROW_BINS:
-            free_i, free_j = np.nonzero(free)
-            d = deltas[actions[free_i, free_j]]
-            ax.quiver(free_j, free_i, d[:, 1] * _ARROW_LEN, d[:, 0] * _ARROW_LEN, angles="xy",
-                      scale_units="xy", scale=1, width=0.006, color="0.25")
-        _draw_path(ax, cells, color=_role(palette.PATH), lw=1.8)
-        _draw_ends(ax, start, goal)
-        ax.set_title("policy (greedy action), path", fontsize=8)
+        _policy_panel(row[4], occ, actions, cells, start, goal)
         for a in row[1:]:
             a.set_xlabel("θ2 bin", fontsize=7)
             a.set_ylabel("θ1 bin", fontsize=7)
@@ -249,6 +235,25 @@ def scenes_figure(run: Run, dataset: Any, indices: list[int]) -> Any:
     fig.legend(handles=roles, loc="upper center", ncol=len(roles), fontsize=7, frameon=False)
     fig.tight_layout(rect=(0, 0, 1, 1 - 0.5 / fig.get_figheight()))
     return fig
+
+
+def _policy_panel(ax: Any, occ: np.ndarray, actions: np.ndarray, cells: list, start: list[int],
+                  goal: list[int]) -> None:
+    """Each free cell coloured by its greedy action (arrows up to _MAX_ARROW_BINS), the path."""
+    n = len(occ)
+    policy = np.ones((n, n, 4))
+    policy[occ > 0.5] = _role(palette.OBSTACLE)
+    free = occ < 0.5
+    policy[free, :3] = np.asarray(_ACTION_COLOURS)[actions[free]]
+    ax.imshow(policy)
+    if n <= _MAX_ARROW_BINS:
+        free_i, free_j = np.nonzero(free)
+        d = np.asarray(ACTION_DELTAS, dtype=float)[actions[free_i, free_j]]
+        ax.quiver(free_j, free_i, d[:, 1] * _ARROW_LEN, d[:, 0] * _ARROW_LEN, angles="xy",
+                  scale_units="xy", scale=1, width=0.006, color="0.25")
+    _draw_path(ax, cells, color=_role(palette.PATH), lw=1.8)
+    _draw_ends(ax, start, goal)
+    ax.set_title("policy (greedy action), path", fontsize=8)
 
 
 def _draw_ends(ax: Any, start: list[int], goal: list[int]) -> None:

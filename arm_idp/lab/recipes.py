@@ -112,19 +112,8 @@ def load_recipe(path: str | os.PathLike, out: str | None = None, check_data: boo
         raise GridError(f"{where}: data = \"FILE.h5\" (the dataset every stage trains on) is "
                         "missing")
     seeds = seeds or _list(doc, "seeds", int, where, [0])
-    stages = _table(doc, "stage", where)
-    if not stages:
-        raise GridError(f"{where}: no [stage.NAME] table")
     fields = [f.name for f in dataclasses.fields(TrainConfig)]
-    flags: dict[str, dict] = {}
-    for name, table in stages.items():
-        if not isinstance(table, dict):
-            raise GridError(f"{where}: stage.{name} must be a table")
-        bad = [k for k in table if k.replace("-", "_") in _SET_BY_RECIPE]
-        if bad:
-            raise GridError(f"{where}: stage {name}: {bad[0]} is set by the recipe itself "
-                            "(seeds, out), not by a stage")
-        flags[name] = {k.replace("-", "_"): v for k, v in table.items()}
+    flags = _stage_tables(_table(doc, "stage", where), where)
     order = _stage_order(flags, where)
     executed, dynamic, k_scale, eval_bins = _evaluate_table(_table(doc, "evaluate", where), where)
     exp = Path(out or doc.get("out") or DEFAULT_OUT)
@@ -170,6 +159,24 @@ def load_recipe(path: str | os.PathLike, out: str | None = None, check_data: boo
     final = tuple(f"{order[-1]}-s{seed}" for seed in seeds)
     return Grid(path, text, exp, tuple(specs), False, executed, dynamic, k_scale, eval_bins,
                 kind="recipe", final=final, records=records)
+
+
+def _stage_tables(stages: dict, where: str) -> dict[str, dict]:
+    """{stage: its table, keys in snake case} of a recipe's [stage.NAME] tables."""
+    from arm_idp.lab.grid import GridError
+
+    if not stages:
+        raise GridError(f"{where}: no [stage.NAME] table")
+    flags: dict[str, dict] = {}
+    for name, table in stages.items():
+        if not isinstance(table, dict):
+            raise GridError(f"{where}: stage.{name} must be a table")
+        bad = [k for k in table if k.replace("-", "_") in _SET_BY_RECIPE]
+        if bad:
+            raise GridError(f"{where}: stage {name}: {bad[0]} is set by the recipe itself "
+                            "(seeds, out), not by a stage")
+        flags[name] = {k.replace("-", "_"): v for k, v in table.items()}
+    return flags
 
 
 def _start_k(cfg: Any, refs: dict[str, str], seed: int, specs: list) -> int:
