@@ -6,7 +6,6 @@ solve) is a result: the best checkpoint is tested, flagged; `TrainingError` is a
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import shlex
@@ -22,12 +21,9 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from torch.utils.data import DataLoader, DistributedSampler, Subset
 
-from arm_idp import __version__, evaluation, figures, runs
+from arm_idp import evaluation, figures, runs
 from arm_idp.config import (
-    REPO_ROOT,
     atomic_write_text,
-    environment,
-    git_commit,
     interrupts_deferred,
     raise_if_interrupted,
     show_progress,
@@ -38,7 +34,6 @@ from arm_idp.learn.config import (
     DIVERGE_SHARE,
     EVAL_BATCH_SIZE,
     SCHEDULES,
-    STAGES,
     TrainConfig,
     mapper_kwargs,
     planner_kwargs,
@@ -52,7 +47,7 @@ from arm_idp.learn.dist import (
     set_rng_state,
 )
 from arm_idp.learn.report import epoch_summary, plan_text, stage_plan, unconverged_warning
-from arm_idp.learn.rundir import atomic_figure, commit_staged, prepare_out
+from arm_idp.learn.rundir import atomic_figure, commit_staged, config_document, prepare_out
 from arm_idp.nets.mapper import build_mapper
 from arm_idp.nets.mapper.kinematic import SDF_REACH, signed_distance_loss
 from arm_idp.nets.metrics import action_set_loss
@@ -276,7 +271,7 @@ def _train(cfg: TrainConfig, out: Path, run_dir: Path, staged: bool, mode: str, 
     planner, mapper = _modules(cfg, attrs, device)
     params = list(planner.parameters()) + (list(mapper.parameters()) if mapper is not None else [])
     optimizer = make_optimizer(cfg, params)
-    config_doc = _config_doc(cfg, planner, mapper, attrs, d, argv)
+    config_doc = config_document(cfg, planner, mapper, attrs, d, argv)
     start_epoch, step, best_val, best_epoch = 0, 0, -math.inf, 0
     if mode == "resume":
         start_epoch, step, best_val, best_epoch = _resume(out, planner, mapper, optimizer,
@@ -455,44 +450,6 @@ def _peak_mb(device: torch.device) -> float:
 
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux, bytes on macOS
     return peak * (1 if sys.platform == "darwin" else 1024) / 1e6
-
-
-def _config_doc(
-    cfg: TrainConfig,
-    planner: nn.Module,
-    mapper: nn.Module | None,
-    attrs: dict[str, Any],
-    d: Dist,
-    argv: list[str],
-) -> dict[str, Any]:
-    return {
-        "train": json.loads(json.dumps(dataclasses.asdict(cfg))),
-        "stage_epochs": dict(zip(STAGES, cfg.stage_epochs())),
-        "planner": {
-            "name": planner.name,
-            "bins": planner.bins,
-            "config": dict(planner.config),
-            "parameters": sum(p.numel() for p in planner.parameters()),
-        },
-        "mapper": None
-        if mapper is None
-        else {
-            "name": mapper.name,
-            "config": dict(mapper.config),
-            "parameters": sum(p.numel() for p in mapper.parameters()),
-        },
-        "data_attrs": json.loads(json.dumps(attrs, default=str)),
-        "git_commit": git_commit(),
-        "package_version": __version__,
-        "torch_version": torch.__version__,
-        "environment": environment(),
-        "gpu": torch.cuda.get_device_name(d.device) if d.device.type == "cuda" else None,
-        "world_size": d.world,
-        "backend": dist.get_backend() if dist.is_available() and dist.is_initialized() else None,
-        "device": str(d.device),
-        "argv": list(argv),
-        "repo_root": str(REPO_ROOT),
-    }
 
 
 def _finish(

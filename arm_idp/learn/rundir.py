@@ -1,14 +1,20 @@
 """A run folder's life: a new run is staged beside its `--out` and replaces an old one only once
-it has a checkpoint (`--force`); a resume reuses it; figures are written atomically."""
+it has a checkpoint (`--force`); a resume reuses it; figures are written atomically; config.json
+says what the run is and where it ran."""
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import os
 import shutil
 from pathlib import Path
 from typing import Any
 
 from arm_idp.config import (
+    REPO_ROOT,
+    environment,
+    git_commit,
     pid_alive,
     replace_when_done,
 )
@@ -60,3 +66,36 @@ def atomic_figure(plot: Any, path: Path, *args: Any) -> None:
     """Draws a figure to a temporary name and renames it (a full disk leaves no half PNG)."""
     with replace_when_done(path) as tmp:
         plot(*args, tmp)
+
+
+def config_document(cfg: Any, planner: Any, mapper: Any, attrs: dict[str, Any], d: Any,
+                    argv: list[str]) -> dict[str, Any]:
+    """config.json: the run's TrainConfig, its stages, planner and mapper (name, config,
+    parameter count), the data file's attributes, and where and how it ran."""
+    import torch
+    import torch.distributed as dist
+
+    from arm_idp import __version__
+    from arm_idp.learn.config import STAGES
+
+    def module(m: Any) -> dict[str, Any]:
+        return {"name": m.name, "config": dict(m.config),
+                "parameters": sum(p.numel() for p in m.parameters())}
+
+    return {
+        "train": json.loads(json.dumps(dataclasses.asdict(cfg))),
+        "stage_epochs": dict(zip(STAGES, cfg.stage_epochs())),
+        "planner": {**module(planner), "bins": planner.bins},
+        "mapper": None if mapper is None else module(mapper),
+        "data_attrs": json.loads(json.dumps(attrs, default=str)),
+        "git_commit": git_commit(),
+        "package_version": __version__,
+        "torch_version": torch.__version__,
+        "environment": environment(),
+        "gpu": torch.cuda.get_device_name(d.device) if d.device.type == "cuda" else None,
+        "world_size": d.world,
+        "backend": dist.get_backend() if dist.is_available() and dist.is_initialized() else None,
+        "device": str(d.device),
+        "argv": list(argv),
+        "repo_root": str(REPO_ROOT),
+    }
