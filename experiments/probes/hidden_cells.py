@@ -1,6 +1,6 @@
 """Probe (not part of the package): what the occupied cells the raster hides cost a workspace run.
 
-    MUJOCO_GL=egl python experiments/probes/hidden_cells.py --run results/workspace/i24-ws36-sub16 \
+    MUJOCO_GL=egl python experiments/probes/hidden_cells.py --run results/workspace/i32-ws36-b7sdf-e4 \
         --split val --limit 2000
 
 A cell is hidden when it is occupied and no obstacle pixel centre lies within 2 px (RINGS[-1]) of

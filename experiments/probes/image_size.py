@@ -1,7 +1,7 @@
 """Probe (not part of the package): what a finer workspace image would be worth to a workspace
 run's planner, with no mapper trained.
 
-    MUJOCO_GL=egl python experiments/probes/image_size.py --run results/workspace/i24-ws36-sub16 \
+    MUJOCO_GL=egl python experiments/probes/image_size.py --run results/workspace/i32-ws36-b7sdf-e4 \
         --split val --limit 500 --sizes 96 192
 
 For each S of --sizes, the stored polygons are rasterised at S x S (bench limit's `Raster`, the

@@ -1,6 +1,6 @@
 """Probe (not part of the package): do independently trained mappers make different mistakes?
 
-    MUJOCO_GL=egl python experiments/probes/mapper_ensemble.py --run results/workspace/i24-ws36-sub16 \
+    MUJOCO_GL=egl python experiments/probes/mapper_ensemble.py --run results/workspace/i32-ws36-b7sdf-e4 \
         --with runs/i29-ws36-30k-scratch --split val --limit 500
 
 Feeds --run's planner the map of each mapper (--run's, then each of --with's) and the mean of

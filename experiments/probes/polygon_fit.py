@@ -1,8 +1,8 @@
 """Probe (not part of the package): a classical front end, polygons fitted to the image, as the map.
 
-    MUJOCO_GL=egl python experiments/probes/polygon_fit.py --run results/workspace/i24-ws36-sub16 \
+    MUJOCO_GL=egl python experiments/probes/polygon_fit.py --run results/workspace/i32-ws36-b7sdf-e4 \
         --split val --limit 200
-    MUJOCO_GL=egl python experiments/probes/polygon_fit.py --run results/workspace/i24-ws36-sub16 \
+    MUJOCO_GL=egl python experiments/probes/polygon_fit.py --run results/workspace/i32-ws36-b7sdf-e4 \
         --split test --limit 2000 --maps true visible mapper
 
 The learned mappers of the 36-bin workspace row stop near IoU 0.95, and the posterior mean of
