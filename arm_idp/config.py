@@ -8,6 +8,7 @@ import json
 import os
 import re
 import subprocess
+import sys
 import tempfile
 import types
 import typing
@@ -327,12 +328,42 @@ def show_progress(progress: bool = True) -> bool:
     return progress and sys.stderr.isatty()
 
 
+def usable_cores() -> int:
+    """The cores this process may run on (its affinity mask where the OS has one)."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return cores or 1
+
+
 def default_threads() -> int:
     """Intra-op threads per process by default: half the usable cores (at least 1), so two runs
     side by side do not fight over the cores (on 2 shared cores two threads each made a training
     step 3.5x-36x slower)."""
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    return max(1, (cores or 1) // 2)
+    return max(1, usable_cores() // 2)
+
+
+def int_type(what: str, low: int, high: int | None = None, high_text: str = "") -> Any:
+    """An argparse type: an integer >= low (and <= high), else "WHAT must be an integer ...,
+    got 'TEXT'" as the flag's one-line error."""
+    bounds = f">= {low}" if high is None else f"in {low}..{high_text or high}"
+
+    def parse(text: str) -> int:
+        try:
+            n = int(text)
+        except ValueError:
+            n = None
+        if n is None or n < low or (high is not None and n > high):
+            raise argparse.ArgumentTypeError(f"{what} must be an integer {bounds}, got {text!r}")
+        return n
+
+    return parse
+
+
+def require_at_least(parser: argparse.ArgumentParser, **minimums: tuple[Any, int]) -> None:
+    """Fails with "--NAME must be >= LOW, got VALUE" for the first NAME=(value, low) whose value
+    (when given, not None) is below low."""
+    for name, (value, low) in minimums.items():
+        if value is not None and value < low:
+            parser.error(f"--{name.replace('_', '-')} must be >= {low}, got {value}")
 
 
 def set_threads(threads: int) -> None:
@@ -450,3 +481,40 @@ def signals_as_interrupt() -> Iterator[None]:
         for s, h in previous.items():
             signal.signal(s, h)
         del _received_signals[depth:]
+
+
+_OSMESA = "osmesa"
+GL_BACKENDS = ("egl", _OSMESA)
+GL_PROBE = "import mujoco; c = mujoco.GLContext(8, 8); c.make_current(); c.free()"
+GL_PROBE_TIMEOUT = 60  # s; a first context on llvmpipe takes ~1 s
+GL_HINT = ("no headless OpenGL context for MuJoCo (MUJOCO_GL={backend}): install libegl1 and "
+           "libgl1-mesa-dri for MUJOCO_GL=egl, or libosmesa6 for MUJOCO_GL=osmesa")
+
+
+def select_gl_backend() -> str | None:
+    """Sets MUJOCO_GL to the first backend that makes a context: the current one, egl, osmesa.
+
+    MuJoCo fixes its backend when first imported (and a backend whose libraries are missing can
+    fail the import itself), so each one is probed in a subprocess before this process imports
+    mujoco. When none works MUJOCO_GL becomes "disable" (everything but rendering still works).
+
+    Returns:
+        The backend chosen, or None when none works (or mujoco was already imported with a backend
+        that could not be checked, in which case the renderer reports its own failure).
+    """
+    if "mujoco" in sys.modules:
+        return os.environ.get("MUJOCO_GL")
+    for backend in dict.fromkeys((os.environ.get("MUJOCO_GL", GL_BACKENDS[0]), *GL_BACKENDS)):
+        env = dict(os.environ, MUJOCO_GL=backend)
+        if backend == _OSMESA:
+            env["PYOPENGL_PLATFORM"] = _OSMESA
+        try:
+            ok = subprocess.run([sys.executable, "-c", GL_PROBE], env=env, capture_output=True,
+                                timeout=GL_PROBE_TIMEOUT).returncode == 0
+        except (OSError, subprocess.SubprocessError):
+            ok = False
+        if ok:
+            os.environ.update({k: env[k] for k in ("MUJOCO_GL", "PYOPENGL_PLATFORM") if k in env})
+            return backend
+    os.environ["MUJOCO_GL"] = "disable"
+    return None

@@ -1,7 +1,7 @@
 """The one evaluation engine: how a run chooses its actions (its planner, or BFS on its mapper's
 map), the metrics of a loader on the true C-space (docs/spec.md §4), and the evaluation document
 that train's test.json and every `evaluate` JSON share (`document`), which `verify`, `collect`
-and the tables read.
+and the tables read; and one `evaluate` run's settings (`EvalConfig`), output name and document.
 
 Document keys: run, checkpoint (best / last), epoch, policy, planner, mapper, bins, trained_bins,
 k, trained_k, tol, data, split, limit, samples, seconds, then the metrics of `evaluate_loader`;
@@ -12,13 +12,18 @@ val_success, epochs_done (`runs.current_test`) and diverged (when the run stoppe
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 from torch import Tensor, nn
 
+from arm_idp.config import default_threads, show_progress
+from arm_idp.datafile.format import SPLITS
 from arm_idp.nets.metrics import (
     action_set_loss,
     mapper_metrics,
@@ -297,3 +302,137 @@ def upgraded(doc: dict[str, Any], config: dict[str, Any]) -> dict[str, Any]:
     out = {**{k: doc.get(k, v) for k, v in known.items()}, **doc}
     out["checkpoint"] = out["checkpoint"].removesuffix(".pt")  # test.json said "best.pt"
     return out
+
+
+# --------------------------------------------------------------------------- `evaluate`'s runs
+@dataclass(frozen=True)
+class EvalConfig:
+    """The settings of one `python -m arm_idp.evaluate` (each a flag of it)."""
+
+    run: str | None = field(default=None, metadata={
+        "help": "run directory (arm_idp.train --out)", "required": True})
+    split: str = field(default="test", metadata={"help": f"one of {list(SPLITS)}"})
+    k: tuple[int, ...] = field(default=(), metadata={
+        "help": "test-time K, forward iterations; several values sweep K, one JSON each "
+                "(default: the trained K, scaled by --bins / trained bins)"})
+    bins: int | None = field(default=None, metadata={
+        "help": "plan these n-bin grids of --data with a C-space run trained at another "
+                "resolution (default: the run's)"})
+    tol: float | None = field(default=None, metadata={
+        "help": "forward tolerance of an id- planner (default: the trained one; 0: exactly K "
+                "iterations)"})
+    checkpoint: str = field(default="best", metadata={"help": "best or last"})
+    policy: str = field(default="planner", metadata={
+        "help": f"one of {list(POLICIES)}: the trained planner, or BFS on the mapper's map "
+                "thresholded at 0.5 (runs with a mapper)"})
+    data: str | None = field(default=None, metadata={"help": "dataset file (default: the run's)"})
+    device: str = field(default="auto", metadata={"help": "auto, cpu, cuda"})
+    batch_size: int = field(default=64, metadata={"help": "evaluation batch size"})
+    limit: int | None = field(default=None, metadata={
+        "help": "only the first N samples of the split (default: all)"})
+    executed: int = field(default=0, metadata={
+        "help": "also execute the first N plans in MuJoCo (0: off)"})
+    dynamic: bool = field(default=False, metadata={
+        "help": "executed success with mj_step dynamics"})
+    json: str | None = field(default=None, metadata={
+        "help": "output JSON path (default: RUN/eval-...json, named by the flags)"})
+    force: bool = field(default=False, metadata={"help": "replace an existing output JSON"})
+    no_progress: bool = field(default=False, metadata={"help": "no progress bar"})
+    threads: int | None = field(default=None, metadata={
+        "help": "torch intra-op threads of this process (default: half the usable cores, at "
+                f"least 1; here {default_threads()})"})
+
+
+def default_output(run_path: Path, cfg: EvalConfig, k: int | None, data: str, run_data: str,
+                   bins: int | None = None) -> Path:
+    """RUN/eval-{split}-{checkpoint}-{k{K} or policy}[-tol{T}][-n{bins}][-data-{stem}]
+    [-limit{N}][-executed{N}[-dynamic]].json.
+
+    Every setting that changes the result is in the name, so one evaluation never silently
+    takes another's file (the data file by its stem, when it is not the run's own; `bins` when
+    the planner plans another resolution than it was trained at, else None; the tolerance when
+    --tol overrides the trained one). A policy other than the planner takes K's place: the
+    planner's K does not change its result.
+    """
+    chooser = f"k{k}" if cfg.policy == "planner" else cfg.policy
+    name = f"eval-{cfg.split}-{cfg.checkpoint}-{chooser}"
+    if cfg.tol is not None:
+        name += f"-tol{cfg.tol:g}"
+    if bins is not None:
+        name += f"-n{bins}"
+    if Path(data).resolve() != Path(run_data).resolve():
+        name += f"-data-{Path(data).stem}"
+    if cfg.limit is not None:
+        name += f"-limit{cfg.limit}"
+    if cfg.executed:
+        name += f"-executed{cfg.executed}" + ("-dynamic" if cfg.dynamic else "")
+    return run_path / f"{name}.json"
+
+
+def executed_success(run: Run, data: str, cfg: EvalConfig, device: str) -> dict[str, Any]:
+    """MuJoCo executed success (docs/spec.md §4) of the run's first `cfg.executed` plans on
+    `cfg.split`, planned by `cfg.policy`."""
+    from arm_idp import motion  # local: mujoco is only needed with --executed
+
+    return motion.evaluate_executed(
+        data, cfg.split, run.bins, count=cfg.executed, run=run, dynamic=cfg.dynamic,
+        device=device, progress=not cfg.no_progress, run_policy=cfg.policy)
+
+
+def evaluate_run(cfg: EvalConfig, run: Run, data: str, loader: Any, device: torch.device
+                 ) -> dict[str, Any]:
+    """The evaluation document of `run` over `loader` (a split of `data`): loader metrics,
+    then, with cfg.executed, MuJoCo execution."""
+    from tqdm import tqdm
+
+    t0 = time.perf_counter()
+    with tqdm(total=len(loader), desc=f"evaluate {cfg.split}", unit="batch", leave=False,
+              disable=not show_progress(not cfg.no_progress), dynamic_ncols=True) as bar:
+        metrics = evaluate_loader(run.planner, run.mapper, loader, device,
+                                  oracle=run.mapper is not None, progress=bar, policy=cfg.policy)
+    doc = document(run, metrics, data=data, split=cfg.split, samples=len(loader.dataset),
+                   seconds=time.perf_counter() - t0, checkpoint=cfg.checkpoint,
+                   policy=cfg.policy, limit=cfg.limit)
+    if cfg.executed:
+        t1 = time.perf_counter()
+        doc["executed"] = executed_success(run, data, cfg, str(device))
+        doc["executed"]["seconds"] = time.perf_counter() - t1
+        doc["executed_dynamic"] = cfg.dynamic
+    return doc
+
+
+def summary_line(doc: dict[str, Any], run: Run) -> str:
+    """One line of an evaluation document: who planned, the split, the metrics, the share of
+    converged forward solves, the true C-space success and MuJoCo execution where measured."""
+    who = (f"{run.planner.name} n{run.bins} K={doc['k']}" if doc["policy"] == "planner"
+           else f"{run.mapper.name} mapper + BFS n{run.bins}")
+    if run.bins != run.trained_bins:
+        who += f" (trained at n{run.trained_bins}, K={doc['trained_k']})"
+    line = f"{who} {doc['split']} ({doc['samples']} scenes): {result_text(doc)}"
+    if doc.get("fwd_converged") is not None:
+        line += (f" | forward solve met tol {doc['tol']:g} in {doc['fwd_converged']:.2%} of "
+                 f"samples, {doc['fwd_iters']:.1f} iterations")
+    if doc.get("oracle_success") is not None:
+        line += f" | true C-space success {doc['oracle_success']:.2%}"
+    if "executed" in doc:
+        ex, nan = doc["executed"], float("nan")
+        line += (f" | executed {ex.get('executed_success', nan):.2%} (failed with contact "
+                 f"{ex.get('contact', nan):.2%}, missed the goal without contact "
+                 f"{ex.get('missed_goal', nan):.2%})")
+    return line
+
+
+def sweep_table(docs: list[dict[str, Any]]) -> str:
+    """A Markdown table of a K sweep: per K %success, %optimal, the share of samples whose
+    forward solve met the tolerance, and the mean forward iterations (docs/spec.md §7's
+    judgement of an implicit planner: at its fixed point the rows agree)."""
+
+    def pct(x: float | None) -> str:
+        return "—" if x is None else f"{100 * x:.2f}"
+
+    rows = ["| K | %success | %optimal | met tol | fwd iterations |", "|---|---|---|---|---|"]
+    for d in docs:
+        iters = "—" if d.get("fwd_iters") is None else f"{d['fwd_iters']:.1f}"
+        rows.append(f"| {d['k']} | {pct(d['success'])} | {pct(d['optimal'])} | "
+                    f"{pct(d.get('fwd_converged'))} | {iters} |")
+    return "\n".join(rows)

@@ -7,7 +7,7 @@ the table; `publish`, `verify` and `table` serve results/ (the library: arm_idp.
     python -m arm_idp.experiments collect runs/cpu                       # results.md, figures/
     python -m arm_idp.experiments publish runs/cpu --to results/cpu      # tables + best runs
     python -m arm_idp.experiments verify results/                        # re-check them all
-    python -m arm_idp.experiments table results/ --readme README.md      # the README's table
+    python -m arm_idp.experiments table results/ --readme README.md --docs docs/results.md
 
 Each run is trained by `python -m arm_idp.train` in a process of its own (log: EXP/logs/); `run`
 again skips a finished run, resumes an interrupted one and reports a failed one (retried with
@@ -66,6 +66,8 @@ def build_parser() -> argparse.ArgumentParser:
     tab = sub.add_parser("table", help="the README's results tables from published results")
     tab.add_argument("folder", help="published results holding headline.toml, e.g. results/")
     tab.add_argument("--readme", help="write it between the markers of this file (README.md)")
+    tab.add_argument("--docs", help="write the per-target tables (FOLDER/targets.toml) between "
+                                    "the markers of this file (docs/results.md)")
     col = sub.add_parser("collect", help="results table (Markdown, CSV) and figures")
     col.add_argument("exp", help="experiment folder (holds the grid.toml that `run` wrote)")
     col.add_argument("--grid", help="grid file (default: EXP/grid.toml)")
@@ -83,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "publish":
             return cmd_publish(args.runs, Path(args.to))
         if args.command == "table":
-            return cmd_table(Path(args.folder), args.readme)
+            return cmd_table(Path(args.folder), args.readme, args.docs)
         if args.command == "verify":
             if args.jobs < 1 or args.threads < 1:
                 parser.error("--jobs and --threads must be >= 1")

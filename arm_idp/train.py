@@ -34,8 +34,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import datetime
-import json
 import shlex
 import sys
 from pathlib import Path
@@ -43,143 +41,44 @@ from pathlib import Path
 import torch.distributed as dist
 
 from arm_idp import evaluation, runs
-from arm_idp.config import (
-    Interrupted,
-    OneLineParser,
-    check_writable_dir,
-    os_error_line,
-    set_threads,
-    signals_as_interrupt,
-)
+from arm_idp.config import (Interrupted, OneLineParser, os_error_line, set_threads,
+                            signals_as_interrupt)
 from arm_idp.dataset import DatasetError
-from arm_idp.learn import (
-    DIVERGED_EXIT,
-    RESUME_MAY_CHANGE,
-    ConfigError,
-    Diverged,
-    TrainConfig,
-    TrainingError,
-    add_train_args,
-    barrier,
-    changed_flags,
-    config_from_args,
-    flag,
-    given_fields,
-    init_distributed,
-    resolve,
-    runs_config_from,
-    train,
-)
+from arm_idp.learn import (DIVERGED_EXIT, Diverged, TrainConfig, TrainingError, add_train_args,
+                           barrier, config_from_args, given_fields, init_distributed, resolve,
+                           resumed_config, run_folder, train)
 
-_RUNS_DIR = "runs"
-_STAMP = "%Y%m%d-%H%M%S"
 _PROG = "python -m arm_idp.train"
 
 
-# ---------------------------------------------------------------------------------------- config
 def build_parser() -> argparse.ArgumentParser:
-    parser = OneLineParser(
-        prog=_PROG,
-        description=__doc__.split("\n")[0],
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+    parser = OneLineParser(prog=_PROG, description=__doc__.split("\n")[0],
+                           formatter_class=argparse.RawDescriptionHelpFormatter)
     add_train_args(parser)
-    parser.add_argument(
-        "--resume", action="store_true", help="continue the run in --out from last.pt"
-    )
-    parser.add_argument(
-        "--force",
-        action="store_true",
-        help="replace an existing --out run (kept until the new run's first checkpoint)",
-    )
+    parser.add_argument("--resume", action="store_true",
+                        help="continue the run in --out from last.pt")
+    parser.add_argument("--force", action="store_true",
+                        help="replace an existing --out run (kept until the new run's first "
+                             "checkpoint)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     return parser
 
 
-def _resume_config(
-    parser: argparse.ArgumentParser, args: argparse.Namespace, cfg: TrainConfig
-) -> TrainConfig:
-    """The saved config, with the flags that may change on resume; refuses any other change."""
-    if cfg.out is None:
-        parser.error("--resume needs --out RUN_DIR")
-    saved_path = Path(cfg.out) / runs.CONFIG_FILE
-    if not (Path(cfg.out) / "last.pt").is_file() or not saved_path.is_file():
-        parser.error(f"--resume: {cfg.out} holds no last.pt / config.json to resume from")
-    try:
-        saved = runs_config_from(json.loads(saved_path.read_text()))
-    except (OSError, KeyError, TypeError, ValueError) as e:
-        parser.error(f"--resume: cannot read {saved_path}: {e}")
-    differ = changed_flags(saved, cfg, given_fields(args))
-    if differ:
-        parser.error(
-            f"--resume: {', '.join(differ)} differ from the run in {cfg.out}; a resume may only "
-            f"change {', '.join(flag(k) for k in RESUME_MAY_CHANGE)} and --no-progress "
-            "(start a new run with another --out to train something else)"
-        )
-    given = {k: getattr(cfg, k) for k in RESUME_MAY_CHANGE if k in given_fields(args)}
-    given.setdefault("threads", None)  # a thread count belongs to the machine, not to the run
-    try:
-        return dataclasses.replace(saved, **given, out=cfg.out)
-    except (TypeError, ValueError) as e:
-        parser.error(f"--resume: {e}")
-
-
-def _resolve(
-    parser: argparse.ArgumentParser, args: argparse.Namespace
-) -> tuple[TrainConfig, Path, str, list[str]]:
-    """Validates every input before anything is written; bad input -> parser.error (one line).
-
-    Returns:
-        (config, run directory, mode, notes to print): mode is "new", "force", "resume" or
-        "finished" (a resume of a run that has done every asked epoch: nothing to do).
-    """
+def _resolve(parser: argparse.ArgumentParser, args: argparse.Namespace
+             ) -> tuple[TrainConfig, Path, str, list[str]]:
+    """(config, run folder, mode, notes to print), every input checked before anything is
+    written (`learn.resolve`, `learn.run_folder`); bad input -> parser.error (one line)."""
     try:
         cfg = config_from_args(args)
-    except (TypeError, ValueError) as e:
-        parser.error(str(e))
-    if args.resume:
-        cfg = _resume_config(parser, args, cfg)
-    try:
+        if args.resume:
+            cfg = resumed_config(cfg, given_fields(args))
         cfg, notes = resolve(cfg, given_fields(args), resumed=args.resume)
-    except ConfigError as e:
+        out, mode, more = run_folder(cfg, args.resume, args.force)
+    except (TypeError, ValueError) as e:  # ConfigError among them
         parser.error(str(e))
-    stamp = datetime.datetime.now().strftime(_STAMP)
-    out = (
-        Path(cfg.out)
-        if cfg.out
-        else Path(_RUNS_DIR) / f"{cfg.planner}-n{cfg.bins}-s{cfg.seed}-{stamp}"
-    )
-    if out.exists() and not out.is_dir():
-        parser.error(f"--out {out} exists and is not a directory")
-    if out.exists() and not args.resume and not args.force and any(out.iterdir()):
-        parser.error(f"--out {out} exists; pass --force to overwrite or --resume to continue")
-    try:  # a read-only or foreign directory fails now, not at the first checkpoint
-        check_writable_dir(out)
-        if args.force and out.exists():  # the new run is staged beside it
-            check_writable_dir(out.parent)
-    except OSError as e:
-        parser.error(f"--out {out}: {e}")
-    mode = "resume" if args.resume else ("force" if args.force else "new")
-    if args.resume:
-        try:
-            done = runs.checkpoint_epoch(out / "last.pt")
-        except runs.RunError as e:
-            parser.error(f"--resume: {e}")
-        test = runs.current_test(out)
-        if test is not None and test.get("diverged"):
-            notes.append(f"{out} diverged after {done} epochs ({test['diverged']}); its test.json "
-                         "is its result, nothing rewritten (--force starts it over)")
-            mode = "finished"
-        elif test is not None and done >= cfg.total_epochs:
-            notes.append(
-                f"{out} is finished: {done} of {cfg.total_epochs} epochs done and tested; "
-                f"nothing rewritten (--epochs N with N > {done} extends it)"
-            )
-            mode = "finished"
-    return dataclasses.replace(cfg, out=str(out)), out, mode, notes
+    return dataclasses.replace(cfg, out=str(out)), out, mode, notes + more
 
 
-# ------------------------------------------------------------------------------------------ main
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -202,13 +101,10 @@ def main(argv: list[str] | None = None) -> int:
             out = Path(box[0])
             cfg = dataclasses.replace(cfg, out=str(out))
         if d.main:
-            print(
-                f"run {out} ({'resumed' if mode == 'resume' else 'new'}): {cfg.planner}"
-                f"{' + ' + cfg.mapper + ' mapper' if cfg.mapper else ''}, {cfg.bins} bins, "
-                f"{cfg.total_epochs} epoch{'s' * (cfg.total_epochs != 1)}, device {d.device}, "
-                f"threads {cfg.threads}",
-                flush=True,
-            )
+            print(f"run {out} ({'resumed' if mode == 'resume' else 'new'}): {cfg.planner}"
+                  f"{' + ' + cfg.mapper + ' mapper' if cfg.mapper else ''}, {cfg.bins} bins, "
+                  f"{cfg.total_epochs} epoch{'s' * (cfg.total_epochs != 1)}, device {d.device}, "
+                  f"threads {cfg.threads}", flush=True)
             for note in notes:
                 print(note, flush=True)
         where = {"epoch": 0, "step": 0, "saved": 0}

@@ -204,7 +204,7 @@ def test_ctrl_c_stops_evaluate_with_one_line_and_no_json(cspace_run, tmp_path, m
     def ctrl_c(*args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(evaluate, "executed_success", ctrl_c)
+    monkeypatch.setattr(evaluation, "executed_success", ctrl_c)
     out = tmp_path / "e.json"
     assert evaluate.main(["--run", str(cspace_run), "--executed", "2", "--json", str(out),
                           "--no-progress"]) == 130

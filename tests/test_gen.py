@@ -20,6 +20,7 @@ import pytest
 from test_dataset import scribble_attribute_heap, scribble_chunk  # corrupt-file fixtures
 
 from arm_idp import dataset, gen
+from arm_idp.datafile import generate
 from arm_idp.dataset import ArmDataset
 from arm_idp.world import cspace, expert, render
 from arm_idp.world.scene import Scene
@@ -147,9 +148,9 @@ def test_summary_reports_the_redraws_the_file_records(dup4_run):
                      r"\(the figures above are before the redraw\)$", printed, re.M)
     assert line, printed
     assert {s: int(c) for s, c in (part.split() for part in line.group(1).split(", "))} == redrawn
-    stats = gen.GenStats({"train": 1, "val": 0, "test": 0}, {4: [0.5]}, Counter({1: 1}),
+    stats = generate.GenStats({"train": 1, "val": 0, "test": 0}, {4: [0.5]}, Counter({1: 1}),
                          {"analytic-raster"}, 1.0, 0.5)
-    assert "redrawn" not in gen.format_summary(stats, path, gen.GenConfig(bins=(4,)))
+    assert "redrawn" not in generate.format_summary(stats, path, generate.GenConfig(bins=(4,)))
 
 
 def test_same_seed_identical_and_workers_independent(tiny, tmp_path):
@@ -180,7 +181,7 @@ def test_shards_merge_to_the_single_run(dup4, tmp_path, capsys):
 
 def test_interrupt_leaves_no_file(tmp_path, monkeypatch, capsys):
     calls = []
-    real = gen.make_record
+    real = generate.make_record
 
     def interrupted(*args):
         calls.append(1)
@@ -188,7 +189,7 @@ def test_interrupt_leaves_no_file(tmp_path, monkeypatch, capsys):
             raise KeyboardInterrupt
         return real(*args)
 
-    monkeypatch.setattr(gen, "make_record", interrupted)
+    monkeypatch.setattr(generate, "make_record", interrupted)
     out = tmp_path / "out"
     assert gen.main([*_TINY, "--workers", "1", "--out", str(out / "x.h5")]) == 130
     assert "interrupted" in capsys.readouterr().err
@@ -250,8 +251,8 @@ _BAD_GEN = [
     (["--bins", "3"], r"bins must be an integer >= 4, got '3'"),
     (["--bins", "x"], r"bins must be an integer >= 4, got 'x'"),
     (["--bins", "4.5"], r"bins must be an integer >= 4"),
-    (["--train", "-1"], r"sizes must be integers >= 0, got '-1'"),
-    (["--test", "lots"], r"sizes must be integers >= 0"),
+    (["--train", "-1"], r"sizes must be an integer >= 0, got '-1'"),
+    (["--test", "lots"], r"sizes must be an integer >= 0"),
     (["--shard", "2/2"], r"shard must be K/N with 0 <= K < N, got '2/2'"),
     (["--shard=-1/2"], r"shard must be K/N"),
     (["--shard", "one"], r"shard must be K/N"),
@@ -536,4 +537,4 @@ def test_bench_labels_corrupt_chunk_one_line(name, extra, tiny, tmp_path, capsys
 def test_gen_config_rejects_seeds_the_file_cannot_hold(seed):
     # the library path too: a negative seed used to fail in the workers, a huge one in HDF5
     with pytest.raises(ValueError, match=r"seed must be an integer in 0..2\*\*63-1"):
-        gen.GenConfig(seed=seed)
+        generate.GenConfig(seed=seed)

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from arm_idp.bench import limit
-from arm_idp.world import cspace
+from arm_idp.world import cspace, posterior
 from arm_idp.world.render import raster_workspace
 from arm_idp.world.scene import IMAGE_SIZE, Scene, sample_scene_slots
 
@@ -16,7 +16,7 @@ def drawn() -> list:
 
 
 def test_block_raster_is_the_datasets_raster(drawn):
-    raster = limit.Raster(IMAGE_SIZE)
+    raster = posterior.Raster(IMAGE_SIZE)
     for scene, _ in drawn[:60]:
         np.testing.assert_array_equal(raster.image(scene.obstacles),
                                       raster_workspace(scene).astype(bool))
@@ -26,31 +26,31 @@ def test_generated_loops_lie_in_the_support_and_a_changed_order_does_not(drawn):
     fraction = drawn[0][0].config.vertex_radius_fraction
     loops = [(loop, slot) for scene, slots in drawn for loop, slot in zip(scene.obstacles, slots)]
     assert len(loops) > 500
-    assert all(limit.in_support(loop, slot, fraction) for loop, slot in loops)
+    assert all(posterior.in_support(loop, slot, fraction) for loop, slot in loops)
     loop, slot = loops[0]
-    assert not limit.in_support(loop[::-1], slot, fraction)  # clockwise: not a sorted draw
+    assert not posterior.in_support(loop[::-1], slot, fraction)  # clockwise: not a sorted draw
     centre = np.asarray(slot.centre)
     rmax = np.hypot(*(loop - centre).T).max()
     grown = centre + (loop - centre) * (1.01 * slot.size / rmax)  # one vertex past the size
-    assert not limit.in_support(grown, slot, fraction)
+    assert not posterior.in_support(grown, slot, fraction)
 
 
 def test_every_draw_renders_the_same_image_and_the_chain_moves(drawn):
     scene, slots = next((s, sl) for s, sl in drawn if len(s.obstacles) >= 2)
-    raster = limit.Raster(IMAGE_SIZE)
-    draws, rate = limit.sample_consistent(scene, slots, raster, np.random.default_rng(0),
+    raster = posterior.Raster(IMAGE_SIZE)
+    draws, rate = posterior.sample_consistent(scene, slots, raster, np.random.default_rng(0),
                                           draws=5, thin=3, step=0.4)
     assert len(draws) == 5 and 0.05 < rate < 0.9
     image = raster_workspace(scene)
     fraction = scene.config.vertex_radius_fraction
     for loops in draws:
         np.testing.assert_array_equal(raster_workspace(Scene(loops, scene.config)), image)
-        assert all(limit.in_support(loop, slot, fraction) for loop, slot in zip(loops, slots))
+        assert all(posterior.in_support(loop, slot, fraction) for loop, slot in zip(loops, slots))
     moved = max(np.abs(a - b).max() for a, b in zip(draws[-1], scene.obstacles))
     assert moved > 0.1 * raster.px  # not stuck at the true polygons
 
 
-class _BlindRaster(limit.Raster):
+class _BlindRaster(posterior.Raster):
     """A raster that sees nothing: every move keeps the (empty) image, so the chain is left with
     the prior and the support alone."""
 
@@ -65,7 +65,7 @@ def test_the_chain_samples_the_prior_uniform_in_radius(drawn):
     density ∝ r (mean 0.59 of the normalised range here), flipped ∝ r² (0.66); uniform is 0.5."""
     scene, slots = min(drawn[:40], key=lambda d: (not d[0].obstacles, len(d[0].obstacles)))
     f0, f1 = scene.config.vertex_radius_fraction
-    draws, _ = limit.sample_consistent(scene, slots, _BlindRaster(IMAGE_SIZE),
+    draws, _ = posterior.sample_consistent(scene, slots, _BlindRaster(IMAGE_SIZE),
                                        np.random.default_rng(0), draws=2000, thin=1, step=6.0)
     u = np.concatenate([(np.hypot(*(loop - np.asarray(slot.centre)).T) / slot.size - f0)
                         / (f1 - f0) for loops in draws[50:] for loop, slot in zip(loops, slots)])
@@ -76,9 +76,9 @@ def test_the_chain_samples_the_prior_uniform_in_radius(drawn):
 def test_bayes_iou_by_hand():
     # p = 1, 1, 0.5, 0: "p >= t" for t <= 0.5 predicts three cells: TP 2.5 over a union of 3;
     # for t > 0.5 two: TP 2 over 1 + 1 + 0.5 = 2.5. The best is 2.5 / 3, at t up to 0.5.
-    iou, t = limit.bayes_iou(np.array([1.0, 1.0, 0.5, 0.0]))
+    iou, t = posterior.bayes_iou(np.array([1.0, 1.0, 0.5, 0.0]))
     assert iou == pytest.approx(2.5 / 3) and t == pytest.approx(0.5)
-    assert limit.bayes_iou(np.array([1.0, 0.0, 1.0]))[0] == 1.0  # a determined C-space
+    assert posterior.bayes_iou(np.array([1.0, 0.0, 1.0]))[0] == 1.0  # a determined C-space
 
 
 def test_cli_table_and_json(tmp_path, capsys):
@@ -124,13 +124,13 @@ def test_without_slots_the_chain_keeps_the_image_and_has_no_support(drawn):
     still renders the same image, and with the image out of the way every move is accepted (a
     uniform prior in the plane, no support test)."""
     scene, _ = next((s, sl) for s, sl in drawn if len(s.obstacles) >= 2)
-    raster = limit.Raster(IMAGE_SIZE)
-    draws, rate = limit.sample_consistent(scene, None, raster, np.random.default_rng(0),
+    raster = posterior.Raster(IMAGE_SIZE)
+    draws, rate = posterior.sample_consistent(scene, None, raster, np.random.default_rng(0),
                                           draws=4, thin=3, step=0.4)
     assert len(draws) == 4 and 0.05 < rate < 1
     for loops in draws:
         np.testing.assert_array_equal(raster_workspace(Scene(loops, scene.config)),
                                       raster_workspace(scene))
-    _, blind_rate = limit.sample_consistent(scene, None, _BlindRaster(IMAGE_SIZE),
+    _, blind_rate = posterior.sample_consistent(scene, None, _BlindRaster(IMAGE_SIZE),
                                             np.random.default_rng(0), draws=2, thin=1, step=6.0)
     assert blind_rate == 1.0

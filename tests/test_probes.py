@@ -5,7 +5,7 @@ import sys
 import numpy as np
 import torch
 
-from arm_idp.bench.limit import Raster
+from arm_idp.world.posterior import Raster
 from arm_idp.config import REPO_ROOT
 from arm_idp.world import cspace
 from arm_idp.world.scene import IMAGE_SIZE, Scene, pixel_centers, sample_scene
@@ -76,13 +76,13 @@ def test_the_pixel_rule_is_sound_at_any_image_size_and_finer_images_decide_more(
 def test_bayes_map_rebuilds_the_slots_gen_drew():
     """bayes_map.py's posterior rests on each stored scene's slots, which the file does not keep:
     it redraws them from the sample's stream. They must give gen's scene, and contain it."""
-    from arm_idp import gen
-    from arm_idp.bench.limit import in_support
+    from arm_idp.datafile import generate
+    from arm_idp.world.posterior import in_support
 
     bayes = _workspace_probe("bayes_map")
-    cfg = gen.GenConfig(bins=(8, 12), seed=5)
+    cfg = generate.GenConfig(bins=(8, 12), seed=5)
     for index in range(6):  # gen redraws samples 0 and 5 (their first scenes are rejected)
-        scene = gen.draw_sample(cfg, "val", index)[0]
+        scene = generate.draw_sample(cfg, "val", index)[0]
         redrawn, slots = bayes.scene_slots(cfg.seed, "val", index, cfg.scene, cfg.label, cfg.bins)
         assert len(redrawn.obstacles) == len(scene.obstacles) == len(slots) > 0
         for a, b, slot in zip(redrawn.obstacles, scene.obstacles, slots):

@@ -190,8 +190,8 @@ def test_the_results_table_is_made_from_the_published_files(published, tmp_path,
     row = next(ln for ln in text.splitlines() if ln.startswith("| C-space 8x8 |"))
     assert row == (f"| C-space 8x8 | id-vin ([`vin8`](results/vin8)) | – | "
                    f"{100 * test['success']:.2f} | 1 run | {100 * test['optimal']:.2f} | "
-                   f"{100 * ex['executed_success']:.2f} | n/a |")
-    assert "| old | vin (not published†) | – | *12.34* | – | – | – |" in text
+                   f"{100 * ex['executed_success']:.2f} | – | n/a |")
+    assert "| old | vin (not published†) | – | *12.34* | – | – | – | – |" in text
     assert "stale" not in text
     # a row with its recipe and its seeds: their mean and sample std, by hand
     twin = folder / "vin8b"
@@ -225,6 +225,57 @@ def test_the_results_table_is_made_from_the_published_files(published, tmp_path,
                      r"README.md: no results-table markers")
 
 
+def test_the_target_tables_are_made_from_the_published_files(published, tmp_path, capsys):
+    """docs/results.md's rows from targets.toml: a folder's test.json and another evaluation
+    (joined by " / "), its MuJoCo execution, a seeds row, a row measured once; by hand."""
+    folder, run = _copy(published, tmp_path)
+    test = json.loads((run / "test.json").read_text())
+    ex_doc = json.loads((run / "eval-test-best-k6-executed4.json").read_text())
+    ex = ex_doc["executed"]
+    (folder / "targets.toml").write_text(
+        '[[target]]\nname = "t8"\n[[target.row]]\nresult = "vin"\nrecipe = "recipes/r.toml"\n'
+        'run = "vin8"\nevals = ["test.json", "eval-test-best-k6-executed4.json"]\n'
+        'executed = "eval-test-best-k6-executed4.json"\nminutes = "1.5"\nmeasured = "today"\n'
+        '[[target.row]]\nresult = "over seeds"\nseeds = ["vin8"]\n'
+        '[[target.row]]\nresult = "old"\nnumbers = { success = "12.34" }\n')
+    (folder / "headline.toml").write_text('[[row]]\ntask = "t"\nrun = "vin8"\n')
+    begin, end = tables.target_markers("t8")
+    page = tmp_path / "results.md"
+    page.write_text(f"# r\n{begin}\nstale\n{end}\nafter\n")
+    assert experiments.main(["table", str(folder), "--docs", str(page)]) == 0
+    lines = page.read_text().splitlines()
+    contact = "no contact" if ex["contact"] == 0 else f"{100 * ex['contact']:.2f} % contact"
+    assert lines[4] == (
+        "| vin | [`r`](../recipes/r.toml) | [`vin8`](../results/vin8) | "
+        f"{100 * test['success']:.2f} / {100 * ex_doc['success']:.2f} | "
+        f"{100 * test['optimal']:.2f} / {100 * ex_doc['optimal']:.2f} | "
+        f"{100 * ex['executed_success']:.2f} ({contact}) | "
+        f"{100 * test['fwd_converged']:.2f} / {100 * ex_doc['fwd_converged']:.2f} % | 1.5 | today |")
+    assert lines[5] == f"| over seeds |  |  | **{100 * test['success']:.2f} ± 0.00 (1 seeds)** |" \
+        "  |  |  |  |  |"
+    assert lines[6] == "| old |  | not published | *12.34* | – | – | – |  |  |"
+    assert lines[0] == "# r" and lines[-1] == "after" and "stale" not in page.read_text()
+    (folder / "targets.toml").write_text('[[target]]\nname = "t8"\n[[target.row]]\n'
+                                         'result = "x"\nrun = "gone"\n')
+    _one_line_exit_2(capsys, ["table", str(folder), "--docs", str(page)],
+                     r"targets.toml: target 't8', row 'x': .*gone")
+    (folder / "targets.toml").write_text('[[target]]\nname = "other"\n')
+    _one_line_exit_2(capsys, ["table", str(folder), "--docs", str(page)],
+                     r"results.md: no target table other markers")
+
+
+def test_the_docs_results_tables_are_the_generated_ones():
+    """docs/results.md's per-target tables are `experiments table results/ --docs
+    docs/results.md`, never typed (results/targets.toml lists their rows)."""
+    from arm_idp.config import REPO_ROOT
+
+    text = (REPO_ROOT / "docs" / "results.md").read_text()
+    blocks = tables.target_tables(REPO_ROOT / "results")
+    assert len(blocks) >= 7
+    for (begin, end), block in blocks.items():
+        assert text.split(begin, 1)[1].split(end, 1)[0] == "\n" + block
+
+
 def test_the_readme_results_table_is_the_generated_one():
     """README.md's tables are `experiments table results/`, never typed: after a publish, run
     `python -m arm_idp.experiments table results/ --readme README.md`."""
@@ -252,3 +303,18 @@ def test_the_docs_python_example_plans_a_stored_scene_with_a_published_planner(
     line = capsys.readouterr().out.strip().splitlines()[-1]
     assert re.match(r"(reached|blocked|loop): \d+ steps \(BFS: \d+\), (executed|failed) in "
                     r"MuJoCo, \d+ contacts, clearance -?\d+ mm$", line), line
+
+
+def test_every_published_document_is_in_todays_schema():
+    """test.json and every eval JSON under results/ read as `evaluation.upgraded` writes them
+    (publish writes them so), keys in order: the tables and verify read one schema."""
+    from arm_idp.config import REPO_ROOT
+    from arm_idp.lab.publish import evaluations
+
+    runs = [c.parent for c in sorted((REPO_ROOT / "results").glob("**/config.json"))
+            if (c.parent / "test.json").is_file()]
+    assert len(runs) >= 30
+    for run in runs:
+        for path, doc in evaluations(run):
+            stored = json.loads(path.read_text())
+            assert list(doc.items()) == list(stored.items()), path

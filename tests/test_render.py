@@ -99,12 +99,12 @@ def test_image_size_has_one_home():
     import re
     from pathlib import Path
 
-    from arm_idp import gen
+    from arm_idp.datafile import generate
     from arm_idp.nets.mapper import base
     from arm_idp.world import scene
 
     assert (base.IMAGE_SIZE == base.MapperConfig().image_size
-            == gen.GenConfig().image_size == scene.IMAGE_SIZE)
+            == generate.GenConfig().image_size == scene.IMAGE_SIZE)
     assert WorkspaceRenderer().size == raster_workspace(Scene([])).shape[0] == scene.IMAGE_SIZE
     homes = [p.name for p in Path(scene.__file__).parents[1].rglob("*.py")
              if re.search(rf"^\w*SIZE\w* *(: *int *)?= *{scene.IMAGE_SIZE}\b", p.read_text(), re.M)]

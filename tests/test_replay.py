@@ -17,7 +17,7 @@ import imageio.v3 as iio
 import numpy as np
 import pytest
 
-from arm_idp import gen, motion, replay, train
+from arm_idp import config, gen, motion, replay, train
 from arm_idp.config import REPO_ROOT
 
 _BINS = 18
@@ -178,7 +178,7 @@ def test_no_gl_names_what_to_install(tiny, tmp_path):
                PYOPENGL_PLATFORM="", LD_LIBRARY_PATH=str(tmp_path))
     if _osmesa_present():
         pytest.skip("libOSMesa is installed: the osmesa fallback would succeed")
-    probe = subprocess.run([sys.executable, "-c", replay._GL_PROBE], env=env, capture_output=True)
+    probe = subprocess.run([sys.executable, "-c", config.GL_PROBE], env=env, capture_output=True)
     if probe.returncode == 0:
         pytest.skip("EGL still works without a vendor file here (not glvnd): cannot fake its absence")
     cmd = [sys.executable, "-m", "arm_idp.replay", "--data", str(tiny), "--expert", "--out",
@@ -373,9 +373,9 @@ def test_clearance_at_the_cap_is_a_bound():
     report = {"policy": "expert", "status": "reached", "reached": True, "success": True,
               "contacts": 0, "mode": "kinematic", "min_clearance": 0.25, "path_length": 3,
               "optimal_length": 3, "tracking_error_max": 0.0}
-    assert "min clearance ≥ 0.25 m" in replay._one_line(report, 0.25)
-    assert "min clearance 0.1000 m" in replay._one_line(dict(report, min_clearance=0.1), 0.25)
-    assert "reached the goal without contact" in replay._one_line(report, 0.25)
+    assert "min clearance ≥ 0.25 m" in motion.report_line(report, 0.25)
+    assert "min clearance 0.1000 m" in motion.report_line(dict(report, min_clearance=0.1), 0.25)
+    assert "reached the goal without contact" in motion.report_line(report, 0.25)
 
 
 @pytest.mark.parametrize("module", ["arm_idp.replay", "arm_idp.bench replay"])

@@ -114,7 +114,7 @@ def _one_line_exit_2(capsys, call, pattern):
 
 @pytest.mark.parametrize("argv, pattern", [
     (["--bins", "24"], r"24"),
-    (["--bins", "3"], r"--bins must be an integer >= 4, got 3"),
+    (["--bins", "3"], r"--bins must be >= 4, got 3"),
     (["--k", "3", "3"], r"a value repeats"),
     (["--k", "3", "6", "--json", "x.json"], r"--json names one file"),
     (["--k", "0"], r"--k must be >= 1, got 0"),

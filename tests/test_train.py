@@ -38,7 +38,8 @@ from tiny_runs import (
     _tree,
 )
 
-from arm_idp import evaluate, evaluation, gen, learn, runs, train
+from arm_idp import evaluate, evaluation, learn, runs, train
+from arm_idp.datafile import generate
 from arm_idp.dataset import ArmDataset
 from arm_idp.nets.mapper import MAPPERS, build_mapper
 from arm_idp.nets.metrics import success_optimal
@@ -277,7 +278,7 @@ def test_unconverged_share_is_counted_and_warned(data, tmp_path, capsys):
 
 def test_mapper_is_built_for_the_files_image_size(tmp_path, capsys):
     path = tmp_path / "img64.h5"
-    gen.generate(gen.GenConfig(bins=(BINS,), seed=0, image_size=64),
+    generate.generate(generate.GenConfig(bins=(BINS,), seed=0, image_size=64),
                  {"train": 8, "val": 4, "test": 4}, path, workers=1, progress=False)
     out = tmp_path / "ws64"
     argv = ["--data", str(path), "--bins", str(BINS), *_PLANNER, *_FAST, *_MAPPER,

@@ -8,7 +8,7 @@ resolution, plus the generator's 18-from-36 sweep_grids path), render (MuJoCo se
 renderer's reused template model, and the analytic raster), BFS (start/goal + expert labels),
 duplicate keys (the torus-translation key of both grids, computed once per sample when a file is
 finalised), write (HDF5 writer, finalise included; scenes the generator would redraw for an
-all-free C-space are timed but not written). End to end: arm_idp.gen.generate with 1 worker and with all cores, and the
+all-free C-space are timed but not written). End to end: arm_idp.datafile.generate.generate with 1 worker and with all cores, and the
 full default dataset's time projected from the all-core rate.
 """
 from __future__ import annotations
@@ -23,6 +23,7 @@ from typing import Any, Callable
 
 from arm_idp import config as config_lib
 from arm_idp import gen
+from arm_idp.datafile import generate
 from arm_idp.bench import write_json
 from arm_idp.datafile.duplicates import translation_key
 from arm_idp.datafile.writer import DatasetWriter
@@ -33,7 +34,7 @@ _BINS = (18, 36)
 _DEFAULT_SCENES = 30
 _DEFAULT_E2E_SCENES = 200
 _SEED = 12345
-_DEFAULT_TOTAL = sum(gen._DEFAULT_SIZES.values())  # 14000 scenes of the default dataset
+_DEFAULT_TOTAL = sum(generate.DEFAULT_SIZES.values())  # 14000 scenes of the default dataset
 
 
 def _timed(fn: Callable[[], Any]) -> tuple[Any, float]:
@@ -50,12 +51,12 @@ def stage_times(scenes: int) -> list[dict[str, Any]]:
         totals[key] = totals.get(key, 0.0) + seconds
 
     renderer = render.WorkspaceRenderer(IMAGE_SIZE)
-    cfg = gen.GenConfig(bins=_BINS)
+    cfg = generate.GenConfig(bins=_BINS)
     records = []
     try:
-        renderer.render(sample_scene(gen.scene_rng(_SEED, "val", 0), cfg.scene))  # warm-up: template
+        renderer.render(sample_scene(generate.scene_rng(_SEED, "val", 0), cfg.scene))  # warm-up: template
         for i in range(scenes):
-            rng = gen.scene_rng(_SEED, "train", i)
+            rng = generate.scene_rng(_SEED, "train", i)
             (scene, mjcf), t = _timed(lambda: (lambda s: (s, s.to_mjcf()))(sample_scene(rng, cfg.scene)))
             add(("sample+MJCF", "-", "-"), t)
             for label in cspace.LABELS:
@@ -103,7 +104,7 @@ def end_to_end(scenes: int, workers: int) -> dict[str, Any]:
     """Runs the generator (swept, bins 18 36, images) on `scenes` train scenes; returns its timing."""
     sizes = {"train": scenes, "val": 0, "test": 0}
     with tempfile.TemporaryDirectory() as tmp:
-        stats = gen.generate(gen.GenConfig(bins=_BINS, seed=_SEED), sizes, Path(tmp) / "e2e.h5",
+        stats = generate.generate(generate.GenConfig(bins=_BINS, seed=_SEED), sizes, Path(tmp) / "e2e.h5",
                              workers=workers, progress=False)
     steady = stats.seconds - stats.first_result_seconds
     return {"workers": workers, "scenes": scenes, "seconds": stats.seconds,
@@ -120,16 +121,16 @@ def main(argv: list[str] | None = None) -> int:
                         help=f"scenes per measurement (default: {_DEFAULT_SCENES})")
     parser.add_argument("--e2e-scenes", type=int, default=_DEFAULT_E2E_SCENES,
                         help=f"train scenes per end-to-end run (default: {_DEFAULT_E2E_SCENES})")
-    parser.add_argument("--workers", type=gen._workers_type, default=None,
+    parser.add_argument("--workers", type=gen.workers_type, default=None,
                         help="the 'all' worker count "
-                             f"(default: all cores, here {gen._default_workers()})")
+                             f"(default: all cores, here {config_lib.usable_cores()})")
     parser.add_argument("--json", type=Path, default=None, help="also write the results here")
     args = parser.parse_args(argv)
     if args.scenes < 1 or args.e2e_scenes < 2:
         parser.error(f"need --scenes >= 1 and --e2e-scenes >= 2, got {args.scenes}, {args.e2e_scenes}")
     if args.json:  # before the work: the measurements take minutes
         config_lib.check_output(parser, args.json, force=True, flag="--json")
-    workers = args.workers or gen._default_workers()
+    workers = args.workers or config_lib.usable_cores()
     stages = stage_times(args.scenes)
     runs = [end_to_end(args.e2e_scenes, 1)]
     if workers > 1:

@@ -77,7 +77,7 @@ def final_k(spec: RunSpec) -> int:
 
 def eval_output(grid: Grid, spec: RunSpec) -> Path:
     """The JSON `evaluate --executed N` writes for a run (evaluate's own naming)."""
-    from arm_idp.evaluate import EvalConfig, default_output
+    from arm_idp.evaluation import EvalConfig, default_output
 
     cfg = EvalConfig(run=str(spec.out), executed=grid.executed, dynamic=grid.dynamic)
     return default_output(spec.out, cfg, final_k(spec), spec.data, spec.data)
@@ -88,7 +88,7 @@ def sweep_points(grid: Grid, spec: RunSpec) -> list[tuple[int, int, int, Path]]:
     ([evaluate] k_scale and bins): at its own resolution K x each scale, at another one
     (C-space runs only: a mapper outputs its own resolution) the K scaled by bins / trained
     bins, x each scale."""
-    from arm_idp.evaluate import EvalConfig, default_output
+    from arm_idp.evaluation import EvalConfig, default_output
 
     resolutions = [spec.bins] + ([] if spec.has_mapper else
                                  [m for m in grid.eval_bins if m != spec.bins])

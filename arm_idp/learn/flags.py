@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 from pathlib import Path
 from typing import Any
 
@@ -115,3 +116,37 @@ def changed_flags(
         if k not in (*RESUME_MAY_CHANGE, "out")
         and not _same(k, _meant(saved, k), _meant(cfg, k))
     ]
+
+
+def resumed_config(cfg: TrainConfig, given: list[str]) -> TrainConfig:
+    """The config saved in cfg.out, with the fields a resume may change (RESUME_MAY_CHANGE)
+    taken from `cfg` where the command line gave them (`given`).
+
+    Raises:
+        ConfigError: no run to resume, an unreadable config.json, or any other field differs.
+    """
+    from arm_idp.learn.config import runs_config_from
+    from arm_idp.learn.resolve import ConfigError
+    from arm_idp.runs import CONFIG_FILE
+
+    if cfg.out is None:
+        raise ConfigError("--resume needs --out RUN_DIR")
+    saved_path = Path(cfg.out) / CONFIG_FILE
+    if not (Path(cfg.out) / "last.pt").is_file() or not saved_path.is_file():
+        raise ConfigError(f"--resume: {cfg.out} holds no last.pt / config.json to resume from")
+    try:
+        saved = runs_config_from(json.loads(saved_path.read_text()))
+    except (OSError, KeyError, TypeError, ValueError) as e:
+        raise ConfigError(f"--resume: cannot read {saved_path}: {e}") from None
+    differ = changed_flags(saved, cfg, given)
+    if differ:
+        raise ConfigError(
+            f"--resume: {', '.join(differ)} differ from the run in {cfg.out}; a resume may only "
+            f"change {', '.join(flag(k) for k in RESUME_MAY_CHANGE)} and --no-progress "
+            "(start a new run with another --out to train something else)")
+    kept = {k: getattr(cfg, k) for k in RESUME_MAY_CHANGE if k in given}
+    kept.setdefault("threads", None)  # a thread count belongs to the machine, not to the run
+    try:
+        return dataclasses.replace(saved, **kept, out=cfg.out)
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"--resume: {e}") from None

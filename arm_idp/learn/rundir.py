@@ -13,11 +13,60 @@ from typing import Any
 
 from arm_idp.config import (
     REPO_ROOT,
+    check_writable_dir,
     environment,
     git_commit,
     pid_alive,
     replace_when_done,
 )
+
+
+RUNS_DIR = "runs"  # where a run without --out goes, as runs/{planner}-n{bins}-s{seed}-{stamp}
+
+
+def run_folder(cfg: Any, resume: bool, force: bool) -> tuple[Path, str, list[str]]:
+    """(folder, mode, notes) of a run about to start: mode "new", "force", "resume" or
+    "finished" (a resume of a run that has done every asked epoch, or that diverged: nothing to
+    do, the last note says so). Checked before anything is written.
+
+    Raises:
+        ConfigError: --out is a file, a run already there (without --force or --resume), a
+            folder that cannot be written, or a last.pt that cannot be read.
+    """
+    import datetime
+
+    from arm_idp import runs
+    from arm_idp.learn.resolve import ConfigError
+
+    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+    name = f"{cfg.planner}-n{cfg.bins}-s{cfg.seed}-{stamp}"
+    out = Path(cfg.out) if cfg.out else Path(RUNS_DIR) / name
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out} exists and is not a directory")
+    if out.exists() and not resume and not force and any(out.iterdir()):
+        raise ConfigError(f"--out {out} exists; pass --force to overwrite or --resume to continue")
+    try:  # a read-only or foreign directory fails now, not at the first checkpoint
+        check_writable_dir(out)
+        if force and out.exists():  # the new run is staged beside it
+            check_writable_dir(out.parent)
+    except OSError as e:
+        raise ConfigError(f"--out {out}: {e}") from None
+    if not resume:
+        return out, "force" if force else "new", []
+    try:
+        done = runs.checkpoint_epoch(out / "last.pt")
+    except runs.RunError as e:
+        raise ConfigError(f"--resume: {e}") from None
+    test = runs.current_test(out)
+    if test is not None and test.get("diverged"):
+        return out, "finished", [f"{out} diverged after {done} epochs ({test['diverged']}); its "
+                                 "test.json is its result, nothing rewritten (--force starts it "
+                                 "over)"]
+    if test is not None and done >= cfg.total_epochs:
+        return out, "finished", [f"{out} is finished: {done} of {cfg.total_epochs} epochs done "
+                                 f"and tested; nothing rewritten (--epochs N with N > {done} "
+                                 "extends it)"]
+    return out, "resume", []
 
 
 def staging_dir(out: Path, tag: str) -> Path:

@@ -10,13 +10,24 @@ kinematics and collision) or dynamically (drive the position actuators with `mj_
     execution   `MotionConfig`, `load_model`, kinematic / dynamic execution -> `Execution`
                 (MuJoCo contacts, clearance, tracking)
     evaluation  per-scene `report`, `summarize`, `replay_sample`, `evaluate_executed`
-                (executed success on a dataset split)
+                (executed success on a dataset split), their lines (`outcome`, `report_line`,
+                `summary_line`)
     video       `RenderConfig`, C-space panel, `FrameRenderer`, MP4 / GIF writing under a
                 temporary name (`arm_idp.config.replace_when_done`)
 
 Callers import the public names from here (`from arm_idp.motion import execute_plan`).
 """
-from arm_idp.motion.evaluation import ActionsFn, evaluate_executed, replay_sample, report, summarize
+from arm_idp.motion.evaluation import (
+    ActionsFn,
+    evaluate_executed,
+    outcome,
+    replay_sample,
+    replay_video,
+    report,
+    report_line,
+    summarize,
+    summary_line,
+)
 from arm_idp.motion.execution import (
     Execution,
     MotionConfig,
@@ -49,6 +60,7 @@ __all__ = [
     "GL_HINT", "ActionsFn", "Execution", "FrameRenderer", "GLUnavailableError", "MotionConfig",
     "Plan", "RenderConfig", "actuator_gains", "draw_cspace", "evaluate_executed", "execute_dynamic",
     "execute_kinematic", "execute_plan", "expert_actions", "gif_durations", "interpolate",
-    "load_model", "min_jerk_reference", "plan_path", "render_video", "replay_sample", "report",
-    "summarize", "unwrap_path", "write_video",
+    "load_model", "min_jerk_reference", "outcome", "plan_path", "render_video", "replay_sample",
+    "replay_video",
+    "report", "report_line", "summarize", "summary_line", "unwrap_path", "write_video",
 ]

@@ -1,14 +1,18 @@
 """Executed success: per-scene reports, their summary, and policy evaluation on a dataset split."""
 from __future__ import annotations
 
+import json
+import os
 from pathlib import Path
 from typing import Any, Callable
 
 import mujoco
 import numpy as np
 
+from arm_idp.config import git_commit, replace_when_done, to_dict
 from arm_idp.motion.execution import Execution, MotionConfig, execute_plan, load_model
 from arm_idp.motion.path import Plan, expert_actions, plan_path
+from arm_idp.motion.video import RenderConfig, render_video
 
 
 def report(plan: Plan, execution: Execution, bins: int, optimal_length: int | None = None,
@@ -46,6 +50,27 @@ def replay_sample(mjcf: str, sample: dict[str, Any], actions: np.ndarray, bins: 
     execution, _ = execute_plan(mjcf, plan, bins, dynamic, config, model)
     optimal = int(_numpy(sample["dist"])[tuple(start)])
     return plan, execution, report(plan, execution, bins, optimal), model
+
+
+def replay_video(mjcf: str, sample: dict[str, Any], actions: np.ndarray, bins: int,
+                 out: str | Path, *, dynamic: bool, motion_cfg: MotionConfig,
+                 render_cfg: RenderConfig, policy: str, **extra: Any) -> dict[str, Any]:
+    """Plans, executes and renders one sample (`replay_sample`): the video at `out`, its report
+    beside it (.json, with `policy`, `extra` and the settings), each under a temporary name
+    until both are complete. Returns the report."""
+    plan, execution, out_report, model = replay_sample(mjcf, sample, actions, bins, dynamic,
+                                                       motion_cfg)
+    occupancy = _numpy(sample["occupancy"]).reshape(bins, bins).round().astype(np.uint8)
+    caption = f"{policy}, {out_report['mode']}: {outcome(out_report)}"
+    report_path = Path(out).with_suffix(".json")
+    with replace_when_done(out) as video, replace_when_done(report_path) as tmp:
+        frames = render_video(model, execution, plan, occupancy, video, render_cfg,
+                              caption=caption)
+        out_report.update(policy=policy, **extra, video=str(out), frames=frames,
+                          render=to_dict(render_cfg), motion=to_dict(motion_cfg),
+                          mujoco_gl=os.environ.get("MUJOCO_GL"), commit=git_commit())
+        tmp.write_text(json.dumps(out_report, indent=2) + "\n")
+    return out_report
 
 
 def _numpy(x: Any) -> np.ndarray:
@@ -181,3 +206,43 @@ def summarize(reports: list[dict[str, Any]], **extra: Any) -> dict[str, Any]:
                 unstable=float(np.mean([r.get("sim_warnings", 0) > 0 for r in reports])),
                 min_clearance=float(np.min(clear)) if clear else None, n_failures=len(failures),
                 failures=failures[:_MAX_LISTED], **extra)
+
+
+_OUTCOMES = {"blocked": "failed: the policy moves into an obstacle cell",
+             "loop": "failed: the policy loops (revisits a cell)",
+             "max_steps": "failed: the policy wanders past the step limit"}
+
+
+def outcome(report: dict[str, Any]) -> str:
+    """A plain-words outcome of a replay report ("reached the goal without contact", ...)."""
+    if report["status"] != "reached":
+        return _OUTCOMES.get(report["status"], f"failed: {report['status']}")
+    contact = ("without contact" if report["contacts"] == 0 else
+               f"with contact ({report['contacts']} {_CONTACT_UNIT[report['mode']]})")
+    if report["reached"]:
+        return f"reached the goal {contact}"
+    return f"plan reaches the goal, the arm stops {report['final_error']:.3f} rad off, {contact}"
+
+
+_CONTACT_UNIT = {"kinematic": "samples", "dynamic": "physics steps"}
+
+
+def report_line(report: dict[str, Any], clearance_max: float) -> str:
+    """One line of a replay report: outcome, status, contacts, clearance, path, tracking."""
+    clearance = report["min_clearance"]
+    # clearance is measured up to clearance_max (mj_geomDistance's distmax): the cap is a bound
+    shown = f"≥ {clearance_max:g}" if clearance >= clearance_max else f"{clearance:.4f}"
+    return (f"{report['policy']}: {outcome(report)}; status {report['status']}, reached "
+            f"{report['reached']}, success {report['success']}, contacts {report['contacts']}, "
+            f"min clearance {shown} m, path {report['path_length']} vs optimal "
+            f"{report['optimal_length']}, tracking error {report['tracking_error_max']:.4f} rad")
+
+
+def summary_line(summary: dict[str, Any], split: str) -> str:
+    """One line of an `evaluate_executed` summary, in % (the JSON keeps fractions)."""
+    return (f"executed success {100 * summary['executed_success']:.1f} % over {summary['n']} "
+            f"{split} scenes ({summary['mode']}; plan success "
+            f"{100 * summary['plan_success']:.1f} %; failed with contact "
+            f"{100 * summary['contact']:.1f} %, missed the goal without contact "
+            f"{100 * summary['missed_goal']:.1f} %; max tracking error "
+            f"{summary['tracking_error_max']:.4f} rad)")

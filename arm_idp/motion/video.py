@@ -11,7 +11,7 @@ import mujoco
 import numpy as np
 
 from arm_idp import palette
-from arm_idp.config import replace_when_done
+from arm_idp.config import GL_HINT, replace_when_done
 from arm_idp.motion.execution import _ARM_GEOMS, _OBSTACLE_PREFIX, _TIP_SITE, Execution, _addresses
 from arm_idp.motion.path import _TWO_PI, Plan
 
@@ -50,8 +50,6 @@ class GLUnavailableError(RuntimeError):
     """No OpenGL context could be made for MuJoCo's renderer."""
 
 
-GL_HINT = ("no headless OpenGL context for MuJoCo (MUJOCO_GL={backend!r}): install libegl1 and "
-           "libgl1-mesa-dri for MUJOCO_GL=egl, or libosmesa6 for MUJOCO_GL=osmesa")
 
 # Panel colours (RGB uint8), one per role (motion.palette): the same in the MuJoCo view.
 _FREE, _OCCUPIED, _PATH = palette.FREE, palette.OBSTACLE, palette.tint(palette.PATH)
@@ -172,7 +170,7 @@ class FrameRenderer:
             self.renderer = mujoco.Renderer(model, config.size, config.size)
         except Exception as err:  # EGL/OSMesa failures surface as several exception types
             backend = os.environ.get("MUJOCO_GL", "")
-            raise GLUnavailableError(GL_HINT.format(backend=backend) + f" ({err})") from err
+            raise GLUnavailableError(GL_HINT.format(backend=repr(backend)) + f" ({err})") from err
         self.data = mujoco.MjData(model)
         self.arm = [model.geom(name).id for name in _ARM_GEOMS]
         obstacles = [g for g in range(model.ngeom) if model.geom(g).name.startswith(_OBSTACLE_PREFIX)]

@@ -5,7 +5,7 @@
 
 `python -m arm_idp.bench limit` scores the best IoU any mapper could reach from the image; this
 probe asks what that map is worth to the planner. For each scene of the split it rebuilds the
-generator's slots (the scene is redrawn from its own stream, `gen.scene_rng`; scenes that gen
+generator's slots (the scene is redrawn from its own stream, `generate.scene_rng`; scenes that gen
 replaced as duplicates are skipped), runs bench limit's chain (`sample_consistent`: polygons that
 rasterise to the same pixels, under the generator's prior) and feeds the run's planner
 P(occupied | image), the mean of the draws' swept C-spaces. Beside it, on the same scenes: the
@@ -23,27 +23,27 @@ import h5py
 import numpy as np
 import torch
 
-from arm_idp import gen
-from arm_idp.bench.limit import Raster, sample_consistent
+from arm_idp.datafile import generate
+from arm_idp.world.posterior import Raster, sample_consistent
 from arm_idp.dataset import read_scene
 from arm_idp.nets.metrics import policy_metrics
-from arm_idp.world import cspace
+from arm_idp.world import cspace, expert
 from arm_idp.world.scene import Scene, SceneConfig, sample_scene_slots
 
 
 def scene_slots(seed: int, split: str, index: int, cfg: SceneConfig, label: str,
                 bins: tuple[int, ...]):
     """The slots of `split[index]`, redrawn as gen draws it (None when gen replaced it)."""
-    rng = gen.scene_rng(seed, split, index)
-    for _ in range(gen._MAX_SCENE_DRAWS):
+    rng = generate.scene_rng(seed, split, index)
+    for _ in range(generate.MAX_SCENE_DRAWS):
         scene, slots = sample_scene_slots(rng, cfg)
         grids = cspace.sweep_grids(scene, bins, label=label)
         if not all(g.any() for g in grids.values()):
             continue
         try:
             for n in sorted(bins):
-                gen.expert.sample_task(grids[n], rng)
-        except gen.expert.NoStartGoalError:
+                expert.sample_task(grids[n], rng)
+        except expert.NoStartGoalError:
             continue
         return scene, slots
     return None

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from subpixel_sdf import CAP, best_iou, lift_min, read_scenes
 
-from arm_idp.bench.limit import Raster
+from arm_idp.world.posterior import Raster
 from arm_idp.nets.mapper.kinematic import REACH_TAU
 from arm_idp.world.scene import signed_distance_px
 

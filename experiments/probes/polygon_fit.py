@@ -29,7 +29,7 @@ import numpy as np
 import torch
 from matplotlib.path import Path
 
-from arm_idp.bench.limit import Raster, sample_consistent, winding
+from arm_idp.world.posterior import Raster, sample_consistent, winding
 from arm_idp.dataset import read_scene
 from arm_idp.nets.metrics import policy_metrics
 from arm_idp.world import cspace

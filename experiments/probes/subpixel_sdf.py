@@ -43,7 +43,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from arm_idp import runs
-from arm_idp.bench.limit import Raster
+from arm_idp.world.posterior import Raster
 from arm_idp.dataset import ArmDataset, DatasetError
 from arm_idp.nets.mapper.kinematic import REACH_TAU, RINGS, sweep_pixels
 from arm_idp.world.scene import IMAGE_SIZE, Scene, signed_distance_px
