@@ -1,6 +1,7 @@
 <mujoco model="arm2dof">
-  <!-- 2-link planar arm of SPEC §2. Geometry here must equal arm_idp.scene.ArmConfig
-       (tests/test_assets.py checks it). Every scene is this file plus obstacle bodies. -->
+  <!-- 2-link planar arm of docs/spec.md §2. Geometry here must equal arm_idp.world.scene.ArmConfig
+       (tests/test_assets.py checks it). Every scene is this file, its comments stripped, plus
+       obstacle bodies. -->
   <compiler angle="radian" autolimits="true"/>
 
   <option timestep="0.002" integrator="implicitfast"/>
@@ -26,7 +27,7 @@
 
   <worldbody>
     <!-- orthographic: fovy is the view height in metres, so 2 covers y in [-1, 1]; a square
-         image then covers [-1, 1]^2 with +y up and +x right (SPEC §5) -->
+         image then covers [-1, 1]^2 with +y up and +x right (docs/spec.md §5) -->
     <camera name="top" pos="0 0 2" projection="orthographic" fovy="2"/>
     <body name="link1" childclass="arm">
       <joint name="joint1"/>

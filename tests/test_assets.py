@@ -112,3 +112,19 @@ def test_steps_one_second_under_control_noise_without_warnings(models):
         assert all(w.number == 0 for w in data.warning), (label, [w.number for w in data.warning])
         assert np.all(np.isfinite(data.qpos)) and data.time == pytest.approx(_STEP_SECONDS)
         assert np.abs(data.qpos).max() > 0.05, f"{label}: the servos did not move the arm"
+
+
+def test_stored_mjcf_is_arm_xml_without_its_comments():
+    """A scene's MJCF carries arm.xml's elements, not its comments (so editing a comment changes
+    no stored file): the same compiled arm, and no "<!--" left."""
+    text = sample_scene(0).to_mjcf()
+    assert "<!--" not in text and "<!--" in ARM_XML.read_text()
+    plain = mujoco.MjModel.from_xml_path(str(ARM_XML))
+    stored = mujoco.MjModel.from_xml_string(text)
+    np.testing.assert_array_equal(stored.body_pos[:plain.nbody], plain.body_pos)  # the arm first
+    for attr in ("jnt_axis", "dof_damping", "actuator_gainprm", "actuator_biasprm"):
+        np.testing.assert_array_equal(getattr(stored, attr), getattr(plain, attr))
+    assert stored.opt.timestep == plain.opt.timestep and stored.nu == plain.nu == 2
+    for name in ("link1", "link2"):
+        assert np.array_equal(stored.geom(name).size, plain.geom(name).size)
+        assert stored.geom(name).contype == plain.geom(name).contype

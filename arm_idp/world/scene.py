@@ -282,7 +282,9 @@ def forward_kinematics(q: np.ndarray, arm: ArmConfig = ARM) -> tuple[np.ndarray,
 
 @functools.lru_cache(maxsize=1)
 def _arm_xml() -> str:
-    return ARM_XML.read_text()
+    """assets/arm.xml without its comments: they explain the file to a reader, and a scene's
+    stored MJCF (whose digests `verify` checks) should not change when they do."""
+    return re.sub(r"\n[ \t]*<!--.*?-->", "", ARM_XML.read_text(), flags=re.S)
 
 
 def arm_xml_config() -> ArmConfig:
