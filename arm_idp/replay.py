@@ -21,7 +21,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from arm_idp import config as cfg_lib
+from arm_idp import config as cfg_lib, headless
 from arm_idp.world.expert import MIN_BINS
 
 _DEFAULT_OUT = "videos/replay.mp4"
@@ -93,12 +93,12 @@ def _parse_args(argv: list[str] | None) -> tuple[argparse.ArgumentParser, argpar
 
 
 def main(argv: list[str] | None = None) -> int:
-    tried = "/".join(dict.fromkeys((os.environ.get("MUJOCO_GL", "egl"), *cfg_lib.GL_BACKENDS)))
-    backend = cfg_lib.select_gl_backend()  # before anything imports mujoco (parsing imports motion)
+    tried = "/".join(dict.fromkeys((os.environ.get("MUJOCO_GL", "egl"), *headless.GL_BACKENDS)))
+    backend = headless.select_gl_backend()  # before anything imports mujoco (parsing imports motion)
     parser, args = _parse_args(argv)
     video = args.count is None
     if video and backend is None:
-        print(f"replay: {cfg_lib.GL_HINT.format(backend=tried)}", file=sys.stderr)
+        print(f"replay: {headless.GL_HINT.format(backend=tried)}", file=sys.stderr)
         return 1
     import numpy as np
     import torch

@@ -17,7 +17,7 @@ import imageio.v3 as iio
 import numpy as np
 import pytest
 
-from arm_idp import config, gen, motion, replay, train
+from arm_idp import gen, headless, motion, replay, train
 from arm_idp.config import REPO_ROOT
 
 _BINS = 18
@@ -178,7 +178,7 @@ def test_no_gl_names_what_to_install(tiny, tmp_path):
                PYOPENGL_PLATFORM="", LD_LIBRARY_PATH=str(tmp_path))
     if _osmesa_present():
         pytest.skip("libOSMesa is installed: the osmesa fallback would succeed")
-    probe = subprocess.run([sys.executable, "-c", config.GL_PROBE], env=env, capture_output=True)
+    probe = subprocess.run([sys.executable, "-c", headless.GL_PROBE], env=env, capture_output=True)
     if probe.returncode == 0:
         pytest.skip("EGL still works without a vendor file here (not glvnd): cannot fake its absence")
     cmd = [sys.executable, "-m", "arm_idp.replay", "--data", str(tiny), "--expert", "--out",

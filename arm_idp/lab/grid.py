@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import functools
 import itertools
 import os
 from dataclasses import dataclass, field
@@ -124,13 +125,19 @@ def _list(doc: dict, key: str, kind: type, where: str, default: list | None = No
     return value
 
 
+@functools.lru_cache(maxsize=1)
+def _planner_keys() -> frozenset[str]:
+    """Every planner's config keys (a grid's `hidden = 32` joins planner_opt)."""
+    from arm_idp.nets.planners import PLANNERS, config_keys
+
+    return frozenset(k for p in PLANNERS for k in config_keys(p))
+
+
 def _flags(table: dict, where: str, fields: list[str], skip: tuple[str, ...] = (),
            reserved: tuple[str, ...] = _RESERVED) -> dict:
     """A table of train settings: TrainConfig's field names (planner_opt / mapper_opt as
     tables), and any planner config key (hidden = 32), which joins planner_opt."""
-    from arm_idp.nets.planners import PLANNERS, config_keys
-
-    planner_keys = {k for p in PLANNERS for k in config_keys(p)} - set(fields)
+    planner_keys = _planner_keys() - set(fields)
     out: dict[str, Any] = {}
     for key, value in table.items():
         name = key.replace("-", "_")
@@ -204,7 +211,7 @@ def check_run_config(cfg: Any, data: str, attrs: dict[str, dict]) -> None:
     before any training (`attrs`: the image attributes of each data file, read once)."""
     from arm_idp.learn import ConfigError, resolve
 
-    if data not in attrs:
+    if cfg.mapper and data not in attrs:  # a C-space run reads no image attributes
         attrs[data] = _image_attrs(data)
     try:
         resolve(cfg, files=False, attrs=attrs[data] if cfg.mapper else None)

@@ -11,7 +11,8 @@ import mujoco
 import numpy as np
 
 from arm_idp import palette
-from arm_idp.config import GL_HINT, replace_when_done
+from arm_idp.config import replace_when_done
+from arm_idp.headless import GL_HINT
 from arm_idp.motion.execution import _ARM_GEOMS, _OBSTACLE_PREFIX, _TIP_SITE, Execution, _addresses
 from arm_idp.motion.path import _TWO_PI, Plan
 
