@@ -518,3 +518,16 @@ def test_help(argv, capsys):
     assert exc.value.code == 0 and "SPEC" not in text and "(default: None)" not in text
     if argv == ["run", "--help"]:
         assert "--print-commands" in text and "--jobs" in text and "--retry-failed" in text
+
+
+@pytest.mark.parametrize("grid_file", sorted(p.name for p in
+                                             (Path(__file__).parents[1] / "experiments").glob("*.toml")))
+def test_every_grid_file_of_the_repository_resolves(grid_file, tmp_path, monkeypatch, capsys):
+    """Each experiments/*.toml loads and every run's config resolves (`--print-commands`, in a
+    folder without runs or data: the default image size stands in for a missing file)."""
+    path = Path(__file__).parents[1] / "experiments" / grid_file
+    monkeypatch.chdir(tmp_path)
+    assert experiments.main(["run", str(path), "--print-commands"]) == 0
+    out = capsys.readouterr()
+    commands = [ln for ln in out.out.splitlines() if ln.startswith("python -m arm_idp.train")]
+    assert commands and re.search(rf"# {len(commands)} train and 0 evaluate commands", out.out + out.err)
