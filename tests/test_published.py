@@ -318,3 +318,10 @@ def test_every_published_document_is_in_todays_schema():
         for path, doc in evaluations(run):
             stored = json.loads(path.read_text())
             assert list(doc.items()) == list(stored.items()), path
+
+
+def test_the_readme_stays_within_150_lines():
+    """The README is the front page (set-up, CLIs, results); the rest lives in docs/."""
+    from arm_idp.config import REPO_ROOT
+
+    assert len((REPO_ROOT / "README.md").read_text().splitlines()) <= 150
