@@ -50,7 +50,7 @@ _bins_type = config_lib.int_type("bins", expert.MIN_BINS)
 _size_type = config_lib.int_type("sizes", 0)
 _seed_type = config_lib.int_type("seed", 0, SEED_MAX, "2**63-1")
 _image_size_type = config_lib.int_type("image size", *_IMAGE_SIZE_RANGE)
-workers_type = config_lib.int_type("workers", 1)
+_workers_type = config_lib.int_type("workers", 1)
 
 
 def _shard_type(text: str) -> tuple[int, int]:
@@ -113,7 +113,7 @@ def _gen_parser() -> argparse.ArgumentParser:
                              "mapper takes its file's size)")
     parser.add_argument("--out", type=_out_type, default=Path(_DEFAULT_OUT),
                         help=f"output file (default: {_DEFAULT_OUT})")
-    parser.add_argument("--workers", type=workers_type, default=None,
+    parser.add_argument("--workers", type=_workers_type, default=None,
                         help=f"worker processes (default: all cores, here {config_lib.usable_cores()})")
     parser.add_argument("--force", action="store_true",
                         help="replace an existing output file (kept until the new one is complete)")

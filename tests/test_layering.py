@@ -76,3 +76,33 @@ def test_probe_sees_a_lazy_import(tmp_path):
     assert subprocess.run([sys.executable, "-c", plain], env=env).returncode == 0
     probe = subprocess.run([sys.executable, "-c", _PROBE, "lazy_mod", "banned_mod"], env=env)
     assert probe.returncode == 1
+
+
+# The CLIs users type: flags -> config -> library. A library module that imported one would
+# drive a command line from inside (experiments once drove train's parser by monkey-patching).
+_CLIS = ("arm_idp.gen", "arm_idp.train", "arm_idp.evaluate", "arm_idp.replay",
+         "arm_idp.experiments", "arm_idp.bench")
+
+
+def test_nothing_imports_a_cli():
+    """No module of the package imports a CLI module, function bodies included (bench's
+    subcommand modules are one CLI and import each other's helpers only within bench/)."""
+    import ast
+    from pathlib import Path
+
+    root = Path(__file__).parents[1] / "arm_idp"
+    found = []
+    for path in sorted(root.rglob("*.py")):
+        module = ".".join(path.relative_to(root.parent).with_suffix("").parts)
+        module = module.removesuffix(".__init__")
+        for node in ast.walk(ast.parse(path.read_text())):
+            targets = []
+            if isinstance(node, ast.Import):
+                targets = [alias.name for alias in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.module:
+                targets = [node.module] + [f"{node.module}.{a.name}" for a in node.names]
+            for target in targets:
+                cli = next((c for c in _CLIS if target == c or target.startswith(c + ".")), None)
+                if cli and not (cli == "arm_idp.bench" and module.startswith("arm_idp.bench")):
+                    found.append(f"{module} imports {target}")
+    assert not found, found

@@ -22,7 +22,6 @@ from pathlib import Path
 from typing import Any, Callable
 
 from arm_idp import config as config_lib
-from arm_idp import gen
 from arm_idp.datafile import generate
 from arm_idp.bench import write_json
 from arm_idp.datafile.duplicates import translation_key
@@ -121,7 +120,7 @@ def main(argv: list[str] | None = None) -> int:
                         help=f"scenes per measurement (default: {_DEFAULT_SCENES})")
     parser.add_argument("--e2e-scenes", type=int, default=_DEFAULT_E2E_SCENES,
                         help=f"train scenes per end-to-end run (default: {_DEFAULT_E2E_SCENES})")
-    parser.add_argument("--workers", type=gen.workers_type, default=None,
+    parser.add_argument("--workers", type=config_lib.int_type("workers", 1), default=None,
                         help="the 'all' worker count "
                              f"(default: all cores, here {config_lib.usable_cores()})")
     parser.add_argument("--json", type=Path, default=None, help="also write the results here")

@@ -107,7 +107,6 @@ def resolve_data(name: str, record: dict[str, Any], data_dir: Path) -> Path:
     Raises:
         VerifyError: no command to regenerate it, gen failed, or its arrays differ.
     """
-    from arm_idp import gen
     from arm_idp.datafile.format import DatasetError
 
     for path in (Path(name), data_dir / Path(name).name):
@@ -124,7 +123,8 @@ def resolve_data(name: str, record: dict[str, Any], data_dir: Path) -> Path:
             from None
     print(f"regenerating {name}: python -m arm_idp.gen {shlex.join(argv)}", flush=True)
     out.parent.mkdir(parents=True, exist_ok=True)
-    if gen.main(argv) != 0:
+    # the recorded command, run as typed (a library never drives a CLI in its own process)
+    if subprocess.run([sys.executable, "-m", "arm_idp.gen", *argv]).returncode != 0:
         raise VerifyError(f"{name}: python -m arm_idp.gen {shlex.join(argv)} failed")
     bad = _matches(out, record)
     if bad:
