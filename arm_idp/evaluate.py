@@ -37,8 +37,7 @@ from arm_idp import evaluation
 from arm_idp.config import (OneLineParser, add_dataclass_args, atomic_write_text,
                             check_writable_dir, dataclass_from_args, default_threads,
                             os_error_line, report_interrupt, require_at_least, resolve_device,
-                            set_threads,
-                            signals_as_interrupt)
+                            set_threads, signals_as_interrupt)
 from arm_idp.dataset import SPLITS, DatasetError
 from arm_idp.evaluation import POLICIES, EvalConfig
 from arm_idp.world.expert import MIN_BINS

@@ -15,6 +15,11 @@ GL_HINT = ("no headless OpenGL context for MuJoCo (MUJOCO_GL={backend}): install
            "libgl1-mesa-dri for MUJOCO_GL=egl, or libosmesa6 for MUJOCO_GL=osmesa")
 
 
+def gl_candidates() -> tuple[str, ...]:
+    """The backends `select_gl_backend` tries, in order: MUJOCO_GL as set, then egl, osmesa."""
+    return tuple(dict.fromkeys((os.environ.get("MUJOCO_GL", GL_BACKENDS[0]), *GL_BACKENDS)))
+
+
 def select_gl_backend() -> str | None:
     """Sets MUJOCO_GL to the first backend that makes a context: the current one, egl, osmesa.
 
@@ -28,7 +33,7 @@ def select_gl_backend() -> str | None:
     """
     if "mujoco" in sys.modules:
         return os.environ.get("MUJOCO_GL")
-    for backend in dict.fromkeys((os.environ.get("MUJOCO_GL", GL_BACKENDS[0]), *GL_BACKENDS)):
+    for backend in gl_candidates():
         env = dict(os.environ, MUJOCO_GL=backend)
         if backend == _OSMESA:
             env["PYOPENGL_PLATFORM"] = _OSMESA

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -93,7 +92,7 @@ def _parse_args(argv: list[str] | None) -> tuple[argparse.ArgumentParser, argpar
 
 
 def main(argv: list[str] | None = None) -> int:
-    tried = "/".join(dict.fromkeys((os.environ.get("MUJOCO_GL", "egl"), *headless.GL_BACKENDS)))
+    tried = "/".join(headless.gl_candidates())  # before the probe changes MUJOCO_GL
     backend = headless.select_gl_backend()  # before anything imports mujoco (parsing imports motion)
     parser, args = _parse_args(argv)
     video = args.count is None

@@ -209,9 +209,9 @@ def write_blocks(readme: Path, blocks: dict[tuple[str, str], str]) -> bool:
     text = new = readme.read_text()
     for (begin, end), block in blocks.items():
         if begin not in new or end not in new:
-            what = {TABLE_BEGIN: "results-table", GRID_BEGIN: "grid-table"}.get(begin, "")
-            raise VerifyError(f"{readme}: no {what or begin.split(':')[0][5:]} markers "
-                              f"({begin} ... {end})")
+            what = ({TABLE_BEGIN: "results-table", GRID_BEGIN: "grid-table"}.get(begin)
+                    or begin.removeprefix("<!-- ").split(":")[0])  # "target table NAME"
+            raise VerifyError(f"{readme}: no {what} markers ({begin} ... {end})")
         head, rest = new.split(begin, 1)
         _, tail = rest.split(end, 1)
         new = f"{head}{begin}\n{block}{end}{tail}"

@@ -43,7 +43,7 @@ def replay_sample(mjcf: str, sample: dict[str, Any], actions: np.ndarray, bins: 
     Returns:
         (plan, execution, report dict, the prepared model).
     """
-    occupancy = _numpy(sample["occupancy"]).reshape(bins, bins).round().astype(np.uint8)
+    occupancy = _occupancy(sample, bins)
     start, goal = _numpy(sample["start"]).astype(int), _numpy(sample["goal"]).astype(int)
     plan = plan_path(_numpy(actions).reshape(bins, bins), occupancy, start, goal)
     model = load_model(mjcf, config)
@@ -60,7 +60,7 @@ def replay_video(mjcf: str, sample: dict[str, Any], actions: np.ndarray, bins: i
     until both are complete. Returns the report."""
     plan, execution, out_report, model = replay_sample(mjcf, sample, actions, bins, dynamic,
                                                        motion_cfg)
-    occupancy = _numpy(sample["occupancy"]).reshape(bins, bins).round().astype(np.uint8)
+    occupancy = _occupancy(sample, bins)
     caption = f"{policy}, {out_report['mode']}: {outcome(out_report)}"
     report_path = Path(out).with_suffix(".json")
     with replace_when_done(out) as video, replace_when_done(report_path) as tmp:
@@ -75,6 +75,11 @@ def replay_video(mjcf: str, sample: dict[str, Any], actions: np.ndarray, bins: i
 
 def _numpy(x: Any) -> np.ndarray:
     return x.detach().cpu().numpy() if hasattr(x, "detach") else np.asarray(x)
+
+
+def _occupancy(sample: dict[str, Any], bins: int) -> np.ndarray:
+    """(bins, bins) uint8 occupancy of an `ArmDataset` item (tensors or arrays)."""
+    return _numpy(sample["occupancy"]).reshape(bins, bins).round().astype(np.uint8)
 
 
 ActionsFn = Callable[[dict[str, Any]], Any]
@@ -211,6 +216,7 @@ def summarize(reports: list[dict[str, Any]], **extra: Any) -> dict[str, Any]:
 _OUTCOMES = {"blocked": "failed: the policy moves into an obstacle cell",
              "loop": "failed: the policy loops (revisits a cell)",
              "max_steps": "failed: the policy wanders past the step limit"}
+_CONTACT_UNIT = {"kinematic": "samples", "dynamic": "physics steps"}
 
 
 def outcome(report: dict[str, Any]) -> str:
@@ -223,8 +229,6 @@ def outcome(report: dict[str, Any]) -> str:
         return f"reached the goal {contact}"
     return f"plan reaches the goal, the arm stops {report['final_error']:.3f} rad off, {contact}"
 
-
-_CONTACT_UNIT = {"kinematic": "samples", "dynamic": "physics steps"}
 
 
 def report_line(report: dict[str, Any], clearance_max: float) -> str:
