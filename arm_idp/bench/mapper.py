@@ -12,20 +12,18 @@ process's CPU time (time.process_time, all threads). One intra-op thread unless 
 from __future__ import annotations
 
 import argparse
-import time
 from dataclasses import dataclass, field
 from typing import Any
 
 import torch
 import torch.nn.functional as F
 
-from arm_idp.bench import parse_config, write_json
-from arm_idp.config import check_output, git_commit, resolve_device, to_dict
+from arm_idp.bench import parse_config, timed_step, write_json
+from arm_idp.config import git_commit, resolve_device, to_dict
 from arm_idp.nets.mapper import IMAGE_SIZE, MAPPERS, build_mapper
 from arm_idp.world.expert import MIN_BINS
 
 _OCCUPIED = 0.1  # Bernoulli probability of an obstacle pixel / an occupied target cell
-_MS = 1e3
 
 
 @dataclass(frozen=True)
@@ -42,9 +40,7 @@ class BenchConfig:
     threads: int = field(default=1, metadata={"help": "torch intra-op threads (0: torch's)"})
 
 
-def _parse_args(argv: list[str] | None
-                ) -> tuple[BenchConfig, argparse.ArgumentParser, str | None]:
-    cfg, parser, args = parse_config("python -m arm_idp.bench mapper", __doc__, BenchConfig, argv)
+def _check(cfg: BenchConfig, parser: argparse.ArgumentParser) -> None:
     unknown = sorted(set(cfg.mappers) - set(MAPPERS))
     if not cfg.mappers or unknown:
         parser.error(f"unknown mappers {unknown}; choose from {sorted(MAPPERS)}")
@@ -54,33 +50,6 @@ def _parse_args(argv: list[str] | None
         parser.error(f"batch-size and repeats must be >= 1, got {cfg.batch_size}, {cfg.repeats}")
     if any(n < MIN_BINS for n in cfg.bins):
         parser.error(f"bins must be >= {MIN_BINS}, got {list(cfg.bins)}")
-    try:
-        resolve_device(cfg.device)
-    except ValueError as err:
-        parser.error(str(err))
-    if args.json:  # a read-only place fails now, not after the whole benchmark
-        check_output(parser, args.json, force=True, flag="--json")
-    return cfg, parser, args.json
-
-
-def _sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-
-
-def _step(mapper: torch.nn.Module, image: torch.Tensor, target: torch.Tensor,
-          device: torch.device) -> tuple[float, float, float, float]:
-    """One training step; returns (forward, backward wall s, forward, backward CPU s)."""
-    mapper.zero_grad(set_to_none=True)
-    _sync(device)
-    t0, c0 = time.perf_counter(), time.process_time()
-    loss = F.binary_cross_entropy_with_logits(mapper(image), target)
-    _sync(device)
-    t1, c1 = time.perf_counter(), time.process_time()
-    loss.backward()
-    _sync(device)
-    t2, c2 = time.perf_counter(), time.process_time()
-    return t1 - t0, t2 - t1, c1 - c0, c2 - c1
 
 
 def measure(cfg: BenchConfig, name: str, n: int, device: torch.device) -> dict[str, Any]:
@@ -91,16 +60,21 @@ def measure(cfg: BenchConfig, name: str, n: int, device: torch.device) -> dict[s
     b, size = cfg.batch_size, IMAGE_SIZE
     image = (torch.rand(b, 1, size, size, generator=gen) < _OCCUPIED).float().to(device)
     target = (torch.rand(b, 1, n, n, generator=gen) < _OCCUPIED).float().to(device)
+
+    def loss() -> tuple[torch.Tensor, None]:
+        return F.binary_cross_entropy_with_logits(mapper(image), target), None
+
     for _ in range(cfg.warmup):
-        _step(mapper, image, target, device)
-    times = [_step(mapper, image, target, device) for _ in range(cfg.repeats)]
-    best = [min(t[i] for t in times) * _MS for i in range(4)]
+        timed_step(mapper, loss, device)
+    times = [timed_step(mapper, loss, device)[0] for _ in range(cfg.repeats)]
+    best = [min(t[i] for t in times) * 1e3 for i in range(4)]
     return {"mapper": name, "bins": n, "params": sum(p.numel() for p in mapper.parameters()),
             "fwd_ms": best[0], "bwd_ms": best[1], "fwd_cpu_ms": best[2], "bwd_cpu_ms": best[3]}
 
 
 def main(argv: list[str] | None = None) -> int:
-    cfg, parser, json_path = _parse_args(argv)
+    cfg, parser, args = parse_config("python -m arm_idp.bench mapper", __doc__, BenchConfig, argv,
+                                     check=_check)
     device = resolve_device(cfg.device)
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
@@ -112,10 +86,10 @@ def main(argv: list[str] | None = None) -> int:
     for r in rows:
         print(f"{r['mapper']:<10} {r['bins']:>3} {r['params']:>10,} {r['fwd_ms']:>8.1f} "
               f"{r['bwd_ms']:>8.1f} {r['fwd_cpu_ms']:>10.1f} {r['bwd_cpu_ms']:>10.1f}")
-    if json_path:
-        doc = {"config": to_dict(cfg), "device": str(device), "commit": git_commit(),
-               "torch": torch.__version__, "threads": torch.get_num_threads(), "rows": rows}
-        return write_json(parser, json_path, doc)
+    if args.json:
+        return write_json(parser, args.json, {
+            "config": to_dict(cfg), "device": str(device), "commit": git_commit(),
+            "torch": torch.__version__, "threads": torch.get_num_threads(), "rows": rows})
     return 0
 
 

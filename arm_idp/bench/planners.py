@@ -5,27 +5,24 @@
     python -m arm_idp.bench planners --device cuda --json /tmp/planners.json
     python -m arm_idp.bench planners --modes IDP --tol 0      # IDP always runs K_fwd steps
 
-For each family, n and K, the ADP planner (K_layer = K) and the IDP planner (K_fwd = K) take one
+For each family, n and K, the ADP planner (K_layer = K) and the IDP planner (K_fwd = K) take a
 training step on random maps (occupancy Bernoulli(0.3), one goal, random action labels, cross
-entropy). Reported: the forward / backward solver iterations (mean over the batch) and residuals
-(max over the batch), and forward and backward time, the best of --repeats (as timeit does: on a
-shared machine interference only adds time), after an untimed step that measures memory and
---warmup more. Times come as wall-clock ms (`*_ms`; CUDA is synchronised around each) and as this
-process's CPU time (`*_cpu_ms`, time.process_time over all its threads). On a shared CPU the wall
-clock also measures the other processes; with --threads 1 the CPU time is the work done, and the
-target ratios use it on CPU (wall-clock time on CUDA). The targets the implicit planners are held
-to: at K = 80 an IDP step takes at most half the ADP step's time and a quarter of its peak memory,
-and IDP's backward pass at K_fwd = 80 costs at most 1.15x its cost at K_fwd = 30 (time and memory:
-the implicit backward does not grow with the forward iterations).
+entropy). Reported: solver iterations (mean over the batch) and residuals (max), and forward and
+backward time, the best of --repeats (interference only adds time) after an untimed memory step
+and --warmup more: wall-clock ms (`*_ms`, CUDA synchronised) and this process's CPU time
+(`*_cpu_ms`, all threads). On a shared CPU the wall clock also measures the other processes; with
+--threads 1 the CPU time is the work done, and the targets use it on CPU (the wall clock on CUDA).
+Targets: at K = 80 an IDP step takes at most half the ADP step's time and a quarter of its peak
+memory, and IDP's backward at K_fwd = 80 at most 1.15x its time and memory at K_fwd = 30 (the
+implicit backward does not grow with the forward iterations).
 
-Memory, in the untimed warm-up step:
-  peak_MB   CPU: the peak of the running sum of the CPU allocator's allocation/free events recorded
-            by torch.profiler(profile_memory=True) over the step (forward + backward), i.e. the
-            most bytes the step held at once beyond what was live before it (params, inputs).
-            CUDA: torch.cuda.max_memory_allocated() during the step minus the bytes allocated
-            before it.
-  saved_MB  bytes autograd kept for backward (torch.autograd.graph.saved_tensors_hooks, distinct
-            storages, parameters excluded): the part of memory that grows with K for ADP.
+Memory, in the untimed step:
+  peak_MB   CPU: the peak of the running sum of the allocator's events that
+            torch.profiler(profile_memory=True) records over the step, i.e. the most bytes it held
+            at once beyond what was live before (params, inputs). CUDA: max_memory_allocated()
+            during the step minus the bytes allocated before it.
+  saved_MB  bytes autograd kept for backward (saved_tensors_hooks, distinct storages, parameters
+            excluded): the part of memory that grows with K for ADP.
 """
 from __future__ import annotations
 
@@ -34,16 +31,16 @@ import contextlib
 import os
 import sys
 import tempfile
-import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
+from itertools import accumulate, product
 from typing import Any
 
 import torch
 import torch.nn.functional as F
 
-from arm_idp.bench import parse_config, write_json
-from arm_idp.config import check_output, git_commit, resolve_device, to_dict
+from arm_idp.bench import parse_config, sync, timed_step, write_json
+from arm_idp.config import git_commit, resolve_device, to_dict
 from arm_idp.nets.planners import build_planner
 from arm_idp.world.expert import MIN_BINS
 
@@ -66,18 +63,19 @@ class BenchConfig:
     batch_size: int = field(default=32, metadata={"help": "maps per step"})
     families: tuple[str, ...] = field(default=_FAMILIES, metadata={"help": "planner families"})
     bins: tuple[int, ...] = field(default=(18, 36), metadata={"help": "grid sizes n"})
-    ks: tuple[int, ...] = field(default=(30, 50, 80), metadata={"help": "K (K_layer for ADP, K_fwd for IDP)"})
+    ks: tuple[int, ...] = field(default=(30, 50, 80),
+                                metadata={"help": "K (K_layer for ADP, K_fwd for IDP)"})
     modes: tuple[str, ...] = field(default=("ADP", "IDP"), metadata={"help": "ADP and/or IDP"})
     repeats: int = field(default=3, metadata={"help": "timed steps per configuration (best of)"})
-    tol: float | None = field(default=None, metadata={"help": "IDP forward tolerance (default: planner's)"})
+    tol: float | None = field(default=None,
+                              metadata={"help": "IDP forward tolerance (default: planner's)"})
     seed: int = field(default=0, metadata={"help": "seed of weights and maps"})
     warmup: int = field(default=1, metadata={"help": "untimed steps after the memory step"})
-    threads: int = field(default=0, metadata={"help": "torch intra-op threads (0: torch's default)"})
+    threads: int = field(default=0,
+                         metadata={"help": "torch intra-op threads (0: torch's default)"})
 
 
-def _parse_args(argv: list[str] | None
-                ) -> tuple[BenchConfig, argparse.ArgumentParser, str | None]:
-    cfg, parser, args = parse_config("python -m arm_idp.bench planners", __doc__, BenchConfig, argv)
+def _check(cfg: BenchConfig, parser: argparse.ArgumentParser) -> None:
     unknown = sorted(set(cfg.families) - set(_FAMILIES))
     if unknown:
         parser.error(f"unknown families {unknown}; choose from {list(_FAMILIES)}")
@@ -90,13 +88,6 @@ def _parse_args(argv: list[str] | None
     if any(n < MIN_BINS for n in cfg.bins) or any(k < 1 for k in cfg.ks):
         parser.error(
             f"bins must be >= {MIN_BINS} and ks >= 1, got {list(cfg.bins)}, {list(cfg.ks)}")
-    try:
-        resolve_device(cfg.device)
-    except ValueError as err:
-        parser.error(str(err))
-    if args.json:  # a read-only place fails now, not after the whole benchmark
-        check_output(parser, args.json, force=True, flag="--json")
-    return cfg, parser, args.json
 
 
 def _maps(batch: int, n: int, gen: torch.Generator, device: torch.device):
@@ -109,34 +100,11 @@ def _maps(batch: int, n: int, gen: torch.Generator, device: torch.device):
     return occupancy.to(device), goal.to(device), labels.to(device)
 
 
-def _sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-
-
-def _step(planner, occupancy, goal, labels, device) -> tuple[tuple[float, ...], dict[str, torch.Tensor]]:
-    """One training step; returns ((forward, backward wall s, forward, backward CPU s), info)."""
-    planner.zero_grad(set_to_none=True)
-    _sync(device)
-    t0, c0 = time.perf_counter(), time.process_time()
-    logits, info = planner(occupancy, goal)
-    loss = F.cross_entropy(logits, labels)
-    _sync(device)
-    t1, c1 = time.perf_counter(), time.process_time()
-    loss.backward()
-    _sync(device)
-    t2, c2 = time.perf_counter(), time.process_time()
-    return (t1 - t0, t2 - t1, c1 - c0, c2 - c1), info
-
-
-def _memory_step(planner, occupancy, goal, labels, device) -> tuple[int, int]:
-    """One untimed step (it doubles as the warm-up); returns (peak bytes, saved bytes).
-
-    Peak: bytes allocated beyond those live before the step (see the module docstring). Saved:
-    distinct non-parameter storages that autograd saves for backward in the forward pass (all
-    alive until the backward, so no address is counted twice; the implicit backward's own vjp
-    graphs, freed one by one, would let the allocator reuse addresses and blur the count).
-    """
+def _memory_step(planner, loss, device) -> tuple[int, int]:
+    """One untimed step (the first warm-up); returns (peak bytes, saved bytes), as the module
+    docstring defines them. Saved storages are counted in the forward pass only: all are alive
+    until the backward, so no address counts twice (the implicit backward's vjp graphs, freed one
+    by one, would let the allocator reuse addresses)."""
     params = {p.untyped_storage().data_ptr() for p in planner.parameters()}
     storages: dict[int, int] = {}
 
@@ -149,12 +117,12 @@ def _memory_step(planner, occupancy, goal, labels, device) -> tuple[int, int]:
     def step() -> None:
         planner.zero_grad(set_to_none=True)
         with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
-            loss = F.cross_entropy(planner(occupancy, goal)[0], labels)
-        loss.backward()
-        _sync(device)
+            value = loss()[0]
+        value.backward()
+        sync(device)
 
     if device.type == "cuda":
-        _sync(device)
+        sync(device)
         before = torch.cuda.memory_allocated(device)
         torch.cuda.reset_peak_memory_stats(device)
         step()
@@ -166,10 +134,7 @@ def _memory_step(planner, occupancy, goal, labels, device) -> tuple[int, int]:
         step()
     events = sorted((e.start_ns(), e.nbytes()) for e in prof.profiler.kineto_results.events()
                     if e.name() == "[memory]")
-    live = peak = 0
-    for _, nbytes in events:
-        live += nbytes
-        peak = max(peak, live)
+    peak = max(accumulate((nbytes for _, nbytes in events), initial=0))  # of the running sum
     return peak, sum(storages.values())
 
 
@@ -178,11 +143,8 @@ _PROFILER_CHATTER = ("USDT:", "STAGE:")  # kineto's own log lines, written by C+
 
 @contextlib.contextmanager
 def _without_profiler_chatter() -> Iterator[None]:
-    """Drops the profiler's "USDT: ... profiler_start/stop" lines from stderr, keeps the rest.
-
-    Kineto writes them from C++ straight to file descriptor 2 (no log level hides them), so fd 2
-    is pointed at a temporary file for the profiled step and what is not chatter is copied back.
-    """
+    """Drops the profiler's "USDT: ..." lines from stderr, keeps the rest: kineto writes them
+    from C++ straight to fd 2 (no log level hides them), so fd 2 goes to a temporary file."""
     sys.stderr.flush()
     saved = os.dup(2)
     with tempfile.TemporaryFile(mode="w+b") as tmp:
@@ -203,26 +165,27 @@ def _without_profiler_chatter() -> Iterator[None]:
 
 def _measure(cfg: BenchConfig, name: str, n: int, k: int, device: torch.device) -> dict[str, Any]:
     torch.manual_seed(cfg.seed)
-    overrides: dict[str, Any] = {"k": k}
-    if cfg.tol is not None and name.startswith("id-"):
-        overrides["tol"] = cfg.tol
-    planner = build_planner(name, n, **overrides).to(device)
+    idp = name.startswith("id-")
+    tol = {"tol": cfg.tol} if cfg.tol is not None and idp else {}
+    planner = build_planner(name, n, k=k, **tol).to(device)
     gen = torch.Generator().manual_seed(cfg.seed)
     occupancy, goal, labels = _maps(cfg.batch_size, n, gen, device)
-    peak, saved = _memory_step(planner, occupancy, goal, labels, device)  # also the warm-up
+
+    def loss() -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        logits, info = planner(occupancy, goal)
+        return F.cross_entropy(logits, labels), info
+
+    peak, saved = _memory_step(planner, loss, device)  # also the warm-up
     for _ in range(cfg.warmup):
-        _step(planner, occupancy, goal, labels, device)
-    times = []
-    for _ in range(cfg.repeats):
-        seconds, info = _step(planner, occupancy, goal, labels, device)
-        times.append(seconds)
-    fwd_ms, bwd_ms, fwd_cpu, bwd_cpu = (1e3 * min(t) for t in zip(*times))
+        timed_step(planner, loss, device)
+    steps = [timed_step(planner, loss, device) for _ in range(cfg.repeats)]
+    info = steps[-1][1]
+    fwd_ms, bwd_ms, fwd_cpu, bwd_cpu = (1e3 * min(t) for t in zip(*(t for t, _ in steps)))
     return {
-        "family": name.removeprefix("id-"), "planner": name, "mode": "IDP" if name.startswith("id-") else "ADP",
+        "family": name.removeprefix("id-"), "planner": name, "mode": "IDP" if idp else "ADP",
         "n": n, "k": k, "batch_size": cfg.batch_size, "forward_ms": fwd_ms, "backward_ms": bwd_ms,
         "step_ms": fwd_ms + bwd_ms, "forward_cpu_ms": fwd_cpu, "backward_cpu_ms": bwd_cpu,
-        "step_cpu_ms": fwd_cpu + bwd_cpu,
-        "peak_mb": peak / _MB, "saved_mb": saved / _MB,
+        "step_cpu_ms": fwd_cpu + bwd_cpu, "peak_mb": peak / _MB, "saved_mb": saved / _MB,
         "fwd_iters": info["fwd_iters"].float().mean().item(),
         "fwd_residual": info["fwd_residual"].max().item(),
         "bwd_iters": info["bwd_iters"].float().mean().item(),
@@ -240,9 +203,8 @@ _COLUMNS = (("family", "{:<9}"), ("n", "{:>3}"), ("k", "{:>3}"), ("mode", "{:<4}
 
 
 def _print_table(rows: list[dict[str, Any]]) -> None:
-    header = " ".join(f"{name:>{len(fmt.format(rows[0][name]))}}" if rows else name
-                      for name, fmt in _COLUMNS)
-    print(header)
+    print(" ".join(f"{name:>{len(fmt.format(rows[0][name]))}}" if rows else name
+                   for name, fmt in _COLUMNS))
     for row in rows:
         print(" ".join(fmt.format(row[name]) for name, fmt in _COLUMNS))
 
@@ -253,39 +215,35 @@ def _targets(rows: list[dict[str, Any]], clock: str) -> list[dict[str, Any]]:
     index = {(r["family"], r["n"], r["k"], r["mode"]): r for r in rows}
     checks = []
     for family, n in sorted({(r["family"], r["n"]) for r in rows}):
-        adp, idp = index.get((family, n, _TARGET_K, "ADP")), index.get((family, n, _TARGET_K, "IDP"))
-        base = index.get((family, n, _BASE_K, "IDP"))
+        adp, idp, base = (index.get((family, n, k, mode)) for k, mode in
+                          ((_TARGET_K, "ADP"), (_TARGET_K, "IDP"), (_BASE_K, "IDP")))
+        found = []
         if adp and idp:
-            checks.append({"family": family, "n": n, "check": f"IDP/ADP step time at K={_TARGET_K}",
-                           "ratio": idp[step] / adp[step], "target": _TARGET_TIME})
-            checks.append({"family": family, "n": n, "check": f"IDP/ADP peak memory at K={_TARGET_K}",
-                           "ratio": idp["peak_mb"] / adp["peak_mb"], "target": _TARGET_MEMORY})
+            found += [(f"IDP/ADP step time at K={_TARGET_K}", idp[step] / adp[step], _TARGET_TIME),
+                      (f"IDP/ADP peak memory at K={_TARGET_K}", idp["peak_mb"] / adp["peak_mb"],
+                       _TARGET_MEMORY)]
         if idp and base:
-            checks.append({"family": family, "n": n,
-                           "check": f"IDP backward time K_fwd={_TARGET_K}/{_BASE_K}",
-                           "ratio": idp[bwd] / base[bwd], "target": _TARGET_BACKWARD})
-            checks.append({"family": family, "n": n,
-                           "check": f"IDP peak memory K_fwd={_TARGET_K}/{_BASE_K}",
-                           "ratio": idp["peak_mb"] / base["peak_mb"], "target": _TARGET_BACKWARD})
-    for c in checks:
-        c["met"] = c["ratio"] <= c["target"]
+            found += [(f"IDP backward time K_fwd={_TARGET_K}/{_BASE_K}", idp[bwd] / base[bwd],
+                       _TARGET_BACKWARD),
+                      (f"IDP peak memory K_fwd={_TARGET_K}/{_BASE_K}",
+                       idp["peak_mb"] / base["peak_mb"], _TARGET_BACKWARD)]
+        checks += [{"family": family, "n": n, "check": check, "ratio": ratio, "target": target,
+                    "met": ratio <= target} for check, ratio, target in found]
     return checks
 
 
 def main(argv: list[str] | None = None) -> int:
-    cfg, parser, json_path = _parse_args(argv)
+    cfg, parser, args = parse_config("python -m arm_idp.bench planners", __doc__, BenchConfig,
+                                     argv, check=_check)
     device = resolve_device(cfg.device)
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
     rows = []
-    for family in cfg.families:
-        for n in cfg.bins:
-            for k in cfg.ks:
-                for name in (_MODES[mode] + family for mode in cfg.modes):
-                    row = _measure(cfg, name, n, k, device)
-                    rows.append(row)
-                    print(f"# {name} n={n} k={k}: {row['step_ms']:.0f} ms, {row['peak_mb']:.1f} MB",
-                          file=sys.stderr, flush=True)
+    for family, n, k, mode in product(cfg.families, cfg.bins, cfg.ks, cfg.modes):
+        name = _MODES[mode] + family
+        rows.append(_measure(cfg, name, n, k, device))
+        print(f"# {name} n={n} k={k}: {rows[-1]['step_ms']:.0f} ms, {rows[-1]['peak_mb']:.1f} MB",
+              file=sys.stderr, flush=True)
     print(f"device {device}, batch {cfg.batch_size}, threads {torch.get_num_threads()}, "
           f"torch {torch.__version__}")
     _print_table(rows)
@@ -298,11 +256,11 @@ def main(argv: list[str] | None = None) -> int:
     for c in checks:
         print(f"{c['family']:<9} n={c['n']:<3} {c['check']:<38} {c['ratio']:6.3f} "
               f"(target <= {c['target']}) {'met' if c['met'] else 'NOT met'}")
-    if json_path:
-        doc = {"config": to_dict(cfg), "device": str(device), "git_commit": git_commit(),
-               "torch": torch.__version__, "threads": torch.get_num_threads(),
-               "rows": rows, "targets": checks}
-        return write_json(parser, json_path, doc)
+    if args.json:
+        return write_json(parser, args.json, {
+            "config": to_dict(cfg), "device": str(device), "git_commit": git_commit(),
+            "torch": torch.__version__, "threads": torch.get_num_threads(), "rows": rows,
+            "targets": checks})
     return 0
 
 
