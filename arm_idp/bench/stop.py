@@ -1,20 +1,19 @@
-"""Per-sample against batch-wise stopping of the forward solve: evaluation and training, side by side.
+"""Per-sample against batch-wise stopping of the forward solve, in evaluation and training.
 
     python -m arm_idp.bench stop                                  # the runs below, 18/36/72 bins
     python -m arm_idp.bench stop --runs results/fixed-point/i16-n18-k120 --bins 18 --k-factor 4
     python -m arm_idp.bench stop --bins 72 --limit 64 --epoch-scenes 0 --json /tmp/stop.json
 
 An implicit planner's forward solve stops each sample once its residual met the tolerance
-(`stop="sample"`: a stopped sample is no longer computed) or, as before, the batch once every
-sample did (`stop="batch"`). For each published run, grid size and K (the trained K scaled by
-bins / trained bins, times --k-factor) both rules plan the first --limit test scenes of --data
-with the same weights, batch and thread count, one after the other in this process. Reported per
-rule: scenes/s, the mean forward iterations per sample (first iteration within tolerance, or K),
-the f evaluations per sample the solve really did (counted where the step runs), the share
-converged, %success, and the speed-up sample / batch. Then one training epoch of the first run
-(its own recipe: K, Jacobian penalty, clip, Adam at its learning rate, batch 32), started from its
-weights, on the first --epoch-scenes training scenes of --train-data, under each rule: seconds and
-the forward and backward evaluations per sample.
+(`stop="sample"`: a stopped sample is no longer computed) or the batch once every sample did
+(`stop="batch"`). For each run, grid size and K (the trained K scaled by bins / trained bins,
+times --k-factor) both rules plan the first --limit test scenes of --data with the same weights,
+batch and threads. Reported per rule: scenes/s, the mean forward iterations per sample (first
+within tolerance, or K), the f evaluations per sample the solve really did (counted where the step
+runs), the share converged, %success, and the speed-up sample / batch. Then one training epoch of
+the first run (its own recipe: K, Jacobian penalty, clip, optimizer, learning rate, batch), from
+its weights, on the first --epoch-scenes training scenes of --train-data, under each rule: seconds
+and the forward and backward evaluations per sample.
 """
 from __future__ import annotations
 
@@ -24,8 +23,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from arm_idp.bench import parse_config, write_json
-from arm_idp.config import check_output, git_commit, resolve_device, to_dict
+from arm_idp.bench import parse_config, sync, write_json
+from arm_idp.config import git_commit, resolve_device, set_threads, to_dict
 
 _RUNS = ("results/fixed-point/i16-n18-k120", "results/fixed-point/i15-n18-id-vin",
          "results/fixed-point/i15-n18-id-symvin", "results/fixed-point/i18-n18-up4")
@@ -36,7 +35,8 @@ _RULES = ("batch", "sample")
 class StopBenchConfig:
     """What to plan and train under both stopping rules."""
 
-    runs: tuple[str, ...] = field(default=_RUNS, metadata={"help": "run folders of implicit planners"})
+    runs: tuple[str, ...] = field(default=_RUNS,
+                                  metadata={"help": "run folders of implicit planners"})
     bins: tuple[int, ...] = field(default=(18, 36, 72), metadata={"help": "grid sizes n"})
     k_factor: float = field(default=1.0, metadata={
         "help": "K = the trained K x bins / trained bins x this (4: the fixed-point check)"})
@@ -51,8 +51,7 @@ class StopBenchConfig:
     seed: int = field(default=0, metadata={"help": "seed of the training epoch"})
 
 
-def _parse(argv: list[str] | None) -> tuple[StopBenchConfig, argparse.ArgumentParser, str | None]:
-    cfg, parser, args = parse_config("python -m arm_idp.bench stop", __doc__, StopBenchConfig, argv)
+def _check(cfg: StopBenchConfig, parser: argparse.ArgumentParser) -> None:
     if cfg.limit < 1 or cfg.batch_size < 1 or cfg.threads < 1 or cfg.epoch_scenes < 0:
         parser.error("--limit, --batch-size and --threads must be >= 1 and --epoch-scenes >= 0")
     if not cfg.k_factor > 0:
@@ -63,13 +62,6 @@ def _parse(argv: list[str] | None) -> tuple[StopBenchConfig, argparse.ArgumentPa
     for path in (cfg.data, *([cfg.train_data] if cfg.epoch_scenes else [])):
         if not Path(path).is_file():
             parser.error(f"{path}: no such data file (python -m arm_idp.gen, see docs/cli.md)")
-    try:
-        resolve_device(cfg.device)
-    except ValueError as err:
-        parser.error(str(err))
-    if args.json:
-        check_output(parser, args.json, force=True, flag="--json")
-    return cfg, parser, args.json
 
 
 def _counting(planner: Any) -> list[int]:
@@ -86,12 +78,11 @@ def _counting(planner: Any) -> list[int]:
 
 
 def _evaluate(cfg: StopBenchConfig, run: str, bins: int, rule: str) -> dict[str, Any]:
-    import torch
     from torch.utils.data import DataLoader, Subset
 
     from arm_idp.dataset import ArmDataset
-    from arm_idp.runs import load_run, read_checkpoint, scaled_k
     from arm_idp.evaluation import evaluate_loader
+    from arm_idp.runs import load_run, read_checkpoint, scaled_k
 
     ckpt = read_checkpoint(Path(run) / "best.pt")
     k = max(1, round(scaled_k(int(ckpt["planner_config"]["k"]), int(ckpt["planner_bins"]), bins)
@@ -102,12 +93,10 @@ def _evaluate(cfg: StopBenchConfig, run: str, bins: int, rule: str) -> dict[str,
     data = ArmDataset(cfg.data, "test", bins=bins)
     scenes = Subset(data, range(min(cfg.limit, len(data))))
     loader = DataLoader(scenes, batch_size=cfg.batch_size)
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
+    sync(device)
     t0 = time.perf_counter()
     out = evaluate_loader(loaded.planner, None, loader, device)
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
+    sync(device)
     seconds = time.perf_counter() - t0
     return {"run": run, "planner": ckpt["planner_name"], "bins": bins, "k": k, "rule": rule,
             "scenes": len(scenes), "seconds": seconds, "scenes_per_s": len(scenes) / seconds,
@@ -147,19 +136,9 @@ def _epoch(cfg: StopBenchConfig, run: str, rule: str) -> dict[str, Any]:
             "evaluations": counts[0] / len(scenes), "loss": stats.get("loss")}
 
 
-def _speedup(rows: list[dict[str, Any]], key: str, invert: bool = False) -> list[str]:
-    """sample / batch of `key` per pair of rows (batch first), as text."""
-    out = []
-    for batch, sample in zip(rows[0::2], rows[1::2]):
-        ratio = batch[key] / sample[key] if invert else sample[key] / batch[key]
-        out.append(f"{ratio:.2f}x")
-    return out
-
-
 def main(argv: list[str] | None = None) -> int:
-    cfg, parser, json_path = _parse(argv)
-    from arm_idp.config import set_threads
-
+    cfg, parser, args = parse_config("python -m arm_idp.bench stop", __doc__, StopBenchConfig, argv,
+                                     check=_check)
     set_threads(cfg.threads)
     print(f"stop rules: {len(cfg.runs)} runs x bins {list(cfg.bins)}, {cfg.limit} test scenes of "
           f"{cfg.data}, batch {cfg.batch_size}, {cfg.threads} thread(s), commit {git_commit()}",
@@ -169,8 +148,8 @@ def main(argv: list[str] | None = None) -> int:
     rows: list[dict[str, Any]] = []
     for run in cfg.runs:
         for bins in cfg.bins:
-            pair = [_evaluate(cfg, run, bins, rule) for rule in _RULES]
-            ratio = _speedup(pair, "scenes_per_s")[0]
+            batch, sample = pair = [_evaluate(cfg, run, bins, rule) for rule in _RULES]
+            ratio = f"{sample['scenes_per_s'] / batch['scenes_per_s']:.2f}x"
             for row in pair:
                 print(f"{Path(run).name:<22} {bins:>3} {row['k']:>4} {row['rule']:<6} "
                       f"{row['scenes_per_s']:>9.2f} {row['fwd_iters']:>7.1f} "
@@ -182,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
     if cfg.epoch_scenes:
         run = cfg.runs[0]
         epochs = [_epoch(cfg, run, rule) for rule in _RULES]
-        ratio = _speedup(epochs, "seconds", invert=True)[0]
+        ratio = f"{epochs[0]['seconds'] / epochs[1]['seconds']:.2f}x"
         print(f"\ntraining epoch of {Path(run).name} (K {epochs[0]['k']}, "
               f"{epochs[0]['scenes']} scenes):")
         print(f"{'rule':<6} {'seconds':>8} {'fwd iters':>9} {'bwd iters':>9} {'evals':>7} "
@@ -191,10 +170,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{row['rule']:<6} {row['seconds']:>8.1f} {row['fwd_iters']:>9.1f} "
                   f"{row['bwd_iters']:>9.1f} {row['evaluations']:>7.1f} "
                   f"{ratio if row['rule'] == 'sample' else '':>8}")
-    if json_path:
-        doc = {"config": to_dict(cfg), "commit": git_commit(), "evaluation": rows,
-               "epoch": epochs}
-        return write_json(parser, json_path, doc)
+    if args.json:
+        return write_json(parser, args.json, {"config": to_dict(cfg), "commit": git_commit(),
+                                              "evaluation": rows, "epoch": epochs})
     return 0
 
 

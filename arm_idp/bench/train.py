@@ -3,16 +3,15 @@
     python -m arm_idp.bench train                       # id-vin, 18 bins, 1 thread each
     python -m arm_idp.bench train --threads 2 --steps 40 --json /tmp/side.json
 
-Each training is a separate process running `arm_idp.learn.train_epoch`, the loop of
-`python -m arm_idp.train`, on the same synthetic in-memory workload (random C-spaces with BFS
-labels, seeded), with --threads intra-op threads. First one process runs alone, then two start
-together (a start barrier lines up their timed steps). Reported: the median wall time per step of
-each, and the ratio side by side / alone. With one thread per run on a machine with two free
-cores the ratio stays near 1; it should stay at most about 2 wherever the runs have a core each,
-while thread counts that add up to more than the cores can make it 10x (the intra-op threads of
-each run then wait for each other's). Other processes on the machine count too: the alone time is
-measured under whatever else runs, so read both numbers. With --threads above 1 the run alone at
-one thread is measured too, since too many threads also slow a run that is alone.
+Each training is a separate process running `arm_idp.learn.train_epoch` (the loop of
+`python -m arm_idp.train`) on the same seeded synthetic workload (random C-spaces with BFS
+labels), with --threads intra-op threads. One process runs alone, then --runs start together (a
+start barrier lines up their timed steps). Reported: each one's median wall time per step, and the
+ratio side by side / alone. With a free core per run it stays near 1, and at most about 2 wherever
+the runs have a core each; threads that add up to more than the cores can make it 10x (each run's
+intra-op threads wait for each other's). The alone time is measured under whatever else runs, so
+read both numbers. With --threads above 1 the run alone at one thread is measured too: too many
+threads also slow a run that is alone.
 """
 from __future__ import annotations
 
@@ -28,7 +27,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from arm_idp.bench import parse_config, write_json
-from arm_idp.config import check_output, to_dict
+from arm_idp.config import set_threads, to_dict, usable_cores
 from arm_idp.world.expert import MIN_BINS
 
 _OCCUPIED = 0.3  # Bernoulli probability of an occupied cell in the synthetic maps
@@ -49,12 +48,7 @@ class TrainBenchConfig:
     seed: int = field(default=0, metadata={"help": "seed of weights and maps"})
 
 
-def _parse(argv: list[str] | None
-           ) -> tuple[TrainBenchConfig, argparse.ArgumentParser, argparse.Namespace]:
-    cfg, parser, args = parse_config(
-        "python -m arm_idp.bench train", __doc__, TrainBenchConfig, argv,
-        json_help="write the result as JSON",
-        extra=lambda p: p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS))
+def _check(cfg: TrainBenchConfig, parser: argparse.ArgumentParser) -> None:
     from arm_idp.nets.planners import PLANNERS  # local: --help needs no torch
 
     if cfg.planner not in PLANNERS:
@@ -64,9 +58,6 @@ def _parse(argv: list[str] | None
     for name in ("k", "batch_size", "steps", "threads", "runs"):
         if getattr(cfg, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(cfg, name)}")
-    if args.json:  # before the work: a read-only place fails now
-        check_output(parser, args.json, force=True, flag="--json")
-    return cfg, parser, args
 
 
 def _samples(cfg: TrainBenchConfig, count: int) -> list[dict[str, Any]]:
@@ -87,12 +78,10 @@ def _samples(cfg: TrainBenchConfig, count: int) -> list[dict[str, Any]]:
         dist, opt = expert.bfs(occ, tuple(goal))
         goal_map = np.zeros((1, n, n), np.float32)
         goal_map[0, goal[0], goal[1]] = 1.0
-        out.append({
-            "occupancy": torch.from_numpy(occ.astype(np.float32)[None]),
-            "goal_map": torch.from_numpy(goal_map),
-            "dist": torch.from_numpy(dist.astype(np.int64)),
-            "opt_actions": torch.from_numpy(opt.astype(np.int64)),
-        })
+        out.append({"occupancy": torch.from_numpy(occ.astype(np.float32)[None]),
+                    "goal_map": torch.from_numpy(goal_map),
+                    "dist": torch.from_numpy(dist.astype(np.int64)),
+                    "opt_actions": torch.from_numpy(opt.astype(np.int64))})
     return out
 
 
@@ -101,7 +90,6 @@ def _worker(cfg: TrainBenchConfig) -> int:
     import torch
     from torch.utils.data import DataLoader
 
-    from arm_idp.config import set_threads
     from arm_idp.learn import Dist, TrainConfig, train_epoch
     from arm_idp.nets.planners import build_planner
 
@@ -112,21 +100,19 @@ def _worker(cfg: TrainBenchConfig) -> int:
     planner = build_planner(cfg.planner, cfg.bins, k=cfg.k)
     optimizer = torch.optim.RMSprop(planner.parameters(), lr=tcfg.lr)
     data = _samples(cfg, cfg.batch_size * max(cfg.steps, _WARMUP_STEPS))
-    d = Dist()
+    d, b = Dist(), cfg.batch_size
 
-    def epoch(batches: int) -> None:
-        loader = DataLoader(data[: batches * cfg.batch_size], batch_size=cfg.batch_size)
+    def steps(first: int, count: int) -> None:
+        loader = DataLoader(data[first * b:(first + count) * b], batch_size=b)
         train_epoch(tcfg, "planner", 0, 0, planner, None, loader, optimizer, d, 1, progress=False)
 
-    epoch(_WARMUP_STEPS)
+    steps(0, _WARMUP_STEPS)
     print("ready", flush=True)
     sys.stdin.readline()  # the start barrier: every process is warm before any is timed
     times = []
     for i in range(cfg.steps):  # one step per call, so each step gets its own clock reading
         t0 = time.perf_counter()
-        loader = DataLoader(data[i * cfg.batch_size:(i + 1) * cfg.batch_size],
-                            batch_size=cfg.batch_size)
-        train_epoch(tcfg, "planner", 0, 0, planner, None, loader, optimizer, d, 1, progress=False)
+        steps(i, 1)
         times.append(time.perf_counter() - t0)
     print(json.dumps({"step_s": times, "threads": torch.get_num_threads()}), flush=True)
     return 0
@@ -158,10 +144,13 @@ def _launch(cfg: TrainBenchConfig, count: int) -> list[dict[str, Any]]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    cfg, parser, args = _parse(argv)
+    cfg, parser, args = parse_config(
+        "python -m arm_idp.bench train", __doc__, TrainBenchConfig, argv, check=_check,
+        json_help="write the result as JSON",
+        extra=lambda p: p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS))
     if args.worker:
         return _worker(cfg)
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    cores = usable_cores()
     print(f"{cfg.planner} n={cfg.bins} k={cfg.k} batch {cfg.batch_size}, {cfg.steps} steps, "
           f"{cfg.threads} thread(s) per run, {cores} usable cores, load average "
           f"{os.getloadavg()[0]:.2f}", flush=True)
@@ -174,15 +163,12 @@ def main(argv: list[str] | None = None) -> int:
     print(f"ratio (slowest side by side / alone): {ratio:.2f}x (target: at most about 2x)")
     single = None
     if cfg.threads != 1:  # oversubscribed threads also slow the run alone: compare with 1 thread
-        one = dataclasses.replace(cfg, threads=1)
-        single = statistics.median(_launch(one, 1)[0]["step_s"])
+        single = statistics.median(_launch(dataclasses.replace(cfg, threads=1), 1)[0]["step_s"])
         print(f"alone at 1 thread: {1e3 * single:8.1f} ms/step; slowest side by side at "
               f"{cfg.threads} threads / that: {max(together) / single:.2f}x")
-    if args.json:
-        doc = {"config": to_dict(cfg), "cores": cores, "alone_s": alone, "together_s": together,
-               "ratio": ratio, "alone_one_thread_s": single}
-        return write_json(parser, args.json, doc)
-    return 0
+    return write_json(parser, args.json, {"config": to_dict(cfg), "cores": cores, "alone_s": alone,
+                                          "together_s": together, "ratio": ratio,
+                                          "alone_one_thread_s": single})
 
 
 if __name__ == "__main__":
