@@ -64,12 +64,12 @@ def check(path: Path, split: str, scenes: int, images: int, per_side: int, progr
         bins = sorted(int(n) for n in f.attrs["bins"])
         label = f.attrs["label"]
         size = f[split]["n_obstacles"].shape[0]
+        scenes, images = min(scenes, size), min(images, size)
         # read_item: a damaged chunk is one line naming the split and the samples
         grids = {n: read_item(path, split, f"{n}/occupancy", f[f"{split}/{n}/occupancy"],
-                              slice(0, min(scenes, size))) for n in bins}
+                              slice(0, scenes)) for n in bins}
         stored_images = read_item(path, split, "workspace", f[f"{split}/workspace"],
-                                  slice(0, min(images, size)))
-    scenes, images = min(scenes, size), min(images, size)
+                                  slice(0, images))
     out = {"data": str(path), "split": split, "label": label, "scenes": scenes, "bins": bins,
            "per_side": per_side, "free_samples": 0, "free_contacts": 0, "center_free_samples": 0,
            "center_free_contacts": 0, "occupied_cells": 0, "occupied_touched": 0,
@@ -79,14 +79,12 @@ def check(path: Path, split: str, scenes: int, images: int, per_side: int, progr
                   disable=not config_lib.show_progress(progress)):
         scene, mjcf = read_scene(path, split, i)
         probe = ContactProbe(mjcf)
-        for n in bins:
-            q = cell_lattice(n, np.argwhere(grids[n][i] == 0), per_side).reshape(-1, 2)
-            out["free_samples"] += len(q)
-            out["free_contacts"] += int(probe.touches(q).sum())
         center = cspace.sweep(scene, fine, "center")
-        q = cell_lattice(fine, np.argwhere(center == 0), per_side).reshape(-1, 2)
-        out["center_free_samples"] += len(q)
-        out["center_free_contacts"] += int(probe.touches(q).sum())
+        for key, n, grid in [*(("free", n, grids[n][i]) for n in bins),
+                             ("center_free", fine, center)]:
+            q = cell_lattice(n, np.argwhere(grid == 0), per_side).reshape(-1, 2)
+            out[f"{key}_samples"] += len(q)
+            out[f"{key}_contacts"] += int(probe.touches(q).sum())
         occupied = np.argwhere(grids[fine][i] == 1)
         for cell in cell_lattice(fine, occupied, _TIGHTNESS_PER_SIDE):
             out["occupied_touched"] += bool(probe.touches(cell, stop_at_first=True).any())
@@ -134,7 +132,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"arm_idp label check: {r['data']} {r['split']}, {r['scenes']} scenes, "
           f"{r['label']} labels, bins {r['bins']}, {r['per_side']}x{r['per_side']} per free cell")
     print(f"{'check':<44} {'samples / cells':>16} {'result':>12}")
-    print(f"{'MuJoCo contacts in free cells':<44} {r['free_samples']:>16,} {r['free_contacts']:>12,}")
+    print(f"{'MuJoCo contacts in free cells':<44} {r['free_samples']:>16,} "
+          f"{r['free_contacts']:>12,}")
     print(f"{'  same probe, centre-label free cells':<44} {r['center_free_samples']:>16,} "
           f"{r['center_free_contacts']:>12,}")
     print(f"{'tightness at ' + str(r['bins'][-1]) + ' bins (occupied, touched)':<44} "
@@ -143,9 +142,7 @@ def main(argv: list[str] | None = None) -> int:
           f"{r['swept_only_cells'] / max(r['cells'], 1):>12.3f}")
     print(f"{'image vs raster IoU (min, pooled; max px off)':<44} {r['images']:>16,} "
           f"{r['image_iou_min']:.3f} {r['image_iou_pooled']:.4f} {r['image_pixels_differing_max']}")
-    if args.json:
-        return write_json(parser, args.json, r)
-    return 0
+    return write_json(parser, args.json, r)
 
 
 if __name__ == "__main__":

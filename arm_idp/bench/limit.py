@@ -8,24 +8,24 @@ same pixels is as consistent with it as the true one, and their C-spaces differ 
 boundaries. This bench samples those polygons and scores the best any mapper could do.
 
 Scenes are fresh draws of the generator (`scene.sample_scene_slots`, seeds from --seed, kept when
-the C-space at the smallest n has an occupied cell, as every stored scene has). Per scene a
-Metropolis chain starts at the true polygons and moves one vertex at a time by a Gaussian step of
---step pixels. A move is accepted iff (a) the image is unchanged, (b) it stays in the generator's
-support (radius in `vertex_radius_fraction` x slot size, the angular order around the slot centre
-kept) and (c) with probability min(1, r_old / r_new): the prior is uniform in (angle, radius), a
-density 1/r in the plane. After every --thin sweeps one draw is labelled with `cspace.sweep`. With
-p = P(occupied | image) per cell (the mean over draws), the best pooled IoU is approximated by the
-rule "occupied iff p >= t" scored in expectation against the draws,
-IoU = sum(pred * p) / sum(pred + p - pred * p), maximised over t.
-
-The scenes are the generator's fresh draws rendered with the analytic raster
-(`render.raster_workspace`, which `world.posterior.Raster` reproduces), not the test split's stored MuJoCo images.
+the C-space at the smallest n has an occupied cell, as every stored scene has), rendered with the
+analytic raster (`render.raster_workspace`, which `world.posterior.Raster` reproduces), not the
+test split's stored MuJoCo images. Per scene a Metropolis chain starts at the true polygons and
+moves one vertex at a time by a Gaussian step of --step pixels. A move is accepted iff (a) the
+image is unchanged, (b) it stays in the generator's support (radius in `vertex_radius_fraction` x
+slot size, the angular order around the slot centre kept) and (c) with probability
+min(1, r_old / r_new): the prior is uniform in (angle, radius), a density 1/r in the plane. After
+every --thin sweeps one draw is labelled with `cspace.sweep`. With p = P(occupied | image) per
+cell (the mean over draws), the best pooled IoU is approximated by the rule "occupied iff p >= t"
+scored in expectation against the draws, IoU = sum(pred * p) / sum(pred + p - pred * p),
+maximised over t.
 
 Read the figure as an upper bound: the chain knows each obstacle's slot and vertex count, which a
 mapper does not; its support test keeps the angle order from each polygon's first vertex, so no
 vertex crosses its slot's +x ray (the generator's polygons may straddle it: a narrower posterior,
-so a higher limit); and it is exact only once the chain has mixed (raise --thin until the figure stops
-falling; a chain that has not mixed stays near the true polygons and reports too high a limit).
+so a higher limit); and it is exact only once the chain has mixed (raise --thin until the figure
+stops falling; a chain that has not mixed stays near the true polygons and reports too high a
+limit).
 """
 from __future__ import annotations
 
@@ -38,11 +38,12 @@ from typing import Any
 import numpy as np
 
 from arm_idp.bench import parse_config, write_json
-from arm_idp.config import check_output, git_commit, to_dict
+from arm_idp.config import git_commit, to_dict
 from arm_idp.world import cspace
 from arm_idp.world.expert import MIN_BINS
 from arm_idp.world.posterior import Raster, bayes_iou, sample_consistent
 from arm_idp.world.scene import IMAGE_SIZE, Scene, SceneConfig, sample_scene_slots
+
 
 @dataclass(frozen=True)
 class LimitConfig:
@@ -89,8 +90,7 @@ def run(cfg: LimitConfig, progress: bool = True) -> list[dict[str, Any]]:
     return rows
 
 
-def _parse_args(argv: list[str] | None) -> tuple[LimitConfig, argparse.ArgumentParser, str | None]:
-    cfg, parser, args = parse_config("python -m arm_idp.bench limit", __doc__, LimitConfig, argv)
+def _check(cfg: LimitConfig, parser: argparse.ArgumentParser) -> None:
     for name in ("scenes", "draws", "thin", "image_size"):
         if getattr(cfg, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(cfg, name)}")
@@ -100,13 +100,11 @@ def _parse_args(argv: list[str] | None) -> tuple[LimitConfig, argparse.ArgumentP
         parser.error(f"bins must be >= {MIN_BINS}, got {list(cfg.bins)}")
     if cfg.label not in cspace.LABELS:
         parser.error(f"unknown label {cfg.label!r}; choose from {list(cspace.LABELS)}")
-    if args.json:
-        check_output(parser, args.json, force=True, flag="--json")
-    return cfg, parser, args.json
 
 
 def main(argv: list[str] | None = None) -> int:
-    cfg, parser, json_path = _parse_args(argv)
+    cfg, parser, args = parse_config("python -m arm_idp.bench limit", __doc__, LimitConfig, argv,
+                                     check=_check)
     print(f"Bayes limit of pooled mapper IoU from a {cfg.image_size}x{cfg.image_size} image: "
           f"{cfg.scenes} scenes x {cfg.draws} draws, {cfg.thin} sweeps apart, label {cfg.label}")
     rows = run(cfg)
@@ -116,8 +114,8 @@ def main(argv: list[str] | None = None) -> int:
     for r in rows:
         print(f"| {r['bins']} | {r['bayes_iou']:.4f} | {r['threshold']:.2f} | "
               f"{100 * r['varying_share']:.1f} % | {r['acceptance']:.2f} |")
-    if json_path:
-        return write_json(parser, json_path, {"config": to_dict(cfg), "commit": git_commit(),
+    if args.json:
+        return write_json(parser, args.json, {"config": to_dict(cfg), "commit": git_commit(),
                                               "rows": rows})
     return 0
 

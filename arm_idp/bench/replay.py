@@ -67,8 +67,7 @@ def _problem(rng: np.random.Generator, bins: int, label: str
     occupancy = cspace.sweep(sc, bins, label)
     if (occupancy == 0).sum() < 2:
         return None
-    start, goal = expert.sample_start_goal(occupancy, rng)
-    dist, opt = expert.bfs(occupancy, goal)
+    start, goal, dist, opt = expert.sample_task(occupancy, rng)
     plan = motion.plan_path(motion.expert_actions(opt), occupancy, start, goal)
     return sc.to_mjcf(), plan, int(dist[tuple(start)]), occupancy
 
@@ -90,17 +89,14 @@ def bench_render(size: int, frames: int, shadows: bool, config: motion.MotionCon
     mjcf, plan, occupancy = _render_scene(bins)
     model = motion.load_model(mjcf, config)
     execution, _ = motion.execute_plan(mjcf, plan, bins, config=config, model=model)
-    reps = int(np.ceil(frames / len(execution.q)))
-    q = np.tile(execution.q, (reps, 1))[:frames]
-    execution.q, execution.q_ref = q, q  # a long enough execution to time `frames` frames
-    execution.tip = np.tile(execution.tip, (reps, 1))[:frames]
-    execution.contacts = np.tile(execution.contacts, reps)[:frames]
-    execution.clearance = np.tile(execution.clearance, reps)[:frames]
+    for name in ("q", "q_ref", "tip", "contacts", "clearance"):  # cycled to `frames` samples
+        value = getattr(execution, name)
+        setattr(execution, name, np.resize(value, (frames, *value.shape[1:])))
     render_cfg = motion.RenderConfig(size=size, shadows=shadows, hold_frames=0)
     renderer = motion.FrameRenderer(model, render_cfg)
     renderer.renderer.render()  # first render compiles shaders; not part of the steady state
     t = time.perf_counter()
-    for qk in q:
+    for qk in execution.q:
         renderer.data.qpos[renderer.qpos] = qk
         mujoco.mj_forward(model, renderer.data)
         renderer.renderer.update_scene(renderer.data, motion.video._CAMERA)
@@ -198,6 +194,4 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{'measure':<{width}}  {'value':>10}  unit")
     for name, value, unit in rows:
         print(f"{name:<{width}}  {value:>10.4g}  {unit}")
-    if args.json:
-        return write_json(parser, args.json, results)
-    return 0
+    return write_json(parser, args.json, results)
