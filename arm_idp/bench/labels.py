@@ -4,15 +4,14 @@
     python -m arm_idp.bench labels --data d.h5 --split val --scenes 100 --json /tmp/labels.json
 
 For each stored scene, loaded from its MJCF string in plain MuJoCo:
-  - soundness: every free cell of every stored grid gets a per_side x per_side lattice of
-    configurations (cell edges and corners included); MuJoCo must report no arm-obstacle contact;
+  - soundness: a per_side x per_side lattice of configurations in every free cell of every stored
+    grid (edges and corners included) must give no arm-obstacle contact;
   - the probe can fail: the same lattice in the free cells of centre labels (swept afresh);
-  - tightness at the finest stored resolution: the share of occupied cells in which some point of a
-    9x9 lattice touches an obstacle in MuJoCo;
-  - swept-only cells: the share of all cells at the finest resolution that swept labels mark and
-    centre labels leave free;
+  - tightness at the finest stored resolution: the share of occupied cells in which some point of
+    a 9x9 lattice touches an obstacle;
+  - swept-only cells: the share of cells there that swept labels mark and centre labels leave free;
 and, over `--images` scenes, the stored MuJoCo image against the analytic raster: IoU per image
-(min), pooled over the images, and the most pixels one image disagrees on.
+(min), pooled, and the most pixels one image disagrees on.
 """
 from __future__ import annotations
 

@@ -5,9 +5,9 @@
     python -m arm_idp.bench mapper --device cuda --json /tmp/mapper.json
 
 Each mapper takes training steps (BCE against a random C-space) on random images of the default
-size; times are the best of --repeats after --warmup untimed steps (on a shared machine
-interference only adds time), as wall-clock ms (CUDA synchronised around each phase) and as this
-process's CPU time (time.process_time, all threads). One intra-op thread unless --threads.
+size; times are the best of --repeats after --warmup untimed steps (interference only adds time),
+as wall-clock ms (CUDA synchronised) and as this process's CPU time (all threads). One intra-op
+thread unless --threads.
 """
 from __future__ import annotations
 

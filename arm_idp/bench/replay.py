@@ -4,12 +4,12 @@
     python -m arm_idp.bench replay --size 240 --frames 60 --json /tmp/b.json
     python -m arm_idp.bench replay --executed 2000 --bins 18 36 --label swept center
 
-Frames/s is measured three ways on one sampled scene: the MuJoCo view alone (update_scene + render),
-the full video frame (view + C-space panel + caption), and full frames encoded to MP4. Execution
-speed is the wall time of one expert plan executed kinematically and dynamically. `--executed N`
-samples N scenes per (label, bins) directly (scene.sample_scene, cspace.sweep, expert.bfs; no HDF5),
-executes the expert's path both ways and reports executed success and how often the arm touched an
-obstacle: expert paths should execute with zero contacts.
+Frames/s is measured on one sampled scene three ways: the MuJoCo view alone (update_scene +
+render), the full video frame (view + C-space panel + caption), and full frames encoded to MP4.
+Execution speed: the wall time of one expert plan executed kinematically and dynamically.
+`--executed N` samples N scenes per (label, bins) directly (no HDF5), executes the expert's path
+both ways and reports executed success and how often the arm touched an obstacle (expert paths
+should execute with zero contacts).
 """
 from __future__ import annotations
 
