@@ -13,7 +13,6 @@ from arm_idp.config import (OneLineParser, add_dataclass_args, atomic_write_text
                             dataclass_from_args, os_error_line, resolve_device)
 
 T = TypeVar("T")
-X = TypeVar("X")
 
 
 def parse_config(prog: str, doc: str, cls: type[T], argv: list[str] | None, *,
@@ -21,11 +20,8 @@ def parse_config(prog: str, doc: str, cls: type[T], argv: list[str] | None, *,
                  json_help: str = "write the rows as JSON",
                  extra: Callable[[argparse.ArgumentParser], None] | None = None
                  ) -> tuple[T, argparse.ArgumentParser, argparse.Namespace]:
-    """One flag per field of `cls` plus --json (and what `extra` adds); a bad value is one line.
-
-    Before the work: `check(cfg, parser)` (the bench's own refusals), then a `device` field and
-    the --json path. Returns (config, parser, parsed args).
-    """
+    """One flag per field of `cls` plus --json (and what `extra` adds); a bad value is one line,
+    before the work: `check(cfg, parser)`'s own refusals, then a `device` field and --json."""
     parser = OneLineParser(prog=prog, description=doc.splitlines()[0], epilog=doc,
                            formatter_class=argparse.RawDescriptionHelpFormatter)
     add_dataclass_args(parser, cls)
@@ -53,7 +49,7 @@ def write_json(parser: argparse.ArgumentParser, path: str | os.PathLike | None, 
     """Writes `doc` as JSON to `path` (none: nowhere) whole or not at all; returns the exit status.
 
     A failed write is one line on stderr and status 1: the table printed before it is all the run
-    leaves. Check `path` with config.check_output before the work.
+    leaves, so check `path` (config.check_output) before the work.
     """
     if not path:
         return 0
@@ -74,12 +70,10 @@ def sync(device: Any) -> None:
         torch.cuda.synchronize(device)
 
 
-def timed_step(module: Any, forward: Callable[[], tuple[Any, X]], device: Any
-               ) -> tuple[tuple[float, float, float, float], X]:
-    """One training step; `forward()` returns (loss, extra).
-
-    Returns ((forward, backward wall s, forward, backward CPU s), extra).
-    """
+def timed_step(module: Any, forward: Callable[[], tuple[Any, T]], device: Any
+               ) -> tuple[tuple[float, float, float, float], T]:
+    """One training step, `forward()` giving (loss, extra): returns ((forward, backward wall s,
+    forward, backward CPU s), extra)."""
     module.zero_grad(set_to_none=True)
     sync(device)
     t0, c0 = time.perf_counter(), time.process_time()

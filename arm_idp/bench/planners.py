@@ -197,9 +197,9 @@ def _measure(cfg: BenchConfig, name: str, n: int, k: int, device: torch.device) 
 _COLUMNS = (("family", "{:<9}"), ("n", "{:>3}"), ("k", "{:>3}"), ("mode", "{:<4}"),
             ("forward_ms", "{:>10.1f}"), ("backward_ms", "{:>11.1f}"), ("step_ms", "{:>9.1f}"),
             ("forward_cpu_ms", "{:>14.1f}"), ("backward_cpu_ms", "{:>15.1f}"),
-            ("step_cpu_ms", "{:>11.1f}"),
-            ("peak_mb", "{:>9.1f}"), ("saved_mb", "{:>9.1f}"), ("fwd_iters", "{:>9.1f}"),
-            ("fwd_residual", "{:>12.2e}"), ("bwd_iters", "{:>9.1f}"), ("bwd_residual", "{:>12.2e}"))
+            ("step_cpu_ms", "{:>11.1f}"), ("peak_mb", "{:>9.1f}"), ("saved_mb", "{:>9.1f}"),
+            ("fwd_iters", "{:>9.1f}"), ("fwd_residual", "{:>12.2e}"), ("bwd_iters", "{:>9.1f}"),
+            ("bwd_residual", "{:>12.2e}"))
 
 
 def _print_table(rows: list[dict[str, Any]]) -> None:

@@ -148,8 +148,8 @@ def main(argv: list[str] | None = None) -> int:
     rows: list[dict[str, Any]] = []
     for run in cfg.runs:
         for bins in cfg.bins:
-            batch, sample = pair = [_evaluate(cfg, run, bins, rule) for rule in _RULES]
-            ratio = f"{sample['scenes_per_s'] / batch['scenes_per_s']:.2f}x"
+            pair = [_evaluate(cfg, run, bins, rule) for rule in _RULES]
+            ratio = f"{pair[1]['scenes_per_s'] / pair[0]['scenes_per_s']:.2f}x"  # sample / batch
             for row in pair:
                 print(f"{Path(run).name:<22} {bins:>3} {row['k']:>4} {row['rule']:<6} "
                       f"{row['scenes_per_s']:>9.2f} {row['fwd_iters']:>7.1f} "
@@ -161,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
     if cfg.epoch_scenes:
         run = cfg.runs[0]
         epochs = [_epoch(cfg, run, rule) for rule in _RULES]
-        ratio = f"{epochs[0]['seconds'] / epochs[1]['seconds']:.2f}x"
+        ratio = f"{epochs[0]['seconds'] / epochs[1]['seconds']:.2f}x"  # batch / sample
         print(f"\ntraining epoch of {Path(run).name} (K {epochs[0]['k']}, "
               f"{epochs[0]['scenes']} scenes):")
         print(f"{'rule':<6} {'seconds':>8} {'fwd iters':>9} {'bwd iters':>9} {'evals':>7} "
