@@ -1,16 +1,6 @@
 """Grid and recipe files → runs: a grid TOML expands into ordinary `train` runs (`load_grid`), a
-recipe into its stages (`lab.recipes`, through `load`), each a `RunSpec` (its name, its train
-command, its checked `TrainConfig`) in a `Grid`.
-
-A grid is planners x tasks x bins x K x seeds x label modes (the top-level lists, each
-[task.NAME]'s bins, [data] LABEL = FILE), plus train flags by table, a later one winning:
-[train] (every run), [bins.N], [task.NAME], [family.NAME] (vin: vin and id-vin), [planner.NAME];
-planner_opt and mapper_opt are tables merged key by key. Each point is a run directory
-EXP/{task}-{bins}[-{label}]-{planner}-k{K}-s{seed} (EXP: --out, else the grid's out, else
-runs/STEM). A cell is a task and planner, over seeds and K (average_k = true, the paper's) or per
-K; with [evaluate] executed = N, the best run of each cell (by validation %success) is executed in
-MuJoCo on the first N test scenes.
-"""
+recipe into its stages (`lab.recipes`), each a `RunSpec` (its name, train command and checked
+`TrainConfig`) in a `Grid`. The file format, run names and cells: docs/experiments.md."""
 
 from __future__ import annotations
 
@@ -24,6 +14,11 @@ from pathlib import Path
 from typing import Any
 
 from arm_idp.world.expert import MIN_BINS
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10
+    import tomli as tomllib  # type: ignore[no-redef]
 
 PROG = "python -m arm_idp.experiments"
 RUNS_FOLDER = "runs"  # a published experiment's best runs: TO/runs/NAME
@@ -94,9 +89,8 @@ class Grid:
         return key if self.average_k else (*key, spec.k)
 
     def evaluated(self, pending: set[str] = frozenset()) -> list[RunSpec]:
-        """The runs [evaluate] evaluates: a recipe's last stages once they have a result or are
-        `pending` (to be trained first), a grid's best run of each cell (once all the cell's
-        runs are done)."""
+        """The runs [evaluate] evaluates: a recipe's last stages with a result or `pending` (to be
+        trained first), a grid's best run of each cell once all the cell's runs are done."""
         from arm_idp.lab.state import DONE, best_of_cell, run_state
 
         if self.kind == "recipe":
@@ -126,18 +120,20 @@ def _list(doc: dict, key: str, kind: type, where: str, default: list | None = No
 
 
 @functools.lru_cache(maxsize=1)
-def _planner_keys() -> frozenset[str]:
-    """Every planner's config keys (a grid's `hidden = 32` joins planner_opt)."""
+def _keys() -> tuple[tuple[str, ...], frozenset[str]]:
+    """TrainConfig's field names, and the planners' config keys that are not one of them."""
+    from arm_idp.learn import TrainConfig
     from arm_idp.nets.planners import PLANNERS, config_keys
 
-    return frozenset(k for p in PLANNERS for k in config_keys(p))
+    fields = tuple(f.name for f in dataclasses.fields(TrainConfig))
+    return fields, frozenset(k for p in PLANNERS for k in config_keys(p)) - set(fields)
 
 
-def _flags(table: dict, where: str, fields: list[str], skip: tuple[str, ...] = (),
+def _flags(table: dict, where: str, skip: tuple[str, ...] = (),
            reserved: tuple[str, ...] = _RESERVED) -> dict:
     """A table of train settings: TrainConfig's field names (planner_opt / mapper_opt as
     tables), and any planner config key (hidden = 32), which joins planner_opt."""
-    planner_keys = _planner_keys() - set(fields)
+    fields, planner_keys = _keys()
     out: dict[str, Any] = {}
     for key, value in table.items():
         name = key.replace("-", "_")
@@ -179,16 +175,6 @@ def _argv(*tables: dict) -> list[str]:
     return argv
 
 
-def _train_config(argv: list[str]) -> Any:
-    """TrainConfig of train's command line, as train reads it; a complaint becomes a GridError."""
-    from arm_idp.learn import config_from_argv
-
-    try:
-        return config_from_argv(argv)
-    except (TypeError, ValueError) as e:
-        raise GridError(str(e)) from None
-
-
 def _evaluate_table(ev: dict, where: str) -> tuple[int, bool, tuple[int, ...], tuple[int, ...]]:
     """(executed, dynamic, k_scale, bins) of an [evaluate] table."""
     executed, dynamic = ev.get("executed", 0), ev.get("dynamic", False)
@@ -206,31 +192,28 @@ def _evaluate_table(ev: dict, where: str) -> tuple[int, bool, tuple[int, ...], t
     return executed, dynamic, tuple(k_scale), tuple(eval_bins)
 
 
-def check_run_config(cfg: Any, data: str, attrs: dict[str, dict]) -> None:
-    """`learn.resolve` of a run's config before its files exist: a refused option fails here,
-    before any training (`attrs`: the image attributes of each data file, read once)."""
-    from arm_idp.learn import ConfigError, resolve
+def run_config(argv: list[str], data: str, attrs: dict[str, dict], where: str) -> Any:
+    """The TrainConfig train reads from `argv`, resolved before its files exist so that a refused
+    option fails before any training (`attrs`: each data file's image attributes, read once)."""
+    from arm_idp.learn import ConfigError, config_from_argv, resolve
 
-    if cfg.mapper and data not in attrs:  # a C-space run reads no image attributes
-        attrs[data] = _image_attrs(data)
     try:
+        cfg = config_from_argv(argv)
+        if cfg.mapper and data not in attrs:  # a C-space run reads no image attributes
+            attrs[data] = _image_attrs(data)
         resolve(cfg, files=False, attrs=attrs[data] if cfg.mapper else None)
-    except ConfigError as e:
-        msg = str(e).removeprefix("bad planner config: ")  # a grid's tables, not train's flags
-        raise GridError(msg.replace("--mapper-opt: ", f"mapper_opt of the {cfg.mapper} mapper: ",
-                                    1)) from None
+    except ConfigError as e:  # resolve's: a grid's tables, not train's flags
+        msg = str(e).removeprefix("bad planner config: ")
+        msg = msg.replace("--mapper-opt: ", f"mapper_opt of the {cfg.mapper} mapper: ", 1)
+        raise GridError(f"{where}: {msg}") from None
+    except (TypeError, ValueError) as e:
+        raise GridError(f"{where}: {e}") from None
+    return cfg
 
 
 def read_toml(path: Path, kind: str, keys: tuple[str, ...]) -> tuple[str, dict]:
-    """(text, table) of a grid or recipe file (`kind`), whose top-level keys must be `keys`.
-
-    Raises:
-        GridError: the file cannot be read, is not TOML, or holds an unknown key.
-    """
-    try:
-        import tomllib
-    except ModuleNotFoundError:  # Python 3.10
-        import tomli as tomllib  # type: ignore[no-redef]
+    """(text, table) of a grid or recipe file (`kind`); a GridError when it cannot be read, is
+    not TOML or holds a top-level key other than `keys`."""
     try:
         text = path.read_text()
         doc = tomllib.loads(text)
@@ -246,18 +229,12 @@ def read_toml(path: Path, kind: str, keys: tuple[str, ...]) -> tuple[str, dict]:
 
 def load_grid(path: str | os.PathLike, out: str | None = None, seeds: list[int] | None = None
               ) -> Grid:
-    """Reads and expands a grid file; every run's flags are checked as `train` checks them.
-
-    Raises:
-        GridError: bad TOML, an unknown key or flag, a wrong type or value, an unknown planner or
-            an option a planner refuses (e.g. contract = false for an id- planner).
-    """
-    from arm_idp.learn import TrainConfig
+    """Reads and expands a grid file, every run's flags checked as `train` checks them (a
+    GridError: bad TOML, an unknown key, flag or planner, a wrong value, a refused option)."""
     from arm_idp.nets.planners import PLANNERS
 
     path, where = Path(path), str(path)
     text, doc = read_toml(path, "grid", _TOP_KEYS)
-    fields = [f.name for f in dataclasses.fields(TrainConfig)]
     planners = _list(doc, "planners", str, where)
     bad = [p for p in planners if p not in PLANNERS]
     if bad:
@@ -277,10 +254,10 @@ def load_grid(path: str | os.PathLike, out: str | None = None, seeds: list[int] 
                                 f"{sorted(names)}")
             if not isinstance(table, dict):
                 raise GridError(f"{where}: {key}.{name} must be a table")
-        return {name: _flags(t, f"{where} [{key}.{name}]", fields, skip)
+        return {name: _flags(t, f"{where} [{key}.{name}]", skip)
                 for name, t in found.items()}
 
-    train = _flags(_table(doc, "train", where), f"{where} [train]", fields)
+    train = _flags(_table(doc, "train", where), f"{where} [train]")
     tasks = tables("task", skip=("bins",))
     per_bins = tables("bins")
     task_bins = {task: _list(doc["task"][task], "bins", int, f"{where} [task.{task}]")
@@ -301,17 +278,13 @@ def load_grid(path: str | os.PathLike, out: str | None = None, seeds: list[int] 
         for label, bins, planner, k, seed in itertools.product(labels, task_bins[task], planners,
                                                                ks, seeds):
             name = f"{task_name(task, bins, label)}-{planner}-k{k}-s{seed}"
-            family = planner.removeprefix("id-")
             argv = ["--data", data[label], "--bins", str(bins), "--planner", planner, "--k", str(k),
                     "--seed", str(seed),
                     *_argv(train, per_bins.get(str(bins), {}), task_flags,
-                           families.get(family, {}), per_planner.get(planner, {})),
+                           families.get(planner.removeprefix("id-"), {}),
+                           per_planner.get(planner, {})),
                     "--out", str(exp / name)]
-            try:
-                cfg = _train_config(argv)
-                check_run_config(cfg, data[label], attrs)
-            except (GridError, TypeError, ValueError) as e:
-                raise GridError(f"{where}: {name}: {e}") from None
+            cfg = run_config(argv, data[label], attrs, f"{where}: {name}")
             specs.append(RunSpec(name, task, bins, label, planner, k, seed, tuple(argv),
                                 exp / name, data[label], cfg.total_epochs, cfg))
     seen: dict[str, RunSpec] = {}
@@ -323,22 +296,19 @@ def load_grid(path: str | os.PathLike, out: str | None = None, seeds: list[int] 
                 f" planner {other.planner!r}, and label {spec.label!r} planner {spec.planner!r});"
                 " rename a label")
     return Grid(path, text, exp, tuple(specs), bool(doc.get("average_k", True)), executed,
-                dynamic, tuple(k_scale), tuple(eval_bins))
+                dynamic, k_scale, eval_bins)
 
 
 def load(path: str | os.PathLike, out: str | None = None, seeds: list[int] | None = None
          ) -> Grid:
-    """A grid file (`load_grid`) or a recipe, a file with [stage.NAME] tables
-    (`recipes.load_recipe`)."""
-    import tomllib
-
+    """A grid file (`load_grid`) or a recipe, a file with [stage.NAME] tables (`recipes`)."""
     from arm_idp.lab import recipes
 
     try:
         doc = tomllib.loads(Path(path).read_text())
     except (OSError, tomllib.TOMLDecodeError):
         doc = {}  # load_grid says what is wrong
-    if recipes.is_recipe(doc):
+    if "stage" in doc:  # a grid has no [stage.NAME] tables
         return recipes.load_recipe(path, out, seeds=seeds)
     return load_grid(path, out, seeds)
 
