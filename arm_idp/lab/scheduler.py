@@ -1,9 +1,6 @@
-"""Runs a grid: `plan_jobs` (what to train and evaluate, in order, each stage after the one it
-starts from), `run_jobs` (at most --jobs processes at a time, each a `python -m arm_idp.train`
-or `evaluate` of its own with its log under EXP/logs/), `cmd_run` (the whole command: lock,
-progress, the summary). `run` again skips a finished run, resumes an interrupted one (its
-last.pt) and reports a failed one (EXP/logs/NAME.train.log.failed), retried only with
---retry-failed."""
+"""Runs a grid: `plan_jobs` (what to train and evaluate, each stage after the one it starts
+from), `run_jobs` (at most --jobs `train` / `evaluate` processes at a time, logs under
+EXP/logs/), `cmd_run` (lock, progress, summary). Run states: docs/experiments.md."""
 
 from __future__ import annotations
 
@@ -20,27 +17,16 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from arm_idp import runs
-from arm_idp.config import (
-    Interrupted,
-    atomic_write_text,
-    raise_if_interrupted,
-    signals_as_interrupt,
-)
+from arm_idp.config import (Interrupted, atomic_write_text, raise_if_interrupted,
+                            signals_as_interrupt)
 from arm_idp.lab.grid import PROG, Grid, GridError
-from arm_idp.lab.state import (
-    DONE,
-    changed_flags,
-    current_eval,
-    eval_output,
-    failed_marker,
-    log_path,
-    read_json,
-    run_state,
-    sweep_points,
-)
+from arm_idp.lab.recipes import write_records
+from arm_idp.lab.state import (DONE, changed_flags, current_eval, eval_output, failed_marker,
+                               log_path, read_json, run_state, sweep_points)
 
 _INTERRUPTED = (130, 143, -signal.SIGINT, -signal.SIGTERM)  # train stopped by a signal
 _POLL_S = 0.1
+_OUTCOMES = ("done", "diverged", "failed", "interrupted", "blocked")  # of a job, by `run_jobs`
 
 
 @dataclass
@@ -61,8 +47,8 @@ def plan_jobs(grid: Grid, threads: int, retry: bool) -> tuple[list[Job], list[Jo
     """(train jobs, evaluate jobs of the cells whose runs are all done, finished runs, the
     (kind, name, log) of jobs that failed before and are not retried)."""
     trains, evals, finished, failed = [], [], 0, []
-    changed = [(s, changed_flags(s)) for s in grid.runs]
-    changed = [(s, c) for s, c in changed if c]
+    common = ["--threads", str(threads), "--no-progress"]
+    changed = [(s, flags) for s in grid.runs if (flags := changed_flags(s))]
     if changed:  # never retrain over a result, never report it under flags it was not run with
         spec, flags = changed[0]
         what = f"stage {spec.task} ({spec.out})" if grid.kind == "recipe" else str(spec.out)
@@ -72,29 +58,27 @@ def plan_jobs(grid: Grid, threads: int, retry: bool) -> tuple[list[Job], list[Jo
             f"the {grid.kind}): `run` does not overwrite a trained run")
     states = {}
     for spec in grid.runs:
+        log = log_path(spec, "train")
         if retry:
-            failed_marker(log_path(spec, "train")).unlink(missing_ok=True)
+            failed_marker(log).unlink(missing_ok=True)
         state = states[spec.name] = run_state(spec)
         finished += state in DONE
         if state == "failed":
-            failed.append(("train", spec.name, log_path(spec, "train")))
+            failed.append(("train", spec.name, log))
         elif state not in DONE:
             blocked = [a for a in spec.after if states[a] in ("failed", "diverged", "blocked")]
             if blocked:  # a stage starts only from a run that trained to its end
                 states[spec.name] = "blocked"
-                failed.append((f"blocked by {blocked[0]} ({states[blocked[0]]})", spec.name,
-                               log_path(spec, "train")))
+                failed.append((f"blocked by {blocked[0]} ({states[blocked[0]]})", spec.name, log))
                 continue
             extra = {"partial": ["--resume"], "stale": ["--force"], "new": []}[state]
-            trains.append(Job("train", spec.name, [*spec.argv, "--threads", str(threads),
-                                                   "--no-progress", *extra],
-                              log_path(spec, "train"), spec.out / "test.json",
+            trains.append(Job("train", spec.name, [*spec.argv, *common, *extra], log,
+                              spec.out / "test.json",
                               {"partial": "resume", "stale": "start over"}.get(state, "new"),
                               after=tuple(a for a in spec.after if states[a] not in DONE)))
     wanted = grid.executed or grid.k_scale
     pending = {j.name for j in trains}  # a recipe evaluates a last stage once it is trained
     for best in grid.evaluated(pending) if wanted else ():
-        common = ["--threads", str(threads), "--no-progress"]
         points = sweep_points(grid, best)
         todo: list[tuple[Path, Path, list[str], str]] = []  # (log, product, argv, note)
         if grid.executed:
@@ -133,15 +117,13 @@ def _took(seconds: float) -> str:
 
 def run_jobs(jobs: list[Job], n: int, threads: int, heartbeat: float) -> dict[str, list[Job]]:
     """Runs `jobs`, n at a time, each its own process (session) with its log; prints progress."""
-    out: dict[str, list[Job]] = {"done": [], "diverged": [], "failed": [], "interrupted": [],
-                                 "blocked": []}
+    out: dict[str, list[Job]] = {key: [] for key in _OUTCOMES}
     env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
     pending, running, beat = list(jobs), [], time.monotonic()
     try:
         while pending or running:
             done = {j.name for j in out["done"]}
-            ended = {j.name for key in ("diverged", "failed", "interrupted", "blocked")
-                     for j in out[key]}
+            ended = {j.name for key in _OUTCOMES[1:] for j in out[key]}
             for job in [j for j in pending if ended.intersection(j.after)]:
                 pending.remove(job)  # it would start from a run that did not train to its end
                 out["blocked"].append(job)
@@ -166,11 +148,10 @@ def run_jobs(jobs: list[Job], n: int, threads: int, heartbeat: float) -> dict[st
                       f"({job.note}); log {job.log}", flush=True)
             time.sleep(_POLL_S)
             raise_if_interrupted()  # a signal whose exception the garbage collector swallowed
-            for item in [r for r in running if r[1].poll() is not None]:
-                running.remove(item)
-                item[3].close()
-                out[_finished(item[0], item[1].returncode, time.monotonic() - item[2])].append(
-                    item[0])
+            for job, proc, start, log in [r for r in running if r[1].poll() is not None]:
+                running.remove((job, proc, start, log))
+                log.close()
+                out[_finished(job, proc.returncode, time.monotonic() - start)].append(job)
             if heartbeat and running and time.monotonic() - beat >= heartbeat:
                 beat = time.monotonic()
                 now = [f"{j.name} ({len(runs.read_metrics(j.product.parent))} epochs done)"
@@ -239,11 +220,9 @@ def _keep_file(grid: Grid) -> None:
     OUT/recipes/STEM.toml (recipes share OUT) with each stage's record."""
     if grid.kind == "grid":
         atomic_write_text(grid.text, grid.out / "grid.toml")
-        return
-    from arm_idp.lab.recipes import write_records
-
-    atomic_write_text(grid.text, grid.out / "recipes" / grid.path.name)
-    write_records(grid)
+    else:
+        atomic_write_text(grid.text, grid.out / "recipes" / grid.path.name)
+        write_records(grid)
 
 
 def cmd_run(grid: Grid, args: argparse.Namespace) -> int:
@@ -268,8 +247,8 @@ def cmd_run(grid: Grid, args: argparse.Namespace) -> int:
     except OSError:
         raise GridError(f"another `run` of {grid.out} is in progress") from None
     _keep_file(grid)
-    print(f"{grid.kind} {grid.path} in {grid.out}: {len(grid.runs)} runs, {finished} finished before, "
-          f"{len(earlier)} failed before, {len(trains)} to train, {args.jobs} at a time, "
+    print(f"{grid.kind} {grid.path} in {grid.out}: {len(grid.runs)} runs, {finished} finished "
+          f"before, {len(earlier)} failed before, {len(trains)} to train, {args.jobs} at a time, "
           f"{args.threads} thread(s) each", flush=True)
     try:
         with signals_as_interrupt():
@@ -300,6 +279,7 @@ def cmd_run(grid: Grid, args: argparse.Namespace) -> int:
         if kind.startswith("blocked"):
             print(f"  {name}: not run, {kind}")
         else:
-            print(f"  {kind} {name}: {(read_json(failed_marker(log)) or {}).get('error')}; log {log}")
+            error = (read_json(failed_marker(log)) or {}).get("error")
+            print(f"  {kind} {name}: {error}; log {log}")
     print(f"table: {PROG} collect {grid.out}")
     return 1 if failed or stopped else 0

@@ -50,11 +50,8 @@ def tested(spec: RunSpec) -> dict | None:
 
 
 def run_state(spec: RunSpec) -> str:
-    """changed (trained with other flags than the grid now gives: `run` refuses), diverged
-    (stopped diverging, its best checkpoint tested: a result), finished (tested after every
-    asked epoch, decided by last.pt's epoch as train does), failed (by `run`), partial (a
-    last.pt to resume: an extended run too, whatever its old test.json says), stale (a
-    directory without a checkpoint: start over) or new."""
+    """changed, diverged, finished, failed, partial, stale or new (docs/experiments.md, "Run
+    states"); finished is decided by last.pt's epoch as train decides it."""
     if changed_flags(spec):
         return "changed"
     test = tested(spec)
@@ -84,10 +81,9 @@ def eval_output(grid: Grid, spec: RunSpec) -> Path:
 
 
 def sweep_points(grid: Grid, spec: RunSpec) -> list[tuple[int, int, int, Path]]:
-    """(bins, test-time K, its scale, evaluate's JSON) of a best run's test-time K sweep
-    ([evaluate] k_scale and bins): at its own resolution K x each scale, at another one
-    (C-space runs only: a mapper outputs its own resolution) the K scaled by bins / trained
-    bins, x each scale."""
+    """(bins, test-time K, its scale, evaluate's JSON) of a best run's test-time K sweep: K x each
+    [evaluate] k_scale at its own bins and, for a C-space run (a mapper outputs its own
+    resolution), at each [evaluate] bins with K scaled by bins / trained bins."""
     from arm_idp.evaluation import EvalConfig, default_output
 
     resolutions = [spec.bins] + ([] if spec.has_mapper else
