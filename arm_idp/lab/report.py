@@ -8,27 +8,15 @@ import csv
 import itertools
 import statistics
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 from arm_idp import runs
-from arm_idp.config import (
-    atomic_write_text,
-    replace_when_done,
-)
+from arm_idp.config import atomic_write_text, replace_when_done
 from arm_idp.lab.grid import RUNS_FOLDER, Grid, GridError, RunSpec, task_name
-from arm_idp.lab.state import (
-    DONE,
-    changed_flags,
-    current_eval,
-    eval_output,
-    failed_marker,
-    log_path,
-    read_json,
-    run_state,
-    sweep_points,
-    tested,
-)
+from arm_idp.lab.state import (DONE, changed_flags, current_eval, eval_output, failed_marker,
+                               log_path, read_json, run_state, sweep_points, tested)
 
 _DIVERGED = 0.2  # the paper marks a cell with any run below 20 % success
 _STATUS = {"partial": "incomplete", "stale": "incomplete", "new": "missing"}  # collect's words
@@ -37,10 +25,9 @@ _STATUS = {"partial": "incomplete", "stale": "incomplete", "new": "missing"}  # 
 def run_row(grid: Grid, spec: RunSpec) -> dict[str, Any]:
     """One run's status and numbers (numbers only for a finished run)."""
     state = run_state(spec)
-    row: dict[str, Any] = {
-        "run": spec.name, "task": spec.task, "bins": spec.bins, "label": spec.label,
-        "planner": spec.planner, "k": spec.k, "seed": spec.seed,
-        "status": _STATUS.get(state, state)}
+    row: dict[str, Any] = {"run": spec.name, "task": spec.task, "bins": spec.bins,
+                           "label": spec.label, "planner": spec.planner, "k": spec.k,
+                           "seed": spec.seed, "status": _STATUS.get(state, state)}
     if state == "failed":
         row["error"] = (read_json(failed_marker(log_path(spec, "train"))) or {}).get("error")
     elif state == "changed":
@@ -102,21 +89,17 @@ def cell_rows(grid: Grid, rows: list[dict]) -> list[dict]:
 
 
 def sweep_rows(grid: Grid, cells: list[dict]) -> list[dict]:
-    """Each cell's best run at each point of the test-time K sweep (`sweep_points`): %success,
-    %optimal, the share of samples whose forward solve met the tolerance, forward iterations;
-    a point without its JSON yet shows as missing."""
-    specs = {s.name: s for s in grid.runs}
-    out = []
-    for c in cells:
-        spec = specs.get(c["best_run"]) if c["best_run"] else None
-        if spec is None or not grid.k_scale:
-            continue
+    """Each cell's best run at each point of the test-time K sweep (`sweep_points`); a point
+    without its JSON yet shows as missing."""
+    if not grid.k_scale:
+        return []
+    specs, out = {s.name: s for s in grid.runs}, []
+    for spec in (specs[c["best_run"]] for c in cells if c["best_run"]):
         for m, k, scale, path in sweep_points(grid, spec):
             doc = current_eval(path, spec)
             row: dict[str, Any] = {
-                "task": spec.task, "bins": spec.bins, "label": spec.label,
-                "planner": spec.planner, "run": spec.name, "plan_bins": m, "k": k,
-                "k_scale": scale,
+                "task": spec.task, "bins": spec.bins, "label": spec.label, "planner": spec.planner,
+                "run": spec.name, "plan_bins": m, "k": k, "k_scale": scale,
                 "status": "finished" if doc else "missing"}
             if doc:
                 row.update({key: None if doc.get(key) is None else 100 * doc[key]
@@ -134,7 +117,7 @@ def _pm(mean: float | None, std: float | None) -> str:
     return _num(mean) + ("" if std is None else f" ± {std:.2f}")
 
 
-def _md(header: list[str], rows: list[list[str]]) -> list[str]:
+def md_table(header: Sequence[str], rows: list[list[str]]) -> list[str]:
     return ["| " + " | ".join(header) + " |", "|" + "---|" * len(header),
             *("| " + " | ".join(r) + " |" for r in rows)]
 
@@ -162,9 +145,8 @@ def read_cells(path: Path) -> list[dict]:
 
 
 def grid_table(folder: Path, paper: dict[str, dict[str, str]]) -> str:
-    """The README's table of a published experiment: per planner (rows) and task (columns,
-    "cspace-18" as `task_name` writes it) %success from FOLDER/results.csv beside the paper's
-    figure for that task and planner (`paper[task][planner]`, "–" where it has none)."""
+    """The README's table of a published experiment: per planner and task %success from
+    FOLDER/results.csv beside the paper's `paper[task][planner]` ("–" where it has none)."""
     cells = read_cells(folder / "results.csv")
     tasks = list(dict.fromkeys(task_name(c["task"], c["bins"], c["label"]) for c in cells))
     planners = list(dict.fromkeys(c["planner"] for c in cells))
@@ -172,7 +154,7 @@ def grid_table(folder: Path, paper: dict[str, dict[str, str]]) -> str:
     rows = [[p, *(x for t in tasks for x in (success_text(by[t, p]) if (t, p) in by else "–",
                                              paper.get(t, {}).get(p, "–")))]
             for p in planners]
-    return "\n".join(_md(["planner", *(x for t in tasks for x in (t, "paper"))], rows)) + "\n"
+    return "\n".join(md_table(["planner", *(x for t in tasks for x in (t, "paper"))], rows)) + "\n"
 
 
 def markdown(grid: Grid, cells: list[dict], rows: list[dict],
@@ -191,16 +173,14 @@ def markdown(grid: Grid, cells: list[dict], rows: list[dict],
                       _num(c["s_per_epoch"], 1), _num(c["fwd_iters"], 1), _num(c["peak_mb"], 0)])
     per_run = []
     for r in rows:
+        status = r["status"] + (f": {r['error']}".replace("|", "\\|") if r.get("error") else "")
         if r["status"] in DONE:
-            status = r["status"] + (f": {r['error']}".replace("|", "\\|") if r.get("error")
-                                    else "")
             per_run.append([r["run"], status, _num(r["success"]), _num(r["optimal"]),
                             _num(r["val_success"]), str(r["epochs"]), _num(r["s_per_epoch"], 1),
                             _num(r["step_ms"], 0), _num(r["fwd_iters"], 1), _num(r["peak_mb"], 0),
                             _num(r["executed"])])
         else:  # a status, never a number
-            error = f": {r['error']}".replace("|", "\\|") if r.get("error") else ""
-            per_run.append([r["run"], r["status"] + error, r["status"], *["–"] * 8])
+            per_run.append([r["run"], status, r["status"], *["–"] * 8])
     return "\n".join([
         f"# Results: {grid.out}", "",
         f"Test split, each run's best checkpoint by validation; mean ± sample std over {over}, "
@@ -212,12 +192,13 @@ def markdown(grid: Grid, cells: list[dict], rows: list[dict],
         + ". s/epoch: median per run, mean over runs; fwd it: forward solver iterations per "
         "sample at the last validation (unrolled: K); peak MB: the largest (CPU: resident "
         "set, GPU: CUDA allocated).",
-        "", *_md(["task", "planner", *([] if grid.average_k else ["K"]), "runs", "%success",
-                  "%optimal", "executed %", "s/epoch", "fwd it", "peak MB"], table),
+        "", *md_table(["task", "planner", *([] if grid.average_k else ["K"]), "runs",
+                       "%success", "%optimal", "executed %", "s/epoch", "fwd it", "peak MB"],
+                      table),
         *_sweep_markdown(sweep or []),
         "", "## Runs", "",
-        *_md(["run", "status", "%success", "%optimal", "val %success", "epochs", "s/epoch",
-              "step ms", "fwd it", "peak MB", "executed %"], per_run)]) + "\n"
+        *md_table(["run", "status", "%success", "%optimal", "val %success", "epochs",
+                   "s/epoch", "step ms", "fwd it", "peak MB", "executed %"], per_run)]) + "\n"
 
 
 def _sweep_markdown(sweep: list[dict]) -> list[str]:
@@ -234,8 +215,8 @@ def _sweep_markdown(sweep: list[dict]) -> list[str]:
             "another resolution x the K scaled by bins / trained bins): an implicit planner at "
             "its fixed point gives the same %success at every K. met tol: % of samples whose "
             "forward solve met its tolerance within K (implicit planners).", "",
-            *_md(["task", "planner", "plans bins", "K", "x K", "%success", "%optimal",
-                  "met tol %", "fwd it"], table)]
+            *md_table(["task", "planner", "plans bins", "K", "x K", "%success", "%optimal",
+                       "met tol %", "fwd it"], table)]
 
 
 def write_csv(path: Path, rows: list[dict]) -> None:
@@ -247,10 +228,8 @@ def write_csv(path: Path, rows: list[dict]) -> None:
 
 def figures(grid: Grid, rows: list[dict], folder: Path,
             sweep: list[dict] | None = None) -> list[Path]:
-    """success_vs_k.png (test %success vs K, ADP and IDP per family), cost_vs_k.png (step ms and
-    peak MB vs K per planner) and curves.png (val %success per epoch, ADP and IDP overlaid per
-    family, one line style per K): a row of panels per task, means over finished runs' seeds.
-    With a test-time K sweep also success_vs_test_k.png (`sweep_figure`)."""
+    """success_vs_k.png, cost_vs_k.png and curves.png (a row of panels per task, means over the
+    finished runs' seeds) and, with a test-time K sweep, success_vs_test_k.png."""
     from arm_idp.figures import pyplot
 
     plt = pyplot()
@@ -312,11 +291,7 @@ def figures(grid: Grid, rows: list[dict], folder: Path,
                 ax.set_title(f"{task_name(*task)}: {column}", fontsize=9)
                 if ax.get_legend_handles_labels()[0]:
                     ax.legend(fontsize=7)
-        fig.tight_layout()
-        paths.append(folder / name)
-        with replace_when_done(paths[-1]) as tmp:
-            fig.savefig(tmp, dpi=110)
-        plt.close(fig)
+        paths.append(_save(fig, folder / name))
     if sweep:
         paths.append(sweep_figure(sweep, folder / "success_vs_test_k.png"))
     return paths
@@ -327,10 +302,8 @@ def sweep_figure(sweep: list[dict], path: Path) -> Path:
     per task, a line per planner and planned resolution: flat lines are fixed points."""
     from arm_idp.figures import pyplot
 
-    plt = pyplot()
-
     tasks = list(dict.fromkeys((r["task"], r["bins"], r["label"]) for r in sweep))
-    fig, axes = plt.subplots(1, len(tasks), squeeze=False, figsize=(4.5 * len(tasks), 3.2))
+    fig, axes = pyplot().subplots(1, len(tasks), squeeze=False, figsize=(4.5 * len(tasks), 3.2))
     for task, ax in zip(tasks, axes[0]):
         at = [r for r in sweep if (r["task"], r["bins"], r["label"]) == task
               and r["status"] == "finished"]
@@ -341,14 +314,21 @@ def sweep_figure(sweep: list[dict], path: Path) -> Path:
                     color=f"C{i % 10}", label=f"{line[0]} on {line[1]} bins")
         ax.set(xlabel="test-time K / trained K (scaled by bins)", ylabel="test %success",
                xscale="log", title=task_name(*task))
-        ax.set_xticks(sorted({r["k_scale"] for r in at}) or [1])
-        ax.set_xticklabels([f"{x:g}" for x in sorted({r["k_scale"] for r in at})] or ["1"])
+        scales = sorted({r["k_scale"] for r in at}) or [1]
+        ax.set_xticks(scales)
+        ax.set_xticklabels([f"{x:g}" for x in scales])
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=7)
+    return _save(fig, path)
+
+
+def _save(fig: Any, path: Path) -> Path:
+    from arm_idp.figures import pyplot
+
     fig.tight_layout()
     with replace_when_done(path) as tmp:
         fig.savefig(tmp, dpi=110)
-    plt.close(fig)
+    pyplot().close(fig)
     return path
 
 
@@ -381,8 +361,7 @@ def collect(grid: Grid) -> list[dict]:
 
 
 def cmd_collect(grid: Grid) -> int:
-    # a published experiment holds each cell's best run only (each with data.json): collect would
-    # table the others as missing over the tables published
+    # a published experiment holds only each cell's best run: collect would table the rest missing
     if any((grid.out / RUNS_FOLDER).glob("*/data.json")):
         raise GridError(f"{grid.out} is a published experiment (each cell's best run, its tables "
                         "as collect made them): collect the experiment it was published from")
