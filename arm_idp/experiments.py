@@ -22,11 +22,11 @@ from pathlib import Path
 
 from arm_idp.config import OneLineParser, os_error_line
 from arm_idp.lab.grid import PROG, GridError, load, load_grid
-from arm_idp.lab.publish import cmd_publish
+from arm_idp.lab.publish import VerifyError, cmd_publish
 from arm_idp.lab.report import cmd_collect
 from arm_idp.lab.scheduler import cmd_run
 from arm_idp.lab.tables import cmd_table
-from arm_idp.lab.verify import cmd_verify
+from arm_idp.lab.verify import verify
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -77,24 +77,23 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.command in ("run", "verify") and (args.jobs < 1 or args.threads < 1):
+        parser.error("--jobs and --threads must be >= 1")
     try:
         if args.command == "run":
-            if args.jobs < 1 or args.threads < 1:
-                parser.error("--jobs and --threads must be >= 1")
             return cmd_run(load(args.grid, args.out, args.seeds), args)
         if args.command == "publish":
             return cmd_publish(args.runs, Path(args.to))
         if args.command == "table":
             return cmd_table(Path(args.folder), args.readme, args.docs)
         if args.command == "verify":
-            if args.jobs < 1 or args.threads < 1:
-                parser.error("--jobs and --threads must be >= 1")
-            return cmd_verify([Path(f) for f in args.folder], args)
+            return verify([Path(f) for f in args.folder], Path(args.data_dir), args.jobs,
+                          args.threads, args.record)
         grid_path = Path(args.grid or Path(args.exp) / "grid.toml")
         if not grid_path.is_file():
             parser.error(f"{grid_path} does not exist (run the grid first, or pass --grid)")
         return cmd_collect(load_grid(grid_path, args.exp))
-    except GridError as e:
+    except (GridError, VerifyError) as e:  # one line, exit 2
         parser.error(str(e))
     except OSError as e:  # an unwritable experiment folder, a full disk
         print(f"{PROG}: error: {os_error_line(e)}", file=sys.stderr)

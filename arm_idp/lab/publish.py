@@ -1,12 +1,6 @@
 """Publishing: a finished run copied into the repository's results/ (`publish_run`), or a whole
-experiment (its tables, figures and each cell's best run: `publish_experiment`).
-
-A published run is a folder with `best.pt` (weights and configs, no optimizer or RNG state: it
-evaluates, replays and serves --init-planner; it does not resume), config.json, argv.txt,
-metrics.jsonl, test.json, curves.png, every eval-*.json, and data.json: per data file its numbers
-were measured on, the gen command that made it, its attributes and a SHA-256 of every array of
-each split they read.
-"""
+experiment (its tables, figures and each cell's best run: `publish_experiment`). What a published
+folder holds: docs/cli.md (`publish`)."""
 
 from __future__ import annotations
 
@@ -20,6 +14,7 @@ from typing import Any
 
 from arm_idp import runs
 from arm_idp.config import atomic_write_text, replace_when_done
+from arm_idp.datafile.format import DatasetError, file_attrs, open_checked
 from arm_idp.evaluation import upgraded
 from arm_idp.lab import recipes
 from arm_idp.lab.grid import PROG, RUNS_FOLDER, GridError, load_grid
@@ -39,8 +34,6 @@ class VerifyError(ValueError):
 
 def split_digests(path: str | os.PathLike, split: str) -> dict[str, str]:
     """SHA-256 of every array of `split` in a dataset file, by its name within the split."""
-    from arm_idp.datafile.format import open_checked
-
     out: dict[str, str] = {}
     with open_checked(path) as f:
         def add(name: str, obj: Any) -> None:
@@ -66,12 +59,8 @@ def evaluations(run_dir: Path) -> list[tuple[Path, dict[str, Any]]]:
 
 
 def data_records(run_dir: str | os.PathLike) -> dict[str, Any]:
-    """data.json of a run: per data file its training or evaluations read, the gen command,
-    attributes and the digests of the splits they read (what `verify` regenerates and checks).
-    The training file's train and val splits are among them, so that a re-training can show it
-    saw the same scenes."""
-    from arm_idp.datafile.format import file_attrs, open_checked
-
+    """data.json of a run, what `verify` regenerates and checks: per data file read, its gen
+    command, attributes and split digests (train and val too: a re-training saw the same scenes)."""
     run_dir = Path(run_dir)
     config = json.loads((run_dir / runs.CONFIG_FILE).read_text())
     splits: dict[str, set[str]] = {config["train"]["data"]: {"train", "val"}}
@@ -98,18 +87,8 @@ def copy_file(src: Path, dst: Path) -> Path:
 
 
 def publish_run(run_dir: str | os.PathLike, dest: str | os.PathLike) -> list[Path]:
-    """Copies a finished run into `dest` for the repository's results/: best.pt without the
-    optimizer and RNG state, PUBLISHED_FILES, every eval-*.json, data.json (`data_records`) and,
-    for a run a recipe made, its record as recipe.json (`recipes.record_of`).
-
-    Returns:
-        The files written, each written atomically.
-
-    Raises:
-        RunError: not a finished run (`runs.check_finished`), or a data file it names is gone.
-    """
-    from arm_idp.datafile.format import DatasetError
-
+    """Copies a finished run into `dest` for results/ (best.pt without the training state,
+    PUBLISHED_FILES, its evaluations, data.json, a recipe's record); returns the files written."""
     run_dir, dest = Path(run_dir), Path(dest)
     runs.check_finished(run_dir)
     try:
@@ -121,16 +100,15 @@ def publish_run(run_dir: str | os.PathLike, dest: str | os.PathLike) -> list[Pat
     dest.mkdir(parents=True, exist_ok=True)
     written = [dest / "best.pt"]
     runs.save_checkpoint({k: v for k, v in ckpt.items() if k not in _TRAINING_STATE}, written[0])
-    names = [n for n in PUBLISHED_FILES if (run_dir / n).is_file() and n != "test.json"]
-    written += [copy_file(run_dir / name, dest / name) for name in names]
+    written += [copy_file(run_dir / name, dest / name) for name in PUBLISHED_FILES
+                if (run_dir / name).is_file() and name != "test.json"]
     for path, doc in evaluations(run_dir):  # one schema under results/, whatever wrote them
         atomic_write_text(json.dumps(doc, indent=2) + "\n", dest / path.name)
         written.append(dest / path.name)
     record = recipes.record_of(run_dir)
     if record is not None:  # the recipe and stage that made it
         written.append(copy_file(record, dest / recipes.RECIPE_FILE))
-    with replace_when_done(dest / DATA_FILE) as tmp:
-        tmp.write_text(json.dumps(records, indent=2) + "\n")
+    atomic_write_text(json.dumps(records, indent=2) + "\n", dest / DATA_FILE)
     return [*written, dest / DATA_FILE]
 
 
@@ -139,18 +117,13 @@ _EXPERIMENT_FILES = ("grid.toml", "results.md", "results.csv", "runs.csv", "swee
 
 def publish_experiment(exp: Path, to: Path) -> list[Path]:
     """A finished experiment for results/: collect's tables and figures (made afresh), the grid
-    file, and each cell's best run by validation under TO/runs/NAME (`published.publish_run`).
-
-    Raises:
-        GridError: a run or an evaluation of the grid is still to do (`run` it first), or one
-            was trained with other flags than its grid.toml gives.
-    """
+    file, and each cell's best run by validation under TO/runs/NAME (`publish_run`)."""
     grid = load_grid(exp / "grid.toml", str(exp))
     trains, evals, _, failed = plan_jobs(grid, 1, False)
     if trains or evals:
-        todo = [j.name for j in trains + evals]
         raise GridError(f"{exp}: {len(trains)} train and {len(evals)} evaluate jobs still to do "
-                        f"(e.g. {todo[0]}): `{PROG} run {exp / 'grid.toml'}` first")
+                        f"(e.g. {(trains + evals)[0].name}): `{PROG} run {exp / 'grid.toml'}` "
+                        "first")
     if failed:
         print(f"note: {len(failed)} failed jobs stay out (the table counts them), e.g. "
               f"{failed[0][1]}", file=sys.stderr)
@@ -171,21 +144,19 @@ def cmd_publish(run_dirs: list[str], to: Path) -> int:
     experiment folder (its grid.toml) is published whole (`publish_experiment`)."""
     try:
         exps = [Path(d) for d in run_dirs if (Path(d) / "grid.toml").is_file()]
+        if exps and len(run_dirs) > 1:
+            raise GridError(f"publish takes one experiment folder ({exps[0]}) or run "
+                            "directories, not both")
         if exps:
-            if len(run_dirs) > 1:
-                raise GridError(f"publish takes one experiment folder ({exps[0]}) or run "
-                                "directories, not both")
-            files = publish_experiment(exps[0], to)
+            jobs = [(exps[0], to, publish_experiment)]
+        else:
+            for run_dir in run_dirs:  # every run is checked before any is copied
+                runs.check_finished(run_dir)
+            jobs = [(d, to / Path(d).name, publish_run) for d in run_dirs]
+        for src, dest, publish in jobs:
+            files = publish(src, dest)
             size = sum(f.stat().st_size for f in files)
-            print(f"published {exps[0]} -> {to} ({len(files)} files, {size / 1e6:.2f} MB)")
-            return 0
-        for run_dir in run_dirs:  # every run is checked before any is copied
-            runs.check_finished(run_dir)
-        for run_dir in run_dirs:
-            files = publish_run(run_dir, to / Path(run_dir).name)
-            size = sum(f.stat().st_size for f in files)
-            print(f"published {run_dir} -> {to / Path(run_dir).name} ({len(files)} files, "
-                  f"{size / 1e6:.2f} MB)")
+            print(f"published {src} -> {dest} ({len(files)} files, {size / 1e6:.2f} MB)")
     except runs.RunError as e:
         raise GridError(str(e)) from None
     return 0

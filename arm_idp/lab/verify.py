@@ -1,20 +1,9 @@
-"""`verify`: re-check published results from scratch.
-
-It regenerates each data file from its recorded command (gen is deterministic; a file already at
-the recorded path, or in --data-dir, is used when its digests match), re-evaluates every
-checkpoint as each JSON was made (`python -m arm_idp.evaluate`, its split, K, tolerance,
-resolution, limit, MuJoCo execution) and compares each number at the digits the tables print:
-one line per mismatch and exit 1, or one summary line and exit 0. With `--record` a number that
-moved is written into its JSON instead (every measured value of that evaluation, with a
-"recorded" entry naming the commit and what moved; after a change that moves numbers on
-purpose, listed in docs/studies/pipeline.md), one line per JSON, exit 0. A folder that is not a
-published result, a checkpoint that does not load or data that cannot be regenerated: one line
-naming the file, exit 2.
-"""
+"""`verify`: re-check published results from scratch: regenerate each data file from its recorded
+command (gen is deterministic), re-run each evaluation as its JSON was made and compare each
+number at the digits the tables print; exit codes and `--record`: docs/cli.md."""
 
 from __future__ import annotations
 
-import argparse
 import json
 import shlex
 import subprocess
@@ -27,14 +16,9 @@ from pathlib import Path
 from typing import Any
 
 from arm_idp import runs
-from arm_idp.lab.grid import GridError
-from arm_idp.lab.publish import (
-    DATA_FILE,
-    GEN_COMMAND,
-    VerifyError,
-    evaluations,
-    split_digests,
-)
+from arm_idp.config import atomic_write_text, git_commit
+from arm_idp.datafile.format import DatasetError
+from arm_idp.lab.publish import DATA_FILE, GEN_COMMAND, VerifyError, evaluations, split_digests
 
 # the numbers verify compares, at the digits the tables print them (percent for fractions)
 _PERCENT = {"success": 2, "optimal": 2, "episode_success": 2, "episode_optimal": 2,
@@ -48,18 +32,14 @@ _EXECUTION_SECONDS = 0.12  # one plan executed in MuJoCo (2,000 of i32-ws36-b7sd
 class Check:
     """One published evaluation to redo: its file, its doc and evaluate's flags for it."""
 
-    run: Path
     path: Path
     doc: dict[str, Any]
     argv: list[str]
 
 
 def published_runs(folder: Path) -> list[Path]:
-    """Every published run under `folder` (a folder with best.pt), sorted.
-
-    Raises:
-        VerifyError: none there, or one without config.json, test.json or data.json.
-    """
+    """Every published run under `folder` (a folder with best.pt), sorted; a VerifyError when
+    there is none, or one lacks config.json, test.json or data.json."""
     if not folder.is_dir():
         raise VerifyError(f"{folder} is not a folder")
     found = sorted(p.parent for p in folder.rglob("best.pt"))
@@ -102,13 +82,8 @@ def _matches(path: Path, record: dict[str, Any]) -> list[str]:
 
 
 def resolve_data(name: str, record: dict[str, Any], data_dir: Path) -> Path:
-    """A local file with the recorded data: `name` itself, data_dir's copy, or regenerated there.
-
-    Raises:
-        VerifyError: no command to regenerate it, gen failed, or its arrays differ.
-    """
-    from arm_idp.datafile.format import DatasetError
-
+    """A local file with the recorded data: `name` itself, data_dir's copy, or regenerated there
+    (a VerifyError: no command to regenerate it, gen failed, or its arrays differ)."""
     for path in (Path(name), data_dir / Path(name).name):
         try:
             if path.is_file() and not _matches(path, record):
@@ -152,7 +127,7 @@ def plan_checks(run: Path, data: dict[str, Path]) -> list[Check]:
         if doc.get("executed"):
             argv += ["--executed", str(doc["executed"]["n"])]
             argv += ["--dynamic"] if doc.get("executed_dynamic") else []
-        checks.append(Check(run, path, doc, argv))
+        checks.append(Check(path, doc, argv))
     return checks
 
 
@@ -220,8 +195,6 @@ def record_moved(path: Path, published: dict[str, Any], now: dict[str, Any],
                  moved: list[str]) -> None:
     """Rewrites the JSON at `path` with `now`'s measured values (those `published` holds, plus
     the mapper's and oracle's), and a "recorded" entry: the commit and the moved numbers."""
-    from arm_idp.config import atomic_write_text, git_commit
-
     doc = dict(published)
     for key, value in now.items():
         if key in doc and (key in _MEASURED or key.startswith(("mapper_", "oracle_"))):
@@ -231,24 +204,13 @@ def record_moved(path: Path, published: dict[str, Any], now: dict[str, Any],
     atomic_write_text(json.dumps(doc, indent=2) + "\n", path)
 
 
-def verify(folders: Path | list[Path], data_dir: Path, jobs: int = 1, threads: int = 1,
+def verify(folders: list[Path], data_dir: Path, jobs: int = 1, threads: int = 1,
            write: bool = False) -> int:
-    """Re-checks every published run under `folders` (one or several); prints mismatches or a
-    summary line.
-
-    Args:
-        write: record each moved number in its JSON (`record_moved`) instead of failing.
-
-    Returns:
-        0 when every number agrees (or was recorded), 1 when one does not.
-
-    Raises:
-        VerifyError: see the module docstring (exit 2).
-    """
+    """Re-checks every published run under `folders`; prints mismatches or a summary line.
+    Returns 0 when every number agrees (or, with `write`, was recorded: `record_moved`), else 1."""
     t0 = time.monotonic()
-    folders = folders if isinstance(folders, list) else [folders]
     found = sorted({run for folder in folders for run in published_runs(folder)})
-    folder = " ".join(str(f) for f in folders)  # what the summary lines name
+    folder = " ".join(map(str, folders))  # what the summary lines name
     records: dict[str, dict[str, Any]] = {}
     for run in found:
         try:
@@ -301,10 +263,3 @@ def verify(folders: Path | list[Path], data_dir: Path, jobs: int = 1, threads: i
           f"runs agree ({took:.1f} min)")
     return 0
 
-
-def cmd_verify(folders: list[Path], args: argparse.Namespace) -> int:
-    """Regenerates the data, re-evaluates every published checkpoint, compares (`published`)."""
-    try:
-        return verify(folders, Path(args.data_dir), args.jobs, args.threads, args.record)
-    except VerifyError as e:
-        raise GridError(str(e)) from None
