@@ -10,9 +10,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
-from arm_idp.config import (
-    default_threads,
-)
+from arm_idp.config import default_threads
 from arm_idp.nets.mapper import MAPPERS, canonical, config_cls, stored_name
 from arm_idp.nets.planners import PLANNERS, IterConfig
 from arm_idp.world.expert import MIN_BINS
@@ -20,22 +18,19 @@ from arm_idp.world.expert import MIN_BINS
 OPTIMIZERS = ("rmsprop", "adam")
 LR_DECAYS = ("constant", "cosine")
 # --schedule: the planner stage's epochs in phases, each (its weight in the epochs, factors of
-# --lr, --jac-weight and K, and the pooling of the grid: 2 trains on grids of half the --bins,
-# dataset.CoarserGrids). "fixed-point" is the three chained runs that reach ID-ConvGPPN's fixed
-# point (15 epochs; 5 at a fifth of the rate with twice the penalty; 2 more at a tenth and twice
-# K: docs/studies/fixed-point.md) made one run. "coarse-to-fine" (a fresh implicit planner's
-# default from 36 bins up) runs those phases on the grids pooled to half the bins, then one epoch
-# at the full resolution with K scaled with the grid (4 x K): the 36-bin recipe's chain, whose
-# 18-bin stages cost a quarter per epoch (docs/studies/transfer.md), from the fine grids alone.
+# --lr, --jac-weight and K, and the grid's pooling: 2 trains on grids of half the --bins).
+# "fixed-point": the three chained runs that reach ID-ConvGPPN's fixed point made one run
+# (docs/studies/fixed-point.md). "coarse-to-fine": those phases on grids pooled to half the bins,
+# then one full-resolution epoch at 4 x K, a quarter of the cost (docs/studies/transfer.md).
 DEFAULT_JAC_WEIGHT = 0.5  # --jac-weight of implicit planners: keeps them near a fixed point
 DEFAULT_EPOCHS = 22  # the planner's epochs under a constant schedule (else its weights' sum)
 DEFAULT_JOINT_EPOCHS = 3  # a workspace run's joint epochs after its mapper's, below 36 bins
 COARSE_FROM_BINS = 36  # the bins from which a fresh implicit planner trains coarse-to-fine
-# An implicit planner's forward solve that ends above this relative residual did not settle; a
-# batch where more than DIVERGE_SHARE did not stops the run (non-finite residuals always do).
+# A forward solve that ends above this relative residual did not settle; a batch where more than
+# DIVERGE_SHARE did not stops the run (non-finite residuals always do).
 DIVERGE_RESIDUAL, DIVERGE_SHARE = 0.5, 0.5
 # The planner stage's last validation warns when more than this share of its samples missed the
-# forward tolerance within K (not at their fixed point: plans may change with K).
+# forward tolerance within K (plans may then change with K).
 UNCONVERGED_WARN = 0.1
 EVAL_BATCH_SIZE = 64  # validation and test batches (no gradient: larger than training's)
 SCHEDULES: dict[str, tuple[tuple[int, float, float, int, int], ...]] = {
@@ -46,163 +41,96 @@ SCHEDULES: dict[str, tuple[tuple[int, float, float, int, int], ...]] = {
 }
 _NO_PHASE = (1.0, 1.0, 1, 1)  # the factors of a run without a planner stage
 DEVICES = ("auto", "cpu", "cuda")
-# A workspace run's stages in order: the planner on the true C-space first, so that the mapper
-# stage is measured through a trained planner (best.pt: `TrainConfig.chooses_best`).
+# The planner on the true C-space first, so that the mapper stage is measured through a trained
+# planner (best.pt: `TrainConfig.chooses_best`).
 STAGES = ("planner", "mapper", "joint")
 
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """Every flag of `python -m arm_idp.train` (docs/spec.md §7 defaults: RMSprop 1e-3, batch 32)."""
+    """Every flag of `arm_idp.train` (docs/spec.md §7 defaults: RMSprop 1e-3, batch 32)."""
 
     data: str = field(default="data/arm2dof.h5", metadata={"help": "dataset file (arm_idp.gen)"})
-    # the CLI reads --bins from the file when it is not given (dataset.choose_bins); 18 is the
-    # default of a TrainConfig built in code
-    bins: int = field(
-        default=18,
-        metadata={
-            "help": "C-space resolution n, one of the file's (default: the file's only one, or "
-            "the smallest of several)"
-        },
-    )
-    planner: str = field(
-        default="id-convgppn", metadata={"help": f"planner, one of {sorted(PLANNERS)}"}
-    )
-    k: int | None = field(
-        default=None,
-        metadata={
-            "help": "unrolled steps (vin, symvin, convgppn) or most forward iterations (id-) "
-            f"(default: 60 for convgppn, {IterConfig.k} for vin and symvin)"
-        },
-    )
-    planner_opt: tuple[str, ...] = field(
-        default=(),
-        metadata={"extend": True, "metavar": "KEY=VALUE",
-                  "help": "planner config, JSON values: hidden=32 l_h=16 k_bwd=15 tol=1e-3 ... "
-                          "(each planner's keys: docs/cli.md)"},
-    )
-    epochs: int | None = field(
-        default=None,
-        metadata={"help": "total epochs, all stages (default: the planner's, 22, or 23 under "
-                          "coarse-to-fine; a workspace run: the sum of its stages')"},
-    )
+    # 18: the default in code; the CLI reads an unset --bins from the file (dataset.choose_bins)
+    bins: int = field(default=18, metadata={
+        "help": "C-space resolution n, one of the file's (default: the file's only one, or "
+                "the smallest of several)"})
+    planner: str = field(default="id-convgppn",
+                         metadata={"help": f"planner, one of {sorted(PLANNERS)}"})
+    k: int | None = field(default=None, metadata={
+        "help": "unrolled steps (vin, symvin, convgppn) or most forward iterations (id-) "
+                f"(default: 60 for convgppn, {IterConfig.k} for vin and symvin)"})
+    planner_opt: tuple[str, ...] = field(default=(), metadata={
+        "extend": True, "metavar": "KEY=VALUE",
+        "help": "planner config, JSON values: hidden=32 l_h=16 k_bwd=15 tol=1e-3 ... "
+                "(each planner's keys: docs/cli.md)"})
+    epochs: int | None = field(default=None, metadata={
+        "help": "total epochs, all stages (default: the planner's, 22, or 23 under "
+                "coarse-to-fine; a workspace run: the sum of its stages')"})
     batch_size: int = field(default=32, metadata={"help": "batch size (per process under DDP)"})
     lr: float = field(default=1e-3, metadata={"help": "learning rate (each stage's start)"})
-    lr_decay: str = field(
-        default="constant",
-        metadata={
-            "opt": True,
-            "help": f"learning-rate schedule within each stage, one of {list(LR_DECAYS)} "
-            "(cosine: from the stage's rate to 0 at its last step)"
-        },
-    )
-    schedule: str | None = field(
-        default=None,
-        metadata={
-            "help": f"one of {list(SCHEDULES)} (default: fixed-point for id- planners, "
-            f"coarse-to-fine for a fresh one from {COARSE_FROM_BINS} bins, constant for unrolled "
-            "ones; docs/cli.md)"
-        },
-    )
+    lr_decay: str = field(default="constant", metadata={
+        "opt": True,
+        "help": f"learning-rate schedule within each stage, one of {list(LR_DECAYS)} "
+                "(cosine: from the stage's rate to 0 at its last step)"})
+    schedule: str | None = field(default=None, metadata={
+        "help": f"one of {list(SCHEDULES)} (default: fixed-point for id- planners, "
+                f"coarse-to-fine for a fresh one from {COARSE_FROM_BINS} bins, constant for "
+                "unrolled ones; docs/cli.md)"})
     optimizer: str = field(default="rmsprop",
                            metadata={"opt": True, "help": f"one of {list(OPTIMIZERS)}"})
-    clip: float | None = field(
-        default=10.0,
-        metadata={"opt": True, "help": "clip the gradient norm to this (inf: no clipping)"},
-    )
+    clip: float | None = field(default=10.0, metadata={
+        "opt": True, "help": "clip the gradient norm to this (inf: no clipping)"})
     seed: int = field(default=0, metadata={"help": "seed of initialisation and sampling"})
     device: str = field(default="auto", metadata={"help": f"one of {list(DEVICES)} (or cuda:K)"})
     workers: int = field(default=0, metadata={"opt": True, "help": "DataLoader worker processes"})
-    threads: int | None = field(
-        default=None,
-        metadata={
-            "help": "torch threads of this process (default: half the usable cores, here "
-            f"{default_threads()}, so that two runs share the machine)"
-        },
-    )
-    out: str | None = field(
-        default=None,
-        metadata={
-            "help": "run directory (default runs/{planner}-n{bins}-s{seed}-{YYYYmmdd-HHMMSS})"
-        },
-    )
-    train_limit: int | None = field(
-        default=None, metadata={"help": "use only the first N train samples (default: all)"}
-    )
-    val_limit: int | None = field(
-        default=None,
-        metadata={"opt": True, "help": "use only the first N val samples (default: all)"},
-    )
-    mapper: str | None = field(
-        default=None, metadata={"help": f"workspace task with this mapper {sorted(MAPPERS)}"}
-    )
-    mapper_opt: tuple[str, ...] = field(
-        default=(),
-        metadata={"extend": True, "metavar": "KEY=VALUE",
-                  "help": "mapper config, each mapper's own (docs/cli.md)"},
-    )
-    planner_epochs: int | None = field(
-        default=None,
-        metadata={
-            "help": "stage 1: planner epochs on the true C-space (default: the --schedule's, "
-            "or 0 with --init-planner)"
-        },
-    )
+    threads: int | None = field(default=None, metadata={
+        "help": "torch threads of this process (default: half the usable cores, here "
+                f"{default_threads()}, so that two runs share the machine)"})
+    out: str | None = field(default=None, metadata={
+        "help": "run directory (default runs/{planner}-n{bins}-s{seed}-{YYYYmmdd-HHMMSS})"})
+    train_limit: int | None = field(default=None, metadata={
+        "help": "use only the first N train samples (default: all)"})
+    val_limit: int | None = field(default=None, metadata={
+        "opt": True, "help": "use only the first N val samples (default: all)"})
+    mapper: str | None = field(default=None, metadata={
+        "help": f"workspace task with this mapper {sorted(MAPPERS)}"})
+    mapper_opt: tuple[str, ...] = field(default=(), metadata={
+        "extend": True, "metavar": "KEY=VALUE",
+        "help": "mapper config, each mapper's own (docs/cli.md)"})
+    planner_epochs: int | None = field(default=None, metadata={
+        "help": "stage 1: planner epochs on the true C-space (default: the --schedule's, "
+                "or 0 with --init-planner)"})
     mapper_epochs: int = field(default=6, metadata={"help": "stage 2: mapper pre-training epochs"})
-    joint_lr: float | None = field(
-        default=None,
-        metadata={
-            "opt": True,
-            "help": "stage 3's learning rate (default: --lr x the --schedule's last phase, the "
-            "planner's last rate: 1e-4 under fixed-point; --lr with --init-planner). With "
-            "--init-planner the planner's optimizer state starts empty there, so RMSprop's first "
-            "steps are ~10x the rate"
-        },
-    )
-    init_planner: str | None = field(
-        default=None,
-        metadata={"help": "start the planner from this run directory's best.pt (its architecture)"},
-    )
-    init_mapper: str | None = field(
-        default=None,
-        metadata={
-            "help": "start the mapper from this workspace run's best.pt (its mapper and config; "
-            "implies --mapper; --mapper-epochs 0: straight to the joint stage)"
-        },
-    )
-    jac_weight: float | None = field(
-        default=None,
-        metadata={
-            "help": "weight of the Jacobian penalty at z* (default: "
-            f"{DEFAULT_JAC_WEIGHT} for id- planners, 0 (off) for unrolled ones)"
-        },
-    )
-    tile: int = field(
-        default=1,
-        metadata={
-            "opt": True,
-            "help": "train and validate on each C-space tiled T x T (one goal, BFS labels "
-            "recomputed): paths up to T times longer at the same resolution; the test stays plain"
-        },
-    )
-    upsample: int = field(
-        default=1,
-        metadata={
-            "opt": True,
-            "help": "train and validate on each C-space upsampled U times (U x U blocks, BFS "
-            "labels recomputed), before tiling; the test stays plain"
-        },
-    )
-    sdf_weight: float = field(
-        default=0.0,
-        metadata={
-            "opt": True,
-            "help": "weight of a loss on the unet mapper's sub-pixel stage (--mapper-opt "
-            "subpixel=W) in the mapper stage: the L1 error of its signed distance against the "
-            "exact one of the stored polygons, near their edges (0: off, the stage learns from "
-            "the mapper's BCE alone)"
-        },
-    )
+    joint_lr: float | None = field(default=None, metadata={
+        "opt": True,
+        "help": "stage 3's learning rate (default: --lr x the --schedule's last phase, the "
+                "planner's last rate: 1e-4 under fixed-point; --lr with --init-planner). With "
+                "--init-planner the planner's optimizer state starts empty there, so RMSprop's "
+                "first steps are ~10x the rate"})
+    init_planner: str | None = field(default=None, metadata={
+        "help": "start the planner from this run directory's best.pt (its architecture)"})
+    init_mapper: str | None = field(default=None, metadata={
+        "help": "start the mapper from this workspace run's best.pt (its mapper and config; "
+                "implies --mapper; --mapper-epochs 0: straight to the joint stage)"})
+    jac_weight: float | None = field(default=None, metadata={
+        "help": "weight of the Jacobian penalty at z* (default: "
+                f"{DEFAULT_JAC_WEIGHT} for id- planners, 0 (off) for unrolled ones)"})
+    tile: int = field(default=1, metadata={
+        "opt": True,
+        "help": "train and validate on each C-space tiled T x T (one goal, BFS labels "
+                "recomputed): paths up to T times longer at the same resolution; the test stays "
+                "plain"})
+    upsample: int = field(default=1, metadata={
+        "opt": True,
+        "help": "train and validate on each C-space upsampled U times (U x U blocks, BFS "
+                "labels recomputed), before tiling; the test stays plain"})
+    sdf_weight: float = field(default=0.0, metadata={
+        "opt": True,
+        "help": "weight of a loss on the unet mapper's sub-pixel stage (--mapper-opt "
+                "subpixel=W) in the mapper stage: the L1 error of its signed distance against "
+                "the exact one of the stored polygons, near their edges (0: off, the stage "
+                "learns from the mapper's BCE alone)"})
     figure_scenes: int = field(default=4,
                                metadata={"opt": True, "help": "test scenes in scenes.png"})
 
@@ -243,12 +171,11 @@ class TrainConfig:
         if self.mapper is not None and reshaped:
             raise ValueError("--train-opt tile and upsample reshape the C-space, not the "
                              "workspace image: they train a planner without --mapper")
-        if self.mapper is not None and self.stage_epochs()[2] < 0:
-            p, m, _ = self.stage_epochs()
-            raise ValueError(
-                f"--epochs {self.epochs} is less than --mapper-epochs {m} + --planner-epochs {p}"
-            )
-        if self.mapper is not None and sum(self.stage_epochs()[1:]) == 0:
+        p, m, j = self.stage_epochs()
+        if self.mapper is not None and j < 0:
+            raise ValueError(f"--epochs {self.epochs} is less than --mapper-epochs {m} + "
+                             f"--planner-epochs {p}")
+        if self.mapper is not None and m + j == 0:
             raise ValueError("a workspace run needs a mapper or joint epoch (its best.pt is "
                              "chosen among them): raise --epochs or --mapper-epochs")
 
@@ -258,11 +185,9 @@ class TrainConfig:
         default = DEFAULT_EPOCHS if len(phases) == 1 else sum(p[0] for p in phases)
         if self.mapper is None:
             return (self.epochs or default), 0, 0
-        p = (
-            self.planner_epochs
-            if self.planner_epochs is not None
-            else (0 if self.init_planner else default)
-        )
+        p = self.planner_epochs
+        if p is None:
+            p = 0 if self.init_planner else default
         if self.epochs is None:
             j = DEFAULT_JOINT_EPOCHS if self.bins < COARSE_FROM_BINS else 0
         else:
@@ -276,9 +201,8 @@ class TrainConfig:
         return sum(epochs[:i]), epochs[i]
 
     def phase(self, epoch: int) -> tuple[float, float, int, int]:
-        """(factors of --lr, --jac-weight and K, and the grid's pooling) of 0-based `epoch`
-        under --schedule: its phase of the planner stage (the last after it; all ones for a run
-        without one: a planner from --init-planner is tuned as it was trained)."""
+        """(factors of --lr, --jac-weight and K, and the grid's pooling) of 0-based `epoch`: its
+        phase of the planner stage (the last after it; all ones for a run without one)."""
         first, count = self.stage_span("planner")
         phases = SCHEDULES[self.planner_schedule]
         if count == 0:
@@ -313,18 +237,16 @@ class TrainConfig:
         return "coarse-to-fine" if fresh and self.bins >= COARSE_FROM_BINS else "fixed-point"
 
     def chooses_best(self, epoch: int) -> bool:
-        """Whether 0-based `epoch` may be best.pt: a workspace run's mapper and joint epochs (they
-        measure the workspace task), a C-space run's epochs of its schedule's last phase (the
-        planner at the K it keeps; every epoch under a constant schedule)."""
+        """Whether 0-based `epoch` may be best.pt: a workspace run's mapper and joint epochs, a
+        C-space run's epochs of its schedule's last phase (the planner at the K it keeps)."""
         if self.mapper is not None:
             return self.stage(epoch) != "planner"
         return self.phase(epoch) == self.phase(self.total_epochs - 1)
 
     def stage_lr(self, stage: str, progress: float, epoch: int = 0) -> float:
         """Learning rate of `stage` after `progress` (0 to 1) of its steps: --lr times the
-        --schedule factor at 0-based `epoch` (the joint stage: joint_lr when given, else the
-        last phase's, where the planner ended; the fresh mapper's stage: --lr), constant or
-        decayed by lr_decay cosine."""
+        --schedule factor at 0-based `epoch` (joint: joint_lr when given; mapper: --lr), constant
+        or cosine-decayed."""
         if stage == "joint" and self.joint_lr is not None:
             lr = self.joint_lr
         else:
@@ -372,11 +294,8 @@ def format_opts(opts: dict[str, Any]) -> tuple[str, ...]:
 
 
 def planner_kwargs(cfg: TrainConfig) -> dict[str, Any]:
-    """Planner config from --planner-opt and --k.
-
-    --jac-weight needs a Hutchinson probe: jac_samples defaults to 1 then (an explicit
-    --planner-opt jac_samples=N wins).
-    """
+    """Planner config from --planner-opt and --k; --jac-weight needs a Hutchinson probe, so
+    jac_samples defaults to 1 then."""
     kw = parse_opts(cfg.planner_opt, "--planner-opt")
     if cfg.k is not None:
         kw["k"] = cfg.k
@@ -389,10 +308,8 @@ def check_planner(cfg: TrainConfig, name: str, planner: Any) -> None:
     """Raises ValueError when the flags ask planner `name` (its checked config `planner`,
     `nets.planners.planner_config`) for what it cannot give."""
     if cfg.penalty > 0 and not (PLANNERS[name].implicit and planner.jac_samples > 0):
-        raise ValueError(
-            f"--jac-weight needs an implicit (id-) planner with jac_samples >= 1, got "
-            f"{name} with jac_samples={planner.jac_samples}"
-        )
+        raise ValueError(f"--jac-weight needs an implicit (id-) planner with jac_samples >= 1, "
+                         f"got {name} with jac_samples={planner.jac_samples}")
 
 
 def check_mapper(cfg: TrainConfig, name: str, mapper: Any) -> None:
@@ -404,20 +321,13 @@ def check_mapper(cfg: TrainConfig, name: str, mapper: Any) -> None:
 
 
 def mapper_kwargs(cfg: TrainConfig, attrs: dict[str, Any]) -> dict[str, Any]:
-    """Mapper config from --mapper-opt, built for the dataset (file attributes `attrs`): its
-    `image_size` (S of S x S) and, for a mapper that models the labels (`unet`), its `label`
-    unless --mapper-opt sets one.
-
-    Raises:
-        ValueError: --mapper-opt image_size differs from the file's (the first forward would fail).
-    """
+    """Mapper config from --mapper-opt for the data file (attributes `attrs`): its image_size
+    and, for a mapper that models the labels (`unet`), its label unless --mapper-opt sets one."""
     kw = parse_opts(cfg.mapper_opt, "--mapper-opt")
     image_size = int(attrs["image_size"])
     if kw.get("image_size", image_size) != image_size:
-        raise ValueError(
-            f"--mapper-opt image_size={kw['image_size']} differs from the dataset's image size "
-            f"{image_size}"
-        )
+        raise ValueError(f"--mapper-opt image_size={kw['image_size']} differs from the "
+                         f"dataset's image size {image_size}")
     fields = {f.name for f in dataclasses.fields(config_cls(cfg.mapper))}
     if "label" in fields and "label" not in kw and "label" in attrs:
         kw["label"] = str(attrs["label"])
@@ -428,9 +338,8 @@ def mapper_kwargs(cfg: TrainConfig, attrs: dict[str, Any]) -> dict[str, Any]:
 # the key was trained with this value.
 _LEGACY_DEFAULTS = {"epochs": 60, "mapper_epochs": 15, "clip": None, "jac_weight": 0.0,
                     "schedule": "constant"}
-# Flags since made constants or removed: a saved config holds them at these values (any other
-# value trained something today's flags cannot say, and is refused; `_ANY`: it never changed
-# what was trained).
+# Flags since made constants or removed, at the values a saved config may hold (any other value
+# trained what today's flags cannot say; `_ANY`: it never changed what was trained).
 _ANY = object()
 _RETIRED = {"diverge_residual": DIVERGE_RESIDUAL, "diverge_share": DIVERGE_SHARE,
             "unconverged_warn": UNCONVERGED_WARN, "joint_epochs": None, "eval_batch_size": _ANY,
@@ -441,9 +350,8 @@ _PLANNER_FLAGS = ("k_bwd", "solver_fwd", "solver_bwd", "tol", "hidden", "l_q", "
 
 
 def runs_config_from(saved: dict[str, Any]) -> TrainConfig:
-    """TrainConfig from a saved config.json (lists back to tuples; a key its "train" dict lacks
-    takes the value the run was trained with, `_LEGACY_DEFAULTS`; its mapper by today's name,
-    `mapper.stored_name`)."""
+    """TrainConfig from a saved config.json: a missing key takes the value the run was trained
+    with (`_LEGACY_DEFAULTS`), its mapper today's name (`mapper.stored_name`)."""
     from arm_idp.config import from_dict
 
     d = {**_LEGACY_DEFAULTS, **saved["train"]}
