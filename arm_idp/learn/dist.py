@@ -13,9 +13,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
-from arm_idp.config import (
-    resolve_device,
-)
+from arm_idp.config import resolve_device
 
 
 @dataclass
@@ -32,8 +30,8 @@ class Dist:
 
 
 def init_distributed(device_name: str) -> Dist:
-    """torchrun sets WORLD_SIZE/RANK/LOCAL_RANK; gloo on CPU, nccl on CUDA. Under torchrun the
-    process group starts even for one process (what `make gpu-check` tests nccl with)."""
+    """This process from torchrun's WORLD_SIZE/RANK/LOCAL_RANK; under torchrun the group starts
+    even for one process (what `make gpu-check` tests nccl with)."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
     device = resolve_device(device_name)
     if world <= 1 and "RANK" not in os.environ:  # a plain process
@@ -81,12 +79,8 @@ def rng_state() -> dict[str, Any]:
 
 
 def set_rng_state(state: dict[str, Any]) -> None:
-    """Restores a `rng_state()` dict.
-
-    Generator states are CPU ByteTensors whatever device a checkpoint was mapped to
-    (`torch.load(map_location="cuda")` moves them to the GPU, and both `set_rng_state` calls
-    reject that), so each is moved back to the host first.
-    """
+    """Restores a `rng_state()` dict; each state back on the host first (a checkpoint mapped to
+    the GPU moves them there, and both `set_rng_state` calls reject that)."""
     torch.set_rng_state(state["torch"].cpu())
     np.random.set_state(state["numpy"])
     random.setstate(state["python"])

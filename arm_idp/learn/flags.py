@@ -39,12 +39,8 @@ def given_fields(args: argparse.Namespace) -> list[str]:
 
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
-    """The TrainConfig of parsed flags (unset ones keep the defaults).
-
-    Raises:
-        ValueError: a --train-opt key that is not a setting, a value of the wrong type, or a
-            value TrainConfig refuses (each one line, naming the flag).
-    """
+    """The TrainConfig of parsed flags (unset ones keep the defaults); a bad --train-opt key or
+    value, or one TrainConfig refuses, raises a one-line ValueError naming the flag."""
     opts = parse_opts(tuple(args.train_opt or ()), "--train-opt")
     unknown = sorted(set(opts) - set(TRAIN_OPTS))
     if unknown:
@@ -57,11 +53,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
 
 
 def config_from_argv(argv: list[str]) -> TrainConfig:
-    """The TrainConfig that train would read from `argv` (train's flags only).
-
-    Raises:
-        ValueError: a flag train does not know, a bad value (one line).
-    """
+    """The TrainConfig that train would read from `argv`; a bad flag raises ValueError."""
 
     class Parser(argparse.ArgumentParser):
         def error(self, message: str) -> None:  # type: ignore[override]
@@ -100,11 +92,10 @@ def _meant(cfg: TrainConfig, key: str) -> Any:
     return getattr(cfg, key)
 
 
-def changed_flags(
-    saved: TrainConfig, cfg: TrainConfig, names: list[str] | None = None
-) -> list[str]:
+def changed_flags(saved: TrainConfig, cfg: TrainConfig, names: list[str] | None = None
+                  ) -> list[str]:
     """"--FLAG OLD -> NEW" for each field of `names` (default: all) in which `cfg` differs from
-    the `saved` run's config, leaving out what a resume may change (how long, where, how fast)."""
+    the `saved` run's config, but those a resume may change."""
     names = [f.name for f in dataclasses.fields(TrainConfig)] if names is None else names
 
     def shown(c: TrainConfig, k: str) -> str:
@@ -119,12 +110,8 @@ def changed_flags(
 
 
 def resumed_config(cfg: TrainConfig, given: list[str]) -> TrainConfig:
-    """The config saved in cfg.out, with the fields a resume may change (RESUME_MAY_CHANGE)
-    taken from `cfg` where the command line gave them (`given`).
-
-    Raises:
-        ConfigError: no run to resume, an unreadable config.json, or any other field differs.
-    """
+    """The config saved in cfg.out, with the RESUME_MAY_CHANGE fields the command line gave
+    (`given`) taken from `cfg`; ConfigError when any other differs."""
     from arm_idp.learn.config import runs_config_from
     from arm_idp.learn.resolve import ConfigError
     from arm_idp.runs import CONFIG_FILE

@@ -12,14 +12,8 @@ from pathlib import Path
 from typing import Any
 
 from arm_idp.config import check_field_types, default_threads, resolve_device
-from arm_idp.learn.config import (
-    TrainConfig,
-    check_mapper,
-    check_planner,
-    mapper_kwargs,
-    parse_opts,
-    planner_kwargs,
-)
+from arm_idp.learn.config import (TrainConfig, check_mapper, check_planner, mapper_kwargs,
+                                  parse_opts, planner_kwargs)
 from arm_idp.nets.mapper import canonical, config_cls, mapper_config, stored_name
 from arm_idp.nets.planners import PLANNERS, planner_config
 
@@ -31,21 +25,12 @@ class ConfigError(ValueError):
 def resolve(cfg: TrainConfig, given: Collection[str] = (), *, resumed: bool = False,
             files: bool = True, attrs: dict[str, Any] | None = None
             ) -> tuple[TrainConfig, list[str]]:
-    """Checks `cfg` and fills what its files decide.
+    """(`cfg` checked, with what its files decide filled in; notes to print).
 
-    Args:
-        given: the fields the user set (an unset --bins is the file's; an unset --planner or
-            --k follows --init-planner).
-        resumed: `cfg` is a saved run's config (it keeps the planner name it chose).
-        files: read the data file and the --init-planner / --init-mapper runs; False (a grid or
-            recipe whose files are not made yet) checks the config alone, the mapper against
-            the file attributes `attrs` (its image size).
-
-    Returns:
-        (config, notes to print).
-
-    Raises:
-        ConfigError: the config cannot train.
+    `given`: the fields the user set (an unset --bins is the file's; an unset --planner or --k
+    follows --init-planner). `resumed`: a saved run's config (it keeps its planner name).
+    `files=False` (a grid or recipe whose files are not made yet) checks the config alone, the
+    mapper against the file attributes `attrs`.
     """
     from arm_idp import runs
     from arm_idp.dataset import DatasetError
@@ -98,8 +83,8 @@ def resolve(cfg: TrainConfig, given: Collection[str] = (), *, resumed: bool = Fa
 
 def _check_data(cfg: TrainConfig, given: Collection[str], resumed: bool, notes: list[str]
                 ) -> tuple[TrainConfig, dict[str, Any]]:
-    """The data file's bins when --bins is not given (said aloud), every split non-empty and
-    with images for a workspace run. Returns (config, the file's attributes)."""
+    """(config, the file's attributes): the file's bins when --bins is not given (said aloud),
+    every split non-empty, with images for a workspace run."""
     from arm_idp.dataset import SPLITS, ArmDataset, DatasetError, choose_bins
 
     if not resumed and "bins" not in given:  # the card's gen --bins 36 case
@@ -124,10 +109,9 @@ def _check_data(cfg: TrainConfig, given: Collection[str], resumed: bool, notes: 
 
 def _init_planner_config(cfg: TrainConfig, given: Collection[str], resumed: bool,
                          ck: dict[str, Any]) -> tuple[TrainConfig, str]:
-    """The config of a run that starts from --init-planner's checkpoint `ck`: its planner (or
-    --planner, when that is the other form of the same family: `convgppn` and `id-convgppn`
-    share their parameters) and, at another resolution, its K scaled by bins / trained bins
-    unless --k is given. Returns (config, a note for the user or "")."""
+    """(config, a note or ""): the planner of --init-planner's checkpoint `ck` (or --planner,
+    the other form of its family: `convgppn` and `id-convgppn` share their parameters) and, at
+    another resolution, its K scaled by bins / trained bins unless --k is given."""
     from arm_idp import runs
 
     held = ck["planner_name"]
@@ -152,9 +136,8 @@ def _init_planner_config(cfg: TrainConfig, given: Collection[str], resumed: bool
 
 def _init_mapper_config(cfg: TrainConfig, given: Collection[str], attrs: dict[str, Any]
                         ) -> TrainConfig:
-    """The config of a run whose mapper starts from --init-mapper's best.pt: that mapper, which
-    must fit --bins and the data file's images (`attrs`). Its config travels with its weights,
-    so --mapper may only name it and --mapper-opt is refused."""
+    """The config of a run whose mapper starts from --init-mapper's best.pt, which must fit
+    --bins and the file's images (`attrs`); its config travels with its weights."""
     from arm_idp import runs
 
     try:

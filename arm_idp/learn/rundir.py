@@ -4,35 +4,21 @@ says what the run is and where it ran."""
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import shutil
 from pathlib import Path
 from typing import Any
 
-from arm_idp.config import (
-    REPO_ROOT,
-    check_writable_dir,
-    environment,
-    git_commit,
-    pid_alive,
-    replace_when_done,
-)
-
+from arm_idp.config import (REPO_ROOT, check_writable_dir, environment, git_commit, pid_alive,
+                            replace_when_done, to_dict)
 
 RUNS_DIR = "runs"  # where a run without --out goes, as runs/{planner}-n{bins}-s{seed}-{stamp}
 
 
 def run_folder(cfg: Any, resume: bool, force: bool) -> tuple[Path, str, list[str]]:
-    """(folder, mode, notes) of a run about to start: mode "new", "force", "resume" or
-    "finished" (a resume of a run that has done every asked epoch, or that diverged: nothing to
-    do, the last note says so). Checked before anything is written.
-
-    Raises:
-        ConfigError: --out is a file, a run already there (without --force or --resume), a
-            folder that cannot be written, or a last.pt that cannot be read.
-    """
+    """(folder, mode, notes) of a run about to start, checked before anything is written: mode
+    "new", "force", "resume" or "finished" (a resume with nothing to do: the last note says so)."""
     import datetime
 
     from arm_idp import runs
@@ -85,10 +71,9 @@ def remove_dead_staging(out: Path) -> None:
 def prepare_out(out: Path, mode: str) -> tuple[Path, bool, bool]:
     """(directory this run writes to, staged beside `out`, a fresh directory of this run's).
 
-    A new run over an existing one (--force) writes into a hidden sibling until its first
-    checkpoint (`commit_staged`), so a run killed in its first seconds loses neither run. A
-    run stopped before its first checkpoint removes what it wrote (staged or fresh): nothing of
-    it could be resumed, and the same command then works again.
+    A --force run writes into a hidden sibling until its first checkpoint (`commit_staged`), so
+    a run killed early loses neither run; one stopped before it removes what it wrote (nothing
+    of it could be resumed), so the same command then works again.
     """
     if mode == "force" and out.exists() and any(out.iterdir()):
         out = out.resolve()  # "--out ." cannot be renamed, its resolved path can
@@ -132,19 +117,15 @@ def config_document(cfg: Any, planner: Any, mapper: Any, attrs: dict[str, Any], 
                 "parameters": sum(p.numel() for p in m.parameters())}
 
     return {
-        "train": json.loads(json.dumps(dataclasses.asdict(cfg))),
+        "train": to_dict(cfg),
         "stage_epochs": dict(zip(STAGES, cfg.stage_epochs())),
         "planner": {**module(planner), "bins": planner.bins},
         "mapper": None if mapper is None else module(mapper),
         "data_attrs": json.loads(json.dumps(attrs, default=str)),
-        "git_commit": git_commit(),
-        "package_version": __version__,
-        "torch_version": torch.__version__,
-        "environment": environment(),
+        "git_commit": git_commit(), "package_version": __version__,
+        "torch_version": torch.__version__, "environment": environment(),
         "gpu": torch.cuda.get_device_name(d.device) if d.device.type == "cuda" else None,
         "world_size": d.world,
         "backend": dist.get_backend() if dist.is_available() and dist.is_initialized() else None,
-        "device": str(d.device),
-        "argv": list(argv),
-        "repo_root": str(REPO_ROOT),
+        "device": str(d.device), "argv": list(argv), "repo_root": str(REPO_ROOT),
     }
