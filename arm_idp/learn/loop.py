@@ -22,30 +22,12 @@ from torch import Tensor, nn
 from torch.utils.data import DataLoader, DistributedSampler, Subset
 
 from arm_idp import evaluation, figures, runs
-from arm_idp.config import (
-    atomic_write_text,
-    interrupts_deferred,
-    raise_if_interrupted,
-    show_progress,
-)
+from arm_idp.config import (atomic_write_text, interrupts_deferred, raise_if_interrupted,
+                            show_progress)
 from arm_idp.evaluation import planner_input
-from arm_idp.learn.config import (
-    DIVERGE_RESIDUAL,
-    DIVERGE_SHARE,
-    EVAL_BATCH_SIZE,
-    SCHEDULES,
-    TrainConfig,
-    mapper_kwargs,
-    planner_kwargs,
-)
-from arm_idp.learn.dist import (
-    Dist,
-    all_reduce,
-    barrier,
-    rng_state,
-    seed_all,
-    set_rng_state,
-)
+from arm_idp.learn.config import (DIVERGE_RESIDUAL, DIVERGE_SHARE, EVAL_BATCH_SIZE, SCHEDULES,
+                                  TrainConfig, mapper_kwargs, planner_kwargs)
+from arm_idp.learn.dist import Dist, all_reduce, barrier, rng_state, seed_all, set_rng_state
 from arm_idp.learn.report import epoch_summary, plan_text, stage_plan, unconverged_warning
 from arm_idp.learn.rundir import atomic_figure, commit_staged, config_document, prepare_out
 from arm_idp.nets.mapper import build_mapper
@@ -118,11 +100,10 @@ def train_epoch(cfg: TrainConfig, stage: str, epoch: int, step: int, planner: nn
             raise Diverged(f"non-finite loss at {at} (stage {stage}); stopped, last good "
                            "checkpoint kept")
         if bad_res:
-            raise Diverged(
-                f"forward solve diverged at {at}: {unsettled:.0%} of the batch ended with "
-                f"relative residual > {DIVERGE_RESIDUAL} (more than {DIVERGE_SHARE:.0%} of a "
-                "batch did not settle; lower --lr or --train-opt clip)"
-            )
+            raise Diverged(f"forward solve diverged at {at}: {unsettled:.0%} of the batch ended "
+                           f"with relative residual > {DIVERGE_RESIDUAL} (more than "
+                           f"{DIVERGE_SHARE:.0%} of a batch did not settle; lower --lr or "
+                           "--train-opt clip)")
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         params = [p for g in optimizer.param_groups for p in g["params"] if p.grad is not None]
@@ -186,20 +167,12 @@ def _step_loss(cfg: TrainConfig, stage: str, jac_weight: float, planner: nn.Modu
 def _divergence(cfg: TrainConfig, info: dict[str, Any]) -> tuple[float, float]:
     """(1.0 if the forward solve diverged else 0.0, share of the batch that did not settle).
 
-    Why this definition: the relative residual ||f(z) - z|| / ||f(z)|| of a bounded iterate is
-    below 2, so a threshold like the former 10 never fires. What does happen when an implicit
-    planner's training goes wrong is that its learned step stops being a contraction; the
-    iteration then oscillates or wanders instead of settling, and after K_fwd iterations its last
-    step still moves the state by a large fraction of its own size (ConvGPPN's GRU state lives in
-    [-1, 1], so it cannot blow up, only fail to settle; a state growing geometrically by ρ per
-    step ends near (ρ - 1) / ρ). A slow but healthy solve ends small (`make demo`'s ID-ConvGPPN at
-    K = 30: 0.02 mean on validation; counted by `_unconverged_counts` instead). So a sample has not settled when its
-    final residual exceeds `DIVERGE_RESIDUAL` (0.5: the last step moved the state by half its
-    norm) and it missed its tolerance (a sample that met it has settled, whatever the tolerance:
-    it stops at its first iterate within it), and the solve diverged when more than
-    `DIVERGE_SHARE` of the batch has not settled. Only implicit planners are checked: an unrolled
-    planner needs no fixed point. A non-finite residual of any planner is divergence too (the
-    solvers raise on one first).
+    A failing implicit planner's step stops being a contraction: its bounded state (ConvGPPN's
+    GRU lives in [-1, 1]) does not blow up but wanders, and its last step still moves it by a
+    large share of its norm, where a slow healthy solve ends small (0.02 in `make demo`). So a
+    sample has not settled when it missed its tolerance with a final relative residual above
+    DIVERGE_RESIDUAL, and the solve diverged when more than DIVERGE_SHARE of the batch has not.
+    Unrolled planners need no fixed point; a non-finite residual of any planner is divergence.
     """
     residual = info.get("fwd_residual")
     if residual is None:
@@ -215,39 +188,20 @@ def _divergence(cfg: TrainConfig, info: dict[str, Any]) -> tuple[float, float]:
 
 
 def _unconverged_counts(info: dict[str, Any]) -> dict[str, float]:
-    """Samples of an implicit step whose forward or backward solve missed its tolerance.
-
-    The implicit gradient is exact only at a fixed point, so a sample that stopped at K_fwd (or
-    K_bwd) above its tolerance was trained with a gradient taken away from one. Empty for ADP.
-    """
+    """Samples of an implicit step whose forward or backward solve missed its tolerance (their
+    implicit gradient, exact only at a fixed point, was taken away from one); empty for ADP."""
     if "fwd_converged" not in info:
         return {}
     fwd, bwd = info["fwd_converged"].detach(), info["bwd_converged"].detach()
-    return {
-        "samples": float(fwd.numel()),
-        "fwd_unconverged": float((~fwd).sum()),
-        "bwd_unconverged": float((~bwd).sum()),
-        "unconverged": float((~(fwd & bwd)).sum()),
-    }
+    return {"samples": float(fwd.numel()), "fwd_unconverged": float((~fwd).sum()),
+            "bwd_unconverged": float((~bwd).sum()), "unconverged": float((~(fwd & bwd)).sum())}
 
 
-def train(
-    cfg: TrainConfig,
-    out: Path,
-    mode: str,
-    d: Dist,
-    argv: list[str],
-    *,
-    progress: bool = True,
-    where: dict[str, int] | None = None,
-) -> None:
-    """The training loop (section order of nanoGPT's train.py, inside a function).
-
-    `where` ({"epoch", "step", "saved"}) is kept current: the step in progress and the epoch
-    last.pt holds, for the line an interrupt prints.
-    """
+def train(cfg: TrainConfig, out: Path, mode: str, d: Dist, argv: list[str], *,
+          progress: bool = True, where: dict[str, int] | None = None) -> None:
+    """The training loop. `where` ({"epoch", "step", "saved"}) is kept at the step in progress
+    and the epoch last.pt holds, for the line an interrupt prints."""
     where = where if where is not None else {"epoch": 0, "step": 0, "saved": 0}
-    # -- seeds / device -------------------------------------------------------------------------
     seed_all(cfg.seed)
     run_dir, staged, fresh = out, False, False
     if d.main:
@@ -419,9 +373,8 @@ def _modules(cfg: TrainConfig, attrs: dict[str, Any], device: torch.device
 
 def _resume(out: Path, planner: nn.Module, mapper: nn.Module | None, optimizer: Any,
             config_doc: dict[str, Any], argv: list[str], d: Dist) -> tuple[int, int, float, int]:
-    """Loads last.pt into the modules, the optimizer and every RNG; notes the resume in
-    `config_doc`; drops metrics lines past the checkpoint. Returns (epoch, step, best
-    validation success, best epoch)."""
+    """Loads last.pt into the modules, the optimizer and every RNG, notes the resume in
+    `config_doc`, drops metrics lines past it; (epoch, step, best val success, best epoch)."""
     # read on the CPU: load_state_dict copies onto each module's (and the optimizer's
     # parameters') device, and the RNG states must stay CPU ByteTensors
     ck = runs.read_checkpoint(out / "last.pt")
@@ -452,11 +405,8 @@ def _peak_mb(device: torch.device) -> float:
     return peak * (1 if sys.platform == "darwin" else 1024) / 1e6
 
 
-def _finish(
-    cfg: TrainConfig, out: Path, device: torch.device, epochs_done: int,
-    diverged: str | None = None,
-) -> None:
-
+def _finish(cfg: TrainConfig, out: Path, device: torch.device, epochs_done: int,
+            diverged: str | None = None) -> None:
     """test.json (the test metrics of best.pt, with `epochs_done`, and `diverged` when the run
     stopped diverging: `runs.current_test`), curves.png and scenes.png."""
     from arm_idp.dataset import ArmDataset

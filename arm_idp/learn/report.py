@@ -7,11 +7,9 @@ from typing import Any
 
 from arm_idp.learn.config import STAGES, UNCONVERGED_WARN, TrainConfig
 
-# Seconds per sample on one core of this project's 2-core AMD EPYC, one thread, beside another
-# run (how it trains; the default run's 22 epochs took 82 min): a planner training step per
-# C-space cell and iteration, a mapper step per cell (the workspace runs); validation about a
-# third of a training step. A first guess only: each epoch line's `eta` rescales it by the
-# seconds measured so far.
+# Seconds per sample on one core of this project's 2-core AMD EPYC beside another run: a planner
+# step per C-space cell and iteration, a mapper step per cell, validation a third of a step. A
+# first guess: each epoch line's `eta` rescales it by the seconds measured so far.
 _PLANNER_S_PER_CELL_ITER = 1.0e-6
 _MAPPER_S_PER_CELL = 4e-5
 _VAL_SHARE = 1 / 3
@@ -57,11 +55,10 @@ def plan_text(cfg: TrainConfig, plan: list[tuple[str, int, float]]) -> str:
 
 
 def unconverged_warning(val: dict[str, float], cfg: TrainConfig, k: int) -> str | None:
-    """The run's one warning, from the validation at the planner stage's last epoch: an implicit
-    planner that is not at its fixed point (more than UNCONVERGED_WARN of the samples missed
-    the forward tolerance within K), else None. Early epochs and the backward solve are not
-    judged: a schedule reaches the fixed point at its end, and the backward solve's few
-    iterations give a gradient good enough to get there (docs/methods.md)."""
+    """The run's one warning, from the planner stage's last validation: more than
+    UNCONVERGED_WARN of the samples missed the forward tolerance within K, else None. Only the
+    last epoch's forward solve is judged: a schedule reaches the fixed point at its end
+    (docs/methods.md)."""
     converged = val.get("fwd_converged")
     if converged is None or 1 - converged <= UNCONVERGED_WARN:
         return None
@@ -81,25 +78,18 @@ def epoch_summary(row: dict[str, Any], total: int, cspace_of_workspace: bool = F
         return "-" if v is None else fmt.format(v)
 
     coarse = f" at {row['bins']} bins" if row.get("pooled") else ""
-
-    text = (
-        f"epoch {row['epoch']}/{total} [{row['stage']}{coarse}] loss {f('train/loss')} "
-        f"val success{' (true C-space)' if cspace_of_workspace else ''} "
-        f"{f('val/success', '{:.2%}')} optimal {f('val/optimal', '{:.2%}')}"
-    )
-    if row.get("val/bfs_success") is not None:
-        text += f" mapper+BFS {f('val/bfs_success', '{:.2%}')}"
-    if row.get("val/mapper_iou_pooled") is not None:
-        text += (
-            f" iou pooled {f('val/mapper_iou_pooled', '{:.3f}')} "
-            f"per-scene {f('val/mapper_iou_per_scene', '{:.3f}')}"
-        )
-    if row.get("train/fwd_iters") is not None:
-        text += f" fwd {f('train/fwd_iters', '{:.1f}')} it res {f('train/fwd_residual', '{:.1e}')}"
-    if row.get("train/fwd_unconverged") is not None:  # the forward solve's: off the fixed point
-        text += f" unconv {f('train/fwd_unconverged', '{:.1%}')}"
-    if row.get("val/fwd_converged") is not None:
-        text += f" val met tol {f('val/fwd_converged', '{:.1%}')}"
-    if row.get("train/bwd_iters") is not None:
-        text += f" bwd {f('train/bwd_iters', '{:.1f}')} it"
+    text = (f"epoch {row['epoch']}/{total} [{row['stage']}{coarse}] loss {f('train/loss')} "
+            f"val success{' (true C-space)' if cspace_of_workspace else ''} "
+            f"{f('val/success', '{:.2%}')} optimal {f('val/optimal', '{:.2%}')}")
+    optional = {  # each part shown when its first key is in the row
+        "val/bfs_success": f" mapper+BFS {f('val/bfs_success', '{:.2%}')}",
+        "val/mapper_iou_pooled": f" iou pooled {f('val/mapper_iou_pooled', '{:.3f}')} "
+                                 f"per-scene {f('val/mapper_iou_per_scene', '{:.3f}')}",
+        "train/fwd_iters": f" fwd {f('train/fwd_iters', '{:.1f}')} it res "
+                           f"{f('train/fwd_residual', '{:.1e}')}",
+        "train/fwd_unconverged": f" unconv {f('train/fwd_unconverged', '{:.1%}')}",
+        "val/fwd_converged": f" val met tol {f('val/fwd_converged', '{:.1%}')}",
+        "train/bwd_iters": f" bwd {f('train/bwd_iters', '{:.1f}')} it",
+    }
+    text += "".join(part for key, part in optional.items() if row.get(key) is not None)
     return text + f" | {row['train/seconds']:.1f}s"
