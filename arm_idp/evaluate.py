@@ -10,18 +10,16 @@
 Metrics are always measured on the true C-space; a run with a mapper plans from the image (and
 also reports `oracle_*`, the planner on the true C-space, and the mapper's accuracy and IoU of
 occupied cells, pooled over the split and averaged per scene). `--policy bfs` replaces the
-planner by the classical baseline: the mapper's probabilities thresholded at 0.5, the BFS expert
-on that map, its greedy path followed (a run with a mapper only). The grid size is the run's, or
---bins M for a C-space run: the planners are fully convolutional on the torus, so the same weights
-plan M-bin grids, with K scaled by M / trained bins unless --k is given (docs/spec.md §7). An implicit
-planner is judged at its fixed point: each evaluation reports the share of samples whose forward
-solve met its tolerance within K (`fwd_converged`) and the mean iterations (`fwd_iters`); a K
-sweep prints them per K. The result is printed (in %) and written as JSON (fractions), by default
-to RUN/eval-{split}-{checkpoint}-{k{K} or bfs}[-tol{T}][-n{M}][-data-{stem}][-limit{N}]
-[-executed{N}[-dynamic]].json, so that evaluations with another policy, K, resolution, data, fewer
-scenes or with execution do not replace each other; an existing file is only replaced with
---force. Ctrl-C or SIGTERM stops with one line (exit 130 / 143) and writes nothing more: each
-JSON is written whole when its evaluation ends (a sweep keeps the K it finished).
+planner by the classical baseline: the BFS expert on the mapper's map thresholded at 0.5 (a run
+with a mapper only). The grid size is the run's, or --bins M for a C-space run: the planners are
+fully convolutional on the torus, so the same weights plan M-bin grids, with K scaled by
+M / trained bins unless --k is given (docs/spec.md §7). An implicit planner is judged at its
+fixed point: each evaluation reports the share of samples whose forward solve met its tolerance
+within K (`fwd_converged`) and the mean iterations (`fwd_iters`), a K sweep per K. The result is
+printed (in %) and written as JSON (fractions), by default to `evaluation.default_output`'s
+RUN/eval-...json, named by every setting that changes the result; an existing file is only
+replaced with --force. Ctrl-C or SIGTERM stops with one line (exit 130 / 143) and writes nothing
+more: each JSON is written whole when its evaluation ends (a sweep keeps the K it finished).
 """
 
 from __future__ import annotations
@@ -50,11 +48,8 @@ def _field_help(name: str) -> str:
 
 
 def _parse(argv: list[str] | None) -> tuple[argparse.ArgumentParser, EvalConfig]:
-    parser = OneLineParser(
-        prog="python -m arm_idp.evaluate",
-        description=__doc__.split("\n")[0],
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+    parser = OneLineParser(prog="python -m arm_idp.evaluate", description=__doc__.split("\n")[0],
+                           formatter_class=argparse.RawDescriptionHelpFormatter)
     add_dataclass_args(parser, EvalConfig, skip=_SWITCHES)
     for name in _SWITCHES:  # on/off flags without a value
         parser.add_argument("--" + name.replace("_", "-"), action="store_true",
@@ -104,10 +99,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(str(e))
     run = sweep[0]
     if cfg.policy == "bfs" and run.mapper is None:
-        parser.error(
-            f"--policy bfs plans on a mapper's C-space and {cfg.run} has no mapper (a C-space "
-            "run: BFS on the true C-space is the expert itself)"
-        )
+        parser.error(f"--policy bfs plans on a mapper's C-space and {cfg.run} has no mapper (a "
+                     "C-space run: BFS on the true C-space is the expert itself)")
     data = cfg.data or run.config["data"]
     try:
         ds = ArmDataset(data, cfg.split, run.bins, with_image=run.mapper is not None)
@@ -119,21 +112,17 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--executed {cfg.executed}: {cfg.split} has {len(ds)} scenes")
     # `.config` is every mapper's rebuild contract (mapper.build_mapper); `.cfg` is not
     if run.mapper is not None and run.mapper.config["image_size"] != ds.attrs["image_size"]:
-        parser.error(
-            f"the run's mapper takes {run.mapper.config['image_size']}-pixel images, {data} holds "
-            f"{ds.attrs['image_size']}-pixel ones"
-        )
+        parser.error(f"the run's mapper takes {run.mapper.config['image_size']}-pixel images, "
+                     f"{data} holds {ds.attrs['image_size']}-pixel ones")
     other_bins = run.bins if run.bins != run.trained_bins else None
     outs = []
     for r in sweep:
         k = r.planner.config.get("k")
         out = Path(cfg.json) if cfg.json else evaluation.default_output(
-            run.path, cfg, k, data, run.config["data"], bins=other_bins
-        )
+            run.path, cfg, k, data, run.config["data"], bins=other_bins)
         if out.exists() and not cfg.force:  # checked before the work, not after it
-            parser.error(
-                f"{out} exists; pass --force to replace it or --json PATH to write elsewhere"
-            )
+            parser.error(f"{out} exists; pass --force to replace it or --json PATH to write "
+                         "elsewhere")
         if out.is_dir():
             parser.error(f"--json {out} is a directory")
         outs.append(out)

@@ -1,33 +1,26 @@
 """Train a planner on true C-spaces, or a mapper + planner on workspace images.
 
-    python -m arm_idp.train --data data/arm2dof.h5       # ID-ConvGPPN to its fixed point; bins: the file's
-    python -m arm_idp.train --data data/arm2dof.h5 --bins 18 --planner id-vin --k 30 --epochs 10 --out runs/vin
-    python -m arm_idp.train --data data/arm2dof.h5 --bins 18 --mapper unet   # or --init-planner runs/vin
-    torchrun --nproc-per-node 2 -m arm_idp.train --data data/arm2dof.h5 --planner id-vin --device cpu
+    python -m arm_idp.train --data data/arm2dof.h5   # ID-ConvGPPN to its fixed point, file's bins
+    python -m arm_idp.train --bins 18 --planner id-vin --k 30 --epochs 10 --out runs/vin
+    python -m arm_idp.train --bins 18 --mapper unet   # or --init-planner runs/vin
+    torchrun --nproc-per-node 2 -m arm_idp.train --planner id-vin --device cpu
 
 A run directory (default runs/{planner}-n{bins}-s{seed}-{YYYYmmdd-HHMMSS}) receives config.json,
 argv.txt, metrics.jsonl (one line per epoch), last.pt and best.pt (by validation %success),
 test.json (test metrics of best.pt), curves.png and scenes.png. `--out DIR --resume` continues
-from DIR/last.pt and reproduces the uninterrupted run with the same seed exactly: the sampler is
-seeded from (seed, epoch) and every RNG state travels in the checkpoint. A resume takes the run's
-config; only --epochs, --device, --threads, --no-progress and --train-opt workers /
-figure_scenes may differ (any other flag that differs is refused).
-Ctrl-C or SIGTERM stops with one line saying where, and the command that resumes (exit 130 / 143).
-A run that diverges (a non-finite loss, gradient or weight, or a forward solve that does not
-settle) stops with exit 3, its best checkpoint tested into test.json with `diverged` (the error):
-a result, as the paper counts such runs; diverged before its first checkpoint, it exits 1.
-`--force` over an existing run writes the new run aside and replaces the old one only once the
-new one has its first checkpoint, so a run killed early loses neither.
+from DIR/last.pt and reproduces the uninterrupted run exactly (the sampler is seeded from
+(seed, epoch), every RNG state travels in the checkpoint); it may change only --epochs, --device,
+--threads, --no-progress and --train-opt workers / figure_scenes. Ctrl-C or SIGTERM stops with
+one line saying where and the command that resumes (exit 130 / 143). A run that diverges stops
+with exit 3, its best checkpoint tested into test.json with `diverged`: a result, as the paper
+counts such runs (exit 1 before its first checkpoint). `--force` replaces an existing run only
+once the new one has its first checkpoint, so a run killed early loses neither.
 
-This module is the CLI (flags, checks before anything is written, messages, exit codes); the
-stages, their config and the loop live in arm_idp.learn.
-
-Workspace task (--mapper unet), three stages over the epochs: `planner` (planner on true
-C-spaces; skipped by default with --init-planner RUN), `mapper` (BCE against the true C-space), then
-`joint` (planner fed sigmoid(mapper(image)); loss = planner loss + λ·BCE). Evaluation always scores
-on the true C-space, with the planner fed what it would see at test time (the image's mapping).
-`--init-mapper RUN` starts the mapper from another workspace run's best.pt, so a mapper pre-trained
-once can be tuned jointly under other flags (`--mapper-epochs 0`: straight to the joint stage).
+A workspace run (--mapper unet) has three stages: `planner` on true C-spaces (skipped by default
+with --init-planner RUN), `mapper` (BCE against the true C-space), then `joint` (the planner fed
+sigmoid(mapper(image)); loss: planner loss + BCE). Evaluation always scores on the true C-space.
+`--init-mapper RUN` starts the mapper from another workspace run's best.pt. Every flag and
+message: docs/cli.md; the stages, their config and the loop live in arm_idp.learn.
 """
 
 from __future__ import annotations
@@ -132,13 +125,10 @@ def main(argv: list[str] | None = None) -> int:
             if d.main:
                 print(f"error: {e}", file=sys.stderr)
             return 1
-        except OSError as e:  # a full disk, a directory gone read-only mid-run
+        except (OSError, DatasetError) as e:  # a full disk, a folder gone read-only, a bad chunk
             if d.main:
-                print(f"error: {os_error_line(e)}; {_kept(out, mode, where)}", file=sys.stderr)
-            return 1
-        except DatasetError as e:  # a corrupt chunk read mid-run (DatasetError names the place)
-            if d.main:
-                print(f"error: {_one_line(e)}; {_kept(out, mode, where)}", file=sys.stderr)
+                why = os_error_line(e) if isinstance(e, OSError) else _one_line(e)
+                print(f"error: {why}; {_kept(out, mode, where)}", file=sys.stderr)
             return 1
         if d.main:
             print(f"run directory: {out}", flush=True)
@@ -149,8 +139,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _one_line(e: BaseException) -> str:
-    """The message of `e` on one line; an error re-raised from a DataLoader worker carries the
-    worker's traceback in its message, whose last line is the original "Type: message"."""
+    """The message of `e` on one line (from a DataLoader worker: its traceback's last line's)."""
     text = str(e).strip()
     if "Traceback" in text:
         last = text.splitlines()[-1]
