@@ -31,19 +31,11 @@ def to_json(cfg: Any) -> str:
 
 
 def from_dict(cls: type[T], d: dict[str, Any]) -> T:
-    """Builds `cls` from a dict; lists become tuples where the field is a tuple.
-
-    An unknown key raises TypeError (the dataclass constructor does it), so a stale or
-    foreign config cannot be loaded silently.
-    """
+    """Builds `cls` from a dict, lists as tuples where the field is a tuple; an unknown key
+    raises TypeError, so a stale or foreign config cannot be loaded silently."""
     hints = typing.get_type_hints(cls)
-    kwargs = {}
-    for key, value in d.items():
-        hint = hints.get(key)
-        if isinstance(value, list) and _is_tuple_hint(hint):
-            value = tuple(value)
-        kwargs[key] = value
-    return cls(**kwargs)
+    return cls(**{key: tuple(value) if isinstance(value, list) and _is_tuple_hint(hints.get(key))
+                  else value for key, value in d.items()})
 
 
 def _is_tuple_hint(hint: Any) -> bool:
@@ -54,15 +46,13 @@ def _flag(name: str) -> str:
     return "--" + name.replace("_", "-")
 
 
-def add_dataclass_args(parser: argparse.ArgumentParser, cls: type, *, skip: tuple[str, ...] = ()) -> None:
-    """Adds one kebab-case flag per field of `cls` (scalars and fixed-length tuples).
+def add_dataclass_args(parser: argparse.ArgumentParser, cls: type, *,
+                       skip: tuple[str, ...] = ()) -> None:
+    """Adds one kebab-case flag per field of `cls` (scalars and tuples).
 
-    `field(metadata={"help": ...})` shows in --help, followed by "(default: X)" unless the help
-    already says what the default is, or the default is None or empty (the help then says what an
-    unset flag means: "(default: None)" tells a user nothing). `metadata={"required": True}` makes
-    the flag required (so usage shows it without brackets), `{"extend": True}` makes a list flag
-    given twice add up (KEY=VALUE options), `{"metavar": M}` names its value. Every flag defaults to None so
-    `dataclass_from_args` keeps the dataclass default when a flag is not given.
+    Field metadata: "help" (followed by "(default: X)" unless it says the default, or that is
+    None or empty), "required", "extend" (a list flag given twice adds up), "metavar". Every flag
+    defaults to None, so `dataclass_from_args` keeps the dataclass default of an unset flag.
     """
     hints = typing.get_type_hints(cls)
     for f in dataclasses.fields(cls):
@@ -82,20 +72,15 @@ def add_dataclass_args(parser: argparse.ArgumentParser, cls: type, *, skip: tupl
 
 
 def check_field_types(cls: type, values: dict[str, Any], flag: str) -> None:
-    """Raises ValueError naming the key and the type it wants when a value has the wrong type.
-
-    For KEY=VALUE options (`--planner-opt`, `--mapper-opt`), whose values arrive as JSON or plain
-    strings: without this check `hidden=abc` fails later inside a comparison with
-    "'<' not supported between instances of 'str' and 'int'". Keys that are not fields of `cls`
-    are left to the constructor (which lists the valid ones). An int is a valid float.
-    """
+    """Raises ValueError naming the key and the type it wants when a KEY=VALUE option's value
+    has the wrong type (else `hidden=abc` fails later inside a comparison). Unknown keys are
+    left to the constructor, which lists the valid ones; an int is a valid float."""
     hints = typing.get_type_hints(cls)
     for key, value in values.items():
         if key not in hints:
             continue
         wanted = _value_types(hints[key])
-        ok = any(_is_instance(value, t) for t in wanted)
-        if not ok:
+        if not any(_is_instance(value, t) for t in wanted):
             names = " or ".join(_TYPE_NAMES.get(t, getattr(t, "__name__", str(t))) for t in wanted)
             raise ValueError(f"{flag}: {key} wants {names}, got {value!r}")
 
@@ -124,12 +109,9 @@ def _is_instance(value: Any, kind: Any) -> bool:
 
 
 def check_writable_dir(path: str | os.PathLike) -> None:
-    """Raises OSError (with a one-line message) unless files can be created in `path`.
-
-    `path` need not exist yet: its nearest existing ancestor must then be a writable directory.
-    A real test file is created, not `os.access`, which says yes to root on a read-only mount.
-    Call it before the work, so a run does not fail on its first write after minutes.
-    """
+    """Raises OSError (one line) unless files can be created in `path` or, when it does not
+    exist yet, its nearest existing ancestor. A real probe file is created: `os.access` says
+    yes to root on a read-only mount."""
     target = Path(path).absolute()
     probe = target
     while not probe.exists() and probe != probe.parent:
@@ -145,12 +127,9 @@ def check_writable_dir(path: str | os.PathLike) -> None:
 
 def check_output(parser: argparse.ArgumentParser, path: str | os.PathLike, force: bool, *,
                  flag: str = "--out") -> None:
-    """Fails with one line (`parser.error`, status 2) before any work unless `path` can be written.
-
-    Refuses a folder, an existing file without `force`, and a parent that is not a writable folder
-    (check_writable_dir: a real probe file); then creates the parent when it is missing. `flag`
-    names the path in the message: the option ("--out", "--json") or a word ("output", "report").
-    """
+    """Fails with one line (`parser.error`, status 2) unless `path` can be written: refuses a
+    folder, an existing file without `force` and an unwritable parent; creates a missing parent.
+    `flag` names the path in the message ("--out", "--json", "output")."""
     path = Path(path)
     if path.is_dir():
         parser.error(f"{flag} {path} is a directory")
@@ -177,12 +156,9 @@ def file_mode() -> int:
 def replace_when_done(path: str | os.PathLike) -> Iterator[Path]:
     """Yields a temporary name beside `path` that becomes `path` only when the block succeeds.
 
-    The temporary file, `.STEM.<pid>.<random>.tmp.SUFFIX`, keeps `path`'s suffix (ffmpeg and
-    matplotlib choose the format by it) and has the usual mode (`file_mode()`). A kill, an
-    interrupt or a full disk leaves nothing under the final name; the temporary file is removed on
-    every exit path but SIGKILL (its name starts with "." and holds the pid), and what a SIGKILLed
-    writer of the same `path` left is removed here (`remove_dead_temporaries`). A missing parent
-    folder is created.
+    `.STEM.<pid>.<random>.tmp.SUFFIX` keeps the suffix (ffmpeg and matplotlib choose the format
+    by it) and the usual mode. It is removed on every exit path but SIGKILL; what a SIGKILLed
+    writer of the same `path` left is removed here (`remove_dead_temporaries`).
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -204,24 +180,16 @@ def pid_alive(pid: int) -> bool:
     """Whether process `pid` exists (another user's live process counts as alive)."""
     try:
         os.kill(pid, 0)
-    except ProcessLookupError:
+    except (ProcessLookupError, OverflowError):  # overflow: no such pid can exist
         return False
     except PermissionError:  # alive, another user's
         return True
-    except OverflowError:  # no such pid can exist
-        return False
     return True
 
 
 def remove_dead_temporaries(folder: str | os.PathLike, prefix: str, suffix: str) -> list[Path]:
-    """Removes the files `PREFIX<pid>.<random>SUFFIX` in `folder` whose owner pid is dead; returns
-    them.
-
-    A SIGKILLed writer cannot remove its temporary file, so the next writer of the same final name
-    does; a live owner's file (a writer at work) is never touched, nor one without a pid.
-    `replace_when_done` uses (".STEM.", ".tmp.SUFFIX"); the dataset writer's
-    `.NAME.<pid>.<random>.tmp` is (".NAME.", ".tmp").
-    """
+    """Removes and returns the files `PREFIX<pid>.<random>SUFFIX` in `folder` whose owner pid is
+    dead (a SIGKILLed writer cannot remove its own); a live writer's file is never touched."""
     pattern = re.compile(rf"{re.escape(prefix)}(\d+)\.[^.]+{re.escape(suffix)}")
     removed = []
     for entry in Path(folder).iterdir():
@@ -271,13 +239,9 @@ def _parse_bool(text: str) -> bool:
 
 def dataclass_from_args(cls: type[T], args: argparse.Namespace, **overrides: Any) -> T:
     """Builds `cls` from the flags `add_dataclass_args` made; unset flags keep defaults."""
-    kwargs = {}
-    for f in dataclasses.fields(cls):
-        value = getattr(args, f.name, None)
-        if value is not None:
-            kwargs[f.name] = tuple(value) if isinstance(value, list) else value
-    kwargs.update(overrides)
-    return cls(**kwargs)
+    given = {f.name: getattr(args, f.name, None) for f in dataclasses.fields(cls)}
+    kwargs = {k: tuple(v) if isinstance(v, list) else v for k, v in given.items() if v is not None}
+    return cls(**{**kwargs, **overrides})
 
 
 def git_commit() -> str:
@@ -306,9 +270,8 @@ def cpu_model() -> str:
 
 
 def environment() -> dict:
-    """What a run's numbers may depend on beyond its flags: Python, the platform, the CPU model,
-    its core count and the version of every installed distribution (the lock file's pins, torch
-    included)."""
+    """What a run's numbers may depend on beyond its flags: Python, the platform, the CPU and
+    the version of every installed distribution."""
     import importlib.metadata
     import platform
 
@@ -320,8 +283,7 @@ def environment() -> dict:
 
 
 def show_progress(progress: bool = True) -> bool:
-    """Progress bars only on a terminal: to a file or a pipe (a job log) a bar's redraws are
-    thousands of lines, so there each long step prints its one summary line instead."""
+    """Progress bars only on a terminal: in a job log a bar's redraws are thousands of lines."""
     import sys
 
     return progress and sys.stderr.isatty()
@@ -335,8 +297,7 @@ def usable_cores() -> int:
 
 def default_threads() -> int:
     """Intra-op threads per process by default: half the usable cores (at least 1), so two runs
-    side by side do not fight over the cores (on 2 shared cores two threads each made a training
-    step 3.5x-36x slower)."""
+    side by side do not fight over them (two threads each on 2 cores: steps 3.5x-36x slower)."""
     return max(1, usable_cores() // 2)
 
 
@@ -375,7 +336,7 @@ def set_threads(threads: int) -> None:
 
 
 def resolve_device(name: str) -> "Any":
-    """Maps 'auto' | 'cpu' | 'cuda' (or 'cuda:K') to a torch.device; 'auto' picks CUDA when present."""
+    """'auto' | 'cpu' | 'cuda' (or 'cuda:K') as a torch.device; 'auto' picks CUDA when present."""
     import torch  # local: config is imported by torch-free stages (scene, cspace, expert)
 
     if name == "auto":
@@ -425,23 +386,18 @@ _deferring: list[bool] = []  # one entry per open `interrupts_deferred` block
 
 
 def raise_if_interrupted() -> None:
-    """Raises `Interrupted` again if a signal arrived inside `signals_as_interrupt`.
-
-    A signal handler's exception is raised in whatever Python code runs at that moment; inside a
-    weakref callback or `__del__` (the garbage collector) Python prints and swallows it, and the
-    work would go on to write its file. Loops call this once per item and every commit of a
-    final file (`replace_when_done`, the dataset writer) calls it just before the rename.
-    """
+    """Raises `Interrupted` again if a signal arrived inside `signals_as_interrupt`: a handler's
+    exception raised inside a weakref callback or `__del__` is swallowed, and the work would go
+    on to write its file. Loops call it per item, every commit of a file before its rename."""
     if _received_signals and not _deferring:
         raise Interrupted(_received_signals[-1])
 
 
 @contextlib.contextmanager
 def interrupts_deferred() -> Iterator[None]:
-    """Holds a SIGTERM or Ctrl-C that arrives inside the block until the block ends, then raises
-    it as `Interrupted`: for writes that must land together or not at all (an epoch's metrics
-    row and its checkpoints: a run stopped between them looked unstarted and was removed). Inside
-    `signals_as_interrupt` only; the block should be short."""
+    """Holds a SIGTERM or Ctrl-C that arrives inside the block until it ends, then raises it as
+    `Interrupted`: for writes that land together or not at all (an epoch's metrics row and its
+    checkpoints). Inside `signals_as_interrupt` only; the block should be short."""
     _deferring.append(True)
     try:
         yield
@@ -452,13 +408,9 @@ def interrupts_deferred() -> Iterator[None]:
 
 @contextlib.contextmanager
 def signals_as_interrupt() -> Iterator[None]:
-    """Turns SIGTERM (timeouts, schedulers, kill) into `Interrupted(SIGTERM)` and Ctrl-C into
-    `Interrupted(SIGINT)`, so that `finally` blocks run and the CLI can say where it stopped.
-
-    `Interrupted` is a KeyboardInterrupt, so code that handles Ctrl-C handles SIGTERM too. A signal
-    whose exception was swallowed (see `raise_if_interrupted`) is raised at the next check, or at
-    the latest when the block ends. Outside the main thread signals cannot be set: they are then
-    left alone.
+    """Turns SIGTERM and Ctrl-C into `Interrupted` (a KeyboardInterrupt), so that `finally`
+    blocks run and the CLI can say where it stopped. A swallowed one is raised at the next
+    check, at the latest when the block ends. Outside the main thread signals are left alone.
     """
     import signal
 
