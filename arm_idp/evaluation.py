@@ -24,13 +24,8 @@ from torch import Tensor, nn
 
 from arm_idp.config import default_threads, show_progress
 from arm_idp.datafile.format import SPLITS
-from arm_idp.nets.metrics import (
-    action_set_loss,
-    mapper_metrics,
-    policy_metrics,
-    pooled_iou,
-    torus_bfs,
-)
+from arm_idp.nets.metrics import (action_set_loss, mapper_metrics, policy_metrics, pooled_iou,
+                                  torus_bfs)
 from arm_idp.runs import Run, RunError
 from arm_idp.world import expert
 
@@ -47,16 +42,10 @@ def _batched(batch: dict[str, Tensor], device: torch.device) -> dict[str, Tensor
     }
 
 
-def planner_input(
-    mapper: nn.Module | None, batch: dict[str, Tensor]
-) -> tuple[Tensor, Tensor | None]:
-    """The occupancy the planner sees: the true C-space, or sigmoid(mapper(image)) (docs/spec.md §8).
-
-    The one definition: the trainer's joint stage, evaluation and prediction all call it.
-
-    Returns:
-        (occupancy (B, 1, n, n) float, mapper logits (B, 1, n, n) or None).
-    """
+def planner_input(mapper: nn.Module | None, batch: dict[str, Tensor]
+                  ) -> tuple[Tensor, Tensor | None]:
+    """(the occupancy the planner sees, the mapper's logits or None): the true C-space, or
+    sigmoid(mapper(image)) (docs/spec.md §8); training, evaluation and prediction all call it."""
     if mapper is None:
         return batch["occupancy"], None
     if "workspace" not in batch:
@@ -66,19 +55,9 @@ def planner_input(
 
 
 def bfs_actions(occupancy: Tensor, goal: Tensor) -> Tensor:
-    """The classical baseline's policy: the BFS expert (docs/spec.md §4) on a thresholded C-space map.
-
-    Args:
-        occupancy: (B, 1, n, n) or (B, n, n) float, a map in [0, 1] (the mapper's probabilities);
-            a cell is occupied above OCCUPIED_THRESHOLD (0.5), as everywhere else.
-        goal: (B, 2) int cell indices.
-
-    Returns:
-        (B, n, n) int64 actions (docs/spec.md §4 order) on the occupancy's device: the expert's lowest
-        optimal action, 0 (N) where the map offers no path (the metrics then score the failure).
-        The goal cell counts as free whatever the map says: the task names it, so it is known to
-        be reachable, and a map that blocked it would leave every cell without an action.
-    """
+    """The classical baseline: the BFS expert's lowest optimal action (docs/spec.md §4) on the
+    map `occupancy` (probabilities, occupied above 0.5), 0 where it offers no path. The goal
+    cell counts as free whatever the map says: the task names it, so it is reachable."""
     occ = occupancy.reshape(-1, *occupancy.shape[-2:]).clone()
     g = goal.reshape(-1, 2).long()
     occ[torch.arange(len(g)), g[:, 0], g[:, 1]] = 0.0
@@ -90,23 +69,10 @@ def bfs_actions(occupancy: Tensor, goal: Tensor) -> Tensor:
 def choose_actions(
     planner: nn.Module, mapper: nn.Module | None, b: dict[str, Tensor], policy: str = "planner"
 ) -> dict[str, Any]:
-    """The one place a run's actions are chosen, for evaluation, prediction and execution.
-
-    Args:
-        planner, mapper: the run's modules (mapper None for a C-space run).
-        b: a batch on the modules' device ("occupancy", "goal_map", "goal", and "workspace" with
-            a mapper).
-        policy: "planner" (argmax of the planner's logits on `planner_input`) or "bfs" (the BFS
-            expert on the mapper's probabilities thresholded at 0.5, `bfs_actions`).
-
-    Returns:
-        dict: "actions" (B, n, n) int64, "logits" (B, 4, n, n) or None (bfs), "occupancy_in"
-        (B, 1, n, n) the map the policy saw, "mapper_logits" or None, "info" (solver stats).
-
-    Raises:
-        ValueError: an unknown policy; RunError: "bfs" without a mapper (on the true C-space
-            the BFS expert is the label itself, not a baseline).
-    """
+    """The one place a run's actions are chosen, for evaluation, prediction and execution, on
+    batch `b`: the planner's argmax, or "bfs" (`bfs_actions` on a mapper's map; on the true
+    C-space the expert is the label itself). A dict of "actions" (B, n, n), "logits" (None for
+    bfs), "occupancy_in" (what the policy saw), "mapper_logits" (or None) and "info"."""
     if policy not in POLICIES:
         raise ValueError(f"unknown policy {policy!r}; choose from {list(POLICIES)}")
     if policy == "bfs" and mapper is None:
@@ -117,34 +83,15 @@ def choose_actions(
     else:
         logits, info = planner(occ_in, b["goal_map"])
         actions = logits.argmax(1)
-    return {
-        "actions": actions,
-        "logits": logits,
-        "occupancy_in": occ_in,
-        "mapper_logits": m_logits,
-        "info": info,
-    }
+    return {"actions": actions, "logits": logits, "occupancy_in": occ_in,
+            "mapper_logits": m_logits, "info": info}
 
 
 @torch.no_grad()
-def predict(
-    run: Run, batch: dict[str, Tensor], use_mapper: bool = True, policy: str = "planner"
-) -> dict[str, Any]:
-    """Plans one batch with a reloaded run.
-
-    Args:
-        run: from load_run.
-        batch: ArmDataset sample(s): "occupancy" (B, 1, n, n), "goal_map" (B, 1, n, n), "goal"
-            (B, 2) and, for a run with a mapper, "workspace" (B, 1, S, S); a single unbatched
-            sample also works.
-        use_mapper: False plans on the true C-space even when the run has a mapper.
-        policy: one of POLICIES (see `choose_actions`).
-
-    Returns:
-        `choose_actions`'s dict: "actions" (B, n, n) int64 (docs/spec.md §4 order), "logits" (B, 4, n, n)
-        (None for bfs), "occupancy_in" (B, 1, n, n) what the policy saw, "mapper_logits" or
-        None, "info".
-    """
+def predict(run: Run, batch: dict[str, Tensor], use_mapper: bool = True,
+            policy: str = "planner") -> dict[str, Any]:
+    """`choose_actions` of a reloaded run on ArmDataset sample(s) `batch` (batched or one);
+    `use_mapper=False` plans on the true C-space even when the run has a mapper."""
     b = _batched(batch, run.device)
     return choose_actions(run.planner, run.mapper if use_mapper else None, b, policy)
 
@@ -163,31 +110,16 @@ def _mean_info(info: dict[str, Any], key: str) -> float | None:
 
 
 @torch.no_grad()
-def evaluate_loader(
-    planner: nn.Module,
-    mapper: nn.Module | None,
-    loader: Iterable[dict[str, Tensor]],
-    device: torch.device,
-    *,
-    oracle: bool = True,
-    progress: Any | None = None,
-    policy: str = "planner",
-) -> dict[str, float]:
-    """Mean metrics over a loader; always measured on the TRUE C-space (docs/spec.md §8).
-
-    Args:
-        policy: one of POLICIES (`choose_actions`); "bfs" has no planner logits, so no loss,
-            solver statistics or oracle.
-
-    Returns:
-        dict of floats: success, optimal, episode_success, episode_optimal, loss, fwd_iters
-        (mean forward iterations per sample), fwd_residual (mean final relative residual),
-        fwd_converged (IDP only: the share of samples whose forward solve met its tolerance
-        within K); with a mapper also mapper_accuracy, mapper_iou_pooled (over every cell of
-        the loader), mapper_iou_per_scene (mean over scenes, an all-free scene predicted all
-        free counting 1.0), mapper_bce and (when `oracle`) oracle_success / oracle_optimal (the
-        planner on the true C-space).
-    """
+def evaluate_loader(planner: nn.Module, mapper: nn.Module | None,
+                    loader: Iterable[dict[str, Tensor]], device: torch.device, *,
+                    oracle: bool = True, progress: Any | None = None, policy: str = "planner"
+                    ) -> dict[str, float]:
+    """Mean metrics over a loader, always on the TRUE C-space (docs/spec.md §8): success,
+    optimal, episode_success, episode_optimal, loss, fwd_iters, fwd_residual, fwd_converged (IDP:
+    the share that met the tolerance within K); with a mapper mapper_accuracy, mapper_iou_pooled
+    (over every cell), mapper_iou_per_scene (an all-free scene predicted all free: 1.0),
+    mapper_bce and with `oracle` oracle_success / oracle_optimal (the planner on the true
+    C-space). "bfs" has no logits: no loss, solver statistics or oracle."""
     was = [(m, m.training) for m in (planner, mapper) if m is not None]
     for m, _ in was:
         m.eval()
@@ -266,22 +198,14 @@ def document(run: Run, metrics: dict[str, float], *, data: str, split: str, samp
     with) scored `metrics` on `samples` scenes of `split` of `data`; `extra` keys follow."""
     planner = run.planner
     return {
-        "run": str(run.path),
-        "checkpoint": checkpoint,
-        "epoch": run.checkpoint["epoch"],
-        "policy": policy,
-        "planner": planner.name if policy == "planner" else None,
+        "run": str(run.path), "checkpoint": checkpoint, "epoch": run.checkpoint["epoch"],
+        "policy": policy, "planner": planner.name if policy == "planner" else None,
         "mapper": None if run.mapper is None else run.mapper.name,
-        "bins": run.bins,
-        "trained_bins": run.trained_bins,
+        "bins": run.bins, "trained_bins": run.trained_bins,
         "k": planner.config.get("k") if policy == "planner" else None,
         "trained_k": run.checkpoint["planner_config"].get("k"),
         "tol": planner.config.get("tol") if planner.implicit else None,
-        "data": str(data),
-        "split": split,
-        "limit": limit,
-        "samples": samples,
-        "seconds": seconds,
+        "data": str(data), "split": split, "limit": limit, "samples": samples, "seconds": seconds,
         **{key: finite_or_none(v) for key, v in metrics.items()},
         **extra,
     }
@@ -346,14 +270,8 @@ class EvalConfig:
 def default_output(run_path: Path, cfg: EvalConfig, k: int | None, data: str, run_data: str,
                    bins: int | None = None) -> Path:
     """RUN/eval-{split}-{checkpoint}-{k{K} or policy}[-tol{T}][-n{bins}][-data-{stem}]
-    [-limit{N}][-executed{N}[-dynamic]].json.
-
-    Every setting that changes the result is in the name, so one evaluation never silently
-    takes another's file (the data file by its stem, when it is not the run's own; `bins` when
-    the planner plans another resolution than it was trained at, else None; the tolerance when
-    --tol overrides the trained one). A policy other than the planner takes K's place: the
-    planner's K does not change its result.
-    """
+    [-limit{N}][-executed{N}[-dynamic]].json: every setting that changes the result is in the
+    name, so one evaluation never takes another's file (`bins`: None at the trained one)."""
     chooser = f"k{k}" if cfg.policy == "planner" else cfg.policy
     name = f"eval-{cfg.split}-{cfg.checkpoint}-{chooser}"
     if cfg.tol is not None:

@@ -54,12 +54,8 @@ def atomic_torch_save(obj: Any, path: str | os.PathLike) -> None:
 
 
 def _write_error(path: Path, e: RuntimeError) -> OSError:
-    """The OSError behind torch's RuntimeError of a failed save: ENOSPC when the disk is full.
-
-    torch.save's C++ writer loses the errno (its message reads "[enforce fail at
-    inline_container.cc:...] ... file write failed"), so a full disk is recognised by its free
-    space.
-    """
+    """The OSError behind torch's RuntimeError of a failed save: ENOSPC when the disk is full
+    (torch.save's C++ writer loses the errno, so a full disk is recognised by its free space)."""
     try:
         st = os.statvfs(path.parent)
         full = st.f_bavail * st.f_frsize < (1 << 20)
@@ -72,13 +68,8 @@ def _write_error(path: Path, e: RuntimeError) -> OSError:
 
 def all_finite(*modules: nn.Module | None) -> bool:
     """True when every parameter and buffer of the given modules is finite."""
-    for m in modules:
-        if m is None:
-            continue
-        for t in list(m.parameters()) + list(m.buffers()):
-            if t.is_floating_point() and not bool(torch.isfinite(t).all()):
-                return False
-    return True
+    return all(bool(torch.isfinite(t).all()) for m in modules if m is not None
+               for t in (*m.parameters(), *m.buffers()) if t.is_floating_point())
 
 
 def _unwrap(m: nn.Module | None) -> nn.Module | None:
@@ -86,36 +77,22 @@ def _unwrap(m: nn.Module | None) -> nn.Module | None:
     return getattr(m, "module", m)
 
 
-def make_checkpoint(
-    planner: nn.Module,
-    mapper: nn.Module | None,
-    optimizer: torch.optim.Optimizer,
-    *,
-    epoch: int,
-    step: int,
-    best_val: float,
-    best_epoch: int,
-    config: dict[str, Any],
-    rng: dict[str, Any],
-) -> dict[str, Any]:
+def make_checkpoint(planner: nn.Module, mapper: nn.Module | None,
+                    optimizer: torch.optim.Optimizer, *, epoch: int, step: int, best_val: float,
+                    best_epoch: int, config: dict[str, Any], rng: dict[str, Any]
+                    ) -> dict[str, Any]:
     """Builds the flat checkpoint dict described in the module docstring."""
     planner, mapper = _unwrap(planner), _unwrap(mapper)
     return {
         "format": CHECKPOINT_FORMAT,
-        "planner": planner.state_dict(),
-        "planner_name": planner.name,
-        "planner_bins": planner.bins,
-        "planner_config": dict(planner.config),
+        "planner": planner.state_dict(), "planner_name": planner.name,
+        "planner_bins": planner.bins, "planner_config": dict(planner.config),
         "mapper": None if mapper is None else mapper.state_dict(),
         "mapper_name": None if mapper is None else mapper.name,
         "mapper_config": None if mapper is None else dict(mapper.config),
         "optimizer": optimizer.state_dict(),
-        "epoch": epoch,
-        "step": step,
-        "best_val": best_val,
-        "best_epoch": best_epoch,
-        "config": config,
-        "rng": rng,
+        "epoch": epoch, "step": step, "best_val": best_val, "best_epoch": best_epoch,
+        "config": config, "rng": rng,
     }
 
 
@@ -144,25 +121,17 @@ def read_checkpoint(path: str | os.PathLike, device: torch.device | str = "cpu")
 
 
 def scaled_k(trained_k: int, trained_bins: int, bins: int) -> int:
-    """K for `bins`-bin grids of a planner trained with K = trained_k at trained_bins (docs/spec.md §7:
-    paths grow with n, so K scales by n / trained n), at least 1."""
+    """K for `bins`-bin grids of a planner trained with trained_k at trained_bins, at least 1
+    (docs/spec.md §7: paths grow with n, so K scales by n / trained n)."""
     return max(1, round(trained_k * bins / trained_bins))
 
 
 def build_planner_from(ckpt: dict[str, Any], k: int | None = None, bins: int | None = None,
                        name: str | None = None, **overrides: Any) -> nn.Module:
-    """Rebuilds and loads the checkpoint's planner.
-
-    Args:
-        ckpt: a checkpoint dict (`read_checkpoint`).
-        name: the planner to build (default: the checkpoint's); the other form of its family
-            (`convgppn` for `id-convgppn`) shares its parameters.
-        k: test-time K replacing the trained one (default: the trained K, scaled by
-            bins / trained bins when `bins` differs).
-        bins: grid size to plan (default: the trained one). The planners are fully
-            convolutional on the torus, so the same weights plan any n.
-        **overrides: other planner config keys.
-    """
+    """Rebuilds and loads the checkpoint's planner, as `name` (default: the checkpoint's; the
+    other form of its family shares its parameters) for `bins`-bin grids (fully convolutional
+    on the torus, the weights plan any n) at test-time `k` (default: the trained K, scaled by
+    bins / trained bins), with other planner config keys `overrides`."""
     from arm_idp.nets.planners import build_planner
 
     config = dict(ckpt["planner_config"])
@@ -182,7 +151,6 @@ def build_mapper_from(ckpt: dict[str, Any]) -> nn.Module | None:
     """Rebuilds and loads the checkpoint's mapper, or None for a C-space run."""
     if ckpt.get("mapper") is None:
         return None
-    # keywords: the registry's one signature, whatever its positional order
     name = stored_name(ckpt["mapper_name"], ckpt["mapper_config"])  # pre-rename runs: "unet"
     try:
         mapper = build_mapper(name=name, bins=ckpt["planner_bins"], **ckpt["mapper_config"])
@@ -216,33 +184,12 @@ class Run:
         return int(self.checkpoint["planner_bins"])
 
 
-def load_run(
-    run_dir: str | os.PathLike,
-    device: torch.device | str = "cpu",
-    which: str = "best",
-    k: int | None = None,
-    bins: int | None = None,
-    **overrides: Any,
-) -> Run:
-    """Reloads a run directory's `best.pt` or `last.pt`.
-
-    Args:
-        run_dir: the run directory (holds config.json and the checkpoints).
-        device: where the modules go.
-        which: "best" or "last".
-        k: optional test-time K (forward iterations) replacing the trained one.
-        bins: optional grid size to plan, other than the trained one (a C-space run only: a
-            mapper outputs its own resolution); K then defaults to the trained K scaled by
-            bins / trained bins (`scaled_k`).
-        **overrides: other planner config keys for the test-time planner (e.g. tol).
-
-    Returns:
-        Run with .planner, .mapper (None for a C-space run), .config (training config dict).
-
-    Raises:
-        RunError: a missing or foreign checkpoint, or `bins` other than the trained one for a
-            run with a mapper.
-    """
+def load_run(run_dir: str | os.PathLike, device: torch.device | str = "cpu",
+             which: str = "best", k: int | None = None, bins: int | None = None,
+             **overrides: Any) -> Run:
+    """Reloads a run directory's `best.pt` or `last.pt` on `device`, its planner as
+    `build_planner_from` builds it (`bins` other than the trained one: a C-space run only, a
+    mapper outputs its own resolution)."""
     if which not in CHECKPOINT_NAMES:
         raise ValueError(f"unknown checkpoint {which!r}; choose from {list(CHECKPOINT_NAMES)}")
     run_dir = Path(run_dir)
@@ -281,14 +228,11 @@ def checkpoint_epoch(path: str | os.PathLike) -> int:
 
 
 def current_test(run_dir: str | os.PathLike) -> dict[str, Any] | None:
-    """test.json if it tests the run as it stands, else None (missing, or older than training).
+    """test.json, always with `epochs_done`, if it tests the run as it stands, else None.
 
-    train writes `epochs_done` (last.pt's epoch when it tested) into test.json; the test is
-    current when last.pt still holds that epoch: an extended run (a larger --epochs, resumed)
-    keeps its old test.json until it is tested again, and must not pass for finished with the old
-    numbers. A diverged run's test.json also says `diverged` (the error). Without last.pt (a
-    published run) test.json stands; a test.json from before `epochs_done` stands when it is
-    newer than last.pt. The returned doc always holds `epochs_done`.
+    Current when last.pt still holds its `epochs_done`: an extended run must not pass for
+    finished with its old numbers. Without last.pt (a published run) test.json stands; one from
+    before `epochs_done` existed stands when it is newer than last.pt.
     """
     run_dir = Path(run_dir)
     try:
@@ -315,11 +259,8 @@ def check_finished(run_dir: str | os.PathLike) -> None:
 
 
 def append_metrics(run_dir: str | os.PathLike, row: dict[str, Any]) -> None:
-    """Appends one row to metrics.jsonl atomically (the file is rewritten through a temporary).
-
-    A plain append that fails on a full disk leaves half a JSON line, which every later reader
-    (and --resume) trips over; the file holds one short line per epoch, so a rewrite is cheap.
-    """
+    """Appends one row to metrics.jsonl by rewriting it atomically (cheap: a line per epoch): a
+    plain append that fails on a full disk leaves half a JSON line every reader trips over."""
     path = Path(run_dir) / METRICS_FILE
     old = path.read_text() if path.is_file() else ""
     atomic_write_text(old + json.dumps(row) + "\n", path)
