@@ -58,13 +58,12 @@ def add_dataclass_args(parser: argparse.ArgumentParser, cls: type, *,
     for f in dataclasses.fields(cls):
         if f.name in skip or not f.init:
             continue
-        hint = hints[f.name]
         default = f.default if f.default is not dataclasses.MISSING else None
         help_text = f.metadata.get("help", "")
         if "default" not in help_text and default not in (None, ()):
             shown = " ".join(map(str, default)) if isinstance(default, tuple) else default
             help_text = f"{help_text} (default: {shown})".strip()
-        kind, nargs = _argparse_type(hint)
+        kind, nargs = _argparse_type(hints[f.name])
         extend = {"action": "extend"} if f.metadata.get("extend") else {}
         parser.add_argument(_flag(f.name), type=kind, nargs=nargs, default=None, help=help_text,
                             required=bool(f.metadata.get("required", False)),

@@ -66,9 +66,8 @@ def bfs_actions(occupancy: Tensor, goal: Tensor) -> Tensor:
     return torch.from_numpy(expert.expert_actions(opt)).to(occupancy.device)
 
 
-def choose_actions(
-    planner: nn.Module, mapper: nn.Module | None, b: dict[str, Tensor], policy: str = "planner"
-) -> dict[str, Any]:
+def choose_actions(planner: nn.Module, mapper: nn.Module | None, b: dict[str, Tensor],
+                   policy: str = "planner") -> dict[str, Any]:
     """The one place a run's actions are chosen, for evaluation, prediction and execution, on
     batch `b`: the planner's argmax, or "bfs" (`bfs_actions` on a mapper's map; on the true
     C-space the expert is the label itself). A dict of "actions" (B, n, n), "logits" (None for
@@ -88,25 +87,19 @@ def choose_actions(
 
 
 @torch.no_grad()
-def predict(run: Run, batch: dict[str, Tensor], use_mapper: bool = True,
-            policy: str = "planner") -> dict[str, Any]:
-    """`choose_actions` of a reloaded run on ArmDataset sample(s) `batch` (batched or one);
-    `use_mapper=False` plans on the true C-space even when the run has a mapper."""
-    b = _batched(batch, run.device)
-    return choose_actions(run.planner, run.mapper if use_mapper else None, b, policy)
+def predict(run: Run, batch: dict[str, Tensor], policy: str = "planner") -> dict[str, Any]:
+    """`choose_actions` of a reloaded run on ArmDataset sample(s) `batch` (batched or one)."""
+    return choose_actions(run.planner, run.mapper, _batched(batch, run.device), policy)
 
 
 def predict_actions(run: Run, batch: dict[str, Tensor], policy: str = "planner") -> Tensor:
-    """(B, n, n) int64 actions of `policy`, from the image through the mapper when the run has
-    one."""
+    """(B, n, n) int64 actions of `policy`, through the mapper when the run has one."""
     return predict(run, batch, policy=policy)["actions"]
 
 
 def _mean_info(info: dict[str, Any], key: str) -> float | None:
     v = info.get(key)
-    if v is None:
-        return None
-    return float(torch.as_tensor(v, dtype=torch.float32).mean())
+    return None if v is None else float(torch.as_tensor(v, dtype=torch.float32).mean())
 
 
 @torch.no_grad()
@@ -139,9 +132,8 @@ def evaluate_loader(planner: nn.Module, mapper: nn.Module | None,
         bsz = b["occupancy"].shape[0]
         chosen = choose_actions(planner, mapper, b, policy)
         logits, info, m_logits = chosen["logits"], chosen["info"], chosen["mapper_logits"]
-        pm = policy_metrics(
-            chosen["actions"], b["occupancy"], b["goal"], start=b["start"], dist=b["dist"]
-        )
+        pm = policy_metrics(chosen["actions"], b["occupancy"], b["goal"], start=b["start"],
+                            dist=b["dist"])
         for key, v in pm.items():
             add(key, v, bsz)
         if logits is not None:
@@ -212,10 +204,8 @@ def document(run: Run, metrics: dict[str, float], *, data: str, split: str, samp
 
 
 def upgraded(doc: dict[str, Any], config: dict[str, Any]) -> dict[str, Any]:
-    """`doc` in today's keys and order. train's test.json, before `document` wrote it, lacked
-    the run, policy, planner, mapper, resolution, tolerance, data and limit: they come from the
-    run's `config` (config.json), as train tested (best.pt at the trained K and tolerance, on
-    the whole test split of the run's own file)."""
+    """`doc` in today's keys and order: what an older train's test.json lacked comes from the
+    run's config.json, as train tested (best.pt, trained K and tolerance, the whole test split)."""
     p = config["planner"]
     known = {"run": config["train"]["out"], "checkpoint": "best", "epoch": None,
              "policy": "planner", "planner": p["name"],

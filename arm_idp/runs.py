@@ -99,8 +99,7 @@ def make_checkpoint(planner: nn.Module, mapper: nn.Module | None,
 def save_checkpoint(ckpt: dict[str, Any], path: str | os.PathLike) -> None:
     """Atomically saves a checkpoint; refuses one whose weights are not finite."""
     for key in ("planner", "mapper"):
-        state = ckpt.get(key)
-        for name, t in (state or {}).items():
+        for name, t in (ckpt.get(key) or {}).items():
             if t.is_floating_point() and not bool(torch.isfinite(t).all()):
                 raise RunError(f"refusing to save {path}: {key} tensor {name} is not finite")
     atomic_torch_save(ckpt, path)
@@ -156,10 +155,8 @@ def build_mapper_from(ckpt: dict[str, Any]) -> nn.Module | None:
         mapper = build_mapper(name=name, bins=ckpt["planner_bins"], **ckpt["mapper_config"])
         mapper.load_state_dict(ckpt["mapper"])
     except (TypeError, ValueError, RuntimeError) as e:  # a design that changed since the run
-        raise RunError(
-            f"its {name} mapper (config {ckpt['mapper_config']}) does not build with this version "
-            f"of arm_idp ({str(e).splitlines()[0]}): retrain it"
-        ) from e
+        raise RunError(f"its {name} mapper (config {ckpt['mapper_config']}) does not build with "
+                       f"this version of arm_idp ({str(e).splitlines()[0]}): retrain it") from e
     return mapper
 
 
@@ -199,11 +196,9 @@ def load_run(run_dir: str | os.PathLike, device: torch.device | str = "cpu",
     ckpt = read_checkpoint(run_dir / f"{which}.pt", device)
     trained_bins = int(ckpt["planner_bins"])
     if bins is not None and bins != trained_bins and ckpt.get("mapper") is not None:
-        raise RunError(
-            f"{run_dir} plans through its {ckpt['mapper_name']} mapper, which outputs "
-            f"{trained_bins}-bin maps: a run with a mapper plans only at {trained_bins} bins "
-            "(a C-space run plans any resolution)"
-        )
+        raise RunError(f"{run_dir} plans through its {ckpt['mapper_name']} mapper, which outputs "
+                       f"{trained_bins}-bin maps: a run with a mapper plans only at "
+                       f"{trained_bins} bins (a C-space run plans any resolution)")
     planner = build_planner_from(ckpt, k=k, bins=bins, **overrides).to(device).eval()
     try:
         mapper = build_mapper_from(ckpt)

@@ -67,10 +67,6 @@ def config_from_argv(argv: list[str]) -> TrainConfig:
         raise ValueError(str(e)) from None
 
 
-def _flag_value(value: Any) -> str:
-    return " ".join(map(str, value)) if isinstance(value, tuple) else str(value)
-
-
 def _same(key: str, old: Any, new: Any) -> bool:
     if key in ("data", "init_planner", "init_mapper") and old is not None and new is not None:
         return Path(old).resolve() == Path(new).resolve()  # one file, however it is spelled
@@ -99,7 +95,8 @@ def changed_flags(saved: TrainConfig, cfg: TrainConfig, names: list[str] | None 
     names = [f.name for f in dataclasses.fields(TrainConfig)] if names is None else names
 
     def shown(c: TrainConfig, k: str) -> str:
-        return _flag_value(getattr(c, k) if k.endswith("_opt") else _meant(c, k))
+        value = getattr(c, k) if k.endswith("_opt") else _meant(c, k)
+        return " ".join(map(str, value)) if isinstance(value, tuple) else str(value)
 
     return [
         f"{flag(k)} {shown(saved, k)} -> {shown(cfg, k)}"

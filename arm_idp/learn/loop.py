@@ -338,9 +338,8 @@ def _data(cfg: TrainConfig, d: Dist) -> tuple[Any, Any, DistributedSampler, dict
                           for ds, limit in ((train_ds, cfg.train_limit), (val_ds, cfg.val_limit)))
     if (cfg.tile, cfg.upsample) != (1, 1):
         train_set, val_set = (LongerPaths(s, cfg.tile, cfg.upsample) for s in (train_set, val_set))
-    sampler = DistributedSampler(
-        train_set, num_replicas=d.world, rank=d.rank, shuffle=True, seed=cfg.seed
-    )  # epoch seed = (seed, epoch) through set_epoch
+    sampler = DistributedSampler(train_set, num_replicas=d.world, rank=d.rank, shuffle=True,
+                                 seed=cfg.seed)  # epoch seed = (seed, epoch) through set_epoch
     loaders = {}
     for pool in {p[4] for p in SCHEDULES[cfg.planner_schedule]} | {1}:
         sets = [s if pool == 1 else CoarserGrids(s, pool) for s in (train_set, val_set)]
@@ -415,9 +414,8 @@ def _finish(cfg: TrainConfig, out: Path, device: torch.device, epochs_done: int,
     test_ds = ArmDataset(cfg.data, "test", cfg.bins, with_image=cfg.mapper is not None or None)
     loader = DataLoader(test_ds, batch_size=EVAL_BATCH_SIZE, num_workers=cfg.workers)
     t0 = time.perf_counter()
-    metrics = evaluation.evaluate_loader(
-        run.planner, run.mapper, loader, device, oracle=run.mapper is not None
-    )
+    metrics = evaluation.evaluate_loader(run.planner, run.mapper, loader, device,
+                                         oracle=run.mapper is not None)
     doc = evaluation.document(
         run, metrics, data=cfg.data, split="test", samples=len(test_ds),
         seconds=time.perf_counter() - t0, val_success=run.checkpoint["best_val"],

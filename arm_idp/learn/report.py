@@ -62,12 +62,10 @@ def unconverged_warning(val: dict[str, float], cfg: TrainConfig, k: int) -> str 
     converged = val.get("fwd_converged")
     if converged is None or 1 - converged <= UNCONVERGED_WARN:
         return None
-    return (
-        f"warning: the planner is not at its fixed point: {1 - converged:.1%} of the validation "
-        f"samples missed the forward tolerance within K {k} (above {UNCONVERGED_WARN:.0%}), "
-        f"so its plans may change with K (`evaluate --k {k} "
-        f"{2 * k}` compares them); train with --schedule fixed-point and --jac-weight, or longer"
-    )
+    return (f"warning: the planner is not at its fixed point: {1 - converged:.1%} of the "
+            f"validation samples missed the forward tolerance within K {k} (above "
+            f"{UNCONVERGED_WARN:.0%}), so its plans may change with K (`evaluate --k {k} {2 * k}` "
+            "compares them); train with --schedule fixed-point and --jac-weight, or longer")
 
 
 def epoch_summary(row: dict[str, Any], total: int, cspace_of_workspace: bool = False) -> str:

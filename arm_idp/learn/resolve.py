@@ -1,8 +1,6 @@
 """`resolve`: the one check of a training config before anything is written, for `train`, grids
-and recipes alike. It reads the data file and the runs a config starts from, fills what they
-decide (the file's bins, an init planner's name and scaled K, an init mapper's name) and checks
-the planner's and mapper's configs without building either. Every refusal is one ConfigError
-line that names the flag."""
+and recipes alike: it fills what the data file and the runs it starts from decide, checks the
+planner's and mapper's configs without building either, and refuses in one ConfigError line."""
 
 from __future__ import annotations
 
