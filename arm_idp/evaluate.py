@@ -95,6 +95,13 @@ def main(argv: list[str] | None = None) -> int:
     except (runs.RunError, ValueError) as e:
         parser.error(str(e))
     run = sweep[0]
+    if cfg.mapper_from is not None:
+        try:
+            mapper = _borrowed_mapper(cfg, run, device)
+        except runs.RunError as e:
+            parser.error(str(e))
+        for r in sweep:
+            r.mapper = mapper
     if cfg.policy == "bfs" and run.mapper is None:
         parser.error(f"--policy bfs plans on a mapper's C-space and {cfg.run} has no mapper (a "
                      "C-space run: BFS on the true C-space is the expert itself)")
@@ -161,6 +168,20 @@ def _load(cfg: EvalConfig, device: Any, k: int | None) -> Any:
         raise ValueError(f"--tol is the forward tolerance of an id- planner; {cfg.run} holds "
                          f"{run.planner.name!r}, which runs exactly K steps")
     return run
+
+
+def _borrowed_mapper(cfg: EvalConfig, run: Any, device: Any) -> Any:
+    """The mapper of the workspace run --mapper-from (its best.pt), for `run`'s planner: it
+    must output the grids that planner plans."""
+    from arm_idp import runs
+
+    source = runs.load_run(cfg.mapper_from, device, "best")
+    if source.mapper is None:
+        raise runs.RunError(f"--mapper-from {cfg.mapper_from} is a C-space run: it has no mapper")
+    if source.bins != run.bins:
+        raise runs.RunError(f"--mapper-from {cfg.mapper_from} maps {source.bins}-bin C-spaces; "
+                            f"{cfg.run} plans {run.bins}-bin grids here (--bins)")
+    return source.mapper
 
 
 def _written(docs: list[dict[str, Any]], outs: list[Path]) -> str:

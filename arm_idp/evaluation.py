@@ -5,8 +5,9 @@ and the tables read; and one `evaluate` run's settings (`EvalConfig`), output na
 
 Document keys: run, checkpoint (best / last), epoch, policy, planner, mapper, bins, trained_bins,
 k, trained_k, tol, data, split, limit, samples, seconds, then the metrics of `evaluate_loader`;
-`evaluate --executed` adds executed (MuJoCo) and executed_dynamic, train's test.json adds
-val_success, epochs_done (`runs.current_test`) and diverged (when the run stopped diverging).
+`evaluate --mapper-from` adds mapper_run, `--executed` executed (MuJoCo) and executed_dynamic;
+train's test.json adds val_success, epochs_done (`runs.current_test`) and diverged (when the run
+stopped diverging).
 """
 
 from __future__ import annotations
@@ -240,6 +241,9 @@ class EvalConfig:
         "help": f"one of {list(POLICIES)}: the trained planner, or BFS on the mapper's map "
                 "thresholded at 0.5 (runs with a mapper)"})
     data: str | None = field(default=None, metadata={"help": "dataset file (default: the run's)"})
+    mapper_from: str | None = field(default=None, metadata={
+        "help": "plan behind the mapper of this workspace run, on the images: the workspace task "
+                "for a C-space run (the mapper's bins must be the planned ones)"})
     device: str = field(default="auto", metadata={"help": "auto, cpu, cuda"})
     batch_size: int = field(default=64, metadata={"help": "evaluation batch size"})
     limit: int | None = field(default=None, metadata={
@@ -260,8 +264,9 @@ class EvalConfig:
 def default_output(run_path: Path, cfg: EvalConfig, k: int | None, data: str, run_data: str,
                    bins: int | None = None) -> Path:
     """RUN/eval-{split}-{checkpoint}-{k{K} or policy}[-tol{T}][-n{bins}][-data-{stem}]
-    [-limit{N}][-executed{N}[-dynamic]].json: every setting that changes the result is in the
-    name, so one evaluation never takes another's file (`bins`: None at the trained one)."""
+    [-limit{N}][-mapper-{run}][-executed{N}[-dynamic]].json: every setting that changes the
+    result is in the name, so one evaluation never takes another's file (`bins`: None at the
+    trained one)."""
     chooser = f"k{k}" if cfg.policy == "planner" else cfg.policy
     name = f"eval-{cfg.split}-{cfg.checkpoint}-{chooser}"
     if cfg.tol is not None:
@@ -272,6 +277,8 @@ def default_output(run_path: Path, cfg: EvalConfig, k: int | None, data: str, ru
         name += f"-data-{Path(data).stem}"
     if cfg.limit is not None:
         name += f"-limit{cfg.limit}"
+    if cfg.mapper_from is not None:
+        name += f"-mapper-{Path(cfg.mapper_from).name}"
     if cfg.executed:
         name += f"-executed{cfg.executed}" + ("-dynamic" if cfg.dynamic else "")
     return run_path / f"{name}.json"
@@ -300,7 +307,8 @@ def evaluate_run(cfg: EvalConfig, run: Run, data: str, loader: Any, device: torc
                                   oracle=run.mapper is not None, progress=bar, policy=cfg.policy)
     doc = document(run, metrics, data=data, split=cfg.split, samples=len(loader.dataset),
                    seconds=time.perf_counter() - t0, checkpoint=cfg.checkpoint,
-                   policy=cfg.policy, limit=cfg.limit)
+                   policy=cfg.policy, limit=cfg.limit,
+                   **({} if cfg.mapper_from is None else {"mapper_run": cfg.mapper_from}))
     if cfg.executed:
         t1 = time.perf_counter()
         doc["executed"] = executed_success(run, data, cfg, str(device))

@@ -129,6 +129,37 @@ def test_mapper_and_bfs_plans_on_the_mappers_map_not_the_truth(ws_run, data, tmp
     assert acts.shape == (1, BINS, BINS) and acts.dtype == torch.int64
 
 
+def test_mapper_from_puts_a_workspace_runs_mapper_in_front_of_a_cspace_planner(
+        cspace_run, ws_run, tmp_path, capsys):
+    """--mapper-from: the C-space run's planner plans on the workspace run's map. The mapper
+    scores are the workspace run's own, the true C-space score is the C-space run's own; the
+    file says whose mapper. A C-space run as the source, or a mapper of other bins, is one line."""
+    out, own_ws, own_c = (tmp_path / f"{n}.json" for n in ("borrowed", "ws", "c"))
+    for argv in (["--run", str(cspace_run), "--mapper-from", str(ws_run), "--json", str(out)],
+                 ["--run", str(ws_run), "--json", str(own_ws)],
+                 ["--run", str(cspace_run), "--json", str(own_c)]):
+        assert evaluate.main([*argv, "--no-progress"]) == 0
+    doc, ws, c = (json.loads(p.read_text()) for p in (out, own_ws, own_c))
+    assert doc["mapper_run"] == str(ws_run) and doc["mapper"] == ws["mapper"]
+    assert doc["planner"] == c["planner"] and doc["run"] == str(cspace_run)
+    for key in ("mapper_iou_pooled", "mapper_accuracy", "mapper_bce"):
+        assert doc[key] == pytest.approx(ws[key]), key
+    assert doc["oracle_success"] == pytest.approx(c["success"])
+    cfg = evaluation.EvalConfig(run=str(cspace_run), mapper_from=str(ws_run))
+    name = evaluation.default_output(cspace_run, cfg, 8, "d.h5", "d.h5").name
+    assert name == f"eval-test-best-k8-mapper-{ws_run.name}.json"
+    capsys.readouterr()
+    before = sorted(p.name for p in cspace_run.iterdir())
+    for extra, message in (([str(cspace_run)], r"is a C-space run: it has no mapper"),
+                           ([str(ws_run), "--bins", str(2 * BINS)],
+                            rf"maps {BINS}-bin C-spaces; .* plans {2 * BINS}-bin grids")):
+        with pytest.raises(SystemExit) as exc:
+            evaluate.main(["--run", str(cspace_run), "--mapper-from", *extra])
+        assert exc.value.code == 2
+        _one_error_line(capsys.readouterr().err, message)
+    assert sorted(p.name for p in cspace_run.iterdir()) == before  # nothing written
+
+
 def test_policy_bfs_without_a_mapper_is_refused_in_one_line(cspace_run, capsys):
     before = sorted(p.name for p in cspace_run.iterdir())
     with pytest.raises(SystemExit) as exc:
