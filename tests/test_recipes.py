@@ -149,6 +149,16 @@ def test_a_failed_stage_blocks_the_stages_after_it(data, tmp_path):
      r"stage tune: bins = 36 is not in .*tiny.h5 \(it holds \[8\]\)"),
     (lambda t: t.replace('data = "{data}"', 'data = "{data}.nope"'),
      r"stage base: .*nope"),
+    (lambda t: t.replace("executed = 2", 'executed = 2\nstages = ["tnue"]'),
+     r"\[evaluate\] stages: 'tnue' is no stage of the recipe \(its stages: base, tune\)"),
+    (lambda t: t.replace("executed = 2", "executed = 2\nbins = [144]"),
+     r"\[evaluate\] bins \[144\] are not in .*tiny.h5 \(it holds \[8\]; gen --bins 8 144"),
+    (lambda t: t.replace("executed = 2", 'executed = 2\ndata = "other.h5"'),
+     r"\[evaluate\] data = \"FILE.h5\" names the file of \[evaluate\] bins"),
+    (lambda t: t.replace("executed = 2", 'executed = 2\nmapper_from = {{ 8 = "no/such/run" }}'),
+     r"\[evaluate\] mapper_from no/such/run holds no best.pt"),
+    (lambda t: t.replace("executed = 2", 'executed = 2\nmapper_from = {{ eight = "r" }}'),
+     r"\[evaluate\] mapper_from maps bins to a workspace run"),
 ])
 def test_a_bad_recipe_is_one_line_and_writes_nothing(edit, pattern, data, tmp_path, capsys):
     path = _recipe(tmp_path, data, edit(_TWO_STAGES))
@@ -168,6 +178,36 @@ def test_a_bad_recipe_is_one_line_from_the_command_line_too(data, tmp_path):
     out, err = proc.communicate(timeout=120)
     assert proc.returncode == 2 and len(err.strip().splitlines()) == 1, err
     assert "unknown train flag 'lrr'" in err and not (tmp_path / "out").exists()
+
+
+def test_evaluate_stages_other_bins_from_their_file_and_behind_a_mapper(data, tmp_path,
+                                                                         capsys):
+    """[evaluate] stages: every named stage of every seed is evaluated, not only the last;
+    bins with data: the other resolutions from that file; mapper_from: a C-space stage at those
+    bins also plans behind that workspace run's mapper (evaluate --mapper-from, executed too)."""
+    fresh = tmp_path / "fresh-16.h5"
+    assert gen.main(["--bins", "16", "--train", "0", "--val", "0", "--test", "4", "--seed", "5",
+                     "--out", str(fresh), "--workers", "1", "--no-progress"]) == 0
+    mapper = tmp_path / "ws"
+    mapper.mkdir()
+    (mapper / "best.pt").write_bytes(b"")  # run checks that it exists; evaluate reads it
+    evaluate = (f'executed = 2\nstages = ["base", "tune"]\nbins = [16]\ndata = "{fresh}"\n'
+                f'mapper_from = {{{{ 8 = "{mapper}" }}}}')
+    text = _TWO_STAGES.replace("executed = 2", evaluate)
+    path = _recipe(tmp_path, data, text)
+    grid = lab_grid.load(path)
+    assert grid.final == ("base-s0", "tune-s0")
+    assert grid.eval_data == str(fresh) and grid.mapper_from == ((8, str(mapper)),)
+    assert experiments.main(["run", str(path), "--print-commands"]) == 0
+    lines = [ln for ln in capsys.readouterr().out.splitlines() if "arm_idp.evaluate" in ln]
+    out = tmp_path / "out"
+    for run, k in (("base-s0", 3), ("tune-s0", 8)):  # the K each ends with (final_k)
+        mine = [ln.split(f"--run {out / run} ")[1] for ln in lines if f"--run {out / run} " in ln]
+        assert mine == ["--executed 2 --threads 1 --no-progress",
+                        f"--k {k} --threads 1 --no-progress",  # its own bins, at its K
+                        f"--k {2 * k} --bins 16 --data {fresh} --threads 1 --no-progress",
+                        f"--mapper-from {mapper} --threads 1 --no-progress --executed 2"], mine
+    assert len(lines) == 8
 
 
 def test_the_repository_recipes_load():

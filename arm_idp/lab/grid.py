@@ -79,8 +79,11 @@ class Grid:
     dynamic: bool
     k_scale: tuple[int, ...] = ()  # test-time K sweep of each cell's best run, x its K
     eval_bins: tuple[int, ...] = ()  # other resolutions its best C-space runs also plan
+    eval_data: str | None = None  # the file of those resolutions (default: each run's own)
+    mapper_from: tuple[tuple[int, str], ...] = ()  # (bins, workspace run): its mapper, C-space
+    # runs at those bins planning behind it (evaluate --mapper-from)
     kind: str = "grid"  # or "recipe" (`recipes.load_recipe`)
-    final: tuple[str, ...] = ()  # a recipe's: the runs evaluated (each seed's last stage)
+    final: tuple[str, ...] = ()  # a recipe's: the runs evaluated ([evaluate] stages, each seed)
     records: dict = field(default_factory=dict, compare=False)  # a recipe's, by run name
 
     def cell(self, spec: RunSpec) -> tuple:
@@ -175,13 +178,19 @@ def _argv(*tables: dict) -> list[str]:
     return argv
 
 
-def _evaluate_table(ev: dict, where: str) -> tuple[int, bool, tuple[int, ...], tuple[int, ...]]:
-    """(executed, dynamic, k_scale, bins) of an [evaluate] table."""
+_EVALUATE_KEYS = ("executed", "dynamic", "k_scale", "bins", "data", "mapper_from")
+
+
+def _evaluate_table(ev: dict, where: str, extra: tuple[str, ...] = ()) -> dict[str, Any]:
+    """Grid's evaluation fields (executed, dynamic, k_scale, eval_bins, eval_data, mapper_from)
+    of an [evaluate] table; `extra`: the keys a recipe reads itself (stages)."""
     executed, dynamic = ev.get("executed", 0), ev.get("dynamic", False)
-    if set(ev) - {"executed", "dynamic", "k_scale", "bins"} or type(executed) is not int \
+    if set(ev) - {*_EVALUATE_KEYS, *extra} or type(executed) is not int \
             or executed < 0 or not isinstance(dynamic, bool):
         raise GridError(f"{where}: [evaluate] takes executed = N >= 0, dynamic = true/false, "
-                        "k_scale = [1, 2, 4] and bins = [36, 72]")
+                        "k_scale = [1, 2, 4], bins = [36, 72], data = \"FILE.h5\" (of those "
+                        "bins), mapper_from = { 18 = \"RUN\" }"
+                        + "".join(f", {key} = [...]" for key in extra))
     k_scale, eval_bins = ([] if key not in ev else _list(ev, key, int, f"{where} [evaluate]")
                           for key in ("k_scale", "bins"))
     for key, values, low in (("k_scale", k_scale, 1), ("bins", eval_bins, MIN_BINS)):
@@ -189,7 +198,18 @@ def _evaluate_table(ev: dict, where: str) -> tuple[int, bool, tuple[int, ...], t
             raise GridError(f"{where}: [evaluate] {key} must be integers >= {low}, got {values}")
     if eval_bins and not k_scale:
         k_scale = [1]  # each other resolution at its scaled K
-    return executed, dynamic, tuple(k_scale), tuple(eval_bins)
+    eval_data = ev.get("data")
+    if eval_data is not None and (not isinstance(eval_data, str) or not eval_bins):
+        raise GridError(f"{where}: [evaluate] data = \"FILE.h5\" names the file of [evaluate] "
+                        f"bins (and needs them), got {eval_data!r}")
+    mapper_from = ev.get("mapper_from", {})
+    if not isinstance(mapper_from, dict) or not all(
+            k.isdigit() and isinstance(v, str) for k, v in mapper_from.items()):
+        raise GridError(f"{where}: [evaluate] mapper_from maps bins to a workspace run, e.g. "
+                        f"{{ 18 = \"results/workspace/i17-ws18-kin\" }}, got {mapper_from!r}")
+    return {"executed": executed, "dynamic": dynamic, "k_scale": tuple(k_scale),
+            "eval_bins": tuple(eval_bins), "eval_data": eval_data,
+            "mapper_from": tuple(sorted((int(k), v) for k, v in mapper_from.items()))}
 
 
 def run_config(argv: list[str], data: str, attrs: dict[str, dict], where: str) -> Any:
@@ -271,7 +291,7 @@ def load_grid(path: str | os.PathLike, out: str | None = None, seeds: list[int] 
     per_planner = tables("planner", PLANNERS)
     if not tasks:
         raise GridError(f"{where}: no [task.NAME] table (e.g. [task.cspace] bins = [18])")
-    executed, dynamic, k_scale, eval_bins = _evaluate_table(_table(doc, "evaluate", where), where)
+    evaluate = _evaluate_table(_table(doc, "evaluate", where), where)
     exp = Path(out or doc.get("out") or Path("runs") / path.stem)
     specs, attrs = [], {}
     for task, task_flags in tasks.items():
@@ -295,8 +315,7 @@ def load_grid(path: str | os.PathLike, out: str | None = None, seeds: list[int] 
                 f"{where}: two runs would share the directory {spec.name} (label {other.label!r}"
                 f" planner {other.planner!r}, and label {spec.label!r} planner {spec.planner!r});"
                 " rename a label")
-    return Grid(path, text, exp, tuple(specs), bool(doc.get("average_k", True)), executed,
-                dynamic, k_scale, eval_bins)
+    return Grid(path, text, exp, tuple(specs), bool(doc.get("average_k", True)), **evaluate)
 
 
 def load(path: str | os.PathLike, out: str | None = None, seeds: list[int] | None = None

@@ -86,7 +86,13 @@ def load_recipe(path: str | os.PathLike, out: str | None = None, check_data: boo
     seeds = seeds or _list(doc, "seeds", int, where, [0])
     flags = _stages(_table(doc, "stage", where), where)
     order = list(flags)
-    executed, dynamic, k_scale, eval_bins = _evaluate_table(_table(doc, "evaluate", where), where)
+    ev = _table(doc, "evaluate", where)
+    evaluate = _evaluate_table(ev, where, extra=("stages",))
+    evaluated = _list(ev, "stages", str, f"{where} [evaluate]", order[-1:])
+    unknown = [s for s in evaluated if s not in flags]
+    if unknown:
+        raise GridError(f"{where}: [evaluate] stages: {unknown[0]!r} is no stage of the recipe "
+                        f"(its stages: {', '.join(order)})")
     exp = Path(out or doc.get("out") or DEFAULT_OUT)
     specs, records, image_sizes, attrs = [], {}, {}, {}
     for seed, stage in itertools.product(seeds, order):
@@ -117,9 +123,9 @@ def load_recipe(path: str | os.PathLike, out: str | None = None, check_data: boo
         records[name] = {"recipe": where, "stage": stage, "seed": seed,
                          "chain": list(chain.values()),
                          **({"published": published} if published else {})}
-    final = tuple(f"{order[-1]}-s{seed}" for seed in seeds)
-    return Grid(path, text, exp, tuple(specs), False, executed, dynamic, k_scale, eval_bins,
-                kind="recipe", final=final, records=records)
+    final = tuple(f"{stage}-s{seed}" for seed, stage in itertools.product(seeds, evaluated))
+    return Grid(path, text, exp, tuple(specs), False, **evaluate, kind="recipe", final=final,
+                records=records)
 
 
 def _start_k(cfg: Any, refs: dict[str, str], specs: list[RunSpec]) -> int:

@@ -22,7 +22,8 @@ from arm_idp.config import (Interrupted, atomic_write_text, raise_if_interrupted
 from arm_idp.lab.grid import PROG, Grid, GridError
 from arm_idp.lab.recipes import write_records
 from arm_idp.lab.state import (DONE, changed_flags, current_eval, eval_output, failed_marker,
-                               log_path, read_json, run_state, sweep_points)
+                               log_path, mapper_points, read_json, run_state,
+                               sweep_points)
 
 _INTERRUPTED = (130, 143, -signal.SIGINT, -signal.SIGTERM)  # train stopped by a signal
 _POLL_S = 0.1
@@ -76,7 +77,7 @@ def plan_jobs(grid: Grid, threads: int, retry: bool) -> tuple[list[Job], list[Jo
                               spec.out / "test.json",
                               {"partial": "resume", "stale": "start over"}.get(state, "new"),
                               after=tuple(a for a in spec.after if states[a] not in DONE)))
-    wanted = grid.executed or grid.k_scale
+    wanted = grid.executed or grid.k_scale or grid.mapper_from
     pending = {j.name for j in trains}  # a recipe evaluates a last stage once it is trained
     for best in grid.evaluated(pending) if wanted else ():
         points = sweep_points(grid, best)
@@ -90,10 +91,17 @@ def plan_jobs(grid: Grid, threads: int, retry: bool) -> tuple[list[Job], list[Jo
             missing = [(k, path) for b, k, _, path in points
                        if b == m and current_eval(path, best) is None]
             if missing:  # the K an interrupted sweep finished keep their files
+                other = [] if m == best.bins else ["--bins", str(m)] + (
+                    ["--data", grid.eval_data] if grid.eval_data else [])
                 todo.append((log_path(best, f"sweep{m}"), missing[-1][1],
                              ["--run", str(best.out), "--k", *(str(k) for k, _ in missing),
-                              *([] if m == best.bins else ["--bins", str(m)]), *common],
-                             f"test-time K sweep at {m} bins"))
+                              *other, *common], f"test-time K sweep at {m} bins"))
+        for b, mapper, out in mapper_points(grid, best):
+            todo.append((log_path(best, f"mapper{b}"), out,
+                         ["--run", str(best.out), "--mapper-from", mapper, *common,
+                          *(["--executed", str(grid.executed)] if grid.executed else []),
+                          *(["--dynamic"] if grid.dynamic else [])],
+                         f"behind the mapper of {mapper}"))
         for log, out, argv, note in todo:
             if retry:
                 failed_marker(log).unlink(missing_ok=True)
@@ -199,10 +207,16 @@ def _finished(job: Job, rc: int, seconds: float) -> str:
 
 
 def _check_eval_bins(grid: Grid) -> None:
-    """[evaluate] bins must be stored in every C-space run's data file (before any training)."""
+    """[evaluate] bins must be stored in [evaluate] data, else in every C-space run's data file,
+    and each mapper_from run must exist (before any training)."""
     from arm_idp.datafile.format import DatasetError, file_attrs, open_checked
 
-    for data in sorted({s.data for s in grid.runs if not s.has_mapper}) if grid.eval_bins else ():
+    for run in dict(grid.mapper_from).values():
+        if not (Path(run) / "best.pt").is_file():
+            raise GridError(f"{grid.path}: [evaluate] mapper_from {run} holds no best.pt (a "
+                            "workspace run: train --mapper)")
+    files = [grid.eval_data] if grid.eval_data else {s.data for s in grid.runs if not s.has_mapper}
+    for data in sorted(files) if grid.eval_bins else ():
         try:
             with open_checked(data) as f:
                 stored = [int(b) for b in file_attrs(f)["bins"]]

@@ -89,11 +89,27 @@ def sweep_points(grid: Grid, spec: RunSpec) -> list[tuple[int, int, int, Path]]:
     resolutions = [spec.bins] + ([] if spec.has_mapper else
                                  [m for m in grid.eval_bins if m != spec.bins])
     cfg = EvalConfig(run=str(spec.out))
-    return [(m, k, s, default_output(spec.out, cfg, k, spec.data, spec.data,
+    return [(m, k, s, default_output(spec.out, cfg, k, sweep_data(grid, spec, m), spec.data,
                                      bins=None if m == spec.bins else m))
             for m in resolutions
             for s, k in ((s, runs.scaled_k(final_k(spec), spec.bins, m) * s)
                          for s in grid.k_scale)]
+
+
+def sweep_data(grid: Grid, spec: RunSpec, bins: int) -> str:
+    """The file a run's sweep at `bins` plans: [evaluate] data at another resolution."""
+    return grid.eval_data if grid.eval_data and bins != spec.bins else spec.data
+
+
+def mapper_points(grid: Grid, spec: RunSpec) -> list[tuple[int, str, Path]]:
+    """(bins, workspace run, evaluate's JSON) of a C-space run planning behind each [evaluate]
+    mapper_from run of its bins (with `executed` as the grid's)."""
+    from arm_idp.evaluation import EvalConfig, default_output
+
+    return [(b, m, default_output(spec.out, EvalConfig(
+                run=str(spec.out), mapper_from=m, executed=grid.executed, dynamic=grid.dynamic),
+                final_k(spec), spec.data, spec.data))
+            for b, m in grid.mapper_from if b == spec.bins and not spec.has_mapper]
 
 
 def current_eval(path: Path, spec: RunSpec) -> dict | None:
