@@ -1,29 +1,23 @@
 """Swept C-space occupancy of the 2-link arm by python-fcl (docs/spec.md §3).
 
-Soundness of label="swept". For a closed cell (or sub-cell) of half-width h around a centre
-configuration, every point of link 1 stays within L1*h of its place at the centre, and every point of
-link 2 within (L1 + 2*L2)*h (both angles move; |e(a) - e(b)| <= |a - b|). So a capsule inflated by
-that residual, placed at the centre, contains the link at every configuration of the cell: if it
-touches nothing, the whole cell is free. An exact (uninflated) hit at a cell centre is a real
-collision. Cells whose inflated check hits are refined (bisection over θ1 for link 1, which depends on
-θ1 only; a quadtree over (θ1, θ2) for link 2, only in rows link 1 leaves free), and a cell still
-undecided at the finest depth is marked occupied. SweepConfig sets the finest inflation, hence the
-depth and the tightness (measured in tests/test_cspace.py).
+Soundness of label="swept": over a closed cell of half-width h around a centre configuration,
+every point of link 1 moves at most L1*h and every point of link 2 at most (L1 + 2*L2)*h
+(|e(a) - e(b)| <= |a - b|), so a capsule inflated by that much at the centre contains the link
+throughout the cell: if it touches nothing, the cell is free. An exact hit at a centre is a real
+collision. Cells whose inflated check hits are refined (bisection over θ1 for link 1; a quadtree
+over (θ1, θ2) for link 2, in rows link 1 leaves free); a cell still undecided at the finest depth
+(set by SweepConfig; tightness measured in tests/test_cspace.py) is occupied.
 
-The obstacles are one fcl BVHModel of the side walls of all prisms, so each query is one call. Walls
-suffice: a capsule with its axis in z = 0 meets a vertical prism iff its cross-section in z = 0 meets
-the polygon, which then either crosses the polygon's boundary (a wall) or lies wholly inside it. The
-second case cannot turn a colliding cell free: link 1 (even inflated) always contains the base, which
-is outside every obstacle (docs/spec.md §2 keeps a disc around the base free); and if link 2 at some
-configuration lies wholly inside an obstacle, so does the elbow, so link 1 collides at that
-configuration and the link-1 pass has already marked the cell occupied. A bounding-disc test in numpy
-skips cells whose inflated links are far from every obstacle.
-
-Link transforms at every (sub-)cell centre are built once per process and cached (_Poses); the
-sub-cell centres at depth d are exactly the cell centres of the n*2^d grid.
+The obstacles are one fcl BVHModel of the prisms' side walls, so a query is one call. Walls
+suffice: a capsule in z = 0 that meets a prism crosses a wall or lies wholly inside it, and the
+latter cannot free a colliding cell: link 1 always contains the base, outside every obstacle
+(docs/spec.md §2), and a link 2 wholly inside an obstacle puts the elbow there, so link 1 collides
+too. A bounding-disc test skips cells far from every obstacle. Link transforms at every (sub-)cell
+centre are cached per process (_Poses): the sub-cell centres at depth d are the n*2^d grid's.
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 from typing import Sequence
@@ -55,11 +49,9 @@ def finest_checks(n: int, label: str = "swept", arm: ArmConfig = ARM,
                   cfg: SweepConfig = SweepConfig()) -> tuple[tuple[int, float], tuple[int, float]]:
     """(depth, inflation in m) of the finest check of link 1 and of link 2 at n bins.
 
-    label="swept" marks a cell occupied iff, for some sub-cell of the finest depth (2^depth per
-    axis: θ1 only for link 1), the link placed at the sub-cell's centre and inflated by that much
-    touches an obstacle (module docstring: every coarser check that passes contains it, and an
-    exact hit at a coarser centre lies in some finest sub-cell). label="center": the cell centre
-    only, uninflated, i.e. ((0, 0.0), (0, 0.0)). The kinematic mapper's lift reproduces this.
+    "swept" marks a cell occupied iff the link at some finest sub-cell's centre (2^depth per axis;
+    θ1 only for link 1), inflated that much, touches an obstacle; "center" checks the centre only,
+    uninflated: ((0, 0.0), (0, 0.0)). The kinematic mapper's lift reproduces this.
     """
     if label not in LABELS:
         raise ValueError(f"unknown label {label!r}; choose from {list(LABELS)}")
@@ -80,55 +72,37 @@ def cell_centers(n: int) -> np.ndarray:
 
 def sweep(scene: Scene, bins: int, label: str = "swept",
           config: SweepConfig | None = None) -> np.ndarray:
-    """C-space occupancy of `scene` on an n x n torus grid.
+    """C-space occupancy of `scene` (arm ARM): (n, n) uint8, 1 = occupied, axis 0 = θ1.
 
-    Args:
-        scene: the obstacles (the arm is scene.ARM).
-        bins: n >= 4; cell (i, j) covers θ1 in [iΔ, (i+1)Δ], θ2 in [jΔ, (j+1)Δ], Δ = 2π/n.
-        label: "swept" (docs/spec.md §3: a cell in which any configuration of the closed cell collides is
-            always occupied, i.e. free cells are sound; a free cell is marked occupied only when
-            the check cannot rule a contact out at the finest inflation of `config`, measured
-            tightness >= 0.9 at 36 bins) or "center" (the paper's: occupied iff the cell-centre
-            configuration collides).
-        config: refinement depth of "swept" (default SweepConfig()).
-
-    Returns:
-        (n, n) uint8, 1 = occupied, axis 0 = θ1, axis 1 = θ2.
+    Cell (i, j) of n = bins >= 4 covers θ1 in [iΔ, (i+1)Δ], θ2 in [jΔ, (j+1)Δ], Δ = 2π/n.
+    "swept" (docs/spec.md §3): a cell in which any configuration collides is occupied (free cells
+    are sound); a free cell is marked occupied only when `config`'s finest inflation cannot rule a
+    contact out (tightness >= 0.9 at 36 bins). "center", the paper's: the cell centre collides.
     """
     _check_bins(bins)
     if label not in LABELS:
         raise ValueError(f"unknown label {label!r}; choose from {list(LABELS)}")
-    cfg = config if config is not None else SweepConfig()
     obstacles = _obstacle_object(scene)
     if obstacles is None:
         return np.zeros((bins, bins), dtype=np.uint8)
     if label == "center":
         return _sweep_center(obstacles, bins, ARM)
-    return _sweep_swept(obstacles, _bounding_circles(scene), bins, ARM, cfg)
+    return _sweep_swept(obstacles, _bounding_circles(scene), bins, ARM, config or SweepConfig())
 
 
 def sweep_grids(scene: Scene, bins: Sequence[int], label: str = "swept",
                 config: SweepConfig | None = None) -> dict[int, np.ndarray]:
-    """Occupancy at several resolutions: {n: (n, n) uint8}.
+    """Occupancy at several resolutions: {n: (n, n) uint8} for every n in `bins`, in that order.
 
-    For "swept", a resolution that divides a finer requested one is the any-pool of the finer grid
-    (an 18-bin cell is exactly four 36-bin cells, docs/spec.md §3): sound, and one sweep instead of two.
-    With the default SweepConfig both resolutions refine to the same finest sub-cells (288 per
-    axis) and a coarser failed check implies a failed finer one, so the pool equals a direct
-    18-bin sweep (tests/test_cspace.py checks it); the pool is what is stored. "center" grids are
-    always swept directly (coarse centres are not fine centres).
-
-    Returns:
-        {n: (n, n) uint8 occupancy} for every n in `bins`, in the order given.
+    For "swept", a resolution dividing a finer one is the any-pool of the finer grid (an 18-bin
+    cell is exactly four 36-bin cells, docs/spec.md §3): sound, and one sweep instead of two. With
+    the default SweepConfig both refine to the same finest sub-cells, so the pool equals a direct
+    sweep (tests/test_cspace.py). "center" grids are swept directly (coarse centres are not fine).
     """
-    wanted = sorted({int(_check_bins(n)) for n in bins}, reverse=True)
     grids: dict[int, np.ndarray] = {}
-    for n in wanted:
+    for n in sorted({_check_bins(n) for n in bins}, reverse=True):
         finer = [m for m in grids if m % n == 0] if label == "swept" else []
-        if finer:
-            grids[n] = pool_any(grids[min(finer)], n)
-        else:
-            grids[n] = sweep(scene, n, label, config)
+        grids[n] = pool_any(grids[min(finer)], n) if finer else sweep(scene, n, label, config)
     return {n: grids[n] for n in bins}
 
 
@@ -151,22 +125,16 @@ def _check_bins(n: int) -> int:
 # --- fcl objects ------------------------------------------------------------------------------
 
 def _obstacle_object(scene: Scene) -> fcl.CollisionObject | None:
-    """The side walls of every obstacle prism as one BVHModel (None when there are no obstacles).
-
-    Walls suffice (module docstring): a capsule lying in z = 0 that meets a vertical prism meets it
-    in the plane z = 0, and either crosses the polygon's boundary (a wall) or lies inside it.
-    """
+    """The side walls of every obstacle prism as one BVHModel (None without obstacles)."""
     if not scene.obstacles:
         return None
-    for i, poly in enumerate(scene.obstacles):
-        if _contains_origin(poly):  # the walls-only argument needs the base outside obstacles
-            raise ValueError(f"obstacle {i} covers the arm base; scenes must keep the base free")
     h = scene.config.half_height
     vertices, faces, offset = [], [], 0
-    for poly in scene.obstacles:
+    for i, poly in enumerate(scene.obstacles):
+        if _contains_origin(poly):  # walls suffice only with the base outside obstacles
+            raise ValueError(f"obstacle {i} covers the arm base; scenes must keep the base free")
         k = len(poly)
-        vertices.append(np.vstack([np.hstack([poly, np.full((k, 1), -h)]),
-                                   np.hstack([poly, np.full((k, 1), h)])]))
+        vertices.append(np.vstack([np.hstack([poly, np.full((k, 1), z)]) for z in (-h, h)]))
         e = np.arange(k)
         f = (e + 1) % k
         walls = np.concatenate([np.stack([e, f, k + f], 1), np.stack([e, k + f, k + e], 1)])
@@ -220,45 +188,34 @@ def _link_transform(angle: float, base: tuple[float, float], length: float) -> f
 
 class _Poses:
     """Link transforms at the sub-cell centres of an m1 x m2 grid (θ1 x θ2), built lazily and
-    kept per process: they are the same for every scene, and an fcl.Transform costs microseconds.
-    """
+    kept per process: they are the same for every scene, and an fcl.Transform costs microseconds."""
 
     _cache: dict[tuple[int, int, ArmConfig], "_Poses"] = {}
 
     def __init__(self, m1: int, m2: int, arm: ArmConfig):
         self.arm = arm
-        self.t1 = cell_centers(m1)
-        self.t2 = cell_centers(m2)
+        self.t1, self.t2 = cell_centers(m1), cell_centers(m2)
         self.link1 = [_link_transform(a, (0.0, 0.0), arm.link_lengths[0]) for a in self.t1]
         self.link2_table: list[list[fcl.Transform | None]] = [[None] * m2 for _ in range(m1)]
 
     @classmethod
     def get(cls, m1: int, m2: int, arm: ArmConfig) -> "_Poses":
         key = (m1, m2, arm)
-        poses = cls._cache.get(key)
-        if poses is None:
-            poses = cls._cache[key] = cls(m1, m2, arm)
-        return poses
+        if key not in cls._cache:
+            cls._cache[key] = cls(m1, m2, arm)
+        return cls._cache[key]
 
     def link2(self, a: int, b: int) -> fcl.Transform:
         row = self.link2_table[a]
-        tf = row[b]
-        if tf is None:
-            l1, l2 = self.arm.link_lengths
-            t1 = self.t1[a]
-            elbow = (l1 * math.cos(t1), l1 * math.sin(t1))
-            tf = row[b] = _link_transform(t1 + self.t2[b], elbow, l2)
-        return tf
+        if row[b] is None:
+            (l1, l2), t1 = self.arm.link_lengths, self.t1[a]
+            row[b] = _link_transform(t1 + self.t2[b], (l1 * math.cos(t1), l1 * math.sin(t1)), l2)
+        return row[b]
 
 
-_CAPSULES: dict[tuple[float, float], fcl.CollisionObject] = {}
-
-
+@functools.lru_cache(maxsize=None)
 def _capsule(radius: float, length: float) -> fcl.CollisionObject:
-    key = (radius, length)
-    if key not in _CAPSULES:
-        _CAPSULES[key] = fcl.CollisionObject(fcl.Capsule(radius, length), fcl.Transform())
-    return _CAPSULES[key]
+    return fcl.CollisionObject(fcl.Capsule(radius, length), fcl.Transform())
 
 
 _REQUEST = fcl.CollisionRequest()
@@ -287,8 +244,7 @@ def _sweep_center(obstacles: fcl.CollisionObject, n: int, arm: ArmConfig) -> np.
 
 def _sweep_swept(obstacles: fcl.CollisionObject, circles: tuple[np.ndarray, np.ndarray], n: int,
                  arm: ArmConfig, cfg: SweepConfig) -> np.ndarray:
-    l1, l2 = arm.link_lengths
-    r = arm.link_radius
+    (l1, l2), r = arm.link_lengths, arm.link_radius
     h0 = math.pi / n  # half-width of a cell
     (depth1, _), (depth2, _) = finest_checks(n, "swept", arm, cfg)
     exact1, exact2 = _capsule(r, l1), _capsule(r, l2)
@@ -296,7 +252,7 @@ def _sweep_swept(obstacles: fcl.CollisionObject, circles: tuple[np.ndarray, np.n
     infl2 = [_capsule(r + (l1 + 2 * l2) * h0 / 2 ** d, l2) for d in range(depth2 + 1)]
     poses1 = [_Poses.get(n * 2 ** d, n, arm).link1 for d in range(depth1 + 1)]
     poses2 = [_Poses.get(n * 2 ** d, n * 2 ** d, arm) for d in range(depth2 + 1)]
-    tables = [p.link2_table for p in poses2]  # [a][b] -> Transform or None (not built yet)
+    tables = [p.link2_table for p in poses2]  # [a][b] -> Transform, None until built
 
     # broad phase, vectorised over the top level: cells whose inflated links miss every disc
     centres = cell_centers(n)
@@ -315,25 +271,22 @@ def _sweep_swept(obstacles: fcl.CollisionObject, circles: tuple[np.ndarray, np.n
         while stack:
             d, a = stack.pop()
             tf = poses1[d][a]
-            cap = infl1[d]
-            cap.setTransform(tf)
-            if not collide(cap, obstacles, request, result()):
+            infl1[d].setTransform(tf)
+            if not collide(infl1[d], obstacles, request, result()):
                 continue
             exact1.setTransform(tf)
             if d == depth1 or collide(exact1, obstacles, request, result()):
                 occ[i] = 1
                 break
-            stack.append((d + 1, 2 * a))
-            stack.append((d + 1, 2 * a + 1))
+            stack += [(d + 1, 2 * a), (d + 1, 2 * a + 1)]
         if occ[i, 0]:
             continue
         # link 2: quadtree over (θ1, θ2) per cell. An exact check only at the cell centre (deeper
         # exact checks cost more queries than they save, measured); below, inflated checks alone
         for j in np.flatnonzero(cell_may[i]).tolist():
             tf = poses2[0].link2(i, j)
-            cap = infl2[0]
-            cap.setTransform(tf)
-            if not collide(cap, obstacles, request, result()):
+            infl2[0].setTransform(tf)
+            if not collide(infl2[0], obstacles, request, result()):
                 continue
             exact2.setTransform(tf)
             if depth2 == 0 or collide(exact2, obstacles, request, result()):
@@ -342,18 +295,13 @@ def _sweep_swept(obstacles: fcl.CollisionObject, circles: tuple[np.ndarray, np.n
             stack = [(1, 2 * i + p, 2 * j + q) for p in (0, 1) for q in (0, 1)]
             while stack:
                 d, a, b = stack.pop()
-                tf = tables[d][a][b]
-                if tf is None:
-                    tf = poses2[d].link2(a, b)
-                cap = infl2[d]
-                cap.setTransform(tf)
-                if not collide(cap, obstacles, request, result()):
+                infl2[d].setTransform(tables[d][a][b] or poses2[d].link2(a, b))
+                if not collide(infl2[d], obstacles, request, result()):
                     continue
                 if d == depth2:
                     occ[i, j] = 1
                     break
-                a, b, d = 2 * a, 2 * b, d + 1
-                stack.extend(((d, a, b), (d, a + 1, b), (d, a, b + 1), (d, a + 1, b + 1)))
+                stack.extend((d + 1, 2 * a + p, 2 * b + q) for q in (0, 1) for p in (0, 1))
     return occ
 
 

@@ -1,9 +1,8 @@
-"""Expert labels on the C-space torus: BFS distances, optimal-action masks, start/goal (docs/spec.md §4).
+"""Expert labels on the C-space torus: BFS distances, optimal-action masks, start/goal
+(docs/spec.md §4). Numpy only, so the writer, the merge step and the metrics can relabel a stored
+occupancy grid without a scene.
 
-Everything here is numpy only (no torch, no geometry), so the dataset writer, the merge step and
-the metrics can all relabel a stored occupancy grid without touching a scene.
-
-Conventions (docs/spec.md §3, §4): occupancy is (n, n), 1 = occupied, axis 0 = θ1, axis 1 = θ2, index n ≡ 0.
+Occupancy is (n, n), 1 = occupied, axis 0 = θ1, axis 1 = θ2, index n ≡ 0 (docs/spec.md §3, §4).
 Action a moves by ACTION_DELTAS[a] (mod n): 0 = N (θ1 − 1), 1 = W (θ2 − 1), 2 = S (θ1 + 1),
 3 = E (θ2 + 1).
 """
@@ -18,7 +17,7 @@ ACTION_DELTAS = np.array([(-1, 0), (0, -1), (1, 0), (0, 1)], dtype=np.int64)
 
 MIN_BINS = 4  # smallest grid any stage accepts (one home: gen, cspace, planners, replay)
 UNREACHABLE = -1  # dist value of occupied and unreachable cells (docs/spec.md §4)
-_OCCUPIED_MARK = -2  # internal: occupied cells, so one "== UNREACHABLE" test finds unvisited free cells
+_OCCUPIED_MARK = -2  # occupied, so one "== UNREACHABLE" test finds the unvisited free cells
 
 
 class NoStartGoalError(ValueError):
@@ -29,8 +28,8 @@ class NoStartGoalError(ValueError):
 def neighbour_table(n: int) -> np.ndarray:
     """Returns (4, n*n) int64: flat index of the cell each action leads to, from every flat cell."""
     idx = np.arange(n * n).reshape(n, n)
-    # np.roll(x, -d)[i] == x[i + d], so the rolled index grid holds the neighbour at offset d.
-    table = np.stack([np.roll(idx, shift=(-di, -dj), axis=(0, 1)).ravel() for di, dj in ACTION_DELTAS])
+    # np.roll(x, -d)[i] == x[i + d], so the rolled index grid holds the neighbour at offset d
+    table = np.stack([np.roll(idx, (-di, -dj), axis=(0, 1)).ravel() for di, dj in ACTION_DELTAS])
     table.setflags(write=False)
     return table
 
@@ -43,18 +42,9 @@ def _check_occupancy(occupancy: np.ndarray) -> np.ndarray:
 
 
 def distances(occupancy: np.ndarray, goal) -> np.ndarray:
-    """BFS steps from every cell to `goal` over free cells on the torus (unit cost).
-
-    Vectorised frontier expansion: each BFS layer gathers the 4 neighbours of the whole frontier
-    through a precomputed index table, so the Python loop runs once per distance value, not per cell.
-
-    Args:
-        occupancy: (n, n) array, nonzero = occupied, axis 0 = θ1.
-        goal: (i, j) cell indices of a free cell.
-
-    Returns:
-        (n, n) int16: steps to the goal, UNREACHABLE (−1) for occupied or unreachable cells.
-    """
+    """(n, n) int16 BFS steps from every cell to the free cell `goal` (i, j) over the free cells
+    (nonzero = occupied) of the torus; UNREACHABLE (−1) for occupied or unreachable cells. Each
+    layer gathers the whole frontier's neighbours at once: one Python loop per distance value."""
     occupancy = _check_occupancy(occupancy)
     n = occupancy.shape[0]
     gi, gj = (int(x) for x in goal)
@@ -78,14 +68,8 @@ def distances(occupancy: np.ndarray, goal) -> np.ndarray:
 
 
 def optimal_actions(dist: np.ndarray) -> np.ndarray:
-    """Bitmask of optimal actions: bit a set iff action a leads to a free cell with dist one smaller.
-
-    Args:
-        dist: (n, n) int distances from `distances` (−1 = occupied or unreachable).
-
-    Returns:
-        (n, n) uint8; 0 at the goal, occupied and unreachable cells. Ties are kept (several bits).
-    """
+    """(n, n) uint8 bitmask from `distances`' dist: bit a set iff action a leads to a free cell
+    with dist one smaller (ties keep several bits); 0 at the goal and occupied/unreachable cells."""
     n = dist.shape[0]
     flat = dist.ravel()
     table = neighbour_table(n)
@@ -98,40 +82,23 @@ def optimal_actions(dist: np.ndarray) -> np.ndarray:
 
 
 def bfs(occupancy: np.ndarray, goal) -> tuple[np.ndarray, np.ndarray]:
-    """Expert labels for one goal (docs/spec.md §4).
-
-    Args:
-        occupancy: (n, n) array, nonzero = occupied, axis 0 = θ1.
-        goal: (i, j) indices of a free cell.
-
-    Returns:
-        dist: (n, n) int16, BFS steps to the goal, −1 for occupied or unreachable cells.
-        opt_actions: (n, n) uint8 bitmask, bit a (ACTIONS order N, W, S, E) set iff action a is
-            optimal; ties kept.
-    """
+    """Expert labels for one free goal cell (docs/spec.md §4): (dist, opt_actions), as
+    `distances` and `optimal_actions` give them."""
     dist = distances(occupancy, goal)
     return dist, optimal_actions(dist)
 
 
 def expert_actions(opt_actions: np.ndarray) -> np.ndarray:
-    """Greedy expert policy: the lowest optimal action bit of every cell (0 where none).
-
-    Args:
-        opt_actions: (..., n, n) uint8 bitmask of optimal actions (docs/spec.md §4).
-    Returns:
-        (..., n, n) int64 action indices in 0..3.
-    """
+    """Greedy expert policy: (..., n, n) int64, the lowest set bit of each cell of the
+    `opt_actions` bitmask (..., n, n) (docs/spec.md §4), 0 where none is set."""
     shifts = np.arange(len(ACTIONS))
     bits = (np.asarray(opt_actions, dtype=np.int64)[..., None] >> shifts) & 1  # (..., n, n, 4)
     return np.where(bits.any(-1), bits.argmax(-1), 0)
 
 
 def usable_goals(occupancy: np.ndarray) -> np.ndarray:
-    """Returns (n, n) bool: free cells with at least one free neighbour (a reachable partner exists).
-
-    A free cell has a reachable partner iff one of its 4 neighbours is free, so these are exactly
-    the goals for which a start ≠ goal exists.
-    """
+    """(n, n) bool: free cells with a free neighbour, i.e. the goals for which a start ≠ goal
+    exists."""
     occupancy = _check_occupancy(occupancy)
     n = occupancy.shape[0]
     free = occupancy.ravel() == 0
@@ -141,24 +108,13 @@ def usable_goals(occupancy: np.ndarray) -> np.ndarray:
 
 def sample_task(occupancy: np.ndarray, rng: np.random.Generator, goal_mask: np.ndarray | None = None
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Draws a goal and a start (docs/spec.md §4) and labels them: (start, goal, dist, opt_actions).
+    """Draws a goal and a start (docs/spec.md §4) and labels them: (start, goal, dist,
+    opt_actions), start and goal (2,) int64 cells.
 
-    The goal is uniform over free cells that have a reachable partner (a goal alone in its
-    component has no legal start, so such cells are left out rather than redrawn in a loop,
-    which gives the same distribution as redrawing until a partner exists); the start is uniform
-    over the cells reachable from the goal, goal excluded. Exactly two draws from `rng`.
-
-    Args:
-        occupancy: (n, n) array, nonzero = occupied.
-        rng: numpy Generator, the scene's own stream.
-        goal_mask: optional (n, n) bool restricting the goal cells (the dataset's split partition
-            of all-free C-spaces); None = every cell.
-
-    Returns:
-        start, goal: (2,) int64 cell indices (i, j); dist: (n, n) int16; opt_actions: (n, n) uint8.
-
-    Raises:
-        NoStartGoalError: no allowed goal has a reachable partner (e.g. every cell occupied).
+    The goal is uniform over the free cells with a reachable partner (leaving the others out gives
+    the distribution of redrawing until a partner exists), within `goal_mask` (n, n) bool when
+    given; the start is uniform over the cells reachable from the goal, goal excluded. Exactly two
+    draws from `rng`. Raises NoStartGoalError when no allowed goal has a partner.
     """
     occupancy = _check_occupancy(occupancy)
     n = occupancy.shape[0]

@@ -16,7 +16,6 @@ _THRESHOLDS = np.round(np.arange(0.05, 1.0, 0.05), 2)  # the rule's t, scanned
 _PAD = 3  # px: room around a moved polygon's box in which the image is compared
 
 
-
 class Raster:
     """The image convention of `render.raster_workspace` (a pixel is 1 iff its centre lies in the
     closed nonzero-winding region of a loop), evaluated on a block of pixels at a time."""
@@ -76,14 +75,9 @@ def in_support(loop: np.ndarray, slot: Slot, fraction: tuple[float, float]) -> b
 def sample_consistent(scene: Scene, slots: list[Slot] | None, raster: Raster,
                       rng: np.random.Generator, draws: int, thin: int,
                       step: float) -> tuple[list[list[np.ndarray]], float]:
-    """Polygon sets that rasterise to `scene`'s image, drawn from the prior restricted to it.
-
-    `slots` None: a uniform prior in the plane and no support test, for polygons fitted to an
-    image (which have no slots; experiments/probes/polygon_fit.py).
-
-    Returns:
-        (draws vertex-loop lists, the chain's acceptance rate).
-    """
+    """(draws vertex-loop lists, acceptance rate): polygon sets that rasterise to `scene`'s image,
+    drawn from the prior restricted to it. `slots` None: a uniform prior in the plane and no
+    support test, for polygons fitted to an image (experiments/probes/polygon_fit.py)."""
     loops = [loop.copy() for loop in scene.obstacles]
     image = raster.image(loops)
     fraction = scene.config.vertex_radius_fraction

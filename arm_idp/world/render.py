@@ -1,4 +1,4 @@
-"""Workspace image: MuJoCo segmentation render of the obstacles, analytic raster as check/fallback."""
+"""Workspace image: MuJoCo segmentation render, analytic raster as check and fallback."""
 from __future__ import annotations
 
 import contextlib
@@ -26,11 +26,8 @@ FALLBACK_WARNING = "no GL context for MuJoCo rendering"  # how the raster fallba
 
 
 def raster_workspace(scene: Scene, size: int = IMAGE_SIZE) -> np.ndarray:
-    """Analytic obstacle mask: 1 where a pixel centre lies in (or on) a convex piece.
-
-    Returns:
-        (size, size) uint8, 1 = obstacle, row 0 = +y edge, column 0 = -x edge (docs/spec.md §5).
-    """
+    """Analytic (size, size) uint8 obstacle mask: 1 where a pixel centre lies in (or on) a convex
+    piece; row 0 = +y edge, column 0 = -x edge (docs/spec.md §5)."""
     xs, ys = pixel_centers(size)
     px, py = np.meshgrid(xs, ys)  # (size, size) each, [row, col]
     mask = np.zeros((size, size), dtype=bool)
@@ -45,15 +42,13 @@ def raster_workspace(scene: Scene, size: int = IMAGE_SIZE) -> np.ndarray:
 
 
 class WorkspaceRenderer:
-    """Renders obstacle masks with MuJoCo's segmentation pass; one GL context per instance.
+    """Renders obstacle masks with MuJoCo's segmentation pass (arm group hidden); one GL context.
 
-    The arm is hidden by geom group (ARM_GROUP); shadows, reflections and skybox are off. Making an
-    MjrContext costs ~40 ms (shaders, mesh upload), so `render(scene)` keeps one template model
-    (arm.xml plus the largest obstacle set the scene config allows) whose mesh vertices are
-    overwritten with the scene's prisms and re-uploaded with mjr_uploadMesh; unused pieces move to
-    a hidden geom group. `render_model` renders any compiled model directly (slow path, used to
-    check stored MJCF strings). If no GL context can be made, `render` falls back to
-    `raster_workspace` (warning once) and `method` says so; the dataset records `method`.
+    An MjrContext costs ~40 ms, so `render(scene)` keeps one template model (arm.xml plus the
+    largest obstacle set seen) whose mesh vertices are overwritten with the scene's prisms and
+    re-uploaded; unused pieces move to a hidden group. `render_model` renders any compiled model
+    (slow; checks stored MJCF). Without GL, `render` falls back to `raster_workspace` (warning
+    once) and `method`, which the dataset records, says so.
     """
 
     def __init__(self, size: int = IMAGE_SIZE):
@@ -90,13 +85,12 @@ class WorkspaceRenderer:
             raise
 
     def render(self, scene: Scene) -> np.ndarray:
-        """Returns the (size, size) uint8 obstacle mask of `scene` (1 = obstacle), docs/spec.md §5 layout."""
+        """The (size, size) uint8 obstacle mask of `scene` (1 = obstacle), docs/spec.md §5."""
         if self._gl is None:
             return raster_workspace(scene, self.size)
         pieces = scene.convex_pieces()
-        key = self._template_key or (0, 0)
-        if len(pieces) > key[0] or any(len(p) > key[1] for p in pieces):  # grow the template
-            key = (max(key[0], len(pieces)), max([key[1], *(len(p) for p in pieces)]))
+        key = self._template_key or (0, 0)  # grown when a scene has more pieces
+        key = (max(key[0], len(pieces)), max([key[1], *(len(p) for p in pieces)]))
         target = self._get_template(key)
         model = target.model
         for i in range(key[0]):
@@ -176,10 +170,9 @@ class WorkspaceRenderer:
 def _quietly(open_gl) -> str | None:
     """Runs open_gl(); returns None, or the first line of the Exception it raised.
 
-    mujoco's osmesa and egl GLContext raise in __init__ before they set their attributes, so the
-    half-made object's __del__ then prints "Exception ignored in: GLContext.__del__" and an
-    AttributeError traceback when it is collected; that noise is dropped here (only that one),
-    and the object is collected before the hook is put back.
+    A GLContext that fails in __init__ prints an AttributeError from its __del__ when collected
+    ("Exception ignored in: GLContext.__del__"): that noise alone is dropped, collecting the object
+    before the hook is put back.
     """
     previous = sys.unraisablehook
 
@@ -203,9 +196,8 @@ def _quietly(open_gl) -> str | None:
 
 
 _HIDDEN_GROUP = 5  # template pieces a scene does not use (never in a stored MJCF)
-# Template pieces until a scene overwrites them: an equilateral triangle centred at the origin, so
-# the compiled mesh frame (centroid, principal axes) is the identity and world-frame vertices can be
-# written straight into mesh_vert.
+# Template pieces until a scene overwrites them: an equilateral triangle centred at the origin has
+# the identity mesh frame, so world-frame vertices go straight into mesh_vert.
 _PLACEHOLDER_TRIANGLE = 0.05 * np.array([[0.0, 1.0], [-0.75 ** 0.5, -0.5], [0.75 ** 0.5, -0.5]])
 _TEMPLATE_PIECES = 12  # triangles per obstacle the first template holds (SceneConfig(): <= 10)
 _PRISM_VERTICES = 6

@@ -18,8 +18,7 @@ ARM_XML = REPO_ROOT / "assets" / "arm.xml"
 ARM_GROUP = 1
 OBSTACLE_GROUP = 2
 WORKSPACE_HALF_WIDTH = 1.0  # the workspace image covers [-1, 1]^2 m (docs/spec.md §5)
-# Default side S of that image (docs/spec.md §5: S x S pixels over the workspace); the renderer, the
-# generator and the mappers read it here. A dataset records its own as `image_size`.
+# Default side S of that S x S image (docs/spec.md §5); a dataset records its own as `image_size`.
 IMAGE_SIZE = 96
 
 _FLOAT_FMT = "{:.9g}"  # 9 significant digits round-trip float32 exactly
@@ -27,7 +26,7 @@ _FLOAT_FMT = "{:.9g}"  # 9 significant digits round-trip float32 exactly
 
 @dataclass(frozen=True)
 class ArmConfig:
-    """Arm geometry of docs/spec.md §2. The one home of these numbers in Python; arm.xml must agree."""
+    """Arm geometry of docs/spec.md §2: the one home of these numbers in Python (arm.xml agrees)."""
 
     link_lengths: tuple[float, float] = field(default=(0.42, 0.42), metadata={"help": "L1, L2 (m)"})
     link_radius: float = field(default=0.01, metadata={"help": "capsule radius of both links (m)"})
@@ -74,7 +73,8 @@ class SceneConfig:
             raise ValueError("vertex_radius_fraction must be an increasing range in (0, 1], "
                              f"got {self.vertex_radius_fraction}")
         if self.clear_radius <= 0:
-            raise ValueError(f"clear_radius must be > 0 (the base stays free), got {self.clear_radius}")
+            raise ValueError(f"clear_radius must be > 0 (the base stays free), "
+                             f"got {self.clear_radius}")
         if self.half_height <= ARM.link_radius:
             raise ValueError(f"half_height must exceed the link radius {ARM.link_radius}")
 
@@ -83,34 +83,30 @@ class SceneConfig:
 class Scene:
     """One world: obstacle polygons in the plane (the arm is always ARM / assets/arm.xml).
 
-    Attributes:
-        obstacles: list of (k, 2) float64 arrays, the vertex loops in metres (counter-clockwise
-            around the slot centre; the loop may cross itself, see `convex_pieces`). Values are
-            float32-representable, so `padded()` / `from_padded()` round-trip exactly.
-        config: the distribution the scene was drawn from.
+    `obstacles` are (k, 2) float64 vertex loops in metres, counter-clockwise around the slot
+    centre (a loop may cross itself, see `convex_pieces`) and float32-representable, so `padded()`
+    / `from_padded()` round-trip exactly; `config` is the distribution the scene was drawn from.
     """
 
     obstacles: list[np.ndarray]
     config: SceneConfig = field(default_factory=SceneConfig)
 
     def convex_pieces(self) -> list[list[np.ndarray]]:
-        """Returns per obstacle a list of (3, 2) float64 CCW triangles whose union is the obstacle.
+        """Per obstacle (3, 2) float64 CCW triangles whose union is the obstacle.
 
-        An obstacle is the region its vertex loop winds around (nonzero winding number), as in
-        the reference's renderer and point-in-polygon test. Sorted vertex angles with a gap over
-        π give a loop that does not contain its slot centre and may cross itself, so no fan is
-        exact; a slab (trapezoidal) decomposition is, for any loop. MuJoCo collides a mesh by its
-        hull, so each triangle is its own prism (docs/spec.md §2). The pieces depend on the vertices only,
-        so a scene rebuilt from stored vertices gets the same pieces, bit for bit.
+        An obstacle is the nonzero-winding region of its loop, as in the reference's renderer. A
+        vertex-angle gap over π gives a loop that misses its slot centre and may cross itself, so
+        no fan is exact; a slab decomposition is. MuJoCo collides a mesh by its hull, so each
+        triangle is its own prism (docs/spec.md §2). The pieces depend on the vertices only.
         """
         return [_slab_pieces(poly) for poly in self.obstacles]
 
     def to_mjcf(self) -> str:
-        """Returns one self-contained MJCF string: arm.xml plus bodies obstacle{i} (see mjcf)."""
+        """One self-contained MJCF string: arm.xml plus bodies obstacle{i} (see mjcf)."""
         return mjcf(self.convex_pieces(), self.config.half_height)
 
     def padded(self, max_obstacles: int = 5, max_vertices: int = 7) -> tuple[np.ndarray, int]:
-        """Returns ((max_obstacles, max_vertices, 2) float32 NaN-padded vertices, n_obstacles)."""
+        """((max_obstacles, max_vertices, 2) float32 NaN-padded vertices, n_obstacles)."""
         if len(self.obstacles) > max_obstacles:
             raise ValueError(f"scene has {len(self.obstacles)} obstacles > "
                              f"max_obstacles={max_obstacles}")
@@ -126,24 +122,15 @@ class Scene:
     def from_padded(cls, obstacles: np.ndarray, n_obstacles: int,
                     config: SceneConfig | None = None) -> "Scene":
         """Inverse of `padded`: obstacles (m, v, 2) NaN-padded, the first n_obstacles used."""
-        obstacles = np.asarray(obstacles)
-        polys = []
-        for i in range(int(n_obstacles)):
-            rows = obstacles[i][~np.isnan(obstacles[i]).any(axis=1)]
-            polys.append(rows.astype(np.float64))
-        return cls(polys, config if config is not None else SceneConfig())
+        polys = [p[~np.isnan(p).any(axis=1)].astype(np.float64)
+                 for p in np.asarray(obstacles)[:int(n_obstacles)]]
+        return cls(polys, config or SceneConfig())
 
 
 def mjcf(pieces: list[list[np.ndarray]], half_height: float) -> str:
-    """One self-contained MJCF string: arm.xml plus per obstacle a body of triangle prisms.
-
-    Args:
-        pieces: per obstacle its CCW triangles (3, 2) (`Scene.convex_pieces`).
-        half_height: the prisms span z in ±this (m).
-
-    Geoms obstacle{i}_part{j} use inline meshes of the same name (no files, no <include>), so the
-    string loads with plain `mujoco.MjModel.from_xml_string`.
-    """
+    """One self-contained MJCF string: arm.xml plus per obstacle a body of triangle prisms over
+    `pieces` (`Scene.convex_pieces`) spanning z in ±half_height (m). Geoms obstacle{i}_part{j} use
+    inline meshes of the same name, so plain `mujoco.MjModel.from_xml_string` loads it."""
     assets, bodies = [], []
     for i, triangles in enumerate(pieces):
         geoms = []
@@ -176,22 +163,15 @@ class Slot:
 
 def sample_scene(seed_or_rng: int | np.random.Generator,
                  config: SceneConfig | None = None) -> Scene:
-    """Draws one scene of docs/spec.md §2's distribution.
-
-    Args:
-        seed_or_rng: an int seed or a numpy Generator (advanced in place).
-        config: the distribution; default SceneConfig().
-
-    Returns:
-        Scene with 0..max_obstacles obstacles, each leaving the disc of radius clear_radius free.
-    """
+    """Draws one scene of docs/spec.md §2's distribution (default SceneConfig()) from an int seed
+    or a numpy Generator (advanced in place)."""
     return sample_scene_slots(seed_or_rng, config)[0]
 
 
 def sample_scene_slots(seed_or_rng: int | np.random.Generator,
                        config: SceneConfig | None = None) -> tuple[Scene, list[Slot]]:
     """`sample_scene` (the same draws, the same scene) and each obstacle's `Slot`, in order."""
-    cfg = config if config is not None else SceneConfig()
+    cfg = config or SceneConfig()
     rng = np.random.default_rng(seed_or_rng)
     count = int(rng.integers(0, cfg.max_obstacles + 1))
     # slots: random global phase, gaps from normalised U(a,b) increments (docs/spec.md §2)
@@ -205,7 +185,7 @@ def sample_scene_slots(seed_or_rng: int | np.random.Generator,
     radii = rng.permutation(radii)
     sampler = SHAPES[cfg.shape]
     polys, slots = [], []
-    for k in rng.permutation(cfg.n_slots)[:count]:  # the used slots: a random subset, as the reference
+    for k in rng.permutation(cfg.n_slots)[:count]:  # used slots: a random subset, as the reference
         centre = radii[k] * np.array([math.cos(angles[k]), math.sin(angles[k])])
         size = float(radii[k] - cfg.clear_radius)
         poly = sampler(rng, centre, size, cfg)
@@ -224,17 +204,14 @@ def _sample_star(rng: np.random.Generator, centre: np.ndarray, size: float,
     return centre + r[:, None] * np.stack([np.cos(theta), np.sin(theta)], axis=1)
 
 
-# Shape registry: name -> sampler(rng, slot centre (2,), size s (m), config) -> (k, 2) vertex loop
-# inside the disc of radius s around the centre (any loop: `convex_pieces` decomposes it).
-# New shapes go here only.
+# Shape registry (new shapes go here only): name -> sampler(rng, slot centre (2,), size s (m),
+# config) -> (k, 2) vertex loop inside the disc of radius s around the centre.
 SHAPES: dict[str, Callable[..., np.ndarray]] = {"star": _sample_star}
 
 
 def pixel_centers(size: int) -> tuple[np.ndarray, np.ndarray]:
-    """Returns (x (size,), y (size,)) float64 metres of pixel-centre columns and rows.
-
-    Row 0 is the +y edge and column 0 the -x edge: x_c = -1 + (c+1/2)*2/size, y_r = 1 - (r+1/2)*2/size.
-    """
+    """(x (size,), y (size,)) float64 metres of pixel-centre columns and rows: row 0 is the +y
+    edge, column 0 the -x edge."""
     step = 2 * WORKSPACE_HALF_WIDTH / size
     centres = -WORKSPACE_HALF_WIDTH + (np.arange(size) + 0.5) * step
     return centres, centres[::-1].copy()
@@ -294,8 +271,7 @@ def arm_xml_config() -> ArmConfig:
     ends = [np.array(text.split(), dtype=float).reshape(2, 3) for text in fromto]
     lengths = tuple(float(np.linalg.norm(e[1] - e[0])) for e in ends)
     radius = re.search(r'class="arm">.*?<geom type="capsule" size="([^"]+)"', xml, re.S).group(1)
-    radius = float(radius)
-    return ArmConfig(link_lengths=lengths, link_radius=radius)
+    return ArmConfig(link_lengths=lengths, link_radius=float(radius))
 
 
 _SLAB_EPS = 1e-12  # m: slabs narrower than this hold no area worth a piece
@@ -320,7 +296,8 @@ def _slab_pieces(poly: np.ndarray) -> list[np.ndarray]:
             if x is not None:
                 xs.append(x)
     xs = np.unique(xs)
-    slope = np.divide(b[:, 1] - a[:, 1], b[:, 0] - a[:, 0], out=np.zeros(k), where=a[:, 0] != b[:, 0])
+    dx = b[:, 0] - a[:, 0]
+    slope = np.divide(b[:, 1] - a[:, 1], dx, out=np.zeros(k), where=dx != 0)
     lo, hi = np.minimum(a[:, 0], b[:, 0]), np.maximum(a[:, 0], b[:, 0])
 
     def y_at(edge: int, x: float) -> float:
