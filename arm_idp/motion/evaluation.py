@@ -9,10 +9,11 @@ from typing import Any, Callable
 import mujoco
 import numpy as np
 
-from arm_idp.config import git_commit, replace_when_done, to_dict
+from arm_idp.config import git_commit, replace_when_done, show_progress, to_dict
 from arm_idp.motion.execution import Execution, MotionConfig, execute_plan, load_model
 from arm_idp.motion.path import Plan, expert_actions, plan_path
 from arm_idp.motion.video import RenderConfig, render_video
+from arm_idp.world.policy import as_numpy
 
 
 def report(plan: Plan, execution: Execution, bins: int, optimal_length: int | None = None,
@@ -33,22 +34,14 @@ def report(plan: Plan, execution: Execution, bins: int, optimal_length: int | No
 def replay_sample(mjcf: str, sample: dict[str, Any], actions: np.ndarray, bins: int,
                   dynamic: bool = False, config: MotionConfig = MotionConfig(),
                   ) -> tuple[Plan, Execution, dict[str, Any], mujoco.MjModel]:
-    """Plans with a policy on one dataset sample and executes the plan on its scene.
-
-    Args:
-        mjcf: the scene's stored MJCF.
-        sample: an `ArmDataset` item (tensors or arrays): occupancy (1, n, n), start (2,), goal (2,),
-            dist (n, n).
-        actions: (n, n) int policy (0..3 per cell).
-    Returns:
-        (plan, execution, report dict, the prepared model).
-    """
+    """Plans with the (n, n) policy `actions` on one `ArmDataset` item (tensors or arrays) and
+    executes the plan on its scene's stored MJCF: (plan, execution, report, the prepared model)."""
     occupancy = _occupancy(sample, bins)
-    start, goal = _numpy(sample["start"]).astype(int), _numpy(sample["goal"]).astype(int)
-    plan = plan_path(_numpy(actions).reshape(bins, bins), occupancy, start, goal)
+    start, goal = as_numpy(sample["start"]).astype(int), as_numpy(sample["goal"]).astype(int)
+    plan = plan_path(as_numpy(actions).reshape(bins, bins), occupancy, start, goal)
     model = load_model(mjcf, config)
     execution, _ = execute_plan(mjcf, plan, bins, dynamic, config, model)
-    optimal = int(_numpy(sample["dist"])[tuple(start)])
+    optimal = int(as_numpy(sample["dist"])[tuple(start)])
     return plan, execution, report(plan, execution, bins, optimal), model
 
 
@@ -73,13 +66,9 @@ def replay_video(mjcf: str, sample: dict[str, Any], actions: np.ndarray, bins: i
     return out_report
 
 
-def _numpy(x: Any) -> np.ndarray:
-    return x.detach().cpu().numpy() if hasattr(x, "detach") else np.asarray(x)
-
-
 def _occupancy(sample: dict[str, Any], bins: int) -> np.ndarray:
     """(bins, bins) uint8 occupancy of an `ArmDataset` item (tensors or arrays)."""
-    return _numpy(sample["occupancy"]).reshape(bins, bins).round().astype(np.uint8)
+    return as_numpy(sample["occupancy"]).reshape(bins, bins).round().astype(np.uint8)
 
 
 ActionsFn = Callable[[dict[str, Any]], Any]
@@ -88,34 +77,20 @@ _MAX_LISTED = 20  # failures listed by index in evaluate_executed's result
 
 def evaluate_executed(data_path: str | Path, split: str, bins: int, count: int | None = None,
                       actions_fn: ActionsFn | None = None, run: Any = None, dynamic: bool = False,
-                      config: MotionConfig = MotionConfig(), *, first: int = 0, batch_size: int = 32,
-                      device: str = "cpu", progress: bool = False,
+                      config: MotionConfig = MotionConfig(), *, first: int = 0,
+                      batch_size: int = 32, device: str = "cpu", progress: bool = False,
                       run_policy: str = "planner") -> dict[str, Any]:
-    """Executed success (docs/spec.md §4) of a policy on the first `count` scenes of a split.
+    """Executed success (docs/spec.md §4) of a policy on `count` scenes (None: all; clamped to
+    the split) of a split of the HDF5 dataset (docs/spec.md §6) from `first` on: `summarize`'s dict.
 
-    The policy is actions_fn, else the trained run (a run directory or a `runs.load_run` result,
-    planning through `evaluation.predict_actions`, i.e. through the mapper when the run has one, with
-    its planner or, run_policy="bfs", the BFS expert on the mapper's map), else the BFS expert on
-    the true C-space (lowest optimal action bit of opt_actions).
-
-    Args:
-        data_path, split, bins: the HDF5 dataset (docs/spec.md §6), its split and grid size.
-        count: scenes to evaluate (None = all from `first` on; clamped to the split).
-        actions_fn: batch (dict of stacked `ArmDataset` tensors, B first) -> (B, n, n) int actions.
-        dynamic: execute with mj_step and the position actuators instead of kinematically.
-        run_policy: how the run chooses its actions, one of `evaluation.POLICIES`.
-    Returns:
-        dict: n, executed_success, plan_success (reached the goal cell in C-space), reached,
-        contact and missed_goal (the failures split, see `summarize`), mean_path_ratio
-        (path / optimal length over plans that reached), tracking_error_max / _mean (rad),
-        min_clearance (m, over executions without contact), unstable (share with MuJoCo
-        warnings), mode, policy ("run", "run-bfs", "expert" or "custom"), and up to 20 failures
-        as {index, status, contacts}.
-
-    Raises:
-        DatasetError: a bad file, or a scene whose stored data cannot be read (names the index).
+    The policy is actions_fn (a batch of stacked `ArmDataset` tensors -> (B, n, n) int actions),
+    else the trained run (a run directory or a `runs.load_run` result, through
+    `evaluation.predict_actions` with `run_policy`, one of `evaluation.POLICIES`), else the BFS
+    expert on the true C-space. `dynamic`: mj_step and the position actuators. Raises DatasetError
+    for a bad file or a scene whose stored data cannot be read (naming the index).
     """
     import torch  # local: only dataset evaluation needs torch
+    from tqdm import tqdm
 
     from arm_idp import dataset
 
@@ -130,18 +105,19 @@ def evaluate_executed(data_path: str | Path, split: str, bins: int, count: int |
         actions_fn = lambda batch: evaluation.predict_actions(run, batch, run_policy)  # noqa: E731
         policy = "run" if run_policy == "planner" else f"run-{run_policy}"
     elif actions_fn is None:
-        actions_fn, policy = (lambda batch: expert_actions(_numpy(batch["opt_actions"]))), "expert"
+        actions_fn, policy = (lambda b: expert_actions(as_numpy(b["opt_actions"]))), "expert"
     reports = []
     # One validated handle for the stored MJCF strings (the file's `mjcf`): dataset.read_scene
     # opens and checks the file per call (~25 ms), longer than a kinematic execution.
-    with dataset.open_checked(data_path) as f, _progress(stop - first, progress) as bar:
+    with (dataset.open_checked(data_path) as f,
+          tqdm(total=stop - first, unit="scene", disable=not show_progress(progress)) as bar):
         stored = f[split]["mjcf"].asstr()
         for lo in range(first, stop, batch_size):
             indices = range(lo, min(stop, lo + batch_size))
             scenes = [_read(data, stored, i, data_path, split) for i in indices]
             batch = {k: torch.stack([s[k] for s, _ in scenes]) for k in scenes[0][0]}
             with torch.no_grad():
-                actions = _numpy(actions_fn(batch))
+                actions = as_numpy(actions_fn(batch))
             for b, (sample, mjcf) in enumerate(scenes):
                 _, _, rep, _ = replay_sample(mjcf, sample, actions[b], bins, dynamic, config)
                 reports.append(dict(rep, index=int(sample["index"])))
@@ -161,36 +137,11 @@ def _read(data: Any, stored: Any, index: int, path: str | Path, split: str) -> t
                                    f"{str(err).splitlines()[0]}") from err
 
 
-class _NoBar:
-    def __enter__(self) -> "_NoBar":
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        return None
-
-    def update(self, n: int) -> None:
-        return None
-
-
-def _progress(total: int, enabled: bool) -> Any:
-    """A tqdm bar counting scenes (a no-op stand-in when disabled)."""
-    from arm_idp.config import show_progress
-
-    if not show_progress(enabled):
-        return _NoBar()
-    from tqdm import tqdm
-
-    return tqdm(total=total, unit="scene")
-
-
 def summarize(reports: list[dict[str, Any]], **extra: Any) -> dict[str, Any]:
-    """Aggregates per-scene reports (from `report`) into rates and extremes.
-
-    Every failed execution is counted once, in one of two shares of all scenes: `contact` (the
-    arm touched an obstacle, whether or not it got to the goal) and `missed_goal` (no contact,
-    but the plan or the motion did not end at the goal), so contact + missed_goal =
-    1 − executed_success. Contacts are what a mapper's missed obstacle cells cause.
-    """
+    """Aggregates per-scene reports (from `report`) into rates and extremes. A failed execution
+    counts once, in `contact` (the arm touched an obstacle; what a mapper's missed obstacle cells
+    cause) or `missed_goal` (no contact, but the plan or the motion did not end at the goal), so
+    contact + missed_goal = 1 − executed_success."""
     n = len(reports)
     if n == 0:
         return dict(n=0, **extra)
@@ -228,7 +179,6 @@ def outcome(report: dict[str, Any]) -> str:
     if report["reached"]:
         return f"reached the goal {contact}"
     return f"plan reaches the goal, the arm stops {report['final_error']:.3f} rad off, {contact}"
-
 
 
 def report_line(report: dict[str, Any], clearance_max: float) -> str:

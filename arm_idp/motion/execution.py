@@ -1,11 +1,9 @@
 """MuJoCo execution of joint paths: kinematic (qpos + collision) or dynamic (position actuators).
 
-Contacts are MuJoCo's own: the arm-obstacle pairs in `data.contact` (what the simulator pushes
-against), checked at every sample (kinematic) or every physics step (dynamic). Clearance is the
-smallest `mj_geomDistance` between an arm geom (link1, link2) and an obstacle geom
-(obstacle{i}_part{j}) at each recorded sample, capped at `MotionConfig.clearance_max`; negative
-while penetrating. (Contact distances with a geom gap would be cheaper but are up to ~1 mm off in
-the margin region; `tests/test_motion.py` checks the clearance against the exact planar distance.)
+Contacts are MuJoCo's own arm-obstacle pairs in `data.contact`, checked at every sample
+(kinematic) or physics step (dynamic). Clearance is the smallest `mj_geomDistance` between an arm
+and an obstacle geom at each recorded sample, capped at `MotionConfig.clearance_max`, negative
+while penetrating (contact distances with a geom gap are cheaper but up to ~1 mm off).
 """
 from __future__ import annotations
 
@@ -119,11 +117,8 @@ class Execution:
 
 
 def load_model(mjcf: str, config: MotionConfig = MotionConfig()) -> mujoco.MjModel:
-    """Compiles a scene MJCF and prepares it for execution (run-time changes, in this copy only).
-
-    Drops actuator control limits (references are unwrapped angles beyond [0, 2π)) and applies
-    config.kp / config.kv / config.force_limit to the position actuators when given.
-    """
+    """Compiles a scene MJCF for execution: no actuator control limits (references are unwrapped
+    angles beyond [0, 2π)), config.kp / kv / force_limit applied when given (this copy only)."""
     model = mujoco.MjModel.from_xml_string(mjcf)
     for name in _JOINTS:
         act = model.actuator(name).id
@@ -155,12 +150,9 @@ class _Probe:
     def __init__(self, model: mujoco.MjModel, clearance_max: float):
         self.model, self.clearance_max = model, clearance_max
         self.arm = [model.geom(name).id for name in _ARM_GEOMS]
-        self.obstacles = [g for g in range(model.ngeom)
-                          if model.geom(g).name.startswith(_OBSTACLE_PREFIX)]
-        self.is_arm = np.zeros(model.ngeom, dtype=bool)
-        self.is_obstacle = np.zeros(model.ngeom, dtype=bool)
-        self.is_arm[self.arm] = True
-        self.is_obstacle[self.obstacles] = True
+        self.obstacles = obstacle_geoms(model)
+        self.is_arm = np.isin(np.arange(model.ngeom), self.arm)
+        self.is_obstacle = np.isin(np.arange(model.ngeom), self.obstacles)
 
     def contacts(self, data: mujoco.MjData) -> int:
         """Arm-obstacle contact pairs with distance < 0 in data.contact (after collision)."""
@@ -178,6 +170,11 @@ class _Probe:
             for a in self.arm for b in self.obstacles])
 
 
+def obstacle_geoms(model: mujoco.MjModel) -> list[int]:
+    """Ids of the obstacle geoms (obstacle{i}_part{j}) of a scene model."""
+    return [g for g in range(model.ngeom) if model.geom(g).name.startswith(_OBSTACLE_PREFIX)]
+
+
 def _addresses(model: mujoco.MjModel) -> tuple[list[int], list[int], list[int]]:
     qpos = [int(model.joint(n).qposadr[0]) for n in _JOINTS]
     dof = [int(model.joint(n).dofadr[0]) for n in _JOINTS]
@@ -187,13 +184,8 @@ def _addresses(model: mujoco.MjModel) -> tuple[list[int], list[int], list[int]]:
 
 def execute_kinematic(model: mujoco.MjModel, q_path: np.ndarray, goal_q: np.ndarray,
                       config: MotionConfig = MotionConfig()) -> Execution:
-    """Sets qpos to every sample of q_path and runs kinematics + collision (mj_fwdPosition).
-
-    Args:
-        model: from `load_model`.
-        q_path: (T, 2) float64 rad dense joint path.
-        goal_q: (2,) float64 rad goal centre in q_path's unwrapped frame.
-    """
+    """Sets qpos to every sample of the dense path q_path (T, 2) rad and runs kinematics and
+    collision (mj_fwdPosition); goal_q (2,) is the goal centre in q_path's unwrapped frame."""
     data = mujoco.MjData(model)
     qpos, _, _ = _addresses(model)
     probe, site = _Probe(model, config.clearance_max), model.site(_TIP_SITE).id
@@ -213,20 +205,13 @@ def execute_dynamic(model: mujoco.MjModel, waypoints: np.ndarray, goal_q: np.nda
                     config: MotionConfig = MotionConfig()) -> Execution:
     """Drives the position actuators along a min-jerk reference with mj_step, then holds the goal.
 
-    Each cell step lasts step_time (a whole number of physics steps); the reference is evaluated at
-    every physics step, contacts are checked after every physics step and the state is recorded
-    `substeps` times per cell step, so the recorded reference equals
-    `interpolate(waypoints, substeps, "min-jerk")`. With config.feedforward the control is
+    Each cell step lasts step_time (whole physics steps); reference and contacts are evaluated at
+    every physics step, the state recorded `substeps` times per cell step (so the recorded
+    reference is `interpolate(waypoints, substeps, "min-jerk")`). With config.feedforward
     ctrl = q_ref + (kv·q̇_ref + τ_ff)/kp, τ_ff from mj_inverse at (q_ref, q̇_ref, q̈_ref): the servo
     force kp(ctrl − q) − kv·q̇ then equals τ_ff + kp(q_ref − q) + kv(q̇_ref − q̇), a PD tracker with
-    computed-torque feedforward built from the position actuators alone.
-
-    Args:
-        model: from `load_model`.
-        waypoints: (T, 2) float64 rad, e.g. `unwrap_path(cells, bins)`.
-        goal_q: (2,) float64 rad goal centre in the waypoints' unwrapped frame.
-    Returns:
-        An Execution with (T-1)·substeps + 1 + settle samples.
+    computed-torque feedforward built from the position actuators alone. waypoints (T, 2) rad
+    (`unwrap_path`), goal_q as in `execute_kinematic`; (T-1)·substeps + 1 + settle samples.
     """
     data = mujoco.MjData(model)
     qpos, dof, act = _addresses(model)
@@ -286,11 +271,7 @@ def _inverse_dynamics(model: mujoco.MjModel, q: np.ndarray, dq: np.ndarray,
 def execute_plan(mjcf: str, plan: Plan, bins: int, dynamic: bool = False,
                  config: MotionConfig = MotionConfig(),
                  model: mujoco.MjModel | None = None) -> tuple[Execution, np.ndarray]:
-    """Unwraps, interpolates and executes a plan on a scene.
-
-    Returns:
-        (execution, waypoints (T, 2) float64 rad of the executed cells).
-    """
+    """Unwraps, interpolates and executes a plan on a scene: (execution, waypoints (T, 2) rad)."""
     model = load_model(mjcf, config) if model is None else model
     cells = plan.executed_cells(config.attempt_blocked)
     waypoints = unwrap_path(cells, bins)

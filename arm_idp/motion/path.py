@@ -13,40 +13,26 @@ _TWO_PI = 2.0 * np.pi
 
 
 def unwrap_path(path: np.ndarray, bins: int) -> np.ndarray:
-    """Joint waypoints at cell centres, each step ±Δ on one joint (the seam crossed the short way).
-
-    Args:
-        path: (T, 2) int cell indices (i, j); consecutive cells are torus neighbours or equal.
-        bins: n, cells per joint; Δ = 2π/n.
-    Returns:
-        (T, 2) float64 rad; row 0 is the start cell centre ((i+½)Δ, (j+½)Δ) in [0, 2π), later rows
-        may leave [0, 2π) so that the motion is continuous.
-    Raises:
-        ValueError: a step that is not a single ±1 move of one joint (mod n).
-    """
+    """(T, 2) float64 rad joint waypoints at the centres of the cells `path` (T, 2), each step ±Δ
+    (2π/bins) on one joint, the seam crossed the short way: row 0 is the start cell's centre in
+    [0, 2π), later rows may leave it so the motion is continuous. ValueError: a step that is not
+    one ±1 move of one joint (mod n)."""
     path = np.asarray(path, dtype=np.int64).reshape(-1, 2)
     delta = _TWO_PI / bins
     steps = (np.diff(path, axis=0) + bins // 2) % bins - bins // 2  # (T-1, 2) in [-n/2, n/2)
     bad = np.flatnonzero(np.abs(steps).sum(axis=1) > 1)
     if bad.size:
-        raise ValueError(f"path step {bad[0]} {path[bad[0]].tolist()} -> {path[bad[0] + 1].tolist()}"
+        k = bad[0]
+        raise ValueError(f"path step {k} {path[k].tolist()} -> {path[k + 1].tolist()}"
                          f" is not a move to a neighbouring cell on the {bins}-bin torus")
     start = (path[0] % bins + 0.5) * delta
     return start + delta * np.concatenate([np.zeros((1, 2)), np.cumsum(steps, axis=0)])
 
 
 def interpolate(waypoints: np.ndarray, substeps: int, profile: str = "linear") -> np.ndarray:
-    """Dense joint samples between waypoints.
-
-    Args:
-        waypoints: (T, 2) float64 rad.
-        substeps: samples per segment; the result has (T-1)·substeps + 1 rows and hits every
-            waypoint.
-        profile: "linear" (even spacing) or "min-jerk" (10s³−15s⁴+6s⁵: zero velocity and
-            acceleration at every waypoint, used as the dynamic reference).
-    Returns:
-        ((T-1)·substeps + 1, 2) float64 rad.
-    """
+    """((T-1)·substeps + 1, 2) float64 rad joint samples between waypoints (T, 2), every waypoint
+    hit. profile "linear" (even spacing) or "min-jerk" (10s³−15s⁴+6s⁵: zero velocity and
+    acceleration at every waypoint, the dynamic reference)."""
     shapes = {"linear": lambda s: s, "min-jerk": lambda s: s ** 3 * (10 - 15 * s + 6 * s ** 2)}
     if profile not in shapes:
         raise ValueError(f"unknown profile {profile!r}; choose from {sorted(shapes)}")
@@ -57,15 +43,9 @@ def interpolate(waypoints: np.ndarray, substeps: int, profile: str = "linear") -
 
 
 def min_jerk_reference(waypoints: np.ndarray, samples: int) -> tuple[np.ndarray, ...]:
-    """Min-jerk reference between waypoints, each segment lasting one unit of time.
-
-    Args:
-        waypoints: (T, 2) float64 rad.
-        samples: samples per segment.
-    Returns:
-        (q, dq, ddq), each ((T-1)·samples + 1, 2) float64: rad, rad per segment time, rad per
-        segment time²; divide by step_time and step_time² for SI units.
-    """
+    """Min-jerk reference between waypoints (T, 2) rad, `samples` per segment of unit time:
+    (q, dq, ddq), each ((T-1)·samples + 1, 2) float64 in rad, rad per segment time and rad per
+    segment time² (divide by step_time and step_time² for SI units)."""
     u = np.arange(samples) / samples  # (S,)
     diff = np.diff(waypoints, axis=0)[:, None]  # (T-1, 1, 2)
     shape = [u ** 3 * (10 - 15 * u + 6 * u ** 2), 30 * u ** 2 * (1 - u) ** 2,
@@ -96,13 +76,8 @@ class Plan:
 
 def plan_path(actions: np.ndarray, occupancy: np.ndarray, start: np.ndarray,
               goal: np.ndarray) -> Plan:
-    """Greedy rollout of a policy (`policy.rollout`) from start, with the blocked move, if any.
-
-    Args:
-        actions: (n, n) int action per cell, 0..3 = N, W, S, E (docs/spec.md §4).
-        occupancy: (n, n) uint8, 1 = occupied, axis 0 = θ1.
-        start, goal: (2,) int cell indices.
-    """
+    """Greedy rollout (`policy.rollout`) of the (n, n) policy `actions` (0..3 = N, W, S, E,
+    docs/spec.md §4) on `occupancy` from start to goal, with the blocked move, if any."""
     actions = np.asarray(actions, dtype=np.int64)
     occupancy = np.asarray(occupancy, dtype=np.uint8)
     start, goal = np.asarray(start, dtype=np.int64), np.asarray(goal, dtype=np.int64)

@@ -13,7 +13,7 @@ import numpy as np
 from arm_idp import palette
 from arm_idp.config import replace_when_done
 from arm_idp.headless import GL_HINT
-from arm_idp.motion.execution import _ARM_GEOMS, _OBSTACLE_PREFIX, _TIP_SITE, Execution, _addresses
+from arm_idp.motion.execution import _ARM_GEOMS, _TIP_SITE, Execution, _addresses, obstacle_geoms
 from arm_idp.motion.path import _TWO_PI, Plan
 
 _CAMERA = "top"
@@ -51,18 +51,16 @@ class GLUnavailableError(RuntimeError):
     """No OpenGL context could be made for MuJoCo's renderer."""
 
 
-
 # Panel colours (RGB uint8), one per role (motion.palette): the same in the MuJoCo view.
 _FREE, _OCCUPIED, _PATH = palette.FREE, palette.OBSTACLE, palette.tint(palette.PATH)
-_START, _GOAL, _CURRENT, _BLOCKED = palette.START, palette.GOAL, palette.tint(palette.ARM), \
-    palette.COLLISION
-_GRID, _DOT = (200, 200, 200), palette.ARM
+_START, _GOAL, _BLOCKED = palette.START, palette.GOAL, palette.COLLISION
+_CURRENT, _GRID, _DOT = palette.tint(palette.ARM), (200, 200, 200), palette.ARM
 _ARM_RGBA, _CONTACT_RGBA = palette.rgba(palette.ARM), palette.rgba(palette.COLLISION)
-_OBSTACLE_RGBA = palette.rgba(palette.OBSTACLE)
-_START_GHOST_RGBA, _GOAL_GHOST_RGBA = palette.rgba(palette.START, 0.5), palette.rgba(palette.GOAL, 0.5)
-_TRACE_RGBA = palette.rgba(palette.PATH)
+_OBSTACLE_RGBA, _TRACE_RGBA = palette.rgba(palette.OBSTACLE), palette.rgba(palette.PATH)
+_START_GHOST_RGBA = palette.rgba(palette.START, 0.5)
+_GOAL_GHOST_RGBA = palette.rgba(palette.GOAL, 0.5)
 _FLOOR_RGBA, _FLOOR_HALF = (0.94, 0.94, 0.91, 1.0), (1.0, 1.0, 0.001)  # visual backdrop, z = -depth
-_HEADLIGHT = {"ambient": 0.45, "diffuse": 0.6}  # brighter than MuJoCo's 0.1 / 0.4 for flat top views
+_HEADLIGHT = {"ambient": 0.45, "diffuse": 0.6}  # brighter than MuJoCo's 0.1 / 0.4: flat top views
 _HEADLIGHT_WITH_SHADOWS = {"ambient": 0.35, "diffuse": 0.25}  # dimmer: leaves room for shadows
 # With shadows on, a spot light from the upper left casts them onto the backdrop (the stored
 # models have no light of their own and the headlight casts none).
@@ -81,16 +79,9 @@ _FONT_FILE = "fonts/ttf/DejaVuSans.ttf"  # matplotlib's bundled font: has θ (PI
 def draw_cspace(occupancy: np.ndarray, cells: np.ndarray, size: int, *, goal: tuple[int, int],
                 blocked: tuple[int, int] | None = None, current: np.ndarray | None = None,
                 q: np.ndarray | None = None) -> np.ndarray:
-    """C-space panel: occupancy, the path's cells, start, goal, current cell and configuration.
-
-    Args:
-        occupancy: (n, n) uint8, 1 = occupied; rows (axis 0) are θ1 from 0 at the top, columns θ2.
-        cells: (T, 2) int path cells (start first).
-        size: panel height = width (px).
-        goal, blocked, current: cells to mark; q: (2,) rad configuration drawn as a dot (mod 2π).
-    Returns:
-        (size, size, 3) uint8 RGB.
-    """
+    """(size, size, 3) uint8 RGB C-space panel: `occupancy` (rows θ1 from 0 at the top, columns
+    θ2), the path's cells (start first), goal, blocked and current cells, and configuration q
+    (2,) rad as a dot (mod 2π)."""
     n = occupancy.shape[0]
     grid = np.where(np.asarray(occupancy, bool)[..., None], _OCCUPIED, _FREE).astype(np.uint8)
     cells = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
@@ -155,12 +146,10 @@ def _add_segment(scene: mujoco.MjvScene, a: np.ndarray, b: np.ndarray, width: fl
 class FrameRenderer:
     """Renders an execution from camera `top` beside its C-space panel; one Renderer reused.
 
-    Frames are (size + strip, 2·size, 3) uint8: the MuJoCo view (arm purple, red while in
-    contact, start and goal poses as blue and green ghosts under the arm, end-effector trace in
-    orange above the obstacles, on a light visual backdrop) on the left, the C-space panel
-    (`draw_cspace`) on the right, and under both a white strip with the caption, a frame counter
-    and a legend (`RenderConfig.strip` px). Colours are `motion.palette`'s. The model's headlight,
-    arm and obstacle colours are changed at run time (this copy of the model only).
+    Frames are (size + strip, 2·size, 3) uint8: the MuJoCo view (arm red while in contact, start
+    and goal ghosts under it, end-effector trace above the obstacles, a light backdrop), the
+    `draw_cspace` panel, and under both a strip with caption, frame counter and legend. Colours
+    are `arm_idp.palette`'s; headlight and geom colours change in this copy of the model only.
     """
 
     def __init__(self, model: mujoco.MjModel, config: RenderConfig = RenderConfig()):
@@ -174,8 +163,7 @@ class FrameRenderer:
             raise GLUnavailableError(GL_HINT.format(backend=repr(backend)) + f" ({err})") from err
         self.data = mujoco.MjData(model)
         self.arm = [model.geom(name).id for name in _ARM_GEOMS]
-        obstacles = [g for g in range(model.ngeom) if model.geom(g).name.startswith(_OBSTACLE_PREFIX)]
-        model.geom_rgba[obstacles] = _OBSTACLE_RGBA
+        model.geom_rgba[obstacle_geoms(model)] = _OBSTACLE_RGBA
         self.qpos, _, _ = _addresses(model)
         headlight = _HEADLIGHT_WITH_SHADOWS if config.shadows else _HEADLIGHT
         model.vis.headlight.ambient[:] = headlight["ambient"]
@@ -188,17 +176,13 @@ class FrameRenderer:
         """(base, elbow, tip) world positions (3,) of configuration q."""
         self.data.qpos[self.qpos] = q
         mujoco.mj_kinematics(self.model, self.data)
-        link2 = self.model.body(_ARM_GEOMS[1]).id
-        tip = self.data.site_xpos[self.model.site(_TIP_SITE).id]
-        return (self.data.xpos[self.model.body(_ARM_GEOMS[0]).id].copy(),
-                self.data.xpos[link2].copy(), tip.copy())
+        bodies = [self.model.body(name).id for name in _ARM_GEOMS]  # their frames: base, elbow
+        return (*self.data.xpos[bodies], self.data.site_xpos[self.model.site(_TIP_SITE).id].copy())
 
     def frames(self, execution: Execution, plan: Plan, occupancy: np.ndarray,
                caption: str = "") -> Iterator[np.ndarray]:
-        """Yields len(execution.q) + hold_frames frames of shape (size + strip, 2·size, 3) uint8.
-
-        Every frame differs from the one before (the strip counts frames), so a GIF keeps them all.
-        """
+        """Yields len(execution.q) + hold_frames frames (size + strip, 2·size, 3) uint8, each
+        unlike the one before (the strip counts frames), so a GIF keeps them all."""
         cfg, bins = self.config, occupancy.shape[0]
         up = np.array([0.0, 0.0, cfg.trace_height])
         ghosts = [([p - 0.5 * up for p in self._pose(q)], rgba)  # below the arm, no z-fighting
@@ -239,8 +223,7 @@ class FrameRenderer:
             touched = f"arm touched an obstacle in {int(hits[k])} of {k + 1} samples so far"
             text = f"{caption}   ·   frame {k + 1} of {total}   ·   {touched}".lstrip(" ·")
             yield _with_strip(np.concatenate([view, panel], axis=1), text, legend)
-        for h in range(cfg.hold_frames):  # the last view, held; the counter keeps frames distinct
-            k = len(execution.q) + h
+        for k in range(len(execution.q), total):  # the last view held; the counter tells them apart
             text = f"{caption}   ·   frame {k + 1} of {total}   ·   final pose held".lstrip(" ·")
             yield _with_strip(np.concatenate([view, panel], axis=1), text, legend)
 
@@ -252,9 +235,8 @@ def _add_shadow_light(scene: mujoco.MjvScene) -> None:
     light = scene.lights[scene.nlight]
     light.type = mujoco.mjtLightType.mjLIGHT_SPOT
     light.castshadow, light.headlight, light.texid = 1, 0, -1
-    for key in ("pos", "dir", "attenuation"):
+    for key in ("pos", "dir", "attenuation", "diffuse"):
         getattr(light, key)[:] = _SHADOW_LIGHT[key]
-    light.diffuse[:] = _SHADOW_LIGHT["diffuse"]
     light.ambient[:], light.specular[:] = 0.0, 0.0
     for key in ("cutoff", "exponent", "range", "bulbradius", "softness"):
         setattr(light, key, _SHADOW_LIGHT[key])
@@ -322,11 +304,8 @@ def _with_strip(views: np.ndarray, text: str, legend: np.ndarray) -> np.ndarray:
 
 
 def gif_durations(count: int, fps: int) -> list[int]:
-    """Per-frame GIF delays (ms, whole 1/100 s) whose running sum stays within 5 ms of k/fps.
-
-    A GIF stores delays in 1/100 s, so 30 fps as one delay plays at 33 (3/100 s) or 25 fps; mixing
-    3 and 4 averages to the asked rate.
-    """
+    """Per-frame GIF delays (ms, whole 1/100 s) whose running sum stays within 5 ms of k/fps:
+    30 fps as one delay would play at 33 or 25 fps; mixing 3 and 4 averages to the asked rate."""
     ticks = np.round(np.arange(count + 1) * _GIF_TICKS_PER_S / fps).astype(int)
     return (np.diff(ticks) * (1000 // _GIF_TICKS_PER_S)).tolist()
 
@@ -353,17 +332,11 @@ def _write_gif(path: Path, frames: Iterable[np.ndarray], fps: int) -> int:
 
 
 def write_video(path: str | Path, frames: Iterable[np.ndarray], fps: int) -> int:
-    """Streams frames to an MP4 (imageio's ffmpeg, libx264) or a GIF, chosen by extension.
+    """Streams frames ((H, W, 3) uint8, H and W even) to an MP4 (imageio's ffmpeg, libx264) or a
+    GIF (at most 50 fps), by extension; returns the number written.
 
-    The file is written under a temporary name beside `path` and renamed when complete; on any
-    error or interrupt (SIGTERM included, where the caller turns it into KeyboardInterrupt) the
-    ffmpeg process is closed and waited for, and nothing is left under either name.
-
-    Args:
-        path: output file ending in .mp4 or .gif (a GIF at most 50 fps).
-        frames: (H, W, 3) uint8 each, H and W even.
-    Returns:
-        The number of frames written.
+    Written under a temporary name and renamed when complete; on any error or interrupt (SIGTERM
+    included, as KeyboardInterrupt) ffmpeg is closed and waited for and nothing is left behind.
     """
     path = Path(path)
     suffix = path.suffix.lower()
