@@ -25,35 +25,27 @@ from arm_idp.datafile.format import (
 from arm_idp.world.cspace import pool_any
 from arm_idp.world.expert import bfs, usable_goals
 
-__all__ = ["ArmDataset", "LongerPaths", "CoarserGrids", "choose_bins", "read_scene", "SPLITS", "DatasetError", "open_checked", "file_attrs"]
-
+__all__ = ["ArmDataset", "LongerPaths", "CoarserGrids", "choose_bins", "read_scene", "SPLITS",
+           "DatasetError", "open_checked", "file_attrs"]
 
 _SPLIT_KEYS = ("workspace", "obstacles", "n_obstacles")  # per scene, not per resolution
 
 
 class ArmDataset(Dataset):
-    """One split at one resolution of a dataset file, read lazily one sample at a time.
+    """One split at one resolution `bins` of a dataset file, read lazily one sample at a time.
 
     The h5py handle is opened on first access in each process (DataLoader workers included), so
-    nothing but the path crosses a pickle.
+    nothing but the path crosses a pickle. with_image: include "workspace" (None: when the file
+    has images, True: require them). sdf_cap: include "sdf", `scene.signed_distance_px` to the
+    stored polygons clipped to +-sdf_cap (needs the images).
 
-    Args:
-        path: the .h5 file.
-        split: "train", "val" or "test".
-        bins: resolution n, one of the file's `bins`.
-        with_image: include "workspace"; None = when the file has images, True = require them.
-        sdf_cap: include "sdf", the signed distance (px) from each pixel centre to the stored
-            polygons' edges clipped to +-sdf_cap (`scene.signed_distance_px`; needs the images);
-            None: not read.
-
-    `__getitem__(i)` returns a dict of tensors: "occupancy" float32 (1, n, n); "goal_map" float32
-    (1, n, n) one-hot; "goal", "start" int64 (2,); "dist" int64 (n, n) (−1 occupied/unreachable);
-    "opt_actions" int64 (n, n) bitmask; "workspace" float32 (1, S, S) (see with_image); "sdf" float32
-    (1, S, S) (see sdf_cap); "index" int64 ().
+    An item is a dict of tensors: "occupancy" float32 (1, n, n); "goal_map" float32 (1, n, n)
+    one-hot; "goal", "start" int64 (2,); "dist" int64 (n, n) (−1 occupied/unreachable);
+    "opt_actions" int64 (n, n) bitmask; "workspace", "sdf" float32 (1, S, S); "index" int64 ().
     """
 
-    def __init__(self, path: str | os.PathLike, split: str, bins: int, with_image: bool | None = None,
-                 sdf_cap: float | None = None):
+    def __init__(self, path: str | os.PathLike, split: str, bins: int,
+                 with_image: bool | None = None, sdf_cap: float | None = None):
         self.path, self.split, self.bins = Path(path), split, int(bins)
         with open_checked(self.path) as f:
             self.attrs = file_attrs(f)
@@ -83,8 +75,8 @@ class ArmDataset(Dataset):
         return state
 
     def _datasets(self) -> dict[str, h5py.Dataset]:
-        """The h5py datasets of this split/resolution, opened once per process (h5py handles do
-        not survive fork or pickle; looking datasets up by name costs more than reading a sample)."""
+        """The h5py datasets of this split/resolution, opened once per process (handles do not
+        survive fork or pickle; looking datasets up by name costs more than reading a sample)."""
         if self._file is None or self._pid != os.getpid():
             try:  # checked at construction, but it may have been replaced or removed since
                 self._file, self._pid = h5py.File(self.path, "r"), os.getpid()
@@ -95,8 +87,7 @@ class ArmDataset(Dataset):
             if self.with_image:
                 self._ds["workspace"] = group["workspace"]
             if self.sdf_cap is not None:
-                self._ds["obstacles"], self._ds["n_obstacles"] = (group["obstacles"],
-                                                                  group["n_obstacles"])
+                self._ds.update({key: group[key] for key in ("obstacles", "n_obstacles")})
         return self._ds
 
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
@@ -106,25 +97,12 @@ class ArmDataset(Dataset):
         ds, n = self._datasets(), self.bins
         raw = {key: read_item(self.path, self.split, key if key in _SPLIT_KEYS else f"{n}/{key}",
                               d, index) for key, d in ds.items()}
-        goal = raw["goal"].astype(np.int64)
-        goal_map = np.zeros((1, n, n), np.float32)
-        goal_map[0, goal[0], goal[1]] = 1.0
-        item = {
-            "occupancy": torch.from_numpy(raw["occupancy"].astype(np.float32)[None]),
-            "goal_map": torch.from_numpy(goal_map),
-            "goal": torch.from_numpy(goal),
-            "start": torch.from_numpy(raw["start"].astype(np.int64)),
-            "dist": torch.from_numpy(raw["dist"].astype(np.int64)),
-            "opt_actions": torch.from_numpy(raw["opt_actions"].astype(np.int64)),
-            "index": torch.tensor(index, dtype=torch.int64),
-        }
+        item = _item(raw["occupancy"], raw["goal"].astype(np.int64),
+                     raw["start"].astype(np.int64), raw["dist"], raw["opt_actions"], index)
         if self.with_image:
             item["workspace"] = torch.from_numpy(raw["workspace"].astype(np.float32)[None])
         if self.sdf_cap is not None:
-            from arm_idp.world.scene import (  # local: only this path needs it
-                Scene,
-                signed_distance_px,
-            )
+            from arm_idp.world.scene import Scene, signed_distance_px  # local: only this path
 
             polygons = Scene.from_padded(raw["obstacles"], int(raw["n_obstacles"])).obstacles
             sdf = signed_distance_px(polygons, raw["workspace"], self.sdf_cap)
@@ -142,16 +120,11 @@ class LongerPaths(Dataset):
     stored resolution holds (a planner trained on 18-bin grids reaches only about 20 cells;
     docs/studies/transfer.md, "Where a transferred planner fails").
 
-    Each (n, n) occupancy grid is first upsampled `upsample` times (every cell a u x u block: the
-    same scene at u times the resolution, in coarse steps), then tiled `tile` x `tile` (a torus of
-    t times the side holding t² copies of the scene and one goal, so its paths are up to t times
-    longer). The goal keeps its cell (its block's first cell); BFS relabels the grid (expert.bfs).
-    The result is an (N, N) sample, N = n·u·t, in ArmDataset's format, without the workspace image
-    (it shows one scene at the stored resolution).
-
-    Args:
-        base: an ArmDataset (or a Subset of one) of C-space samples.
-        tile, upsample: factors >= 1.
+    Each (n, n) grid of `base` (an ArmDataset or a Subset of one) is upsampled `upsample` times
+    (every cell a u x u block: the same scene at u times the resolution), then tiled `tile` x
+    `tile` (a torus of t² copies of the scene and one goal, so paths are up to t times longer).
+    The goal keeps its block's first cell; BFS relabels the grid. The result is an (N, N) sample,
+    N = n·u·t, in ArmDataset's format without the workspace image.
     """
 
     def __init__(self, base: Dataset, tile: int = 1, upsample: int = 1):
@@ -167,43 +140,27 @@ class LongerPaths(Dataset):
         u, t = self.upsample, self.tile
         occupancy = item["occupancy"][0].numpy()
         occupancy = np.tile(np.kron(occupancy, np.ones((u, u), occupancy.dtype)), (t, t))
-        n, side = occupancy.shape[0], occupancy.shape[0] // t
+        side = occupancy.shape[0] // t
         goal = item["goal"] * u
         dist, opt_actions = bfs(occupancy, goal.tolist())
         # the first copy of the start that reaches the goal: a path that winds around the stored
         # torus ends at another copy of the goal, and one copy always lies on a path to this one
-        copies = [item["start"] * u + side * torch.tensor([a, b]) for a in range(t) for b in range(t)]
+        copies = [item["start"] * u + side * torch.tensor([a, b])
+                  for a in range(t) for b in range(t)]
         start = next(c for c in copies if dist[c[0], c[1]] >= 0)
-        goal_map = np.zeros((1, n, n), np.float32)
-        goal_map[0, goal[0], goal[1]] = 1.0
-        return {
-            "occupancy": torch.from_numpy(occupancy[None].astype(np.float32)),
-            "goal_map": torch.from_numpy(goal_map),
-            "goal": goal,
-            "start": start,
-            "dist": torch.from_numpy(dist.astype(np.int64)),
-            "opt_actions": torch.from_numpy(opt_actions.astype(np.int64)),
-            "index": item["index"],
-        }
+        return _item(occupancy, goal, start, dist, opt_actions, item["index"])
 
 
 class CoarserGrids(Dataset):
-    """C-space samples at 1/`factor` of their resolution, their labels recomputed: the coarse
+    """C-space samples of `base` at 1/`factor` of their resolution, labels recomputed: the coarse
     phases of `train --schedule coarse-to-fine` (a planner trained to its fixed point at 18 bins
-    costs a quarter of one at 36 per epoch: docs/studies/transfer.md), from a file that holds the
-    fine grids only.
+    costs a quarter of one at 36 per epoch: docs/studies/transfer.md), from the fine grids only.
 
-    The (n, n) grid is any-pooled to (n/f, n/f) (`cspace.pool_any`: a coarse cell is occupied iff
-    one of its fine cells is, the grid a direct sweep at n/f bins gives: docs/spec.md §3). The goal
-    keeps its coarse cell, or, when that cell is occupied or has no free neighbour, moves to the
-    nearest usable goal on the torus (the lowest index among equals); the start likewise to the
-    nearest cell reachable from it. BFS relabels the grid (expert.bfs). A grid with no usable goal
-    keeps its goal's cell (start there too) and has no labelled cell (the loss skips it). No
-    workspace image.
-
-    Args:
-        base: an ArmDataset (or a Subset of one) of C-space samples.
-        factor: f >= 1, dividing the resolution.
+    The grid is any-pooled (`cspace.pool_any`, what a direct sweep at n/f bins gives: docs/spec.md
+    §3). The goal keeps its coarse cell, or, when that is not a usable goal, moves to the nearest
+    usable one on the torus (lowest index among equals); the start likewise to the nearest cell
+    reachable from it; BFS relabels the grid. A grid with no usable goal keeps its goal's cell
+    (start there too) and no labelled cell (the loss skips it). No workspace image.
     """
 
     def __init__(self, base: Dataset, factor: int):
@@ -226,17 +183,24 @@ class CoarserGrids(Dataset):
         else:
             dist, opt_actions = bfs(occupancy, goal.tolist())
             start = _nearest(dist > 0, item["start"].numpy() // self.factor)
-        goal_map = np.zeros((1, n, n), np.float32)
-        goal_map[0, goal[0], goal[1]] = 1.0
-        return {
-            "occupancy": torch.from_numpy(occupancy[None].astype(np.float32)),
-            "goal_map": torch.from_numpy(goal_map),
-            "goal": torch.from_numpy(goal),
-            "start": torch.from_numpy(start),
-            "dist": torch.from_numpy(dist.astype(np.int64)),
-            "opt_actions": torch.from_numpy(opt_actions.astype(np.int64)),
-            "index": item["index"],
-        }
+        return _item(occupancy, goal, start, dist, opt_actions, item["index"])
+
+
+def _item(occupancy: np.ndarray, goal: Any, start: Any, dist: np.ndarray, opt_actions: np.ndarray,
+          index: Any) -> dict[str, torch.Tensor]:
+    """An item in ArmDataset's format (no image) from an (n, n) grid, its labels and (2,) cells."""
+    n = occupancy.shape[0]
+    goal_map = np.zeros((1, n, n), np.float32)
+    goal_map[0, goal[0], goal[1]] = 1.0
+    return {
+        "occupancy": torch.from_numpy(occupancy[None].astype(np.float32)),
+        "goal_map": torch.from_numpy(goal_map),
+        "goal": torch.as_tensor(goal),
+        "start": torch.as_tensor(start),
+        "dist": torch.from_numpy(dist.astype(np.int64)),
+        "opt_actions": torch.from_numpy(opt_actions.astype(np.int64)),
+        "index": torch.as_tensor(index, dtype=torch.int64),
+    }
 
 
 def _nearest(mask: np.ndarray, cell: np.ndarray) -> np.ndarray:
@@ -250,18 +214,10 @@ def _nearest(mask: np.ndarray, cell: np.ndarray) -> np.ndarray:
     return cells[np.argmin(np.minimum(gap, n - gap).sum(1))].astype(np.int64)
 
 
-# Mirroring the workspace in its x axis (y -> -y) maps (θ1, θ2) to (-θ1, -θ2): the image's rows and
-# both C-space axes reverse (cell i -> n-1-i), and the actions N <-> S, W <-> E (expert.ACTIONS).
 def choose_bins(path: str | os.PathLike, bins: int | None) -> tuple[int, str]:
-    """The resolution a CLI reads from a dataset file: `bins` when given (it must be stored), else
-    the file's only one, or with several the smallest (the paper's main task is 18x18).
-
-    Returns:
-        (n, note): note says how n was chosen, for the CLI to print ("" when `bins` was given).
-
-    Raises:
-        DatasetError: a bad file, or `bins` not stored in it.
-    """
+    """(n, note): the resolution a CLI reads from a dataset file, `bins` when given (DatasetError
+    unless stored), else the file's only one or the smallest (the paper's main task is 18x18);
+    note says how n was chosen, for the CLI to print ("" when `bins` was given)."""
     with open_checked(path) as f:
         available = sorted(int(n) for n in f.attrs["bins"])
     if bins is not None:
@@ -273,19 +229,10 @@ def choose_bins(path: str | os.PathLike, bins: int | None) -> tuple[int, str]:
 
 
 def read_scene(path: str | os.PathLike, split: str, index: int):
-    """Returns (Scene, mjcf str) of one stored sample, for replay.
-
-    The Scene is rebuilt from the stored polygons and the file's scene config; the MJCF string is
-    exactly what was stored (loadable by plain mujoco).
-
-    Raises:
-        DatasetError: a bad file, split or index, or a damaged chunk (naming split and index).
-    """
+    """(Scene rebuilt from the stored polygons and scene config, the stored MJCF string) of one
+    sample, for replay. DatasetError: a bad file, split or index, or a damaged chunk."""
     from arm_idp.config import from_dict
-    from arm_idp.world.scene import (  # local: training loaders need no mujoco/trimesh
-        Scene,
-        SceneConfig,
-    )
+    from arm_idp.world.scene import Scene, SceneConfig  # local: loaders need no mujoco/trimesh
 
     if split not in SPLITS:
         raise DatasetError(f"unknown split {split!r}; choose from {list(SPLITS)}")

@@ -1,16 +1,11 @@
 """No val/test problem is a training problem in disguise (docs/spec.md §6).
 
-The planners are equivariant to torus translations, so a C-space that is a roll of another (along
-θ1, θ2 or both) is the same problem. `translation_key` names a grid's class under rolls; when a
-complete file is finalised (a single run and a merge run the same code on the same arrays, so they
-agree), `redraw_duplicates` walks the samples in file order (train, val, test; index order) and
-replaces, by the caller's `redraw(split, index, attempt)`, every sample that
-  - in val or test, has at some stored resolution the key of an earlier sample (train, or an
-    earlier val/test one), or
-  - anywhere, has an all-free grid after the first one in the file (arm_idp.gen never stores one:
-    every all-free C-space is the same problem),
-trying attempts 1, 2, ... until none of its grids clash. The generator draws attempt k from
-SeedSequence([seed, split id, index, 2, k]).
+The planners are equivariant to torus translations, so a C-space that is a roll of another is the
+same problem; `translation_key` names a grid's class under rolls. When a complete file is
+finalised (single run and merge alike), `redraw_duplicates` walks the samples in file order and
+replaces, by `redraw(split, index, attempt)` with attempts 1, 2, ... until none of its grids
+clash, every sample that in val or test has at some resolution the key of an earlier sample, or
+anywhere has an all-free grid after the first one (every all-free C-space is the same problem).
 """
 from __future__ import annotations
 
@@ -52,18 +47,8 @@ def translation_key(grid: np.ndarray) -> bytes:
 
 
 def redraw_duplicates(f: h5py.File, redraw: Redraw | None) -> dict[str, int]:
-    """Applies the policy above to an open, complete, writable file.
-
-    Args:
-        f: the file.
-        redraw: (split, index, attempt) -> record; None: a clash is an error.
-
-    Returns:
-        {split: number of samples replaced}.
-
-    Raises:
-        DatasetError: a clash with no `redraw`, or one that every attempt repeats.
-    """
+    """Applies the policy above to an open, complete, writable file; returns {split: samples
+    replaced}. DatasetError: a clash with no `redraw`, or one that every attempt repeats."""
     bins = [int(n) for n in f.attrs["bins"]]
     groups = file_layout(f)
     seen: dict[int, set[bytes]] = {n: set() for n in bins}
@@ -83,7 +68,8 @@ def redraw_duplicates(f: h5py.File, redraw: Redraw | None) -> dict[str, int]:
                 keys = {n: translation_key(block[n][k]) for n in bins}
                 if clashes(keys, split):
                     index = int(group.attrs["start_index"]) + lo + k
-                    record, keys = _redraw(redraw, split, index, lambda ks: clashes(ks, split), bins)
+                    record, keys = _redraw(redraw, split, index,
+                                           lambda ks: clashes(ks, split), bins)
                     for name in groups:
                         group[name][lo + k] = record[name]
                     done += 1

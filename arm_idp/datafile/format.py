@@ -35,7 +35,7 @@ class DatasetError(ValueError):
 
 
 def shard_range(size: int, shard: int, n_shards: int) -> tuple[int, int]:
-    """Returns [start, stop) of the indices shard `shard` of `n_shards` covers in a split of `size`."""
+    """[start, stop) of the indices shard `shard` of `n_shards` covers in a split of `size`."""
     return size * shard // n_shards, size * (shard + 1) // n_shards
 
 
@@ -62,13 +62,9 @@ def file_layout(f: h5py.File) -> dict[str, tuple[tuple[int, ...], Any]]:
 
 
 def open_checked(path: str | os.PathLike, *, allow_shard: bool = False) -> h5py.File:
-    """Opens a dataset file read-only after checking it is a complete arm_idp dataset.
-
-    Raises:
-        DatasetError: missing, not HDF5 / truncated, foreign (no or wrong format attribute), of
-            another format version, a shard (unless allow_shard), a split group missing a
-            dataset or of the wrong length, or a header h5py cannot read (corrupt internals).
-    """
+    """Opens a dataset file read-only after checking it is a complete arm_idp dataset (else a
+    DatasetError: missing, not HDF5, foreign, another format version, a shard unless
+    allow_shard, a split group missing a dataset or of the wrong length, an unreadable header)."""
     path = Path(path)
     if not path.is_file():
         raise DatasetError(f"{path}: no such file")
@@ -120,8 +116,8 @@ def _check(f: h5py.File, path: Path, allow_shard: bool) -> None:
         raise DatasetError(f"{path}: dataset format version {version}, this arm_idp reads version "
                            f"{FORMAT_VERSION}; regenerate it with python -m arm_idp.gen")
     if f.attrs.get("shard") and not allow_shard:
-        raise DatasetError(f"{path}: is shard {f.attrs['shard']} of a dataset; merge the shards first "
-                           f"(python -m arm_idp.gen merge OUT SHARD...)")
+        raise DatasetError(f"{path}: is shard {f.attrs['shard']} of a dataset; merge the shards "
+                           "first (python -m arm_idp.gen merge OUT SHARD...)")
     try:
         groups = file_layout(f)
     except KeyError as err:
@@ -129,8 +125,7 @@ def _check(f: h5py.File, path: Path, allow_shard: bool) -> None:
     for split in SPLITS:
         if split not in f:
             raise DatasetError(f"{path}: incomplete, no {split!r} group")
-        group = f[split]
-        count = None
+        group, count = f[split], None
         for name, (shape, _) in groups.items():
             if name not in group:
                 raise DatasetError(f"{path}: incomplete, missing dataset {split}/{name}")
@@ -147,9 +142,7 @@ def file_attrs(f: h5py.File) -> dict[str, Any]:
     for key, value in f.attrs.items():
         if isinstance(value, bytes):
             value = value.decode()
-        elif isinstance(value, np.ndarray):
-            value = value.tolist()
-        elif isinstance(value, np.generic):
-            value = value.item()
+        elif isinstance(value, (np.ndarray, np.generic)):
+            value = value.tolist()  # a numpy scalar's is its Python value
         out[key] = value
     return out

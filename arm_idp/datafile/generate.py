@@ -2,22 +2,16 @@
 workspace image, expert labels -> one HDF5 file (`generate`).
 
 Determinism: sample `index` of split `s` draws everything (scene, then goal and start at each
-resolution in ascending order) from its own stream np.random.default_rng(SeedSequence([seed,
-SPLIT_IDS[s], index])), so the arrays do not depend on the worker count or on sharding. They do
-depend on the other splits' sizes through the duplicate redraws below (a val/test sample that
-repeats a train one is replaced, so more train scenes replace more of them: at 4 bins 12 of 20 val
-samples differ between 20 and 200 train scenes); a split's draws before redrawing do not. A scene
-is redrawn from the same stream when its C-space is all free at some resolution (every all-free
-C-space is one problem up to translation; the reference kept at most one), or has no usable
-(start, goal) pair (every free cell isolated).
+resolution in ascending order) from its own stream SeedSequence([seed, SPLIT_IDS[s], index]), so
+the arrays depend neither on the worker count nor on sharding; only the duplicate redraws depend
+on the other splits' sizes (more train scenes replace more val/test ones). A scene is redrawn
+from the same stream when its C-space is all free at some resolution or has no usable (start,
+goal) pair. A val/test sample that repeats an earlier C-space up to translation is replaced when
+the file is finalised by a scene from SeedSequence([seed, split id, index, REDRAW_STREAM,
+attempt]) (`SceneRedraw`, for arm_idp.datafile.duplicates).
 
-Duplicates: a val/test sample whose C-space at some resolution is a torus translation of a train
-one or of an earlier val/test one is replaced when the file is finalised (single run and merge
-alike) by a scene from the stream SeedSequence([seed, split id, index, REDRAW_STREAM, attempt]),
-attempt = 1, 2, ... (`SceneRedraw`, used by arm_idp.datafile.duplicates).
-
-Workers are 'spawn' processes (no inherited GL or fcl state); each keeps its own renderer and fcl
-caches, and the parent writes results in index order.
+Workers are 'spawn' processes (no inherited GL or fcl state) with their own renderer and fcl
+caches; the parent writes results in index order.
 """
 from __future__ import annotations
 
@@ -92,14 +86,8 @@ def scene_rng(seed: int, split: str, index: int) -> np.random.Generator:
 
 def draw_sample(cfg: GenConfig, split: str, index: int, rng: np.random.Generator | None = None
                 ) -> tuple[Scene, dict[int, np.ndarray], dict]:
-    """Draws the scene, its C-space grids and the expert labels of one sample (no image).
-
-    `rng` defaults to the sample's own stream `scene_rng(cfg.seed, split, index)`.
-
-    Returns:
-        scene; grids {n: (n, n) uint8}; labels {n: (start (2,), goal (2,), dist (n, n) int16,
-        opt_actions (n, n) uint8)}.
-    """
+    """(scene, grids {n: (n, n) uint8}, labels {n: `expert.sample_task`'s (start, goal, dist,
+    opt_actions)}) of one sample (no image), from `rng` or else the sample's own stream."""
     rng = scene_rng(cfg.seed, split, index) if rng is None else rng
     for _ in range(MAX_SCENE_DRAWS):
         scene = sample_scene(rng, cfg.scene)
@@ -117,7 +105,7 @@ def draw_sample(cfg: GenConfig, split: str, index: int, rng: np.random.Generator
 
 def make_record(cfg: GenConfig, split: str, index: int, renderer: render.WorkspaceRenderer,
                 rng: np.random.Generator | None = None) -> dict[str, Any]:
-    """Returns one sample as a dict keyed like the HDF5 split group (see arm_idp.datafile.format)."""
+    """One sample as a dict keyed like the HDF5 split group (see arm_idp.datafile.format)."""
     scene, grids, labels = draw_sample(cfg, split, index, rng)
     mjcf = scene.to_mjcf()
     obstacles, count = scene.padded(*cfg.obstacles_shape)
@@ -131,11 +119,8 @@ def make_record(cfg: GenConfig, split: str, index: int, renderer: render.Workspa
 
 
 class SceneRedraw:
-    """redraw(split, index, attempt) -> a fresh record from the sample's redraw stream.
-
-    Used in the writing process when a val/test C-space repeats an earlier one up to translation;
-    the renderer is made on first use only (the redraw is rare: about 1 % of val/test samples).
-    """
+    """redraw(split, index, attempt) -> a fresh record from the sample's redraw stream, in the
+    writing process; the renderer is made on first use (about 1 % of val/test samples redraw)."""
 
     def __init__(self, cfg: GenConfig):
         self.cfg = cfg
@@ -228,10 +213,8 @@ def generate(cfg: GenConfig, sizes: dict[str, int], out: str | os.PathLike, *, w
     from arm_idp.datafile.writer import DatasetWriter
 
     t0 = time.perf_counter()
-    ranges = {}
-    for split in SPLITS:
-        lo, hi = shard_range(sizes[split], *shard) if shard else (0, sizes[split])
-        ranges[split] = (lo, hi, sizes[split])
+    spans = {s: shard_range(sizes[s], *shard) if shard else (0, sizes[s]) for s in SPLITS}
+    ranges = {s: (*spans[s], sizes[s]) for s in SPLITS}
     tasks = [(split, i) for split in SPLITS for i in range(*ranges[split][:2])]
     attrs = {"seed": cfg.seed, "label": cfg.label, "scene_config": config_lib.to_json(cfg.scene),
              "arm_config": config_lib.to_json(ARM), "command_line": command_line,

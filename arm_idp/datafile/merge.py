@@ -15,19 +15,17 @@ _READ_BLOCK = 1024  # samples copied at a time
 # Header attributes that must agree across the shards of one dataset.
 _COMPATIBLE = ("format_version", "package_version", "seed", "bins", "label", "image_size",
                "scene_config", "sizes", "obstacles_shape", "render_method")
+# Header attributes the writer sets itself, not copied from the shards.
+_WRITTEN = ("format", "format_version", "package_version", "bins", "image_size", "obstacles_shape",
+            "sizes", "shard", "created", "redrawn")
 
 
 def merge(out: str | os.PathLike, shards: Sequence[str | os.PathLike], *, force: bool = False,
           command_line: str = "", redraw: Redraw | None = None) -> Path:
-    """Joins shard files into the file a single run with the same settings writes (identical arrays).
-
-    `redraw` must be what the single run used (arm_idp.gen passes its scene generator): the merged
-    file goes through the same duplicate policy as a single run's.
-
-    Raises:
-        DatasetError: a shard missing, truncated, foreign, incomplete, duplicated, out of range,
-            or with a header that disagrees with the first shard's.
-        FileExistsError: `out` exists and not force.
+    """Joins shard files into the file a single run with the same settings writes (identical
+    arrays): `redraw` must be the single run's (arm_idp.gen passes its scene generator). Raises
+    DatasetError for a shard missing, truncated, foreign, incomplete, duplicated, out of range or
+    disagreeing with the first shard's header; FileExistsError when `out` exists and not force.
     """
     files = []
     try:
@@ -62,18 +60,16 @@ def merge(out: str | os.PathLike, shards: Sequence[str | os.PathLike], *, force:
                 if int(g.attrs["start_index"]) != start or g["n_obstacles"].shape[0] != stop - start:
                     raise DatasetError(f"{shards[i]}: {split} holds the wrong index range for shard {k}/{total}")
         first = headers[0]
-        keep = {k: v for k, v in first.items() if k not in
-                ("format", "format_version", "package_version", "bins", "image_size", "obstacles_shape",
-                 "sizes", "shard", "created", "redrawn")}
+        keep = {k: v for k, v in first.items() if k not in _WRITTEN}
         keep["git_commit"] = ",".join(sorted({h["git_commit"] for h in headers}))
         keep["command_line"] = command_line or first.get("command_line", "")
         keep["merged_from"] = json.dumps([str(shards[i]) for i in order])
         bins = [int(n) for n in first["bins"]]
         ranges = {s: (0, sizes[s], sizes[s]) for s in SPLITS}
         src_names = list(file_layout(files[0]))
-        with DatasetWriter(out, bins=bins, ranges=ranges, attrs=keep, image_size=int(first["image_size"]),
-                           obstacles_shape=tuple(first["obstacles_shape"]), force=force,
-                           redraw=redraw) as w:
+        with DatasetWriter(out, bins=bins, ranges=ranges, attrs=keep, force=force, redraw=redraw,
+                           image_size=int(first["image_size"]),
+                           obstacles_shape=tuple(first["obstacles_shape"])) as w:
             for split in SPLITS:
                 for i in order:
                     src = files[i][split]

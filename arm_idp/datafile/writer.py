@@ -1,16 +1,12 @@
 """Atomic writer of the dataset file (layout in arm_idp.datafile.format).
 
-Every dataset is chunked in small blocks along N (one image per chunk; about _CHUNK_BYTES of grid
-data per chunk) and gzip-compressed (all but the variable-length `mjcf` strings), so a reader
-decompresses one sample's neighbourhood only. The file is written to a hidden temporary file in
-the target folder and renamed over the final name only when complete; any exception
-(KeyboardInterrupt included) deletes the temporary file.
-
-One writer per target at a time: a writer holds an exclusive lock (flock on `.NAME.lock` beside the
-target; the kernel drops it when its process dies, even by SIGKILL), so a second writer of the same
-file fails at once with OutputBusyError instead of silently replacing the first one's file. The
-temporary file is `.NAME.<pid>.<random>.tmp`: a SIGKILL leaves it behind, and the next writer of the
-same target removes the temporary files whose owner pid is no longer alive (never a live one's).
+Datasets are gzip-compressed (all but `mjcf`) in small chunks along N (one image, or about
+_CHUNK_BYTES of grids), so a reader decompresses one sample's neighbourhood only. The file is
+written to a hidden temporary file beside the target and renamed over it when complete; any
+exception (KeyboardInterrupt included) deletes it. An exclusive flock on `.NAME.lock` (dropped by
+the kernel when its holder dies) makes a second writer fail at once with OutputBusyError instead
+of silently replacing the first one's file; a SIGKILL leaves `.NAME.<pid>.<random>.tmp` behind,
+which the next writer removes once its owner pid is dead (never a live one's).
 """
 from __future__ import annotations
 
@@ -46,38 +42,21 @@ def _chunk_len(sample_bytes: int, n: int) -> int:
 
 
 class DatasetWriter:
-    """Writes one dataset file (or one shard) atomically; use as a context manager.
+    """Writes one dataset file (or one shard, `shard` "K/N") atomically; a context manager.
 
-        with DatasetWriter(path, bins=(18, 36), ranges={...}, attrs={...}) as w:
-            for split, record in ...:        # records in index order within each split
-                w.write(split, record)
-
-    A record is a dict keyed like the split group (`workspace`, `mjcf`, `obstacles`, `n_obstacles`,
-    `<n>/occupancy`, ...). On a clean exit a complete file goes through the duplicate policy
-    (arm_idp.datafile.duplicates) and the temporary file is renamed to `path`; on any exception it
-    is deleted.
-
-    Args:
-        path: final file name.
-        bins: resolutions stored.
-        ranges: {split: (start, stop, size)}: the indices this file holds and the split's full size.
-        attrs: provenance attributes (seed, label, scene_config, command_line, render_method, ...).
-        image_size: S of the workspace images.
-        obstacles_shape: (max obstacles, max vertices) of the padded polygons.
-        shard: "K/N" for a shard file, None for a complete file.
-        force: overwrite an existing `path`.
-        redraw: replaces samples the duplicate policy rejects (complete files only; None: a
-            rejected sample is an error).
-
-    Raises (on entering):
-        FileExistsError: `path` exists and not force (checked again under the lock).
-        OutputBusyError: another live process writes `path` now.
-        OSError: the folder cannot take the temporary file.
+    `write(split, record)` takes records (dicts keyed like the split group) in index order within
+    each split; `ranges` is {split: (start, stop, size)}, the indices this file holds and the
+    split's full size; `attrs` the provenance attributes. On a clean exit a complete file goes
+    through the duplicate policy (`redraw` replaces rejected samples; None: a rejection is an
+    error) and is renamed to `path`; on any exception it is deleted. Entering raises
+    FileExistsError (`path` exists and not force, checked again under the lock), OutputBusyError
+    (another live process writes `path`) or OSError (the folder cannot take the temporary file).
     """
 
-    def __init__(self, path: str | os.PathLike, *, bins: Sequence[int], ranges: dict[str, tuple[int, int, int]],
-                 attrs: dict[str, Any], image_size: int, obstacles_shape: Sequence[int] = (5, 7),
-                 shard: str | None = None, force: bool = False, redraw: Redraw | None = None):
+    def __init__(self, path: str | os.PathLike, *, bins: Sequence[int],
+                 ranges: dict[str, tuple[int, int, int]], attrs: dict[str, Any], image_size: int,
+                 obstacles_shape: Sequence[int] = (5, 7), shard: str | None = None,
+                 force: bool = False, redraw: Redraw | None = None):
         self.path = Path(path)
         self._redraw = redraw
         self.redrawn: dict[str, int] = {}  # after a clean exit: samples redrawn per split
@@ -118,11 +97,11 @@ class DatasetWriter:
 
     def _create(self) -> None:
         f = self._file
-        sizes = {s: self.ranges[s][2] for s in SPLITS}
-        header = {"format": FORMAT, "format_version": FORMAT_VERSION, "package_version": __version__,
-                  "git_commit": git_commit(), "bins": np.array(self.bins, np.int64),
-                  "image_size": self._image_size, "obstacles_shape": np.array(self._obstacles_shape),
-                  "sizes": json.dumps(sizes), "shard": self.shard or "",
+        header = {"format": FORMAT, "format_version": FORMAT_VERSION,
+                  "package_version": __version__, "git_commit": git_commit(),
+                  "bins": np.array(self.bins, np.int64), "image_size": self._image_size,
+                  "obstacles_shape": np.array(self._obstacles_shape), "shard": self.shard or "",
+                  "sizes": json.dumps({s: self.ranges[s][2] for s in SPLITS}),
                   "created": datetime.now(timezone.utc).isoformat(timespec="seconds")}
         header.update(self._attrs)
         for key, value in header.items():
@@ -138,8 +117,8 @@ class DatasetWriter:
                 kw = {} if name == "mjcf" else {"compression": _COMPRESSION,
                                                 "compression_opts": _COMPRESSION_LEVEL}
                 # maxshape=None along N lets a chunk exceed an empty (0-sample) split
-                group.create_dataset(name, shape=(count, *shape), maxshape=(None, *shape), dtype=dtype,
-                                     chunks=(chunk, *shape), **kw)
+                group.create_dataset(name, shape=(count, *shape), maxshape=(None, *shape),
+                                     dtype=dtype, chunks=(chunk, *shape), **kw)
 
     def write(self, split: str, record: dict[str, Any]) -> None:
         """Appends one sample to `split` (samples arrive in index order)."""
