@@ -31,6 +31,9 @@ def pyplot() -> Any:
 _FIG_DPI = 110
 _ARROW_LEN = 0.4  # cells
 _PANEL_SIZE = 2.6  # inches
+# the roles' colours (`arm_idp.palette`, as in the replay video) for matplotlib
+_START, _GOAL, _PATH, _OBSTACLE, _FREE = map(palette.rgba, (
+    palette.START, palette.GOAL, palette.PATH, palette.OBSTACLE, palette.FREE))
 
 
 # (key, panel, line style): a twin (train/loss equals train/planner_loss in the planner stage)
@@ -48,25 +51,21 @@ _PANELS = (("loss", "loss (log)"), ("validation", "% of cells / scenes"),
            ("solver iterations", "iterations"), ("relative residual", "residual (log)"))
 
 
+def _save(fig: Any, path: str | os.PathLike) -> None:
+    fig.savefig(path, dpi=_FIG_DPI)
+    pyplot().close(fig)
+
+
 def plot_curves(rows: list[dict[str, Any]], path: str | os.PathLike) -> None:
     """Writes `curves_figure(rows)` to path (nothing without rows)."""
-    plt = pyplot()
-
     if rows:
-        fig = curves_figure(rows)
-        fig.savefig(path, dpi=_FIG_DPI)
-        plt.close(fig)
+        _save(curves_figure(rows), path)
 
 
 def curves_figure(rows: list[dict[str, Any]]) -> Any:
-    """Learning curves from metrics.jsonl rows: losses, val %success / %optimal, solver stats.
-
-    Epochs are integer ticks; each training stage (mapper / planner / joint) is named above its
-    span, with a dotted line where it changes; validation shares are drawn in %.
-
-    Returns:
-        The matplotlib Figure (2 x 2 axes).
-    """
+    """Figure (2 x 2 axes) of the learning curves in metrics.jsonl rows: losses, val %success /
+    %optimal, solver stats. Each training stage is named above its span, a dotted line where it
+    changes."""
     plt = pyplot()
     from matplotlib.ticker import MaxNLocator
 
@@ -117,8 +116,9 @@ def _stage_spans(rows: list[dict[str, Any]]) -> list[tuple[int, int, str]]:
     return spans
 
 
-def _draw_path(ax: Any, path: list[tuple[int, int]], **kw: Any) -> None:
-    """Path on an imshow'd C-space (x = θ2 index j, y = θ1 index i), broken at the torus seam."""
+def _draw_path(ax: Any, path: list[tuple[int, int]], start: list[int], goal: list[int]) -> None:
+    """Path on an imshow'd C-space (x = θ2 index j, y = θ1 index i), broken at the torus seam,
+    and its start and goal cells."""
     xs, ys = [], []
     for k, (i, j) in enumerate(path):
         if k and (abs(i - path[k - 1][0]) > 1 or abs(j - path[k - 1][1]) > 1):
@@ -126,7 +126,9 @@ def _draw_path(ax: Any, path: list[tuple[int, int]], **kw: Any) -> None:
             ys.append(np.nan)
         xs.append(j)
         ys.append(i)
-    ax.plot(xs, ys, **kw)
+    ax.plot(xs, ys, color=_PATH, lw=1.8)
+    ax.plot(start[1], start[0], "o", color=_START, mec="white", ms=7)
+    ax.plot(goal[1], goal[0], "*", color=_GOAL, mec="white", ms=12)
 
 
 def _arm_points(cell: Tensor | tuple[int, int], n: int) -> np.ndarray:
@@ -134,10 +136,6 @@ def _arm_points(cell: Tensor | tuple[int, int], n: int) -> np.ndarray:
     q = cell_centers(n)[[int(cell[0]), int(cell[1])]]  # (2,) rad
     elbow, tip = forward_kinematics(q)
     return np.stack([np.zeros(2), elbow, tip])
-
-
-def _role(colour: tuple[int, int, int]) -> tuple[float, float, float, float]:
-    return palette.rgba(colour)
 
 
 # Policy cells coloured by action (N, W, S, E; docs/spec.md §4): light hues none of the roles use.
@@ -148,29 +146,17 @@ _MAX_ARROW_BINS = 18  # above this an arrow per cell is a dot: the colours alone
 
 def plot_scenes(run: Run, dataset: Any, indices: Iterable[int], path: str | os.PathLike) -> None:
     """Writes `scenes_figure(run, dataset, indices)` to path (nothing without indices)."""
-    plt = pyplot()
-
     indices = list(indices)
     if indices:
-        fig = scenes_figure(run, dataset, indices)
-        fig.savefig(path, dpi=_FIG_DPI)
-        plt.close(fig)
+        _save(scenes_figure(run, dataset, indices), path)
 
 
 def scenes_figure(run: Run, dataset: Any, indices: list[int]) -> Any:
-    """Figure of a few scenes: workspace, true C-space + path, planner input, value map, policy.
+    """Figure of a row of panels per sample index (at least one) of an ArmDataset (with images
+    when the run has a mapper): workspace, true C-space + path, planner input, value map, policy.
 
-    Colours are `arm_idp.palette`'s roles (start blue, goal green, path orange, obstacle dark
-    grey), as in the replay video; the policy panel colours each free cell by its greedy action
-    (with arrows up to 18 bins) and the value and probability panels have colour bars.
-
-    Args:
-        run: from load_run.
-        dataset: an ArmDataset (with images when the run has a mapper).
-        indices: sample indices (at least one), one row each.
-
-    Returns:
-        The matplotlib Figure (len(indices) x 5 panels, plus the colour bars).
+    Colours are `arm_idp.palette`'s roles, as in the replay video; the policy panel colours each
+    free cell by its greedy action (with arrows up to 18 bins).
     """
     plt = pyplot()
     from matplotlib.colors import ListedColormap
@@ -180,7 +166,7 @@ def scenes_figure(run: Run, dataset: Any, indices: list[int]) -> Any:
     cols = 5
     fig, axes = plt.subplots(len(indices), cols, squeeze=False,
                              figsize=(cols * _PANEL_SIZE * 1.1, len(indices) * _PANEL_SIZE + 0.7))
-    occupancy_cmap = ListedColormap([_role(palette.FREE), _role(palette.OBSTACLE)])
+    occupancy_cmap = ListedColormap([_FREE, _OBSTACLE])
     for row, idx in zip(axes, indices):
         sample = dataset[idx]
         pred = predict(run, sample)
@@ -190,23 +176,21 @@ def scenes_figure(run: Run, dataset: Any, indices: list[int]) -> Any:
         actions = pred["actions"][0].cpu().numpy()
         cells, status = rollout(actions, occ, start, goal)
         values = pred["info"].get("values")
-        vmap = (
-            (values[0, 0] if values is not None else pred["logits"][0].max(0).values).cpu().numpy()
-        )
+        vmap = values[0, 0] if values is not None else pred["logits"][0].max(0).values
+        vmap = vmap.cpu().numpy()
         ax = row[0]
         if "workspace" in sample:
             ax.imshow(sample["workspace"][0].numpy(), cmap=occupancy_cmap, vmin=0, vmax=1,
                       extent=(-1, 1, -1, 1))
-            for cell, colour in ((start, palette.START), (goal, palette.GOAL)):
+            for cell, colour in ((start, _START), (goal, _GOAL)):
                 pts = _arm_points(cell, n)
-                ax.plot(pts[:, 0], pts[:, 1], "-o", color=_role(colour), lw=2, ms=3)
+                ax.plot(pts[:, 0], pts[:, 1], "-o", color=colour, lw=2, ms=3)
             ax.set_xlabel("x (m)", fontsize=7)
             ax.set_ylabel("y (m)", fontsize=7)
         ax.set_title(f"scene {idx}: workspace", fontsize=8)
         ax = row[1]
         ax.imshow(occ, cmap=occupancy_cmap, vmin=0, vmax=1)
-        _draw_path(ax, cells, color=_role(palette.PATH), lw=1.8)
-        _draw_ends(ax, start, goal)
+        _draw_path(ax, cells, start, goal)
         ax.set_title(f"true C-space, path: {status} ({len(cells) - 1} steps, "
                      f"opt {int(sample['dist'][start[0], start[1]])})", fontsize=8)
         ax = row[2]
@@ -217,8 +201,7 @@ def scenes_figure(run: Run, dataset: Any, indices: list[int]) -> Any:
         ax = row[3]
         image = ax.imshow(np.ma.masked_where(occ > 0.5, vmap), cmap="viridis")
         fig.colorbar(image, ax=ax, fraction=0.046, pad=0.03, label="value")
-        _draw_path(ax, cells, color=_role(palette.PATH), lw=1.8)
-        _draw_ends(ax, start, goal)
+        _draw_path(ax, cells, start, goal)
         ax.set_title("value map, path", fontsize=8)
         _policy_panel(row[4], occ, actions, cells, start, goal)
         for a in row[1:]:
@@ -226,10 +209,10 @@ def scenes_figure(run: Run, dataset: Any, indices: list[int]) -> Any:
             a.set_ylabel("θ1 bin", fontsize=7)
             a.tick_params(labelsize=6)
         row[0].tick_params(labelsize=6)
-    roles = [Line2D([], [], color=_role(palette.START), marker="o", ls="-", label="start"),
-             Line2D([], [], color=_role(palette.GOAL), marker="*", ms=10, ls="-", label="goal"),
-             Line2D([], [], color=_role(palette.PATH), lw=2, label="path"),
-             Patch(color=_role(palette.OBSTACLE), label="obstacle")]
+    roles = [Line2D([], [], color=_START, marker="o", ls="-", label="start"),
+             Line2D([], [], color=_GOAL, marker="*", ms=10, ls="-", label="goal"),
+             Line2D([], [], color=_PATH, lw=2, label="path"),
+             Patch(color=_OBSTACLE, label="obstacle")]
     roles += [Patch(color=c, label=f"action {name}") for c, name in
               zip(_ACTION_COLOURS, _ACTION_NAMES)]
     fig.legend(handles=roles, loc="upper center", ncol=len(roles), fontsize=7, frameon=False)
@@ -242,7 +225,7 @@ def _policy_panel(ax: Any, occ: np.ndarray, actions: np.ndarray, cells: list, st
     """Each free cell coloured by its greedy action (arrows up to _MAX_ARROW_BINS), the path."""
     n = len(occ)
     policy = np.ones((n, n, 4))
-    policy[occ > 0.5] = _role(palette.OBSTACLE)
+    policy[occ > 0.5] = _OBSTACLE
     free = occ < 0.5
     policy[free, :3] = np.asarray(_ACTION_COLOURS)[actions[free]]
     ax.imshow(policy)
@@ -251,12 +234,5 @@ def _policy_panel(ax: Any, occ: np.ndarray, actions: np.ndarray, cells: list, st
         d = np.asarray(ACTION_DELTAS, dtype=float)[actions[free_i, free_j]]
         ax.quiver(free_j, free_i, d[:, 1] * _ARROW_LEN, d[:, 0] * _ARROW_LEN, angles="xy",
                   scale_units="xy", scale=1, width=0.006, color="0.25")
-    _draw_path(ax, cells, color=_role(palette.PATH), lw=1.8)
-    _draw_ends(ax, start, goal)
+    _draw_path(ax, cells, start, goal)
     ax.set_title("policy (greedy action), path", fontsize=8)
-
-
-def _draw_ends(ax: Any, start: list[int], goal: list[int]) -> None:
-    """Start and goal cells on a C-space panel (x = θ2 index, y = θ1 index)."""
-    ax.plot(start[1], start[0], "o", color=_role(palette.START), mec="white", ms=7)
-    ax.plot(goal[1], goal[0], "*", color=_role(palette.GOAL), mec="white", ms=12)

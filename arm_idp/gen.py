@@ -41,10 +41,8 @@ from arm_idp.world.scene import IMAGE_SIZE, SceneConfig
 
 _DEFAULT_OUT = "data/arm2dof.h5"
 _NAME_MAX = 255  # bytes in a file name on Linux and macOS file systems
-# --image-size: below 16 px an obstacle is a few pixels; at 1024 px the default splits hold
-# 15 GB of images
+# --image-size: below 16 px an obstacle is a few pixels; at 1024 the default splits hold 15 GB
 _IMAGE_SIZE_RANGE = (16, 1024)
-
 
 _bins_type = config_lib.int_type("bins", expert.MIN_BINS)
 _size_type = config_lib.int_type("sizes", 0)
@@ -79,11 +77,6 @@ def _check_out(parser: argparse.ArgumentParser, out: Path, force: bool, flag: st
         parser.error(f"output file name too long ({len(os.fsencode(out.name))} bytes; at most "
                      f"{_NAME_MAX - 32})")
     config_lib.check_output(parser, out, force, flag=flag)
-
-
-def _interrupted(err: KeyboardInterrupt) -> int:
-    """Says that nothing was written; returns 128 + the signal number (130 Ctrl-C, 143 SIGTERM)."""
-    return config_lib.report_interrupt(err, "no file written")
 
 
 def _write_failed(prog: str, out: Path, err: OSError) -> int:
@@ -148,8 +141,8 @@ def _merge_main(argv: list[str], command_line: str) -> int:
         parser.error(str(err))
     except OSError as err:
         return _write_failed(parser.prog, args.out, err)
-    except KeyboardInterrupt as err:
-        return _interrupted(err)
+    except KeyboardInterrupt as err:  # 128 + the signal number (130 Ctrl-C, 143 SIGTERM)
+        return config_lib.report_interrupt(err, "no file written")
     print(f"merged {len(args.shards)} shards into {args.out} in {time.perf_counter() - t0:.1f} s")
     return 0
 
@@ -183,8 +176,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(str(err))
     except OSError as err:
         return _write_failed(parser.prog, args.out, err)
-    except KeyboardInterrupt as err:
-        return _interrupted(err)
+    except KeyboardInterrupt as err:  # 128 + the signal number (130 Ctrl-C, 143 SIGTERM)
+        return config_lib.report_interrupt(err, "no file written")
     print(format_summary(stats, args.out, cfg))
     return 0
 

@@ -21,15 +21,12 @@ def gl_candidates() -> tuple[str, ...]:
 
 
 def select_gl_backend() -> str | None:
-    """Sets MUJOCO_GL to the first backend that makes a context: the current one, egl, osmesa.
+    """Sets MUJOCO_GL to the first backend that makes a context (`gl_candidates`); returns it.
 
-    MuJoCo fixes its backend when first imported (and a backend whose libraries are missing can
-    fail the import itself), so each one is probed in a subprocess before this process imports
-    mujoco. When none works MUJOCO_GL becomes "disable" (everything but rendering still works).
-
-    Returns:
-        The backend chosen, or None when none works (or mujoco was already imported with a backend
-        that could not be checked, in which case the renderer reports its own failure).
+    MuJoCo fixes its backend when first imported (a backend with missing libraries can fail the
+    import itself), so each is probed in a subprocess. When none works MUJOCO_GL becomes "disable"
+    and None is returned. Once mujoco is imported: MUJOCO_GL as set, unchecked (the renderer
+    reports its own failure).
     """
     if "mujoco" in sys.modules:
         return os.environ.get("MUJOCO_GL")

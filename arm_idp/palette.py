@@ -1,7 +1,5 @@
-"""One colour per role, shared by the video (MuJoCo view, C-space panel, legend) and the figures.
-
-Matplotlib's tab10 hues, so a figure and a video frame of the same scene agree: start blue, goal
-green, path orange, obstacle dark grey, arm purple, contact / blocked move red. Imports nothing,
+"""One colour per role, shared by the video (MuJoCo view, C-space panel, legend) and the figures:
+matplotlib's tab10 hues, so a figure and a video frame of the same scene agree. Imports nothing,
 so the learning side's figures and the motion stage's video both read it without crossing layers.
 """
 from __future__ import annotations

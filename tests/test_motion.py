@@ -165,7 +165,7 @@ def test_one_colour_per_role_in_panel_view_and_figures():
     assert video._GOAL_GHOST_RGBA[:3] == palette.rgba(palette.GOAL)[:3]    # the goal pose ghost
     assert video._TRACE_RGBA == palette.rgba(palette.PATH)
     assert video._CONTACT_RGBA == palette.rgba(palette.COLLISION)
-    assert figures._role(palette.START) == palette.rgba(palette.START)
+    assert figures._START == palette.rgba(palette.START)
     assert len({c for _, c in palette.LEGEND}) == len(palette.LEGEND)  # distinct colours
 
 
