@@ -1,19 +1,17 @@
 """Swept C-space occupancy of the 2-link arm by python-fcl (docs/spec.md §3).
 
-Soundness of label="swept": over a closed cell of half-width h around a centre configuration,
-every point of link 1 moves at most L1*h and every point of link 2 at most (L1 + 2*L2)*h
-(|e(a) - e(b)| <= |a - b|), so a capsule inflated by that much at the centre contains the link
-throughout the cell: if it touches nothing, the cell is free. An exact hit at a centre is a real
-collision. Cells whose inflated check hits are refined (bisection over θ1 for link 1; a quadtree
-over (θ1, θ2) for link 2, in rows link 1 leaves free); a cell still undecided at the finest depth
-(set by SweepConfig; tightness measured in tests/test_cspace.py) is occupied.
+Soundness of label="swept": over a closed cell of half-width h, link 1 moves at most L1*h and
+link 2 at most (L1 + 2*L2)*h, so a capsule inflated that much at the centre contains the link
+throughout the cell: if it touches nothing, the cell is free; an exact hit at a centre is a real
+collision. Cells whose inflated check hits are refined (bisection over θ1 for link 1, a quadtree
+over (θ1, θ2) for link 2); one undecided at the finest depth (SweepConfig) is occupied.
 
-The obstacles are one fcl BVHModel of the prisms' side walls, so a query is one call. Walls
-suffice: a capsule in z = 0 that meets a prism crosses a wall or lies wholly inside it, and the
-latter cannot free a colliding cell: link 1 always contains the base, outside every obstacle
-(docs/spec.md §2), and a link 2 wholly inside an obstacle puts the elbow there, so link 1 collides
-too. A bounding-disc test skips cells far from every obstacle. Link transforms at every (sub-)cell
-centre are cached per process (_Poses): the sub-cell centres at depth d are the n*2^d grid's.
+The obstacles are one fcl BVHModel of the prisms' side walls. Walls suffice: a capsule in z = 0
+meeting a prism crosses a wall or lies inside it, and the latter frees no colliding cell: link 1
+contains the base, outside every obstacle (docs/spec.md §2), and a link 2 inside an obstacle puts
+the elbow, hence link 1, there too. A bounding-disc test skips cells far from every obstacle. Link
+transforms at the (sub-)cell centres are cached per process (_Poses); depth d's centres are the
+n*2^d grid's cell centres.
 """
 from __future__ import annotations
 

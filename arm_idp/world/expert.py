@@ -70,12 +70,9 @@ def distances(occupancy: np.ndarray, goal) -> np.ndarray:
 def optimal_actions(dist: np.ndarray) -> np.ndarray:
     """(n, n) uint8 bitmask from `distances`' dist: bit a set iff action a leads to a free cell
     with dist one smaller (ties keep several bits); 0 at the goal and occupied/unreachable cells."""
-    n = dist.shape[0]
-    flat = dist.ravel()
-    table = neighbour_table(n)
+    n, flat = dist.shape[0], dist.ravel()
     mask = np.zeros(n * n, dtype=np.uint8)
-    for a in range(len(ACTIONS)):
-        nb = flat[table[a]]
+    for a, nb in enumerate(flat[neighbour_table(n)]):  # nb: the dist where action a leads
         # nb >= 0 excludes occupied/unreachable neighbours (whose −1 would equal a goal's dist − 1).
         mask |= ((flat > 0) & (nb >= 0) & (nb == flat - 1)).astype(np.uint8) << a
     return mask.reshape(n, n)
@@ -100,21 +97,17 @@ def usable_goals(occupancy: np.ndarray) -> np.ndarray:
     """(n, n) bool: free cells with a free neighbour, i.e. the goals for which a start ≠ goal
     exists."""
     occupancy = _check_occupancy(occupancy)
-    n = occupancy.shape[0]
     free = occupancy.ravel() == 0
-    has_free_nb = free[neighbour_table(n)].any(axis=0)
-    return (free & has_free_nb).reshape(n, n)
+    return (free & free[neighbour_table(len(occupancy))].any(axis=0)).reshape(occupancy.shape)
 
 
 def sample_task(occupancy: np.ndarray, rng: np.random.Generator, goal_mask: np.ndarray | None = None
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Draws a goal and a start (docs/spec.md §4) and labels them: (start, goal, dist,
-    opt_actions), start and goal (2,) int64 cells.
+    """(start, goal, dist, opt_actions), start and goal (2,) int64, drawn by docs/spec.md §4.
 
-    The goal is uniform over the free cells with a reachable partner (leaving the others out gives
-    the distribution of redrawing until a partner exists), within `goal_mask` (n, n) bool when
-    given; the start is uniform over the cells reachable from the goal, goal excluded. Exactly two
-    draws from `rng`. Raises NoStartGoalError when no allowed goal has a partner.
+    The goal is uniform over the free cells with a reachable partner (as redrawing until one has
+    would be) within `goal_mask` (n, n) bool when given; the start over the cells reachable from
+    the goal, goal excluded: two draws from `rng`. NoStartGoalError: no allowed goal qualifies.
     """
     occupancy = _check_occupancy(occupancy)
     n = occupancy.shape[0]

@@ -28,11 +28,9 @@ def rollout(
     """Follows the greedy policy `actions` ((n, n) in 0..3, numpy or torch) from the free cell
     `start` on the true C-space `occupancy` (1 = occupied) for at most max_steps (default n²).
 
-    Returns:
-        (path, status): the visited cells (i, j), start first, one move a step; status "reached"
-        (path ends at the goal), "blocked" (the next move enters an occupied cell, so the state
-        never changes again; that cell is not in the path), "loop" (the next cell was already
-        visited; path ends before the repeat) or "max_steps".
+    Returns (path, status): the visited cells (i, j), start first; status "reached", "blocked"
+    (the next move enters an occupied cell, so the state never changes again; that cell is not
+    in the path), "loop" (the next cell was already visited) or "max_steps".
     """
     a = as_numpy(actions)
     occ = as_numpy(occupancy) > OCCUPIED_THRESHOLD

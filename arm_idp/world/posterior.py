@@ -21,9 +21,8 @@ class Raster:
     closed nonzero-winding region of a loop), evaluated on a block of pixels at a time."""
 
     def __init__(self, size: int):
-        xs, ys = pixel_centers(size)
-        self.size, self.xs, self.ys = size, xs, ys
-        self.px = xs[1] - xs[0]
+        self.size, (self.xs, self.ys) = size, pixel_centers(size)
+        self.px = self.xs[1] - self.xs[0]
 
     def block(self, loop: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Rows and columns of the pixels within _PAD px of `loop`'s bounding box."""

@@ -10,7 +10,6 @@ import mujoco
 import numpy as np
 
 from arm_idp.world.scene import (
-    ARM_GROUP,
     IMAGE_SIZE,
     OBSTACLE_GROUP,
     Scene,
@@ -61,8 +60,7 @@ class WorkspaceRenderer:
         self.method = METHODS[0]
         self._opt = mujoco.MjvOption()
         self._opt.geomgroup[:] = 0
-        self._opt.geomgroup[OBSTACLE_GROUP] = 1
-        self._opt.geomgroup[ARM_GROUP] = 0  # the mask shows obstacles only (docs/spec.md §5)
+        self._opt.geomgroup[OBSTACLE_GROUP] = 1  # the mask shows obstacles only (docs/spec.md §5)
         self._opt.sitegroup[:] = 0
         self._viewport = mujoco.MjrRect(0, 0, size, size)
         self._rgb = np.zeros((size, size, 3), dtype=np.uint8)
@@ -168,12 +166,9 @@ class WorkspaceRenderer:
 
 
 def _quietly(open_gl) -> str | None:
-    """Runs open_gl(); returns None, or the first line of the Exception it raised.
-
-    A GLContext that fails in __init__ prints an AttributeError from its __del__ when collected
-    ("Exception ignored in: GLContext.__del__"): that noise alone is dropped, collecting the object
-    before the hook is put back.
-    """
+    """Runs open_gl(); returns None, or the first line of the Exception it raised. A GLContext
+    that fails in __init__ prints an AttributeError from its __del__ when collected: that noise
+    alone is dropped, collecting the object before the hook is put back."""
     previous = sys.unraisablehook
 
     def hook(unraisable) -> None:

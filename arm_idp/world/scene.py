@@ -94,11 +94,9 @@ class Scene:
     def convex_pieces(self) -> list[list[np.ndarray]]:
         """Per obstacle (3, 2) float64 CCW triangles whose union is the obstacle.
 
-        An obstacle is the nonzero-winding region of its loop, as in the reference's renderer. A
-        vertex-angle gap over π gives a loop that misses its slot centre and may cross itself, so
-        no fan is exact; a slab decomposition is. MuJoCo collides a mesh by its hull, so each
-        triangle is its own prism (docs/spec.md §2). The pieces depend on the vertices only.
-        """
+        An obstacle is the nonzero-winding region of its loop (the reference's). A vertex-angle gap
+        over π gives a loop that may cross itself, so no fan is exact; a slab decomposition is.
+        MuJoCo collides a mesh by its hull, hence a prism per triangle (docs/spec.md §2)."""
         return [_slab_pieces(poly) for poly in self.obstacles]
 
     def to_mjcf(self) -> str:
@@ -281,11 +279,10 @@ _MIN_PIECE_AREA = 1e-10  # m²: smaller triangles are slivers (MuJoCo meshes nee
 def _slab_pieces(poly: np.ndarray) -> list[np.ndarray]:
     """CCW triangles (list of (3, 2)) covering the nonzero-winding region of a vertex loop (k, 2).
 
-    Vertical lines through every vertex and every crossing of two edges cut the plane into slabs
-    in which no two edges cross; inside a slab, the region between two consecutive edges has one
-    winding number, and a run of nonzero bands between a lower and an upper edge is a convex
-    trapezoid. A run with the same two edges in the next slab continues the same trapezoid (fewer
-    pieces). Each trapezoid is split into two triangles (degenerate ones dropped).
+    Vertical lines through every vertex and edge crossing cut the plane into slabs where no two
+    edges cross; in a slab, a run of nonzero-winding bands between a lower and an upper edge is a
+    convex trapezoid, continued into the next slab while its two edges stay (fewer pieces), and
+    split into two triangles (degenerate ones dropped).
     """
     a, b = poly, np.roll(poly, -1, axis=0)
     k = len(poly)
