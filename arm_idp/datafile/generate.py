@@ -16,6 +16,7 @@ caches; the parent writes results in index order.
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import multiprocessing
 import os
@@ -124,13 +125,10 @@ class SceneRedraw:
 
     def __init__(self, cfg: GenConfig):
         self.cfg = cfg
-        self._renderer: render.WorkspaceRenderer | None = None
 
-    @property
+    @functools.cached_property
     def renderer(self) -> render.WorkspaceRenderer:
-        if self._renderer is None:
-            self._renderer = _new_renderer(self.cfg)
-        return self._renderer
+        return _new_renderer(self.cfg)
 
     def __call__(self, split: str, index: int, attempt: int) -> dict[str, Any]:
         rng = np.random.default_rng(np.random.SeedSequence(
@@ -138,9 +136,8 @@ class SceneRedraw:
         return make_record(self.cfg, split, index, self.renderer, rng)
 
     def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
+        if "renderer" in self.__dict__:  # made (cached_property stores it there)
+            self.__dict__.pop("renderer").close()
 
 
 # --- worker processes -------------------------------------------------------------------------
@@ -206,7 +203,7 @@ class GenStats:
 def generate(cfg: GenConfig, sizes: dict[str, int], out: str | os.PathLike, *, workers: int = 1,
              shard: tuple[int, int] | None = None, force: bool = False, command_line: str = "",
              progress: bool = True) -> GenStats:
-    """Generates a dataset (or shard `shard` = (K, N)) into `out`; returns the summary statistics."""
+    """Generates a dataset (or shard `shard` = (K, N)) into `out`; returns its statistics."""
     from tqdm import tqdm
 
     from arm_idp.datafile.format import shard_range
@@ -223,12 +220,12 @@ def generate(cfg: GenConfig, sizes: dict[str, int], out: str | os.PathLike, *, w
     stats = GenStats({s: 0 for s in SPLITS}, {n: [] for n in cfg.bins}, Counter(), set(), 0.0, 0.0)
     shard_name = f"{shard[0]}/{shard[1]}" if shard else None
     redraw = SceneRedraw(cfg)
-    with contextlib.closing(redraw), \
-            DatasetWriter(out, bins=cfg.bins, ranges=ranges, attrs=attrs, image_size=cfg.image_size,
-                                  obstacles_shape=cfg.obstacles_shape, shard=shard_name, force=force,
-                                  redraw=redraw) as writer, \
-            tqdm(total=len(tasks), unit="scene", disable=not config_lib.show_progress(progress),
-                 mininterval=0.5, file=sys.stderr) as bar:
+    with (contextlib.closing(redraw),
+          DatasetWriter(out, bins=cfg.bins, ranges=ranges, attrs=attrs, image_size=cfg.image_size,
+                        obstacles_shape=cfg.obstacles_shape, shard=shard_name, force=force,
+                        redraw=redraw) as writer,
+          tqdm(total=len(tasks), unit="scene", disable=not config_lib.show_progress(progress),
+               mininterval=0.5, file=sys.stderr) as bar):
         workers = min(workers, max(len(tasks), 1))
         if workers > 1:
             _ = redraw.renderer  # probe GL here, so a fallback is said once, not once per worker

@@ -82,7 +82,6 @@ class DatasetWriter:
             # re-checked under the lock: a writer that held it may have finished meanwhile
             if self.path.exists() and not self._force:
                 raise FileExistsError(f"{self.path} exists; pass --force to overwrite it")
-            # a SIGKILLed writer's .NAME.<pid>.<random>.tmp (never a live one's)
             remove_dead_temporaries(self.path.parent, f".{self.path.name}.", ".tmp")
             fd, self._tmp = tempfile.mkstemp(prefix=f".{self.path.name}.{os.getpid()}.",
                                              suffix=".tmp", dir=self.path.parent)

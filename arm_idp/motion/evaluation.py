@@ -53,11 +53,10 @@ def replay_video(mjcf: str, sample: dict[str, Any], actions: np.ndarray, bins: i
     until both are complete. Returns the report."""
     plan, execution, out_report, model = replay_sample(mjcf, sample, actions, bins, dynamic,
                                                        motion_cfg)
-    occupancy = _occupancy(sample, bins)
     caption = f"{policy}, {out_report['mode']}: {outcome(out_report)}"
     report_path = Path(out).with_suffix(".json")
     with replace_when_done(out) as video, replace_when_done(report_path) as tmp:
-        frames = render_video(model, execution, plan, occupancy, video, render_cfg,
+        frames = render_video(model, execution, plan, _occupancy(sample, bins), video, render_cfg,
                               caption=caption)
         out_report.update(policy=policy, **extra, video=str(out), frames=frames,
                           render=to_dict(render_cfg), motion=to_dict(motion_cfg),

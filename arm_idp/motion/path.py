@@ -48,13 +48,10 @@ def min_jerk_reference(waypoints: np.ndarray, samples: int) -> tuple[np.ndarray,
     segment time² (divide by step_time and step_time² for SI units)."""
     u = np.arange(samples) / samples  # (S,)
     diff = np.diff(waypoints, axis=0)[:, None]  # (T-1, 1, 2)
-    shape = [u ** 3 * (10 - 15 * u + 6 * u ** 2), 30 * u ** 2 * (1 - u) ** 2,
-             60 * u * (1 - u) * (1 - 2 * u)]
-    q = waypoints[:-1, None] + shape[0][None, :, None] * diff  # (T-1, S, 2)
-    out = [np.concatenate([q.reshape(-1, 2), waypoints[-1:]])]
-    for s in shape[1:]:
-        out.append(np.concatenate([(s[None, :, None] * diff).reshape(-1, 2), np.zeros((1, 2))]))
-    return tuple(out)
+    rates = (30 * u ** 2 * (1 - u) ** 2, 60 * u * (1 - u) * (1 - 2 * u))  # ds/du, d²s/du²
+    derivatives = [np.concatenate([(r[None, :, None] * diff).reshape(-1, 2), np.zeros((1, 2))])
+                   for r in rates]
+    return (interpolate(waypoints, samples, "min-jerk"), *derivatives)
 
 
 @dataclass

@@ -51,14 +51,13 @@ class GLUnavailableError(RuntimeError):
     """No OpenGL context could be made for MuJoCo's renderer."""
 
 
-# Panel colours (RGB uint8), one per role (motion.palette): the same in the MuJoCo view.
+# Panel colours (RGB uint8), one per role (arm_idp.palette): the same in the MuJoCo view.
 _FREE, _OCCUPIED, _PATH = palette.FREE, palette.OBSTACLE, palette.tint(palette.PATH)
 _START, _GOAL, _BLOCKED = palette.START, palette.GOAL, palette.COLLISION
 _CURRENT, _GRID, _DOT = palette.tint(palette.ARM), (200, 200, 200), palette.ARM
 _ARM_RGBA, _CONTACT_RGBA = palette.rgba(palette.ARM), palette.rgba(palette.COLLISION)
 _OBSTACLE_RGBA, _TRACE_RGBA = palette.rgba(palette.OBSTACLE), palette.rgba(palette.PATH)
-_START_GHOST_RGBA = palette.rgba(palette.START, 0.5)
-_GOAL_GHOST_RGBA = palette.rgba(palette.GOAL, 0.5)
+_START_GHOST_RGBA, _GOAL_GHOST_RGBA = (palette.rgba(c, 0.5) for c in (palette.START, palette.GOAL))
 _FLOOR_RGBA, _FLOOR_HALF = (0.94, 0.94, 0.91, 1.0), (1.0, 1.0, 0.001)  # visual backdrop, z = -depth
 _HEADLIGHT = {"ambient": 0.45, "diffuse": 0.6}  # brighter than MuJoCo's 0.1 / 0.4: flat top views
 _HEADLIGHT_WITH_SHADOWS = {"ambient": 0.35, "diffuse": 0.25}  # dimmer: leaves room for shadows

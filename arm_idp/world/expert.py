@@ -1,10 +1,8 @@
 """Expert labels on the C-space torus: BFS distances, optimal-action masks, start/goal
-(docs/spec.md §4). Numpy only, so the writer, the merge step and the metrics can relabel a stored
-occupancy grid without a scene.
-
-Occupancy is (n, n), 1 = occupied, axis 0 = θ1, axis 1 = θ2, index n ≡ 0 (docs/spec.md §3, §4).
-Action a moves by ACTION_DELTAS[a] (mod n): 0 = N (θ1 − 1), 1 = W (θ2 − 1), 2 = S (θ1 + 1),
-3 = E (θ2 + 1).
+(docs/spec.md §4), numpy only, so the writer, the merge step and the metrics can relabel a stored
+grid without a scene. Occupancy is (n, n), 1 = occupied, axis 0 = θ1, axis 1 = θ2, index n ≡ 0
+(docs/spec.md §3); action a moves by ACTION_DELTAS[a] (mod n): 0 = N (θ1 − 1), 1 = W (θ2 − 1),
+2 = S (θ1 + 1), 3 = E (θ2 + 1).
 """
 from __future__ import annotations
 
