@@ -87,7 +87,7 @@ class WorkspaceRenderer:
         if self._gl is None:
             return raster_workspace(scene, self.size)
         pieces = scene.convex_pieces()
-        key = self._template_key or (0, 0)  # grown when a scene has more pieces
+        key = self._template_key or (0, 0)  # (obstacles, pieces each), grown to fit the scene
         key = (max(key[0], len(pieces)), max([key[1], *(len(p) for p in pieces)]))
         target = self._get_template(key)
         model = target.model

@@ -96,7 +96,9 @@ class Scene:
 
         An obstacle is the nonzero-winding region of its loop (the reference's). A vertex-angle gap
         over π gives a loop that may cross itself, so no fan is exact; a slab decomposition is.
-        MuJoCo collides a mesh by its hull, hence a prism per triangle (docs/spec.md §2)."""
+        MuJoCo collides a mesh by its hull, hence a prism per triangle (docs/spec.md §2). The
+        pieces depend on the vertices only: a scene rebuilt from stored ones gets them bit for bit.
+        """
         return [_slab_pieces(poly) for poly in self.obstacles]
 
     def to_mjcf(self) -> str:
