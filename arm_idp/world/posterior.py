@@ -16,15 +16,13 @@ _THRESHOLDS = np.round(np.arange(0.05, 1.0, 0.05), 2)  # the rule's t, scanned
 _PAD = 3  # px: room around a moved polygon's box in which the image is compared
 
 
-
 class Raster:
     """The image convention of `render.raster_workspace` (a pixel is 1 iff its centre lies in the
     closed nonzero-winding region of a loop), evaluated on a block of pixels at a time."""
 
     def __init__(self, size: int):
-        xs, ys = pixel_centers(size)
-        self.size, self.xs, self.ys = size, xs, ys
-        self.px = xs[1] - xs[0]
+        self.size, (self.xs, self.ys) = size, pixel_centers(size)
+        self.px = self.xs[1] - self.xs[0]
 
     def block(self, loop: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Rows and columns of the pixels within _PAD px of `loop`'s bounding box."""
@@ -76,14 +74,9 @@ def in_support(loop: np.ndarray, slot: Slot, fraction: tuple[float, float]) -> b
 def sample_consistent(scene: Scene, slots: list[Slot] | None, raster: Raster,
                       rng: np.random.Generator, draws: int, thin: int,
                       step: float) -> tuple[list[list[np.ndarray]], float]:
-    """Polygon sets that rasterise to `scene`'s image, drawn from the prior restricted to it.
-
-    `slots` None: a uniform prior in the plane and no support test, for polygons fitted to an
-    image (which have no slots; experiments/probes/polygon_fit.py).
-
-    Returns:
-        (draws vertex-loop lists, the chain's acceptance rate).
-    """
+    """(draws vertex-loop lists, acceptance rate): polygon sets that rasterise to `scene`'s image,
+    drawn from the prior restricted to it. `slots` None: a uniform prior in the plane and no
+    support test, for polygons fitted to an image (experiments/probes/polygon_fit.py)."""
     loops = [loop.copy() for loop in scene.obstacles]
     image = raster.image(loops)
     fraction = scene.config.vertex_radius_fraction
