@@ -6,8 +6,11 @@ import contextlib
 import dataclasses
 import json
 import os
+import platform
 import re
+import signal
 import subprocess
+import sys
 import tempfile
 import types
 import typing
@@ -18,7 +21,6 @@ from typing import Any, TypeVar
 T = TypeVar("T")
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
-_FILE_MODE = 0o666  # what open() asks for a new file; the umask takes bits off
 
 
 def to_dict(cfg: Any) -> dict[str, Any]:
@@ -33,27 +35,18 @@ def to_json(cfg: Any) -> str:
 def from_dict(cls: type[T], d: dict[str, Any]) -> T:
     """Builds `cls` from a dict, lists as tuples where the field is a tuple; an unknown key
     raises TypeError, so a stale or foreign config cannot be loaded silently."""
-    hints = typing.get_type_hints(cls)
-    return cls(**{key: tuple(value) if isinstance(value, list) and _is_tuple_hint(hints.get(key))
-                  else value for key, value in d.items()})
-
-
-def _is_tuple_hint(hint: Any) -> bool:
-    return hint is tuple or typing.get_origin(hint) is tuple
-
-
-def _flag(name: str) -> str:
-    return "--" + name.replace("_", "-")
+    tuples = {key for key, hint in typing.get_type_hints(cls).items()
+              if hint is tuple or typing.get_origin(hint) is tuple}
+    return cls(**{key: tuple(value) if isinstance(value, list) and key in tuples else value
+                  for key, value in d.items()})
 
 
 def add_dataclass_args(parser: argparse.ArgumentParser, cls: type, *,
                        skip: tuple[str, ...] = ()) -> None:
-    """Adds one kebab-case flag per field of `cls` (scalars and tuples).
-
-    Field metadata: "help" (followed by "(default: X)" unless it says the default, or that is
-    None or empty), "required", "extend" (a list flag given twice adds up), "metavar". Every flag
-    defaults to None, so `dataclass_from_args` keeps the dataclass default of an unset flag.
-    """
+    """Adds one kebab-case flag per field of `cls` (scalars and tuples), each defaulting to None
+    so that `dataclass_from_args` keeps an unset flag's dataclass default. Field metadata: "help"
+    (with "(default: X)" unless it says the default, or that is None or empty), "required",
+    "extend" (a list flag given twice adds up), "metavar"."""
     hints = typing.get_type_hints(cls)
     for f in dataclasses.fields(cls):
         if f.name in skip or not f.init:
@@ -65,8 +58,8 @@ def add_dataclass_args(parser: argparse.ArgumentParser, cls: type, *,
             help_text = f"{help_text} (default: {shown})".strip()
         kind, nargs = _argparse_type(hints[f.name])
         extend = {"action": "extend"} if f.metadata.get("extend") else {}
-        parser.add_argument(_flag(f.name), type=kind, nargs=nargs, default=None, help=help_text,
-                            required=bool(f.metadata.get("required", False)),
+        parser.add_argument("--" + f.name.replace("_", "-"), type=kind, nargs=nargs, default=None,
+                            help=help_text, required=bool(f.metadata.get("required", False)),
                             metavar=f.metadata.get("metavar"), **extend)
 
 
@@ -98,13 +91,10 @@ def _value_types(hint: Any) -> list[Any]:
 
 
 def _is_instance(value: Any, kind: Any) -> bool:
-    if kind is float:
-        return isinstance(value, (int, float)) and not isinstance(value, bool)
-    if kind is int:
-        return isinstance(value, int) and not isinstance(value, bool)
-    if kind is tuple:
-        return isinstance(value, (list, tuple))
-    return isinstance(value, kind) if isinstance(kind, type) else True
+    if kind in (int, float) and isinstance(value, bool):  # JSON true is no number
+        return False
+    kinds = {float: (int, float), tuple: (list, tuple)}.get(kind, kind)
+    return isinstance(value, kinds) if isinstance(kind, type) else True
 
 
 def check_writable_dir(path: str | os.PathLike) -> None:
@@ -118,8 +108,7 @@ def check_writable_dir(path: str | os.PathLike) -> None:
     if not probe.is_dir():
         raise OSError(f"{target}: {probe} is not a directory")
     try:
-        with tempfile.TemporaryFile(dir=probe):
-            pass
+        tempfile.TemporaryFile(dir=probe).close()
     except OSError as e:
         raise OSError(f"cannot write in {probe}: {e.strerror or e}") from None
 
@@ -148,17 +137,15 @@ def file_mode() -> int:
     """The mode of a new file here: rw for all the umask allows (mkstemp's files are 0600)."""
     mask = os.umask(0)
     os.umask(mask)
-    return _FILE_MODE & ~mask
+    return 0o666 & ~mask  # what open() asks for a new file; the umask takes bits off
 
 
 @contextlib.contextmanager
 def replace_when_done(path: str | os.PathLike) -> Iterator[Path]:
-    """Yields a temporary name beside `path` that becomes `path` only when the block succeeds.
-
-    `.STEM.<pid>.<random>.tmp.SUFFIX` keeps the suffix (ffmpeg and matplotlib choose the format
-    by it) and the usual mode. It is removed on every exit path but SIGKILL; what a SIGKILLed
-    writer of the same `path` left is removed here (`remove_dead_temporaries`).
-    """
+    """Yields a temporary name beside `path` that becomes `path` only when the block succeeds:
+    `.STEM.<pid>.<random>.tmp.SUFFIX`, with the suffix (ffmpeg and matplotlib choose the format by
+    it) and the usual mode, removed on every exit path but SIGKILL; what a SIGKILLed writer of the
+    same `path` left is removed here (`remove_dead_temporaries`)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     remove_dead_temporaries(path.parent, f".{path.stem}.", f".tmp{path.suffix}")
@@ -218,8 +205,7 @@ def os_error_line(e: OSError) -> str:
 def _argparse_type(hint: Any) -> tuple[Any, Any]:
     origin = typing.get_origin(hint)
     if origin in (typing.Union, types.UnionType):
-        args = [a for a in typing.get_args(hint) if a is not type(None)]
-        return _argparse_type(args[0])
+        return _argparse_type(next(a for a in typing.get_args(hint) if a is not type(None)))
     if origin is tuple:
         args = typing.get_args(hint)
         return args[0], len(args) if Ellipsis not in args else "+"
@@ -257,14 +243,10 @@ def git_commit() -> str:
 
 def cpu_model() -> str:
     """The CPU's model name (Linux /proc/cpuinfo; else what `platform` knows)."""
-    import platform
-
-    try:
+    with contextlib.suppress(OSError):
         for line in Path("/proc/cpuinfo").read_text().splitlines():
             if line.startswith("model name"):
                 return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
     return platform.processor() or platform.machine() or "unknown"
 
 
@@ -272,7 +254,6 @@ def environment() -> dict:
     """What a run's numbers may depend on beyond its flags: Python, the platform, the CPU and
     the version of every installed distribution."""
     import importlib.metadata
-    import platform
 
     packages = {d.metadata["Name"].lower(): d.version for d in importlib.metadata.distributions()
                 if d.metadata["Name"]}
@@ -283,8 +264,6 @@ def environment() -> dict:
 
 def show_progress(progress: bool = True) -> bool:
     """Progress bars only on a terminal: in a job log a bar's redraws are thousands of lines."""
-    import sys
-
     return progress and sys.stderr.isatty()
 
 
@@ -326,11 +305,10 @@ def require_at_least(parser: argparse.ArgumentParser, **minimums: tuple[Any, int
 
 
 def set_threads(threads: int) -> None:
-    """Sets torch's intra-op thread count (imports torch: call it from learning-side CLIs only)."""
+    """Sets torch's intra-op thread count, >= 1 as every CLI checks (imports torch: call it from
+    learning-side CLIs only)."""
     import torch
 
-    if threads < 1:
-        raise ValueError(f"threads must be >= 1, got {threads}")
     torch.set_num_threads(threads)
 
 
@@ -363,17 +341,12 @@ class Interrupted(KeyboardInterrupt):
 
     @property
     def name(self) -> str:
-        import signal
-
         return signal.Signals(self.signum).name
 
 
 def report_interrupt(err: KeyboardInterrupt, what: str, prog: str = "") -> int:
     """Prints one line, "PROGinterrupted (SIGNAME): WHAT", for Ctrl-C or a SIGTERM that stopped
     the work; returns the exit status 128 + the signal number (130 Ctrl-C, 143 SIGTERM)."""
-    import signal
-    import sys
-
     signum = getattr(err, "signum", signal.SIGINT)  # a plain Ctrl-C KeyboardInterrupt has none
     print(f"{prog}interrupted ({signal.Signals(signum).name}): {what}", file=sys.stderr)
     return 128 + signum
@@ -411,7 +384,6 @@ def signals_as_interrupt() -> Iterator[None]:
     blocks run and the CLI can say where it stopped. A swallowed one is raised at the next
     check, at the latest when the block ends. Outside the main thread signals are left alone.
     """
-    import signal
 
     def handler(signum, frame):
         _received_signals.append(signum)
