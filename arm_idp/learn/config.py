@@ -10,18 +10,13 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
-from arm_idp.config import default_threads
+from arm_idp.config import default_threads, from_dict
 from arm_idp.nets.mapper import MAPPERS, canonical, config_cls, stored_name
 from arm_idp.nets.planners import PLANNERS, IterConfig
 from arm_idp.world.expert import MIN_BINS
 
 OPTIMIZERS = ("rmsprop", "adam")
 LR_DECAYS = ("constant", "cosine")
-# --schedule: the planner stage's epochs in phases, each (its weight in the epochs, factors of
-# --lr, --jac-weight and K, and the grid's pooling: 2 trains on grids of half the --bins).
-# "fixed-point": the three chained runs that reach ID-ConvGPPN's fixed point made one run
-# (docs/studies/fixed-point.md). "coarse-to-fine": those phases on grids pooled to half the bins,
-# then one full-resolution epoch at 4 x K, a quarter of the cost (docs/studies/transfer.md).
 DEFAULT_JAC_WEIGHT = 0.5  # --jac-weight of implicit planners: keeps them near a fixed point
 DEFAULT_EPOCHS = 22  # the planner's epochs under a constant schedule (else its weights' sum)
 DEFAULT_JOINT_EPOCHS = 3  # a workspace run's joint epochs after its mapper's, below 36 bins
@@ -33,13 +28,17 @@ DIVERGE_RESIDUAL, DIVERGE_SHARE = 0.5, 0.5
 # forward tolerance within K (plans may then change with K).
 UNCONVERGED_WARN = 0.1
 EVAL_BATCH_SIZE = 64  # validation and test batches (no gradient: larger than training's)
+# --schedule: the planner stage's epochs in phases, each (its weight in the epochs, factors of
+# --lr, --jac-weight and K, and the grid's pooling: 2 trains on grids of half the --bins).
+# "fixed-point": the three chained runs that reach ID-ConvGPPN's fixed point made one run
+# (docs/studies/fixed-point.md). "coarse-to-fine": those phases on grids pooled to half the bins,
+# then one full-resolution epoch at 4 x K, a quarter of the cost (docs/studies/transfer.md).
 SCHEDULES: dict[str, tuple[tuple[int, float, float, int, int], ...]] = {
     "constant": ((1, 1.0, 1.0, 1, 1),),
     "fixed-point": ((15, 1.0, 1.0, 1, 1), (5, 0.2, 2.0, 1, 1), (2, 0.1, 2.0, 2, 1)),
     "coarse-to-fine": ((15, 1.0, 1.0, 1, 2), (5, 0.2, 2.0, 1, 2), (2, 0.1, 2.0, 2, 2),
                        (1, 0.1, 2.0, 4, 1)),
 }
-_NO_PHASE = (1.0, 1.0, 1, 1)  # the factors of a run without a planner stage
 DEVICES = ("auto", "cpu", "cuda")
 # The planner on the true C-space first, so that the mapper stage is measured through a trained
 # planner (best.pt: `TrainConfig.chooses_best`).
@@ -146,17 +145,15 @@ class TrainConfig:
                 raise ValueError(f"unknown mapper {self.mapper!r}; choose from {sorted(MAPPERS)}")
         lowest = {"bins": MIN_BINS, "batch_size": 1, "epochs": 1, "train_limit": 1,
                   "val_limit": 1, "threads": 1, "tile": 1, "upsample": 1, "figure_scenes": 0,
-                  "workers": 0, "mapper_epochs": 0, "planner_epochs": 0}
-        for name, low in lowest.items():  # 0 samples or epochs would train nothing
+                  "workers": 0, "mapper_epochs": 0, "planner_epochs": 0, "jac_weight": 0,
+                  "sdf_weight": 0}
+        for name, low in lowest.items():  # 0 samples or epochs would train nothing; NaN fails
             value = getattr(self, name)
-            if value is not None and value < low:
+            if value is not None and not value >= low:
                 raise ValueError(f"{flag(name)} must be >= {low}, got {value}")
         for name in ("lr", "clip", "joint_lr"):
             if getattr(self, name) is not None and not getattr(self, name) > 0:
                 raise ValueError(f"{flag(name)} must be > 0, got {getattr(self, name)}")
-        for name in ("jac_weight", "sdf_weight"):
-            if getattr(self, name) is not None and not getattr(self, name) >= 0:
-                raise ValueError(f"{flag(name)} must be >= 0, got {getattr(self, name)}")
         if self.sdf_weight > 0 and self.mapper is None and self.init_mapper is None:
             raise ValueError(f"{flag('sdf_weight')} trains a mapper's sub-pixel stage: give "
                              "--mapper unet --mapper-opt subpixel=W")
@@ -205,8 +202,8 @@ class TrainConfig:
         phase of the planner stage (the last after it; all ones for a run without one)."""
         first, count = self.stage_span("planner")
         phases = SCHEDULES[self.planner_schedule]
-        if count == 0:
-            return _NO_PHASE
+        if count == 0:  # a run without a planner stage
+            return 1.0, 1.0, 1, 1
         whole = sum(p[0] for p in phases)  # each phase ends at its share of count, rounded half up
         ends = [(2 * count * sum(p[0] for p in phases[: i + 1]) + whole) // (2 * whole)
                 for i in range(len(phases))]
@@ -305,16 +302,14 @@ def planner_kwargs(cfg: TrainConfig) -> dict[str, Any]:
 
 
 def check_planner(cfg: TrainConfig, name: str, planner: Any) -> None:
-    """Raises ValueError when the flags ask planner `name` (its checked config `planner`,
-    `nets.planners.planner_config`) for what it cannot give."""
+    """ValueError when the flags ask planner `name` (checked config `planner`) for what it lacks."""
     if cfg.penalty > 0 and not (PLANNERS[name].implicit and planner.jac_samples > 0):
         raise ValueError(f"--jac-weight needs an implicit (id-) planner with jac_samples >= 1, "
                          f"got {name} with jac_samples={planner.jac_samples}")
 
 
 def check_mapper(cfg: TrainConfig, name: str, mapper: Any) -> None:
-    """Raises ValueError when the flags ask mapper `name` (its checked config `mapper`,
-    `nets.mapper.mapper_config`) for what it cannot give."""
+    """ValueError when the flags ask mapper `name` (checked config `mapper`) for what it lacks."""
     if cfg.sdf_weight > 0 and not getattr(mapper, "subpixel", 0):
         raise ValueError(f"{flag('sdf_weight')} needs the unet mapper's sub-pixel stage "
                          f"(--mapper-opt subpixel=W); this {name} mapper has none")
@@ -352,8 +347,6 @@ _PLANNER_FLAGS = ("k_bwd", "solver_fwd", "solver_bwd", "tol", "hidden", "l_q", "
 def runs_config_from(saved: dict[str, Any]) -> TrainConfig:
     """TrainConfig from a saved config.json: a missing key takes the value the run was trained
     with (`_LEGACY_DEFAULTS`), its mapper today's name (`mapper.stored_name`)."""
-    from arm_idp.config import from_dict
-
     d = {**_LEGACY_DEFAULTS, **saved["train"]}
     for key, value in _RETIRED.items():
         if key in d and d.pop(key) != value and value is not _ANY:
