@@ -12,6 +12,7 @@ import shlex
 import shutil
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -34,9 +35,6 @@ from arm_idp.nets.mapper import build_mapper
 from arm_idp.nets.mapper.kinematic import SDF_REACH, signed_distance_loss
 from arm_idp.nets.metrics import action_set_loss
 
-_UNCONVERGED_KEYS = ("unconverged", "fwd_unconverged", "bwd_unconverged")
-
-
 class TrainingError(RuntimeError):
     """The run cannot go on (non-finite loss, diverging solve); the message names epoch and step."""
 
@@ -45,9 +43,8 @@ DIVERGED_EXIT = 3  # train's exit status when the run diverged (its test.json ho
 
 
 class Diverged(TrainingError):
-    """Training left the finite, settled regime: a non-finite loss, gradient or weight, or a
-    forward solve that did not settle. A result of the run (its best checkpoint is tested and
-    flagged diverged, as the paper counts such runs), not a crash."""
+    """A non-finite loss, gradient or weight, or a forward solve that did not settle: a result
+    of the run (its best checkpoint is tested, flagged diverged, as the paper counts them)."""
 
 
 def make_optimizer(cfg: TrainConfig, params: list[nn.Parameter]) -> torch.optim.Optimizer:
@@ -69,8 +66,8 @@ def train_epoch(cfg: TrainConfig, stage: str, epoch: int, step: int, planner: nn
     for m in (planner, mapper):
         if m is not None:
             m.train()
-    sums: dict[str, float] = {}
-    counts: dict[str, float] = {}  # unconverged samples (summed, not averaged per step)
+    sums: Counter[str] = Counter()
+    counts: Counter[str] = Counter()  # unconverged samples (summed, not averaged per step)
     n_steps = 0
     bar = tqdm(loader, desc=f"epoch {epoch + 1}/{total} [{stage}]", leave=False,
                disable=not (d.main and show_progress(progress)), dynamic_ncols=True)
@@ -114,14 +111,11 @@ def train_epoch(cfg: TrainConfig, stage: str, epoch: int, step: int, planner: nn
         optimizer.step()
         n_steps += 1
         vals = {"loss": float(loss.detach()), "grad_norm": norm,
-                **{k: float(v.detach()) for k, v in parts.items()}}
-        for key in ("fwd_iters", "fwd_residual", "bwd_iters", "bwd_residual"):
-            if key in info:
-                vals[key] = float(info[key].detach().float().mean())
-        for k, v in vals.items():
-            sums[k] = sums.get(k, 0.0) + v
-        for k, v in _unconverged_counts(info).items():  # read after backward filled bwd_*
-            counts[k] = counts.get(k, 0.0) + v
+                **{k: float(v.detach()) for k, v in parts.items()},
+                **{k: float(info[k].detach().float().mean()) for k in
+                   ("fwd_iters", "fwd_residual", "bwd_iters", "bwd_residual") if k in info}}
+        sums.update(vals)
+        counts.update(_unconverged_counts(info))  # read after backward filled bwd_*
         bar.set_postfix(loss=f"{vals['loss']:.4f}")
     bar.close()
     keys, count_keys = sorted(sums), sorted(counts)
@@ -131,7 +125,8 @@ def train_epoch(cfg: TrainConfig, stage: str, epoch: int, step: int, planner: nn
     stats = {k: v / steps for k, v in zip(keys, reduced[: len(keys)])}
     total_counts = dict(zip(count_keys, reduced[len(keys) : -1]))
     if total_counts.get("samples"):  # shares over every sample of the epoch, all ranks
-        stats.update({k: total_counts[k] / total_counts["samples"] for k in _UNCONVERGED_KEYS})
+        stats.update({k: total_counts[k] / total_counts["samples"]
+                      for k in ("unconverged", "fwd_unconverged", "bwd_unconverged")})
     stats["steps"] = float(n_steps)
     return stats, step
 
@@ -166,14 +161,11 @@ def _step_loss(cfg: TrainConfig, stage: str, jac_weight: float, planner: nn.Modu
 
 def _divergence(cfg: TrainConfig, info: dict[str, Any]) -> tuple[float, float]:
     """(1.0 if the forward solve diverged else 0.0, share of the batch that did not settle).
-
-    A failing implicit planner's step stops being a contraction: its bounded state (ConvGPPN's
-    GRU lives in [-1, 1]) does not blow up but wanders, and its last step still moves it by a
-    large share of its norm, where a slow healthy solve ends small (0.02 in `make demo`). So a
-    sample has not settled when it missed its tolerance with a final relative residual above
-    DIVERGE_RESIDUAL, and the solve diverged when more than DIVERGE_SHARE of the batch has not.
-    Unrolled planners need no fixed point; a non-finite residual of any planner is divergence.
-    """
+    A failing implicit planner's bounded state (ConvGPPN's GRU: [-1, 1]) does not blow up but
+    wanders, its last step still large where a slow healthy solve ends small (0.02 in `make demo`):
+    a sample has not settled when it missed its tolerance with a final relative residual above
+    DIVERGE_RESIDUAL, the solve diverged when more than DIVERGE_SHARE of the batch has not.
+    Unrolled planners need no fixed point; a non-finite residual of any planner is divergence."""
     residual = info.get("fwd_residual")
     if residual is None:
         return 0.0, 0.0
@@ -203,9 +195,7 @@ def train(cfg: TrainConfig, out: Path, mode: str, d: Dist, argv: list[str], *,
     and the epoch last.pt holds, for the line an interrupt prints."""
     where = where if where is not None else {"epoch": 0, "step": 0, "saved": 0}
     seed_all(cfg.seed)
-    run_dir, staged, fresh = out, False, False
-    if d.main:
-        run_dir, staged, fresh = prepare_out(out, mode)
+    run_dir, staged, fresh = prepare_out(out, mode) if d.main else (out, False, False)
     barrier(d)
     try:
         _train(cfg, out, run_dir, staged, mode, d, argv, progress, where)
@@ -361,12 +351,11 @@ def _modules(cfg: TrainConfig, attrs: dict[str, Any], device: torch.device
                                           **planner_kwargs(cfg))
     else:
         planner = build_planner(cfg.planner, cfg.bins, **planner_kwargs(cfg))
+    mapper = None
     if cfg.init_mapper is not None:  # its weights and config
         mapper = runs.build_mapper_from(runs.read_checkpoint(Path(cfg.init_mapper) / "best.pt"))
     elif cfg.mapper:
         mapper = build_mapper(name=cfg.mapper, bins=cfg.bins, **mapper_kwargs(cfg, attrs))
-    else:
-        mapper = None
     return planner.to(device), None if mapper is None else mapper.to(device)
 
 
