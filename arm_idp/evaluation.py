@@ -38,9 +38,8 @@ POLICIES = ("planner", "bfs")
 def _batched(batch: dict[str, Tensor], device: torch.device) -> dict[str, Tensor]:
     """Moves a batch to `device`; a single sample (occupancy (1, n, n)) gains a batch axis."""
     single = batch["occupancy"].dim() == 3
-    return {
-        k: (v[None] if single else v).to(device) for k, v in batch.items() if isinstance(v, Tensor)
-    }
+    return {k: (v[None] if single else v).to(device) for k, v in batch.items()
+            if isinstance(v, Tensor)}
 
 
 def planner_input(mapper: nn.Module | None, batch: dict[str, Tensor]
@@ -98,11 +97,6 @@ def predict_actions(run: Run, batch: dict[str, Tensor], policy: str = "planner")
     return predict(run, batch, policy=policy)["actions"]
 
 
-def _mean_info(info: dict[str, Any], key: str) -> float | None:
-    v = info.get(key)
-    return None if v is None else float(torch.as_tensor(v, dtype=torch.float32).mean())
-
-
 @torch.no_grad()
 def evaluate_loader(planner: nn.Module, mapper: nn.Module | None,
                     loader: Iterable[dict[str, Tensor]], device: torch.device, *,
@@ -122,10 +116,8 @@ def evaluate_loader(planner: nn.Module, mapper: nn.Module | None,
     inter = union = 0.0  # occupied-cell counts over the whole loader (pooled IoU)
 
     def add(key: str, values: Tensor | float, weight: int) -> None:
-        if isinstance(values, Tensor) and values.dim() > 0:  # per-sample values
-            v = float(values.float().sum())
-        else:  # a batch mean
-            v = float(values) * weight
+        per_sample = isinstance(values, Tensor) and values.dim() > 0  # else a batch mean
+        v = float(values.float().sum()) if per_sample else float(values) * weight
         sums[key] = sums.get(key, 0.0) + v
 
     for batch in loader:
@@ -133,16 +125,14 @@ def evaluate_loader(planner: nn.Module, mapper: nn.Module | None,
         bsz = b["occupancy"].shape[0]
         chosen = choose_actions(planner, mapper, b, policy)
         logits, info, m_logits = chosen["logits"], chosen["info"], chosen["mapper_logits"]
-        pm = policy_metrics(chosen["actions"], b["occupancy"], b["goal"], start=b["start"],
-                            dist=b["dist"])
-        for key, v in pm.items():
+        for key, v in policy_metrics(chosen["actions"], b["occupancy"], b["goal"],
+                                     start=b["start"], dist=b["dist"]).items():
             add(key, v, bsz)
         if logits is not None:
             add("loss", action_set_loss(logits, b["opt_actions"], b["dist"]), bsz)
         for key in ("fwd_iters", "fwd_residual", "fwd_converged"):  # converged: IDP only
-            mean = _mean_info(info, key)
-            if mean is not None:
-                add(key, mean, bsz)
+            if info.get(key) is not None:
+                add(key, float(torch.as_tensor(info[key], dtype=torch.float32).mean()), bsz)
         if m_logits is not None:
             mm = mapper_metrics(m_logits, b["occupancy"])
             add("mapper_accuracy", mm["accuracy"], bsz)
@@ -263,24 +253,17 @@ class EvalConfig:
 
 def default_output(run_path: Path, cfg: EvalConfig, k: int | None, data: str, run_data: str,
                    bins: int | None = None) -> Path:
-    """RUN/eval-{split}-{checkpoint}-{k{K} or policy}[-tol{T}][-n{bins}][-data-{stem}]
-    [-limit{N}][-mapper-{run}][-executed{N}[-dynamic]].json: every setting that changes the
-    result is in the name, so one evaluation never takes another's file (`bins`: None at the
-    trained one)."""
-    chooser = f"k{k}" if cfg.policy == "planner" else cfg.policy
-    name = f"eval-{cfg.split}-{cfg.checkpoint}-{chooser}"
-    if cfg.tol is not None:
-        name += f"-tol{cfg.tol:g}"
-    if bins is not None:
-        name += f"-n{bins}"
-    if Path(data).resolve() != Path(run_data).resolve():
-        name += f"-data-{Path(data).stem}"
-    if cfg.limit is not None:
-        name += f"-limit{cfg.limit}"
-    if cfg.mapper_from is not None:
-        name += f"-mapper-{Path(cfg.mapper_from).name}"
-    if cfg.executed:
-        name += f"-executed{cfg.executed}" + ("-dynamic" if cfg.dynamic else "")
+    """RUN/eval-....json named by every setting that changes the result (docs/cli.md), so that one
+    evaluation never takes another's file (`bins`: None at the trained one)."""
+    tags = [f"k{k}" if cfg.policy == "planner" else cfg.policy,
+            f"tol{cfg.tol:g}" if cfg.tol is not None else "",
+            f"n{bins}" if bins is not None else "",
+            f"data-{Path(data).stem}" if Path(data).resolve() != Path(run_data).resolve() else "",
+            f"limit{cfg.limit}" if cfg.limit is not None else "",
+            f"mapper-{Path(cfg.mapper_from).name}" if cfg.mapper_from is not None else "",
+            f"executed{cfg.executed}" if cfg.executed else "",
+            "dynamic" if cfg.executed and cfg.dynamic else ""]
+    name = "-".join(["eval", cfg.split, cfg.checkpoint, *filter(None, tags)])
     return run_path / f"{name}.json"
 
 
