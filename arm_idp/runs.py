@@ -1,8 +1,7 @@
 """Trained runs: checkpoint format, atomic save, reload, and the run folder's files (metrics,
 the current test); choosing actions and scoring them is arm_idp.evaluation.
 
-Imported by `train`, `evaluate` and `replay`; it is not a CLI. A checkpoint is a flat dict
-(nanoGPT style)::
+A checkpoint is a flat dict (nanoGPT style)::
 
     format        int, CHECKPOINT_FORMAT
     planner       planner state_dict          planner_name, planner_bins, planner_config
@@ -72,17 +71,12 @@ def all_finite(*modules: nn.Module | None) -> bool:
                for t in (*m.parameters(), *m.buffers()) if t.is_floating_point())
 
 
-def _unwrap(m: nn.Module | None) -> nn.Module | None:
-    """The module inside a DistributedDataParallel wrapper (or the module itself)."""
-    return getattr(m, "module", m)
-
-
 def make_checkpoint(planner: nn.Module, mapper: nn.Module | None,
                     optimizer: torch.optim.Optimizer, *, epoch: int, step: int, best_val: float,
                     best_epoch: int, config: dict[str, Any], rng: dict[str, Any]
                     ) -> dict[str, Any]:
     """Builds the flat checkpoint dict described in the module docstring."""
-    planner, mapper = _unwrap(planner), _unwrap(mapper)
+    planner, mapper = (getattr(m, "module", m) for m in (planner, mapper))  # inside DDP
     return {
         "format": CHECKPOINT_FORMAT,
         "planner": planner.state_dict(), "planner_name": planner.name,
@@ -223,12 +217,10 @@ def checkpoint_epoch(path: str | os.PathLike) -> int:
 
 
 def current_test(run_dir: str | os.PathLike) -> dict[str, Any] | None:
-    """test.json, always with `epochs_done`, if it tests the run as it stands, else None.
-
-    Current when last.pt still holds its `epochs_done`: an extended run must not pass for
-    finished with its old numbers. Without last.pt (a published run) test.json stands; one from
-    before `epochs_done` existed stands when it is newer than last.pt.
-    """
+    """test.json, always with `epochs_done`, if it tests the run as it stands (last.pt still holds
+    its `epochs_done`: an extended run must not pass for finished with its old numbers), else
+    None. Without last.pt (a published run) test.json stands; one from before `epochs_done`
+    existed stands when it is newer than last.pt."""
     run_dir = Path(run_dir)
     try:
         test = json.loads((run_dir / "test.json").read_text())
