@@ -11,7 +11,9 @@ from pathlib import Path
 from typing import Any
 
 from arm_idp.config import add_dataclass_args, check_field_types, dataclass_from_args
-from arm_idp.learn.config import TRAIN_OPTS, TrainConfig, flag, parse_opts
+from arm_idp.learn.config import TRAIN_OPTS, TrainConfig, flag, parse_opts, runs_config_from
+from arm_idp.learn.resolve import ConfigError
+from arm_idp.runs import CONFIG_FILE
 
 # fields that may differ on --resume: how long, where and how fast, not what is trained
 RESUME_MAY_CHANGE = ("epochs", "workers", "device", "figure_scenes", "threads")
@@ -109,10 +111,6 @@ def changed_flags(saved: TrainConfig, cfg: TrainConfig, names: list[str] | None 
 def resumed_config(cfg: TrainConfig, given: list[str]) -> TrainConfig:
     """The config saved in cfg.out, with the RESUME_MAY_CHANGE fields the command line gave
     (`given`) taken from `cfg`; ConfigError when any other differs."""
-    from arm_idp.learn.config import runs_config_from
-    from arm_idp.learn.resolve import ConfigError
-    from arm_idp.runs import CONFIG_FILE
-
     if cfg.out is None:
         raise ConfigError("--resume needs --out RUN_DIR")
     saved_path = Path(cfg.out) / CONFIG_FILE

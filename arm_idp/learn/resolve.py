@@ -9,6 +9,7 @@ from collections.abc import Collection
 from pathlib import Path
 from typing import Any
 
+from arm_idp import runs
 from arm_idp.config import check_field_types, default_threads, resolve_device
 from arm_idp.learn.config import (TrainConfig, check_mapper, check_planner, mapper_kwargs,
                                   parse_opts, planner_kwargs)
@@ -23,14 +24,10 @@ class ConfigError(ValueError):
 def resolve(cfg: TrainConfig, given: Collection[str] = (), *, resumed: bool = False,
             files: bool = True, attrs: dict[str, Any] | None = None
             ) -> tuple[TrainConfig, list[str]]:
-    """(`cfg` checked, with what its files decide filled in; notes to print).
-
-    `given`: the fields the user set (an unset --bins is the file's; an unset --planner or --k
-    follows --init-planner). `resumed`: a saved run's config (it keeps its planner name).
-    `files=False` (a grid or recipe whose files are not made yet) checks the config alone, the
-    mapper against the file attributes `attrs`.
-    """
-    from arm_idp import runs
+    """(`cfg` checked, with what its files decide filled in; notes to print). `given`: the fields
+    the user set (an unset --bins is the file's; an unset --planner or --k follows --init-planner).
+    `resumed`: a saved run's config (it keeps its planner name). `files=False` (a grid or recipe
+    whose files are not made yet) checks the config alone, the mapper against file `attrs`."""
     from arm_idp.dataset import DatasetError
 
     notes: list[str] = []
@@ -70,11 +67,9 @@ def resolve(cfg: TrainConfig, given: Collection[str] = (), *, resumed: bool = Fa
                                                            **planner_kwargs(cfg)))
         except (TypeError, ValueError) as e:
             raise ConfigError(f"bad planner config: {e}") from None
-    except (DatasetError, runs.RunError) as e:
-        raise ConfigError(str(e)) from None
     except ConfigError:
         raise
-    except (TypeError, ValueError) as e:
+    except (DatasetError, TypeError, ValueError) as e:  # RunError is a ValueError
         raise ConfigError(str(e)) from None
     return cfg, notes
 
@@ -110,8 +105,6 @@ def _init_planner_config(cfg: TrainConfig, given: Collection[str], resumed: bool
     """(config, a note or ""): the planner of --init-planner's checkpoint `ck` (or --planner,
     the other form of its family: `convgppn` and `id-convgppn` share their parameters) and, at
     another resolution, its K scaled by bins / trained bins unless --k is given."""
-    from arm_idp import runs
-
     held = ck["planner_name"]
     family = held.removeprefix("id-")
     name = cfg.planner if resumed else held  # a resumed run keeps the name it chose
@@ -136,8 +129,6 @@ def _init_mapper_config(cfg: TrainConfig, given: Collection[str], attrs: dict[st
                         ) -> TrainConfig:
     """The config of a run whose mapper starts from --init-mapper's best.pt, which must fit
     --bins and the file's images (`attrs`); its config travels with its weights."""
-    from arm_idp import runs
-
     try:
         ck = runs.read_checkpoint(Path(cfg.init_mapper) / "best.pt")
     except runs.RunError as e:

@@ -4,14 +4,21 @@ says what the run is and where it ran."""
 
 from __future__ import annotations
 
+import datetime
 import json
 import os
 import shutil
 from pathlib import Path
 from typing import Any
 
+import torch
+import torch.distributed as dist
+
+from arm_idp import __version__, runs
 from arm_idp.config import (REPO_ROOT, check_writable_dir, environment, git_commit, pid_alive,
                             replace_when_done, to_dict)
+from arm_idp.learn.config import STAGES
+from arm_idp.learn.resolve import ConfigError
 
 RUNS_DIR = "runs"  # where a run without --out goes, as runs/{planner}-n{bins}-s{seed}-{stamp}
 
@@ -19,11 +26,6 @@ RUNS_DIR = "runs"  # where a run without --out goes, as runs/{planner}-n{bins}-s
 def run_folder(cfg: Any, resume: bool, force: bool) -> tuple[Path, str, list[str]]:
     """(folder, mode, notes) of a run about to start, checked before anything is written: mode
     "new", "force", "resume" or "finished" (a resume with nothing to do: the last note says so)."""
-    import datetime
-
-    from arm_idp import runs
-    from arm_idp.learn.resolve import ConfigError
-
     stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
     name = f"{cfg.planner}-n{cfg.bins}-s{cfg.seed}-{stamp}"
     out = Path(cfg.out) if cfg.out else Path(RUNS_DIR) / name
@@ -59,25 +61,17 @@ def staging_dir(out: Path, tag: str) -> Path:
     return out.parent / f".{out.name}.{tag}-{os.getpid()}"
 
 
-def remove_dead_staging(out: Path) -> None:
-    """Removes staged new runs of `out` whose process died (SIGKILL leaves them), never a live
-    process's."""
-    for path in out.parent.glob(f".{out.name}.new-*"):
-        pid = path.name.rsplit("-", 1)[-1]
-        if pid.isdigit() and not pid_alive(int(pid)):
-            shutil.rmtree(path, ignore_errors=True)
-
-
 def prepare_out(out: Path, mode: str) -> tuple[Path, bool, bool]:
-    """(directory this run writes to, staged beside `out`, a fresh directory of this run's).
-
-    A --force run writes into a hidden sibling until its first checkpoint (`commit_staged`), so
-    a run killed early loses neither run; one stopped before it removes what it wrote (nothing
-    of it could be resumed), so the same command then works again.
-    """
+    """(directory this run writes to, staged beside `out`, a fresh directory of this run's). A
+    --force run writes into a hidden sibling until its first checkpoint (`commit_staged`), so a
+    run killed early loses neither run; one stopped before it removes what it wrote (nothing of
+    it could be resumed), so the same command then works again."""
     if mode == "force" and out.exists() and any(out.iterdir()):
         out = out.resolve()  # "--out ." cannot be renamed, its resolved path can
-        remove_dead_staging(out)
+        for path in out.parent.glob(f".{out.name}.new-*"):  # staged runs SIGKILL left behind
+            pid = path.name.rsplit("-", 1)[-1]
+            if pid.isdigit() and not pid_alive(int(pid)):
+                shutil.rmtree(path, ignore_errors=True)
         staged = staging_dir(out, "new")
         shutil.rmtree(staged, ignore_errors=True)
         staged.mkdir(parents=True)
@@ -106,11 +100,6 @@ def config_document(cfg: Any, planner: Any, mapper: Any, attrs: dict[str, Any], 
                     argv: list[str]) -> dict[str, Any]:
     """config.json: the run's TrainConfig, its stages, planner and mapper (name, config,
     parameter count), the data file's attributes, and where and how it ran."""
-    import torch
-    import torch.distributed as dist
-
-    from arm_idp import __version__
-    from arm_idp.learn.config import STAGES
 
     def module(m: Any) -> dict[str, Any]:
         return {"name": m.name, "config": dict(m.config),
