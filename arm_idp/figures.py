@@ -63,9 +63,8 @@ def plot_curves(rows: list[dict[str, Any]], path: str | os.PathLike) -> None:
 
 
 def curves_figure(rows: list[dict[str, Any]]) -> Any:
-    """Figure (2 x 2 axes) of the learning curves in metrics.jsonl rows: losses, val %success /
-    %optimal, solver stats. Each training stage is named above its span, a dotted line where it
-    changes."""
+    """2 x 2 axes of metrics.jsonl rows' curves (losses, validation, solver stats), each training
+    stage named above its span, a dotted line where it changes."""
     plt = pyplot()
     from matplotlib.ticker import MaxNLocator
 
@@ -79,27 +78,23 @@ def curves_figure(rows: list[dict[str, Any]]) -> Any:
             wide = style == "-"
             ax[panel].plot(ep, values, style, ms=4, lw=5 if wide else 1.3, label=key,
                            alpha=0.4 if wide else 0.9, zorder=1 if wide else 2)
+    spans = _stage_spans(rows)
     for a, (title, ylabel) in zip(ax, _PANELS):
         a.set_title(title, pad=14)
-        a.set_ylabel(ylabel)
-    ax[0].set_yscale("log")
-    ax[3].set_yscale("log")
-    ax[_PERCENT_PANEL].set_ylim(0, 102)
-    spans = _stage_spans(rows)
-    for a in ax:
+        a.set(xlabel="epoch", ylabel=ylabel, xlim=(min(ep) - 0.5, max(ep) + 0.5),
+              yscale="log" if ylabel.endswith("(log)") else "linear")
         for lo, hi, stage in spans:
             if lo > spans[0][0]:
                 a.axvline(lo - 0.5, color="grey", ls=":", lw=1)
             a.text((lo + hi) / 2, 1.0, stage, transform=a.get_xaxis_transform(), ha="center",
                    va="bottom", fontsize=8, color="dimgrey")
-        a.set_xlabel("epoch")
         a.xaxis.set_major_locator(MaxNLocator(integer=True))
-        a.set_xlim(min(ep) - 0.5, max(ep) + 0.5)
         if a.get_legend_handles_labels()[0]:
             a.legend(fontsize=7)
         else:  # e.g. the solver panels of an explicit (unrolled) planner
             a.text(0.5, 0.5, "not recorded for this run", transform=a.transAxes, ha="center",
                    color="grey")
+    ax[_PERCENT_PANEL].set_ylim(0, 102)
     fig.tight_layout()
     return fig
 
@@ -119,14 +114,10 @@ def _stage_spans(rows: list[dict[str, Any]]) -> list[tuple[int, int, str]]:
 def _draw_path(ax: Any, path: list[tuple[int, int]], start: list[int], goal: list[int]) -> None:
     """Path on an imshow'd C-space (x = θ2 index j, y = θ1 index i), broken at the torus seam,
     and its start and goal cells."""
-    xs, ys = [], []
-    for k, (i, j) in enumerate(path):
-        if k and (abs(i - path[k - 1][0]) > 1 or abs(j - path[k - 1][1]) > 1):
-            xs.append(np.nan)
-            ys.append(np.nan)
-        xs.append(j)
-        ys.append(i)
-    ax.plot(xs, ys, color=_PATH, lw=1.8)
+    cells = np.asarray(path, dtype=float).reshape(-1, 2)
+    seams = np.nonzero(np.abs(np.diff(cells, axis=0)).max(1, initial=0) > 1)[0] + 1
+    cells = np.insert(cells, seams, np.nan, axis=0)
+    ax.plot(cells[:, 1], cells[:, 0], color=_PATH, lw=1.8)
     ax.plot(start[1], start[0], "o", color=_START, mec="white", ms=7)
     ax.plot(goal[1], goal[0], "*", color=_GOAL, mec="white", ms=12)
 
@@ -152,12 +143,8 @@ def plot_scenes(run: Run, dataset: Any, indices: Iterable[int], path: str | os.P
 
 
 def scenes_figure(run: Run, dataset: Any, indices: list[int]) -> Any:
-    """Figure of a row of panels per sample index (at least one) of an ArmDataset (with images
-    when the run has a mapper): workspace, true C-space + path, planner input, value map, policy.
-
-    Colours are `arm_idp.palette`'s roles, as in the replay video; the policy panel colours each
-    free cell by its greedy action (with arrows up to 18 bins).
-    """
+    """A row of panels per sample index (at least one) of an ArmDataset (with images when the run
+    has a mapper): workspace, true C-space + path, planner input, value map, policy (by action)."""
     plt = pyplot()
     from matplotlib.colors import ListedColormap
     from matplotlib.lines import Line2D
@@ -170,20 +157,18 @@ def scenes_figure(run: Run, dataset: Any, indices: list[int]) -> Any:
     for row, idx in zip(axes, indices):
         sample = dataset[idx]
         pred = predict(run, sample)
-        n = run.bins
         occ = sample["occupancy"][0].numpy()
         start, goal = sample["start"].tolist(), sample["goal"].tolist()
         actions = pred["actions"][0].cpu().numpy()
         cells, status = rollout(actions, occ, start, goal)
         values = pred["info"].get("values")
         vmap = values[0, 0] if values is not None else pred["logits"][0].max(0).values
-        vmap = vmap.cpu().numpy()
         ax = row[0]
         if "workspace" in sample:
             ax.imshow(sample["workspace"][0].numpy(), cmap=occupancy_cmap, vmin=0, vmax=1,
                       extent=(-1, 1, -1, 1))
             for cell, colour in ((start, _START), (goal, _GOAL)):
-                pts = _arm_points(cell, n)
+                pts = _arm_points(cell, run.bins)
                 ax.plot(pts[:, 0], pts[:, 1], "-o", color=colour, lw=2, ms=3)
             ax.set_xlabel("x (m)", fontsize=7)
             ax.set_ylabel("y (m)", fontsize=7)
@@ -199,7 +184,7 @@ def scenes_figure(run: Run, dataset: Any, indices: list[int]) -> Any:
         ax.set_title("mapper probability" if run.mapper is not None else "planner input (true)",
                      fontsize=8)
         ax = row[3]
-        image = ax.imshow(np.ma.masked_where(occ > 0.5, vmap), cmap="viridis")
+        image = ax.imshow(np.ma.masked_where(occ > 0.5, vmap.cpu().numpy()), cmap="viridis")
         fig.colorbar(image, ax=ax, fraction=0.046, pad=0.03, label="value")
         _draw_path(ax, cells, start, goal)
         ax.set_title("value map, path", fontsize=8)

@@ -46,11 +46,8 @@ def parse_config(prog: str, doc: str, cls: type[T], argv: list[str] | None, *,
 
 
 def write_json(parser: argparse.ArgumentParser, path: str | os.PathLike | None, doc: Any) -> int:
-    """Writes `doc` as JSON to `path` (none: nowhere) whole or not at all; returns the exit status.
-
-    A failed write is one line on stderr and status 1: the table printed before it is all the run
-    leaves, so check `path` (config.check_output) before the work.
-    """
+    """Writes `doc` as JSON to `path` (none: nowhere) whole or not at all; returns the exit status
+    (a failed write: one line and 1, so check `path` with config.check_output before the work)."""
     if not path:
         return 0
     try:

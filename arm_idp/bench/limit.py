@@ -114,10 +114,8 @@ def main(argv: list[str] | None = None) -> int:
     for r in rows:
         print(f"| {r['bins']} | {r['bayes_iou']:.4f} | {r['threshold']:.2f} | "
               f"{100 * r['varying_share']:.1f} % | {r['acceptance']:.2f} |")
-    if args.json:
-        return write_json(parser, args.json, {"config": to_dict(cfg), "commit": git_commit(),
-                                              "rows": rows})
-    return 0
+    return write_json(parser, args.json, {"config": to_dict(cfg), "commit": git_commit(),
+                                          "rows": rows})
 
 
 if __name__ == "__main__":

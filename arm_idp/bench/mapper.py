@@ -86,11 +86,9 @@ def main(argv: list[str] | None = None) -> int:
     for r in rows:
         print(f"{r['mapper']:<10} {r['bins']:>3} {r['params']:>10,} {r['fwd_ms']:>8.1f} "
               f"{r['bwd_ms']:>8.1f} {r['fwd_cpu_ms']:>10.1f} {r['bwd_cpu_ms']:>10.1f}")
-    if args.json:
-        return write_json(parser, args.json, {
-            "config": to_dict(cfg), "device": str(device), "commit": git_commit(),
-            "torch": torch.__version__, "threads": torch.get_num_threads(), "rows": rows})
-    return 0
+    return write_json(parser, args.json, {
+        "config": to_dict(cfg), "device": str(device), "commit": git_commit(),
+        "torch": torch.__version__, "threads": torch.get_num_threads(), "rows": rows})
 
 
 if __name__ == "__main__":

@@ -256,12 +256,10 @@ def main(argv: list[str] | None = None) -> int:
     for c in checks:
         print(f"{c['family']:<9} n={c['n']:<3} {c['check']:<38} {c['ratio']:6.3f} "
               f"(target <= {c['target']}) {'met' if c['met'] else 'NOT met'}")
-    if args.json:
-        return write_json(parser, args.json, {
-            "config": to_dict(cfg), "device": str(device), "git_commit": git_commit(),
-            "torch": torch.__version__, "threads": torch.get_num_threads(), "rows": rows,
-            "targets": checks})
-    return 0
+    return write_json(parser, args.json, {
+        "config": to_dict(cfg), "device": str(device), "git_commit": git_commit(),
+        "torch": torch.__version__, "threads": torch.get_num_threads(), "rows": rows,
+        "targets": checks})
 
 
 if __name__ == "__main__":

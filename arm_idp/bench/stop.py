@@ -170,10 +170,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{row['rule']:<6} {row['seconds']:>8.1f} {row['fwd_iters']:>9.1f} "
                   f"{row['bwd_iters']:>9.1f} {row['evaluations']:>7.1f} "
                   f"{ratio if row['rule'] == 'sample' else '':>8}")
-    if args.json:
-        return write_json(parser, args.json, {"config": to_dict(cfg), "commit": git_commit(),
-                                              "evaluation": rows, "epoch": epochs})
-    return 0
+    return write_json(parser, args.json, {"config": to_dict(cfg), "commit": git_commit(),
+                                          "evaluation": rows, "epoch": epochs})
 
 
 if __name__ == "__main__":

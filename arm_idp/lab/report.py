@@ -157,16 +157,14 @@ def grid_table(folder: Path, paper: dict[str, dict[str, str]]) -> str:
     return "\n".join(md_table(["planner", *(x for t in tasks for x in (t, "paper"))], rows)) + "\n"
 
 
-def markdown(grid: Grid, cells: list[dict], rows: list[dict],
-             sweep: list[dict] | None = None) -> str:
+def markdown(grid: Grid, cells: list[dict], rows: list[dict], sweep: list[dict]) -> str:
     over = "seeds" + (" and K ∈ {" + ", ".join(str(k) for k in sorted({s.k for s in grid.runs}))
                       + "}" if grid.average_k else "")
     table = []
     for c in cells:
-        count = f"{c['finished']}/{c['runs']}"
-        for key, word in (("failed", "failed"), ("diverged", "diverged"),
-                          ("below_20", "below 20 %")):
-            count += f", {c[key]} {word}" if c[key] else ""
+        count = f"{c['finished']}/{c['runs']}" + "".join(
+            f", {c[key]} {word}" for key, word in (("failed", "failed"), ("diverged", "diverged"),
+                                                   ("below_20", "below 20 %")) if c[key])
         table.append([task_name(c["task"], c["bins"], c["label"]), c["planner"],
                       *([] if grid.average_k else [str(c["k"])]), count, success_text(c),
                       _pm(c["optimal_mean"], c["optimal_std"]), _num(c["executed"]),
@@ -195,7 +193,7 @@ def markdown(grid: Grid, cells: list[dict], rows: list[dict],
         "", *md_table(["task", "planner", *([] if grid.average_k else ["K"]), "runs",
                        "%success", "%optimal", "executed %", "s/epoch", "fwd it", "peak MB"],
                       table),
-        *_sweep_markdown(sweep or []),
+        *_sweep_markdown(sweep),
         "", "## Runs", "",
         *md_table(["run", "status", "%success", "%optimal", "val %success", "epochs",
                    "s/epoch", "step ms", "fwd it", "peak MB", "executed %"], per_run)]) + "\n"
@@ -226,8 +224,7 @@ def write_csv(path: Path, rows: list[dict]) -> None:
         writer.writerows(rows)
 
 
-def figures(grid: Grid, rows: list[dict], folder: Path,
-            sweep: list[dict] | None = None) -> list[Path]:
+def figures(grid: Grid, rows: list[dict], folder: Path, sweep: list[dict]) -> list[Path]:
     """success_vs_k.png, cost_vs_k.png and curves.png (a row of panels per task, means over the
     finished runs' seeds) and, with a test-time K sweep, success_vs_test_k.png."""
     from arm_idp.figures import pyplot

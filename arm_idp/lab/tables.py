@@ -6,11 +6,13 @@ written between its markers (`write_blocks`)."""
 from __future__ import annotations
 
 import json
+import statistics
 from pathlib import Path
 from typing import Any
 
 from arm_idp import runs
 from arm_idp.config import atomic_write_text, os_error_line
+from arm_idp.lab.grid import tomllib  # tomli on Python 3.10
 from arm_idp.lab.publish import VerifyError
 from arm_idp.lab.report import grid_table, md_table
 from arm_idp.nets.mapper import stored_name
@@ -29,11 +31,6 @@ _HEADLINE_COLUMNS = ("task", "planner (best published run)", "recipe", "%success
 def _read_toml(path: Path, key: str) -> dict[str, Any]:
     """A results/ TOML file that must hold [[KEY]] tables (a VerifyError if it does not)."""
     try:
-        import tomllib
-    except ModuleNotFoundError:  # Python 3.10
-        import tomli as tomllib  # type: ignore[no-redef]
-
-    try:
         doc = tomllib.loads(path.read_text())
     except (OSError, tomllib.TOMLDecodeError) as e:
         raise VerifyError(f"{path}: cannot read its [[{key}]] tables ({e})") from None
@@ -45,8 +42,6 @@ def _read_toml(path: Path, key: str) -> dict[str, Any]:
 def seeds_text(root: Path, seeds: list[str]) -> str:
     """Test %success over a row's seeds (published runs of one recipe, one per seed): mean ± std
     (sample std) and the count, or "1 run" when the row names none."""
-    import statistics
-
     if not seeds:
         return "1 run"
     values = [100 * json.loads((root / s / "test.json").read_text())["success"] for s in seeds]

@@ -60,12 +60,10 @@ def _gen_argv(command: str, out: Path) -> list[str]:
     if tuple(words[:3]) != GEN_COMMAND or (len(words) > 3 and words[3] == "merge") \
             or any(w.startswith("--shard") for w in words):
         raise ValueError("not a single gen command (a merge of shards is not regenerated)")
-    argv, skip = [], False
-    for w in words[3:]:
-        if skip:
-            skip = False
-        elif w == "--out":
-            skip = True
+    argv, rest = [], iter(words[3:])
+    for w in rest:
+        if w == "--out":
+            next(rest, None)  # its value
         elif not w.startswith("--out="):
             argv.append(w)
     return [*argv, "--out", str(out), "--force", "--no-progress"]
@@ -204,8 +202,7 @@ def record_moved(path: Path, published: dict[str, Any], now: dict[str, Any],
     atomic_write_text(json.dumps(doc, indent=2) + "\n", path)
 
 
-def verify(folders: list[Path], data_dir: Path, jobs: int = 1, threads: int = 1,
-           write: bool = False) -> int:
+def verify(folders: list[Path], data_dir: Path, jobs: int, threads: int, write: bool) -> int:
     """Re-checks every published run under `folders`; prints mismatches or a summary line.
     Returns 0 when every number agrees (or, with `write`, was recorded: `record_moved`), else 1."""
     t0 = time.monotonic()
