@@ -18,8 +18,7 @@ from arm_idp.world.scene import forward_kinematics
 
 
 def pyplot() -> Any:
-    """matplotlib.pyplot on the file-only Agg backend (no display here; imported when a figure
-    is drawn, so that importing arm_idp does not pull in matplotlib)."""
+    """matplotlib.pyplot on the file-only Agg backend, imported only when a figure is drawn."""
     import matplotlib
 
     matplotlib.use("Agg")

@@ -232,8 +232,7 @@ def run_config(argv: list[str], data: str, attrs: dict[str, dict], where: str) -
 
 
 def read_toml(path: Path, kind: str, keys: tuple[str, ...]) -> tuple[str, dict]:
-    """(text, table) of a grid or recipe file (`kind`); a GridError when it cannot be read, is
-    not TOML or holds a top-level key other than `keys`."""
+    """(text, table) of a grid or recipe file (`kind`) holding only `keys` (else a GridError)."""
     try:
         text = path.read_text()
         doc = tomllib.loads(text)
@@ -333,8 +332,7 @@ def load(path: str | os.PathLike, out: str | None = None, seeds: list[int] | Non
 
 
 def _image_attrs(data: str) -> dict[str, Any]:
-    """The file attributes a mapper is built for (the default image size when the file is not
-    made yet: --print-commands)."""
+    """A data file's attributes (the default image size before it is made: --print-commands)."""
     from arm_idp.datafile.format import DatasetError, file_attrs, open_checked
     from arm_idp.world.scene import IMAGE_SIZE
 

@@ -140,8 +140,7 @@ def publish_experiment(exp: Path, to: Path) -> list[Path]:
 
 
 def cmd_publish(run_dirs: list[str], to: Path) -> int:
-    """Each run's weights (no optimizer state) and records under TO/NAME (`publish_run`); an
-    experiment folder (its grid.toml) is published whole (`publish_experiment`)."""
+    """Each run under TO/NAME (`publish_run`), or one experiment whole (`publish_experiment`)."""
     try:
         exps = [Path(d) for d in run_dirs if (Path(d) / "grid.toml").is_file()]
         if exps and len(run_dirs) > 1:

@@ -89,8 +89,7 @@ def cell_rows(grid: Grid, rows: list[dict]) -> list[dict]:
 
 
 def sweep_rows(grid: Grid, cells: list[dict]) -> list[dict]:
-    """Each cell's best run at each point of the test-time K sweep (`sweep_points`); a point
-    without its JSON yet shows as missing."""
+    """Each cell's best run at each point of the test-time K sweep (`sweep_points`), or missing."""
     if not grid.k_scale:
         return []
     specs, out = {s.name: s for s in grid.runs}, []
@@ -339,8 +338,7 @@ def val_curve(spec: RunSpec) -> list[float]:
 
 
 def collect(grid: Grid) -> list[dict]:
-    """Writes results.md, results.csv, runs.csv, sweep.csv and figures/ into the experiment
-    folder and prints the Markdown; returns the cells (`cell_rows`)."""
+    """Writes results.md, the CSVs and figures/ into the experiment; prints results.md."""
     rows = [run_row(grid, spec) for spec in grid.runs]
     cells = cell_rows(grid, rows)
     sweep = sweep_rows(grid, cells)

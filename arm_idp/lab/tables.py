@@ -145,8 +145,7 @@ def _target_row(root: Path, row: dict[str, Any]) -> list[str]:
 
 
 def target_tables(root: Path) -> dict[tuple[str, str], str]:
-    """docs/results.md's generated blocks, by their markers: per [[target]] of
-    ROOT/targets.toml a table of its rows (`_target_row`); a bad row is a VerifyError."""
+    """docs/results.md's generated blocks by their markers: a table per [[target]] in ROOT."""
     path = root / TARGETS_FILE
     blocks = {}
     for target in _read_toml(path, "target")["target"]:
@@ -162,8 +161,7 @@ def target_tables(root: Path) -> dict[tuple[str, str], str]:
 
 
 def write_blocks(readme: Path, blocks: dict[tuple[str, str], str]) -> bool:
-    """Replaces the text between each (begin, end) marker pair of `readme` with its block (a
-    VerifyError where a pair is missing); returns whether the file changed."""
+    """Puts each block between its (begin, end) markers in `readme`; returns whether it changed."""
     text = new = readme.read_text()
     for (begin, end), block in blocks.items():
         if begin not in new or end not in new:
@@ -195,8 +193,7 @@ def readme_tables(folder: Path) -> dict[tuple[str, str], str]:
 
 
 def cmd_table(folder: Path, readme: str | None, docs: str | None = None) -> int:
-    """Prints the README's generated tables (`readme_tables`), or writes them in place; with
-    `docs`, docs/results.md's per-target tables (`target_tables`) too."""
+    """Prints the README's generated tables, or writes them in place (and `docs`'s, with `docs`)."""
     blocks = readme_tables(folder)
     pages = {readme: blocks} if readme else {}
     if docs:

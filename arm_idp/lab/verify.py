@@ -38,8 +38,7 @@ class Check:
 
 
 def published_runs(folder: Path) -> list[Path]:
-    """Every published run under `folder` (a folder with best.pt), sorted; a VerifyError when
-    there is none, or one lacks config.json, test.json or data.json."""
+    """Every published run (a folder with best.pt) under `folder`, sorted, each one complete."""
     if not folder.is_dir():
         raise VerifyError(f"{folder} is not a folder")
     found = sorted(p.parent for p in folder.rglob("best.pt"))
@@ -203,8 +202,7 @@ def record_moved(path: Path, published: dict[str, Any], now: dict[str, Any],
 
 
 def verify(folders: list[Path], data_dir: Path, jobs: int, threads: int, write: bool) -> int:
-    """Re-checks every published run under `folders`; prints mismatches or a summary line.
-    Returns 0 when every number agrees (or, with `write`, was recorded: `record_moved`), else 1."""
+    """Re-checks every published run under `folders`: 0 when every number agrees or was recorded."""
     t0 = time.monotonic()
     found = sorted({run for folder in folders for run in published_runs(folder)})
     folder = " ".join(map(str, folders))  # what the summary lines name
