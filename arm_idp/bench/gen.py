@@ -154,7 +154,3 @@ def main(argv: list[str] | None = None) -> int:
     return write_json(parser, args.json, {
         "scenes": args.scenes, "cpus": os.cpu_count(), "stages": stages, "end_to_end": runs,
         "projected_default_s": projected, "projected_default_idle_s": projected_idle})
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -142,7 +142,3 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{'image vs raster IoU (min, pooled; max px off)':<44} {r['images']:>16,} "
           f"{r['image_iou_min']:.3f} {r['image_iou_pooled']:.4f} {r['image_pixels_differing_max']}")
     return write_json(parser, args.json, r)
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -116,7 +116,3 @@ def main(argv: list[str] | None = None) -> int:
               f"{100 * r['varying_share']:.1f} % | {r['acceptance']:.2f} |")
     return write_json(parser, args.json, {"config": to_dict(cfg), "commit": git_commit(),
                                           "rows": rows})
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

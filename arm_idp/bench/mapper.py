@@ -89,7 +89,3 @@ def main(argv: list[str] | None = None) -> int:
     return write_json(parser, args.json, {
         "config": to_dict(cfg), "device": str(device), "commit": git_commit(),
         "torch": torch.__version__, "threads": torch.get_num_threads(), "rows": rows})
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -260,7 +260,3 @@ def main(argv: list[str] | None = None) -> int:
         "config": to_dict(cfg), "device": str(device), "git_commit": git_commit(),
         "torch": torch.__version__, "threads": torch.get_num_threads(), "rows": rows,
         "targets": checks})
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

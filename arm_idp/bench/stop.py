@@ -172,7 +172,3 @@ def main(argv: list[str] | None = None) -> int:
                   f"{ratio if row['rule'] == 'sample' else '':>8}")
     return write_json(parser, args.json, {"config": to_dict(cfg), "commit": git_commit(),
                                           "evaluation": rows, "epoch": epochs})
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -120,7 +120,7 @@ def _worker(cfg: TrainBenchConfig) -> int:
 
 def _launch(cfg: TrainBenchConfig, count: int) -> list[dict[str, Any]]:
     """Starts `count` worker processes, lines up their timed steps, returns their results."""
-    argv = [sys.executable, "-m", "arm_idp.bench.train", "--worker",
+    argv = [sys.executable, "-m", "arm_idp.bench", "train", "--worker",
             *(f"--{k.replace('_', '-')}={v}" for k, v in to_dict(cfg).items())]
     env = {**os.environ, "OMP_NUM_THREADS": str(cfg.threads)}
     procs = [subprocess.Popen(argv, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
@@ -169,7 +169,3 @@ def main(argv: list[str] | None = None) -> int:
     return write_json(parser, args.json, {"config": to_dict(cfg), "cores": cores, "alone_s": alone,
                                           "together_s": together, "ratio": ratio,
                                           "alone_one_thread_s": single})
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
