@@ -97,7 +97,6 @@ def publish_run(run_dir: str | os.PathLike, dest: str | os.PathLike) -> list[Pat
         raise runs.RunError(f"{run_dir}: {e} (publish needs the data its numbers were measured on)"
                             ) from None
     ckpt = runs.read_checkpoint(run_dir / "best.pt")
-    dest.mkdir(parents=True, exist_ok=True)
     written = [dest / "best.pt"]
     runs.save_checkpoint({k: v for k, v in ckpt.items() if k not in _TRAINING_STATE}, written[0])
     written += [copy_file(run_dir / name, dest / name) for name in PUBLISHED_FILES
@@ -129,7 +128,6 @@ def publish_experiment(exp: Path, to: Path) -> list[Path]:
               f"{failed[0][1]}", file=sys.stderr)
     with contextlib.redirect_stdout(sys.stderr):
         cells = collect(grid)
-    (to / "figures").mkdir(parents=True, exist_ok=True)
     written = [copy_file(exp / name, to / name) for name in _EXPERIMENT_FILES
                if (exp / name).is_file()]
     written += [copy_file(png, to / "figures" / png.name)

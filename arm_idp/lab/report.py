@@ -311,8 +311,7 @@ def sweep_figure(sweep: list[dict], path: Path) -> Path:
         ax.set(xlabel="test-time K / trained K (scaled by bins)", ylabel="test %success",
                xscale="log", title=task_name(*task))
         scales = sorted({r["k_scale"] for r in at}) or [1]
-        ax.set_xticks(scales)
-        ax.set_xticklabels([f"{x:g}" for x in scales])
+        ax.set_xticks(scales, [f"{x:g}" for x in scales])
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=7)
     return _save(fig, path)
