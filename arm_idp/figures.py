@@ -43,7 +43,8 @@ _CURVES = (
     ("val/success", 1, "-o"), ("val/optimal", 1, "--s"), ("val/episode_success", 1, ":^"),
     ("val/oracle_success", 1, "-.D"), ("val/mapper_iou_pooled", 1, ":v"),
     ("train/fwd_iters", 2, "-o"), ("train/bwd_iters", 2, "--s"), ("val/fwd_iters", 2, ":^"),
-    ("train/fwd_residual", 3, "-o"), ("train/bwd_residual", 3, "--s"), ("val/fwd_residual", 3, ":^"),
+    ("train/fwd_residual", 3, "-o"), ("train/bwd_residual", 3, "--s"),
+    ("val/fwd_residual", 3, ":^"),
 )
 _PERCENT_PANEL = 1  # fractions in metrics.jsonl, % for people
 _PANELS = (("loss", "loss (log)"), ("validation", "% of cells / scenes"),
@@ -111,8 +112,7 @@ def _stage_spans(rows: list[dict[str, Any]]) -> list[tuple[int, int, str]]:
 
 
 def _draw_path(ax: Any, path: list[tuple[int, int]], start: list[int], goal: list[int]) -> None:
-    """Path on an imshow'd C-space (x = θ2 index j, y = θ1 index i), broken at the torus seam,
-    and its start and goal cells."""
+    """The path (broken at the torus seams), start and goal on an imshow'd C-space: x = j, y = i."""
     cells = np.asarray(path, dtype=float).reshape(-1, 2)
     seams = np.nonzero(np.abs(np.diff(cells, axis=0)).max(1, initial=0) > 1)[0] + 1
     cells = np.insert(cells, seams, np.nan, axis=0)

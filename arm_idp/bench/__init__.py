@@ -69,8 +69,7 @@ def sync(device: Any) -> None:
 
 def timed_step(module: Any, forward: Callable[[], tuple[Any, T]], device: Any
                ) -> tuple[tuple[float, float, float, float], T]:
-    """One training step, `forward()` giving (loss, extra): returns ((forward, backward wall s,
-    forward, backward CPU s), extra)."""
+    """One step of `forward() -> (loss, extra)`: ((fwd, bwd wall s, fwd, bwd CPU s), extra)."""
     module.zero_grad(set_to_none=True)
     sync(device)
     t0, c0 = time.perf_counter(), time.process_time()

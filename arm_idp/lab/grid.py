@@ -182,8 +182,7 @@ _EVALUATE_KEYS = ("executed", "dynamic", "k_scale", "bins", "data", "mapper_from
 
 
 def _evaluate_table(ev: dict, where: str, extra: tuple[str, ...] = ()) -> dict[str, Any]:
-    """Grid's evaluation fields (executed, dynamic, k_scale, eval_bins, eval_data, mapper_from)
-    of an [evaluate] table; `extra`: the keys a recipe reads itself (stages)."""
+    """Grid's evaluation fields of an [evaluate] table; `extra`: keys a recipe reads itself."""
     executed, dynamic = ev.get("executed", 0), ev.get("dynamic", False)
     if set(ev) - {*_EVALUATE_KEYS, *extra} or type(executed) is not int \
             or executed < 0 or not isinstance(dynamic, bool):
@@ -248,8 +247,7 @@ def read_toml(path: Path, kind: str, keys: tuple[str, ...]) -> tuple[str, dict]:
 
 def load_grid(path: str | os.PathLike, out: str | None = None, seeds: list[int] | None = None
               ) -> Grid:
-    """Reads and expands a grid file, every run's flags checked as `train` checks them (a
-    GridError: bad TOML, an unknown key, flag or planner, a wrong value, a refused option)."""
+    """Expands a grid file, each run's flags checked as `train` checks them (else a GridError)."""
     from arm_idp.nets.planners import PLANNERS
 
     path, where = Path(path), str(path)

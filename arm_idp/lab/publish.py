@@ -51,8 +51,7 @@ def split_digests(path: str | os.PathLike, split: str) -> dict[str, str]:
 
 
 def evaluations(run_dir: Path) -> list[tuple[Path, dict[str, Any]]]:
-    """(file, document) of test.json and every eval-*.json of a run, each in today's schema
-    (`evaluation.upgraded`: a document written by an older version reads the same)."""
+    """(file, document) of a run's test.json and eval-*.json, in today's schema (`upgraded`)."""
     config = json.loads((run_dir / runs.CONFIG_FILE).read_text())
     paths = [run_dir / "test.json", *sorted(run_dir.glob("eval-*.json"))]
     return [(p, upgraded(json.loads(p.read_text()), config)) for p in paths]
@@ -87,8 +86,7 @@ def copy_file(src: Path, dst: Path) -> Path:
 
 
 def publish_run(run_dir: str | os.PathLike, dest: str | os.PathLike) -> list[Path]:
-    """Copies a finished run into `dest` for results/ (best.pt without the training state,
-    PUBLISHED_FILES, its evaluations, data.json, a recipe's record); returns the files written."""
+    """Copies a finished run into `dest` for results/ (no training state); returns its files."""
     run_dir, dest = Path(run_dir), Path(dest)
     runs.check_finished(run_dir)
     try:

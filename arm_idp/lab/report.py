@@ -144,8 +144,7 @@ def read_cells(path: Path) -> list[dict]:
 
 
 def grid_table(folder: Path, paper: dict[str, dict[str, str]]) -> str:
-    """The README's table of a published experiment: per planner and task %success from
-    FOLDER/results.csv beside the paper's `paper[task][planner]` ("–" where it has none)."""
+    """The README's table of a published experiment: its %success beside `paper[task][planner]`."""
     cells = read_cells(folder / "results.csv")
     tasks = list(dict.fromkeys(task_name(c["task"], c["bins"], c["label"]) for c in cells))
     planners = list(dict.fromkeys(c["planner"] for c in cells))

@@ -207,8 +207,7 @@ def _finished(job: Job, rc: int, seconds: float) -> str:
 
 
 def _check_eval_bins(grid: Grid) -> None:
-    """[evaluate] bins must be stored in [evaluate] data, else in every C-space run's data file,
-    and each mapper_from run must exist (before any training)."""
+    """Before any training: [evaluate] bins missing from their data, mapper_from without best.pt."""
     from arm_idp.datafile.format import DatasetError, file_attrs, open_checked
 
     for run in dict(grid.mapper_from).values():

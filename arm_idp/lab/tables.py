@@ -40,8 +40,7 @@ def _read_toml(path: Path, key: str) -> dict[str, Any]:
 
 
 def seeds_text(root: Path, seeds: list[str]) -> str:
-    """Test %success over a row's seeds (published runs of one recipe, one per seed): mean ± std
-    (sample std) and the count, or "1 run" when the row names none."""
+    """Test %success over a row's seeds (a recipe's runs, one a seed): mean ± sample std, count."""
     if not seeds:
         return "1 run"
     values = [100 * json.loads((root / s / "test.json").read_text())["success"] for s in seeds]
@@ -177,8 +176,7 @@ def write_blocks(readme: Path, blocks: dict[tuple[str, str], str]) -> bool:
 
 
 def readme_tables(folder: Path) -> dict[tuple[str, str], str]:
-    """The README's generated blocks, by their markers: the results table and, with
-    headline.toml's [grid], the published experiment's table beside the paper's (`grid_table`)."""
+    """The README's generated blocks by their markers: the results table, and [grid]'s table."""
     headline = _read_toml(folder / HEADLINE_FILE, "row")
     blocks = {(TABLE_BEGIN, TABLE_END): results_table(folder)}
     if "grid" in headline:

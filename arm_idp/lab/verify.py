@@ -79,8 +79,7 @@ def _matches(path: Path, record: dict[str, Any]) -> list[str]:
 
 
 def resolve_data(name: str, record: dict[str, Any], data_dir: Path) -> Path:
-    """A local file with the recorded data: `name` itself, data_dir's copy, or regenerated there
-    (a VerifyError: no command to regenerate it, gen failed, or its arrays differ)."""
+    """A local file with the recorded data: `name` itself, data_dir's copy, or regenerated there."""
     for path in (Path(name), data_dir / Path(name).name):
         try:
             if path.is_file() and not _matches(path, record):
@@ -190,8 +189,7 @@ _MEASURED = ("seconds", "success", "optimal", "episode_success", "episode_optima
 
 def record_moved(path: Path, published: dict[str, Any], now: dict[str, Any],
                  moved: list[str]) -> None:
-    """Rewrites the JSON at `path` with `now`'s measured values (those `published` holds, plus
-    the mapper's and oracle's), and a "recorded" entry: the commit and the moved numbers."""
+    """Rewrites `path` with `now`'s measured values and a "recorded" entry (commit, `moved`)."""
     doc = dict(published)
     for key, value in now.items():
         if key in doc and (key in _MEASURED or key.startswith(("mapper_", "oracle_"))):
