@@ -46,11 +46,8 @@ def parse_config(prog: str, doc: str, cls: type[T], argv: list[str] | None, *,
 
 
 def write_json(parser: argparse.ArgumentParser, path: str | os.PathLike | None, doc: Any) -> int:
-    """Writes `doc` as JSON to `path` (none: nowhere) whole or not at all; returns the exit status.
-
-    A failed write is one line on stderr and status 1: the table printed before it is all the run
-    leaves, so check `path` (config.check_output) before the work.
-    """
+    """Writes `doc` as JSON to `path` (none: nowhere) whole or not at all; returns the exit status
+    (a failed write: one line and 1, so check `path` with config.check_output before the work)."""
     if not path:
         return 0
     try:
@@ -72,8 +69,7 @@ def sync(device: Any) -> None:
 
 def timed_step(module: Any, forward: Callable[[], tuple[Any, T]], device: Any
                ) -> tuple[tuple[float, float, float, float], T]:
-    """One training step, `forward()` giving (loss, extra): returns ((forward, backward wall s,
-    forward, backward CPU s), extra)."""
+    """One step of `forward() -> (loss, extra)`: ((fwd, bwd wall s, fwd, bwd CPU s), extra)."""
     module.zero_grad(set_to_none=True)
     sync(device)
     t0, c0 = time.perf_counter(), time.process_time()

@@ -114,11 +114,5 @@ def main(argv: list[str] | None = None) -> int:
     for r in rows:
         print(f"| {r['bins']} | {r['bayes_iou']:.4f} | {r['threshold']:.2f} | "
               f"{100 * r['varying_share']:.1f} % | {r['acceptance']:.2f} |")
-    if args.json:
-        return write_json(parser, args.json, {"config": to_dict(cfg), "commit": git_commit(),
-                                              "rows": rows})
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
+    return write_json(parser, args.json, {"config": to_dict(cfg), "commit": git_commit(),
+                                          "rows": rows})

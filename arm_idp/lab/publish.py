@@ -51,8 +51,7 @@ def split_digests(path: str | os.PathLike, split: str) -> dict[str, str]:
 
 
 def evaluations(run_dir: Path) -> list[tuple[Path, dict[str, Any]]]:
-    """(file, document) of test.json and every eval-*.json of a run, each in today's schema
-    (`evaluation.upgraded`: a document written by an older version reads the same)."""
+    """(file, document) of a run's test.json and eval-*.json, in today's schema (`upgraded`)."""
     config = json.loads((run_dir / runs.CONFIG_FILE).read_text())
     paths = [run_dir / "test.json", *sorted(run_dir.glob("eval-*.json"))]
     return [(p, upgraded(json.loads(p.read_text()), config)) for p in paths]
@@ -87,8 +86,7 @@ def copy_file(src: Path, dst: Path) -> Path:
 
 
 def publish_run(run_dir: str | os.PathLike, dest: str | os.PathLike) -> list[Path]:
-    """Copies a finished run into `dest` for results/ (best.pt without the training state,
-    PUBLISHED_FILES, its evaluations, data.json, a recipe's record); returns the files written."""
+    """Copies a finished run into `dest` for results/ (no training state); returns its files."""
     run_dir, dest = Path(run_dir), Path(dest)
     runs.check_finished(run_dir)
     try:
@@ -97,7 +95,6 @@ def publish_run(run_dir: str | os.PathLike, dest: str | os.PathLike) -> list[Pat
         raise runs.RunError(f"{run_dir}: {e} (publish needs the data its numbers were measured on)"
                             ) from None
     ckpt = runs.read_checkpoint(run_dir / "best.pt")
-    dest.mkdir(parents=True, exist_ok=True)
     written = [dest / "best.pt"]
     runs.save_checkpoint({k: v for k, v in ckpt.items() if k not in _TRAINING_STATE}, written[0])
     written += [copy_file(run_dir / name, dest / name) for name in PUBLISHED_FILES
@@ -129,7 +126,6 @@ def publish_experiment(exp: Path, to: Path) -> list[Path]:
               f"{failed[0][1]}", file=sys.stderr)
     with contextlib.redirect_stdout(sys.stderr):
         cells = collect(grid)
-    (to / "figures").mkdir(parents=True, exist_ok=True)
     written = [copy_file(exp / name, to / name) for name in _EXPERIMENT_FILES
                if (exp / name).is_file()]
     written += [copy_file(png, to / "figures" / png.name)
@@ -140,8 +136,7 @@ def publish_experiment(exp: Path, to: Path) -> list[Path]:
 
 
 def cmd_publish(run_dirs: list[str], to: Path) -> int:
-    """Each run's weights (no optimizer state) and records under TO/NAME (`publish_run`); an
-    experiment folder (its grid.toml) is published whole (`publish_experiment`)."""
+    """Each run under TO/NAME (`publish_run`), or one experiment whole (`publish_experiment`)."""
     try:
         exps = [Path(d) for d in run_dirs if (Path(d) / "grid.toml").is_file()]
         if exps and len(run_dirs) > 1:

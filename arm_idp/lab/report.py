@@ -89,8 +89,7 @@ def cell_rows(grid: Grid, rows: list[dict]) -> list[dict]:
 
 
 def sweep_rows(grid: Grid, cells: list[dict]) -> list[dict]:
-    """Each cell's best run at each point of the test-time K sweep (`sweep_points`); a point
-    without its JSON yet shows as missing."""
+    """Each cell's best run at each point of the test-time K sweep (`sweep_points`), or missing."""
     if not grid.k_scale:
         return []
     specs, out = {s.name: s for s in grid.runs}, []
@@ -145,8 +144,7 @@ def read_cells(path: Path) -> list[dict]:
 
 
 def grid_table(folder: Path, paper: dict[str, dict[str, str]]) -> str:
-    """The README's table of a published experiment: per planner and task %success from
-    FOLDER/results.csv beside the paper's `paper[task][planner]` ("–" where it has none)."""
+    """The README's table of a published experiment: its %success beside `paper[task][planner]`."""
     cells = read_cells(folder / "results.csv")
     tasks = list(dict.fromkeys(task_name(c["task"], c["bins"], c["label"]) for c in cells))
     planners = list(dict.fromkeys(c["planner"] for c in cells))
@@ -157,16 +155,14 @@ def grid_table(folder: Path, paper: dict[str, dict[str, str]]) -> str:
     return "\n".join(md_table(["planner", *(x for t in tasks for x in (t, "paper"))], rows)) + "\n"
 
 
-def markdown(grid: Grid, cells: list[dict], rows: list[dict],
-             sweep: list[dict] | None = None) -> str:
+def markdown(grid: Grid, cells: list[dict], rows: list[dict], sweep: list[dict]) -> str:
     over = "seeds" + (" and K ∈ {" + ", ".join(str(k) for k in sorted({s.k for s in grid.runs}))
                       + "}" if grid.average_k else "")
     table = []
     for c in cells:
-        count = f"{c['finished']}/{c['runs']}"
-        for key, word in (("failed", "failed"), ("diverged", "diverged"),
-                          ("below_20", "below 20 %")):
-            count += f", {c[key]} {word}" if c[key] else ""
+        count = f"{c['finished']}/{c['runs']}" + "".join(
+            f", {c[key]} {word}" for key, word in (("failed", "failed"), ("diverged", "diverged"),
+                                                   ("below_20", "below 20 %")) if c[key])
         table.append([task_name(c["task"], c["bins"], c["label"]), c["planner"],
                       *([] if grid.average_k else [str(c["k"])]), count, success_text(c),
                       _pm(c["optimal_mean"], c["optimal_std"]), _num(c["executed"]),
@@ -195,7 +191,7 @@ def markdown(grid: Grid, cells: list[dict], rows: list[dict],
         "", *md_table(["task", "planner", *([] if grid.average_k else ["K"]), "runs",
                        "%success", "%optimal", "executed %", "s/epoch", "fwd it", "peak MB"],
                       table),
-        *_sweep_markdown(sweep or []),
+        *_sweep_markdown(sweep),
         "", "## Runs", "",
         *md_table(["run", "status", "%success", "%optimal", "val %success", "epochs",
                    "s/epoch", "step ms", "fwd it", "peak MB", "executed %"], per_run)]) + "\n"
@@ -226,8 +222,7 @@ def write_csv(path: Path, rows: list[dict]) -> None:
         writer.writerows(rows)
 
 
-def figures(grid: Grid, rows: list[dict], folder: Path,
-            sweep: list[dict] | None = None) -> list[Path]:
+def figures(grid: Grid, rows: list[dict], folder: Path, sweep: list[dict]) -> list[Path]:
     """success_vs_k.png, cost_vs_k.png and curves.png (a row of panels per task, means over the
     finished runs' seeds) and, with a test-time K sweep, success_vs_test_k.png."""
     from arm_idp.figures import pyplot
@@ -315,8 +310,7 @@ def sweep_figure(sweep: list[dict], path: Path) -> Path:
         ax.set(xlabel="test-time K / trained K (scaled by bins)", ylabel="test %success",
                xscale="log", title=task_name(*task))
         scales = sorted({r["k_scale"] for r in at}) or [1]
-        ax.set_xticks(scales)
-        ax.set_xticklabels([f"{x:g}" for x in scales])
+        ax.set_xticks(scales, [f"{x:g}" for x in scales])
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=7)
     return _save(fig, path)
@@ -342,8 +336,7 @@ def val_curve(spec: RunSpec) -> list[float]:
 
 
 def collect(grid: Grid) -> list[dict]:
-    """Writes results.md, results.csv, runs.csv, sweep.csv and figures/ into the experiment
-    folder and prints the Markdown; returns the cells (`cell_rows`)."""
+    """Writes results.md, the CSVs and figures/ into the experiment; prints results.md."""
     rows = [run_row(grid, spec) for spec in grid.runs]
     cells = cell_rows(grid, rows)
     sweep = sweep_rows(grid, cells)

@@ -6,11 +6,13 @@ written between its markers (`write_blocks`)."""
 from __future__ import annotations
 
 import json
+import statistics
 from pathlib import Path
 from typing import Any
 
 from arm_idp import runs
 from arm_idp.config import atomic_write_text, os_error_line
+from arm_idp.lab.grid import tomllib  # tomli on Python 3.10
 from arm_idp.lab.publish import VerifyError
 from arm_idp.lab.report import grid_table, md_table
 from arm_idp.nets.mapper import stored_name
@@ -29,11 +31,6 @@ _HEADLINE_COLUMNS = ("task", "planner (best published run)", "recipe", "%success
 def _read_toml(path: Path, key: str) -> dict[str, Any]:
     """A results/ TOML file that must hold [[KEY]] tables (a VerifyError if it does not)."""
     try:
-        import tomllib
-    except ModuleNotFoundError:  # Python 3.10
-        import tomli as tomllib  # type: ignore[no-redef]
-
-    try:
         doc = tomllib.loads(path.read_text())
     except (OSError, tomllib.TOMLDecodeError) as e:
         raise VerifyError(f"{path}: cannot read its [[{key}]] tables ({e})") from None
@@ -43,10 +40,7 @@ def _read_toml(path: Path, key: str) -> dict[str, Any]:
 
 
 def seeds_text(root: Path, seeds: list[str]) -> str:
-    """Test %success over a row's seeds (published runs of one recipe, one per seed): mean ± std
-    (sample std) and the count, or "1 run" when the row names none."""
-    import statistics
-
+    """Test %success over a row's seeds (a recipe's runs, one a seed): mean ± sample std, count."""
     if not seeds:
         return "1 run"
     values = [100 * json.loads((root / s / "test.json").read_text())["success"] for s in seeds]
@@ -150,8 +144,7 @@ def _target_row(root: Path, row: dict[str, Any]) -> list[str]:
 
 
 def target_tables(root: Path) -> dict[tuple[str, str], str]:
-    """docs/results.md's generated blocks, by their markers: per [[target]] of
-    ROOT/targets.toml a table of its rows (`_target_row`); a bad row is a VerifyError."""
+    """docs/results.md's generated blocks by their markers: a table per [[target]] in ROOT."""
     path = root / TARGETS_FILE
     blocks = {}
     for target in _read_toml(path, "target")["target"]:
@@ -167,8 +160,7 @@ def target_tables(root: Path) -> dict[tuple[str, str], str]:
 
 
 def write_blocks(readme: Path, blocks: dict[tuple[str, str], str]) -> bool:
-    """Replaces the text between each (begin, end) marker pair of `readme` with its block (a
-    VerifyError where a pair is missing); returns whether the file changed."""
+    """Puts each block between its (begin, end) markers in `readme`; returns whether it changed."""
     text = new = readme.read_text()
     for (begin, end), block in blocks.items():
         if begin not in new or end not in new:
@@ -184,8 +176,7 @@ def write_blocks(readme: Path, blocks: dict[tuple[str, str], str]) -> bool:
 
 
 def readme_tables(folder: Path) -> dict[tuple[str, str], str]:
-    """The README's generated blocks, by their markers: the results table and, with
-    headline.toml's [grid], the published experiment's table beside the paper's (`grid_table`)."""
+    """The README's generated blocks by their markers: the results table, and [grid]'s table."""
     headline = _read_toml(folder / HEADLINE_FILE, "row")
     blocks = {(TABLE_BEGIN, TABLE_END): results_table(folder)}
     if "grid" in headline:
@@ -200,8 +191,7 @@ def readme_tables(folder: Path) -> dict[tuple[str, str], str]:
 
 
 def cmd_table(folder: Path, readme: str | None, docs: str | None = None) -> int:
-    """Prints the README's generated tables (`readme_tables`), or writes them in place; with
-    `docs`, docs/results.md's per-target tables (`target_tables`) too."""
+    """Prints the README's generated tables, or writes them in place (and `docs`'s, with `docs`)."""
     blocks = readme_tables(folder)
     pages = {readme: blocks} if readme else {}
     if docs:

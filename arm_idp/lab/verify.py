@@ -38,8 +38,7 @@ class Check:
 
 
 def published_runs(folder: Path) -> list[Path]:
-    """Every published run under `folder` (a folder with best.pt), sorted; a VerifyError when
-    there is none, or one lacks config.json, test.json or data.json."""
+    """Every published run (a folder with best.pt) under `folder`, sorted, each one complete."""
     if not folder.is_dir():
         raise VerifyError(f"{folder} is not a folder")
     found = sorted(p.parent for p in folder.rglob("best.pt"))
@@ -60,12 +59,10 @@ def _gen_argv(command: str, out: Path) -> list[str]:
     if tuple(words[:3]) != GEN_COMMAND or (len(words) > 3 and words[3] == "merge") \
             or any(w.startswith("--shard") for w in words):
         raise ValueError("not a single gen command (a merge of shards is not regenerated)")
-    argv, skip = [], False
-    for w in words[3:]:
-        if skip:
-            skip = False
-        elif w == "--out":
-            skip = True
+    argv, rest = [], iter(words[3:])
+    for w in rest:
+        if w == "--out":
+            next(rest, None)  # its value
         elif not w.startswith("--out="):
             argv.append(w)
     return [*argv, "--out", str(out), "--force", "--no-progress"]
@@ -82,8 +79,7 @@ def _matches(path: Path, record: dict[str, Any]) -> list[str]:
 
 
 def resolve_data(name: str, record: dict[str, Any], data_dir: Path) -> Path:
-    """A local file with the recorded data: `name` itself, data_dir's copy, or regenerated there
-    (a VerifyError: no command to regenerate it, gen failed, or its arrays differ)."""
+    """A local file with the recorded data: `name` itself, data_dir's copy, or regenerated there."""
     for path in (Path(name), data_dir / Path(name).name):
         try:
             if path.is_file() and not _matches(path, record):
@@ -193,8 +189,7 @@ _MEASURED = ("seconds", "success", "optimal", "episode_success", "episode_optima
 
 def record_moved(path: Path, published: dict[str, Any], now: dict[str, Any],
                  moved: list[str]) -> None:
-    """Rewrites the JSON at `path` with `now`'s measured values (those `published` holds, plus
-    the mapper's and oracle's), and a "recorded" entry: the commit and the moved numbers."""
+    """Rewrites `path` with `now`'s measured values and a "recorded" entry (commit, `moved`)."""
     doc = dict(published)
     for key, value in now.items():
         if key in doc and (key in _MEASURED or key.startswith(("mapper_", "oracle_"))):
@@ -204,10 +199,8 @@ def record_moved(path: Path, published: dict[str, Any], now: dict[str, Any],
     atomic_write_text(json.dumps(doc, indent=2) + "\n", path)
 
 
-def verify(folders: list[Path], data_dir: Path, jobs: int = 1, threads: int = 1,
-           write: bool = False) -> int:
-    """Re-checks every published run under `folders`; prints mismatches or a summary line.
-    Returns 0 when every number agrees (or, with `write`, was recorded: `record_moved`), else 1."""
+def verify(folders: list[Path], data_dir: Path, jobs: int, threads: int, write: bool) -> int:
+    """Re-checks every published run under `folders`: 0 when every number agrees or was recorded."""
     t0 = time.monotonic()
     found = sorted({run for folder in folders for run in published_runs(folder)})
     folder = " ".join(map(str, folders))  # what the summary lines name
