@@ -23,16 +23,10 @@ from arm_idp.world import expert
 from arm_idp.world.policy import N_ACTIONS, OCCUPIED_THRESHOLD
 
 
-def _as_tensor(
-    x: Any, dtype: torch.dtype | None = None, device: torch.device | None = None
-) -> Tensor:
-    if isinstance(x, Tensor):
-        t = x.detach()
-    else:
-        t = torch.as_tensor(np.asarray(x))
-    if device is not None:
-        t = t.to(device)
-    return t.to(dtype) if dtype is not None else t
+def _as_tensor(x: Any, dtype: torch.dtype | None = None,
+               device: torch.device | None = None) -> Tensor:
+    t = x.detach() if isinstance(x, Tensor) else torch.as_tensor(np.asarray(x))
+    return t.to(device=device, dtype=dtype)
 
 
 def _squeeze_channel(t: Tensor, name: str) -> Tensor:
@@ -50,21 +44,13 @@ def neighbour_table(n: int, device: torch.device | None = None) -> Tensor:
 
 
 def torus_bfs(occupancy: Any, goal: Any) -> Tensor:
-    """`expert.distances` (the one BFS) over a batch, as a tensor.
-
-    Args:
-        occupancy: (B, n, n) (or (B, 1, n, n)), 1/True = occupied; torch or numpy.
-        goal: (B, 2) int cell indices (i, j).
-
-    Returns:
-        (B, n, n) int64 on the occupancy's device: steps to the goal, −1 for occupied or
-        unreachable cells (an occupied goal gives all −1).
-    """
+    """`expert.distances` (the one BFS) over a batch: occupancy (B, n, n) or (B, 1, n, n), 1 =
+    occupied, goal (B, 2) -> (B, n, n) int64 steps to the goal on the occupancy's device, −1 for
+    occupied or unreachable cells (an occupied goal gives all −1)."""
     occ = _squeeze_channel(_as_tensor(occupancy), "occupancy") > OCCUPIED_THRESHOLD
     g = _as_tensor(goal, torch.int64).reshape(-1, 2).cpu().numpy()
-    occ_np = occ.cpu().numpy()
-    dist = np.full(occ_np.shape, expert.UNREACHABLE, dtype=np.int64)
-    for k, (grid, cell) in enumerate(zip(occ_np, g)):
+    dist = np.full(occ.shape, expert.UNREACHABLE, dtype=np.int64)
+    for k, (grid, cell) in enumerate(zip(occ.cpu().numpy(), g)):
         if not grid[tuple(cell)]:
             dist[k] = expert.distances(grid, cell)
     return torch.from_numpy(dist).to(occ.device)
@@ -84,53 +70,38 @@ def _transition(actions: Tensor, occ: Tensor, flat_goal: Tensor) -> Tensor:
 
 
 def _check_actions(actions: Tensor) -> Tensor:
+    what = f"actions must be integers in 0..{N_ACTIONS - 1}"
     if actions.dtype.is_floating_point or actions.dtype == torch.bool:
-        raise ValueError(
-            f"actions must be integers in 0..{N_ACTIONS - 1}, got dtype {actions.dtype}"
-        )
+        raise ValueError(f"{what}, got dtype {actions.dtype}")
     actions = actions.to(torch.int64)
     if actions.numel() and (int(actions.min()) < 0 or int(actions.max()) >= N_ACTIONS):
-        raise ValueError(
-            f"actions must be integers in 0..{N_ACTIONS - 1}, "
-            f"got range {int(actions.min())}..{int(actions.max())}"
-        )
+        raise ValueError(f"{what}, got range {int(actions.min())}..{int(actions.max())}")
     return actions
 
 
 def policy_metrics(
     actions: Any, occupancy: Any, goal: Any, start: Any | None = None, dist: Any | None = None
 ) -> dict[str, Tensor]:
-    """All policy metrics of docs/spec.md §4 for a batch of greedy policies, as torch tensors.
+    """All policy metrics of docs/spec.md §4 for a batch of greedy policies.
 
-    Args:
-        actions: (B, n, n) int, the argmax action at every cell (0..3, docs/spec.md §4 order).
-        occupancy: (B, n, n) or (B, 1, n, n), the TRUE C-space, 1 = occupied.
-        goal: (B, 2) int cell indices.
-        start: optional (B, 2) int stored start cells (single-episode metrics).
-        dist: optional (B, n, n) int BFS distances (−1 unreachable); computed when absent.
-
-    Returns:
-        dict of (B,) float32 tensors: "success", "optimal" (fractions over free cells reachable
-        from the goal, goal excluded; 1.0 when there are none) and, with `start`,
-        "episode_success", "episode_optimal" (0/1).
+    actions (B, n, n) int argmax actions; occupancy the TRUE C-space (B, n, n) or (B, 1, n, n);
+    goal and the optional stored `start` (B, 2) cells; `dist` BFS distances, computed when absent.
+    Returns (B,) float32 tensors "success", "optimal" (fractions over free cells reachable from
+    the goal, goal excluded; 1.0 when there are none) and, with `start`, "episode_success",
+    "episode_optimal" (0/1).
     """
     cells = follow_policy(actions, occupancy, goal, dist)
-    b, n = cells["dist"].shape[0], cells["dist"].shape[1]
-    jump, pos_at_dist, flat_goal = cells["end"], cells["at_dist"], cells["flat_goal"]
-    mask, reached, optimal = cells["dist"] > 0, cells["reached"], cells["optimal"]
-    count = mask.sum((1, 2))
-    denom = count.clamp(min=1).to(torch.float32)
-    empty = count == 0
-    out = {
-        "success": torch.where(empty, 1.0, reached.sum((1, 2)) / denom).float(),
-        "optimal": torch.where(empty, 1.0, optimal.sum((1, 2)) / denom).float(),
-    }
+    b, n = cells["dist"].shape[:2]
+    count = (cells["dist"] > 0).sum((1, 2))
+    denom, empty = count.clamp(min=1).to(torch.float32), count == 0
+    out = {key: torch.where(empty, 1.0, cells[per_cell].sum((1, 2)) / denom).float()
+           for key, per_cell in (("success", "reached"), ("optimal", "optimal"))}
     if start is not None:
-        s = _as_tensor(start, torch.int64, jump.device).reshape(b, 2)
+        s = _as_tensor(start, torch.int64, cells["end"].device).reshape(b, 2)
         flat_start = (s[:, 0] * n + s[:, 1])[:, None]
-        goal_col = flat_goal[:, None]
-        out["episode_success"] = (jump.gather(1, flat_start) == goal_col)[:, 0].float()
-        out["episode_optimal"] = (pos_at_dist.gather(1, flat_start) == goal_col)[:, 0].float()
+        goal_col = cells["flat_goal"][:, None]
+        for key, at in (("episode_success", "end"), ("episode_optimal", "at_dist")):
+            out[key] = (cells[at].gather(1, flat_start) == goal_col)[:, 0].float()
     return out
 
 
@@ -154,13 +125,11 @@ def follow_policy(actions: Any, occupancy: Any, goal: Any, dist: Any | None = No
     d = torus_bfs(occ, g) if dist is None else _as_tensor(dist, torch.int64, a.device)
     d = d.reshape(b, n * n)
     jump = _transition(a, occ, flat_goal)  # T^(2^k), k = 0 first
-    here = torch.arange(n * n, device=a.device).expand(b, -1)
-    pos_at_dist = here.clone()  # T^dist(c), built bit by bit
+    pos_at_dist = torch.arange(n * n, device=a.device).repeat(b, 1)  # T^dist(c), bit by bit
     remaining = d.clamp(min=0)
     n_bits = max(1, int(n * n - 1).bit_length())  # 2^n_bits >= n² > max dist
     for _ in range(n_bits):
-        take = (remaining & 1).bool()
-        pos_at_dist = torch.where(take, jump.gather(1, pos_at_dist), pos_at_dist)
+        pos_at_dist = torch.where((remaining & 1).bool(), jump.gather(1, pos_at_dist), pos_at_dist)
         remaining = remaining >> 1
         jump = jump.gather(1, jump)  # T^(2^(k+1))
     # jump is now T^(2^n_bits), at least n² steps
@@ -173,21 +142,8 @@ def follow_policy(actions: Any, occupancy: Any, goal: Any, dist: Any | None = No
 
 
 def success_optimal(actions: Any, occupancy: Any, goal: Any) -> tuple[Any, Any]:
-    """Per-sample %success and %optimal of greedy policies (docs/spec.md §4), as fractions in [0, 1].
-
-    Over every free cell reachable from the goal (goal excluded), follow the argmax action on the
-    true C-space for at most n² steps; a move into an occupied cell leaves the state unchanged.
-    success = share that reach the goal; optimal = share that reach it in exactly `dist` steps.
-
-    Args:
-        actions: (B, n, n) int in 0..3 (docs/spec.md §4 order N, W, S, E); torch or numpy.
-        occupancy: (B, n, n) (or (B, 1, n, n)) true C-space, 1 = occupied.
-        goal: (B, 2) int cell indices (i, j).
-
-    Returns:
-        (success (B,), optimal (B,)) float32: numpy arrays when `actions` is numpy, else tensors
-        on its device. A sample with no reachable start cell scores 1.0 (vacuous).
-    """
+    """`policy_metrics`' (success (B,), optimal (B,)) float32 fractions in [0, 1]: numpy arrays
+    when `actions` is numpy, else tensors on its device (no reachable start cell: 1.0)."""
     m = policy_metrics(actions, occupancy, goal)
     if isinstance(actions, Tensor):
         return m["success"], m["optimal"]
@@ -195,17 +151,9 @@ def success_optimal(actions: Any, occupancy: Any, goal: Any) -> tuple[Any, Any]:
 
 
 def mapper_metrics(logits: Any, occupancy: Any) -> dict[str, Tensor]:
-    """C-space accuracy and occupied-cell IoU of a mapper's prediction (threshold p = 0.5).
-
-    Args:
-        logits: (B, 1, n, n) or (B, n, n) float mapper logits.
-        occupancy: same shape, the true C-space, 1 = occupied.
-
-    Returns:
-        dict of (B,) float32: "accuracy" (share of cells labelled right), "iou" (per scene:
-        |pred ∩ true| / |pred ∪ true| over occupied cells; 1.0 when both are empty),
-        "intersection" and "union" (the cell counts, for `pooled_iou` over a split).
-    """
+    """C-space accuracy and occupied-cell IoU of mapper logits (threshold p = 0.5) against the
+    true occupancy, both (B, 1, n, n) or (B, n, n): (B,) float32 "accuracy", "iou" (per scene; 1.0
+    when both are empty), "intersection" and "union" (cell counts, for `pooled_iou`)."""
     z = _squeeze_channel(_as_tensor(logits, torch.float32), "logits")
     occ = _squeeze_channel(_as_tensor(occupancy, device=z.device), "occupancy") > OCCUPIED_THRESHOLD
     pred = z > 0  # sigmoid(z) > 0.5
@@ -217,36 +165,22 @@ def mapper_metrics(logits: Any, occupancy: Any) -> dict[str, Tensor]:
 
 
 def pooled_iou(intersection: float, union: float) -> float:
-    """IoU pooled over a split: all predicted-and-true cells over all predicted-or-true cells.
-
-    Unlike the per-scene mean, an all-free scene predicted all free adds nothing (instead of a
-    perfect 1.0), so easy scenes cannot flatter a mapper that misses obstacles elsewhere.
-    1.0 when the split has no occupied cell, predicted or true (nothing to get wrong).
-    """
+    """IoU pooled over a split (1.0 with no occupied cell, predicted or true). Unlike the per-
+    scene mean, an all-free scene predicted all free adds nothing (it cannot flatter a mapper)."""
     return float(intersection) / float(union) if union > 0 else 1.0
 
 
 def action_set_loss(logits: Tensor, opt_actions: Tensor, dist: Tensor) -> Tensor:
-    """Planner loss of docs/spec.md §4: −log of the softmax mass on the optimal-action set.
-
-    Averaged over free cells reachable from the goal (goal excluded), over the whole batch.
-
-    Args:
-        logits: (B, 4, n, n) float action logits (docs/spec.md §4 order).
-        opt_actions: (B, n, n) int bitmask, bit a set iff action a is optimal.
-        dist: (B, n, n) int BFS distance, −1 occupied/unreachable, 0 at the goal.
-
-    Returns:
-        scalar tensor (0 with a gradient path when the batch has no supervised cell).
-    """
+    """Planner loss of docs/spec.md §4: −log of the softmax mass of logits (B, 4, n, n) on the
+    optimal-action set (opt_actions (B, n, n) bitmask), averaged over the batch's cells with
+    dist > 0; 0 with a gradient path when the batch has no supervised cell."""
     bits = torch.tensor([1 << a for a in range(N_ACTIONS)], device=logits.device)
     is_opt = (opt_actions.long()[:, None] & bits[None, :, None, None]) > 0  # (B, 4, n, n)
     has_opt = is_opt.any(1)  # (B, n, n)
     # cells without an optimal action are not supervised; keep every action there so the
     # logsumexp stays finite (an all −inf row gives NaN gradients even when masked out later)
     keep = is_opt | ~has_opt[:, None]
-    logp = torch.log_softmax(logits, dim=1)
-    masked = logp.masked_fill(~keep, float("-inf"))
+    masked = torch.log_softmax(logits, dim=1).masked_fill(~keep, float("-inf"))
     nll = -torch.logsumexp(masked, dim=1)  # (B, n, n)
     mask = (dist > 0) & has_opt
     if not bool(mask.any()):
