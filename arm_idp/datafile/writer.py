@@ -2,11 +2,10 @@
 
 Datasets are gzip-compressed (all but `mjcf`) in small chunks along N (one image, or about
 _CHUNK_BYTES of grids), so a reader decompresses one sample's neighbourhood only. The file is
-written to a hidden temporary file beside the target and renamed over it when complete; any
-exception (KeyboardInterrupt included) deletes it. An exclusive flock on `.NAME.lock` (dropped by
-the kernel when its holder dies) makes a second writer fail at once with OutputBusyError instead
-of silently replacing the first one's file; a SIGKILL leaves `.NAME.<pid>.<random>.tmp` behind,
-which the next writer removes once its owner pid is dead (never a live one's).
+written to a hidden `.NAME.<pid>.<random>.tmp` beside the target, renamed over it when complete
+and deleted on any exception; one a SIGKILL left is removed once its owner pid is dead. An
+exclusive flock on `.NAME.lock` (dropped by the kernel when its holder dies) makes a second
+writer fail at once with OutputBusyError instead of silently replacing the first one's file.
 """
 from __future__ import annotations
 
@@ -44,13 +43,11 @@ def _chunk_len(sample_bytes: int, n: int) -> int:
 class DatasetWriter:
     """Writes one dataset file (or one shard, `shard` "K/N") atomically; a context manager.
 
-    `write(split, record)` takes records (dicts keyed like the split group) in index order within
-    each split; `ranges` is {split: (start, stop, size)}, the indices this file holds and the
-    split's full size; `attrs` the provenance attributes. On a clean exit a complete file goes
-    through the duplicate policy (`redraw` replaces rejected samples; None: a rejection is an
-    error) and is renamed to `path`; on any exception it is deleted. Entering raises
-    FileExistsError (`path` exists and not force, checked again under the lock), OutputBusyError
-    (another live process writes `path`) or OSError (the folder cannot take the temporary file).
+    `ranges` is {split: (start, stop, size)}: the indices this file holds, the split's full size.
+    On a clean exit a complete file goes through the duplicate policy (`redraw` replaces rejected
+    samples; None: a rejection is an error) and is renamed to `path`; on any exception it is
+    deleted. Entering raises FileExistsError (checked again under the lock), OutputBusyError or
+    OSError (the folder cannot take the temporary file).
     """
 
     def __init__(self, path: str | os.PathLike, *, bins: Sequence[int],
@@ -128,36 +125,33 @@ class DatasetWriter:
 
     def set_attrs(self, **attrs: Any) -> None:
         """Sets file attributes known only after writing (e.g. the render method)."""
-        self._attrs.update(attrs)
         for key, value in attrs.items():
             self._file.attrs[key] = value
 
     def write_block(self, split: str, arrays: dict[str, np.ndarray]) -> None:
         """Appends consecutive samples given as arrays keyed like the split group (all names)."""
         self._flush(split)
-        group, pos = self._file[split], self._pos[split]
-        count = len(arrays["n_obstacles"])
-        if pos + count > group["n_obstacles"].shape[0]:
-            raise RuntimeError(f"more samples than declared for {split}")
-        for name in self._layout:
-            group[name][pos:pos + count] = arrays[name]
-        self._pos[split] = pos + count
+        self._put(split, arrays, len(arrays["n_obstacles"]))
 
     def _flush(self, split: str) -> None:
         buf = self._buffers[split]
         if not buf:
             return
-        group, pos = self._file[split], self._pos[split]
-        if pos + len(buf) > group["n_obstacles"].shape[0]:
-            raise RuntimeError(f"more samples than declared for {split}")
+        arrays = {}
         for name, (_, dtype) in self._layout.items():
-            if name == "mjcf":
-                data = np.array([r[name] for r in buf], dtype=object)
-            else:
-                data = np.stack([np.asarray(r[name], dtype=dtype) for r in buf])
-            group[name][pos:pos + len(buf)] = data
-        self._pos[split] = pos + len(buf)
+            values = [r[name] for r in buf]
+            arrays[name] = (np.array(values, dtype=object) if name == "mjcf"
+                            else np.stack([np.asarray(v, dtype=dtype) for v in values]))
+        self._put(split, arrays, len(buf))
         buf.clear()
+
+    def _put(self, split: str, arrays: dict[str, np.ndarray], count: int) -> None:
+        group, pos = self._file[split], self._pos[split]
+        if pos + count > group["n_obstacles"].shape[0]:
+            raise RuntimeError(f"more samples than declared for {split}")
+        for name in self._layout:
+            group[name][pos:pos + count] = arrays[name]
+        self._pos[split] = pos + count
 
     def __exit__(self, exc_type, exc, tb) -> None:
         if exc_type is not None:
