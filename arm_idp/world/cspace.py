@@ -92,10 +92,9 @@ def sweep_grids(scene: Scene, bins: Sequence[int], label: str = "swept",
                 config: SweepConfig | None = None) -> dict[int, np.ndarray]:
     """Occupancy at several resolutions: {n: (n, n) uint8} for every n in `bins`, in that order.
 
-    For "swept", a resolution dividing a finer one is the any-pool of the finer grid (an 18-bin
-    cell is exactly four 36-bin cells, docs/spec.md §3): sound, and one sweep instead of two. With
-    the default SweepConfig both refine to the same finest sub-cells, so the pool equals a direct
-    sweep (tests/test_cspace.py). "center" grids are swept directly (coarse centres are not fine).
+    For "swept", a resolution dividing a finer one is the any-pool of the finer grid (docs/spec.md
+    §3): sound, one sweep instead of two, and with the default SweepConfig equal to a direct sweep.
+    "center" grids are swept directly (coarse centres are not fine ones).
     """
     grids: dict[int, np.ndarray] = {}
     for n in sorted({_check_bins(n) for n in bins}, reverse=True):
@@ -105,8 +104,7 @@ def sweep_grids(scene: Scene, bins: Sequence[int], label: str = "swept",
 
 
 def pool_any(occupancy: np.ndarray, n: int) -> np.ndarray:
-    """Any-pools an (m, m) grid to (n, n), m a multiple of n: a coarse cell is occupied iff any
-    of its (m/n)^2 fine cells is."""
+    """Any-pools an (m, m) grid to (n, n), m a multiple of n (occupied iff any fine cell is)."""
     m = occupancy.shape[0]
     if m % n:
         raise ValueError(f"cannot pool {m} bins to {n}: {n} must divide {m}")
@@ -188,8 +186,6 @@ class _Poses:
     """Link transforms at the sub-cell centres of an m1 x m2 grid (θ1 x θ2), built lazily and
     kept per process: they are the same for every scene, and an fcl.Transform costs microseconds."""
 
-    _cache: dict[tuple[int, int, ArmConfig], "_Poses"] = {}
-
     def __init__(self, m1: int, m2: int, arm: ArmConfig):
         self.arm = arm
         self.t1, self.t2 = cell_centers(m1), cell_centers(m2)
@@ -197,11 +193,9 @@ class _Poses:
         self.link2_table: list[list[fcl.Transform | None]] = [[None] * m2 for _ in range(m1)]
 
     @classmethod
+    @functools.lru_cache(maxsize=None)
     def get(cls, m1: int, m2: int, arm: ArmConfig) -> "_Poses":
-        key = (m1, m2, arm)
-        if key not in cls._cache:
-            cls._cache[key] = cls(m1, m2, arm)
-        return cls._cache[key]
+        return cls(m1, m2, arm)
 
     def link2(self, a: int, b: int) -> fcl.Transform:
         row = self.link2_table[a]

@@ -102,7 +102,7 @@ class Scene:
         return [_slab_pieces(poly) for poly in self.obstacles]
 
     def to_mjcf(self) -> str:
-        """One self-contained MJCF string: arm.xml plus bodies obstacle{i} (see mjcf)."""
+        """One self-contained MJCF string (see mjcf)."""
         return mjcf(self.convex_pieces(), self.config.half_height)
 
     def padded(self, max_obstacles: int = 5, max_vertices: int = 7) -> tuple[np.ndarray, int]:
@@ -128,9 +128,8 @@ class Scene:
 
 
 def mjcf(pieces: list[list[np.ndarray]], half_height: float) -> str:
-    """One self-contained MJCF string: arm.xml plus per obstacle a body of triangle prisms over
-    `pieces` (`Scene.convex_pieces`) spanning z in ±half_height (m). Geoms obstacle{i}_part{j} use
-    inline meshes of the same name, so plain `mujoco.MjModel.from_xml_string` loads it."""
+    """arm.xml plus per obstacle a body of prisms over `pieces` spanning z in ±half_height (m);
+    geoms obstacle{i}_part{j} use inline meshes of the same name (from_xml_string loads it)."""
     assets, bodies = [], []
     for i, triangles in enumerate(pieces):
         geoms = []
@@ -163,8 +162,7 @@ class Slot:
 
 def sample_scene(seed_or_rng: int | np.random.Generator,
                  config: SceneConfig | None = None) -> Scene:
-    """Draws one scene of docs/spec.md §2's distribution (default SceneConfig()) from an int seed
-    or a numpy Generator (advanced in place)."""
+    """One scene of docs/spec.md §2's distribution from a seed or a Generator (advanced)."""
     return sample_scene_slots(seed_or_rng, config)[0]
 
 
@@ -181,8 +179,7 @@ def sample_scene_slots(seed_or_rng: int | np.random.Generator,
     # radii: normalised cumulative increments spanning [r_min, r_max], shuffled against the angles
     rinc = rng.uniform(*cfg.slot_radius_increments, size=cfg.n_slots - 1)
     frac = np.concatenate([[0.0], np.cumsum(rinc)]) / rinc.sum()
-    radii = cfg.slot_radii[0] + (cfg.slot_radii[1] - cfg.slot_radii[0]) * frac
-    radii = rng.permutation(radii)
+    radii = rng.permutation(cfg.slot_radii[0] + (cfg.slot_radii[1] - cfg.slot_radii[0]) * frac)
     sampler = SHAPES[cfg.shape]
     polys, slots = [], []
     for k in rng.permutation(cfg.n_slots)[:count]:  # used slots: a random subset, as the reference
@@ -288,13 +285,9 @@ def _slab_pieces(poly: np.ndarray) -> list[np.ndarray]:
     """
     a, b = poly, np.roll(poly, -1, axis=0)
     k = len(poly)
-    xs = [*poly[:, 0]]
-    for e in range(k):
-        for f in range(e + 2, k - (e == 0)):  # non-adjacent pairs only
-            x = _crossing_x(a[e], b[e], a[f], b[f])
-            if x is not None:
-                xs.append(x)
-    xs = np.unique(xs)
+    crossings = (_crossing_x(a[e], b[e], a[f], b[f])  # non-adjacent edge pairs only
+                 for e in range(k) for f in range(e + 2, k - (e == 0)))
+    xs = np.unique([*poly[:, 0], *(x for x in crossings if x is not None)])
     dx = b[:, 0] - a[:, 0]
     slope = np.divide(b[:, 1] - a[:, 1], dx, out=np.zeros(k), where=dx != 0)
     lo, hi = np.minimum(a[:, 0], b[:, 0]), np.maximum(a[:, 0], b[:, 0])
@@ -329,9 +322,8 @@ def _slab_pieces(poly: np.ndarray) -> list[np.ndarray]:
     for (low, up), x0, x1 in sorted(trapezoids, key=lambda t: (t[1], y_at(t[0][0], t[1]))):
         bl, br = np.array([x0, y_at(low, x0)]), np.array([x1, y_at(low, x1)])
         tr, tl = np.array([x1, y_at(up, x1)]), np.array([x0, y_at(up, x0)])
-        for tri in (np.stack([bl, br, tr]), np.stack([bl, tr, tl])):
-            if _twice_area(tri) > 2 * _MIN_PIECE_AREA:
-                pieces.append(tri)
+        pieces += [tri for tri in (np.stack([bl, br, tr]), np.stack([bl, tr, tl]))
+                   if _twice_area(tri) > 2 * _MIN_PIECE_AREA]
     return pieces
 
 
