@@ -116,15 +116,12 @@ class ArmDataset(Dataset):
 
 
 class LongerPaths(Dataset):
-    """C-space samples made larger, their labels recomputed: training on paths longer than the
-    stored resolution holds (a planner trained on 18-bin grids reaches only about 20 cells;
-    docs/studies/transfer.md, "Where a transferred planner fails").
+    """C-space samples made larger, labels recomputed: training on paths longer than the stored
+    resolution holds (docs/studies/transfer.md, "Where a transferred planner fails").
 
-    Each (n, n) grid of `base` (an ArmDataset or a Subset of one) is upsampled `upsample` times
-    (every cell a u x u block: the same scene at u times the resolution), then tiled `tile` x
-    `tile` (a torus of t² copies of the scene and one goal, so paths are up to t times longer).
-    The goal keeps its block's first cell; BFS relabels the grid. The result is an (N, N) sample,
-    N = n·u·t, in ArmDataset's format without the workspace image.
+    Each (n, n) grid of `base` is upsampled `upsample` times (every cell a u x u block), then tiled
+    `tile` x `tile` (t² copies of the scene and one goal: paths up to t times longer). The goal
+    keeps its block's first cell; BFS relabels. Items are (n·u·t)² ArmDataset ones, no image.
     """
 
     def __init__(self, base: Dataset, tile: int = 1, upsample: int = 1):
@@ -153,14 +150,12 @@ class LongerPaths(Dataset):
 
 class CoarserGrids(Dataset):
     """C-space samples of `base` at 1/`factor` of their resolution, labels recomputed: the coarse
-    phases of `train --schedule coarse-to-fine` (a planner trained to its fixed point at 18 bins
-    costs a quarter of one at 36 per epoch: docs/studies/transfer.md), from the fine grids only.
+    phases of `train --schedule coarse-to-fine` (docs/studies/transfer.md), from the fine grids.
 
-    The grid is any-pooled (`cspace.pool_any`, what a direct sweep at n/f bins gives: docs/spec.md
-    §3). The goal keeps its coarse cell, or, when that is not a usable goal, moves to the nearest
-    usable one on the torus (lowest index among equals); the start likewise to the nearest cell
-    reachable from it; BFS relabels the grid. A grid with no usable goal keeps its goal's cell
-    (start there too) and no labelled cell (the loss skips it). No workspace image.
+    The grid is any-pooled (what a direct sweep at n/f bins gives: docs/spec.md §3). The goal
+    keeps its coarse cell or moves to the nearest usable one (`_nearest`), the start likewise to
+    the nearest cell reachable from it; BFS relabels. A grid with no usable goal keeps its goal's
+    cell (start there too) and no labelled cell (the loss skips it). No workspace image.
     """
 
     def __init__(self, base: Dataset, factor: int):

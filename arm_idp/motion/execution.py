@@ -55,15 +55,12 @@ class MotionConfig:
             value = getattr(self, f.name)
             if isinstance(value, bool) or value is None:
                 continue
-            low_ok = value >= 0 if f.name in _MAY_BE_ZERO else value > 0
-            if not (math.isfinite(value) and low_ok):
-                bound = ">= 0" if f.name in _MAY_BE_ZERO else "> 0"
+            may_be_zero = f.name == "settle_time"
+            if not (math.isfinite(value) and (value >= 0 if may_be_zero else value > 0)):
+                bound = ">= 0" if may_be_zero else "> 0"
                 raise ValueError(f"{f.name} must be a finite number {bound}, got {value}")
         if self.substeps != int(self.substeps):
             raise ValueError(f"substeps must be an integer >= 1, got {self.substeps}")
-
-
-_MAY_BE_ZERO = ("settle_time",)
 
 
 @dataclass

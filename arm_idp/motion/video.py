@@ -1,6 +1,7 @@
 """Video of an execution: MuJoCo frames from camera `top` beside a C-space panel, MP4 / GIF."""
 from __future__ import annotations
 
+import contextlib
 import functools
 import os
 from dataclasses import dataclass, field
@@ -143,12 +144,9 @@ def _add_segment(scene: mujoco.MjvScene, a: np.ndarray, b: np.ndarray, width: fl
 
 
 class FrameRenderer:
-    """Renders an execution from camera `top` beside its C-space panel; one Renderer reused.
-
-    Frames are (size + strip, 2·size, 3) uint8: the MuJoCo view (arm red while in contact, start
-    and goal ghosts under it, end-effector trace above the obstacles, a light backdrop), the
-    `draw_cspace` panel, and under both a strip with caption, frame counter and legend. Colours
-    are `arm_idp.palette`'s; headlight and geom colours change in this copy of the model only.
+    """Renders an execution from camera `top` beside its `draw_cspace` panel, one Renderer reused:
+    the arm red while in contact, start and goal ghosts under it, the end-effector trace above the
+    obstacles, a caption strip under both. Headlight and geom colours change in this model only.
     """
 
     def __init__(self, model: mujoco.MjModel, config: RenderConfig = RenderConfig()):
@@ -206,8 +204,8 @@ class FrameRenderer:
                 _add_shadow_light(scene)
             _add_geom(scene, mujoco.mjtGeom.mjGEOM_BOX, _FLOOR_RGBA, _FLOOR_HALF, -2 * up)
             for ghost, rgba in ghosts:  # as thick as the arm's capsules
-                _add_segment(scene, ghost[0], ghost[1], self.model.geom_size[self.arm[0], 0], rgba)
-                _add_segment(scene, ghost[1], ghost[2], self.model.geom_size[self.arm[0], 0], rgba)
+                for a, b in zip(ghost[:-1], ghost[1:]):
+                    _add_segment(scene, a, b, self.model.geom_size[self.arm[0], 0], rgba)
             stride = max(1, k // _MAX_TRACE)
             trace = execution.tip[: k + 1 : stride]
             trace = np.concatenate([trace, execution.tip[k : k + 1]]) if k % stride else trace
@@ -359,8 +357,5 @@ def write_video(path: str | Path, frames: Iterable[np.ndarray], fps: int) -> int
 def render_video(model: mujoco.MjModel, execution: Execution, plan: Plan, occupancy: np.ndarray,
                  path: str | Path, config: RenderConfig = RenderConfig(), caption: str = "") -> int:
     """Renders an execution to a video file; returns the frame count (samples + hold_frames)."""
-    renderer = FrameRenderer(model, config)
-    try:
+    with contextlib.closing(FrameRenderer(model, config)) as renderer:
         return write_video(path, renderer.frames(execution, plan, occupancy, caption), config.fps)
-    finally:
-        renderer.close()
