@@ -108,9 +108,8 @@ def make_record(cfg: GenConfig, split: str, index: int, renderer: render.Workspa
                 rng: np.random.Generator | None = None) -> dict[str, Any]:
     """One sample as a dict keyed like the HDF5 split group (see arm_idp.datafile.format)."""
     scene, grids, labels = draw_sample(cfg, split, index, rng)
-    mjcf = scene.to_mjcf()
     obstacles, count = scene.padded(*cfg.obstacles_shape)
-    record: dict[str, Any] = {"workspace": renderer.render(scene), "mjcf": mjcf,
+    record: dict[str, Any] = {"workspace": renderer.render(scene), "mjcf": scene.to_mjcf(),
                               "obstacles": obstacles, "n_obstacles": count}
     for n in cfg.bins:
         start, goal, dist, opt = labels[n]

@@ -162,9 +162,8 @@ class FrameRenderer:
         self.arm = [model.geom(name).id for name in _ARM_GEOMS]
         model.geom_rgba[obstacle_geoms(model)] = _OBSTACLE_RGBA
         self.qpos, _, _ = _addresses(model)
-        headlight = _HEADLIGHT_WITH_SHADOWS if config.shadows else _HEADLIGHT
-        model.vis.headlight.ambient[:] = headlight["ambient"]
-        model.vis.headlight.diffuse[:] = headlight["diffuse"]
+        for key, value in (_HEADLIGHT_WITH_SHADOWS if config.shadows else _HEADLIGHT).items():
+            getattr(model.vis.headlight, key)[:] = value
 
     def close(self) -> None:
         self.renderer.close()

@@ -222,10 +222,9 @@ def segment_point_distance(a: np.ndarray, b: np.ndarray, p: np.ndarray) -> np.nd
 
 
 def signed_distance_px(obstacles: list[np.ndarray], image: np.ndarray, cap: float) -> np.ndarray:
-    """(S, S) float32 signed distance in pixels from each pixel centre of `image` (S, S) to the
-    nearest edge of the polygons (each (v, 2) m), negative on the image's obstacle pixels and
-    clipped to +-cap: what the raster hides of where the edges pass (the target of the kinematic
-    mapper's sub-pixel stage). The sign is the image's, so it agrees with what a mapper sees."""
+    """(S, S) float32 distance in pixels from each pixel centre of `image` (S, S) to the nearest
+    polygon edge, clipped to +-cap and negative on the image's obstacle pixels (the sign a mapper
+    sees): what the raster hides of where edges pass (the kinematic mapper's sub-pixel target)."""
     size = image.shape[-1]
     px = 2 * WORKSPACE_HALF_WIDTH / size
     xs, ys = pixel_centers(size)
