@@ -12,11 +12,13 @@ from arm_idp.nets.mapper import MAPPERS, build_mapper
 from arm_idp.nets.mapper.kinematic import (
     LIFT_CHANNELS,
     LINK_CHANNELS,
+    REACH_TAU,
     RINGS,
     KinematicConfig,
     KinematicLift,
     block_dilations,
     level_factors,
+    reach_loss,
     sweep_pixels,
 )
 from arm_idp.world import cspace, render, scene
@@ -328,17 +330,28 @@ def test_subpixel_clearance_is_the_min_of_distance_plus_signed_distance():
     assert build_mapper(bins, "unet").signed is None  # off by default: older runs load
 
 
-def test_with_aux_returns_the_subpixel_stages_signed_distance():
-    """forward(with_aux=True) returns the same logits and the stage's s (what sdf_weight trains);
-    without the stage it is one clear error."""
+def test_reach_is_the_min_over_both_links_and_its_loss_reads_it_as_a_logit():
+    """forward(with_aux=True) returns the stage's s and, per cell, the smaller of the two links'
+    min of d + s (the lift's decision: occupied iff <= 0); reach_loss is the BCE of
+    sigmoid(-reach / REACH_TAU), by hand."""
     bins = 18
     m = build_mapper(bins, "unet", subpixel=4, **_TINY["unet"])
     image = _blobs(np.random.default_rng(1))
     logits, aux = m(image, with_aux=True)
     assert torch.equal(logits, m(image))
     assert torch.equal(aux["signed"], m.signed(image))
+    f = m.lift(image, aux["signed"])
+    want = torch.minimum(f[:, LINK_CHANNELS], f[:, 2 * LINK_CHANNELS + 1])[:, None]
+    assert aux["reach"].shape == (len(image), 1, bins, bins)
+    assert torch.equal(aux["reach"], want)
     with pytest.raises(ValueError, match="with_aux needs the sub-pixel stage"):
         build_mapper(bins, "unet", **_TINY["unet"])(image, with_aux=True)
+
+    reach = torch.tensor([[[[0.0, -REACH_TAU], [REACH_TAU, 2.0]]]])
+    occ = torch.tensor([[[[1.0, 1.0], [0.0, 1.0]]]])
+    p = torch.sigmoid(torch.tensor([0.0, 1.0, -1.0, -2.0 / REACH_TAU]))  # P(occupied) per cell
+    by_hand = -(torch.log(p[0]) + torch.log(p[1]) + torch.log(1 - p[2]) + torch.log(p[3])) / 4
+    assert reach_loss(reach, occ).item() == pytest.approx(by_hand.item(), rel=1e-6)
 
 
 @pytest.mark.parametrize("depth, field", [(1, 5), (2, 9), (3, 17), (4, 33)])

@@ -51,6 +51,7 @@ LIFT_CHANNELS = 2 * LINK_CHANNELS + 2  # link 1, link 2, then sin θ2, cos θ2
 _CLEAR_CAP = RINGS[-1] + 0.5  # px: the clearance of a cell with no obstacle within the rings
 _FAR = 1e3  # px: the distance of a padding entry, beyond any clearance
 SDF_REACH = _CLEAR_CAP  # px: the sub-pixel stage's loss counts the pixels nearer an edge than this
+REACH_TAU = 0.2  # px: the reach loss reads sigmoid(-reach / REACH_TAU) as P(occupied)
 _FACTORS = (3, 2)  # C-space downsampling factors, tried in this order at each level
 _MIN_SIDE = 2  # a level stops before the C-space side would fall below this
 
@@ -314,6 +315,21 @@ def signed_distance_loss(signed: Tensor, target: Tensor) -> Tensor:
     return ((signed - target).abs() * near).sum() / near.sum().clamp(min=1)
 
 
+def reach_channel(features: Tensor) -> Tensor:
+    """(B, LIFT_CHANNELS + 2, n, n) lifted features with the sub-pixel stage -> (B, 1, n, n) the
+    smaller of the two links' reach (each link's last channel): occupied iff <= 0."""
+    per_link = LINK_CHANNELS + 1
+    return features[:, per_link - 1 : 2 * per_link : per_link].amin(1, keepdim=True)
+
+
+def reach_loss(reach: Tensor, occupancy: Tensor) -> Tensor:
+    """BCE of the lift's own decision, "occupied iff min over the cell's links and pixels of
+    d + s <= 0", softened as sigmoid(-reach / REACH_TAU), against the labels (B, 1, n, n). It
+    trains the sub-pixel stage on the decision the lift makes with it, where plain regression of
+    s saturates (docs/studies/image-limit.md)."""
+    return F.binary_cross_entropy_with_logits(-reach / REACH_TAU, occupancy)
+
+
 def level_factors(bins: int, levels: int) -> list[int]:
     """Downsampling factor of each C-space level: 3 where it divides the side, else 2 (18: [3, 3],
     36: [3, 3], 8: [2, 2]); fewer levels where the side would fall below 2 or neither divides."""
@@ -371,8 +387,9 @@ class KinematicMapper(nn.Module):
     def forward(self, image: Tensor, with_aux: bool = False
                 ) -> Tensor | tuple[Tensor, dict[str, Tensor]]:
         """Logits; with `with_aux` (the sub-pixel stage on), also the stage's signed distance
-        "signed" (B, 1, S, S) px for its own loss (train --train-opt sdf_weight; through
-        forward, so DDP sees it)."""
+        "signed" (B, 1, S, S) px and the lift's "reach" (B, 1, n, n) px, the min over both links
+        of d + s, for their own losses (train --train-opt sdf_weight, the reach_loss probe;
+        through forward, so DDP sees them)."""
         check_image(image, self.cfg.image_size)
         signed = None if self.signed is None else self.signed(image)
         features = self.lift(image, signed)
@@ -381,7 +398,7 @@ class KinematicMapper(nn.Module):
             return logits
         if signed is None:
             raise ValueError("with_aux needs the sub-pixel stage (--mapper-opt subpixel=W)")
-        return logits, {"signed": signed}
+        return logits, {"signed": signed, "reach": reach_channel(features)}
 
     def cspace(self, features: Tensor) -> Tensor:
         """The C-space U-Net: (B, LIFT_CHANNELS, n, n) lifted features -> (B, 1, n, n) logits."""
