@@ -2,6 +2,7 @@
 first's planner; killed in stage 2 and resumed by the same command; an edited stage refused; the
 record publish copies; bad recipes in one line (exit 2, nothing written)."""
 
+import dataclasses
 import json
 import re
 import signal
@@ -238,6 +239,18 @@ def test_each_stage_is_the_command_of_the_published_run_it_names():
             assert [d for d in differ if not d.startswith("--init-")] == [], (path, spec.name)
             compared.add(published)
     assert len(compared) == 9, compared
+
+
+def test_a_k_left_to_the_init_planner_is_not_a_changed_flag():
+    """A stage at other bins than its init_planner's leaves K to train, which saves the K it
+    scaled: resuming the recipe must not read that as an edit, while a K the stage gives is
+    compared."""
+    from arm_idp.learn import TrainConfig, changed_flags
+
+    saved = TrainConfig(data="d.h5", bins=36, k=100, init_planner="runs/a-18")
+    assert changed_flags(saved, dataclasses.replace(saved, k=None)) == []
+    assert changed_flags(saved, dataclasses.replace(saved, k=120)) == ["--k 100 -> 120"]
+    assert changed_flags(saved, dataclasses.replace(saved, k=None, init_planner=None)) != []
 
 
 @pytest.mark.parametrize("name, bins, mapper", [("default-18", 18, None), ("default-36", 36, "unet")])

@@ -100,10 +100,11 @@ def changed_flags(saved: TrainConfig, cfg: TrainConfig, names: list[str] | None 
         value = getattr(c, k) if k.endswith("_opt") else _meant(c, k)
         return " ".join(map(str, value)) if isinstance(value, tuple) else str(value)
 
-    return [
+    derived = {"k"} if cfg.k is None and cfg.init_planner is not None else set()
+    return [  # a K left to --init-planner is saved as the K train scaled for it
         f"{flag(k)} {shown(saved, k)} -> {shown(cfg, k)}"
         for k in names
-        if k not in (*RESUME_MAY_CHANGE, "out")
+        if k not in (*RESUME_MAY_CHANGE, "out", *derived)
         and not _same(k, _meant(saved, k), _meant(cfg, k))
     ]
 
