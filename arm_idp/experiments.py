@@ -21,7 +21,7 @@ import sys
 from pathlib import Path
 
 from arm_idp.config import OneLineParser, os_error_line
-from arm_idp.lab.grid import PROG, GridError, load, load_grid
+from arm_idp.lab.grid import PROG, GridError, experiment_file, load
 from arm_idp.lab.publish import VerifyError, cmd_publish
 from arm_idp.lab.report import cmd_collect
 from arm_idp.lab.scheduler import cmd_run
@@ -47,8 +47,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="seconds between progress lines of the running runs (0: none)")
     pub = sub.add_parser("publish", help="copy finished runs into results/ (weights only)")
     pub.add_argument("runs", nargs="+",
-                     help="finished run directories, or one experiment folder (its grid.toml): "
-                          "its tables, figures and each cell's best run")
+                     help="finished run directories, or one experiment folder (its grid.toml, "
+                          "or its one recipe): its tables, figures and each cell's best run "
+                          "(a recipe's: every run)")
     pub.add_argument("--to", required=True,
                      help="folder that receives one folder per run (an experiment: the tables "
                           "and runs/NAME), e.g. results/fixed-point or results/cpu")
@@ -69,8 +70,10 @@ def build_parser() -> argparse.ArgumentParser:
     tab.add_argument("--docs", help="write the per-target tables (FOLDER/targets.toml) between "
                                     "the markers of this file (docs/results.md)")
     col = sub.add_parser("collect", help="results table (Markdown, CSV) and figures")
-    col.add_argument("exp", help="experiment folder (holds the grid.toml that `run` wrote)")
-    col.add_argument("--grid", help="grid file (default: EXP/grid.toml)")
+    col.add_argument("exp", help="experiment folder (holds the grid.toml that `run` wrote, or "
+                                 "the one recipe it ran under recipes/)")
+    col.add_argument("--grid", help="grid or recipe file (default: EXP/grid.toml, else "
+                                    "EXP/recipes/*.toml when it holds one)")
     return parser
 
 
@@ -89,10 +92,11 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "verify":
             return verify([Path(f) for f in args.folder], Path(args.data_dir), args.jobs,
                           args.threads, args.record)
-        grid_path = Path(args.grid or Path(args.exp) / "grid.toml")
-        if not grid_path.is_file():
-            parser.error(f"{grid_path} does not exist (run the grid first, or pass --grid)")
-        return cmd_collect(load_grid(grid_path, args.exp))
+        grid_path = Path(args.grid) if args.grid else experiment_file(Path(args.exp))
+        if grid_path is None or not grid_path.is_file():
+            parser.error(f"{grid_path or Path(args.exp) / 'grid.toml'} does not exist (run the "
+                         "grid first, or pass --grid)")
+        return cmd_collect(load(grid_path, args.exp))
     except (GridError, VerifyError) as e:  # one line, exit 2
         parser.error(str(e))
     except OSError as e:  # an unwritable experiment folder, a full disk

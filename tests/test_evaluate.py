@@ -10,6 +10,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 import torch
@@ -17,6 +18,7 @@ from test_dataset import scribble_chunk  # corrupt-file fixtures
 from tiny_runs import BINS, _corrupt_at, _one_error_line, _only_line
 
 from arm_idp import evaluate, evaluation, runs
+from arm_idp.lab import verify
 from arm_idp.config import REPO_ROOT
 from arm_idp.dataset import ArmDataset
 
@@ -145,6 +147,16 @@ def test_mapper_from_puts_a_workspace_runs_mapper_in_front_of_a_cspace_planner(
     for key in ("mapper_iou_pooled", "mapper_accuracy", "mapper_bce"):
         assert doc[key] == pytest.approx(ws[key]), key
     assert doc["oracle_success"] == pytest.approx(c["success"])
+    # verify redoes it behind the same mapper: its command gives the same numbers
+    copy = tmp_path / "published"
+    shutil.copytree(cspace_run, copy)
+    (copy / "eval-test-best-mapper.json").write_text(out.read_text())
+    (check,) = [c for c in verify.plan_checks(copy, {doc["data"]: Path(doc["data"])})
+                if c.path.name == "eval-test-best-mapper.json"]
+    assert check.argv[check.argv.index("--mapper-from") + 1] == str(ws_run)
+    again = tmp_path / "again.json"
+    assert evaluate.main([*check.argv, "--json", str(again), "--no-progress"]) == 0
+    assert json.loads(again.read_text())["success"] == doc["success"]
     cfg = evaluation.EvalConfig(run=str(cspace_run), mapper_from=str(ws_run))
     name = evaluation.default_output(cspace_run, cfg, 8, "d.h5", "d.h5").name
     assert name == f"eval-test-best-k8-mapper-{ws_run.name}.json"

@@ -15,7 +15,7 @@ import pytest
 
 from arm_idp import experiments, gen, runs
 from arm_idp.lab import grid as lab_grid
-from arm_idp.lab import recipes
+from arm_idp.lab import recipes, report
 from arm_idp.lab import state as lab_state
 
 BINS = 8
@@ -110,6 +110,18 @@ def test_stages_run_in_order_resume_after_a_kill_and_an_edit_is_refused(data, tm
     published = tmp_path / "pub"
     assert experiments.main(["publish", str(tune.out), "--to", str(published)]) == 0
     assert json.loads((published / "tune-s0" / recipes.RECIPE_FILE).read_text()) == record
+    # the whole recipe collected and published: its one recipe under OUT/recipes names it
+    assert experiments.main(["collect", str(tmp_path / "out")]) == 0
+    table = (tmp_path / "out" / "results.md").read_text().split("## By planner")[1]
+    base_success = 100 * runs.current_test(base.out)["success"]
+    assert f"| id-vin (base) | {base_success:.2f} ({base_success:.2f}) |" in table  # 2 stages
+    whole = tmp_path / "pub-recipe"
+    assert experiments.main(["publish", str(tmp_path / "out"), "--to", str(whole)]) == 0
+    assert (whole / lab_grid.RECIPE_TABLE).read_text() == path.read_text()
+    assert sorted(p.name for p in (whole / lab_grid.RUNS_FOLDER).iterdir()) == [
+        "base-s0", "tune-s0"]
+    readme = report.grid_table(whole, {"cspace-8": {"id-vin (base)": "12.34"}})
+    assert f"| id-vin (base) | {base_success:.2f} | 12.34 |" in readme
     # an edited stage that already ran: refused in one line naming the recipe, stage and value
     path.write_text(path.read_text().replace("lr = 5e-4", "lr = 2e-4"))
     proc = _run(path)
@@ -209,6 +221,29 @@ def test_evaluate_stages_other_bins_from_their_file_and_behind_a_mapper(data, tm
                         f"--k {2 * k} --bins 16 --data {fresh} --threads 1 --no-progress",
                         f"--mapper-from {mapper} --threads 1 --no-progress --executed 2"], mine
     assert len(lines) == 8
+
+
+def test_the_planner_table_groups_seeds_by_planner_and_column():
+    """by_planner: each planner's seeds per column (cspace-N: its test %success, workspace-N:
+    behind the mapper), in seed order; mean ± sample std by hand; a column without a value is a
+    dash; a run without a result is left out."""
+    rows = [{"task": "a-18", "planner": "vin", "bins": 18, "seed": s, "status": "finished",
+             "success": v, "workspace": w} for s, v, w in ((1, 80.0, 70.0), (0, 90.0, None))]
+    rows += [{"task": "b-36", "planner": "vin", "bins": 36, "seed": 0, "status": "missing"},
+             {"task": "c-36", "planner": "id-vin", "bins": 36, "seed": 0, "status": "finished",
+              "success": 50.0, "workspace": ""}]
+    values = report.by_planner(rows)
+    assert values == {"vin": {"cspace-18": [90.0, 80.0], "workspace-18": [70.0]},
+                      "id-vin": {"cspace-36": [50.0]}}
+    std = (2 * 5.0 ** 2) ** 0.5  # values 90 and 80: sample std
+    lines = report.planner_table(values, {"cspace-18": {"vin": "89.65"}}, seeds=True)
+    assert lines[0] == ("| planner | cspace-18 | paper | cspace-36 | paper | workspace-18 | "
+                        "paper |")
+    assert lines[2] == (f"| vin | 85.00 ± {std:.2f} (90.00, 80.00) | 89.65 | – | – | "
+                        "70.00 (70.00) | – |")
+    assert lines[3] == "| id-vin | – | – | 50.00 (50.00) | – | – | – |"
+    assert report.planner_table(values, {})[0] == (
+        "| planner | cspace-18 | cspace-36 | workspace-18 |")
 
 
 def test_the_repository_recipes_load():

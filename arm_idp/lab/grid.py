@@ -22,6 +22,7 @@ except ModuleNotFoundError:  # Python 3.10
 
 PROG = "python -m arm_idp.experiments"
 RUNS_FOLDER = "runs"  # a published experiment's best runs: TO/runs/NAME
+RECIPE_TABLE = "recipe.toml"  # the recipe of a published recipe experiment
 _TOP_KEYS = ("out", "planners", "k", "seeds", "labels", "average_k", "data", "train", "bins",
              "task", "family", "planner", "evaluate")
 _RESERVED = ("data", "bins", "planner", "k", "seed", "out", "threads")  # set by the grid itself
@@ -327,6 +328,15 @@ def load(path: str | os.PathLike, out: str | None = None, seeds: list[int] | Non
     if "stage" in doc:  # a grid has no [stage.NAME] tables
         return recipes.load_recipe(path, out, seeds=seeds)
     return load_grid(path, out, seeds)
+
+
+def experiment_file(exp: Path) -> Path | None:
+    """The file an experiment folder was run from: the grid.toml `run` wrote, else the one recipe
+    it keeps under recipes/ (None when neither, or several recipes share the folder)."""
+    if (exp / "grid.toml").is_file():
+        return exp / "grid.toml"
+    found = sorted((exp / "recipes").glob("*.toml"))
+    return found[0] if len(found) == 1 else None
 
 
 def _image_attrs(data: str) -> dict[str, Any]:

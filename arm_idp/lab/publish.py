@@ -17,7 +17,8 @@ from arm_idp.config import atomic_write_text, replace_when_done
 from arm_idp.datafile.format import DatasetError, file_attrs, open_checked
 from arm_idp.evaluation import upgraded
 from arm_idp.lab import recipes
-from arm_idp.lab.grid import PROG, RUNS_FOLDER, GridError, load_grid
+from arm_idp.lab.grid import (PROG, RECIPE_TABLE, RUNS_FOLDER, GridError,
+                              experiment_file, load)
 from arm_idp.lab.report import collect
 from arm_idp.lab.scheduler import plan_jobs
 
@@ -114,13 +115,14 @@ _EXPERIMENT_FILES = ("grid.toml", "results.md", "results.csv", "runs.csv", "swee
 
 def publish_experiment(exp: Path, to: Path) -> list[Path]:
     """A finished experiment for results/: collect's tables and figures (made afresh), the grid
-    file, and each cell's best run by validation under TO/runs/NAME (`publish_run`)."""
-    grid = load_grid(exp / "grid.toml", str(exp))
+    file (a recipe: as recipe.toml), and each cell's best run by validation under TO/runs/NAME
+    (`publish_run`; a recipe's cells are its runs)."""
+    path = experiment_file(exp)
+    grid = load(path, str(exp))
     trains, evals, _, failed = plan_jobs(grid, 1, False)
     if trains or evals:
         raise GridError(f"{exp}: {len(trains)} train and {len(evals)} evaluate jobs still to do "
-                        f"(e.g. {(trains + evals)[0].name}): `{PROG} run {exp / 'grid.toml'}` "
-                        "first")
+                        f"(e.g. {(trains + evals)[0].name}): `{PROG} run {path}` first")
     if failed:
         print(f"note: {len(failed)} failed jobs stay out (the table counts them), e.g. "
               f"{failed[0][1]}", file=sys.stderr)
@@ -128,6 +130,8 @@ def publish_experiment(exp: Path, to: Path) -> list[Path]:
         cells = collect(grid)
     written = [copy_file(exp / name, to / name) for name in _EXPERIMENT_FILES
                if (exp / name).is_file()]
+    if grid.kind == "recipe":
+        written.append(copy_file(path, to / RECIPE_TABLE))
     written += [copy_file(png, to / "figures" / png.name)
                 for png in sorted((exp / "figures").glob("*.png"))]
     for name in (c["best_run"] for c in cells if c["best_run"]):
@@ -138,7 +142,7 @@ def publish_experiment(exp: Path, to: Path) -> list[Path]:
 def cmd_publish(run_dirs: list[str], to: Path) -> int:
     """Each run under TO/NAME (`publish_run`), or one experiment whole (`publish_experiment`)."""
     try:
-        exps = [Path(d) for d in run_dirs if (Path(d) / "grid.toml").is_file()]
+        exps = [Path(d) for d in run_dirs if experiment_file(Path(d))]
         if exps and len(run_dirs) > 1:
             raise GridError(f"publish takes one experiment folder ({exps[0]}) or run "
                             "directories, not both")

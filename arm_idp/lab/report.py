@@ -14,9 +14,11 @@ from typing import Any
 
 from arm_idp import runs
 from arm_idp.config import atomic_write_text, replace_when_done
-from arm_idp.lab.grid import RUNS_FOLDER, Grid, GridError, RunSpec, task_name
+from arm_idp.lab.grid import (RECIPE_TABLE, RUNS_FOLDER, Grid, GridError, RunSpec,
+                              task_name)
 from arm_idp.lab.state import (DONE, changed_flags, current_eval, eval_output, failed_marker,
-                               log_path, read_json, run_state, sweep_points, tested)
+                               log_path, mapper_points, read_json, run_state, sweep_points,
+                               tested)
 
 _DIVERGED = 0.2  # the paper marks a cell with any run below 20 % success
 _STATUS = {"partial": "incomplete", "stale": "incomplete", "new": "missing"}  # collect's words
@@ -42,6 +44,7 @@ def run_row(grid: Grid, spec: RunSpec) -> dict[str, Any]:
     iters = [m["val/fwd_iters"] for m in metrics if m.get("val/fwd_iters") is not None]
     ex = (current_eval(eval_output(grid, spec), spec) or {}).get("executed", {}) \
         if grid.executed else {}
+    behind = [current_eval(path, spec) for *_, path in mapper_points(grid, spec)]
     row.update(success=100 * test["success"], optimal=100 * test["optimal"],
                val_success=100 * test["val_success"], best_epoch=test["epoch"],
                epochs=len(metrics),
@@ -50,7 +53,9 @@ def run_row(grid: Grid, spec: RunSpec) -> dict[str, Any]:
                peak_mb=max(peaks) if peaks else None,
                fwd_iters=iters[-1] if iters else None,  # at the last validation
                executed=None if ex.get("executed_success") is None
-               else 100 * ex["executed_success"])
+               else 100 * ex["executed_success"],
+               # the workspace task: the planner behind [evaluate] mapper_from's mapper
+               workspace=100 * behind[0]["success"] if behind and behind[0] else None)
     return row
 
 
@@ -143,8 +148,48 @@ def read_cells(path: Path) -> list[dict]:
     return cells
 
 
+def by_planner(rows: list[dict]) -> dict[str, dict[str, list[float]]]:
+    """A recipe's runs with a result as {planner: {column: per-seed %success}}, the columns
+    cspace-BINS (its test.json) and workspace-BINS (behind [evaluate] mapper_from's mapper)."""
+    done = sorted((r for r in rows if r["status"] in DONE), key=lambda r: int(r["seed"]))
+    stages: dict[tuple, set[str]] = {}
+    for r in done:
+        stages.setdefault((r["planner"], r["bins"]), set()).add(r["task"])
+    out: dict[str, dict[str, list[float]]] = {}
+    for r in done:  # two stages of one planner and bins: a row each, named by its stage
+        label = r["planner"] + ("" if len(stages[r["planner"], r["bins"]]) == 1
+                                else f" ({r['task']})")
+        for kind, key in (("cspace", "success"), ("workspace", "workspace")):
+            if r.get(key) not in (None, ""):
+                out.setdefault(label, {}).setdefault(f"{kind}-{r['bins']}", []).append(
+                    float(r[key]))
+    return out
+
+
+def planner_table(values: dict[str, dict[str, list[float]]], paper: dict[str, dict[str, str]],
+                  seeds: bool = False) -> list[str]:
+    """`by_planner`'s table: per column, mean ± sample std over seeds (`seeds`: each seed's
+    value too) beside `paper[column][planner]` (no paper columns when `paper` is empty)."""
+    columns = sorted({c for v in values.values() for c in v},
+                     key=lambda c: (c.startswith("workspace"), int(c.rsplit("-", 1)[1])))
+
+    def text(v: list[float]) -> str:
+        mean, std = _mean_std(v)
+        return _pm(mean, std) + (f" ({', '.join(f'{x:.2f}' for x in v)})" if seeds else "")
+
+    beside = ["paper"] if paper else []  # no paper columns when there are no paper numbers
+    rows = [[p, *(x for c in columns for x in (text(v[c]) if c in v else "–",
+                                               *(paper.get(c, {}).get(p, "–") for _ in beside)))]
+            for p, v in values.items()]
+    return md_table(["planner", *(x for c in columns for x in (c, *beside))], rows)
+
+
 def grid_table(folder: Path, paper: dict[str, dict[str, str]]) -> str:
-    """The README's table of a published experiment: its %success beside `paper[task][planner]`."""
+    """The README's table of a published experiment: its %success beside `paper[task][planner]`
+    (a recipe's: `planner_table`, a row per planner)."""
+    if (folder / RECIPE_TABLE).is_file():
+        with open(folder / "runs.csv", newline="") as f:
+            return "\n".join(planner_table(by_planner(list(csv.DictReader(f))), paper)) + "\n"
     cells = read_cells(folder / "results.csv")
     tasks = list(dict.fromkeys(task_name(c["task"], c["bins"], c["label"]) for c in cells))
     planners = list(dict.fromkeys(c["planner"] for c in cells))
@@ -167,16 +212,16 @@ def markdown(grid: Grid, cells: list[dict], rows: list[dict], sweep: list[dict])
                       *([] if grid.average_k else [str(c["k"])]), count, success_text(c),
                       _pm(c["optimal_mean"], c["optimal_std"]), _num(c["executed"]),
                       _num(c["s_per_epoch"], 1), _num(c["fwd_iters"], 1), _num(c["peak_mb"], 0)])
-    per_run = []
+    per_run, ws = [], ["workspace %"] if grid.mapper_from else []
     for r in rows:
         status = r["status"] + (f": {r['error']}".replace("|", "\\|") if r.get("error") else "")
         if r["status"] in DONE:
             per_run.append([r["run"], status, _num(r["success"]), _num(r["optimal"]),
                             _num(r["val_success"]), str(r["epochs"]), _num(r["s_per_epoch"], 1),
                             _num(r["step_ms"], 0), _num(r["fwd_iters"], 1), _num(r["peak_mb"], 0),
-                            _num(r["executed"])])
+                            _num(r["executed"]), *(_num(r["workspace"]) for _ in ws)])
         else:  # a status, never a number
-            per_run.append([r["run"], status, r["status"], *["–"] * 8])
+            per_run.append([r["run"], status, r["status"], *["–"] * (8 + len(ws))])
     return "\n".join([
         f"# Results: {grid.out}", "",
         f"Test split, each run's best checkpoint by validation; mean ± sample std over {over}, "
@@ -185,6 +230,9 @@ def markdown(grid: Grid, cells: list[dict], rows: list[dict], sweep: list[dict])
         "below 20 % is in italics, as in the paper). executed: "
         + (f"MuJoCo executed success of the cell's best run on {grid.executed} test scenes"
            if grid.executed else "off in this grid ([evaluate] executed = N)")
+        + ("; workspace: the run's planner behind the mapper of "
+           + ", ".join(f"{run} ({b} bins)" for b, run in grid.mapper_from)
+           + " (evaluate --mapper-from), on the test images" if ws else "")
         + ". s/epoch: median per run, mean over runs; fwd it: forward solver iterations per "
         "sample at the last validation (unrolled: K); peak MB: the largest (CPU: resident "
         "set, GPU: CUDA allocated).",
@@ -192,9 +240,14 @@ def markdown(grid: Grid, cells: list[dict], rows: list[dict], sweep: list[dict])
                        "%success", "%optimal", "executed %", "s/epoch", "fwd it", "peak MB"],
                       table),
         *_sweep_markdown(sweep),
+        *(["", "## By planner", "",
+            "Test %success, mean ± sample std over seeds (each seed's value in parentheses): "
+            "cspace-N on the true N-bin C-space, workspace-N behind [evaluate] mapper_from's "
+            "mapper.", "", *planner_table(by_planner(rows), {}, seeds=True)]
+          if grid.kind == "recipe" else []),
         "", "## Runs", "",
         *md_table(["run", "status", "%success", "%optimal", "val %success", "epochs",
-                   "s/epoch", "step ms", "fwd it", "peak MB", "executed %"], per_run)]) + "\n"
+                   "s/epoch", "step ms", "fwd it", "peak MB", "executed %", *ws], per_run)]) + "\n"
 
 
 def _sweep_markdown(sweep: list[dict]) -> list[str]:

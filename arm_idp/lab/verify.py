@@ -120,6 +120,8 @@ def plan_checks(run: Path, data: dict[str, Path]) -> list[Check]:
             argv += ["--bins", str(doc["bins"])]
         if doc["limit"] is not None:
             argv += ["--limit", str(doc["limit"])]
+        if doc.get("mapper_run"):  # a C-space run's planner behind a published mapper
+            argv += ["--mapper-from", doc["mapper_run"]]
         if doc.get("executed"):
             argv += ["--executed", str(doc["executed"]["n"])]
             argv += ["--dynamic"] if doc.get("executed_dynamic") else []
