@@ -122,6 +122,9 @@ def test_stages_run_in_order_resume_after_a_kill_and_an_edit_is_refused(data, tm
         "base-s0", "tune-s0"]
     readme = report.grid_table(whole, {"cspace-8": {"id-vin (base)": "12.34"}})
     assert f"| id-vin (base) | {base_success:.2f} | 12.34 |" in readme
+    elsewhere = {"id-convgppn": {"cspace-8": [99.0, 97.0]}}  # headline.toml's [grid] rows
+    readme = report.grid_table(whole, {}, elsewhere).splitlines()
+    assert readme[-1] == f"| id-convgppn | 98.00 ± {2 ** 0.5:.2f} |"
     # an edited stage that already ran: refused in one line naming the recipe, stage and value
     path.write_text(path.read_text().replace("lr = 5e-4", "lr = 2e-4"))
     proc = _run(path)

@@ -184,12 +184,16 @@ def planner_table(values: dict[str, dict[str, list[float]]], paper: dict[str, di
     return md_table(["planner", *(x for c in columns for x in (c, *beside))], rows)
 
 
-def grid_table(folder: Path, paper: dict[str, dict[str, str]]) -> str:
+def grid_table(folder: Path, paper: dict[str, dict[str, str]],
+               rows: dict[str, dict[str, list[float]]] | None = None) -> str:
     """The README's table of a published experiment: its %success beside `paper[task][planner]`
-    (a recipe's: `planner_table`, a row per planner)."""
+    (a recipe's: `planner_table`, a row per planner, then `rows`: planners measured elsewhere)."""
     if (folder / RECIPE_TABLE).is_file():
         with open(folder / "runs.csv", newline="") as f:
-            return "\n".join(planner_table(by_planner(list(csv.DictReader(f))), paper)) + "\n"
+            values = {**by_planner(list(csv.DictReader(f))), **(rows or {})}
+        return "\n".join(planner_table(values, paper)) + "\n"
+    if rows:
+        raise ValueError("[grid] rows are for a published recipe (its recipe.toml)")
     cells = read_cells(folder / "results.csv")
     tasks = list(dict.fromkeys(task_name(c["task"], c["bins"], c["label"]) for c in cells))
     planners = list(dict.fromkeys(c["planner"] for c in cells))

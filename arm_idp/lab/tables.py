@@ -39,11 +39,16 @@ def _read_toml(path: Path, key: str) -> dict[str, Any]:
     return doc
 
 
+def _success(run: Path) -> float:
+    """A published run's test %success."""
+    return 100 * json.loads((run / "test.json").read_text())["success"]
+
+
 def seeds_text(root: Path, seeds: list[str]) -> str:
     """Test %success over a row's seeds (a recipe's runs, one a seed): mean ± sample std, count."""
     if not seeds:
         return "1 run"
-    values = [100 * json.loads((root / s / "test.json").read_text())["success"] for s in seeds]
+    values = [_success(root / s) for s in seeds]
     spread = statistics.stdev(values) if len(values) > 1 else 0.0
     return f"{statistics.mean(values):.2f} ± {spread:.2f} ({len(values)} seeds)"
 
@@ -180,9 +185,13 @@ def readme_tables(folder: Path) -> dict[tuple[str, str], str]:
     headline = _read_toml(folder / HEADLINE_FILE, "row")
     blocks = {(TABLE_BEGIN, TABLE_END): results_table(folder)}
     if "grid" in headline:
-        exp = folder / str(headline["grid"].get("folder", ""))
+        grid = headline["grid"]
+        exp = folder / str(grid.get("folder", ""))
         try:
-            blocks[GRID_BEGIN, GRID_END] = grid_table(exp, headline["grid"].get("paper", {}))
+            rows = {planner: {column: [_success(folder / run) for run in seeds]
+                              for column, seeds in columns.items()}
+                    for planner, columns in grid.get("rows", {}).items()}
+            blocks[GRID_BEGIN, GRID_END] = grid_table(exp, grid.get("paper", {}), rows)
         except (OSError, KeyError, TypeError, ValueError) as e:
             why = os_error_line(e) if isinstance(e, OSError) else e
             raise VerifyError(f"{folder / HEADLINE_FILE}: [grid] folder {exp}: cannot table its "
