@@ -163,6 +163,11 @@ def test_a_failed_stage_blocks_the_stages_after_it(data, tmp_path):
     (lambda t: t.replace("[stage.tune]\ninit_planner = \"base\"\nbins = 8",
                          "[stage.tune]\ninit_planner = \"base\"\nbins = 36"),
      r"stage tune: bins = 36 is not in .*tiny.h5 \(it holds \[8\]\)"),
+    (lambda t: t.replace("k = 4", "k = 0"), r"stage tune: k must be an integer >= 1, got 0"),
+    (lambda t: t.replace('[stage.tune]\ninit_planner = "base"\nbins = 8\nplanner = "id-vin"',
+                         '[stage.tune]\ninit_planner = "base"\nbins = 8\nplanner = "convgppn"'),
+     r"stage tune: planner 'convgppn' cannot start from stage base's 'id-vin' planner \(choose "
+     r"'vin' or 'id-vin', or drop planner\)"),
     (lambda t: t.replace('data = "{data}"', 'data = "{data}.nope"'),
      r"stage base: .*nope"),
     (lambda t: t.replace("executed = 2", 'executed = 2\nstages = ["tnue"]'),
@@ -224,6 +229,15 @@ def test_evaluate_stages_other_bins_from_their_file_and_behind_a_mapper(data, tm
                         f"--k {2 * k} --bins 16 --data {fresh} --threads 1 --no-progress",
                         f"--mapper-from {mapper} --threads 1 --no-progress --executed 2"], mine
     assert len(lines) == 8
+
+
+def test_a_stage_without_planner_trains_its_init_planners(data, tmp_path):
+    """As train does: a stage that names no planner keeps the one of the stage it starts from
+    (its row in the tables is that planner's)."""
+    text = _TWO_STAGES.replace('[stage.tune]\ninit_planner = "base"\nbins = 8\nplanner = "id-vin"',
+                               '[stage.tune]\ninit_planner = "base"\nbins = 8')
+    assert [s.planner for s in lab_grid.load(_recipe(tmp_path, data, text)).runs] == [
+        "id-vin", "id-vin"]
 
 
 def test_the_planner_table_groups_seeds_by_planner_and_column():

@@ -113,7 +113,9 @@ def load_recipe(path: str | os.PathLike, out: str | None = None, check_data: boo
         if check_data:
             image_sizes[name] = _check_data(table_data, stage, cfg.bins,
                                             image_sizes.get(refs.get("init_mapper")), where)
-        specs.append(RunSpec(name, stage, cfg.bins, f"s{seed}", cfg.planner,
+        planner = _stage_planner(cfg.planner, "planner" in table, refs, specs,
+                                 f"{where}: stage {stage}")
+        specs.append(RunSpec(name, stage, cfg.bins, f"s{seed}", planner,
                              _start_k(cfg, refs, specs), seed, tuple(argv), exp / name,
                              table_data, cfg.total_epochs, cfg, after=tuple(refs.values())))
         chain = {c["run"]: c for run in refs.values()  # a stage reached twice: once
@@ -126,6 +128,23 @@ def load_recipe(path: str | os.PathLike, out: str | None = None, check_data: boo
     final = tuple(f"{stage}-s{seed}" for seed, stage in itertools.product(seeds, evaluated))
     return Grid(path, text, exp, tuple(specs), False, **evaluate, kind="recipe", final=final,
                 records=records)
+
+
+def _stage_planner(planner: str, given: bool, refs: dict[str, str], specs: list[RunSpec],
+                   where: str) -> str:
+    """The planner a stage trains, as train resolves it: the one of the stage it starts from
+    unless `planner` is given, which must then be of that one's family (`id-` or not)."""
+    source = refs.get("init_planner")
+    if source is None:
+        return planner
+    upstream = next(s for s in specs if s.name == source)
+    if not given:
+        return upstream.planner
+    if planner.removeprefix("id-") != upstream.family:
+        raise GridError(f"{where}: planner {planner!r} cannot start from stage "
+                        f"{upstream.task}'s {upstream.planner!r} planner (choose "
+                        f"{upstream.family!r} or 'id-{upstream.family}', or drop planner)")
+    return planner
 
 
 def _start_k(cfg: Any, refs: dict[str, str], specs: list[RunSpec]) -> int:
