@@ -285,6 +285,19 @@ def test_an_experiment_is_published_whole_and_tabled_beside_the_paper(exp, tmp_p
     assert not (tmp_path / "nope").exists()
 
 
+def test_a_ready_evaluation_starts_before_a_ready_training(tmp_path, capsys):
+    """run_jobs: of the jobs ready to start, evaluations first (short, of runs already done: their
+    numbers should not wait for every training still to come)."""
+    product = tmp_path / "p.json"
+    product.write_text("{}")
+    jobs = [scheduler.Job(kind, name, ["--help"], tmp_path / f"{name}.log", product, "new")
+            for kind, name in (("train", "t1"), ("train", "t2"), ("evaluate", "e1"))]
+    out = scheduler.run_jobs(jobs, 1, 1, 0)
+    assert [j.name for j in out["done"]] == ["e1", "t1", "t2"]
+    starts = [ln.split()[2:4] for ln in capsys.readouterr().out.splitlines() if "start" in ln]
+    assert starts == [["evaluate", "e1"], ["train", "t1"], ["train", "t2"]]
+
+
 def test_printed_commands_run_as_printed(data, tmp_path):
     path = _grid(tmp_path, data, 'planners = ["id-vin"]\nk = [3]\nseeds = [0]\n')
     env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"}

@@ -138,7 +138,10 @@ def run_jobs(jobs: list[Job], n: int, threads: int, heartbeat: float) -> dict[st
                 print(f"blocked {job.kind} {job.name}: it starts from "
                       f"{sorted(ended.intersection(job.after))[0]}, which did not finish",
                       flush=True)
-            ready = [j for j in pending if done.issuperset(j.after)]
+            # evaluations first: short, of a run already done, their numbers come before the
+            # next long training's
+            ready = sorted((j for j in pending if done.issuperset(j.after)),
+                           key=lambda j: j.kind != "evaluate")
             if not ready and not running:
                 break
             while ready and len(running) < n:
