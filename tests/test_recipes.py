@@ -205,15 +205,16 @@ def test_evaluate_stages_other_bins_from_their_file_and_behind_a_mapper(data, tm
                                                                          capsys):
     """[evaluate] stages: every named stage of every seed is evaluated, not only the last;
     bins with data: the other resolutions from that file; mapper_from: a C-space stage at those
-    bins also plans behind that workspace run's mapper (evaluate --mapper-from, executed too)."""
+    bins also plans behind that workspace run's mapper (evaluate --mapper-from, executed too,
+    with mj_step dynamics as the grid asks)."""
     fresh = tmp_path / "fresh-16.h5"
     assert gen.main(["--bins", "16", "--train", "0", "--val", "0", "--test", "4", "--seed", "5",
                      "--out", str(fresh), "--workers", "1", "--no-progress"]) == 0
     mapper = tmp_path / "ws"
     mapper.mkdir()
     (mapper / "best.pt").write_bytes(b"")  # run checks that it exists; evaluate reads it
-    evaluate = (f'executed = 2\nstages = ["base", "tune"]\nbins = [16]\ndata = "{fresh}"\n'
-                f'mapper_from = {{{{ 8 = "{mapper}" }}}}')
+    evaluate = (f'executed = 2\ndynamic = true\nstages = ["base", "tune"]\nbins = [16]\n'
+                f'data = "{fresh}"\nmapper_from = {{{{ 8 = "{mapper}" }}}}')
     text = _TWO_STAGES.replace("executed = 2", evaluate)
     path = _recipe(tmp_path, data, text)
     grid = lab_grid.load(path)
@@ -224,10 +225,11 @@ def test_evaluate_stages_other_bins_from_their_file_and_behind_a_mapper(data, tm
     out = tmp_path / "out"
     for run, k in (("base-s0", 3), ("tune-s0", 8)):  # the K each ends with (final_k)
         mine = [ln.split(f"--run {out / run} ")[1] for ln in lines if f"--run {out / run} " in ln]
-        assert mine == ["--executed 2 --threads 1 --no-progress",
+        assert mine == ["--executed 2 --dynamic --threads 1 --no-progress",
                         f"--k {k} --threads 1 --no-progress",  # its own bins, at its K
                         f"--k {2 * k} --bins 16 --data {fresh} --threads 1 --no-progress",
-                        f"--mapper-from {mapper} --threads 1 --no-progress --executed 2"], mine
+                        f"--mapper-from {mapper} --threads 1 --no-progress --executed 2 "
+                        "--dynamic"], mine
     assert len(lines) == 8
 
 

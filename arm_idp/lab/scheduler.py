@@ -78,14 +78,15 @@ def plan_jobs(grid: Grid, threads: int, retry: bool) -> tuple[list[Job], list[Jo
                               {"partial": "resume", "stale": "start over"}.get(state, "new"),
                               after=tuple(a for a in spec.after if states[a] not in DONE)))
     wanted = grid.executed or grid.k_scale or grid.mapper_from
+    executed = [*(["--executed", str(grid.executed)] if grid.executed else []),
+                *(["--dynamic"] if grid.dynamic else [])]  # MuJoCo's flags, of both jobs below
     pending = {j.name for j in trains}  # a recipe evaluates a last stage once it is trained
     for best in grid.evaluated(pending) if wanted else ():
         points = sweep_points(grid, best)
         todo: list[tuple[Path, Path, list[str], str]] = []  # (log, product, argv, note)
         if grid.executed:
             todo.append((log_path(best, "evaluate"), eval_output(grid, best),
-                         ["--run", str(best.out), "--executed", str(grid.executed), *common,
-                          *(["--dynamic"] if grid.dynamic else [])],
+                         ["--run", str(best.out), *executed, *common],
                          "the best run of its cell" if grid.kind == "grid" else "a last stage"))
         for m in dict.fromkeys(m for m, *_ in points):  # one job per resolution, its K sweep
             missing = [(k, path) for b, k, _, path in points
@@ -98,9 +99,7 @@ def plan_jobs(grid: Grid, threads: int, retry: bool) -> tuple[list[Job], list[Jo
                               *other, *common], f"test-time K sweep at {m} bins"))
         for b, mapper, out in mapper_points(grid, best):
             todo.append((log_path(best, f"mapper{b}"), out,
-                         ["--run", str(best.out), "--mapper-from", mapper, *common,
-                          *(["--executed", str(grid.executed)] if grid.executed else []),
-                          *(["--dynamic"] if grid.dynamic else [])],
+                         ["--run", str(best.out), "--mapper-from", mapper, *common, *executed],
                          f"behind the mapper of {mapper}"))
         for log, out, argv, note in todo:
             if retry:
