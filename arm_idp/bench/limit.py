@@ -3,29 +3,9 @@
     python -m arm_idp.bench limit                           # 100 scenes, n 18 36
     python -m arm_idp.bench limit --scenes 300 --thin 100 --json /tmp/limit.json
 
-The binary image does not pin the obstacles down: every set of polygons that rasterises to the
-same pixels is as consistent with it as the true one, and their C-spaces differ near the cells'
-boundaries. This bench samples those polygons and scores the best any mapper could do.
-
-Scenes are fresh draws of the generator (`scene.sample_scene_slots`, seeds from --seed, kept when
-the C-space at the smallest n has an occupied cell, as every stored scene has), rendered with the
-analytic raster (`render.raster_workspace`, which `world.posterior.Raster` reproduces), not the
-test split's stored MuJoCo images. Per scene a Metropolis chain starts at the true polygons and
-moves one vertex at a time by a Gaussian step of --step pixels. A move is accepted iff (a) the
-image is unchanged, (b) it stays in the generator's support (radius in `vertex_radius_fraction` x
-slot size, the angular order around the slot centre kept) and (c) with probability
-min(1, r_old / r_new): the prior is uniform in (angle, radius), a density 1/r in the plane. After
-every --thin sweeps one draw is labelled with `cspace.sweep`. With p = P(occupied | image) per
-cell (the mean over draws), the best pooled IoU is approximated by the rule "occupied iff p >= t"
-scored in expectation against the draws, IoU = sum(pred * p) / sum(pred + p - pred * p),
-maximised over t.
-
-Read the figure as an upper bound: the chain knows each obstacle's slot and vertex count, which a
-mapper does not; its support test keeps the angle order from each polygon's first vertex, so no
-vertex crosses its slot's +x ray (the generator's polygons may straddle it: a narrower posterior,
-so a higher limit); and it is exact only once the chain has mixed (raise --thin until the figure
-stops falling; a chain that has not mixed stays near the true polygons and reports too high a
-limit).
+The binary image does not pin the obstacles down; this bench samples the polygons that render the
+same pixels and scores the best any mapper could do. The method and its caveats:
+docs/methods.md ("How far any mapper could go").
 """
 from __future__ import annotations
 

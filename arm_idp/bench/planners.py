@@ -6,23 +6,8 @@
     python -m arm_idp.bench planners --modes IDP --tol 0      # IDP always runs K_fwd steps
 
 For each family, n and K, the ADP planner (K_layer = K) and the IDP planner (K_fwd = K) take a
-training step on random maps (occupancy Bernoulli(0.3), one goal, random action labels, cross
-entropy). Reported: solver iterations (mean over the batch) and residuals (max), and forward and
-backward time, the best of --repeats (interference only adds time) after an untimed memory step
-and --warmup more: wall-clock ms (`*_ms`, CUDA synchronised) and this process's CPU time
-(`*_cpu_ms`, all threads). On a shared CPU the wall clock also measures the other processes; with
---threads 1 the CPU time is the work done, and the targets use it on CPU (the wall clock on CUDA).
-Targets: at K = 80 an IDP step takes at most half the ADP step's time and a quarter of its peak
-memory, and IDP's backward at K_fwd = 80 at most 1.15x its time and memory at K_fwd = 30 (the
-implicit backward does not grow with the forward iterations).
-
-Memory, in the untimed step:
-  peak_MB   CPU: the peak of the running sum of the allocator's events that
-            torch.profiler(profile_memory=True) records over the step, i.e. the most bytes it held
-            at once beyond what was live before (params, inputs). CUDA: max_memory_allocated()
-            during the step minus the bytes allocated before it.
-  saved_MB  bytes autograd kept for backward (saved_tensors_hooks, distinct storages, parameters
-            excluded): the part of memory that grows with K for ADP.
+training step on random maps; what is timed, how memory is counted and the targets: docs/cli.md
+(`bench planners`).
 """
 from __future__ import annotations
 

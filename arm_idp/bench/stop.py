@@ -1,19 +1,11 @@
 """Per-sample against batch-wise stopping of the forward solve, in evaluation and training.
 
-    python -m arm_idp.bench stop                                  # the runs below, 18/36/72 bins
+    python -m arm_idp.bench stop                                  # the default runs, 18/36/72 bins
     python -m arm_idp.bench stop --runs results/fixed-point/i16-n18-k120 --bins 18 --k-factor 4
     python -m arm_idp.bench stop --bins 72 --limit 64 --epoch-scenes 0 --json /tmp/stop.json
 
-An implicit planner's forward solve stops each sample once its residual met the tolerance
-(`stop="sample"`: a stopped sample is no longer computed) or the batch once every sample did
-(`stop="batch"`). For each run, grid size and K (the trained K scaled by bins / trained bins,
-times --k-factor) both rules plan the first --limit test scenes of --data with the same weights,
-batch and threads. Reported per rule: scenes/s, the mean forward iterations per sample (first
-within tolerance, or K), the f evaluations per sample the solve really did (counted where the step
-runs), the share converged, %success, and the speed-up sample / batch. Then one training epoch of
-the first run (its own recipe: K, Jacobian penalty, clip, optimizer, learning rate, batch), from
-its weights, on the first --epoch-scenes training scenes of --train-data, under each rule: seconds
-and the forward and backward evaluations per sample.
+Both stopping rules plan the same scenes with the same weights, batch and threads, then train one
+epoch of the first run each; what is reported: docs/cli.md (`bench stop`).
 """
 from __future__ import annotations
 
