@@ -7,16 +7,10 @@
     python -m arm_idp.evaluate --run runs/NAME --executed 200            # + MuJoCo executed success
     python -m arm_idp.evaluate --run runs/NAME --policy bfs --executed 200   # mapper + BFS baseline
 
-Metrics are always measured on the true C-space; a run with a mapper plans from the image (and
-also reports `oracle_*`, the planner on the true C-space, and the mapper's accuracy and IoU).
-`--policy bfs` replaces the planner by the classical baseline, the BFS expert on the mapper's map
-thresholded at 0.5. `--bins M` plans M-bin grids with a C-space run (the planners are fully
-convolutional on the torus), K scaled by M / trained bins unless --k is given (docs/spec.md §7).
-An implicit planner is judged at its fixed point: each evaluation reports the share of samples
-whose forward solve met its tolerance within K (`fwd_converged`). The result is printed (in %)
-and written whole as JSON (fractions) to RUN/eval-...json, named by every setting that changes
-it (docs/cli.md; --force replaces one). Ctrl-C or SIGTERM stops with one line (exit 130 / 143)
-and writes nothing more (a sweep keeps the K it finished).
+Metrics are always measured on the true C-space (a run with a mapper plans from the image);
+`--bins M` plans M-bin grids with K scaled by M / trained bins unless --k is given. The result is
+printed and written as JSON to RUN/eval-...json, named by every setting that changes it; each flag,
+key and exit status: docs/cli.md.
 """
 
 from __future__ import annotations

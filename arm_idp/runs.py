@@ -11,9 +11,6 @@ A checkpoint is a flat dict (nanoGPT style)::
     best_val      best validation %success so far (fraction)   best_epoch
     config        the run's training config (dict, as in config.json)
     rng           {"torch", "numpy", "python", "cuda"} generator states at the end of `epoch`
-
-A run directory holds config.json, argv.txt, metrics.jsonl, best.pt, last.pt, test.json,
-curves.png and scenes.png (see arm_idp.train; the figures come from arm_idp.figures).
 """
 
 from __future__ import annotations

@@ -6,21 +6,10 @@
     torchrun --nproc-per-node 2 -m arm_idp.train --planner id-vin --device cpu
 
 A run directory (default runs/{planner}-n{bins}-s{seed}-{YYYYmmdd-HHMMSS}) receives config.json,
-argv.txt, metrics.jsonl (one line per epoch), last.pt and best.pt (by validation %success),
-test.json (test metrics of best.pt), curves.png and scenes.png. `--out DIR --resume` continues
-from DIR/last.pt and reproduces the uninterrupted run exactly (the sampler is seeded from
-(seed, epoch), every RNG state travels in the checkpoint); it may change only --epochs, --device,
---threads, --no-progress and --train-opt workers / figure_scenes. Ctrl-C or SIGTERM stops with
-one line saying where and the command that resumes (exit 130 / 143). A run that diverges stops
-with exit 3, its best checkpoint tested into test.json with `diverged`: a result, as the paper
-counts such runs (exit 1 before its first checkpoint). `--force` replaces an existing run only
-once the new one has its first checkpoint, so a run killed early loses neither.
-
-A workspace run (--mapper unet) has three stages: `planner` on true C-spaces (skipped by default
-with --init-planner RUN), `mapper` (BCE against the true C-space), then `joint` (the planner fed
-sigmoid(mapper(image)); loss: planner loss + BCE). Evaluation always scores on the true C-space.
-`--init-mapper RUN` starts the mapper from another workspace run's best.pt. Every flag and
-message: docs/cli.md; the stages, their config and the loop live in arm_idp.learn.
+argv.txt, metrics.jsonl, last.pt, best.pt (by validation %success), test.json and figures; `--out
+DIR --resume` reproduces the uninterrupted run exactly (every RNG state travels in the
+checkpoint). A workspace run trains `planner`, `mapper`, then `joint`. Every flag, stage, exit
+status and message: docs/cli.md; the loop lives in arm_idp.learn.
 """
 
 from __future__ import annotations
