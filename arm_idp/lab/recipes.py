@@ -113,10 +113,11 @@ def load_recipe(path: str | os.PathLike, out: str | None = None, check_data: boo
         if check_data:
             image_sizes[name] = _check_data(table_data, stage, cfg.bins,
                                             image_sizes.get(refs.get("init_mapper")), where)
-        planner = _stage_planner(cfg.planner, "planner" in table, refs, specs,
+        upstream = next((s for s in specs if s.name == refs.get("init_planner")), None)
+        planner = _stage_planner(cfg.planner, "planner" in table, upstream,
                                  f"{where}: stage {stage}")
         specs.append(RunSpec(name, stage, cfg.bins, f"s{seed}", planner,
-                             _start_k(cfg, refs, specs), seed, tuple(argv), exp / name,
+                             _start_k(cfg, upstream), seed, tuple(argv), exp / name,
                              table_data, cfg.total_epochs, cfg, after=tuple(refs.values())))
         chain = {c["run"]: c for run in refs.values()  # a stage reached twice: once
                  for c in records[run]["chain"]}
@@ -130,14 +131,11 @@ def load_recipe(path: str | os.PathLike, out: str | None = None, check_data: boo
                 records=records)
 
 
-def _stage_planner(planner: str, given: bool, refs: dict[str, str], specs: list[RunSpec],
-                   where: str) -> str:
+def _stage_planner(planner: str, given: bool, upstream: RunSpec | None, where: str) -> str:
     """The planner a stage trains, as train resolves it: the one of the stage it starts from
     unless `planner` is given, which must then be of that one's family (`id-` or not)."""
-    source = refs.get("init_planner")
-    if source is None:
+    if upstream is None:
         return planner
-    upstream = next(s for s in specs if s.name == source)
     if not given:
         return upstream.planner
     if planner.removeprefix("id-") != upstream.family:
@@ -147,16 +145,14 @@ def _stage_planner(planner: str, given: bool, refs: dict[str, str], specs: list[
     return planner
 
 
-def _start_k(cfg: Any, refs: dict[str, str], specs: list[RunSpec]) -> int:
+def _start_k(cfg: Any, upstream: RunSpec | None) -> int:
     """The K a stage's planner is built with, as train resolves it: --k, else the K the run it
-    starts from (`refs`) ended with (scaled by bins when the bins differ), else the default."""
+    starts from (`upstream`) ended with (scaled by bins when the bins differ), else the default."""
     from arm_idp.nets.planners import PLANNERS
 
     if cfg.k is not None:
         return cfg.k
-    source = refs.get("init_planner")
-    if source is not None:
-        upstream = next(s for s in specs if s.name == source)
+    if upstream is not None:
         return runs.scaled_k(final_k(upstream), upstream.bins, cfg.bins)
     return PLANNERS[cfg.planner].config_cls().k
 
